@@ -1,0 +1,401 @@
+"""GDS leaf RMPs.
+
+A leaf is a geometric dynamical system (GDS) given by a metric ``G(x, xdot)``, a damping
+``B(x, xdot)`` and a potential ``Phi(x)``. The algebra is written once in :class:`GDSLeaf`::
+
+    M = G + Xi_G,                 f = -grad Phi - B xdot - xi_G
+    Xi_G = 1/2 sum_i xdot_i d(g_i)/d(xdot)          (g_i the i-th column of G)
+    xi_G = Gbar xdot - 1/2 grad_x(xdot^T G xdot),   Gbar = [d(g_i)/dx xdot]_i
+    L = 1/2 xdot^T G xdot - Phi,  V = 1/2 xdot^T G xdot + Phi
+
+The base class derives ``grad Phi``, ``Xi`` and ``xi`` by autodiff (:mod:`torch.func`); the
+standard RMPflow leaves override them with closed forms (tested against the base class).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import Tensor
+from torch.nn.functional import softplus
+
+from policies.rmp.algebra import NaturalRMP
+from policies.rmp.errors import GainError, ShapeError
+
+__all__ = [
+    "CollisionAvoidance",
+    "Damper",
+    "FunctionalGDSLeaf",
+    "GDSLeaf",
+    "GoalAttractor",
+    "IdentityMetric",
+    "JointLimit",
+    "Leaf",
+]
+
+Aux = dict[str, Tensor]
+
+
+def _check_gain(owner: str, name: str, value: float, *, strict: bool = False) -> float:
+    value = float(value)
+    ok = value > 0 if strict else value >= 0
+    if not ok or value != value or value == float("inf"):
+        bound = "> 0" if strict else ">= 0"
+        raise GainError(f"{owner}: {name} must be finite and {bound}, got {value!r}")
+    return value
+
+
+def _quad(A: Tensor, v: Tensor) -> Tensor:
+    """``v^T A v`` batched: ``(B, n, n), (B, n) -> (B,)``."""
+    return (v * (A @ v.unsqueeze(-1)).squeeze(-1)).sum(-1)
+
+
+class Leaf(ABC):
+    """Base of leaf RMPs: ``evaluate(x, xd, aux) -> NaturalRMP``.
+
+    ``dim`` is the leaf's task-space dimension (``None`` for any), ``aux_keys`` the auxiliary
+    keys it reads.
+    """
+
+    dim: int | None = None
+    aux_keys: tuple[str, ...] = ()
+
+    @abstractmethod
+    def evaluate(self, x: Tensor, xd: Tensor, aux: Aux) -> NaturalRMP:
+        """Evaluate the leaf at ``x, xd`` ``(B, m)``."""
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(dim={self.dim})"
+
+
+class GDSLeaf(Leaf):
+    """A GDS leaf: subclasses give ``metric``, ``damping`` and ``potential``.
+
+    :meth:`potential_gradient` and :meth:`curvature` default to autodiff; override them with
+    closed forms where known.
+    """
+
+    @abstractmethod
+    def metric(self, x: Tensor, xd: Tensor, aux: Aux) -> Tensor:
+        """``G(x, xdot)``, symmetric positive semi-definite, ``(B, m, m)``."""
+
+    @abstractmethod
+    def damping(self, x: Tensor, xd: Tensor, aux: Aux) -> Tensor:
+        """``B(x, xdot)``, positive semi-definite, ``(B, m, m)``."""
+
+    @abstractmethod
+    def potential(self, x: Tensor, aux: Aux) -> Tensor:
+        """``Phi(x)``, ``(B,)``."""
+
+    def potential_gradient(self, x: Tensor, aux: Aux) -> Tensor:
+        """``grad Phi(x)``, ``(B, m)``; autodiff by default."""
+        return torch.func.grad(lambda z: self.potential(z, aux).sum())(x)
+
+    def curvature(self, x: Tensor, xd: Tensor, aux: Aux) -> tuple[Tensor, Tensor]:
+        """``(Xi_G (B, m, m), xi_G (B, m))``; autodiff by default."""
+
+        def Gv(v: Tensor) -> Tensor:
+            return (self.metric(x, v, aux) @ xd.unsqueeze(-1)).squeeze(-1).sum(0)
+
+        dGv = torch.func.jacrev(Gv)(xd)  # (m, B, m): d(G(x, v) xd)_j / dv_k
+        Xi = 0.5 * dGv.permute(1, 0, 2)
+        Gbar = torch.func.jvp(lambda z: self.metric(z, xd, aux), (x,), (xd,))[1]
+        grad_e = torch.func.grad(lambda z: _quad(self.metric(z, xd, aux), xd).sum())(x)
+        xi = (Gbar @ xd.unsqueeze(-1)).squeeze(-1) - 0.5 * grad_e
+        return Xi, xi
+
+    def evaluate(self, x: Tensor, xd: Tensor, aux: Aux) -> NaturalRMP:
+        G = self.metric(x, xd, aux)
+        Bd = self.damping(x, xd, aux)
+        Phi = self.potential(x, aux)
+        Xi, xi = self.curvature(x, xd, aux)
+        gPhi = self.potential_gradient(x, aux)
+        f = -gPhi - (Bd @ xd.unsqueeze(-1)).squeeze(-1) - xi
+        ke = 0.5 * _quad(G, xd)
+        return NaturalRMP(f=f, M=G + Xi, G=G, B=Bd, L=ke - Phi, V=ke + Phi, Phi=Phi)
+
+
+class FunctionalGDSLeaf(GDSLeaf):
+    """The generic leaf: a GDS from three batched callables; Xi, xi and grad Phi by autodiff.
+
+    Args:
+        dim: Task-space dimension ``m``.
+        metric: ``G(x, xd, aux) -> (B, m, m)``.
+        damping: ``B(x, xd, aux) -> (B, m, m)``.
+        potential: ``Phi(x, aux) -> (B,)``.
+        aux_keys: The auxiliary keys the callables read.
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        metric: Callable[[Tensor, Tensor, Aux], Tensor],
+        damping: Callable[[Tensor, Tensor, Aux], Tensor],
+        potential: Callable[[Tensor, Aux], Tensor],
+        aux_keys: Sequence[str] = (),
+    ):
+        if not isinstance(dim, int) or dim < 1:
+            raise ShapeError(f"FunctionalGDSLeaf: dim must be a positive int, got {dim!r}")
+        self.dim = dim
+        self._metric, self._damping, self._potential = metric, damping, potential
+        self.aux_keys = tuple(aux_keys)
+
+    def metric(self, x, xd, aux):
+        return self._metric(x, xd, aux)
+
+    def damping(self, x, xd, aux):
+        return self._damping(x, xd, aux)
+
+    def potential(self, x, aux):
+        return self._potential(x, aux)
+
+
+def _eye(x: Tensor) -> Tensor:
+    B, n = x.shape
+    return torch.eye(n, dtype=x.dtype, device=x.device).expand(B, n, n)
+
+
+class GoalAttractor(GDSLeaf):
+    """RMPflow's goal attractor on the attractor space (goal at the origin).
+
+    Potential with a soft-normalised gradient (a true potential, so Theorem 2 applies)::
+
+        r = sqrt(|x|^2 + eps^2),   Phi = gain / alpha * log cosh(alpha r)
+        grad Phi = gain * tanh(alpha r) / r * x
+
+    i.e. a spring ``gain * alpha * x`` near the goal that saturates at ``gain`` far away.
+    Metric ``G = w(x) I`` with ``w = (w_u - w_l) exp(-|x|^2 / 2 sigma^2) + w_l`` (heavier near the
+    goal), damping ``B = eta w(x) I`` (proportional to the metric), so ``Xi = 0`` and
+    ``xi = (xdot^T grad w) xdot - 1/2 |xdot|^2 grad w``.
+
+    Args:
+        dim: Dimension of the attractor space.
+        gain: Potential gain (m/s^2 per unit metric far from the goal), > 0. Default 10.
+        alpha: Softness of the normalisation (1/m), > 0. Default 1.
+        eta: Damping per unit metric (1/s), >= 0. Default 2.
+        w_u: Metric scale at the goal, >= w_l. Default 10.
+        w_l: Metric scale far from the goal, > 0. Default 1.
+        sigma: Width of the metric bump (m), > 0. Default 1.
+        eps: Smoothing length of ``r`` at the goal (m), > 0. Default 1e-6.
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        *,
+        gain: float = 10.0,
+        alpha: float = 1.0,
+        eta: float = 2.0,
+        w_u: float = 10.0,
+        w_l: float = 1.0,
+        sigma: float = 1.0,
+        eps: float = 1e-6,
+    ):
+        name = "GoalAttractor"
+        if not isinstance(dim, int) or dim < 1:
+            raise ShapeError(f"{name}: dim must be a positive int, got {dim!r}")
+        self.dim = dim
+        self.gain = _check_gain(name, "gain", gain, strict=True)
+        self.alpha = _check_gain(name, "alpha", alpha, strict=True)
+        self.eta = _check_gain(name, "eta", eta)
+        self.w_l = _check_gain(name, "w_l", w_l, strict=True)
+        self.w_u = _check_gain(name, "w_u", w_u, strict=True)
+        if self.w_u < self.w_l:
+            raise GainError(f"{name}: w_u must be >= w_l, got w_u={w_u!r} < w_l={w_l!r}")
+        self.sigma = _check_gain(name, "sigma", sigma, strict=True)
+        self.eps = _check_gain(name, "eps", eps, strict=True)
+
+    def _w(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        beta = torch.exp(-(x * x).sum(-1) / (2 * self.sigma**2))
+        w = (self.w_u - self.w_l) * beta + self.w_l
+        gw = (-(self.w_u - self.w_l) / self.sigma**2) * beta[:, None] * x
+        return w, gw
+
+    def metric(self, x, xd, aux):
+        return self._w(x)[0][:, None, None] * _eye(x)
+
+    def damping(self, x, xd, aux):
+        return (self.eta * self._w(x)[0])[:, None, None] * _eye(x)
+
+    def potential(self, x, aux):
+        z = self.alpha * torch.sqrt((x * x).sum(-1) + self.eps**2)
+        logcosh = z + softplus(-2 * z) - torch.log(torch.tensor(2.0, dtype=x.dtype))
+        return self.gain / self.alpha * logcosh
+
+    def potential_gradient(self, x, aux):
+        r = torch.sqrt((x * x).sum(-1) + self.eps**2)
+        return (self.gain * torch.tanh(self.alpha * r) / r)[:, None] * x
+
+    def curvature(self, x, xd, aux):
+        _, gw = self._w(x)
+        xi = (xd * gw).sum(-1, keepdim=True) * xd - 0.5 * (xd * xd).sum(-1, keepdim=True) * gw
+        return torch.zeros_like(_eye(x)), xi
+
+    def evaluate(self, x, xd, aux):
+        w, gw = self._w(x)
+        r = torch.sqrt((x * x).sum(-1) + self.eps**2)
+        z = self.alpha * r
+        Phi = self.gain / self.alpha * (z + softplus(-2 * z) - 0.6931471805599453)
+        gPhi = (self.gain * torch.tanh(z) / r)[:, None] * x
+        v2 = (xd * xd).sum(-1)
+        xi = (xd * gw).sum(-1, keepdim=True) * xd - 0.5 * v2[:, None] * gw
+        f = -gPhi - (self.eta * w)[:, None] * xd - xi
+        G = w[:, None, None] * _eye(x)
+        ke = 0.5 * w * v2
+        return NaturalRMP(f=f, M=G, G=G, B=self.eta * G, L=ke - Phi, V=ke + Phi, Phi=Phi)
+
+
+class _Barrier1D(GDSLeaf):
+    """1-D barrier GDS on a distance ``x > 0`` (RMPflow's collision-avoidance form).
+
+    ``w = x^-p``, ``u = eps + min(0, xdot) xdot``, metric ``g = w u`` (large when approaching,
+    small when moving away), potential ``Phi = alpha w^2 / 2``, damping ``b = eta g``::
+
+        Xi = 1/2 xdot w du/dxdot = xdot w min(0, xdot),   xi = 1/2 xdot^2 u dw/dx
+
+    Defined for ``x > 0`` (the envs terminate on contact before ``x`` reaches 0).
+    """
+
+    dim = 1
+    _name = "Barrier1D"
+
+    def __init__(self, *, power: float, epsilon: float, alpha: float, eta: float):
+        self.power = _check_gain(self._name, "power", power, strict=True)
+        self.epsilon = _check_gain(self._name, "epsilon", epsilon, strict=True)
+        self.alpha = _check_gain(self._name, "alpha", alpha)
+        self.eta = _check_gain(self._name, "eta", eta)
+
+    def _wu(self, x: Tensor, xd: Tensor):
+        d, v = x[:, 0], xd[:, 0]
+        w = d ** (-self.power)
+        dw = -self.power * w / d
+        vm = torch.clamp(v, max=0.0)  # min(0, v): part of the metric's definition, not a clip
+        u = self.epsilon + vm * v
+        return d, v, w, dw, vm, u
+
+    def metric(self, x, xd, aux):
+        _, _, w, _, _, u = self._wu(x, xd)
+        return (w * u)[:, None, None]
+
+    def damping(self, x, xd, aux):
+        _, _, w, _, _, u = self._wu(x, xd)
+        return (self.eta * w * u)[:, None, None]
+
+    def potential(self, x, aux):
+        w = x[:, 0] ** (-self.power)
+        return 0.5 * self.alpha * w * w
+
+    def potential_gradient(self, x, aux):
+        w = x[:, 0] ** (-self.power)
+        return (self.alpha * w * (-self.power * w / x[:, 0]))[:, None]
+
+    def curvature(self, x, xd, aux):
+        _, v, w, dw, vm, u = self._wu(x, xd)
+        return (v * w * vm)[:, None, None], (0.5 * v * v * u * dw)[:, None]
+
+    def evaluate(self, x, xd, aux):
+        _, v, w, dw, vm, u = self._wu(x, xd)
+        g = w * u
+        Phi = 0.5 * self.alpha * w * w
+        f = -(self.alpha * w * dw) - self.eta * g * v - 0.5 * v * v * u * dw
+        ke = 0.5 * g * v * v
+        G = g[:, None, None]
+        return NaturalRMP(
+            f=f[:, None],
+            M=G + (v * w * vm)[:, None, None],
+            G=G,
+            B=self.eta * G,
+            L=ke - Phi,
+            V=ke + Phi,
+            Phi=Phi,
+        )
+
+
+class CollisionAvoidance(_Barrier1D):
+    """RMPflow's collision-avoidance leaf on the (normalised) distance to an obstacle.
+
+    Metric ``g = w(d) u(ddot)`` with ``w = d^-4`` and ``u = eps + min(0, ddot) ddot``; potential
+    ``alpha w^2 / 2``; damping ``eta g``. See :class:`_Barrier1D` for Xi and xi.
+
+    Args:
+        epsilon: Metric floor when moving away from the obstacle, > 0. Default 0.2.
+        alpha: Potential gain (repulsion at rest), >= 0. Default 1e-5.
+        eta: Damping per unit metric, >= 0. Default 0.
+    """
+
+    _name = "CollisionAvoidance"
+
+    def __init__(self, *, epsilon: float = 0.2, alpha: float = 1e-5, eta: float = 0.0):
+        super().__init__(power=4.0, epsilon=epsilon, alpha=alpha, eta=eta)
+
+
+class JointLimit(_Barrier1D):
+    """Joint-limit avoidance on a 1-D distance to a limit (``JointLimitMap``).
+
+    Same barrier form as :class:`CollisionAvoidance` with ``w = d^-2`` (rad^-2): a softer wall.
+
+    Args:
+        epsilon: Metric floor when moving away from the limit, > 0. Default 0.05.
+        alpha: Potential gain, >= 0. Default 1e-4.
+        eta: Damping per unit metric, >= 0. Default 0.
+    """
+
+    _name = "JointLimit"
+
+    def __init__(self, *, epsilon: float = 0.05, alpha: float = 1e-4, eta: float = 0.0):
+        super().__init__(power=2.0, epsilon=epsilon, alpha=alpha, eta=eta)
+
+
+class Damper(GDSLeaf):
+    """Constant damper ``B = gain I`` with a constant metric ``G = metric I`` and no potential.
+
+    Args:
+        dim: Dimension.
+        gain: Damping (1/s per unit metric of the parent), >= 0. Default 1.
+        metric: Metric scale, >= 0. Default 0 (a pure damping force).
+    """
+
+    def __init__(self, dim: int, *, gain: float = 1.0, metric: float = 0.0):
+        if not isinstance(dim, int) or dim < 1:
+            raise ShapeError(f"Damper: dim must be a positive int, got {dim!r}")
+        self.dim = dim
+        self.gain = _check_gain("Damper", "gain", gain)
+        self.scale = _check_gain("Damper", "metric", metric)
+
+    def metric(self, x, xd, aux):
+        return self.scale * _eye(x)
+
+    def damping(self, x, xd, aux):
+        return self.gain * _eye(x)
+
+    def potential(self, x, aux):
+        return x.new_zeros(x.shape[0])
+
+    def potential_gradient(self, x, aux):
+        return torch.zeros_like(x)
+
+    def curvature(self, x, xd, aux):
+        return torch.zeros_like(_eye(x)), torch.zeros_like(x)
+
+    def evaluate(self, x, xd, aux):
+        eye = _eye(x)
+        ke = 0.5 * self.scale * (xd * xd).sum(-1)
+        Phi = x.new_zeros(x.shape[0])
+        return NaturalRMP(
+            f=-self.gain * xd, M=self.scale * eye, G=self.scale * eye, B=self.gain * eye,
+            L=ke, V=ke, Phi=Phi,
+        )
+
+
+class IdentityMetric(Damper):
+    """A pure metric ``G = M = scale I`` with no force: keeps ``resolve`` well conditioned.
+
+    Args:
+        dim: Dimension.
+        scale: Metric scale, > 0. Default 1e-2.
+    """
+
+    def __init__(self, dim: int, *, scale: float = 1e-2):
+        super().__init__(dim, gain=0.0, metric=_check_gain("IdentityMetric", "scale", scale, strict=True))

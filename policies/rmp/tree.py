@@ -1,0 +1,262 @@
+"""RMP-tree*: nodes, edges and the two-pass evaluation (pushforward, then pullback*).
+
+Build a tree from :class:`Node` objects: a leaf node holds a :class:`~policies.rmp.leaves.Leaf`;
+an internal node holds edges to its children, each with a task map and an optional weight
+function of the parent configuration and the auxiliary task state::
+
+    root = Node("root", dim=2)
+    root.add(Node("attractor", dim=2, leaf=GoalAttractor(2)), TranslationMap(2, "goal"), weight=w_a)
+    tree = RMPTree(root, aux_spec={"goal": (2,)})
+    out = tree(q, qd, {"goal": goal})            # out.qdd, out.f, out.M, out.G, out.B, out.L, out.V
+
+The tree checks at construction that names are unique, dimensions chain and every auxiliary key a
+component reads is declared; at evaluation that the auxiliary state has exactly the declared keys
+and shapes. Errors name the node and the fix.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from policies.rmp.algebra import NaturalRMP, PullbackTerm, pullback, pushforward, resolve
+from policies.rmp.errors import (
+    MissingAuxError,
+    ShapeError,
+    TreeStructureError,
+    UnknownAuxError,
+)
+from policies.rmp.leaves import Leaf
+from policies.rmp.maps import TaskMap
+from policies.rmp.weights import Weight, as_weight
+
+__all__ = ["Edge", "Node", "NodeOutput", "RMPOutput", "RMPTree"]
+
+
+@dataclass
+class Edge:
+    """An edge from a parent node to ``child`` through ``task_map``, weighted by ``weight``.
+
+    ``weight=None`` is the constant 1 (RMPflow's pullback).
+    """
+
+    child: Node
+    task_map: TaskMap
+    weight: Weight | None = None
+
+
+class Node:
+    """A node of an RMP-tree*.
+
+    Args:
+        name: Unique name (used in errors and in ``evaluate(..., nodes=True)``).
+        dim: Dimension of the node's space.
+        leaf: The leaf RMP, for a leaf node. A node has either a leaf or children.
+    """
+
+    def __init__(self, name: str, dim: int, leaf: Leaf | None = None):
+        if not isinstance(name, str) or not name:
+            raise TreeStructureError(f"node name must be a non-empty str, got {name!r}")
+        if not isinstance(dim, int) or dim < 1:
+            raise ShapeError(f"node {name!r}: dim must be a positive int, got {dim!r}")
+        if leaf is not None and leaf.dim is not None and leaf.dim != dim:
+            raise ShapeError(
+                f"node {name!r}: leaf {leaf!r} has dim {leaf.dim} but the node has dim {dim}"
+            )
+        self.name, self.dim, self.leaf = name, dim, leaf
+        self.edges: list[Edge] = []
+
+    def add(self, child: Node, task_map: TaskMap, weight=None) -> Node:
+        """Attach ``child`` through ``task_map`` with an optional weight; returns ``child``.
+
+        Args:
+            child: The child node.
+            task_map: Map from this node's space to the child's.
+            weight: ``None`` (constant 1), a number, a callable ``(x, aux) -> (B,)`` or a
+                :class:`~policies.rmp.weights.Weight`.
+        """
+        if self.leaf is not None:
+            raise TreeStructureError(
+                f"node {self.name!r} is a leaf node; put its RMP on a child with IdentityMap instead"
+            )
+        if task_map.in_dim is not None and task_map.in_dim != self.dim:
+            raise ShapeError(
+                f"edge {self.name!r} -> {child.name!r}: {task_map!r} takes dim {task_map.in_dim} "
+                f"but node {self.name!r} has dim {self.dim}"
+            )
+        if task_map.out_dim is not None and task_map.out_dim != child.dim:
+            raise ShapeError(
+                f"edge {self.name!r} -> {child.name!r}: {task_map!r} gives dim {task_map.out_dim} "
+                f"but node {child.name!r} has dim {child.dim}"
+            )
+        w = as_weight(weight)
+        if w is not None and w.in_dim is not None and w.in_dim != self.dim:
+            raise ShapeError(
+                f"edge {self.name!r} -> {child.name!r}: the weight takes dim {w.in_dim} but node "
+                f"{self.name!r} has dim {self.dim}"
+            )
+        self.edges.append(Edge(child, task_map, w))
+        return child
+
+    def walk(self):
+        """Yield ``(parent_or_None, edge_or_None, node)`` depth first."""
+        stack = [(None, None, self)]
+        while stack:
+            parent, edge, node = stack.pop()
+            yield parent, edge, node
+            stack.extend((node, e, e.child) for e in reversed(node.edges))
+
+    def __repr__(self) -> str:
+        return f"Node({self.name!r}, dim={self.dim}, leaf={self.leaf!r}, children={len(self.edges)})"
+
+
+@dataclass(frozen=True)
+class NodeOutput:
+    """A node's state and RMP, recorded by ``evaluate(..., nodes=True)``.
+
+    Attributes: ``x, xd`` ``(B, m)``, ``f`` ``(B, m)``, ``M, G, B`` ``(B, m, m)``, ``L, V, Phi``
+    ``(B,)``.
+    """
+
+    x: Tensor
+    xd: Tensor
+    f: Tensor
+    M: Tensor
+    G: Tensor
+    B: Tensor
+    L: Tensor
+    V: Tensor
+    Phi: Tensor
+
+
+@dataclass(frozen=True)
+class RMPOutput:
+    """The root RMP and the resolved policy.
+
+    Attributes:
+        qdd: The resolved acceleration ``M^+ f``, ``(B, n)``.
+        f: Root force ``(B, n)``.
+        M: Root inertia ``(B, n, n)``.
+        G: Root metric ``(B, n, n)``.
+        B: Root (pulled-back, weighted) damping ``(B, n, n)``.
+        L: Root Lagrangian value ``(B,)``.
+        V: Root Lyapunov value (Theorem 2) ``(B,)``.
+        Phi: Root potential ``(B,)``.
+        nodes: Per-node :class:`NodeOutput`, when requested.
+    """
+
+    qdd: Tensor
+    f: Tensor
+    M: Tensor
+    G: Tensor
+    B: Tensor
+    L: Tensor
+    V: Tensor
+    Phi: Tensor
+    nodes: dict[str, NodeOutput] | None = None
+
+
+class RMPTree(nn.Module):
+    """An RMP-tree* as a torch module (its learnable weights are its parameters).
+
+    Args:
+        root: The root node (configuration space).
+        aux_spec: The auxiliary task state: key -> per-sample shape (``()`` for a scalar per
+            sample). Every key a map, leaf or weight reads must be declared here.
+    """
+
+    def __init__(self, root: Node, aux_spec: Mapping[str, tuple[int, ...]] | None = None):
+        super().__init__()
+        self.root = root
+        self.aux_spec = {k: tuple(v) for k, v in (aux_spec or {}).items()}
+        self.weights = nn.ModuleDict()
+        names: set[str] = set()
+        for parent, edge, node in root.walk():
+            if node.name in names:
+                raise TreeStructureError(f"node name {node.name!r} is used twice; names must be unique")
+            names.add(node.name)
+            if node.leaf is None and not node.edges:
+                raise TreeStructureError(
+                    f"node {node.name!r} has neither a leaf RMP nor children; give it one or remove it"
+                )
+            parts = [] if node.leaf is None else [("leaf", node.leaf)]
+            if edge is not None:
+                parts.append(("task map", edge.task_map))
+                if edge.weight is not None:
+                    parts.append(("weight", edge.weight))
+                    key = f"{parent.name}->{node.name}".replace(".", "_")
+                    self.weights[key] = edge.weight
+            for what, comp in parts:
+                for k in getattr(comp, "aux_keys", ()):
+                    if k not in self.aux_spec:
+                        raise MissingAuxError(
+                            f"node {node.name!r}: its {what} reads aux key {k!r}, which the tree does "
+                            f"not declare; add it to aux_spec (declared: {sorted(self.aux_spec)})"
+                        )
+        self.node_names = tuple(names)
+
+    @property
+    def dim(self) -> int:
+        return self.root.dim
+
+    def check_inputs(self, q: Tensor, qd: Tensor, aux: Mapping[str, Tensor]) -> None:
+        """Raise :class:`ShapeError` / :class:`MissingAuxError` / :class:`UnknownAuxError` on bad input."""
+        n = self.root.dim
+        if q.ndim != 2 or q.shape[1] != n:
+            raise ShapeError(f"q must have shape (B, {n}), got {tuple(q.shape)}")
+        if qd.shape != q.shape:
+            raise ShapeError(f"qd must have the shape of q {tuple(q.shape)}, got {tuple(qd.shape)}")
+        missing = sorted(set(self.aux_spec) - set(aux))
+        if missing:
+            raise MissingAuxError(f"aux is missing keys {missing}; the tree needs {sorted(self.aux_spec)}")
+        unknown = sorted(set(aux) - set(self.aux_spec))
+        if unknown:
+            raise UnknownAuxError(f"aux has unknown keys {unknown}; the tree takes {sorted(self.aux_spec)}")
+        for k, shape in self.aux_spec.items():
+            want = (q.shape[0], *shape)
+            if tuple(aux[k].shape) != want:
+                raise ShapeError(f"aux[{k!r}] must have shape {want}, got {tuple(aux[k].shape)}")
+
+    def _eval(self, node: Node, x: Tensor, xd: Tensor, aux, record) -> NaturalRMP:
+        if node.leaf is not None:
+            out = node.leaf.evaluate(x, xd, aux)
+        else:
+            terms = []
+            for e in node.edges:
+                y, yd, J, Jdxd = pushforward(e.task_map, x, xd, aux)
+                child = self._eval(e.child, y, yd, aux, record)
+                if e.weight is None:
+                    terms.append(PullbackTerm(child, J, Jdxd))
+                else:
+                    w, gw = e.weight.value_and_grad(x, aux)
+                    terms.append(PullbackTerm(child, J, Jdxd, w, gw))
+            out = pullback(terms, xd)
+        if record is not None:
+            record[node.name] = NodeOutput(x=x, xd=xd, **out.as_dict())
+        return out
+
+    def forward(
+        self, q: Tensor, qd: Tensor, aux: Mapping[str, Tensor] | None = None, *, nodes: bool = False
+    ) -> RMPOutput:
+        """Evaluate the tree and resolve the root.
+
+        Args:
+            q: Configuration ``(B, n)``.
+            qd: Velocity ``(B, n)``.
+            aux: Auxiliary task state, ``aux[k]`` of shape ``(B, *aux_spec[k])``.
+            nodes: Also return every node's state and RMP.
+
+        Returns:
+            :class:`RMPOutput`.
+        """
+        aux = dict(aux or {})
+        self.check_inputs(q, qd, aux)
+        record: dict[str, NodeOutput] | None = {} if nodes else None
+        r = self._eval(self.root, q, qd, aux, record)
+        qdd = resolve(r.f, r.M)
+        return RMPOutput(qdd=qdd, nodes=record, **r.as_dict())
+
+    evaluate = forward

@@ -1,0 +1,15 @@
+"""Franka Panda obstacle-avoidance task in MuJoCo (needs the ``mujoco`` extra).
+
+Importing this package does not import MuJoCo; the submodules :mod:`rmp_envs.franka.model` and
+:mod:`rmp_envs.franka.env` do.
+"""
+
+__all__ = ["FrankaObstacleEnv"]
+
+
+def __getattr__(name: str):
+    if name == "FrankaObstacleEnv":
+        from rmp_envs.franka.env import FrankaObstacleEnv
+
+        return FrankaObstacleEnv
+    raise AttributeError(f"module 'rmp_envs.franka' has no attribute {name!r}")

@@ -1,0 +1,144 @@
+"""Random RMP-tree* builders shared by the core tests (not a test module)."""
+
+from __future__ import annotations
+
+import torch
+
+from policies.rmp import (
+    AutodiffMap,
+    CollisionAvoidance,
+    Damper,
+    Features,
+    FunctionalGDSLeaf,
+    GoalAttractor,
+    IdentityMap,
+    IdentityMetric,
+    MLPWeight,
+    ModuleWeight,
+    Node,
+    RMPTree,
+    SphereDistanceMap,
+    TranslationMap,
+)
+
+AUX_SPEC = {"goal": (2,), "center": (2,), "radius": ()}
+
+
+def velocity_metric_leaf(dim: int) -> FunctionalGDSLeaf:
+    """A generic GDS leaf with a metric that depends on position and velocity."""
+
+    def metric(x, xd, aux):
+        s = 1.0 + 0.3 * torch.tanh(x).pow(2).sum(-1) + 0.2 * (xd * xd).sum(-1).sqrt().clamp_min(1e-9) ** 2
+        A = torch.eye(dim, dtype=x.dtype).expand(x.shape[0], dim, dim)
+        outer = 0.1 * torch.tanh(xd).unsqueeze(-1) * torch.tanh(xd).unsqueeze(-2)
+        return s[:, None, None] * A + outer
+
+    def damping(x, xd, aux):
+        return (0.5 + 0.1 * torch.sigmoid(x.sum(-1)))[:, None, None] * torch.eye(dim, dtype=x.dtype)
+
+    def potential(x, aux):
+        return (torch.cosh(0.5 * x) - 1.0).sum(-1) * 2.0
+
+    return FunctionalGDSLeaf(dim, metric, damping, potential)
+
+
+def _nonlinear_map(in_dim: int, out_dim: int, seed: int) -> AutodiffMap:
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(out_dim, in_dim, generator=g, dtype=torch.float64) * 0.7
+    b = torch.randn(out_dim, generator=g, dtype=torch.float64) * 0.3
+
+    def fn(x, aux):
+        return torch.tanh(A.to(x) @ x + b.to(x)) + 0.3 * (A.to(x) @ x) ** 2 * 0.1 + x.sum() * 0.05
+
+    return AutodiffMap(fn, in_dim, out_dim)
+
+
+def _positive_distance_map(in_dim: int, seed: int) -> AutodiffMap:
+    """A 1-D map that stays in (0.3, inf): a barrier leaf below it never sees d <= 0."""
+    g = torch.Generator().manual_seed(seed)
+    a = torch.randn(in_dim, generator=g, dtype=torch.float64)
+
+    def fn(x, aux):
+        return (torch.nn.functional.softplus(a.to(x) @ x) + 0.3).reshape(1)
+
+    return AutodiffMap(fn, in_dim, 1)
+
+
+def _weight(dim: int, seed: int, kind: int):
+    g = torch.Generator().manual_seed(seed)
+    feats = Features(dim, aux_keys=["goal"], aux_sizes={"goal": 2})
+    if kind == 0:
+        return MLPWeight(feats, hidden=(8, 8), generator=g, floor=0.05)
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(feats.size, 6), torch.nn.Softplus(), torch.nn.Linear(6, 1))
+    return ModuleWeight(net, feats, floor=0.05)
+
+
+def random_tree(depth: int, seed: int, *, branching: int = 2, root_dim: int = 2) -> RMPTree:
+    """A random RMP-tree* of the given depth with nonlinear maps, velocity-dependent leaves and
+    random positive weight networks on every edge below the root's native RMPs."""
+    rng = torch.Generator().manual_seed(seed)
+    counter = [0]
+
+    def name(p):
+        counter[0] += 1
+        return f"{p}{counter[0]}"
+
+    def build(node: Node, level: int):
+        dim = node.dim
+        for b in range(branching):
+            s = int(torch.randint(0, 10_000, (1,), generator=rng))
+            if level == depth:
+                kind = (b + level + seed) % 3
+                if kind == 0 and dim == 2:
+                    child = Node(name("att"), 2, GoalAttractor(2, gain=3.0, eta=0.7))
+                    m = TranslationMap(2, "goal")
+                elif kind == 1:
+                    child = Node(name("bar"), 1, CollisionAvoidance(epsilon=0.3, alpha=1e-2, eta=0.4))
+                    m = _positive_distance_map(dim, s)
+                else:
+                    child = Node(name("gds"), dim, velocity_metric_leaf(dim))
+                    m = _nonlinear_map(dim, dim, s)
+            else:
+                cdim = 2 if b % 2 == 0 else 3
+                child = Node(name("n"), cdim)
+                m = _nonlinear_map(dim, cdim, s)
+                build(child, level + 1)
+            node.add(child, m, weight=_weight(dim, s, (b + level) % 2))
+
+    root = Node("root", root_dim)
+    build(root, 1)
+    root.add(Node("damper", root_dim, Damper(root_dim, gain=0.2, metric=0.05)), IdentityMap(root_dim))
+    root.add(Node("identity", root_dim, IdentityMetric(root_dim, scale=0.1)), IdentityMap(root_dim))
+    # an obstacle distance leaf on the root (closed-form map), always present
+    root.add(
+        Node("obstacle", 1, CollisionAvoidance(alpha=1e-3, eta=0.2)),
+        SphereDistanceMap(root_dim, center_key="center", radius_key="radius"),
+        weight=_weight(root_dim, seed + 7, 0),
+    )
+    return RMPTree(root, AUX_SPEC)
+
+
+def random_state(seed: int, batch: int = 6, dtype=torch.float64):
+    """States away from singularities: outside the unit obstacle at the origin (d >= 0.5)."""
+    g = torch.Generator().manual_seed(seed)
+    ang = torch.rand(batch, generator=g, dtype=dtype) * 6.283
+    rad = 1.5 + torch.rand(batch, generator=g, dtype=dtype) * 2.0
+    q = torch.stack([rad * torch.cos(ang), rad * torch.sin(ang)], -1)
+    qd = torch.randn(batch, 2, generator=g, dtype=dtype)
+    aux = {
+        "goal": torch.randn(batch, 2, generator=g, dtype=dtype) * 2,
+        "center": torch.zeros(batch, 2, dtype=dtype),
+        "radius": torch.ones(batch, dtype=dtype),
+    }
+    return q, qd, aux
+
+
+def energy_residual(tree, q, qd, aux):
+    """Relative residual of dV/dt = -qd^T B qd, with dV/dt by autodiff along the resolved flow."""
+    out = tree(q, qd, aux)
+    gq, gqd = torch.func.grad(lambda a, b: tree(a, b, aux).V.sum(), argnums=(0, 1))(q, qd)
+    dV = (gq * qd).sum(-1) + (gqd * out.qdd).sum(-1)
+    rhs = -torch.einsum("bi,bij,bj->b", qd, out.B, qd)
+    scale = rhs.abs() + (gq * qd).sum(-1).abs() + 1e-12
+    return ((dV - rhs).abs() / scale).max().item()
