@@ -170,7 +170,9 @@ class PandaFK(NamedTuple):
 
 def _check_q(q: torch.Tensor, name: str = "q") -> None:
     if not isinstance(q, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor of shape (*batch, 7), got {type(q).__name__}")
+        raise TypeError(
+            f"{name} must be a torch.Tensor of shape (*batch, 7), got {type(q).__name__}"
+        )
     if q.shape[-1:] != (N_JOINTS,):
         raise ValueError(f"{name} must have shape (*batch, 7), got {tuple(q.shape)}")
     if not q.is_floating_point():
@@ -277,7 +279,9 @@ def panda_points(
     # origin velocities: v_{o_i} = sum_{j < i} z_j qd_j x (o_i - o_j)
     odiff = o[:, :, None, :] - o[:, None, :, :]  # (B, i, j, 3)
     lower = torch.tril(torch.ones(N_JOINTS, N_JOINTS, dtype=q.dtype, device=q.device), -1)
-    v_o = (torch.linalg.cross(qdz[:, None].expand_as(odiff), odiff) * lower[None, :, :, None]).sum(2)
+    v_o = (torch.linalg.cross(qdz[:, None].expand_as(odiff), odiff) * lower[None, :, :, None]).sum(
+        2
+    )
     zdot = torch.linalg.cross(w, z)  # (B, 7, 3)
     dcols = torch.linalg.cross(zdot[:, None].expand_as(diff), diff) + torch.linalg.cross(
         zb, v_p[:, :, None, :] - v_o[:, None, :, :]

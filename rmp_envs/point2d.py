@@ -70,11 +70,11 @@ __all__ = [
 # Constants (SI units)
 # --------------------------------------------------------------------------------------------------
 
-DT: float = 0.05
+DT: float = 0.01
 """Control period (s); the action is held constant over it (zero-order hold)."""
 
-MAX_EPISODE_STEPS: int = 400
-"""Episode length used at registration (``max_episode_steps``): 400 * DT = 20 s."""
+MAX_EPISODE_STEPS: int = 3000
+"""Episode length used at registration (``max_episode_steps``): 3000 * DT = 30 s (the expert needs at most ~20 s)."""
 
 ACTION_BOUND: float = 100.0
 """Per-axis acceleration bound (m/s^2) of the action space; the shipped expert stays inside it."""
@@ -495,7 +495,7 @@ class Point2DEnv(gym.Env):
     of RMPfusion (Mukadam et al., CoRL 2019, Sec. 4.1 and Appendix D.1). Every ``reset`` draws a
     new scene (goal + obstacles placed so that they block the straight path from the start region
     to the goal) and a new initial state, unless ``options`` fixes them. The action is integrated
-    *exactly* under zero-order hold over ``dt = 0.05`` s by :func:`step_dynamics`.
+    *exactly* under zero-order hold over ``dt = 0.01`` s (100 Hz) by :func:`step_dynamics`.
 
     Use :class:`Point2D1LevelEnv` (K = 1) or :class:`Point2D2LevelEnv` (K = 2); this base class
     also accepts ``num_obstacles`` in ``[1, 3]`` but has no registered id or shipped expert.
@@ -517,12 +517,12 @@ class Point2DEnv(gym.Env):
 
     | Key         | Index    | Observation                         | Min     | Max     | Unit         |
     |-------------|----------|-------------------------------------|---------|---------|--------------|
-    | `q`         | 0, 1     | robot position x, y                 | -13.625 | 13.625  | position (m) |
-    | `qd`        | 0, 1     | robot velocity x, y                 | -56     | 56      | velocity (m/s) |
-    | `goal`      | 0, 1     | goal position x, y                  | -13.625 | 13.625  | position (m) |
-    | `obstacles` | [k, 0]   | centre x of obstacle k              | -13.625 | 13.625  | position (m) |
-    | `obstacles` | [k, 1]   | centre y of obstacle k              | -13.625 | 13.625  | position (m) |
-    | `obstacles` | [k, 2]   | radius of obstacle k                | 0       | 13.625  | length (m)   |
+    | `q`         | 0, 1     | robot position x, y                 | -11.505 | 11.505  | position (m) |
+    | `qd`        | 0, 1     | robot velocity x, y                 | -52     | 52      | velocity (m/s) |
+    | `goal`      | 0, 1     | goal position x, y                  | -11.505 | 11.505  | position (m) |
+    | `obstacles` | [k, 0]   | centre x of obstacle k              | -11.505 | 11.505  | position (m) |
+    | `obstacles` | [k, 1]   | centre y of obstacle k              | -11.505 | 11.505  | position (m) |
+    | `obstacles` | [k, 2]   | radius of obstacle k                | 0       | 11.505  | length (m)   |
 
     (Numbers for the default :data:`ACTION_BOUND`.) The bounds (:data:`POSITION_BOUND`,
     :data:`VELOCITY_BOUND`) are finite and never reached:
@@ -558,7 +558,7 @@ class Point2DEnv(gym.Env):
     ### Termination
     Checked at the post-step state only (not along the path between steps; at the expert's speeds
     a step moves far less than the smallest obstacle radius, 0.5 m, but a state moving faster
-    than ``2 * 0.5 / 0.05 = 20`` m/s can tunnel through an obstacle between two checks):
+    than ``2 * 0.5 / 0.01 = 100`` m/s can tunnel through an obstacle between two checks):
 
     1. collision: ``clearances(q, obstacles) <= 0`` for any obstacle (``info["collision"]``);
     2. success: ``|q - goal| < GOAL_TOLERANCE = 0.1`` m (``info["is_success"]``);
@@ -566,7 +566,7 @@ class Point2DEnv(gym.Env):
 
     ### Truncation
     ``step`` always returns ``truncated=False``; the registered ids wrap the env in a
-    ``TimeLimit`` of ``max_episode_steps = 400`` steps (20 s).
+    ``TimeLimit`` of ``max_episode_steps = 3000`` steps (30 s).
 
     ## Info
     The same keys at ``reset`` and ``step``, new objects every call: ``is_success`` (bool),

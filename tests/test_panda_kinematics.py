@@ -120,7 +120,7 @@ def test_jdot_qd_finite_difference_and_autodiff(configs):
     torch.testing.assert_close(jdot_qd, ad, atol=1e-9, rtol=1e-9)
 
     # velocities: J qd equals the time derivative of the points (autodiff)
-    x, jac, _ = panda.panda_points(qt, qdt)
+    _, jac, _ = panda.panda_points(qt, qdt)
     _, xdot = torch.func.jvp(lambda qq: panda.panda_points(qq)[0], (qt,), (qdt,))
     torch.testing.assert_close((jac @ qdt[:, None, :, None])[..., 0], xdot, atol=1e-12, rtol=0)
 
@@ -134,6 +134,7 @@ def test_dtypes_and_batch_shapes(configs):
     assert x.shape == (2, 3, k, 3) and jac.shape == (2, 3, k, 3, 7) and jdq.shape == (2, 3, k, 3)
     assert x.dtype == jac.dtype == jdq.dtype == torch.float32
     x64, jac64, jdq64 = panda.panda_points(q32.double(), qd32.double())
+    torch.testing.assert_close(jac.double(), jac64, atol=1e-5, rtol=0)
     torch.testing.assert_close(x.double(), x64, atol=1e-5, rtol=0)
     torch.testing.assert_close(jdq.double(), jdq64, atol=1e-4, rtol=1e-4)
     fk = panda.panda_fk(torch.tensor(q[0]))
@@ -158,7 +159,9 @@ def _geom_surface_points(model, data, geom, rng, n=1500):
         flip = (a + b) > 1
         a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
         tri = verts[faces[idx]]
-        local = np.vstack([verts, tri[:, 0] + a * (tri[:, 1] - tri[:, 0]) + b * (tri[:, 2] - tri[:, 0])])
+        local = np.vstack(
+            [verts, tri[:, 0] + a * (tri[:, 1] - tri[:, 0]) + b * (tri[:, 2] - tri[:, 0])]
+        )
     elif gtype == int(mujoco.mjtGeom.mjGEOM_CAPSULE):
         u = rng.normal(size=(n, 3))
         u /= np.linalg.norm(u, axis=1, keepdims=True)

@@ -140,7 +140,8 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
 def _solve_2x2(M: Tensor, f: Tensor) -> tuple[Tensor, Tensor]:
     a, b, c, d = M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1]
     det = a * d - b * c
-    ok = det.abs() > _RCOND * (a * d).abs().clamp_min(torch.finfo(M.dtype).tiny)
+    scale = torch.maximum((a * d).abs(), (b * c).abs()).clamp_min(torch.finfo(M.dtype).tiny)
+    ok = det.abs() > _rcond(M) * scale
     safe = torch.where(ok, det, torch.ones_like(det))
     x0 = (d * f[:, 0] - b * f[:, 1]) / safe
     x1 = (a * f[:, 1] - c * f[:, 0]) / safe
@@ -148,6 +149,19 @@ def _solve_2x2(M: Tensor, f: Tensor) -> tuple[Tensor, Tensor]:
 
 
 _RCOND = 1e-12
+
+
+def _rcond(M: Tensor) -> float:
+    """Relative pivot size below which ``M`` counts as singular: ``1e-12``, or ``10 n eps`` if larger
+    (float32). Matrices flagged this way go to ``pinv``, which equals the exact solve wherever the
+    singular values lie above pinv's own cut-off (``n eps``), so the flag is safe when too eager."""
+    return max(_RCOND, 10 * M.shape[-1] * torch.finfo(M.dtype).eps)
+
+
+def _pivots_ok(diag: Tensor, M: Tensor) -> Tensor:
+    """Reject factorizations with a pivot ``|d_i| <= rcond max_j |d_j|`` (numerically singular)."""
+    d = diag.abs()
+    return d.amin(-1) > _rcond(M) * d.amax(-1)
 
 
 def resolve(f: Tensor, M: Tensor) -> Tensor:
@@ -158,7 +172,9 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
     velocity-dependent metric makes ``Xi_G``, hence ``M``, non-symmetric), and in closed form for
     ``n <= 2``. Where ``M`` is singular (which Theorem 2 excludes but a degenerate tree can
     produce) the documented fallback is the Moore-Penrose pseudo-inverse, computed only for those
-    batch entries.
+    batch entries. "Singular" means numerically: a factorization pivot (Cholesky, LU) or the 2x2
+    determinant below ``rcond`` (``1e-12``, or ``10 n eps`` in float32) relative to the largest;
+    a rank-deficient ``M`` rarely has an exactly zero pivot.
 
     Args:
         f: Force, ``(B, n)``.
@@ -179,11 +195,13 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
         sym = asym <= 1e-10 * M.abs().amax((-1, -2))
         if bool(sym.all()):
             Lc, info = torch.linalg.cholesky_ex(M)
-            ok = info == 0
+            # squared pivots: cond(M) >= (max L_ii / min L_ii)^2
+            ok = (info == 0) & _pivots_ok(Lc.diagonal(dim1=-2, dim2=-1) ** 2, M)
             if bool(ok.all()):
                 return torch.cholesky_solve(f.unsqueeze(-1), Lc).squeeze(-1)
-        a, info = torch.linalg.solve_ex(M, f)
-        ok = info == 0
+        LU, piv, info = torch.linalg.lu_factor_ex(M)
+        ok = (info == 0) & _pivots_ok(LU.diagonal(dim1=-2, dim2=-1), M)
+        a = torch.linalg.lu_solve(LU, piv, f.unsqueeze(-1)).squeeze(-1)
     if not bool(ok.all()):
         bad = ~ok
         a = a.clone()

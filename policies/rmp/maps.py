@@ -293,4 +293,7 @@ class AutodiffMap(TaskMap):
 
     def forward(self, x, xd, aux):
         sub = {k: aux[k] for k in self.aux_keys}
-        return torch.func.vmap(self._single)(x, xd, sub)
+        y, J, curv = torch.func.vmap(self._single)(x, xd, sub)
+        # torch.func can return float64 derivatives for float32 input (e.g. a 0-d ``z.sum() + 0.3``
+        # under jacfwd, torch 2.13); the dtype must follow the input.
+        return y, J.to(x.dtype), curv.to(x.dtype)

@@ -232,16 +232,19 @@ class MLPWeight(Weight):
 
     def value_and_grad(self, x, aux):
         h, J = self.features(x, aux)  # (B, k), (B, k, n)
+        # tangents as rows: T[b, j] = dz/dx_j, (B, n, k); each layer is then one GEMM (linear
+        # without bias) instead of a broadcast batched matmul
+        T = J.transpose(1, 2)
         last = len(self.layers) - 1
         for i, lin in enumerate(self.layers):
             h = lin(h)
-            J = lin.weight @ J  # (out, in) @ (B, in, n) -> (B, out, n)
+            T = torch.nn.functional.linear(T, lin.weight)  # (B, n, out)
             if i < last:
                 h = torch.tanh(h)
-                J = (1.0 - h * h).unsqueeze(-1) * J
+                T = (1.0 - h * h).unsqueeze(1) * T
         raw = h[:, 0]
         w, dw = _positive(raw, self.floor)
-        return w, dw[:, None] * J[:, 0, :]
+        return w, dw[:, None] * T[:, :, 0]
 
 
 class ModuleWeight(Weight):

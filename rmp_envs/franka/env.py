@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -16,7 +16,9 @@ from rmp_envs.franka import model as franka_model
 try:
     import mujoco
 except ImportError as exc:  # pragma: no cover - depends on the environment
-    raise ImportError('The Franka environment needs MuJoCo: pip install "rmp-envs[mujoco]"') from exc
+    raise ImportError(
+        'The Franka environment needs MuJoCo: pip install "rmp-envs[mujoco]"'
+    ) from exc
 
 __all__ = [
     "BASE_CLEARANCE",
@@ -72,6 +74,11 @@ RANDOM_LAYOUT: dict[str, tuple[float, float]] = {
 #: 0.05 rad inside the joint limits and collision free with a clearance >= 0.03 m.
 START_NOISE = (0.5, 0.15, 0.15, 0.15, 0.15, 0.15, 0.15)
 START_CLEARANCE = 0.03
+#: Numerical bounds of the observation space (validated for obstacles; q and qd are not limits).
+_WORKSPACE_XY = 1.5
+_MAX_RADIUS = 0.5
+_MAX_HEIGHT = 1.5
+_QD_BOUND = 100.0
 _OPTION_KEYS = frozenset({"q", "qd", "goal", "obstacles"})
 
 _LOWER = np.array(panda.JOINT_LOWER)
@@ -101,7 +108,10 @@ def cylinder_clearance(points: np.ndarray, radii: np.ndarray, obstacles: np.ndar
     """
     points = np.asarray(points, dtype=np.float64)
     obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 4)
-    rho = np.linalg.norm(points[:, None, :2] - obstacles[None, :, :2], axis=-1) - obstacles[None, :, 2]
+    rho = (
+        np.linalg.norm(points[:, None, :2] - obstacles[None, :, :2], axis=-1)
+        - obstacles[None, :, 2]
+    )
     half = 0.5 * obstacles[None, :, 3]
     vert = np.abs(points[:, None, 2] - half) - half
     outside = np.hypot(np.maximum(rho, 0.0), np.maximum(vert, 0.0))
@@ -144,6 +154,15 @@ def validate_obstacles(obstacles: Any, n_obstacles: int | None = None) -> np.nda
             raise ValueError(
                 f"obstacle {i}: radius and height must be > 0 m, got radius={radius}, height={height}"
             )
+        if not (0.0 < radius <= _MAX_RADIUS and 0.0 < height <= _MAX_HEIGHT):
+            raise ValueError(
+                f"obstacle {i}: radius must be in (0, {_MAX_RADIUS}] m and height in "
+                f"(0, {_MAX_HEIGHT}] m, got radius={radius}, height={height}"
+            )
+        if max(abs(x), abs(y)) > _WORKSPACE_XY:
+            raise ValueError(
+                f"obstacle {i} at (x={x}, y={y}) is outside the workspace |x|, |y| <= {_WORKSPACE_XY} m"
+            )
         if math.hypot(x, y) < BASE_CLEARANCE + radius:
             raise ValueError(
                 f"obstacle {i} at (x={x:.3f}, y={y:.3f}) with radius {radius:.3f} m goes through the "
@@ -162,7 +181,9 @@ def validate_goal(goal: Any) -> np.ndarray:
     """
     arr = np.array(goal, dtype=np.float64)
     if arr.shape != (3,):
-        raise ValueError(f"goal must be a position (x, y, z) in m of shape (3,), got shape {arr.shape}")
+        raise ValueError(
+            f"goal must be a position (x, y, z) in m of shape (3,), got shape {arr.shape}"
+        )
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"goal must be finite, got {arr.tolist()}")
     if arr[2] < 0.0:
@@ -229,7 +250,10 @@ def sample_start(
         points = _control_points_numpy(q)[1:]
         if np.min(points[:, 2] - _CP_RADII) < START_CLEARANCE:
             continue
-        if obstacles.size and cylinder_clearance(points, _CP_RADII, obstacles).min() < START_CLEARANCE:
+        if (
+            obstacles.size
+            and cylinder_clearance(points, _CP_RADII, obstacles).min() < START_CLEARANCE
+        ):
             continue
         return q
     raise RuntimeError(
@@ -349,9 +373,15 @@ class FrankaObstacleEnv(gym.Env):
     |                   |       | (:data:`policies.panda.CONTROL_POINT_RADII`) and the    |      |
     |                   |       | cylinders (negative: overlap)                           |      |
 
-    ``obstacles`` has shape ``(n_obstacles, 4)``. ``q`` and ``qd`` are unbounded in the space (the
-    joint limits :data:`policies.panda.JOINT_LOWER` / ``JOINT_UPPER`` are soft MuJoCo limits, and
-    inverse dynamics cancels their constraint force unless the torques saturate).
+    ``obstacles`` has shape ``(n_obstacles, 4)`` (stable-baselines3's env checker notes that this
+    is not a 1-D vector; its ``MultiInputPolicy`` flattens it). The space bounds of ``q`` (+-2 pi)
+    and ``qd`` (+-100 rad/s) are numerical, not the robot's limits: the joint limits
+    :data:`policies.panda.JOINT_LOWER` / ``JOINT_UPPER`` are soft MuJoCo limits whose constraint
+    force inverse dynamics cancels unless the torques saturate, so a policy must respect them
+    itself (the expert has joint-limit RMPs); Franka's velocity limits are
+    :data:`policies.panda.VELOCITY_LIMITS`. Obstacles must satisfy ``|x|, |y| <= 1.5`` m,
+    ``0 < radius <= 0.5`` m, ``0 < height <= 1.5`` m and stay ``0.15 m + radius`` away from the
+    base axis; goals ``z >= 0`` and within 0.85 m of the shoulder.
 
     ## Rewards
     ``reward = (d_prev - d) - 10 * collision + 1 * is_success``, with ``d`` the end-effector to goal
@@ -397,7 +427,7 @@ class FrankaObstacleEnv(gym.Env):
     * v0: initial version.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 50}
 
     def __init__(
         self,
@@ -416,7 +446,11 @@ class FrankaObstacleEnv(gym.Env):
         if layout not in ("train", "test", "random"):
             raise ValueError(f"layout must be 'train', 'test' or 'random', got {layout!r}")
         substeps = control_period / franka_model.TIMESTEP
-        if not (control_period > 0) or abs(substeps - round(substeps)) > 1e-9 or round(substeps) < 1:
+        if (
+            not (control_period > 0)
+            or abs(substeps - round(substeps)) > 1e-9
+            or round(substeps) < 1
+        ):
             raise ValueError(
                 f"control_period must be a positive multiple of the {franka_model.TIMESTEP} s "
                 f"timestep, got {control_period!r}"
@@ -445,12 +479,16 @@ class FrankaObstacleEnv(gym.Env):
             [m.jnt_dofadr[m.joint(n).id] for n in franka_model.ARM_JOINT_NAMES], dtype=np.int64
         )
         act_joint = m.actuator_trnid[:, 0]
-        order = [int(np.flatnonzero(act_joint == m.joint(n).id)[0]) for n in franka_model.ARM_JOINT_NAMES]
+        order = [
+            int(np.flatnonzero(act_joint == m.joint(n).id)[0]) for n in franka_model.ARM_JOINT_NAMES
+        ]
         self._act_ids = np.array(order, dtype=np.int64)
         self._gear = m.actuator_gear[self._act_ids, 0].copy()
         self._ctrl_lo = m.actuator_ctrlrange[self._act_ids, 0].copy()
         self._ctrl_hi = m.actuator_ctrlrange[self._act_ids, 1].copy()
-        self._tau_max = np.minimum(np.abs(self._ctrl_lo), np.abs(self._ctrl_hi)) * np.abs(self._gear)
+        self._tau_max = np.minimum(np.abs(self._ctrl_lo), np.abs(self._ctrl_hi)) * np.abs(
+            self._gear
+        )
         self._is_robot_geom = np.zeros(m.ngeom, dtype=bool)
         self._is_robot_geom[franka_model.robot_geom_ids(m)] = True
         self._ee_site = m.site("ee").id
@@ -461,16 +499,24 @@ class FrankaObstacleEnv(gym.Env):
         self.action_space = spaces.Box(-acc, acc, dtype=np.float32)
         self._act_low = self.action_space.low.astype(np.float64)
         self._act_high = self.action_space.high.astype(np.float64)
-        inf = np.inf
+        n = self.n_obstacles
+        obstacle_low = np.tile([-_WORKSPACE_XY, -_WORKSPACE_XY, 0.0, 0.0], (n, 1))
+        obstacle_high = np.tile([_WORKSPACE_XY, _WORKSPACE_XY, _MAX_RADIUS, _MAX_HEIGHT], (n, 1))
         self.observation_space = spaces.Dict(
             {
-                "q": spaces.Box(-inf, inf, (7,), np.float64),
-                "qd": spaces.Box(-inf, inf, (7,), np.float64),
-                "goal": spaces.Box(-inf, inf, (3,), np.float64),
-                "obstacles": spaces.Box(-inf, inf, (self.n_obstacles, 4), np.float64),
-                "ee": spaces.Box(-inf, inf, (3,), np.float64),
-                "goal_distance": spaces.Box(0.0, inf, (1,), np.float64),
-                "obstacle_distance": spaces.Box(-inf, inf, (1,), np.float64),
+                "q": spaces.Box(-2 * np.pi, 2 * np.pi, (7,), np.float64),
+                "qd": spaces.Box(-_QD_BOUND, _QD_BOUND, (7,), np.float64),
+                "goal": spaces.Box(
+                    np.array([-MAX_REACH, -MAX_REACH, 0.0]),
+                    np.array([MAX_REACH, MAX_REACH, panda.SHOULDER[2] + MAX_REACH]),
+                    dtype=np.float64,
+                ),
+                "obstacles": spaces.Box(obstacle_low, obstacle_high, dtype=np.float64),
+                "ee": spaces.Box(
+                    np.array([-1.0, -1.0, -0.7]), np.array([1.0, 1.0, 1.3]), dtype=np.float64
+                ),
+                "goal_distance": spaces.Box(0.0, 2.5, (1,), np.float64),
+                "obstacle_distance": spaces.Box(-1.0, 4.0, (1,), np.float64),
             }
         )
         self.goal = np.zeros(3)
@@ -586,7 +632,9 @@ class FrankaObstacleEnv(gym.Env):
 
     def _obs(self) -> tuple[dict[str, np.ndarray], float]:
         d = self.data
-        clearance = float(cylinder_clearance(self._control_points(), _CP_RADII, self.obstacles).min())
+        clearance = float(
+            cylinder_clearance(self._control_points(), _CP_RADII, self.obstacles).min()
+        )
         obs = {
             "q": d.qpos[self._qpos_adr].copy(),
             "qd": d.qvel[self._dof_adr].copy(),
@@ -598,7 +646,9 @@ class FrankaObstacleEnv(gym.Env):
         }
         return obs, clearance
 
-    def _info(self, clearance: float, collision: bool, clipped: bool, ratio: float) -> dict[str, Any]:
+    def _info(
+        self, clearance: float, collision: bool, clipped: bool, ratio: float
+    ) -> dict[str, Any]:
         return {
             "is_success": bool(self._goal_distance < SUCCESS_DISTANCE),
             "collision": bool(collision),

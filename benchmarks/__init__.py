@@ -1,0 +1,1 @@
+"""The rmp-envs benchmark protocol: datasets, training, evaluation, metrics, leaderboard, plots."""

@@ -1,0 +1,137 @@
+"""``rmp-bench``: the benchmark's command line.
+
+Subcommands (each a typed dataclass turned into argparse options):
+
+- ``rmp-bench run``: data -> train -> evaluate -> leaderboard -> plots (default: the paper suite,
+  three envs, methods expert/rmpfusion/mlp/mlp-large, seeds 0 1 2); ``--suite quick`` for a smoke
+  run; ``--env``, ``--method``, ``--seeds``, ``--out``, ``--workers`` select.
+- ``rmp-bench data generate|verify [--env ...] [--data-dir data] [--size paper|quick]``.
+- ``rmp-bench train`` / ``rmp-bench evaluate``: the two halves of ``run`` for the selected cells.
+- ``rmp-bench leaderboard [--out results]``: prints the aggregated table (mean ± 95 % CI over seeds).
+- ``rmp-bench plot [--out results]``: redraws the plots from the cells' saved rollouts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+from benchmarks.runner import ENVS, METHODS, SuiteConfig
+
+__all__ = ["main"]
+
+
+def _add_dataclass(parser: argparse.ArgumentParser, cls) -> None:
+    help_lines = {}
+    doc = cls.__doc__ or ""
+    for line in doc.splitlines():
+        line = line.strip()
+        if ":" in line and line.split(":")[0].isidentifier():
+            help_lines[line.split(":")[0]] = line.split(":", 1)[1].strip()
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else None
+        kw = {"help": help_lines.get(f.name, ""), "default": default}
+        if f.name == "envs":
+            parser.add_argument("--env", dest="envs", nargs="+", **kw)
+        elif f.name == "methods":
+            parser.add_argument("--method", dest="methods", nargs="+", choices=METHODS, **kw)
+        elif f.name == "seeds":
+            parser.add_argument("--seeds", nargs="+", type=int, **kw)
+        elif isinstance(default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
+        elif f.name == "suite":
+            parser.add_argument(flag, choices=("paper", "quick"), **kw)
+        elif isinstance(default, int):
+            parser.add_argument(flag, type=int, **kw)
+        else:
+            parser.add_argument(flag, **kw)
+
+
+def _suite(args) -> SuiteConfig:
+    names = {f.name for f in dataclasses.fields(SuiteConfig)}
+    kw = {k: v for k, v in vars(args).items() if k in names}
+    for k in ("envs", "methods", "seeds"):
+        kw[k] = tuple(kw[k])
+    return SuiteConfig(**kw)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rmp-bench", description="RMPfusion imitation benchmark")
+    sub = p.add_subparsers(dest="command", required=True)
+    for name, text in (("run", "data -> train -> evaluate -> leaderboard -> plots"),
+                       ("train", "train the selected cells (checkpoints, learning curves)"),
+                       ("evaluate", "evaluate the trained cells (leaderboard rows)")):
+        _add_dataclass(sub.add_parser(name, help=text), SuiteConfig)
+    d = sub.add_parser("data", help="generate or verify datasets")
+    d.add_argument("action", choices=("generate", "verify"))
+    d.add_argument("--env", dest="envs", nargs="+", default=list(ENVS))
+    d.add_argument("--data-dir", default="data")
+    d.add_argument("--size", choices=("paper", "quick"), default="paper")
+    for name in ("leaderboard", "plot"):
+        q = sub.add_parser(name, help="print the aggregated leaderboard" if name == "leaderboard" else "redraw plots")
+        q.add_argument("--out", default="results")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    if args.command == "run":
+        from benchmarks.runner import run_suite
+
+        return 1 if run_suite(_suite(args)) else 0
+    if args.command in ("train", "evaluate"):
+        from benchmarks.runner import cell_configs, ensure_data, run_cells, write_results
+
+        cfg = _suite(args)
+        data_dir = cfg.resolved_data_dir()
+        shas = ensure_data(cfg.envs, data_dir, "paper" if cfg.suite == "paper" else "quick")
+        fails = run_cells(cell_configs(cfg, shas), Path(cfg.out), data_dir, workers=cfg.workers,
+                          stage="train" if args.command == "train" else "all")
+        if args.command == "evaluate":
+            write_results(Path(cfg.out), plots=False)
+        return 1 if fails else 0
+    if args.command == "data":
+        import time
+
+        from benchmarks.datasets import generate_dataset, verify_dataset
+
+        code = 0
+        for e in args.envs:
+            for split in ("train", "test"):
+                if args.action == "generate":
+                    t0 = time.perf_counter()
+                    ds = generate_dataset(e, split, args.data_dir, args.size)
+                    print(f"{e} {split}: {len(ds)} samples, sha256 {ds.sha256} ({time.perf_counter() - t0:.1f} s)")
+                else:
+                    try:
+                        print(f"{e} {split}: OK sha256 {verify_dataset(e, split, args.data_dir)}")
+                    except Exception as err:  # report every dataset, then fail
+                        print(f"{e} {split}: FAILED {err}")
+                        code = 1
+        return code
+    if args.command == "leaderboard":
+        from benchmarks.leaderboard import aggregate, read_leaderboard, to_markdown
+
+        path = Path(args.out) / "leaderboard.csv"
+        if not path.exists():
+            print(f"no leaderboard at {path}; run `rmp-bench run --out {args.out}` first", file=sys.stderr)
+            return 1
+        print(to_markdown(aggregate(read_leaderboard(path))))
+        return 0
+    if args.command == "plot":
+        from benchmarks.plots import plot_all
+
+        for p in plot_all(Path(args.out)):
+            print(p)
+        return 0
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

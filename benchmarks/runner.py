@@ -1,0 +1,338 @@
+"""The benchmark pipeline: data -> train -> evaluate -> leaderboard -> plots, cell by cell.
+
+A *cell* is one (env, method, train seed). Its resolved configuration (suite sizes, training
+hyper-parameters, dataset checksums) is hashed; the cell's directory
+``OUT/cells/<env>__<method>__s<seed>__<hash>/`` holds ``config.json``, the checkpoint(s), the
+learning curve, ``row*.json`` (leaderboard rows) and ``rollouts.npz``. Every file is written
+atomically and a finished cell is skipped on rerun, so Ctrl-C or a crash loses at most the cell
+in progress. Cells run in local worker processes (``workers``); a failing cell is reported and
+the others go on.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from benchmarks.datasets import SHORT, dataset_spec, generate_dataset, load_dataset, verify_dataset
+from benchmarks.io import atomic_savez, atomic_write_json, config_hash
+from benchmarks.train import LEARNING_RATES, TrainConfig, save_curve, train_policy
+
+__all__ = ["CellConfig", "SuiteConfig", "cell_configs", "ensure_data", "run_cells", "run_suite"]
+
+METHODS = ("expert", "rmpfusion", "mlp", "mlp-large")
+ENVS = ("rmp_envs/2d1level-v0", "rmp_envs/2d2level-v0", "rmp_envs/FrankaObstacle-v0")
+
+
+@dataclass(frozen=True)
+class SuiteConfig:
+    """What ``rmp-bench run`` runs.
+
+    Attributes:
+        suite: ``"paper"`` (the paper protocol) or ``"quick"`` (every size shrunk: a smoke run).
+        envs: Env ids or short names.
+        methods: Subset of ``expert, rmpfusion, mlp, mlp-large``.
+        seeds: Train seeds.
+        out: Results directory (leaderboard, cells, plots).
+        data_dir: Dataset directory; default ``data`` for the paper suite, ``OUT/data`` for quick.
+        workers: Local worker processes for independent cells.
+        plots: Whether to draw the plots at the end.
+    """
+
+    suite: str = "paper"
+    envs: tuple[str, ...] = ENVS
+    methods: tuple[str, ...] = METHODS
+    seeds: tuple[int, ...] = (0, 1, 2)
+    out: str = "results"
+    data_dir: str | None = None
+    workers: int = 1
+    plots: bool = True
+
+    def resolved_data_dir(self) -> Path:
+        if self.data_dir is not None:
+            return Path(self.data_dir)
+        return Path("data") if self.suite == "paper" else Path(self.out) / "data"
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """The resolved configuration of one cell (hashed into its directory name)."""
+
+    env_id: str
+    method: str
+    seed: int
+    suite: str
+    train: TrainConfig | None
+    stages: tuple[int, ...] = ()
+    checkpoint_rule: str = "last iteration"
+    dataset_sha256: dict = field(default_factory=dict)
+
+    @property
+    def short(self) -> str:
+        return SHORT[self.env_id]
+
+
+def _train_config(env_id: str, method: str, seed: int, suite: str) -> tuple[TrainConfig | None, tuple[int, ...], str]:
+    if method == "expert":
+        return None, (), "fixed expert (no training)"
+    quick = suite == "quick"
+    lr = LEARNING_RATES[method]
+    if "Franka" in env_id:
+        its, snaps = (1500, (0, 300, 1200)) if not quick else (60, (0, 20, 50))
+        cfg = TrainConfig(method, env_id, seed, its, optimizer="adam", lr=lr, snapshots=snaps,
+                          eval_every=50 if not quick else 10)
+        return cfg, snaps, f"snapshots {list(snaps)} (learner-{'/'.join(map(str, snaps))}); the last is the converged one"
+    its = 20_000 if not quick else 300
+    stages = (0, 2_000, its) if not quick else (0, 100, its)
+    cfg = TrainConfig(method, env_id, seed, its, optimizer="rmsprop", lr=lr,
+                      snapshots=stages if method == "rmpfusion" else (), eval_every=500 if not quick else 50)
+    return cfg, stages if method == "rmpfusion" else (), f"last iteration ({its})"
+
+
+def cell_configs(cfg: SuiteConfig, shas: dict[str, dict]) -> list[CellConfig]:
+    from policies.registry import canonical_env_id
+
+    cells = []
+    for e in cfg.envs:
+        env_id = canonical_env_id(e)
+        for m in cfg.methods:
+            if m not in METHODS:
+                raise ValueError(f"unknown method {m!r}; valid methods: {list(METHODS)}")
+            seeds = cfg.seeds if m != "expert" else cfg.seeds[:1]
+            for s in seeds:
+                tc, stages, rule = _train_config(env_id, m, s, cfg.suite)
+                cells.append(CellConfig(env_id, m, s, cfg.suite, tc, stages, rule, shas[env_id]))
+    return cells
+
+
+def ensure_data(env_ids, data_dir: Path, size: str, log=print) -> dict[str, dict]:
+    """Generate missing datasets, verify existing ones; return their sha256 per env and split."""
+    from policies.registry import canonical_env_id
+
+    shas = {}
+    for e in env_ids:
+        env_id = canonical_env_id(e)
+        shas[env_id] = {}
+        for split in ("train", "test"):
+            try:
+                digest = verify_dataset(env_id, split, data_dir)
+                manifest = json.loads((data_dir / SHORT[env_id] / "manifest.json").read_text())
+                want = asdict(dataset_spec(env_id, split, size))
+                got = manifest["files"][f"{split}.npz"]["spec"]
+                if got != want:
+                    raise RuntimeError(
+                        f"{data_dir}/{SHORT[env_id]}/{split}.npz was generated with {got}, but the "
+                        f"{size} suite needs {want}; use another --data-dir or regenerate"
+                    )
+            except FileNotFoundError:
+                t0 = time.perf_counter()
+                digest = generate_dataset(env_id, split, data_dir, size).sha256
+                log(f"[data] generated {SHORT[env_id]}/{split} in {time.perf_counter() - t0:.1f} s")
+            shas[env_id][split] = digest
+    return shas
+
+
+def cell_dir(out: Path, cell: CellConfig) -> Path:
+    return out / "cells" / f"{cell.short}__{cell.method}__s{cell.seed}__{config_hash(cell)[:8]}"
+
+
+def _row_base(cell: CellConfig, policy, data_dir: Path) -> dict:
+    from benchmarks.provenance import provenance
+
+    prov = provenance(cell.dataset_sha256.get("train"))
+    row = {
+        "env": cell.short, "method": cell.method, "seed": cell.seed, "n_params": policy.n_params,
+        "checkpoint_rule": cell.checkpoint_rule, "eval_seeds": "test split (seed 2000)",
+        "dataset": f"{data_dir}/{cell.short}", "config_hash": config_hash(cell),
+        "train_iterations": cell.train.iterations if cell.train else 0,
+        "dataset_sha256": f"train:{cell.dataset_sha256.get('train')} test:{cell.dataset_sha256.get('test')}",
+    }
+    row.update({k: v for k, v in prov.items() if k != "dataset_sha256"})
+    return row
+
+
+def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> str:
+    """Train and/or evaluate one cell; returns its directory. Skips finished work."""
+    from benchmarks.evaluate import evaluate_policy
+    from policies import make_policy
+    from policies.base import BasePolicy
+
+    torch.set_num_threads(1)
+    out_p, data_p = Path(out), Path(data_dir)
+    d = cell_dir(out_p, cell)
+    d.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(d / "config.json", asdict(cell))
+    ckpt = d / "policy.pt"
+    train_seconds = 0.0
+    test = load_dataset(cell.env_id, "test", data_p)
+    if cell.train is not None and not ckpt.exists() and stage in ("all", "train"):
+        train = load_dataset(cell.env_id, "train", data_p)
+        policy = make_policy(cell.method, cell.env_id, seed=cell.seed)
+        res = train_policy(cell.train, policy, train, test)
+        for it, sd in res.snapshots.items():
+            torch.save(sd, d / f"snapshot_{it}.pt")
+        save_curve(d / "curve.csv", res.curve)
+        atomic_write_json(d / "train.json", {"train_seconds": res.seconds})
+        policy.save(ckpt)
+    if stage == "train" or (d / "row.json").exists():
+        return str(d)
+    if cell.train is not None and not ckpt.exists():
+        raise FileNotFoundError(f"{d}: no checkpoint; run `rmp-bench train` first")
+    if (d / "train.json").exists():
+        train_seconds = json.loads((d / "train.json").read_text())["train_seconds"]
+    expert = make_policy("expert", cell.env_id).double()
+    policy = expert if cell.train is None else BasePolicy.load(ckpt)
+    base = _row_base(cell, policy, data_p)
+    arrays: dict[str, np.ndarray] = {}
+    ep = test.episodes()
+    arrays["goal"], arrays["obstacles"] = ep["goal"], ep["obstacles"]
+    is_franka = "Franka" in cell.env_id
+    expert_row, expert_arrays = evaluate_policy(expert, expert, test)
+    if not is_franka:
+        arrays["expert_q"], arrays["expert_length"] = expert_arrays["q"], expert_arrays["length"]
+    rows = []
+    snaps = cell.stages if is_franka else ()
+    if is_franka and cell.train is not None:
+        from rmp_envs.franka.rollout import rollout
+
+        tasks = [{"q": ep["q0"][i], "qd": ep["qd0"][i], "goal": ep["goal"][i], "obstacles": ep["obstacles"][i]}
+                 for i in range(len(ep["q0"]))]
+        expert_roll = rollout(expert, tasks, n_obstacles=ep["obstacles"].shape[1])
+        for it in snaps:
+            policy.load_state_dict(torch.load(d / f"snapshot_{it}.pt", weights_only=True))
+            r, a = evaluate_policy(policy, expert, test, expert_rollout=expert_roll)
+            rows.append({**base, **r, "snapshot": it, "train_seconds": train_seconds})
+            for k, v in a.items():
+                arrays[f"stage_{it}_{k}"] = v
+            if it == snaps[-1]:
+                arrays.update(a)
+    else:
+        r, a = evaluate_policy(policy, expert, test)
+        arrays.update(a)
+        rows.append({**base, **r, "snapshot": cell.train.iterations if cell.train else "", "train_seconds": train_seconds})
+        if cell.method == "rmpfusion" and cell.stages:
+            for it in cell.stages:
+                policy.load_state_dict(torch.load(d / f"snapshot_{it}.pt", weights_only=True))
+                _, a = evaluate_policy(policy, expert, test)
+                arrays[f"stage_{it}_V"], arrays[f"stage_{it}_length"] = a["V"], a["length"]
+    atomic_savez(d / "rollouts.npz", **arrays)
+    for r in rows[:-1]:
+        atomic_write_json(d / f"row_s{r['snapshot']}.json", r)
+    atomic_write_json(d / "row.json", rows[-1])  # last: marks the cell finished
+    return str(d)
+
+
+def collect_rows(out: Path) -> list[dict]:
+    rows = []
+    for p in sorted((out / "cells").glob("*/row*.json")):
+        rows.append(json.loads(p.read_text()))
+    return rows
+
+
+def run_cells(cells: list[CellConfig], out: Path, data_dir: Path, *, workers: int = 1, stage: str = "all", log=print) -> list[tuple[CellConfig, str]]:
+    """Run cells (in ``workers`` processes); returns the failures ``(cell, traceback)``."""
+    failures = []
+    todo = [c for c in cells if not (cell_dir(out, c) / ("policy.pt" if stage == "train" else "row.json")).exists()
+            and not (stage == "train" and c.train is None)]
+    done = len(cells) - len(todo)
+    if done:
+        log(f"[run] {done} of {len(cells)} cells already finished; skipping them")
+    bar = _progress(len(todo), "cells")
+    t0 = time.perf_counter()
+    if workers <= 1:
+        for c in todo:
+            try:
+                run_cell(c, str(out), str(data_dir), stage)
+            except KeyboardInterrupt:
+                raise
+            except Exception:
+                failures.append((c, traceback.format_exc()))
+                log(f"[run] cell {c.short}/{c.method}/s{c.seed} FAILED:\n{failures[-1][1]}")
+            bar(c)
+    else:
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+            futs = {ex.submit(run_cell, c, str(out), str(data_dir), stage): c for c in todo}
+            for f in as_completed(futs):
+                c = futs[f]
+                try:
+                    f.result()
+                except Exception:
+                    failures.append((c, traceback.format_exc()))
+                    log(f"[run] cell {c.short}/{c.method}/s{c.seed} FAILED:\n{failures[-1][1]}")
+                bar(c)
+    log(f"[run] {len(todo)} cells in {time.perf_counter() - t0:.1f} s, {len(failures)} failed")
+    return failures
+
+
+def _progress(total: int, unit: str):
+    try:
+        from tqdm import tqdm
+    except ImportError:  # the benchmark extra is optional
+        count = [0]
+        t0 = time.perf_counter()
+
+        def step(c):
+            count[0] += 1
+            el = time.perf_counter() - t0
+            eta = el / count[0] * (total - count[0])
+            print(f"[{count[0]}/{total} {unit}] {c.short}/{c.method}/s{c.seed} elapsed {el:.0f}s ETA {eta:.0f}s", flush=True)
+
+        return step
+    bar = tqdm(total=total, unit=unit, dynamic_ncols=True)
+
+    def step(c):
+        bar.set_postfix_str(f"{c.short}/{c.method}/s{c.seed}")
+        bar.update(1)
+        if bar.n == total:
+            bar.close()
+
+    return step
+
+
+def write_results(out: Path, log=print, plots: bool = True) -> Path:
+    from benchmarks.leaderboard import write_leaderboard
+
+    rows = collect_rows(out)
+    path = write_leaderboard(rows, out / "leaderboard.csv")
+    log(f"[leaderboard] {len(rows)} rows -> {path}")
+    if plots:
+        try:
+            from benchmarks.plots import plot_all
+
+            written = plot_all(out)
+            log(f"[plots] {len(written)} PNGs -> {out / 'plots'}")
+        except ImportError as e:
+            log(f"[plots] skipped: {e}")
+    return path
+
+
+def run_suite(cfg: SuiteConfig, log=print) -> int:
+    """``rmp-bench run``: returns the number of failed cells."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data_dir = cfg.resolved_data_dir()
+    timings = {}
+    t = time.perf_counter()
+    size = "paper" if cfg.suite == "paper" else "quick"
+    shas = ensure_data(cfg.envs, data_dir, size, log)
+    timings["data_s"] = time.perf_counter() - t
+    cells = cell_configs(cfg, shas)
+    atomic_write_json(out / "suite.json", {"suite": asdict(cfg), "cells": [config_hash(c) for c in cells]})
+    t = time.perf_counter()
+    failures = run_cells(cells, out, data_dir, workers=cfg.workers, log=log)
+    timings["cells_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    write_results(out, log, cfg.plots)
+    timings["leaderboard_plots_s"] = time.perf_counter() - t
+    atomic_write_json(out / "timings.json", timings)
+    log("[run] wall time per stage: " + ", ".join(f"{k}={v:.1f}" for k, v in timings.items()))
+    return len(failures)

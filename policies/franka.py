@@ -1,0 +1,542 @@
+"""The RMP-tree* of the Franka obstacle task (paper Sec. 4.2, Fig. 1b, Appendix D.2).
+
+Tree (node names in quotes; every name is visible in ``evaluate(obs, nodes=True)``)::
+
+    "root" q (7)
+     |-- PandaPointMap(ee) --> "ee" (3)
+     |     `-- TranslationMap(goal), w_a(ee, goal) --> "attractor" (3): GoalAttractor
+     |-- JointLimitMap(j, upper) --> "joint{j}_upper" (1): JointLimit         j = 0..6
+     |-- JointLimitMap(j, lower) --> "joint{j}_lower" (1): JointLimit
+     |-- PandaPointMap(cp_i) --> "cp{i}" (3)                                   i = 0..23
+     |     `-- cylinder distance, w_i(cp_i, obstacle k) --> "cp{i}_obstacle{k}" (1): CollisionAvoidance
+     |-- IdentityMap --> "damper" (7): Damper
+     `-- IdentityMap --> "identity" (7): IdentityMetric
+
+* ``ee`` and ``cp{i}`` are the points of :func:`policies.panda.panda_points` (the MuJoCo site ``ee``
+  and the centres of the collision spheres). Their task maps are :class:`PandaPointMap` objects
+  that share one :class:`SharedPandaFK`: within one evaluation of a :class:`FrankaTree` the forward
+  kinematics of all 25 points (positions, Jacobians, curvature terms) are computed once and each
+  map returns its slice. Outside a tree evaluation a map computes the kinematics itself.
+* The distance space ``cp{i}_obstacle{k}`` is RMPflow's normalised distance
+  ``|P (cp_i - c_k)| / (r_k + rho_i) - 1`` to the vertical (infinite) cylinder of obstacle ``k``
+  (``P`` keeps x and y; ``rho_i`` is the control point's sphere radius), so 0 is contact.
+* Weights: ``w_a`` on ``ee -> attractor`` is a function of the ee position and the goal;
+  ``w_i`` on ``cp{i} -> cp{i}_obstacle{k}`` is a function of the control point position and obstacle
+  ``k``'s geometry (and, for the learner, the goal). The function of control point ``i`` is SHARED by
+  all obstacles ``k``: one core weight (its parameters) per control point, bound to obstacle ``k``'s
+  auxiliary keys by a parameter-free :class:`ObstacleBoundWeight` on each edge. A tree for more
+  cylinders therefore has exactly the parameters of the one-obstacle tree (train with one, run with
+  many). (One literal ``Weight`` object on all ``k`` edges is not possible: it would not know which
+  obstacle its edge belongs to.) Joint-limit edges and the root-native damper / identity metric
+  carry no weight (constant 1): the paper's figure puts weight functions only where the subtask
+  inertia is uncertain, and a joint-limit barrier should never be switched off by a learned weight.
+* Every distance a weight uses is computed inside the tree from its parent configuration; the
+  observation's ``ee``, ``goal_distance`` and ``obstacle_distance`` are never read by the tree.
+
+Auxiliary (static task) state, built from the observation by :func:`obs_adapter`: ``goal`` ``(3,)``,
+``obstacle{k}_center`` ``(2,)`` (x, y), ``obstacle{k}_radius`` ``()``, ``obstacle{k}_height``
+``()`` (m).
+
+Expert weights (hand-designed, hidden from the learner, closed-form gradients):
+
+* ``w_a = 2 - exp(-|ee - goal|^2 / (2 * 0.3^2))``: 1 at the goal, 2 far away. It grows AWAY from the
+  goal on purpose: through ``Phi_a grad w_a`` in the reshaped potential ``w_a Phi_a`` a weight that
+  grew towards the goal would create a spurious minimum ring around it.
+* ``w_i = b_i + 4 exp(-d / 0.05)`` with ``d`` the clearance of sphere ``i`` to the cylinder surface
+  (m) and ``b_i`` = 1 on the hand and wrist (links 6-7), 0.5 on the forearm (link 5), 0.25 on links
+  1-4: obstacle avoidance is emphasised close to the cylinder and on the parts that go near it.
+
+Leaf parameters (:data:`EXPERT_LEAVES`, shared by expert and learner) are documented there.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator, Mapping, Sequence
+
+import torch
+from torch import Tensor
+
+from policies import panda
+from policies.point2d import GoalProximityWeight
+from policies.rmp import (
+    CollisionAvoidance,
+    Damper,
+    Features,
+    GoalAttractor,
+    IdentityMap,
+    IdentityMetric,
+    JointLimit,
+    JointLimitMap,
+    MLPWeight,
+    Node,
+    RMPOutput,
+    RMPTree,
+    ShapeError,
+    SphereDistanceMap,
+    TaskMap,
+    TranslationMap,
+    Weight,
+)
+from policies.rmp_policy import RMPPolicy
+
+__all__ = [
+    "EXPERT_LEAVES",
+    "OBS_DIMS",
+    "OBS_KEYS",
+    "CylinderProximityWeight",
+    "FrankaTree",
+    "ObstacleBoundWeight",
+    "PandaPointMap",
+    "SharedPandaFK",
+    "aux_spec",
+    "build_tree",
+    "franka_policy",
+    "obs_adapter",
+    "obs_dims",
+]
+
+#: Observation keys the RMP policies read (the tree never reads ``ee`` / ``*_distance``).
+OBS_KEYS = ("q", "qd", "goal", "obstacles")
+
+
+def obs_dims(n_obstacles: int = 1) -> dict[str, tuple[int, ...]]:
+    """Observation key -> per-sample shape, the input of the MLP baselines (flattened, in order).
+
+    Everything the env observes: the state, the static task (goal, obstacles) and the auxiliary
+    distances of the paper's learner-un ("state + aux": ``ee``, ``goal_distance``,
+    ``obstacle_distance``), 26 numbers for one obstacle.
+    """
+    return {
+        "q": (7,),
+        "qd": (7,),
+        "goal": (3,),
+        "obstacles": (n_obstacles, 4),
+        "ee": (3,),
+        "goal_distance": (1,),
+        "obstacle_distance": (1,),
+    }
+
+
+#: :func:`obs_dims` for the one-obstacle task (what ``make_policy`` uses for the MLP baselines).
+OBS_DIMS = obs_dims(1)
+
+N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
+
+#: Leaf parameters of the Franka tree (expert and learner).
+#:
+#: * ``attractor`` (GoalAttractor on ee - goal, m): ``gain`` 2 m/s^2 per unit metric far from the
+#:   goal, ``alpha`` 10 1/m (spring gain * alpha = 20 s^-2 near the goal), ``eta`` 6 1/s damping per
+#:   unit metric, metric ``w_u`` 10 at the goal to ``w_l`` 1 far away over ``sigma`` 0.2 m.
+#: * ``obstacle`` (CollisionAvoidance on the normalised cylinder distance).
+#: * ``joint_limit`` (JointLimit on the distance to each limit, rad).
+#: * ``damper``: ``gain`` (1/s) and ``metric`` on the root; ``identity``: root metric ``scale``.
+EXPERT_LEAVES: dict[str, dict[str, float]] = {
+    "attractor": {"gain": 2.0, "alpha": 10.0, "eta": 6.0, "w_u": 10.0, "w_l": 1.0, "sigma": 0.2},
+    "obstacle": {"epsilon": 0.2, "alpha": 1e-5, "eta": 0.0},
+    "joint_limit": {"epsilon": 0.05, "alpha": 1e-4, "eta": 0.0},
+    "damper": {"gain": 0.5, "metric": 0.0},
+    "identity": {"scale": 0.05},
+}
+LEARNER_HIDDEN = (16, 16)
+OBSTACLE_HIDDEN = (8, 8)
+
+
+# --------------------------------------------------------------------------------------------------
+# Shared forward kinematics and the point maps
+# --------------------------------------------------------------------------------------------------
+
+
+class SharedPandaFK:
+    """:func:`policies.panda.panda_points` computed once per tree evaluation for all point maps.
+
+    Inside :meth:`scope` (entered by :meth:`FrankaTree.forward`), the first call for a given
+    ``(q, qd)`` pair of tensor *objects* computes all 25 points and stores them; later calls with the
+    same objects (same in-place version) return the stored result. The store is emptied when the
+    outermost scope exits, so nothing outlives one evaluation and a new evaluation never sees old
+    kinematics. Outside a scope every call computes afresh.
+    """
+
+    def __init__(self) -> None:
+        self._depth = 0
+        self._key: tuple | None = None
+        self._value: tuple[Tensor, Tensor, Tensor] | None = None
+
+    @contextlib.contextmanager
+    def scope(self) -> Iterator[None]:
+        """Cache the kinematics for the duration of one evaluation."""
+        self._depth += 1
+        try:
+            yield
+        finally:
+            self._depth -= 1
+            if self._depth == 0:
+                self._key = self._value = None
+
+    @staticmethod
+    def _version(t: Tensor) -> int:
+        try:
+            return t._version
+        except (AttributeError, RuntimeError):  # functorch wrappers may not expose it
+            return -1
+
+    def __call__(self, q: Tensor, qd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(x (B, 25, 3), J (B, 25, 3, 7), Jdot_qd (B, 25, 3))`` of all points."""
+        if self._depth:
+            key = (q, qd, self._version(q), self._version(qd))
+            k = self._key
+            if k is not None and k[0] is q and k[1] is qd and k[2:] == key[2:]:
+                return self._value
+            value = panda.panda_points(q, qd)
+            self._key, self._value = key, value
+            return value
+        return panda.panda_points(q, qd)
+
+
+class PandaPointMap(TaskMap):
+    """``y = p_i(q)``: the world position of Panda point ``i`` (:data:`policies.panda.POINT_NAMES`).
+
+    Closed form (Jacobian and curvature from :func:`policies.panda.panda_points`), shared through a
+    :class:`SharedPandaFK`.
+
+    Args:
+        index: Point index, 0 = ``ee``, ``1 + i`` = ``cp{i}``.
+        fk: The shared kinematics (a private one if ``None``).
+    """
+
+    in_dim = panda.N_JOINTS
+    out_dim = 3
+
+    def __init__(self, index: int, fk: SharedPandaFK | None = None):
+        if not 0 <= index < len(panda.POINT_NAMES):
+            raise ShapeError(
+                f"PandaPointMap: index must lie in [0, {len(panda.POINT_NAMES)}), got {index}"
+            )
+        self.index = index
+        self.fk = fk if fk is not None else SharedPandaFK()
+
+    def forward(self, x, xd, aux):
+        p, J, Jd = self.fk(x, xd)
+        i = self.index
+        return p[:, i], J[:, i], Jd[:, i]
+
+    def __repr__(self) -> str:
+        return f"PandaPointMap({panda.POINT_NAMES[self.index]!r})"
+
+
+class CylinderDistanceMap(TaskMap):
+    """Normalised distance from a sphere to an upright cylinder of finite height on the floor.
+
+    For a point ``x`` (3-D) with radial excess ``a = |x_xy - c| - r`` and height excess
+    ``b = x_z - h``, the Euclidean distance to the solid cylinder (``z`` in ``[0, h]``) is
+    ``D = a`` beside it (``b <= 0``), ``D = b`` above its top disc (``a <= 0``) and
+    ``D = sqrt(a^2 + b^2)`` above its rim. The map is RMPflow's normalised distance
+    ``y = (D - margin) / (r + margin)``: 0 at contact of the sphere, and beside the cylinder exactly
+    :class:`~policies.rmp.SphereDistanceMap` with ``axes=(0, 1)``. ``D`` is C1 outside the cylinder
+    (the distance to a convex set), its curvature term jumps across the region boundaries. Inside the
+    cylinder it is ``max(a, b)`` (negative), where the envs have already terminated.
+
+    Args:
+        center_key: Auxiliary key of the centre ``(B, 2)`` (x, y), m.
+        radius_key: Auxiliary key of the radius ``(B,)``, m.
+        height_key: Auxiliary key of the height ``(B,)``, m.
+        margin: The sphere's radius, m (>= 0).
+    """
+
+    in_dim = 3
+    out_dim = 1
+
+    def __init__(self, center_key: str, radius_key: str, height_key: str, margin: float = 0.0):
+        if not margin >= 0:
+            raise ShapeError(f"CylinderDistanceMap: margin must be >= 0, got {margin!r}")
+        self.center_key, self.radius_key, self.height_key = center_key, radius_key, height_key
+        self.margin = float(margin)
+        self.aux_keys = (center_key, radius_key, height_key)
+
+    def forward(self, x, xd, aux):
+        B = x.shape[0]
+        r = aux[self.radius_key].reshape(B)
+        h = aux[self.height_key].reshape(B)
+        e = x[:, :2] - aux[self.center_key]
+        rho = e.norm(dim=-1)
+        u = e / rho[:, None]
+        a, b = rho - r, x[:, 2] - h
+        vxy, vz = xd[:, :2], xd[:, 2]
+        adot = (u * vxy).sum(-1)
+        add = ((vxy * vxy).sum(-1) - adot * adot) / rho  # d^2 a [v, v]
+        side = b <= 0
+        top = (a <= 0) & ~side
+        # rim (a > 0, b > 0), with safe values elsewhere
+        ap, bp = a.clamp_min(0.0), b.clamp_min(0.0)
+        Dr = torch.sqrt(ap * ap + bp * bp).clamp_min(torch.finfo(x.dtype).tiny)
+        Ddot_r = (ap * adot + bp * vz) / Dr
+        Ddd_r = (adot * adot + ap * add + vz * vz - Ddot_r * Ddot_r) / Dr
+        ga_r, gb_r = ap / Dr, bp / Dr  # dD/da, dD/db on the rim
+        inside = (a <= 0) & side
+        side_only = side & ~inside
+        D = torch.where(side_only, a, torch.where(top, b, torch.where(inside, torch.maximum(a, b), Dr)))
+        ga = torch.where(side_only, torch.ones_like(a), torch.where(top, torch.zeros_like(a), ga_r))
+        gb = torch.where(side_only, torch.zeros_like(b), torch.where(top, torch.ones_like(b), gb_r))
+        if bool(inside.any()):
+            ins_a = a >= b
+            ga = torch.where(inside, ins_a.to(x.dtype), ga)
+            gb = torch.where(inside, (~ins_a).to(x.dtype), gb)
+        curv = torch.where(
+            side_only, add, torch.where(top, torch.zeros_like(add), torch.where(inside, ga * add, Ddd_r))
+        )
+        s = r + self.margin
+        y = (D - self.margin) / s
+        J = torch.cat(((ga / s)[:, None] * u, (gb / s)[:, None]), -1).unsqueeze(1)
+        return y.unsqueeze(-1), J, (curv / s).unsqueeze(-1)
+
+    def __repr__(self) -> str:
+        return f"CylinderDistanceMap({self.center_key!r}, margin={self.margin})"
+
+
+class FrankaTree(RMPTree):
+    """An :class:`~policies.rmp.RMPTree` whose evaluation shares one Panda FK among its point maps."""
+
+    def __init__(self, root: Node, aux_spec: Mapping[str, tuple[int, ...]], fk: SharedPandaFK):
+        super().__init__(root, aux_spec)
+        self.fk = fk
+
+    def forward(self, q, qd, aux=None, *, nodes: bool = False) -> RMPOutput:
+        with self.fk.scope():
+            return super().forward(q, qd, aux, nodes=nodes)
+
+    evaluate = forward
+
+
+# --------------------------------------------------------------------------------------------------
+# Weights
+# --------------------------------------------------------------------------------------------------
+
+#: Generic auxiliary keys a per-control-point core weight reads (bound to obstacle k on each edge).
+OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT = (
+    "obstacle_center",
+    "obstacle_radius",
+    "obstacle_height",
+)
+
+
+def _obstacle_keys(k: int) -> dict[str, str]:
+    return {
+        OBSTACLE_CENTER: f"obstacle{k}_center",
+        OBSTACLE_RADIUS: f"obstacle{k}_radius",
+        OBSTACLE_HEIGHT: f"obstacle{k}_height",
+    }
+
+
+class ObstacleBoundWeight(Weight):
+    """A shared core weight bound to one obstacle: renames the generic obstacle keys.
+
+    ``core`` reads ``obstacle_center`` / ``obstacle_radius`` / ``obstacle_height`` (and e.g.
+    ``goal``, passed through); this wrapper feeds it obstacle ``k``'s entries. It has no parameters
+    of its own, so several wrappers around one core share its parameters (counted once by
+    ``parameters()``).
+
+    Args:
+        core: The shared weight of a control point.
+        k: The obstacle index.
+    """
+
+    def __init__(self, core: Weight, k: int):
+        super().__init__()
+        self.core = core
+        self.k = int(k)
+        self.mapping = {g: a for g, a in _obstacle_keys(k).items() if g in core.aux_keys}
+        self.aux_keys = tuple(self.mapping.get(key, key) for key in core.aux_keys)
+        self.in_dim = core.in_dim
+
+    def value_and_grad(self, x, aux):
+        sub = {key: aux[self.mapping.get(key, key)] for key in self.core.aux_keys}
+        return self.core.value_and_grad(x, sub)
+
+    def extra_repr(self) -> str:
+        return f"k={self.k}"
+
+
+class CylinderProximityWeight(Weight):
+    """Expert weight ``w = base + amp * exp(-d / length)``, ``d = |P (x - c)| - r - margin``.
+
+    ``d`` is the clearance (m) of a sphere of radius ``margin`` at ``x`` (3-D) to the vertical
+    cylinder with centre ``c`` (x, y) and radius ``r``, computed from ``x``; closed-form gradient.
+    """
+
+    in_dim = 3
+
+    def __init__(self, base: float, amp: float, length: float, margin: float = 0.0):
+        super().__init__()
+        self.base, self.amp, self.length, self.margin = base, amp, length, margin
+        self.aux_keys = (OBSTACLE_CENTER, OBSTACLE_RADIUS)
+
+    def value_and_grad(self, x, aux):
+        e = x[:, :2] - aux[OBSTACLE_CENTER]
+        n = e.norm(dim=-1)
+        d = n - aux[OBSTACLE_RADIUS] - self.margin
+        g = torch.exp(-d / self.length)
+        grad = x.new_zeros(x.shape)
+        grad[:, :2] = (-self.amp / self.length) * (g / n)[:, None] * e
+        return self.base + self.amp * g, grad
+
+    def extra_repr(self) -> str:
+        return f"base={self.base}, amp={self.amp}, length={self.length}, margin={self.margin}"
+
+
+def _expert_cp_weight(i: int) -> Weight:
+    link = panda.CONTROL_POINT_LINKS[i]
+    base = 1.0 if link >= 6 else 0.5 if link == 5 else 0.25
+    return CylinderProximityWeight(base, 4.0, 0.05, margin=panda.CONTROL_POINT_RADII[i])
+
+
+def _expert_attractor_weight() -> Weight:
+    return GoalProximityWeight(base=2.0, amp=-1.0, length=0.3)
+
+
+def _learner_attractor_weight(g: torch.Generator) -> Weight:
+    feats = Features(3, aux_keys=["goal"], aux_sizes={"goal": 3}, distances=[("goal", None, None)])
+    return MLPWeight(feats, hidden=LEARNER_HIDDEN, generator=g, floor=1e-2)
+
+
+def _learner_cp_weight(g: torch.Generator) -> Weight:
+    keys = ["goal", OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT]
+    sizes = {"goal": 3, OBSTACLE_CENTER: 2, OBSTACLE_RADIUS: 1, OBSTACLE_HEIGHT: 1}
+    feats = Features(
+        3, aux_keys=keys, aux_sizes=sizes, distances=[(OBSTACLE_CENTER, OBSTACLE_RADIUS, (0, 1))]
+    )
+    return MLPWeight(feats, hidden=OBSTACLE_HIDDEN, generator=g, floor=1e-2)
+
+
+# --------------------------------------------------------------------------------------------------
+# Tree, adapter, policy
+# --------------------------------------------------------------------------------------------------
+
+
+def aux_spec(n_obstacles: int) -> dict[str, tuple[int, ...]]:
+    """The tree's auxiliary state: ``goal (3,)`` and per obstacle centre (2,), radius, height."""
+    spec: dict[str, tuple[int, ...]] = {"goal": (3,)}
+    for k in range(n_obstacles):
+        keys = _obstacle_keys(k)
+        spec[keys[OBSTACLE_CENTER]] = (2,)
+        spec[keys[OBSTACLE_RADIUS]] = ()
+        spec[keys[OBSTACLE_HEIGHT]] = ()
+    return spec
+
+
+def obs_adapter(obs: Mapping[str, Tensor]) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+    """Batched observation tensors -> ``(q (B, 7), qd (B, 7), aux)`` of the Franka tree.
+
+    Reads ``q``, ``qd``, ``goal`` ``(B, 3)`` and ``obstacles`` ``(B, n, 4)`` only.
+    """
+    obstacles = obs["obstacles"]
+    if obstacles.ndim == 2:  # (B, 4): one obstacle per sample
+        obstacles = obstacles[:, None]
+    aux = {"goal": obs["goal"]}
+    for k in range(obstacles.shape[1]):
+        keys = _obstacle_keys(k)
+        aux[keys[OBSTACLE_CENTER]] = obstacles[:, k, :2]
+        aux[keys[OBSTACLE_RADIUS]] = obstacles[:, k, 2]
+        aux[keys[OBSTACLE_HEIGHT]] = obstacles[:, k, 3]
+    return obs["q"], obs["qd"], aux
+
+
+def build_tree(
+    n_obstacles: int,
+    attractor_weight: Weight | None,
+    cp_weights: Sequence[Weight | None],
+    leaves: Mapping[str, Mapping[str, float]] | None = None,
+    finite_height: bool = True,
+) -> FrankaTree:
+    """The Franka RMP-tree* (module docstring) with the given weights.
+
+    Args:
+        n_obstacles: Number of cylinders (>= 1).
+        attractor_weight: Weight of the ``ee -> attractor`` edge.
+        cp_weights: One core weight per control point (24), shared across obstacles.
+        leaves: Leaf parameters; default :data:`EXPERT_LEAVES`.
+        finite_height: Distance to the finite cylinder (:class:`CylinderDistanceMap`, default) or
+            to the infinite one (:class:`~policies.rmp.SphereDistanceMap` on x, y).
+    """
+    if not isinstance(n_obstacles, int) or isinstance(n_obstacles, bool) or n_obstacles < 1:
+        raise ShapeError(f"n_obstacles must be a positive int, got {n_obstacles!r}")
+    if len(cp_weights) != N_CONTROL_POINTS:
+        raise ShapeError(f"give {N_CONTROL_POINTS} control-point weights, got {len(cp_weights)}")
+    p = {**EXPERT_LEAVES, **(leaves or {})}
+    n = panda.N_JOINTS
+    fk = SharedPandaFK()
+    root = Node("root", n)
+    ee = root.add(Node("ee", 3), PandaPointMap(0, fk))
+    ee.add(
+        Node("attractor", 3, GoalAttractor(3, **p["attractor"])),
+        TranslationMap(3, "goal"),
+        weight=attractor_weight,
+    )
+    for j in range(n):
+        for side, limit in (("upper", panda.JOINT_UPPER[j]), ("lower", panda.JOINT_LOWER[j])):
+            root.add(
+                Node(f"joint{j}_{side}", 1, JointLimit(**p["joint_limit"])),
+                JointLimitMap(n, j, limit, side),
+            )
+    for i in range(N_CONTROL_POINTS):
+        cp = root.add(Node(f"cp{i}", 3), PandaPointMap(1 + i, fk))
+        core = cp_weights[i]
+        for k in range(n_obstacles):
+            keys = _obstacle_keys(k)
+            margin = panda.CONTROL_POINT_RADII[i]
+            c_key, r_key, h_key = (keys[OBSTACLE_CENTER], keys[OBSTACLE_RADIUS], keys[OBSTACLE_HEIGHT])
+            dmap = (
+                CylinderDistanceMap(c_key, r_key, h_key, margin)
+                if finite_height
+                else SphereDistanceMap(
+                    3, center_key=c_key, radius_key=r_key, margin=margin, axes=(0, 1)
+                )
+            )
+            cp.add(
+                Node(f"cp{i}_obstacle{k}", 1, CollisionAvoidance(**p["obstacle"])),
+                dmap,
+                weight=None if core is None else ObstacleBoundWeight(core, k),
+            )
+    root.add(Node("damper", n, Damper(n, **p["damper"])), IdentityMap(n))
+    root.add(Node("identity", n, IdentityMetric(n, **p["identity"])), IdentityMap(n))
+    return FrankaTree(root, aux_spec(n_obstacles), fk)
+
+
+def franka_policy(
+    name: str, env_id: str, *, seed: int = 0, n_obstacles: int = 1, **kwargs
+) -> RMPPolicy:
+    """The Franka expert (``name="expert"``) or RMPfusion learner (``"rmpfusion"``).
+
+    Args:
+        name: ``"expert"`` or ``"rmpfusion"``.
+        env_id: The env id (recorded in the policy).
+        seed: Seed of the learner's initialisation (``torch.Generator().manual_seed(seed)``); the
+            expert has no random parts and does not record it.
+        n_obstacles: Number of cylinders of the task (the learner's parameters do not depend on it).
+
+    Returns:
+        An :class:`~policies.rmp_policy.RMPPolicy` (float32; ``.double()`` for float64).
+    """
+    if kwargs:
+        raise TypeError(f"unexpected arguments {sorted(kwargs)} for {env_id}")
+    if not isinstance(n_obstacles, int) or isinstance(n_obstacles, bool) or n_obstacles < 1:
+        raise ValueError(f"n_obstacles must be a positive int, got {n_obstacles!r}")
+    if name == "expert":
+        wa = _expert_attractor_weight()
+        wcp = [_expert_cp_weight(i) for i in range(N_CONTROL_POINTS)]
+        config = {"n_obstacles": n_obstacles}
+    elif name == "rmpfusion":
+        g = torch.Generator().manual_seed(seed)
+        wa = _learner_attractor_weight(g)
+        wcp = [_learner_cp_weight(g) for _ in range(N_CONTROL_POINTS)]
+        config = {"seed": seed, "n_obstacles": n_obstacles}
+    else:
+        raise ValueError(f"unknown Franka RMP policy {name!r}; use 'expert' or 'rmpfusion'")
+    return RMPPolicy(
+        build_tree(n_obstacles, wa, wcp),
+        obs_adapter,
+        name=name,
+        env_id=env_id,
+        obs_keys=OBS_KEYS,
+        config=config,
+    )
+

@@ -1,0 +1,186 @@
+"""Lockstep batched rollouts of a policy on many :class:`FrankaObstacleEnv` tasks.
+
+``rollout(policy, tasks)`` runs one env per task side by side: every control step the policy is
+evaluated ONCE on the stacked observations of all running envs (torch, ``no_grad``), then each env is
+stepped with its own row of the action. An env that terminates (success or collision) keeps its last
+state; the returned arrays are padded with it. Used to generate the Franka dataset with the expert
+and to evaluate learners (online loss, path metrics).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from rmp_envs.franka.env import SUCCESS_DISTANCE, FrankaObstacleEnv, sample_task
+
+__all__ = ["rollout", "tasks_for_protocol"]
+
+_STACK_KEYS = ("q", "qd", "goal", "obstacles", "ee", "goal_distance", "obstacle_distance")
+
+
+def tasks_for_protocol(
+    seed: int, n: int, layout: str = "train", n_obstacles: int = 1
+) -> list[dict[str, np.ndarray]]:
+    """``n`` tasks from :func:`~rmp_envs.franka.env.sample_task`, deterministic in ``seed``.
+
+    Args:
+        seed: Seed of ``np.random.default_rng(seed)``, the only source of randomness.
+        n: Number of tasks.
+        layout: ``"train"``, ``"test"`` or ``"random"`` obstacle layout.
+        n_obstacles: Cylinders per task.
+
+    Returns:
+        A list of ``dict(q (7,), qd (7,), goal (3,), obstacles (n_obstacles, 4))``, usable as
+        ``env.reset(options=task)``.
+    """
+    rng = np.random.default_rng(seed)
+    return [sample_task(rng, n_obstacles, layout) for _ in range(n)]
+
+
+def _stack(obs_list: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.stack([o[k] for o in obs_list]) for k in _STACK_KEYS}
+
+
+def rollout(
+    policy: Any,
+    tasks: Sequence[dict[str, Any]],
+    *,
+    n_obstacles: int = 1,
+    max_steps: int = 500,
+    stop_on_done: bool = True,
+    terminate_on_success: bool = True,
+    env_kwargs: dict[str, Any] | None = None,
+) -> dict[str, np.ndarray]:
+    """Run ``policy`` on every task in lockstep.
+
+    Args:
+        policy: A :class:`~policies.base.BasePolicy` (batched torch dicts in, ``(B, 7)`` out). If it
+            has ``evaluate`` (an RMP policy), the Lyapunov value ``V`` is recorded as well.
+        tasks: Task dicts for ``env.reset(options=task)`` (e.g. from :func:`tasks_for_protocol`).
+        n_obstacles: Cylinders per task (must match the tasks).
+        max_steps: Step limit (500 = 10 s at the default 0.02 s control period).
+        stop_on_done: Stop as soon as every env has terminated (otherwise run ``max_steps``; the
+            padding is then the frozen last state).
+        terminate_on_success: Passed to the envs (False: keep running after reaching the goal).
+        env_kwargs: Further :class:`FrankaObstacleEnv` arguments.
+
+    Returns:
+        Arrays padded to the longest episode ``T`` (frozen last state; ``action`` padded with 0),
+        ``N = len(tasks)``:
+
+        * ``q``, ``qd`` ``(N, T+1, 7)``; ``ee`` ``(N, T+1, 3)``; ``goal_distance``,
+          ``min_clearance`` ``(N, T+1)`` (m); ``action`` ``(N, T, 7)`` (rad/s^2);
+        * ``V`` ``(N, T+1)`` if the policy has ``evaluate``;
+        * ``length`` ``(N,)`` steps taken; ``success``, ``collision``, ``torque_clipped_any`` ``(N,)``
+          bool; ``time_to_goal`` ``(N,)`` s (first time within the success distance, ``inf`` if
+          never); ``max_torque_ratio`` ``(N,)``; ``goal``, ``obstacles`` of the tasks; ``dt`` the
+          control period (s).
+    """
+    n = len(tasks)
+    if n == 0:
+        raise ValueError("rollout needs at least one task")
+    envs = [
+        FrankaObstacleEnv(
+            n_obstacles=n_obstacles,
+            terminate_on_success=terminate_on_success,
+            **(env_kwargs or {}),
+        )
+        for _ in range(n)
+    ]
+    dt = envs[0].control_period
+    has_v = hasattr(policy, "evaluate")
+    obs = [env.reset(options=dict(task))[0] for env, task in zip(envs, tasks, strict=True)]
+
+    T = max_steps
+    q = np.zeros((n, T + 1, 7))
+    qd = np.zeros((n, T + 1, 7))
+    ee = np.zeros((n, T + 1, 3))
+    gd = np.zeros((n, T + 1))
+    mc = np.zeros((n, T + 1))
+    act = np.zeros((n, T, 7))
+    V = np.zeros((n, T + 1))
+    length = np.zeros(n, dtype=np.int64)
+    success = np.zeros(n, dtype=bool)
+    collision = np.zeros(n, dtype=bool)
+    clipped = np.zeros(n, dtype=bool)
+    ratio = np.zeros(n)
+    ttg = np.full(n, np.inf)
+    alive = np.ones(n, dtype=bool)
+
+    def record(t: int, idx: np.ndarray) -> None:
+        for i in idx:
+            o = obs[i]
+            q[i, t], qd[i, t], ee[i, t] = o["q"], o["qd"], o["ee"]
+            gd[i, t], mc[i, t] = o["goal_distance"][0], o["obstacle_distance"][0]
+            if o["goal_distance"][0] < SUCCESS_DISTANCE and ttg[i] == np.inf:
+                ttg[i] = t * dt
+
+    record(0, np.arange(n))
+    t_end = 0
+    for t in range(T):
+        idx = np.flatnonzero(alive)
+        if idx.size == 0:
+            break
+        batch = _stack([obs[i] for i in idx])
+        with torch.no_grad():
+            if has_v:
+                out = policy.evaluate(batch)
+                a, v = out.qdd, out.V
+                V[idx, t] = v.detach().cpu().double().numpy()
+            else:
+                a = policy(batch)
+        a = a.detach().cpu().double().numpy()
+        for row, i in enumerate(idx):
+            o, _, terminated, _, info = envs[i].step(a[row])
+            obs[i] = o
+            act[i, t] = a[row]
+            length[i] = t + 1
+            success[i] |= info["is_success"]
+            collision[i] |= info["collision"]
+            clipped[i] |= info["torque_clipped"]
+            ratio[i] = max(ratio[i], info["max_torque_ratio"])
+            if terminated:
+                alive[i] = False
+        record(t + 1, idx)
+        t_end = t + 1
+        if stop_on_done and not alive.any():
+            break
+    # the final states' V (and padding with the frozen last state)
+    if has_v:
+        batch = _stack(obs)
+        with torch.no_grad():
+            v_last = policy.evaluate(batch).V.detach().cpu().double().numpy()
+        V[np.arange(n), length] = v_last
+    T_out = t_end
+    for i in range(n):
+        L = length[i]
+        for arr in (q, qd, ee, gd, mc, V):
+            arr[i, L + 1 : T_out + 1] = arr[i, L]
+    for env in envs:
+        env.close()
+    res = {
+        "q": q[:, : T_out + 1],
+        "qd": qd[:, : T_out + 1],
+        "ee": ee[:, : T_out + 1],
+        "goal_distance": gd[:, : T_out + 1],
+        "min_clearance": mc[:, : T_out + 1],
+        "action": act[:, :T_out],
+        "length": length,
+        "success": success,
+        "collision": collision,
+        "time_to_goal": ttg,
+        "torque_clipped_any": clipped,
+        "max_torque_ratio": ratio,
+        "goal": np.stack([np.asarray(t["goal"], dtype=np.float64) for t in tasks]),
+        "obstacles": np.stack(
+            [np.asarray(t["obstacles"], dtype=np.float64).reshape(-1, 4) for t in tasks]
+        ),
+        "dt": np.float64(dt),
+    }
+    if has_v:
+        res["V"] = V[:, : T_out + 1]
+    return res

@@ -1,0 +1,157 @@
+"""RMP-algebra*: resolve (Cholesky, LU, closed forms, pinv fallback) and pullback* against RMPflow."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from policies.rmp import NaturalRMP, PullbackTerm, pullback, pushforward, resolve
+from policies.rmp.maps import AffineMap, SphereDistanceMap
+
+torch.set_num_threads(1)
+DT = torch.float64
+
+
+def _gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def _spd(B: int, n: int, seed: int) -> torch.Tensor:
+    A = torch.randn(B, n, n, generator=_gen(seed), dtype=DT)
+    return A @ A.transpose(-1, -2) + 0.1 * torch.eye(n, dtype=DT)
+
+
+def _pinv_solve(M: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    return (torch.linalg.pinv(M) @ f.unsqueeze(-1)).squeeze(-1)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 7])
+def test_resolve_spd_equals_linalg_solve(n):
+    M = _spd(16, n, n)
+    f = torch.randn(16, n, generator=_gen(100 + n), dtype=DT)
+    a = resolve(f, M)
+    torch.testing.assert_close(a, torch.linalg.solve(M, f), rtol=1e-10, atol=1e-12)
+    # and it really solves the system
+    torch.testing.assert_close((M @ a.unsqueeze(-1)).squeeze(-1), f, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_resolve_nonsymmetric_invertible(n):
+    g = _gen(7)
+    M = torch.randn(8, n, n, generator=g, dtype=DT) + 3 * torch.eye(n, dtype=DT)
+    if n > 1:
+        assert (M - M.transpose(-1, -2)).abs().max() > 0.1
+    f = torch.randn(8, n, generator=g, dtype=DT)
+    a = resolve(f, M)
+    torch.testing.assert_close(a, torch.linalg.solve(M, f), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5])
+def test_resolve_singular_falls_back_to_pinv(n):
+    g = _gen(11 + n)
+    B = 6
+    # rank-deficient PSD (numerically singular, not exactly) and an exactly singular matrix
+    A = torch.randn(B, n, max(n - 1, 1), generator=g, dtype=DT)
+    M = A @ A.transpose(-1, -2)
+    if n == 1:
+        M = torch.zeros(B, 1, 1, dtype=DT)
+    M[0] = 0.0
+    # mix in two regular entries: they must stay exact solves
+    M[1] = _spd(1, n, 3)[0]
+    M[2] = torch.randn(n, n, generator=g, dtype=DT) + 3 * torch.eye(n, dtype=DT)
+    f = torch.randn(B, n, generator=g, dtype=DT)
+    a = resolve(f, M)
+    assert torch.isfinite(a).all()
+    torch.testing.assert_close(a[1:3], torch.linalg.solve(M[1:3], f[1:3]), rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(a[0], torch.zeros(n, dtype=DT))
+    torch.testing.assert_close(a[3:], _pinv_solve(M[3:], f[3:]), rtol=1e-6, atol=1e-8)
+
+
+def test_resolve_singular_float32_and_gradient_finite():
+    v = torch.tensor([0.3, 0.7])
+    u = torch.tensor([0.1, 0.3, 0.7])
+    M = torch.stack([torch.outer(v, v), torch.tensor([[1.0, 2.0], [2.0, 4.0]]), torch.eye(2)])
+    f = torch.tensor([[1.0, 2.0], [1.0, 2.0], [1.0, 1.0]], requires_grad=True)
+    M3 = (torch.outer(u, u) + torch.outer(u.flip(0), u.flip(0))).expand(2, 3, 3)
+    a3 = resolve(torch.ones(2, 3), M3)
+    torch.testing.assert_close(a3, _pinv_solve(M3, torch.ones(2, 3)), rtol=1e-3, atol=1e-3)
+    a = resolve(f, M)
+    assert a.dtype == torch.float32 and torch.isfinite(a).all()
+    torch.testing.assert_close(a, _pinv_solve(M, f.detach()), rtol=1e-4, atol=1e-5)
+    a.sum().backward()
+    assert torch.isfinite(f.grad).all()
+
+
+def _rand_rmp(B: int, m: int, seed: int) -> NaturalRMP:
+    g = _gen(seed)
+    A = torch.randn(B, m, m, generator=g, dtype=DT)
+    return NaturalRMP(
+        f=torch.randn(B, m, generator=g, dtype=DT),
+        M=A @ A.transpose(-1, -2) + torch.eye(m, dtype=DT) + 0.3 * A,  # non-symmetric M allowed
+        G=A @ A.transpose(-1, -2),
+        B=torch.eye(m, dtype=DT).expand(B, m, m) * 0.5,
+        L=torch.randn(B, generator=g, dtype=DT),
+        V=torch.rand(B, generator=g, dtype=DT),
+        Phi=torch.rand(B, generator=g, dtype=DT),
+    )
+
+
+def test_pullback_unit_weights_is_rmpflow():
+    """No weight == weight 1 with zero gradient == RMPflow's sum J^T (f - M Jdot xd), J^T M J."""
+    B, n = 5, 3
+    g = _gen(0)
+    x = torch.randn(B, n, generator=g, dtype=DT) + 3.0
+    xd = torch.randn(B, n, generator=g, dtype=DT)
+    maps = [
+        AffineMap(torch.randn(2, n, generator=g, dtype=DT)),
+        SphereDistanceMap(n, center=[0.0, 0.0, 0.0], radius=1.0),
+    ]
+    rmps = [_rand_rmp(B, 2, 1), _rand_rmp(B, 1, 2)]
+    terms, one, f_ref, M_ref, G_ref = [], [], 0.0, 0.0, 0.0
+    for mp, r in zip(maps, rmps, strict=True):
+        _, _, J, Jdxd = pushforward(mp, x, xd, {})
+        terms.append(PullbackTerm(r, J, Jdxd))
+        one.append(PullbackTerm(r, J, Jdxd, torch.ones(B, dtype=DT), torch.zeros(B, n, dtype=DT)))
+        JT = J.transpose(-1, -2)
+        f_ref = f_ref + torch.einsum("bij,bj->bi", JT, r.f - torch.einsum("bij,bj->bi", r.M, Jdxd))
+        M_ref = M_ref + JT @ r.M @ J
+        G_ref = G_ref + JT @ r.G @ J
+    out, out1 = pullback(terms, xd), pullback(one, xd)
+    torch.testing.assert_close(out.f, f_ref, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(out.M, M_ref, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(out.G, G_ref, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(out.V, rmps[0].V + rmps[1].V, rtol=1e-12, atol=1e-12)
+    for k, v in out.as_dict().items():
+        torch.testing.assert_close(getattr(out1, k), v, rtol=1e-12, atol=1e-12)
+
+
+def test_pullback_weighted_formula():
+    """pullback* with w, grad w: f = w J^T(f - M Jdot xd) + L grad w - (xd.grad w) J^T G J xd."""
+    B, n = 4, 2
+    g = _gen(5)
+    xd = torch.randn(B, n, generator=g, dtype=DT)
+    J = torch.randn(B, 2, n, generator=g, dtype=DT)
+    Jdxd = torch.randn(B, 2, generator=g, dtype=DT)
+    w = torch.rand(B, generator=g, dtype=DT) + 0.1
+    gw = torch.randn(B, n, generator=g, dtype=DT)
+    r = _rand_rmp(B, 2, 9)
+    out = pullback([PullbackTerm(r, J, Jdxd, w, gw)], xd)
+    JT = J.transpose(-1, -2)
+    Gp = JT @ r.G @ J
+    f_ref = w[:, None] * torch.einsum("bij,bj->bi", JT, r.f - torch.einsum("bij,bj->bi", r.M, Jdxd))
+    f_ref = (
+        f_ref
+        + r.L[:, None] * gw
+        - (xd * gw).sum(-1, keepdim=True) * torch.einsum("bij,bj->bi", Gp, xd)
+    )
+    torch.testing.assert_close(out.f, f_ref, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(out.G, w[:, None, None] * Gp, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(out.M, w[:, None, None] * (JT @ r.M @ J), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(out.B, w[:, None, None] * (JT @ r.B @ J), rtol=1e-12, atol=1e-12)
+    for k in ("L", "V", "Phi"):
+        torch.testing.assert_close(getattr(out, k), w * getattr(r, k), rtol=1e-12, atol=1e-12)
+
+
+def test_pullback_needs_a_term():
+    with pytest.raises(ValueError, match="pullback needs at least one child term"):
+        pullback([], torch.zeros(1, 2))
