@@ -1,7 +1,8 @@
 """The leaderboard: a long-format CSV, one row per (env, method, train seed[, snapshot]).
 
 Each benchmark cell writes ``OUT/cells/<env>__<method>__s<seed>__<hash8>/row.json`` (a flat
-``str -> number | str | bool`` dict); :func:`collect_rows` reads them all and
+``str -> number | str | bool`` dict; extra rows, e.g. earlier Franka snapshots, in
+``row_<tag>.json``); :func:`collect_rows` reads them all and
 :func:`write_leaderboard` writes ``OUT/leaderboard.csv``. Aggregates over seeds (:func:`aggregate`,
 :func:`to_markdown`) are derived from the CSV rows and never written by hand.
 
@@ -392,10 +393,21 @@ def read_leaderboard(path: str | os.PathLike) -> list[dict[str, Any]]:
     return out
 
 
-def collect_rows(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
-    """Read every ``out_dir/cells/*/row.json``.
+def _row_files(cell: Path) -> list[Path]:
+    """``row.json`` and ``row_*.json`` of a finished cell (one that has ``row.json``), sorted."""
+    if not (cell / "row.json").is_file():
+        return []
+    return sorted(
+        f for f in cell.glob("row*.json") if f.name == "row.json" or f.name.startswith("row_")
+    )
 
-    A ``row.json`` holds one row (an object) or a list of rows (e.g. one per snapshot).
+
+def collect_rows(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
+    """Read the rows of every finished cell ``out_dir/cells/*/``.
+
+    A cell's rows are in ``row.json`` (written last: it marks the cell finished) and, for extra
+    rows such as the earlier Franka snapshots, ``row_<anything>.json``; each file holds one row (an
+    object) or a list of rows. Cells without ``row.json`` (unfinished) are skipped.
 
     Args:
         out_dir: the benchmark output directory (``results/`` by default in ``rmp-bench``).
@@ -405,27 +417,29 @@ def collect_rows(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
         ``null`` values become ``nan`` (``None`` in :data:`STRING_COLUMNS`).
 
     Raises:
-        ValueError: a ``row.json`` that is not valid JSON, not an object, or misses a required key;
-            the message names the cell directory.
+        ValueError: a row file that is not valid JSON, not an object (or list of objects), or misses
+            a required key; the message names the cell directory.
     """
     rows = []
-    for path in sorted(Path(out_dir).glob("cells/*/row.json")):
-        cell = path.parent
-        try:
-            row = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as err:
-            raise ValueError(f"cell {cell}: row.json is not valid JSON ({err})") from err
-        # one row, or a list of rows (e.g. one per Franka snapshot of the same training run)
-        items = row if isinstance(row, list) else [row]
-        for item in items:
-            if not isinstance(item, dict):
-                raise ValueError(
-                    f"cell {cell}: row.json holds a {type(item).__name__}, expected an object"
+    cells = (p for p in sorted(Path(out_dir).glob("cells/*")) if p.is_dir())
+    for cell in cells:
+        for path in _row_files(cell):
+            try:
+                data = json.loads(path.read_text(encoding="utf-8"))
+            except json.JSONDecodeError as err:
+                raise ValueError(f"cell {cell}: {path.name} is not valid JSON ({err})") from err
+            for item in data if isinstance(data, list) else [data]:
+                if not isinstance(item, dict):
+                    raise ValueError(
+                        f"cell {cell}: {path.name} holds a {type(item).__name__}, expected an object"
+                    )
+                validate_row(item, source=cell)
+                rows.append(
+                    {
+                        k: (_NAN if v is None and k not in STRING_COLUMNS else v)
+                        for k, v in item.items()
+                    }
                 )
-            validate_row(item, source=cell)
-            rows.append(
-                {k: (_NAN if v is None and k not in STRING_COLUMNS else v) for k, v in item.items()}
-            )
     rows.sort(key=sort_key)
     return rows
 

@@ -430,7 +430,9 @@ def _read_cells(out_dir: Path) -> list[dict[str, Any]]:
                 "dir": cell,
                 "config": cfg,
                 "rows": rows,
-                "env": str(row.get("env") or cfg.get("short") or (parts[0] if parts else cell.name)),
+                "env": str(
+                    row.get("env") or cfg.get("short") or (parts[0] if parts else cell.name)
+                ),
                 "method": str(
                     row.get("method") or cfg.get("method") or (parts[1] if len(parts) > 1 else "?")
                 ),
@@ -545,9 +547,15 @@ def plot_all(out_dir: str | os.PathLike) -> list[Path]:
         for c in env_cells:
             if (c["dir"] / "rollouts.npz").exists():
                 first.setdefault(c["method"], c)
+        expert_npz: dict[str, np.ndarray] = {}
+        if "expert" in first:  # 2-D learner cells do not repeat the expert's rollouts
+            with np.load(first["expert"]["dir"] / "rollouts.npz", allow_pickle=False) as z:
+                expert_npz = {k: z[k] for k in z.files}
         for method, c in first.items():
             with np.load(c["dir"] / "rollouts.npz", allow_pickle=False) as z:
                 npz = {k: z[k] for k in z.files}
+            if method != "expert" and "expert_q" not in npz and "q" in expert_npz:
+                npz["expert_q"], npz["expert_length"] = expert_npz["q"], expert_npz["length"]
             target = plots / f"{_safe(env)}_trajectories_{_safe(method)}.png"
             p = _trajectory_plot(c, npz, target)
             if p is not None:

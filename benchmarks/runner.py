@@ -194,9 +194,6 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
     ep = test.episodes()
     arrays["goal"], arrays["obstacles"] = ep["goal"], ep["obstacles"]
     is_franka = "Franka" in cell.env_id
-    expert_row, expert_arrays = evaluate_policy(expert, expert, test)
-    if not is_franka:
-        arrays["expert_q"], arrays["expert_length"] = expert_arrays["q"], expert_arrays["length"]
     rows = []
     snaps = cell.stages if is_franka else ()
     if is_franka and cell.train is not None:
@@ -227,13 +224,6 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
         atomic_write_json(d / f"row_s{r['snapshot']}.json", r)
     atomic_write_json(d / "row.json", rows[-1])  # last: marks the cell finished
     return str(d)
-
-
-def collect_rows(out: Path) -> list[dict]:
-    rows = []
-    for p in sorted((out / "cells").glob("*/row*.json")):
-        rows.append(json.loads(p.read_text()))
-    return rows
 
 
 def run_cells(cells: list[CellConfig], out: Path, data_dir: Path, *, workers: int = 1, stage: str = "all", log=print) -> list[tuple[CellConfig, str]]:
@@ -299,7 +289,7 @@ def _progress(total: int, unit: str):
 
 
 def write_results(out: Path, log=print, plots: bool = True) -> Path:
-    from benchmarks.leaderboard import write_leaderboard
+    from benchmarks.leaderboard import collect_rows, write_leaderboard
 
     rows = collect_rows(out)
     path = write_leaderboard(rows, out / "leaderboard.csv")

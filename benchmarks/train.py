@@ -136,7 +136,7 @@ def train_policy(
         loss.backward()
         opt.step()
         sched.step()
-        running.append(float(loss))
+        running.append(float(loss.detach()))
         snap(it)
         if it % cfg.eval_every == 0 or it == cfg.iterations:
             record(it)

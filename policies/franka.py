@@ -18,8 +18,13 @@ Tree (node names in quotes; every name is visible in ``evaluate(obs, nodes=True)
   kinematics of all 25 points (positions, Jacobians, curvature terms) are computed once and each
   map returns its slice. Outside a tree evaluation a map computes the kinematics itself.
 * The distance space ``cp{i}_obstacle{k}`` is RMPflow's normalised distance
-  ``|P (cp_i - c_k)| / (r_k + rho_i) - 1`` to the vertical (infinite) cylinder of obstacle ``k``
-  (``P`` keeps x and y; ``rho_i`` is the control point's sphere radius), so 0 is contact.
+  ``(D - rho_i) / (r_k + rho_i)`` of control point ``i``'s sphere (radius ``rho_i``) to obstacle
+  ``k``'s upright cylinder of FINITE height (:class:`CylinderDistanceMap`, ``D`` the Euclidean
+  distance to the solid cylinder), so 0 is contact. Beside the cylinder this is exactly
+  ``SphereDistanceMap(3, axes=(0, 1))`` (the infinite cylinder, ``|P (cp_i - c_k)| / (r_k + rho_i) - 1``);
+  above its top it lets the arm pass over it. With the infinite cylinder the expert reached only
+  about 40 % of the goals in 10 s (it had to swing the whole arm around the virtual column);
+  ``build_tree(..., finite_height=False)`` keeps that variant.
 * Weights: ``w_a`` on ``ee -> attractor`` is a function of the ee position and the goal;
   ``w_i`` on ``cp{i} -> cp{i}_obstacle{k}`` is a function of the control point position and obstacle
   ``k``'s geometry (and, for the learner, the goal). The function of control point ``i`` is SHARED by
@@ -39,11 +44,11 @@ Auxiliary (static task) state, built from the observation by :func:`obs_adapter`
 
 Expert weights (hand-designed, hidden from the learner, closed-form gradients):
 
-* ``w_a = 2 - exp(-|ee - goal|^2 / (2 * 0.3^2))``: 1 at the goal, 2 far away. It grows AWAY from the
+* ``w_a = 3 - exp(-|ee - goal|^2 / (2 * 0.5^2))``: 2 at the goal, 3 far away. It grows AWAY from the
   goal on purpose: through ``Phi_a grad w_a`` in the reshaped potential ``w_a Phi_a`` a weight that
   grew towards the goal would create a spurious minimum ring around it.
-* ``w_i = b_i + 4 exp(-d / 0.05)`` with ``d`` the clearance of sphere ``i`` to the cylinder surface
-  (m) and ``b_i`` = 1 on the hand and wrist (links 6-7), 0.5 on the forearm (link 5), 0.25 on links
+* ``w_i = b_i + exp(-d / 0.05)`` with ``d`` the clearance of sphere ``i`` to the finite cylinder
+  (m, :func:`cylinder_distance`) and ``b_i`` = 1 on the hand and wrist (links 6-7), 0.5 on the forearm (link 5), 0.25 on links
   1-4: obstacle avoidance is emphasised close to the cylinder and on the parts that go near it.
 
 Leaf parameters (:data:`EXPERT_LEAVES`, shared by expert and learner) are documented there.
@@ -125,16 +130,22 @@ N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 
 #: Leaf parameters of the Franka tree (expert and learner).
 #:
-#: * ``attractor`` (GoalAttractor on ee - goal, m): ``gain`` 2 m/s^2 per unit metric far from the
-#:   goal, ``alpha`` 10 1/m (spring gain * alpha = 20 s^-2 near the goal), ``eta`` 6 1/s damping per
-#:   unit metric, metric ``w_u`` 10 at the goal to ``w_l`` 1 far away over ``sigma`` 0.2 m.
-#: * ``obstacle`` (CollisionAvoidance on the normalised cylinder distance).
-#: * ``joint_limit`` (JointLimit on the distance to each limit, rad).
-#: * ``damper``: ``gain`` (1/s) and ``metric`` on the root; ``identity``: root metric ``scale``.
+#: * ``attractor`` (GoalAttractor on ee - goal, m): force ``gain`` 6 far from the goal (a terminal
+#:   ee speed of gain / eta = 1.5 m/s were it not for the other RMPs), ``alpha`` 5 1/m (spring
+#:   gain * alpha / w_u = 15 s^-2 at the goal), ``eta`` 4 1/s damping per unit metric, metric
+#:   ``w_u`` 2 at the goal to ``w_l`` 1 over ``sigma`` 0.1 m. A large ``w_u`` would make the
+#:   final approach crawl (the acceleration is grad Phi / w).
+#: * ``obstacle`` (CollisionAvoidance on the normalised cylinder distance): metric floor
+#:   ``epsilon`` 0.05 (small, so that sliding along the cylinder is not smothered), repulsion
+#:   ``alpha`` 1e-4, damping ``eta`` 0.5 per unit metric.
+#: * ``joint_limit`` (JointLimit on the distance to each limit, rad): ``epsilon`` 0.02,
+#:   ``alpha`` 1e-5 (acts only within about 0.2 rad of a limit).
+#: * ``damper``: ``gain`` 0.5 (1/s), no metric; ``identity``: root metric ``scale`` 0.05 (keeps
+#:   ``resolve`` well conditioned and the accelerations within the env's limits).
 EXPERT_LEAVES: dict[str, dict[str, float]] = {
-    "attractor": {"gain": 2.0, "alpha": 10.0, "eta": 6.0, "w_u": 10.0, "w_l": 1.0, "sigma": 0.2},
-    "obstacle": {"epsilon": 0.2, "alpha": 1e-5, "eta": 0.0},
-    "joint_limit": {"epsilon": 0.05, "alpha": 1e-4, "eta": 0.0},
+    "attractor": {"gain": 6.0, "alpha": 5.0, "eta": 4.0, "w_u": 2.0, "w_l": 1.0, "sigma": 0.1},
+    "obstacle": {"epsilon": 0.05, "alpha": 1e-4, "eta": 0.5},
+    "joint_limit": {"epsilon": 0.02, "alpha": 1e-5, "eta": 0.0},
     "damper": {"gain": 0.5, "metric": 0.0},
     "identity": {"scale": 0.05},
 }
@@ -224,6 +235,50 @@ class PandaPointMap(TaskMap):
         return f"PandaPointMap({panda.POINT_NAMES[self.index]!r})"
 
 
+def cylinder_distance(
+    x: Tensor, center: Tensor, radius: Tensor, height: Tensor, xd: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Distance from points to upright solid cylinders on the floor, with gradient and curvature.
+
+    With ``a = |x_xy - c| - r`` and ``b = x_z - h``: ``D = a`` beside the cylinder (``b <= 0``),
+    ``b`` above the top disc (``a <= 0``), ``sqrt(a^2 + b^2)`` above the rim, ``max(a, b)`` inside.
+
+    Args:
+        x: Points ``(B, 3)``, m.
+        center: Axes ``(B, 2)`` (x, y), m.
+        radius: ``(B,)``, m.
+        height: ``(B,)``, m.
+        xd: Point velocities ``(B, 3)`` for the curvature term, or ``None``.
+
+    Returns:
+        ``D (B,)``, ``grad D (B, 3)`` and ``d^2 D [xd, xd] (B,)`` (``None`` without ``xd``).
+    """
+    e = x[:, :2] - center
+    rho = e.norm(dim=-1)
+    u = e / rho[:, None]
+    a, b = rho - radius, x[:, 2] - height
+    side = (b <= 0) & (a > 0)
+    top = (a <= 0) & (b > 0)
+    inside = (a <= 0) & (b <= 0)
+    ap, bp = a.clamp_min(0.0), b.clamp_min(0.0)
+    Dr = torch.sqrt(ap * ap + bp * bp).clamp_min(torch.finfo(x.dtype).tiny)
+    one, zero = torch.ones_like(a), torch.zeros_like(a)
+    ins_a = (a >= b).to(x.dtype)
+    ga = torch.where(side, one, torch.where(top, zero, torch.where(inside, ins_a, ap / Dr)))
+    gb = torch.where(side, zero, torch.where(top, one, torch.where(inside, 1 - ins_a, bp / Dr)))
+    D = torch.where(side, a, torch.where(top, b, torch.where(inside, torch.maximum(a, b), Dr)))
+    grad = torch.cat((ga[:, None] * u, gb[:, None]), -1)
+    if xd is None:
+        return D, grad, None
+    vxy, vz = xd[:, :2], xd[:, 2]
+    adot = (u * vxy).sum(-1)
+    add = ((vxy * vxy).sum(-1) - adot * adot) / rho  # d^2 a [v, v]; d^2 b [v, v] = 0
+    Ddot_r = (ap * adot + bp * vz) / Dr
+    Ddd_r = (adot * adot + ap * add + vz * vz - Ddot_r * Ddot_r) / Dr
+    curv = torch.where(side, add, torch.where(top, zero, torch.where(inside, ins_a * add, Ddd_r)))
+    return D, grad, curv
+
+
 class CylinderDistanceMap(TaskMap):
     """Normalised distance from a sphere to an upright cylinder of finite height on the floor.
 
@@ -255,38 +310,16 @@ class CylinderDistanceMap(TaskMap):
 
     def forward(self, x, xd, aux):
         B = x.shape[0]
-        r = aux[self.radius_key].reshape(B)
-        h = aux[self.height_key].reshape(B)
-        e = x[:, :2] - aux[self.center_key]
-        rho = e.norm(dim=-1)
-        u = e / rho[:, None]
-        a, b = rho - r, x[:, 2] - h
-        vxy, vz = xd[:, :2], xd[:, 2]
-        adot = (u * vxy).sum(-1)
-        add = ((vxy * vxy).sum(-1) - adot * adot) / rho  # d^2 a [v, v]
-        side = b <= 0
-        top = (a <= 0) & ~side
-        # rim (a > 0, b > 0), with safe values elsewhere
-        ap, bp = a.clamp_min(0.0), b.clamp_min(0.0)
-        Dr = torch.sqrt(ap * ap + bp * bp).clamp_min(torch.finfo(x.dtype).tiny)
-        Ddot_r = (ap * adot + bp * vz) / Dr
-        Ddd_r = (adot * adot + ap * add + vz * vz - Ddot_r * Ddot_r) / Dr
-        ga_r, gb_r = ap / Dr, bp / Dr  # dD/da, dD/db on the rim
-        inside = (a <= 0) & side
-        side_only = side & ~inside
-        D = torch.where(side_only, a, torch.where(top, b, torch.where(inside, torch.maximum(a, b), Dr)))
-        ga = torch.where(side_only, torch.ones_like(a), torch.where(top, torch.zeros_like(a), ga_r))
-        gb = torch.where(side_only, torch.zeros_like(b), torch.where(top, torch.ones_like(b), gb_r))
-        if bool(inside.any()):
-            ins_a = a >= b
-            ga = torch.where(inside, ins_a.to(x.dtype), ga)
-            gb = torch.where(inside, (~ins_a).to(x.dtype), gb)
-        curv = torch.where(
-            side_only, add, torch.where(top, torch.zeros_like(add), torch.where(inside, ga * add, Ddd_r))
+        D, gD, curv = cylinder_distance(
+            x,
+            aux[self.center_key],
+            aux[self.radius_key].reshape(B),
+            aux[self.height_key].reshape(B),
+            xd,
         )
-        s = r + self.margin
+        s = aux[self.radius_key].reshape(B) + self.margin
         y = (D - self.margin) / s
-        J = torch.cat(((ga / s)[:, None] * u, (gb / s)[:, None]), -1).unsqueeze(1)
+        J = (gD / s[:, None]).unsqueeze(1)
         return y.unsqueeze(-1), J, (curv / s).unsqueeze(-1)
 
     def __repr__(self) -> str:
@@ -357,10 +390,11 @@ class ObstacleBoundWeight(Weight):
 
 
 class CylinderProximityWeight(Weight):
-    """Expert weight ``w = base + amp * exp(-d / length)``, ``d = |P (x - c)| - r - margin``.
+    """Expert weight ``w = base + amp * exp(-d / length)``, ``d = D(x) - margin``.
 
-    ``d`` is the clearance (m) of a sphere of radius ``margin`` at ``x`` (3-D) to the vertical
-    cylinder with centre ``c`` (x, y) and radius ``r``, computed from ``x``; closed-form gradient.
+    ``d`` is the clearance (m) of a sphere of radius ``margin`` at ``x`` (3-D) to the upright
+    cylinder (centre, radius, height from the auxiliary state; :func:`cylinder_distance`), computed
+    from ``x``; closed-form gradient.
     """
 
     in_dim = 3
@@ -368,29 +402,48 @@ class CylinderProximityWeight(Weight):
     def __init__(self, base: float, amp: float, length: float, margin: float = 0.0):
         super().__init__()
         self.base, self.amp, self.length, self.margin = base, amp, length, margin
-        self.aux_keys = (OBSTACLE_CENTER, OBSTACLE_RADIUS)
+        self.aux_keys = (OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT)
 
     def value_and_grad(self, x, aux):
-        e = x[:, :2] - aux[OBSTACLE_CENTER]
-        n = e.norm(dim=-1)
-        d = n - aux[OBSTACLE_RADIUS] - self.margin
-        g = torch.exp(-d / self.length)
-        grad = x.new_zeros(x.shape)
-        grad[:, :2] = (-self.amp / self.length) * (g / n)[:, None] * e
-        return self.base + self.amp * g, grad
+        B = x.shape[0]
+        D, gD, _ = cylinder_distance(
+            x, aux[OBSTACLE_CENTER], aux[OBSTACLE_RADIUS].reshape(B), aux[OBSTACLE_HEIGHT].reshape(B)
+        )
+        g = torch.exp(-(D - self.margin) / self.length)
+        return self.base + self.amp * g, (-self.amp / self.length) * g[:, None] * gD
 
     def extra_repr(self) -> str:
         return f"base={self.base}, amp={self.amp}, length={self.length}, margin={self.margin}"
 
 
+class CylinderFeatures(Features):
+    """:class:`~policies.rmp.Features` plus the clearance ``D(x)`` to the bound obstacle's finite
+    cylinder (:func:`cylinder_distance`, m), appended last with its gradient."""
+
+    def __init__(self, dim: int, **kwargs):
+        super().__init__(dim, **kwargs)
+        self.size += 1
+        self.aux_keys = tuple(
+            dict.fromkeys((*self.aux_keys, OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT))
+        )
+
+    def __call__(self, x, aux):
+        z, J = super().__call__(x, aux)
+        B = x.shape[0]
+        D, gD, _ = cylinder_distance(
+            x, aux[OBSTACLE_CENTER], aux[OBSTACLE_RADIUS].reshape(B), aux[OBSTACLE_HEIGHT].reshape(B)
+        )
+        return torch.cat((z, D[:, None]), -1), torch.cat((J, gD[:, None]), 1)
+
+
 def _expert_cp_weight(i: int) -> Weight:
     link = panda.CONTROL_POINT_LINKS[i]
     base = 1.0 if link >= 6 else 0.5 if link == 5 else 0.25
-    return CylinderProximityWeight(base, 4.0, 0.05, margin=panda.CONTROL_POINT_RADII[i])
+    return CylinderProximityWeight(base, 1.0, 0.05, margin=panda.CONTROL_POINT_RADII[i])
 
 
 def _expert_attractor_weight() -> Weight:
-    return GoalProximityWeight(base=2.0, amp=-1.0, length=0.3)
+    return GoalProximityWeight(base=3.0, amp=-1.0, length=0.5)
 
 
 def _learner_attractor_weight(g: torch.Generator) -> Weight:
@@ -401,7 +454,7 @@ def _learner_attractor_weight(g: torch.Generator) -> Weight:
 def _learner_cp_weight(g: torch.Generator) -> Weight:
     keys = ["goal", OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT]
     sizes = {"goal": 3, OBSTACLE_CENTER: 2, OBSTACLE_RADIUS: 1, OBSTACLE_HEIGHT: 1}
-    feats = Features(
+    feats = CylinderFeatures(
         3, aux_keys=keys, aux_sizes=sizes, distances=[(OBSTACLE_CENTER, OBSTACLE_RADIUS, (0, 1))]
     )
     return MLPWeight(feats, hidden=OBSTACLE_HIDDEN, generator=g, floor=1e-2)

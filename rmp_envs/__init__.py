@@ -15,7 +15,7 @@ import gymnasium as gym
 __version__ = "0.1.0"
 __all__ = ["ENV_IDS", "__version__"]
 
-_POINT2D_STEPS = 3000  # = rmp_envs.point2d.MAX_EPISODE_STEPS (30 s at 100 Hz); kept literal for lazy import
+_POINT2D_STEPS = 4000  # = rmp_envs.point2d.MAX_EPISODE_STEPS (40 s at 100 Hz); literal keeps the import lazy (a test checks)
 _FRANKA_STEPS = 500  # 10 s at 50 Hz
 
 _SPECS = {

@@ -73,8 +73,8 @@ __all__ = [
 DT: float = 0.01
 """Control period (s); the action is held constant over it (zero-order hold)."""
 
-MAX_EPISODE_STEPS: int = 3000
-"""Episode length used at registration (``max_episode_steps``): 3000 * DT = 30 s (the expert needs at most ~20 s)."""
+MAX_EPISODE_STEPS: int = 4000
+"""Episode length used at registration (``max_episode_steps``): 4000 * DT = 40 s (the expert's slowest of 3,000 sampled tasks took 32.5 s; the median is ~11 s)."""
 
 ACTION_BOUND: float = 100.0
 """Per-axis acceleration bound (m/s^2) of the action space; the shipped expert stays inside it."""
@@ -566,7 +566,7 @@ class Point2DEnv(gym.Env):
 
     ### Truncation
     ``step`` always returns ``truncated=False``; the registered ids wrap the env in a
-    ``TimeLimit`` of ``max_episode_steps = 3000`` steps (30 s).
+    ``TimeLimit`` of ``max_episode_steps = 4000`` steps (40 s).
 
     ## Info
     The same keys at ``reset`` and ``step``, new objects every call: ``is_success`` (bool),

@@ -353,7 +353,12 @@ def test_collect_rows_and_build(tmp_path):
     # a Franka cell with one row per snapshot
     cell = tmp_path / "cells" / "FrankaObstacle__rmpfusion__s0__0000bbbb"
     cell.mkdir(parents=True)
-    atomic_write_json(cell / "row.json", [_row("FrankaObstacle", snapshot=s) for s in (300, 0)])
+    atomic_write_json(cell / "row_s0.json", _row("FrankaObstacle", snapshot=0))
+    atomic_write_json(cell / "row.json", [_row("FrankaObstacle", snapshot=300)])
+    # an unfinished cell (no row.json) is skipped
+    cell = tmp_path / "cells" / "FrankaObstacle__mlp__s0__0000eeee"
+    cell.mkdir(parents=True)
+    atomic_write_json(cell / "row_s0.json", _row("FrankaObstacle", "mlp", snapshot=0))
     rows = lb.collect_rows(tmp_path)
     assert [(r["env"], r["method"], r["seed"], r.get("snapshot")) for r in rows] == [
         ("2d1level", "mlp", 0, None), ("2d1level", "mlp", 1, None),
@@ -519,13 +524,17 @@ def test_plot_all_from_cells(tmp_path):
     # a Franka cell: ee top view and ratios
     cell = tmp_path / "cells" / "FrankaObstacle__rmpfusion__s0__0000dddd"
     cell.mkdir(parents=True)
-    atomic_write_json(cell / "row.json", [
-        _row("FrankaObstacle", snapshot=snap, time_ratio_mean=1.1, time_ratio_std=0.1)
-        for snap in (0, 300, 1200)
-    ])  # fmt: skip
+    for snap in (0, 300, 1200):  # the runner's layout: row_s<snap>.json, row.json last
+        name = "row.json" if snap == 1200 else f"row_s{snap}.json"
+        atomic_write_json(
+            cell / name,
+            _row("FrankaObstacle", snapshot=snap, time_ratio_mean=1.1, time_ratio_std=0.1),
+        )
     ee = np.concatenate([q[:3] * 0.1, np.full((3, q.shape[1], 1), 0.4)], axis=-1)
     atomic_savez(
-        cell / "rollouts.npz", goal=np.array([[0.5, 0.1, 0.4]]), obstacles=np.array([[[0.45, 0.0, 0.05, 0.6]]]),
+        # per-trajectory goals and obstacles (N, 3), (N, 1, 4), as the runner writes them
+        cell / "rollouts.npz", goal=np.array([[0.5, 0.1, 0.4], [0.5, -0.1, 0.4], [0.55, 0.1, 0.4]]),
+        obstacles=np.array([[[0.45, 0.0, 0.05, 0.6]]] * 3),
         env_index=np.zeros(3, int), q=np.zeros((3, q.shape[1], 7)), length=length[:3], ee=ee,
         expert_ee=ee * 1.01, expert_length=length[:3],
     )  # fmt: skip

@@ -1,0 +1,86 @@
+"""The benchmark pipeline end to end (quick suite, reduced), resume, CSV schema and provenance."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from benchmarks import runner
+from benchmarks.cli import main
+from benchmarks.leaderboard import COLUMNS, read_leaderboard
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("results")
+    code = main(["run", "--suite", "quick", "--env", "2d1level", "--method", "expert", "rmpfusion", "mlp",
+                 "--seeds", "0", "--out", str(out)])
+    return out, code
+
+
+def test_quick_suite_end_to_end(quick_run):
+    out, code = quick_run
+    assert code == 0
+    rows = read_leaderboard(out / "leaderboard.csv")
+    assert {(r["env"], r["method"]) for r in rows} == {("2d1level", m) for m in ("expert", "rmpfusion", "mlp")}
+    with open(out / "leaderboard.csv") as f:
+        header = next(csv.reader(f))
+    assert header[: len(COLUMNS)] == list(COLUMNS)
+    by = {r["method"]: r for r in rows}
+    assert by["expert"]["success_rate"] == 1.0 and by["expert"]["collision_rate"] == 0.0
+    assert by["rmpfusion"]["lyapunov_monotone"] == 1.0  # Theorem 2, even after 300 iterations
+    assert by["rmpfusion"]["collision_rate"] == 0.0
+    assert 0 <= by["mlp"]["success_ci_low"] <= by["mlp"]["success_rate"] <= by["mlp"]["success_ci_high"] <= 1
+    for r in rows:  # provenance
+        assert r["git_commit"] and r["torch_version"].startswith("2.") and len(r["config_hash"]) == 12
+        assert "train:" in r["dataset_sha256"] and r["episodes"] == 8
+    cell = next((out / "cells").glob("2d1level__rmpfusion__*"))
+    cfg = json.loads((cell / "config.json").read_text())
+    assert cfg["train"]["iterations"] == 300 and cfg["train"]["optimizer"] == "rmsprop"
+    assert (cell / "curve.csv").read_text().startswith("iteration,train_loss,test_loss")
+    assert list((out / "plots").glob("*.png"))
+
+
+def test_resume_skips_finished_cells_and_redoes_missing(quick_run, monkeypatch):
+    out, _ = quick_run
+    victim = next((out / "cells").glob("2d1level__mlp__*"))
+    (victim / "row.json").unlink()
+    ran = []
+    real = runner.run_cell
+
+    def spy(cell, *a, **k):
+        ran.append(cell.method)
+        return real(cell, *a, **k)
+
+    monkeypatch.setattr(runner, "run_cell", spy)
+    code = main(["run", "--suite", "quick", "--env", "2d1level", "--method", "expert", "rmpfusion", "mlp",
+                 "--seeds", "0", "--out", str(out), "--no-plots"])
+    assert code == 0 and ran == ["mlp"]
+    assert (victim / "row.json").exists()
+
+
+def test_failing_cell_is_reported_and_others_finish(tmp_path, monkeypatch):
+    real = runner.run_cell
+
+    def flaky(cell, *a, **k):
+        if cell.method == "mlp":
+            raise RuntimeError("boom")
+        return real(cell, *a, **k)
+
+    monkeypatch.setattr(runner, "run_cell", flaky)
+    code = main(["run", "--suite", "quick", "--env", "2d1level", "--method", "expert", "mlp",
+                 "--seeds", "0", "--out", str(tmp_path), "--no-plots"])
+    assert code == 1
+    rows = read_leaderboard(tmp_path / "leaderboard.csv")
+    assert [r["method"] for r in rows] == ["expert"]
+
+
+def test_cli_rejects_unknown_method(capsys):
+    with pytest.raises(SystemExit):
+        main(["run", "--method", "ppo"])
+    assert "invalid choice: 'ppo'" in capsys.readouterr().err

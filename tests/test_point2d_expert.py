@@ -1,0 +1,90 @@
+"""The 2-D experts: reach every goal without collision, stay in the action bounds, V monotone.
+
+Reduced size here (a few hundred sampled tasks); the full-size check is `-m slow` and the paper
+protocol itself is checked when its dataset is generated (generation refuses a failed episode).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import rmp_envs  # noqa: F401
+from benchmarks.evaluate import LYAPUNOV_RTOL, lyapunov_stats
+from policies import make_policy
+from rmp_envs import point2d as P
+from rmp_envs.rollout2d import rollout_point2d
+
+torch.set_num_threads(1)
+
+
+def _tasks(k: int, n_scenes: int, per_scene: int, seed: int):
+    rng = np.random.default_rng(seed)
+    g, o, q, qd = [], [], [], []
+    for _ in range(n_scenes):
+        s = P.sample_scene(rng, k)
+        for _ in range(per_scene):
+            a, b = P.sample_initial_state(rng, s)
+            g.append(s["goal"])
+            o.append(s["obstacles"])
+            q.append(a)
+            qd.append(b)
+    return np.array(g), np.array(o), np.array(q), np.array(qd)
+
+
+def _check(env_id: str, k: int, n_scenes: int, per_scene: int, seed: int):
+    expert = make_policy("expert", env_id)
+    r = rollout_point2d(expert, *_tasks(k, n_scenes, per_scene, seed))
+    assert r.success.all(), np.flatnonzero(~r.success)
+    assert not r.collision.any()
+    assert np.abs(r.action).max() <= P.ACTION_BOUND  # raise-mode would have refused anyway
+    mono, rises = lyapunov_stats(r.V, r.length)
+    assert mono.all(), rises.max()
+    return rises.max()
+
+
+@pytest.mark.parametrize(("env_id", "k"), [("rmp_envs/2d1level-v0", 1), ("rmp_envs/2d2level-v0", 2)])
+def test_expert_reaches_goals_reduced(env_id, k):
+    _check(env_id, k, n_scenes=20, per_scene=10, seed=123)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("env_id", "k"), [("rmp_envs/2d1level-v0", 1), ("rmp_envs/2d2level-v0", 2)])
+def test_expert_reaches_goals_thousands(env_id, k):
+    _check(env_id, k, n_scenes=200, per_scene=15, seed=7)
+
+
+def test_expert_V_rises_only_by_integration_error():
+    """The rise of V between steps shrinks with the control period (it is integration error)."""
+    expert = make_policy("expert", "rmp_envs/2d2level-v0").double()
+    g, o, q, qd = _tasks(2, 4, 3, seed=5)
+    rises = []
+    for dt in (0.02, 0.01):
+        qq, vv = torch.tensor(q), torch.tensor(qd)
+        aux = {"goal": torch.tensor(g), "obstacles": torch.tensor(o)}
+        worst, V_prev = 0.0, None
+        with torch.no_grad():
+            for _ in range(int(12 / dt)):
+                out = expert.evaluate({"q": qq, "qd": vv, **aux})
+                if V_prev is None:
+                    V0 = out.V.abs()
+                else:
+                    worst = max(worst, float(((out.V - V_prev) / V0).max()))
+                V_prev = out.V
+                qq, vv = qq + dt * vv + 0.5 * dt * dt * out.qdd, vv + dt * out.qdd
+        rises.append(worst)
+    assert rises[1] < LYAPUNOV_RTOL
+    assert rises[1] < 0.5 * rises[0]
+
+
+def test_env_expert_and_make_policy_agree():
+    env = gym.make("rmp_envs/2d1level-v0")
+    obs, _ = env.reset(seed=3)
+    a1, _ = env.unwrapped.expert().predict(obs)
+    a2, _ = make_policy("expert", "2d1level").predict(obs)
+    np.testing.assert_array_equal(a1, a2)
+    assert a1.dtype == np.float32 and a1.shape == (2,)
+    obs, *_ = env.step(a1)
+    assert env.observation_space.contains(obs)
