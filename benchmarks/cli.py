@@ -61,9 +61,11 @@ def _suite(args) -> SuiteConfig:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rmp-bench", description="RMPfusion imitation benchmark")
     sub = p.add_subparsers(dest="command", required=True)
-    for name, text in (("run", "data -> train -> evaluate -> leaderboard -> plots"),
-                       ("train", "train the selected cells (checkpoints, learning curves)"),
-                       ("evaluate", "evaluate the trained cells (leaderboard rows)")):
+    for name, text in (
+        ("run", "data -> train -> evaluate -> leaderboard -> plots"),
+        ("train", "train the selected cells (checkpoints, learning curves)"),
+        ("evaluate", "evaluate the trained cells (leaderboard rows)"),
+    ):
         _add_dataclass(sub.add_parser(name, help=text), SuiteConfig)
     d = sub.add_parser("data", help="generate or verify datasets")
     d.add_argument("action", choices=("generate", "verify"))
@@ -71,7 +73,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--data-dir", default="data")
     d.add_argument("--size", choices=("paper", "quick"), default="paper")
     for name in ("leaderboard", "plot"):
-        q = sub.add_parser(name, help="print the aggregated leaderboard" if name == "leaderboard" else "redraw plots")
+        q = sub.add_parser(
+            name,
+            help="print the aggregated leaderboard" if name == "leaderboard" else "redraw plots",
+        )
         q.add_argument("--out", default="results")
     return p
 
@@ -91,8 +96,13 @@ def main(argv: list[str] | None = None) -> int:
         cfg = _suite(args)
         data_dir = cfg.resolved_data_dir()
         shas = ensure_data(cfg.envs, data_dir, "paper" if cfg.suite == "paper" else "quick")
-        fails = run_cells(cell_configs(cfg, shas), Path(cfg.out), data_dir, workers=cfg.workers,
-                          stage="train" if args.command == "train" else "all")
+        fails = run_cells(
+            cell_configs(cfg, shas),
+            Path(cfg.out),
+            data_dir,
+            workers=cfg.workers,
+            stage="train" if args.command == "train" else "all",
+        )
         if args.command == "evaluate":
             write_results(Path(cfg.out), plots=False)
         return 1 if fails else 0
@@ -107,7 +117,9 @@ def main(argv: list[str] | None = None) -> int:
                 if args.action == "generate":
                     t0 = time.perf_counter()
                     ds = generate_dataset(e, split, args.data_dir, args.size)
-                    print(f"{e} {split}: {len(ds)} samples, sha256 {ds.sha256} ({time.perf_counter() - t0:.1f} s)")
+                    print(
+                        f"{e} {split}: {len(ds)} samples, sha256 {ds.sha256} ({time.perf_counter() - t0:.1f} s)"
+                    )
                 else:
                     try:
                         print(f"{e} {split}: OK sha256 {verify_dataset(e, split, args.data_dir)}")
@@ -120,7 +132,10 @@ def main(argv: list[str] | None = None) -> int:
 
         path = Path(args.out) / "leaderboard.csv"
         if not path.exists():
-            print(f"no leaderboard at {path}; run `rmp-bench run --out {args.out}` first", file=sys.stderr)
+            print(
+                f"no leaderboard at {path}; run `rmp-bench run --out {args.out}` first",
+                file=sys.stderr,
+            )
             return 1
         print(to_markdown(aggregate(read_leaderboard(path))))
         return 0

@@ -33,8 +33,11 @@ __all__ = [
 ]
 
 SCHEMA_VERSION = 1
-SHORT = {"rmp_envs/2d1level-v0": "2d1level", "rmp_envs/2d2level-v0": "2d2level",
-         "rmp_envs/FrankaObstacle-v0": "FrankaObstacle"}
+SHORT = {
+    "rmp_envs/2d1level-v0": "2d1level",
+    "rmp_envs/2d2level-v0": "2d2level",
+    "rmp_envs/FrankaObstacle-v0": "FrankaObstacle",
+}
 
 
 class DatasetChecksumError(RuntimeError):
@@ -109,7 +112,7 @@ class Dataset:
 
     def episodes(self) -> dict[str, np.ndarray]:
         """Per-episode arrays (``goal, obstacles, q0, qd0, env, length``)."""
-        return {k[len("episode_"):]: v for k, v in self.arrays.items() if k.startswith("episode_")}
+        return {k[len("episode_") :]: v for k, v in self.arrays.items() if k.startswith("episode_")}
 
 
 def _paths(data_dir: Path, env_id: str, split: str) -> tuple[Path, Path]:
@@ -138,12 +141,21 @@ def _generate_point2d(spec: DatasetSpec) -> dict[str, np.ndarray]:
                 qd0.append(qd)
                 env_idx.append(e)
     expert = make_policy("expert", spec.env_id)
-    r = rollout_point2d(expert, np.array(goals), np.array(obst), np.array(q0), np.array(qd0),
-                        out_of_bounds_action="raise")
+    r = rollout_point2d(
+        expert,
+        np.array(goals),
+        np.array(obst),
+        np.array(q0),
+        np.array(qd0),
+        out_of_bounds_action="raise",
+    )
     if not r.success.all():
         bad = np.flatnonzero(~r.success)
         raise RuntimeError(f"expert failed on {len(bad)} trajectories of {spec}: {bad[:10]}")
-    rows: dict[str, list] = {k_: [] for k_ in ("q", "qd", "goal", "obstacles", "action", "episode", "env", "step", "time")}
+    rows: dict[str, list] = {
+        k_: []
+        for k_ in ("q", "qd", "goal", "obstacles", "action", "episode", "env", "step", "time")
+    }
     for i in range(len(q0)):
         L = int(r.length[i])
         steps = np.unique(np.round(np.linspace(0, L - 1, spec.n_samples)).astype(np.int64))
@@ -159,8 +171,12 @@ def _generate_point2d(spec: DatasetSpec) -> dict[str, np.ndarray]:
         rows["time"].append(steps * P.DT)
     out = {k_: np.concatenate(v) for k_, v in rows.items()}
     out.update(
-        episode_goal=np.array(goals), episode_obstacles=np.array(obst), episode_q0=np.array(q0),
-        episode_qd0=np.array(qd0), episode_env=np.array(env_idx, np.int64), episode_length=r.length,
+        episode_goal=np.array(goals),
+        episode_obstacles=np.array(obst),
+        episode_q0=np.array(q0),
+        episode_qd0=np.array(qd0),
+        episode_env=np.array(env_idx, np.int64),
+        episode_length=r.length,
     )
     return out
 
@@ -172,8 +188,11 @@ def _generate_franka(spec: DatasetSpec) -> dict[str, np.ndarray]:
     tasks = tasks_for_protocol(spec.seed, spec.n_traj, spec.layout)
     expert = make_policy("expert", spec.env_id)
     r = rollout(expert, tasks, n_obstacles=1)
-    every = int(round(spec.sample_period / 0.02))
-    rows: dict[str, list] = {k_: [] for k_ in ("q", "qd", "goal", "obstacles", "action", "episode", "env", "step", "time")}
+    every = round(spec.sample_period / 0.02)
+    rows: dict[str, list] = {
+        k_: []
+        for k_ in ("q", "qd", "goal", "obstacles", "action", "episode", "env", "step", "time")
+    }
     for i, task in enumerate(tasks):
         L = int(r["length"][i])
         steps = np.arange(0, L, every)
@@ -204,11 +223,22 @@ def _versions() -> dict[str, str]:
     from benchmarks.provenance import provenance
 
     p = provenance()
-    return {k: p[k] for k in ("package_version", "git_commit", "torch_version", "numpy_version",
-                              "gymnasium_version", "mujoco_version")}
+    return {
+        k: p[k]
+        for k in (
+            "package_version",
+            "git_commit",
+            "torch_version",
+            "numpy_version",
+            "gymnasium_version",
+            "mujoco_version",
+        )
+    }
 
 
-def generate_dataset(env_id: str, split: str, data_dir: str | Path = "data", size: str = "paper") -> Dataset:
+def generate_dataset(
+    env_id: str, split: str, data_dir: str | Path = "data", size: str = "paper"
+) -> Dataset:
     """Generate one dataset with the expert, write it and update the env's manifest."""
     from policies.registry import canonical_env_id
 
@@ -252,7 +282,9 @@ def verify_dataset(env_id: str, split: str, data_dir: str | Path = "data") -> st
         )
     entry = manifest.get("files", {}).get(npz.name)
     if entry is None:
-        raise DatasetChecksumError(f"{manifest_path} has no entry for {npz.name}; regenerate the dataset")
+        raise DatasetChecksumError(
+            f"{manifest_path} has no entry for {npz.name}; regenerate the dataset"
+        )
     digest = sha256_file(npz)
     if digest != entry["sha256"]:
         raise DatasetChecksumError(

@@ -33,7 +33,9 @@ LYAPUNOV_RTOL = 0.1
 ONLINE_PERIOD_S = 1.0
 
 
-def lyapunov_stats(V: np.ndarray, length: np.ndarray, rtol: float = LYAPUNOV_RTOL) -> tuple[np.ndarray, np.ndarray]:
+def lyapunov_stats(
+    V: np.ndarray, length: np.ndarray, rtol: float = LYAPUNOV_RTOL
+) -> tuple[np.ndarray, np.ndarray]:
     """Per rollout: monotone flag and the largest rise ``max_t (V[t+1] - V[t]) / |V[0]|``.
 
     Args:
@@ -54,14 +56,27 @@ def _rates(success: np.ndarray, collision: np.ndarray) -> dict[str, float]:
     s, c = int(success.sum()), int(collision.sum())
     sl, sh = wilson_interval(s, n)
     cl, ch = wilson_interval(c, n)
-    return {"success_rate": s / n, "success_ci_low": sl, "success_ci_high": sh,
-            "collision_rate": c / n, "collision_ci_low": cl, "collision_ci_high": ch, "episodes": n}
+    return {
+        "success_rate": s / n,
+        "success_ci_low": sl,
+        "success_ci_high": sh,
+        "collision_rate": c / n,
+        "collision_ci_low": cl,
+        "collision_ci_high": ch,
+        "episodes": n,
+    }
 
 
 def _online_loss(expert, obs_at: dict[str, np.ndarray], learner_actions: np.ndarray) -> float:
     with torch.no_grad():
-        ex = expert.double().act({k: torch.as_tensor(v, dtype=torch.float64) for k, v in obs_at.items()})
-    return float(np.mean((learner_actions - ex.numpy()) ** 2)) if len(learner_actions) else float("nan")
+        ex = expert.double().act(
+            {k: torch.as_tensor(v, dtype=torch.float64) for k, v in obs_at.items()}
+        )
+    return (
+        float(np.mean((learner_actions - ex.numpy()) ** 2))
+        if len(learner_actions)
+        else float("nan")
+    )
 
 
 def _evaluate_point2d(policy, expert, test: Dataset) -> tuple[dict, dict]:
@@ -70,18 +85,36 @@ def _evaluate_point2d(policy, expert, test: Dataset) -> tuple[dict, dict]:
 
     ep = test.episodes()
     is_rmp = hasattr(policy, "evaluate")
-    r = rollout_point2d(policy, ep["goal"], ep["obstacles"], ep["q0"], ep["qd0"],
-                        out_of_bounds_action="clip", record_V=is_rmp)
-    every = int(round(ONLINE_PERIOD_S / P.DT))
+    r = rollout_point2d(
+        policy,
+        ep["goal"],
+        ep["obstacles"],
+        ep["q0"],
+        ep["qd0"],
+        out_of_bounds_action="clip",
+        record_V=is_rmp,
+    )
+    every = round(ONLINE_PERIOD_S / P.DT)
     idx = [(i, t) for i in range(len(r.length)) for t in range(0, int(r.length[i]), every)]
     ii = np.array([i for i, _ in idx])
     tt = np.array([t for _, t in idx])
-    obs_at = {"q": r.q[ii, tt], "qd": r.qd[ii, tt], "goal": ep["goal"][ii], "obstacles": ep["obstacles"][ii]}
+    obs_at = {
+        "q": r.q[ii, tt],
+        "qd": r.qd[ii, tt],
+        "goal": ep["goal"][ii],
+        "obstacles": ep["obstacles"][ii],
+    }
     row = {"online_loss": _online_loss(expert, obs_at, r.raw_action[ii, tt])}
     row.update(_rates(r.success, r.collision | r.out_of_bounds))
     row["action_clip_rate"] = float(r.clipped.sum() / max(r.length.sum(), 1))
-    arrays = {"q": r.q.astype(np.float32), "qd": r.qd.astype(np.float32), "length": r.length,
-              "env_index": ep["env"], "success": r.success, "collision": r.collision}
+    arrays = {
+        "q": r.q.astype(np.float32),
+        "qd": r.qd.astype(np.float32),
+        "length": r.length,
+        "env_index": ep["env"],
+        "success": r.success,
+        "collision": r.collision,
+    }
     if is_rmp:
         mono, rises = lyapunov_stats(r.V, r.length)
         row["lyapunov_monotone"] = float(mono.mean())
@@ -90,7 +123,9 @@ def _evaluate_point2d(policy, expert, test: Dataset) -> tuple[dict, dict]:
     return row, arrays
 
 
-def _path_metrics(q: np.ndarray, ee: np.ndarray, goal: np.ndarray, length: np.ndarray, ttg: np.ndarray):
+def _path_metrics(
+    q: np.ndarray, ee: np.ndarray, goal: np.ndarray, length: np.ndarray, ttg: np.ndarray
+):
     N = len(length)
     conf = np.zeros(N)
     eel = np.zeros(N)
@@ -104,35 +139,59 @@ def _path_metrics(q: np.ndarray, ee: np.ndarray, goal: np.ndarray, length: np.nd
     return {"time": time_s, "conf_length": conf, "ee_length": eel, "goal_distance": final}
 
 
-def _evaluate_franka(policy, expert, test: Dataset, expert_rollout: dict | None) -> tuple[dict, dict]:
+def _evaluate_franka(
+    policy, expert, test: Dataset, expert_rollout: dict | None
+) -> tuple[dict, dict]:
     from rmp_envs.franka.rollout import rollout
 
     ep = test.episodes()
-    tasks = [{"q": ep["q0"][i], "qd": ep["qd0"][i], "goal": ep["goal"][i], "obstacles": ep["obstacles"][i]}
-             for i in range(len(ep["q0"]))]
+    tasks = [
+        {
+            "q": ep["q0"][i],
+            "qd": ep["qd0"][i],
+            "goal": ep["goal"][i],
+            "obstacles": ep["obstacles"][i],
+        }
+        for i in range(len(ep["q0"]))
+    ]
     r = rollout(policy, tasks, n_obstacles=ep["obstacles"].shape[1], action_bounds="clip")
-    every = int(round(ONLINE_PERIOD_S / 0.02))
+    every = round(ONLINE_PERIOD_S / 0.02)
     ii, tt = [], []
     for i in range(len(tasks)):
         for t in range(0, int(r["length"][i]), every):
             ii.append(i)
             tt.append(t)
     ii, tt = np.array(ii), np.array(tt)
-    obs_at = {"q": r["q"][ii, tt], "qd": r["qd"][ii, tt], "goal": ep["goal"][ii], "obstacles": ep["obstacles"][ii]}
+    obs_at = {
+        "q": r["q"][ii, tt],
+        "qd": r["qd"][ii, tt],
+        "goal": ep["goal"][ii],
+        "obstacles": ep["obstacles"][ii],
+    }
     row = {"online_loss": _online_loss(expert, obs_at, r["raw_action"][ii, tt])}
     row.update(_rates(r["success"], r["collision"]))
     row["action_clip_rate"] = float(r["clipped"].sum() / max(r["length"].sum(), 1))
     m = _path_metrics(r["q"], r["ee"], ep["goal"], r["length"], r["time_to_goal"])
-    er = expert_rollout if expert_rollout is not None else rollout(expert, tasks, n_obstacles=ep["obstacles"].shape[1])
+    er = (
+        expert_rollout
+        if expert_rollout is not None
+        else rollout(expert, tasks, n_obstacles=ep["obstacles"].shape[1])
+    )
     me = _path_metrics(er["q"], er["ee"], ep["goal"], er["length"], er["time_to_goal"])
     for k in ("time", "conf_length", "ee_length", "goal_distance"):
         ratio = m[k] / np.maximum(me[k], 1e-9)
         row[f"{k}_ratio_mean"] = float(ratio.mean())
         row[f"{k}_ratio_std"] = float(ratio.std(ddof=1)) if len(ratio) > 1 else float("nan")
     row["final_goal_distance"] = float(m["goal_distance"].mean())
-    arrays = {"q": r["q"].astype(np.float32), "ee": r["ee"].astype(np.float32), "length": r["length"],
-              "env_index": ep["env"], "expert_ee": er["ee"].astype(np.float32), "expert_q": er["q"].astype(np.float32),
-              "expert_length": er["length"]}
+    arrays = {
+        "q": r["q"].astype(np.float32),
+        "ee": r["ee"].astype(np.float32),
+        "length": r["length"],
+        "env_index": ep["env"],
+        "expert_ee": er["ee"].astype(np.float32),
+        "expert_q": er["q"].astype(np.float32),
+        "expert_length": er["length"],
+    }
     if "V" in r:
         mono, rises = lyapunov_stats(r["V"], r["length"])
         row["lyapunov_monotone"] = float(mono.mean())
@@ -141,7 +200,9 @@ def _evaluate_franka(policy, expert, test: Dataset, expert_rollout: dict | None)
     return row, arrays
 
 
-def evaluate_policy(policy, expert, test: Dataset, *, expert_rollout: dict | None = None) -> tuple[dict, dict]:
+def evaluate_policy(
+    policy, expert, test: Dataset, *, expert_rollout: dict | None = None
+) -> tuple[dict, dict]:
     """Evaluate ``policy`` on a test dataset; returns ``(metrics row, arrays for plots)``."""
     t0 = time.perf_counter()
     row = {"batch_loss": batch_loss(policy, test)}

@@ -79,20 +79,42 @@ class CellConfig:
         return SHORT[self.env_id]
 
 
-def _train_config(env_id: str, method: str, seed: int, suite: str) -> tuple[TrainConfig | None, tuple[int, ...], str]:
+def _train_config(
+    env_id: str, method: str, seed: int, suite: str
+) -> tuple[TrainConfig | None, tuple[int, ...], str]:
     if method == "expert":
         return None, (), "fixed expert (no training)"
     quick = suite == "quick"
     lr = LEARNING_RATES[method]
     if "Franka" in env_id:
         its, snaps = (1500, (0, 300, 1200)) if not quick else (60, (0, 20, 50))
-        cfg = TrainConfig(method, env_id, seed, its, optimizer="adam", lr=lr, snapshots=snaps,
-                          eval_every=50 if not quick else 10)
-        return cfg, snaps, f"snapshots {list(snaps)} (learner-{'/'.join(map(str, snaps))}); the last is the converged one"
+        cfg = TrainConfig(
+            method,
+            env_id,
+            seed,
+            its,
+            optimizer="adam",
+            lr=lr,
+            snapshots=snaps,
+            eval_every=50 if not quick else 10,
+        )
+        return (
+            cfg,
+            snaps,
+            f"snapshots {list(snaps)} (learner-{'/'.join(map(str, snaps))}); the last is the converged one",
+        )
     its = 20_000 if not quick else 300
     stages = (0, 2_000, its) if not quick else (0, 100, its)
-    cfg = TrainConfig(method, env_id, seed, its, optimizer="rmsprop", lr=lr,
-                      snapshots=stages if method == "rmpfusion" else (), eval_every=500 if not quick else 50)
+    cfg = TrainConfig(
+        method,
+        env_id,
+        seed,
+        its,
+        optimizer="rmsprop",
+        lr=lr,
+        snapshots=stages if method == "rmpfusion" else (),
+        eval_every=500 if not quick else 50,
+    )
     return cfg, stages if method == "rmpfusion" else (), f"last iteration ({its})"
 
 
@@ -148,9 +170,14 @@ def _row_base(cell: CellConfig, policy, data_dir: Path) -> dict:
 
     prov = provenance(cell.dataset_sha256.get("train"))
     row = {
-        "env": cell.short, "method": cell.method, "seed": cell.seed, "n_params": policy.n_params,
-        "checkpoint_rule": cell.checkpoint_rule, "eval_seeds": "test split (seed 2000)",
-        "dataset": f"{data_dir}/{cell.short}", "config_hash": config_hash(cell),
+        "env": cell.short,
+        "method": cell.method,
+        "seed": cell.seed,
+        "n_params": policy.n_params,
+        "checkpoint_rule": cell.checkpoint_rule,
+        "eval_seeds": "test split (seed 2000)",
+        "dataset": f"{data_dir}/{cell.short}",
+        "config_hash": config_hash(cell),
         "train_iterations": cell.train.iterations if cell.train else 0,
         "dataset_sha256": f"train:{cell.dataset_sha256.get('train')} test:{cell.dataset_sha256.get('test')}",
     }
@@ -199,8 +226,15 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
     if is_franka and cell.train is not None:
         from rmp_envs.franka.rollout import rollout
 
-        tasks = [{"q": ep["q0"][i], "qd": ep["qd0"][i], "goal": ep["goal"][i], "obstacles": ep["obstacles"][i]}
-                 for i in range(len(ep["q0"]))]
+        tasks = [
+            {
+                "q": ep["q0"][i],
+                "qd": ep["qd0"][i],
+                "goal": ep["goal"][i],
+                "obstacles": ep["obstacles"][i],
+            }
+            for i in range(len(ep["q0"]))
+        ]
         expert_roll = rollout(expert, tasks, n_obstacles=ep["obstacles"].shape[1])
         for it in snaps:
             policy.load_state_dict(torch.load(d / f"snapshot_{it}.pt", weights_only=True))
@@ -213,7 +247,14 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
     else:
         r, a = evaluate_policy(policy, expert, test)
         arrays.update(a)
-        rows.append({**base, **r, "snapshot": cell.train.iterations if cell.train else "", "train_seconds": train_seconds})
+        rows.append(
+            {
+                **base,
+                **r,
+                "snapshot": cell.train.iterations if cell.train else "",
+                "train_seconds": train_seconds,
+            }
+        )
         if cell.method == "rmpfusion" and cell.stages:
             for it in cell.stages:
                 policy.load_state_dict(torch.load(d / f"snapshot_{it}.pt", weights_only=True))
@@ -226,11 +267,23 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
     return str(d)
 
 
-def run_cells(cells: list[CellConfig], out: Path, data_dir: Path, *, workers: int = 1, stage: str = "all", log=print) -> list[tuple[CellConfig, str]]:
+def run_cells(
+    cells: list[CellConfig],
+    out: Path,
+    data_dir: Path,
+    *,
+    workers: int = 1,
+    stage: str = "all",
+    log=print,
+) -> list[tuple[CellConfig, str]]:
     """Run cells (in ``workers`` processes); returns the failures ``(cell, traceback)``."""
     failures = []
-    todo = [c for c in cells if not (cell_dir(out, c) / ("policy.pt" if stage == "train" else "row.json")).exists()
-            and not (stage == "train" and c.train is None)]
+    todo = [
+        c
+        for c in cells
+        if not (cell_dir(out, c) / ("policy.pt" if stage == "train" else "row.json")).exists()
+        and not (stage == "train" and c.train is None)
+    ]
     done = len(cells) - len(todo)
     if done:
         log(f"[run] {done} of {len(cells)} cells already finished; skipping them")
@@ -274,7 +327,10 @@ def _progress(total: int, unit: str):
             count[0] += 1
             el = time.perf_counter() - t0
             eta = el / count[0] * (total - count[0])
-            print(f"[{count[0]}/{total} {unit}] {c.short}/{c.method}/s{c.seed} elapsed {el:.0f}s ETA {eta:.0f}s", flush=True)
+            print(
+                f"[{count[0]}/{total} {unit}] {c.short}/{c.method}/s{c.seed} elapsed {el:.0f}s ETA {eta:.0f}s",
+                flush=True,
+            )
 
         return step
     bar = tqdm(total=total, unit=unit, dynamic_ncols=True)
@@ -316,7 +372,9 @@ def run_suite(cfg: SuiteConfig, log=print) -> int:
     shas = ensure_data(cfg.envs, data_dir, size, log)
     timings["data_s"] = time.perf_counter() - t
     cells = cell_configs(cfg, shas)
-    atomic_write_json(out / "suite.json", {"suite": asdict(cfg), "cells": [config_hash(c) for c in cells]})
+    atomic_write_json(
+        out / "suite.json", {"suite": asdict(cfg), "cells": [config_hash(c) for c in cells]}
+    )
     t = time.perf_counter()
     failures = run_cells(cells, out, data_dir, workers=cfg.workers, log=log)
     timings["cells_s"] = time.perf_counter() - t

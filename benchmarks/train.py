@@ -107,8 +107,12 @@ def train_policy(
     opt = opt_cls(params, lr=cfg.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt,
-        lambda it: cfg.lr_final_fraction
-        + (1 - cfg.lr_final_fraction) * 0.5 * (1 + math.cos(math.pi * min(it, cfg.iterations) / max(cfg.iterations, 1))),
+        lambda it: (
+            cfg.lr_final_fraction
+            + (1 - cfg.lr_final_fraction)
+            * 0.5
+            * (1 + math.cos(math.pi * min(it, cfg.iterations) / max(cfg.iterations, 1)))
+        ),
     )
     snapshots: dict[int, dict[str, torch.Tensor]] = {}
     curve: list[dict] = []
@@ -131,7 +135,9 @@ def train_policy(
         o = {k: v[idx] for k, v in obs.items()}
         loss = ((policy.act(o) - act[idx]) ** 2).mean()
         if not torch.isfinite(loss):
-            raise FloatingPointError(f"{cfg.method} on {cfg.env_id} seed {cfg.seed}: loss {float(loss)} at iteration {it}")
+            raise FloatingPointError(
+                f"{cfg.method} on {cfg.env_id} seed {cfg.seed}: loss {float(loss)} at iteration {it}"
+            )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

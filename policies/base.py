@@ -32,7 +32,9 @@ class BasePolicy(nn.Module, ABC):
         config: The keyword arguments ``make_policy`` was called with (saved with the weights).
     """
 
-    def __init__(self, name: str, env_id: str, obs_keys: tuple[str, ...], config: dict | None = None):
+    def __init__(
+        self, name: str, env_id: str, obs_keys: tuple[str, ...], config: dict | None = None
+    ):
         super().__init__()
         self.name = name
         self.env_id = env_id

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from itertools import pairwise
 
 import numpy as np
 import torch
@@ -28,21 +29,23 @@ LARGE_FACTOR = 5.8
 
 def mlp_param_count(n_in: int, hidden: tuple[int, ...], n_out: int) -> int:
     sizes = [n_in, *hidden, n_out]
-    return sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:], strict=True))
+    return sum(a * b + b for a, b in pairwise(sizes))
 
 
 def matched_hidden(name: str, task, seed: int = 0, **kwargs) -> tuple[int, int]:
     """Two equal hidden widths whose MLP matches ``rmpfusion``'s parameter count (x5.8 for large)."""
     target = task.build_rmp("rmpfusion", seed=seed, **kwargs).n_params
     if name == "mlp-large":
-        target = int(round(target * LARGE_FACTOR))
+        target = round(target * LARGE_FACTOR)
     n_in = sum(int(np.prod(s)) for s in task.obs_dims.values())
     n_out = task.action_dim
     # h^2 + (n_in + n_out + 2) h + n_out = target
     b = n_in + n_out + 2
     h = (-b + math.sqrt(b * b + 4 * (target - n_out))) / 2
-    best = min((max(1, int(h) + d) for d in (-1, 0, 1, 2)),
-               key=lambda w: abs(mlp_param_count(n_in, (w, w), n_out) - target))
+    best = min(
+        (max(1, int(h) + d) for d in (-1, 0, 1, 2)),
+        key=lambda w: abs(mlp_param_count(n_in, (w, w), n_out) - target),
+    )
     return (best, best)
 
 
@@ -77,7 +80,7 @@ class MLPPolicy(BasePolicy):
         g = torch.Generator().manual_seed(seed)
         layers: list[nn.Module] = []
         sizes = [self.n_in, *self.hidden]
-        for a, b in zip(sizes[:-1], sizes[1:], strict=True):
+        for a, b in pairwise(sizes):
             layers += [nn.Linear(a, b), nn.SiLU()]
         self.policy_net = nn.Sequential(*layers)
         self.action_net = nn.Linear(sizes[-1], action_dim)

@@ -110,7 +110,7 @@ def _learner_weight(num_obstacles: int, generator: torch.Generator) -> MLPWeight
     spec = aux_spec(num_obstacles)
     keys = list(spec)
     sizes = {k: max(1, int(torch.tensor(spec[k]).prod())) if spec[k] else 1 for k in keys}
-    distances = [("goal", None, None)] + [_obstacle_keys(k) + (None,) for k in range(num_obstacles)]
+    distances = [("goal", None, None)] + [(*_obstacle_keys(k), None) for k in range(num_obstacles)]
     feats = Features(2, aux_keys=keys, aux_sizes=sizes, distances=distances)
     return MLPWeight(feats, hidden=LEARNER_HIDDEN, generator=generator, floor=1e-2)
 
@@ -132,7 +132,11 @@ def _expert_weights(num_obstacles: int) -> dict[str, Weight]:
 def build_tree(num_obstacles: int, weights: dict[str, Weight]) -> RMPTree:
     """The 2-D tree: depth 1 for one obstacle, depth 2 (all-obstacle node) for two or more."""
     root = Node("root", 2)
-    root.add(Node("attractor", 2, GoalAttractor(2, **ATTRACTOR)), TranslationMap(2, "goal"), weight=weights["attractor"])
+    root.add(
+        Node("attractor", 2, GoalAttractor(2, **ATTRACTOR)),
+        TranslationMap(2, "goal"),
+        weight=weights["attractor"],
+    )
     if num_obstacles == 1:
         c, r = _obstacle_keys(0)
         root.add(

@@ -73,7 +73,9 @@ def rollout_point2d(
         :class:`Rollout2D`.
     """
     if out_of_bounds_action not in ("raise", "clip"):
-        raise ValueError(f"out_of_bounds_action must be 'raise' or 'clip', got {out_of_bounds_action!r}")
+        raise ValueError(
+            f"out_of_bounds_action must be 'raise' or 'clip', got {out_of_bounds_action!r}"
+        )
     goal = np.asarray(goal, np.float64)
     obstacles = np.asarray(obstacles, np.float64)
     q = np.asarray(q0, np.float64).copy()
@@ -99,8 +101,12 @@ def rollout_point2d(
     try:
         with torch.no_grad():
             for _ in range(max_steps):
-                obs = {"q": torch.as_tensor(q, dtype=dtype), "qd": torch.as_tensor(qd, dtype=dtype),
-                       "goal": tg, "obstacles": to}
+                obs = {
+                    "q": torch.as_tensor(q, dtype=dtype),
+                    "qd": torch.as_tensor(qd, dtype=dtype),
+                    "goal": tg,
+                    "obstacles": to,
+                }
                 if evaluate is not None:
                     out = evaluate(obs)
                     a_t, V_t = out.qdd, out.V
@@ -139,8 +145,12 @@ def rollout_point2d(
                 if not alive.any():
                     break
             if evaluate is not None:
-                obs = {"q": torch.as_tensor(q, dtype=dtype), "qd": torch.as_tensor(qd, dtype=dtype),
-                       "goal": tg, "obstacles": to}
+                obs = {
+                    "q": torch.as_tensor(q, dtype=dtype),
+                    "qd": torch.as_tensor(qd, dtype=dtype),
+                    "goal": tg,
+                    "obstacles": to,
+                }
                 Vs.append(evaluate(obs).V.to(torch.float64).numpy().copy())
     finally:
         policy.to(prev_dtype)
@@ -152,6 +162,14 @@ def rollout_point2d(
         idx = np.minimum(np.arange(T1)[None, :], length[:, None])
         V = np.take_along_axis(V, idx, 1)
     return Rollout2D(
-        q=np.stack(qs, 1), qd=np.stack(qds, 1), action=np.stack(acts, 1), raw_action=np.stack(raws, 1),
-        V=V, length=length, success=success, collision=collision, out_of_bounds=oob, clipped=clipped,
+        q=np.stack(qs, 1),
+        qd=np.stack(qds, 1),
+        action=np.stack(acts, 1),
+        raw_action=np.stack(raws, 1),
+        V=V,
+        length=length,
+        success=success,
+        collision=collision,
+        out_of_bounds=oob,
+        clipped=clipped,
     )

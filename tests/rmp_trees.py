@@ -28,7 +28,11 @@ def velocity_metric_leaf(dim: int) -> FunctionalGDSLeaf:
     """A generic GDS leaf with a metric that depends on position and velocity."""
 
     def metric(x, xd, aux):
-        s = 1.0 + 0.3 * torch.tanh(x).pow(2).sum(-1) + 0.2 * (xd * xd).sum(-1).sqrt().clamp_min(1e-9) ** 2
+        s = (
+            1.0
+            + 0.3 * torch.tanh(x).pow(2).sum(-1)
+            + 0.2 * (xd * xd).sum(-1).sqrt().clamp_min(1e-9) ** 2
+        )
         A = torch.eye(dim, dtype=x.dtype).expand(x.shape[0], dim, dim)
         outer = 0.1 * torch.tanh(xd).unsqueeze(-1) * torch.tanh(xd).unsqueeze(-2)
         return s[:, None, None] * A + outer
@@ -70,7 +74,9 @@ def _weight(dim: int, seed: int, kind: int):
     if kind == 0:
         return MLPWeight(feats, hidden=(8, 8), generator=g, floor=0.05)
     torch.manual_seed(seed)
-    net = torch.nn.Sequential(torch.nn.Linear(feats.size, 6), torch.nn.Softplus(), torch.nn.Linear(6, 1))
+    net = torch.nn.Sequential(
+        torch.nn.Linear(feats.size, 6), torch.nn.Softplus(), torch.nn.Linear(6, 1)
+    )
     return ModuleWeight(net, feats, floor=0.05)
 
 
@@ -94,7 +100,9 @@ def random_tree(depth: int, seed: int, *, branching: int = 2, root_dim: int = 2)
                     child = Node(name("att"), 2, GoalAttractor(2, gain=3.0, eta=0.7))
                     m = TranslationMap(2, "goal")
                 elif kind == 1:
-                    child = Node(name("bar"), 1, CollisionAvoidance(epsilon=0.3, alpha=1e-2, eta=0.4))
+                    child = Node(
+                        name("bar"), 1, CollisionAvoidance(epsilon=0.3, alpha=1e-2, eta=0.4)
+                    )
                     m = _positive_distance_map(dim, s)
                 else:
                     child = Node(name("gds"), dim, velocity_metric_leaf(dim))
@@ -108,7 +116,9 @@ def random_tree(depth: int, seed: int, *, branching: int = 2, root_dim: int = 2)
 
     root = Node("root", root_dim)
     build(root, 1)
-    root.add(Node("damper", root_dim, Damper(root_dim, gain=0.2, metric=0.05)), IdentityMap(root_dim))
+    root.add(
+        Node("damper", root_dim, Damper(root_dim, gain=0.2, metric=0.05)), IdentityMap(root_dim)
+    )
     root.add(Node("identity", root_dim, IdentityMetric(root_dim, scale=0.1)), IdentityMap(root_dim))
     # an obstacle distance leaf on the root (closed-form map), always present
     root.add(

@@ -18,8 +18,23 @@ torch.set_num_threads(1)
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("results")
-    code = main(["run", "--suite", "quick", "--env", "2d1level", "--method", "expert", "rmpfusion", "mlp",
-                 "--seeds", "0", "--out", str(out)])
+    code = main(
+        [
+            "run",
+            "--suite",
+            "quick",
+            "--env",
+            "2d1level",
+            "--method",
+            "expert",
+            "rmpfusion",
+            "mlp",
+            "--seeds",
+            "0",
+            "--out",
+            str(out),
+        ]
+    )
     return out, code
 
 
@@ -27,7 +42,9 @@ def test_quick_suite_end_to_end(quick_run):
     out, code = quick_run
     assert code == 0
     rows = read_leaderboard(out / "leaderboard.csv")
-    assert {(r["env"], r["method"]) for r in rows} == {("2d1level", m) for m in ("expert", "rmpfusion", "mlp")}
+    assert {(r["env"], r["method"]) for r in rows} == {
+        ("2d1level", m) for m in ("expert", "rmpfusion", "mlp")
+    }
     with open(out / "leaderboard.csv") as f:
         header = next(csv.reader(f))
     assert header[: len(COLUMNS)] == list(COLUMNS)
@@ -35,9 +52,17 @@ def test_quick_suite_end_to_end(quick_run):
     assert by["expert"]["success_rate"] == 1.0 and by["expert"]["collision_rate"] == 0.0
     assert by["rmpfusion"]["lyapunov_monotone"] == 1.0  # Theorem 2, even after 300 iterations
     assert by["rmpfusion"]["collision_rate"] == 0.0
-    assert 0 <= by["mlp"]["success_ci_low"] <= by["mlp"]["success_rate"] <= by["mlp"]["success_ci_high"] <= 1
+    assert (
+        0
+        <= by["mlp"]["success_ci_low"]
+        <= by["mlp"]["success_rate"]
+        <= by["mlp"]["success_ci_high"]
+        <= 1
+    )
     for r in rows:  # provenance
-        assert r["git_commit"] and r["torch_version"].startswith("2.") and len(r["config_hash"]) == 12
+        assert (
+            r["git_commit"] and r["torch_version"].startswith("2.") and len(r["config_hash"]) == 12
+        )
         assert "train:" in r["dataset_sha256"] and r["episodes"] == 8
     cell = next((out / "cells").glob("2d1level__rmpfusion__*"))
     cfg = json.loads((cell / "config.json").read_text())
@@ -58,8 +83,24 @@ def test_resume_skips_finished_cells_and_redoes_missing(quick_run, monkeypatch):
         return real(cell, *a, **k)
 
     monkeypatch.setattr(runner, "run_cell", spy)
-    code = main(["run", "--suite", "quick", "--env", "2d1level", "--method", "expert", "rmpfusion", "mlp",
-                 "--seeds", "0", "--out", str(out), "--no-plots"])
+    code = main(
+        [
+            "run",
+            "--suite",
+            "quick",
+            "--env",
+            "2d1level",
+            "--method",
+            "expert",
+            "rmpfusion",
+            "mlp",
+            "--seeds",
+            "0",
+            "--out",
+            str(out),
+            "--no-plots",
+        ]
+    )
     assert code == 0 and ran == ["mlp"]
     assert (victim / "row.json").exists()
 
@@ -73,8 +114,23 @@ def test_failing_cell_is_reported_and_others_finish(tmp_path, monkeypatch):
         return real(cell, *a, **k)
 
     monkeypatch.setattr(runner, "run_cell", flaky)
-    code = main(["run", "--suite", "quick", "--env", "2d1level", "--method", "expert", "mlp",
-                 "--seeds", "0", "--out", str(tmp_path), "--no-plots"])
+    code = main(
+        [
+            "run",
+            "--suite",
+            "quick",
+            "--env",
+            "2d1level",
+            "--method",
+            "expert",
+            "mlp",
+            "--seeds",
+            "0",
+            "--out",
+            str(tmp_path),
+            "--no-plots",
+        ]
+    )
     assert code == 1
     rows = read_leaderboard(tmp_path / "leaderboard.csv")
     assert [r["method"] for r in rows] == ["expert"]

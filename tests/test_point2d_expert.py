@@ -45,13 +45,17 @@ def _check(env_id: str, k: int, n_scenes: int, per_scene: int, seed: int):
     return rises.max()
 
 
-@pytest.mark.parametrize(("env_id", "k"), [("rmp_envs/2d1level-v0", 1), ("rmp_envs/2d2level-v0", 2)])
+@pytest.mark.parametrize(
+    ("env_id", "k"), [("rmp_envs/2d1level-v0", 1), ("rmp_envs/2d2level-v0", 2)]
+)
 def test_expert_reaches_goals_reduced(env_id, k):
     _check(env_id, k, n_scenes=20, per_scene=10, seed=123)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("env_id", "k"), [("rmp_envs/2d1level-v0", 1), ("rmp_envs/2d2level-v0", 2)])
+@pytest.mark.parametrize(
+    ("env_id", "k"), [("rmp_envs/2d1level-v0", 1), ("rmp_envs/2d2level-v0", 2)]
+)
 def test_expert_reaches_goals_thousands(env_id, k):
     _check(env_id, k, n_scenes=200, per_scene=15, seed=7)
 

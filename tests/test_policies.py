@@ -21,13 +21,18 @@ def _obs(k: int, n: int = 5, seed: int = 0):
     scenes = [P.sample_scene(rng, k) for _ in range(n)]
     starts = [P.sample_initial_state(rng, s) for s in scenes]
     return {
-        "q": np.array([s[0] for s in starts]), "qd": np.array([s[1] for s in starts]),
-        "goal": np.array([s["goal"] for s in scenes]), "obstacles": np.array([s["obstacles"] for s in scenes]),
+        "q": np.array([s[0] for s in starts]),
+        "qd": np.array([s[1] for s in starts]),
+        "goal": np.array([s["goal"] for s in scenes]),
+        "obstacles": np.array([s["obstacles"] for s in scenes]),
     }
 
 
 def test_unknown_name_lists_valid_names():
-    with pytest.raises(ValueError, match=r"unknown policy name 'ppo'; valid names: \['expert', 'rmpfusion', 'mlp', 'mlp-large'\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"unknown policy name 'ppo'; valid names: \['expert', 'rmpfusion', 'mlp', 'mlp-large'\]",
+    ):
         make_policy("ppo", "2d1level")
     with pytest.raises(ValueError, match="unknown env id 'cartpole'"):
         make_policy("expert", "cartpole")

@@ -45,7 +45,8 @@ def test_energy_identity_fails_without_curvature(monkeypatch):
 
     def pullback_flat(terms, xd):
         stripped = [
-            algebra.PullbackTerm(t.rmp, t.J, torch.zeros_like(t.Jdot_xdot), t.w, t.grad_w) for t in terms
+            algebra.PullbackTerm(t.rmp, t.J, torch.zeros_like(t.Jdot_xdot), t.w, t.grad_w)
+            for t in terms
         ]
         return original(stripped, xd)
 
@@ -67,5 +68,5 @@ def test_closed_loop_V_non_increasing(seed):
             q = q + dt * qd + 0.5 * dt * dt * out.qdd
             qd = qd + dt * out.qdd
             V = tree(q, qd, aux).V
-            assert torch.all(V <= V_prev + 1e-4 * (1 + V_prev.abs()))
+            assert torch.all(V_prev + 1e-4 * (1 + V_prev.abs()) >= V)
             V_prev = V

@@ -47,7 +47,12 @@ def test_engine_raises_or_clips_out_of_bound_actions():
     policy = make_policy("mlp", "rmp_envs/2d1level-v0", seed=0)
     with torch.no_grad():
         policy.out_mean.fill_(10 * P.ACTION_BOUND)  # every action far out of bounds
-    args = (np.zeros((2, 2)), np.array([[[3.0, 3.0, 0.5]]] * 2), np.full((2, 2), -3.0), np.zeros((2, 2)))
+    args = (
+        np.zeros((2, 2)),
+        np.array([[[3.0, 3.0, 0.5]]] * 2),
+        np.full((2, 2), -3.0),
+        np.zeros((2, 2)),
+    )
     with pytest.raises(ValueError, match="outside the action bounds"):
         rollout_point2d(policy, *args, max_steps=5, record_V=False)
     r = rollout_point2d(policy, *args, max_steps=5, record_V=False, out_of_bounds_action="clip")
