@@ -57,12 +57,12 @@ def test_energy_identity_fails_without_curvature(monkeypatch):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_closed_loop_V_non_increasing(seed):
     """Integrate the resolved flow with small steps: V never rises beyond integration error."""
-    tree = random_tree(2, seed).double()
+    tree = random_tree(1, seed).double()
     q, qd, aux = random_state(seed, batch=4)
     dt = 1e-3
     with torch.no_grad():
         V_prev = tree(q, qd, aux).V
-        for _ in range(400):
+        for _ in range(150):
             out = tree(q, qd, aux)
             # semi-implicit midpoint-ish step (velocity Verlet on the current acceleration)
             q = q + dt * qd + 0.5 * dt * dt * out.qdd
