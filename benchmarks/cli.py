@@ -18,6 +18,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from benchmarks.backends import BACKENDS
 from benchmarks.runner import ENVS, METHODS, SuiteConfig
 
 __all__ = ["main"]
@@ -33,7 +34,7 @@ def _add_dataclass(parser: argparse.ArgumentParser, cls) -> None:
     for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
         default = f.default if f.default is not dataclasses.MISSING else None
-        kw = {"help": help_lines.get(f.name, ""), "default": default}
+        kw = {"help": help_lines.get(f.name, "").replace("``", ""), "default": default}
         if f.name == "envs":
             parser.add_argument("--env", dest="envs", nargs="+", **kw)
         elif f.name == "methods":
@@ -42,6 +43,8 @@ def _add_dataclass(parser: argparse.ArgumentParser, cls) -> None:
             parser.add_argument("--seeds", nargs="+", type=int, **kw)
         elif isinstance(default, bool):
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
+        elif f.name == "backend":
+            parser.add_argument(flag, choices=BACKENDS, **kw)
         elif f.name == "suite":
             parser.add_argument(flag, choices=("paper", "quick"), **kw)
         elif isinstance(default, int):
@@ -54,7 +57,7 @@ def _suite(args) -> SuiteConfig:
     names = {f.name for f in dataclasses.fields(SuiteConfig)}
     kw = {k: v for k, v in vars(args).items() if k in names}
     for k in ("envs", "methods", "seeds"):
-        kw[k] = tuple(kw[k])
+        kw[k] = None if kw[k] is None else tuple(kw[k])
     return SuiteConfig(**kw)
 
 
@@ -68,10 +71,12 @@ def build_parser() -> argparse.ArgumentParser:
     ):
         _add_dataclass(sub.add_parser(name, help=text), SuiteConfig)
     d = sub.add_parser("data", help="generate or verify datasets")
-    d.add_argument("action", choices=("generate", "verify"))
+    d.add_argument("action", choices=("generate", "verify", "export-minari"))
     d.add_argument("--env", dest="envs", nargs="+", default=list(ENVS))
     d.add_argument("--data-dir", default="data")
     d.add_argument("--size", choices=("paper", "quick"), default="paper")
+    d.add_argument("--split", nargs="+", choices=("train", "test"), default=["train", "test"])
+    d.add_argument("--minari-root", default=None, help="export-minari: Minari datasets root")
     for name in ("leaderboard", "plot"):
         q = sub.add_parser(
             name,
@@ -96,16 +101,26 @@ def main(argv: list[str] | None = None) -> int:
         cfg = _suite(args)
         data_dir = cfg.resolved_data_dir()
         shas = ensure_data(cfg.envs, data_dir, "paper" if cfg.suite == "paper" else "quick")
+        cells = cell_configs(cfg, shas)
         fails = run_cells(
-            cell_configs(cfg, shas),
+            cells,
             Path(cfg.out),
             data_dir,
-            workers=cfg.workers,
+            workers=cfg.resolved_workers(len(cells)),
             stage="train" if args.command == "train" else "all",
+            backend=cfg.backend,
+            address=cfg.address,
         )
         if args.command == "evaluate":
             write_results(Path(cfg.out), plots=False)
         return 1 if fails else 0
+    if args.command == "data" and args.action == "export-minari":
+        from benchmarks.minari_export import main_export
+
+        root = ["--minari-root", args.minari_root] if args.minari_root else []
+        return main_export(
+            ["--env", *args.envs, "--data-dir", args.data_dir, "--split", *args.split, *root]
+        )
     if args.command == "data":
         import time
 

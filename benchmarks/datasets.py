@@ -58,6 +58,8 @@ class DatasetSpec:
         sample_period: Franka: seconds between samples (0.1); 2-D: 0.
         seed: Generator seed.
         layout: Franka obstacle layout (``"train"`` / ``"test"``); ``""`` for 2-D.
+        max_steps: Rollout horizon in control steps; 0 means the env's registered horizon (the
+            quick suite truncates Franka demonstrations to 150 steps = 3 s).
     """
 
     env_id: str
@@ -68,6 +70,7 @@ class DatasetSpec:
     sample_period: float
     seed: int
     layout: str = ""
+    max_steps: int = 0
 
 
 def dataset_spec(env_id: str, split: str, size: str = "paper") -> DatasetSpec:
@@ -79,8 +82,8 @@ def dataset_spec(env_id: str, split: str, size: str = "paper") -> DatasetSpec:
     quick = size == "quick"
     seed = 1000 if split == "train" else 2000
     if "Franka" in env_id:
-        n = (110 if split == "train" else 20) if not quick else (10 if split == "train" else 4)
-        return DatasetSpec(env_id, split, 1, n, 0, 0.1, seed, split)
+        n = (110 if split == "train" else 20) if not quick else (6 if split == "train" else 3)
+        return DatasetSpec(env_id, split, 1, n, 0, 0.1, seed, split, 150 if quick else 0)
     if split == "train":
         e, t = (20, 50) if not quick else (4, 10)
     else:
@@ -102,7 +105,11 @@ class Dataset:
 
     def observations(self, index: np.ndarray | slice | None = None) -> dict[str, np.ndarray]:
         """The samples as a batched observation dict (the env's keys)."""
-        keys = [k for k in ("q", "qd", "goal", "obstacles") if k in self.arrays]
+        keys = [
+            k
+            for k in ("q", "qd", "goal", "obstacles", "ee", "goal_distance", "obstacle_distance")
+            if k in self.arrays
+        ]
         sel = slice(None) if index is None else index
         return {k: self.arrays[k][sel] for k in keys}
 
@@ -187,11 +194,11 @@ def _generate_franka(spec: DatasetSpec) -> dict[str, np.ndarray]:
 
     tasks = tasks_for_protocol(spec.seed, spec.n_traj, spec.layout)
     expert = make_policy("expert", spec.env_id)
-    r = rollout(expert, tasks, n_obstacles=1)
+    r = rollout(expert, tasks, n_obstacles=1, max_steps=spec.max_steps or 500)
     every = round(spec.sample_period / 0.02)
     rows: dict[str, list] = {
         k_: []
-        for k_ in ("q", "qd", "goal", "obstacles", "action", "episode", "env", "step", "time")
+        for k_ in ("q", "ee", "goal_distance", "obstacle_distance", "qd", "goal", "obstacles", "action", "episode", "env", "step", "time")
     }
     for i, task in enumerate(tasks):
         L = int(r["length"][i])
@@ -200,6 +207,9 @@ def _generate_franka(spec: DatasetSpec) -> dict[str, np.ndarray]:
         rows["q"].append(r["q"][i, steps])
         rows["qd"].append(r["qd"][i, steps])
         rows["action"].append(r["action"][i, steps])
+        rows["ee"].append(r["ee"][i, steps])
+        rows["goal_distance"].append(r["goal_distance"][i, steps][:, None])
+        rows["obstacle_distance"].append(r["min_clearance"][i, steps][:, None])
         rows["goal"].append(np.repeat(np.asarray(task["goal"], np.float64)[None], n, 0))
         rows["obstacles"].append(np.repeat(np.asarray(task["obstacles"], np.float64)[None], n, 0))
         rows["episode"].append(np.full(n, i, np.int64))

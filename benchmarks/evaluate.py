@@ -79,7 +79,7 @@ def _online_loss(expert, obs_at: dict[str, np.ndarray], learner_actions: np.ndar
     )
 
 
-def _evaluate_point2d(policy, expert, test: Dataset) -> tuple[dict, dict]:
+def _evaluate_point2d(policy, expert, test: Dataset, max_steps: int = 0) -> tuple[dict, dict]:
     from rmp_envs import point2d as P
     from rmp_envs.rollout2d import rollout_point2d
 
@@ -93,6 +93,7 @@ def _evaluate_point2d(policy, expert, test: Dataset) -> tuple[dict, dict]:
         ep["qd0"],
         out_of_bounds_action="clip",
         record_V=is_rmp,
+        max_steps=max_steps or P.MAX_EPISODE_STEPS,
     )
     every = round(ONLINE_PERIOD_S / P.DT)
     idx = [(i, t) for i in range(len(r.length)) for t in range(0, int(r.length[i]), every)]
@@ -140,7 +141,7 @@ def _path_metrics(
 
 
 def _evaluate_franka(
-    policy, expert, test: Dataset, expert_rollout: dict | None
+    policy, expert, test: Dataset, expert_rollout: dict | None, max_steps: int = 0
 ) -> tuple[dict, dict]:
     from rmp_envs.franka.rollout import rollout
 
@@ -154,7 +155,8 @@ def _evaluate_franka(
         }
         for i in range(len(ep["q0"]))
     ]
-    r = rollout(policy, tasks, n_obstacles=ep["obstacles"].shape[1], action_bounds="clip")
+    steps = max_steps or 500
+    r = rollout(policy, tasks, n_obstacles=ep["obstacles"].shape[1], action_bounds="clip", max_steps=steps)
     every = round(ONLINE_PERIOD_S / 0.02)
     ii, tt = [], []
     for i in range(len(tasks)):
@@ -172,11 +174,12 @@ def _evaluate_franka(
     row.update(_rates(r["success"], r["collision"]))
     row["action_clip_rate"] = float(r["clipped"].sum() / max(r["length"].sum(), 1))
     m = _path_metrics(r["q"], r["ee"], ep["goal"], r["length"], r["time_to_goal"])
-    er = (
-        expert_rollout
-        if expert_rollout is not None
-        else rollout(expert, tasks, n_obstacles=ep["obstacles"].shape[1])
-    )
+    if expert_rollout is not None:
+        er = expert_rollout
+    elif policy is expert:
+        er = r
+    else:
+        er = rollout(expert, tasks, n_obstacles=ep["obstacles"].shape[1], max_steps=steps)
     me = _path_metrics(er["q"], er["ee"], ep["goal"], er["length"], er["time_to_goal"])
     for k in ("time", "conf_length", "ee_length", "goal_distance"):
         ratio = m[k] / np.maximum(me[k], 1e-9)
@@ -201,15 +204,23 @@ def _evaluate_franka(
 
 
 def evaluate_policy(
-    policy, expert, test: Dataset, *, expert_rollout: dict | None = None
+    policy, expert, test: Dataset, *, expert_rollout: dict | None = None, max_steps: int = 0
 ) -> tuple[dict, dict]:
-    """Evaluate ``policy`` on a test dataset; returns ``(metrics row, arrays for plots)``."""
+    """Evaluate ``policy`` on a test dataset; returns ``(metrics row, arrays for plots)``.
+
+    Args:
+        policy: The policy to evaluate.
+        expert: The task's expert (online loss, Franka ratios).
+        test: The test dataset (its episodes give the initial states and tasks).
+        expert_rollout: Franka: a precomputed expert rollout on the same tasks.
+        max_steps: Rollout horizon; 0 means the env's registered horizon.
+    """
     t0 = time.perf_counter()
     row = {"batch_loss": batch_loss(policy, test)}
     if "Franka" in test.manifest["env_id"]:
-        r, arrays = _evaluate_franka(policy, expert, test, expert_rollout)
+        r, arrays = _evaluate_franka(policy, expert, test, expert_rollout, max_steps)
     else:
-        r, arrays = _evaluate_point2d(policy, expert, test)
+        r, arrays = _evaluate_point2d(policy, expert, test, max_steps)
     row.update(r)
     row["eval_seconds"] = time.perf_counter() - t0
     return row, arrays

@@ -12,6 +12,7 @@ the others go on.
 from __future__ import annotations
 
 import json
+import os
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -39,21 +40,35 @@ class SuiteConfig:
         suite: ``"paper"`` (the paper protocol) or ``"quick"`` (every size shrunk: a smoke run).
         envs: Env ids or short names.
         methods: Subset of ``expert, rmpfusion, mlp, mlp-large``.
-        seeds: Train seeds.
+        seeds: Train seeds (default 0 1 2; the quick suite: 0).
         out: Results directory (leaderboard, cells, plots).
         data_dir: Dataset directory; default ``data`` for the paper suite, ``OUT/data`` for quick.
-        workers: Local worker processes for independent cells.
+        workers: Local worker processes for independent cells (backend local; 0: one per CPU, at most the number of cells); with backend ray and no address, the CPUs of the local Ray instance (0 or 1: all).
         plots: Whether to draw the plots at the end.
+        backend: Where cells run: local (processes, see workers) or ray (Ray tasks; needs the ray extra).
+        address: Ray cluster address for backend ray (auto, HOST:6379 or ray://HOST:10001); unset: start a local Ray instance.
     """
 
     suite: str = "paper"
     envs: tuple[str, ...] = ENVS
     methods: tuple[str, ...] = METHODS
-    seeds: tuple[int, ...] = (0, 1, 2)
+    seeds: tuple[int, ...] | None = None
     out: str = "results"
     data_dir: str | None = None
-    workers: int = 1
+    workers: int = 0
     plots: bool = True
+    backend: str = "local"
+    address: str | None = None
+
+    def resolved_workers(self, n_cells: int) -> int:
+        if self.workers > 0 or self.backend == "ray":
+            return self.workers
+        return max(1, min(os.cpu_count() or 1, n_cells))
+
+    def resolved_seeds(self) -> tuple[int, ...]:
+        if self.seeds is not None:
+            return tuple(self.seeds)
+        return (0, 1, 2) if self.suite == "paper" else (0,)
 
     def resolved_data_dir(self) -> Path:
         if self.data_dir is not None:
@@ -73,6 +88,7 @@ class CellConfig:
     stages: tuple[int, ...] = ()
     checkpoint_rule: str = "last iteration"
     dataset_sha256: dict = field(default_factory=dict)
+    eval_max_steps: int = 0
 
     @property
     def short(self) -> str:
@@ -87,7 +103,7 @@ def _train_config(
     quick = suite == "quick"
     lr = LEARNING_RATES[method]
     if "Franka" in env_id:
-        its, snaps = (1500, (0, 300, 1200)) if not quick else (60, (0, 20, 50))
+        its, snaps = (1500, (0, 300, 1200)) if not quick else (30, (0, 30))
         cfg = TrainConfig(
             method,
             env_id,
@@ -104,7 +120,7 @@ def _train_config(
             f"snapshots {list(snaps)} (learner-{'/'.join(map(str, snaps))}); the last is the converged one",
         )
     its = 20_000 if not quick else 300
-    stages = (0, 2_000, its) if not quick else (0, 100, its)
+    stages = (0, 2_000, its) if not quick else (0, its)
     cfg = TrainConfig(
         method,
         env_id,
@@ -127,10 +143,13 @@ def cell_configs(cfg: SuiteConfig, shas: dict[str, dict]) -> list[CellConfig]:
         for m in cfg.methods:
             if m not in METHODS:
                 raise ValueError(f"unknown method {m!r}; valid methods: {list(METHODS)}")
-            seeds = cfg.seeds if m != "expert" else cfg.seeds[:1]
+            seeds = cfg.resolved_seeds() if m != "expert" else cfg.resolved_seeds()[:1]
             for s in seeds:
                 tc, stages, rule = _train_config(env_id, m, s, cfg.suite)
-                cells.append(CellConfig(env_id, m, s, cfg.suite, tc, stages, rule, shas[env_id]))
+                horizon = 0 if cfg.suite == "paper" else (150 if "Franka" in env_id else 1500)
+                cells.append(
+                    CellConfig(env_id, m, s, cfg.suite, tc, stages, rule, shas[env_id], horizon)
+                )
     return cells
 
 
@@ -235,17 +254,21 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
             }
             for i in range(len(ep["q0"]))
         ]
-        expert_roll = rollout(expert, tasks, n_obstacles=ep["obstacles"].shape[1])
+        expert_roll = rollout(
+            expert, tasks, n_obstacles=ep["obstacles"].shape[1], max_steps=cell.eval_max_steps or 500
+        )
         for it in snaps:
             policy.load_state_dict(torch.load(d / f"snapshot_{it}.pt", weights_only=True))
-            r, a = evaluate_policy(policy, expert, test, expert_rollout=expert_roll)
+            r, a = evaluate_policy(
+                policy, expert, test, expert_rollout=expert_roll, max_steps=cell.eval_max_steps
+            )
             rows.append({**base, **r, "snapshot": it, "train_seconds": train_seconds})
             for k, v in a.items():
                 arrays[f"stage_{it}_{k}"] = v
             if it == snaps[-1]:
                 arrays.update(a)
     else:
-        r, a = evaluate_policy(policy, expert, test)
+        r, a = evaluate_policy(policy, expert, test, max_steps=cell.eval_max_steps)
         arrays.update(a)
         rows.append(
             {
@@ -256,9 +279,11 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
             }
         )
         if cell.method == "rmpfusion" and cell.stages:
-            for it in cell.stages:
+            arrays[f"stage_{cell.stages[-1]}_V"] = a["V"]  # the last stage is the final policy
+            arrays[f"stage_{cell.stages[-1]}_length"] = a["length"]
+            for it in cell.stages[:-1]:
                 policy.load_state_dict(torch.load(d / f"snapshot_{it}.pt", weights_only=True))
-                _, a = evaluate_policy(policy, expert, test)
+                _, a = evaluate_policy(policy, expert, test, max_steps=cell.eval_max_steps)
                 arrays[f"stage_{it}_V"], arrays[f"stage_{it}_length"] = a["V"], a["length"]
     atomic_savez(d / "rollouts.npz", **arrays)
     for r in rows[:-1]:
@@ -275,8 +300,21 @@ def run_cells(
     workers: int = 1,
     stage: str = "all",
     log=print,
+    backend: str = "local",
+    address: str | None = None,
 ) -> list[tuple[CellConfig, str]]:
-    """Run cells (in ``workers`` processes); returns the failures ``(cell, traceback)``."""
+    """Run the unfinished cells; returns the failures ``(cell, traceback)``.
+
+    ``backend="local"``: in this process (``workers <= 1``) or in ``workers`` spawned processes.
+    ``backend="ray"``: as Ray tasks (:func:`benchmarks.backends.run_cells_ray`) on the cluster at
+    ``address``, or on a local Ray instance of ``workers`` CPUs (all CPUs if ``workers <= 1``).
+    """
+    from benchmarks.backends import BACKENDS
+
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid backends: {list(BACKENDS)}")
+    if address is not None and backend != "ray":
+        raise ValueError(f"address={address!r} needs backend='ray' (--backend ray --address ...)")
     failures = []
     todo = [
         c
@@ -289,7 +327,20 @@ def run_cells(
         log(f"[run] {done} of {len(cells)} cells already finished; skipping them")
     bar = _progress(len(todo), "cells")
     t0 = time.perf_counter()
-    if workers <= 1:
+    if backend == "ray" and todo:
+        from benchmarks.backends import run_cells_ray
+
+        failures = run_cells_ray(
+            todo,
+            out,
+            data_dir,
+            stage,
+            address=address,
+            num_cpus=workers if workers > 1 else None,
+            log=log,
+            on_done=bar,
+        )
+    elif workers <= 1:
         for c in todo:
             try:
                 run_cell(c, str(out), str(data_dir), stage)
@@ -376,7 +427,15 @@ def run_suite(cfg: SuiteConfig, log=print) -> int:
         out / "suite.json", {"suite": asdict(cfg), "cells": [config_hash(c) for c in cells]}
     )
     t = time.perf_counter()
-    failures = run_cells(cells, out, data_dir, workers=cfg.workers, log=log)
+    failures = run_cells(
+        cells,
+        out,
+        data_dir,
+        workers=cfg.resolved_workers(len(cells)),
+        log=log,
+        backend=cfg.backend,
+        address=cfg.address,
+    )
     timings["cells_s"] = time.perf_counter() - t
     t = time.perf_counter()
     write_results(out, log, cfg.plots)

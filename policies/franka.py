@@ -130,9 +130,10 @@ N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 
 #: Leaf parameters of the Franka tree (expert and learner).
 #:
-#: * ``attractor`` (GoalAttractor on ee - goal, m): force ``gain`` 6 far from the goal (a terminal
-#:   ee speed of gain / eta = 1.5 m/s were it not for the other RMPs), ``alpha`` 5 1/m (spring
-#:   gain * alpha / w_u = 15 s^-2 at the goal), ``eta`` 4 1/s damping per unit metric, metric
+#: * ``attractor`` (GoalAttractor on ee - goal, m): force ``gain`` 4.5 far from the goal (a terminal
+#:   ee speed of gain / eta = 1.5 m/s were it not for the other RMPs; the start, at rest, sees the
+#:   largest joint accelerations: 0.88 of the limit), ``alpha`` 5 1/m (spring
+#:   gain * alpha / w_u = 11 s^-2 at the goal), ``eta`` 3 1/s damping per unit metric, metric
 #:   ``w_u`` 2 at the goal to ``w_l`` 1 over ``sigma`` 0.1 m. A large ``w_u`` would make the
 #:   final approach crawl (the acceleration is grad Phi / w).
 #: * ``obstacle`` (CollisionAvoidance on the normalised cylinder distance): metric floor
@@ -140,14 +141,14 @@ N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 #:   ``alpha`` 1e-4, damping ``eta`` 0.5 per unit metric.
 #: * ``joint_limit`` (JointLimit on the distance to each limit, rad): ``epsilon`` 0.02,
 #:   ``alpha`` 1e-5 (acts only within about 0.2 rad of a limit).
-#: * ``damper``: ``gain`` 0.5 (1/s), no metric; ``identity``: root metric ``scale`` 0.05 (keeps
+#: * ``damper``: ``gain`` 0.5 (1/s), no metric; ``identity``: root metric ``scale`` 0.1 (keeps
 #:   ``resolve`` well conditioned and the accelerations within the env's limits).
 EXPERT_LEAVES: dict[str, dict[str, float]] = {
-    "attractor": {"gain": 6.0, "alpha": 5.0, "eta": 4.0, "w_u": 2.0, "w_l": 1.0, "sigma": 0.1},
+    "attractor": {"gain": 4.5, "alpha": 5.0, "eta": 3.0, "w_u": 2.0, "w_l": 1.0, "sigma": 0.1},
     "obstacle": {"epsilon": 0.05, "alpha": 1e-4, "eta": 0.5},
     "joint_limit": {"epsilon": 0.02, "alpha": 1e-5, "eta": 0.0},
     "damper": {"gain": 0.5, "metric": 0.0},
-    "identity": {"scale": 0.05},
+    "identity": {"scale": 0.1},
 }
 LEARNER_HIDDEN = (16, 16)
 OBSTACLE_HIDDEN = (8, 8)
@@ -407,7 +408,10 @@ class CylinderProximityWeight(Weight):
     def value_and_grad(self, x, aux):
         B = x.shape[0]
         D, gD, _ = cylinder_distance(
-            x, aux[OBSTACLE_CENTER], aux[OBSTACLE_RADIUS].reshape(B), aux[OBSTACLE_HEIGHT].reshape(B)
+            x,
+            aux[OBSTACLE_CENTER],
+            aux[OBSTACLE_RADIUS].reshape(B),
+            aux[OBSTACLE_HEIGHT].reshape(B),
         )
         g = torch.exp(-(D - self.margin) / self.length)
         return self.base + self.amp * g, (-self.amp / self.length) * g[:, None] * gD
@@ -431,7 +435,10 @@ class CylinderFeatures(Features):
         z, J = super().__call__(x, aux)
         B = x.shape[0]
         D, gD, _ = cylinder_distance(
-            x, aux[OBSTACLE_CENTER], aux[OBSTACLE_RADIUS].reshape(B), aux[OBSTACLE_HEIGHT].reshape(B)
+            x,
+            aux[OBSTACLE_CENTER],
+            aux[OBSTACLE_RADIUS].reshape(B),
+            aux[OBSTACLE_HEIGHT].reshape(B),
         )
         return torch.cat((z, D[:, None]), -1), torch.cat((J, gD[:, None]), 1)
 
@@ -536,7 +543,11 @@ def build_tree(
         for k in range(n_obstacles):
             keys = _obstacle_keys(k)
             margin = panda.CONTROL_POINT_RADII[i]
-            c_key, r_key, h_key = (keys[OBSTACLE_CENTER], keys[OBSTACLE_RADIUS], keys[OBSTACLE_HEIGHT])
+            c_key, r_key, h_key = (
+                keys[OBSTACLE_CENTER],
+                keys[OBSTACLE_RADIUS],
+                keys[OBSTACLE_HEIGHT],
+            )
             dmap = (
                 CylinderDistanceMap(c_key, r_key, h_key, margin)
                 if finite_height
@@ -592,4 +603,3 @@ def franka_policy(
         obs_keys=OBS_KEYS,
         config=config,
     )
-

@@ -12,6 +12,7 @@ from policies.rmp.errors import (
     ShapeError,
     TreeStructureError,
     UnknownAuxError,
+    WeightTypeError,
 )
 from policies.rmp.leaves import (
     CollisionAvoidance,
@@ -79,6 +80,7 @@ __all__ = [
     "TreeStructureError",
     "UnknownAuxError",
     "Weight",
+    "WeightTypeError",
     "as_weight",
     "pullback",
     "pushforward",

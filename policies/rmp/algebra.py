@@ -79,6 +79,47 @@ def _mv(A: Tensor, v: Tensor) -> Tensor:
     return (A @ v.unsqueeze(-1)).squeeze(-1)
 
 
+# Fast-path markers. The closed-form maps tag the tensors they create (a Python attribute on the
+# tensor object, invisible to torch) when the Jacobian is an expanded identity or the curvature
+# is identically zero; pullback* and pushforward then skip the products with them. Any other
+# tensor (a user map, a test replacing the curvature by ``zeros_like``) takes the general path.
+_IDENTITY = "_rmp_identity_jacobian"
+_ZERO = "_rmp_zero_curvature"
+
+
+def _identity_jacobian(x: Tensor) -> Tensor:
+    """``I`` expanded to ``(B, n, n)``, tagged as an identity Jacobian."""
+    B, n = x.shape
+    J = torch.eye(n, dtype=x.dtype, device=x.device).expand(B, n, n)
+    setattr(J, _IDENTITY, True)
+    return J
+
+
+def _zero_curvature(y: Tensor) -> Tensor:
+    """``zeros_like(y)``, tagged as a zero curvature term."""
+    z = torch.zeros_like(y)
+    setattr(z, _ZERO, True)
+    return z
+
+
+_OUTER_INDEX: dict[tuple[int, torch.device], tuple[Tensor, Tensor]] = {}
+
+
+def _outer(j: Tensor) -> Tensor:
+    """``j j^T`` batched, ``(B, n) -> (B, n, n)``, as two ``index_select`` (much faster on CPU
+    than a broadcast product or a bmm over tiny trailing dimensions)."""
+    B, n = j.shape
+    key = (n, j.device)
+    idx = _OUTER_INDEX.get(key)
+    if idx is None:
+        # plain (non-inference) tensors, so they can be saved for backward in any mode
+        with torch.inference_mode(False):
+            r = torch.arange(n, device=j.device)
+            idx = (r.repeat_interleave(n), r.repeat(n))
+        _OUTER_INDEX[key] = idx
+    return (j.index_select(1, idx[0]) * j.index_select(1, idx[1])).view(B, n, n)
+
+
 def pushforward(
     task_map, x: Tensor, xd: Tensor, aux: dict[str, Tensor]
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -95,7 +136,16 @@ def pushforward(
         ``(B, m)``, Jacobian ``(B, m, n)`` and curvature term ``(B, m)``.
     """
     y, J, Jdot_xdot = task_map(x, xd, aux)
+    if getattr(J, _IDENTITY, False):
+        return y, xd, J, Jdot_xdot
+    if J.shape[-2] == 1:
+        return y, (J[:, 0] * xd).sum(-1, keepdim=True), J, Jdot_xdot
     return y, _mv(J, xd), J, Jdot_xdot
+
+
+def _scale(s: Tensor, A: Tensor) -> Tensor:
+    """``s[:, None, None] * A``."""
+    return s.reshape(-1, 1, 1) * A
 
 
 def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
@@ -111,40 +161,82 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
     if not terms:
         raise ValueError("pullback needs at least one child term")
     f = M = G = Bm = L = V = Phi = None
+    g_is_m = True  # every G_i is M_i: the sum G is the sum M (kept as one tensor)
     for t in terms:
         r = t.rmp
-        JT = t.J.transpose(-1, -2)
-        f_i = _mv(JT, r.f - _mv(r.M, t.Jdot_xdot))
-        M_i = JT @ r.M @ t.J
-        G_i = JT @ r.G @ t.J
-        B_i = JT @ r.B @ t.J
+        J, c, w = t.J, t.Jdot_xdot, t.w
+        gw = None if w is None else t.grad_w
         L_i, V_i, Phi_i = r.L, r.V, r.Phi
-        if t.w is not None:
-            w = t.w
-            wm = w[:, None, None]
-            f_i = w[:, None] * f_i
-            if t.grad_w is not None:
-                gw = t.grad_w
-                h = L_i[:, None] * gw - (xd * gw).sum(-1, keepdim=True) * _mv(G_i, xd)
+        same_g = r.G is r.M
+        same_b = r.B is r.G
+        if getattr(J, _IDENTITY, False):
+            # J = I: J^T A J = A, J^T v = v
+            a = r.f if getattr(c, _ZERO, False) else r.f - _mv(r.M, c)
+            Gxd = None if gw is None else _mv(r.G, xd)
+            if w is None:
+                f_i, M_i, G_i, B_i = a, r.M, r.G, r.B
+            else:
+                f_i = w.unsqueeze(-1) * a
+                M_i = _scale(w, r.M)
+                G_i = M_i if same_g else _scale(w, r.G)
+                B_i = G_i if same_b else _scale(w, r.B)
+        elif J.shape[-2] == 1:
+            # one-dimensional child: J^T a J = a j j^T with j = J[:, 0]
+            j = J[:, 0]
+            m, g, b = r.M.reshape(-1), r.G.reshape(-1), r.B.reshape(-1)
+            a = r.f[:, 0] if getattr(c, _ZERO, False) else r.f[:, 0] - m * c[:, 0]
+            if gw is not None:
+                Gxd_s = g * (j * xd).sum(-1)  # J^T G J xd = g (j . xd) j
+            if w is not None:
+                a = w * a
+                m = w * m
+                g = m if same_g else w * g
+                b = g if same_b else w * b
+            jj = _outer(j)
+            f_i = a.unsqueeze(-1) * j
+            M_i = _scale(m, jj)
+            G_i = M_i if same_g else _scale(g, jj)
+            B_i = G_i if same_b else _scale(b, jj)
+            Gxd = None if gw is None else Gxd_s.unsqueeze(-1) * j
+        else:
+            JT = J.transpose(-1, -2)
+            a = r.f if getattr(c, _ZERO, False) else r.f - _mv(r.M, c)
+            f_i = _mv(JT, a)
+            M_i = JT @ r.M @ J
+            G_i = M_i if same_g else JT @ r.G @ J
+            B_i = G_i if same_b else JT @ r.B @ J
+            Gxd = None if gw is None else _mv(G_i, xd)
+            if w is not None:
+                f_i = w.unsqueeze(-1) * f_i
+                M_i = _scale(w, M_i)
+                G_i = M_i if same_g else _scale(w, G_i)
+                B_i = G_i if same_b else _scale(w, B_i)
+        if w is not None:
+            if gw is not None:
+                # h = L grad w - (xd . grad w) J^T G J xd   (G unweighted)
+                h = L_i.unsqueeze(-1) * gw - (xd * gw).sum(-1, keepdim=True) * Gxd
                 f_i = f_i + h
-            M_i, G_i, B_i = wm * M_i, wm * G_i, wm * B_i
             L_i, V_i, Phi_i = w * L_i, w * V_i, w * Phi_i
+        g_is_m = g_is_m and G_i is M_i
         if f is None:
             f, M, G, Bm, L, V, Phi = f_i, M_i, G_i, B_i, L_i, V_i, Phi_i
         else:
-            f, M, G, Bm = f + f_i, M + M_i, G + G_i, Bm + B_i
+            f, M, Bm = f + f_i, M + M_i, Bm + B_i
+            G = M if g_is_m else G + G_i
             L, V, Phi = L + L_i, V + V_i, Phi + Phi_i
     return NaturalRMP(f=f, M=M, G=G, B=Bm, L=L, V=V, Phi=Phi)
 
 
 def _solve_2x2(M: Tensor, f: Tensor) -> tuple[Tensor, Tensor]:
-    a, b, c, d = M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1]
-    det = a * d - b * c
-    scale = torch.maximum((a * d).abs(), (b * c).abs()).clamp_min(torch.finfo(M.dtype).tiny)
+    a, b, c, d = M.reshape(-1, 4).unbind(-1)
+    f0, f1 = f.unbind(-1)
+    ad, bc = a * d, b * c
+    det = ad - bc
+    scale = torch.maximum(ad.abs(), bc.abs()).clamp_min(torch.finfo(M.dtype).tiny)
     ok = det.abs() > _rcond(M) * scale
-    safe = torch.where(ok, det, torch.ones_like(det))
-    x0 = (d * f[:, 0] - b * f[:, 1]) / safe
-    x1 = (a * f[:, 1] - c * f[:, 0]) / safe
+    safe = torch.where(ok, det, 1.0)
+    x0 = (d * f0 - b * f1) / safe
+    x1 = (a * f1 - c * f0) / safe
     return torch.stack((x0, x1), -1), ok
 
 

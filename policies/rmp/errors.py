@@ -15,6 +15,7 @@ __all__ = [
     "ShapeError",
     "TreeStructureError",
     "UnknownAuxError",
+    "WeightTypeError",
 ]
 
 
@@ -44,3 +45,7 @@ class UnknownAuxError(AuxKeyError):
 
 class TreeStructureError(RMPError, ValueError):
     """The RMP-tree* is malformed: duplicate names, empty nodes, or dimensions that do not chain."""
+
+
+class WeightTypeError(RMPError, TypeError):
+    """An edge weight is neither ``None``, a number, a callable nor a :class:`Weight`."""

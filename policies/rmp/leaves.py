@@ -234,15 +234,22 @@ class GoalAttractor(GDSLeaf):
         return torch.zeros_like(_eye(x)), xi
 
     def evaluate(self, x, xd, aux):
-        w, gw = self._w(x)
-        r = torch.sqrt((x * x).sum(-1) + self.eps**2)
+        x2 = (x * x).sum(-1)
+        beta = torch.exp(x2 * (-0.5 / self.sigma**2))
+        dwu = self.w_u - self.w_l
+        w = beta * dwu + self.w_l
+        r = torch.sqrt(x2 + self.eps**2)
         z = self.alpha * r
-        Phi = self.gain / self.alpha * (z + softplus(-2 * z) - 0.6931471805599453)
-        gPhi = (self.gain * torch.tanh(z) / r)[:, None] * x
+        Phi = (z + softplus(-2 * z) - 0.6931471805599453) * (self.gain / self.alpha)
         v2 = (xd * xd).sum(-1)
-        xi = (xd * gw).sum(-1, keepdim=True) * xd - 0.5 * v2[:, None] * gw
-        f = -gPhi - (self.eta * w)[:, None] * xd - xi
-        G = w[:, None, None] * _eye(x)
+        # xi = (xd . gw) xd - 1/2 |xd|^2 gw with gw = -(dwu / sigma^2) beta x
+        cb = beta * (-dwu / self.sigma**2)
+        xdx = (xd * x).sum(-1)
+        # f = -grad Phi - eta w xd - xi, grouped per vector (x, xd)
+        cx = (self.gain * torch.tanh(z) / r) - (0.5 * cb) * v2
+        cv = self.eta * w + cb * xdx
+        f = -(cx.unsqueeze(-1) * x + cv.unsqueeze(-1) * xd)
+        G = torch.diag_embed(w.unsqueeze(-1).expand_as(x))
         ke = 0.5 * w * v2
         return NaturalRMP(f=f, M=G, G=G, B=self.eta * G, L=ke - Phi, V=ke + Phi, Phi=Phi)
 
@@ -296,20 +303,24 @@ class _Barrier1D(GDSLeaf):
         return (v * w * vm)[:, None, None], (0.5 * v * v * u * dw)[:, None]
 
     def evaluate(self, x, xd, aux):
-        _, v, w, dw, vm, u = self._wu(x, xd)
+        d, v = x.reshape(-1), xd.reshape(-1)
+        w = d ** (-self.power)
+        vm = torch.clamp(v, max=0.0)  # min(0, v): part of the metric's definition, not a clip
+        vmv = vm * v
+        u = vmv + self.epsilon
         g = w * u
-        Phi = 0.5 * self.alpha * w * w
-        f = -(self.alpha * w * dw) - self.eta * g * v - 0.5 * v * v * u * dw
-        ke = 0.5 * g * v * v
-        G = g[:, None, None]
+        Phi = (0.5 * self.alpha) * w * w
+        vv = v * v
+        # f = -alpha w dw - eta g v - 1/2 v^2 u dw,  dw = -power w / d
+        f = (self.power * w / d) * torch.addcmul(self.alpha * w, vv, u, value=0.5)
+        if self.eta != 0.0:
+            f = f - self.eta * g * v
+        ke = 0.5 * g * vv
+        G = g.view(-1, 1, 1)
+        # M = G + Xi = w (u + v min(0, v))
+        M = (w * (u + vmv)).view(-1, 1, 1)
         return NaturalRMP(
-            f=f[:, None],
-            M=G + (v * w * vm)[:, None, None],
-            G=G,
-            B=self.eta * G,
-            L=ke - Phi,
-            V=ke + Phi,
-            Phi=Phi,
+            f=f.unsqueeze(-1), M=M, G=G, B=self.eta * G, L=ke - Phi, V=ke + Phi, Phi=Phi
         )
 
 
@@ -383,10 +394,8 @@ class Damper(GDSLeaf):
         eye = _eye(x)
         ke = 0.5 * self.scale * (xd * xd).sum(-1)
         Phi = x.new_zeros(x.shape[0])
-        return NaturalRMP(
-            f=-self.gain * xd, M=self.scale * eye, G=self.scale * eye, B=self.gain * eye,
-            L=ke, V=ke, Phi=Phi,
-        )
+        G = self.scale * eye  # M is G (the same tensor): pullback* reuses its products
+        return NaturalRMP(f=-self.gain * xd, M=G, G=G, B=self.gain * eye, L=ke, V=ke, Phi=Phi)
 
 
 class IdentityMetric(Damper):
@@ -398,4 +407,6 @@ class IdentityMetric(Damper):
     """
 
     def __init__(self, dim: int, *, scale: float = 1e-2):
-        super().__init__(dim, gain=0.0, metric=_check_gain("IdentityMetric", "scale", scale, strict=True))
+        super().__init__(
+            dim, gain=0.0, metric=_check_gain("IdentityMetric", "scale", scale, strict=True)
+        )

@@ -15,6 +15,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor
 
+from policies.rmp.algebra import _identity_jacobian, _zero_curvature
 from policies.rmp.errors import GainError, ShapeError
 
 __all__ = [
@@ -74,9 +75,7 @@ class IdentityMap(TaskMap):
         self.in_dim = self.out_dim = _positive_dim("dim", dim)
 
     def forward(self, x, xd, aux):
-        B, n = x.shape
-        J = torch.eye(n, dtype=x.dtype, device=x.device).expand(B, n, n)
-        return x, J, torch.zeros_like(x)
+        return x, _identity_jacobian(x), _zero_curvature(x)
 
 
 class AffineMap(TaskMap):
@@ -89,7 +88,9 @@ class AffineMap(TaskMap):
             to put the goal at the origin of the attractor space).
     """
 
-    def __init__(self, A: Tensor | Sequence[Sequence[float]], b=None, offset_key: str | None = None):
+    def __init__(
+        self, A: Tensor | Sequence[Sequence[float]], b=None, offset_key: str | None = None
+    ):
         A = torch.as_tensor(A, dtype=torch.float64)
         if A.ndim != 2:
             raise ShapeError(f"AffineMap: A must be a (m, n) matrix, got shape {tuple(A.shape)}")
@@ -111,7 +112,7 @@ class AffineMap(TaskMap):
         if self.offset_key is not None:
             y = y - aux[self.offset_key]
         J = A.expand(x.shape[0], *A.shape)
-        return y, J, torch.zeros_like(y)
+        return y, J, _zero_curvature(y)
 
 
 class TranslationMap(TaskMap):
@@ -123,9 +124,7 @@ class TranslationMap(TaskMap):
         self.aux_keys = (offset_key,)
 
     def forward(self, x, xd, aux):
-        B, n = x.shape
-        J = torch.eye(n, dtype=x.dtype, device=x.device).expand(B, n, n)
-        return x - aux[self.offset_key], J, torch.zeros_like(x)
+        return x - aux[self.offset_key], _identity_jacobian(x), _zero_curvature(x)
 
 
 class SphereDistanceMap(TaskMap):
@@ -196,29 +195,45 @@ class SphereDistanceMap(TaskMap):
         return c
 
     def forward(self, x, xd, aux):
-        if self.radius is not None:
-            s = torch.full((x.shape[0],), self.radius + self.margin, dtype=x.dtype, device=x.device)
+        B = x.shape[0]
+        s = None
+        if self.radius is None:
+            r = aux[self.radius_key]
+            s = (r if r.ndim == 1 else r.reshape(B)) + self.margin
+        if self._full:
+            xa, va = x, xd
         else:
-            s = aux[self.radius_key].reshape(x.shape[0]) + self.margin
-        xa = x if self._full else x[:, list(self.axes)]
-        va = xd if self._full else xd[:, list(self.axes)]
-        e = xa - self._center(x, aux)
+            idx = list(self.axes)
+            xa, va = x[:, idx], xd[:, idx]
+        if self.center is not None:
+            e = xa - self._center(x, aux)
+        else:
+            c = aux[self.center_key]
+            e = xa - (c if c.shape[-1] == len(self.axes) or self._full else c[..., list(self.axes)])
         n = e.norm(dim=-1)
-        u = e / n[:, None]
+        u = e / n.unsqueeze(-1)
+        uv = (u * va).sum(-1)
+        curv = (va * va).sum(-1) - uv * uv
         if not self.normalize:
-            y = n - s
-            scale = torch.ones_like(s)
+            y = n - (self.radius + self.margin if s is None else s)
+            ua = u
+            curv = curv / n
         else:
-            y = n / s - 1.0
-            scale = 1.0 / s
-        ua = u * scale[:, None]
+            if s is None:
+                inv = 1.0 / (self.radius + self.margin)
+                y = n * inv - 1.0
+                ua = u * inv
+                curv = curv / n * inv
+            else:
+                y = n / s - 1.0
+                inv = 1.0 / s
+                ua = u * inv.unsqueeze(-1)
+                curv = curv / n * inv
         if self._full:
             J = ua.unsqueeze(1)
         else:
-            J = x.new_zeros(x.shape[0], 1, x.shape[1])
+            J = x.new_zeros(B, 1, x.shape[1])
             J[:, 0, list(self.axes)] = ua
-        uv = (u * va).sum(-1)
-        curv = ((va * va).sum(-1) - uv * uv) / n * scale
         return y.unsqueeze(-1), J, curv.unsqueeze(-1)
 
 
@@ -250,7 +265,7 @@ class JointLimitMap(TaskMap):
         y = self._sign * (x[:, self.index : self.index + 1] - self.limit)
         J = x.new_zeros(x.shape[0], 1, x.shape[1])
         J[:, 0, self.index] = self._sign
-        return y, J, torch.zeros_like(y)
+        return y, J, _zero_curvature(y)
 
 
 class AutodiffMap(TaskMap):

@@ -19,7 +19,6 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-import torch
 from torch import Tensor, nn
 
 from policies.rmp.algebra import NaturalRMP, PullbackTerm, pullback, pushforward, resolve
@@ -110,7 +109,9 @@ class Node:
             stack.extend((node, e, e.child) for e in reversed(node.edges))
 
     def __repr__(self) -> str:
-        return f"Node({self.name!r}, dim={self.dim}, leaf={self.leaf!r}, children={len(self.edges)})"
+        return (
+            f"Node({self.name!r}, dim={self.dim}, leaf={self.leaf!r}, children={len(self.edges)})"
+        )
 
 
 @dataclass(frozen=True)
@@ -176,7 +177,9 @@ class RMPTree(nn.Module):
         names: set[str] = set()
         for parent, edge, node in root.walk():
             if node.name in names:
-                raise TreeStructureError(f"node name {node.name!r} is used twice; names must be unique")
+                raise TreeStructureError(
+                    f"node name {node.name!r} is used twice; names must be unique"
+                )
             names.add(node.name)
             if node.leaf is None and not node.edges:
                 raise TreeStructureError(
@@ -211,10 +214,14 @@ class RMPTree(nn.Module):
             raise ShapeError(f"qd must have the shape of q {tuple(q.shape)}, got {tuple(qd.shape)}")
         missing = sorted(set(self.aux_spec) - set(aux))
         if missing:
-            raise MissingAuxError(f"aux is missing keys {missing}; the tree needs {sorted(self.aux_spec)}")
+            raise MissingAuxError(
+                f"aux is missing keys {missing}; the tree needs {sorted(self.aux_spec)}"
+            )
         unknown = sorted(set(aux) - set(self.aux_spec))
         if unknown:
-            raise UnknownAuxError(f"aux has unknown keys {unknown}; the tree takes {sorted(self.aux_spec)}")
+            raise UnknownAuxError(
+                f"aux has unknown keys {unknown}; the tree takes {sorted(self.aux_spec)}"
+            )
         for k, shape in self.aux_spec.items():
             want = (q.shape[0], *shape)
             if tuple(aux[k].shape) != want:

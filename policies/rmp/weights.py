@@ -20,6 +20,7 @@ Jacobians ``(B, k, n)``.
 
 from __future__ import annotations
 
+import itertools
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
@@ -28,7 +29,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn.functional import softplus
 
-from policies.rmp.errors import GainError, ShapeError
+from policies.rmp.errors import GainError, ShapeError, WeightTypeError
 
 __all__ = [
     "ConstantWeight",
@@ -98,14 +99,18 @@ class FunctionWeight(Weight):
         name: Used in error messages.
     """
 
-    def __init__(self, fn: Callable[[Tensor, Aux], Tensor], aux_keys: Sequence[str] = (), name: str = ""):
+    def __init__(
+        self, fn: Callable[[Tensor, Aux], Tensor], aux_keys: Sequence[str] = (), name: str = ""
+    ):
         super().__init__()
         self.fn = fn
         self.aux_keys = tuple(aux_keys)
         self.label = name or getattr(fn, "__name__", "weight")
 
     def value_and_grad(self, x, aux):
-        grad, (_, w) = torch.func.grad_and_value(_sum_with_value(lambda z: self.fn(z, aux)), has_aux=True)(x)
+        grad, (_, w) = torch.func.grad_and_value(
+            _sum_with_value(lambda z: self.fn(z, aux)), has_aux=True
+        )(x)
         if bool((w < 0).any()):
             raise GainError(
                 f"FunctionWeight {self.label!r}: weight must be >= 0, got min {float(w.min()):.3g}; "
@@ -149,7 +154,11 @@ class Features:
         missing = [k for k in self.aux_entries if k not in sizes]
         if missing:
             raise ShapeError(f"Features: give aux_sizes for {missing} (flattened sizes)")
-        self.size = (dim if include_x else 0) + sum(sizes[k] for k in self.aux_entries) + len(self.distances)
+        self.size = (
+            (dim if include_x else 0)
+            + sum(sizes[k] for k in self.aux_entries)
+            + len(self.distances)
+        )
         if self.size == 0:
             raise ShapeError("Features: no features selected")
         keys = list(self.aux_entries)
@@ -170,7 +179,7 @@ class Features:
             Js.append(x.new_zeros(B, v.shape[1], n))
         for c_key, r_key, axes in self.distances:
             c = aux[c_key].reshape(B, -1)[:, : len(axes)]
-            xa = x[:, list(axes)]
+            xa = x if axes == tuple(range(n)) else x[:, list(axes)]
             e = xa - c
             nrm = e.norm(dim=-1)
             d = nrm - (aux[r_key].reshape(B) if r_key is not None else 0.0)
@@ -179,6 +188,47 @@ class Features:
             zs.append(d[:, None])
             Js.append(Jd)
         return torch.cat(zs, -1), torch.cat(Js, 1)
+
+    def _rows(self, x: Tensor, aux: Aux) -> tuple[Tensor, list]:
+        """Feature-major features for :class:`MLPWeight`: ``z^T (k, B)`` and, per distance, what
+        its gradient needs: ``(row, axes, [e_a (B,)], |e| (B,))``.
+
+        Same values as :meth:`__call__` (up to rounding), without building the Jacobian; the
+        per-coordinate rows keep every elementwise op on contiguous ``(B,)`` vectors.
+        """
+        B = x.shape[0]
+        rows: list[Tensor] = []
+        if self.include_x:
+            rows.append(x.t())
+        for k in self.aux_entries:
+            v = aux[k]
+            rows.append((v if v.ndim == 2 else v.reshape(B, -1)).t())
+        row = sum(r.shape[0] for r in rows)
+        dists = []
+        for c_key, r_key, axes in self.distances:
+            c = aux[c_key]
+            if c.ndim != 2:
+                c = c.reshape(B, -1)
+            es = [x[:, a] - c[:, i] for i, a in enumerate(axes)]
+            sq = es[0] * es[0]
+            for e in es[1:]:
+                sq = torch.addcmul(sq, e, e)
+            nrm = sq.sqrt()
+            if r_key is None:
+                d = nrm
+            else:
+                r = aux[r_key]
+                d = nrm - (r if r.ndim == 1 else r.reshape(B))
+            rows.append(d.unsqueeze(0))
+            dists.append((row, axes, es, nrm))
+            row += 1
+        return torch.cat(rows, 0), dists
+
+
+# ``grad * (1 - y^2)`` for ``y = tanh(x)`` in one kernel (ATen's own tanh derivative, itself
+# differentiable twice). Besides the op count this avoids two large temporaries per layer, which
+# at big batches cost more in allocation (page faults) than in arithmetic.
+_tanh_backward = torch.ops.aten.tanh_backward
 
 
 def _positive(raw: Tensor, floor: float) -> tuple[Tensor, Tensor]:
@@ -189,9 +239,10 @@ def _positive(raw: Tensor, floor: float) -> tuple[Tensor, Tensor]:
 class MLPWeight(Weight):
     """``w = floor + softplus(MLP(z))`` with ``z = features(x, aux)``; gradient in closed form.
 
-    The gradient ``grad_x w = sigmoid(raw) * dMLP/dz * dz/dx`` is propagated layer by layer in
-    forward mode (``tanh`` hidden activations), so it costs a few small matmuls and is itself
-    differentiable for training.
+    The gradient ``grad_x w = sigmoid(raw) * dMLP/dz * dz/dx`` is one closed-form backward pass
+    through the layers (``tanh`` hidden activations; a feature class that overrides
+    ``__call__`` gets forward-mode tangents through its Jacobian instead), so it costs a few small
+    matmuls and is itself differentiable for training.
 
     Args:
         features: The :class:`Features` the weight sees.
@@ -220,7 +271,7 @@ class MLPWeight(Weight):
         self.in_dim = features.dim
         sizes = [features.size, *hidden, 1]
         self.layers = nn.ModuleList()
-        for a, b in zip(sizes[:-1], sizes[1:], strict=True):
+        for a, b in itertools.pairwise(sizes):
             lin = nn.Linear(a, b)
             bound = 1.0 / math.sqrt(a)
             with torch.no_grad():
@@ -231,6 +282,41 @@ class MLPWeight(Weight):
             self.layers[-1].bias.fill_(init_bias)
 
     def value_and_grad(self, x, aux):
+        if type(self.features).__call__ is not Features.__call__:
+            return self._value_and_grad_generic(x, aux)
+        # Feature-major (k, B) activations: every GEMM has the batch as its long side and every
+        # elementwise op runs on contiguous rows. The gradient of the scalar output is one
+        # closed-form backward pass through the layers (cheaper than forward-mode tangents),
+        # built from differentiable ops, so the learner can train through it.
+        zT, dists = self.features._rows(x, aux)
+        layers = list(self.layers)
+        h = zT
+        acts = []
+        for lin in layers[:-1]:
+            h = torch.tanh(torch.addmm(lin.bias.unsqueeze(1), lin.weight, h))
+            acts.append(h)
+        out = layers[-1]
+        raw = torch.addmm(out.bias.unsqueeze(1), out.weight, h)[0]  # (B,)
+        w, dw = _positive(raw, self.floor)
+        delta = out.weight.t() * dw  # d raw / d h_last, (h, B)
+        for lin, a in zip(reversed(layers[:-1]), reversed(acts), strict=True):
+            delta = torch.mm(lin.weight.t(), _tanh_backward(delta, a))  # delta * (1 - a^2)
+        # delta: d w / d z, (k, B); chain with dz/dx
+        n = x.shape[1]
+        g = list(delta[:n].unbind(0)) if self.features.include_x else [None] * n
+        for row, axes, es, nrm in dists:
+            coef = delta[row] / nrm
+            for a, e in zip(axes, es, strict=True):
+                g[a] = coef * e if g[a] is None else torch.addcmul(g[a], coef, e)
+        zero = None
+        for j in range(n):
+            if g[j] is None:
+                if zero is None:
+                    zero = x.new_zeros(x.shape[0])
+                g[j] = zero
+        return w, torch.stack(g, -1)
+
+    def _value_and_grad_generic(self, x, aux):
         h, J = self.features(x, aux)  # (B, k), (B, k, n)
         # tangents as rows: T[b, j] = dz/dx_j, (B, n, k); each layer is then one GEMM (linear
         # without bias) instead of a broadcast batched matmul
@@ -271,7 +357,9 @@ class ModuleWeight(Weight):
         return self.floor + softplus(self.module(z).reshape(x.shape[0]))
 
     def value_and_grad(self, x, aux):
-        grad, (_, w) = torch.func.grad_and_value(_sum_with_value(lambda z: self._w(z, aux)), has_aux=True)(x)
+        grad, (_, w) = torch.func.grad_and_value(
+            _sum_with_value(lambda z: self._w(z, aux)), has_aux=True
+        )(x)
         return w, grad
 
 
@@ -283,6 +371,6 @@ def as_weight(weight: Weight | float | Callable | None) -> Weight | None:
         return ConstantWeight(weight)
     if callable(weight):
         return FunctionWeight(weight)
-    raise TypeError(
+    raise WeightTypeError(
         f"weight must be None, a number, a callable (x, aux) -> (B,) or a Weight, got {type(weight).__name__}"
     )

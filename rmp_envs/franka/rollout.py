@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from policies.panda import ACCELERATION_LIMITS
 from rmp_envs.franka.env import SUCCESS_DISTANCE, FrankaObstacleEnv, sample_task
 
 __all__ = ["rollout", "tasks_for_protocol"]
@@ -54,6 +55,7 @@ def rollout(
     stop_on_done: bool = True,
     terminate_on_success: bool = True,
     env_kwargs: dict[str, Any] | None = None,
+    action_bounds: str = "raise",
 ) -> dict[str, np.ndarray]:
     """Run ``policy`` on every task in lockstep.
 
@@ -67,6 +69,9 @@ def rollout(
             padding is then the frozen last state).
         terminate_on_success: Passed to the envs (False: keep running after reaching the goal).
         env_kwargs: Further :class:`FrankaObstacleEnv` arguments.
+        action_bounds: ``"raise"`` (the env refuses an out-of-bound action: experts, datasets) or
+            ``"clip"`` (learner evaluation: clipped to the action space as stable-baselines3 does;
+            the number of clipped steps per trajectory is returned as ``clipped``).
 
     Returns:
         Arrays padded to the longest episode ``T`` (frozen last state; ``action`` padded with 0),
@@ -78,8 +83,11 @@ def rollout(
         * ``length`` ``(N,)`` steps taken; ``success``, ``collision``, ``torque_clipped_any`` ``(N,)``
           bool; ``time_to_goal`` ``(N,)`` s (first time within the success distance, ``inf`` if
           never); ``max_torque_ratio`` ``(N,)``; ``goal``, ``obstacles`` of the tasks; ``dt`` the
-          control period (s).
+          control period (s); ``raw_action`` ``(N, T, 7)`` the policy's output before bound
+          handling and ``clipped`` ``(N,)`` the count of clipped steps.
     """
+    if action_bounds not in ("raise", "clip"):
+        raise ValueError(f"action_bounds must be 'raise' or 'clip', got {action_bounds!r}")
     n = len(tasks)
     if n == 0:
         raise ValueError("rollout needs at least one task")
@@ -102,6 +110,9 @@ def rollout(
     gd = np.zeros((n, T + 1))
     mc = np.zeros((n, T + 1))
     act = np.zeros((n, T, 7))
+    raw = np.zeros((n, T, 7))
+    n_clipped = np.zeros(n, dtype=np.int64)
+    limits = np.asarray(ACCELERATION_LIMITS, dtype=np.float64)
     V = np.zeros((n, T + 1))
     length = np.zeros(n, dtype=np.int64)
     success = np.zeros(n, dtype=bool)
@@ -134,6 +145,13 @@ def rollout(
             else:
                 a = policy(batch)
         a = a.detach().cpu().double().numpy()
+        raw[idx, t] = a
+        if action_bounds == "clip":
+            if not np.isfinite(a).all():
+                raise ValueError(f"policy produced a non-finite action at step {t}: {a[~np.isfinite(a).all(-1)][0]}")
+            out_of = (np.abs(a) > limits).any(-1)
+            n_clipped[idx] += out_of
+            a = np.clip(a, -limits, limits)
         for row, i in enumerate(idx):
             o, _, terminated, _, info = envs[i].step(a[row])
             obs[i] = o
@@ -169,6 +187,8 @@ def rollout(
         "goal_distance": gd[:, : T_out + 1],
         "min_clearance": mc[:, : T_out + 1],
         "action": act[:, :T_out],
+        "raw_action": raw[:, :T_out],
+        "clipped": n_clipped,
         "length": length,
         "success": success,
         "collision": collision,

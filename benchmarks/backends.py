@@ -1,0 +1,212 @@
+"""Execution backends of the benchmark: where the independent cells of ``rmp-bench run`` run.
+
+- ``local`` (default, :func:`benchmarks.runner.run_cells`): the driver process (``--workers 1``) or
+  ``--workers N`` local processes.
+- ``ray`` (:func:`run_cells_ray`): one Ray task per cell on an existing Ray cluster
+  (``--backend ray --address ADDR``, ``ADDR`` e.g. ``auto`` or ``ray://head:10001``) or, without an
+  address, on a local Ray instance started for the run and shut down after it. Needs the ``ray``
+  extra (``pip install "rmp-envs[ray]"``).
+
+The Ray backend needs **no shared file system**: the driver ships each task the files of its env's
+dataset (``DATA/<env>/{train,test}.npz, manifest.json``; put once per env into Ray's object store)
+and whatever the cell's directory already holds (e.g. a checkpoint from ``rmp-bench train``); the
+task runs :func:`benchmarks.runner.run_cell` in a task-local temporary directory and returns the
+cell directory's files as bytes, which the driver writes atomically into
+``OUT/cells/<same directory name>/`` (``row.json`` last: it marks the cell finished). The one path a
+row holds (``dataset``, ``DATA/<env>``) is rewritten to the driver's data directory, so a cell's
+files are the same whichever backend ran it, except for the timing and provenance-time fields
+(``timestamp``, ``train_seconds``, ``eval_seconds``; ``git_commit``/``platform`` of the node that
+ran it). Every node must have the same ``rmp-envs`` installed (same Python environment, or
+``runtime_env``).
+
+A failing cell is reported (its traceback, from the task) and the others go on; files a failed
+cell did produce (e.g. a checkpoint whose evaluation failed) are still written, as the local
+backend leaves them on disk. Rerunning skips finished cells.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import tempfile
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from benchmarks.io import atomic_write_bytes, canonical_json
+
+__all__ = ["BACKENDS", "import_ray", "run_cells_ray"]
+
+BACKENDS = ("local", "ray")
+
+_DATA_FILES = ("train.npz", "test.npz", "manifest.json")
+
+
+def import_ray():
+    """Import ray or raise an ImportError that says how to install it."""
+    try:
+        import ray
+    except ImportError as e:
+        raise ImportError(
+            'the ray backend needs Ray: pip install "rmp-envs[ray]" (or pip install "ray[default]"); '
+            "or run with --backend local --workers N"
+        ) from e
+    return ray
+
+
+def _read_files(directory: Path, names: Sequence[str] | None = None) -> dict[str, bytes]:
+    """Plain files of ``directory`` (only ``names`` if given; hidden temporaries skipped) as bytes."""
+    if not directory.is_dir():
+        return {}
+    if names is not None:
+        return {n: (directory / n).read_bytes() for n in names if (directory / n).is_file()}
+    return {p.name: p.read_bytes() for p in sorted(directory.iterdir())
+            if p.is_file() and not p.name.startswith(".")}
+
+
+def _write_order(name: str) -> tuple[int, str]:
+    # row.json marks a cell finished: write it after everything else (row_s*.json just before).
+    return (2 if name == "row.json" else 1 if name.startswith("row") else 0, name)
+
+
+def _cell_task(cell, stage: str, data_files: dict[str, bytes], cell_files: dict[str, bytes],
+               driver_data_dir: str) -> dict[str, Any]:
+    """Body of one Ray task: run ``cell`` in a temporary directory, return its files as bytes.
+
+    Returns:
+        ``{"ok": bool, "error": traceback | None, "files": name -> bytes, "host": str,
+        "seconds": float}``; never raises for an error of the cell itself.
+    """
+    from benchmarks.runner import cell_dir, run_cell
+
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="rmp-bench-cell-") as tmp:
+        data, out = Path(tmp) / "data", Path(tmp) / "out"
+        for name, blob in data_files.items():
+            p = data / cell.short / name
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_bytes(blob)
+        d = cell_dir(out, cell)
+        d.mkdir(parents=True, exist_ok=True)
+        for name, blob in cell_files.items():
+            (d / name).write_bytes(blob)
+        error = None
+        try:
+            run_cell(cell, str(out), str(data), stage)
+        except Exception:
+            error = traceback.format_exc()
+        files = _read_files(d)
+    # The one path in a row: point it at the driver's data directory (as run_cell would write it).
+    local_ds, driver_ds = f"{data}/{cell.short}", f"{Path(driver_data_dir)}/{cell.short}"
+
+    for name in [n for n in files if n.startswith("row") and n.endswith(".json")]:
+        row = json.loads(files[name])
+        if row.get("dataset") == local_ds:
+            row["dataset"] = driver_ds
+            files[name] = (canonical_json(row, indent=2) + "\n").encode("utf-8")
+    return {"ok": error is None, "error": error, "files": files, "host": socket.gethostname(),
+            "seconds": time.perf_counter() - t0}
+
+
+def _finished(out: Path, cell, stage: str) -> bool:
+    from benchmarks.runner import cell_dir
+
+    if stage == "train" and cell.train is None:
+        return True
+    return (cell_dir(out, cell) / ("policy.pt" if stage == "train" else "row.json")).exists()
+
+
+def run_cells_ray(cells: Sequence, out: str | Path, data_dir: str | Path, stage: str = "all", *,
+                  address: str | None = None, num_cpus_per_task: float = 1,
+                  num_cpus: int | None = None, runtime_env: dict | None = None,
+                  log: Callable[[str], Any] = print,
+                  on_done: Callable[[Any], Any] | None = None) -> list[tuple[Any, str]]:
+    """Run benchmark cells as Ray tasks; write their files under ``out/cells``.
+
+    Args:
+        cells: :class:`benchmarks.runner.CellConfig` list; finished ones (``row.json``, or
+            ``policy.pt`` for ``stage="train"``) are skipped.
+        out: Results directory on the driver.
+        data_dir: Dataset directory on the driver (its files are shipped to the tasks).
+        stage: ``"all"`` (train + evaluate) or ``"train"``.
+        address: Address of an existing Ray cluster (``"auto"``, ``"HOST:6379"``,
+            ``"ray://HOST:10001"``); ``None`` starts a local instance for this call (shut down at
+            the end). If Ray is already initialised in this process, that instance is used as is.
+        num_cpus_per_task: CPUs Ray reserves per cell (cells use one torch thread).
+        num_cpus: CPUs of the local instance (``None``: all); ignored with ``address``.
+        runtime_env: Passed to ``ray.init`` (e.g. ``{"py_modules": [...]}`` on a cluster whose
+            nodes lack ``rmp-envs``).
+        log: Progress and failure messages.
+        on_done: Called with each cell when its task has returned (a progress bar); without it,
+            a count / ETA line per cell is logged.
+
+    Returns:
+        The failures ``[(cell, traceback)]``; the other cells' files are written.
+
+    Raises:
+        ImportError: Ray is not installed (the message says how to install it).
+    """
+    from benchmarks.runner import cell_dir
+
+    ray = import_ray()
+    out, data_dir = Path(out), Path(data_dir)
+    todo = [c for c in cells if not _finished(out, c, stage)]
+    if not todo:
+        return []
+    started = False
+    if not ray.is_initialized():
+        kw: dict[str, Any] = {"logging_level": "WARNING", "runtime_env": runtime_env}
+        if address is not None:
+            ray.init(address=address, **kw)
+        else:
+            ray.init(num_cpus=num_cpus, include_dashboard=False, **kw)
+        started = True
+    failures: list[tuple[Any, str]] = []
+    try:
+        res = ray.cluster_resources()
+        log(f"[ray] {len(todo)} cells on {int(res.get('CPU', 0))} CPUs "
+            f"({len([n for n in ray.nodes() if n.get('Alive')])} nodes)")
+        task = ray.remote(_cell_task).options(num_cpus=num_cpus_per_task, max_retries=1)
+        data_refs: dict[str, Any] = {}
+        futs: dict[Any, Any] = {}
+        for c in todo:
+            if c.short not in data_refs:  # once per env into the object store
+                data_refs[c.short] = ray.put(_read_files(data_dir / c.short, _DATA_FILES))
+            existing = _read_files(cell_dir(out, c))
+            futs[task.remote(c, stage, data_refs[c.short], existing, str(data_dir))] = c
+        t0, n_done, total = time.perf_counter(), 0, len(futs)
+        pending = list(futs)
+        try:
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                ref = ready[0]
+                c = futs[ref]
+                name = f"{c.short}/{c.method}/s{c.seed}"
+                try:
+                    result = ray.get(ref)
+                except Exception:  # the worker died (OOM, node lost): the task could not report
+                    result = {"ok": False, "error": traceback.format_exc(), "files": {}, "host": "?"}
+                d = cell_dir(out, c)
+                for fname in sorted(result["files"], key=_write_order):
+                    atomic_write_bytes(d / fname, result["files"][fname])
+                n_done += 1
+                el = time.perf_counter() - t0
+                eta = el / n_done * (total - n_done)
+                if on_done is not None:
+                    on_done(c)
+                if result["ok"] and on_done is None:
+                    log(f"[ray {n_done}/{total}] {name} done on {result['host']} "
+                        f"({result['seconds']:.0f} s) elapsed {el:.0f} s ETA {eta:.0f} s")
+                elif not result["ok"]:
+                    failures.append((c, result["error"]))
+                    log(f"[ray {n_done}/{total}] cell {name} FAILED on {result['host']}:\n{result['error']}")
+        except BaseException:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
+    finally:
+        if started:
+            ray.shutdown()
+    return failures

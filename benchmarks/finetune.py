@@ -1,0 +1,552 @@
+"""``rmp-bench finetune``: PPO (stable-baselines3) from the BC checkpoints on the env reward.
+
+For every (env, method, seed) cell:
+
+- ``rmpfusion`` / ``mlp`` (leaderboard methods ``rmpfusion+ppo`` / ``mlp+ppo``): the BC checkpoint
+  ``BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt`` (written by ``rmp-bench run``) is wrapped in
+  :class:`policies.sb3.RMPActorCriticPolicy` (Gaussian mean = the policy's own action, learnable
+  log-std, 64x64 tanh critic) and fine-tuned with PPO on the env reward (progress to the goal,
+  -10 on collision, +1 on success).
+- ``ppo``: PPO from scratch with SB3's ``MultiInputPolicy`` (default net_arch 64x64 tanh, same
+  log-std init), same budget and hyper-parameters: the reference.
+
+Budgets (:data:`DEFAULT_TIMESTEPS`, env steps of PPO data collection), measured on the shared
+2-core CPU (torch 1 thread, a BC benchmark running beside it), PPO training without evaluation:
+
+==============  =========  =================  ===========  ===========
+env             budget     rmpfusion+ppo      mlp+ppo      ppo
+==============  =========  =================  ===========  ===========
+2d2level        60,000     ~250 steps/s       ~940         ~770
+FrankaObstacle  10,000     ~21 steps/s        ~510         ~540
+==============  =========  =================  ===========  ===========
+
+So a 2d2level cell takes ~4 min for rmpfusion+ppo (+ ~4 s per evaluation of 8 test episodes),
+~1 min for the others; 60,000 steps are ~50 episodes of the task (the expert needs ~11 s =
+1,100 steps). The Franka budget is 20 episodes of 500 steps: ~8 min for rmpfusion+ppo, whose
+7-point torch tree (forward at batch 1 while collecting, backward in the PPO epochs) dominates.
+These are *small* budgets sized for the shared machine; PPO from scratch usually needs ~1e6 steps
+on such tasks, so the ``ppo`` row says where PPO stands after the same small budget, and the
+``+ppo`` rows whether fine-tuning keeps (or improves) the BC policy. Raise with ``--timesteps``.
+
+PPO hyper-parameters (:class:`FinetuneConfig`, identical for the three methods): ``n_steps`` 1024,
+``batch_size`` 64, ``n_epochs`` 10, ``learning_rate`` 3e-4 (Adam), ``gamma`` 0.99, GAE 0.95,
+clip 0.2, no entropy bonus, ``log_std_init`` 0 (std 1 m/s^2 or rad/s^2 on every axis); one env.
+
+Evaluation (an SB3 callback): before training, at the first rollout boundary after every
+``eval_every`` timesteps, and after the last update, the deterministic policy (the Gaussian mean)
+is rolled out from ``n_eval_episodes`` test episodes of the test dataset
+(``load_dataset(env, "test").episodes()``, indices evenly spread over the split so every test
+scene is used): mean return (the env reward summed), success rate, collision rate (collision or
+out of bounds, as in the BC evaluation), the share of clipped actions and, for RMP policies, the
+share of rollouts whose Lyapunov value ``V`` is monotone (:func:`benchmarks.evaluate.lyapunov_stats`,
+``V`` from ``base.evaluate(obs).V``). 2-D rollouts use :func:`rmp_envs.rollout2d.rollout_point2d`
+(float64, actions clipped, step for step the env's semantics, and the return follows from the
+telescoping reward); other envs are stepped through ``gym.make`` in lockstep.
+
+Outputs, per cell ``OUT/finetune/<env>__<method>__s<seed>/``: ``config.json``, ``curve.csv``
+(``timesteps, return_mean, success_rate, collision_rate, lyapunov_monotone,
+lyapunov_max_increase, action_clip_rate, log_std_mean``), ``model.zip`` (``PPO.load``-able) and
+``row.json`` (written last, atomically; a cell with ``row.json`` is skipped on rerun, a cell
+whose ``config.json`` differs from the requested one raises). The row has the leaderboard identity
+(``env``, ``method`` in ``rmpfusion+ppo | mlp+ppo | ppo``, ``seed``, ``snapshot`` = timesteps), the
+final evaluation's rates with Wilson intervals, ``lyapunov_monotone`` = the **minimum over all
+evaluations during training** (the stability claim must hold along the whole optimisation, not
+only at the end; ``lyapunov_monotone_final`` is the last one), ``return_before/after``,
+``success_before``, ``collision_before``, ``lyapunov_monotone_before`` (the evaluation at 0
+timesteps, i.e. the BC policy), ``n_params`` (actor), ``n_params_total`` (actor + critic + log-std),
+``train_seconds`` (PPO without evaluation), ``steps_per_second``, ``eval_seconds`` and provenance.
+:func:`collect_finetune_rows` reads them; :func:`write_finetune_leaderboard` writes
+``OUT/finetune/leaderboard.csv``.
+
+Entry points: :func:`run_finetune` (``FinetuneConfig -> list[dict]``), :func:`main_finetune` (argv,
+returns the exit code), :func:`add_finetune_arguments` (to attach the options to a sub-parser).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from benchmarks.io import atomic_write_json, atomic_write_text, config_hash
+from benchmarks.leaderboard import validate_row, wilson_interval, write_leaderboard
+
+__all__ = [
+    "DEFAULT_TIMESTEPS",
+    "FINETUNE_METHODS",
+    "FinetuneConfig",
+    "add_finetune_arguments",
+    "collect_finetune_rows",
+    "evaluate_sb3",
+    "find_bc_checkpoint",
+    "main_finetune",
+    "run_finetune",
+    "write_finetune_leaderboard",
+]
+
+FINETUNE_METHODS = ("rmpfusion", "mlp", "mlp-large", "ppo")
+"""Accepted ``methods``: BC methods to fine-tune, or ``ppo`` (from scratch)."""
+
+DEFAULT_TIMESTEPS: dict[str, int] = {"2d1level": 60_000, "2d2level": 60_000, "FrankaObstacle": 10_000}
+"""PPO budget (env steps) per env short name; see the module docstring for the measurements."""
+
+
+def leaderboard_method(method: str) -> str:
+    """``rmpfusion`` -> ``rmpfusion+ppo``; ``ppo`` stays ``ppo``."""
+    return method if method == "ppo" else f"{method}+ppo"
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    """What ``rmp-bench finetune`` runs.
+
+    Attributes:
+        envs: Env ids or short names.
+        methods: BC methods to fine-tune (rmpfusion, mlp, mlp-large) and/or ppo (from scratch).
+        seeds: Seeds (BC train seed of the checkpoint, and PPO seed).
+        timesteps: PPO budget in env steps for every env (0: the per-env default DEFAULT_TIMESTEPS).
+        eval_every: Evaluate at the first rollout boundary after every this many timesteps.
+        n_eval_episodes: Test episodes per evaluation (evenly spread over the test split).
+        bc_dir: Where the BC cells are (BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt).
+        out: Output directory (OUT/finetune/<env>__<method>__s<seed>/).
+        data_dir: Dataset directory (test episodes; train statistics for the critic).
+        n_steps: PPO rollout length per update.
+        batch_size: PPO minibatch size.
+        n_epochs: PPO epochs per update.
+        learning_rate: Adam learning rate (all parameters).
+        gamma: Discount factor.
+        log_std_init: Initial log standard deviation of the Gaussian (action units).
+        verbose: SB3 verbosity (0 silent).
+    """
+
+    envs: tuple[str, ...] = ("2d2level", "FrankaObstacle")
+    methods: tuple[str, ...] = ("rmpfusion", "mlp", "ppo")
+    seeds: tuple[int, ...] = (0,)
+    timesteps: int = 0
+    eval_every: int = 5_000
+    n_eval_episodes: int = 8
+    bc_dir: str = "results"
+    out: str = "results"
+    data_dir: str = "data"
+    n_steps: int = 1024
+    batch_size: int = 64
+    n_epochs: int = 10
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    log_std_init: float = 0.0
+    verbose: int = 0
+    ppo_kwargs: dict = field(default_factory=dict)
+
+    def budget(self, short: str) -> int:
+        return int(self.timesteps) if self.timesteps else DEFAULT_TIMESTEPS.get(short, 60_000)
+
+
+# --------------------------------------------------------------------------------------------------
+# evaluation
+
+
+def _eval_indices(n_total: int, n: int) -> np.ndarray:
+    n = min(n, n_total)
+    return np.unique(np.round(np.linspace(0, n_total - 1, n)).astype(int))
+
+
+def eval_episodes(env_id: str, data_dir: str | Path, n: int) -> dict[str, np.ndarray]:
+    """``n`` test episodes (goal, obstacles, q0, qd0, ...) evenly spread over the test split."""
+    from benchmarks.datasets import load_dataset
+
+    ep = load_dataset(env_id, "test", data_dir).episodes()
+    idx = _eval_indices(len(ep["q0"]), n)
+    return {k: v[idx] for k, v in ep.items()}
+
+
+def _summary(ret, success, collision, clipped_share, mono=None, rises=None) -> dict[str, float]:
+    row = {
+        "return_mean": float(np.mean(ret)),
+        "success_rate": float(np.mean(success)),
+        "collision_rate": float(np.mean(collision)),
+        "action_clip_rate": float(clipped_share),
+        "lyapunov_monotone": float(np.mean(mono)) if mono is not None else float("nan"),
+        "lyapunov_max_increase": float(np.max(rises)) if rises is not None else float("nan"),
+        "n_success": int(np.sum(success)),
+        "n_collision": int(np.sum(collision)),
+        "episodes": len(ret),
+    }
+    return row
+
+
+def _evaluate_point2d(actor, episodes: dict[str, np.ndarray], record_V: bool) -> dict[str, float]:
+    from benchmarks.evaluate import lyapunov_stats
+    from rmp_envs import point2d as P
+    from rmp_envs.rollout2d import rollout_point2d
+
+    r = rollout_point2d(actor, episodes["goal"], episodes["obstacles"], episodes["q0"], episodes["qd0"],
+                        out_of_bounds_action="clip", record_V=record_V)
+    idx = np.arange(len(r.length))
+    q_end = r.q[idx, r.length]
+    d0 = P.goal_distance(episodes["q0"], episodes["goal"])
+    d1 = P.goal_distance(q_end, episodes["goal"])
+    ret = d0 - d1 - P.COLLISION_PENALTY * r.collision + P.SUCCESS_BONUS * r.success
+    mono = rises = None
+    if record_V and r.V is not None:
+        mono, rises = lyapunov_stats(r.V, r.length)
+    clip = float(r.clipped.sum() / max(r.length.sum(), 1))
+    return _summary(ret, r.success, r.collision | r.out_of_bounds, clip, mono, rises)
+
+
+def _evaluate_gym(env_id: str, actor, episodes: dict[str, np.ndarray], record_V: bool) -> dict[str, float]:
+    """Lockstep rollouts through ``gym.make`` (any env whose ``reset`` takes the task as options)."""
+    import gymnasium as gym
+
+    import rmp_envs  # noqa: F401  (registers the ids)
+    from benchmarks.evaluate import lyapunov_stats
+
+    n = len(episodes["q0"])
+    envs = [gym.make(env_id) for _ in range(n)]
+    low, high = envs[0].action_space.low, envs[0].action_space.high
+    obs = [e.reset(options={"q": episodes["q0"][i], "qd": episodes["qd0"][i], "goal": episodes["goal"][i],
+                            "obstacles": episodes["obstacles"][i]})[0] for i, e in enumerate(envs)]
+    alive = np.ones(n, bool)
+    ret = np.zeros(n)
+    success = np.zeros(n, bool)
+    collision = np.zeros(n, bool)
+    length = np.zeros(n, np.int64)
+    clipped = 0
+    Vs: list[np.ndarray] = []
+    evaluate = getattr(actor, "evaluate", None) if record_V else None
+    try:
+        with torch.no_grad():
+            while alive.any():
+                batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+                t = {k: torch.as_tensor(v, dtype=actor.dtype) for k, v in batch.items()}
+                if evaluate is not None:
+                    out = evaluate(t)
+                    a = out.qdd
+                    Vs.append(out.V.double().numpy())  # finished envs keep their terminal obs: V frozen
+                else:
+                    a = actor.act(t)
+                a = a.double().numpy()
+                bad = (np.abs(a) > high) | (a < low)
+                clipped += int((bad.any(-1) & alive).sum())
+                a = np.clip(a, low, high).astype(np.float32)
+                for i in np.flatnonzero(alive):
+                    o, rew, term, trunc, info = envs[i].step(a[i])
+                    obs[i] = o
+                    ret[i] += rew
+                    length[i] += 1
+                    success[i] |= bool(info.get("is_success", False))
+                    collision[i] |= bool(info.get("collision", False)) or bool(info.get("out_of_bounds", False))
+                    if term or trunc:
+                        alive[i] = False
+            if evaluate is not None:
+                batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+                Vs.append(evaluate({k: torch.as_tensor(v, dtype=actor.dtype) for k, v in batch.items()}).V.double().numpy())
+    finally:
+        for e in envs:
+            e.close()
+    mono = rises = None
+    if evaluate is not None:
+        V = np.stack(Vs, 1)
+        # V[:, t] of finished rollouts is frozen at their terminal value; lyapunov_stats reads up to length
+        mono, rises = lyapunov_stats(V, length)
+    return _summary(ret, success, collision, clipped / max(int(length.sum()), 1), mono, rises)
+
+
+def evaluate_sb3(model, env_id: str, episodes: dict[str, np.ndarray]) -> dict[str, float]:
+    """Evaluate the deterministic policy of a PPO ``model`` on the given test episodes.
+
+    RMP-wrapped policies are rolled out through their wrapped module (``V`` recorded for RMP
+    policies); SB3's own policies through :class:`policies.sb3.SB3ActAdapter`.
+    """
+    from policies.sb3 import RMPActorCriticPolicy, SB3ActAdapter
+
+    policy = model.policy
+    policy.set_training_mode(False)
+    if isinstance(policy, RMPActorCriticPolicy):
+        actor, record_V = policy.base, hasattr(policy.base, "evaluate")
+    else:
+        actor, record_V = SB3ActAdapter(policy), False
+    try:
+        if "2d" in env_id:
+            return _evaluate_point2d(actor, episodes, record_V)
+        return _evaluate_gym(env_id, actor, episodes, record_V)
+    finally:
+        policy.set_training_mode(True)
+
+
+def _make_callback(model_eval, eval_every: int):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class EvalCallback(BaseCallback):
+        """Evaluates before training and at the first rollout start after every ``eval_every`` steps."""
+
+        def __init__(self):
+            super().__init__()
+            self.curve: list[dict] = []
+            self.eval_seconds = 0.0
+            self._last = None
+
+        def evaluate(self):
+            t0 = time.perf_counter()
+            r = model_eval(self.model)
+            self.eval_seconds += time.perf_counter() - t0
+            r["timesteps"] = int(self.model.num_timesteps)
+            log_std = getattr(self.model.policy, "log_std", None)
+            r["log_std_mean"] = float(log_std.detach().mean()) if log_std is not None else float("nan")
+            self.curve.append(r)
+            self._last = self.model.num_timesteps
+
+        def _on_training_start(self) -> None:
+            self.evaluate()
+
+        def _on_rollout_start(self) -> None:
+            if self._last is not None and self.model.num_timesteps - self._last >= eval_every:
+                self.evaluate()
+
+        def _on_step(self) -> bool:
+            return True
+
+    return EvalCallback()
+
+
+# --------------------------------------------------------------------------------------------------
+# cells
+
+
+def find_bc_checkpoint(bc_dir: str | Path, short: str, method: str, seed: int) -> Path:
+    """The BC checkpoint of a cell; raises ``FileNotFoundError`` naming the command that makes it."""
+    hits = sorted(Path(bc_dir).glob(f"cells/{short}__{method}__s{seed}__*/policy.pt"))
+    if not hits:
+        raise FileNotFoundError(
+            f"no BC checkpoint {bc_dir}/cells/{short}__{method}__s{seed}__*/policy.pt; create it with "
+            f"`rmp-bench run --env {short} --method {method} --seeds {seed} --out {bc_dir}`"
+        )
+    if len(hits) > 1:  # several configurations of the same cell: take the newest
+        hits.sort(key=lambda p: p.stat().st_mtime)
+    return hits[-1]
+
+
+def _critic_stats(env_id: str, data_dir: str | Path) -> dict | None:
+    from benchmarks.datasets import load_dataset
+    from policies.sb3 import observation_stats
+
+    try:
+        return observation_stats(load_dataset(env_id, "train", data_dir).observations())
+    except FileNotFoundError:
+        return None
+
+
+def _n_params(model) -> tuple[int, int]:
+    from policies.sb3 import RMPActorCriticPolicy
+
+    p = model.policy
+    total = sum(x.numel() for x in p.parameters() if x.requires_grad)
+    if isinstance(p, RMPActorCriticPolicy):
+        return p.base.n_params, total
+    actor = [*p.mlp_extractor.policy_net.parameters(), *p.action_net.parameters()]
+    return sum(x.numel() for x in actor), total
+
+
+def _save_curve(path: Path, curve: list[dict]) -> None:
+    cols = ["timesteps", "return_mean", "success_rate", "collision_rate", "lyapunov_monotone",
+            "lyapunov_max_increase", "action_clip_rate", "log_std_mean"]
+    lines = [",".join(cols)] + [",".join(repr(r[c]) if isinstance(r[c], float) else str(r[c]) for c in cols)
+                                for r in curve]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -> dict:
+    """Fine-tune (or train from scratch) one cell; returns its leaderboard row (skips finished cells)."""
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+
+    import rmp_envs  # noqa: F401
+    from benchmarks.datasets import SHORT, verify_dataset
+    from benchmarks.provenance import provenance
+    from policies.registry import canonical_env_id
+    from policies.sb3 import base_policy_kwargs
+
+    torch.set_num_threads(1)
+    if method not in FINETUNE_METHODS:
+        raise ValueError(f"unknown finetune method {method!r}; valid: {list(FINETUNE_METHODS)}")
+    env_id = canonical_env_id(env)
+    short = SHORT[env_id]
+    lb_method = leaderboard_method(method)
+    d = Path(cfg.out) / "finetune" / f"{short}__{lb_method}__s{seed}"
+    budget = cfg.budget(short)
+    hyper = dict(n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs,
+                 learning_rate=cfg.learning_rate, gamma=cfg.gamma, **cfg.ppo_kwargs)
+    bc_ckpt = None if method == "ppo" else find_bc_checkpoint(cfg.bc_dir, short, method, seed)
+    cell_cfg = {"env_id": env_id, "method": lb_method, "seed": seed, "timesteps": budget,
+                "eval_every": cfg.eval_every, "n_eval_episodes": cfg.n_eval_episodes,
+                "log_std_init": cfg.log_std_init, "ppo": hyper,
+                "bc_checkpoint": None if bc_ckpt is None else str(bc_ckpt)}
+    if (d / "row.json").exists():
+        old = json.loads((d / "config.json").read_text()) if (d / "config.json").exists() else None
+        if old is not None and old != json.loads(json.dumps(cell_cfg)):
+            raise RuntimeError(
+                f"{d} was finished with another configuration ({old}); use another --out or delete it"
+            )
+        log(f"[finetune] {d.name}: finished, skipped")
+        return json.loads((d / "row.json").read_text())
+    d.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(d / "config.json", cell_cfg)
+    episodes = eval_episodes(env_id, cfg.data_dir, cfg.n_eval_episodes)
+    test_sha = verify_dataset(env_id, "test", cfg.data_dir)
+    train_env = gym.make(env_id)
+    if method == "ppo":
+        model = PPO("MultiInputPolicy", train_env, seed=seed, verbose=cfg.verbose,
+                    policy_kwargs={"log_std_init": cfg.log_std_init}, **hyper)
+    else:
+        from policies.sb3 import RMPActorCriticPolicy
+
+        pk = base_policy_kwargs(bc_ckpt, log_std_init=cfg.log_std_init,
+                                critic_obs_stats=_critic_stats(env_id, cfg.data_dir))
+        model = PPO(RMPActorCriticPolicy, train_env, seed=seed, verbose=cfg.verbose, policy_kwargs=pk, **hyper)
+    cb = _make_callback(lambda m: evaluate_sb3(m, env_id, episodes), cfg.eval_every)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=budget, callback=cb, progress_bar=False)
+    wall = time.perf_counter() - t0
+    train_seconds = wall - cb.eval_seconds
+    if cb.curve[-1]["timesteps"] != model.num_timesteps:
+        cb.evaluate()
+    model.save(d / "model.zip")
+    _save_curve(d / "curve.csv", cb.curve)
+    train_env.close()
+    before, after = cb.curve[0], cb.curve[-1]
+    n_actor, n_total = _n_params(model)
+    n = after["episodes"]
+    sl, sh = wilson_interval(after["n_success"], n)
+    cl, ch = wilson_interval(after["n_collision"], n)
+    monos = [r["lyapunov_monotone"] for r in cb.curve]
+    has_V = not any(np.isnan(m) for m in monos)
+    row: dict[str, Any] = {
+        "env": short, "method": lb_method, "seed": seed, "snapshot": int(model.num_timesteps),
+        "timesteps": int(model.num_timesteps), "n_params": n_actor, "n_params_total": n_total,
+        "success_rate": after["success_rate"], "success_ci_low": sl, "success_ci_high": sh,
+        "collision_rate": after["collision_rate"], "collision_ci_low": cl, "collision_ci_high": ch,
+        "lyapunov_monotone": float(min(monos)) if has_V else None,
+        "lyapunov_monotone_final": after["lyapunov_monotone"] if has_V else None,
+        "lyapunov_monotone_before": before["lyapunov_monotone"] if has_V else None,
+        "lyapunov_max_increase": float(max(r["lyapunov_max_increase"] for r in cb.curve)) if has_V else None,
+        "action_clip_rate": after["action_clip_rate"],
+        "return_before": before["return_mean"], "return_after": after["return_mean"],
+        "success_before": before["success_rate"], "collision_before": before["collision_rate"],
+        "n_evaluations": len(cb.curve),
+        "train_seconds": train_seconds, "eval_seconds": cb.eval_seconds,
+        "steps_per_second": model.num_timesteps / max(train_seconds, 1e-9),
+        "episodes": n, "eval_seeds": f"test split, {n} episodes evenly spread",
+        "checkpoint_rule": f"last PPO update ({int(model.num_timesteps)} timesteps); "
+                           "lyapunov_monotone = min over all evaluations",
+        "train_iterations": int(model.num_timesteps // (cfg.n_steps * model.n_envs)),
+        "bc_checkpoint": "" if bc_ckpt is None else str(bc_ckpt),
+        "dataset": f"{cfg.data_dir}/{short}", "dataset_sha256": f"test:{test_sha}",
+        "config_hash": config_hash(cell_cfg),
+    }
+    row.update({k: v for k, v in provenance().items() if k != "dataset_sha256"})
+    validate_row(row, source=d)
+    atomic_write_json(d / "row.json", row)  # last: marks the cell finished
+    log(f"[finetune] {d.name}: return {row['return_before']:.3f} -> {row['return_after']:.3f}, "
+        f"success {row['success_before']:.2f} -> {row['success_rate']:.2f}, collision "
+        f"{row['collision_before']:.2f} -> {row['collision_rate']:.2f}, V monotone (min) "
+        f"{row['lyapunov_monotone']}, {row['steps_per_second']:.0f} steps/s")
+    return row
+
+
+def run_finetune(cfg: FinetuneConfig, log=print) -> list[dict]:
+    """Run every cell of ``cfg`` (finished ones are read back); returns the rows.
+
+    A failing cell (e.g. a missing BC checkpoint) is reported and the others go on; the failures are
+    raised together at the end as a ``RuntimeError`` after ``OUT/finetune/leaderboard.csv`` is written.
+    """
+    rows, failures = [], []
+    for env in cfg.envs:
+        for method in cfg.methods:
+            for seed in cfg.seeds:
+                try:
+                    rows.append(run_cell(cfg, env, method, seed, log=log))
+                except Exception as err:  # report every cell, then fail
+                    failures.append(f"{env}/{method}/s{seed}: {type(err).__name__}: {err}")
+                    log(f"[finetune] FAILED {failures[-1]}")
+    write_finetune_leaderboard(cfg.out)
+    if failures:
+        raise RuntimeError("finetune cells failed:\n" + "\n".join(failures))
+    return rows
+
+
+def collect_finetune_rows(out: str | Path) -> list[dict]:
+    """Rows of the finished cells ``OUT/finetune/*/row.json`` (leaderboard order)."""
+    from benchmarks.leaderboard import sort_key
+
+    rows = []
+    for p in sorted(Path(out).glob("finetune/*/row.json")):
+        row = json.loads(p.read_text())
+        validate_row(row, source=p.parent)
+        rows.append({k: (float("nan") if v is None else v) for k, v in row.items()})
+    rows.sort(key=sort_key)
+    return rows
+
+
+def write_finetune_leaderboard(out: str | Path) -> Path | None:
+    """``OUT/finetune/leaderboard.csv`` from :func:`collect_finetune_rows` (``None`` when no rows)."""
+    rows = collect_finetune_rows(out)
+    return write_leaderboard(rows, Path(out) / "finetune" / "leaderboard.csv") if rows else None
+
+
+# --------------------------------------------------------------------------------------------------
+# command line
+
+
+def add_finetune_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the :class:`FinetuneConfig` options to ``parser`` (e.g. an ``rmp-bench finetune`` sub-parser)."""
+    d = FinetuneConfig()
+    parser.add_argument("--env", dest="envs", nargs="+", default=list(d.envs), help="env ids or short names")
+    parser.add_argument("--method", dest="methods", nargs="+", default=list(d.methods), choices=FINETUNE_METHODS,
+                        help="BC methods to fine-tune and/or ppo (from scratch)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=list(d.seeds))
+    parser.add_argument("--timesteps", type=int, default=d.timesteps,
+                        help=f"PPO budget for every env (default per env: {DEFAULT_TIMESTEPS})")
+    for name in ("eval_every", "n_eval_episodes", "n_steps", "batch_size", "n_epochs", "verbose"):
+        parser.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(d, name))
+    for name in ("learning_rate", "gamma", "log_std_init"):
+        parser.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(d, name))
+    for name in ("bc_dir", "out", "data_dir"):
+        parser.add_argument("--" + name.replace("_", "-"), default=getattr(d, name))
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> FinetuneConfig:
+    names = {f for f in FinetuneConfig.__dataclass_fields__ if f != "ppo_kwargs"}
+    kw = {k: v for k, v in vars(args).items() if k in names}
+    for k in ("envs", "methods", "seeds"):
+        kw[k] = tuple(kw[k])
+    return FinetuneConfig(**kw)
+
+
+def main_finetune(argv: Sequence[str] | argparse.Namespace | None = None) -> int:
+    """``rmp-bench finetune [options]``: argv list (or an already parsed namespace); exit code."""
+    if isinstance(argv, argparse.Namespace):
+        args = argv
+    else:
+        parser = add_finetune_arguments(argparse.ArgumentParser(prog="rmp-bench finetune",
+                                                                description="PPO fine-tuning of the BC policies"))
+        args = parser.parse_args(None if argv is None else list(argv))
+    torch.set_num_threads(1)
+    try:
+        run_finetune(config_from_args(args))
+    except RuntimeError as err:
+        print(err)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main_finetune())

@@ -1,0 +1,214 @@
+"""The SB3 adapter (policies.sb3) and the PPO fine-tuning cell (benchmarks.finetune)."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("stable_baselines3")
+
+import rmp_envs  # noqa: F401
+from policies import make_policy
+from policies.base import BasePolicy
+
+torch.set_num_threads(1)
+
+ENV = "rmp_envs/2d1level-v0"
+
+
+def _obs_batch(env, n, seed=0):
+    obs = [env.reset(seed=seed + i)[0] for i in range(n)]
+    return {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bc")
+    out = {}
+    for name in ("rmpfusion", "mlp"):
+        p = make_policy(name, ENV, seed=3)
+        if name == "mlp":  # non-trivial standardisation buffers must travel too
+            with torch.no_grad():
+                p.in_mean.uniform_(-1, 1)
+                p.in_std.uniform_(0.5, 2)
+                p.out_mean.uniform_(-1, 1)
+                p.out_std.uniform_(1, 3)
+        path = d / "cells" / f"2d1level__{name}__s0__test" / "policy.pt"
+        p.save(path)
+        out[name] = path
+    return out
+
+
+@pytest.mark.parametrize("name", ["rmpfusion", "mlp"])
+def test_bc_checkpoint_gives_identical_actions(ckpts, name):
+    from policies.sb3 import RMPActorCriticPolicy, from_bc_checkpoint
+
+    env = gym.make(ENV)
+    bc = BasePolicy.load(ckpts[name])
+    model = from_bc_checkpoint(ckpts[name], env, n_steps=64, batch_size=32, seed=0)
+    assert isinstance(model.policy, RMPActorCriticPolicy)
+    # the Gaussian mean is the policy itself: no extra action layer, only log_std + the critic
+    assert model.policy.base.n_params == bc.n_params
+    assert not hasattr(model.policy, "action_net")
+    critic = sum(p.numel() for m in (model.policy.critic, model.policy.value_net) for p in m.parameters())
+    assert sum(p.numel() for p in model.policy.parameters()) == bc.n_params + critic + 2
+    single = env.reset(seed=5)[0]
+    a_sb3, _ = model.predict(single, deterministic=True)
+    a_bc, _ = bc.predict(single)
+    assert a_sb3.dtype == np.float32 and a_sb3.shape == (2,)
+    np.testing.assert_array_equal(a_sb3, np.clip(a_bc, -100, 100))
+    batch = _obs_batch(env, 7)
+    a_sb3, _ = model.predict(batch, deterministic=True)
+    a_bc, _ = bc.predict(batch)
+    assert a_sb3.shape == (7, 2)
+    np.testing.assert_array_equal(a_sb3, np.clip(a_bc, -100, 100))
+    assert np.abs(a_bc).max() < 100  # the comparison is not decided by clipping
+    # stochastic actions are around the mean with the initial std (log_std_init 0 -> std 1)
+    dist = model.policy.get_distribution(model.policy.obs_to_tensor(batch)[0])
+    np.testing.assert_allclose(dist.distribution.stddev.detach().numpy(), 1.0)
+
+
+def test_wrapping_in_memory_module_and_errors():
+    from stable_baselines3 import PPO
+
+    from policies.sb3 import RMPActorCriticPolicy
+
+    env = gym.make(ENV)
+    base = make_policy("expert", ENV)
+    model = PPO(RMPActorCriticPolicy, env, policy_kwargs={"base_policy": base, "log_std_init": -1.0},
+                n_steps=64, batch_size=32)
+    obs = env.reset(seed=1)[0]
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], base.predict(obs)[0])
+    np.testing.assert_allclose(model.policy.log_std.detach().numpy(), -1.0)
+    with pytest.raises(ValueError, match="needs policy_kwargs base_policy"):
+        PPO(RMPActorCriticPolicy, env, n_steps=64, batch_size=32)
+
+
+def test_missing_sb3_is_an_actionable_import_error(monkeypatch):
+    import importlib
+    import sys
+
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)
+    monkeypatch.delitem(sys.modules, "policies.sb3", raising=False)
+    with pytest.raises(ImportError, match=r'pip install "rmp-envs\[sb3\]"'):
+        importlib.import_module("policies.sb3")
+
+
+def test_ppo_learns_records_V_and_round_trips(ckpts, tmp_path):
+    from stable_baselines3 import PPO
+
+    from benchmarks.finetune import evaluate_sb3
+    from policies.sb3 import from_bc_checkpoint
+
+    env = gym.make(ENV)
+    model = from_bc_checkpoint(ckpts["rmpfusion"], env, n_steps=128, batch_size=64, n_epochs=2, seed=0)
+    before = {k: v.detach().clone() for k, v in model.policy.base.state_dict().items()}
+    model.learn(256)
+    after = model.policy.base.state_dict()
+    assert model.num_timesteps == 256
+    assert any(not torch.equal(before[k], after[k]) for k in before), "PPO did not update the RMP weights"
+    # evaluation rollouts on a few fixed tasks record V (short horizon through rollout_point2d)
+    batch = _obs_batch(env, 3)
+    episodes = {"goal": batch["goal"], "obstacles": batch["obstacles"], "q0": batch["q"], "qd0": batch["qd"]}
+    r = evaluate_sb3(model, "rmp_envs/2d1level-v0", episodes)
+    assert 0.0 <= r["lyapunov_monotone"] <= 1.0 and np.isfinite(r["return_mean"])
+    assert model.policy.base.dtype == torch.float32  # restored after the float64 rollout
+    # save / load without the BC checkpoint file: re-created by name, weights from the zip
+    path = tmp_path / "model.zip"
+    model.save(path)
+    ckpts["rmpfusion"].rename(ckpts["rmpfusion"].with_suffix(".moved"))
+    try:
+        loaded = PPO.load(path)
+    finally:
+        ckpts["rmpfusion"].with_suffix(".moved").rename(ckpts["rmpfusion"])
+    a0, _ = model.predict(batch, deterministic=True)
+    a1, _ = loaded.predict(batch, deterministic=True)
+    np.testing.assert_array_equal(a0, a1)
+    np.testing.assert_array_equal(loaded.policy.log_std.detach().numpy(), model.policy.log_std.detach().numpy())
+    v0 = model.policy.predict_values(model.policy.obs_to_tensor(batch)[0])
+    v1 = loaded.policy.predict_values(loaded.policy.obs_to_tensor(batch)[0])
+    torch.testing.assert_close(v0, v1, rtol=0, atol=0)
+
+
+def test_finetune_cell_writes_curve_model_row(ckpts, tmp_path, monkeypatch):
+    import benchmarks.finetune as F
+
+    # 3 tasks of 300 steps max keep the evaluation short; the real one uses the test split
+    env = gym.make(ENV)
+    batch = _obs_batch(env, 3, seed=10)
+    episodes = {"goal": batch["goal"], "obstacles": batch["obstacles"], "q0": batch["q"], "qd0": batch["qd"]}
+    monkeypatch.setattr(F, "eval_episodes", lambda env_id, data_dir, n: episodes)
+    import benchmarks.datasets as D
+
+    monkeypatch.setattr(D, "verify_dataset", lambda *a, **k: "testsha")
+    import rmp_envs.rollout2d as R
+
+    real = R.rollout_point2d
+    monkeypatch.setattr(R, "rollout_point2d", lambda *a, **k: real(*a, **{**k, "max_steps": 300}))
+    bc_dir = ckpts["rmpfusion"].parents[2]
+    cfg = F.FinetuneConfig(envs=("2d1level",), methods=("rmpfusion", "ppo"), timesteps=256, eval_every=128,
+                           n_steps=128, batch_size=64, n_epochs=2, bc_dir=str(bc_dir), out=str(tmp_path),
+                           data_dir=str(tmp_path / "nodata"))
+    rows = F.run_finetune(cfg, log=lambda *a: None)
+    assert [r["method"] for r in rows] == ["rmpfusion+ppo", "ppo"]
+    rmp, ppo = rows
+    assert rmp["snapshot"] == rmp["timesteps"] == 256
+    assert 0.0 <= rmp["lyapunov_monotone"] <= min(rmp["lyapunov_monotone_before"], rmp["lyapunov_monotone_final"])
+    assert ppo["lyapunov_monotone"] is None
+    for r in rows:
+        assert r["success_ci_low"] <= r["success_rate"] <= r["success_ci_high"]
+        assert r["episodes"] == 3 and r["n_params"] > 0 and r["train_seconds"] > 0
+        assert {"return_before", "return_after", "collision_before", "git_commit"} <= set(r)
+    cell = tmp_path / "finetune" / "2d1level__rmpfusion+ppo__s0"
+    with open(cell / "curve.csv") as fh:
+        curve = list(csv.DictReader(fh))
+    assert [int(c["timesteps"]) for c in curve] == [0, 128, 256]
+    assert all(0.0 <= float(c["lyapunov_monotone"]) <= 1.0 for c in curve)
+    assert rmp["lyapunov_monotone"] == min(float(c["lyapunov_monotone"]) for c in curve)
+    assert (cell / "model.zip").is_file()
+    assert json.loads((cell / "row.json").read_text())["method"] == "rmpfusion+ppo"
+    # resume: the finished cells are read back, not retrained
+    again = F.run_finetune(cfg, log=lambda *a: None)
+    assert [r["train_seconds"] for r in again] == [r["train_seconds"] for r in rows]
+    assert len(F.collect_finetune_rows(tmp_path)) == 2
+    assert (tmp_path / "finetune" / "leaderboard.csv").is_file()
+
+
+def test_missing_bc_checkpoint_names_the_command(tmp_path):
+    from benchmarks.finetune import find_bc_checkpoint
+
+    with pytest.raises(FileNotFoundError, match=r"rmp-bench run --env 2d2level --method mlp --seeds 4"):
+        find_bc_checkpoint(tmp_path, "2d2level", "mlp", 4)
+
+
+def test_main_finetune_parses(monkeypatch):
+    import benchmarks.finetune as F
+
+    seen = {}
+    monkeypatch.setattr(F, "run_finetune", lambda cfg: seen.setdefault("cfg", cfg) and [])
+    assert F.main_finetune(["--env", "2d2level", "--method", "rmpfusion", "ppo", "--timesteps", "100"]) == 0
+    cfg = seen["cfg"]
+    assert cfg.envs == ("2d2level",) and cfg.methods == ("rmpfusion", "ppo") and cfg.budget("2d2level") == 100
+    assert F.FinetuneConfig().budget("FrankaObstacle") == F.DEFAULT_TIMESTEPS["FrankaObstacle"]
+
+
+def test_gym_and_batched_evaluators_agree():
+    """The lockstep gym evaluator (Franka path) and the rollout_point2d one give the same metrics."""
+    from benchmarks.finetune import _evaluate_gym, _evaluate_point2d
+
+    env = gym.make(ENV)
+    batch = _obs_batch(env, 2, seed=20)
+    episodes = {"goal": batch["goal"], "obstacles": batch["obstacles"], "q0": batch["q"], "qd0": batch["qd"]}
+    expert = make_policy("expert", ENV).double()
+    a = _evaluate_point2d(expert, episodes, record_V=True)
+    b = _evaluate_gym(ENV, expert, episodes, record_V=True)
+    assert a["success_rate"] == b["success_rate"] == 1.0
+    assert a["collision_rate"] == b["collision_rate"] == 0.0
+    assert a["lyapunov_monotone"] == b["lyapunov_monotone"] == 1.0
+    np.testing.assert_allclose(a["return_mean"], b["return_mean"], rtol=0, atol=1e-7)  # summed vs telescoped
+    np.testing.assert_allclose(a["lyapunov_max_increase"], b["lyapunov_max_increase"], rtol=0, atol=1e-9)
