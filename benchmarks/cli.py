@@ -77,6 +77,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--size", choices=("paper", "quick"), default="paper")
     d.add_argument("--split", nargs="+", choices=("train", "test"), default=["train", "test"])
     d.add_argument("--minari-root", default=None, help="export-minari: Minari datasets root")
+    g = sub.add_parser("generalize", help="evaluate trained Franka cells with 2 and 3 cylinders")
+    g.add_argument("--out", default="results")
+    g.add_argument("--n-obstacles", nargs="+", type=int, default=[2, 3])
     for name in ("leaderboard", "plot"):
         q = sub.add_parser(
             name,
@@ -142,6 +145,13 @@ def main(argv: list[str] | None = None) -> int:
                         print(f"{e} {split}: FAILED {err}")
                         code = 1
         return code
+    if args.command == "generalize":
+        from benchmarks.generalize import run_generalization
+        from benchmarks.runner import write_results
+
+        run_generalization(Path(args.out), tuple(args.n_obstacles))
+        write_results(Path(args.out), plots=False)
+        return 0
     if args.command == "leaderboard":
         from benchmarks.leaderboard import aggregate, read_leaderboard, to_markdown
 

@@ -198,7 +198,20 @@ def _generate_franka(spec: DatasetSpec) -> dict[str, np.ndarray]:
     every = round(spec.sample_period / 0.02)
     rows: dict[str, list] = {
         k_: []
-        for k_ in ("q", "ee", "goal_distance", "obstacle_distance", "qd", "goal", "obstacles", "action", "episode", "env", "step", "time")
+        for k_ in (
+            "q",
+            "ee",
+            "goal_distance",
+            "obstacle_distance",
+            "qd",
+            "goal",
+            "obstacles",
+            "action",
+            "episode",
+            "env",
+            "step",
+            "time",
+        )
     }
     for i, task in enumerate(tasks):
         L = int(r["length"][i])

@@ -156,7 +156,9 @@ def _evaluate_franka(
         for i in range(len(ep["q0"]))
     ]
     steps = max_steps or 500
-    r = rollout(policy, tasks, n_obstacles=ep["obstacles"].shape[1], action_bounds="clip", max_steps=steps)
+    r = rollout(
+        policy, tasks, n_obstacles=ep["obstacles"].shape[1], action_bounds="clip", max_steps=steps
+    )
     every = round(ONLINE_PERIOD_S / 0.02)
     ii, tt = [], []
     for i in range(len(tasks)):

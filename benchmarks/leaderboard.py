@@ -145,10 +145,14 @@ STRING_COLUMNS: frozenset[str] = frozenset(
 """Columns always read back as text (a hash or version may look like a number: ``"1e51234"``)."""
 
 DEFAULT_MARKDOWN_METRICS: tuple[str, ...] = (
+    "n_params",
     "batch_loss",
     "online_loss",
     "collision_rate",
     "success_rate",
+    "lyapunov_monotone",
+    "time_ratio_mean",
+    "goal_distance_ratio_mean",
 )
 """Metrics :func:`to_markdown` shows by default."""
 

@@ -255,7 +255,10 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
             for i in range(len(ep["q0"]))
         ]
         expert_roll = rollout(
-            expert, tasks, n_obstacles=ep["obstacles"].shape[1], max_steps=cell.eval_max_steps or 500
+            expert,
+            tasks,
+            n_obstacles=ep["obstacles"].shape[1],
+            max_steps=cell.eval_max_steps or 500,
         )
         for it in snaps:
             policy.load_state_dict(torch.load(d / f"snapshot_{it}.pt", weights_only=True))
@@ -437,6 +440,15 @@ def run_suite(cfg: SuiteConfig, log=print) -> int:
         address=cfg.address,
     )
     timings["cells_s"] = time.perf_counter() - t
+    if any("Franka" in e for e in cfg.envs):
+        from benchmarks.generalize import run_generalization
+
+        t = time.perf_counter()
+        quick = cfg.suite == "quick"
+        run_generalization(
+            out, n_tasks=3 if quick else 20, max_steps=150 if quick else 500, log=log
+        )
+        timings["generalize_s"] = time.perf_counter() - t
     t = time.perf_counter()
     write_results(out, log, cfg.plots)
     timings["leaderboard_plots_s"] = time.perf_counter() - t

@@ -429,7 +429,8 @@ def test_to_markdown():
     assert lines[3] == "| 2d2level | rmpfusion | 3 | 5.96e-05 ± 1.35e-05 | 1 ± 0 | — |"
     # default metrics, snapshot column appears only with snapshots
     md2 = lb.to_markdown(lb.aggregate([_row(env="FrankaObstacle", snapshot=300, batch_loss=1e-2)]))
-    assert "| snapshot |" in md2 and "| 300 | 1 | 0.01 |" in md2
+    assert "| snapshot |" in md2 and "| 300 | 1 |" in md2 and "| 0.01 |" in md2
+    assert md2.splitlines()[0].endswith("| lyapunov_monotone | time_ratio_mean | goal_distance_ratio_mean |")
 
 
 def test_format_number():
