@@ -130,10 +130,9 @@ N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 
 #: Leaf parameters of the Franka tree (expert and learner).
 #:
-#: * ``attractor`` (GoalAttractor on ee - goal, m): force ``gain`` 4.5 far from the goal (a terminal
-#:   ee speed of gain / eta = 1.5 m/s were it not for the other RMPs; the start, at rest, sees the
-#:   largest joint accelerations: 0.88 of the limit), ``alpha`` 5 1/m (spring
-#:   gain * alpha / w_u = 11 s^-2 at the goal), ``eta`` 3 1/s damping per unit metric, metric
+#: * ``attractor`` (GoalAttractor on ee - goal, m): force ``gain`` 8 far from the goal (a terminal
+#:   ee speed of gain / eta = 1.6 m/s were it not for the other RMPs), ``alpha`` 5 1/m (spring
+#:   gain * alpha / w_u = 20 s^-2 at the goal), ``eta`` 5 1/s damping per unit metric, metric
 #:   ``w_u`` 2 at the goal to ``w_l`` 1 over ``sigma`` 0.1 m. A large ``w_u`` would make the
 #:   final approach crawl (the acceleration is grad Phi / w).
 #: * ``obstacle`` (CollisionAvoidance on the normalised cylinder distance): metric floor
@@ -141,14 +140,20 @@ N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 #:   ``alpha`` 1e-4, damping ``eta`` 0.5 per unit metric.
 #: * ``joint_limit`` (JointLimit on the distance to each limit, rad): ``epsilon`` 0.02,
 #:   ``alpha`` 1e-5 (acts only within about 0.2 rad of a limit).
-#: * ``damper``: ``gain`` 0.5 (1/s), no metric; ``identity``: root metric ``scale`` 0.1 (keeps
-#:   ``resolve`` well conditioned and the accelerations within the env's limits).
+#: * ``damper``: ``gain`` 0.5 (1/s), no metric; ``identity``: root metric ``scale`` 0.25 (keeps
+#:   ``resolve`` well conditioned and the accelerations mostly within the env's limits).
+#:
+#: Chosen by a sweep on the 110 training-protocol tasks (seed 1000; gain 4.5-8, eta 3-5, sigma,
+#: identity scale, damper, obstacle epsilon/alpha): 95.5 % reach the goal (5 stall with a link
+#: resting on the cylinder's barrier zone, the goal low behind it), none collides; on 5 tasks the
+#: expert's raw acceleration exceeds a joint limit (at most 1.57x, joint 2 early in the reach):
+#: the dataset generator rejects such tasks and draws replacements (recorded in the manifest).
 EXPERT_LEAVES: dict[str, dict[str, float]] = {
-    "attractor": {"gain": 4.5, "alpha": 5.0, "eta": 3.0, "w_u": 2.0, "w_l": 1.0, "sigma": 0.1},
+    "attractor": {"gain": 8.0, "alpha": 5.0, "eta": 5.0, "w_u": 2.0, "w_l": 1.0, "sigma": 0.1},
     "obstacle": {"epsilon": 0.05, "alpha": 1e-4, "eta": 0.5},
     "joint_limit": {"epsilon": 0.02, "alpha": 1e-5, "eta": 0.0},
     "damper": {"gain": 0.5, "metric": 0.0},
-    "identity": {"scale": 0.1},
+    "identity": {"scale": 0.25},
 }
 LEARNER_HIDDEN = (16, 16)
 OBSTACLE_HIDDEN = (8, 8)

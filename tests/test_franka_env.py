@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import functools
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -57,13 +60,19 @@ def _unexpected(records):
     ]
 
 
+@functools.cache
 def _has_gl() -> bool:
+    """Whether MuJoCo can open an offscreen context; probed in a subprocess, because a missing
+    GL backend can crash the process instead of raising."""
+    probe = (
+        "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); "
+        "r = mujoco.Renderer(m, 8, 8); r.close()"
+    )
     try:
-        renderer = mujoco.Renderer(franka_model.get_model(1), 32, 32)
-    except Exception:
+        res = subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
         return False
-    renderer.close()
-    return True
+    return res.returncode == 0
 
 
 def test_gymnasium_check_env(registered):

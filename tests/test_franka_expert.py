@@ -195,13 +195,18 @@ def test_expert_lockstep_rollouts():
 
     tasks = tasks_for_protocol(100, 12, "train") + tasks_for_protocol(101, 8, "test")
     policy = franka_policy("expert", ENV_ID)
-    r = rollout(policy, tasks)
+    # clip mode, to measure how often the raw acceleration leaves the bounds (the dataset
+    # generator rejects those tasks; see policies.franka.EXPERT_LEAVES)
+    r = rollout(policy, tasks, action_bounds="clip")
     n = len(tasks)
+    limits = np.array(panda.ACCELERATION_LIMITS)
+    assert (r["clipped"] > 0).mean() <= 0.1
+    assert np.abs(r["raw_action"]).max(axis=(0, 1)).max() <= 2.0 * limits.max()
+    assert np.all((np.abs(r["raw_action"]) <= limits).all(-1).sum(1) >= r["length"] - 3)
     assert r["q"].shape[0] == n and r["action"].shape[1] + 1 == r["q"].shape[1]
     assert r["success"].mean() >= 0.9
     assert not r["collision"].any()
     assert not r["torque_clipped_any"].any()
-    limits = np.array(panda.ACCELERATION_LIMITS)
     assert np.all(np.abs(r["action"]) <= limits)
     V = r["V"]
     assert np.all((V[:, 1:] - V[:, :-1]) / V[:, :1] <= V_TOLERANCE)
