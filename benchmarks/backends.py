@@ -62,8 +62,11 @@ def _read_files(directory: Path, names: Sequence[str] | None = None) -> dict[str
         return {}
     if names is not None:
         return {n: (directory / n).read_bytes() for n in names if (directory / n).is_file()}
-    return {p.name: p.read_bytes() for p in sorted(directory.iterdir())
-            if p.is_file() and not p.name.startswith(".")}
+    return {
+        p.name: p.read_bytes()
+        for p in sorted(directory.iterdir())
+        if p.is_file() and not p.name.startswith(".")
+    }
 
 
 def _write_order(name: str) -> tuple[int, str]:
@@ -71,8 +74,13 @@ def _write_order(name: str) -> tuple[int, str]:
     return (2 if name == "row.json" else 1 if name.startswith("row") else 0, name)
 
 
-def _cell_task(cell, stage: str, data_files: dict[str, bytes], cell_files: dict[str, bytes],
-               driver_data_dir: str) -> dict[str, Any]:
+def _cell_task(
+    cell,
+    stage: str,
+    data_files: dict[str, bytes],
+    cell_files: dict[str, bytes],
+    driver_data_dir: str,
+) -> dict[str, Any]:
     """Body of one Ray task: run ``cell`` in a temporary directory, return its files as bytes.
 
     Returns:
@@ -106,8 +114,13 @@ def _cell_task(cell, stage: str, data_files: dict[str, bytes], cell_files: dict[
         if row.get("dataset") == local_ds:
             row["dataset"] = driver_ds
             files[name] = (canonical_json(row, indent=2) + "\n").encode("utf-8")
-    return {"ok": error is None, "error": error, "files": files, "host": socket.gethostname(),
-            "seconds": time.perf_counter() - t0}
+    return {
+        "ok": error is None,
+        "error": error,
+        "files": files,
+        "host": socket.gethostname(),
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 def _finished(out: Path, cell, stage: str) -> bool:
@@ -118,11 +131,19 @@ def _finished(out: Path, cell, stage: str) -> bool:
     return (cell_dir(out, cell) / ("policy.pt" if stage == "train" else "row.json")).exists()
 
 
-def run_cells_ray(cells: Sequence, out: str | Path, data_dir: str | Path, stage: str = "all", *,
-                  address: str | None = None, num_cpus_per_task: float = 1,
-                  num_cpus: int | None = None, runtime_env: dict | None = None,
-                  log: Callable[[str], Any] = print,
-                  on_done: Callable[[Any], Any] | None = None) -> list[tuple[Any, str]]:
+def run_cells_ray(
+    cells: Sequence,
+    out: str | Path,
+    data_dir: str | Path,
+    stage: str = "all",
+    *,
+    address: str | None = None,
+    num_cpus_per_task: float = 1,
+    num_cpus: int | None = None,
+    runtime_env: dict | None = None,
+    log: Callable[[str], Any] = print,
+    on_done: Callable[[Any], Any] | None = None,
+) -> list[tuple[Any, str]]:
     """Run benchmark cells as Ray tasks; write their files under ``out/cells``.
 
     Args:
@@ -166,8 +187,10 @@ def run_cells_ray(cells: Sequence, out: str | Path, data_dir: str | Path, stage:
     failures: list[tuple[Any, str]] = []
     try:
         res = ray.cluster_resources()
-        log(f"[ray] {len(todo)} cells on {int(res.get('CPU', 0))} CPUs "
-            f"({len([n for n in ray.nodes() if n.get('Alive')])} nodes)")
+        log(
+            f"[ray] {len(todo)} cells on {int(res.get('CPU', 0))} CPUs "
+            f"({len([n for n in ray.nodes() if n.get('Alive')])} nodes)"
+        )
         task = ray.remote(_cell_task).options(num_cpus=num_cpus_per_task, max_retries=1)
         data_refs: dict[str, Any] = {}
         futs: dict[Any, Any] = {}
@@ -187,7 +210,12 @@ def run_cells_ray(cells: Sequence, out: str | Path, data_dir: str | Path, stage:
                 try:
                     result = ray.get(ref)
                 except Exception:  # the worker died (OOM, node lost): the task could not report
-                    result = {"ok": False, "error": traceback.format_exc(), "files": {}, "host": "?"}
+                    result = {
+                        "ok": False,
+                        "error": traceback.format_exc(),
+                        "files": {},
+                        "host": "?",
+                    }
                 d = cell_dir(out, c)
                 for fname in sorted(result["files"], key=_write_order):
                     atomic_write_bytes(d / fname, result["files"][fname])
@@ -197,11 +225,15 @@ def run_cells_ray(cells: Sequence, out: str | Path, data_dir: str | Path, stage:
                 if on_done is not None:
                     on_done(c)
                 if result["ok"] and on_done is None:
-                    log(f"[ray {n_done}/{total}] {name} done on {result['host']} "
-                        f"({result['seconds']:.0f} s) elapsed {el:.0f} s ETA {eta:.0f} s")
+                    log(
+                        f"[ray {n_done}/{total}] {name} done on {result['host']} "
+                        f"({result['seconds']:.0f} s) elapsed {el:.0f} s ETA {eta:.0f} s"
+                    )
                 elif not result["ok"]:
                     failures.append((c, result["error"]))
-                    log(f"[ray {n_done}/{total}] cell {name} FAILED on {result['host']}:\n{result['error']}")
+                    log(
+                        f"[ray {n_done}/{total}] cell {name} FAILED on {result['host']}:\n{result['error']}"
+                    )
         except BaseException:
             for ref in pending:
                 ray.cancel(ref, force=True)

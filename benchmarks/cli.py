@@ -9,6 +9,10 @@ Subcommands (each a typed dataclass turned into argparse options):
 - ``rmp-bench train`` / ``rmp-bench evaluate``: the two halves of ``run`` for the selected cells.
 - ``rmp-bench leaderboard [--out results]``: prints the aggregated table (mean ± 95 % CI over seeds).
 - ``rmp-bench plot [--out results]``: redraws the plots from the cells' saved rollouts.
+- ``rmp-bench generalize``: the trained Franka cells with 2 and 3 cylinders (no retraining).
+- ``rmp-bench finetune``: PPO from the BC checkpoints (``rmpfusion+ppo``, ``mlp+ppo``) and from
+  scratch (``ppo``) on the env reward; rows land in the same leaderboard.
+- ``rmp-bench data export-minari``: the datasets as Minari datasets.
 """
 
 from __future__ import annotations
@@ -77,6 +81,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--size", choices=("paper", "quick"), default="paper")
     d.add_argument("--split", nargs="+", choices=("train", "test"), default=["train", "test"])
     d.add_argument("--minari-root", default=None, help="export-minari: Minari datasets root")
+    from benchmarks.finetune import add_finetune_arguments
+
+    add_finetune_arguments(
+        sub.add_parser("finetune", help="PPO (SB3) from the BC checkpoints, and from scratch")
+    )
     g = sub.add_parser("generalize", help="evaluate trained Franka cells with 2 and 3 cylinders")
     g.add_argument("--out", default="results")
     g.add_argument("--n-obstacles", nargs="+", type=int, default=[2, 3])
@@ -144,6 +153,13 @@ def main(argv: list[str] | None = None) -> int:
                     except Exception as err:  # report every dataset, then fail
                         print(f"{e} {split}: FAILED {err}")
                         code = 1
+        return code
+    if args.command == "finetune":
+        from benchmarks.finetune import main_finetune
+        from benchmarks.runner import write_results
+
+        code = main_finetune(args)
+        write_results(Path(args.out), plots=False)
         return code
     if args.command == "generalize":
         from benchmarks.generalize import run_generalization

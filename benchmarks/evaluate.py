@@ -27,7 +27,7 @@ from benchmarks.datasets import Dataset
 from benchmarks.leaderboard import wilson_interval
 from benchmarks.train import batch_loss
 
-__all__ = ["LYAPUNOV_RTOL", "evaluate_policy", "lyapunov_stats"]
+__all__ = ["LYAPUNOV_RTOL", "evaluate_policy", "franka_tasks", "lyapunov_stats"]
 
 LYAPUNOV_RTOL = 0.1
 ONLINE_PERIOD_S = 1.0
@@ -140,21 +140,24 @@ def _path_metrics(
     return {"time": time_s, "conf_length": conf, "ee_length": eel, "goal_distance": final}
 
 
+def franka_tasks(episodes: dict[str, np.ndarray]) -> list[dict[str, np.ndarray]]:
+    """Per-episode reset options (``q, qd, goal, obstacles``) of a Franka dataset's episodes."""
+    return [
+        {
+            k: episodes[src][i]
+            for k, src in (("q", "q0"), ("qd", "qd0"), ("goal", "goal"), ("obstacles", "obstacles"))
+        }
+        for i in range(len(episodes["q0"]))
+    ]
+
+
 def _evaluate_franka(
     policy, expert, test: Dataset, expert_rollout: dict | None, max_steps: int = 0
 ) -> tuple[dict, dict]:
     from rmp_envs.franka.rollout import rollout
 
     ep = test.episodes()
-    tasks = [
-        {
-            "q": ep["q0"][i],
-            "qd": ep["qd0"][i],
-            "goal": ep["goal"][i],
-            "obstacles": ep["obstacles"][i],
-        }
-        for i in range(len(ep["q0"]))
-    ]
+    tasks = franka_tasks(ep)
     steps = max_steps or 500
     r = rollout(
         policy, tasks, n_obstacles=ep["obstacles"].shape[1], action_bounds="clip", max_steps=steps

@@ -94,7 +94,11 @@ __all__ = [
 FINETUNE_METHODS = ("rmpfusion", "mlp", "mlp-large", "ppo")
 """Accepted ``methods``: BC methods to fine-tune, or ``ppo`` (from scratch)."""
 
-DEFAULT_TIMESTEPS: dict[str, int] = {"2d1level": 60_000, "2d2level": 60_000, "FrankaObstacle": 10_000}
+DEFAULT_TIMESTEPS: dict[str, int] = {
+    "2d1level": 60_000,
+    "2d2level": 60_000,
+    "FrankaObstacle": 10_000,
+}
 """PPO budget (env steps) per env short name; see the module docstring for the measurements."""
 
 
@@ -186,8 +190,15 @@ def _evaluate_point2d(actor, episodes: dict[str, np.ndarray], record_V: bool) ->
     from rmp_envs import point2d as P
     from rmp_envs.rollout2d import rollout_point2d
 
-    r = rollout_point2d(actor, episodes["goal"], episodes["obstacles"], episodes["q0"], episodes["qd0"],
-                        out_of_bounds_action="clip", record_V=record_V)
+    r = rollout_point2d(
+        actor,
+        episodes["goal"],
+        episodes["obstacles"],
+        episodes["q0"],
+        episodes["qd0"],
+        out_of_bounds_action="clip",
+        record_V=record_V,
+    )
     idx = np.arange(len(r.length))
     q_end = r.q[idx, r.length]
     d0 = P.goal_distance(episodes["q0"], episodes["goal"])
@@ -200,7 +211,9 @@ def _evaluate_point2d(actor, episodes: dict[str, np.ndarray], record_V: bool) ->
     return _summary(ret, r.success, r.collision | r.out_of_bounds, clip, mono, rises)
 
 
-def _evaluate_gym(env_id: str, actor, episodes: dict[str, np.ndarray], record_V: bool) -> dict[str, float]:
+def _evaluate_gym(
+    env_id: str, actor, episodes: dict[str, np.ndarray], record_V: bool
+) -> dict[str, float]:
     """Lockstep rollouts through ``gym.make`` (any env whose ``reset`` takes the task as options)."""
     import gymnasium as gym
 
@@ -210,8 +223,17 @@ def _evaluate_gym(env_id: str, actor, episodes: dict[str, np.ndarray], record_V:
     n = len(episodes["q0"])
     envs = [gym.make(env_id) for _ in range(n)]
     low, high = envs[0].action_space.low, envs[0].action_space.high
-    obs = [e.reset(options={"q": episodes["q0"][i], "qd": episodes["qd0"][i], "goal": episodes["goal"][i],
-                            "obstacles": episodes["obstacles"][i]})[0] for i, e in enumerate(envs)]
+    obs = [
+        e.reset(
+            options={
+                "q": episodes["q0"][i],
+                "qd": episodes["qd0"][i],
+                "goal": episodes["goal"][i],
+                "obstacles": episodes["obstacles"][i],
+            }
+        )[0]
+        for i, e in enumerate(envs)
+    ]
     alive = np.ones(n, bool)
     ret = np.zeros(n)
     success = np.zeros(n, bool)
@@ -228,7 +250,9 @@ def _evaluate_gym(env_id: str, actor, episodes: dict[str, np.ndarray], record_V:
                 if evaluate is not None:
                     out = evaluate(t)
                     a = out.qdd
-                    Vs.append(out.V.double().numpy())  # finished envs keep their terminal obs: V frozen
+                    Vs.append(
+                        out.V.double().numpy()
+                    )  # finished envs keep their terminal obs: V frozen
                 else:
                     a = actor.act(t)
                 a = a.double().numpy()
@@ -241,12 +265,18 @@ def _evaluate_gym(env_id: str, actor, episodes: dict[str, np.ndarray], record_V:
                     ret[i] += rew
                     length[i] += 1
                     success[i] |= bool(info.get("is_success", False))
-                    collision[i] |= bool(info.get("collision", False)) or bool(info.get("out_of_bounds", False))
+                    collision[i] |= bool(info.get("collision", False)) or bool(
+                        info.get("out_of_bounds", False)
+                    )
                     if term or trunc:
                         alive[i] = False
             if evaluate is not None:
                 batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
-                Vs.append(evaluate({k: torch.as_tensor(v, dtype=actor.dtype) for k, v in batch.items()}).V.double().numpy())
+                Vs.append(
+                    evaluate({k: torch.as_tensor(v, dtype=actor.dtype) for k, v in batch.items()})
+                    .V.double()
+                    .numpy()
+                )
     finally:
         for e in envs:
             e.close()
@@ -298,7 +328,9 @@ def _make_callback(model_eval, eval_every: int):
             self.eval_seconds += time.perf_counter() - t0
             r["timesteps"] = int(self.model.num_timesteps)
             log_std = getattr(self.model.policy, "log_std", None)
-            r["log_std_mean"] = float(log_std.detach().mean()) if log_std is not None else float("nan")
+            r["log_std_mean"] = (
+                float(log_std.detach().mean()) if log_std is not None else float("nan")
+            )
             self.curve.append(r)
             self._last = self.model.num_timesteps
 
@@ -354,10 +386,19 @@ def _n_params(model) -> tuple[int, int]:
 
 
 def _save_curve(path: Path, curve: list[dict]) -> None:
-    cols = ["timesteps", "return_mean", "success_rate", "collision_rate", "lyapunov_monotone",
-            "lyapunov_max_increase", "action_clip_rate", "log_std_mean"]
-    lines = [",".join(cols)] + [",".join(repr(r[c]) if isinstance(r[c], float) else str(r[c]) for c in cols)
-                                for r in curve]
+    cols = [
+        "timesteps",
+        "return_mean",
+        "success_rate",
+        "collision_rate",
+        "lyapunov_monotone",
+        "lyapunov_max_increase",
+        "action_clip_rate",
+        "log_std_mean",
+    ]
+    lines = [",".join(cols)] + [
+        ",".join(repr(r[c]) if isinstance(r[c], float) else str(r[c]) for c in cols) for r in curve
+    ]
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
@@ -380,13 +421,26 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     lb_method = leaderboard_method(method)
     d = Path(cfg.out) / "finetune" / f"{short}__{lb_method}__s{seed}"
     budget = cfg.budget(short)
-    hyper = dict(n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs,
-                 learning_rate=cfg.learning_rate, gamma=cfg.gamma, **cfg.ppo_kwargs)
+    hyper = dict(
+        n_steps=cfg.n_steps,
+        batch_size=cfg.batch_size,
+        n_epochs=cfg.n_epochs,
+        learning_rate=cfg.learning_rate,
+        gamma=cfg.gamma,
+        **cfg.ppo_kwargs,
+    )
     bc_ckpt = None if method == "ppo" else find_bc_checkpoint(cfg.bc_dir, short, method, seed)
-    cell_cfg = {"env_id": env_id, "method": lb_method, "seed": seed, "timesteps": budget,
-                "eval_every": cfg.eval_every, "n_eval_episodes": cfg.n_eval_episodes,
-                "log_std_init": cfg.log_std_init, "ppo": hyper,
-                "bc_checkpoint": None if bc_ckpt is None else str(bc_ckpt)}
+    cell_cfg = {
+        "env_id": env_id,
+        "method": lb_method,
+        "seed": seed,
+        "timesteps": budget,
+        "eval_every": cfg.eval_every,
+        "n_eval_episodes": cfg.n_eval_episodes,
+        "log_std_init": cfg.log_std_init,
+        "ppo": hyper,
+        "bc_checkpoint": None if bc_ckpt is None else str(bc_ckpt),
+    }
     if (d / "row.json").exists():
         old = json.loads((d / "config.json").read_text()) if (d / "config.json").exists() else None
         if old is not None and old != json.loads(json.dumps(cell_cfg)):
@@ -401,14 +455,30 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     test_sha = verify_dataset(env_id, "test", cfg.data_dir)
     train_env = gym.make(env_id)
     if method == "ppo":
-        model = PPO("MultiInputPolicy", train_env, seed=seed, verbose=cfg.verbose,
-                    policy_kwargs={"log_std_init": cfg.log_std_init}, **hyper)
+        model = PPO(
+            "MultiInputPolicy",
+            train_env,
+            seed=seed,
+            verbose=cfg.verbose,
+            policy_kwargs={"log_std_init": cfg.log_std_init},
+            **hyper,
+        )
     else:
         from policies.sb3 import RMPActorCriticPolicy
 
-        pk = base_policy_kwargs(bc_ckpt, log_std_init=cfg.log_std_init,
-                                critic_obs_stats=_critic_stats(env_id, cfg.data_dir))
-        model = PPO(RMPActorCriticPolicy, train_env, seed=seed, verbose=cfg.verbose, policy_kwargs=pk, **hyper)
+        pk = base_policy_kwargs(
+            bc_ckpt,
+            log_std_init=cfg.log_std_init,
+            critic_obs_stats=_critic_stats(env_id, cfg.data_dir),
+        )
+        model = PPO(
+            RMPActorCriticPolicy,
+            train_env,
+            seed=seed,
+            verbose=cfg.verbose,
+            policy_kwargs=pk,
+            **hyper,
+        )
     cb = _make_callback(lambda m: evaluate_sb3(m, env_id, episodes), cfg.eval_every)
     t0 = time.perf_counter()
     model.learn(total_timesteps=budget, callback=cb, progress_bar=False)
@@ -427,35 +497,53 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     monos = [r["lyapunov_monotone"] for r in cb.curve]
     has_V = not any(np.isnan(m) for m in monos)
     row: dict[str, Any] = {
-        "env": short, "method": lb_method, "seed": seed, "snapshot": int(model.num_timesteps),
-        "timesteps": int(model.num_timesteps), "n_params": n_actor, "n_params_total": n_total,
-        "success_rate": after["success_rate"], "success_ci_low": sl, "success_ci_high": sh,
-        "collision_rate": after["collision_rate"], "collision_ci_low": cl, "collision_ci_high": ch,
+        "env": short,
+        "method": lb_method,
+        "seed": seed,
+        "snapshot": int(model.num_timesteps),
+        "timesteps": int(model.num_timesteps),
+        "n_params": n_actor,
+        "n_params_total": n_total,
+        "success_rate": after["success_rate"],
+        "success_ci_low": sl,
+        "success_ci_high": sh,
+        "collision_rate": after["collision_rate"],
+        "collision_ci_low": cl,
+        "collision_ci_high": ch,
         "lyapunov_monotone": float(min(monos)) if has_V else None,
         "lyapunov_monotone_final": after["lyapunov_monotone"] if has_V else None,
         "lyapunov_monotone_before": before["lyapunov_monotone"] if has_V else None,
-        "lyapunov_max_increase": float(max(r["lyapunov_max_increase"] for r in cb.curve)) if has_V else None,
+        "lyapunov_max_increase": float(max(r["lyapunov_max_increase"] for r in cb.curve))
+        if has_V
+        else None,
         "action_clip_rate": after["action_clip_rate"],
-        "return_before": before["return_mean"], "return_after": after["return_mean"],
-        "success_before": before["success_rate"], "collision_before": before["collision_rate"],
+        "return_before": before["return_mean"],
+        "return_after": after["return_mean"],
+        "success_before": before["success_rate"],
+        "collision_before": before["collision_rate"],
         "n_evaluations": len(cb.curve),
-        "train_seconds": train_seconds, "eval_seconds": cb.eval_seconds,
+        "train_seconds": train_seconds,
+        "eval_seconds": cb.eval_seconds,
         "steps_per_second": model.num_timesteps / max(train_seconds, 1e-9),
-        "episodes": n, "eval_seeds": f"test split, {n} episodes evenly spread",
+        "episodes": n,
+        "eval_seeds": f"test split, {n} episodes evenly spread",
         "checkpoint_rule": f"last PPO update ({int(model.num_timesteps)} timesteps); "
-                           "lyapunov_monotone = min over all evaluations",
+        "lyapunov_monotone = min over all evaluations",
         "train_iterations": int(model.num_timesteps // (cfg.n_steps * model.n_envs)),
         "bc_checkpoint": "" if bc_ckpt is None else str(bc_ckpt),
-        "dataset": f"{cfg.data_dir}/{short}", "dataset_sha256": f"test:{test_sha}",
+        "dataset": f"{cfg.data_dir}/{short}",
+        "dataset_sha256": f"test:{test_sha}",
         "config_hash": config_hash(cell_cfg),
     }
     row.update({k: v for k, v in provenance().items() if k != "dataset_sha256"})
     validate_row(row, source=d)
     atomic_write_json(d / "row.json", row)  # last: marks the cell finished
-    log(f"[finetune] {d.name}: return {row['return_before']:.3f} -> {row['return_after']:.3f}, "
+    log(
+        f"[finetune] {d.name}: return {row['return_before']:.3f} -> {row['return_after']:.3f}, "
         f"success {row['success_before']:.2f} -> {row['success_rate']:.2f}, collision "
         f"{row['collision_before']:.2f} -> {row['collision_rate']:.2f}, V monotone (min) "
-        f"{row['lyapunov_monotone']}, {row['steps_per_second']:.0f} steps/s")
+        f"{row['lyapunov_monotone']}, {row['steps_per_second']:.0f} steps/s"
+    )
     return row
 
 
@@ -506,12 +594,24 @@ def write_finetune_leaderboard(out: str | Path) -> Path | None:
 def add_finetune_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the :class:`FinetuneConfig` options to ``parser`` (e.g. an ``rmp-bench finetune`` sub-parser)."""
     d = FinetuneConfig()
-    parser.add_argument("--env", dest="envs", nargs="+", default=list(d.envs), help="env ids or short names")
-    parser.add_argument("--method", dest="methods", nargs="+", default=list(d.methods), choices=FINETUNE_METHODS,
-                        help="BC methods to fine-tune and/or ppo (from scratch)")
+    parser.add_argument(
+        "--env", dest="envs", nargs="+", default=list(d.envs), help="env ids or short names"
+    )
+    parser.add_argument(
+        "--method",
+        dest="methods",
+        nargs="+",
+        default=list(d.methods),
+        choices=FINETUNE_METHODS,
+        help="BC methods to fine-tune and/or ppo (from scratch)",
+    )
     parser.add_argument("--seeds", nargs="+", type=int, default=list(d.seeds))
-    parser.add_argument("--timesteps", type=int, default=d.timesteps,
-                        help=f"PPO budget for every env (default per env: {DEFAULT_TIMESTEPS})")
+    parser.add_argument(
+        "--timesteps",
+        type=int,
+        default=d.timesteps,
+        help=f"PPO budget for every env (default per env: {DEFAULT_TIMESTEPS})",
+    )
     for name in ("eval_every", "n_eval_episodes", "n_steps", "batch_size", "n_epochs", "verbose"):
         parser.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(d, name))
     for name in ("learning_rate", "gamma", "log_std_init"):
@@ -534,8 +634,11 @@ def main_finetune(argv: Sequence[str] | argparse.Namespace | None = None) -> int
     if isinstance(argv, argparse.Namespace):
         args = argv
     else:
-        parser = add_finetune_arguments(argparse.ArgumentParser(prog="rmp-bench finetune",
-                                                                description="PPO fine-tuning of the BC policies"))
+        parser = add_finetune_arguments(
+            argparse.ArgumentParser(
+                prog="rmp-bench finetune", description="PPO fine-tuning of the BC policies"
+            )
+        )
         args = parser.parse_args(None if argv is None else list(argv))
     torch.set_num_threads(1)
     try:

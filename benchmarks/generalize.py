@@ -26,6 +26,7 @@ import torch
 
 from benchmarks.evaluate import _path_metrics, _rates, lyapunov_stats
 from benchmarks.io import atomic_write_json
+from benchmarks.leaderboard import PROVENANCE_COLUMNS
 
 __all__ = ["GENERALIZE_OBSTACLES", "load_for_obstacles", "run_generalization"]
 
@@ -147,29 +148,8 @@ def run_generalization(
                 if base["method"] in ("expert", "rmpfusion")
                 else f"{base['method']}[first-obstacle]"
             )
-            row = {
-                k: v
-                for k, v in base.items()
-                if k
-                in (
-                    "seed",
-                    "n_params",
-                    "snapshot",
-                    "train_seconds",
-                    "train_iterations",
-                    "dataset",
-                    "dataset_sha256",
-                    "config_hash",
-                    "package_version",
-                    "git_commit",
-                    "torch_version",
-                    "gymnasium_version",
-                    "mujoco_version",
-                    "numpy_version",
-                    "python_version",
-                    "timestamp",
-                )
-            }
+            keep = ("seed", "n_params", "snapshot", "train_seconds", "train_iterations")
+            row = {k: v for k, v in base.items() if k in keep + PROVENANCE_COLUMNS}
             row.update(
                 env=f"FrankaObstacle[n_obstacles={n}]",
                 method=method,

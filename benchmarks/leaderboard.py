@@ -117,6 +117,9 @@ COLUMNS: tuple[str, ...] = (
 )
 """Ordered CSV schema; extra row keys follow, sorted."""
 
+PROVENANCE_COLUMNS: tuple[str, ...] = COLUMNS[COLUMNS.index("dataset") :]
+"""The provenance part of the schema (dataset, checksums, config hash, versions, timestamp)."""
+
 REQUIRED_KEYS: tuple[str, ...] = ("env", "method", "seed")
 """Keys every row must have (:func:`validate_row`)."""
 

@@ -89,8 +89,9 @@ def _minari_root(root: str | Path | None) -> Iterator[None]:
             os.environ["MINARI_DATASETS_PATH"] = old
 
 
-def _episode_observations(env, a: dict[str, np.ndarray], idx: np.ndarray,
-                          goal: np.ndarray, obstacles: np.ndarray) -> dict[str, np.ndarray]:
+def _episode_observations(
+    env, a: dict[str, np.ndarray], idx: np.ndarray, goal: np.ndarray, obstacles: np.ndarray
+) -> dict[str, np.ndarray]:
     """The env's observations at the samples ``idx`` of one episode, (n, ...) per key."""
     keys = list(env.observation_space.spaces)
     stored = {k: a[k][idx] for k in ("q", "qd", "goal", "obstacles")}
@@ -98,15 +99,21 @@ def _episode_observations(env, a: dict[str, np.ndarray], idx: np.ndarray,
         return {k: np.asarray(stored[k], np.float64) for k in keys}
     obs = []  # keys the dataset lacks: let the env compute them at each recorded state
     for j in idx:
-        o, _ = env.unwrapped.reset(options={"q": a["q"][j], "qd": a["qd"][j], "goal": goal,
-                                            "obstacles": obstacles})
+        o, _ = env.unwrapped.reset(
+            options={"q": a["q"][j], "qd": a["qd"][j], "goal": goal, "obstacles": obstacles}
+        )
         obs.append(o)
     return {k: np.stack([np.asarray(o[k], np.float64) for o in obs]) for k in keys}
 
 
-def export_minari(env_id: str, data_dir: str | Path = "data", split: str = "train",
-                  dataset_id: str | None = None, minari_root: str | Path | None = None,
-                  overwrite: bool = True) -> str:
+def export_minari(
+    env_id: str,
+    data_dir: str | Path = "data",
+    split: str = "train",
+    dataset_id: str | None = None,
+    minari_root: str | Path | None = None,
+    overwrite: bool = True,
+) -> str:
     """Write one of our datasets (verified against its manifest) as a Minari dataset.
 
     Args:
@@ -154,13 +161,20 @@ def export_minari(env_id: str, data_dir: str | Path = "data", split: str = "trai
         success = bool(ep["success"][i]) if "success" in ep else True
         if is_2d:  # the exact terminal state: one env step from the last sample (step L - 1)
             q_end, qd_end = P.step_dynamics(obs["q"][-1], obs["qd"][-1], actions[-1])
-            last = {"q": q_end, "qd": qd_end, "goal": obs["goal"][-1], "obstacles": obs["obstacles"][-1]}
+            last = {
+                "q": q_end,
+                "qd": qd_end,
+                "goal": obs["goal"][-1],
+                "obstacles": obs["obstacles"][-1],
+            }
             success = bool(P.reached_goal(q_end, goal)) if "success" not in ep else success
             last_step, last_time = steps[-1] + 1, (steps[-1] + 1) * P.DT
         else:
             last = {k: v[-1] for k, v in obs.items()}
             last_step, last_time = steps[-1], times[-1]
-        obs = {k: np.concatenate([v, np.asarray(last[k], np.float64)[None]]) for k, v in obs.items()}
+        obs = {
+            k: np.concatenate([v, np.asarray(last[k], np.float64)[None]]) for k, v in obs.items()
+        }
         if "goal_distance" in obs:
             d = obs["goal_distance"][:, 0]
         else:
@@ -171,17 +185,27 @@ def export_minari(env_id: str, data_dir: str | Path = "data", split: str = "trai
         terminations = np.zeros(n, bool)
         truncations = np.zeros(n, bool)
         terminations[-1], truncations[-1] = success, not success
-        buffers.append(EpisodeBuffer(
-            id=i,
-            options={"goal": np.asarray(goal, np.float64), "obstacles": np.asarray(obstacles, np.float64),
-                     "q": np.asarray(ep["q0"][i], np.float64), "qd": np.asarray(ep["qd0"][i], np.float64)},
-            observations=obs, actions=actions, rewards=rewards.astype(np.float64),
-            terminations=terminations, truncations=truncations,
-            infos={"step": np.append(steps, last_step), "time": np.append(times, last_time)},
-        ))
+        buffers.append(
+            EpisodeBuffer(
+                id=i,
+                options={
+                    "goal": np.asarray(goal, np.float64),
+                    "obstacles": np.asarray(obstacles, np.float64),
+                    "q": np.asarray(ep["q0"][i], np.float64),
+                    "qd": np.asarray(ep["qd0"][i], np.float64),
+                },
+                observations=obs,
+                actions=actions,
+                rewards=rewards.astype(np.float64),
+                terminations=terminations,
+                truncations=truncations,
+                infos={"step": np.append(steps, last_step), "time": np.append(times, last_time)},
+            )
+        )
     space = env.action_space
-    action_space = gym.spaces.Box(space.low.astype(np.float64), space.high.astype(np.float64),
-                                  dtype=np.float64)
+    action_space = gym.spaces.Box(
+        space.low.astype(np.float64), space.high.astype(np.float64), dtype=np.float64
+    )
     requirements = [f"rmp-envs>={package_version()}"] if package_version() != "unknown" else []
     if not is_2d:
         requirements.append("mujoco>=3.2")
@@ -216,13 +240,18 @@ def main_export(argv: Sequence[str] | None = None) -> int:
     """``rmp-bench data export-minari``: export the selected datasets; prints one line per dataset."""
     from benchmarks.runner import ENVS
 
-    p = argparse.ArgumentParser(prog="rmp-bench data export-minari",
-                                description="write the expert datasets as Minari datasets")
+    p = argparse.ArgumentParser(
+        prog="rmp-bench data export-minari",
+        description="write the expert datasets as Minari datasets",
+    )
     p.add_argument("--env", dest="envs", nargs="+", default=list(ENVS))
     p.add_argument("--data-dir", default="data")
     p.add_argument("--split", nargs="+", choices=("train", "test"), default=["train", "test"])
-    p.add_argument("--minari-root", default=None,
-                   help="Minari dataset directory (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)")
+    p.add_argument(
+        "--minari-root",
+        default=None,
+        help="Minari dataset directory (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)",
+    )
     args = p.parse_args(argv)
     code = 0
     for e in args.envs:

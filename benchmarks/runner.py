@@ -206,7 +206,7 @@ def _row_base(cell: CellConfig, policy, data_dir: Path) -> dict:
 
 def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> str:
     """Train and/or evaluate one cell; returns its directory. Skips finished work."""
-    from benchmarks.evaluate import evaluate_policy
+    from benchmarks.evaluate import evaluate_policy, franka_tasks
     from policies import make_policy
     from policies.base import BasePolicy
 
@@ -245,15 +245,7 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
     if is_franka and cell.train is not None:
         from rmp_envs.franka.rollout import rollout
 
-        tasks = [
-            {
-                "q": ep["q0"][i],
-                "qd": ep["qd0"][i],
-                "goal": ep["goal"][i],
-                "obstacles": ep["obstacles"][i],
-            }
-            for i in range(len(ep["q0"]))
-        ]
+        tasks = franka_tasks(ep)
         expert_roll = rollout(
             expert,
             tasks,
@@ -399,9 +391,10 @@ def _progress(total: int, unit: str):
 
 
 def write_results(out: Path, log=print, plots: bool = True) -> Path:
+    from benchmarks.finetune import collect_finetune_rows
     from benchmarks.leaderboard import collect_rows, write_leaderboard
 
-    rows = collect_rows(out)
+    rows = collect_rows(out) + collect_finetune_rows(out)
     path = write_leaderboard(rows, out / "leaderboard.csv")
     log(f"[leaderboard] {len(rows)} rows -> {path}")
     if plots:
