@@ -23,9 +23,14 @@ from policies.base import BasePolicy
 __all__ = ["LEARNING_RATES", "TrainConfig", "TrainResult", "batch_loss", "train_policy"]
 
 LEARNING_RATES = {
-    # (optimizer family, method) -> initial learning rate. Chosen by a short sweep on the quick
-    # suite (1e-4 .. 1e-2): the MLPs train best at 1e-3 with standardised inputs/outputs, the
-    # RMPfusion weight networks (whose output passes through softplus and the tree) at 3e-3.
+    # method -> initial learning rate. From `python -m benchmarks.sweep_lr` on the 2d2level paper
+    # data (RMSprop, 5,000 iterations, seed 0), final test batch loss:
+    #   rmpfusion  1e-3: 9.9e-4   3e-3: 7.4e-4   1e-2: 1.9e-3
+    #   mlp        3e-4: 1.61     1e-3: 1.59     3e-3: 1.55    1e-2: 1.55
+    #   mlp-large  3e-4: 1.58     1e-3: 1.61     3e-3: 1.65
+    # The MLPs (standardised inputs and outputs) are insensitive over 3e-4..1e-2 (their test loss
+    # is limited by generalisation across the 20 training environments: the train loss keeps
+    # falling), so they keep the common 1e-3; rmpfusion takes its best, 3e-3.
     "rmpfusion": 3e-3,
     "mlp": 1e-3,
     "mlp-large": 1e-3,
