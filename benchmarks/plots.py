@@ -420,7 +420,10 @@ def _read_cells(out_dir: Path) -> list[dict[str, Any]]:
             data = json.loads((cell / "config.json").read_text(encoding="utf-8"))
             cfg = data if isinstance(data, dict) else {}
         rows = _read_rows(cell)
-        row = rows[-1] if rows else {}
+        # the cell's own row (row.json); rows of evaluation variants such as the multi-obstacle
+        # generalisation (env "FrankaObstacle[n_obstacles=3]") do not rename the cell
+        own = [r for r in rows if "[" not in str(r.get("env", ""))]
+        row = own[-1] if own else (rows[-1] if rows else {})
         parts = cell.name.split("__")
         seed = row.get("seed", cfg.get("seed"))
         if seed is None and len(parts) > 2 and parts[2][1:].isdigit():
@@ -593,7 +596,7 @@ def plot_all(out_dir: str | os.PathLike) -> list[Path]:
                 )
             )
         if env == "FrankaObstacle":
-            rows = [r for c in env_cells for r in c["rows"]]
+            rows = [r for c in env_cells for r in c["rows"] if r.get("env") == env]
             if _ratio_groups(rows) and any(
                 math.isfinite(_f(r.get("time_ratio_mean"))) for r in rows
             ):
