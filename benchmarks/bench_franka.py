@@ -109,7 +109,9 @@ def bench_rollout(n_train: int = 110, n_test: int = 20) -> dict[str, float]:
     tasks = tasks_for_protocol(0, n_train, "train") + tasks_for_protocol(1, n_test, "test")
     policy = franka_policy("expert", "rmp_envs/FrankaObstacle-v0")
     t0 = time.perf_counter()
-    r = rollout(policy, tasks, action_bounds="clip")  # the expert leaves the bounds on a few % of tasks
+    r = rollout(
+        policy, tasks, action_bounds="clip"
+    )  # the expert leaves the bounds on a few % of tasks
     wall = time.perf_counter() - t0
     return {
         "trajectories": len(tasks),

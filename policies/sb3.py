@@ -136,19 +136,31 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
         **kwargs: Any,
     ):
         if kwargs.get("use_sde") or kwargs.get("squash_output"):
-            raise ValueError("RMPActorCriticPolicy supports only the diagonal Gaussian (use_sde=False)")
+            raise ValueError(
+                "RMPActorCriticPolicy supports only the diagonal Gaussian (use_sde=False)"
+            )
         for k in ("net_arch", "features_extractor_class"):
             kwargs.pop(k, None)
         base = _resolve_base(base_policy, base_name, base_env_id, base_config, bc_checkpoint)
         # nn.Module attributes cannot be set before nn.Module.__init__; _build picks these up.
-        object.__setattr__(self, "_pending", (base, tuple(int(h) for h in critic_arch),
-                                              critic_activation, critic_obs_stats))
-        object.__setattr__(self, "_base_kwargs", dict(
-            base_name=base.name, base_env_id=base.env_id, base_config=dict(base.config),
-            bc_checkpoint=None if bc_checkpoint is None else os.fspath(bc_checkpoint),
-            critic_arch=tuple(int(h) for h in critic_arch), critic_activation=critic_activation,
-            critic_obs_stats=None if critic_obs_stats is None else dict(critic_obs_stats),
-        ))
+        object.__setattr__(
+            self,
+            "_pending",
+            (base, tuple(int(h) for h in critic_arch), critic_activation, critic_obs_stats),
+        )
+        object.__setattr__(
+            self,
+            "_base_kwargs",
+            dict(
+                base_name=base.name,
+                base_env_id=base.env_id,
+                base_config=dict(base.config),
+                bc_checkpoint=None if bc_checkpoint is None else os.fspath(bc_checkpoint),
+                critic_arch=tuple(int(h) for h in critic_arch),
+                critic_activation=critic_activation,
+                critic_obs_stats=None if critic_obs_stats is None else dict(critic_obs_stats),
+            ),
+        )
         super().__init__(
             observation_space,
             action_space,
@@ -186,7 +198,9 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
         if self.ortho_init:
             self.critic.apply(lambda m: self.init_weights(m, gain=float(np.sqrt(2))))
             self.value_net.apply(lambda m: self.init_weights(m, gain=1.0))
-        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.optimizer = self.optimizer_class(
+            self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )
 
     def _critic_stats(self, stats) -> tuple[np.ndarray, np.ndarray]:
         from policies.mlp import MLPPolicy
@@ -198,7 +212,7 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
             m, s = self.base.in_mean.double().numpy(), self.base.in_std.double().numpy()
             for k, shape in self.base.obs_dims.items():
                 n = int(np.prod(shape))
-                mlp_stats[k] = (m[i:i + n], s[i:i + n])
+                mlp_stats[k] = (m[i : i + n], s[i : i + n])
                 i += n
         means, stds = [], []
         for k, space in self.observation_space.spaces.items():
@@ -210,14 +224,21 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
             else:
                 m, s = _bound_stats(space)
             if m.shape != (n,) or s.shape != (n,):
-                raise ValueError(f"critic_obs_stats[{k!r}] must have {n} entries, got {m.shape}/{s.shape}")
+                raise ValueError(
+                    f"critic_obs_stats[{k!r}] must have {n} entries, got {m.shape}/{s.shape}"
+                )
             means.append(m)
             stds.append(np.where(s > 1e-8, s, 1.0))
         return np.concatenate(means), np.concatenate(stds)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        for k in ("net_arch", "activation_fn", "features_extractor_class", "features_extractor_kwargs"):
+        for k in (
+            "net_arch",
+            "activation_fn",
+            "features_extractor_class",
+            "features_extractor_kwargs",
+        ):
             data.pop(k, None)
         data.update(self._base_kwargs)
         return data
@@ -267,7 +288,9 @@ def _resolve_base(base_policy, base_name, base_env_id, base_config, bc_checkpoin
         base = base_policy
     elif base_name is not None:
         if base_env_id is None:
-            raise ValueError("RMPActorCriticPolicy: base_name needs base_env_id (the env id for make_policy)")
+            raise ValueError(
+                "RMPActorCriticPolicy: base_name needs base_env_id (the env id for make_policy)"
+            )
         cfg = dict(base_config or {})
         base = make_policy(base_name, base_env_id, **cfg)
         if bc_checkpoint is not None and Path(bc_checkpoint).is_file():
@@ -282,7 +305,9 @@ def _resolve_base(base_policy, base_name, base_env_id, base_config, bc_checkpoin
             "base_name=<registry name> + base_env_id=<env id>, or bc_checkpoint=<policy.pt>"
         )
     if not isinstance(base, BasePolicy):
-        raise TypeError(f"base_policy must be a policies.base.BasePolicy, got {type(base).__name__}")
+        raise TypeError(
+            f"base_policy must be a policies.base.BasePolicy, got {type(base).__name__}"
+        )
     return base
 
 
@@ -291,11 +316,18 @@ def base_policy_kwargs(path: str | os.PathLike, **extra: Any) -> dict[str, Any]:
     payload = torch.load(Path(path), map_location="cpu", weights_only=False)
     if not isinstance(payload, dict) or payload.get("format") != 1:
         raise ValueError(f"{path}: not a policy file written by BasePolicy.save")
-    return {"base_name": payload["name"], "base_env_id": payload["env_id"],
-            "base_config": dict(payload["config"]), "bc_checkpoint": os.fspath(path), **extra}
+    return {
+        "base_name": payload["name"],
+        "base_env_id": payload["env_id"],
+        "base_config": dict(payload["config"]),
+        "bc_checkpoint": os.fspath(path),
+        **extra,
+    }
 
 
-def from_bc_checkpoint(path: str | os.PathLike, env, *, policy_kwargs: dict | None = None, **ppo_kwargs: Any) -> PPO:
+def from_bc_checkpoint(
+    path: str | os.PathLike, env, *, policy_kwargs: dict | None = None, **ppo_kwargs: Any
+) -> PPO:
     """A PPO learner whose actor is the BC checkpoint at ``path``.
 
     Args:
@@ -332,7 +364,9 @@ class SB3ActAdapter:
 
     def act(self, obs: Mapping[str, Tensor]) -> Tensor:
         space = self.policy.observation_space
-        t = {k: torch.as_tensor(np.asarray(obs[k]), device=self.policy.device) for k in space.spaces}
+        t = {
+            k: torch.as_tensor(np.asarray(obs[k]), device=self.policy.device) for k in space.spaces
+        }
         with torch.no_grad():
             return self.policy._predict(t, deterministic=True).float()
 

@@ -11,8 +11,10 @@ import torch
 from benchmarks import runner
 from benchmarks.datasets import generate_dataset
 
-needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
-                               reason='needs the ray extra: pip install "rmp-envs[ray]"')
+needs_ray = pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None,
+    reason='needs the ray extra: pip install "rmp-envs[ray]"',
+)
 
 torch.set_num_threads(1)
 
@@ -40,11 +42,20 @@ def _row(path):
 def test_ray_rows_and_files_equal_local(tmp_path, data_dir):
     import ray
 
-    common = dict(suite="quick", envs=("2d1level",), methods=("expert", "mlp"), seeds=(0,),
-                  data_dir=str(data_dir), plots=False)
+    common = dict(
+        suite="quick",
+        envs=("2d1level",),
+        methods=("expert", "mlp"),
+        seeds=(0,),
+        data_dir=str(data_dir),
+        plots=False,
+    )
     local, remote = tmp_path / "local", tmp_path / "ray"
     assert runner.run_suite(runner.SuiteConfig(**common, out=str(local), workers=1)) == 0
-    assert runner.run_suite(runner.SuiteConfig(**common, out=str(remote), backend="ray", workers=2)) == 0
+    assert (
+        runner.run_suite(runner.SuiteConfig(**common, out=str(remote), backend="ray", workers=2))
+        == 0
+    )
     assert not ray.is_initialized()  # the instance it started is shut down
     a, b = _cells(local), _cells(remote)
     assert list(a) == list(b) and len(a) == 2
@@ -60,8 +71,10 @@ def test_ray_rows_and_files_equal_local(tmp_path, data_dir):
     from benchmarks.leaderboard import read_leaderboard
 
     ra, rb = (read_leaderboard(d / "leaderboard.csv") for d in (local, remote))
-    strip = [{k: v for k, v in r.items() if k not in TIME_FIELDS} for r in ra], \
-            [{k: v for k, v in r.items() if k not in TIME_FIELDS} for r in rb]
+    strip = (
+        [{k: v for k, v in r.items() if k not in TIME_FIELDS} for r in ra],
+        [{k: v for k, v in r.items() if k not in TIME_FIELDS} for r in rb],
+    )
     assert repr(strip[0]) == repr(strip[1])  # repr: NaN == NaN
     assert ra[0]["dataset"] == f"{data_dir}/2d1level"
 

@@ -27,8 +27,12 @@ def test_checkpoint_loads_into_larger_tree(tmp_path, n):
     # the extra cylinders far away: the n-cylinder policy acts like the one-cylinder one
     rng = np.random.default_rng(0)
     q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8]) + rng.uniform(-0.1, 0.1, 7)
-    obs1 = {"q": q, "qd": np.zeros(7), "goal": np.array([0.5, 0.2, 0.3]),
-            "obstacles": np.array([[0.5, -0.3, 0.05, 0.4]])}
+    obs1 = {
+        "q": q,
+        "qd": np.zeros(7),
+        "goal": np.array([0.5, 0.2, 0.3]),
+        "obstacles": np.array([[0.5, -0.3, 0.05, 0.4]]),
+    }
     far = np.array([[5.0, 5.0, 0.05, 0.4]] * (n - 1))
     obsn = {**obs1, "obstacles": np.concatenate([obs1["obstacles"], far])}
     a1 = one.double().evaluate(obs1).qdd

@@ -430,7 +430,9 @@ def test_to_markdown():
     # default metrics, snapshot column appears only with snapshots
     md2 = lb.to_markdown(lb.aggregate([_row(env="FrankaObstacle", snapshot=300, batch_loss=1e-2)]))
     assert "| snapshot |" in md2 and "| 300 | 1 |" in md2 and "| 0.01 |" in md2
-    assert md2.splitlines()[0].endswith("| lyapunov_monotone | time_ratio_mean | goal_distance_ratio_mean |")
+    assert md2.splitlines()[0].endswith(
+        "| lyapunov_monotone | time_ratio_mean | goal_distance_ratio_mean |"
+    )
 
 
 def test_format_number():

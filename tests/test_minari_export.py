@@ -11,8 +11,10 @@ import pytest
 from benchmarks.datasets import generate_dataset, load_dataset
 from benchmarks.minari_export import dataset_id_for, export_minari, import_minari, main_export
 
-needs_minari = pytest.mark.skipif(importlib.util.find_spec("minari") is None,
-                                  reason='needs the minari extra: pip install "rmp-envs[minari]"')
+needs_minari = pytest.mark.skipif(
+    importlib.util.find_spec("minari") is None,
+    reason='needs the minari extra: pip install "rmp-envs[minari]"',
+)
 
 
 @pytest.fixture(scope="module")
@@ -50,8 +52,14 @@ def test_round_trip_episodes_observations_actions_and_env(tmp_path, data_dir, mo
     # replaying episode 0 in the env from its options: same terminal state and return
     e0 = md[0]
     ep = ours.episodes()
-    obs, _ = env.reset(options={"goal": ep["goal"][0], "obstacles": ep["obstacles"][0],
-                                "q": ep["q0"][0], "qd": ep["qd0"][0]})
+    obs, _ = env.reset(
+        options={
+            "goal": ep["goal"][0],
+            "obstacles": ep["obstacles"][0],
+            "q": ep["q0"][0],
+            "qd": ep["qd0"][0],
+        }
+    )
     expert, ret, steps = env.unwrapped.expert(), 0.0, 0
     while True:
         act, _ = expert.predict(obs)
@@ -68,8 +76,19 @@ def test_round_trip_episodes_observations_actions_and_env(tmp_path, data_dir, mo
 @needs_minari
 def test_cli_exports_test_split_and_reports_missing(tmp_path, data_dir, capsys):
     generate_dataset("2d1level", "test", data_dir, size="quick")
-    code = main_export(["--env", "2d1level", "2d2level", "--data-dir", str(data_dir), "--split", "test",
-                        "--minari-root", str(tmp_path)])
+    code = main_export(
+        [
+            "--env",
+            "2d1level",
+            "2d2level",
+            "--data-dir",
+            str(data_dir),
+            "--split",
+            "test",
+            "--minari-root",
+            str(tmp_path),
+        ]
+    )
     out = capsys.readouterr().out
     assert code == 1  # 2d2level has no dataset here
     assert "2d1level test: -> rmp_envs/2d1level/expert-test-v0" in out

@@ -55,7 +55,9 @@ def test_bc_checkpoint_gives_identical_actions(ckpts, name):
     # the Gaussian mean is the policy itself: no extra action layer, only log_std + the critic
     assert model.policy.base.n_params == bc.n_params
     assert not hasattr(model.policy, "action_net")
-    critic = sum(p.numel() for m in (model.policy.critic, model.policy.value_net) for p in m.parameters())
+    critic = sum(
+        p.numel() for m in (model.policy.critic, model.policy.value_net) for p in m.parameters()
+    )
     assert sum(p.numel() for p in model.policy.parameters()) == bc.n_params + critic + 2
     single = env.reset(seed=5)[0]
     a_sb3, _ = model.predict(single, deterministic=True)
@@ -80,8 +82,13 @@ def test_wrapping_in_memory_module_and_errors():
 
     env = gym.make(ENV)
     base = make_policy("expert", ENV)
-    model = PPO(RMPActorCriticPolicy, env, policy_kwargs={"base_policy": base, "log_std_init": -1.0},
-                n_steps=64, batch_size=32)
+    model = PPO(
+        RMPActorCriticPolicy,
+        env,
+        policy_kwargs={"base_policy": base, "log_std_init": -1.0},
+        n_steps=64,
+        batch_size=32,
+    )
     obs = env.reset(seed=1)[0]
     np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], base.predict(obs)[0])
     np.testing.assert_allclose(model.policy.log_std.detach().numpy(), -1.0)
@@ -106,15 +113,24 @@ def test_ppo_learns_records_V_and_round_trips(ckpts, tmp_path):
     from policies.sb3 import from_bc_checkpoint
 
     env = gym.make(ENV)
-    model = from_bc_checkpoint(ckpts["rmpfusion"], env, n_steps=128, batch_size=64, n_epochs=2, seed=0)
+    model = from_bc_checkpoint(
+        ckpts["rmpfusion"], env, n_steps=128, batch_size=64, n_epochs=2, seed=0
+    )
     before = {k: v.detach().clone() for k, v in model.policy.base.state_dict().items()}
     model.learn(256)
     after = model.policy.base.state_dict()
     assert model.num_timesteps == 256
-    assert any(not torch.equal(before[k], after[k]) for k in before), "PPO did not update the RMP weights"
+    assert any(not torch.equal(before[k], after[k]) for k in before), (
+        "PPO did not update the RMP weights"
+    )
     # evaluation rollouts on a few fixed tasks record V (short horizon through rollout_point2d)
     batch = _obs_batch(env, 3)
-    episodes = {"goal": batch["goal"], "obstacles": batch["obstacles"], "q0": batch["q"], "qd0": batch["qd"]}
+    episodes = {
+        "goal": batch["goal"],
+        "obstacles": batch["obstacles"],
+        "q0": batch["q"],
+        "qd0": batch["qd"],
+    }
     r = evaluate_sb3(model, "rmp_envs/2d1level-v0", episodes)
     assert 0.0 <= r["lyapunov_monotone"] <= 1.0 and np.isfinite(r["return_mean"])
     assert model.policy.base.dtype == torch.float32  # restored after the float64 rollout
@@ -129,7 +145,9 @@ def test_ppo_learns_records_V_and_round_trips(ckpts, tmp_path):
     a0, _ = model.predict(batch, deterministic=True)
     a1, _ = loaded.predict(batch, deterministic=True)
     np.testing.assert_array_equal(a0, a1)
-    np.testing.assert_array_equal(loaded.policy.log_std.detach().numpy(), model.policy.log_std.detach().numpy())
+    np.testing.assert_array_equal(
+        loaded.policy.log_std.detach().numpy(), model.policy.log_std.detach().numpy()
+    )
     v0 = model.policy.predict_values(model.policy.obs_to_tensor(batch)[0])
     v1 = loaded.policy.predict_values(loaded.policy.obs_to_tensor(batch)[0])
     torch.testing.assert_close(v0, v1, rtol=0, atol=0)
@@ -141,7 +159,12 @@ def test_finetune_cell_writes_curve_model_row(ckpts, tmp_path, monkeypatch):
     # 3 tasks of 300 steps max keep the evaluation short; the real one uses the test split
     env = gym.make(ENV)
     batch = _obs_batch(env, 3, seed=10)
-    episodes = {"goal": batch["goal"], "obstacles": batch["obstacles"], "q0": batch["q"], "qd0": batch["qd"]}
+    episodes = {
+        "goal": batch["goal"],
+        "obstacles": batch["obstacles"],
+        "q0": batch["q"],
+        "qd0": batch["qd"],
+    }
     monkeypatch.setattr(F, "eval_episodes", lambda env_id, data_dir, n: episodes)
     import benchmarks.datasets as D
 
@@ -151,14 +174,27 @@ def test_finetune_cell_writes_curve_model_row(ckpts, tmp_path, monkeypatch):
     real = R.rollout_point2d
     monkeypatch.setattr(R, "rollout_point2d", lambda *a, **k: real(*a, **{**k, "max_steps": 300}))
     bc_dir = ckpts["rmpfusion"].parents[2]
-    cfg = F.FinetuneConfig(envs=("2d1level",), methods=("rmpfusion", "ppo"), timesteps=256, eval_every=128,
-                           n_steps=128, batch_size=64, n_epochs=2, bc_dir=str(bc_dir), out=str(tmp_path),
-                           data_dir=str(tmp_path / "nodata"))
+    cfg = F.FinetuneConfig(
+        envs=("2d1level",),
+        methods=("rmpfusion", "ppo"),
+        timesteps=256,
+        eval_every=128,
+        n_steps=128,
+        batch_size=64,
+        n_epochs=2,
+        bc_dir=str(bc_dir),
+        out=str(tmp_path),
+        data_dir=str(tmp_path / "nodata"),
+    )
     rows = F.run_finetune(cfg, log=lambda *a: None)
     assert [r["method"] for r in rows] == ["rmpfusion+ppo", "ppo"]
     rmp, ppo = rows
     assert rmp["snapshot"] == rmp["timesteps"] == 256
-    assert 0.0 <= rmp["lyapunov_monotone"] <= min(rmp["lyapunov_monotone_before"], rmp["lyapunov_monotone_final"])
+    assert (
+        0.0
+        <= rmp["lyapunov_monotone"]
+        <= min(rmp["lyapunov_monotone_before"], rmp["lyapunov_monotone_final"])
+    )
     assert ppo["lyapunov_monotone"] is None
     for r in rows:
         assert r["success_ci_low"] <= r["success_rate"] <= r["success_ci_high"]
@@ -182,7 +218,9 @@ def test_finetune_cell_writes_curve_model_row(ckpts, tmp_path, monkeypatch):
 def test_missing_bc_checkpoint_names_the_command(tmp_path):
     from benchmarks.finetune import find_bc_checkpoint
 
-    with pytest.raises(FileNotFoundError, match=r"rmp-bench run --env 2d2level --method mlp --seeds 4"):
+    with pytest.raises(
+        FileNotFoundError, match=r"rmp-bench run --env 2d2level --method mlp --seeds 4"
+    ):
         find_bc_checkpoint(tmp_path, "2d2level", "mlp", 4)
 
 
@@ -191,9 +229,16 @@ def test_main_finetune_parses(monkeypatch):
 
     seen = {}
     monkeypatch.setattr(F, "run_finetune", lambda cfg: seen.setdefault("cfg", cfg) and [])
-    assert F.main_finetune(["--env", "2d2level", "--method", "rmpfusion", "ppo", "--timesteps", "100"]) == 0
+    assert (
+        F.main_finetune(["--env", "2d2level", "--method", "rmpfusion", "ppo", "--timesteps", "100"])
+        == 0
+    )
     cfg = seen["cfg"]
-    assert cfg.envs == ("2d2level",) and cfg.methods == ("rmpfusion", "ppo") and cfg.budget("2d2level") == 100
+    assert (
+        cfg.envs == ("2d2level",)
+        and cfg.methods == ("rmpfusion", "ppo")
+        and cfg.budget("2d2level") == 100
+    )
     assert F.FinetuneConfig().budget("FrankaObstacle") == F.DEFAULT_TIMESTEPS["FrankaObstacle"]
 
 
@@ -203,12 +248,21 @@ def test_gym_and_batched_evaluators_agree():
 
     env = gym.make(ENV)
     batch = _obs_batch(env, 2, seed=20)
-    episodes = {"goal": batch["goal"], "obstacles": batch["obstacles"], "q0": batch["q"], "qd0": batch["qd"]}
+    episodes = {
+        "goal": batch["goal"],
+        "obstacles": batch["obstacles"],
+        "q0": batch["q"],
+        "qd0": batch["qd"],
+    }
     expert = make_policy("expert", ENV).double()
     a = _evaluate_point2d(expert, episodes, record_V=True)
     b = _evaluate_gym(ENV, expert, episodes, record_V=True)
     assert a["success_rate"] == b["success_rate"] == 1.0
     assert a["collision_rate"] == b["collision_rate"] == 0.0
     assert a["lyapunov_monotone"] == b["lyapunov_monotone"] == 1.0
-    np.testing.assert_allclose(a["return_mean"], b["return_mean"], rtol=0, atol=1e-7)  # summed vs telescoped
-    np.testing.assert_allclose(a["lyapunov_max_increase"], b["lyapunov_max_increase"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(
+        a["return_mean"], b["return_mean"], rtol=0, atol=1e-7
+    )  # summed vs telescoped
+    np.testing.assert_allclose(
+        a["lyapunov_max_increase"], b["lyapunov_max_increase"], rtol=0, atol=1e-9
+    )

@@ -148,7 +148,9 @@ def rollout(
         raw[idx, t] = a
         if action_bounds == "clip":
             if not np.isfinite(a).all():
-                raise ValueError(f"policy produced a non-finite action at step {t}: {a[~np.isfinite(a).all(-1)][0]}")
+                raise ValueError(
+                    f"policy produced a non-finite action at step {t}: {a[~np.isfinite(a).all(-1)][0]}"
+                )
             out_of = (np.abs(a) > limits).any(-1)
             n_clipped[idx] += out_of
             a = np.clip(a, -limits, limits)
