@@ -99,6 +99,8 @@ def test_resume_skips_finished_cells_and_redoes_missing(quick_run, monkeypatch):
             "--out",
             str(out),
             "--no-plots",
+            "--workers",
+            "1",  # in-process: the monkeypatched run_cell cannot cross to spawned workers
         ]
     )
     assert code == 0 and ran == ["mlp"]
@@ -129,6 +131,8 @@ def test_failing_cell_is_reported_and_others_finish(tmp_path, monkeypatch):
             "--out",
             str(tmp_path),
             "--no-plots",
+            "--workers",
+            "1",  # in-process: the monkeypatched run_cell cannot cross to spawned workers
         ]
     )
     assert code == 1

@@ -358,11 +358,11 @@ def test_goal_terminates_with_bonus():
 
 def test_out_of_bounds_terminates_and_truncation_from_time_limit():
     env = gym.make("rmp_envs/2d1level-v0")
-    opts = {"goal": [0.0, -4.0], "obstacles": [[0.0, -2.0, 0.5]], "q": [9.9, 0.0], "qd": [5.0, 0.0]}
+    opts = {"goal": [0.0, -4.0], "obstacles": [[0.0, -2.0, 0.5]], "q": [9.99, 0.0], "qd": [5.0, 0.0]}
     env.reset(seed=0, options=opts)
     _, _, terminated, _, info = env.step([0.0, 0.0])
     assert terminated and info["out_of_bounds"] and not info["collision"]
-    # standing still: never terminates, truncated by the registered TimeLimit after 400 steps
+    # standing still: never terminates, truncated by the registered TimeLimit (MAX_EPISODE_STEPS)
     opts = {"goal": [0.0, -4.0], "obstacles": [[0.0, -2.0, 0.5]], "q": [0.0, 3.0], "qd": [0.0, 0.0]}
     env.reset(seed=0, options=opts)
     for t in range(MAX_EPISODE_STEPS):
