@@ -87,6 +87,6 @@ def test_checksum_mismatch_is_refused(quick_dir, tmp_path):
 
 
 def test_committed_paper_datasets_verify():
-    for env in ("2d1level", "2d2level"):
+    for env in ("2d1level", "2d2level", "FrankaObstacle"):
         for split in ("train", "test"):
             verify_dataset(env, split, "data")
