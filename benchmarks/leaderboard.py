@@ -597,7 +597,12 @@ def to_markdown(
         cells = [str(a.get("env", "")), str(a.get("method", ""))]
         if has_snap:
             snap = _plain(a.get("snapshot"))
-            cells.append("" if _is_missing(snap) else format_number(snap, digits))
+            if _is_missing(snap):
+                cells.append("")
+            elif isinstance(snap, float) and snap.is_integer():
+                cells.append(str(int(snap)))  # an iteration count, not a measurement
+            else:
+                cells.append(str(snap) if isinstance(snap, int) else format_number(snap, digits))
         cells.append(str(a.get("n_seeds", "")))
         for m in metrics:
             mean = a.get(f"{m}_mean")
