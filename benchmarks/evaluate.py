@@ -67,16 +67,25 @@ def _rates(success: np.ndarray, collision: np.ndarray) -> dict[str, float]:
     }
 
 
-def _online_loss(expert, obs_at: dict[str, np.ndarray], learner_actions: np.ndarray) -> float:
+def _online_loss(
+    expert, obs_at: dict[str, np.ndarray], learner_actions: np.ndarray
+) -> dict[str, float]:
+    """``online_loss`` (the paper's mean) and ``online_loss_median`` over the 1 s checkpoints.
+
+    The median is reported too because the mean is dominated by the few states where a learner is
+    about to hit an obstacle, where the expert's barrier acceleration diverges (``d^-4``).
+    """
+    if not len(learner_actions):
+        return {"online_loss": float("nan"), "online_loss_median": float("nan")}
     with torch.no_grad():
         ex = expert.double().act(
             {k: torch.as_tensor(v, dtype=torch.float64) for k, v in obs_at.items()}
         )
-    return (
-        float(np.mean((learner_actions - ex.numpy()) ** 2))
-        if len(learner_actions)
-        else float("nan")
-    )
+    per_state = np.mean((learner_actions - ex.numpy()) ** 2, axis=-1)
+    return {
+        "online_loss": float(per_state.mean()),
+        "online_loss_median": float(np.median(per_state)),
+    }
 
 
 def _evaluate_point2d(policy, expert, test: Dataset, max_steps: int = 0) -> tuple[dict, dict]:
@@ -105,7 +114,7 @@ def _evaluate_point2d(policy, expert, test: Dataset, max_steps: int = 0) -> tupl
         "goal": ep["goal"][ii],
         "obstacles": ep["obstacles"][ii],
     }
-    row = {"online_loss": _online_loss(expert, obs_at, r.raw_action[ii, tt])}
+    row = _online_loss(expert, obs_at, r.raw_action[ii, tt])
     row.update(_rates(r.success, r.collision | r.out_of_bounds))
     row["action_clip_rate"] = float(r.clipped.sum() / max(r.length.sum(), 1))
     arrays = {
@@ -175,7 +184,7 @@ def _evaluate_franka(
         "goal": ep["goal"][ii],
         "obstacles": ep["obstacles"][ii],
     }
-    row = {"online_loss": _online_loss(expert, obs_at, r["raw_action"][ii, tt])}
+    row = _online_loss(expert, obs_at, r["raw_action"][ii, tt])
     row.update(_rates(r["success"], r["collision"]))
     row["action_clip_rate"] = float(r["clipped"].sum() / max(r["length"].sum(), 1))
     m = _path_metrics(r["q"], r["ee"], ep["goal"], r["length"], r["time_to_goal"])
