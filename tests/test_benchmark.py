@@ -15,26 +15,18 @@ from benchmarks.leaderboard import COLUMNS, read_leaderboard
 torch.set_num_threads(1)
 
 
+def _quick_run_args(out, *methods: str, in_process: bool = False) -> list[str]:
+    """``rmp-bench run`` on the quick 2d1level suite, seed 0; ``in_process``: one worker, no plots
+    (a monkeypatched ``run_cell`` cannot cross to spawned workers)."""
+    args = ["run", "--suite", "quick", "--env", "2d1level", "--method", *methods, "--seeds", "0"]
+    args += ["--out", str(out)]
+    return args + (["--no-plots", "--workers", "1"] if in_process else [])
+
+
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("results")
-    code = main(
-        [
-            "run",
-            "--suite",
-            "quick",
-            "--env",
-            "2d1level",
-            "--method",
-            "expert",
-            "rmpfusion",
-            "mlp",
-            "--seeds",
-            "0",
-            "--out",
-            str(out),
-        ]
-    )
+    code = main(_quick_run_args(out, "expert", "rmpfusion", "mlp"))
     return out, code
 
 
@@ -83,26 +75,7 @@ def test_resume_skips_finished_cells_and_redoes_missing(quick_run, monkeypatch):
         return real(cell, *a, **k)
 
     monkeypatch.setattr(runner, "run_cell", spy)
-    code = main(
-        [
-            "run",
-            "--suite",
-            "quick",
-            "--env",
-            "2d1level",
-            "--method",
-            "expert",
-            "rmpfusion",
-            "mlp",
-            "--seeds",
-            "0",
-            "--out",
-            str(out),
-            "--no-plots",
-            "--workers",
-            "1",  # in-process: the monkeypatched run_cell cannot cross to spawned workers
-        ]
-    )
+    code = main(_quick_run_args(out, "expert", "rmpfusion", "mlp", in_process=True))
     assert code == 0 and ran == ["mlp"]
     assert (victim / "row.json").exists()
 
@@ -116,25 +89,7 @@ def test_failing_cell_is_reported_and_others_finish(tmp_path, monkeypatch):
         return real(cell, *a, **k)
 
     monkeypatch.setattr(runner, "run_cell", flaky)
-    code = main(
-        [
-            "run",
-            "--suite",
-            "quick",
-            "--env",
-            "2d1level",
-            "--method",
-            "expert",
-            "mlp",
-            "--seeds",
-            "0",
-            "--out",
-            str(tmp_path),
-            "--no-plots",
-            "--workers",
-            "1",  # in-process: the monkeypatched run_cell cannot cross to spawned workers
-        ]
-    )
+    code = main(_quick_run_args(tmp_path, "expert", "mlp", in_process=True))
     assert code == 1
     rows = read_leaderboard(tmp_path / "leaderboard.csv")
     assert [r["method"] for r in rows] == ["expert"]
