@@ -128,23 +128,7 @@ GROUP_KEYS: tuple[str, ...] = ("env", "method", "snapshot")
 """What :func:`aggregate` groups by (seeds are aggregated over)."""
 
 STRING_COLUMNS: frozenset[str] = frozenset(
-    {
-        "env",
-        "method",
-        "checkpoint_rule",
-        "dataset",
-        "dataset_sha256",
-        "config_hash",
-        "package_version",
-        "git_commit",
-        "torch_version",
-        "gymnasium_version",
-        "mujoco_version",
-        "numpy_version",
-        "python_version",
-        "timestamp",
-        "platform",
-    }
+    {"env", "method", "checkpoint_rule", "eval_seeds", "platform", *PROVENANCE_COLUMNS}
 )
 """Columns always read back as text (a hash or version may look like a number: ``"1e51234"``)."""
 

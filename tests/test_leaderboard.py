@@ -11,6 +11,7 @@ import re
 import numpy as np
 import pytest
 
+from benchmarks import io as lb_io
 from benchmarks import leaderboard as lb
 from benchmarks.io import (
     atomic_savez,
@@ -556,3 +557,20 @@ def test_plot_all_from_cells(tmp_path):
         assert p.parent == tmp_path / "plots"
         _assert_png(p)
     assert plots.plot_all(tmp_path / "empty") == []
+
+
+def test_atomic_write_gives_default_permissions(tmp_path):
+    import os
+    import stat
+
+    mask = os.umask(0o022)
+    try:
+        path = lb_io.atomic_write_text(tmp_path / "f.txt", "x")
+    finally:
+        os.umask(mask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644
+
+
+def test_string_columns_cover_provenance():
+    assert set(lb.PROVENANCE_COLUMNS) <= lb.STRING_COLUMNS
+    assert {"env", "method", "checkpoint_rule"} <= lb.STRING_COLUMNS

@@ -358,7 +358,12 @@ def test_goal_terminates_with_bonus():
 
 def test_out_of_bounds_terminates_and_truncation_from_time_limit():
     env = gym.make("rmp_envs/2d1level-v0")
-    opts = {"goal": [0.0, -4.0], "obstacles": [[0.0, -2.0, 0.5]], "q": [9.99, 0.0], "qd": [5.0, 0.0]}
+    opts = {
+        "goal": [0.0, -4.0],
+        "obstacles": [[0.0, -2.0, 0.5]],
+        "q": [9.99, 0.0],
+        "qd": [5.0, 0.0],
+    }
     env.reset(seed=0, options=opts)
     _, _, terminated, _, info = env.step([0.0, 0.0])
     assert terminated and info["out_of_bounds"] and not info["collision"]

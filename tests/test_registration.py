@@ -24,7 +24,7 @@ def test_ids_are_registered_with_string_entry_points():
 def test_horizons_match_the_env_modules():
     for env_id in ("rmp_envs/2d1level-v0", "rmp_envs/2d2level-v0"):
         assert gym.spec(env_id).max_episode_steps == P.MAX_EPISODE_STEPS
-        assert P.MAX_EPISODE_STEPS * P.DT == pytest.approx(40.0)
+        assert pytest.approx(40.0) == P.MAX_EPISODE_STEPS * P.DT
 
 
 @pytest.mark.mujoco
