@@ -35,16 +35,25 @@ N_TASKS = 20
 
 
 def load_for_obstacles(checkpoint: Path, n_obstacles: int):
-    """Load a one-obstacle Franka checkpoint into the tree for ``n_obstacles`` cylinders."""
-    from policies import make_policy
+    """Load a one-obstacle Franka checkpoint into the tree for ``n_obstacles`` cylinders.
 
-    payload = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    cfg = {k: v for k, v in payload["config"].items() if k != "n_obstacles"}
-    policy = make_policy(payload["name"], payload["env_id"], n_obstacles=n_obstacles, **cfg)
-    res = policy.load_state_dict(payload["state_dict"], strict=False)
+    The file is read and validated by :func:`policies.base.read_policy_file`
+    (``torch.load(weights_only=True)``, nothing in it runs) and must fit the one-obstacle policy it
+    names before its weights go into the bigger tree.
+    """
+    from policies import make_policy
+    from policies.base import read_policy_file
+
+    f = read_policy_file(checkpoint)
+    cfg = {k: v for k, v in f.config.items() if k != "n_obstacles"}
+    policy = make_policy(f.name, f.env_id, n_obstacles=n_obstacles, **cfg)
+    f.build()  # the file fits the policy it names (names, shapes, dtypes, action box)
+    f.check_against(policy, strict=False)
+    policy.to(f.dtype)
+    res = policy.load_state_dict(f.state_dict, strict=False)
     if res.unexpected_keys:
         raise ValueError(f"{checkpoint}: unexpected parameters {res.unexpected_keys[:3]}")
-    loaded = {k: v for k, v in payload["state_dict"].items()}
+    loaded = f.state_dict
     own = policy.state_dict()
     for k in res.missing_keys:  # duplicates of shared weights on the new obstacles' edges
         if not any(own[k].data_ptr() == own[j].data_ptr() for j in loaded):

@@ -7,9 +7,20 @@ from dataclasses import dataclass
 
 from policies.base import BasePolicy
 
-__all__ = ["ENV_IDS", "POLICY_NAMES", "canonical_env_id", "make_policy"]
+__all__ = [
+    "ENV_IDS",
+    "POINT2D_ACTION_BOUND",
+    "POLICY_NAMES",
+    "action_bounds",
+    "canonical_env_id",
+    "make_policy",
+]
 
 POLICY_NAMES = ("expert", "rmpfusion", "mlp", "mlp-large")
+
+POINT2D_ACTION_BOUND = 100.0
+"""Per-axis acceleration bound (m/s^2) of the 2-D tasks' action box; the same number as
+``rmp_envs.point2d.ACTION_BOUND`` (policies does not import rmp_envs; a test checks they agree)."""
 
 
 @dataclass(frozen=True)
@@ -18,6 +29,8 @@ class _Task:
     build_rmp: Callable[..., BasePolicy]
     obs_dims: dict[str, tuple[int, ...]]
     action_dim: int
+    action_low: tuple[float, ...]
+    action_high: tuple[float, ...]
 
 
 def _point2d(k: int, env_id: str) -> _Task:
@@ -28,7 +41,9 @@ def _point2d(k: int, env_id: str) -> _Task:
             raise TypeError(f"unexpected arguments {sorted(kw)} for {env_id}")
         return point2d_policy(name, env_id, k, seed=seed)
 
-    return _Task(env_id, build, {"q": (2,), "qd": (2,), "goal": (2,), "obstacles": (k, 3)}, 2)
+    b = POINT2D_ACTION_BOUND
+    obs_dims = {"q": (2,), "qd": (2,), "goal": (2,), "obstacles": (k, 3)}
+    return _Task(env_id, build, obs_dims, 2, (-b, -b), (b, b))
 
 
 def _franka(env_id: str) -> _Task:
@@ -38,8 +53,10 @@ def _franka(env_id: str) -> _Task:
         return franka_policy(name, env_id, seed=seed, n_obstacles=n_obstacles, **kw)
 
     from policies.franka import OBS_DIMS
+    from policies.panda import ACCELERATION_LIMITS
 
-    return _Task(env_id, build, OBS_DIMS, 7)
+    limits = tuple(float(a) for a in ACCELERATION_LIMITS)
+    return _Task(env_id, build, OBS_DIMS, 7, tuple(-a for a in limits), limits)
 
 
 _TASKS: dict[str, Callable[[], _Task]] = {
@@ -59,6 +76,23 @@ def canonical_env_id(env_id: str) -> str:
     if short in _SHORT:
         return _SHORT[short]
     raise ValueError(f"unknown env id {env_id!r}; valid ids: {list(ENV_IDS)}")
+
+
+def action_bounds(env_id: str) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+    """The action box ``(low, high)`` of a task (its env's ``action_space``), from the task spec.
+
+    Args:
+        env_id: A registered id or short name.
+
+    Returns:
+        ``(low, high)`` tuples of length ``action_dim`` (m/s^2 or rad/s^2), or ``None`` for an env
+        id the package does not know (outside code's own tasks).
+    """
+    try:
+        task = _TASKS[canonical_env_id(env_id)]()
+    except ValueError:
+        return None
+    return task.action_low, task.action_high
 
 
 def make_policy(name: str, env_id: str, *, seed: int = 0, **kwargs) -> BasePolicy:

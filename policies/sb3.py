@@ -8,7 +8,8 @@
   its state-independent ``log_std`` is an ``nn.Parameter`` (one per action dimension) initialised
   to ``log_std_init``. The deterministic action (``predict(..., deterministic=True)``) is therefore
   exactly the wrapped policy's action (same float32 numbers; SB3 then clips it to the action space,
-  as it does for every Box action).
+  as it does for every Box action, and so does the wrapped policy's own ``predict``; the raw
+  action is ``base.act``).
 - critic: a small MLP (``critic_arch``, default 64x64 tanh, orthogonal init as SB3) on the
   flattened, standardised observation (every key of the observation space, in its order). The
   standardisation is a fixed buffer: from ``critic_obs_stats`` (e.g. :func:`observation_stats` of
@@ -22,6 +23,9 @@ The preferred way (what :func:`from_bc_checkpoint` does) is by name: ``base_name
 ``PPO.load`` round-trip: load re-creates the module from the registry and SB3's state_dict then
 restores the fine-tuned weights (a moved or deleted ``bc_checkpoint`` is not needed for loading).
 Passing a module as ``base_policy`` also works, but then SB3 pickles the whole module.
+``bc_checkpoint`` files are read with ``torch.load(weights_only=True)`` and validated
+(:func:`policies.base.read_policy_file`); note that ``PPO.load`` itself is SB3's format, whose
+``data`` entry is cloudpickled: load only ``model.zip`` files you trust.
 
 Observations: SB3 hands the policy a dict of batched tensors (the rollout buffer keeps the
 observation space's float64); the actor converts the keys the wrapped policy reads directly to its
@@ -55,7 +59,7 @@ except ImportError as err:  # pragma: no cover - exercised only without the extr
         'install the extra with: pip install "rmp-envs[sb3]"'
     ) from err
 
-from policies.base import BasePolicy
+from policies.base import BasePolicy, check_finite_observation, read_policy_file
 
 __all__ = [
     "RMPActorCriticPolicy",
@@ -247,7 +251,9 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
     def base_obs(self, obs: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """SB3's batched observation tensors -> the wrapped policy's obs dict (its dtype/device)."""
         b = self.base
-        return {k: torch.as_tensor(obs[k], dtype=b.dtype, device=b.device) for k in b.obs_keys}
+        out = {k: torch.as_tensor(obs[k], dtype=b.dtype, device=b.device) for k in b.obs_keys}
+        check_finite_observation(out, f"{b.name} policy for {b.env_id} (SB3 actor)")
+        return out
 
     def mean_actions(self, obs: Mapping[str, Tensor]) -> Tensor:
         """The Gaussian mean ``(B, n)``: the wrapped policy's action (float32)."""
@@ -312,14 +318,21 @@ def _resolve_base(base_policy, base_name, base_env_id, base_config, bc_checkpoin
 
 
 def base_policy_kwargs(path: str | os.PathLike, **extra: Any) -> dict[str, Any]:
-    """``policy_kwargs`` that re-create a BC checkpoint by name (picklable; PPO.save/load-safe)."""
-    payload = torch.load(Path(path), map_location="cpu", weights_only=False)
-    if not isinstance(payload, dict) or payload.get("format") != 1:
-        raise ValueError(f"{path}: not a policy file written by BasePolicy.save")
+    """``policy_kwargs`` that re-create a BC checkpoint by name (picklable; PPO.save/load-safe).
+
+    The file is read and validated by :func:`policies.base.read_policy_file`
+    (``torch.load(weights_only=True)``; nothing in it runs) and must build the policy it names.
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        policies.base.CheckpointError: not a policy file of this package (says what one is).
+    """
+    f = read_policy_file(path)
+    f.build()  # the names, shapes and dtypes must fit the policy the header names
     return {
-        "base_name": payload["name"],
-        "base_env_id": payload["env_id"],
-        "base_config": dict(payload["config"]),
+        "base_name": f.name,
+        "base_env_id": f.env_id,
+        "base_config": dict(f.config),
         "bc_checkpoint": os.fspath(path),
         **extra,
     }

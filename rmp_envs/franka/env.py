@@ -197,6 +197,19 @@ def validate_goal(goal: Any) -> np.ndarray:
     return arr
 
 
+def _check_goal_outside(goal: np.ndarray, obstacles: np.ndarray) -> None:
+    clear = cylinder_clearance(goal[None], np.zeros(1), obstacles)[0]
+    bad = np.flatnonzero(clear <= 0.0)
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(
+            f"goal {goal.tolist()} lies inside obstacle {i} {obstacles[i].tolist()} (rows x, y, "
+            f"radius, height; clearance {clear[i]:.4g} m <= 0): the end effector cannot reach it "
+            "without a collision; move options['goal'] out of the cylinder (sampled goals keep "
+            f"{GOAL_REGION['min_obstacle_clearance']} m) or move the obstacle"
+        )
+
+
 def _validate_joint_vector(value: Any, name: str, within_limits: bool) -> np.ndarray:
     arr = np.array(value, dtype=np.float64)
     if arr.shape != (7,):
@@ -395,7 +408,11 @@ class FrankaObstacleEnv(gym.Env):
     clearance >= 0.03 m, zero velocity, and a goal from :data:`GOAL_REGION` behind the first obstacle.
     ``reset(options=...)`` can fix any of ``q`` (7,), ``qd`` (7,), ``goal`` (3,) and ``obstacles``
     (n_obstacles, 4) to replay a task exactly; the others are sampled (goal and start consistent with
-    the given obstacles). Other keys raise ``ValueError``. Reset restores the whole integration state
+    the given obstacles; a ``None`` value means "sample it"). Fixed values are validated and raise
+    ``ValueError`` saying what is wrong and how to fix it: shapes, finite values, joint limits,
+    obstacle and goal bounds, a goal inside an obstacle, and a start configuration in collision
+    (any MuJoCo contact between the arm and an obstacle or the floor). Other keys raise
+    ``ValueError``. Reset restores the whole integration state
     (``mj_resetData``, then ``qpos``/``qvel``, ``mj_forward``).
 
     ## Episode End
@@ -527,16 +544,26 @@ class FrankaObstacleEnv(gym.Env):
     # ---------------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None):
         super().reset(seed=seed)
-        options = {} if options is None else dict(options)
+        if options is not None and not isinstance(options, Mapping):
+            raise ValueError(
+                f"options must be a dict with keys among {sorted(_OPTION_KEYS)} or None, "
+                f"got {type(options).__name__}"
+            )
+        # a None value means "sample it", as for the 2-D envs
+        options = {} if options is None else {k: v for k, v in options.items() if v is not None}
         unknown = set(options) - _OPTION_KEYS
         if unknown:
             raise ValueError(
-                f"unknown reset option(s) {sorted(unknown)}; valid keys are {sorted(_OPTION_KEYS)}"
+                f"unknown reset option(s) {sorted(unknown, key=str)}; valid keys are "
+                f"{sorted(_OPTION_KEYS)}"
             )
         obstacles = options.get("obstacles", self.fixed_obstacles)
         if obstacles is None:
             obstacles = sample_obstacles(self.np_random, self.n_obstacles, self.layout)
         obstacles = validate_obstacles(obstacles, self.n_obstacles)
+        if "goal" in options:
+            goal = validate_goal(options["goal"])
+            _check_goal_outside(goal, obstacles)
         if "q" in options:
             q = _validate_joint_vector(options["q"], "options['q']", within_limits=True)
         else:
@@ -546,9 +573,7 @@ class FrankaObstacleEnv(gym.Env):
             if "qd" in options
             else np.zeros(7)
         )
-        if "goal" in options:
-            goal = validate_goal(options["goal"])
-        else:
+        if "goal" not in options:
             goal = sample_goal(self.np_random, obstacles, start_q=q)
 
         self.obstacles = obstacles.copy()
@@ -559,9 +584,18 @@ class FrankaObstacleEnv(gym.Env):
         self.data.qpos[self._qpos_adr] = q
         self.data.qvel[self._dof_adr] = qd
         mujoco.mj_forward(self.model, self.data)
+        contacts = self._collision_pairs()
+        if contacts:
+            given = "options['q']" if "q" in options else "the sampled start"
+            raise ValueError(
+                f"the initial configuration ({given}) {np.round(q, 4).tolist()} is in collision: "
+                f"{'; '.join(contacts[:3])}; choose a q whose arm clears every obstacle and the "
+                f"floor (sampled starts keep {START_CLEARANCE} m between the control-point spheres "
+                "and the obstacles), or move the obstacles. Reset again before stepping."
+            )
         self._goal_distance = self._ee_goal_distance()
         obs, clearance = self._obs()
-        info = self._info(clearance, collision=self._in_collision(), clipped=False, ratio=0.0)
+        info = self._info(clearance, collision=False, clipped=False, ratio=0.0)
         return obs, info
 
     def step(self, action):
@@ -629,6 +663,27 @@ class FrankaObstacleEnv(gym.Env):
         geoms = self.data.contact.geom[:ncon]
         robot = self._is_robot_geom[geoms]
         return bool(np.any(robot[:, 0] ^ robot[:, 1]))
+
+    def _collision_pairs(self) -> list[str]:
+        """``"<robot body> touches <obstacle i | the floor>"`` for every robot/world contact."""
+        m, d = self.model, self.data
+        out = []
+        for c in d.contact[: d.ncon]:
+            g0, g1 = int(c.geom[0]), int(c.geom[1])
+            if self._is_robot_geom[g0] == self._is_robot_geom[g1]:
+                continue
+            robot, other = (g0, g1) if self._is_robot_geom[g0] else (g1, g0)
+            name = m.geom(other).name
+            if name.startswith("obstacle"):
+                i = int(name.removeprefix("obstacle"))
+                what = f"obstacle {i} {np.round(self.obstacles[i], 4).tolist()}"
+            else:
+                what = "the floor" if name == "ground" else f"geom {name or other}"
+            out.append(
+                f"{m.body(int(m.geom_bodyid[robot])).name} touches {what} "
+                f"(penetration {max(-float(c.dist), 0.0):.4g} m)"
+            )
+        return out
 
     def _obs(self) -> tuple[dict[str, np.ndarray], float]:
         d = self.data
