@@ -455,7 +455,7 @@ def read_policy_file(path: str | os.PathLike) -> PolicyFile:
         with warnings.catch_warnings():  # e.g. "Detected pickle protocol 4": it is refused anyway
             warnings.simplefilter("ignore")
             payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any failure of the restricted loader means "not ours"
+    except Exception as e:  # any failure of the restricted loader means "not ours"
         raise _not_ours(path, f"the restricted loader refused it: {_load_failure(e)}") from None
     if not isinstance(payload, dict):
         raise _not_ours(path, f"it holds a {type(payload).__name__}, not a dict")
