@@ -421,8 +421,9 @@ def _load_failure(e: Exception) -> str:
         rest = text.split("WeightsUnpickler error:", 1)[1]
         line = next((ln.strip() for ln in rest.splitlines() if ln.strip()), "")
         line = line.split(" Please use `torch.serialization", 1)[0]
-        return f"it needs pickle features beyond tensors and plain containers ({line[:200]})"
-    return f"{type(e).__name__}: {text.strip()[:200] or 'unreadable'} (not a torch.save file?)"
+    else:
+        line = f"{type(e).__name__}: {text.strip()[:200] or 'unreadable'}"
+    return f"it is not a torch.save file of tensors and plain containers ({line[:200]})"
 
 
 def _not_ours(path: Path, why: str) -> CheckpointError:
