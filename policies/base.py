@@ -96,7 +96,8 @@ def check_finite_observation(obs: Mapping[str, Tensor], who: str) -> None:
             value = float(v[idx])
             raise ObservationError(
                 f"{who}: observation[{k!r}] has a non-finite value {value} at index {idx} "
-                f"(shape {tuple(v.shape)}, {bad.shape[0]} non-finite entries in all); "
+                f"(shape {tuple(v.shape)}, {str(v.dtype).removeprefix('torch.')}; "
+                f"{bad.shape[0]} non-finite entries in all); "
                 "every observation entry must be finite (check the env or the code that built the "
                 "observation)"
             )
@@ -157,8 +158,6 @@ class BasePolicy(nn.Module, ABC):
                 f"action bounds need low < high of the same shape, got low={lo.tolist()}, "
                 f"high={hi.tolist()}"
             )
-        lo.setflags(write=False)
-        hi.setflags(write=False)
         self.action_low, self.action_high = lo, hi
 
     @property
@@ -188,11 +187,12 @@ class BasePolicy(nn.Module, ABC):
             )
         q = obs["q"]
         batched = np.ndim(q) == 2
-        out = {}
-        for k in self.obs_keys:
-            v = torch.as_tensor(obs[k], dtype=self.dtype, device=self.device)
-            out[k] = v if batched else v.unsqueeze(0)
+        out = {
+            k: torch.as_tensor(obs[k], dtype=self.dtype, device=self.device) for k in self.obs_keys
+        }
         check_finite_observation(out, f"{self.name} policy for {self.env_id}")
+        if not batched:
+            out = {k: v.unsqueeze(0) for k, v in out.items()}
         return out, batched
 
     @abstractmethod

@@ -100,3 +100,158 @@ def test_untrained_rmpfusion_is_stable(env_id, k):
         mono, rises = lyapunov_stats(r.V, r.length)
         assert mono.all(), rises
         assert not r.collision.any()
+
+
+# --------------------------------------------------------------------------------------------------
+# Action bounds and SB3 predict semantics; clear errors on non-finite observations
+# --------------------------------------------------------------------------------------------------
+
+ALL_ENVS = [*ENVS_2D, pytest.param("rmp_envs/FrankaObstacle-v0", marks=pytest.mark.mujoco)]
+
+
+def _franka_obs(n: int = 3):
+    rng = np.random.default_rng(1)
+    q = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 0.0, 0.785]) + rng.uniform(-0.1, 0.1, (n, 7))
+    return {
+        "q": q,
+        "qd": rng.uniform(-0.5, 0.5, (n, 7)),
+        "goal": np.tile([0.6, 0.1, 0.3], (n, 1)),
+        "obstacles": np.tile([[0.5, 0.0, 0.06, 0.45]], (n, 1, 1)),
+        "ee": np.tile([0.3, 0.0, 0.5], (n, 1)),
+        "goal_distance": np.full((n, 1), 0.4),
+        "obstacle_distance": np.full((n, 1), 0.1),
+    }
+
+
+def _obs_for(env_id: str, n: int = 3):
+    return _franka_obs(n) if "Franka" in env_id else _obs(1 if "1level" in env_id else 2, n=n)
+
+
+@pytest.mark.parametrize("env_id", ALL_ENVS)
+def test_action_bounds_come_from_the_task_spec(env_id):
+    import gymnasium as gym
+
+    from policies.registry import action_bounds
+
+    space = gym.make(env_id).action_space
+    low, high = action_bounds(env_id)
+    np.testing.assert_array_equal(np.float32(low), space.low)
+    np.testing.assert_array_equal(np.float32(high), space.high)
+    for name in POLICY_NAMES:
+        pol = make_policy(name, env_id)
+        assert pol.action_low.dtype == np.float32 and pol.action_high.dtype == np.float32
+        np.testing.assert_array_equal(pol.action_low, space.low)
+        np.testing.assert_array_equal(pol.action_high, space.high)
+    assert action_bounds("somebody/else-v0") is None
+
+
+def test_point2d_bound_matches_the_env_constant():
+    from policies.registry import POINT2D_ACTION_BOUND
+
+    assert POINT2D_ACTION_BOUND == P.ACTION_BOUND
+
+
+@pytest.mark.parametrize("env_id", ENVS_2D)
+def test_expert_predict_clips_act_stays_raw(env_id):
+    """Fast toward the obstacle: the barrier asks for 514 m/s^2; predict gives SB3's clip of it."""
+    k = 1 if "1level" in env_id else 2
+    obs = {
+        "q": np.array([0.0, 1.05]),
+        "qd": np.array([0.0, -5.0]),
+        "goal": np.array([0.0, -3.0]),
+        "obstacles": np.array([[0.0, 0.0, 1.0]] + [[3.0, -3.0, 0.5]] * (k - 1)),
+    }
+    pol = make_policy("expert", env_id)
+    raw = pol.forward(obs).detach().numpy()
+    assert raw[1] > 5 * P.ACTION_BOUND
+    t, _ = pol.as_tensors(obs)
+    np.testing.assert_array_equal(pol.act(t)[0].detach().numpy(), raw)
+    np.testing.assert_array_equal(pol.evaluate(obs).qdd[0].detach().numpy(), raw)
+    a, _ = pol.predict(obs)
+    np.testing.assert_array_equal(a, np.clip(raw.astype(np.float32), -100.0, 100.0))
+    assert a[1] == P.ACTION_BOUND
+    batch = {key: np.stack([v, v]) for key, v in obs.items()}
+    np.testing.assert_array_equal(pol.predict(batch)[0], np.stack([a, a]))
+    np.testing.assert_array_equal(
+        pol.clip_action(pol.forward(batch)).detach().numpy(), np.stack([a, a])
+    )
+
+
+@pytest.mark.parametrize("env_id", ALL_ENVS)
+def test_mlp_predict_clips_to_each_tasks_box(env_id):
+    pol = make_policy("mlp", env_id)
+    with torch.no_grad():
+        pol.out_mean.copy_(
+            10
+            * torch.as_tensor(pol.action_high)
+            * torch.tensor([1.0, -1.0]).repeat(pol.out_mean.numel())[: pol.out_mean.numel()]
+        )
+    obs = _obs_for(env_id)
+    raw = pol.forward(obs).detach().numpy()
+    assert np.all(np.abs(raw) > pol.action_high)  # every entry out of the box
+    a, _ = pol.predict(obs)
+    np.testing.assert_array_equal(
+        a, np.clip(raw.astype(np.float32), pol.action_low, pol.action_high)
+    )
+    np.testing.assert_array_equal(np.abs(a), np.broadcast_to(pol.action_high, a.shape))
+    pol.double()  # the box does not depend on the policy's dtype
+    np.testing.assert_array_equal(pol.predict(obs)[0], a)
+
+
+def test_policy_without_a_known_task_has_no_box():
+    from policies.mlp import MLPPolicy
+
+    pol = MLPPolicy("mlp", "somebody/else-v0", {"q": (2,)}, 2)
+    assert pol.action_low is None
+    with torch.no_grad():
+        pol.out_mean.fill_(1e3)
+    a, _ = pol.predict({"q": np.zeros(2)})
+    assert np.all(a > 900)  # raw: there is no box to clip to
+    pol.set_action_bounds([-1, -2], [1, 2])
+    np.testing.assert_array_equal(pol.predict({"q": np.zeros(2)})[0], [1.0, 2.0])
+    with pytest.raises(ValueError, match=r"action bounds need low < high of the same shape"):
+        pol.set_action_bounds([1, 0], [0, 1])
+
+
+def test_non_finite_observation_names_key_and_index():
+    from policies.base import ObservationError
+
+    pol = make_policy("rmpfusion", "2d2level")
+    obs = _obs(2, n=4)
+    obs["obstacles"][2, 1, 0] = np.nan
+    msg = (
+        "rmpfusion policy for rmp_envs/2d2level-v0: observation['obstacles'] has a non-finite "
+        "value nan at index (2, 1, 0) (shape (4, 2, 3), float32; 1 non-finite entries in all); "
+        "every observation entry must be finite (check the env or the code that built the "
+        "observation)"
+    )
+    for call in (pol.predict, pol.forward, pol.evaluate):
+        with pytest.raises(ObservationError) as info:
+            call(obs)
+        assert str(info.value) == msg
+    single = {k: v[0].copy() for k, v in _obs(2).items()}
+    single["qd"][1] = -np.inf
+    with pytest.raises(
+        ValueError,
+        match=r"observation\['qd'\] has a non-finite value -inf at index \(1,\) \(shape \(2,\), float32;",
+    ):
+        make_policy("expert", "2d2level").predict(single)
+    with pytest.raises(
+        ObservationError, match=r"observation\['q'\] has a non-finite value inf at index \(0, 0\)"
+    ):
+        make_policy("mlp", "2d2level").predict(
+            {**_obs(2, n=2), "q": np.array([[1e300, 0], [0, 0]])}
+        )
+
+
+def test_non_finite_action_is_an_error_not_clipped():
+    pol = make_policy("mlp", "2d1level")
+    with torch.no_grad():
+        pol.out_mean.fill_(float("nan"))
+    with pytest.raises(ValueError) as info:
+        pol.predict(_obs(1, n=3))
+    assert str(info.value) == (
+        "mlp policy for rmp_envs/2d1level-v0 produced a non-finite action (rows [0, 1, 2]) from a "
+        "finite observation; this is a bug of the policy (or its weights), not something predict "
+        "may clip"
+    )
