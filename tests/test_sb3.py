@@ -266,3 +266,78 @@ def test_gym_and_batched_evaluators_agree():
     np.testing.assert_allclose(
         a["lyapunov_max_increase"], b["lyapunov_max_increase"], rtol=0, atol=1e-9
     )
+
+
+# --------------------------------------------------------------------------------------------------
+# SB3 predict semantics with our own policies
+# --------------------------------------------------------------------------------------------------
+
+FRANKA = "rmp_envs/FrankaObstacle-v0"
+# fresh tasks (never used by the protocol); on seed 1009 the expert's raw acceleration reached
+# 1.10x the limit of a joint when this test was written, which made SB3 loops fail before predict
+# clipped. The expert may since stay inside the limits by design; the loop must work either way.
+FRANKA_SEEDS = 1009
+
+
+@pytest.mark.mujoco
+def test_sb3_evaluate_policy_runs_our_franka_expert():
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    vec = DummyVecEnv([lambda: Monitor(gym.make(FRANKA))])
+    expert = vec.envs[0].unwrapped.expert()
+    vec.seed(FRANKA_SEEDS)
+    rewards, lengths = evaluate_policy(
+        expert, vec, n_eval_episodes=3, deterministic=True, return_episode_rewards=True
+    )
+    assert len(rewards) == 3 and np.all(np.isfinite(rewards)) and min(lengths) > 0
+    # the first episode is the plain gymnasium loop with SB3's clip of the raw action
+    env = gym.make(FRANKA)
+    space = env.action_space
+    obs, _ = env.reset(seed=FRANKA_SEEDS)
+    total, steps, done = 0.0, 0, False
+    while not done:
+        raw = expert.forward(obs).detach().numpy()
+        a, _ = expert.predict(obs)
+        np.testing.assert_array_equal(a, np.clip(raw.astype(np.float32), space.low, space.high))
+        obs, r, term, trunc, _ = env.step(a)
+        total, steps, done = total + r, steps + 1, term or trunc
+    assert steps == lengths[0]
+    assert total == pytest.approx(rewards[0], abs=1e-5)
+
+
+def test_sb3_actor_refuses_non_finite_observations(ckpts):
+    from policies.base import ObservationError
+    from policies.sb3 import from_bc_checkpoint
+
+    env = gym.make(ENV)
+    model = from_bc_checkpoint(ckpts["mlp"], env, n_steps=64, batch_size=32, seed=0)
+    obs = env.reset(seed=2)[0]
+    obs["goal"][1] = np.nan
+    with pytest.raises(ObservationError) as info:
+        model.predict(obs, deterministic=True)
+    assert str(info.value).startswith(
+        "mlp policy for rmp_envs/2d1level-v0 (SB3 actor): observation['goal'] has a non-finite "
+        "value nan at index (0, 1) (shape (1, 2), float32; 1 non-finite entries in all)"
+    )
+
+
+def test_wrapped_predict_equals_our_predict_where_clipping_decides():
+    """An action far out of the box: SB3's predict and BasePolicy.predict clip it identically."""
+    from stable_baselines3 import PPO
+
+    from policies.sb3 import RMPActorCriticPolicy
+
+    env = gym.make(ENV)
+    base = make_policy("mlp", ENV, seed=1)
+    with torch.no_grad():
+        base.out_mean.copy_(torch.tensor([500.0, -500.0]))
+    model = PPO(
+        RMPActorCriticPolicy, env, policy_kwargs={"base_policy": base}, n_steps=64, batch_size=32
+    )
+    batch = _obs_batch(env, 4)
+    ours, _ = base.predict(batch)
+    np.testing.assert_array_equal(ours, np.tile([100.0, -100.0], (4, 1)).astype(np.float32))
+    np.testing.assert_array_equal(model.predict(batch, deterministic=True)[0], ours)
+    assert np.abs(base.forward(batch).detach().numpy()).min() > 100
