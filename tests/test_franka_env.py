@@ -304,3 +304,56 @@ def test_render_rgb_array():
     frame = e.render()
     e.close()
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# reset(options=...): a goal inside an obstacle, a start in collision
+# ---------------------------------------------------------------------------------------------
+
+
+def test_goal_inside_an_obstacle_is_refused(env):
+    with pytest.raises(ValueError) as info:
+        env.reset(seed=0, options={"goal": (0.5, 0.0, 0.2)})  # inside the train-layout cylinder
+    assert str(info.value) == (
+        "goal [0.5, 0.0, 0.2] lies inside obstacle 0 [0.5, 0.0, 0.06, 0.45] (rows x, y, radius, "
+        "height; clearance -0.06 m <= 0): the end effector cannot reach it without a collision; "
+        "move options['goal'] out of the cylinder (sampled goals keep 0.08 m) or move the obstacle"
+    )
+    two = FrankaObstacleEnv(n_obstacles=2, layout="test")
+    rows = np.array(franka_env.LAYOUTS["test"][:2])
+    goal = (rows[1, 0], rows[1, 1] + 0.02, 0.1)  # in the second cylinder
+    with pytest.raises(ValueError, match=r"lies inside obstacle 1 \[0.55, -0.25, 0.05, 0.3\]"):
+        two.reset(seed=0, options={"goal": goal})
+    # just above the cylinder top is outside: accepted
+    _, info = two.reset(seed=0, options={"goal": (rows[1, 0], rows[1, 1], rows[1, 3] + 0.05)})
+    assert not info["collision"]
+
+
+def test_start_in_collision_is_refused(env):
+    with pytest.raises(ValueError) as info:
+        env.reset(seed=0, options={"q": panda.HOME_Q, "obstacles": [(0.3, 0.0, 0.1, 0.8)]})
+    msg = str(info.value)
+    assert msg.startswith(
+        "the initial configuration (options['q']) [0.0, -0.7854, 0.0, -2.3562, 0.0, 0.0, 0.7854] "
+        "is in collision: panda0_link5 touches obstacle 0 [0.3, 0.0, 0.1, 0.8] (penetration "
+    ), msg
+    assert msg.endswith(
+        "choose a q whose arm clears every obstacle and the floor (sampled starts keep 0.03 m "
+        "between the control-point spheres and the obstacles), or move the obstacles. Reset "
+        "again before stepping."
+    ), msg
+    assert msg.count("panda0_link6 touches obstacle 0") == 1  # one line per link and obstacle
+    with pytest.raises(ValueError, match=r"panda0_link6 touches the floor \(penetration 0.0167"):
+        env.reset(seed=0, options={"q": (0.0, 1.7, 0.0, -0.5, 0.0, 0.5, 0.0)})
+    # the env is usable again after a valid reset
+    _, info = env.reset(seed=0)
+    assert not info["collision"]
+
+
+def test_none_options_mean_sample(env):
+    a, _ = env.reset(seed=3)
+    b, _ = env.reset(seed=3, options={"q": None, "qd": None, "goal": None, "obstacles": None})
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    with pytest.raises(ValueError, match=r"options must be a dict with keys among \['goal', "):
+        env.reset(options=[("q", panda.HOME_Q)])

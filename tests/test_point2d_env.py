@@ -565,3 +565,44 @@ def test_render2d_primitives():
     )
     row = np.all(img[45] == (0, 0, 255), axis=-1)
     assert row[5:45].all()  # gap-free horizontal segment; off-canvas parts are clipped silently
+
+
+OBS2 = [[-2.0, 0.0, 1.0], [2.0, 0.5, 0.8]]
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (
+            {"goal": [2.0, 0.0], "obstacles": OBS2},
+            "goal [2.0, 0.0] lies inside obstacle 1 [2.0, 0.5, 0.8] (clearance -0.3 m <= 0); "
+            "move the goal or the obstacle",
+        ),
+        (
+            {"goal": [2.0, 1.3], "obstacles": OBS2},  # on the surface counts as inside
+            "goal [2.0, 1.3] lies inside obstacle 1 [2.0, 0.5, 0.8] (clearance 0 m <= 0); "
+            "move the goal or the obstacle",
+        ),
+        (
+            {"q": [-2.5, 0.0], "goal": [0.0, 3.0], "obstacles": OBS2},
+            "initial position q [-2.5, 0.0] lies inside obstacle 0 [-2.0, 0.0, 1.0] (clearance "
+            "-0.5 m <= 0); choose a q outside every obstacle",
+        ),
+    ],
+)
+def test_2d2level_goal_or_start_inside_an_obstacle(options, message):
+    env = Point2D2LevelEnv()
+    with pytest.raises(ValueError) as info:
+        env.reset(seed=0, options=options)
+    assert str(info.value) == message
+
+
+def test_2d2level_option_goal_checked_against_constructor_obstacles():
+    env = Point2D2LevelEnv(obstacles=OBS2)
+    with pytest.raises(ValueError, match=r"^goal \[-2.0, 0.5\] lies inside obstacle 0 "):
+        env.reset(seed=0, options={"goal": [-2.0, 0.5]})
+    # sampled parts never put the goal or the start inside an obstacle
+    for seed in range(20):
+        obs, info = env.reset(seed=seed, options={"goal": [0.0, 4.0]})
+        assert np.min(p2.clearances(obs["goal"], obs["obstacles"])) >= p2.GOAL_CLEARANCE
+        assert info["min_clearance"] >= p2.START_CLEARANCE

@@ -667,7 +667,7 @@ class FrankaObstacleEnv(gym.Env):
     def _collision_pairs(self) -> list[str]:
         """``"<robot body> touches <obstacle i | the floor>"`` for every robot/world contact."""
         m, d = self.model, self.data
-        out = []
+        deepest: dict[tuple[str, str], float] = {}
         for c in d.contact[: d.ncon]:
             g0, g1 = int(c.geom[0]), int(c.geom[1])
             if self._is_robot_geom[g0] == self._is_robot_geom[g1]:
@@ -679,11 +679,9 @@ class FrankaObstacleEnv(gym.Env):
                 what = f"obstacle {i} {np.round(self.obstacles[i], 4).tolist()}"
             else:
                 what = "the floor" if name == "ground" else f"geom {name or other}"
-            out.append(
-                f"{m.body(int(m.geom_bodyid[robot])).name} touches {what} "
-                f"(penetration {max(-float(c.dist), 0.0):.4g} m)"
-            )
-        return out
+            key = (m.body(int(m.geom_bodyid[robot])).name, what)
+            deepest[key] = max(deepest.get(key, 0.0), -float(c.dist))
+        return [f"{b} touches {w} (penetration {p:.4g} m)" for (b, w), p in deepest.items()]
 
     def _obs(self) -> tuple[dict[str, np.ndarray], float]:
         d = self.data
