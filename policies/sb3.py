@@ -189,6 +189,17 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
                 f"env's observation space {list(self.observation_space.spaces)} does not have"
             )
         n_act = int(np.prod(self.action_space.shape))
+        if base.action_low is not None and not (
+            np.array_equal(base.action_low, np.asarray(self.action_space.low, np.float32).ravel())
+            and np.array_equal(
+                base.action_high, np.asarray(self.action_space.high, np.float32).ravel()
+            )
+        ):
+            raise ValueError(
+                f"{base.name} policy for {base.env_id} has the action box "
+                f"low={base.action_low.tolist()}, high={base.action_high.tolist()}, but the env's "
+                f"action space is {self.action_space}; wrap the policy for the env it was built for"
+            )
         mean, std = self._critic_stats(stats)
         self.register_buffer("critic_in_mean", torch.as_tensor(mean, dtype=torch.float32))
         self.register_buffer("critic_in_std", torch.as_tensor(std, dtype=torch.float32))

@@ -341,3 +341,19 @@ def test_wrapped_predict_equals_our_predict_where_clipping_decides():
     np.testing.assert_array_equal(ours, np.tile([100.0, -100.0], (4, 1)).astype(np.float32))
     np.testing.assert_array_equal(model.predict(batch, deterministic=True)[0], ours)
     assert np.abs(base.forward(batch).detach().numpy()).min() > 100
+
+
+def test_wrapping_a_policy_of_another_task_is_refused():
+    from stable_baselines3 import PPO
+
+    from policies.sb3 import RMPActorCriticPolicy
+
+    franka = make_policy("expert", "FrankaObstacle")  # reads q, qd, goal, obstacles like 2-D
+    with pytest.raises(ValueError) as info:
+        PPO(RMPActorCriticPolicy, gym.make(ENV), policy_kwargs={"base_policy": franka}, n_steps=64)
+    assert str(info.value) == (
+        "expert policy for rmp_envs/FrankaObstacle-v0 has the action box low=[-15.0, -7.5, -10.0, "
+        "-12.5, -15.0, -20.0, -20.0], high=[15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0], but the "
+        "env's action space is Box(-100.0, 100.0, (2,), float32); wrap the policy for the env it "
+        "was built for"
+    )

@@ -644,7 +644,8 @@ class FrankaObstacleEnv(gym.Env):
             raise ValueError(
                 f"action out of bounds at joints {bad.tolist()}: {arr[bad].tolist()} rad/s^2; "
                 f"the bounds are +-{list(panda.ACCELERATION_LIMITS)} (env.action_space); "
-                "clip the action with np.clip(action, env.action_space.low, env.action_space.high)"
+                "clip the action with np.clip(action, env.action_space.low, env.action_space.high) "
+                "(a package policy's predict() returns it clipped so, as stable-baselines3 does)"
             )
         return arr
 
