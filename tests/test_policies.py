@@ -255,3 +255,19 @@ def test_non_finite_action_is_an_error_not_clipped():
         "finite observation; this is a bug of the policy (or its weights), not something predict "
         "may clip"
     )
+
+
+def test_finite_check_overflowing_sum_is_not_an_error():
+    """The fast path sums each key; finite values whose sum overflows are checked exactly."""
+    from policies.base import ObservationError, check_finite_observation
+
+    big = {"q": torch.tensor([3e38, 3e38]), "qd": torch.zeros(2, dtype=torch.float64)}
+    assert not torch.isfinite(big["q"].sum())
+    check_finite_observation(big, "p")  # no error
+    with pytest.raises(
+        ObservationError,
+        match=r"^p: observation\['qd'\] has a non-finite value nan at index \(1,\)",
+    ):
+        check_finite_observation({**big, "qd": torch.tensor([0.0, float("nan")])}, "p")
+    with pytest.raises(ObservationError, match=r"value inf at index \(0,\)"):
+        check_finite_observation({"a": torch.tensor([float("inf"), -float("inf")])}, "p")
