@@ -391,9 +391,14 @@ class PolicyFile:
             for k, v in self.state_dict.items()
             if k in own and tuple(v.shape) != tuple(own[k].shape)
         ]
+        bad += [
+            f"{k}: file {v.dtype} vs policy {own[k].dtype}"
+            for k, v in self.state_dict.items()
+            if k in own and _dtype_kind_differs(v, own[k])
+        ]
         if bad:
             raise self.error(
-                f"tensor shapes do not match the {self.name!r} policy for {self.env_id}: "
+                f"tensor shapes/dtypes do not match the {self.name!r} policy for {self.env_id}: "
                 f"{bad[:5]}; the file was written for a different policy size: retrain it"
             )
         if self.action_low is not None and policy.action_low is not None:
@@ -435,6 +440,13 @@ def _load_failure(e: Exception) -> str:
     else:
         line = f"{type(e).__name__}: {text.strip()[:200] or 'unreadable'}"
     return f"it is not a torch.save file of tensors and plain containers ({line[:200]})"
+
+
+def _dtype_kind_differs(a: Tensor, b: Tensor) -> bool:
+    """Floating vs not, or two different non-floating dtypes (floats are cast to one dtype)."""
+    if a.is_floating_point() or b.is_floating_point():
+        return a.is_floating_point() != b.is_floating_point()
+    return a.dtype != b.dtype
 
 
 def _not_ours(path: Path, why: str) -> CheckpointError:

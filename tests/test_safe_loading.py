@@ -342,7 +342,7 @@ def test_tensor_mismatches_are_named(tmp_path):
     with pytest.raises(CheckpointError) as info:
         BasePolicy.load(_write(tmp_path / "a.pt", state_dict=wrong))
     assert str(info.value) == (
-        f"{tmp_path / 'a.pt'}: tensor shapes do not match the 'mlp' policy for "
+        f"{tmp_path / 'a.pt'}: tensor shapes/dtypes do not match the 'mlp' policy for "
         f"rmp_envs/2d1level-v0: ['action_net.weight: file (3, {sd['action_net.weight'].shape[1]})"
         " vs policy (2, " + f"{sd['action_net.weight'].shape[1]})']; the file was written for a "
         "different policy size: retrain it"
@@ -357,6 +357,11 @@ def test_tensor_mismatches_are_named(tmp_path):
         "unexpected ['extra'] (10 expected); the file was written by a different version of the "
         "policy: retrain it (rmp-bench run regenerates missing cells)"
     )
+    ints = dict(sd)
+    ints["out_std"] = torch.ones(2, dtype=torch.int64)
+    with pytest.raises(CheckpointError) as info:
+        BasePolicy.load(_write(tmp_path / "e.pt", state_dict=ints))
+    assert "['out_std: file torch.int64 vs policy torch.float32']" in str(info.value)
     broken = dict(sd)
     broken["out_mean"] = torch.tensor([0.0, float("nan")])
     with pytest.raises(CheckpointError) as info:
