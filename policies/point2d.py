@@ -15,6 +15,14 @@ attractor is emphasised near the goal and each obstacle near its surface. The le
 (``rmpfusion``) has the same tree and leaves with every weight an :class:`~policies.rmp.MLPWeight`
 of the parent configuration and the static task parameters, plus distances computed from the
 parent configuration inside the tree.
+
+The K obstacle leaves are built as ONE stacked group (:mod:`policies.rmp.groups`): template node
+``"obstacle"`` (``out.nodes["obstacle"].x`` is ``(B, K, 1)``, ``out.node("obstacle", k)`` copy k),
+group map ``PerCopyMap(SphereDistanceMap)`` on the per-copy ``center``/``radius``, the expert's K
+weights as one :class:`ObstacleProximityGroupWeight`, the learner's K MLP weights as one
+:class:`~policies.rmp.StackedMLPWeight`. ``build_tree(..., grouped=False)`` /
+``point2d_policy(..., grouped=False)`` build the unrolled tree (nodes ``"obstacle{k}"``), the
+reference of the tests; both have the same functions and parameter values.
 """
 
 from __future__ import annotations
@@ -26,11 +34,14 @@ from policies.rmp import (
     CollisionAvoidance,
     Features,
     GoalAttractor,
+    GroupWeight,
     IdentityMap,
     MLPWeight,
     Node,
+    PerCopyMap,
     RMPTree,
     SphereDistanceMap,
+    StackedMLPWeight,
     TranslationMap,
     Weight,
 )
@@ -38,7 +49,9 @@ from policies.rmp_policy import RMPPolicy
 
 __all__ = [
     "GoalProximityWeight",
+    "ObstacleProximityGroupWeight",
     "ObstacleProximityWeight",
+    "build_tree",
     "obs_adapter",
     "point2d_policy",
 ]
@@ -81,6 +94,40 @@ class ObstacleProximityWeight(Weight):
         d = n - aux[self.radius_key]
         g = torch.exp(-d / self.length)
         return self.base + self.amp * g, (-self.amp / self.length) * (g / n)[:, None] * e
+
+
+class ObstacleProximityGroupWeight(GroupWeight):
+    """:class:`ObstacleProximityWeight` for N obstacles at once (a stacked group's weight):
+    ``w_k = base_k + amp * exp(-d_k / length)`` with ``d_k = |x - c_k| - r_k`` from the per-copy
+    entries ``center (B, N, 2)`` and ``radius (B, N)``; ``(B, N)`` and ``(B, N, 2)``."""
+
+    def __init__(
+        self,
+        base,
+        amp: float,
+        length: float,
+        center_key: str = "center",
+        radius_key: str = "radius",
+    ):
+        super().__init__()
+        b = torch.as_tensor(base, dtype=torch.float64).reshape(-1)
+        self.n = b.numel()
+        self.register_buffer("base", b, persistent=False)
+        self.amp, self.length = amp, length
+        self.center_key, self.radius_key = center_key, radius_key
+        self.aux_keys = (center_key, radius_key)
+        self._base: dict = {}
+
+    def value_and_grad(self, x, aux):
+        key = (x.dtype, x.device)
+        base = self._base.get(key)
+        if base is None or base.device != x.device:
+            base = self._base[key] = self.base.to(x)
+        e = x.unsqueeze(1) - aux[self.center_key]  # (B, N, 2)
+        n = e.norm(dim=-1)
+        g = torch.exp((n - aux[self.radius_key]) * (-1.0 / self.length))
+        w = base + self.amp * g
+        return w, ((-self.amp / self.length) * g / n).unsqueeze(-1) * e
 
 
 def _obstacle_keys(k: int) -> tuple[str, str]:
@@ -129,26 +176,45 @@ def _expert_weights(num_obstacles: int) -> dict[str, Weight]:
     return w
 
 
-def build_tree(num_obstacles: int, weights: dict[str, Weight]) -> RMPTree:
-    """The 2-D tree: depth 1 for one obstacle, depth 2 (all-obstacle node) for two or more."""
+def build_tree(num_obstacles: int, weights: dict[str, Weight], *, grouped: bool = True) -> RMPTree:
+    """The 2-D tree: depth 1 for one obstacle, depth 2 (all-obstacle node) for two or more.
+
+    Args:
+        num_obstacles: Number of obstacles ``K``.
+        weights: Edge weights by child name: ``"attractor"``, ``"obstacles"`` (K >= 2) and
+            ``"obstacle{k}"`` (one per obstacle), or, for ``grouped=True``, ``"obstacle"`` (a
+            :class:`~policies.rmp.GroupWeight` of the K copies; stacked from the per-obstacle
+            weights when those are given instead).
+        grouped: Build the K obstacle leaves as ONE stacked group (node ``"obstacle"``, recorded
+            as ``(B, K, ...)``; the default) or unrolled as K edges ``"obstacle{k}"`` (the
+            reference the tests compare against).
+    """
     root = Node("root", 2)
     root.add(
         Node("attractor", 2, GoalAttractor(2, **ATTRACTOR)),
         TranslationMap(2, "goal"),
         weight=weights["attractor"],
     )
-    if num_obstacles == 1:
-        c, r = _obstacle_keys(0)
-        root.add(
-            Node("obstacle0", 1, CollisionAvoidance()),
-            SphereDistanceMap(2, center_key=c, radius_key=r),
-            weight=weights["obstacle0"],
+    parent = root
+    if num_obstacles > 1:
+        parent = root.add(Node("obstacles", 2), IdentityMap(2), weight=weights["obstacles"])
+    if grouped:
+        w = weights.get("obstacle")
+        if w is None:
+            w = _stack_weights([weights[f"obstacle{k}"] for k in range(num_obstacles)])
+        keys = [_obstacle_keys(k) for k in range(num_obstacles)]
+        parent.add_group(
+            Node("obstacle", 1, CollisionAvoidance()),
+            PerCopyMap(
+                SphereDistanceMap(2, center_key="center", radius_key="radius"), num_obstacles
+            ),
+            weight=w,
+            per_copy_aux={"center": [c for c, _ in keys], "radius": [r for _, r in keys]},
         )
     else:
-        allobs = root.add(Node("obstacles", 2), IdentityMap(2), weight=weights["obstacles"])
         for k in range(num_obstacles):
             c, r = _obstacle_keys(k)
-            allobs.add(
+            parent.add(
                 Node(f"obstacle{k}", 1, CollisionAvoidance()),
                 SphereDistanceMap(2, center_key=c, radius_key=r),
                 weight=weights[f"obstacle{k}"],
@@ -156,8 +222,25 @@ def build_tree(num_obstacles: int, weights: dict[str, Weight]) -> RMPTree:
     return RMPTree(root, aux_spec(num_obstacles))
 
 
-def point2d_policy(name: str, env_id: str, num_obstacles: int, seed: int = 0) -> RMPPolicy:
-    """The expert (``name="expert"``) or RMPfusion learner (``"rmpfusion"``) of a 2-D task."""
+def _stack_weights(ws: list[Weight]) -> GroupWeight:
+    """The per-obstacle weights of the unrolled tree as one group weight (same functions)."""
+    if all(isinstance(w, MLPWeight) for w in ws):
+        return StackedMLPWeight.from_weights(ws)
+    if all(isinstance(w, ObstacleProximityWeight) for w in ws):
+        amp, length = {w.amp for w in ws}, {w.length for w in ws}
+        if len(amp) == 1 and len(length) == 1:
+            return ObstacleProximityGroupWeight([w.base for w in ws], amp.pop(), length.pop())
+    raise TypeError("no stacked form for these obstacle weights; pass weights['obstacle']")
+
+
+def point2d_policy(
+    name: str, env_id: str, num_obstacles: int, seed: int = 0, *, grouped: bool = True
+) -> RMPPolicy:
+    """The expert (``name="expert"``) or RMPfusion learner (``"rmpfusion"``) of a 2-D task.
+
+    ``grouped=False`` builds the unrolled reference tree (same functions and parameter values,
+    other parameter names).
+    """
     if name == "expert":
         weights = _expert_weights(num_obstacles)
         config = {}
@@ -168,7 +251,7 @@ def point2d_policy(name: str, env_id: str, num_obstacles: int, seed: int = 0) ->
         weights = {k: _learner_weight(num_obstacles, g) for k in keys}
         config = {"seed": seed}
     return RMPPolicy(
-        build_tree(num_obstacles, weights),
+        build_tree(num_obstacles, weights, grouped=grouped),
         obs_adapter,
         name=name,
         env_id=env_id,

@@ -3,7 +3,14 @@
 Batch-first torch throughout; see :mod:`policies.rmp.algebra` for the equations.
 """
 
-from policies.rmp.algebra import NaturalRMP, PullbackTerm, pullback, pushforward, resolve
+from policies.rmp.algebra import (
+    NaturalRMP,
+    PullbackTerm,
+    pullback,
+    pullback_group,
+    pushforward,
+    resolve,
+)
 from policies.rmp.errors import (
     AuxKeyError,
     GainError,
@@ -13,6 +20,21 @@ from policies.rmp.errors import (
     TreeStructureError,
     UnknownAuxError,
     WeightTypeError,
+)
+from policies.rmp.groups import (
+    ConstantGroupWeight,
+    CopyMaps,
+    CopyWeights,
+    Group,
+    GroupMap,
+    GroupWeight,
+    PerCopyMap,
+    SharedWeight,
+    StackedMLPWeight,
+    as_group_weight,
+    expand_rows,
+    split_rows,
+    stacked_mlp,
 )
 from policies.rmp.leaves import (
     CollisionAvoidance,
@@ -49,7 +71,10 @@ __all__ = [
     "AutodiffMap",
     "AuxKeyError",
     "CollisionAvoidance",
+    "ConstantGroupWeight",
     "ConstantWeight",
+    "CopyMaps",
+    "CopyWeights",
     "Damper",
     "Edge",
     "Features",
@@ -58,6 +83,9 @@ __all__ = [
     "GDSLeaf",
     "GainError",
     "GoalAttractor",
+    "Group",
+    "GroupMap",
+    "GroupWeight",
     "IdentityMap",
     "IdentityMetric",
     "JointLimit",
@@ -69,20 +97,28 @@ __all__ = [
     "NaturalRMP",
     "Node",
     "NodeOutput",
+    "PerCopyMap",
     "PullbackTerm",
     "RMPError",
     "RMPOutput",
     "RMPTree",
     "ShapeError",
+    "SharedWeight",
     "SphereDistanceMap",
+    "StackedMLPWeight",
     "TaskMap",
     "TranslationMap",
     "TreeStructureError",
     "UnknownAuxError",
     "Weight",
     "WeightTypeError",
+    "as_group_weight",
     "as_weight",
+    "expand_rows",
     "pullback",
+    "pullback_group",
     "pushforward",
     "resolve",
+    "split_rows",
+    "stacked_mlp",
 ]

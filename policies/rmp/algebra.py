@@ -24,7 +24,15 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
-__all__ = ["NaturalRMP", "PullbackTerm", "pullback", "pushforward", "resolve"]
+__all__ = [
+    "NaturalRMP",
+    "PullbackTerm",
+    "add_rmps",
+    "pullback",
+    "pullback_group",
+    "pushforward",
+    "resolve",
+]
 
 
 @dataclass(frozen=True)
@@ -299,3 +307,96 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
         a = a.clone()
         a[bad] = _mv(torch.linalg.pinv(M[bad]), f[bad])
     return a
+
+
+def pullback_group(
+    rmp: NaturalRMP,
+    J: Tensor,
+    Jdot_xdot: Tensor,
+    yd: Tensor,
+    xd: Tensor,
+    w: Tensor | None = None,
+    grad_w: Tensor | None = None,
+) -> NaturalRMP:
+    """pullback* of a stacked group of N children in one contraction over N.
+
+    The same sums as :func:`pullback` over the N copies (``h`` included), with the copies'
+    RMPs evaluated on ``B*N`` rows (``row = b * N + i``).
+
+    Args:
+        rmp: The copies' RMP on the rows: ``f (B*N, m)``, ``M, G, B (B*N, m, m)``,
+            ``L, V, Phi (B*N,)``.
+        J: Jacobians ``(B, N, m, n)``.
+        Jdot_xdot: Curvature terms ``(B, N, m)``.
+        yd: The copies' velocities ``J xdot``, ``(B, N, m)``.
+        xd: The parent velocity ``(B, n)``.
+        w: Weights ``(B, N)``; ``None`` is the constant 1.
+        grad_w: Weight gradients with respect to the parent configuration ``(B, N, n)``;
+            ``None`` is zero.
+
+    Returns:
+        The group's contribution to the parent's :class:`NaturalRMP` (to be added to the other
+        children's).
+    """
+    Bsz, N, m, n = J.shape
+    same_g = rmp.G is rmp.M
+    same_b = rmp.B is rmp.G
+    f = rmp.f.view(Bsz, N, m)
+    L, V, Phi = rmp.L.view(Bsz, N), rmp.V.view(Bsz, N), rmp.Phi.view(Bsz, N)
+    if m == 1:
+        # 1-D copies: scalars per copy, J_i = j_i^T
+        Ms = rmp.M.view(Bsz, N)
+        Gs = Ms if same_g else rmp.G.view(Bsz, N)
+        Bs = Gs if same_b else rmp.B.view(Bsz, N)
+        a = f[..., 0] if getattr(Jdot_xdot, _ZERO, False) else f[..., 0] - Ms * Jdot_xdot[..., 0]
+        if w is not None:
+            a = w * a
+            wM = w * Ms
+            wG = wM if same_g else w * Gs
+            wB = wG if same_b else w * Bs
+        else:
+            wM, wG, wB = Ms, Gs, Bs
+        if grad_w is not None:
+            s = (grad_w * xd.unsqueeze(1)).sum(-1)  # xd . grad w_i, (B, N)
+            a = a - s * Gs * yd[..., 0]
+        j = J.view(Bsz, N, n)
+        jT = j.transpose(1, 2)  # (B, n, N)
+        fp = (jT @ a.unsqueeze(-1)).squeeze(-1)
+        Mp = jT @ (wM.unsqueeze(-1) * j)
+        Gp = Mp if wG is wM else jT @ (wG.unsqueeze(-1) * j)
+        Bp = Gp if wB is wG else (Mp if wB is wM else jT @ (wB.unsqueeze(-1) * j))
+    else:
+        M = rmp.M.view(Bsz, N, m, m)
+        G = M if same_g else rmp.G.view(Bsz, N, m, m)
+        Bd = G if same_b else rmp.B.view(Bsz, N, m, m)
+        a = f if getattr(Jdot_xdot, _ZERO, False) else f - (M @ Jdot_xdot.unsqueeze(-1))[..., 0]
+        if w is not None:
+            a = w.unsqueeze(-1) * a
+            w4 = w.view(Bsz, N, 1, 1)
+            wM = w4 * M
+            wG = wM if same_g else w4 * G
+            wB = wG if same_b else w4 * Bd
+        else:
+            wM, wG, wB = M, G, Bd
+        if grad_w is not None:
+            s = (grad_w * xd.unsqueeze(1)).sum(-1)
+            a = a - s.unsqueeze(-1) * (G @ yd.unsqueeze(-1))[..., 0]
+        J2 = J.reshape(Bsz, N * m, n)
+        J2T = J2.transpose(1, 2)  # (B, n, N*m)
+        fp = (J2T @ a.reshape(Bsz, N * m, 1)).squeeze(-1)
+        Mp = J2T @ (wM @ J).reshape(Bsz, N * m, n)
+        Gp = Mp if wG is wM else J2T @ (wG @ J).reshape(Bsz, N * m, n)
+        Bp = Gp if wB is wG else J2T @ (wB @ J).reshape(Bsz, N * m, n)
+    if grad_w is not None:
+        fp = fp + (grad_w * L.unsqueeze(-1)).sum(1)
+    if w is not None:
+        L, V, Phi = w * L, w * V, w * Phi
+    return NaturalRMP(f=fp, M=Mp, G=Gp, B=Bp, L=L.sum(1), V=V.sum(1), Phi=Phi.sum(1))
+
+
+def add_rmps(a: NaturalRMP, b: NaturalRMP) -> NaturalRMP:
+    """The sum of two children's pulled-back contributions (``G is M`` kept where both have it)."""
+    M = a.M + b.M
+    G = M if (a.G is a.M and b.G is b.M) else a.G + b.G
+    Bm = G if (a.B is a.G and b.B is b.G) else a.B + b.B
+    return NaturalRMP(f=a.f + b.f, M=M, G=G, B=Bm, L=a.L + b.L, V=a.V + b.V, Phi=a.Phi + b.Phi)

@@ -16,18 +16,28 @@ and shapes. Errors name the node and the fix.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 from torch import Tensor, nn
 
-from policies.rmp.algebra import NaturalRMP, PullbackTerm, pullback, pushforward, resolve
+from policies.rmp.algebra import (
+    NaturalRMP,
+    PullbackTerm,
+    add_rmps,
+    pullback,
+    pullback_group,
+    pushforward,
+    resolve,
+)
 from policies.rmp.errors import (
     MissingAuxError,
     ShapeError,
     TreeStructureError,
     UnknownAuxError,
 )
+from policies.rmp.groups import Group, GroupMap, as_group_weight
 from policies.rmp.leaves import Leaf
 from policies.rmp.maps import TaskMap
 from policies.rmp.weights import Weight, as_weight
@@ -67,6 +77,7 @@ class Node:
             )
         self.name, self.dim, self.leaf = name, dim, leaf
         self.edges: list[Edge] = []
+        self.groups: list[Group] = []
 
     def add(self, child: Node, task_map: TaskMap, weight=None) -> Node:
         """Attach ``child`` through ``task_map`` with an optional weight; returns ``child``.
@@ -100,17 +111,81 @@ class Node:
         self.edges.append(Edge(child, task_map, w))
         return child
 
+    def add_group(
+        self,
+        child: Node,
+        group_map: GroupMap,
+        *,
+        weight=None,
+        per_copy_aux: Mapping | None = None,
+    ) -> Node:
+        """Attach ``group_map.n`` copies of the subtree ``child`` as ONE stacked group; returns
+        ``child`` (the template: add its own edges and groups to it).
+
+        See :mod:`policies.rmp.groups` for the semantics (row layout ``b * N + i``, per-copy
+        auxiliary entries, recorded nodes).
+
+        Args:
+            child: The copy template.
+            group_map: A :class:`~policies.rmp.GroupMap` from this node's space to the N copies.
+            weight: ``None`` (constant 1), a number, a :class:`~policies.rmp.GroupWeight`, a
+                :class:`~policies.rmp.Weight` or callable (one core shared by the copies, on the
+                rows) or a sequence of N weights.
+            per_copy_aux: Local key -> source: a parent aux key of a stacked ``(B, N, ...)``
+                value, a sequence of N parent aux keys (each ``(B, ...)``) or an ``(N, ...)``
+                constant tensor.
+        """
+        if self.leaf is not None:
+            raise TreeStructureError(
+                f"node {self.name!r} is a leaf node; put its RMP on a child with IdentityMap instead"
+            )
+        if not isinstance(group_map, GroupMap):
+            raise TreeStructureError(
+                f"group {self.name!r} -> {child.name!r}: group_map must be a GroupMap (e.g. "
+                f"PerCopyMap(task_map, n)), got {type(group_map).__name__}"
+            )
+        n = group_map.n
+        edge = f"group {self.name!r} -> {child.name!r}"
+        if group_map.in_dim is not None and group_map.in_dim != self.dim:
+            raise ShapeError(
+                f"{edge}: {group_map!r} takes dim {group_map.in_dim} but node {self.name!r} has "
+                f"dim {self.dim}"
+            )
+        if group_map.out_dim is not None and group_map.out_dim != child.dim:
+            raise ShapeError(
+                f"{edge}: {group_map!r} gives dim {group_map.out_dim} but node {child.name!r} has "
+                f"dim {child.dim}"
+            )
+        w = as_group_weight(weight, n)
+        if w is not None:
+            if w.n != n:
+                raise ShapeError(f"{edge}: the weight has {w.n} copies but the map has {n}")
+            if w.in_dim is not None and w.in_dim != self.dim:
+                raise ShapeError(
+                    f"{edge}: the weight takes dim {w.in_dim} but node {self.name!r} has dim "
+                    f"{self.dim}"
+                )
+        per_copy = dict(per_copy_aux or {})
+        for comp in (group_map, w):
+            if comp is not None and getattr(comp, "per_copy_keys", None) is None:
+                comp.per_copy_keys = frozenset(per_copy)
+        self.groups.append(Group(child, group_map, n, w, per_copy))
+        return child
+
     def walk(self):
-        """Yield ``(parent_or_None, edge_or_None, node)`` depth first."""
+        """Yield ``(parent_or_None, edge_or_group_or_None, node)`` depth first (a group's
+        template once)."""
         stack = [(None, None, self)]
         while stack:
             parent, edge, node = stack.pop()
             yield parent, edge, node
+            stack.extend((node, g, g.child) for g in reversed(node.groups))
             stack.extend((node, e, e.child) for e in reversed(node.edges))
 
     def __repr__(self) -> str:
         return (
-            f"Node({self.name!r}, dim={self.dim}, leaf={self.leaf!r}, children={len(self.edges)})"
+            f"Node({self.name!r}, dim={self.dim}, leaf={self.leaf!r}, children={len(self.edges)}, "
+            f"groups={[g.n for g in self.groups]})"
         )
 
 
@@ -119,7 +194,8 @@ class NodeOutput:
     """A node's state and RMP, recorded by ``evaluate(..., nodes=True)``.
 
     Attributes: ``x, xd`` ``(B, m)``, ``f`` ``(B, m)``, ``M, G, B`` ``(B, m, m)``, ``L, V, Phi``
-    ``(B,)``.
+    ``(B,)``. A node inside stacked groups has the group axes after the batch axis:
+    ``x (B, N, m)``, ``M (B, N, m, m)``, ``L (B, N)`` (nested: ``(B, N, K, ...)``).
     """
 
     x: Tensor
@@ -159,6 +235,55 @@ class RMPOutput:
     Phi: Tensor
     nodes: dict[str, NodeOutput] | None = None
 
+    def node(self, name: str, *index: int) -> NodeOutput:
+        """One node's output; for a node inside groups, one copy: ``out.node("obstacle", 1)`` or
+        ``out.node("obstacle[1]")`` (nested: ``out.node("cp_obstacle", 3, 0)`` or
+        ``"cp_obstacle[3,0]"``), fields ``(B, ...)``."""
+        if self.nodes is None:
+            raise KeyError("no node outputs recorded; evaluate with nodes=True")
+        mt = re.fullmatch(r"(.+)\[(\d+(?:\s*,\s*\d+)*)\]", name)
+        if mt and mt.group(1) in self.nodes:
+            name = mt.group(1)
+            index = tuple(int(i) for i in mt.group(2).split(",")) + tuple(index)
+        if name not in self.nodes:
+            raise KeyError(f"no node {name!r}; recorded nodes: {sorted(self.nodes)}")
+        rec = self.nodes[name]
+        if not index:
+            return rec
+        sel = (slice(None), *index)
+        return NodeOutput(**{fl.name: getattr(rec, fl.name)[sel] for fl in fields(rec)})
+
+
+def _stack_record(rec: NodeOutput, B: int, N: int) -> NodeOutput:
+    """Rows ``(B*N, ...)`` -> ``(B, N, ...)`` for every field."""
+    return NodeOutput(
+        **{
+            fl.name: getattr(rec, fl.name).reshape(B, N, *getattr(rec, fl.name).shape[1:])
+            for fl in fields(rec)
+        }
+    )
+
+
+def _component_keys(node: Node) -> list[str]:
+    """Aux keys read by the components of ``node``'s subtree, in the subtree's own scope."""
+    keys: list[str] = []
+    if node.leaf is not None:
+        keys += list(getattr(node.leaf, "aux_keys", ()))
+    for e in node.edges:
+        keys += list(getattr(e.task_map, "aux_keys", ()))
+        if e.weight is not None:
+            keys += list(e.weight.aux_keys)
+        keys += _component_keys(e.child)
+    for g in node.groups:
+        local = set(g.per_copy_aux)
+        inner = list(g.group_map.aux_keys)
+        if g.weight is not None:
+            inner += list(g.weight.aux_keys)
+        inner += _component_keys(g.child)
+        keys += [k for k in inner if k not in local]
+        keys += list(g.source_keys())
+    return list(dict.fromkeys(keys))
+
 
 class RMPTree(nn.Module):
     """An RMP-tree* as a torch module (its learnable weights are its parameters).
@@ -175,31 +300,53 @@ class RMPTree(nn.Module):
         self.aux_spec = {k: tuple(v) for k, v in (aux_spec or {}).items()}
         self.weights = nn.ModuleDict()
         names: set[str] = set()
-        for parent, edge, node in root.walk():
-            if node.name in names:
-                raise TreeStructureError(
-                    f"node name {node.name!r} is used twice; names must be unique"
-                )
-            names.add(node.name)
-            if node.leaf is None and not node.edges:
-                raise TreeStructureError(
-                    f"node {node.name!r} has neither a leaf RMP nor children; give it one or remove it"
-                )
-            parts = [] if node.leaf is None else [("leaf", node.leaf)]
-            if edge is not None:
-                parts.append(("task map", edge.task_map))
-                if edge.weight is not None:
-                    parts.append(("weight", edge.weight))
-                    key = f"{parent.name}->{node.name}".replace(".", "_")
-                    self.weights[key] = edge.weight
-            for what, comp in parts:
-                for k in getattr(comp, "aux_keys", ()):
-                    if k not in self.aux_spec:
-                        raise MissingAuxError(
-                            f"node {node.name!r}: its {what} reads aux key {k!r}, which the tree does "
-                            f"not declare; add it to aux_spec (declared: {sorted(self.aux_spec)})"
-                        )
+        self._check(root, None, None, set(self.aux_spec), dict(self.aux_spec), names)
         self.node_names = tuple(names)
+
+    def _check(self, node, parent, edge, available: set[str], shapes: dict, names: set[str]):
+        """Validate ``node``'s subtree (names, aux keys, structure) and register its weights."""
+        if node.name in names:
+            raise TreeStructureError(f"node name {node.name!r} is used twice; names must be unique")
+        names.add(node.name)
+        if node.leaf is None and not node.edges and not node.groups:
+            raise TreeStructureError(
+                f"node {node.name!r} has neither a leaf RMP nor children; give it one or remove it"
+            )
+        parts = [] if node.leaf is None else [("leaf", node.leaf)]
+        if isinstance(edge, Edge):
+            parts.append(("task map", edge.task_map))
+            if edge.weight is not None:
+                parts.append(("weight", edge.weight))
+                self.weights[f"{parent.name}->{node.name}".replace(".", "_")] = edge.weight
+        for what, comp in parts:
+            for k in getattr(comp, "aux_keys", ()):
+                if k not in available:
+                    raise MissingAuxError(
+                        f"node {node.name!r}: its {what} reads aux key {k!r}, which the tree does "
+                        f"not declare; add it to aux_spec (declared: {sorted(available)})"
+                    )
+        for e in node.edges:
+            self._check(e.child, node, e, available, shapes, names)
+        for g in node.groups:
+            owner = f"group {node.name!r} -> {g.child.name!r}"
+            g.check_sources(owner, available, shapes)
+            local = set(g.per_copy_aux)
+            scope = available | local
+            for what, comp in (("group map", g.group_map), ("group weight", g.weight)):
+                for k in getattr(comp, "aux_keys", ()) if comp is not None else ():
+                    if k not in scope:
+                        raise MissingAuxError(
+                            f"{owner}: its {what} reads aux key {k!r}, which is neither declared "
+                            f"nor a per-copy entry of the group (available: {sorted(scope)})"
+                        )
+            if g.weight is not None:
+                self.weights[f"{node.name}->{g.child.name}[{g.n}]".replace(".", "_")] = g.weight
+            inner = _component_keys(g.child)
+            g.shared_keys = tuple(k for k in inner if k not in local and k in available)
+            sub_shapes = {k: shapes.get(k) for k in g.shared_keys}
+            for k in local:
+                sub_shapes[k] = None
+            self._check(g.child, node, g, scope, sub_shapes, names)
 
     @property
     def dim(self) -> int:
@@ -231,19 +378,46 @@ class RMPTree(nn.Module):
         if node.leaf is not None:
             out = node.leaf.evaluate(x, xd, aux)
         else:
-            terms = []
-            for e in node.edges:
-                y, yd, J, Jdxd = pushforward(e.task_map, x, xd, aux)
-                child = self._eval(e.child, y, yd, aux, record)
-                if e.weight is None:
-                    terms.append(PullbackTerm(child, J, Jdxd))
-                else:
-                    w, gw = e.weight.value_and_grad(x, aux)
-                    terms.append(PullbackTerm(child, J, Jdxd, w, gw))
-            out = pullback(terms, xd)
+            out = None
+            if node.edges:
+                terms = []
+                for e in node.edges:
+                    y, yd, J, Jdxd = pushforward(e.task_map, x, xd, aux)
+                    child = self._eval(e.child, y, yd, aux, record)
+                    if e.weight is None:
+                        terms.append(PullbackTerm(child, J, Jdxd))
+                    else:
+                        w, gw = e.weight.value_and_grad(x, aux)
+                        terms.append(PullbackTerm(child, J, Jdxd, w, gw))
+                out = pullback(terms, xd)
+            for g in node.groups:
+                part = self._eval_group(g, x, xd, aux, record)
+                out = part if out is None else add_rmps(out, part)
         if record is not None:
             record[node.name] = NodeOutput(x=x, xd=xd, **out.as_dict())
         return out
+
+    def _eval_group(self, g: Group, x: Tensor, xd: Tensor, aux, record) -> NaturalRMP:
+        """One stacked group: map, evaluate the copy subtree once on ``B*N`` rows, pull back."""
+        Bsz, N = x.shape[0], g.n
+        stacked = g.stacked_aux(x, aux)
+        y, J, Jdxd = g.group_map(x, xd, stacked)
+        m = y.shape[-1]
+        if m == 1:
+            yd = (J[:, :, 0] * xd.unsqueeze(1)).sum(-1, keepdim=True)
+        else:
+            yd = (J @ xd.view(Bsz, 1, -1, 1)).squeeze(-1)
+        sub = {} if record is not None else None
+        child = self._eval(
+            g.child, y.reshape(Bsz * N, m), yd.reshape(Bsz * N, m), g.row_aux(stacked), sub
+        )
+        if sub:
+            for name, rec in sub.items():
+                record[name] = _stack_record(rec, Bsz, N)
+        if g.weight is None:
+            return pullback_group(child, J, Jdxd, yd, xd)
+        w, gw = g.weight.value_and_grad(x, stacked)
+        return pullback_group(child, J, Jdxd, yd, xd, w, gw)
 
     def forward(
         self, q: Tensor, qd: Tensor, aux: Mapping[str, Tensor] | None = None, *, nodes: bool = False
