@@ -116,16 +116,12 @@ class ObstacleProximityGroupWeight(GroupWeight):
         self.amp, self.length = amp, length
         self.center_key, self.radius_key = center_key, radius_key
         self.aux_keys = (center_key, radius_key)
-        self._base: dict = {}
 
     def value_and_grad(self, x, aux):
-        key = (x.dtype, x.device)
-        base = self._base.get(key)
-        if base is None or base.device != x.device:
-            base = self._base[key] = self.base.to(x)
+        base = self.base.to(x)  # a no-op once the policy has the input's dtype (.double())
         e = x.unsqueeze(1) - aux[self.center_key]  # (B, N, 2)
         n = e.norm(dim=-1)
-        g = torch.exp((n - aux[self.radius_key]) * (-1.0 / self.length))
+        g = torch.exp(-(n - aux[self.radius_key]) / self.length)
         w = base + self.amp * g
         return w, ((-self.amp / self.length) * g / n).unsqueeze(-1) * e
 

@@ -537,7 +537,9 @@ class Group:
                 key = (x.dtype, x.device)
                 c = self._consts.get(key)
                 if c is None:
-                    c = self._consts[key] = src.to(dtype=x.dtype, device=x.device)
+                    # a plain tensor even when first built under inference_mode
+                    with torch.inference_mode(False):
+                        c = self._consts[key] = src.to(dtype=x.dtype, device=x.device)
                 out[k] = c.expand(B, *c.shape)
             else:
                 out[k] = torch.stack([aux[s] for s in src], 1)
