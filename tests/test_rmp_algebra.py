@@ -50,8 +50,17 @@ def test_resolve_nonsymmetric_invertible(n):
 def test_resolve_singular_falls_back_to_pinv(n):
     g = _gen(11 + n)
     B = 6
-    # rank-deficient PSD (numerically singular, not exactly) and an exactly singular matrix
+    # rank-deficient PSD (numerically singular, not exactly) and an exactly singular matrix;
+    # non-zero singular values in [0.1, 1] relative (the n >= 3 fallback is iterated Tikhonov,
+    # equal to pinv up to (mu / s^2)^3, see resolve's docstring)
     A = torch.randn(B, n, max(n - 1, 1), generator=g, dtype=DT)
+    if n >= 3:
+        U = torch.linalg.qr(torch.randn(B, n, n, generator=g, dtype=DT)).Q
+        s = torch.cat(
+            (0.1 + 0.9 * torch.rand(B, n - 1, generator=g, dtype=DT), torch.zeros(B, 1, dtype=DT)),
+            1,
+        )
+        A = U * s.sqrt().unsqueeze(1)
     M = A @ A.transpose(-1, -2)
     if n == 1:
         M = torch.zeros(B, 1, 1, dtype=DT)
@@ -65,6 +74,9 @@ def test_resolve_singular_falls_back_to_pinv(n):
     torch.testing.assert_close(a[1:3], torch.linalg.solve(M[1:3], f[1:3]), rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(a[0], torch.zeros(n, dtype=DT))
     torch.testing.assert_close(a[3:], _pinv_solve(M[3:], f[3:]), rtol=1e-6, atol=1e-8)
+    # a least-squares solution: the normal equations hold
+    res = (M.transpose(-1, -2) @ ((M @ a.unsqueeze(-1)).squeeze(-1) - f).unsqueeze(-1)).squeeze(-1)
+    assert res.abs().max() <= 1e-8 * f.abs().max()
 
 
 def test_resolve_singular_float32_and_gradient_finite():

@@ -18,6 +18,7 @@ With every ``w_i = 1`` (and ``grad w_i = 0``) this is RMPflow's pullback.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
@@ -249,6 +250,7 @@ def _solve_2x2(M: Tensor, f: Tensor) -> tuple[Tensor, Tensor]:
 
 
 _RCOND = 1e-12
+_TIKHONOV_STEPS = 3
 
 
 def _rcond(M: Tensor) -> float:
@@ -265,16 +267,28 @@ def _pivots_ok(diag: Tensor, M: Tensor) -> Tensor:
 
 
 def resolve(f: Tensor, M: Tensor) -> Tensor:
-    """resolve: the acceleration ``a = M^+ f`` of a natural-form RMP.
+    """resolve: the acceleration ``a = M^+ f`` of a natural-form RMP, without host syncs.
 
-    Where ``M`` is invertible the system is solved exactly: by Cholesky where ``M`` is symmetric
-    positive definite (the usual case), by LU where it is invertible but not symmetric (a
-    velocity-dependent metric makes ``Xi_G``, hence ``M``, non-symmetric), and in closed form for
-    ``n <= 2``. Where ``M`` is singular (which Theorem 2 excludes but a degenerate tree can
-    produce) the documented fallback is the Moore-Penrose pseudo-inverse, computed only for those
-    batch entries. "Singular" means numerically: a factorization pivot (Cholesky, LU) or the 2x2
-    determinant below ``rcond`` (``1e-12``, or ``10 n eps`` in float32) relative to the largest;
-    a rank-deficient ``M`` rarely has an exactly zero pivot.
+    Every batch entry takes the same ops (no data-dependent Python branch, no ``bool(tensor)``),
+    so the function is cheap for one state, traceable by ``torch.compile`` and never waits for a
+    device. Flags are per entry and select with ``torch.where``:
+
+    * ``n = 1``: ``f / m``; ``0`` where ``m`` is (numerically) zero (the pseudo-inverse).
+    * ``n = 2``: closed form ``adj(M) f / det M``; where the determinant is below ``rcond``
+      relative to ``max(|ad|, |bc|)``, the pseudo-inverse of the rank-one matrix,
+      ``M^T f / |M|_F^2`` (``0`` for ``M = 0``), which is ``pinv(M) f`` exactly for rank <= 1.
+    * ``n >= 3``: LU with partial pivoting (faster than Cholesky for batched small matrices on
+      CPU, and exact for the non-symmetric ``M`` that velocity-dependent metrics produce). Where a
+      pivot is below ``rcond`` relative to the largest, the entry is solved instead by iterated
+      Tikhonov (damped least squares ``(M^T M + mu I)^{-1} M^T``, three steps),
+      ``mu = sqrt(rcond) |M|_max^2``, in one second batched LU whose systems are chosen
+      entry-wise (regular entries: ``M`` itself, i.e. one step of iterative refinement). It agrees
+      with ``pinv(M) f`` to ``O((mu / s^2)^3 + s_0 / mu)`` for non-zero singular values ``s`` and
+      numerically-zero ones ``s_0``.
+
+    ``rcond`` is ``1e-12``, or ``10 n eps`` if larger (float32). Theorem 2 excludes a singular
+    ``M`` for a well-formed tree; the fallbacks only keep degenerate trees finite (their
+    gradients too: the unselected branches use safe denominators).
 
     Args:
         f: Force, ``(B, n)``.
@@ -284,28 +298,34 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
         The acceleration ``(B, n)``.
     """
     n = M.shape[-1]
+    rc = _rcond(M)
     if n == 1:
         m = M[:, 0, 0]
-        ok = m != 0
-        a = f / torch.where(ok, m, torch.ones_like(m))[:, None]
-    elif n == 2:
+        ok = m.abs() > torch.finfo(M.dtype).tiny
+        return torch.where(ok.unsqueeze(-1), f / torch.where(ok, m, 1.0).unsqueeze(-1), 0.0)
+    if n == 2:
         a, ok = _solve_2x2(M, f)
-    else:
-        asym = (M - M.transpose(-1, -2)).abs().amax((-1, -2))
-        sym = asym <= 1e-10 * M.abs().amax((-1, -2))
-        if bool(sym.all()):
-            Lc, info = torch.linalg.cholesky_ex(M)
-            # squared pivots: cond(M) >= (max L_ii / min L_ii)^2
-            ok = (info == 0) & _pivots_ok(Lc.diagonal(dim1=-2, dim2=-1) ** 2, M)
-            if bool(ok.all()):
-                return torch.cholesky_solve(f.unsqueeze(-1), Lc).squeeze(-1)
-        LU, piv, info = torch.linalg.lu_factor_ex(M)
-        ok = (info == 0) & _pivots_ok(LU.diagonal(dim1=-2, dim2=-1), M)
-        a = torch.linalg.lu_solve(LU, piv, f.unsqueeze(-1)).squeeze(-1)
-    if not bool(ok.all()):
-        bad = ~ok
-        a = a.clone()
-        a[bad] = _mv(torch.linalg.pinv(M[bad]), f[bad])
+        nrm2 = M.square().sum((-1, -2))
+        pos = nrm2 > torch.finfo(M.dtype).tiny
+        rank1 = _mv(M.transpose(-1, -2), f) / torch.where(pos, nrm2, 1.0).unsqueeze(-1)
+        return torch.where(ok.unsqueeze(-1), a, torch.where(pos.unsqueeze(-1), rank1, 0.0))
+    LU, _, info = torch.linalg.lu_factor_ex(M)
+    ok = (info == 0) & _pivots_ok(LU.diagonal(dim1=-2, dim2=-1), M)
+    MT = M.transpose(-1, -2)
+    scale = M.abs().amax((-1, -2))
+    mu = (math.sqrt(rc) * scale * scale).clamp_min(torch.finfo(M.dtype).tiny)
+    eye = torch.eye(n, dtype=M.dtype, device=M.device)
+    okm, okv = ok.view(-1, 1, 1), ok.unsqueeze(-1)
+    LU2, piv2, _ = torch.linalg.lu_factor_ex(torch.where(okm, M, MT @ M + mu.view(-1, 1, 1) * eye))
+
+    def step(r: Tensor) -> Tensor:
+        rhs = torch.where(okv, r, _mv(MT, r))
+        return torch.linalg.lu_solve(LU2, piv2, rhs.unsqueeze(-1)).squeeze(-1)
+
+    # iterated Tikhonov (iterative refinement on the regular entries)
+    a = step(f)
+    for _ in range(_TIKHONOV_STEPS - 1):
+        a = a + step(f - _mv(M, a))
     return a
 
 

@@ -1,0 +1,46 @@
+"""The compiled action path (RMPPolicy.compile, torch.compile) equals eager."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from policies import make_policy
+
+torch.set_num_threads(1)
+
+pytestmark = pytest.mark.skipif(
+    shutil.which("g++") is None and shutil.which("c++") is None,
+    reason="torch.compile's CPU backend needs a C++ compiler",
+)
+
+
+def _obs(B: int, K: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    centers = torch.rand(B, K, 2, generator=g, dtype=torch.float64) * 4 - 2
+    return {
+        "q": torch.rand(B, 2, generator=g, dtype=torch.float64) * 8 - 4,
+        "qd": torch.randn(B, 2, generator=g, dtype=torch.float64),
+        "goal": torch.rand(B, 2, generator=g, dtype=torch.float64) * 6 - 3,
+        "obstacles": torch.cat((centers, torch.full((B, K, 1), 0.3, dtype=torch.float64)), -1),
+    }
+
+
+@pytest.mark.parametrize("name", ["expert", pytest.param("rmpfusion", marks=pytest.mark.slow)])
+def test_compiled_equals_eager(name):
+    policy = make_policy(name, "2d2level", seed=1).double()
+    obs = _obs(8, 2)
+    with torch.no_grad():
+        eager = policy.act(obs)
+        assert not policy.compiled
+        policy.compile()
+        assert policy.compiled
+        compiled = policy.act(obs)
+        single, _ = policy.predict({k: v[0].numpy() for k, v in obs.items()})
+    torch.testing.assert_close(compiled, eager, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(single, eager[0].numpy().astype(np.float32), rtol=1e-6, atol=1e-6)
+    policy.eager()
+    assert not policy.compiled
