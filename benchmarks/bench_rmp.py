@@ -1,23 +1,27 @@
-"""Throughput and latency of the RMP core on a 2d2level-shaped RMP-tree* (a script, not a test).
+"""Speed of the shipped 2d2level RMP-trees* against a plain hand-written torch tree (a script).
 
-The tree: root (2-D) -> attractor (TranslationMap to the goal + GoalAttractor), root -> all-obstacle
-node (IdentityMap) -> two obstacle leaves (SphereDistanceMap with aux centre/radius +
-CollisionAvoidance), every one of these edges weighted by an MLPWeight (tanh, hidden 16x16) of
-x, the goal and the two obstacle distances, plus an IdentityMetric on the root.
+Figures (one torch thread by default, float32, median of repeats after warm-up,
+``time.perf_counter``; the reference is timed in the same process, so the ratios are what to
+compare across machines):
 
-Baseline: the same tree without weights (RMPflow: attractor + 2 obstacles + identity metric),
-hand-written inline in batched torch with a closed-form 2x2 solve.
+1. ``2d2level expert, batch 10,000``: ``make_policy("expert", "2d2level").act(obs)`` under
+   ``torch.inference_mode`` (observation adapter + grouped tree + resolve), states/s, and the ratio
+   to :func:`plain_tree`, a hand-written batched torch RMPflow tree of the same shape (attractor,
+   two obstacle barriers, closed-form 2x2 solve; no weights) on the same observation tensors.
+   Target >= 1.0x.
+2. ``one predict``: ``expert.predict(obs)`` for one numpy observation (conversion included), us.
+   Target <= 300 us eager.
+3. ``BC step``: the 2d2level ``rmpfusion`` learner, MSE on the acceleration at batch 200,
+   backward, ``RMSprop`` step, ms. Target <= 3 ms.
+4. The compiled path (:meth:`policies.rmp_policy.RMPPolicy.compile`): the same figures 1-2 and
+   the compile times (first call per shape).
 
-Prints median states/s (>= 7 timed repeats after warm-up, ``time.perf_counter``) for batch 1,
-100 and 10,000 in float32 and float64, under ``torch.inference_mode`` and with grad enabled, the
-median single-state latency, and a training step (MSE on qdd at batch 200, backward, RMSprop).
+Also printed: the unrolled reference tree (``grouped=False``) for figure 1-2, and the number of
+aten calls of one eager ``predict`` (``torch.profiler``). ``--profile`` adds the profiler tables.
 
 Usage::
 
-    python -m benchmarks.bench_rmp [--threads 1] [--repeats 15] [--profile]
-
-Targets: batch 10,000 >= 3M states/s (float32), one state <= 300 us, a training step at batch
-200 <= 3 ms.
+    python -m benchmarks.bench_rmp [--threads 1] [--repeats 9] [--no-compile] [--profile]
 """
 
 from __future__ import annotations
@@ -27,69 +31,29 @@ import statistics
 import time
 from collections.abc import Callable
 
+import numpy as np
 import torch
 
-from policies.rmp import (
-    CollisionAvoidance,
-    Features,
-    GoalAttractor,
-    IdentityMap,
-    IdentityMetric,
-    MLPWeight,
-    Node,
-    RMPTree,
-    SphereDistanceMap,
-    TranslationMap,
-)
-
-AUX_SPEC = {"goal": (2,), "c1": (2,), "r1": (), "c2": (2,), "r2": ()}
-AUX_SIZES = {"goal": 2, "c1": 2, "r1": 1, "c2": 2, "r2": 1}
+ENV_ID = "rmp_envs/2d2level-v0"
 
 
-def build_tree(seed: int = 0, hidden=(16, 16)) -> RMPTree:
-    """The 2d2level-shaped tree with four MLP weights."""
-    g = torch.Generator().manual_seed(seed)
-
-    def weight():
-        feats = Features(
-            2,
-            aux_keys=["goal"],
-            distances=[("c1", "r1", None), ("c2", "r2", None)],
-            aux_sizes=AUX_SIZES,
-        )
-        return MLPWeight(feats, hidden=hidden, generator=g)
-
-    root = Node("root", 2)
-    root.add(Node("attractor", 2, GoalAttractor(2)), TranslationMap(2, "goal"), weight=weight())
-    obs = root.add(Node("obstacles", 2), IdentityMap(2), weight=weight())
-    for i in (1, 2):
-        obs.add(
-            Node(f"obstacle{i}", 1, CollisionAvoidance()),
-            SphereDistanceMap(2, center_key=f"c{i}", radius_key=f"r{i}"),
-            weight=weight(),
-        )
-    root.add(Node("identity", 2, IdentityMetric(2)), IdentityMap(2))
-    return RMPTree(root, AUX_SPEC)
-
-
-def make_states(B: int, dtype: torch.dtype, seed: int = 0):
-    """States outside both obstacles (clearance >= 0.3 normalised)."""
+def make_obs(B: int, dtype: torch.dtype = torch.float32, seed: int = 0) -> dict[str, torch.Tensor]:
+    """2d2level-like observations: states outside both obstacles, random velocities and goals."""
     g = torch.Generator().manual_seed(seed)
     ang = torch.rand(B, generator=g, dtype=torch.float64) * 6.283
     rad = 1.0 + torch.rand(B, generator=g, dtype=torch.float64) * 2.0
     q = torch.stack([rad * torch.cos(ang), rad * torch.sin(ang)], -1)
-    qd = torch.randn(B, 2, generator=g, dtype=torch.float64)
-    aux = {
+    obstacles = torch.tensor([[0.0, 0.0, 0.6], [4.0, 4.0, 0.5]], dtype=torch.float64)
+    obs = {
+        "q": q,
+        "qd": torch.randn(B, 2, generator=g, dtype=torch.float64),
         "goal": torch.tensor([-3.0, 3.0], dtype=torch.float64).expand(B, 2).clone(),
-        "c1": torch.zeros(B, 2, dtype=torch.float64),
-        "r1": torch.full((B,), 0.6, dtype=torch.float64),
-        "c2": torch.tensor([4.0, 4.0], dtype=torch.float64).expand(B, 2).clone(),
-        "r2": torch.full((B,), 0.5, dtype=torch.float64),
+        "obstacles": obstacles.expand(B, 2, 3).clone(),
     }
-    return q.to(dtype), qd.to(dtype), {k: v.to(dtype) for k, v in aux.items()}
+    return {k: v.to(dtype) for k, v in obs.items()}
 
 
-# ---------------------------------------------------------------------------- baseline
+# ---------------------------------------------------------------------------- reference
 
 
 def baseline_rmpflow(
@@ -107,10 +71,11 @@ def baseline_rmpflow(
     c_eps=0.2,
     c_alpha=1e-5,
     c_eta=0.0,
-    scale=1e-2,
+    scale=0.0,
 ):
-    """RMPflow on the same tree, unit weights, written inline (GoalAttractor/CollisionAvoidance
-    defaults). Returns qdd ``(B, 2)``."""
+    """RMPflow on the 2d2level shape with unit weights, written inline (GoalAttractor and
+    CollisionAvoidance forms, optional identity metric ``scale``). ``aux``: ``goal``, ``c1, r1,
+    c2, r2``. Returns qdd ``(B, 2)``."""
     x = q - aux["goal"]
     x2 = (x * x).sum(-1)
     beta = torch.exp(-x2 / (2 * sigma**2))
@@ -150,6 +115,17 @@ def baseline_rmpflow(
     )
 
 
+def plain_tree(obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The reference: :func:`baseline_rmpflow` with the 2d2level expert's attractor parameters,
+    on the observation tensors (the same input as the policy)."""
+    from policies.point2d import ATTRACTOR
+
+    o = obs["obstacles"]
+    aux = {"goal": obs["goal"], "c1": o[:, 0, :2], "r1": o[:, 0, 2], "c2": o[:, 1, :2]}
+    aux["r2"] = o[:, 1, 2]
+    return baseline_rmpflow(obs["q"], obs["qd"], aux, **ATTRACTOR)
+
+
 # ---------------------------------------------------------------------------- timing
 
 
@@ -177,11 +153,28 @@ def median_time(
     return statistics.median(samples)
 
 
+def _single(obs: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    return {k: v[0].numpy() for k, v in obs.items()}
+
+
+def aten_calls(fn: Callable[[], object]) -> int:
+    """Number of aten operator calls (nested ones included) of one call of ``fn``."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    return sum(e.count for e in prof.key_averages() if e.key.startswith("aten::"))
+
+
 def main(argv=None) -> None:
+    from policies import make_policy
+    from policies.point2d import point2d_policy
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     ap.add_argument("--repeats", type=int, default=9, help="timed repeats per figure (>= 7)")
-    ap.add_argument("--profile", action="store_true", help="print a torch.profiler table too")
+    ap.add_argument("--no-compile", action="store_true", help="skip the compiled path")
+    ap.add_argument("--profile", action="store_true", help="print torch.profiler tables too")
     args = ap.parse_args(argv)
     repeats = max(7, args.repeats)
     torch.set_num_threads(args.threads)
@@ -189,92 +182,94 @@ def main(argv=None) -> None:
         f"torch {torch.__version__}, threads {torch.get_num_threads()}, repeats {repeats} (median)"
     )
 
-    tree32 = build_tree()
-    tree64 = build_tree().double()
-    n_params = sum(p.numel() for p in tree32.parameters())
-    print(f"tree: 2d2level shape, 4 MLPWeights (hidden 16x16, tanh), {n_params} parameters\n")
+    expert = make_policy("expert", ENV_ID)
+    unrolled = point2d_policy("expert", ENV_ID, 2, grouped=False)
+    big = make_obs(10_000)
+    one = _single(make_obs(1, seed=3))
+    one_t = make_obs(1, seed=3)
 
-    rows = []
-    for dtype, tree in ((torch.float32, tree32), (torch.float64, tree64)):
-        for B in (1, 100, 10_000):
-            q, qd, aux = make_states(B, dtype)
-            min_t = 0.05 if B < 10_000 else 0.0
+    def batch_fn(policy):
+        def run():
+            with torch.inference_mode():
+                return policy.act(big)
 
-            def ours_inf(tree=tree, q=q, qd=qd, aux=aux):
-                with torch.inference_mode():
-                    return tree(q, qd, aux).qdd
+        return run
 
-            def ours_grad(tree=tree, q=q, qd=qd, aux=aux):
-                return tree(q, qd, aux).qdd
-
-            def base(q=q, qd=qd, aux=aux):
-                with torch.inference_mode():
-                    return baseline_rmpflow(q, qd, aux)
-
-            t_inf = median_time(ours_inf, repeats, min_time=min_t)
-            t_grad = median_time(ours_grad, repeats, min_time=min_t)
-            t_base = median_time(base, repeats, min_time=min_t)
-            rows.append(
-                (str(dtype).split(".")[1], B, B / t_inf, B / t_grad, B / t_base, t_inf / t_base)
-            )
-
-    print(
-        f"{'dtype':8} {'batch':>7} {'ours inference':>16} {'ours grad-on':>14} {'baseline':>12} {'ours/base time':>15}"
-    )
-    print(f"{'':8} {'':>7} {'states/s':>16} {'states/s':>14} {'states/s':>12} {'':>15}")
-    for dt, B, a, b, c, ratio in rows:
-        print(f"{dt:8} {B:7d} {a:16,.0f} {b:14,.0f} {c:12,.0f} {ratio:15.1f}x")
-
-    # single-state latency (float32, inference mode)
-    q1, qd1, aux1 = make_states(1, torch.float32)
-
-    def one():
+    def ref_batch():
         with torch.inference_mode():
-            return tree32(q1, qd1, aux1).qdd
+            return plain_tree(big)
 
-    def one_base():
+    def ref_one():
         with torch.inference_mode():
-            return baseline_rmpflow(q1, qd1, aux1)
+            return plain_tree(one_t)
 
-    lat = median_time(one, repeats, min_time=0.05) * 1e6
-    lat_b = median_time(one_base, repeats, min_time=0.05) * 1e6
+    t_ref = median_time(ref_batch, repeats)
+    t_exp = median_time(batch_fn(expert), repeats)
+    t_unr = median_time(batch_fn(unrolled), repeats)
+    lat = median_time(lambda: expert.predict(one), repeats, min_time=0.05) * 1e6
+    lat_unr = median_time(lambda: unrolled.predict(one), repeats, min_time=0.05) * 1e6
+    lat_ref = median_time(ref_one, repeats, min_time=0.05) * 1e6
+    calls = aten_calls(lambda: expert.predict(one))
 
-    # training step at batch 200 (float32)
-    qb, qdb, auxb = make_states(200, torch.float32, seed=1)
+    learner = make_policy("rmpfusion", ENV_ID, seed=0)
+    obs_b = make_obs(200, seed=1)
     target = torch.randn(200, 2, generator=torch.Generator().manual_seed(2))
-    tree_t = build_tree(seed=3)
-    opt = torch.optim.RMSprop(tree_t.parameters(), lr=1e-3)
+    opt = torch.optim.RMSprop(learner.parameters(), lr=1e-3)
 
     def step():
         opt.zero_grad(set_to_none=True)
-        loss = ((tree_t(qb, qdb, auxb).qdd - target) ** 2).mean()
+        loss = ((learner.act(obs_b) - target) ** 2).mean()
         loss.backward()
         opt.step()
 
     t_step = median_time(step, repeats, min_time=0.1) * 1e3
 
-    best32 = rows[2][2]
-    print()
+    print("\n2d2level, float32                          eager        target")
     print(
-        f"single-state latency (float32, inference): {lat:8.1f} us   (baseline {lat_b:.1f} us; target <= 300 us)"
+        f"expert, batch 10,000          {10_000 / t_exp:14,.0f} states/s  "
+        f"= {t_ref / t_exp:.2f}x plain torch tree ({10_000 / t_ref:,.0f}/s); target >= 1.0x"
     )
-    print(f"training step, batch 200 (float32, RMSprop): {t_step:6.2f} ms   (target <= 3 ms)")
+    print(f"  unrolled reference tree     {10_000 / t_unr:14,.0f} states/s  = {t_ref / t_unr:.2f}x")
     print(
-        f"batch 10,000 float32 inference: {best32 / 1e6:.2f} M states/s   (target >= 3 M states/s)"
+        f"expert, one predict           {lat:14.1f} us        (plain tree {lat_ref:.1f} us, "
+        f"unrolled {lat_unr:.1f} us); target <= 300 us"
     )
-    ok = [best32 >= 3e6, lat <= 300, t_step <= 3.0]
-    print("targets met:", dict(zip(("throughput", "latency", "train step"), ok, strict=True)))
+    print(f"  aten calls per predict      {calls:14d}")
+    print(f"rmpfusion BC step, batch 200  {t_step:14.2f} ms        (RMSprop); target <= 3 ms")
+
+    if not args.no_compile:
+        comp = make_policy("expert", ENV_ID).compile()
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            comp.act(big)
+        c_big = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        comp.predict(one)
+        c_one = time.perf_counter() - t0
+        t_c = median_time(batch_fn(comp), repeats)
+        lat_c = median_time(lambda: comp.predict(one), repeats, min_time=0.05) * 1e6
+        with torch.inference_mode():
+            err = (comp.act(big) - expert.act(big)).abs().max().item()
+        print("\ncompiled path (RMPPolicy.compile(), torch.compile dynamic=False)")
+        print(
+            f"expert, batch 10,000          {10_000 / t_c:14,.0f} states/s  "
+            f"= {t_ref / t_c:.2f}x plain torch tree (eager); compile {c_big:.1f} s"
+        )
+        print(f"expert, one predict           {lat_c:14.1f} us        compile {c_one:.1f} s")
+        print(f"  max |compiled - eager| at batch 10,000: {err:.2e}")
 
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 
-        for B in (1, 10_000):
-            q, qd, aux = make_states(B, torch.float32)
-            with torch.inference_mode(), profile(activities=[ProfilerActivity.CPU]) as prof:
-                for _ in range(20 if B == 1 else 5):
-                    tree32(q, qd, aux)
-            print(f"\nprofile, batch {B}, float32 inference (self CPU time):")
-            print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
+        for label, fn in (
+            ("one predict", lambda: expert.predict(one)),
+            ("batch 10,000", batch_fn(expert)),
+        ):
+            with profile(activities=[ProfilerActivity.CPU]) as prof:
+                for _ in range(10):
+                    fn()
+            print(f"\nprofile, expert {label}, float32 (10 calls, self CPU time):")
+            print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
 
 
 if __name__ == "__main__":
