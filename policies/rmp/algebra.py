@@ -83,8 +83,20 @@ class PullbackTerm:
     grad_w: Tensor | None = None
 
 
+_SMALL = 3  # contractions over dims up to this are written elementwise under torch.compile
+
+
+def _fusing() -> bool:
+    """True while ``torch.compile`` traces: tiny contractions are then written as broadcast
+    products and sums, which inductor fuses into the surrounding loops (a trace-time constant,
+    not a runtime branch). Eager keeps batched matmuls, which are faster there."""
+    return torch.compiler.is_compiling()
+
+
 def _mv(A: Tensor, v: Tensor) -> Tensor:
     """Batched matrix-vector product ``(B, m, n) x (B, n) -> (B, m)``."""
+    if A.shape[-1] <= _SMALL and _fusing():
+        return (A * v.unsqueeze(-2)).sum(-1)
     return (A @ v.unsqueeze(-1)).squeeze(-1)
 
 
@@ -236,17 +248,23 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
     return NaturalRMP(f=f, M=M, G=G, B=Bm, L=L, V=V, Phi=Phi)
 
 
-def _solve_2x2(M: Tensor, f: Tensor) -> tuple[Tensor, Tensor]:
+def _solve_2x2(M: Tensor, f: Tensor) -> Tensor:
+    """``M^+ f`` for ``(B, 2, 2)``: ``adj(M) f / det M``, or ``M^T f / |M|_F^2`` where ``M`` is
+    numerically singular (the exact pseudo-inverse of a rank <= 1 matrix; 0 for ``M = 0``).
+    Elementwise on the four entries (no batched matmul: fusable by ``torch.compile``)."""
     a, b, c, d = M.reshape(-1, 4).unbind(-1)
     f0, f1 = f.unbind(-1)
     ad, bc = a * d, b * c
     det = ad - bc
-    scale = torch.maximum(ad.abs(), bc.abs()).clamp_min(torch.finfo(M.dtype).tiny)
+    tiny = torch.finfo(M.dtype).tiny
+    scale = torch.maximum(ad.abs(), bc.abs()).clamp_min(tiny)
     ok = det.abs() > _rcond(M) * scale
-    safe = torch.where(ok, det, 1.0)
-    x0 = (d * f0 - b * f1) / safe
-    x1 = (a * f1 - c * f0) / safe
-    return torch.stack((x0, x1), -1), ok
+    nrm2 = a * a + b * b + c * c + d * d
+    # one denominator per entry: det where regular, |M|_F^2 (or 1 for M = 0) where singular
+    den = torch.where(ok, det, torch.where(nrm2 > tiny, nrm2, 1.0))
+    x0 = torch.where(ok, d * f0 - b * f1, a * f0 + c * f1) / den
+    x1 = torch.where(ok, a * f1 - c * f0, b * f0 + d * f1) / den
+    return torch.stack((x0, x1), -1)
 
 
 _RCOND = 1e-12
@@ -304,11 +322,7 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
         ok = m.abs() > torch.finfo(M.dtype).tiny
         return torch.where(ok.unsqueeze(-1), f / torch.where(ok, m, 1.0).unsqueeze(-1), 0.0)
     if n == 2:
-        a, ok = _solve_2x2(M, f)
-        nrm2 = M.square().sum((-1, -2))
-        pos = nrm2 > torch.finfo(M.dtype).tiny
-        rank1 = _mv(M.transpose(-1, -2), f) / torch.where(pos, nrm2, 1.0).unsqueeze(-1)
-        return torch.where(ok.unsqueeze(-1), a, torch.where(pos.unsqueeze(-1), rank1, 0.0))
+        return _solve_2x2(M, f)
     LU, _, info = torch.linalg.lu_factor_ex(M)
     ok = (info == 0) & _pivots_ok(LU.diagonal(dim1=-2, dim2=-1), M)
     MT = M.transpose(-1, -2)
@@ -380,11 +394,25 @@ def pullback_group(
             s = (grad_w * xd.unsqueeze(1)).sum(-1)  # xd . grad w_i, (B, N)
             a = a - s * Gs * yd[..., 0]
         j = J.view(Bsz, N, n)
-        jT = j.transpose(1, 2)  # (B, n, N)
-        fp = (jT @ a.unsqueeze(-1)).squeeze(-1)
-        Mp = jT @ (wM.unsqueeze(-1) * j)
-        Gp = Mp if wG is wM else jT @ (wG.unsqueeze(-1) * j)
-        Bp = Gp if wB is wG else (Mp if wB is wM else jT @ (wB.unsqueeze(-1) * j))
+        if n <= _SMALL and _fusing():
+            # tiny parent under torch.compile: broadcast products summed over N, which inductor
+            # fuses (eager runs them slower than the batched matmuls below)
+            fp = (j * a.unsqueeze(-1)).sum(1)
+            jj = j.unsqueeze(-1) * j.unsqueeze(-2)  # (B, N, n, n)
+
+            def contract(s: Tensor) -> Tensor:
+                return (s.view(Bsz, N, 1, 1) * jj).sum(1)
+
+        else:
+            jT = j.transpose(1, 2)  # (B, n, N)
+            fp = (jT @ a.unsqueeze(-1)).squeeze(-1)
+
+            def contract(s: Tensor) -> Tensor:
+                return jT @ (s.unsqueeze(-1) * j)
+
+        Mp = contract(wM)
+        Gp = Mp if wG is wM else contract(wG)
+        Bp = Gp if wB is wG else (Mp if wB is wM else contract(wB))
     else:
         M = rmp.M.view(Bsz, N, m, m)
         G = M if same_g else rmp.G.view(Bsz, N, m, m)
