@@ -129,27 +129,33 @@ def plain_tree(obs: dict[str, torch.Tensor]) -> torch.Tensor:
 # ---------------------------------------------------------------------------- timing
 
 
+CLOCK: Callable[[], float] = time.perf_counter
+
+
 def median_time(
     fn: Callable[[], object], repeats: int, warmup: int = 3, min_time: float = 0.0
 ) -> float:
-    """Median wall time of ``fn`` in seconds over ``repeats`` runs after ``warmup`` runs.
+    """Median time of ``fn`` in seconds over ``repeats`` runs after ``warmup`` runs.
 
+    The clock is :data:`CLOCK`: wall time (``time.perf_counter``, the default) or, with
+    ``--clock cpu``, the process's CPU time (``time.process_time``; with one torch thread it is
+    the wall time the call would take on an idle core, robust to other processes sharing it).
     For fast calls each timed sample loops ``fn`` until ``min_time`` has passed and divides.
     """
     for _ in range(warmup):
         fn()
     inner = 1
     if min_time > 0:
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         fn()
-        one = max(time.perf_counter() - t0, 1e-7)
+        one = max(CLOCK() - t0, 1e-7)
         inner = max(1, int(min_time / one))
     samples = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         for _ in range(inner):
             fn()
-        samples.append((time.perf_counter() - t0) / inner)
+        samples.append((CLOCK() - t0) / inner)
     return statistics.median(samples)
 
 
@@ -174,12 +180,21 @@ def main(argv=None) -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     ap.add_argument("--repeats", type=int, default=9, help="timed repeats per figure (>= 7)")
     ap.add_argument("--no-compile", action="store_true", help="skip the compiled path")
+    ap.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="wall time (default) or process CPU time (for a machine shared with other jobs)",
+    )
     ap.add_argument("--profile", action="store_true", help="print torch.profiler tables too")
     args = ap.parse_args(argv)
     repeats = max(7, args.repeats)
     torch.set_num_threads(args.threads)
+    global CLOCK
+    CLOCK = time.process_time if args.clock == "cpu" else time.perf_counter
     print(
-        f"torch {torch.__version__}, threads {torch.get_num_threads()}, repeats {repeats} (median)"
+        f"torch {torch.__version__}, threads {torch.get_num_threads()}, repeats {repeats} "
+        f"(median), {args.clock} clock"
     )
 
     expert = make_policy("expert", ENV_ID)
@@ -239,7 +254,7 @@ def main(argv=None) -> None:
 
     if not args.no_compile:
         comp = make_policy("expert", ENV_ID).compile()
-        t0 = time.perf_counter()
+        t0 = time.perf_counter()  # compile times are wall times
         with torch.inference_mode():
             comp.act(big)
         c_big = time.perf_counter() - t0
@@ -250,13 +265,27 @@ def main(argv=None) -> None:
         lat_c = median_time(lambda: comp.predict(one), repeats, min_time=0.05) * 1e6
         with torch.inference_mode():
             err = (comp.act(big) - expert.act(big)).abs().max().item()
+        learner_c = make_policy("rmpfusion", ENV_ID, seed=0).compile()
+        opt_c = torch.optim.RMSprop(learner_c.parameters(), lr=1e-3)
+
+        def step_c():
+            opt_c.zero_grad(set_to_none=True)
+            loss = ((learner_c.act(obs_b) - target) ** 2).mean()
+            loss.backward()
+            opt_c.step()
+
+        t0 = time.perf_counter()
+        step_c()
+        c_step = time.perf_counter() - t0
+        t_step_c = median_time(step_c, repeats, min_time=0.1) * 1e3
         print("\ncompiled path (RMPPolicy.compile(), torch.compile dynamic=False)")
         print(
             f"expert, batch 10,000          {10_000 / t_c:14,.0f} states/s  "
             f"= {t_ref / t_c:.2f}x plain torch tree (eager); compile {c_big:.1f} s"
         )
         print(f"expert, one predict           {lat_c:14.1f} us        compile {c_one:.1f} s")
-        print(f"  max |compiled - eager| at batch 10,000: {err:.2e}")
+        print(f"rmpfusion BC step, batch 200  {t_step_c:14.2f} ms        compile {c_step:.1f} s")
+        print(f"  max |compiled - eager| expert qdd at batch 10,000: {err:.2e} (float32)")
 
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
