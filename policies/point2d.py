@@ -18,7 +18,8 @@ parent configuration inside the tree.
 
 The K obstacle leaves are built as ONE stacked group (:mod:`policies.rmp.groups`): template node
 ``"obstacle"`` (``out.nodes["obstacle"].x`` is ``(B, K, 1)``, ``out.node("obstacle", k)`` copy k),
-group map ``PerCopyMap(SphereDistanceMap)`` on the per-copy ``center``/``radius``, the expert's K
+copies also recorded as ``"obstacle{k}"`` like the unrolled tree; group map
+``PerCopyMap(SphereDistanceMap)`` on the per-copy ``center``/``radius``, the expert's K
 weights as one :class:`ObstacleProximityGroupWeight`, the learner's K MLP weights as one
 :class:`~policies.rmp.StackedMLPWeight`. ``build_tree(..., grouped=False)`` /
 ``point2d_policy(..., grouped=False)`` build the unrolled tree (nodes ``"obstacle{k}"``), the
@@ -206,6 +207,7 @@ def build_tree(num_obstacles: int, weights: dict[str, Weight], *, grouped: bool 
             ),
             weight=w,
             per_copy_aux={"center": [c for c, _ in keys], "radius": [r for _, r in keys]},
+            copy_names="obstacle{}",
         )
     else:
         for k in range(num_obstacles):

@@ -250,6 +250,7 @@ def random_group_trees(seed: int):
                 ),
                 weight=SharedWeight(bar_w, n2),
                 per_copy_aux={"shift": shifts},
+                copy_names="A{0}_bar{0}_{1}",  # the unrolled names (nested pattern)
             )
         else:
             for j in range(n2):
@@ -282,6 +283,7 @@ def random_group_trees(seed: int):
                 ),
                 weight=group_w,
                 per_copy_aux={"off": off_keys, "scale": scales},
+                copy_names=[f"A{i}" for i in range(n1)],
             )
         else:
             for i in range(n1):

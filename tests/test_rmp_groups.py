@@ -90,17 +90,15 @@ def test_point2d_grouped_equals_unrolled(name, K):
     _close_fields(a, b)
     assert a.nodes["obstacle"].x.shape == (64, K, 1)
     assert a.nodes["obstacle"].M.shape == (64, K, 1, 1)
+    # every unrolled node has its grouped counterpart under the same name (copy_names), and the
+    # stacked record holds the same values by index
+    assert set(b.nodes) <= set(a.nodes)
     for node in b.nodes:
-        if node.startswith("obstacle") and node != "obstacles":
-            k = int(node[len("obstacle") :])
-            got = a.node("obstacle", k)
-            assert a.node(f"obstacle[{k}]").x.data_ptr() == got.x.data_ptr() or torch.equal(
-                a.node(f"obstacle[{k}]").x, got.x
-            )
-        else:
-            got = a.nodes[node]
         for fl in NODE_FIELDS:
-            _close(getattr(got, fl), getattr(b.nodes[node], fl), f"{node}.{fl}")
+            _close(getattr(a.nodes[node], fl), getattr(b.nodes[node], fl), f"{node}.{fl}")
+    for k in range(K):
+        assert torch.equal(a.node("obstacle", k).M, a.nodes[f"obstacle{k}"].M)
+        assert torch.equal(a.node(f"obstacle[{k}]").f, a.nodes[f"obstacle{k}"].f)
     if name == "rmpfusion":
         # the gradient of a loss wrt every learnable parameter: stacked copy k == edge k
         target = torch.randn(64, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
@@ -146,8 +144,11 @@ def test_random_group_trees_equal_unrolled_and_conserve_energy(seed):
             )
         for j in range(n2):
             got, want = a.node(f"A_bar[{i},{j}]"), b.nodes[f"A{i}_bar{i}_{j}"]
+            named = a.nodes[f"A{i}_bar{i}_{j}"]  # copy_names pattern over (i, j)
             for fl in NODE_FIELDS:
                 _close(getattr(got, fl), getattr(want, fl), f"A{i}_bar{j}.{fl}")
+                assert torch.equal(getattr(named, fl), getattr(got, fl))
+        assert torch.equal(a.nodes[f"A{i}"].x, a.node("A", i).x)
     assert energy_residual(grouped, q, qd, aux) <= 1e-6
     # gradients of a loss wrt every parameter
     for tree in (grouped, unrolled):

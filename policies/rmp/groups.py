@@ -46,7 +46,10 @@ Semantics (exactly the unrolled tree with K children ``obstacle[k]``, each a cop
   template name with the group axes after the batch axis: ``out.nodes["obstacle"].x`` is
   ``(B, N, m)``, ``.M`` ``(B, N, m, m)``, ``.L`` ``(B, N)``; nested groups give ``(B, N, K, ...)``.
   ``out.node("obstacle", 1)`` or ``out.node("obstacle[1]")`` returns copy 1 as a plain
-  :class:`~policies.rmp.NodeOutput` ``(B, ...)``.
+  :class:`~policies.rmp.NodeOutput` ``(B, ...)``. With ``add_group(..., copy_names="obstacle{}")``
+  the template's copies are ALSO recorded under their own names (``out.nodes["obstacle1"]``,
+  ``(B, ...)`` views; nested: ``"cp{}_obstacle{}"`` formatted with the outer and inner index),
+  the names the unrolled tree would give them.
 """
 
 from __future__ import annotations
@@ -504,6 +507,9 @@ class Group:
         per_copy_aux: Local key -> source (parent key of a stacked value, N parent keys, or an
             ``(N, ...)`` constant).
         shared_keys: Keys of the parent's scope the copy subtree reads (filled in by the tree).
+        copy_names: Optional per-copy record names of the template node: a ``str.format``
+            pattern over the copy indices of the enclosing groups and this one (``"obstacle{}"``,
+            nested ``"cp{}_obstacle{}"``) or, outside other groups, a sequence of N names.
     """
 
     child: object
@@ -512,6 +518,7 @@ class Group:
     weight: GroupWeight | None = None
     per_copy_aux: dict[str, AuxSource] = field(default_factory=dict)
     shared_keys: tuple[str, ...] = ()
+    copy_names: str | Sequence[str] | None = None
     _consts: dict = field(default_factory=dict, repr=False)
 
     def source_keys(self) -> tuple[str, ...]:

@@ -16,8 +16,9 @@ and shapes. Errors name the node and the fix.
 
 from __future__ import annotations
 
+import itertools
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 
 from torch import Tensor, nn
@@ -118,6 +119,7 @@ class Node:
         *,
         weight=None,
         per_copy_aux: Mapping | None = None,
+        copy_names: str | Sequence[str] | None = None,
     ) -> Node:
         """Attach ``group_map.n`` copies of the subtree ``child`` as ONE stacked group; returns
         ``child`` (the template: add its own edges and groups to it).
@@ -134,6 +136,9 @@ class Node:
             per_copy_aux: Local key -> source: a parent aux key of a stacked ``(B, N, ...)``
                 value, a sequence of N parent aux keys (each ``(B, ...)``) or an ``(N, ...)``
                 constant tensor.
+            copy_names: Also record each copy of ``child`` under its own name in
+                ``evaluate(..., nodes=True)``: a ``str.format`` pattern over the copy indices of
+                the enclosing groups and this one (e.g. ``"obstacle{}"``), or N names.
         """
         if self.leaf is not None:
             raise TreeStructureError(
@@ -169,7 +174,11 @@ class Node:
         for comp in (group_map, w):
             if comp is not None and getattr(comp, "per_copy_keys", None) is None:
                 comp.per_copy_keys = frozenset(per_copy)
-        self.groups.append(Group(child, group_map, n, w, per_copy))
+        if copy_names is not None and not isinstance(copy_names, str):
+            copy_names = tuple(copy_names)
+            if len(copy_names) != n:
+                raise ShapeError(f"{edge}: give {n} copy names, got {len(copy_names)}")
+        self.groups.append(Group(child, group_map, n, w, per_copy, copy_names=copy_names))
         return child
 
     def walk(self):
@@ -300,10 +309,27 @@ class RMPTree(nn.Module):
         self.aux_spec = {k: tuple(v) for k, v in (aux_spec or {}).items()}
         self.weights = nn.ModuleDict()
         names: set[str] = set()
-        self._check(root, None, None, set(self.aux_spec), dict(self.aux_spec), names)
+        self._copy_names: dict[str, list[tuple[str, tuple[int, ...]]]] = {}
+        self._check(root, None, None, set(self.aux_spec), dict(self.aux_spec), names, ())
+        for lst in self._copy_names.values():
+            for name, _ in lst:
+                if name in names:
+                    raise TreeStructureError(
+                        f"copy name {name!r} is used twice; names must be unique"
+                    )
+                names.add(name)
         self.node_names = tuple(names)
 
-    def _check(self, node, parent, edge, available: set[str], shapes: dict, names: set[str]):
+    def _check(
+        self,
+        node,
+        parent,
+        edge,
+        available: set[str],
+        shapes: dict,
+        names: set[str],
+        path: tuple[int, ...],
+    ):
         """Validate ``node``'s subtree (names, aux keys, structure) and register its weights."""
         if node.name in names:
             raise TreeStructureError(f"node name {node.name!r} is used twice; names must be unique")
@@ -326,7 +352,7 @@ class RMPTree(nn.Module):
                         f"not declare; add it to aux_spec (declared: {sorted(available)})"
                     )
         for e in node.edges:
-            self._check(e.child, node, e, available, shapes, names)
+            self._check(e.child, node, e, available, shapes, names, path)
         for g in node.groups:
             owner = f"group {node.name!r} -> {g.child.name!r}"
             g.check_sources(owner, available, shapes)
@@ -346,7 +372,20 @@ class RMPTree(nn.Module):
             sub_shapes = {k: shapes.get(k) for k in g.shared_keys}
             for k in local:
                 sub_shapes[k] = None
-            self._check(g.child, node, g, scope, sub_shapes, names)
+            sub_path = (*path, g.n)
+            if g.copy_names is not None:
+                idx = list(itertools.product(*(range(k) for k in sub_path)))
+                if isinstance(g.copy_names, str):
+                    cn = [g.copy_names.format(*i) for i in idx]
+                elif len(sub_path) == 1:
+                    cn = list(g.copy_names)
+                else:
+                    raise TreeStructureError(
+                        f"{owner}: inside other groups give copy_names as a str.format pattern "
+                        f"over {len(sub_path)} indices, not a list"
+                    )
+                self._copy_names[g.child.name] = list(zip(cn, idx, strict=True))
+            self._check(g.child, node, g, scope, sub_shapes, names, sub_path)
 
     @property
     def dim(self) -> int:
@@ -437,6 +476,14 @@ class RMPTree(nn.Module):
         self.check_inputs(q, qd, aux)
         record: dict[str, NodeOutput] | None = {} if nodes else None
         r = self._eval(self.root, q, qd, aux, record)
+        if record is not None:
+            for tmpl, lst in self._copy_names.items():
+                rec = record[tmpl]
+                for name, idx in lst:
+                    sel = (slice(None), *idx)
+                    record[name] = NodeOutput(
+                        **{fl.name: getattr(rec, fl.name)[sel] for fl in fields(rec)}
+                    )
         qdd = resolve(r.f, r.M)
         return RMPOutput(qdd=qdd, nodes=record, **r.as_dict())
 
