@@ -108,10 +108,40 @@ _IDENTITY = "_rmp_identity_jacobian"
 _ZERO = "_rmp_zero_curvature"
 
 
+_CONSTANTS: dict[tuple, Tensor] = {}
+
+
+def constant_like(owner: object, name: str, value: Tensor, x: Tensor) -> Tensor:
+    """``value`` in ``x``'s dtype and device, converted once and cached on ``owner`` (in its
+    ``_rmp_constants`` dict, under ``(name, dtype, device)``), so the hot path makes no
+    per-edge dtype/device copies. The cached tensor is a plain tensor even when first built
+    under ``inference_mode``, so it can be saved for backward later. ``value`` must not change
+    after the first call (the constants of maps and groups are fixed at construction)."""
+    cache = owner.__dict__.setdefault("_rmp_constants", {})
+    k = (name, x.dtype, x.device)
+    c = cache.get(k)
+    if c is None:
+        with torch.inference_mode(False):
+            c = value.detach().to(dtype=x.dtype, device=x.device).clone()
+        cache[k] = c
+    return c
+
+
+def _eye(n: int, x: Tensor) -> Tensor:
+    """The identity ``(n, n)`` in ``x``'s dtype/device (cached)."""
+    k = ("eye", n, x.dtype, x.device)
+    c = _CONSTANTS.get(k)
+    if c is None:
+        with torch.inference_mode(False):
+            c = torch.eye(n, dtype=x.dtype, device=x.device)
+        _CONSTANTS[k] = c
+    return c
+
+
 def _identity_jacobian(x: Tensor) -> Tensor:
     """``I`` expanded to ``(B, n, n)``, tagged as an identity Jacobian."""
     B, n = x.shape
-    J = torch.eye(n, dtype=x.dtype, device=x.device).expand(B, n, n)
+    J = _eye(n, x).expand(B, n, n)
     setattr(J, _IDENTITY, True)
     return J
 
@@ -328,7 +358,7 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
     MT = M.transpose(-1, -2)
     scale = M.abs().amax((-1, -2))
     mu = (math.sqrt(rc) * scale * scale).clamp_min(torch.finfo(M.dtype).tiny)
-    eye = torch.eye(n, dtype=M.dtype, device=M.device)
+    eye = _eye(n, M)
     okm, okv = ok.view(-1, 1, 1), ok.unsqueeze(-1)
     LU2, piv2, _ = torch.linalg.lu_factor_ex(torch.where(okm, M, MT @ M + mu.view(-1, 1, 1) * eye))
 

@@ -62,6 +62,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn.functional import softplus
 
+from policies.rmp.algebra import constant_like
 from policies.rmp.errors import GainError, ShapeError, TreeStructureError, WeightTypeError
 from policies.rmp.maps import TaskMap
 from policies.rmp.weights import Features, MLPWeight, Weight, _tanh_backward, as_weight
@@ -519,7 +520,6 @@ class Group:
     per_copy_aux: dict[str, AuxSource] = field(default_factory=dict)
     shared_keys: tuple[str, ...] = ()
     copy_names: str | Sequence[str] | None = None
-    _consts: dict = field(default_factory=dict, repr=False)
 
     def source_keys(self) -> tuple[str, ...]:
         """The parent-scope keys the per-copy entries are read from."""
@@ -541,12 +541,7 @@ class Group:
             if isinstance(src, str):
                 out[k] = aux[src]
             elif isinstance(src, Tensor):
-                key = (x.dtype, x.device)
-                c = self._consts.get(key)
-                if c is None:
-                    # a plain tensor even when first built under inference_mode
-                    with torch.inference_mode(False):
-                        c = self._consts[key] = src.to(dtype=x.dtype, device=x.device)
+                c = constant_like(self, k, src, x)
                 out[k] = c.expand(B, *c.shape)
             else:
                 out[k] = torch.stack([aux[s] for s in src], 1)

@@ -22,6 +22,7 @@ from torch import Tensor
 from torch.nn.functional import softplus
 
 from policies.rmp.algebra import NaturalRMP
+from policies.rmp.algebra import _eye as _eye_n
 from policies.rmp.errors import GainError, ShapeError
 
 __all__ = [
@@ -154,7 +155,7 @@ class FunctionalGDSLeaf(GDSLeaf):
 
 def _eye(x: Tensor) -> Tensor:
     B, n = x.shape
-    return torch.eye(n, dtype=x.dtype, device=x.device).expand(B, n, n)
+    return _eye_n(n, x).expand(B, n, n)
 
 
 class GoalAttractor(GDSLeaf):

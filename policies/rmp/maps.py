@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor
 
-from policies.rmp.algebra import _identity_jacobian, _zero_curvature
+from policies.rmp.algebra import _identity_jacobian, _zero_curvature, constant_like
 from policies.rmp.errors import GainError, ShapeError
 
 __all__ = [
@@ -105,10 +105,10 @@ class AffineMap(TaskMap):
         self.aux_keys = () if offset_key is None else (offset_key,)
 
     def forward(self, x, xd, aux):
-        A = self.A.to(x)
+        A = constant_like(self, "A", self.A, x)
         y = x @ A.T
         if self.b is not None:
-            y = y + self.b.to(x)
+            y = y + constant_like(self, "b", self.b, x)
         if self.offset_key is not None:
             y = y - aux[self.offset_key]
         J = A.expand(x.shape[0], *A.shape)
@@ -189,7 +189,11 @@ class SphereDistanceMap(TaskMap):
         self._full = self.axes == tuple(range(dim))
 
     def _center(self, x: Tensor, aux: Aux) -> Tensor:
-        c = self.center.to(x) if self.center is not None else aux[self.center_key]
+        c = (
+            constant_like(self, "center", self.center, x)
+            if self.center is not None
+            else aux[self.center_key]
+        )
         if c.shape[-1] != len(self.axes) and not self._full:
             c = c[..., list(self.axes)]
         return c
