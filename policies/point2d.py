@@ -45,6 +45,8 @@ from policies.rmp import (
     StackedMLPWeight,
     TranslationMap,
     Weight,
+    expand_rows,
+    split_rows,
 )
 from policies.rmp_policy import RMPPolicy
 
@@ -120,7 +122,9 @@ class ObstacleProximityGroupWeight(GroupWeight):
 
     def value_and_grad(self, x, aux):
         base = self.base.to(x)  # a no-op once the policy has the input's dtype (.double())
-        e = x.unsqueeze(1) - aux[self.center_key]  # (B, N, 2)
+        B, N = x.shape[0], self.n
+        # (B, N, 2) as contiguous rows (a broadcast over the copy axis is slow on CPU)
+        e = (expand_rows(x, N) - split_rows(aux[self.center_key])).view(B, N, 2)
         n = e.norm(dim=-1)
         g = torch.exp(-(n - aux[self.radius_key]) / self.length)
         w = base + self.amp * g

@@ -93,6 +93,14 @@ def _fusing() -> bool:
     return torch.compiler.is_compiling()
 
 
+def bdot(A: Tensor, v: Tensor) -> Tensor:
+    """``A_i . v`` for stacked rows: ``(B, N, n), (B, n) -> (B, N)`` (a batched matmul in eager,
+    a fusable broadcast product under ``torch.compile``)."""
+    if _fusing():
+        return (A * v.unsqueeze(1)).sum(-1)
+    return (A @ v.unsqueeze(-1)).squeeze(-1)
+
+
 def _mv(A: Tensor, v: Tensor) -> Tensor:
     """Batched matrix-vector product ``(B, m, n) x (B, n) -> (B, m)``."""
     if A.shape[-1] <= _SMALL and _fusing():
@@ -421,7 +429,7 @@ def pullback_group(
         else:
             wM, wG, wB = Ms, Gs, Bs
         if grad_w is not None:
-            s = (grad_w * xd.unsqueeze(1)).sum(-1)  # xd . grad w_i, (B, N)
+            s = bdot(grad_w, xd)  # xd . grad w_i, (B, N)
             a = a - s * Gs * yd[..., 0]
         j = J.view(Bsz, N, n)
         if n <= _SMALL and _fusing():
@@ -457,7 +465,7 @@ def pullback_group(
         else:
             wM, wG, wB = M, G, Bd
         if grad_w is not None:
-            s = (grad_w * xd.unsqueeze(1)).sum(-1)
+            s = bdot(grad_w, xd)
             a = a - s.unsqueeze(-1) * (G @ yd.unsqueeze(-1))[..., 0]
         J2 = J.reshape(Bsz, N * m, n)
         J2T = J2.transpose(1, 2)  # (B, n, N*m)
@@ -466,10 +474,25 @@ def pullback_group(
         Gp = Mp if wG is wM else J2T @ (wG @ J).reshape(Bsz, N * m, n)
         Bp = Gp if wB is wG else J2T @ (wB @ J).reshape(Bsz, N * m, n)
     if grad_w is not None:
-        fp = fp + (grad_w * L.unsqueeze(-1)).sum(1)
+        if _fusing():
+            fp = fp + (grad_w * L.unsqueeze(-1)).sum(1)
+        else:
+            fp = fp + (grad_w.transpose(1, 2) @ L.unsqueeze(-1)).squeeze(-1)
     if w is not None:
         L, V, Phi = w * L, w * V, w * Phi
-    return NaturalRMP(f=fp, M=Mp, G=Gp, B=Bp, L=L.sum(1), V=V.sum(1), Phi=Phi.sum(1))
+    return NaturalRMP(f=fp, M=Mp, G=Gp, B=Bp, L=_sum1(L), V=_sum1(V), Phi=_sum1(Phi))
+
+
+def _sum1(t: Tensor) -> Tensor:
+    """``t.sum(1)`` for ``(B, N)``; a few contiguous-column adds for small N in eager (a
+    reduction over a tiny axis is slow on CPU)."""
+    N = t.shape[1]
+    if N > 4 or _fusing():
+        return t.sum(1)
+    out = t[:, 0]
+    for i in range(1, N):
+        out = out + t[:, i]
+    return out
 
 
 def add_rmps(a: NaturalRMP, b: NaturalRMP) -> NaturalRMP:

@@ -96,8 +96,10 @@ def _positive_n(owner: str, n) -> int:
 def expand_rows(v: Tensor, n: int) -> Tensor:
     """A parent-level value ``(B, ...)`` repeated for the ``n`` copies: ``(B*n, ...)``,
     ``row = b * n + i``."""
-    B = v.shape[0]
-    return v.unsqueeze(1).expand(B, n, *v.shape[1:]).reshape(B * n, *v.shape[1:])
+    if n == 1:
+        return v
+    # one stack kernel (a strided expand + reshape copies much slower on CPU)
+    return torch.stack([v] * n, 1).reshape(v.shape[0] * n, *v.shape[1:])
 
 
 def split_rows(v: Tensor) -> Tensor:

@@ -27,6 +27,7 @@ from policies.rmp.algebra import (
     NaturalRMP,
     PullbackTerm,
     add_rmps,
+    bdot,
     pullback,
     pullback_group,
     pushforward,
@@ -443,7 +444,7 @@ class RMPTree(nn.Module):
         y, J, Jdxd = g.group_map(x, xd, stacked)
         m = y.shape[-1]
         if m == 1:
-            yd = (J[:, :, 0] * xd.unsqueeze(1)).sum(-1, keepdim=True)
+            yd = bdot(J.view(Bsz, N, -1), xd).unsqueeze(-1)
         else:
             yd = (J @ xd.view(Bsz, 1, -1, 1)).squeeze(-1)
         sub = {} if record is not None else None
