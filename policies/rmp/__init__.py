@@ -1,6 +1,7 @@
-"""The RMP core: RMP-algebra*, RMP-tree*, task maps, GDS leaves and weight functions.
+"""The RMP core: RMP-algebra*, RMP-tree*, stacked node groups, task maps, GDS leaves, weights.
 
-Batch-first torch throughout; see :mod:`policies.rmp.algebra` for the equations.
+Batch-first torch throughout; see :mod:`policies.rmp.algebra` for the equations and
+:mod:`policies.rmp.groups` for stacked groups of N identical children (``Node.add_group``).
 """
 
 from policies.rmp.algebra import (

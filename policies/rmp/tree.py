@@ -9,6 +9,9 @@ function of the parent configuration and the auxiliary task state::
     tree = RMPTree(root, aux_spec={"goal": (2,)})
     out = tree(q, qd, {"goal": goal})            # out.qdd, out.f, out.M, out.G, out.B, out.L, out.V
 
+N structurally identical children are declared as ONE stacked group with :meth:`Node.add_group`
+(see :mod:`policies.rmp.groups`: evaluated once on ``B*N`` rows, pulled back in one contraction).
+
 The tree checks at construction that names are unique, dimensions chain and every auxiliary key a
 component reads is declared; at evaluation that the auxiliary state has exactly the declared keys
 and shapes. Errors name the node and the fix.
