@@ -413,6 +413,7 @@ def pullback_group(
     Bsz, N, m, n = J.shape
     same_g = rmp.G is rmp.M
     same_b = rmp.B is rmp.G
+    zero_b = getattr(rmp.B, _ZERO, False)  # a leaf without damping (tagged zeros)
     f = rmp.f.view(Bsz, N, m)
     L, V, Phi = rmp.L.view(Bsz, N), rmp.V.view(Bsz, N), rmp.Phi.view(Bsz, N)
     if m == 1:
@@ -425,7 +426,7 @@ def pullback_group(
             a = w * a
             wM = w * Ms
             wG = wM if same_g else w * Gs
-            wB = wG if same_b else w * Bs
+            wB = wG if same_b else (Bs if zero_b else w * Bs)
         else:
             wM, wG, wB = Ms, Gs, Bs
         if grad_w is not None:
@@ -450,7 +451,12 @@ def pullback_group(
 
         Mp = contract(wM)
         Gp = Mp if wG is wM else contract(wG)
-        Bp = Gp if wB is wG else (Mp if wB is wM else contract(wB))
+        if zero_b:
+            Bp = _zero_curvature(Mp)
+        elif wB is wG or wB is wM:
+            Bp = Gp if wB is wG else Mp
+        else:
+            Bp = contract(wB)
     else:
         M = rmp.M.view(Bsz, N, m, m)
         G = M if same_g else rmp.G.view(Bsz, N, m, m)
@@ -461,7 +467,7 @@ def pullback_group(
             w4 = w.view(Bsz, N, 1, 1)
             wM = w4 * M
             wG = wM if same_g else w4 * G
-            wB = wG if same_b else w4 * Bd
+            wB = wG if same_b else (Bd if zero_b else w4 * Bd)
         else:
             wM, wG, wB = M, G, Bd
         if grad_w is not None:
@@ -472,7 +478,10 @@ def pullback_group(
         fp = (J2T @ a.reshape(Bsz, N * m, 1)).squeeze(-1)
         Mp = J2T @ (wM @ J).reshape(Bsz, N * m, n)
         Gp = Mp if wG is wM else J2T @ (wG @ J).reshape(Bsz, N * m, n)
-        Bp = Gp if wB is wG else J2T @ (wB @ J).reshape(Bsz, N * m, n)
+        if zero_b:
+            Bp = _zero_curvature(Mp)
+        else:
+            Bp = Gp if wB is wG else J2T @ (wB @ J).reshape(Bsz, N * m, n)
     if grad_w is not None:
         if _fusing():
             fp = fp + (grad_w * L.unsqueeze(-1)).sum(1)
@@ -499,5 +508,12 @@ def add_rmps(a: NaturalRMP, b: NaturalRMP) -> NaturalRMP:
     """The sum of two children's pulled-back contributions (``G is M`` kept where both have it)."""
     M = a.M + b.M
     G = M if (a.G is a.M and b.G is b.M) else a.G + b.G
-    Bm = G if (a.B is a.G and b.B is b.G) else a.B + b.B
+    if a.B is a.G and b.B is b.G:
+        Bm = G
+    elif getattr(a.B, _ZERO, False):
+        Bm = b.B
+    elif getattr(b.B, _ZERO, False):
+        Bm = a.B
+    else:
+        Bm = a.B + b.B
     return NaturalRMP(f=a.f + b.f, M=M, G=G, B=Bm, L=a.L + b.L, V=a.V + b.V, Phi=a.Phi + b.Phi)

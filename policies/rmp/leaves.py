@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 from torch.nn.functional import softplus
 
-from policies.rmp.algebra import NaturalRMP
+from policies.rmp.algebra import NaturalRMP, _zero_curvature
 from policies.rmp.algebra import _eye as _eye_n
 from policies.rmp.errors import GainError, ShapeError
 
@@ -275,6 +275,10 @@ class _Barrier1D(GDSLeaf):
         self.alpha = _check_gain(self._name, "alpha", alpha)
         self.eta = _check_gain(self._name, "eta", eta)
 
+    def _damping(self, G: Tensor) -> Tensor:
+        """``eta G``; for ``eta = 0`` a zero matrix tagged as such (pullback* skips it)."""
+        return self.eta * G if self.eta != 0.0 else _zero_curvature(G)
+
     def _wu(self, x: Tensor, xd: Tensor):
         d, v = x[:, 0], xd[:, 0]
         w = d ** (-self.power)
@@ -321,7 +325,7 @@ class _Barrier1D(GDSLeaf):
         # M = G + Xi = w (u + v min(0, v))
         M = (w * (u + vmv)).view(-1, 1, 1)
         return NaturalRMP(
-            f=f.unsqueeze(-1), M=M, G=G, B=self.eta * G, L=ke - Phi, V=ke + Phi, Phi=Phi
+            f=f.unsqueeze(-1), M=M, G=G, B=self._damping(G), L=ke - Phi, V=ke + Phi, Phi=Phi
         )
 
 
