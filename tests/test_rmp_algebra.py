@@ -52,7 +52,7 @@ def test_resolve_singular_falls_back_to_pinv(n):
     B = 6
     # rank-deficient PSD (numerically singular, not exactly) and an exactly singular matrix;
     # non-zero singular values in [0.1, 1] relative (the n >= 3 fallback is iterated Tikhonov,
-    # equal to pinv up to (mu / s^2)^3, see resolve's docstring)
+    # equal to pinv up to (mu / s^2)^2, see resolve's docstring)
     A = torch.randn(B, n, max(n - 1, 1), generator=g, dtype=DT)
     if n >= 3:
         U = torch.linalg.qr(torch.randn(B, n, n, generator=g, dtype=DT)).Q

@@ -306,7 +306,7 @@ def _solve_2x2(M: Tensor, f: Tensor) -> Tensor:
 
 
 _RCOND = 1e-12
-_TIKHONOV_STEPS = 3
+_TIKHONOV_STEPS = 2
 
 
 def _rcond(M: Tensor) -> float:
@@ -336,10 +336,10 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
     * ``n >= 3``: LU with partial pivoting (faster than Cholesky for batched small matrices on
       CPU, and exact for the non-symmetric ``M`` that velocity-dependent metrics produce). Where a
       pivot is below ``rcond`` relative to the largest, the entry is solved instead by iterated
-      Tikhonov (damped least squares ``(M^T M + mu I)^{-1} M^T``, three steps),
+      Tikhonov (damped least squares ``(M^T M + mu I)^{-1} M^T``, two steps),
       ``mu = sqrt(rcond) |M|_max^2``, in one second batched LU whose systems are chosen
       entry-wise (regular entries: ``M`` itself, i.e. one step of iterative refinement). It agrees
-      with ``pinv(M) f`` to ``O((mu / s^2)^3 + s_0 / mu)`` for non-zero singular values ``s`` and
+      with ``pinv(M) f`` to ``O((mu / s^2)^2 + s_0 / mu)`` for non-zero singular values ``s`` and
       numerically-zero ones ``s_0``.
 
     ``rcond`` is ``1e-12``, or ``10 n eps`` if larger (float32). Theorem 2 excludes a singular
