@@ -48,6 +48,7 @@ from policies.rmp import (
     expand_rows,
     split_rows,
 )
+from policies.rmp.algebra import constant_like
 from policies.rmp_policy import RMPPolicy
 
 __all__ = [
@@ -121,7 +122,7 @@ class ObstacleProximityGroupWeight(GroupWeight):
         self.aux_keys = (center_key, radius_key)
 
     def value_and_grad(self, x, aux):
-        base = self.base.to(x)  # a no-op once the policy has the input's dtype (.double())
+        base = constant_like(self, "base", self.base, x)  # converted once per dtype/device
         B, N = x.shape[0], self.n
         # (B, N, 2) as contiguous rows (a broadcast over the copy axis is slow on CPU)
         e = (expand_rows(x, N) - split_rows(aux[self.center_key])).view(B, N, 2)

@@ -265,7 +265,7 @@ class ConstantGroupWeight(GroupWeight):
         self.register_buffer("values", v, persistent=False)
 
     def value_and_grad(self, x, aux):
-        return self.values.to(x).expand(x.shape[0], self.n), None
+        return constant_like(self, "values", self.values, x).expand(x.shape[0], self.n), None
 
 
 class SharedWeight(GroupWeight):
