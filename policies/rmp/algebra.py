@@ -18,13 +18,22 @@ With every ``w_i = 1`` (and ``grad w_i = 0``) this is RMPflow's pullback.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
 import torch
 from torch import Tensor
 
-__all__ = ["NaturalRMP", "PullbackTerm", "pullback", "pushforward", "resolve"]
+__all__ = [
+    "NaturalRMP",
+    "PullbackTerm",
+    "add_rmps",
+    "pullback",
+    "pullback_group",
+    "pushforward",
+    "resolve",
+]
 
 
 @dataclass(frozen=True)
@@ -74,8 +83,28 @@ class PullbackTerm:
     grad_w: Tensor | None = None
 
 
+_SMALL = 3  # contractions over dims up to this are written elementwise under torch.compile
+
+
+def _fusing() -> bool:
+    """True while ``torch.compile`` traces: tiny contractions are then written as broadcast
+    products and sums, which inductor fuses into the surrounding loops (a trace-time constant,
+    not a runtime branch). Eager keeps batched matmuls, which are faster there."""
+    return torch.compiler.is_compiling()
+
+
+def bdot(A: Tensor, v: Tensor) -> Tensor:
+    """``A_i . v`` for stacked rows: ``(B, N, n), (B, n) -> (B, N)`` (a batched matmul in eager,
+    a fusable broadcast product under ``torch.compile``)."""
+    if _fusing():
+        return (A * v.unsqueeze(1)).sum(-1)
+    return (A @ v.unsqueeze(-1)).squeeze(-1)
+
+
 def _mv(A: Tensor, v: Tensor) -> Tensor:
     """Batched matrix-vector product ``(B, m, n) x (B, n) -> (B, m)``."""
+    if A.shape[-1] <= _SMALL and _fusing():
+        return (A * v.unsqueeze(-2)).sum(-1)
     return (A @ v.unsqueeze(-1)).squeeze(-1)
 
 
@@ -87,10 +116,40 @@ _IDENTITY = "_rmp_identity_jacobian"
 _ZERO = "_rmp_zero_curvature"
 
 
+_CONSTANTS: dict[tuple, Tensor] = {}
+
+
+def constant_like(owner: object, name: str, value: Tensor, x: Tensor) -> Tensor:
+    """``value`` in ``x``'s dtype and device, converted once and cached on ``owner`` (in its
+    ``_rmp_constants`` dict, under ``(name, dtype, device)``), so the hot path makes no
+    per-edge dtype/device copies. The cached tensor is a plain tensor even when first built
+    under ``inference_mode``, so it can be saved for backward later. ``value`` must not change
+    after the first call (the constants of maps and groups are fixed at construction)."""
+    cache = owner.__dict__.setdefault("_rmp_constants", {})
+    k = (name, x.dtype, x.device)
+    c = cache.get(k)
+    if c is None:
+        with torch.inference_mode(False):
+            c = value.detach().to(dtype=x.dtype, device=x.device).clone()
+        cache[k] = c
+    return c
+
+
+def _eye(n: int, x: Tensor) -> Tensor:
+    """The identity ``(n, n)`` in ``x``'s dtype/device (cached)."""
+    k = ("eye", n, x.dtype, x.device)
+    c = _CONSTANTS.get(k)
+    if c is None:
+        with torch.inference_mode(False):
+            c = torch.eye(n, dtype=x.dtype, device=x.device)
+        _CONSTANTS[k] = c
+    return c
+
+
 def _identity_jacobian(x: Tensor) -> Tensor:
     """``I`` expanded to ``(B, n, n)``, tagged as an identity Jacobian."""
     B, n = x.shape
-    J = torch.eye(n, dtype=x.dtype, device=x.device).expand(B, n, n)
+    J = _eye(n, x).expand(B, n, n)
     setattr(J, _IDENTITY, True)
     return J
 
@@ -227,20 +286,27 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
     return NaturalRMP(f=f, M=M, G=G, B=Bm, L=L, V=V, Phi=Phi)
 
 
-def _solve_2x2(M: Tensor, f: Tensor) -> tuple[Tensor, Tensor]:
+def _solve_2x2(M: Tensor, f: Tensor) -> Tensor:
+    """``M^+ f`` for ``(B, 2, 2)``: ``adj(M) f / det M``, or ``M^T f / |M|_F^2`` where ``M`` is
+    numerically singular (the exact pseudo-inverse of a rank <= 1 matrix; 0 for ``M = 0``).
+    Elementwise on the four entries (no batched matmul: fusable by ``torch.compile``)."""
     a, b, c, d = M.reshape(-1, 4).unbind(-1)
     f0, f1 = f.unbind(-1)
     ad, bc = a * d, b * c
     det = ad - bc
-    scale = torch.maximum(ad.abs(), bc.abs()).clamp_min(torch.finfo(M.dtype).tiny)
+    tiny = torch.finfo(M.dtype).tiny
+    scale = torch.maximum(ad.abs(), bc.abs()).clamp_min(tiny)
     ok = det.abs() > _rcond(M) * scale
-    safe = torch.where(ok, det, 1.0)
-    x0 = (d * f0 - b * f1) / safe
-    x1 = (a * f1 - c * f0) / safe
-    return torch.stack((x0, x1), -1), ok
+    nrm2 = a * a + b * b + c * c + d * d
+    # one denominator per entry: det where regular, |M|_F^2 (or 1 for M = 0) where singular
+    den = torch.where(ok, det, torch.where(nrm2 > tiny, nrm2, 1.0))
+    x0 = torch.where(ok, d * f0 - b * f1, a * f0 + c * f1) / den
+    x1 = torch.where(ok, a * f1 - c * f0, b * f0 + d * f1) / den
+    return torch.stack((x0, x1), -1)
 
 
 _RCOND = 1e-12
+_TIKHONOV_STEPS = 2
 
 
 def _rcond(M: Tensor) -> float:
@@ -257,16 +323,28 @@ def _pivots_ok(diag: Tensor, M: Tensor) -> Tensor:
 
 
 def resolve(f: Tensor, M: Tensor) -> Tensor:
-    """resolve: the acceleration ``a = M^+ f`` of a natural-form RMP.
+    """resolve: the acceleration ``a = M^+ f`` of a natural-form RMP, without host syncs.
 
-    Where ``M`` is invertible the system is solved exactly: by Cholesky where ``M`` is symmetric
-    positive definite (the usual case), by LU where it is invertible but not symmetric (a
-    velocity-dependent metric makes ``Xi_G``, hence ``M``, non-symmetric), and in closed form for
-    ``n <= 2``. Where ``M`` is singular (which Theorem 2 excludes but a degenerate tree can
-    produce) the documented fallback is the Moore-Penrose pseudo-inverse, computed only for those
-    batch entries. "Singular" means numerically: a factorization pivot (Cholesky, LU) or the 2x2
-    determinant below ``rcond`` (``1e-12``, or ``10 n eps`` in float32) relative to the largest;
-    a rank-deficient ``M`` rarely has an exactly zero pivot.
+    Every batch entry takes the same ops (no data-dependent Python branch, no ``bool(tensor)``),
+    so the function is cheap for one state, traceable by ``torch.compile`` and never waits for a
+    device. Flags are per entry and select with ``torch.where``:
+
+    * ``n = 1``: ``f / m``; ``0`` where ``m`` is (numerically) zero (the pseudo-inverse).
+    * ``n = 2``: closed form ``adj(M) f / det M``; where the determinant is below ``rcond``
+      relative to ``max(|ad|, |bc|)``, the pseudo-inverse of the rank-one matrix,
+      ``M^T f / |M|_F^2`` (``0`` for ``M = 0``), which is ``pinv(M) f`` exactly for rank <= 1.
+    * ``n >= 3``: LU with partial pivoting (faster than Cholesky for batched small matrices on
+      CPU, and exact for the non-symmetric ``M`` that velocity-dependent metrics produce). Where a
+      pivot is below ``rcond`` relative to the largest, the entry is solved instead by iterated
+      Tikhonov (damped least squares ``(M^T M + mu I)^{-1} M^T``, two steps),
+      ``mu = sqrt(rcond) |M|_max^2``, in one second batched LU whose systems are chosen
+      entry-wise (regular entries: ``M`` itself, i.e. one step of iterative refinement). It agrees
+      with ``pinv(M) f`` to ``O((mu / s^2)^2 + s_0 / mu)`` for non-zero singular values ``s`` and
+      numerically-zero ones ``s_0``.
+
+    ``rcond`` is ``1e-12``, or ``10 n eps`` if larger (float32). Theorem 2 excludes a singular
+    ``M`` for a well-formed tree; the fallbacks only keep degenerate trees finite (their
+    gradients too: the unselected branches use safe denominators).
 
     Args:
         f: Force, ``(B, n)``.
@@ -276,26 +354,166 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
         The acceleration ``(B, n)``.
     """
     n = M.shape[-1]
+    rc = _rcond(M)
     if n == 1:
         m = M[:, 0, 0]
-        ok = m != 0
-        a = f / torch.where(ok, m, torch.ones_like(m))[:, None]
-    elif n == 2:
-        a, ok = _solve_2x2(M, f)
-    else:
-        asym = (M - M.transpose(-1, -2)).abs().amax((-1, -2))
-        sym = asym <= 1e-10 * M.abs().amax((-1, -2))
-        if bool(sym.all()):
-            Lc, info = torch.linalg.cholesky_ex(M)
-            # squared pivots: cond(M) >= (max L_ii / min L_ii)^2
-            ok = (info == 0) & _pivots_ok(Lc.diagonal(dim1=-2, dim2=-1) ** 2, M)
-            if bool(ok.all()):
-                return torch.cholesky_solve(f.unsqueeze(-1), Lc).squeeze(-1)
-        LU, piv, info = torch.linalg.lu_factor_ex(M)
-        ok = (info == 0) & _pivots_ok(LU.diagonal(dim1=-2, dim2=-1), M)
-        a = torch.linalg.lu_solve(LU, piv, f.unsqueeze(-1)).squeeze(-1)
-    if not bool(ok.all()):
-        bad = ~ok
-        a = a.clone()
-        a[bad] = _mv(torch.linalg.pinv(M[bad]), f[bad])
+        ok = m.abs() > torch.finfo(M.dtype).tiny
+        return torch.where(ok.unsqueeze(-1), f / torch.where(ok, m, 1.0).unsqueeze(-1), 0.0)
+    if n == 2:
+        return _solve_2x2(M, f)
+    LU, _, info = torch.linalg.lu_factor_ex(M)
+    ok = (info == 0) & _pivots_ok(LU.diagonal(dim1=-2, dim2=-1), M)
+    MT = M.transpose(-1, -2)
+    scale = M.abs().amax((-1, -2))
+    mu = (math.sqrt(rc) * scale * scale).clamp_min(torch.finfo(M.dtype).tiny)
+    eye = _eye(n, M)
+    okm, okv = ok.view(-1, 1, 1), ok.unsqueeze(-1)
+    LU2, piv2, _ = torch.linalg.lu_factor_ex(torch.where(okm, M, MT @ M + mu.view(-1, 1, 1) * eye))
+
+    def step(r: Tensor) -> Tensor:
+        rhs = torch.where(okv, r, _mv(MT, r))
+        return torch.linalg.lu_solve(LU2, piv2, rhs.unsqueeze(-1)).squeeze(-1)
+
+    # iterated Tikhonov (iterative refinement on the regular entries)
+    a = step(f)
+    for _ in range(_TIKHONOV_STEPS - 1):
+        a = a + step(f - _mv(M, a))
     return a
+
+
+def pullback_group(
+    rmp: NaturalRMP,
+    J: Tensor,
+    Jdot_xdot: Tensor,
+    yd: Tensor,
+    xd: Tensor,
+    w: Tensor | None = None,
+    grad_w: Tensor | None = None,
+) -> NaturalRMP:
+    """pullback* of a stacked group of N children in one contraction over N.
+
+    The same sums as :func:`pullback` over the N copies (``h`` included), with the copies'
+    RMPs evaluated on ``B*N`` rows (``row = b * N + i``).
+
+    Args:
+        rmp: The copies' RMP on the rows: ``f (B*N, m)``, ``M, G, B (B*N, m, m)``,
+            ``L, V, Phi (B*N,)``.
+        J: Jacobians ``(B, N, m, n)``.
+        Jdot_xdot: Curvature terms ``(B, N, m)``.
+        yd: The copies' velocities ``J xdot``, ``(B, N, m)``.
+        xd: The parent velocity ``(B, n)``.
+        w: Weights ``(B, N)``; ``None`` is the constant 1.
+        grad_w: Weight gradients with respect to the parent configuration ``(B, N, n)``;
+            ``None`` is zero.
+
+    Returns:
+        The group's contribution to the parent's :class:`NaturalRMP` (to be added to the other
+        children's).
+    """
+    Bsz, N, m, n = J.shape
+    same_g = rmp.G is rmp.M
+    same_b = rmp.B is rmp.G
+    zero_b = getattr(rmp.B, _ZERO, False)  # a leaf without damping (tagged zeros)
+    f = rmp.f.view(Bsz, N, m)
+    L, V, Phi = rmp.L.view(Bsz, N), rmp.V.view(Bsz, N), rmp.Phi.view(Bsz, N)
+    if m == 1:
+        # 1-D copies: scalars per copy, J_i = j_i^T
+        Ms = rmp.M.view(Bsz, N)
+        Gs = Ms if same_g else rmp.G.view(Bsz, N)
+        Bs = Gs if same_b else rmp.B.view(Bsz, N)
+        a = f[..., 0] if getattr(Jdot_xdot, _ZERO, False) else f[..., 0] - Ms * Jdot_xdot[..., 0]
+        if w is not None:
+            a = w * a
+            wM = w * Ms
+            wG = wM if same_g else w * Gs
+            wB = wG if same_b else (Bs if zero_b else w * Bs)
+        else:
+            wM, wG, wB = Ms, Gs, Bs
+        if grad_w is not None:
+            s = bdot(grad_w, xd)  # xd . grad w_i, (B, N)
+            a = a - s * Gs * yd[..., 0]
+        j = J.view(Bsz, N, n)
+        if n <= _SMALL and _fusing():
+            # tiny parent under torch.compile: broadcast products summed over N, which inductor
+            # fuses (eager runs them slower than the batched matmuls below)
+            fp = (j * a.unsqueeze(-1)).sum(1)
+            jj = j.unsqueeze(-1) * j.unsqueeze(-2)  # (B, N, n, n)
+
+            def contract(s: Tensor) -> Tensor:
+                return (s.view(Bsz, N, 1, 1) * jj).sum(1)
+
+        else:
+            jT = j.transpose(1, 2)  # (B, n, N)
+            fp = (jT @ a.unsqueeze(-1)).squeeze(-1)
+
+            def contract(s: Tensor) -> Tensor:
+                return jT @ (s.unsqueeze(-1) * j)
+
+        Mp = contract(wM)
+        Gp = Mp if wG is wM else contract(wG)
+        if zero_b:
+            Bp = _zero_curvature(Mp)
+        elif wB is wG or wB is wM:
+            Bp = Gp if wB is wG else Mp
+        else:
+            Bp = contract(wB)
+    else:
+        M = rmp.M.view(Bsz, N, m, m)
+        G = M if same_g else rmp.G.view(Bsz, N, m, m)
+        Bd = G if same_b else rmp.B.view(Bsz, N, m, m)
+        a = f if getattr(Jdot_xdot, _ZERO, False) else f - (M @ Jdot_xdot.unsqueeze(-1))[..., 0]
+        if w is not None:
+            a = w.unsqueeze(-1) * a
+            w4 = w.view(Bsz, N, 1, 1)
+            wM = w4 * M
+            wG = wM if same_g else w4 * G
+            wB = wG if same_b else (Bd if zero_b else w4 * Bd)
+        else:
+            wM, wG, wB = M, G, Bd
+        if grad_w is not None:
+            s = bdot(grad_w, xd)
+            a = a - s.unsqueeze(-1) * (G @ yd.unsqueeze(-1))[..., 0]
+        J2 = J.reshape(Bsz, N * m, n)
+        J2T = J2.transpose(1, 2)  # (B, n, N*m)
+        fp = (J2T @ a.reshape(Bsz, N * m, 1)).squeeze(-1)
+        Mp = J2T @ (wM @ J).reshape(Bsz, N * m, n)
+        Gp = Mp if wG is wM else J2T @ (wG @ J).reshape(Bsz, N * m, n)
+        if zero_b:
+            Bp = _zero_curvature(Mp)
+        else:
+            Bp = Gp if wB is wG else J2T @ (wB @ J).reshape(Bsz, N * m, n)
+    if grad_w is not None:
+        if _fusing():
+            fp = fp + (grad_w * L.unsqueeze(-1)).sum(1)
+        else:
+            fp = fp + (grad_w.transpose(1, 2) @ L.unsqueeze(-1)).squeeze(-1)
+    if w is not None:
+        L, V, Phi = w * L, w * V, w * Phi
+    return NaturalRMP(f=fp, M=Mp, G=Gp, B=Bp, L=_sum1(L), V=_sum1(V), Phi=_sum1(Phi))
+
+
+def _sum1(t: Tensor) -> Tensor:
+    """``t.sum(1)`` for ``(B, N)``; a few contiguous-column adds for small N in eager (a
+    reduction over a tiny axis is slow on CPU)."""
+    N = t.shape[1]
+    if N > 4 or _fusing():
+        return t.sum(1)
+    out = t[:, 0]
+    for i in range(1, N):
+        out = out + t[:, i]
+    return out
+
+
+def add_rmps(a: NaturalRMP, b: NaturalRMP) -> NaturalRMP:
+    """The sum of two children's pulled-back contributions (``G is M`` kept where both have it)."""
+    M = a.M + b.M
+    G = M if (a.G is a.M and b.G is b.M) else a.G + b.G
+    if a.B is a.G and b.B is b.G:
+        Bm = G
+    elif getattr(a.B, _ZERO, False):
+        Bm = b.B
+    elif getattr(b.B, _ZERO, False):
+        Bm = a.B
+    else:
+        Bm = a.B + b.B
+    return NaturalRMP(f=a.f + b.f, M=M, G=G, B=Bm, L=a.L + b.L, V=a.V + b.V, Phi=a.Phi + b.Phi)
