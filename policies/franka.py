@@ -63,10 +63,10 @@ import torch
 from torch import Tensor
 
 from policies import panda
+from policies.limits import DiagonalBarrier, JointSpeedLimit
 from policies.point2d import GoalProximityWeight
 from policies.rmp import (
     CollisionAvoidance,
-    Damper,
     Features,
     GoalAttractor,
     IdentityMap,
@@ -152,7 +152,8 @@ EXPERT_LEAVES: dict[str, dict[str, float]] = {
     "attractor": {"gain": 8.0, "alpha": 5.0, "eta": 5.0, "w_u": 2.0, "w_l": 1.0, "sigma": 0.1},
     "obstacle": {"epsilon": 0.05, "alpha": 1e-4, "eta": 0.5},
     "joint_limit": {"epsilon": 0.02, "alpha": 1e-5, "eta": 0.0},
-    "damper": {"gain": 0.5, "metric": 0.0},
+    "floor": {"scale": 0.1, "epsilon": 0.05, "alpha": 1e-4, "eta": 0.5},
+    "damper": {"damping": 0.5, "damping_gain": 0.0, "metric": 0.0, "metric_gain": 0.0},
     "identity": {"scale": 0.25},
 }
 LEARNER_HIDDEN = (16, 16)
@@ -241,61 +242,101 @@ class PandaPointMap(TaskMap):
         return f"PandaPointMap({panda.POINT_NAMES[self.index]!r})"
 
 
-def cylinder_distance(
-    x: Tensor, center: Tensor, radius: Tensor, height: Tensor, xd: Tensor | None = None
-) -> tuple[Tensor, Tensor, Tensor | None]:
-    """Distance from points to upright solid cylinders on the floor, with gradient and curvature.
+#: Fillet radius of the cylinders' top rim in the expert's and learner's distance (m), see
+#: :func:`cylinder_distance`.
+CYLINDER_FILLET = 0.02
 
-    With ``a = |x_xy - c| - r`` and ``b = x_z - h``: ``D = a`` beside the cylinder (``b <= 0``),
-    ``b`` above the top disc (``a <= 0``), ``sqrt(a^2 + b^2)`` above the rim, ``max(a, b)`` inside.
+
+def _fillet_square(t: Tensor, fillet: float) -> tuple[Tensor, Tensor, Tensor]:
+    """``Q(t)`` with ``Q'``, ``Q''``: 0 for ``t <= 0``, ``t^2`` for ``t >= fillet``, C2 between.
+
+    On ``(0, fillet)``, ``Q = fillet^2 P(t / fillet)`` with ``P(u) = 3u^3 - 3u^4 + u^5``, the
+    quintic with ``P(0) = P'(0) = P''(0) = 0``, ``P(1) = 1``, ``P'(1) = 2``, ``P''(1) = 2``;
+    ``P'`` and ``P''`` are positive on ``(0, 1)`` (their quadratic factors have no real roots), so
+    ``Q`` is increasing and convex.
+    """
+    u = (t / fillet).clamp(0.0, 1.0)
+    u2 = u * u
+    P = u2 * u * (3.0 + u * (u - 3.0))
+    dP = u2 * (9.0 + u * (5.0 * u - 12.0))
+    ddP = u * (18.0 + u * (20.0 * u - 36.0))
+    far = t >= fillet
+    Q = torch.where(far, t * t, fillet * fillet * P)
+    dQ = torch.where(far, 2.0 * t, fillet * dP)
+    ddQ = torch.where(far, torch.full_like(t, 2.0), ddP)
+    return Q, dQ, ddQ
+
+
+def cylinder_distance(
+    x: Tensor,
+    center: Tensor,
+    radius: Tensor,
+    height: Tensor,
+    xd: Tensor | None = None,
+    fillet: float = CYLINDER_FILLET,
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """C2 distance from points to upright cylinders on the floor with a filleted top rim.
+
+    With the radial excess ``a = |x_xy - c| - r`` and the height excess ``b = x_z - h`` (both
+    shifted by the fillet radius ``f``: ``a' = a + f``, ``b' = b + f``)::
+
+        D = sqrt(Q(a') + Q(b')) - f,      Q(t) = 0 (t <= 0), t^2 (t >= f), C2 quintic between
+
+    (:func:`_fillet_square`). This is exactly the Euclidean distance to the solid cylinder beside
+    it (``b <= -f``: ``D = a``) and above its top disc (``a <= -f``: ``D = b``), and beyond the rim
+    (``a, b >= 0``) the distance to the cylinder whose rim is rounded with radius ``f``. Near the
+    rim the level sets are rounded, so ``D`` is C2 everywhere outside the cylinder (C1 with a
+    curvature jump of ``1/a`` across ``b = 0`` for the sharp rim, which made ``V`` kink). The body
+    ``D <= 0`` lies inside the true cylinder: at the rim edge itself ``D = (sqrt 2 - 1) f``
+    (8.3 mm for the default ``f = 0.02`` m), everywhere else the difference is smaller. The floor
+    (``z = 0``) is not part of this distance. Deep inside (``a, b <= -f``) ``D = -f`` with a zero
+    gradient (the envs terminate on contact long before).
+
+    Any leading shape ``(...)``: the grouped tree calls it on ``(B, 24, K)`` rows.
 
     Args:
-        x: Points ``(B, 3)``, m.
-        center: Axes ``(B, 2)`` (x, y), m.
-        radius: ``(B,)``, m.
-        height: ``(B,)``, m.
-        xd: Point velocities ``(B, 3)`` for the curvature term, or ``None``.
+        x: Points ``(..., 3)``, m.
+        center: Axes ``(..., 2)`` (x, y), m.
+        radius: ``(...)``, m.
+        height: ``(...)``, m.
+        xd: Point velocities ``(..., 3)`` for the curvature term, or ``None``.
+        fillet: Fillet radius ``f`` of the rim, m (> 0).
 
     Returns:
-        ``D (B,)``, ``grad D (B, 3)`` and ``d^2 D [xd, xd] (B,)`` (``None`` without ``xd``).
+        ``D (...)``, ``grad D (..., 3)`` and ``d^2 D [xd, xd] (...)`` (``None`` without ``xd``).
     """
-    e = x[:, :2] - center
-    rho = e.norm(dim=-1)
-    u = e / rho[:, None]
-    a, b = rho - radius, x[:, 2] - height
-    side = (b <= 0) & (a > 0)
-    top = (a <= 0) & (b > 0)
-    inside = (a <= 0) & (b <= 0)
-    ap, bp = a.clamp_min(0.0), b.clamp_min(0.0)
-    Dr = torch.sqrt(ap * ap + bp * bp).clamp_min(torch.finfo(x.dtype).tiny)
-    one, zero = torch.ones_like(a), torch.zeros_like(a)
-    ins_a = (a >= b).to(x.dtype)
-    ga = torch.where(side, one, torch.where(top, zero, torch.where(inside, ins_a, ap / Dr)))
-    gb = torch.where(side, zero, torch.where(top, one, torch.where(inside, 1 - ins_a, bp / Dr)))
-    D = torch.where(side, a, torch.where(top, b, torch.where(inside, torch.maximum(a, b), Dr)))
-    grad = torch.cat((ga[:, None] * u, gb[:, None]), -1)
+    tiny = torch.finfo(x.dtype).tiny
+    e = x[..., :2] - center
+    rho = e.norm(dim=-1).clamp_min(tiny)
+    u = e / rho.unsqueeze(-1)
+    a = rho - radius + fillet
+    b = x[..., 2] - height + fillet
+    Qa, dQa, ddQa = _fillet_square(a, fillet)
+    Qb, dQb, ddQb = _fillet_square(b, fillet)
+    Ds = torch.sqrt(Qa + Qb).clamp_min(tiny)
+    D = Ds - fillet
+    ga, gb = 0.5 * dQa / Ds, 0.5 * dQb / Ds
+    grad = torch.cat((ga.unsqueeze(-1) * u, gb.unsqueeze(-1)), -1)
     if xd is None:
         return D, grad, None
-    vxy, vz = xd[:, :2], xd[:, 2]
+    vxy, vz = xd[..., :2], xd[..., 2]
     adot = (u * vxy).sum(-1)
     add = ((vxy * vxy).sum(-1) - adot * adot) / rho  # d^2 a [v, v]; d^2 b [v, v] = 0
-    Ddot_r = (ap * adot + bp * vz) / Dr
-    Ddd_r = (adot * adot + ap * add + vz * vz - Ddot_r * Ddot_r) / Dr
-    curv = torch.where(side, add, torch.where(top, zero, torch.where(inside, ins_a * add, Ddd_r)))
+    Sdot = dQa * adot + dQb * vz
+    Sdd = ddQa * adot * adot + dQa * add + ddQb * vz * vz
+    Dsdot = 0.5 * Sdot / Ds
+    curv = (0.5 * Sdd - Dsdot * Dsdot) / Ds
     return D, grad, curv
 
 
 class CylinderDistanceMap(TaskMap):
     """Normalised distance from a sphere to an upright cylinder of finite height on the floor.
 
-    For a point ``x`` (3-D) with radial excess ``a = |x_xy - c| - r`` and height excess
-    ``b = x_z - h``, the Euclidean distance to the solid cylinder (``z`` in ``[0, h]``) is
-    ``D = a`` beside it (``b <= 0``), ``D = b`` above its top disc (``a <= 0``) and
-    ``D = sqrt(a^2 + b^2)`` above its rim. The map is RMPflow's normalised distance
-    ``y = (D - margin) / (r + margin)``: 0 at contact of the sphere, and beside the cylinder exactly
-    :class:`~policies.rmp.SphereDistanceMap` with ``axes=(0, 1)``. ``D`` is C1 outside the cylinder
-    (the distance to a convex set), its curvature term jumps across the region boundaries. Inside the
-    cylinder it is ``max(a, b)`` (negative), where the envs have already terminated.
+    ``y = (D - margin) / (r + margin)`` with ``D`` the C2 distance of :func:`cylinder_distance`
+    (the cylinder with its top rim filleted, radius :data:`CYLINDER_FILLET`): RMPflow's
+    normalised distance, 0 at contact of the sphere, and beside the cylinder (more than the
+    fillet radius below its top) exactly :class:`~policies.rmp.SphereDistanceMap` with
+    ``axes=(0, 1)``. Closed-form Jacobian and curvature, continuous everywhere outside the cylinder.
 
     Args:
         center_key: Auxiliary key of the centre ``(B, 2)`` (x, y), m.
@@ -315,21 +356,48 @@ class CylinderDistanceMap(TaskMap):
         self.aux_keys = (center_key, radius_key, height_key)
 
     def forward(self, x, xd, aux):
-        B = x.shape[0]
+        lead = x.shape[:-1]
+        r = aux[self.radius_key].reshape(lead)
         D, gD, curv = cylinder_distance(
-            x,
-            aux[self.center_key],
-            aux[self.radius_key].reshape(B),
-            aux[self.height_key].reshape(B),
-            xd,
+            x, aux[self.center_key], r, aux[self.height_key].reshape(lead), xd
         )
-        s = aux[self.radius_key].reshape(B) + self.margin
+        s = r + self.margin
         y = (D - self.margin) / s
-        J = (gD / s[:, None]).unsqueeze(1)
+        J = (gD / s.unsqueeze(-1)).unsqueeze(-2)
         return y.unsqueeze(-1), J, (curv / s).unsqueeze(-1)
 
     def __repr__(self) -> str:
         return f"CylinderDistanceMap({self.center_key!r}, margin={self.margin})"
+
+
+class PandaFloorMap(TaskMap):
+    """Normalised heights of the 24 control-point spheres above the floor, one 24-D node.
+
+    ``y_i = (z_i - rho_i) / scale`` (0 at contact of sphere ``i`` with the floor ``z = 0``), from
+    the shared kinematics (:class:`SharedPandaFK`); Jacobian ``J_i[z] / scale``.
+
+    Args:
+        fk: The shared kinematics (a private one if ``None``).
+        scale: Normalising length, m (> 0).
+    """
+
+    in_dim = panda.N_JOINTS
+    out_dim = len(panda.CONTROL_POINT_LINKS)
+
+    def __init__(self, fk: SharedPandaFK | None = None, scale: float = 0.1):
+        if not scale > 0:
+            raise ShapeError(f"PandaFloorMap: scale must be > 0, got {scale!r}")
+        self.fk = fk if fk is not None else SharedPandaFK()
+        self.scale = float(scale)
+
+    def forward(self, x, xd, aux):
+        p, J, Jd = self.fk(x, xd)
+        radii = torch.tensor(panda.CONTROL_POINT_RADII, dtype=x.dtype, device=x.device)
+        s = self.scale
+        return (p[..., 1:, 2] - radii) / s, J[..., 1:, 2, :] / s, Jd[..., 1:, 2] / s
+
+    def __repr__(self) -> str:
+        return f"PandaFloorMap(scale={self.scale})"
 
 
 class FrankaTree(RMPTree):
@@ -411,15 +479,15 @@ class CylinderProximityWeight(Weight):
         self.aux_keys = (OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT)
 
     def value_and_grad(self, x, aux):
-        B = x.shape[0]
+        lead = x.shape[:-1]
         D, gD, _ = cylinder_distance(
             x,
             aux[OBSTACLE_CENTER],
-            aux[OBSTACLE_RADIUS].reshape(B),
-            aux[OBSTACLE_HEIGHT].reshape(B),
+            aux[OBSTACLE_RADIUS].reshape(lead),
+            aux[OBSTACLE_HEIGHT].reshape(lead),
         )
         g = torch.exp(-(D - self.margin) / self.length)
-        return self.base + self.amp * g, (-self.amp / self.length) * g[:, None] * gD
+        return self.base + self.amp * g, (-self.amp / self.length) * g.unsqueeze(-1) * gD
 
     def extra_repr(self) -> str:
         return f"base={self.base}, amp={self.amp}, length={self.length}, margin={self.margin}"
@@ -565,9 +633,29 @@ def build_tree(
                 dmap,
                 weight=None if core is None else ObstacleBoundWeight(core, k),
             )
-    root.add(Node("damper", n, Damper(n, **p["damper"])), IdentityMap(n))
+    fl = dict(p["floor"])
+    scale = fl.pop("scale")
+    root.add(
+        Node("floor", N_CONTROL_POINTS, DiagonalBarrier(N_CONTROL_POINTS, **fl)),
+        PandaFloorMap(fk, scale),
+    )
+    root.add(Node("damper", n, _damper_leaf(p["damper"])), IdentityMap(n))
     root.add(Node("identity", n, IdentityMetric(n, **p["identity"])), IdentityMap(n))
     return FrankaTree(root, aux_spec(n_obstacles), fk)
+
+
+def _damper_leaf(p: Mapping[str, float]) -> JointSpeedLimit:
+    """The root's speed-dependent inertia and damping (:data:`EXPERT_LEAVES` ``"damper"``)."""
+    amax = panda.ACCELERATION_LIMITS
+    metric = [p["metric"] * min(amax) / a for a in amax]
+    return JointSpeedLimit(
+        panda.N_JOINTS,
+        velocity_limits=panda.VELOCITY_LIMITS,
+        metric=metric,
+        metric_gain=p["metric_gain"],
+        damping=p["damping"],
+        damping_gain=p["damping_gain"],
+    )
 
 
 def franka_policy(

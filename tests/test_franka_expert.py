@@ -9,13 +9,17 @@ import torch
 
 from policies import panda
 from policies.franka import (
+    CYLINDER_FILLET,
     CylinderDistanceMap,
+    PandaFloorMap,
     PandaPointMap,
     SharedPandaFK,
+    cylinder_distance,
     franka_policy,
     obs_adapter,
 )
-from policies.rmp import AutodiffMap
+from policies.limits import DiagonalBarrier, JointSpeedLimit
+from policies.rmp import AutodiffMap, FunctionalGDSLeaf, GainError, ShapeError
 from tests.rmp_trees import energy_residual
 
 torch.set_num_threads(1)
@@ -89,32 +93,217 @@ def test_point_maps_share_one_fk_and_match_panda_points():
         torch.testing.assert_close(Jdi, Jd[:, i], rtol=0, atol=0)
 
 
+def _fillet_reference(x, c, r, h, f):
+    """The filleted cylinder distance written directly (autodiff gives its derivatives)."""
+
+    def Q(t):
+        u = (t / f).clamp(0.0, 1.0)
+        poly = f * f * (3 * u**3 - 3 * u**4 + u**5)
+        return torch.where(t <= 0, torch.zeros_like(t), torch.where(t >= f, t * t, poly))
+
+    a = (x[:2] - c).norm() - r + f
+    b = x[2] - h + f
+    return torch.sqrt(Q(a) + Q(b)) - f
+
+
+def _cylinder_points(n: int, seed: int, near_rim: bool = False):
+    """Points around the train layout's cylinder (outside it), half of them within 3 cm of the rim."""
+    g = torch.Generator().manual_seed(seed)
+    c = torch.tensor([0.5, 0.0], dtype=torch.float64)
+    r, h = 0.06, 0.45
+    pts = []
+    while len(pts) < n:
+        phi = 2 * torch.pi * torch.rand((), generator=g, dtype=torch.float64)
+        if near_rim or len(pts) % 2:
+            da, db = 0.06 * torch.rand(2, generator=g, dtype=torch.float64) - 0.03
+        else:
+            da = 0.4 * torch.rand((), generator=g, dtype=torch.float64) - 0.05
+            db = 0.6 * torch.rand((), generator=g, dtype=torch.float64) - 0.4
+        if da <= 0 and db <= 0:
+            continue
+        rho = r + da
+        if rho <= 1e-3:
+            continue
+        pts.append(torch.stack((c[0] + rho * torch.cos(phi), c[1] + rho * torch.sin(phi), h + db)))
+    x = torch.stack(pts)
+    return x, c.expand(n, 2), torch.full((n,), r, dtype=torch.float64), torch.full((n,), h)
+
+
+def test_cylinder_distance_matches_autodiff_on_any_leading_shape():
+    f = CYLINDER_FILLET
+    x, c, r, h = _cylinder_points(240, seed=0)
+    xd = torch.randn(240, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    D, gD, curv = cylinder_distance(x, c, r, h.double(), xd)
+    for i in range(len(x)):
+        args = (c[i], r[i], h[i].double(), f)
+        ref = _fillet_reference(x[i], *args)
+        grad = torch.func.grad(lambda z, a=args: _fillet_reference(z, *a))(x[i])
+        hess = torch.func.hessian(lambda z, a=args: _fillet_reference(z, *a))(x[i])
+        torch.testing.assert_close(D[i], ref, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(gD[i], grad, rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(curv[i], xd[i] @ hess @ xd[i], rtol=1e-8, atol=1e-8)
+    # the same rows as (2, 24, 5) blocks, as the grouped tree calls it
+    shape = (2, 24, 5)
+    D2, g2, c2 = cylinder_distance(
+        x.reshape(*shape, 3),
+        c.reshape(*shape, 2),
+        r.reshape(shape),
+        h.double().reshape(shape),
+        xd.reshape(*shape, 3),
+    )
+    torch.testing.assert_close(D2.reshape(-1), D, rtol=0, atol=0)
+    torch.testing.assert_close(g2.reshape(-1, 3), gD, rtol=0, atol=0)
+    torch.testing.assert_close(c2.reshape(-1), curv, rtol=0, atol=0)
+
+
+def test_cylinder_distance_is_exact_away_from_the_rim():
+    f = CYLINDER_FILLET
+    x, c, r, h = _cylinder_points(400, seed=2)
+    h = h.double()
+    D, _, _ = cylinder_distance(x, c, r, h)
+    a = (x[:, :2] - c).norm(dim=-1) - r
+    b = x[:, 2] - h
+    side, top, rim = b <= -f, a <= -f, (a >= 0) & (b >= 0)
+    assert side.sum() > 50 and top.sum() > 10 and rim.sum() > 50
+    torch.testing.assert_close(D[side], a[side], rtol=0, atol=1e-12)
+    torch.testing.assert_close(D[top], b[top], rtol=0, atol=1e-12)
+    torch.testing.assert_close(D[rim], torch.hypot(a[rim] + f, b[rim] + f) - f, rtol=0, atol=1e-12)
+    # at the rim edge itself the filleted body is (sqrt 2 - 1) f inside the true cylinder
+    edge = torch.tensor([[0.56, 0.0, 0.45]], dtype=torch.float64)
+    De, _, _ = cylinder_distance(edge, c[:1], r[:1], h[:1])
+    torch.testing.assert_close(De, torch.tensor([(2**0.5 - 1) * f], dtype=torch.float64))
+
+
+def _sharp_rim_distance(x, c, r, h):
+    """The previous, C1-only distance (a sharp rim): the control case of the C2 test."""
+    a = (x[..., :2] - c).norm(dim=-1) - r
+    b = x[..., 2] - h
+    rim = torch.sqrt(a.clamp_min(0) ** 2 + b.clamp_min(0) ** 2 + 1e-300)
+    return torch.where(b <= 0, a, torch.where(a <= 0, b, rim))
+
+
+@pytest.mark.parametrize("boundary", ["b=0", "b=-f", "a=0", "a=-f"])
+def test_cylinder_distance_is_c2_across_the_rim(boundary):
+    """Value, gradient and curvature are continuous across every boundary of the rim region; the
+    sharp rim's curvature jumps there by 1/a (the kink of V the fillet removes)."""
+    f = CYLINDER_FILLET
+    c = torch.tensor([[0.5, 0.0]], dtype=torch.float64)
+    r = torch.tensor([0.06], dtype=torch.float64)
+    h = torch.tensor([0.45], dtype=torch.float64)
+    eps = 1e-9
+    g = torch.Generator().manual_seed(3)
+    for _ in range(20):
+        t = 0.04 * torch.rand((), generator=g, dtype=torch.float64) + 0.002  # the other excess
+        s = {"b=0": (t, 0.0), "b=-f": (t, -f), "a=0": (0.0, t), "a=-f": (-f, t)}[boundary]
+        a0, b0 = float(s[0]), float(s[1])
+        normal = torch.tensor([0.0, 0.0, 1.0] if boundary[0] == "b" else [1.0, 0.0, 0.0])
+        base = torch.tensor([0.56 + a0, 0.0, 0.45 + b0], dtype=torch.float64)
+        xd = torch.randn(1, 3, generator=g, dtype=torch.float64)
+        lo, hi = base - eps * normal.double(), base + eps * normal.double()
+        out_lo = cylinder_distance(lo[None], c, r, h, xd)
+        out_hi = cylinder_distance(hi[None], c, r, h, xd)
+        for k, (u, v) in enumerate(zip(out_lo, out_hi, strict=True)):
+            # a jump would be O(1) (O(1/t) for the curvature); continuity gives O(eps) changes
+            # (the third derivative reaches ~3e4 where Q'' starts at t = 0: 18 / f / (2 D))
+            scale = max(1.0, float(v.abs().max()))
+            assert float((u - v).abs().max()) <= 1e5 * eps * scale, (boundary, k)
+        if boundary == "b=0":  # the control: the sharp rim's curvature term jumps by xd_z^2 / a
+            hess = [
+                torch.func.hessian(lambda z: _sharp_rim_distance(z, c[0], r[0], h[0]))(p)
+                for p in (lo, hi)
+            ]
+            jump = float(xd[0] @ (hess[1] - hess[0]) @ xd[0])
+            assert abs(jump) >= 0.5 * float(xd[0, 2] ** 2) / float(t)
+
+
 def test_cylinder_distance_map_matches_autodiff():
     m = CylinderDistanceMap("c", "r", "h", margin=0.05)
+    f = CYLINDER_FILLET
 
     def fn(x, aux):
-        a = (x[:2] - aux["c"]).norm() - aux["r"]
-        b = x[2] - aux["h"]
-        rim = torch.sqrt(a.clamp_min(0) ** 2 + b.clamp_min(0) ** 2 + 1e-300)
-        D = torch.where(b <= 0, a, torch.where(a <= 0, b, rim))
+        D = _fillet_reference(x, aux["c"], aux["r"], aux["h"], f)
         return ((D - 0.05) / (aux["r"] + 0.05)).reshape(1)
 
     ad = AutodiffMap(fn, 3, 1, ("c", "r", "h"))
-    g = torch.Generator().manual_seed(0)
-    B = 500
-    x = torch.rand(B, 3, generator=g, dtype=torch.float64) * torch.tensor(
-        [1.2, 1.2, 0.9], dtype=torch.float64
-    )
-    x = x - torch.tensor([0.1, 0.6, 0.0], dtype=torch.float64)
-    xd = torch.randn(B, 3, generator=g, dtype=torch.float64)
-    aux = {
-        "c": torch.tensor([[0.5, 0.0]], dtype=torch.float64).expand(B, 2),
-        "r": torch.full((B,), 0.06, dtype=torch.float64),
-        "h": torch.full((B,), 0.45, dtype=torch.float64),
-    }
-    outside = ((x[:, :2] - aux["c"]).norm(dim=-1) > 0.06) | (x[:, 2] > 0.45)
+    x, c, r, h = _cylinder_points(200, seed=4)
+    xd = torch.randn(200, 3, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    aux = {"c": c, "r": r, "h": h.double()}
     for a, b in zip(m(x, xd, aux), ad(x, xd, aux), strict=True):
-        torch.testing.assert_close(a[outside], b[outside], rtol=1e-9, atol=1e-11)
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+
+
+def test_floor_map_matches_panda_points():
+    obs = _random_states(6, batch=4)
+    q, qd = obs["q"], obs["qd"]
+    y, J, Jd = PandaFloorMap(scale=0.1)(q, qd, {})
+    p, _, _ = panda.panda_points(q, qd)
+    radii = torch.tensor(panda.CONTROL_POINT_RADII, dtype=torch.float64)
+    torch.testing.assert_close(y, (p[:, 1:, 2] - radii) / 0.1, rtol=0, atol=1e-14)
+    # Jacobian and curvature against finite differences along qd
+    h = 1e-4
+    yp, _, _ = PandaFloorMap(scale=0.1)(q + h * qd, qd, {})
+    ym, _, _ = PandaFloorMap(scale=0.1)(q - h * qd, qd, {})
+    Jqd = (J @ qd[..., None])[..., 0]
+    torch.testing.assert_close((yp - ym) / (2 * h), Jqd, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close((yp - 2 * y + ym) / h**2, Jd, rtol=1e-5, atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------------
+# Limit leaves (policies.limits)
+# --------------------------------------------------------------------------------------------------
+
+_LIMIT_LEAVES = [
+    (
+        "speed",
+        lambda: JointSpeedLimit(
+            7,
+            velocity_limits=panda.VELOCITY_LIMITS,
+            metric=[0.1 * (j + 1) for j in range(7)],
+            metric_gain=1.5,
+            damping=0.5,
+            damping_gain=2.0,
+        ),
+        7,
+    ),
+    ("barrier", lambda: DiagonalBarrier(5, epsilon=0.05, alpha=1e-3, eta=0.5), 5),
+]
+
+
+@pytest.mark.parametrize("case", _LIMIT_LEAVES, ids=[c[0] for c in _LIMIT_LEAVES])
+def test_limit_leaves_equal_the_generic_gds(case):
+    _, make, dim = case
+    leaf = make()
+    g = torch.Generator().manual_seed(7)
+    x = 0.2 + torch.rand(6, dim, generator=g, dtype=torch.float64)
+    xd = 2.0 * torch.randn(6, dim, generator=g, dtype=torch.float64)
+    closed = leaf.evaluate(x, xd, {})
+    generic = FunctionalGDSLeaf(dim, leaf.metric, leaf.damping, leaf.potential).evaluate(x, xd, {})
+    for k in ("f", "M", "G", "B", "L", "V", "Phi"):
+        torch.testing.assert_close(getattr(closed, k), getattr(generic, k), rtol=1e-10, atol=1e-10)
+
+
+def test_speed_limit_leaf_inertia_grows_with_speed():
+    leaf = JointSpeedLimit(
+        2, velocity_limits=(2.0, 1.0), metric=0.5, metric_gain=3.0, damping=0.1, damping_gain=1.0
+    )
+    x = torch.zeros(1, 2, dtype=torch.float64)
+    out = leaf.evaluate(x, torch.tensor([[1.0, 1.0]], dtype=torch.float64), {})
+    # s = (0.5, 1): M = 0.5 + 2 * 3 s^2, B = 0.1 + s^2, f = -B v
+    torch.testing.assert_close(
+        torch.diagonal(out.M[0]), torch.tensor([2.0, 6.5], dtype=torch.float64)
+    )
+    torch.testing.assert_close(out.f[0], -torch.tensor([0.35, 1.1], dtype=torch.float64))
+
+
+def test_limit_leaves_reject_bad_parameters():
+    with pytest.raises(ShapeError, match="velocity_limits needs 7 values"):
+        JointSpeedLimit(7, velocity_limits=(1.0, 2.0))
+    with pytest.raises(GainError, match="every velocity_limits must be finite and > 0"):
+        JointSpeedLimit(2, velocity_limits=(1.0, 0.0))
+    with pytest.raises(GainError, match="every metric_gain must be finite and >= 0"):
+        JointSpeedLimit(2, velocity_limits=(1.0, 1.0), metric_gain=-1.0)
+    with pytest.raises(GainError, match="every epsilon must be finite and > 0"):
+        DiagonalBarrier(3, epsilon=0.0, alpha=1.0)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -1,0 +1,163 @@
+"""Figures of the Franka expert: ``python -m benchmarks.check_franka_expert``.
+
+Prints, per task set, the expert's success and collision counts, the largest raw acceleration
+relative to the env's bounds ``max |qdd_j| / ACCELERATION_LIMITS[j]`` per joint (over every step of
+every rollout; the rollouts run with ``action_bounds="clip"`` only so that a violation is measured
+instead of raised), how many tasks exceed a bound, torque saturation, the largest one-step rise of
+the Lyapunov value ``V`` relative to ``V0``, and for each miss its final distance and the control
+point closest to a cylinder.
+
+Task sets (``--sets``; every rollout is one lockstep batch, :func:`rmp_envs.franka.rollout.rollout`):
+
+* ``protocol``: the dataset protocol, ``tasks_for_protocol(1000, 110, "train")`` and
+  ``tasks_for_protocol(2000, 20, "test")``.
+* ``fresh``: ``--n-fresh`` tasks drawn by ``FrankaObstacleEnv().reset(seed=s)`` with seeds
+  ``--fresh-seed + i`` (by default 90000.., seeds the project never used), train layout.
+* ``gen2`` / ``gen3``: the generalisation stage's tasks, ``tasks_for_protocol(3000 + n, 20, "test",
+  n_obstacles=n)`` (:mod:`benchmarks.generalize`).
+* ``fresh2`` / ``fresh3``: ``--n-fresh-multi`` tasks per layout (train, test, random) from
+  ``reset(seed=s)`` with n cylinders.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+__all__ = ["fresh_tasks", "main", "summarize", "task_sets"]
+
+SETS = ("protocol", "fresh", "gen2", "gen3", "fresh2", "fresh3")
+
+
+def fresh_tasks(seed: int, n: int, n_obstacles: int = 1, layout: str = "train") -> list[dict]:
+    """``n`` tasks as ``FrankaObstacleEnv(n_obstacles, layout).reset(seed=seed + i)`` draws them."""
+    from rmp_envs.franka.env import FrankaObstacleEnv
+
+    env = FrankaObstacleEnv(n_obstacles=n_obstacles, layout=layout)
+    tasks = []
+    for i in range(n):
+        obs, _ = env.reset(seed=seed + i)
+        tasks.append({k: obs[k].copy() for k in ("q", "qd", "goal", "obstacles")})
+    env.close()
+    return tasks
+
+
+def task_sets(
+    names: list[str], n_fresh: int = 200, n_fresh_multi: int = 20, fresh_seed: int = 90_000
+) -> dict[str, tuple[int, list[dict]]]:
+    """Name -> ``(n_obstacles, tasks)`` for the sets of the module docstring."""
+    from rmp_envs.franka.rollout import tasks_for_protocol
+
+    out: dict[str, tuple[int, list[dict]]] = {}
+    for name in names:
+        if name == "protocol":
+            tasks = tasks_for_protocol(1000, 110, "train") + tasks_for_protocol(2000, 20, "test")
+            out[name] = (1, tasks)
+        elif name == "fresh":
+            out[name] = (1, fresh_tasks(fresh_seed, n_fresh))
+        elif name in ("gen2", "gen3"):
+            n = int(name[-1])
+            out[name] = (n, tasks_for_protocol(3000 + n, 20, "test", n_obstacles=n))
+        elif name in ("fresh2", "fresh3"):
+            n = int(name[-1])
+            tasks = []
+            for j, layout in enumerate(("train", "test", "random")):
+                tasks += fresh_tasks(fresh_seed + 1000 * (n + 3 * j), n_fresh_multi, n, layout)
+            out[name] = (n, tasks)
+        else:
+            raise ValueError(f"unknown task set {name!r}; choose from {SETS}")
+    return out
+
+
+def summarize(r: dict, tasks: list[dict]) -> dict:
+    """Figures of one :func:`~rmp_envs.franka.rollout.rollout` result (clip mode)."""
+    from policies import panda
+
+    limits = np.asarray(panda.ACCELERATION_LIMITS)
+    n = len(tasks)
+    raw = r["raw_action"]
+    mask = np.arange(raw.shape[1])[None, :] < r["length"][:, None]
+    ratio = np.where(mask[..., None], np.abs(raw) / limits, 0.0)  # (N, T, 7)
+    per_task = ratio.max(axis=(1, 2))
+    V = r["V"]
+    rises = np.array(
+        [
+            np.diff(V[i, : int(r["length"][i]) + 1]).max() / abs(V[i, 0]) if r["length"][i] else 0.0
+            for i in range(n)
+        ]
+    )
+    misses = []
+    for i in np.flatnonzero(~r["success"]):
+        misses.append(
+            {
+                "task": int(i),
+                "final_distance": float(r["goal_distance"][i, int(r["length"][i])]),
+                "min_clearance": float(r["min_clearance"][i].min()),
+                "collision": bool(r["collision"][i]),
+            }
+        )
+    return {
+        "n": n,
+        "success": int(r["success"].sum()),
+        "collision": int(r["collision"].sum()),
+        "max_ratio_per_joint": ratio.max(axis=(0, 1)),
+        "max_ratio": float(per_task.max()),
+        "tasks_over_limit": int((per_task > 1.0).sum()),
+        "torque_clipped": int(r["torque_clipped_any"].sum()),
+        "max_torque_ratio": float(r["max_torque_ratio"].max()),
+        "max_v_rise": float(rises.max()),
+        "min_clearance": float(r["min_clearance"].min()),
+        "misses": misses,
+    }
+
+
+def _print(name: str, n_obstacles: int, s: dict, seconds: float) -> None:
+    joints = " ".join(f"{x:.2f}" for x in s["max_ratio_per_joint"])
+    print(
+        f"{name:9s} cylinders={n_obstacles} tasks={s['n']:4d} success={s['success']}/{s['n']} "
+        f"({100 * s['success'] / s['n']:.1f} %) collisions={s['collision']} "
+        f"max|qdd|/limit={s['max_ratio']:.3f} tasks_over_limit={s['tasks_over_limit']} "
+        f"torque_clipped={s['torque_clipped']} (max tau ratio {s['max_torque_ratio']:.2f}) "
+        f"max_V_rise/V0={s['max_v_rise']:.2e} min_clearance={s['min_clearance'] * 1e3:.1f} mm "
+        f"[{seconds:.0f} s]"
+    )
+    print(f"{'':9s} per joint max|qdd_j|/limit_j: {joints}")
+    for m in s["misses"]:
+        print(
+            f"{'':9s} miss task {m['task']}: final distance {m['final_distance']:.3f} m, "
+            f"min clearance {m['min_clearance'] * 1e3:.1f} mm, collision {m['collision']}"
+        )
+
+
+def main(argv: list[str] | None = None) -> dict[str, dict]:
+    from policies import make_policy
+    from rmp_envs.franka.rollout import rollout
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sets", nargs="+", default=list(SETS), choices=SETS)
+    ap.add_argument("--n-fresh", type=int, default=200)
+    ap.add_argument("--n-fresh-multi", type=int, default=20, help="tasks per layout and n")
+    ap.add_argument("--fresh-seed", type=int, default=90_000)
+    ap.add_argument("--max-steps", type=int, default=500)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    results = {}
+    sets = task_sets(args.sets, args.n_fresh, args.n_fresh_multi, args.fresh_seed)
+    for name, (n_obstacles, tasks) in sets.items():
+        expert = make_policy("expert", "rmp_envs/FrankaObstacle-v0", n_obstacles=n_obstacles)
+        t0 = time.perf_counter()
+        r = rollout(
+            expert, tasks, n_obstacles=n_obstacles, max_steps=args.max_steps, action_bounds="clip"
+        )
+        s = summarize(r, tasks)
+        _print(name, n_obstacles, s, time.perf_counter() - t0)
+        results[name] = s
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,194 @@
+"""Leaf RMPs that keep a robot inside its speed and acceleration limits, and a diagonal barrier.
+
+Both leaves are geometric dynamical systems (:class:`~policies.rmp.GDSLeaf`) with diagonal metrics
+and closed forms for ``Xi``, ``xi`` and ``grad Phi`` (tested against the generic autodiff leaf), so
+an RMP-tree* that uses them keeps its Lyapunov function and energy identity.
+
+* :class:`JointSpeedLimit`: a joint-space inertia and damping that grow with the joint speed
+  relative to the velocity limits. The metric ``g_j = m_j + k_m s_j^2`` (``s_j = qd_j / vmax_j``)
+  makes a fast joint heavy, so every other RMP's force moves it less (the resolved acceleration
+  is ``M^-1 f`` with ``M >= diag(m_j + 2 k_m s_j^2)``), and the damping ``b_j = c + k_b s_j^2``
+  brakes it, ``-b_j qd_j`` growing like ``s^3`` while the inertia grows like ``s^2``. With
+  ``m_j`` proportional to ``1 / amax_j`` the joints with the lowest acceleration limit are the
+  heaviest at rest as well.
+* :class:`DiagonalBarrier`: ``m`` independent 1-D barriers (RMPflow's collision-avoidance form,
+  ``w = x^-p``) on an ``m``-dimensional distance space, e.g. the heights of all control points
+  above the floor in one node.
+
+Torch only; imports nothing of the package but :mod:`policies.rmp`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from policies.rmp import GainError, GDSLeaf, NaturalRMP, ShapeError
+
+__all__ = ["DiagonalBarrier", "JointSpeedLimit"]
+
+
+def _vector(owner: str, name: str, value: float | Sequence[float], dim: int, strict: bool):
+    vals = [float(value)] * dim if isinstance(value, int | float) else [float(v) for v in value]
+    if len(vals) != dim:
+        raise ShapeError(f"{owner}: {name} needs {dim} values (one per dimension), got {len(vals)}")
+    for v in vals:
+        ok = v > 0 if strict else v >= 0
+        if not ok or v != v or v == float("inf"):
+            raise GainError(
+                f"{owner}: every {name} must be finite and {'> 0' if strict else '>= 0'}, "
+                f"got {vals}"
+            )
+    return tuple(vals)
+
+
+def _diag(v: Tensor) -> Tensor:
+    return torch.diag_embed(v)
+
+
+class JointSpeedLimit(GDSLeaf):
+    """Joint-space inertia and damping growing with speed (no potential).
+
+    With ``s = xdot / velocity_limits`` (elementwise)::
+
+        G = diag(metric + metric_gain * s^2),   B = diag(damping + damping_gain * s^2)
+        Xi = diag(metric_gain * s^2),           xi = 0,   Phi = 0
+        M = G + Xi = diag(metric + 2 metric_gain s^2),    f = -B xdot
+
+    Args:
+        dim: Number of joints ``n``.
+        velocity_limits: ``vmax`` per joint (rad/s), > 0.
+        metric: Inertia at rest ``m_j`` (one value or one per joint), >= 0.
+        metric_gain: Inertia growth ``k_m`` at ``s = 1``, >= 0.
+        damping: Damping at rest ``c`` (1/s per unit metric of the parent; one value or per joint),
+            >= 0.
+        damping_gain: Damping growth ``k_b`` at ``s = 1``, >= 0.
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        *,
+        velocity_limits: Sequence[float],
+        metric: float | Sequence[float] = 0.0,
+        metric_gain: float = 0.0,
+        damping: float | Sequence[float] = 0.0,
+        damping_gain: float = 0.0,
+    ):
+        name = "JointSpeedLimit"
+        if not isinstance(dim, int) or dim < 1:
+            raise ShapeError(f"{name}: dim must be a positive int, got {dim!r}")
+        self.dim = dim
+        self.velocity_limits = _vector(name, "velocity_limits", velocity_limits, dim, True)
+        self.metric0 = _vector(name, "metric", metric, dim, False)
+        self.metric_gain = _vector(name, "metric_gain", metric_gain, 1, False)[0]
+        self.damping0 = _vector(name, "damping", damping, dim, False)
+        self.damping_gain = _vector(name, "damping_gain", damping_gain, 1, False)[0]
+
+    def _terms(self, xd: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        t = dict(dtype=xd.dtype, device=xd.device)
+        s2 = (xd / torch.tensor(self.velocity_limits, **t)) ** 2
+        g = torch.tensor(self.metric0, **t) + self.metric_gain * s2
+        b = torch.tensor(self.damping0, **t) + self.damping_gain * s2
+        return s2, g, b, self.metric_gain * s2
+
+    def metric(self, x, xd, aux):
+        return _diag(self._terms(xd)[1])
+
+    def damping(self, x, xd, aux):
+        return _diag(self._terms(xd)[2])
+
+    def potential(self, x, aux):
+        return x.new_zeros(x.shape[:-1])
+
+    def potential_gradient(self, x, aux):
+        return torch.zeros_like(x)
+
+    def curvature(self, x, xd, aux):
+        return _diag(self._terms(xd)[3]), torch.zeros_like(xd)
+
+    def evaluate(self, x, xd, aux):
+        _, g, b, xi_diag = self._terms(xd)
+        ke = 0.5 * (g * xd * xd).sum(-1)
+        Phi = x.new_zeros(x.shape[:-1])
+        G = _diag(g)
+        return NaturalRMP(f=-b * xd, M=_diag(g + xi_diag), G=G, B=_diag(b), L=ke, V=ke, Phi=Phi)
+
+    def __repr__(self) -> str:
+        return (
+            f"JointSpeedLimit(dim={self.dim}, metric_gain={self.metric_gain}, "
+            f"damping_gain={self.damping_gain})"
+        )
+
+
+class DiagonalBarrier(GDSLeaf):
+    """``m`` independent 1-D barriers on a distance space ``x > 0`` (elementwise).
+
+    Per coordinate, RMPflow's collision-avoidance form: ``w = x^-power``,
+    ``u = epsilon + min(0, xdot) xdot``, metric ``g = w u``, damping ``eta g``,
+    potential ``Phi = alpha / 2 sum w^2``::
+
+        Xi = diag(xdot w min(0, xdot)),   xi = 1/2 xdot^2 u dw/dx
+
+    Args:
+        dim: ``m``.
+        power: Barrier exponent ``p``, > 0 (4 as :class:`~policies.rmp.CollisionAvoidance`).
+        epsilon: Metric floor when moving away, > 0.
+        alpha: Potential gain, >= 0.
+        eta: Damping per unit metric, >= 0.
+    """
+
+    def __init__(
+        self, dim: int, *, power: float = 4.0, epsilon: float, alpha: float, eta: float = 0.0
+    ):
+        name = "DiagonalBarrier"
+        if not isinstance(dim, int) or dim < 1:
+            raise ShapeError(f"{name}: dim must be a positive int, got {dim!r}")
+        self.dim = dim
+        self.power = _vector(name, "power", power, 1, True)[0]
+        self.epsilon = _vector(name, "epsilon", epsilon, 1, True)[0]
+        self.alpha = _vector(name, "alpha", alpha, 1, False)[0]
+        self.eta = _vector(name, "eta", eta, 1, False)[0]
+
+    def _wu(self, x: Tensor, xd: Tensor):
+        w = x ** (-self.power)
+        dw = -self.power * w / x
+        vm = torch.clamp(xd, max=0.0)  # min(0, v): part of the metric's definition, not a clip
+        u = self.epsilon + vm * xd
+        return w, dw, vm, u
+
+    def metric(self, x, xd, aux):
+        w, _, _, u = self._wu(x, xd)
+        return _diag(w * u)
+
+    def damping(self, x, xd, aux):
+        w, _, _, u = self._wu(x, xd)
+        return _diag(self.eta * w * u)
+
+    def potential(self, x, aux):
+        w = x ** (-self.power)
+        return 0.5 * self.alpha * (w * w).sum(-1)
+
+    def potential_gradient(self, x, aux):
+        w = x ** (-self.power)
+        return self.alpha * w * (-self.power * w / x)
+
+    def curvature(self, x, xd, aux):
+        w, dw, vm, u = self._wu(x, xd)
+        return _diag(xd * w * vm), 0.5 * xd * xd * u * dw
+
+    def evaluate(self, x, xd, aux):
+        w, dw, vm, u = self._wu(x, xd)
+        g = w * u
+        Phi = 0.5 * self.alpha * (w * w).sum(-1)
+        f = -self.alpha * w * dw - self.eta * g * xd - 0.5 * xd * xd * u * dw
+        ke = 0.5 * (g * xd * xd).sum(-1)
+        G = _diag(g)
+        return NaturalRMP(
+            f=f, M=_diag(g + xd * w * vm), G=G, B=self.eta * G, L=ke - Phi, V=ke + Phi, Phi=Phi
+        )
+
+    def __repr__(self) -> str:
+        return f"DiagonalBarrier(dim={self.dim}, power={self.power}, epsilon={self.epsilon})"
