@@ -194,24 +194,11 @@ def _generate_franka(spec: DatasetSpec) -> dict[str, np.ndarray]:
 
     expert = make_policy("expert", spec.env_id)
     steps = spec.max_steps or 500
-    # Tasks on which the expert's raw acceleration leaves the env's bounds (a few per cent, see
-    # policies.franka.EXPERT_LEAVES) are rejected and replaced by the next tasks of the same
-    # deterministic stream, so every recorded action is one the env accepts unclipped.
-    n_draw = spec.n_traj + max(4, spec.n_traj // 5)
-    while True:
-        drawn = tasks_for_protocol(spec.seed, n_draw, spec.layout)
-        probe = rollout(expert, drawn, n_obstacles=1, max_steps=steps, action_bounds="clip")
-        keep = np.flatnonzero(probe["clipped"] == 0)
-        if len(keep) >= spec.n_traj:
-            break
-        n_draw *= 2
-    keep = keep[: spec.n_traj]
-    rejected = np.setdiff1d(np.arange(keep[-1] + 1), keep)
-    tasks = [drawn[i] for i in keep]
-    r = {
-        k: (v[keep] if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == len(drawn) else v)
-        for k, v in probe.items()
-    }
+    # Every drawn task is recorded: the expert stays inside the env's acceleration bounds by the
+    # design of its tree (policies.franka.EXPERT_LEAVES), so the rollout runs in "raise" mode and a
+    # violation would stop the generator instead of being clipped or skipped.
+    tasks = tasks_for_protocol(spec.seed, spec.n_traj, spec.layout)
+    r = rollout(expert, tasks, n_obstacles=1, max_steps=steps, action_bounds="raise")
     every = round(spec.sample_period / 0.02)
     rows: dict[str, list] = {
         k_: []
@@ -255,8 +242,6 @@ def _generate_franka(spec: DatasetSpec) -> dict[str, np.ndarray]:
         episode_env=np.zeros(len(tasks), np.int64),
         episode_length=np.asarray(r["length"], np.int64),
         episode_success=np.asarray(r["success"], bool),
-        episode_task_index=keep.astype(np.int64),
-        rejected_task_index=rejected.astype(np.int64),
     )
     return out
 
@@ -302,9 +287,6 @@ def generate_dataset(
         "expert_success_rate": float(np.mean(arrays["episode_success"]))
         if "episode_success" in arrays
         else 1.0,
-        "rejected_tasks": arrays["rejected_task_index"].tolist()
-        if "rejected_task_index" in arrays
-        else [],
         "versions": _versions(),
     }
     atomic_write_json(manifest_path, manifest)

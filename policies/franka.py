@@ -9,7 +9,8 @@ Tree (node names in quotes; every name is visible in ``evaluate(obs, nodes=True)
      |-- JointLimitMap(j, lower) --> "joint{j}_lower" (1): JointLimit
      |-- PandaPointMap(cp_i) --> "cp{i}" (3)                                   i = 0..23
      |     `-- cylinder distance, w_i(cp_i, obstacle k) --> "cp{i}_obstacle{k}" (1): CollisionAvoidance
-     |-- IdentityMap --> "damper" (7): Damper
+     |-- PandaFloorMap --> "floor" (24): DiagonalBarrier        heights of the 24 spheres
+     |-- IdentityMap --> "damper" (7): JointSpeedLimit           inertia/damping growing with speed
      `-- IdentityMap --> "identity" (7): IdentityMetric
 
 * ``ee`` and ``cp{i}`` are the points of :func:`policies.panda.panda_points` (the MuJoCo site ``ee``
@@ -19,12 +20,21 @@ Tree (node names in quotes; every name is visible in ``evaluate(obs, nodes=True)
   map returns its slice. Outside a tree evaluation a map computes the kinematics itself.
 * The distance space ``cp{i}_obstacle{k}`` is RMPflow's normalised distance
   ``(D - rho_i) / (r_k + rho_i)`` of control point ``i``'s sphere (radius ``rho_i``) to obstacle
-  ``k``'s upright cylinder of FINITE height (:class:`CylinderDistanceMap`, ``D`` the Euclidean
-  distance to the solid cylinder), so 0 is contact. Beside the cylinder this is exactly
+  ``k``'s upright cylinder of FINITE height (:class:`CylinderDistanceMap`, ``D`` the C2 distance
+  of :func:`cylinder_distance` to the solid cylinder with its top rim filleted, radius
+  :data:`CYLINDER_FILLET` = 2 cm), so 0 is contact. Beside the cylinder this is exactly
   ``SphereDistanceMap(3, axes=(0, 1))`` (the infinite cylinder, ``|P (cp_i - c_k)| / (r_k + rho_i) - 1``);
   above its top it lets the arm pass over it. With the infinite cylinder the expert reached only
   about 40 % of the goals in 10 s (it had to swing the whole arm around the virtual column);
   ``build_tree(..., finite_height=False)`` keeps that variant.
+* ``floor``: one 24-D node, the normalised heights ``(z_i - rho_i) / 0.1 m`` of the control-point
+  spheres above the floor (:class:`PandaFloorMap`), with a diagonal barrier
+  (:class:`policies.limits.DiagonalBarrier`, CollisionAvoidance's form per sphere). Without it a
+  low goal with three cylinders let the expert put its hand on the floor (a collision).
+* ``damper``: :class:`policies.limits.JointSpeedLimit`, a joint-space inertia and damping that
+  grow with the joint speeds relative to Franka's velocity limits, and an inertia at rest
+  inversely proportional to each joint's acceleration limit: what keeps the expert inside the
+  env's acceleration bounds (:data:`EXPERT_LEAVES`).
 * Weights: ``w_a`` on ``ee -> attractor`` is a function of the ee position and the goal;
   ``w_i`` on ``cp{i} -> cp{i}_obstacle{k}`` is a function of the control point position and obstacle
   ``k``'s geometry (and, for the learner, the goal). The function of control point ``i`` is SHARED by
@@ -32,8 +42,8 @@ Tree (node names in quotes; every name is visible in ``evaluate(obs, nodes=True)
   auxiliary keys by a parameter-free :class:`ObstacleBoundWeight` on each edge. A tree for more
   cylinders therefore has exactly the parameters of the one-obstacle tree (train with one, run with
   many). (One literal ``Weight`` object on all ``k`` edges is not possible: it would not know which
-  obstacle its edge belongs to.) Joint-limit edges and the root-native damper / identity metric
-  carry no weight (constant 1): the paper's figure puts weight functions only where the subtask
+  obstacle its edge belongs to.) Joint-limit and floor edges and the root-native damper / identity
+  metric carry no weight (constant 1): the paper's figure puts weight functions only where the subtask
   inertia is uncertain, and a joint-limit barrier should never be switched off by a learned weight.
 * Every distance a weight uses is computed inside the tree from its parent configuration; the
   observation's ``ee``, ``goal_distance`` and ``obstacle_distance`` are never read by the tree.
@@ -138,22 +148,30 @@ N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 #: * ``obstacle`` (CollisionAvoidance on the normalised cylinder distance): metric floor
 #:   ``epsilon`` 0.05 (small, so that sliding along the cylinder is not smothered), repulsion
 #:   ``alpha`` 1e-4, damping ``eta`` 0.5 per unit metric.
-#: * ``joint_limit`` (JointLimit on the distance to each limit, rad): ``epsilon`` 0.02,
-#:   ``alpha`` 1e-5 (acts only within about 0.2 rad of a limit).
-#: * ``damper``: ``gain`` 0.5 (1/s), no metric; ``identity``: root metric ``scale`` 0.25 (keeps
-#:   ``resolve`` well conditioned and the accelerations mostly within the env's limits).
+#: * ``joint_limit`` (JointLimit on the distance to each limit, rad): ``epsilon`` 0.1,
+#:   ``alpha`` 1e-5 (acts only within about 0.2 rad of a limit), damping ``eta`` 1 per unit
+#:   metric: a joint drifting into its limit is braked over a longer way (before: eps 0.02, no
+#:   damping, and a bounce off the limit reached 1.05x joint 5's acceleration bound).
+#: * ``floor`` (DiagonalBarrier on the 24 sphere heights / ``scale`` 0.1 m): as ``obstacle``.
+#: * ``damper`` (JointSpeedLimit, ``s_j = qd_j / VELOCITY_LIMITS[j]``): inertia at rest
+#:   ``metric * min(A) / A_j`` (0.25 on joint 2, the lowest acceleration limit A_j = 7.5 rad/s^2,
+#:   down to 0.094 on joints 6-7), growing by ``metric_gain`` 1 * s^2 (M by 2 s^2); damping
+#:   ``damping`` 0.5 + ``damping_gain`` 2 * s^2 (1/s). ``identity``: root metric ``scale`` 0.25.
 #:
-#: Chosen by a sweep on the 110 training-protocol tasks (seed 1000; gain 4.5-8, eta 3-5, sigma,
-#: identity scale, damper, obstacle epsilon/alpha): 95.5 % reach the goal (5 stall with a link
-#: resting on the cylinder's barrier zone, the goal low behind it), none collides; on 5 tasks the
-#: expert's raw acceleration exceeds a joint limit (at most 1.57x, joint 2 early in the reach):
-#: the dataset generator rejects such tasks and draws replacements (recorded in the manifest).
+#: Why: the old expert (a scalar damper 0.5 and the identity metric 0.25 only) left the bounds on
+#: ~5 % of the tasks, worst 1.57x on joint 2: at the start, where the attractor's full force acts on
+#: an arm at rest (the pull on the shoulder, joint 2, against a metric of 0.25), and in the fast
+#: part of the reach past the cylinder (curvature terms grow with speed^2). The heavier slow joints
+#: take the first, the speed-dependent inertia the second; the goal pull is unchanged, so the
+#: reach keeps its speed. Measured with ``python -m benchmarks.check_franka_expert``: see the
+#: figures there (largest |qdd_j| / A_j below 1 on every task measured; the misses are the known
+#: stall with the goal low behind the cylinder and a hand or wrist sphere resting on its barrier).
 EXPERT_LEAVES: dict[str, dict[str, float]] = {
     "attractor": {"gain": 8.0, "alpha": 5.0, "eta": 5.0, "w_u": 2.0, "w_l": 1.0, "sigma": 0.1},
     "obstacle": {"epsilon": 0.05, "alpha": 1e-4, "eta": 0.5},
-    "joint_limit": {"epsilon": 0.02, "alpha": 1e-5, "eta": 0.0},
+    "joint_limit": {"epsilon": 0.1, "alpha": 1e-5, "eta": 1.0},
     "floor": {"scale": 0.1, "epsilon": 0.05, "alpha": 1e-4, "eta": 0.5},
-    "damper": {"damping": 0.5, "damping_gain": 0.0, "metric": 0.0, "metric_gain": 0.0},
+    "damper": {"damping": 0.5, "damping_gain": 2.0, "metric": 0.25, "metric_gain": 1.0},
     "identity": {"scale": 0.25},
 }
 LEARNER_HIDDEN = (16, 16)
@@ -464,19 +482,35 @@ class ObstacleBoundWeight(Weight):
 
 
 class CylinderProximityWeight(Weight):
-    """Expert weight ``w = base + amp * exp(-d / length)``, ``d = D(x) - margin``.
+    """Expert weight ``w = (base + amp * exp(-d / length)) * (1 - relax * exp(-e^2 / (2 l_g^2)))``.
 
-    ``d`` is the clearance (m) of a sphere of radius ``margin`` at ``x`` (3-D) to the upright
-    cylinder (centre, radius, height from the auxiliary state; :func:`cylinder_distance`), computed
-    from ``x``; closed-form gradient.
+    ``d = D(x) - margin`` is the clearance (m) of a sphere of radius ``margin`` at ``x`` (3-D) to
+    the upright cylinder (centre, radius, height from the auxiliary state;
+    :func:`cylinder_distance`), computed from ``x``; ``e = |x - goal|`` (m). With ``relax`` in
+    ``[0, 1)`` the weight is lowered by that fraction for a sphere at the goal (width
+    ``goal_length``), so the barrier's reshaped potential ``w Phi`` slopes towards the goal; it
+    stays positive, so the barrier still diverges at contact. ``relax = 0`` (default) does not read
+    the goal. Closed-form gradient.
     """
 
     in_dim = 3
 
-    def __init__(self, base: float, amp: float, length: float, margin: float = 0.0):
+    def __init__(
+        self,
+        base: float,
+        amp: float,
+        length: float,
+        margin: float = 0.0,
+        relax: float = 0.0,
+        goal_length: float = 0.1,
+    ):
         super().__init__()
+        if not 0.0 <= relax < 1.0:
+            raise ValueError(f"CylinderProximityWeight: relax must lie in [0, 1), got {relax!r}")
         self.base, self.amp, self.length, self.margin = base, amp, length, margin
-        self.aux_keys = (OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT)
+        self.relax, self.goal_length = float(relax), float(goal_length)
+        keys = (OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT)
+        self.aux_keys = (*keys, "goal") if self.relax > 0 else keys
 
     def value_and_grad(self, x, aux):
         lead = x.shape[:-1]
@@ -487,10 +521,20 @@ class CylinderProximityWeight(Weight):
             aux[OBSTACLE_HEIGHT].reshape(lead),
         )
         g = torch.exp(-(D - self.margin) / self.length)
-        return self.base + self.amp * g, (-self.amp / self.length) * g.unsqueeze(-1) * gD
+        w = self.base + self.amp * g
+        gw = (-self.amp / self.length) * g.unsqueeze(-1) * gD
+        if self.relax == 0.0:
+            return w, gw
+        e = x - aux["goal"]
+        k = self.relax * torch.exp(-(e * e).sum(-1) / (2 * self.goal_length**2))
+        gk = (-1.0 / self.goal_length**2) * k.unsqueeze(-1) * e
+        return w * (1 - k), gw * (1 - k).unsqueeze(-1) - w.unsqueeze(-1) * gk
 
     def extra_repr(self) -> str:
-        return f"base={self.base}, amp={self.amp}, length={self.length}, margin={self.margin}"
+        return (
+            f"base={self.base}, amp={self.amp}, length={self.length}, margin={self.margin}, "
+            f"relax={self.relax}, goal_length={self.goal_length}"
+        )
 
 
 class CylinderFeatures(Features):
@@ -516,10 +560,16 @@ class CylinderFeatures(Features):
         return torch.cat((z, D[:, None]), -1), torch.cat((J, gD[:, None]), 1)
 
 
+#: Goal relaxation of the expert's obstacle weights (:class:`CylinderProximityWeight`).
+EXPERT_CP_RELAX: dict[str, float] = {"relax": 0.0, "goal_length": 0.1}
+
+
 def _expert_cp_weight(i: int) -> Weight:
     link = panda.CONTROL_POINT_LINKS[i]
     base = 1.0 if link >= 6 else 0.5 if link == 5 else 0.25
-    return CylinderProximityWeight(base, 1.0, 0.05, margin=panda.CONTROL_POINT_RADII[i])
+    return CylinderProximityWeight(
+        base, 1.0, 0.05, margin=panda.CONTROL_POINT_RADII[i], **EXPERT_CP_RELAX
+    )
 
 
 def _expert_attractor_weight() -> Weight:

@@ -371,39 +371,80 @@ def test_batched_and_single_observations_agree():
 # Rollouts
 # --------------------------------------------------------------------------------------------------
 
-# max (V[t+1] - V[t]) / V[0]: the one-step integration error at 50 Hz. The cylinder distance is C1
-# but not C2 at the top rim (its curvature term jumps there), which gives one-step kinks of up to
-# 1.4e-2 (expert, full protocol) and 2.4e-2 (untrained learner, seed 1) where a sphere passes the rim.
+# max (V[t+1] - V[t]) / V[0]: the one-step integration error at 50 Hz (zero-order hold).
 V_TOLERANCE = 3e-2
+LIMITS = np.array(panda.ACCELERATION_LIMITS)
+#: Tasks where the previous expert left the acceleration bounds (the dataset generator rejected
+#: them): training-protocol draws 28, 46, 59, 69 (1.57x, joint 2) and 97, test-protocol draw 6.
+HARD_TRAIN, HARD_TEST = (28, 46, 59, 69, 97), (6,)
+
+
+def _check_rollout(r, n_obstacles: int, min_success: float) -> None:
+    raw = np.abs(r["raw_action"]) / LIMITS
+    mask = np.arange(raw.shape[1])[None, :] < r["length"][:, None]
+    assert raw[mask].max() < 1.0, f"largest |qdd_j| / limit_j = {raw[mask].max():.3f}"
+    assert r["clipped"].sum() == 0
+    assert not r["collision"].any(), np.flatnonzero(r["collision"])
+    assert not r["torque_clipped_any"].any()
+    assert r["success"].mean() >= min_success, np.flatnonzero(~r["success"])
+    V = r["V"]
+    assert np.all((V[:, 1:] - V[:, :-1]) / V[:, :1] <= V_TOLERANCE)
 
 
 @pytest.mark.mujoco
-def test_expert_lockstep_rollouts():
+def test_expert_lockstep_rollouts_stay_inside_the_limits():
+    """The tasks that made the previous expert exceed its bounds, plus fresh ``reset`` draws:
+    inside every acceleration bound (raw output, nothing clipped), no collision, all reached."""
     pytest.importorskip("mujoco")
+    from benchmarks.check_franka_expert import fresh_tasks
     from rmp_envs.franka.rollout import rollout, tasks_for_protocol
 
-    tasks = tasks_for_protocol(100, 12, "train") + tasks_for_protocol(101, 8, "test")
+    train, test = tasks_for_protocol(1000, 110, "train"), tasks_for_protocol(2000, 20, "test")
+    tasks = [train[i] for i in HARD_TRAIN] + [test[i] for i in HARD_TEST]
+    tasks += fresh_tasks(123_450, 5)
     policy = franka_policy("expert", ENV_ID)
-    # clip mode, to measure how often the raw acceleration leaves the bounds (the dataset
-    # generator rejects those tasks; see policies.franka.EXPERT_LEAVES)
     r = rollout(policy, tasks, action_bounds="clip")
+    _check_rollout(r, 1, min_success=1.0)
     n = len(tasks)
-    limits = np.array(panda.ACCELERATION_LIMITS)
-    assert (r["clipped"] > 0).mean() <= 0.1
-    assert np.abs(r["raw_action"]).max(axis=(0, 1)).max() <= 2.0 * limits.max()
-    assert np.all((np.abs(r["raw_action"]) <= limits).all(-1).sum(1) >= r["length"] - 3)
     assert r["q"].shape[0] == n and r["action"].shape[1] + 1 == r["q"].shape[1]
-    assert r["success"].mean() >= 0.9
-    assert not r["collision"].any()
-    assert not r["torque_clipped_any"].any()
-    assert np.all(np.abs(r["action"]) <= limits)
-    V = r["V"]
-    assert np.all((V[:, 1:] - V[:, :-1]) / V[:, :1] <= V_TOLERANCE)
     ok = r["success"]
     assert np.all(np.isfinite(r["time_to_goal"][ok])) and np.all(np.isinf(r["time_to_goal"][~ok]))
     # finished envs keep their last state
     i = int(np.argmin(r["length"]))
     assert np.all(r["q"][i, r["length"][i] :] == r["q"][i, r["length"][i]])
+
+
+@pytest.mark.mujoco
+def test_three_cylinder_expert_does_not_collide():
+    """Generalisation task 1 with 3 cylinders: the old expert put its hand on the floor (no floor
+    barrier; torques then saturated at 5x). Now: no contact, inside the bounds."""
+    pytest.importorskip("mujoco")
+    from rmp_envs.franka.rollout import rollout, tasks_for_protocol
+
+    tasks = tasks_for_protocol(3003, 20, "test", n_obstacles=3)[:3]
+    r = rollout(franka_policy("expert", ENV_ID, n_obstacles=3), tasks, n_obstacles=3)
+    _check_rollout(r, 3, min_success=1.0)
+    assert r["min_clearance"].min() > 0.02
+
+
+@pytest.mark.slow
+@pytest.mark.mujoco
+@pytest.mark.parametrize("n_obstacles", [1, 2, 3])
+def test_expert_on_many_tasks(n_obstacles):
+    """``python -m benchmarks.check_franka_expert`` in test form: 200 fresh one-cylinder tasks
+    plus the 130 protocol tasks; 2 and 3 cylinders on the generalisation tasks plus fresh ones."""
+    pytest.importorskip("mujoco")
+    from benchmarks.check_franka_expert import task_sets
+    from rmp_envs.franka.rollout import rollout
+
+    names = (
+        ["protocol", "fresh"] if n_obstacles == 1 else [f"gen{n_obstacles}", f"fresh{n_obstacles}"]
+    )
+    tasks = [t for _, ts in task_sets(names, n_fresh_multi=10).values() for t in ts]
+    r = rollout(
+        franka_policy("expert", ENV_ID, n_obstacles=n_obstacles), tasks, n_obstacles=n_obstacles
+    )
+    _check_rollout(r, n_obstacles, min_success=0.9)
 
 
 @pytest.mark.mujoco
