@@ -75,6 +75,7 @@ def task_sets(
 def summarize(r: dict, tasks: list[dict]) -> dict:
     """Figures of one :func:`~rmp_envs.franka.rollout.rollout` result (clip mode)."""
     from policies import panda
+    from rmp_envs.franka.env import cylinder_clearance
 
     limits = np.asarray(panda.ACCELERATION_LIMITS)
     n = len(tasks)
@@ -91,12 +92,20 @@ def summarize(r: dict, tasks: list[dict]) -> dict:
     )
     misses = []
     for i in np.flatnonzero(~r["success"]):
+        L = int(r["length"][i])
+        with torch.no_grad():
+            points = panda.panda_fk(torch.as_tensor(r["q"][i, L])).points.numpy()[1:]
+        clear = cylinder_clearance(points, np.asarray(panda.CONTROL_POINT_RADII), r["obstacles"][i])
+        cp = int(np.argmin(clear.min(-1)))
         misses.append(
             {
                 "task": int(i),
-                "final_distance": float(r["goal_distance"][i, int(r["length"][i])]),
+                "goal": r["goal"][i].tolist(),
+                "final_distance": float(r["goal_distance"][i, L]),
                 "min_clearance": float(r["min_clearance"][i].min()),
                 "collision": bool(r["collision"][i]),
+                "closest_point": f"cp{cp} (link {panda.CONTROL_POINT_LINKS[cp]})",
+                "closest_clearance": float(clear[cp].min()),
             }
         )
     return {
@@ -126,9 +135,11 @@ def _print(name: str, n_obstacles: int, s: dict, seconds: float) -> None:
     )
     print(f"{'':9s} per joint max|qdd_j|/limit_j: {joints}")
     for m in s["misses"]:
+        goal = ", ".join(f"{v:.2f}" for v in m["goal"])
         print(
-            f"{'':9s} miss task {m['task']}: final distance {m['final_distance']:.3f} m, "
-            f"min clearance {m['min_clearance'] * 1e3:.1f} mm, collision {m['collision']}"
+            f"{'':9s} miss task {m['task']}: goal ({goal}) m, final distance "
+            f"{m['final_distance']:.3f} m, collision {m['collision']}; at the end "
+            f"{m['closest_point']} is closest to a cylinder ({m['closest_clearance'] * 1e3:.1f} mm)"
         )
 
 
