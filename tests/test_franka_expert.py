@@ -379,7 +379,7 @@ LIMITS = np.array(panda.ACCELERATION_LIMITS)
 HARD_TRAIN, HARD_TEST = (28, 46, 59, 69, 97), (6,)
 
 
-def _check_rollout(r, n_obstacles: int, min_success: float) -> None:
+def _check_rollout(r, min_success: float) -> None:
     raw = np.abs(r["raw_action"]) / LIMITS
     mask = np.arange(raw.shape[1])[None, :] < r["length"][:, None]
     assert raw[mask].max() < 1.0, f"largest |qdd_j| / limit_j = {raw[mask].max():.3f}"
@@ -404,7 +404,7 @@ def test_expert_lockstep_rollouts_stay_inside_the_limits():
     tasks += fresh_tasks(123_450, 5)
     policy = franka_policy("expert", ENV_ID)
     r = rollout(policy, tasks, action_bounds="clip")
-    _check_rollout(r, 1, min_success=1.0)
+    _check_rollout(r, min_success=1.0)
     n = len(tasks)
     assert r["q"].shape[0] == n and r["action"].shape[1] + 1 == r["q"].shape[1]
     ok = r["success"]
@@ -423,7 +423,7 @@ def test_three_cylinder_expert_does_not_collide():
 
     tasks = tasks_for_protocol(3003, 20, "test", n_obstacles=3)[:3]
     r = rollout(franka_policy("expert", ENV_ID, n_obstacles=3), tasks, n_obstacles=3)
-    _check_rollout(r, 3, min_success=1.0)
+    _check_rollout(r, min_success=1.0)
     assert r["min_clearance"].min() > 0.02
 
 
@@ -444,7 +444,7 @@ def test_expert_on_many_tasks(n_obstacles):
     r = rollout(
         franka_policy("expert", ENV_ID, n_obstacles=n_obstacles), tasks, n_obstacles=n_obstacles
     )
-    _check_rollout(r, n_obstacles, min_success=0.9)
+    _check_rollout(r, min_success=0.95 if n_obstacles == 1 else 0.9)
 
 
 @pytest.mark.mujoco
@@ -512,3 +512,25 @@ def test_gym_make_expert():
     assert action.shape == (7,) and action.dtype == np.float32
     env.step(action)
     env.close()
+
+
+@pytest.mark.mujoco
+def test_dataset_generator_records_every_drawn_task():
+    """No task rejection: episode i of the quick Franka dataset is draw i of the protocol stream,
+    and its recorded actions are the expert's raw outputs (inside the bounds, nothing clipped)."""
+    pytest.importorskip("mujoco")
+    from benchmarks.datasets import _generate_franka, dataset_spec
+    from rmp_envs.franka.rollout import tasks_for_protocol
+
+    spec = dataset_spec(ENV_ID, "train", "quick")
+    arrays = _generate_franka(spec)
+    tasks = tasks_for_protocol(spec.seed, spec.n_traj, spec.layout)
+    np.testing.assert_array_equal(arrays["episode_q0"], np.array([t["q"] for t in tasks]))
+    np.testing.assert_array_equal(arrays["episode_goal"], np.array([t["goal"] for t in tasks]))
+    assert not any("reject" in k for k in arrays)
+    assert np.all(np.abs(arrays["action"]) < LIMITS)
+    expert = franka_policy("expert", ENV_ID).double()
+    obs = {k: torch.as_tensor(arrays[k][:40]) for k in ("q", "qd", "goal", "obstacles")}
+    with torch.no_grad():
+        pred = expert(obs).numpy()
+    np.testing.assert_allclose(pred, arrays["action"][:40], rtol=1e-4, atol=1e-4)
