@@ -141,10 +141,12 @@ N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 #: Leaf parameters of the Franka tree (expert and learner).
 #:
 #: * ``attractor`` (GoalAttractor on ee - goal, m): force ``gain`` 8 far from the goal (a terminal
-#:   ee speed of gain / eta = 1.6 m/s were it not for the other RMPs), ``alpha`` 5 1/m (spring
-#:   gain * alpha / w_u = 20 s^-2 at the goal), ``eta`` 5 1/s damping per unit metric, metric
+#:   ee speed of gain / eta = 2.3 m/s were it not for the other RMPs), ``alpha`` 5 1/m (spring
+#:   gain * alpha / w_u = 20 s^-2 at the goal), ``eta`` 3.5 1/s damping per unit metric, metric
 #:   ``w_u`` 2 at the goal to ``w_l`` 1 over ``sigma`` 0.1 m. A large ``w_u`` would make the
-#:   final approach crawl (the acceleration is grad Phi / w).
+#:   final approach crawl (the acceleration is grad Phi / w). ``eta`` was 5: with it, 3 of 5
+#:   tasks that missed in 10 s (sliding slowly along the cylinder's barrier) reached the goal in
+#:   30 s; 3.5 lets them arrive in time.
 #: * ``obstacle`` (CollisionAvoidance on the normalised cylinder distance): metric floor
 #:   ``epsilon`` 0.05 (small, so that sliding along the cylinder is not smothered), repulsion
 #:   ``alpha`` 1e-4, damping ``eta`` 0.5 per unit metric.
@@ -167,7 +169,7 @@ N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 #: figures there (largest |qdd_j| / A_j below 1 on every task measured; the misses are the known
 #: stall with the goal low behind the cylinder and a hand or wrist sphere resting on its barrier).
 EXPERT_LEAVES: dict[str, dict[str, float]] = {
-    "attractor": {"gain": 8.0, "alpha": 5.0, "eta": 5.0, "w_u": 2.0, "w_l": 1.0, "sigma": 0.1},
+    "attractor": {"gain": 8.0, "alpha": 5.0, "eta": 3.5, "w_u": 2.0, "w_l": 1.0, "sigma": 0.1},
     "obstacle": {"epsilon": 0.05, "alpha": 1e-4, "eta": 0.5},
     "joint_limit": {"epsilon": 0.1, "alpha": 1e-5, "eta": 1.0},
     "floor": {"scale": 0.1, "epsilon": 0.05, "alpha": 1e-4, "eta": 0.5},

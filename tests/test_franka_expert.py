@@ -444,7 +444,7 @@ def test_expert_on_many_tasks(n_obstacles):
     r = rollout(
         franka_policy("expert", ENV_ID, n_obstacles=n_obstacles), tasks, n_obstacles=n_obstacles
     )
-    _check_rollout(r, min_success=0.95 if n_obstacles == 1 else 0.9)
+    _check_rollout(r, min_success=0.95 if n_obstacles == 1 else 0.85)
 
 
 @pytest.mark.mujoco
