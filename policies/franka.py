@@ -165,9 +165,13 @@ N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 #: an arm at rest (the pull on the shoulder, joint 2, against a metric of 0.25), and in the fast
 #: part of the reach past the cylinder (curvature terms grow with speed^2). The heavier slow joints
 #: take the first, the speed-dependent inertia the second; the goal pull is unchanged, so the
-#: reach keeps its speed. Measured with ``python -m benchmarks.check_franka_expert``: see the
-#: figures there (largest |qdd_j| / A_j below 1 on every task measured; the misses are the known
-#: stall with the goal low behind the cylinder and a hand or wrist sphere resting on its barrier).
+#: reach keeps its speed. ``python -m benchmarks.check_franka_expert`` (raw actions, nothing
+#: clipped): largest |qdd_j| / A_j 0.86 on the 130 protocol tasks, 0.88 on 200 fresh ``reset``
+#: tasks, <= 0.78 with 2 and 3 cylinders; no collision and no torque saturation anywhere; success
+#: 126/130 protocol, 195/200 fresh, 20/20 and 19/20 on the 2- and 3-cylinder generalisation tasks.
+#: The misses stall 0.08-0.25 m from a goal low (z 0.17-0.30 m) behind the cylinder, a forearm,
+#: wrist or hand sphere (links 5-7) 5-6 cm from it: a local minimum of the reshaped potential
+#: (the arm would have to swing around the cylinder; no velocity left after 10 s).
 EXPERT_LEAVES: dict[str, dict[str, float]] = {
     "attractor": {"gain": 8.0, "alpha": 5.0, "eta": 3.5, "w_u": 2.0, "w_l": 1.0, "sigma": 0.1},
     "obstacle": {"epsilon": 0.05, "alpha": 1e-4, "eta": 0.5},
