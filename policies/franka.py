@@ -171,7 +171,8 @@ N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 #: 126/130 protocol, 195/200 fresh, 20/20 and 19/20 on the 2- and 3-cylinder generalisation tasks.
 #: The misses stall 0.08-0.25 m from a goal low (z 0.17-0.30 m) behind the cylinder, a forearm,
 #: wrist or hand sphere (links 5-7) 5-6 cm from it: a local minimum of the reshaped potential
-#: (the arm would have to swing around the cylinder; no velocity left after 10 s).
+#: (the arm would have to swing around the cylinder; with eta 5, 4 of 9 such misses had come to
+#: rest there after 30 s, the other 5 arrived late).
 EXPERT_LEAVES: dict[str, dict[str, float]] = {
     "attractor": {"gain": 8.0, "alpha": 5.0, "eta": 3.5, "w_u": 2.0, "w_l": 1.0, "sigma": 0.1},
     "obstacle": {"epsilon": 0.05, "alpha": 1e-4, "eta": 0.5},
