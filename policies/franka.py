@@ -489,35 +489,19 @@ class ObstacleBoundWeight(Weight):
 
 
 class CylinderProximityWeight(Weight):
-    """Expert weight ``w = (base + amp * exp(-d / length)) * (1 - relax * exp(-e^2 / (2 l_g^2)))``.
+    """Expert weight ``w = base + amp * exp(-d / length)``, ``d = D(x) - margin``.
 
-    ``d = D(x) - margin`` is the clearance (m) of a sphere of radius ``margin`` at ``x`` (3-D) to
-    the upright cylinder (centre, radius, height from the auxiliary state;
-    :func:`cylinder_distance`), computed from ``x``; ``e = |x - goal|`` (m). With ``relax`` in
-    ``[0, 1)`` the weight is lowered by that fraction for a sphere at the goal (width
-    ``goal_length``), so the barrier's reshaped potential ``w Phi`` slopes towards the goal; it
-    stays positive, so the barrier still diverges at contact. ``relax = 0`` (default) does not read
-    the goal. Closed-form gradient.
+    ``d`` is the clearance (m) of a sphere of radius ``margin`` at ``x`` (3-D, any leading shape)
+    to the upright cylinder (centre, radius, height from the auxiliary state;
+    :func:`cylinder_distance`), computed from ``x``; closed-form gradient.
     """
 
     in_dim = 3
 
-    def __init__(
-        self,
-        base: float,
-        amp: float,
-        length: float,
-        margin: float = 0.0,
-        relax: float = 0.0,
-        goal_length: float = 0.1,
-    ):
+    def __init__(self, base: float, amp: float, length: float, margin: float = 0.0):
         super().__init__()
-        if not 0.0 <= relax < 1.0:
-            raise ValueError(f"CylinderProximityWeight: relax must lie in [0, 1), got {relax!r}")
         self.base, self.amp, self.length, self.margin = base, amp, length, margin
-        self.relax, self.goal_length = float(relax), float(goal_length)
-        keys = (OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT)
-        self.aux_keys = (*keys, "goal") if self.relax > 0 else keys
+        self.aux_keys = (OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT)
 
     def value_and_grad(self, x, aux):
         lead = x.shape[:-1]
@@ -528,20 +512,10 @@ class CylinderProximityWeight(Weight):
             aux[OBSTACLE_HEIGHT].reshape(lead),
         )
         g = torch.exp(-(D - self.margin) / self.length)
-        w = self.base + self.amp * g
-        gw = (-self.amp / self.length) * g.unsqueeze(-1) * gD
-        if self.relax == 0.0:
-            return w, gw
-        e = x - aux["goal"]
-        k = self.relax * torch.exp(-(e * e).sum(-1) / (2 * self.goal_length**2))
-        gk = (-1.0 / self.goal_length**2) * k.unsqueeze(-1) * e
-        return w * (1 - k), gw * (1 - k).unsqueeze(-1) - w.unsqueeze(-1) * gk
+        return self.base + self.amp * g, (-self.amp / self.length) * g.unsqueeze(-1) * gD
 
     def extra_repr(self) -> str:
-        return (
-            f"base={self.base}, amp={self.amp}, length={self.length}, margin={self.margin}, "
-            f"relax={self.relax}, goal_length={self.goal_length}"
-        )
+        return f"base={self.base}, amp={self.amp}, length={self.length}, margin={self.margin}"
 
 
 class CylinderFeatures(Features):
@@ -567,16 +541,10 @@ class CylinderFeatures(Features):
         return torch.cat((z, D[:, None]), -1), torch.cat((J, gD[:, None]), 1)
 
 
-#: Goal relaxation of the expert's obstacle weights (:class:`CylinderProximityWeight`).
-EXPERT_CP_RELAX: dict[str, float] = {"relax": 0.0, "goal_length": 0.1}
-
-
 def _expert_cp_weight(i: int) -> Weight:
     link = panda.CONTROL_POINT_LINKS[i]
     base = 1.0 if link >= 6 else 0.5 if link == 5 else 0.25
-    return CylinderProximityWeight(
-        base, 1.0, 0.05, margin=panda.CONTROL_POINT_RADII[i], **EXPERT_CP_RELAX
-    )
+    return CylinderProximityWeight(base, 1.0, 0.05, margin=panda.CONTROL_POINT_RADII[i])
 
 
 def _expert_attractor_weight() -> Weight:
