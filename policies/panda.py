@@ -179,37 +179,105 @@ def _check_q(q: torch.Tensor, name: str = "q") -> None:
         raise ValueError(f"{name} must be a floating-point tensor, got {q.dtype}; use q.double()")
 
 
+_CONST_CACHE: dict[tuple[torch.dtype, torch.device], dict[str, torch.Tensor]] = {}
+
+
+def _skew_basis() -> torch.Tensor:
+    """``E (3, 3, 3)`` with ``[v]_x = sum_c v_c E[c]`` (``[v]_x u = v x u``)."""
+    E = torch.zeros(3, 3, 3, dtype=torch.float64)
+    for c, (a, e) in enumerate(((1, 2), (2, 0), (0, 1))):
+        E[c, a, e], E[c, e, a] = -1.0, 1.0
+    return E
+
+
+def _constants(dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tensor]:
+    """The chain's constant tensors for one dtype/device, built once (plain, non-inference
+    tensors, so they can be saved for backward in any mode)."""
+    key = (dtype, device)
+    c = _CONST_CACHE.get(key)
+    if c is not None:
+        return c
+    with torch.inference_mode(False), torch.no_grad():
+        f64 = torch.float64
+        rot = torch.tensor(_BODY_ROT, dtype=f64)  # (8, 3, 3)
+        pos = torch.tensor(BODY_POS, dtype=f64)  # (8, 3)
+        fixed = torch.cat(((rot[0] @ rot[1])[None], rot[2:]), 0)  # F_i, R_0 folded into F_1
+        links = torch.tensor(POINT_LINKS)
+        n_points = len(POINT_LINKS)
+        offsets = torch.tensor(_POINT_OFFSETS, dtype=f64)  # (K, 3)
+        E = _skew_basis()
+        # S (3, 9): skew(v) flattened (row-major) = v @ S
+        S = E.reshape(3, 9)
+        # Z (6, 12): [z_j, o_j x z_j] @ Z = column j of the homogeneous Jacobian factor, laid
+        # out (e, a): rows e < 3 are [z_j]_x[a, e] (so that sum_e x_e [z]_x[a, e] = (z x x)_a),
+        # row e = 3 is (o_j x z_j)_a
+        Z = torch.zeros(6, 4, 3, dtype=f64)
+        Z[:3, :3, :] = E.transpose(1, 2)  # Z[c, e, a] = E[c, a, e]
+        Z[3:, 3, :] = torch.eye(3, dtype=f64)
+        # P (28, K): homogeneous point offsets scattered to their link's block (link 1..7)
+        P = torch.zeros(N_JOINTS, 4, n_points, dtype=f64)
+        for k in range(n_points):
+            P[links[k] - 1, :3, k] = offsets[k]
+            P[links[k] - 1, 3, k] = 1.0
+        joints = torch.arange(1, N_JOINTS + 1)
+        mask = (joints[None, :] <= links[:, None]).to(f64)[:, None, :].expand(n_points, 3, 7)
+        c = {
+            "R0": rot[0],
+            "o0": pos[0],
+            "F0": fixed[:, :, 0].contiguous(),  # (7, 3) first column of F_i
+            "F1": fixed[:, :, 1].contiguous(),
+            "F2": fixed[:, :, 2].contiguous(),
+            "t": pos[1:].contiguous(),  # (7, 3) origin of link i in frame i-1
+            "offsets": offsets,
+            "S": S,
+            "Z": Z.reshape(6, 12),
+            "P": P.reshape(4 * N_JOINTS, n_points),
+            "mask": mask.contiguous(),  # (K, 3, 7): J[k, :, j] != 0 iff joint j+1 <= link
+            "eye": torch.eye(3, dtype=f64).reshape(9),
+        }
+        c = {k: v.to(dtype=dtype, device=device) for k, v in c.items()}
+        c["links"] = links.to(device)
+    _CONST_CACHE[key] = c
+    return c
+
+
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a x b`` over the last axis (3) for same-shape, non-expanded operands."""
+    return torch.linalg.cross(a, b, dim=-1)
+
+
+def _chain(q: torch.Tensor, c: dict[str, torch.Tensor]):
+    """Frames of flat ``q (B, 7)``: rotations ``(B, 8, 3, 3)``, origins ``(B, 8, 3)`` and the
+    offsets ``delta_i = o_i - o_{i-1}`` ``(B, 7, 3)`` of links 1..7."""
+    B = q.shape[0]
+    cq, sq = torch.cos(q).unsqueeze(-1), torch.sin(q).unsqueeze(-1)  # (B, 7, 1)
+    F0, F1 = c["F0"], c["F1"]
+    # A_i = F_i Rz(q_i), columns (F_i e_x c + F_i e_y s, F_i e_y c - F_i e_x s, F_i e_z)
+    col0 = F0 * cq + F1 * sq
+    col1 = F1 * cq - F0 * sq
+    A = torch.stack((col0, col1, c["F2"].expand(B, N_JOINTS, 3)), -1)  # (B, 7, 3, 3)
+    rots = [c["R0"].expand(B, 3, 3), A[:, 0]]
+    R = A[:, 0]
+    for i in range(1, N_JOINTS):
+        R = torch.bmm(R, A[:, i])
+        rots.append(R)
+    rot = torch.stack(rots, 1)  # (B, 8, 3, 3)
+    # delta_i = R_{i-1} t_i, i = 1..7 (delta_1 uses R_0)
+    delta = (rot[:, :N_JOINTS] @ c["t"].unsqueeze(-1)).squeeze(-1)  # (B, 7, 3)
+    pos = torch.cat((c["o0"].expand(B, 1, 3), c["o0"] + torch.cumsum(delta, 1)), 1)  # (B, 8, 3)
+    return rot, pos, delta
+
+
 def _frames(q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Link origins (B, 8, 3) and rotations (B, 8, 3, 3) for flat q (B, 7)."""
-    dtype, device = q.dtype, q.device
-    fixed_rot = torch.tensor(_BODY_ROT, dtype=dtype, device=device)
-    fixed_pos = torch.tensor(BODY_POS, dtype=dtype, device=device)
-    c, s = torch.cos(q), torch.sin(q)
-    zero, one = torch.zeros_like(c), torch.ones_like(c)
-    rz = torch.stack(
-        (
-            torch.stack((c, -s, zero), -1),
-            torch.stack((s, c, zero), -1),
-            torch.stack((zero, zero, one), -1),
-        ),
-        -2,
-    )  # (B, 7, 3, 3)
-    batch = q.shape[0]
-    rot = fixed_rot[0].expand(batch, 3, 3)
-    pos = fixed_pos[0].expand(batch, 3)
-    rots, poss = [rot], [pos]
-    for i in range(1, 8):
-        pos = pos + rot @ fixed_pos[i]
-        rot = rot @ fixed_rot[i] @ rz[:, i - 1]
-        rots.append(rot)
-        poss.append(pos)
-    return torch.stack(poss, 1), torch.stack(rots, 1)
+    rot, pos, _ = _chain(q, _constants(q.dtype, q.device))
+    return pos, rot
 
 
 def _points_from_frames(pos: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
-    offsets = torch.tensor(_POINT_OFFSETS, dtype=pos.dtype, device=pos.device)  # (K, 3)
-    links = torch.tensor(POINT_LINKS, device=pos.device)
-    return pos[:, links] + (rot[:, links] @ offsets[..., None])[..., 0]
+    c = _constants(pos.dtype, pos.device)
+    links = c["links"]
+    return pos[:, links] + (rot[:, links] @ c["offsets"].unsqueeze(-1)).squeeze(-1)
 
 
 def panda_fk(q: torch.Tensor) -> PandaFK:
@@ -253,42 +321,67 @@ def panda_points(
         (m/rad) and ``Jdot_qd (*batch, K, 3)`` (m/s^2; ``None`` when ``qd`` is ``None``).
     """
     _check_q(q)
+    if qd is not None:
+        _check_q(qd, "qd")
+        if qd.shape != q.shape:
+            raise ValueError(f"qd must have the shape of q {tuple(q.shape)}, got {tuple(qd.shape)}")
     batch = q.shape[:-1]
+    x, jac, jdot_qd = _points_flat(
+        q.reshape(-1, N_JOINTS), None if qd is None else qd.reshape(-1, N_JOINTS)
+    )
     n_points = len(POINT_NAMES)
-    flat_q = q.reshape(-1, N_JOINTS)
-    pos, rot = _frames(flat_q)
-    x = _points_from_frames(pos, rot)  # (B, K, 3)
-    z = rot[:, 1:, :, 2]  # (B, 7, 3) joint axes
-    o = pos[:, 1:]  # (B, 7, 3) joint origins
-    links = torch.tensor(POINT_LINKS, device=q.device)
-    joints = torch.arange(1, N_JOINTS + 1, device=q.device)
-    mask = (joints[None, :] <= links[:, None]).to(q.dtype)  # (K, 7)
-    diff = x[:, :, None, :] - o[:, None, :, :]  # (B, K, 7, 3)
-    zb = z[:, None].expand_as(diff)
-    cols = torch.linalg.cross(zb, diff) * mask[None, :, :, None]  # (B, K, 7, 3)
-    jac = cols.transpose(-1, -2)  # (B, K, 3, 7)
-    if qd is None:
-        return x.reshape(*batch, n_points, 3), jac.reshape(*batch, n_points, 3, N_JOINTS), None
-    _check_q(qd, "qd")
-    if qd.shape != q.shape:
-        raise ValueError(f"qd must have the shape of q {tuple(q.shape)}, got {tuple(qd.shape)}")
-    flat_qd = qd.reshape(-1, N_JOINTS)
-    qdz = z * flat_qd[..., None]  # (B, 7, 3)
-    w = torch.cumsum(qdz, dim=1)  # angular velocity of frames 1..7
-    v_p = (jac @ flat_qd[:, None, :, None])[..., 0]  # (B, K, 3)
-    # origin velocities: v_{o_i} = sum_{j < i} z_j qd_j x (o_i - o_j)
-    odiff = o[:, :, None, :] - o[:, None, :, :]  # (B, i, j, 3)
-    lower = torch.tril(torch.ones(N_JOINTS, N_JOINTS, dtype=q.dtype, device=q.device), -1)
-    v_o = (torch.linalg.cross(qdz[:, None].expand_as(odiff), odiff) * lower[None, :, :, None]).sum(
-        2
-    )
-    zdot = torch.linalg.cross(w, z)  # (B, 7, 3)
-    dcols = torch.linalg.cross(zdot[:, None].expand_as(diff), diff) + torch.linalg.cross(
-        zb, v_p[:, :, None, :] - v_o[:, None, :, :]
-    )
-    jdot_qd = (dcols * (mask[None] * flat_qd[:, None, :])[..., None]).sum(2)
     return (
         x.reshape(*batch, n_points, 3),
         jac.reshape(*batch, n_points, 3, N_JOINTS),
-        jdot_qd.reshape(*batch, n_points, 3),
+        None if jdot_qd is None else jdot_qd.reshape(*batch, n_points, 3),
     )
+
+
+def _points_flat(q: torch.Tensor, qd: torch.Tensor | None):
+    """:func:`panda_points` for flat, checked ``q, qd (B, 7)``.
+
+    Velocity propagation along the chain (qdd = 0): with ``u_i = z_i qd_i``, the angular velocity
+    ``w_i = w_{i-1} + u_i``, the angular acceleration ``alpha_i = alpha_{i-1} + w_{i-1} x u_i`` and
+    the origin acceleration ``a_i = a_{i-1} + alpha_{i-1} x delta_i + w_{i-1} x (w_{i-1} x
+    delta_i)`` (``delta_i = o_i - o_{i-1}``). A point ``p = o_l + R_l r`` of link ``l`` then has
+    ``Jdot qd = a_l + W_l R_l r`` with ``W_l = [alpha_l]_x + [w_l]_x^2``, and column ``j`` of its
+    Jacobian is ``z_j x p + o_j x z_j``. Positions and curvature of all points come from ONE
+    matrix product of the per-link homogeneous blocks ``[R_l, o_l; W_l R_l, a_l]`` with the point
+    offsets scattered to their links, the Jacobians from one batched product of ``[p, 1]`` with
+    the per-joint blocks ``[[z_j]_x; o_j x z_j]``.
+    """
+    c = _constants(q.dtype, q.device)
+    B = q.shape[0]
+    K = len(POINT_LINKS)
+    rot, pos, delta = _chain(q, c)
+    R, o = rot[:, 1:], pos[:, 1:]  # links 1..7: (B, 7, 3, 3), (B, 7, 3)
+    z = R[..., 2]  # (B, 7, 3) joint axes
+    top = torch.cat((R, o.unsqueeze(-1)), -1)  # (B, 7, 3, 4)
+    if qd is not None:
+        u = z * qd.unsqueeze(-1)  # (B, 7, 3)
+        w = torch.cumsum(u, 1)  # angular velocities of links 1..7
+        zero = q.new_zeros(B, 1, 3)
+        w_prev = torch.cat((zero, w[:, :-1]), 1)  # w_{i-1}, (B, 7, 3)
+        alpha = torch.cumsum(_cross(w_prev, u), 1)  # (B, 7, 3)
+        alpha_prev = torch.cat((zero, alpha[:, :-1]), 1)
+        acc = torch.cumsum(
+            _cross(alpha_prev, delta) + _cross(w_prev, _cross(w_prev, delta)), 1
+        )  # origin accelerations of links 1..7
+        # W = [alpha]_x + w w^T - |w|^2 I, flattened (B, 7, 9)
+        W = torch.addcmul(
+            (alpha @ c["S"]).view(B, N_JOINTS, 3, 3), w.unsqueeze(-1), w.unsqueeze(-2)
+        ) - ((w * w).sum(-1, keepdim=True) * c["eye"]).view(B, N_JOINTS, 3, 3)
+        WR = W @ R  # (B, 7, 3, 3)
+        top = torch.cat((top, torch.cat((WR, acc.unsqueeze(-1)), -1)), 2)  # (B, 7, 6, 4)
+    rows = top.shape[2]
+    H = top.permute(0, 2, 1, 3).reshape(B * rows, 4 * N_JOINTS)
+    pts = (H @ c["P"]).reshape(B, rows, K).transpose(1, 2)  # (B, K, rows)
+    x = pts[..., :3]
+    # Jacobians: J[k, a, j] = sum_e [x_k, 1]_e Zj[e, a, j], Zj from [z_j, o_j x z_j]
+    zo = torch.cat((z, _cross(o, z)), -1)  # (B, 7, 6)
+    Zj = (zo @ c["Z"]).transpose(1, 2).reshape(B, 4, 3 * N_JOINTS)  # (B, 4 (e), 3 * 7 (a, j))
+    xh = torch.cat((x, x.new_ones(B, K, 1)), -1)  # (B, K, 4)
+    jac = torch.bmm(xh, Zj).view(B, K, 3, N_JOINTS) * c["mask"]
+    if qd is None:
+        return x.contiguous(), jac, None
+    return x.contiguous(), jac, pts[..., 3:].contiguous()
