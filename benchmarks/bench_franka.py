@@ -1,9 +1,26 @@
 """Speed of the Franka task: ``python -m benchmarks.bench_franka``.
 
-Prints env steps per second through :class:`FrankaObstacleEnv` (random actions within the bounds),
-the expert RMP-tree*'s latency for one state and its throughput (states/s) at batch 100 and 10,000
-(float32, eager, ``no_grad``, one torch thread unless ``--threads``), and the wall time of lockstep
-expert rollouts (:func:`rmp_envs.franka.rollout.rollout`, 10 s episodes).
+Prints, one torch thread (``--threads``), float32, the median of ``--repeats`` timed repeats:
+
+* the FrankaObstacle expert at batch 10,000 (states/s), eager and compiled
+  (:meth:`policies.rmp_policy.RMPPolicy.compile`), with the compile time;
+* one ``predict`` (a single observation, numpy in, numpy out), eager and compiled;
+* one rmpfusion behaviour-cloning step at batch 200 (Adam; forward, MSE, backward, step);
+* PPO fine-tuning of rmpfusion in the env loop (env steps/s of SB3's ``PPO.learn`` with
+  :class:`policies.sb3.RMPActorCriticPolicy`, the fine-tuning defaults of
+  :class:`benchmarks.finetune.FinetuneConfig`, rollouts and updates included);
+* a HAND-WRITTEN REFERENCE timed in the same process: :func:`reference_tree`, a plain fused torch
+  RMPflow tree of the same work (serial-chain FK of the 25 points with Jacobians and curvature by
+  velocity propagation, 24 finite-cylinder barriers, goal attractor, 14 joint-limit barriers,
+  damper, identity metric, Cholesky solve; no weights), eager and compiled, and the ratio of the
+  expert to it;
+* optionally (``--pinocchio``, needs the ``pin`` package) the one-state kinematics (frame
+  positions, Jacobians and classical accelerations of the 25 points) by Pinocchio against
+  :func:`policies.panda.panda_points`;
+* env steps/s of ``FrankaObstacleEnv`` under random actions and lockstep expert rollouts (skip
+  them with ``--skip-env`` / ``--skip-rollout``).
+
+Timings on a shared machine are noisy: compare the ratios printed from one process.
 """
 
 from __future__ import annotations
@@ -11,6 +28,385 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+ENV_ID = "rmp_envs/FrankaObstacle-v0"
+
+
+def _median_time(fn: Callable[[], object], repeats: int, inner: int = 1) -> float:
+    """Median wall time (s) of ``fn`` over ``repeats`` timed runs of ``inner`` calls each."""
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            fn()
+        times.append((time.perf_counter() - t0) / inner)
+    return statistics.median(times)
+
+
+# --------------------------------------------------------------------------------------------------
+# The hand-written reference tree
+# --------------------------------------------------------------------------------------------------
+
+
+def _cross(a: Tensor, b: Tensor) -> Tensor:
+    """Explicit cross product over the last axis (broadcasting; no ``linalg.cross``)."""
+    ax, ay, az = a.unbind(-1)
+    bx, by, bz = b.unbind(-1)
+    return torch.stack((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx), -1)
+
+
+class _RefConstants:
+    def __init__(self, dtype: torch.dtype):
+        from policies import franka, panda
+
+        rot = torch.tensor(
+            [panda._quat_to_mat(qq) for qq in panda.BODY_QUAT], dtype=torch.float64
+        )  # (8, 3, 3)
+        self.R0 = rot[0].to(dtype)
+        self.F = rot[1:].to(dtype)
+        self.t = torch.tensor(panda.BODY_POS, dtype=dtype)
+        self.links = panda.POINT_LINKS
+        offs = torch.tensor((panda.EE_OFFSET, *panda.CONTROL_POINT_OFFSETS), dtype=dtype)
+        # points grouped by link: (link, point indices, offsets (n, 3))
+        self.by_link = []
+        for link in range(1, 8):
+            idx = [k for k, lk in enumerate(panda.POINT_LINKS) if lk == link]
+            self.by_link.append((link, idx, offs[idx]))
+        order = [k for _, idx, _ in self.by_link for k in idx]
+        self.inverse = torch.argsort(torch.tensor(order))
+        self.radii = torch.tensor(panda.CONTROL_POINT_RADII, dtype=dtype)
+        self.upper = torch.tensor(panda.JOINT_UPPER, dtype=dtype)
+        self.lower = torch.tensor(panda.JOINT_LOWER, dtype=dtype)
+        self.p = franka.EXPERT_LEAVES
+
+
+def _ref_kinematics(q: Tensor, qd: Tensor, C: _RefConstants):
+    """Serial-chain FK of the 25 points by velocity propagation: ``x, J, Jdot qd``."""
+    B = q.shape[0]
+    cq, sq = torch.cos(q), torch.sin(q)
+    zero = q.new_zeros(B)
+    one = q.new_ones(B)
+    R = C.R0.expand(B, 3, 3)
+    o = C.t[0].expand(B, 3)
+    w = q.new_zeros(B, 3)
+    al = q.new_zeros(B, 3)
+    a = q.new_zeros(B, 3)
+    zs, os_, frames = [], [], []
+    for i in range(7):
+        delta = R @ C.t[i + 1]
+        a = a + _cross(al, delta) + _cross(w, _cross(w, delta))
+        o = o + delta
+        rz = torch.stack(
+            (
+                torch.stack((cq[:, i], -sq[:, i], zero), -1),
+                torch.stack((sq[:, i], cq[:, i], zero), -1),
+                torch.stack((zero, zero, one), -1),
+            ),
+            -2,
+        )
+        R = R @ C.F[i] @ rz
+        z = R[:, :, 2]
+        u = z * qd[:, i : i + 1]
+        al = al + _cross(w, u)
+        w = w + u
+        zs.append(z)
+        os_.append(o)
+        frames.append((R, o, w, al, a))
+    Z, O = torch.stack(zs, 1), torch.stack(os_, 1)  # (B, 7, 3)
+    xs, Js, cs = [], [], []
+    for link, idx, r in C.by_link:
+        if not idx:
+            continue
+        R, o, w, al, a = frames[link - 1]
+        d = (R[:, None] @ r[..., None])[..., 0]  # (B, n, 3)
+        x = o[:, None] + d
+        acc = a[:, None] + _cross(al[:, None], d) + _cross(w[:, None], _cross(w[:, None], d))
+        cols = _cross(Z[:, None, :link], x[:, :, None] - O[:, None, :link])  # (B, n, link, 3)
+        J = torch.cat((cols, cols.new_zeros(B, len(idx), 7 - link, 3)), 2).transpose(-1, -2)
+        xs.append(x)
+        Js.append(J)
+        cs.append(acc)
+    inv = C.inverse
+    return torch.cat(xs, 1)[:, inv], torch.cat(Js, 1)[:, inv], torch.cat(cs, 1)[:, inv]
+
+
+def _barrier(y: Tensor, yd: Tensor, power: float, eps: float, alpha: float, eta: float):
+    """RMPflow's 1-D barrier: metric ``m`` (M = G + Xi) and force ``f``."""
+    w = y ** (-power)
+    vm = torch.clamp(yd, max=0.0)
+    u = eps + vm * yd
+    f = (power * w / y) * (alpha * w + 0.5 * yd * yd * u) - eta * w * u * yd
+    return w * (u + vm * yd), f
+
+
+def reference_tree(
+    q: Tensor, qd: Tensor, goal: Tensor, obstacles: Tensor, C: _RefConstants
+) -> Tensor:
+    """Hand-fused RMPflow policy for the Panda (no weights): ``qdd (B, 7)``.
+
+    Same leaves and parameters as the expert (:data:`policies.franka.EXPERT_LEAVES`), one cylinder
+    per sample (``obstacles (B, 1, 4)``: x, y, radius, height).
+    """
+    B = q.shape[0]
+    p = C.p
+    x, J, c = _ref_kinematics(q, qd, C)  # (B, 25, 3), (B, 25, 3, 7), (B, 25, 3)
+    v = (J @ qd[:, None, :, None])[..., 0]  # (B, 25, 3)
+    # attractor on ee - goal
+    pa = p["attractor"]
+    e, ve, Je = x[:, 0] - goal, v[:, 0], J[:, 0]
+    x2 = (e * e).sum(-1)
+    beta = torch.exp(-x2 / (2 * pa["sigma"] ** 2))
+    wa = (pa["w_u"] - pa["w_l"]) * beta + pa["w_l"]
+    gw = (-(pa["w_u"] - pa["w_l"]) / pa["sigma"] ** 2) * beta[:, None] * e
+    r = torch.sqrt(x2 + 1e-12)
+    xi = (ve * gw).sum(-1, keepdim=True) * ve - 0.5 * (ve * ve).sum(-1, keepdim=True) * gw
+    fa = -(pa["gain"] * torch.tanh(pa["alpha"] * r) / r)[:, None] * e - pa["eta"] * wa[:, None] * ve
+    fa = fa - xi - wa[:, None] * c[:, 0]
+    M = wa[:, None, None] * (Je.transpose(1, 2) @ Je)
+    f = (Je.transpose(1, 2) @ fa[..., None])[..., 0]
+    # 24 cylinder barriers
+    po = p["obstacle"]
+    xc, vc, Jc, cc = x[:, 1:], v[:, 1:], J[:, 1:], c[:, 1:]
+    ob = obstacles[:, 0]
+    ctr, rad, hgt = ob[:, None, :2], ob[:, None, 2], ob[:, None, 3]
+    eh = xc[..., :2] - ctr
+    rho = eh.norm(dim=-1)
+    uh = eh / rho[..., None]
+    aa, bb = rho - rad, xc[..., 2] - hgt
+    side, top = (bb <= 0) & (aa > 0), (aa <= 0) & (bb > 0)
+    ap, bp = aa.clamp_min(0.0), bb.clamp_min(0.0)
+    Dr = torch.sqrt(ap * ap + bp * bp).clamp_min(1e-30)
+    ga = torch.where(side, 1.0, torch.where(top, 0.0, ap / Dr))
+    gb = torch.where(side, 0.0, torch.where(top, 1.0, bp / Dr))
+    D = torch.where(side, aa, torch.where(top, bb, Dr))
+    grad = torch.cat((ga[..., None] * uh, gb[..., None]), -1)  # (B, 24, 3)
+    adot = (uh * vc[..., :2]).sum(-1)
+    add = ((vc[..., :2] ** 2).sum(-1) - adot * adot) / rho
+    Dd = (ap * adot + bp * vc[..., 2]) / Dr
+    Ddd = (adot * adot + ap * add + vc[..., 2] ** 2 - Dd * Dd) / Dr
+    curv = torch.where(side, add, torch.where(top, 0.0, Ddd))
+    s = rad + C.radii
+    y = (D - C.radii) / s
+    g = grad / s[..., None]
+    jrow = (g[..., None, :] @ Jc)[..., 0, :]  # (B, 24, 7)
+    yd = (jrow * qd[:, None]).sum(-1)
+    cy = (g * cc).sum(-1) + curv / s
+    m, fo = _barrier(y, yd, 4.0, po["epsilon"], po["alpha"], po["eta"])
+    M = M + jrow.transpose(1, 2) @ (m[..., None] * jrow)
+    f = f + (jrow * (fo - m * cy)[..., None]).sum(1)
+    # 14 joint limits
+    pj = p["joint_limit"]
+    mu, fu = _barrier(C.upper - q, -qd, 2.0, pj["epsilon"], pj["alpha"], pj["eta"])
+    ml, fl = _barrier(q - C.lower, qd, 2.0, pj["epsilon"], pj["alpha"], pj["eta"])
+    M = M + torch.diag_embed(mu + ml + p["identity"]["scale"])
+    f = f - fu + fl - p["damper"]["gain"] * qd
+    L, _ = torch.linalg.cholesky_ex(M)
+    return torch.cholesky_solve(f[..., None], L)[..., 0]
+
+
+# --------------------------------------------------------------------------------------------------
+# States
+# --------------------------------------------------------------------------------------------------
+
+
+def _states(batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    from rmp_envs.franka.rollout import tasks_for_protocol
+
+    tasks = tasks_for_protocol(seed, min(batch, 50), "train")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(tasks), batch)
+    return {
+        "q": np.stack([tasks[i]["q"] for i in idx]),
+        "qd": 0.3 * rng.standard_normal((batch, 7)),
+        "goal": np.stack([tasks[i]["goal"] for i in idx]),
+        "obstacles": np.stack([tasks[i]["obstacles"] for i in idx]),
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# Benchmarks
+# --------------------------------------------------------------------------------------------------
+
+
+def bench_expert(batch: int = 10_000, repeats: int = 5, compiled: bool = True) -> dict:
+    """Expert throughput (states/s at ``batch``) and one-``predict`` latency (s), eager and
+    compiled, against the reference tree; compile times (s)."""
+    from policies.franka import franka_policy
+
+    policy = franka_policy("expert", ENV_ID)
+    big = _states(batch)
+    obs, _ = policy.as_tensors(big)
+    one = {k: v[0] for k, v in _states(1, seed=1).items()}
+    C = _RefConstants(torch.float32)
+    ref_args = (obs["q"], obs["qd"], obs["goal"], obs["obstacles"][:, :1])
+    obs1, _ = policy.as_tensors(one)
+    ref_one_args = (obs1["q"], obs1["qd"], obs1["goal"], obs1["obstacles"][:, :1])
+    out: dict[str, float] = {}
+    with torch.no_grad():
+        out["batch_eager"] = batch / _median_time(lambda: policy.act(obs), repeats)
+        out["ref_batch_eager"] = batch / _median_time(lambda: reference_tree(*ref_args, C), repeats)
+        out["predict_eager"] = _median_time(lambda: policy.predict(one), repeats, inner=50)
+        out["ref_one_eager"] = _median_time(lambda: reference_tree(*ref_one_args, C), repeats, 50)
+    if compiled:
+        t0 = time.perf_counter()
+        policy.compile()
+        with torch.no_grad():
+            policy.act(obs)
+            out["compile_s_batch"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            policy.predict(one)
+            out["compile_s_one"] = time.perf_counter() - t0
+            out["batch_compiled"] = batch / _median_time(lambda: policy.act(obs), repeats)
+            out["predict_compiled"] = _median_time(lambda: policy.predict(one), repeats, 50)
+        ref = torch.compile(reference_tree, dynamic=False)
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            ref(*ref_args, C)
+            ref(*ref_one_args, C)
+            out["ref_compile_s"] = time.perf_counter() - t0
+            out["ref_batch_compiled"] = batch / _median_time(lambda: ref(*ref_args, C), repeats)
+            out["ref_one_compiled"] = _median_time(lambda: ref(*ref_one_args, C), repeats, 50)
+    return out
+
+
+def bench_bc_step(batch: int = 200, repeats: int = 20) -> float:
+    """Seconds per rmpfusion behaviour-cloning step (Adam, lr 3e-3, MSE) at ``batch``."""
+    from policies.franka import franka_policy
+
+    policy = franka_policy("rmpfusion", ENV_ID, seed=0)
+    expert = franka_policy("expert", ENV_ID)
+    obs, _ = policy.as_tensors(_states(batch, seed=2))
+    with torch.no_grad():
+        target = expert.act(obs)
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        loss = ((policy.act(obs) - target) ** 2).mean()
+        loss.backward()
+        opt.step()
+
+    return _median_time(step, repeats)
+
+
+def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict[str, float]:
+    """Env steps/s of PPO fine-tuning rmpfusion on FrankaObstacle (rollouts and updates)."""
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+
+    import rmp_envs  # noqa: F401
+    from benchmarks.finetune import FinetuneConfig
+    from policies.sb3 import RMPActorCriticPolicy
+
+    cfg = FinetuneConfig()
+    env = gym.make(ENV_ID)
+    model = PPO(
+        RMPActorCriticPolicy,
+        env,
+        seed=seed,
+        verbose=0,
+        n_steps=cfg.n_steps,
+        batch_size=cfg.batch_size,
+        n_epochs=cfg.n_epochs,
+        learning_rate=cfg.learning_rate,
+        gamma=cfg.gamma,
+        policy_kwargs={
+            "base_name": "rmpfusion",
+            "base_env_id": ENV_ID,
+            "base_config": {"seed": seed},
+            "log_std_init": cfg.log_std_init,
+        },
+    )
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=timesteps, progress_bar=False)
+    wall = time.perf_counter() - t0
+    env.close()
+    return {
+        "steps": model.num_timesteps,
+        "seconds": wall,
+        "steps_per_s": model.num_timesteps / wall,
+    }
+
+
+def bench_pinocchio(repeats: int = 5) -> dict[str, float] | None:
+    """One-state kinematics of the 25 points: Pinocchio (frame Jacobians + classical
+    accelerations, C++) against :func:`policies.panda.panda_points` (torch, float64 and float32).
+
+    Returns ``None`` when ``pinocchio`` is not installed. The Pinocchio model is built from
+    :mod:`policies.panda`'s constants (7 revolute-z joints, 25 frames), its results are checked
+    against the torch path (max abs difference reported).
+    """
+    try:
+        import pinocchio as pin
+    except ImportError:
+        return None
+    from policies import panda
+
+    model = pin.Model()
+    parent = 0
+    for i in range(1, 8):
+        R = np.array(panda._quat_to_mat(panda.BODY_QUAT[i]))
+        placement = pin.SE3(R, np.array(panda.BODY_POS[i]))
+        if i == 1:
+            R0 = np.array(panda._quat_to_mat(panda.BODY_QUAT[0]))
+            placement = pin.SE3(R0, np.array(panda.BODY_POS[0])) * placement
+        parent = model.addJoint(parent, pin.JointModelRZ(), placement, f"joint{i}")
+        model.appendBodyToJoint(parent, pin.Inertia.Random(), pin.SE3.Identity())
+    frames = []
+    offsets = (panda.EE_OFFSET, *panda.CONTROL_POINT_OFFSETS)
+    for k, (link, off) in enumerate(zip(panda.POINT_LINKS, offsets, strict=True)):
+        fr = pin.Frame(f"p{k}", link, 0, pin.SE3(np.eye(3), np.array(off)), pin.FrameType.OP_FRAME)
+        frames.append(model.addFrame(fr))
+    data = model.createData()
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-1, 1, 7)
+    qd = rng.uniform(-1, 1, 7)
+    zero = np.zeros(7)
+    world = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+    def kin():
+        pin.forwardKinematics(model, data, q, qd, zero)
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        xs = [data.oMf[f].translation for f in frames]
+        Js = [pin.getFrameJacobian(model, data, f, world)[:3] for f in frames]
+        acc = [pin.getFrameClassicalAcceleration(model, data, f, world).linear for f in frames]
+        return xs, Js, acc
+
+    xs, Js, acc = kin()
+    qt, qdt = torch.tensor(q)[None], torch.tensor(qd)[None]
+    x, J, c = panda.panda_points(qt, qdt)
+    err = max(
+        float(np.abs(np.array(xs) - x[0].numpy()).max()),
+        float(np.abs(np.array(Js) - J[0].numpy()).max()),
+        float(np.abs(np.array(acc) - c[0].numpy()).max()),
+    )
+    q32, qd32 = qt.float(), qdt.float()
+    with torch.no_grad():
+        t_torch64 = _median_time(lambda: panda.panda_points(qt, qdt), repeats, 50)
+        t_torch32 = _median_time(lambda: panda.panda_points(q32, qd32), repeats, 50)
+
+    def kin_to_torch():
+        xs, Js, acc = kin()
+        return (
+            torch.from_numpy(np.array(xs)),
+            torch.from_numpy(np.array(Js)),
+            torch.from_numpy(np.array(acc)),
+        )
+
+    return {
+        "pinocchio_s": _median_time(kin, repeats, 50),
+        "pinocchio_to_torch_s": _median_time(kin_to_torch, repeats, 50),
+        "torch64_s": t_torch64,
+        "torch32_s": t_torch32,
+        "max_abs_diff": err,
+    }
 
 
 def bench_env_steps(
@@ -27,8 +423,6 @@ def bench_env_steps(
     Returns:
         ``{"steps_per_s": median, "min": ..., "max": ..., "sim_seconds_per_s": ...}``.
     """
-    import numpy as np
-
     from rmp_envs.franka.env import FrankaObstacleEnv
 
     env = FrankaObstacleEnv(n_obstacles=n_obstacles, layout="random")
@@ -58,60 +452,16 @@ def bench_env_steps(
     }
 
 
-def _states(batch: int, seed: int = 0):
-    import numpy as np
-
-    from rmp_envs.franka.rollout import tasks_for_protocol
-
-    tasks = tasks_for_protocol(seed, min(batch, 50), "train")
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(tasks), batch)
-    return {
-        "q": np.stack([tasks[i]["q"] for i in idx]),
-        "qd": 0.3 * rng.standard_normal((batch, 7)),
-        "goal": np.stack([tasks[i]["goal"] for i in idx]),
-        "obstacles": np.stack([tasks[i]["obstacles"] for i in idx]),
-    }
-
-
-def bench_policy(name: str = "expert", batches=(1, 100, 10_000), repeats: int = 5) -> dict:
-    """Latency (s) and states/s of a Franka RMP policy's ``act`` per batch size (float32).
-
-    Returns:
-        ``{batch: {"seconds": median per call, "states_per_s": batch / seconds}}``.
-    """
-    import torch
-
-    from policies.franka import franka_policy
-
-    policy = franka_policy(name, "rmp_envs/FrankaObstacle-v0")
-    out = {}
-    for b in batches:
-        obs, _ = policy.as_tensors(_states(b))
-        reps = repeats if b > 100 else 20 * repeats
-        with torch.no_grad():
-            policy.act(obs)  # warm-up
-            times = []
-            for _ in range(reps):
-                t0 = time.perf_counter()
-                policy.act(obs)
-                times.append(time.perf_counter() - t0)
-        s = statistics.median(times)
-        out[b] = {"seconds": s, "states_per_s": b / s}
-    return out
-
-
 def bench_rollout(n_train: int = 110, n_test: int = 20) -> dict[str, float]:
     """Wall time of lockstep expert rollouts (10 s episodes) on the protocol's task counts."""
     from policies.franka import franka_policy
     from rmp_envs.franka.rollout import rollout, tasks_for_protocol
 
     tasks = tasks_for_protocol(0, n_train, "train") + tasks_for_protocol(1, n_test, "test")
-    policy = franka_policy("expert", "rmp_envs/FrankaObstacle-v0")
+    policy = franka_policy("expert", ENV_ID)
     t0 = time.perf_counter()
-    r = rollout(
-        policy, tasks, action_bounds="clip"
-    )  # the expert leaves the bounds on a few % of tasks
+    # the expert leaves the bounds on a few % of tasks
+    r = rollout(policy, tasks, action_bounds="clip")
     wall = time.perf_counter() - t0
     return {
         "trajectories": len(tasks),
@@ -123,28 +473,69 @@ def bench_rollout(n_train: int = 110, n_test: int = 20) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--n-obstacles", type=int, default=1)
+    parser.add_argument("--batch", type=int, default=10_000)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--no-compile", action="store_true", help="skip the compiled paths")
+    parser.add_argument("--ppo-steps", type=int, default=2048, help="0 skips the PPO figure")
+    parser.add_argument("--pinocchio", action="store_true")
+    parser.add_argument("--skip-env", action="store_true")
     parser.add_argument("--skip-rollout", action="store_true")
+    parser.add_argument("--steps", type=int, default=1000, help="env steps per repeat")
     args = parser.parse_args(argv)
-    import torch
-
     torch.set_num_threads(args.threads)
-    res = bench_env_steps(args.steps, args.repeats, args.n_obstacles)
+    th = f"{args.threads} thread(s), float32, median of {args.repeats}"
+    ex = bench_expert(args.batch, args.repeats, compiled=not args.no_compile)
+    b, rb = ex["batch_eager"], ex["ref_batch_eager"]
     print(
-        f"FrankaObstacleEnv (n_obstacles={args.n_obstacles}): "
-        f"{res['steps_per_s']:.0f} steps/s median of {args.repeats} "
-        f"(min {res['min']:.0f}, max {res['max']:.0f}); "
-        f"{res['sim_seconds_per_s']:.1f} simulated s per wall s"
+        f"expert batch {args.batch:,} eager: {b:,.0f} states/s; reference tree {rb:,.0f} states/s "
+        f"(ratio {b / rb:.2f}) [{th}]"
     )
-    for name in ("expert", "rmpfusion"):
-        pol = bench_policy(name, repeats=args.repeats)
+    p, r1 = ex["predict_eager"], ex["ref_one_eager"]
+    print(
+        f"expert one predict eager: {p * 1e3:.3f} ms; reference tree one state {r1 * 1e3:.3f} ms "
+        f"(ratio {r1 / p:.2f})"
+    )
+    if not args.no_compile:
+        b, rb = ex["batch_compiled"], ex["ref_batch_compiled"]
         print(
-            f"{name} (float32, {args.threads} thread(s)): one state {pol[1]['seconds'] * 1e3:.2f} ms; "
-            f"batch 100 {pol[100]['states_per_s']:.0f} states/s; "
-            f"batch 10,000 {pol[10_000]['states_per_s']:.0f} states/s"
+            f"expert batch {args.batch:,} compiled: {b:,.0f} states/s; compiled reference "
+            f"{rb:,.0f} states/s (ratio {b / rb:.2f})"
+        )
+        p, r1 = ex["predict_compiled"], ex["ref_one_compiled"]
+        print(
+            f"expert one predict compiled: {p * 1e3:.3f} ms; compiled reference one state "
+            f"{r1 * 1e3:.3f} ms (ratio {r1 / p:.2f})"
+        )
+        print(
+            f"compile time: expert batch {ex['compile_s_batch']:.1f} s + one state "
+            f"{ex['compile_s_one']:.1f} s; reference {ex['ref_compile_s']:.1f} s"
+        )
+    bc = bench_bc_step(repeats=4 * args.repeats)
+    print(f"rmpfusion BC step batch 200 (Adam): {bc * 1e3:.2f} ms")
+    if args.ppo_steps:
+        ppo = bench_ppo(args.ppo_steps)
+        print(
+            f"PPO fine-tuning rmpfusion (SB3, n_steps 1024, 10 epochs of minibatch 64): "
+            f"{ppo['steps_per_s']:.0f} env steps/s ({ppo['steps']} steps in {ppo['seconds']:.1f} s)"
+        )
+    if args.pinocchio:
+        pn = bench_pinocchio(args.repeats)
+        if pn is None:
+            print("pinocchio: not installed (pip install pin)")
+        else:
+            print(
+                f"one-state kinematics of 25 points: pinocchio {pn['pinocchio_s'] * 1e6:.0f} us "
+                f"({pn['pinocchio_to_torch_s'] * 1e6:.0f} us with the copy to torch), torch "
+                f"float64 {pn['torch64_s'] * 1e6:.0f} us, float32 {pn['torch32_s'] * 1e6:.0f} us; "
+                f"max abs difference {pn['max_abs_diff']:.1e}"
+            )
+    if not args.skip_env:
+        res = bench_env_steps(args.steps, args.repeats)
+        print(
+            f"FrankaObstacleEnv: {res['steps_per_s']:.0f} steps/s median of {args.repeats} "
+            f"(min {res['min']:.0f}, max {res['max']:.0f}); "
+            f"{res['sim_seconds_per_s']:.1f} simulated s per wall s"
         )
     if not args.skip_rollout:
         ro = bench_rollout()
