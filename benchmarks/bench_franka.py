@@ -118,7 +118,7 @@ def _ref_kinematics(q: Tensor, qd: Tensor, C: _RefConstants):
         zs.append(z)
         os_.append(o)
         frames.append((R, o, w, al, a))
-    Z, O = torch.stack(zs, 1), torch.stack(os_, 1)  # (B, 7, 3)
+    Zs, Os = torch.stack(zs, 1), torch.stack(os_, 1)  # (B, 7, 3)
     xs, Js, cs = [], [], []
     for link, idx, r in C.by_link:
         if not idx:
@@ -127,7 +127,7 @@ def _ref_kinematics(q: Tensor, qd: Tensor, C: _RefConstants):
         d = (R[:, None] @ r[..., None])[..., 0]  # (B, n, 3)
         x = o[:, None] + d
         acc = a[:, None] + _cross(al[:, None], d) + _cross(w[:, None], _cross(w[:, None], d))
-        cols = _cross(Z[:, None, :link], x[:, :, None] - O[:, None, :link])  # (B, n, link, 3)
+        cols = _cross(Zs[:, None, :link], x[:, :, None] - Os[:, None, :link])  # (B, n, link, 3)
         J = torch.cat((cols, cols.new_zeros(B, len(idx), 7 - link, 3)), 2).transpose(-1, -2)
         xs.append(x)
         Js.append(J)
@@ -153,7 +153,6 @@ def reference_tree(
     Same leaves and parameters as the expert (:data:`policies.franka.EXPERT_LEAVES`), one cylinder
     per sample (``obstacles (B, 1, 4)``: x, y, radius, height).
     """
-    B = q.shape[0]
     p = C.p
     x, J, c = _ref_kinematics(q, qd, C)  # (B, 25, 3), (B, 25, 3, 7), (B, 25, 3)
     v = (J @ qd[:, None, :, None])[..., 0]  # (B, 25, 3)
