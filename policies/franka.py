@@ -57,10 +57,12 @@ Leaf parameters (:data:`EXPERT_LEAVES`, shared by expert and learner) are docume
 from __future__ import annotations
 
 import contextlib
+import re
 from collections.abc import Iterator, Mapping, Sequence
+from types import SimpleNamespace
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from policies import panda
 from policies.point2d import GoalProximityWeight
@@ -69,6 +71,8 @@ from policies.rmp import (
     Damper,
     Features,
     GoalAttractor,
+    GroupMap,
+    GroupWeight,
     IdentityMap,
     IdentityMetric,
     JointLimit,
@@ -82,6 +86,7 @@ from policies.rmp import (
     TaskMap,
     TranslationMap,
     Weight,
+    stacked_mlp,
 )
 from policies.rmp_policy import RMPPolicy
 
@@ -89,13 +94,20 @@ __all__ = [
     "EXPERT_LEAVES",
     "OBS_DIMS",
     "OBS_KEYS",
+    "ControlPointMLPWeights",
+    "ControlPointProximityWeights",
+    "ControlPointWeights",
+    "CylinderGroupMap",
     "CylinderProximityWeight",
     "FrankaTree",
+    "JointLimitGroupMap",
     "ObstacleBoundWeight",
     "PandaPointMap",
+    "PandaPointsGroupMap",
     "SharedPandaFK",
     "aux_spec",
     "build_tree",
+    "convert_state_dict",
     "franka_policy",
     "obs_adapter",
     "obs_dims",
@@ -333,17 +345,124 @@ class CylinderDistanceMap(TaskMap):
 
 
 class FrankaTree(RMPTree):
-    """An :class:`~policies.rmp.RMPTree` whose evaluation shares one Panda FK among its point maps."""
+    """An :class:`~policies.rmp.RMPTree` whose evaluation shares one Panda FK among its point maps.
 
-    def __init__(self, root: Node, aux_spec: Mapping[str, tuple[int, ...]], fk: SharedPandaFK):
+    Args:
+        root, aux_spec: As for :class:`~policies.rmp.RMPTree`.
+        fk: The kinematics shared by the point maps (cached for one evaluation).
+        cp_weights: The grouped tree's stacked control-point weights
+            (:class:`ControlPointWeights`), registered here ONCE under ``cp_weights`` whatever the
+            number of cylinders (the nested obstacle group only binds it); ``None`` for the
+            unrolled tree or a tree without control-point weights.
+
+    State dicts: the unrolled tree keeps one core per control point under
+    ``weights.cp{i}->cp{i}_obstacle{k}.core.*`` (repeated for every ``k``, shared), the grouped
+    tree the stacked ``cp_weights.weight{l} (24, out, in)`` / ``cp_weights.bias{l} (24, out)``.
+    Each tree converts the other's layout when loading (:meth:`load_state_dict`; the repeated
+    unrolled copies must agree), so checkpoints of either construction load into both, for any
+    number of cylinders. :func:`convert_state_dict` does the same outside a tree.
+    """
+
+    def __init__(
+        self,
+        root: Node,
+        aux_spec: Mapping[str, tuple[int, ...]],
+        fk: SharedPandaFK,
+        cp_weights: ControlPointWeights | None = None,
+        *,
+        grouped: bool = False,
+        n_obstacles: int = 1,
+    ):
         super().__init__(root, aux_spec)
         self.fk = fk
+        self.grouped = bool(grouped)
+        self.n_obstacles = int(n_obstacles)
+        self.cp_weights = cp_weights
+        self._register_load_state_dict_pre_hook(self._convert_on_load)
 
     def forward(self, q, qd, aux=None, *, nodes: bool = False) -> RMPOutput:
         with self.fk.scope():
             return super().forward(q, qd, aux, nodes=nodes)
 
     evaluate = forward
+
+    def _convert_on_load(self, state_dict, prefix, *args) -> None:
+        converted = convert_state_dict(
+            {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)},
+            grouped=self.grouped,
+            n_obstacles=self.n_obstacles,
+        )
+        for k in [k for k in state_dict if k.startswith(prefix)]:
+            del state_dict[k]
+        state_dict.update({prefix + k: v for k, v in converted.items()})
+
+
+_UNROLLED_KEY = re.compile(
+    r"weights\.cp(\d+)->cp\1_obstacle(\d+)\.core\.layers\.(\d+)\.(weight|bias)"
+)
+_GROUPED_KEY = re.compile(r"cp_weights\.(weight|bias)(\d+)")
+
+
+def convert_state_dict(
+    state_dict: Mapping[str, Tensor], *, grouped: bool, n_obstacles: int = 1
+) -> dict[str, Tensor]:
+    """A Franka tree state dict (keys relative to the tree) in the grouped or unrolled layout.
+
+    Args:
+        state_dict: Keys of either layout (see :class:`FrankaTree`); other keys pass unchanged.
+        grouped: Convert to the grouped layout (``True``) or to the unrolled one (``False``).
+        n_obstacles: Cylinders of the target unrolled tree (its per-obstacle copies).
+
+    Raises:
+        ShapeError: When the unrolled copies of one control point's core differ, or the stacked
+            tensors do not have 24 copies.
+    """
+    out: dict[str, Tensor] = {}
+    unrolled: dict[tuple[str, int], dict[int, Tensor]] = {}  # (kind, layer) -> cp -> tensor
+    seen: dict[tuple[str, int, int], Tensor] = {}
+    stacked: dict[tuple[str, int], Tensor] = {}
+    for key, v in state_dict.items():
+        mu = _UNROLLED_KEY.fullmatch(key)
+        mg = _GROUPED_KEY.fullmatch(key)
+        if mu:
+            i, _, layer, kind = int(mu[1]), int(mu[2]), int(mu[3]), mu[4]
+            first = seen.setdefault((kind, layer, i), v)
+            if first is not v and not torch.equal(first, v):
+                raise ShapeError(
+                    f"state dict: the copies of control point {i}'s weight differ in {key}; "
+                    "the core is shared by the obstacles, so they must be equal"
+                )
+            unrolled.setdefault((kind, layer), {})[i] = first
+        elif mg:
+            stacked[(mg[1], int(mg[2]))] = v
+        else:
+            out[key] = v
+    if grouped:
+        for (kind, layer), per_cp in unrolled.items():
+            if sorted(per_cp) != list(range(N_CONTROL_POINTS)):
+                raise ShapeError(
+                    f"state dict: layer {layer} {kind} has control points {sorted(per_cp)}, "
+                    f"expected 0..{N_CONTROL_POINTS - 1}"
+                )
+            out[f"cp_weights.{kind}{layer}"] = torch.stack(
+                [per_cp[i] for i in range(N_CONTROL_POINTS)]
+            )
+        for (kind, layer), v in stacked.items():
+            out[f"cp_weights.{kind}{layer}"] = v
+        return out
+    for (kind, layer), v in stacked.items():
+        if v.shape[0] != N_CONTROL_POINTS:
+            raise ShapeError(
+                f"state dict: cp_weights.{kind}{layer} must stack {N_CONTROL_POINTS} control "
+                f"points, got shape {tuple(v.shape)}"
+            )
+        for i in range(N_CONTROL_POINTS):
+            unrolled.setdefault((kind, layer), {})[i] = v[i]
+    for (kind, layer), per_cp in unrolled.items():
+        for i, v in per_cp.items():
+            for k in range(n_obstacles):
+                out[f"weights.cp{i}->cp{i}_obstacle{k}.core.layers.{layer}.{kind}"] = v
+    return out
 
 
 # --------------------------------------------------------------------------------------------------
@@ -473,6 +592,353 @@ def _learner_cp_weight(g: torch.Generator) -> Weight:
 
 
 # --------------------------------------------------------------------------------------------------
+# Grouped construction: stacked maps and weights
+# --------------------------------------------------------------------------------------------------
+
+#: Per-copy constant of the control-point group: the sphere radius of control point ``i`` (m),
+#: seen by the nested obstacle group as one value per row ``(B*24,)``.
+CP_MARGIN = "cp_margin"
+
+
+class PandaPointsGroupMap(GroupMap):
+    """The 24 control points as ONE group map: ``y (B, 24, 3)``, ``J (B, 24, 3, 7)``,
+    ``Jdot_qd (B, 24, 3)`` from one :func:`policies.panda.panda_points` call (shared with the
+    ``ee`` map through :class:`SharedPandaFK`).
+
+    Args:
+        fk: The shared kinematics (a private one if ``None``).
+    """
+
+    n = N_CONTROL_POINTS
+    in_dim = panda.N_JOINTS
+    out_dim = 3
+
+    def __init__(self, fk: SharedPandaFK | None = None):
+        self.fk = fk if fk is not None else SharedPandaFK()
+
+    def forward(self, x, xd, aux):
+        p, J, Jd = self.fk(x, xd)
+        return p[:, 1:], J[:, 1:], Jd[:, 1:]
+
+
+class JointLimitGroupMap(GroupMap):
+    """The 14 joint-limit distances as ONE group map, copy ``2j`` the upper limit of joint ``j``
+    (``y = upper_j - q_j``), copy ``2j + 1`` its lower limit (``y = q_j - lower_j``): exactly
+    the 14 :class:`~policies.rmp.JointLimitMap` of the unrolled tree, in that order.
+    """
+
+    in_dim = panda.N_JOINTS
+    out_dim = 1
+
+    def __init__(self):
+        n = panda.N_JOINTS
+        self.n = 2 * n
+        sign = torch.tensor([-1.0, 1.0] * n, dtype=torch.float64)
+        limit = torch.tensor(
+            [v for j in range(n) for v in (panda.JOINT_UPPER[j], panda.JOINT_LOWER[j])],
+            dtype=torch.float64,
+        )
+        J = torch.zeros(self.n, 1, n, dtype=torch.float64)
+        J[torch.arange(self.n), 0, torch.arange(self.n) // 2] = sign
+        self._consts = {"sign": sign, "limit": limit, "J": J}
+        self._cache: dict = {}
+        self.index = torch.arange(self.n) // 2
+
+    def _const(self, x: Tensor) -> dict[str, Tensor]:
+        key = (x.dtype, x.device)
+        c = self._cache.get(key)
+        if c is None:
+            with torch.inference_mode(False):
+                c = {k: v.to(dtype=x.dtype, device=x.device) for k, v in self._consts.items()}
+                c["index"] = self.index.to(x.device)
+            self._cache[key] = c
+        return c
+
+    def forward(self, x, xd, aux):
+        c = self._const(x)
+        B = x.shape[0]
+        y = c["sign"] * (x.index_select(1, c["index"]) - c["limit"])  # (B, 14)
+        return y.unsqueeze(-1), c["J"].expand(B, self.n, 1, x.shape[1]), x.new_zeros(B, self.n, 1)
+
+
+def _cylinder_rows(x: Tensor, xd: Tensor | None, aux: Mapping[str, Tensor], K: int):
+    """:func:`cylinder_distance` of the control-point rows ``x (R, 3)`` to the K cylinders
+    (stacked aux ``(R, K, ...)``), evaluated on ``R*K`` flat rows: ``D (R, K)``,
+    ``grad D (R, K, 3)``, curvature ``(R, K)`` or ``None``."""
+    R = x.shape[0]
+    xr = x.unsqueeze(1).expand(R, K, 3).reshape(R * K, 3)
+    xdr = None if xd is None else xd.unsqueeze(1).expand(R, K, 3).reshape(R * K, 3)
+    D, gD, curv = cylinder_distance(
+        xr,
+        aux[OBSTACLE_CENTER].reshape(R * K, 2),
+        aux[OBSTACLE_RADIUS].reshape(R * K),
+        aux[OBSTACLE_HEIGHT].reshape(R * K),
+        xdr,
+    )
+    return D.view(R, K), gD.view(R, K, 3), None if curv is None else curv.view(R, K)
+
+
+class CylinderGroupMap(GroupMap):
+    """The K cylinders of one control point as ONE (nested) group map.
+
+    Parent: the control-point rows ``(R, 3)`` of the control-point group (``R = B*24``), each
+    with its sphere radius ``cp_margin (R,)``; per-copy keys ``obstacle_center (R, K, 2)``,
+    ``obstacle_radius (R, K)``, ``obstacle_height (R, K)``. Child ``k`` is the normalised distance
+    ``(D - margin) / (r_k + margin)`` of :class:`CylinderDistanceMap` (``D`` from
+    :func:`cylinder_distance`), or with ``finite_height=False`` of the infinite cylinder
+    (:class:`~policies.rmp.SphereDistanceMap` on x, y).
+
+    Args:
+        n: Number of cylinders K.
+        finite_height: Finite (default) or infinite cylinders.
+    """
+
+    in_dim = 3
+    out_dim = 1
+
+    def __init__(self, n: int, finite_height: bool = True):
+        self.n = int(n)
+        self.finite_height = bool(finite_height)
+        self.aux_keys = (OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT, CP_MARGIN)
+
+    def forward(self, x, xd, aux):
+        R, K = x.shape[0], self.n
+        if self.finite_height:
+            D, gD, curv = _cylinder_rows(x, xd, aux, K)
+        else:  # the infinite cylinder: D = |P (x - c)| - r, P the projection on x, y
+            e = x[:, None, :2] - aux[OBSTACLE_CENTER]  # (R, K, 2)
+            rho = e.norm(dim=-1)
+            u = e / rho.unsqueeze(-1)
+            D = rho - aux[OBSTACLE_RADIUS]
+            gD = torch.cat((u, x.new_zeros(R, K, 1)), -1)
+            v = xd[:, None, :2]
+            adot = (u * v).sum(-1)
+            curv = ((v * v).sum(-1) - adot * adot) / rho
+        m = aux[CP_MARGIN].unsqueeze(-1)  # (R, 1)
+        s = aux[OBSTACLE_RADIUS] + m  # (R, K)
+        y = (D - m) / s
+        return y.unsqueeze(-1), (gD / s.unsqueeze(-1)).unsqueeze(2), (curv / s).unsqueeze(-1)
+
+
+class ControlPointWeights(nn.Module):
+    """Base of the stacked control-point weights of the grouped tree (:class:`FrankaTree`).
+
+    One weight function per control point ``i`` (24), shared by the K cylinders, evaluated for
+    all rows of the nested obstacle group at once: ``value_and_grad(x (B*24, 3), aux) ->
+    (w (B*24, K), grad_x w (B*24, K, 3))``, with row ``b * 24 + i`` the control point ``i`` of
+    sample ``b`` (the row layout of :mod:`policies.rmp.groups`) and aux as a nested group weight
+    sees it (per-copy obstacle keys ``(B*24, K, ...)``, shared keys such as ``goal`` ``(B*24, ...)``).
+    """
+
+    n_points = N_CONTROL_POINTS
+    aux_keys: tuple[str, ...] = (OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT)
+
+    def value_and_grad(self, x: Tensor, aux: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
+        raise NotImplementedError
+
+
+class ControlPointProximityWeights(ControlPointWeights):
+    """The expert's 24 :class:`CylinderProximityWeight` stacked (no parameters).
+
+    Evaluated by :meth:`CylinderProximityWeight.value_and_grad` itself on the ``B*24*K`` flat rows,
+    with per-row ``base`` and ``margin`` (so the formula is the expert's own). Needs a common
+    ``amp`` and ``length`` (per-point ``base`` and ``margin``).
+
+    Args:
+        weights: The 24 per-point weights.
+    """
+
+    def __init__(self, weights: Sequence[CylinderProximityWeight]):
+        super().__init__()
+        weights = list(weights)
+        if len(weights) != N_CONTROL_POINTS or not all(
+            isinstance(w, CylinderProximityWeight) for w in weights
+        ):
+            raise ShapeError(f"give {N_CONTROL_POINTS} CylinderProximityWeight objects")
+        amps, lengths = {w.amp for w in weights}, {w.length for w in weights}
+        if len(amps) != 1 or len(lengths) != 1:
+            raise ShapeError(
+                "ControlPointProximityWeights: the weights must share amp and length, got "
+                f"amp {sorted(amps)}, length {sorted(lengths)}"
+            )
+        self.amp, self.length = amps.pop(), lengths.pop()
+        self.base = tuple(float(w.base) for w in weights)
+        self.margin = tuple(float(w.margin) for w in weights)
+        self._consts: dict = {}
+
+    def _per_point(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        key = (x.dtype, x.device)
+        c = self._consts.get(key)
+        if c is None:
+            with torch.inference_mode(False):
+                c = tuple(
+                    torch.tensor(v, dtype=x.dtype, device=x.device)
+                    for v in (self.base, self.margin)
+                )
+            self._consts[key] = c
+        return c
+
+    def value_and_grad(self, x, aux):
+        R = x.shape[0]
+        K = aux[OBSTACLE_RADIUS].shape[1]
+        B, P = R // N_CONTROL_POINTS, N_CONTROL_POINTS
+        base, margin = self._per_point(x)
+
+        def rows(v: Tensor) -> Tensor:  # per-point (24,) -> (B*24*K,), row (b*24 + i)*K + k
+            return v.view(1, P, 1).expand(B, P, K).reshape(R * K)
+
+        proxy = SimpleNamespace(
+            base=rows(base), amp=self.amp, length=self.length, margin=rows(margin)
+        )
+        sub = {
+            OBSTACLE_CENTER: aux[OBSTACLE_CENTER].reshape(R * K, 2),
+            OBSTACLE_RADIUS: aux[OBSTACLE_RADIUS].reshape(R * K),
+            OBSTACLE_HEIGHT: aux[OBSTACLE_HEIGHT].reshape(R * K),
+        }
+        xr = x.unsqueeze(1).expand(R, K, 3).reshape(R * K, 3)
+        w, g = CylinderProximityWeight.value_and_grad(proxy, xr, sub)
+        return w.view(R, K), g.view(R, K, 3)
+
+
+class ControlPointMLPWeights(ControlPointWeights):
+    """The learner's 24 per-point :class:`~policies.rmp.MLPWeight` networks as ONE stacked
+    network: parameters ``weight{l} (24, out, in)``, ``bias{l} (24, out)`` (the same count as the
+    24 networks), applied to all rows with one batched matmul per layer
+    (:func:`policies.rmp.stacked_mlp`), closed-form gradient.
+
+    Features as :class:`CylinderFeatures` (in order): the point ``x (3)``, ``goal (3)``, the
+    cylinder's centre (2), radius, height, the radial distance ``|x_xy - c| - r`` and the
+    clearance ``D`` (:func:`cylinder_distance`).
+
+    Args:
+        weights: The 24 per-point MLP weights (their parameters are copied).
+    """
+
+    aux_keys = ("goal", OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT)
+
+    def __init__(self, weights: Sequence[MLPWeight]):
+        super().__init__()
+        weights = list(weights)
+        if len(weights) != N_CONTROL_POINTS or not all(isinstance(w, MLPWeight) for w in weights):
+            raise ShapeError(f"give {N_CONTROL_POINTS} MLPWeight objects")
+        if not all(isinstance(w.features, CylinderFeatures) for w in weights):
+            raise ShapeError("ControlPointMLPWeights: the networks must see CylinderFeatures")
+        shapes = {tuple(tuple(p.shape) for p in w.parameters()) for w in weights}
+        if len(shapes) != 1 or len({w.floor for w in weights}) != 1:
+            raise ShapeError("ControlPointMLPWeights: the networks must share widths and floor")
+        self.floor = weights[0].floor
+        self.n_layers = len(weights[0].layers)
+        for layer in range(self.n_layers):
+            W = torch.stack([w.layers[layer].weight.detach() for w in weights]).clone()
+            b = torch.stack([w.layers[layer].bias.detach() for w in weights]).clone()
+            self.register_parameter(f"weight{layer}", nn.Parameter(W))
+            self.register_parameter(f"bias{layer}", nn.Parameter(b))
+
+    def value_and_grad(self, x, aux):
+        R = x.shape[0]
+        K = aux[OBSTACLE_RADIUS].shape[1]
+        B, P = R // N_CONTROL_POINTS, N_CONTROL_POINTS
+        c, r, h = aux[OBSTACLE_CENTER], aux[OBSTACLE_RADIUS], aux[OBSTACLE_HEIGHT]
+        D, gD, _ = _cylinder_rows(x, None, aux, K)  # (R, K), (R, K, 3)
+        e = x[:, None, :2] - c  # (R, K, 2)
+        nrm = e.norm(dim=-1)
+        xk = x.unsqueeze(1).expand(R, K, 3)
+        gk = aux["goal"].unsqueeze(1).expand(R, K, 3)
+        z = torch.cat(
+            (xk, gk, c, r.unsqueeze(-1), h.unsqueeze(-1), (nrm - r).unsqueeze(-1), D.unsqueeze(-1)),
+            -1,
+        )  # (R, K, 12), R = B*24
+        nf = z.shape[-1]
+        zT = z.view(B, P, K, nf).permute(1, 3, 0, 2).reshape(P, nf, B * K)
+        Ws = [getattr(self, f"weight{i}") for i in range(self.n_layers)]
+        bs = [getattr(self, f"bias{i}") for i in range(self.n_layers)]
+        w, dz = stacked_mlp(Ws, bs, zT, self.floor)  # (P, B*K), (P, 12, B*K)
+        dz = dz.view(P, nf, B, K).permute(2, 0, 3, 1).reshape(R, K, nf)
+        # chain with dz/dx: x (identity), radial distance (e / |e|, 0), clearance (grad D)
+        g = dz[..., :3] + dz[..., -1:] * gD
+        gxy = g[..., :2] + (dz[..., -2] / nrm).unsqueeze(-1) * e
+        g = torch.cat((gxy, g[..., 2:]), -1)
+        return w.view(P, B, K).permute(1, 0, 2).reshape(R, K), g
+
+
+class ControlPointCoreWeights(ControlPointWeights):
+    """Any 24 per-point core weights (the generic fallback of the grouped tree: a loop over the
+    points and cylinders, each core on its rows, reading the generic obstacle keys)."""
+
+    def __init__(self, weights: Sequence[Weight]):
+        super().__init__()
+        weights = list(weights)
+        if len(weights) != N_CONTROL_POINTS:
+            raise ShapeError(f"give {N_CONTROL_POINTS} control-point weights, got {len(weights)}")
+        self.cores = nn.ModuleList(weights)
+        self.aux_keys = tuple(dict.fromkeys(k for w in weights for k in w.aux_keys))
+
+    def value_and_grad(self, x, aux):
+        R = x.shape[0]
+        K = aux[OBSTACLE_RADIUS].shape[1]
+        B, P = R // N_CONTROL_POINTS, N_CONTROL_POINTS
+        local = (OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT)
+        xv = x.view(B, P, 3)
+        ws = x.new_zeros(B, P, K)
+        gs = x.new_zeros(B, P, K, 3)
+        for i, core in enumerate(self.cores):
+            for k in range(K):
+                sub = {
+                    key: aux[key].view(B, P, *aux[key].shape[1:])[:, i, k]
+                    if key in local
+                    else aux[key].view(B, P, *aux[key].shape[1:])[:, i]
+                    for key in core.aux_keys
+                }
+                w, g = core.value_and_grad(xv[:, i], sub)
+                ws[:, i, k] = w
+                if g is not None:
+                    gs[:, i, k] = g
+        return ws.view(R, K), gs.view(R, K, 3)
+
+
+def stack_cp_weights(weights: Sequence[Weight | None]) -> ControlPointWeights | None:
+    """The grouped tree's stacked form of 24 per-point core weights: ``None`` (all ``None``),
+    :class:`ControlPointProximityWeights` (expert), :class:`ControlPointMLPWeights` (learner) or
+    the generic :class:`ControlPointCoreWeights`."""
+    weights = list(weights)
+    if all(w is None for w in weights):
+        return None
+    if any(w is None for w in weights):
+        raise ShapeError("give a weight for every control point, or None for all of them")
+    if all(type(w) is CylinderProximityWeight for w in weights):
+        try:
+            return ControlPointProximityWeights(weights)
+        except ShapeError:
+            return ControlPointCoreWeights(weights)
+    if all(type(w) is MLPWeight and isinstance(w.features, CylinderFeatures) for w in weights):
+        try:
+            return ControlPointMLPWeights(weights)
+        except ShapeError:
+            return ControlPointCoreWeights(weights)
+    return ControlPointCoreWeights(weights)
+
+
+class _BoundCPWeights(GroupWeight):
+    """The nested obstacle group's weight: binds the tree's :class:`ControlPointWeights`
+    (registered once on the :class:`FrankaTree`, so its state-dict keys do not depend on K;
+    this binding has no parameters of its own)."""
+
+    in_dim = 3
+
+    def __init__(self, core: ControlPointWeights, n: int):
+        super().__init__()
+        object.__setattr__(self, "_core", core)  # not a submodule (see above)
+        self.n = int(n)
+        self.aux_keys = tuple(core.aux_keys)
+
+    def value_and_grad(self, x, aux):
+        return self._core.value_and_grad(x, aux)
+
+    def extra_repr(self) -> str:
+        return f"{type(self._core).__name__}, n={self.n}"
+
+
+# --------------------------------------------------------------------------------------------------
 # Tree, adapter, policy
 # --------------------------------------------------------------------------------------------------
 
@@ -511,6 +977,8 @@ def build_tree(
     cp_weights: Sequence[Weight | None],
     leaves: Mapping[str, Mapping[str, float]] | None = None,
     finite_height: bool = True,
+    *,
+    grouped: bool = True,
 ) -> FrankaTree:
     """The Franka RMP-tree* (module docstring) with the given weights.
 
@@ -521,6 +989,13 @@ def build_tree(
         leaves: Leaf parameters; default :data:`EXPERT_LEAVES`.
         finite_height: Distance to the finite cylinder (:class:`CylinderDistanceMap`, default) or
             to the infinite one (:class:`~policies.rmp.SphereDistanceMap` on x, y).
+        grouped: Build with stacked node groups (default): the 24 control points as ONE group
+            (``"cp"``, one FK call), the K cylinders under them as one nested group
+            (``"cp_obstacle"``), the 14 joint limits as one group (``"joint_limit"``, copy ``2j``
+            the upper and ``2j + 1`` the lower limit of joint ``j``), the control-point weights
+            stacked (:func:`stack_cp_weights`). ``False`` builds the unrolled reference tree (one
+            edge per control point, obstacle and limit: ``"cp{i}"``, ``"cp{i}_obstacle{k}"``,
+            ``"joint{j}_upper"`` / ``"_lower"``); both compute the same RMPs (tests).
     """
     if not isinstance(n_obstacles, int) or isinstance(n_obstacles, bool) or n_obstacles < 1:
         raise ShapeError(f"n_obstacles must be a positive int, got {n_obstacles!r}")
@@ -536,6 +1011,53 @@ def build_tree(
         TranslationMap(3, "goal"),
         weight=attractor_weight,
     )
+    stacked = None
+    if grouped:
+        stacked = stack_cp_weights(cp_weights)
+        _add_groups(root, fk, n_obstacles, stacked, p, finite_height)
+    else:
+        _add_unrolled(root, fk, n_obstacles, cp_weights, p, finite_height)
+    root.add(Node("damper", n, Damper(n, **p["damper"])), IdentityMap(n))
+    root.add(Node("identity", n, IdentityMetric(n, **p["identity"])), IdentityMap(n))
+    return FrankaTree(
+        root, aux_spec(n_obstacles), fk, stacked, grouped=grouped, n_obstacles=n_obstacles
+    )
+
+
+def _add_groups(
+    root: Node,
+    fk: SharedPandaFK,
+    n_obstacles: int,
+    cp_weights: ControlPointWeights | None,
+    p: Mapping[str, Mapping[str, float]],
+    finite_height: bool,
+) -> None:
+    """The grouped joint limits and control points (see :func:`build_tree`)."""
+    root.add_group(Node("joint_limit", 1, JointLimit(**p["joint_limit"])), JointLimitGroupMap())
+    cp = root.add_group(
+        Node("cp", 3),
+        PandaPointsGroupMap(fk),
+        per_copy_aux={CP_MARGIN: torch.tensor(panda.CONTROL_POINT_RADII, dtype=torch.float64)},
+    )
+    keys = [_obstacle_keys(k) for k in range(n_obstacles)]
+    cp.add_group(
+        Node("cp_obstacle", 1, CollisionAvoidance(**p["obstacle"])),
+        CylinderGroupMap(n_obstacles, finite_height),
+        weight=None if cp_weights is None else _BoundCPWeights(cp_weights, n_obstacles),
+        per_copy_aux={g: [kk[g] for kk in keys] for g in keys[0]},
+    )
+
+
+def _add_unrolled(
+    root: Node,
+    fk: SharedPandaFK,
+    n_obstacles: int,
+    cp_weights: Sequence[Weight | None],
+    p: Mapping[str, Mapping[str, float]],
+    finite_height: bool,
+) -> None:
+    """The unrolled joint limits and control points, one edge each (the reference)."""
+    n = panda.N_JOINTS
     for j in range(n):
         for side, limit in (("upper", panda.JOINT_UPPER[j]), ("lower", panda.JOINT_LOWER[j])):
             root.add(
@@ -565,13 +1087,16 @@ def build_tree(
                 dmap,
                 weight=None if core is None else ObstacleBoundWeight(core, k),
             )
-    root.add(Node("damper", n, Damper(n, **p["damper"])), IdentityMap(n))
-    root.add(Node("identity", n, IdentityMetric(n, **p["identity"])), IdentityMap(n))
-    return FrankaTree(root, aux_spec(n_obstacles), fk)
 
 
 def franka_policy(
-    name: str, env_id: str, *, seed: int = 0, n_obstacles: int = 1, **kwargs
+    name: str,
+    env_id: str,
+    *,
+    seed: int = 0,
+    n_obstacles: int = 1,
+    grouped: bool = True,
+    **kwargs,
 ) -> RMPPolicy:
     """The Franka expert (``name="expert"``) or RMPfusion learner (``"rmpfusion"``).
 
@@ -581,6 +1106,9 @@ def franka_policy(
         seed: Seed of the learner's initialisation (``torch.Generator().manual_seed(seed)``); the
             expert has no random parts and does not record it.
         n_obstacles: Number of cylinders of the task (the learner's parameters do not depend on it).
+        grouped: Stacked node groups (default) or the unrolled reference tree
+            (:func:`build_tree`); same RMPs, same parameter values for a seed, and either's
+            state dict loads into the other.
 
     Returns:
         An :class:`~policies.rmp_policy.RMPPolicy` (float32; ``.double()`` for float64).
@@ -600,8 +1128,10 @@ def franka_policy(
         config = {"seed": seed, "n_obstacles": n_obstacles}
     else:
         raise ValueError(f"unknown Franka RMP policy {name!r}; use 'expert' or 'rmpfusion'")
+    if not grouped:
+        config["grouped"] = False
     return RMPPolicy(
-        build_tree(n_obstacles, wa, wcp),
+        build_tree(n_obstacles, wa, wcp, grouped=grouped),
         obs_adapter,
         name=name,
         env_id=env_id,
