@@ -78,6 +78,7 @@ from policies.rmp import (
     JointLimit,
     JointLimitMap,
     MLPWeight,
+    NaturalRMP,
     Node,
     RMPOutput,
     RMPTree,
@@ -361,6 +362,13 @@ class FrankaTree(RMPTree):
     Each tree converts the other's layout when loading (:meth:`load_state_dict`; the repeated
     unrolled copies must agree), so checkpoints of either construction load into both, for any
     number of cylinders. :func:`convert_state_dict` does the same outside a tree.
+
+    Fused evaluation: without recorded nodes, the grouped tree evaluates its control-point group
+    (24 points, each with the nested group of K cylinder barriers) in one fused pass
+    (:func:`_fused_cp_group`): the cylinder rows are pulled back straight to the root through
+    ``j_ik = J_i^T grad y_ik`` (the 3x3 RMPs of the control points are never formed), with the same
+    pullback* sums (``h`` included) as the generic group evaluation, which ``nodes=True`` and
+    ``tree.fused = False`` use (tests compare the three: fused, generic grouped, unrolled).
     """
 
     def __init__(
@@ -378,6 +386,8 @@ class FrankaTree(RMPTree):
         self.grouped = bool(grouped)
         self.n_obstacles = int(n_obstacles)
         self.cp_weights = cp_weights
+        self.fused = True
+        self._cp_group = next((g for g in root.groups if _fusable_cp_group(g)), None)
         self._register_load_state_dict_pre_hook(self._convert_on_load)
 
     def forward(self, q, qd, aux=None, *, nodes: bool = False) -> RMPOutput:
@@ -385,6 +395,11 @@ class FrankaTree(RMPTree):
             return super().forward(q, qd, aux, nodes=nodes)
 
     evaluate = forward
+
+    def _eval_group(self, g, x, xd, aux, record):
+        if record is None and self.fused and g is self._cp_group:
+            return _fused_cp_group(g, x, xd, aux)
+        return super()._eval_group(g, x, xd, aux, record)
 
     def _convert_on_load(self, state_dict, prefix, *args) -> None:
         converted = convert_state_dict(
@@ -395,6 +410,96 @@ class FrankaTree(RMPTree):
         for k in [k for k in state_dict if k.startswith(prefix)]:
             del state_dict[k]
         state_dict.update({prefix + k: v for k, v in converted.items()})
+
+
+def _fusable_cp_group(g) -> bool:
+    """The grouped control-point group as :func:`_build_tree` makes it (one nested group of 1-D
+    leaves on a leafless 3-D template)."""
+    c = g.child
+    if not isinstance(g.group_map, PandaPointsGroupMap) or g.weight is not None:
+        return False
+    if c.leaf is not None or c.edges or len(c.groups) != 1:
+        return False
+    inner = c.groups[0]
+    leaf = inner.child
+    return (
+        isinstance(inner.group_map, CylinderGroupMap)
+        and leaf.leaf is not None
+        and not leaf.edges
+        and not leaf.groups
+        and not getattr(leaf.leaf, "aux_keys", ())
+    )
+
+
+def _fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> NaturalRMP:
+    """The control-point group's contribution to the root RMP, fused (see :class:`FrankaTree`).
+
+    Exactly the two pullback* levels of the generic evaluation: level 1, the K barriers
+    ``y_ik`` (``(B*24*K,)`` rows, Jacobian ``g_ik^T (1, 3)``, curvature ``c1_ik``) to control
+    point ``i`` (velocity ``v_i``) with weights ``w_ik``, ``grad w_ik (3,)``::
+
+        a_ik = w_ik (f_ik - M_ik c1_ik) - (v_i . grad w_ik) G_ik (g_ik . v_i)
+        f_i = sum_k a_ik g_ik + L_ik grad w_ik,   M_i = sum_k w_ik M_ik g_ik g_ik^T  (G, B alike)
+
+    and level 2, control point ``i`` (Jacobian ``J_i (3, 7)``, curvature ``c_i``, weight 1) to the
+    root: ``f += J_i^T (f_i - M_i c_i)``, ``M += J_i^T M_i J_i``. With ``j_ik = J_i^T g_ik`` the
+    root sums are ``M = sum_ik w_ik M_ik j_ik j_ik^T`` (one batched product for M, G and B) and
+    ``f = sum_i J_i^T (sum_k (a_ik - w_ik M_ik (g_ik . c_i)) g_ik + L_ik grad w_ik)``.
+    """
+    B, P = x.shape[0], g.n
+    stacked = g.stacked_aux(x, aux)
+    y, J, c = g.group_map(x, xd, stacked)  # (B, P, 3), (B, P, 3, 7), (B, P, 3)
+    n = x.shape[1]
+    J2 = J.reshape(B, P * 3, n)  # a view when J is a slice of the FK's (B, 25, 3, n)
+    v = (J2 @ xd.unsqueeze(-1)).view(B, P, 3)
+    R = B * P
+    xr, vr = y.reshape(R, 3), v.reshape(R, 3)
+    inner = g.child.groups[0]
+    K = inner.n
+    istacked = inner.stacked_aux(xr, g.row_aux(stacked))
+    yo, Jo, co = inner.group_map(xr, vr, istacked)  # (R, K, 1), (R, K, 1, 3), (R, K, 1)
+    gk = Jo.view(R, K, 3)
+    yd = (gk * vr.unsqueeze(1)).sum(-1)  # (R, K)
+    leaf = inner.child.leaf.evaluate(yo.reshape(R * K, 1), yd.reshape(R * K, 1), {})
+    f = leaf.f.view(R, K)
+    Ms = leaf.M.view(R, K)
+    Gs = Ms if leaf.G is leaf.M else leaf.G.view(R, K)
+    Bs = Gs if leaf.B is leaf.G else leaf.B.view(R, K)
+    L, V, Phi = leaf.L.view(R, K), leaf.V.view(R, K), leaf.Phi.view(R, K)
+    a = f - Ms * co.view(R, K)
+    if inner.weight is not None:
+        w, gw = inner.weight.value_and_grad(xr, istacked)
+        a = w * a
+        wM, wG, wB = w * Ms, w * Gs, w * Bs
+        if gw is not None:
+            a = a - (gw * vr.unsqueeze(1)).sum(-1) * Gs * yd
+        L, V, Phi = w * L, w * V, w * Phi
+    else:
+        gw = None
+        wM, wG, wB = Ms, Gs, Bs
+    # level 2: j_ik = J_i^T g_ik, (B, P*K, n)
+    j = torch.bmm(gk, J.reshape(R, 3, n)).view(B, P * K, n)
+    alpha = a - wM * (gk * c.reshape(R, 1, 3)).sum(-1)  # (R, K)
+    fi = (gk.transpose(1, 2) @ alpha.unsqueeze(-1)).squeeze(-1)  # (R, 3)
+    if gw is not None:  # h's L grad w, with the unweighted L
+        fi = fi + (gw.transpose(1, 2) @ leaf.L.view(R, K, 1)).squeeze(-1)
+    fp = (J2.transpose(1, 2) @ fi.view(B, P * 3, 1)).squeeze(-1)
+    cols = [wM] + ([] if wG is wM else [wG]) + ([] if (wB is wG or wB is wM) else [wB])
+    jT = j.transpose(1, 2).contiguous()  # (B, n, P*K)
+    wts = torch.stack([cc.view(B, P * K) for cc in cols], 1).unsqueeze(2)  # (B, |cols|, 1, P*K)
+    prods = ((wts * jT.unsqueeze(1)).view(B, len(cols) * n, P * K) @ j).split(n, 1)
+    Mp = prods[0]
+    Gp = Mp if wG is wM else prods[1]
+    Bp = Gp if wB is wG else (Mp if wB is wM else prods[-1])
+    return NaturalRMP(
+        f=fp,
+        M=Mp,
+        G=Gp,
+        B=Bp,
+        L=L.view(B, -1).sum(1),
+        V=V.view(B, -1).sum(1),
+        Phi=Phi.view(B, -1).sum(1),
+    )
 
 
 _UNROLLED_KEY = re.compile(
