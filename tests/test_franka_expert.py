@@ -133,9 +133,11 @@ def test_energy_identity(name, seed):
 def test_obstacle_weight_shared_across_obstacles():
     p1, p2, p3 = (franka_policy("rmpfusion", ENV_ID, seed=0, n_obstacles=n) for n in (1, 2, 3))
     assert p1.n_params == p2.n_params == p3.n_params > 0
-    # one core per control point: the k edges of cp0 hold the same module
-    w = p3.tree.weights
+    # one core per control point: the k edges of cp0 hold the same module (unrolled tree), and
+    # the grouped tree registers its stacked weights once, whatever the number of cylinders
+    w = franka_policy("rmpfusion", ENV_ID, seed=0, n_obstacles=3, grouped=False).tree.weights
     assert w["cp0->cp0_obstacle0"].core is w["cp0->cp0_obstacle2"].core
+    assert p1.state_dict().keys() == p3.state_dict().keys()
     p1, p2 = p1.double(), p2.double()
     obs2 = _random_states(3, batch=5, n_obstacles=2)
     obs1 = {**obs2, "obstacles": obs2["obstacles"][:, :1]}
@@ -156,9 +158,9 @@ def test_named_nodes_and_ee_match_mujoco():
     for seed in range(3):
         obs, _ = env.reset(seed=seed)
         out = policy.evaluate(obs, nodes=True)
-        names = {"root", "ee", "attractor", "damper", "identity", "joint0_upper", "joint6_lower"}
-        names |= {f"cp{i}" for i in range(24)} | {f"cp{i}_obstacle0" for i in range(24)}
-        assert names <= set(out.nodes)
+        names = {"root", "ee", "attractor", "damper", "identity", "joint_limit", "cp"}
+        assert names | {"cp_obstacle"} <= set(out.nodes)
+        assert out.nodes["cp_obstacle"].x.shape == (1, 24, 1, 1)
         assert out.qdd.dtype == torch.float64 and out.qdd.shape == (1, 7)
         np.testing.assert_allclose(out.nodes["ee"].x[0].numpy(), obs["ee"], atol=1e-6, rtol=0)
         np.testing.assert_allclose(
