@@ -14,10 +14,10 @@ import torch
 
 from policies import panda
 from policies.franka import (
+    N_CONTROL_POINTS,
     ControlPointCoreWeights,
     ControlPointMLPWeights,
     ControlPointProximityWeights,
-    N_CONTROL_POINTS,
     build_tree,
     convert_state_dict,
     franka_policy,
