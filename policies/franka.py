@@ -59,7 +59,6 @@ from __future__ import annotations
 import contextlib
 import re
 from collections.abc import Iterator, Mapping, Sequence
-from types import SimpleNamespace
 
 import torch
 from torch import Tensor, nn
@@ -191,6 +190,7 @@ class SharedPandaFK:
         self._depth = 0
         self._key: tuple | None = None
         self._value: tuple[Tensor, Tensor, Tensor] | None = None
+        self._memo: dict[str, tuple] = {}
 
     @contextlib.contextmanager
     def scope(self) -> Iterator[None]:
@@ -202,6 +202,7 @@ class SharedPandaFK:
             self._depth -= 1
             if self._depth == 0:
                 self._key = self._value = None
+                self._memo.clear()
 
     @staticmethod
     def _version(t: Tensor) -> int:
@@ -209,6 +210,23 @@ class SharedPandaFK:
             return t._version
         except (AttributeError, RuntimeError):  # functorch wrappers may not expose it
             return -1
+
+    def memo(self, name: str, tensors: tuple[Tensor, ...], fn):
+        """``fn()``, stored under ``name`` for the given tensor objects within the scope (as the
+        kinematics are; e.g. the cylinder distances shared by a group map and its weight)."""
+        if not self._depth:
+            return fn()
+        versions = tuple(self._version(t) for t in tensors)
+        hit = self._memo.get(name)
+        if (
+            hit is not None
+            and all(a is b for a, b in zip(hit[0], tensors, strict=True))
+            and hit[1] == versions
+        ):
+            return hit[2]
+        value = fn()
+        self._memo[name] = (tensors, versions, value)
+        return value
 
     def __call__(self, q: Tensor, qd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``(x (B, 25, 3), J (B, 25, 3, 7), Jdot_qd (B, 25, 3))`` of all points."""
@@ -783,6 +801,21 @@ def _cylinder_rows(x: Tensor, xd: Tensor | None, aux: Mapping[str, Tensor], K: i
     return D.view(R, K), gD.view(R, K, 3), None if curv is None else curv.view(R, K)
 
 
+def _cylinder_cached(
+    fk: SharedPandaFK | None, x: Tensor, xd: Tensor | None, aux: Mapping[str, Tensor], K: int
+):
+    """:func:`_cylinder_rows`, computed once per evaluation for the group map (with ``xd``) and
+    the weight (without) of the nested obstacle group (through ``fk``'s scope)."""
+    if fk is None:
+        return _cylinder_rows(x, xd, aux, K)
+    key = (x, aux[OBSTACLE_CENTER], aux[OBSTACLE_RADIUS], aux[OBSTACLE_HEIGHT])
+    out = fk.memo("cylinder", key, lambda: _cylinder_rows(x, xd, aux, K))
+    if xd is not None and out[2] is None:
+        out = _cylinder_rows(x, xd, aux, K)
+        fk.memo("cylinder", key, lambda: out)
+    return out
+
+
 class CylinderGroupMap(GroupMap):
     """The K cylinders of one control point as ONE (nested) group map.
 
@@ -796,20 +829,23 @@ class CylinderGroupMap(GroupMap):
     Args:
         n: Number of cylinders K.
         finite_height: Finite (default) or infinite cylinders.
+        fk: The tree's :class:`SharedPandaFK`, whose evaluation scope shares the distances with
+            the weight (:func:`_cylinder_cached`); ``None`` computes them here.
     """
 
     in_dim = 3
     out_dim = 1
 
-    def __init__(self, n: int, finite_height: bool = True):
+    def __init__(self, n: int, finite_height: bool = True, fk: SharedPandaFK | None = None):
         self.n = int(n)
         self.finite_height = bool(finite_height)
+        self.fk = fk
         self.aux_keys = (OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT, CP_MARGIN)
 
     def forward(self, x, xd, aux):
         R, K = x.shape[0], self.n
         if self.finite_height:
-            D, gD, curv = _cylinder_rows(x, xd, aux, K)
+            D, gD, curv = _cylinder_cached(self.fk, x, xd, aux, K)
         else:  # the infinite cylinder: D = |P (x - c)| - r, P the projection on x, y
             e = x[:, None, :2] - aux[OBSTACLE_CENTER]  # (R, K, 2)
             rho = e.norm(dim=-1)
@@ -838,20 +874,32 @@ class ControlPointWeights(nn.Module):
     n_points = N_CONTROL_POINTS
     aux_keys: tuple[str, ...] = (OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT)
 
-    def value_and_grad(self, x: Tensor, aux: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
+    #: Whether :meth:`value_and_grad` reads the clearances ``D, grad D`` (``distance``).
+    uses_distance = False
+
+    def value_and_grad(
+        self,
+        x: Tensor,
+        aux: Mapping[str, Tensor],
+        distance: tuple[Tensor, Tensor] | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """``(w (B*24, K), grad_x w (B*24, K, 3))``; ``distance``: the clearances ``D (B*24, K)``
+        and ``grad D (B*24, K, 3)`` of :func:`cylinder_distance` when already computed."""
         raise NotImplementedError
 
 
 class ControlPointProximityWeights(ControlPointWeights):
-    """The expert's 24 :class:`CylinderProximityWeight` stacked (no parameters).
-
-    Evaluated by :meth:`CylinderProximityWeight.value_and_grad` itself on the ``B*24*K`` flat rows,
-    with per-row ``base`` and ``margin`` (so the formula is the expert's own). Needs a common
-    ``amp`` and ``length`` (per-point ``base`` and ``margin``).
+    """The expert's 24 :class:`CylinderProximityWeight` stacked (no parameters):
+    ``w_ik = base_i + amp * exp(-(D_ik - margin_i) / length)`` with per-point ``base`` and
+    ``margin`` and a common ``amp`` and ``length`` (the formula of
+    :meth:`CylinderProximityWeight.value_and_grad`, on the clearances ``D`` the nested group map
+    already computed; ``tests/test_franka_tree.py`` checks it against the unrolled tree).
 
     Args:
         weights: The 24 per-point weights.
     """
+
+    uses_distance = True
 
     def __init__(self, weights: Sequence[CylinderProximityWeight]):
         super().__init__()
@@ -877,32 +925,21 @@ class ControlPointProximityWeights(ControlPointWeights):
         if c is None:
             with torch.inference_mode(False):
                 c = tuple(
-                    torch.tensor(v, dtype=x.dtype, device=x.device)
+                    torch.tensor(v, dtype=x.dtype, device=x.device).view(-1, 1)
                     for v in (self.base, self.margin)
                 )
             self._consts[key] = c
         return c
 
-    def value_and_grad(self, x, aux):
+    def value_and_grad(self, x, aux, distance=None):
         R = x.shape[0]
         K = aux[OBSTACLE_RADIUS].shape[1]
         B, P = R // N_CONTROL_POINTS, N_CONTROL_POINTS
-        base, margin = self._per_point(x)
-
-        def rows(v: Tensor) -> Tensor:  # per-point (24,) -> (B*24*K,), row (b*24 + i)*K + k
-            return v.view(1, P, 1).expand(B, P, K).reshape(R * K)
-
-        proxy = SimpleNamespace(
-            base=rows(base), amp=self.amp, length=self.length, margin=rows(margin)
-        )
-        sub = {
-            OBSTACLE_CENTER: aux[OBSTACLE_CENTER].reshape(R * K, 2),
-            OBSTACLE_RADIUS: aux[OBSTACLE_RADIUS].reshape(R * K),
-            OBSTACLE_HEIGHT: aux[OBSTACLE_HEIGHT].reshape(R * K),
-        }
-        xr = x.unsqueeze(1).expand(R, K, 3).reshape(R * K, 3)
-        w, g = CylinderProximityWeight.value_and_grad(proxy, xr, sub)
-        return w.view(R, K), g.view(R, K, 3)
+        D, gD = distance if distance is not None else _cylinder_rows(x, None, aux, K)[:2]
+        base, margin = self._per_point(x)  # (P, 1)
+        g = torch.exp((D.view(B, P, K) - margin) * (-1.0 / self.length))
+        w = (base + self.amp * g).view(R, K)
+        return w, (g.view(R, K, 1) * (-self.amp / self.length)) * gD
 
 
 class ControlPointMLPWeights(ControlPointWeights):
@@ -920,6 +957,7 @@ class ControlPointMLPWeights(ControlPointWeights):
     """
 
     aux_keys = ("goal", OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT)
+    uses_distance = True
 
     def __init__(self, weights: Sequence[MLPWeight]):
         super().__init__()
@@ -939,12 +977,12 @@ class ControlPointMLPWeights(ControlPointWeights):
             self.register_parameter(f"weight{layer}", nn.Parameter(W))
             self.register_parameter(f"bias{layer}", nn.Parameter(b))
 
-    def value_and_grad(self, x, aux):
+    def value_and_grad(self, x, aux, distance=None):
         R = x.shape[0]
         K = aux[OBSTACLE_RADIUS].shape[1]
         B, P = R // N_CONTROL_POINTS, N_CONTROL_POINTS
         c, r, h = aux[OBSTACLE_CENTER], aux[OBSTACLE_RADIUS], aux[OBSTACLE_HEIGHT]
-        D, gD, _ = _cylinder_rows(x, None, aux, K)  # (R, K), (R, K, 3)
+        D, gD = distance if distance is not None else _cylinder_rows(x, None, aux, K)[:2]
         e = x[:, None, :2] - c  # (R, K, 2)
         nrm = e.norm(dim=-1)
         xk = x.unsqueeze(1).expand(R, K, 3)
@@ -978,7 +1016,7 @@ class ControlPointCoreWeights(ControlPointWeights):
         self.cores = nn.ModuleList(weights)
         self.aux_keys = tuple(dict.fromkeys(k for w in weights for k in w.aux_keys))
 
-    def value_and_grad(self, x, aux):
+    def value_and_grad(self, x, aux, distance=None):
         R = x.shape[0]
         K = aux[OBSTACLE_RADIUS].shape[1]
         B, P = R // N_CONTROL_POINTS, N_CONTROL_POINTS
@@ -1030,14 +1068,25 @@ class _BoundCPWeights(GroupWeight):
 
     in_dim = 3
 
-    def __init__(self, core: ControlPointWeights, n: int):
+    def __init__(
+        self,
+        core: ControlPointWeights,
+        n: int,
+        fk: SharedPandaFK | None = None,
+        finite_height: bool = True,
+    ):
         super().__init__()
         object.__setattr__(self, "_core", core)  # not a submodule (see above)
         self.n = int(n)
         self.aux_keys = tuple(core.aux_keys)
+        self.fk = fk
+        self.finite_height = bool(finite_height)
 
     def value_and_grad(self, x, aux):
-        return self._core.value_and_grad(x, aux)
+        distance = None
+        if self._core.uses_distance:  # the map's clearances (finite cylinder), computed once
+            distance = _cylinder_cached(self.fk, x, None, aux, self.n)[:2]
+        return self._core.value_and_grad(x, aux, distance)
 
     def extra_repr(self) -> str:
         return f"{type(self._core).__name__}, n={self.n}"
@@ -1147,8 +1196,8 @@ def _add_groups(
     keys = [_obstacle_keys(k) for k in range(n_obstacles)]
     cp.add_group(
         Node("cp_obstacle", 1, CollisionAvoidance(**p["obstacle"])),
-        CylinderGroupMap(n_obstacles, finite_height),
-        weight=None if cp_weights is None else _BoundCPWeights(cp_weights, n_obstacles),
+        CylinderGroupMap(n_obstacles, finite_height, fk),
+        weight=None if cp_weights is None else _BoundCPWeights(cp_weights, n_obstacles, fk),
         per_copy_aux={g: [kk[g] for kk in keys] for g in keys[0]},
     )
 
