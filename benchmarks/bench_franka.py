@@ -233,6 +233,17 @@ def _states(batch: int, seed: int = 0) -> dict[str, np.ndarray]:
 # --------------------------------------------------------------------------------------------------
 
 
+def compile_policy(policy) -> None:
+    """The policy's compiled path: :meth:`policies.rmp_policy.RMPPolicy.compile` where the
+    policy class defines it, else ``act`` replaced by ``torch.compile(act, dynamic=False)``."""
+    from policies.rmp_policy import RMPPolicy
+
+    if getattr(RMPPolicy, "compile", None) is not torch.nn.Module.compile:
+        policy.compile()
+    else:
+        policy.act = torch.compile(policy.act, dynamic=False)
+
+
 def bench_expert(batch: int = 10_000, repeats: int = 5, compiled: bool = True) -> dict:
     """Expert throughput (states/s at ``batch``) and one-``predict`` latency (s), eager and
     compiled, against the reference tree; compile times (s)."""
@@ -254,7 +265,7 @@ def bench_expert(batch: int = 10_000, repeats: int = 5, compiled: bool = True) -
         out["ref_one_eager"] = _median_time(lambda: reference_tree(*ref_one_args, C), repeats, 50)
     if compiled:
         t0 = time.perf_counter()
-        policy.compile()
+        compile_policy(policy)
         with torch.no_grad():
             policy.act(obs)
             out["compile_s_batch"] = time.perf_counter() - t0

@@ -206,6 +206,8 @@ class SharedPandaFK:
 
     @staticmethod
     def _version(t: Tensor) -> int:
+        if torch.compiler.is_compiling():  # no in-place updates inside one traced evaluation
+            return -1
         try:
             return t._version
         except (AttributeError, RuntimeError):  # functorch wrappers may not expose it

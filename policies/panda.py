@@ -193,10 +193,15 @@ def _skew_basis() -> torch.Tensor:
 def _constants(dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tensor]:
     """The chain's constant tensors for one dtype/device, built once (plain, non-inference
     tensors, so they can be saved for backward in any mode)."""
-    key = (dtype, device)
+    key = (dtype, torch.device(device))
     c = _CONST_CACHE.get(key)
     if c is not None:
         return c
+    if torch.compiler.is_compiling():  # traced: plain conversions of the float64 constants
+        return {
+            k: v.to(device=device) if k == "links" else v.to(dtype=dtype, device=device)
+            for k, v in _CONST_CACHE[(torch.float64, torch.device("cpu"))].items()
+        }
     with torch.inference_mode(False), torch.no_grad():
         f64 = torch.float64
         rot = torch.tensor(_BODY_ROT, dtype=f64)  # (8, 3, 3)
@@ -216,9 +221,9 @@ def _constants(dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tens
         Z[3:, 3, :] = torch.eye(3, dtype=f64)
         # P (28, K): homogeneous point offsets scattered to their link's block (link 1..7)
         P = torch.zeros(N_JOINTS, 4, n_points, dtype=f64)
-        for k in range(n_points):
-            P[links[k] - 1, :3, k] = offsets[k]
-            P[links[k] - 1, 3, k] = 1.0
+        for k, link in enumerate(POINT_LINKS):
+            P[link - 1, :3, k] = offsets[k]
+            P[link - 1, 3, k] = 1.0
         joints = torch.arange(1, N_JOINTS + 1)
         mask = (joints[None, :] <= links[:, None]).to(f64)[:, None, :].expand(n_points, 3, 7)
         c = {
@@ -239,6 +244,9 @@ def _constants(dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tens
         c["links"] = links.to(device)
     _CONST_CACHE[key] = c
     return c
+
+
+_constants(torch.float64, torch.device("cpu"))  # the source of every other dtype's constants
 
 
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
