@@ -497,8 +497,15 @@ def _fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natu
     else:
         gw = None
         wM, wG, wB = Ms, Gs, Bs
-    # level 2: j_ik = J_i^T g_ik, (B, P*K, n)
-    j = torch.bmm(gk, J.reshape(R, 3, n)).view(B, P * K, n)
+    # level 2: j_ik = J_i^T g_ik, (B, P*K, n); on the FK's contiguous (B, 25, 3, n) Jacobians
+    # with a zero row for the ee (J is their slice [:, 1:]; reshaping it to rows would copy it)
+    Jf = g.group_map.fk(x, xd)[1]  # the kinematics of this evaluation (cached)
+    if Jf.shape == (B, P + 1, 3, n) and Jf.is_contiguous():
+        gp = torch.cat((gk.new_zeros(B, 1, K, 3), gk.view(B, P, K, 3)), 1).view(B * (P + 1), K, 3)
+        j = torch.bmm(gp, Jf.view(B * (P + 1), 3, n)).view(B, P + 1, K, n)[:, 1:]
+        j = j.reshape(B, P * K, n)
+    else:
+        j = torch.bmm(gk, J.reshape(R, 3, n)).view(B, P * K, n)
     alpha = a - wM * (gk * c.reshape(R, 1, 3)).sum(-1)  # (R, K)
     fi = (gk.transpose(1, 2) @ alpha.unsqueeze(-1)).squeeze(-1)  # (R, 3)
     if gw is not None:  # h's L grad w, with the unweighted L

@@ -191,3 +191,17 @@ def test_bench_reference_tree_equals_unweighted_tree():
         obs["q"], obs["qd"], obs["goal"], obs["obstacles"], _RefConstants(torch.float64)
     )
     assert _rel(ref, tree(q, qd, aux).qdd) <= 1e-10
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["expert", "rmpfusion"])
+def test_compiled_path_equals_eager(name):
+    """``policy.compile()`` (one graph, no break) gives the eager actions (float32)."""
+    pol = franka_policy(name, ENV_ID, seed=0, n_obstacles=2)
+    obs = {k: v.float() for k, v in _random_states(6, batch=3, n_obstacles=2).items()}
+    with torch.no_grad():
+        eager = pol.act(obs)
+        pol.compile()
+        compiled = pol.act(obs)
+        pol.eager()
+    torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-5)
