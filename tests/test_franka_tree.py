@@ -204,4 +204,6 @@ def test_compiled_path_equals_eager(name):
         pol.compile()
         compiled = pol.act(obs)
         pol.eager()
-    torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-5)
+    # float32: the compiled graph sums in another order (measured 2.5e-5 of the largest action)
+    assert _rel(compiled, eager) <= 2e-4
+    assert compiled.shape == eager.shape and compiled.dtype == torch.float32
