@@ -204,6 +204,6 @@ def test_compiled_path_equals_eager(name):
         pol.compile()
         compiled = pol.act(obs)
         pol.eager()
-    # float32: the compiled graph sums in another order (measured 2.5e-5 of the largest action)
+    # float32: the compiled graph sums in another order (measured: largest difference 6.8e-5)
     assert _rel(compiled, eager) <= 2e-4
     assert compiled.shape == eager.shape and compiled.dtype == torch.float32
