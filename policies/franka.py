@@ -12,6 +12,21 @@ Tree (node names in quotes; every name is visible in ``evaluate(obs, nodes=True)
      |-- IdentityMap --> "damper" (7): Damper
      `-- IdentityMap --> "identity" (7): IdentityMetric
 
+That is the unrolled reference (``build_tree(..., grouped=False)``). The default construction is
+the same tree with stacked node groups (:mod:`policies.rmp.groups`), recorded per group with the
+copy axes after the batch axis (``out.node("cp", i)``, ``out.node("cp_obstacle", i, k)``)::
+
+    "root" q (7)
+     |-- PandaPointMap(ee) --> "ee" (3) --> "attractor" (3)                    as above
+     |-- [group of 14] JointLimitGroupMap --> "joint_limit" (1): JointLimit    copy 2j upper, 2j+1 lower
+     |-- [group of 24] PandaPointsGroupMap (ONE FK call) --> "cp" (3)          per copy: cp_margin
+     |     `-- [nested group of K] CylinderGroupMap, stacked w --> "cp_obstacle" (1): CollisionAvoidance
+     |-- "damper", "identity"                                                  as above
+
+The 24 control-point weights are ONE stacked module (:func:`stack_cp_weights`, registered once as
+``tree.cp_weights`` whatever K); :class:`FrankaTree` documents the state-dict layouts (converted
+both ways on load) and the fused evaluation of the control-point group.
+
 * ``ee`` and ``cp{i}`` are the points of :func:`policies.panda.panda_points` (the MuJoCo site ``ee``
   and the centres of the collision spheres). Their task maps are :class:`PandaPointMap` objects
   that share one :class:`SharedPandaFK`: within one evaluation of a :class:`FrankaTree` the forward
