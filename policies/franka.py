@@ -109,6 +109,7 @@ __all__ = [
     "EXPERT_LEAVES",
     "OBS_DIMS",
     "OBS_KEYS",
+    "ControlPointCoreWeights",
     "ControlPointMLPWeights",
     "ControlPointProximityWeights",
     "ControlPointWeights",
@@ -126,6 +127,7 @@ __all__ = [
     "franka_policy",
     "obs_adapter",
     "obs_dims",
+    "stack_cp_weights",
 ]
 
 #: Observation keys the RMP policies read (the tree never reads ``ee`` / ``*_distance``).
