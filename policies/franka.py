@@ -14,7 +14,8 @@ Tree (node names in quotes; every name is visible in ``evaluate(obs, nodes=True)
 
 That is the unrolled reference (``build_tree(..., grouped=False)``). The default construction is
 the same tree with stacked node groups (:mod:`policies.rmp.groups`), recorded per group with the
-copy axes after the batch axis (``out.node("cp", i)``, ``out.node("cp_obstacle", i, k)``)::
+copy axes after the batch axis (``out.node("cp", i)``, ``out.node("cp_obstacle", i, k)``) and
+every copy also under its unrolled name above (``out.nodes["cp3_obstacle0"]``)::
 
     "root" q (7)
      |-- PandaPointMap(ee) --> "ee" (3) --> "attractor" (3)                    as above
@@ -1213,11 +1214,18 @@ def _add_groups(
     finite_height: bool,
 ) -> None:
     """The grouped joint limits and control points (see :func:`build_tree`)."""
-    root.add_group(Node("joint_limit", 1, JointLimit(**p["joint_limit"])), JointLimitGroupMap())
+    root.add_group(
+        Node("joint_limit", 1, JointLimit(**p["joint_limit"])),
+        JointLimitGroupMap(),
+        copy_names=[
+            f"joint{j}_{side}" for j in range(panda.N_JOINTS) for side in ("upper", "lower")
+        ],
+    )
     cp = root.add_group(
         Node("cp", 3),
         PandaPointsGroupMap(fk),
         per_copy_aux={CP_MARGIN: torch.tensor(panda.CONTROL_POINT_RADII, dtype=torch.float64)},
+        copy_names="cp{}",
     )
     keys = [_obstacle_keys(k) for k in range(n_obstacles)]
     cp.add_group(
@@ -1225,6 +1233,7 @@ def _add_groups(
         CylinderGroupMap(n_obstacles, finite_height, fk),
         weight=None if cp_weights is None else _BoundCPWeights(cp_weights, n_obstacles, fk),
         per_copy_aux={g: [kk[g] for kk in keys] for g in keys[0]},
+        copy_names="cp{}_obstacle{}",
     )
 
 

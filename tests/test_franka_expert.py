@@ -158,8 +158,9 @@ def test_named_nodes_and_ee_match_mujoco():
     for seed in range(3):
         obs, _ = env.reset(seed=seed)
         out = policy.evaluate(obs, nodes=True)
-        names = {"root", "ee", "attractor", "damper", "identity", "joint_limit", "cp"}
-        assert names | {"cp_obstacle"} <= set(out.nodes)
+        names = {"root", "ee", "attractor", "damper", "identity", "joint0_upper", "joint6_lower"}
+        names |= {f"cp{i}" for i in range(24)} | {f"cp{i}_obstacle0" for i in range(24)}
+        assert names | {"joint_limit", "cp", "cp_obstacle"} <= set(out.nodes)
         assert out.nodes["cp_obstacle"].x.shape == (1, 24, 1, 1)
         assert out.qdd.dtype == torch.float64 and out.qdd.shape == (1, 7)
         np.testing.assert_allclose(out.nodes["ee"].x[0].numpy(), obs["ee"], atol=1e-6, rtol=0)

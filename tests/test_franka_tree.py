@@ -87,6 +87,9 @@ def test_grouped_nodes_equal_unrolled_nodes(name):
         pairs.append((out.node("cp", i), ref.nodes[f"cp{i}"]))
         for kk in range(k):
             pairs.append((out.node(f"cp_obstacle[{i},{kk}]"), ref.nodes[f"cp{i}_obstacle{kk}"]))
+    # every unrolled name is recorded too (the copies' views)
+    assert set(ref.nodes) <= set(out.nodes)
+    pairs += [(out.nodes[n], ref.nodes[n]) for n in ref.nodes]
     for a, b in pairs:
         for f in NODE_FIELDS:
             assert _rel(getattr(a, f), getattr(b, f)) <= RTOL, f
