@@ -80,6 +80,7 @@ import torch
 from torch import Tensor, nn
 
 from policies import panda
+from policies.panda import _mm
 from policies.point2d import GoalProximityWeight
 from policies.rmp import (
     CollisionAvoidance,
@@ -520,14 +521,14 @@ def _fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natu
     Jf = g.group_map.fk(x, xd)[1]  # the kinematics of this evaluation (cached)
     if Jf.shape == (B, P + 1, 3, n) and Jf.is_contiguous():
         gp = torch.cat((gk.new_zeros(B, 1, K, 3), gk.view(B, P, K, 3)), 1).view(B * (P + 1), K, 3)
-        j = torch.bmm(gp, Jf.view(B * (P + 1), 3, n)).view(B, P + 1, K, n)[:, 1:]
+        j = _mm(gp, Jf.view(B * (P + 1), 3, n)).view(B, P + 1, K, n)[:, 1:]
         j = j.reshape(B, P * K, n)
     else:
-        j = torch.bmm(gk, J.reshape(R, 3, n)).view(B, P * K, n)
+        j = _mm(gk, J.reshape(R, 3, n)).view(B, P * K, n)
     alpha = a - wM * (gk * c.reshape(R, 1, 3)).sum(-1)  # (R, K)
-    fi = (gk.transpose(1, 2) @ alpha.unsqueeze(-1)).squeeze(-1)  # (R, 3)
+    fi = (gk * alpha.unsqueeze(-1)).sum(1)  # (R, 3)
     if gw is not None:  # h's L grad w, with the unweighted L
-        fi = fi + (gw.transpose(1, 2) @ leaf.L.view(R, K, 1)).squeeze(-1)
+        fi = fi + (gw * leaf.L.view(R, K, 1)).sum(1)
     fp = (J2.transpose(1, 2) @ fi.view(B, P * 3, 1)).squeeze(-1)
     cols = [wM] + ([] if wG is wM else [wG]) + ([] if (wB is wG or wB is wM) else [wB])
     jT = j.transpose(1, 2).contiguous()  # (B, n, P*K)

@@ -249,6 +249,15 @@ def _constants(dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tens
 _constants(torch.float64, torch.device("cpu"))  # the source of every other dtype's constants
 
 
+def _mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a @ b`` for a tiny contraction (<= 6): a batched matmul in eager, a broadcast product
+    and sum while ``torch.compile`` traces (a trace-time switch), which inductor fuses into the
+    surrounding loops instead of calling a batched GEMM on tiny matrices."""
+    if torch.compiler.is_compiling():
+        return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
+    return a @ b
+
+
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a x b`` over the last axis (3) for same-shape, non-expanded operands."""
     return torch.linalg.cross(a, b, dim=-1)
@@ -267,11 +276,11 @@ def _chain(q: torch.Tensor, c: dict[str, torch.Tensor]):
     rots = [c["R0"].expand(B, 3, 3), A[:, 0]]
     R = A[:, 0]
     for i in range(1, N_JOINTS):
-        R = torch.bmm(R, A[:, i])
+        R = _mm(R, A[:, i])
         rots.append(R)
     rot = torch.stack(rots, 1)  # (B, 8, 3, 3)
     # delta_i = R_{i-1} t_i, i = 1..7 (delta_1 uses R_0)
-    delta = (rot[:, :N_JOINTS] @ c["t"].unsqueeze(-1)).squeeze(-1)  # (B, 7, 3)
+    delta = _mm(rot[:, :N_JOINTS], c["t"].unsqueeze(-1)).squeeze(-1)  # (B, 7, 3)
     pos = torch.cat((c["o0"].expand(B, 1, 3), c["o0"] + torch.cumsum(delta, 1)), 1)  # (B, 8, 3)
     return rot, pos, delta
 
@@ -377,9 +386,9 @@ def _points_flat(q: torch.Tensor, qd: torch.Tensor | None):
         )  # origin accelerations of links 1..7
         # W = [alpha]_x + w w^T - |w|^2 I, flattened (B, 7, 9)
         W = torch.addcmul(
-            (alpha @ c["S"]).view(B, N_JOINTS, 3, 3), w.unsqueeze(-1), w.unsqueeze(-2)
+            _mm(alpha, c["S"]).view(B, N_JOINTS, 3, 3), w.unsqueeze(-1), w.unsqueeze(-2)
         ) - ((w * w).sum(-1, keepdim=True) * c["eye"]).view(B, N_JOINTS, 3, 3)
-        WR = W @ R  # (B, 7, 3, 3)
+        WR = _mm(W, R)  # (B, 7, 3, 3)
         top = torch.cat((top, torch.cat((WR, acc.unsqueeze(-1)), -1)), 2)  # (B, 7, 6, 4)
     rows = top.shape[2]
     H = top.permute(0, 2, 1, 3).reshape(B * rows, 4 * N_JOINTS)
@@ -387,9 +396,9 @@ def _points_flat(q: torch.Tensor, qd: torch.Tensor | None):
     x = pts[..., :3]
     # Jacobians: J[k, a, j] = sum_e [x_k, 1]_e Zj[e, a, j], Zj from [z_j, o_j x z_j]
     zo = torch.cat((z, _cross(o, z)), -1)  # (B, 7, 6)
-    Zj = (zo @ c["Z"]).transpose(1, 2).reshape(B, 4, 3 * N_JOINTS)  # (B, 4 (e), 3 * 7 (a, j))
+    Zj = _mm(zo, c["Z"]).transpose(1, 2).reshape(B, 4, 3 * N_JOINTS)  # (B, 4 (e), 3 * 7 (a, j))
     xh = torch.cat((x, x.new_ones(B, K, 1)), -1)  # (B, K, 4)
-    jac = torch.bmm(xh, Zj).view(B, K, 3, N_JOINTS) * c["mask"]
+    jac = _mm(xh, Zj).view(B, K, 3, N_JOINTS) * c["mask"]
     if qd is None:
         return x.contiguous(), jac, None
     return x.contiguous(), jac, pts[..., 3:].contiguous()
