@@ -233,6 +233,13 @@ def _states(batch: int, seed: int = 0) -> dict[str, np.ndarray]:
 # --------------------------------------------------------------------------------------------------
 
 
+def aten_calls(fn: Callable[[], object]) -> int:
+    """ATen operator calls (torch profiler events ``aten::*``, nested ones included) of ``fn()``."""
+    with torch.profiler.profile() as prof:
+        fn()
+    return sum(e.count for e in prof.key_averages() if e.key.startswith("aten::"))
+
+
 def compile_policy(policy) -> None:
     """The policy's compiled path: :meth:`policies.rmp_policy.RMPPolicy.compile` where the
     policy class defines it, else ``act`` replaced by ``torch.compile(act, dynamic=False)``."""
@@ -263,6 +270,7 @@ def bench_expert(batch: int = 10_000, repeats: int = 5, compiled: bool = True) -
         out["ref_batch_eager"] = batch / _median_time(lambda: reference_tree(*ref_args, C), repeats)
         out["predict_eager"] = _median_time(lambda: policy.predict(one), repeats, inner=50)
         out["ref_one_eager"] = _median_time(lambda: reference_tree(*ref_one_args, C), repeats, 50)
+        out["aten_calls_predict"] = aten_calls(lambda: policy.predict(one))
     if compiled:
         t0 = time.perf_counter()
         compile_policy(policy)
@@ -503,8 +511,8 @@ def main(argv: list[str] | None = None) -> None:
     )
     p, r1 = ex["predict_eager"], ex["ref_one_eager"]
     print(
-        f"expert one predict eager: {p * 1e3:.3f} ms; reference tree one state {r1 * 1e3:.3f} ms "
-        f"(ratio {r1 / p:.2f})"
+        f"expert one predict eager: {p * 1e3:.3f} ms ({ex['aten_calls_predict']} aten calls); "
+        f"reference tree one state {r1 * 1e3:.3f} ms (ratio {r1 / p:.2f})"
     )
     if not args.no_compile:
         b, rb = ex["batch_compiled"], ex["ref_batch_compiled"]
