@@ -93,6 +93,14 @@ def _fusing() -> bool:
     return torch.compiler.is_compiling()
 
 
+def bdot(A: Tensor, v: Tensor) -> Tensor:
+    """``A_i . v`` for stacked rows: ``(B, N, n), (B, n) -> (B, N)`` (a batched matmul in eager,
+    a fusable broadcast product under ``torch.compile``)."""
+    if _fusing():
+        return (A * v.unsqueeze(1)).sum(-1)
+    return (A @ v.unsqueeze(-1)).squeeze(-1)
+
+
 def _mv(A: Tensor, v: Tensor) -> Tensor:
     """Batched matrix-vector product ``(B, m, n) x (B, n) -> (B, m)``."""
     if A.shape[-1] <= _SMALL and _fusing():
@@ -108,10 +116,40 @@ _IDENTITY = "_rmp_identity_jacobian"
 _ZERO = "_rmp_zero_curvature"
 
 
+_CONSTANTS: dict[tuple, Tensor] = {}
+
+
+def constant_like(owner: object, name: str, value: Tensor, x: Tensor) -> Tensor:
+    """``value`` in ``x``'s dtype and device, converted once and cached on ``owner`` (in its
+    ``_rmp_constants`` dict, under ``(name, dtype, device)``), so the hot path makes no
+    per-edge dtype/device copies. The cached tensor is a plain tensor even when first built
+    under ``inference_mode``, so it can be saved for backward later. ``value`` must not change
+    after the first call (the constants of maps and groups are fixed at construction)."""
+    cache = owner.__dict__.setdefault("_rmp_constants", {})
+    k = (name, x.dtype, x.device)
+    c = cache.get(k)
+    if c is None:
+        with torch.inference_mode(False):
+            c = value.detach().to(dtype=x.dtype, device=x.device).clone()
+        cache[k] = c
+    return c
+
+
+def _eye(n: int, x: Tensor) -> Tensor:
+    """The identity ``(n, n)`` in ``x``'s dtype/device (cached)."""
+    k = ("eye", n, x.dtype, x.device)
+    c = _CONSTANTS.get(k)
+    if c is None:
+        with torch.inference_mode(False):
+            c = torch.eye(n, dtype=x.dtype, device=x.device)
+        _CONSTANTS[k] = c
+    return c
+
+
 def _identity_jacobian(x: Tensor) -> Tensor:
     """``I`` expanded to ``(B, n, n)``, tagged as an identity Jacobian."""
     B, n = x.shape
-    J = torch.eye(n, dtype=x.dtype, device=x.device).expand(B, n, n)
+    J = _eye(n, x).expand(B, n, n)
     setattr(J, _IDENTITY, True)
     return J
 
@@ -328,7 +366,7 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
     MT = M.transpose(-1, -2)
     scale = M.abs().amax((-1, -2))
     mu = (math.sqrt(rc) * scale * scale).clamp_min(torch.finfo(M.dtype).tiny)
-    eye = torch.eye(n, dtype=M.dtype, device=M.device)
+    eye = _eye(n, M)
     okm, okv = ok.view(-1, 1, 1), ok.unsqueeze(-1)
     LU2, piv2, _ = torch.linalg.lu_factor_ex(torch.where(okm, M, MT @ M + mu.view(-1, 1, 1) * eye))
 
@@ -375,6 +413,7 @@ def pullback_group(
     Bsz, N, m, n = J.shape
     same_g = rmp.G is rmp.M
     same_b = rmp.B is rmp.G
+    zero_b = getattr(rmp.B, _ZERO, False)  # a leaf without damping (tagged zeros)
     f = rmp.f.view(Bsz, N, m)
     L, V, Phi = rmp.L.view(Bsz, N), rmp.V.view(Bsz, N), rmp.Phi.view(Bsz, N)
     if m == 1:
@@ -387,11 +426,11 @@ def pullback_group(
             a = w * a
             wM = w * Ms
             wG = wM if same_g else w * Gs
-            wB = wG if same_b else w * Bs
+            wB = wG if same_b else (Bs if zero_b else w * Bs)
         else:
             wM, wG, wB = Ms, Gs, Bs
         if grad_w is not None:
-            s = (grad_w * xd.unsqueeze(1)).sum(-1)  # xd . grad w_i, (B, N)
+            s = bdot(grad_w, xd)  # xd . grad w_i, (B, N)
             a = a - s * Gs * yd[..., 0]
         j = J.view(Bsz, N, n)
         if n <= _SMALL and _fusing():
@@ -412,7 +451,12 @@ def pullback_group(
 
         Mp = contract(wM)
         Gp = Mp if wG is wM else contract(wG)
-        Bp = Gp if wB is wG else (Mp if wB is wM else contract(wB))
+        if zero_b:
+            Bp = _zero_curvature(Mp)
+        elif wB is wG or wB is wM:
+            Bp = Gp if wB is wG else Mp
+        else:
+            Bp = contract(wB)
     else:
         M = rmp.M.view(Bsz, N, m, m)
         G = M if same_g else rmp.G.view(Bsz, N, m, m)
@@ -423,28 +467,53 @@ def pullback_group(
             w4 = w.view(Bsz, N, 1, 1)
             wM = w4 * M
             wG = wM if same_g else w4 * G
-            wB = wG if same_b else w4 * Bd
+            wB = wG if same_b else (Bd if zero_b else w4 * Bd)
         else:
             wM, wG, wB = M, G, Bd
         if grad_w is not None:
-            s = (grad_w * xd.unsqueeze(1)).sum(-1)
+            s = bdot(grad_w, xd)
             a = a - s.unsqueeze(-1) * (G @ yd.unsqueeze(-1))[..., 0]
         J2 = J.reshape(Bsz, N * m, n)
         J2T = J2.transpose(1, 2)  # (B, n, N*m)
         fp = (J2T @ a.reshape(Bsz, N * m, 1)).squeeze(-1)
         Mp = J2T @ (wM @ J).reshape(Bsz, N * m, n)
         Gp = Mp if wG is wM else J2T @ (wG @ J).reshape(Bsz, N * m, n)
-        Bp = Gp if wB is wG else J2T @ (wB @ J).reshape(Bsz, N * m, n)
+        if zero_b:
+            Bp = _zero_curvature(Mp)
+        else:
+            Bp = Gp if wB is wG else J2T @ (wB @ J).reshape(Bsz, N * m, n)
     if grad_w is not None:
-        fp = fp + (grad_w * L.unsqueeze(-1)).sum(1)
+        if _fusing():
+            fp = fp + (grad_w * L.unsqueeze(-1)).sum(1)
+        else:
+            fp = fp + (grad_w.transpose(1, 2) @ L.unsqueeze(-1)).squeeze(-1)
     if w is not None:
         L, V, Phi = w * L, w * V, w * Phi
-    return NaturalRMP(f=fp, M=Mp, G=Gp, B=Bp, L=L.sum(1), V=V.sum(1), Phi=Phi.sum(1))
+    return NaturalRMP(f=fp, M=Mp, G=Gp, B=Bp, L=_sum1(L), V=_sum1(V), Phi=_sum1(Phi))
+
+
+def _sum1(t: Tensor) -> Tensor:
+    """``t.sum(1)`` for ``(B, N)``; a few contiguous-column adds for small N in eager (a
+    reduction over a tiny axis is slow on CPU)."""
+    N = t.shape[1]
+    if N > 4 or _fusing():
+        return t.sum(1)
+    out = t[:, 0]
+    for i in range(1, N):
+        out = out + t[:, i]
+    return out
 
 
 def add_rmps(a: NaturalRMP, b: NaturalRMP) -> NaturalRMP:
     """The sum of two children's pulled-back contributions (``G is M`` kept where both have it)."""
     M = a.M + b.M
     G = M if (a.G is a.M and b.G is b.M) else a.G + b.G
-    Bm = G if (a.B is a.G and b.B is b.G) else a.B + b.B
+    if a.B is a.G and b.B is b.G:
+        Bm = G
+    elif getattr(a.B, _ZERO, False):
+        Bm = b.B
+    elif getattr(b.B, _ZERO, False):
+        Bm = a.B
+    else:
+        Bm = a.B + b.B
     return NaturalRMP(f=a.f + b.f, M=M, G=G, B=Bm, L=a.L + b.L, V=a.V + b.V, Phi=a.Phi + b.Phi)

@@ -9,6 +9,9 @@ function of the parent configuration and the auxiliary task state::
     tree = RMPTree(root, aux_spec={"goal": (2,)})
     out = tree(q, qd, {"goal": goal})            # out.qdd, out.f, out.M, out.G, out.B, out.L, out.V
 
+N structurally identical children are declared as ONE stacked group with :meth:`Node.add_group`
+(see :mod:`policies.rmp.groups`: evaluated once on ``B*N`` rows, pulled back in one contraction).
+
 The tree checks at construction that names are unique, dimensions chain and every auxiliary key a
 component reads is declared; at evaluation that the auxiliary state has exactly the declared keys
 and shapes. Errors name the node and the fix.
@@ -27,6 +30,7 @@ from policies.rmp.algebra import (
     NaturalRMP,
     PullbackTerm,
     add_rmps,
+    bdot,
     pullback,
     pullback_group,
     pushforward,
@@ -443,7 +447,7 @@ class RMPTree(nn.Module):
         y, J, Jdxd = g.group_map(x, xd, stacked)
         m = y.shape[-1]
         if m == 1:
-            yd = (J[:, :, 0] * xd.unsqueeze(1)).sum(-1, keepdim=True)
+            yd = bdot(J.view(Bsz, N, -1), xd).unsqueeze(-1)
         else:
             yd = (J @ xd.view(Bsz, 1, -1, 1)).squeeze(-1)
         sub = {} if record is not None else None
