@@ -61,9 +61,20 @@ def _cross(a: Tensor, b: Tensor) -> Tensor:
     return torch.stack((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx), -1)
 
 
+#: The reference tree's leaf parameters (the expert's of issue 9's measurement; fixed here so that
+#: the reference stays the same work when the expert is retuned).
+REFERENCE_LEAVES: dict[str, dict[str, float]] = {
+    "attractor": {"gain": 8.0, "alpha": 5.0, "eta": 5.0, "w_u": 2.0, "w_l": 1.0, "sigma": 0.1},
+    "obstacle": {"epsilon": 0.05, "alpha": 1e-4, "eta": 0.5},
+    "joint_limit": {"epsilon": 0.02, "alpha": 1e-5, "eta": 0.0},
+    "damper": {"gain": 0.5, "metric": 0.0},
+    "identity": {"scale": 0.25},
+}
+
+
 class _RefConstants:
     def __init__(self, dtype: torch.dtype):
-        from policies import franka, panda
+        from policies import panda
 
         rot = torch.tensor(
             [panda._quat_to_mat(qq) for qq in panda.BODY_QUAT], dtype=torch.float64
@@ -83,7 +94,7 @@ class _RefConstants:
         self.radii = torch.tensor(panda.CONTROL_POINT_RADII, dtype=dtype)
         self.upper = torch.tensor(panda.JOINT_UPPER, dtype=dtype)
         self.lower = torch.tensor(panda.JOINT_LOWER, dtype=dtype)
-        self.p = franka.EXPERT_LEAVES
+        self.p = REFERENCE_LEAVES
 
 
 def _ref_kinematics(q: Tensor, qd: Tensor, C: _RefConstants):
@@ -150,8 +161,9 @@ def reference_tree(
 ) -> Tensor:
     """Hand-fused RMPflow policy for the Panda (no weights): ``qdd (B, 7)``.
 
-    Same leaves and parameters as the expert (:data:`policies.franka.EXPERT_LEAVES`), one cylinder
-    per sample (``obstacles (B, 1, 4)``: x, y, radius, height).
+    Leaves and parameters :data:`REFERENCE_LEAVES` (the expert's when issue 9 was measured), one
+    cylinder per sample (``obstacles (B, 1, 4)``: x, y, radius, height), the sharp-rim cylinder
+    distance.
     """
     p = C.p
     x, J, c = _ref_kinematics(q, qd, C)  # (B, 25, 3), (B, 25, 3, 7), (B, 25, 3)

@@ -185,9 +185,9 @@ def test_energy_identity_grouped_multi_obstacle(name):
 
 
 def test_bench_reference_tree_equals_unweighted_tree():
-    from benchmarks.bench_franka import _RefConstants, reference_tree
+    from benchmarks.bench_franka import REFERENCE_LEAVES, _RefConstants, reference_tree
 
-    tree = build_tree(1, None, [None] * N_CONTROL_POINTS, grouped=False).double()
+    tree = build_tree(1, None, [None] * 24, REFERENCE_LEAVES, grouped=False).double()
     obs = _random_states(4, batch=7)
     q, qd, aux = obs_adapter(obs)
     ref = reference_tree(
