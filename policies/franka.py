@@ -490,7 +490,7 @@ def _fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natu
     y, J, c = g.group_map(x, xd, stacked)  # (B, P, 3), (B, P, 3, 7), (B, P, 3)
     n = x.shape[1]
     J2 = J.reshape(B, P * 3, n)  # a view when J is a slice of the FK's (B, 25, 3, n)
-    v = (J2 @ xd.unsqueeze(-1)).view(B, P, 3)
+    v = _mm(J2, xd.unsqueeze(-1)).view(B, P, 3)
     R = B * P
     xr, vr = y.reshape(R, 3), v.reshape(R, 3)
     inner = g.child.groups[0]
@@ -529,11 +529,11 @@ def _fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natu
     fi = (gk * alpha.unsqueeze(-1)).sum(1)  # (R, 3)
     if gw is not None:  # h's L grad w, with the unweighted L
         fi = fi + (gw * leaf.L.view(R, K, 1)).sum(1)
-    fp = (J2.transpose(1, 2) @ fi.view(B, P * 3, 1)).squeeze(-1)
+    fp = _mm(J2.transpose(1, 2), fi.view(B, P * 3, 1)).squeeze(-1)
     cols = [wM] + ([] if wG is wM else [wG]) + ([] if (wB is wG or wB is wM) else [wB])
     jT = j.transpose(1, 2).contiguous()  # (B, n, P*K)
     wts = torch.stack([cc.view(B, P * K) for cc in cols], 1).unsqueeze(2)  # (B, |cols|, 1, P*K)
-    prods = ((wts * jT.unsqueeze(1)).view(B, len(cols) * n, P * K) @ j).split(n, 1)
+    prods = _mm((wts * jT.unsqueeze(1)).view(B, len(cols) * n, P * K), j).split(n, 1)
     Mp = prods[0]
     Gp = Mp if wG is wM else prods[1]
     Bp = Gp if wB is wG else (Mp if wB is wM else prods[-1])

@@ -250,9 +250,9 @@ _constants(torch.float64, torch.device("cpu"))  # the source of every other dtyp
 
 
 def _mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``a @ b`` for a tiny contraction (<= 6): a batched matmul in eager, a broadcast product
-    and sum while ``torch.compile`` traces (a trace-time switch), which inductor fuses into the
-    surrounding loops instead of calling a batched GEMM on tiny matrices."""
+    """``a @ b`` for small per-sample matrices (a huge batch of them): a batched matmul in eager,
+    a broadcast product and sum while ``torch.compile`` traces (a trace-time switch), which
+    inductor fuses into one reduction loop instead of calling a batched GEMM on tiny matrices."""
     if torch.compiler.is_compiling():
         return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
     return a @ b
