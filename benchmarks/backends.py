@@ -1,6 +1,6 @@
 """Execution backends of the benchmark: where the independent cells of ``rmp-bench run`` run.
 
-- ``local`` (default, :func:`benchmarks.runner.run_cells`): the driver process (``--workers 1``) or
+- ``local`` (default, :func:`run_cells_local`): the driver process (``--workers 1``) or
   ``--workers N`` local processes.
 - ``ray`` (:func:`run_cells_ray`): one Ray task per cell on an existing Ray cluster
   (``--backend ray --address ADDR``, ``ADDR`` e.g. ``auto`` or ``ray://head:10001``) or, without an
@@ -35,9 +35,11 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from benchmarks import cell as _cell
+from benchmarks.cell import cell_dir
 from benchmarks.io import atomic_write_bytes, canonical_json
 
-__all__ = ["BACKENDS", "import_ray", "run_cells_ray"]
+__all__ = ["BACKENDS", "finished", "import_ray", "run_cells_local", "run_cells_ray"]
 
 BACKENDS = ("local", "ray")
 
@@ -87,8 +89,6 @@ def _cell_task(
         ``{"ok": bool, "error": traceback | None, "files": name -> bytes, "host": str,
         "seconds": float}``; never raises for an error of the cell itself.
     """
-    from benchmarks.runner import cell_dir, run_cell
-
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="rmp-bench-cell-") as tmp:
         data, out = Path(tmp) / "data", Path(tmp) / "out"
@@ -102,7 +102,7 @@ def _cell_task(
             (d / name).write_bytes(blob)
         error = None
         try:
-            run_cell(cell, str(out), str(data), stage)
+            _cell.run_cell(cell, str(out), str(data), stage)
         except Exception:
             error = traceback.format_exc()
         files = _read_files(d)
@@ -123,9 +123,8 @@ def _cell_task(
     }
 
 
-def _finished(out: Path, cell, stage: str) -> bool:
-    from benchmarks.runner import cell_dir
-
+def finished(out: Path, cell, stage: str) -> bool:
+    """Whether ``cell`` has finished ``stage`` (``row.json``; ``policy.pt`` for ``"train"``)."""
     if stage == "train" and cell.train is None:
         return True
     return (cell_dir(out, cell) / ("policy.pt" if stage == "train" else "row.json")).exists()
@@ -169,11 +168,9 @@ def run_cells_ray(
     Raises:
         ImportError: Ray is not installed (the message says how to install it).
     """
-    from benchmarks.runner import cell_dir
-
     ray = import_ray()
     out, data_dir = Path(out), Path(data_dir)
-    todo = [c for c in cells if not _finished(out, c, stage)]
+    todo = [c for c in cells if not finished(out, c, stage)]
     if not todo:
         return []
     started = False
@@ -241,4 +238,52 @@ def run_cells_ray(
     finally:
         if started:
             ray.shutdown()
+    return failures
+
+
+def run_cells_local(
+    cells: Sequence,
+    out: str | Path,
+    data_dir: str | Path,
+    stage: str = "all",
+    *,
+    workers: int = 1,
+    log: Callable[[str], Any] = print,
+    on_done: Callable[[Any], Any] | None = None,
+) -> list[tuple[Any, str]]:
+    """Run cells in this process (``workers <= 1``) or in ``workers`` spawned processes.
+
+    Returns:
+        The failures ``[(cell, traceback)]``; a failing cell is logged and the others go on.
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    failures: list[tuple[Any, str]] = []
+
+    def done(c, error: str | None) -> None:
+        if error is not None:
+            failures.append((c, error))
+            log(f"[run] cell {c.short}/{c.method}/s{c.seed} FAILED:\n{error}")
+        if on_done is not None:
+            on_done(c)
+
+    if workers <= 1:
+        for c in cells:
+            try:
+                _cell.run_cell(c, str(out), str(data_dir), stage)
+                done(c, None)
+            except KeyboardInterrupt:
+                raise
+            except Exception:
+                done(c, traceback.format_exc())
+        return failures
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+        futs = {ex.submit(_cell.run_cell, c, str(out), str(data_dir), stage): c for c in cells}
+        for f in as_completed(futs):
+            try:
+                f.result()
+                done(futs[f], None)
+            except Exception:
+                done(futs[f], traceback.format_exc())
     return failures

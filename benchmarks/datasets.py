@@ -33,11 +33,7 @@ __all__ = [
 ]
 
 SCHEMA_VERSION = 1
-SHORT = {
-    "rmp_envs/2d1level-v0": "2d1level",
-    "rmp_envs/2d2level-v0": "2d2level",
-    "rmp_envs/FrankaObstacle-v0": "FrankaObstacle",
-}
+_INDEX_KEYS = frozenset({"action", "episode", "env", "step", "time"})
 
 
 class DatasetChecksumError(RuntimeError):
@@ -74,21 +70,27 @@ class DatasetSpec:
 
 
 def dataset_spec(env_id: str, split: str, size: str = "paper") -> DatasetSpec:
-    """The paper protocol (``size="paper"``) or a shrunken one (``"quick"``)."""
-    if split not in ("train", "test"):
-        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
-    if size not in ("paper", "quick"):
-        raise ValueError(f"size must be 'paper' or 'quick', got {size!r}")
-    quick = size == "quick"
-    seed = 1000 if split == "train" else 2000
-    if "Franka" in env_id:
-        n = (110 if split == "train" else 20) if not quick else (6 if split == "train" else 3)
-        return DatasetSpec(env_id, split, 1, n, 0, 0.1, seed, split, 150 if quick else 0)
-    if split == "train":
-        e, t = (20, 50) if not quick else (4, 10)
-    else:
-        e, t = (5, 10) if not quick else (2, 4)
-    return DatasetSpec(env_id, split, e, t, 60, 0.0, seed)
+    """The dataset of ``split`` for the ``size`` suite, from the task's registered protocol."""
+    from benchmarks.tasks import SIZES, SPLITS, get_protocol
+
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+    if size not in SIZES:
+        raise ValueError(f"size must be one of {list(SIZES)}, got {size!r}")
+    p = get_protocol(env_id)
+    d = p.data
+    n_envs, n_traj = d.sizes[size][split]
+    return DatasetSpec(
+        p.env_id,
+        split,
+        n_envs,
+        n_traj,
+        d.n_samples,
+        d.sample_period,
+        d.seeds[split],
+        d.layouts.get(split, ""),
+        d.max_steps.get(size, 0),
+    )
 
 
 @dataclass
@@ -107,8 +109,8 @@ class Dataset:
         """The samples as a batched observation dict (the env's keys)."""
         keys = [
             k
-            for k in ("q", "qd", "goal", "obstacles", "ee", "goal_distance", "obstacle_distance")
-            if k in self.arrays
+            for k in self.arrays
+            if k not in _INDEX_KEYS and not k.startswith(("episode_", "rejected_"))
         ]
         sel = slice(None) if index is None else index
         return {k: self.arrays[k][sel] for k in keys}
@@ -122,143 +124,15 @@ class Dataset:
         return {k[len("episode_") :]: v for k, v in self.arrays.items() if k.startswith("episode_")}
 
 
+def _short(env_id: str) -> str:
+    from policies.registry import short_name
+
+    return short_name(env_id)
+
+
 def _paths(data_dir: Path, env_id: str, split: str) -> tuple[Path, Path]:
-    d = Path(data_dir) / SHORT[env_id]
+    d = Path(data_dir) / _short(env_id)
     return d / f"{split}.npz", d / "manifest.json"
-
-
-def _generate_point2d(spec: DatasetSpec) -> dict[str, np.ndarray]:
-    from policies import make_policy
-    from rmp_envs import point2d as P
-    from rmp_envs.rollout2d import rollout_point2d
-
-    k = 1 if "2d1level" in spec.env_id else 2
-    rng = np.random.default_rng(spec.seed)
-    goals, obst, q0, qd0, env_idx = [], [], [], [], []
-    for e in range(spec.n_envs):
-        scene = P.sample_scene(rng, k)
-        starts: list[np.ndarray] = []
-        while len(starts) < spec.n_traj:  # unique initial states (positions differ)
-            q, qd = P.sample_initial_state(rng, scene)
-            if all(np.any(q != s) for s in starts):
-                starts.append(q)
-                goals.append(scene["goal"])
-                obst.append(scene["obstacles"])
-                q0.append(q)
-                qd0.append(qd)
-                env_idx.append(e)
-    expert = make_policy("expert", spec.env_id)
-    r = rollout_point2d(
-        expert,
-        np.array(goals),
-        np.array(obst),
-        np.array(q0),
-        np.array(qd0),
-        out_of_bounds_action="raise",
-    )
-    if not r.success.all():
-        bad = np.flatnonzero(~r.success)
-        raise RuntimeError(f"expert failed on {len(bad)} trajectories of {spec}: {bad[:10]}")
-    rows: dict[str, list] = {
-        k_: []
-        for k_ in ("q", "qd", "goal", "obstacles", "action", "episode", "env", "step", "time")
-    }
-    for i in range(len(q0)):
-        L = int(r.length[i])
-        steps = np.unique(np.round(np.linspace(0, L - 1, spec.n_samples)).astype(np.int64))
-        rows["q"].append(r.q[i, steps])
-        rows["qd"].append(r.qd[i, steps])
-        rows["action"].append(r.action[i, steps])
-        n = len(steps)
-        rows["goal"].append(np.repeat(np.array(goals[i])[None], n, 0))
-        rows["obstacles"].append(np.repeat(np.array(obst[i])[None], n, 0))
-        rows["episode"].append(np.full(n, i, np.int64))
-        rows["env"].append(np.full(n, env_idx[i], np.int64))
-        rows["step"].append(steps)
-        rows["time"].append(steps * P.DT)
-    out = {k_: np.concatenate(v) for k_, v in rows.items()}
-    out.update(
-        episode_goal=np.array(goals),
-        episode_obstacles=np.array(obst),
-        episode_q0=np.array(q0),
-        episode_qd0=np.array(qd0),
-        episode_env=np.array(env_idx, np.int64),
-        episode_length=r.length,
-    )
-    return out
-
-
-def _generate_franka(spec: DatasetSpec) -> dict[str, np.ndarray]:
-    from policies import make_policy
-    from rmp_envs.franka.rollout import rollout, tasks_for_protocol
-
-    expert = make_policy("expert", spec.env_id)
-    steps = spec.max_steps or 500
-    # Tasks on which the expert's raw acceleration leaves the env's bounds (a few per cent, see
-    # policies.franka.EXPERT_LEAVES) are rejected and replaced by the next tasks of the same
-    # deterministic stream, so every recorded action is one the env accepts unclipped.
-    n_draw = spec.n_traj + max(4, spec.n_traj // 5)
-    while True:
-        drawn = tasks_for_protocol(spec.seed, n_draw, spec.layout)
-        probe = rollout(expert, drawn, n_obstacles=1, max_steps=steps, action_bounds="clip")
-        keep = np.flatnonzero(probe["clipped"] == 0)
-        if len(keep) >= spec.n_traj:
-            break
-        n_draw *= 2
-    keep = keep[: spec.n_traj]
-    rejected = np.setdiff1d(np.arange(keep[-1] + 1), keep)
-    tasks = [drawn[i] for i in keep]
-    r = {
-        k: (v[keep] if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == len(drawn) else v)
-        for k, v in probe.items()
-    }
-    every = round(spec.sample_period / 0.02)
-    rows: dict[str, list] = {
-        k_: []
-        for k_ in (
-            "q",
-            "ee",
-            "goal_distance",
-            "obstacle_distance",
-            "qd",
-            "goal",
-            "obstacles",
-            "action",
-            "episode",
-            "env",
-            "step",
-            "time",
-        )
-    }
-    for i, task in enumerate(tasks):
-        L = int(r["length"][i])
-        steps = np.arange(0, L, every)
-        n = len(steps)
-        rows["q"].append(r["q"][i, steps])
-        rows["qd"].append(r["qd"][i, steps])
-        rows["action"].append(r["action"][i, steps])
-        rows["ee"].append(r["ee"][i, steps])
-        rows["goal_distance"].append(r["goal_distance"][i, steps][:, None])
-        rows["obstacle_distance"].append(r["min_clearance"][i, steps][:, None])
-        rows["goal"].append(np.repeat(np.asarray(task["goal"], np.float64)[None], n, 0))
-        rows["obstacles"].append(np.repeat(np.asarray(task["obstacles"], np.float64)[None], n, 0))
-        rows["episode"].append(np.full(n, i, np.int64))
-        rows["env"].append(np.zeros(n, np.int64))
-        rows["step"].append(steps)
-        rows["time"].append(steps * 0.02)
-    out = {k_: np.concatenate(v) for k_, v in rows.items()}
-    out.update(
-        episode_goal=np.array([t["goal"] for t in tasks], np.float64),
-        episode_obstacles=np.array([t["obstacles"] for t in tasks], np.float64),
-        episode_q0=np.array([t["q"] for t in tasks], np.float64),
-        episode_qd0=np.array([t["qd"] for t in tasks], np.float64),
-        episode_env=np.zeros(len(tasks), np.int64),
-        episode_length=np.asarray(r["length"], np.int64),
-        episode_success=np.asarray(r["success"], bool),
-        episode_task_index=keep.astype(np.int64),
-        rejected_task_index=rejected.astype(np.int64),
-    )
-    return out
 
 
 def _versions() -> dict[str, str]:
@@ -282,11 +156,12 @@ def generate_dataset(
     env_id: str, split: str, data_dir: str | Path = "data", size: str = "paper"
 ) -> Dataset:
     """Generate one dataset with the expert, write it and update the env's manifest."""
-    from policies.registry import canonical_env_id
+    from benchmarks.tasks import get_protocol, resolve
 
-    env_id = canonical_env_id(env_id)
+    protocol = get_protocol(env_id)
+    env_id = protocol.env_id
     spec = dataset_spec(env_id, split, size)
-    arrays = _generate_franka(spec) if "Franka" in env_id else _generate_point2d(spec)
+    arrays = resolve(protocol.data.generator)(spec)
     npz, manifest_path = _paths(Path(data_dir), env_id, split)
     npz.parent.mkdir(parents=True, exist_ok=True)
     atomic_savez(npz, **arrays)
@@ -313,14 +188,14 @@ def generate_dataset(
 
 def verify_dataset(env_id: str, split: str, data_dir: str | Path = "data") -> str:
     """Check a dataset file against its manifest; return its sha256 or raise."""
-    from policies.registry import canonical_env_id
+    from benchmarks.tasks import get_protocol
 
-    env_id = canonical_env_id(env_id)
+    env_id = get_protocol(env_id).env_id
     npz, manifest_path = _paths(Path(data_dir), env_id, split)
     if not manifest_path.exists() or not npz.exists():
         raise FileNotFoundError(
-            f"dataset {SHORT[env_id]}/{split} not found under {data_dir}; "
-            f"run `rmp-bench data generate --env {SHORT[env_id]}`"
+            f"dataset {_short(env_id)}/{split} not found under {data_dir}; "
+            f"run `rmp-bench data generate --env {_short(env_id)}`"
         )
     manifest = json.loads(manifest_path.read_text())
     if manifest.get("schema_version") != SCHEMA_VERSION:
@@ -337,16 +212,16 @@ def verify_dataset(env_id: str, split: str, data_dir: str | Path = "data") -> st
     if digest != entry["sha256"]:
         raise DatasetChecksumError(
             f"{npz}: sha256 {digest} does not match the manifest ({entry['sha256']}); the file was "
-            f"modified or is incomplete. Regenerate it with `rmp-bench data generate --env {SHORT[env_id]}`"
+            f"modified or is incomplete. Regenerate it with `rmp-bench data generate --env {_short(env_id)}`"
         )
     return digest
 
 
 def load_dataset(env_id: str, split: str, data_dir: str | Path = "data") -> Dataset:
     """Load a dataset after verifying its checksum (raises :class:`DatasetChecksumError`)."""
-    from policies.registry import canonical_env_id
+    from benchmarks.tasks import get_protocol
 
-    env_id = canonical_env_id(env_id)
+    env_id = get_protocol(env_id).env_id
     digest = verify_dataset(env_id, split, data_dir)
     npz, manifest_path = _paths(Path(data_dir), env_id, split)
     with np.load(npz, allow_pickle=False) as z:

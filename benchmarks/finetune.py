@@ -10,7 +10,7 @@ For every (env, method, seed) cell:
 - ``ppo``: PPO from scratch with SB3's ``MultiInputPolicy`` (default net_arch 64x64 tanh, same
   log-std init), same budget and hyper-parameters: the reference.
 
-Budgets (:data:`DEFAULT_TIMESTEPS`, env steps of PPO data collection), measured on the shared
+Budgets (``TaskProtocol.finetune_timesteps`` of :mod:`benchmarks.tasks`, env steps of PPO data collection), measured on the shared
 2-core CPU (torch 1 thread, a BC benchmark running beside it), PPO training without evaluation:
 
 ==============  =========  =================  ===========  ===========
@@ -39,9 +39,8 @@ is rolled out from ``n_eval_episodes`` test episodes of the test dataset
 scene is used): mean return (the env reward summed), success rate, collision rate (collision or
 out of bounds, as in the BC evaluation), the share of clipped actions and, for RMP policies, the
 share of rollouts whose Lyapunov value ``V`` is monotone (:func:`benchmarks.evaluate.lyapunov_stats`,
-``V`` from ``base.evaluate(obs).V``). 2-D rollouts use :func:`rmp_envs.rollout2d.rollout_point2d`
-(float64, actions clipped, step for step the env's semantics, and the return follows from the
-telescoping reward); other envs are stepped through ``gym.make`` in lockstep.
+``V`` from ``base.evaluate(obs).V``), all through the one rollout engine
+:func:`rmp_envs.rollout.rollout` (actions clipped, step for step the env's semantics).
 
 Outputs, per cell ``OUT/finetune/<env>__<method>__s<seed>/``: ``config.json``, ``curve.csv``
 (``timesteps, return_mean, success_rate, collision_rate, lyapunov_monotone,
@@ -64,42 +63,31 @@ returns the exit code), :func:`add_finetune_arguments` (to attach the options to
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
+import tyro
 
+from benchmarks.evaluate import lyapunov_stats, rate_metrics
 from benchmarks.io import atomic_write_json, atomic_write_text, config_hash
-from benchmarks.leaderboard import validate_row, wilson_interval, write_leaderboard
+from benchmarks.leaderboard import validate_row, write_leaderboard
 
 __all__ = [
-    "DEFAULT_TIMESTEPS",
-    "FINETUNE_METHODS",
     "FinetuneConfig",
-    "add_finetune_arguments",
     "collect_finetune_rows",
     "evaluate_sb3",
     "find_bc_checkpoint",
-    "main_finetune",
     "run_finetune",
     "write_finetune_leaderboard",
 ]
 
-FINETUNE_METHODS = ("rmpfusion", "mlp", "mlp-large", "ppo")
-"""Accepted ``methods``: BC methods to fine-tune, or ``ppo`` (from scratch)."""
-
-DEFAULT_TIMESTEPS: dict[str, int] = {
-    "2d1level": 60_000,
-    "2d2level": 60_000,
-    "FrankaObstacle": 10_000,
-}
-"""PPO budget (env steps) per env short name; see the module docstring for the measurements."""
+SCRATCH = "ppo"
+"""The method name of PPO from scratch (the other methods are fine-tuned from their BC cells)."""
 
 
 def leaderboard_method(method: str) -> str:
@@ -113,9 +101,9 @@ class FinetuneConfig:
 
     Attributes:
         envs: Env ids or short names.
-        methods: BC methods to fine-tune (rmpfusion, mlp, mlp-large) and/or ppo (from scratch).
+        methods: BC methods to fine-tune (registered, trainable: rmpfusion, mlp, ...) and/or ppo (from scratch).
         seeds: Seeds (BC train seed of the checkpoint, and PPO seed).
-        timesteps: PPO budget in env steps for every env (0: the per-env default DEFAULT_TIMESTEPS).
+        timesteps: PPO budget in env steps for every env (0: the task protocol's finetune_timesteps).
         eval_every: Evaluate at the first rollout boundary after every this many timesteps.
         n_eval_episodes: Test episodes per evaluation (evenly spread over the test split).
         bc_dir: Where the BC cells are (BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt).
@@ -130,8 +118,8 @@ class FinetuneConfig:
         verbose: SB3 verbosity (0 silent).
     """
 
-    envs: tuple[str, ...] = ("2d2level", "FrankaObstacle")
-    methods: tuple[str, ...] = ("rmpfusion", "mlp", "ppo")
+    envs: Annotated[tuple[str, ...], tyro.conf.arg(name="env")] = ("2d2level", "FrankaObstacle")
+    methods: Annotated[tuple[str, ...], tyro.conf.arg(name="method")] = ("rmpfusion", "mlp", "ppo")
     seeds: tuple[int, ...] = (0,)
     timesteps: int = 0
     eval_every: int = 5_000
@@ -146,10 +134,12 @@ class FinetuneConfig:
     gamma: float = 0.99
     log_std_init: float = 0.0
     verbose: int = 0
-    ppo_kwargs: dict = field(default_factory=dict)
+    ppo_kwargs: tyro.conf.Suppress[dict] = field(default_factory=dict)
 
-    def budget(self, short: str) -> int:
-        return int(self.timesteps) if self.timesteps else DEFAULT_TIMESTEPS.get(short, 60_000)
+    def budget(self, env: str) -> int:
+        from benchmarks.tasks import get_protocol
+
+        return int(self.timesteps) if self.timesteps else get_protocol(env).finetune_timesteps
 
 
 # --------------------------------------------------------------------------------------------------
@@ -170,122 +160,32 @@ def eval_episodes(env_id: str, data_dir: str | Path, n: int) -> dict[str, np.nda
     return {k: v[idx] for k, v in ep.items()}
 
 
-def _summary(ret, success, collision, clipped_share, mono=None, rises=None) -> dict[str, float]:
-    row = {
-        "return_mean": float(np.mean(ret)),
-        "success_rate": float(np.mean(success)),
-        "collision_rate": float(np.mean(collision)),
-        "action_clip_rate": float(clipped_share),
-        "lyapunov_monotone": float(np.mean(mono)) if mono is not None else float("nan"),
-        "lyapunov_max_increase": float(np.max(rises)) if rises is not None else float("nan"),
-        "n_success": int(np.sum(success)),
-        "n_collision": int(np.sum(collision)),
-        "episodes": len(ret),
-    }
-    return row
-
-
-def _evaluate_point2d(actor, episodes: dict[str, np.ndarray], record_V: bool) -> dict[str, float]:
-    from benchmarks.evaluate import lyapunov_stats
-    from rmp_envs import point2d as P
-    from rmp_envs.rollout2d import rollout_point2d
-
-    r = rollout_point2d(
-        actor,
-        episodes["goal"],
-        episodes["obstacles"],
-        episodes["q0"],
-        episodes["qd0"],
-        out_of_bounds_action="clip",
-        record_V=record_V,
-    )
-    idx = np.arange(len(r.length))
-    q_end = r.q[idx, r.length]
-    d0 = P.goal_distance(episodes["q0"], episodes["goal"])
-    d1 = P.goal_distance(q_end, episodes["goal"])
-    ret = d0 - d1 - P.COLLISION_PENALTY * r.collision + P.SUCCESS_BONUS * r.success
+def _summary(r, record_V: bool) -> dict[str, float]:
+    rates = rate_metrics(r.success, r.collision)
     mono = rises = None
     if record_V and r.V is not None:
         mono, rises = lyapunov_stats(r.V, r.length)
-    clip = float(r.clipped.sum() / max(r.length.sum(), 1))
-    return _summary(ret, r.success, r.collision | r.out_of_bounds, clip, mono, rises)
+    return {
+        "return_mean": float(np.mean(r.returns)),
+        "success_rate": rates["success_rate"],
+        "collision_rate": rates["collision_rate"],
+        "action_clip_rate": float(r.clipped.sum() / max(r.length.sum(), 1)),
+        "lyapunov_monotone": float(np.mean(mono)) if mono is not None else float("nan"),
+        "lyapunov_max_increase": float(np.max(rises)) if rises is not None else float("nan"),
+        "n_success": int(np.sum(r.success)),
+        "n_collision": int(np.sum(r.collision)),
+        "episodes": len(r.length),
+    }
 
 
-def _evaluate_gym(
-    env_id: str, actor, episodes: dict[str, np.ndarray], record_V: bool
+def evaluate_actor(
+    actor, env_id: str, episodes: dict[str, np.ndarray], record_V: bool, backend=None
 ) -> dict[str, float]:
-    """Lockstep rollouts through ``gym.make`` (any env whose ``reset`` takes the task as options)."""
-    import gymnasium as gym
+    """Deterministic evaluation of an actor on test episodes (the one rollout engine)."""
+    from rmp_envs.rollout import rollout
 
-    import rmp_envs  # noqa: F401  (registers the ids)
-    from benchmarks.evaluate import lyapunov_stats
-
-    n = len(episodes["q0"])
-    envs = [gym.make(env_id) for _ in range(n)]
-    low, high = envs[0].action_space.low, envs[0].action_space.high
-    obs = [
-        e.reset(
-            options={
-                "q": episodes["q0"][i],
-                "qd": episodes["qd0"][i],
-                "goal": episodes["goal"][i],
-                "obstacles": episodes["obstacles"][i],
-            }
-        )[0]
-        for i, e in enumerate(envs)
-    ]
-    alive = np.ones(n, bool)
-    ret = np.zeros(n)
-    success = np.zeros(n, bool)
-    collision = np.zeros(n, bool)
-    length = np.zeros(n, np.int64)
-    clipped = 0
-    Vs: list[np.ndarray] = []
-    evaluate = getattr(actor, "evaluate", None) if record_V else None
-    try:
-        with torch.no_grad():
-            while alive.any():
-                batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
-                t = {k: torch.as_tensor(v, dtype=actor.dtype) for k, v in batch.items()}
-                if evaluate is not None:
-                    out = evaluate(t)
-                    a = out.qdd
-                    Vs.append(
-                        out.V.double().numpy()
-                    )  # finished envs keep their terminal obs: V frozen
-                else:
-                    a = actor.act(t)
-                a = a.double().numpy()
-                bad = (np.abs(a) > high) | (a < low)
-                clipped += int((bad.any(-1) & alive).sum())
-                a = np.clip(a, low, high).astype(np.float32)
-                for i in np.flatnonzero(alive):
-                    o, rew, term, trunc, info = envs[i].step(a[i])
-                    obs[i] = o
-                    ret[i] += rew
-                    length[i] += 1
-                    success[i] |= bool(info.get("is_success", False))
-                    collision[i] |= bool(info.get("collision", False)) or bool(
-                        info.get("out_of_bounds", False)
-                    )
-                    if term or trunc:
-                        alive[i] = False
-            if evaluate is not None:
-                batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
-                Vs.append(
-                    evaluate({k: torch.as_tensor(v, dtype=actor.dtype) for k, v in batch.items()})
-                    .V.double()
-                    .numpy()
-                )
-    finally:
-        for e in envs:
-            e.close()
-    mono = rises = None
-    if evaluate is not None:
-        V = np.stack(Vs, 1)
-        # V[:, t] of finished rollouts is frozen at their terminal value; lyapunov_stats reads up to length
-        mono, rises = lyapunov_stats(V, length)
-    return _summary(ret, success, collision, clipped / max(int(length.sum()), 1), mono, rises)
+    r = rollout(actor, env_id, episodes, action_bounds="clip", record_V=record_V, backend=backend)
+    return _summary(r, record_V)
 
 
 def evaluate_sb3(model, env_id: str, episodes: dict[str, np.ndarray]) -> dict[str, float]:
@@ -303,9 +203,7 @@ def evaluate_sb3(model, env_id: str, episodes: dict[str, np.ndarray]) -> dict[st
     else:
         actor, record_V = SB3ActAdapter(policy), False
     try:
-        if "2d" in env_id:
-            return _evaluate_point2d(actor, episodes, record_V)
-        return _evaluate_gym(env_id, actor, episodes, record_V)
+        return evaluate_actor(actor, env_id, episodes, record_V)
     finally:
         policy.set_training_mode(True)
 
@@ -408,19 +306,22 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     from stable_baselines3 import PPO
 
     import rmp_envs  # noqa: F401
-    from benchmarks.datasets import SHORT, verify_dataset
+    from benchmarks.datasets import verify_dataset
+    from benchmarks.methods import get_method
     from benchmarks.provenance import provenance
-    from policies.registry import canonical_env_id
+    from benchmarks.tasks import get_protocol
     from policies.sb3 import base_policy_kwargs
 
     torch.set_num_threads(1)
-    if method not in FINETUNE_METHODS:
-        raise ValueError(f"unknown finetune method {method!r}; valid: {list(FINETUNE_METHODS)}")
-    env_id = canonical_env_id(env)
-    short = SHORT[env_id]
+    if method != SCRATCH and not get_method(method).trainable:
+        raise ValueError(
+            f"finetune method {method!r} is not trainable; give a BC method or {SCRATCH!r}"
+        )
+    env_id = get_protocol(env).env_id
+    short = get_protocol(env).short
     lb_method = leaderboard_method(method)
     d = Path(cfg.out) / "finetune" / f"{short}__{lb_method}__s{seed}"
-    budget = cfg.budget(short)
+    budget = cfg.budget(env_id)
     hyper = dict(
         n_steps=cfg.n_steps,
         batch_size=cfg.batch_size,
@@ -492,12 +393,15 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     before, after = cb.curve[0], cb.curve[-1]
     n_actor, n_total = _n_params(model)
     n = after["episodes"]
+    from benchmarks.stats import wilson_interval
+
     sl, sh = wilson_interval(after["n_success"], n)
     cl, ch = wilson_interval(after["n_collision"], n)
     monos = [r["lyapunov_monotone"] for r in cb.curve]
     has_V = not any(np.isnan(m) for m in monos)
     row: dict[str, Any] = {
         "env": short,
+        "env_kwargs": "",
         "method": lb_method,
         "seed": seed,
         "snapshot": int(model.num_timesteps),
@@ -585,71 +489,3 @@ def write_finetune_leaderboard(out: str | Path) -> Path | None:
     """``OUT/finetune/leaderboard.csv`` from :func:`collect_finetune_rows` (``None`` when no rows)."""
     rows = collect_finetune_rows(out)
     return write_leaderboard(rows, Path(out) / "finetune" / "leaderboard.csv") if rows else None
-
-
-# --------------------------------------------------------------------------------------------------
-# command line
-
-
-def add_finetune_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the :class:`FinetuneConfig` options to ``parser`` (e.g. an ``rmp-bench finetune`` sub-parser)."""
-    d = FinetuneConfig()
-    parser.add_argument(
-        "--env", dest="envs", nargs="+", default=list(d.envs), help="env ids or short names"
-    )
-    parser.add_argument(
-        "--method",
-        dest="methods",
-        nargs="+",
-        default=list(d.methods),
-        choices=FINETUNE_METHODS,
-        help="BC methods to fine-tune and/or ppo (from scratch)",
-    )
-    parser.add_argument("--seeds", nargs="+", type=int, default=list(d.seeds))
-    parser.add_argument(
-        "--timesteps",
-        type=int,
-        default=d.timesteps,
-        help=f"PPO budget for every env (default per env: {DEFAULT_TIMESTEPS})",
-    )
-    for name in ("eval_every", "n_eval_episodes", "n_steps", "batch_size", "n_epochs", "verbose"):
-        parser.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(d, name))
-    for name in ("learning_rate", "gamma", "log_std_init"):
-        parser.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(d, name))
-    for name in ("bc_dir", "out", "data_dir"):
-        parser.add_argument("--" + name.replace("_", "-"), default=getattr(d, name))
-    return parser
-
-
-def config_from_args(args: argparse.Namespace) -> FinetuneConfig:
-    names = {f for f in FinetuneConfig.__dataclass_fields__ if f != "ppo_kwargs"}
-    kw = {k: v for k, v in vars(args).items() if k in names}
-    for k in ("envs", "methods", "seeds"):
-        kw[k] = tuple(kw[k])
-    return FinetuneConfig(**kw)
-
-
-def main_finetune(argv: Sequence[str] | argparse.Namespace | None = None) -> int:
-    """``rmp-bench finetune [options]``: argv list (or an already parsed namespace); exit code."""
-    if isinstance(argv, argparse.Namespace):
-        args = argv
-    else:
-        parser = add_finetune_arguments(
-            argparse.ArgumentParser(
-                prog="rmp-bench finetune", description="PPO fine-tuning of the BC policies"
-            )
-        )
-        args = parser.parse_args(None if argv is None else list(argv))
-    torch.set_num_threads(1)
-    try:
-        run_finetune(config_from_args(args))
-    except RuntimeError as err:
-        print(err)
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    import sys
-
-    sys.exit(main_finetune())

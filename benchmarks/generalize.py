@@ -1,53 +1,60 @@
-"""Multi-obstacle generalisation (paper Appendix D.2): Franka policies trained with one cylinder,
-evaluated with 2 and 3 cylinders without retraining.
+"""Generalisation stage (paper Appendix D.2): trained policies evaluated on registered variants of
+their env without retraining (FrankaObstacle: trained with one cylinder, evaluated with 2 and 3).
 
-The expert and ``rmpfusion`` share one obstacle weight per control point across obstacles, so
-their trees grow with the obstacles while the learnable parameters stay the same: the
-one-obstacle checkpoint is loaded into the n-obstacle tree (every parameter is shared, checked).
-The ``mlp`` baselines have a fixed input size; they are evaluated on the same tasks seeing only
-the first cylinder (rows ``mlp[first-obstacle]``), which is what such a network can do without
-retraining.
+The variants are the task protocol's :class:`~benchmarks.tasks.GeneralizeProtocol` (``env_kwargs``
+of each variant, a task sampler, sizes per suite). The expert and ``rmpfusion`` share one obstacle
+weight per control point across obstacles, so their trees grow with the obstacles while the
+learnable parameters stay the same: the one-obstacle checkpoint is loaded into the n-obstacle tree
+(every parameter is shared, checked). Other methods have a fixed input size; they are evaluated on
+the same tasks seeing only the first obstacle (method ``<name>[first-obstacle]``), which is what
+such a network can do without retraining.
 
-Tasks: :func:`rmp_envs.franka.rollout.tasks_for_protocol` with the ``test`` layout (its first
-``n`` cylinders), seed 3000 + n, 20 tasks; env: ``gym.make("rmp_envs/FrankaObstacle-v0",
-n_obstacles=n)``. Actions outside the bounds are clipped (for every policy, the expert included,
-which was tuned with one cylinder) and counted in ``action_clip_rate``. Rows are written as ``row_gen<n>.json`` into the trained cell's directory, so
-they land in the same leaderboard (``env`` = ``FrankaObstacle[n_obstacles=n]``).
+Actions outside the bounds are clipped (for every policy, the expert included, which was tuned with
+one cylinder) and counted in ``action_clip_rate``. Rows are written as ``row_gen<n>.json`` into the
+trained cell's directory, so they land in the same leaderboard, with ``env`` the task's short name
+and ``env_kwargs`` the variant (``n_obstacles=2``).
 """
 
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import Any
 
-import numpy as np
 import torch
 
-from benchmarks.evaluate import _path_metrics, _rates, lyapunov_stats
+from benchmarks.evaluate import rollout_metrics
 from benchmarks.io import atomic_write_json
 from benchmarks.leaderboard import PROVENANCE_COLUMNS
+from benchmarks.methods import read_checkpoint
+from benchmarks.tasks import get_protocol, resolve
 
-__all__ = ["GENERALIZE_OBSTACLES", "load_for_obstacles", "run_generalization"]
+__all__ = ["format_env_kwargs", "load_for_obstacles", "run_generalization"]
 
-GENERALIZE_OBSTACLES = (2, 3)
-N_TASKS = 20
+_KEEP = ("seed", "n_params", "snapshot", "train_seconds", "train_iterations")
+_GROWING = ("expert", "rmpfusion")  # trees that grow with the obstacles, parameters shared
+
+
+def format_env_kwargs(kwargs: Mapping[str, Any]) -> str:
+    """``{"n_obstacles": 2}`` -> ``"n_obstacles=2"`` (the ``env_kwargs`` column; ``""`` for none)."""
+    return ",".join(f"{k}={kwargs[k]}" for k in sorted(kwargs))
 
 
 def load_for_obstacles(checkpoint: Path, n_obstacles: int):
-    """Load a one-obstacle Franka checkpoint into the tree for ``n_obstacles`` cylinders."""
+    """Load a one-obstacle checkpoint of a built-in RMP policy into the tree for ``n_obstacles``."""
     from policies import make_policy
 
-    payload = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    payload = read_checkpoint(checkpoint)
     cfg = {k: v for k, v in payload["config"].items() if k != "n_obstacles"}
     policy = make_policy(payload["name"], payload["env_id"], n_obstacles=n_obstacles, **cfg)
     res = policy.load_state_dict(payload["state_dict"], strict=False)
     if res.unexpected_keys:
         raise ValueError(f"{checkpoint}: unexpected parameters {res.unexpected_keys[:3]}")
-    loaded = {k: v for k, v in payload["state_dict"].items()}
     own = policy.state_dict()
     for k in res.missing_keys:  # duplicates of shared weights on the new obstacles' edges
-        if not any(own[k].data_ptr() == own[j].data_ptr() for j in loaded):
+        if not any(own[k].data_ptr() == own[j].data_ptr() for j in payload["state_dict"]):
             raise ValueError(
                 f"{checkpoint}: parameter {k} of the {n_obstacles}-obstacle tree is not shared"
             )
@@ -55,7 +62,7 @@ def load_for_obstacles(checkpoint: Path, n_obstacles: int):
 
 
 class _FirstObstacle(torch.nn.Module):
-    """Feeds a one-obstacle MLP policy the first cylinder only (its input size is fixed)."""
+    """Feeds a one-obstacle policy the first obstacle only (its input size is fixed)."""
 
     def __init__(self, base):
         super().__init__()
@@ -68,100 +75,86 @@ class _FirstObstacle(torch.nn.Module):
         return self.base(obs)
 
 
-def _evaluate(policy, expert_roll, tasks, n: int, r: dict | None, max_steps: int) -> dict:
-    from rmp_envs.franka.rollout import rollout
+def _variant_policy(cell: Path, method: str, expert, n: int):
+    from benchmarks.methods import load_checkpoint
 
-    t0 = time.perf_counter()
-    if r is None:
-        r = rollout(policy, tasks, n_obstacles=n, action_bounds="clip", max_steps=max_steps)
-    goal = np.array([t["goal"] for t in tasks])
-    row = _rates(r["success"], r["collision"])
-    m = _path_metrics(r["q"], r["ee"], goal, r["length"], r["time_to_goal"])
-    me = _path_metrics(
-        expert_roll["q"],
-        expert_roll["ee"],
-        goal,
-        expert_roll["length"],
-        expert_roll["time_to_goal"],
-    )
-    for k in ("time", "conf_length", "ee_length", "goal_distance"):
-        ratio = m[k] / np.maximum(me[k], 1e-9)
-        row[f"{k}_ratio_mean"] = float(ratio.mean())
-        row[f"{k}_ratio_std"] = float(ratio.std(ddof=1))
-    row["final_goal_distance"] = float(m["goal_distance"].mean())
-    row["action_clip_rate"] = float(r["clipped"].sum() / max(r["length"].sum(), 1))
-    if "V" in r:
-        mono, rises = lyapunov_stats(r["V"], r["length"])
-        row["lyapunov_monotone"] = float(mono.mean())
-        row["lyapunov_max_increase"] = float(rises.max())
-    row["eval_seconds"] = time.perf_counter() - t0
-    return row
+    if method == "expert":
+        return expert, method
+    if method in _GROWING:
+        return load_for_obstacles(cell / "policy.pt", n), method
+    return _FirstObstacle(load_checkpoint(cell / "policy.pt")), f"{method}[first-obstacle]"
 
 
 def run_generalization(
     out: str | Path,
-    obstacles=GENERALIZE_OBSTACLES,
     *,
-    n_tasks: int = N_TASKS,
-    max_steps: int = 500,
+    suite: str = "paper",
+    envs: Iterable[str] | None = None,
+    variants: Iterable[Mapping[str, Any]] | None = None,
     log=print,
 ) -> list[dict]:
-    """Evaluate every finished FrankaObstacle cell of ``out`` with more cylinders.
+    """Evaluate every finished cell of ``out`` whose task has variants on those variants.
 
     Args:
-        out: Results directory (its ``cells/FrankaObstacle__*``).
-        obstacles: Numbers of cylinders to evaluate with.
-        n_tasks: Tasks per number of cylinders (20; the quick suite uses 3).
-        max_steps: Horizon (500 = 10 s; the quick suite uses 150).
+        out: Results directory.
+        suite: Sizes of the protocol (``"paper"`` or ``"quick"``).
+        envs: Env ids or short names (default: every task with a generalisation protocol).
+        variants: Override the protocol's variants (``env_kwargs`` dicts).
     """
+    from benchmarks.tasks import protocol_ids
     from policies import make_policy
-    from rmp_envs.franka.rollout import rollout, tasks_for_protocol
+    from rmp_envs.rollout import rollout
 
     out = Path(out)
-    cells = sorted(p for p in out.glob("cells/FrankaObstacle__*") if (p / "row.json").exists())
     rows = []
-    for n in obstacles:
-        tasks = tasks_for_protocol(3000 + n, n_tasks, "test", n_obstacles=n)
-        expert = make_policy("expert", "FrankaObstacle", n_obstacles=n)
-        expert_roll = None
-        for cell in cells:
-            target = cell / f"row_gen{n}.json"
-            if target.exists():
-                rows.append(json.loads(target.read_text()))
-                continue
-            base = json.loads((cell / "row.json").read_text())
-            if base["method"] == "expert":
-                policy = expert
-            elif base["method"] == "rmpfusion":
-                policy = load_for_obstacles(cell / "policy.pt", n)
-            else:
-                from policies.base import BasePolicy
-
-                policy = _FirstObstacle(BasePolicy.load(cell / "policy.pt"))
-            if expert_roll is None:
-                # clip mode: the expert was tuned with one cylinder; its clip rate is reported
-                expert_roll = rollout(
-                    expert, tasks, n_obstacles=n, action_bounds="clip", max_steps=max_steps
+    for env in envs if envs is not None else protocol_ids():
+        protocol = get_protocol(env)
+        g = protocol.generalize
+        if g is None:
+            continue
+        cells = sorted(
+            p for p in out.glob(f"cells/{protocol.short}__*") if (p / "row.json").exists()
+        )
+        for kw in variants if variants is not None else g.variants:
+            kw = dict(kw)
+            n = int(kw.get("n_obstacles", 1))
+            seed, n_tasks, steps = g.seed + n, g.n_tasks[suite], g.horizon[suite]
+            episodes = resolve(g.tasks)(seed, n_tasks, kw)
+            expert = make_policy("expert", protocol.env_id, **kw)
+            expert_roll = None
+            for cell in cells:
+                target = cell / f"row_gen{n}.json"
+                if target.exists():
+                    rows.append(json.loads(target.read_text()))
+                    continue
+                base = json.loads((cell / "row.json").read_text())
+                t0 = time.perf_counter()
+                policy, method = _variant_policy(cell, base["method"], expert, n)
+                roll = dict(max_steps=steps, action_bounds="clip", env_kwargs=kw)
+                if expert_roll is None:  # clip: the expert was tuned with one obstacle
+                    expert_roll = rollout(expert, protocol.env_id, episodes, **roll)
+                r = (
+                    expert_roll
+                    if policy is expert
+                    else rollout(policy, protocol.env_id, episodes, **roll)
                 )
-            method = (
-                base["method"]
-                if base["method"] in ("expert", "rmpfusion")
-                else f"{base['method']}[first-obstacle]"
-            )
-            keep = ("seed", "n_params", "snapshot", "train_seconds", "train_iterations")
-            row = {k: v for k, v in base.items() if k in keep + PROVENANCE_COLUMNS}
-            row.update(
-                env=f"FrankaObstacle[n_obstacles={n}]",
-                method=method,
-                checkpoint_rule=f"{base['checkpoint_rule']}; trained with 1 cylinder, no retraining",
-                eval_seeds=f"tasks_for_protocol(seed={3000 + n}, n={n_tasks}, layout='test')",
-            )
-            r = expert_roll if policy is expert else None
-            row.update(_evaluate(policy, expert_roll, tasks, n, r, max_steps))
-            atomic_write_json(target, row)
-            rows.append(row)
-            log(
-                f"[generalize] {row['env']} {method} s{row['seed']}: success {row['success_rate']:.2f} "
-                f"collisions {row['collision_rate']:.2f}"
-            )
+                metrics, _ = rollout_metrics(r, expert, episodes, protocol.eval, expert_roll)
+                row = {k: v for k, v in base.items() if k in _KEEP + PROVENANCE_COLUMNS}
+                row.update(
+                    env=protocol.short,
+                    env_kwargs=format_env_kwargs(kw),
+                    method=method,
+                    checkpoint_rule=f"{base['checkpoint_rule']}; trained with 1 cylinder, no retraining",
+                    eval_seeds=f"tasks_for_protocol(seed={seed}, n={n_tasks}, layout='test')",
+                )
+                row.update(
+                    {k: v for k, v in metrics.items() if not k.startswith("online_loss")},
+                    eval_seconds=time.perf_counter() - t0,
+                )
+                atomic_write_json(target, row)
+                rows.append(row)
+                log(
+                    f"[generalize] {row['env']}[{row['env_kwargs']}] {method} s{row['seed']}: "
+                    f"success {row['success_rate']:.2f} collisions {row['collision_rate']:.2f}"
+                )
     return rows

@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.io import atomic_write_text
+from benchmarks.stats import student_t_975, wilson_interval
 
 __all__ = [
     "COLUMNS",
@@ -73,6 +74,7 @@ __all__ = [
 
 COLUMNS: tuple[str, ...] = (
     "env",
+    "env_kwargs",
     "method",
     "seed",
     "n_params",
@@ -124,11 +126,19 @@ PROVENANCE_COLUMNS: tuple[str, ...] = COLUMNS[COLUMNS.index("dataset") :]
 REQUIRED_KEYS: tuple[str, ...] = ("env", "method", "seed")
 """Keys every row must have (:func:`validate_row`)."""
 
-GROUP_KEYS: tuple[str, ...] = ("env", "method", "snapshot")
+GROUP_KEYS: tuple[str, ...] = ("env", "env_kwargs", "method", "snapshot")
 """What :func:`aggregate` groups by (seeds are aggregated over)."""
 
 STRING_COLUMNS: frozenset[str] = frozenset(
-    {"env", "method", "checkpoint_rule", "eval_seeds", "platform", *PROVENANCE_COLUMNS}
+    {
+        "env",
+        "env_kwargs",
+        "method",
+        "checkpoint_rule",
+        "eval_seeds",
+        "platform",
+        *PROVENANCE_COLUMNS,
+    }
 )
 """Columns always read back as text (a hash or version may look like a number: ``"1e51234"``)."""
 
@@ -145,89 +155,8 @@ DEFAULT_MARKDOWN_METRICS: tuple[str, ...] = (
 )
 """Metrics :func:`to_markdown` shows by default."""
 
-# Student t quantiles t(0.975, df) for df = 1..30 (two-sided 95 %); 1.96 beyond (normal limit).
-_T975: tuple[float, ...] = (
-    12.706204736,
-    4.302652730,
-    3.182446305,
-    2.776445105,
-    2.570581836,
-    2.446911851,
-    2.364624252,
-    2.306004135,
-    2.262157163,
-    2.228138852,
-    2.200985160,
-    2.178812830,
-    2.160368656,
-    2.144786688,
-    2.131449546,
-    2.119905299,
-    2.109815578,
-    2.100922040,
-    2.093024054,
-    2.085963447,
-    2.079613845,
-    2.073873068,
-    2.068657610,
-    2.063898562,
-    2.059538553,
-    2.055529439,
-    2.051830516,
-    2.048407142,
-    2.045229642,
-    2.042272456,
-)
-
 _INT_RE = re.compile(r"^[+-]?\d+$")
 _NAN = float("nan")
-
-
-# --------------------------------------------------------------------------------------------------
-# statistics
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion.
-
-    Args:
-        successes: number of successes, ``0 <= successes <= n``.
-        n: number of trials.
-        z: normal quantile (1.96: 95 %).
-
-    Returns:
-        ``(low, high)`` within ``[0, 1]``; ``(nan, nan)`` for ``n == 0``.
-
-    Raises:
-        ValueError: for ``n < 0`` or ``successes`` outside ``[0, n]``.
-    """
-    n = int(n)
-    successes = int(successes)
-    if n < 0:
-        raise ValueError(f"wilson_interval: n must be >= 0, got {n}")
-    if n == 0:
-        return (_NAN, _NAN)
-    if not 0 <= successes <= n:
-        raise ValueError(f"wilson_interval: successes must be in [0, n={n}], got {successes}")
-    p = successes / n
-    z2 = z * z
-    denom = 1.0 + z2 / n
-    center = (p + z2 / (2.0 * n)) / denom
-    half = z * math.sqrt(p * (1.0 - p) / n + z2 / (4.0 * n * n)) / denom
-    low = 0.0 if successes == 0 else max(0.0, center - half)
-    high = 1.0 if successes == n else min(1.0, center + half)
-    return (low, high)
-
-
-def student_t_975(df: int) -> float:
-    """Two-sided 95 % Student t quantile ``t(0.975, df)``: a table for df 1..30, 1.96 beyond.
-
-    Raises:
-        ValueError: for ``df < 1``.
-    """
-    if df < 1:
-        raise ValueError(f"student_t_975: df must be >= 1, got {df}")
-    return _T975[df - 1] if df <= len(_T975) else 1.96
 
 
 # --------------------------------------------------------------------------------------------------
@@ -293,8 +222,10 @@ def _sort_part(v: Any) -> tuple:
 
 
 def sort_key(row: Mapping[str, Any]) -> tuple:
-    """Leaderboard order: (env, method, seed, snapshot); missing snapshot first, numbers before text."""
-    return tuple(_sort_part(row.get(k)) for k in ("env", "method", "seed", "snapshot"))
+    """Leaderboard order: (env, env_kwargs, method, seed, snapshot); missing first, numbers first."""
+    return tuple(
+        _sort_part(row.get(k)) for k in ("env", "env_kwargs", "method", "seed", "snapshot")
+    )
 
 
 def _columns_for(rows: Iterable[Mapping[str, Any]]) -> list[str]:
@@ -488,13 +419,15 @@ def aggregate(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         validate_row(r)
         snap = _plain(r.get("snapshot"))
         snap = None if _is_missing(snap) or snap == "" else snap
-        groups.setdefault((r["env"], r["method"], snap), []).append(r)
+        kw = r.get("env_kwargs") or ""
+        groups.setdefault((r["env"], kw, r["method"], snap), []).append(r)
 
     out = []
-    for (env, method, snap), members in groups.items():
+    for (env, kw, method, snap), members in groups.items():
         members = sorted(members, key=sort_key)
         agg: dict[str, Any] = {
             "env": env,
+            "env_kwargs": kw,
             "method": method,
             "snapshot": snap if snap is not None else _NAN,
             "n_seeds": len(members),

@@ -37,16 +37,15 @@ Layout of a Minari episode (one per trajectory of our dataset, grouped by ``epis
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import os
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["dataset_id_for", "export_minari", "import_minari", "main_export"]
+__all__ = ["dataset_id_for", "export_all", "export_minari", "import_minari"]
 
 
 def import_minari():
@@ -63,12 +62,11 @@ def import_minari():
 
 def dataset_id_for(env_id: str, split: str = "train") -> str:
     """``rmp_envs/<short>/expert-v0`` (train) or ``rmp_envs/<short>/expert-test-v0`` (test)."""
-    from benchmarks.datasets import SHORT
-    from policies.registry import canonical_env_id
+    from policies.registry import canonical_env_id, short_name
 
     if split not in ("train", "test"):
         raise ValueError(f"split must be 'train' or 'test', got {split!r}")
-    short = SHORT[canonical_env_id(env_id)]
+    short = short_name(canonical_env_id(env_id))
     return f"rmp_envs/{short}/expert{'' if split == 'train' else '-test'}-v0"
 
 
@@ -146,10 +144,7 @@ def export_minari(
     dataset_id = dataset_id or dataset_id_for(env_id, split)
     ds = load_dataset(env_id, split, data_dir)
     a, ep = ds.arrays, ds.episodes()
-    is_2d = "Franka" not in env_id
     env = gym.make(env_id)
-    if is_2d:
-        from rmp_envs import point2d as P
     buffers = []
     for i in range(len(ep["q0"])):
         idx = np.flatnonzero(a["episode"] == i)
@@ -159,16 +154,20 @@ def export_minari(
         actions = np.asarray(a["action"][idx], np.float64)
         steps, times = a["step"][idx].astype(np.int64), a["time"][idx].astype(np.float64)
         success = bool(ep["success"][i]) if "success" in ep else True
-        if is_2d:  # the exact terminal state: one env step from the last sample (step L - 1)
-            q_end, qd_end = P.step_dynamics(obs["q"][-1], obs["qd"][-1], actions[-1])
-            last = {
-                "q": q_end,
-                "qd": qd_end,
-                "goal": obs["goal"][-1],
-                "obstacles": obs["obstacles"][-1],
-            }
-            success = bool(P.reached_goal(q_end, goal)) if "success" not in ep else success
-            last_step, last_time = steps[-1] + 1, (steps[-1] + 1) * P.DT
+        if steps[-1] == ep["length"][i] - 1:  # the exact terminal state: one env step from it
+            env.reset(
+                options={
+                    "q": obs["q"][-1],
+                    "qd": obs["qd"][-1],
+                    "goal": goal,
+                    "obstacles": obstacles,
+                }
+            )
+            o, _, _, _, info = env.step(actions[-1])
+            last = {k: o[k] for k in obs}
+            success = bool(info["is_success"]) if "success" not in ep else success
+            dt = float(times[-1] / steps[-1]) if steps[-1] else float(env.unwrapped.dt)
+            last_step, last_time = steps[-1] + 1, (steps[-1] + 1) * dt
         else:
             last = {k: v[-1] for k, v in obs.items()}
             last_step, last_time = steps[-1], times[-1]
@@ -207,7 +206,7 @@ def export_minari(
         space.low.astype(np.float64), space.high.astype(np.float64), dtype=np.float64
     )
     requirements = [f"rmp-envs>={package_version()}"] if package_version() != "unknown" else []
-    if not is_2d:
+    if _needs_mujoco(env):
         requirements.append("mujoco>=3.2")
     spec = ds.manifest["files"][f"{split}.npz"]["spec"]
     with _minari_root(minari_root), warnings.catch_warnings():
@@ -236,32 +235,29 @@ def export_minari(
     return dataset_id
 
 
-def main_export(argv: Sequence[str] | None = None) -> int:
-    """``rmp-bench data export-minari``: export the selected datasets; prints one line per dataset."""
-    from benchmarks.runner import ENVS
+def _needs_mujoco(env) -> bool:
+    """Whether the env's module runs on MuJoCo (it imports ``mujoco``)."""
+    import sys
 
-    p = argparse.ArgumentParser(
-        prog="rmp-bench data export-minari",
-        description="write the expert datasets as Minari datasets",
-    )
-    p.add_argument("--env", dest="envs", nargs="+", default=list(ENVS))
-    p.add_argument("--data-dir", default="data")
-    p.add_argument("--split", nargs="+", choices=("train", "test"), default=["train", "test"])
-    p.add_argument(
-        "--minari-root",
-        default=None,
-        help="Minari dataset directory (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)",
-    )
-    args = p.parse_args(argv)
+    module = sys.modules.get(type(env.unwrapped).__module__)
+    return module is not None and "mujoco" in vars(module)
+
+
+def export_all(envs, data_dir, splits, minari_root: str | None = None, log=print) -> int:
+    """``rmp-bench data export-minari``: export the selected datasets; one line per dataset.
+
+    Returns:
+        The exit code (1 when any dataset failed; every dataset is tried).
+    """
     code = 0
-    for e in args.envs:
-        for split in args.split:
+    for e in envs:
+        for split in splits:
             try:
-                did = export_minari(e, args.data_dir, split, minari_root=args.minari_root)
-                print(f"{e} {split}: -> {did}")
+                did = export_minari(e, data_dir, split, minari_root=minari_root)
+                log(f"{e} {split}: -> {did}")
             except ImportError:
                 raise
             except Exception as err:  # report every dataset, then fail
-                print(f"{e} {split}: FAILED {type(err).__name__}: {err}")
+                log(f"{e} {split}: FAILED {type(err).__name__}: {err}")
                 code = 1
     return code

@@ -14,22 +14,41 @@ from __future__ import annotations
 import json
 import os
 import time
-import traceback
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Annotated, Literal
 
-import numpy as np
-import torch
+import tyro
 
-from benchmarks.datasets import SHORT, dataset_spec, generate_dataset, load_dataset, verify_dataset
-from benchmarks.io import atomic_savez, atomic_write_json, config_hash
-from benchmarks.train import LEARNING_RATES, TrainConfig, save_curve, train_policy
+from benchmarks.backends import BACKENDS, finished, run_cells_local, run_cells_ray
+from benchmarks.cell import CellConfig, cell_dir, make_cell, run_cell
+from benchmarks.datasets import dataset_spec, generate_dataset, verify_dataset
+from benchmarks.io import atomic_write_json, config_hash
+from benchmarks.methods import get_method, method_names
+from benchmarks.tasks import get_protocol, protocol_ids
 
-__all__ = ["CellConfig", "SuiteConfig", "cell_configs", "ensure_data", "run_cells", "run_suite"]
+__all__ = [
+    "CellConfig",
+    "SuiteConfig",
+    "cell_configs",
+    "cell_dir",
+    "default_envs",
+    "default_methods",
+    "ensure_data",
+    "run_cell",
+    "run_cells",
+    "run_suite",
+]
 
-METHODS = ("expert", "rmpfusion", "mlp", "mlp-large")
-ENVS = ("rmp_envs/2d1level-v0", "rmp_envs/2d2level-v0", "rmp_envs/FrankaObstacle-v0")
+
+def default_envs() -> tuple[str, ...]:
+    """Every env with a registered protocol."""
+    return protocol_ids()
+
+
+def default_methods() -> tuple[str, ...]:
+    """Every registered method."""
+    return tuple(method_names())
 
 
 @dataclass(frozen=True)
@@ -38,8 +57,8 @@ class SuiteConfig:
 
     Attributes:
         suite: ``"paper"`` (the paper protocol) or ``"quick"`` (every size shrunk: a smoke run).
-        envs: Env ids or short names.
-        methods: Subset of ``expert, rmpfusion, mlp, mlp-large``.
+        envs: Env ids or short names (default: every registered task).
+        methods: Registered method names or module.path:function factories (default: every registered method).
         seeds: Train seeds (default 0 1 2; the quick suite: 0).
         out: Results directory (leaderboard, cells, plots).
         data_dir: Dataset directory; default ``data`` for the paper suite, ``OUT/data`` for quick.
@@ -49,21 +68,27 @@ class SuiteConfig:
         address: Ray cluster address for backend ray (auto, HOST:6379 or ray://HOST:10001); unset: start a local Ray instance.
     """
 
-    suite: str = "paper"
-    envs: tuple[str, ...] = ENVS
-    methods: tuple[str, ...] = METHODS
+    suite: Literal["paper", "quick"] = "paper"
+    envs: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="env")] = None
+    methods: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="method")] = None
     seeds: tuple[int, ...] | None = None
     out: str = "results"
     data_dir: str | None = None
     workers: int = 0
     plots: bool = True
-    backend: str = "local"
+    backend: Literal["local", "ray"] = "local"
     address: str | None = None
 
     def resolved_workers(self, n_cells: int) -> int:
         if self.workers > 0 or self.backend == "ray":
             return self.workers
         return max(1, min(os.cpu_count() or 1, n_cells))
+
+    def resolved_envs(self) -> tuple[str, ...]:
+        return tuple(self.envs) if self.envs else default_envs()
+
+    def resolved_methods(self) -> tuple[str, ...]:
+        return tuple(self.methods) if self.methods else default_methods()
 
     def resolved_seeds(self) -> tuple[int, ...]:
         if self.seeds is not None:
@@ -76,215 +101,44 @@ class SuiteConfig:
         return Path("data") if self.suite == "paper" else Path(self.out) / "data"
 
 
-@dataclass(frozen=True)
-class CellConfig:
-    """The resolved configuration of one cell (hashed into its directory name)."""
-
-    env_id: str
-    method: str
-    seed: int
-    suite: str
-    train: TrainConfig | None
-    stages: tuple[int, ...] = ()
-    checkpoint_rule: str = "last iteration"
-    dataset_sha256: dict = field(default_factory=dict)
-    eval_max_steps: int = 0
-
-    @property
-    def short(self) -> str:
-        return SHORT[self.env_id]
-
-
-def _train_config(
-    env_id: str, method: str, seed: int, suite: str
-) -> tuple[TrainConfig | None, tuple[int, ...], str]:
-    if method == "expert":
-        return None, (), "fixed expert (no training)"
-    quick = suite == "quick"
-    lr = LEARNING_RATES[method]
-    if "Franka" in env_id:
-        its, snaps = (1500, (0, 300, 1200)) if not quick else (30, (0, 30))
-        cfg = TrainConfig(
-            method,
-            env_id,
-            seed,
-            its,
-            optimizer="adam",
-            lr=lr,
-            snapshots=snaps,
-            eval_every=50 if not quick else 10,
-        )
-        return (
-            cfg,
-            snaps,
-            f"snapshots {list(snaps)} (learner-{'/'.join(map(str, snaps))}); the last is the converged one",
-        )
-    its = 20_000 if not quick else 300
-    stages = (0, 2_000, its) if not quick else (0, its)
-    cfg = TrainConfig(
-        method,
-        env_id,
-        seed,
-        its,
-        optimizer="rmsprop",
-        lr=lr,
-        snapshots=stages if method == "rmpfusion" else (),
-        eval_every=500 if not quick else 50,
-    )
-    return cfg, stages if method == "rmpfusion" else (), f"last iteration ({its})"
-
-
 def cell_configs(cfg: SuiteConfig, shas: dict[str, dict]) -> list[CellConfig]:
-    from policies.registry import canonical_env_id
-
+    """Every (env, method, seed) cell of a suite; a fixed method (the expert) runs one seed."""
     cells = []
-    for e in cfg.envs:
-        env_id = canonical_env_id(e)
-        for m in cfg.methods:
-            if m not in METHODS:
-                raise ValueError(f"unknown method {m!r}; valid methods: {list(METHODS)}")
-            seeds = cfg.resolved_seeds() if m != "expert" else cfg.resolved_seeds()[:1]
-            for s in seeds:
-                tc, stages, rule = _train_config(env_id, m, s, cfg.suite)
-                horizon = 0 if cfg.suite == "paper" else (150 if "Franka" in env_id else 1500)
-                cells.append(
-                    CellConfig(env_id, m, s, cfg.suite, tc, stages, rule, shas[env_id], horizon)
-                )
+    for e in cfg.resolved_envs():
+        env_id = get_protocol(e).env_id
+        for m in cfg.resolved_methods():
+            seeds = cfg.resolved_seeds()
+            for s in seeds if get_method(m).trainable else seeds[:1]:
+                cells.append(make_cell(env_id, m, s, cfg.suite, shas[env_id]))
     return cells
 
 
 def ensure_data(env_ids, data_dir: Path, size: str, log=print) -> dict[str, dict]:
     """Generate missing datasets, verify existing ones; return their sha256 per env and split."""
-    from policies.registry import canonical_env_id
+    from policies.registry import short_name
 
     shas = {}
     for e in env_ids:
-        env_id = canonical_env_id(e)
+        env_id = get_protocol(e).env_id
+        short = short_name(env_id)
         shas[env_id] = {}
         for split in ("train", "test"):
             try:
                 digest = verify_dataset(env_id, split, data_dir)
-                manifest = json.loads((data_dir / SHORT[env_id] / "manifest.json").read_text())
+                manifest = json.loads((data_dir / short / "manifest.json").read_text())
                 want = asdict(dataset_spec(env_id, split, size))
                 got = manifest["files"][f"{split}.npz"]["spec"]
                 if got != want:
                     raise RuntimeError(
-                        f"{data_dir}/{SHORT[env_id]}/{split}.npz was generated with {got}, but the "
+                        f"{data_dir}/{short}/{split}.npz was generated with {got}, but the "
                         f"{size} suite needs {want}; use another --data-dir or regenerate"
                     )
             except FileNotFoundError:
                 t0 = time.perf_counter()
                 digest = generate_dataset(env_id, split, data_dir, size).sha256
-                log(f"[data] generated {SHORT[env_id]}/{split} in {time.perf_counter() - t0:.1f} s")
+                log(f"[data] generated {short}/{split} in {time.perf_counter() - t0:.1f} s")
             shas[env_id][split] = digest
     return shas
-
-
-def cell_dir(out: Path, cell: CellConfig) -> Path:
-    return out / "cells" / f"{cell.short}__{cell.method}__s{cell.seed}__{config_hash(cell)[:8]}"
-
-
-def _row_base(cell: CellConfig, policy, data_dir: Path) -> dict:
-    from benchmarks.provenance import provenance
-
-    prov = provenance(cell.dataset_sha256.get("train"))
-    row = {
-        "env": cell.short,
-        "method": cell.method,
-        "seed": cell.seed,
-        "n_params": policy.n_params,
-        "checkpoint_rule": cell.checkpoint_rule,
-        "eval_seeds": "test split (seed 2000)",
-        "dataset": f"{data_dir}/{cell.short}",
-        "config_hash": config_hash(cell),
-        "train_iterations": cell.train.iterations if cell.train else 0,
-        "dataset_sha256": f"train:{cell.dataset_sha256.get('train')} test:{cell.dataset_sha256.get('test')}",
-    }
-    row.update({k: v for k, v in prov.items() if k != "dataset_sha256"})
-    return row
-
-
-def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> str:
-    """Train and/or evaluate one cell; returns its directory. Skips finished work."""
-    from benchmarks.evaluate import evaluate_policy, franka_tasks
-    from policies import make_policy
-    from policies.base import BasePolicy
-
-    torch.set_num_threads(1)
-    out_p, data_p = Path(out), Path(data_dir)
-    d = cell_dir(out_p, cell)
-    d.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(d / "config.json", asdict(cell))
-    ckpt = d / "policy.pt"
-    train_seconds = 0.0
-    test = load_dataset(cell.env_id, "test", data_p)
-    if cell.train is not None and not ckpt.exists() and stage in ("all", "train"):
-        train = load_dataset(cell.env_id, "train", data_p)
-        policy = make_policy(cell.method, cell.env_id, seed=cell.seed)
-        res = train_policy(cell.train, policy, train, test)
-        for it, sd in res.snapshots.items():
-            torch.save(sd, d / f"snapshot_{it}.pt")
-        save_curve(d / "curve.csv", res.curve)
-        atomic_write_json(d / "train.json", {"train_seconds": res.seconds})
-        policy.save(ckpt)
-    if stage == "train" or (d / "row.json").exists():
-        return str(d)
-    if cell.train is not None and not ckpt.exists():
-        raise FileNotFoundError(f"{d}: no checkpoint; run `rmp-bench train` first")
-    if (d / "train.json").exists():
-        train_seconds = json.loads((d / "train.json").read_text())["train_seconds"]
-    expert = make_policy("expert", cell.env_id).double()
-    policy = expert if cell.train is None else BasePolicy.load(ckpt)
-    base = _row_base(cell, policy, data_p)
-    arrays: dict[str, np.ndarray] = {}
-    ep = test.episodes()
-    arrays["goal"], arrays["obstacles"] = ep["goal"], ep["obstacles"]
-    is_franka = "Franka" in cell.env_id
-    rows = []
-    snaps = cell.stages if is_franka else ()
-    if is_franka and cell.train is not None:
-        from rmp_envs.franka.rollout import rollout
-
-        tasks = franka_tasks(ep)
-        expert_roll = rollout(
-            expert,
-            tasks,
-            n_obstacles=ep["obstacles"].shape[1],
-            max_steps=cell.eval_max_steps or 500,
-        )
-        for it in snaps:
-            policy.load_state_dict(torch.load(d / f"snapshot_{it}.pt", weights_only=True))
-            r, a = evaluate_policy(
-                policy, expert, test, expert_rollout=expert_roll, max_steps=cell.eval_max_steps
-            )
-            rows.append({**base, **r, "snapshot": it, "train_seconds": train_seconds})
-            for k, v in a.items():
-                arrays[f"stage_{it}_{k}"] = v
-            if it == snaps[-1]:
-                arrays.update(a)
-    else:
-        r, a = evaluate_policy(policy, expert, test, max_steps=cell.eval_max_steps)
-        arrays.update(a)
-        rows.append(
-            {
-                **base,
-                **r,
-                "snapshot": cell.train.iterations if cell.train else "",
-                "train_seconds": train_seconds,
-            }
-        )
-        if cell.method == "rmpfusion" and cell.stages:
-            arrays[f"stage_{cell.stages[-1]}_V"] = a["V"]  # the last stage is the final policy
-            arrays[f"stage_{cell.stages[-1]}_length"] = a["length"]
-            for it in cell.stages[:-1]:
-                policy.load_state_dict(torch.load(d / f"snapshot_{it}.pt", weights_only=True))
-                _, a = evaluate_policy(policy, expert, test, max_steps=cell.eval_max_steps)
-                arrays[f"stage_{it}_V"], arrays[f"stage_{it}_length"] = a["V"], a["length"]
-    atomic_savez(d / "rollouts.npz", **arrays)
-    for r in rows[:-1]:
-        atomic_write_json(d / f"row_s{r['snapshot']}.json", r)
-    atomic_write_json(d / "row.json", rows[-1])  # last: marks the cell finished
-    return str(d)
 
 
 def run_cells(
@@ -304,27 +158,18 @@ def run_cells(
     ``backend="ray"``: as Ray tasks (:func:`benchmarks.backends.run_cells_ray`) on the cluster at
     ``address``, or on a local Ray instance of ``workers`` CPUs (all CPUs if ``workers <= 1``).
     """
-    from benchmarks.backends import BACKENDS
-
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid backends: {list(BACKENDS)}")
     if address is not None and backend != "ray":
         raise ValueError(f"address={address!r} needs backend='ray' (--backend ray --address ...)")
-    failures = []
-    todo = [
-        c
-        for c in cells
-        if not (cell_dir(out, c) / ("policy.pt" if stage == "train" else "row.json")).exists()
-        and not (stage == "train" and c.train is None)
-    ]
+    todo = [c for c in cells if not finished(out, c, stage)]
     done = len(cells) - len(todo)
     if done:
         log(f"[run] {done} of {len(cells)} cells already finished; skipping them")
     bar = _progress(len(todo), "cells")
     t0 = time.perf_counter()
+    failures: list[tuple[CellConfig, str]] = []
     if backend == "ray" and todo:
-        from benchmarks.backends import run_cells_ray
-
         failures = run_cells_ray(
             todo,
             out,
@@ -335,51 +180,18 @@ def run_cells(
             log=log,
             on_done=bar,
         )
-    elif workers <= 1:
-        for c in todo:
-            try:
-                run_cell(c, str(out), str(data_dir), stage)
-            except KeyboardInterrupt:
-                raise
-            except Exception:
-                failures.append((c, traceback.format_exc()))
-                log(f"[run] cell {c.short}/{c.method}/s{c.seed} FAILED:\n{failures[-1][1]}")
-            bar(c)
-    else:
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-            futs = {ex.submit(run_cell, c, str(out), str(data_dir), stage): c for c in todo}
-            for f in as_completed(futs):
-                c = futs[f]
-                try:
-                    f.result()
-                except Exception:
-                    failures.append((c, traceback.format_exc()))
-                    log(f"[run] cell {c.short}/{c.method}/s{c.seed} FAILED:\n{failures[-1][1]}")
-                bar(c)
+    elif todo:
+        failures = run_cells_local(
+            todo, out, data_dir, stage, workers=workers, log=log, on_done=bar
+        )
     log(f"[run] {len(todo)} cells in {time.perf_counter() - t0:.1f} s, {len(failures)} failed")
     return failures
 
 
 def _progress(total: int, unit: str):
-    try:
-        from tqdm import tqdm
-    except ImportError:  # the benchmark extra is optional
-        count = [0]
-        t0 = time.perf_counter()
+    from tqdm import tqdm
 
-        def step(c):
-            count[0] += 1
-            el = time.perf_counter() - t0
-            eta = el / count[0] * (total - count[0])
-            print(
-                f"[{count[0]}/{total} {unit}] {c.short}/{c.method}/s{c.seed} elapsed {el:.0f}s ETA {eta:.0f}s",
-                flush=True,
-            )
-
-        return step
-    bar = tqdm(total=total, unit=unit, dynamic_ncols=True)
+    bar = tqdm(total=total, unit=unit, dynamic_ncols=True, disable=total == 0)
 
     def step(c):
         bar.set_postfix_str(f"{c.short}/{c.method}/s{c.seed}")
@@ -416,7 +228,8 @@ def run_suite(cfg: SuiteConfig, log=print) -> int:
     timings = {}
     t = time.perf_counter()
     size = "paper" if cfg.suite == "paper" else "quick"
-    shas = ensure_data(cfg.envs, data_dir, size, log)
+    envs = cfg.resolved_envs()
+    shas = ensure_data(envs, data_dir, size, log)
     timings["data_s"] = time.perf_counter() - t
     cells = cell_configs(cfg, shas)
     atomic_write_json(
@@ -433,14 +246,11 @@ def run_suite(cfg: SuiteConfig, log=print) -> int:
         address=cfg.address,
     )
     timings["cells_s"] = time.perf_counter() - t
-    if any("Franka" in e for e in cfg.envs):
+    if any(get_protocol(e).generalize is not None for e in envs):
         from benchmarks.generalize import run_generalization
 
         t = time.perf_counter()
-        quick = cfg.suite == "quick"
-        run_generalization(
-            out, n_tasks=3 if quick else 20, max_steps=150 if quick else 500, log=log
-        )
+        run_generalization(out, suite=cfg.suite, envs=envs, log=log)
         timings["generalize_s"] = time.perf_counter() - t
     t = time.perf_counter()
     write_results(out, log, cfg.plots)

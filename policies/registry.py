@@ -7,20 +7,39 @@ from dataclasses import dataclass
 
 from policies.base import BasePolicy
 
-__all__ = ["ENV_IDS", "POLICY_NAMES", "canonical_env_id", "make_policy"]
+__all__ = [
+    "ENV_IDS",
+    "POLICY_NAMES",
+    "TaskInfo",
+    "canonical_env_id",
+    "make_policy",
+    "register_task",
+    "short_name",
+    "task_info",
+]
 
 POLICY_NAMES = ("expert", "rmpfusion", "mlp", "mlp-large")
 
 
 @dataclass(frozen=True)
-class _Task:
+class TaskInfo:
+    """What the policies layer knows of a task (one registration per env id).
+
+    Attributes:
+        env_id: The gymnasium id.
+        build_rmp: ``build_rmp(name, seed=..., **kwargs)`` -> the expert (``"expert"``) or the
+            RMPfusion learner (``"rmpfusion"``) with the task's tree and observation adapter.
+        obs_dims: Observation key -> shape of one observation.
+        action_dim: Acceleration dimension.
+    """
+
     env_id: str
     build_rmp: Callable[..., BasePolicy]
     obs_dims: dict[str, tuple[int, ...]]
     action_dim: int
 
 
-def _point2d(k: int, env_id: str) -> _Task:
+def _point2d(k: int, env_id: str) -> TaskInfo:
     def build(name, seed=0, **kw):
         from policies.point2d import point2d_policy
 
@@ -28,10 +47,10 @@ def _point2d(k: int, env_id: str) -> _Task:
             raise TypeError(f"unexpected arguments {sorted(kw)} for {env_id}")
         return point2d_policy(name, env_id, k, seed=seed)
 
-    return _Task(env_id, build, {"q": (2,), "qd": (2,), "goal": (2,), "obstacles": (k, 3)}, 2)
+    return TaskInfo(env_id, build, {"q": (2,), "qd": (2,), "goal": (2,), "obstacles": (k, 3)}, 2)
 
 
-def _franka(env_id: str) -> _Task:
+def _franka(env_id: str) -> TaskInfo:
     def build(name, seed=0, n_obstacles=1, **kw):
         from policies.franka import franka_policy
 
@@ -39,26 +58,56 @@ def _franka(env_id: str) -> _Task:
 
     from policies.franka import OBS_DIMS
 
-    return _Task(env_id, build, OBS_DIMS, 7)
+    return TaskInfo(env_id, build, OBS_DIMS, 7)
 
 
-_TASKS: dict[str, Callable[[], _Task]] = {
-    "rmp_envs/2d1level-v0": lambda: _point2d(1, "rmp_envs/2d1level-v0"),
-    "rmp_envs/2d2level-v0": lambda: _point2d(2, "rmp_envs/2d2level-v0"),
-    "rmp_envs/FrankaObstacle-v0": lambda: _franka("rmp_envs/FrankaObstacle-v0"),
-}
+_TASKS: dict[str, Callable[[], TaskInfo]] = {}
+_SHORT: dict[str, str] = {}
+
+
+def short_name(env_id: str) -> str:
+    """``"rmp_envs/2d2level-v0"`` -> ``"2d2level"`` (the leaderboard's ``env``)."""
+    return env_id.split("/")[-1].rsplit("-v", 1)[0]
+
+
+def register_task(env_id: str, task: Callable[[], TaskInfo], *, overwrite: bool = False) -> None:
+    """Register a task of the policies layer (its trees, observation adapter, action size).
+
+    Args:
+        env_id: Full gymnasium id (``"ns/name-v0"``).
+        task: A zero-argument callable returning the :class:`TaskInfo` (called lazily, so the
+            tree-building module is imported only when the task is used).
+        overwrite: Replace an existing registration.
+
+    Raises:
+        ValueError: ``env_id`` (or its short name) is already registered.
+    """
+    short = short_name(env_id)
+    if not overwrite and (env_id in _TASKS or _SHORT.get(short, env_id) != env_id):
+        raise ValueError(f"task {env_id!r} (short name {short!r}) is already registered")
+    _TASKS[env_id] = task
+    _SHORT[short] = env_id
+
+
+def task_info(env_id: str) -> TaskInfo:
+    """The :class:`TaskInfo` of a registered id or short name."""
+    return _TASKS[canonical_env_id(env_id)]()
+
+
+register_task("rmp_envs/2d1level-v0", lambda: _point2d(1, "rmp_envs/2d1level-v0"))
+register_task("rmp_envs/2d2level-v0", lambda: _point2d(2, "rmp_envs/2d2level-v0"))
+register_task("rmp_envs/FrankaObstacle-v0", lambda: _franka("rmp_envs/FrankaObstacle-v0"))
 ENV_IDS = tuple(_TASKS)
-_SHORT = {e.split("/")[1].rsplit("-v", 1)[0]: e for e in ENV_IDS}
 
 
 def canonical_env_id(env_id: str) -> str:
     """``"2d2level"`` / ``"rmp_envs/2d2level"`` / ``"rmp_envs/2d2level-v0"`` -> the full id."""
     if env_id in _TASKS:
         return env_id
-    short = env_id.split("/")[-1].rsplit("-v", 1)[0]
+    short = short_name(env_id)
     if short in _SHORT:
         return _SHORT[short]
-    raise ValueError(f"unknown env id {env_id!r}; valid ids: {list(ENV_IDS)}")
+    raise ValueError(f"unknown env id {env_id!r}; valid ids: {list(_TASKS)}")
 
 
 def make_policy(name: str, env_id: str, *, seed: int = 0, **kwargs) -> BasePolicy:

@@ -18,13 +18,24 @@ __all__ = ["ENV_IDS", "__version__"]
 _POINT2D_STEPS = 4000  # = rmp_envs.point2d.MAX_EPISODE_STEPS (40 s at 100 Hz); literal keeps the import lazy (a test checks)
 _FRANKA_STEPS = 500  # 10 s at 50 Hz
 
+_POINT2D_ROLLOUT = "rmp_envs.rollout2d:batched_backend"
+_FRANKA_ROLLOUT = "rmp_envs.franka.rollout:batched_backend"
+
+# The one registration of each task in this layer: gymnasium id -> (entry point, horizon, batched
+# rollout backend of rmp_envs.rollout; None: the generic gym.make lockstep backend).
 _SPECS = {
-    "rmp_envs/2d1level-v0": ("rmp_envs.point2d:Point2D1LevelEnv", _POINT2D_STEPS),
-    "rmp_envs/2d2level-v0": ("rmp_envs.point2d:Point2D2LevelEnv", _POINT2D_STEPS),
-    "rmp_envs/FrankaObstacle-v0": ("rmp_envs.franka.env:FrankaObstacleEnv", _FRANKA_STEPS),
+    "rmp_envs/2d1level-v0": ("rmp_envs.point2d:Point2D1LevelEnv", _POINT2D_STEPS, _POINT2D_ROLLOUT),
+    "rmp_envs/2d2level-v0": ("rmp_envs.point2d:Point2D2LevelEnv", _POINT2D_STEPS, _POINT2D_ROLLOUT),
+    "rmp_envs/FrankaObstacle-v0": (
+        "rmp_envs.franka.env:FrankaObstacleEnv",
+        _FRANKA_STEPS,
+        _FRANKA_ROLLOUT,
+    ),
 }
 ENV_IDS = tuple(_SPECS)
+ROLLOUT_BACKENDS = {k: v[2] for k, v in _SPECS.items()}
+"""Env id -> ``"module:function"`` batched backend of :func:`rmp_envs.rollout.rollout`."""
 
-for _id, (_entry, _steps) in _SPECS.items():
+for _id, (_entry, _steps, _) in _SPECS.items():
     if _id not in gym.registry:
         gym.register(id=_id, entry_point=_entry, max_episode_steps=_steps)

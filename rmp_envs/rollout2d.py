@@ -173,3 +173,38 @@ def rollout_point2d(
         out_of_bounds=oob,
         clipped=clipped,
     )
+
+
+def batched_backend(policy, episodes, *, max_steps, action_bounds, record_V, env_kwargs, env_id):
+    """Backend of :func:`rmp_envs.rollout.rollout` for the 2-D envs (float64, one numpy batch)."""
+    from rmp_envs.rollout import Rollout
+
+    r = rollout_point2d(
+        policy,
+        episodes["goal"],
+        episodes["obstacles"],
+        episodes["q0"],
+        episodes["qd0"],
+        max_steps=max_steps,
+        record_V=record_V,
+        out_of_bounds_action=action_bounds,
+    )
+    return Rollout(
+        q=r.q,
+        qd=r.qd,
+        action=r.action,
+        raw_action=r.raw_action,
+        V=r.V,
+        length=r.length,
+        success=r.success,
+        collision=r.collision | r.out_of_bounds,
+        clipped=r.clipped,
+        returns=(
+            P.goal_distance(episodes["q0"], episodes["goal"])
+            - P.goal_distance(r.q[np.arange(len(r.length)), r.length], episodes["goal"])
+            - P.COLLISION_PENALTY * r.collision
+            + P.SUCCESS_BONUS * r.success
+        ),
+        dt=P.DT,
+        extras={"out_of_bounds": r.out_of_bounds, "hit_obstacle": r.collision},
+    )

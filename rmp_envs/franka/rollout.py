@@ -119,6 +119,7 @@ def rollout(
     collision = np.zeros(n, dtype=bool)
     clipped = np.zeros(n, dtype=bool)
     ratio = np.zeros(n)
+    returns = np.zeros(n)
     ttg = np.full(n, np.inf)
     alive = np.ones(n, dtype=bool)
 
@@ -155,8 +156,9 @@ def rollout(
             n_clipped[idx] += out_of
             a = np.clip(a, -limits, limits)
         for row, i in enumerate(idx):
-            o, _, terminated, _, info = envs[i].step(a[row])
+            o, reward, terminated, _, info = envs[i].step(a[row])
             obs[i] = o
+            returns[i] += float(reward)
             act[i, t] = a[row]
             length[i] = t + 1
             success[i] |= info["is_success"]
@@ -197,6 +199,7 @@ def rollout(
         "time_to_goal": ttg,
         "torque_clipped_any": clipped,
         "max_torque_ratio": ratio,
+        "returns": returns,
         "goal": np.stack([np.asarray(t["goal"], dtype=np.float64) for t in tasks]),
         "obstacles": np.stack(
             [np.asarray(t["obstacles"], dtype=np.float64).reshape(-1, 4) for t in tasks]
@@ -206,3 +209,51 @@ def rollout(
     if has_v:
         res["V"] = V[:, : T_out + 1]
     return res
+
+
+def batched_backend(policy, episodes, *, max_steps, action_bounds, record_V, env_kwargs, env_id):
+    """Backend of :func:`rmp_envs.rollout.rollout` for FrankaObstacle (MuJoCo envs in lockstep)."""
+    from rmp_envs.rollout import Rollout, episode_options
+
+    kw = dict(env_kwargs)
+    n_obstacles = kw.pop("n_obstacles", np.shape(episodes["obstacles"])[1])
+    tasks = [episode_options(episodes, i) for i in range(len(episodes["q0"]))]
+    if not record_V:
+        policy = _NoEvaluate(policy)
+    r = rollout(
+        policy,
+        tasks,
+        n_obstacles=n_obstacles,
+        max_steps=max_steps,
+        env_kwargs=kw,
+        action_bounds=action_bounds,
+    )
+    extras = {
+        k: r[k]
+        for k in ("ee", "goal_distance", "min_clearance", "time_to_goal", "max_torque_ratio")
+    }
+    extras["torque_clipped_any"] = r["torque_clipped_any"]
+    return Rollout(
+        q=r["q"],
+        qd=r["qd"],
+        action=r["action"],
+        raw_action=r["raw_action"],
+        V=r.get("V"),
+        length=r["length"],
+        success=r["success"],
+        collision=r["collision"],
+        clipped=r["clipped"],
+        returns=r["returns"],
+        dt=float(r["dt"]),
+        extras=extras,
+    )
+
+
+class _NoEvaluate:
+    """Hides ``evaluate`` (no ``V`` recorded): the policy is called as a plain module."""
+
+    def __init__(self, policy):
+        self._policy = policy
+
+    def __call__(self, obs):
+        return self._policy(obs)

@@ -1,0 +1,175 @@
+"""One cell of the pipeline: (env, method, train seed) -> checkpoint(s), curve, rows, rollouts.
+
+A cell's resolved configuration (:class:`CellConfig`: suite sizes, training hyper-parameters,
+dataset checksums) is hashed; the cell's directory ``OUT/cells/<env>__<method>__s<seed>__<hash8>/``
+holds ``config.json``, the checkpoint(s), the learning curve, ``row*.json`` (leaderboard rows) and
+``rollouts.npz``. Every file is written atomically (:mod:`benchmarks.io`, checkpoints included) and
+``row.json`` is written last: it marks the cell finished.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from benchmarks.datasets import load_dataset
+from benchmarks.evaluate import evaluate_policy
+from benchmarks.io import atomic_savez, atomic_write_json, config_hash
+from benchmarks.methods import build_policy, get_method, load_checkpoint, save_checkpoint
+from benchmarks.tasks import get_protocol
+from benchmarks.train import TrainConfig, save_curve, train_policy
+
+__all__ = ["CellConfig", "cell_dir", "make_cell", "run_cell"]
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """The resolved configuration of one cell (hashed into its directory name)."""
+
+    env_id: str
+    method: str
+    seed: int
+    suite: str
+    train: TrainConfig | None
+    stages: tuple[int, ...] = ()
+    checkpoint_rule: str = "last iteration"
+    dataset_sha256: dict = field(default_factory=dict)
+    eval_max_steps: int = 0
+
+    @property
+    def short(self) -> str:
+        from policies.registry import short_name
+
+        return short_name(self.env_id)
+
+
+def make_cell(env: str, method: str, seed: int, suite: str, shas: dict) -> CellConfig:
+    """The cell of (env, method, seed) under the task's protocol for ``suite``."""
+    protocol = get_protocol(env)
+    spec = get_method(method)
+    tp = protocol.train_for(suite)
+    horizon = protocol.eval.horizon.get(suite, 0)
+    if not spec.trainable:
+        return CellConfig(
+            protocol.env_id,
+            method,
+            seed,
+            suite,
+            None,
+            (),
+            "fixed expert (no training)",
+            shas,
+            horizon,
+        )
+    stages = tp.snapshots_for(method)
+    train = TrainConfig(
+        method,
+        protocol.env_id,
+        seed,
+        tp.iterations,
+        batch_size=tp.batch_size,
+        optimizer=tp.optimizer,
+        lr=spec.lr if spec.lr is not None else tp.default_lr,
+        snapshots=stages,
+        eval_every=tp.eval_every,
+    )
+    rule = tp.checkpoint_rule(method)
+    return CellConfig(protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon)
+
+
+def cell_dir(out: Path, cell: CellConfig) -> Path:
+    safe = cell.method.replace(":", "-").replace("/", "-")
+    return Path(out) / "cells" / f"{cell.short}__{safe}__s{cell.seed}__{config_hash(cell)[:8]}"
+
+
+def _row_base(cell: CellConfig, policy, data_dir: Path) -> dict:
+    from benchmarks.provenance import provenance
+
+    prov = provenance(cell.dataset_sha256.get("train"))
+    row = {
+        "env": cell.short,
+        "env_kwargs": "",
+        "method": cell.method,
+        "seed": cell.seed,
+        "n_params": policy.n_params,
+        "checkpoint_rule": cell.checkpoint_rule,
+        "eval_seeds": "test split (seed 2000)",
+        "dataset": f"{data_dir}/{cell.short}",
+        "config_hash": config_hash(cell),
+        "train_iterations": cell.train.iterations if cell.train else 0,
+        "dataset_sha256": f"train:{cell.dataset_sha256.get('train')} test:{cell.dataset_sha256.get('test')}",
+    }
+    row.update({k: v for k, v in prov.items() if k != "dataset_sha256"})
+    return row
+
+
+def _train(cell: CellConfig, d: Path, data_dir: Path, test) -> None:
+    train = load_dataset(cell.env_id, "train", data_dir)
+    policy = build_policy(cell.method, cell.env_id, seed=cell.seed)
+    res = train_policy(cell.train, policy, train, test)
+    for it, sd in res.snapshots.items():
+        save_checkpoint(d / f"snapshot_{it}.pt", policy, cell.method, cell.seed, state_dict=sd)
+    save_curve(d / "curve.csv", res.curve)
+    atomic_write_json(d / "train.json", {"train_seconds": res.seconds})
+    save_checkpoint(d / "policy.pt", policy, cell.method, cell.seed)
+
+
+def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> str:
+    """Train and/or evaluate one cell; returns its directory. Skips finished work."""
+    torch.set_num_threads(1)
+    out_p, data_p = Path(out), Path(data_dir)
+    protocol = get_protocol(cell.env_id)
+    d = cell_dir(out_p, cell)
+    d.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(d / "config.json", asdict(cell))
+    ckpt = d / "policy.pt"
+    test = load_dataset(cell.env_id, "test", data_p)
+    if cell.train is not None and not ckpt.exists() and stage in ("all", "train"):
+        _train(cell, d, data_p, test)
+    if stage == "train" or (d / "row.json").exists():
+        return str(d)
+    if cell.train is not None and not ckpt.exists():
+        raise FileNotFoundError(f"{d}: no checkpoint; run `rmp-bench train` first")
+    train_seconds = 0.0
+    if (d / "train.json").exists():
+        train_seconds = json.loads((d / "train.json").read_text())["train_seconds"]
+    expert = build_policy("expert", cell.env_id).double()
+    policy = expert if cell.train is None else load_checkpoint(ckpt)
+    base = _row_base(cell, policy, data_p)
+    ep = test.episodes()
+    arrays: dict[str, np.ndarray] = {"goal": ep["goal"], "obstacles": ep["obstacles"]}
+    rows = []
+    kw = {"max_steps": cell.eval_max_steps}
+    tp = protocol.train_for(cell.suite)
+    if cell.train is not None and tp.snapshot_rows and cell.stages:
+        expert_roll = None
+        for it in cell.stages:
+            snap = load_checkpoint(d / f"snapshot_{it}.pt")
+            r, a, expert_roll = evaluate_policy(
+                snap, expert, test, protocol.eval, expert_rollout=expert_roll, **kw
+            )
+            rows.append({**base, **r, "snapshot": it, "train_seconds": train_seconds})
+            arrays.update({f"stage_{it}_{k}": v for k, v in a.items()})
+            if it == cell.stages[-1]:
+                arrays.update(a)
+    else:
+        r, a, _ = evaluate_policy(policy, expert, test, protocol.eval, **kw)
+        arrays.update(a)
+        snapshot = cell.train.iterations if cell.train else ""
+        rows.append({**base, **r, "snapshot": snapshot, "train_seconds": train_seconds})
+        if cell.stages and "V" in a:
+            last = cell.stages[-1]  # the last stage is the final policy
+            arrays[f"stage_{last}_V"], arrays[f"stage_{last}_length"] = a["V"], a["length"]
+            for it in cell.stages[:-1]:
+                snap = load_checkpoint(d / f"snapshot_{it}.pt")
+                _, a, _ = evaluate_policy(snap, expert, test, protocol.eval, **kw)
+                arrays[f"stage_{it}_V"], arrays[f"stage_{it}_length"] = a["V"], a["length"]
+    atomic_savez(d / "rollouts.npz", **arrays)
+    for r in rows[:-1]:
+        atomic_write_json(d / f"row_s{r['snapshot']}.json", r)
+    atomic_write_json(d / "row.json", rows[-1])  # last: marks the cell finished
+    return str(d)

@@ -1,0 +1,134 @@
+"""Dataset generators of the built-in tasks (named by their :class:`~benchmarks.tasks.DataProtocol`).
+
+A generator takes a :class:`~benchmarks.datasets.DatasetSpec` and returns the dataset's arrays:
+samples ``q, qd, goal, obstacles, action, episode, env, step, time`` (plus the env's extra
+observation keys) and per-episode ``episode_*`` arrays (``q0, qd0, goal, obstacles, env, length``)
+from which the test episodes are replayed. Every rollout goes through :func:`rmp_envs.rollout.rollout`.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from benchmarks.datasets import DatasetSpec
+
+__all__ = ["franka_tasks", "generate_franka", "generate_point2d"]
+
+
+def _samples(r, episodes: dict[str, np.ndarray], steps_of, extra: dict[str, str]) -> dict:
+    """Stack the samples ``steps_of(i, length)`` of every episode of a rollout."""
+    keys = ("q", "qd", *extra, "goal", "obstacles", "action", "episode", "env", "step", "time")
+    rows: dict[str, list] = {k: [] for k in keys}
+    for i in range(len(r.length)):
+        steps = steps_of(i, int(r.length[i]))
+        n = len(steps)
+        rows["q"].append(r.q[i, steps])
+        rows["qd"].append(r.qd[i, steps])
+        rows["action"].append(r.action[i, steps])
+        for k, src in extra.items():
+            v = r.extras[src][i, steps]
+            rows[k].append(v if v.ndim > 1 else v[:, None])
+        rows["goal"].append(np.repeat(np.asarray(episodes["goal"][i], np.float64)[None], n, 0))
+        rows["obstacles"].append(
+            np.repeat(np.asarray(episodes["obstacles"][i], np.float64)[None], n, 0)
+        )
+        rows["episode"].append(np.full(n, i, np.int64))
+        rows["env"].append(np.full(n, episodes["env"][i], np.int64))
+        rows["step"].append(steps)
+        rows["time"].append(steps * r.dt)
+    out = {k: np.concatenate(v) for k, v in rows.items()}
+    out.update({f"episode_{k}": v for k, v in episodes.items()})
+    out["episode_length"] = np.asarray(r.length, np.int64)
+    return out
+
+
+def generate_point2d(spec: DatasetSpec) -> dict[str, np.ndarray]:
+    """2-D: ``n_envs`` random scenes x ``n_traj`` unique starts, ``n_samples`` equidistant samples."""
+    from benchmarks.methods import build_policy
+    from policies.registry import task_info
+    from rmp_envs import point2d as P
+    from rmp_envs.rollout import rollout
+
+    k = task_info(spec.env_id).obs_dims["obstacles"][0]
+    rng = np.random.default_rng(spec.seed)
+    ep: dict[str, list] = {"goal": [], "obstacles": [], "q0": [], "qd0": [], "env": []}
+    for e in range(spec.n_envs):
+        scene = P.sample_scene(rng, k)
+        starts: list[np.ndarray] = []
+        while len(starts) < spec.n_traj:  # unique initial states (positions differ)
+            q, qd = P.sample_initial_state(rng, scene)
+            if all(np.any(q != s) for s in starts):
+                starts.append(q)
+                for key, v in (("goal", scene["goal"]), ("obstacles", scene["obstacles"])):
+                    ep[key].append(v)
+                ep["q0"].append(q)
+                ep["qd0"].append(qd)
+                ep["env"].append(e)
+    episodes = {k_: np.array(v) for k_, v in ep.items()}
+    episodes["env"] = episodes["env"].astype(np.int64)
+    expert = build_policy("expert", spec.env_id)
+    r = rollout(expert, spec.env_id, episodes, max_steps=spec.max_steps, action_bounds="raise")
+    if not r.success.all():
+        bad = np.flatnonzero(~r.success)
+        raise RuntimeError(f"expert failed on {len(bad)} trajectories of {spec}: {bad[:10]}")
+
+    def steps_of(i: int, L: int) -> np.ndarray:
+        return np.unique(np.round(np.linspace(0, L - 1, spec.n_samples)).astype(np.int64))
+
+    return _samples(r, episodes, steps_of, {})
+
+
+def franka_tasks(seed: int, n: int, env_kwargs: dict[str, Any] | None = None, layout="test"):
+    """``n`` FrankaObstacle episodes (``q0, qd0, goal, obstacles, env``) deterministic in ``seed``."""
+    from rmp_envs.franka.rollout import tasks_for_protocol
+
+    n_obstacles = int((env_kwargs or {}).get("n_obstacles", 1))
+    tasks = tasks_for_protocol(seed, n, layout, n_obstacles=n_obstacles)
+    return {
+        "q0": np.array([t["q"] for t in tasks], np.float64),
+        "qd0": np.array([t["qd"] for t in tasks], np.float64),
+        "goal": np.array([t["goal"] for t in tasks], np.float64),
+        "obstacles": np.array([t["obstacles"] for t in tasks], np.float64),
+        "env": np.zeros(len(tasks), np.int64),
+    }
+
+
+def generate_franka(spec: DatasetSpec) -> dict[str, np.ndarray]:
+    """FrankaObstacle: ``n_traj`` tasks of the split's layout, a sample every ``sample_period`` s.
+
+    Tasks on which the expert's raw acceleration leaves the env's bounds (a few per cent, see
+    ``policies.franka.EXPERT_LEAVES``) are rejected and replaced by the next tasks of the same
+    deterministic stream, so every recorded action is one the env accepts unclipped.
+    """
+    from benchmarks.methods import build_policy
+    from rmp_envs.rollout import rollout
+
+    expert = build_policy("expert", spec.env_id)
+    n_draw = spec.n_traj + max(4, spec.n_traj // 5)
+    while True:
+        drawn = franka_tasks(spec.seed, n_draw, layout=spec.layout)
+        probe = rollout(expert, spec.env_id, drawn, max_steps=spec.max_steps, action_bounds="clip")
+        keep = np.flatnonzero(probe.clipped == 0)
+        if len(keep) >= spec.n_traj:
+            break
+        n_draw *= 2
+    keep = keep[: spec.n_traj]
+    rejected = np.setdiff1d(np.arange(keep[-1] + 1), keep)
+    episodes = {k: v[keep] for k, v in drawn.items()}
+    r = probe.take(keep)
+    every = round(spec.sample_period / r.dt)
+    out = _samples(
+        r,
+        episodes,
+        lambda i, L: np.arange(0, L, every),
+        {"ee": "ee", "goal_distance": "goal_distance", "obstacle_distance": "min_clearance"},
+    )
+    out.update(
+        episode_success=np.asarray(r.success, bool),
+        episode_task_index=keep.astype(np.int64),
+        rejected_task_index=rejected.astype(np.int64),
+    )
+    return out

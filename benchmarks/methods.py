@@ -1,0 +1,277 @@
+"""The method registry of the benchmark: every method is ONE registered factory.
+
+A method is a factory ``factory(env_id, seed=seed) -> torch.nn.Module``. The module maps a dict of
+batched observation tensors (the env's observation keys, batch first, float32) to ``(B, action_dim)``
+accelerations. The harness wraps it for ``predict`` (:class:`ModulePolicy`), trains it by behaviour
+cloning with the task's protocol (:mod:`benchmarks.tasks`), evaluates it with the same metrics and
+writes its rows (``method`` = the registered name).
+
+Outside code extends the registry in two ways::
+
+    from benchmarks import register_method
+    register_method("my-mlp", make_my_mlp)            # then: rmp-bench run --method my-mlp
+
+    rmp-bench run --suite quick --env 2d1level --method my_pkg.my_mod:make_my_mlp
+
+A ``module.path:function`` name is imported on first use and registered under that exact string.
+A module may define ``fit_normalizer(observations, actions)`` (numpy dicts of the training set): it
+is called once before training (the MLP baselines standardise their inputs and outputs this way).
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from benchmarks.io import atomic_write
+from policies.base import BasePolicy
+
+__all__ = [
+    "MethodError",
+    "MethodSpec",
+    "ModulePolicy",
+    "build_policy",
+    "get_method",
+    "load_checkpoint",
+    "method_names",
+    "register_method",
+    "save_checkpoint",
+]
+
+CHECKPOINT_FORMAT = 1
+
+
+class MethodError(ValueError):
+    """An unknown, unimportable or misbehaving method."""
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A registered method.
+
+    Attributes:
+        name: The leaderboard name (``method`` column).
+        factory: ``factory(env_id, seed=seed) -> torch.nn.Module``.
+        trainable: ``False`` for a fixed policy (the expert): evaluated, never trained.
+        lr: Initial learning rate; ``None``: the task protocol's default for new methods.
+        description: One line for ``rmp-bench`` help and the README.
+    """
+
+    name: str
+    factory: Callable[..., nn.Module]
+    trainable: bool = True
+    lr: float | None = None
+    description: str = ""
+
+
+_METHODS: dict[str, MethodSpec] = {}
+
+
+def register_method(
+    name: str,
+    factory: Callable[..., nn.Module],
+    *,
+    trainable: bool = True,
+    lr: float | None = None,
+    description: str = "",
+    overwrite: bool = False,
+) -> MethodSpec:
+    """Register a method under ``name`` (see the module docstring for the factory contract).
+
+    Raises:
+        MethodError: ``name`` is empty or already registered (pass ``overwrite=True`` to replace
+            it), ``factory`` is not callable or ``lr`` is not positive.
+    """
+    if not isinstance(name, str) or not name.strip() or "," in name:
+        raise MethodError(f"method name must be a non-empty string without ',', got {name!r}")
+    if not callable(factory):
+        raise MethodError(
+            f"method {name!r}: factory must be callable, got {type(factory).__name__}"
+        )
+    if lr is not None and not lr > 0:
+        raise MethodError(f"method {name!r}: lr must be > 0, got {lr!r}")
+    if name in _METHODS and not overwrite and _METHODS[name].factory is not factory:
+        raise MethodError(
+            f"method {name!r} is already registered; pick another name or pass overwrite=True"
+        )
+    spec = MethodSpec(name, factory, trainable, lr, description)
+    _METHODS[name] = spec
+    return spec
+
+
+def _import_factory(ref: str) -> Callable[..., nn.Module]:
+    module_name, _, attr = ref.partition(":")
+    if not module_name or not attr:
+        raise MethodError(f"method {ref!r}: expected 'module.path:function'")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise MethodError(
+            f"method {ref!r}: cannot import module {module_name!r} ({err}); put it on PYTHONPATH "
+            "or install its package"
+        ) from err
+    factory = module
+    for part in attr.split("."):
+        if not hasattr(factory, part):
+            raise MethodError(f"method {ref!r}: module {module_name!r} has no attribute {attr!r}")
+        factory = getattr(factory, part)
+    return factory
+
+
+def get_method(name: str) -> MethodSpec:
+    """The registered method ``name``; a ``module.path:function`` is imported and registered.
+
+    Raises:
+        MethodError: unknown name (the message lists the registered ones) or an import failure.
+    """
+    spec = _METHODS.get(name)
+    if spec is not None:
+        return spec
+    if ":" in name:
+        return register_method(name, _import_factory(name), description=f"outside method {name}")
+    raise MethodError(
+        f"unknown method {name!r}; registered methods: {method_names()}; outside code: "
+        "register_method(...) or --method module.path:function"
+    )
+
+
+def method_names() -> list[str]:
+    """Names of the registered methods (built-ins first, in registration order)."""
+    return list(_METHODS)
+
+
+class ModulePolicy(BasePolicy):
+    """Wraps a plain ``nn.Module`` of an outside method as a :class:`BasePolicy` (``predict``).
+
+    Args:
+        module: Maps ``dict[str, Tensor (B, ...)]`` to ``(B, action_dim)``.
+        name: The method name.
+        env_id: The env id.
+        obs_keys: Observation keys handed to the module.
+        action_dim: Checked on every call.
+        seed: Recorded in the config.
+    """
+
+    def __init__(
+        self,
+        module: nn.Module,
+        name: str,
+        env_id: str,
+        obs_keys: tuple[str, ...],
+        action_dim: int,
+        seed: int,
+    ):
+        super().__init__(name, env_id, obs_keys, {"seed": seed})
+        self.module = module
+        self.action_dim = action_dim
+
+    def act(self, obs: dict[str, Tensor]) -> Tensor:
+        a = self.module({k: obs[k] for k in self.obs_keys})
+        b = obs[self.obs_keys[0]].shape[0]
+        if not isinstance(a, Tensor) or tuple(a.shape) != (b, self.action_dim):
+            got = tuple(a.shape) if isinstance(a, Tensor) else type(a).__name__
+            raise MethodError(
+                f"method {self.name!r} on {self.env_id}: the module returned {got}, expected a "
+                f"tensor of shape (B, action_dim) = ({b}, {self.action_dim})"
+            )
+        return a
+
+    def fit_normalizer(self, observations, actions) -> None:
+        fit = getattr(self.module, "fit_normalizer", None)
+        if fit is not None:
+            fit(observations, actions)
+
+
+def build_policy(method: str, env_id: str, seed: int = 0) -> BasePolicy:
+    """Call the method's factory and wrap the module for the harness (float32).
+
+    Raises:
+        MethodError: the factory did not return a ``torch.nn.Module``.
+    """
+    from policies.registry import task_info
+
+    spec = get_method(method)
+    module = spec.factory(env_id, seed=seed)
+    if isinstance(module, BasePolicy):
+        return module
+    if not isinstance(module, nn.Module):
+        raise MethodError(
+            f"method {method!r}: factory({env_id!r}, seed={seed}) returned "
+            f"{type(module).__name__}, expected a torch.nn.Module"
+        )
+    task = task_info(env_id)
+    return ModulePolicy(module, method, env_id, tuple(task.obs_dims), task.action_dim, seed).to(
+        torch.float32
+    )
+
+
+def save_checkpoint(
+    path: str | os.PathLike, policy: BasePolicy, method: str, seed: int, state_dict=None
+) -> Path:
+    """Write a policy checkpoint atomically (tensors and plain types only: loads without pickle).
+
+    The payload has the :meth:`policies.base.BasePolicy.save` keys (``format, name, env_id, config,
+    state_dict``) plus ``method`` and ``seed``, so built-in checkpoints also load with
+    ``BasePolicy.load``.
+    """
+    sd = policy.state_dict() if state_dict is None else state_dict
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "name": policy.name,
+        "env_id": policy.env_id,
+        "config": dict(policy.config),
+        "method": method,
+        "seed": int(seed),
+        "state_dict": {k: v.detach().cpu() for k, v in sd.items()},
+    }
+    return atomic_write(path, lambda tmp: torch.save(payload, tmp))
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """The validated payload of :func:`save_checkpoint` (``torch.load(weights_only=True)``)."""
+    try:
+        payload = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise MethodError(f"{path}: not a readable checkpoint ({err})") from err
+    keys = ("format", "method", "env_id", "seed", "state_dict")
+    if not isinstance(payload, dict) or any(k not in payload for k in keys):
+        raise MethodError(f"{path}: not a checkpoint written by save_checkpoint (needs {keys})")
+    if payload["format"] != CHECKPOINT_FORMAT:
+        raise MethodError(f"{path}: checkpoint format {payload['format']!r}, expected 1")
+    return payload
+
+
+def load_checkpoint(path: str | os.PathLike) -> BasePolicy:
+    """Rebuild the policy of a checkpoint (or snapshot) through its method's factory."""
+    payload = read_checkpoint(path)
+    policy = build_policy(payload["method"], payload["env_id"], seed=payload["seed"])
+    policy.load_state_dict(payload["state_dict"])
+    return policy
+
+
+def _builtin(name: str) -> Callable[..., nn.Module]:
+    def factory(env_id: str, seed: int = 0) -> nn.Module:
+        from policies import make_policy
+
+        return make_policy(name, env_id, seed=seed)
+
+    factory.__qualname__ = f"builtin[{name}]"
+    return factory
+
+
+# Built-in methods: registered exactly as outside code would. Learning rates from
+# `python -m benchmarks.sweep_lr` on the 2d2level paper data (RMSprop, 5,000 iterations, seed 0),
+# final test batch loss: rmpfusion 1e-3: 9.9e-4, 3e-3: 7.4e-4, 1e-2: 1.9e-3; mlp 3e-4: 1.61,
+# 1e-3: 1.59, 3e-3: 1.55, 1e-2: 1.55; mlp-large 3e-4: 1.58, 1e-3: 1.61, 3e-3: 1.65. The MLPs
+# (standardised inputs and outputs) are insensitive over 3e-4..1e-2, so they keep 1e-3.
+register_method("expert", _builtin("expert"), trainable=False, description="the task's expert")
+register_method("rmpfusion", _builtin("rmpfusion"), lr=3e-3, description="learnable RMP-tree*")
+register_method("mlp", _builtin("mlp"), lr=1e-3, description="MLP, as many params as rmpfusion")
+register_method("mlp-large", _builtin("mlp-large"), lr=1e-3, description="MLP, 5.8x the params")

@@ -1,0 +1,285 @@
+"""The task registry of the benchmark layer: one :class:`TaskProtocol` per env id.
+
+A protocol says everything the benchmark does with a task: dataset sizes and sampling
+(:class:`DataProtocol`), the training protocol per suite (:class:`TrainProtocol`: optimizer,
+iterations, snapshots, learning rate per method), the evaluation protocol (:class:`EvalProtocol`:
+horizon, control period, online-loss period, which metrics apply), the fine-tuning budget, the
+multi-obstacle generalisation variants and plot hints. Every other module reads it; nothing
+branches on env-id strings. The env itself is registered in :mod:`rmp_envs` (gymnasium) and its
+trees in :mod:`policies.registry` (``register_task``); outside code adds a task with one call per
+layer (``gym.register``, ``policies.registry.register_task``, :func:`register_protocol`).
+
+The built-in protocols are the paper's (DESIGN.md section 6); ``quick`` shrinks every size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = [
+    "SIZES",
+    "SPLITS",
+    "DataProtocol",
+    "EvalProtocol",
+    "GeneralizeProtocol",
+    "TaskProtocol",
+    "TrainProtocol",
+    "get_protocol",
+    "protocol_ids",
+    "register_protocol",
+]
+
+SIZES = ("paper", "quick")
+SPLITS = ("train", "test")
+
+
+@dataclass(frozen=True)
+class DataProtocol:
+    """Dataset sizes and sampling.
+
+    Attributes:
+        generator: ``"module:function"`` of ``generate(spec) -> dict[str, ndarray]``
+            (:mod:`benchmarks.generate`).
+        sizes: ``size -> split -> (n_envs, n_traj)`` (environments x trajectories).
+        n_samples: Equidistant samples per trajectory (0: every ``sample_period`` s instead).
+        sample_period: Seconds between samples (0 with ``n_samples``).
+        seeds: Generator seed per split.
+        layouts: Obstacle layout per split (FrankaObstacle), ``{}`` for none.
+        max_steps: Demonstration horizon per size (0: the env's registered horizon).
+    """
+
+    generator: str
+    sizes: Mapping[str, Mapping[str, tuple[int, int]]]
+    n_samples: int = 0
+    sample_period: float = 0.0
+    seeds: Mapping[str, int] = field(default_factory=lambda: {"train": 1000, "test": 2000})
+    layouts: Mapping[str, str] = field(default_factory=dict)
+    max_steps: Mapping[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TrainProtocol:
+    """Behaviour cloning of one suite.
+
+    Attributes:
+        optimizer: ``"rmsprop"`` or ``"adam"``.
+        iterations: Minibatch iterations.
+        snapshots: Iterations whose weights are kept (training stages).
+        snapshot_methods: Methods that keep snapshots (``None``: every method).
+        snapshot_rows: One leaderboard row per snapshot (FrankaObstacle's learner-0/300/1200) instead
+            of one row of the final policy plus the stages' Lyapunov arrays.
+        eval_every: Iterations between learning-curve points.
+        batch_size: Minibatch size.
+        default_lr: Learning rate of a method that registers none.
+    """
+
+    optimizer: str
+    iterations: int
+    snapshots: tuple[int, ...] = ()
+    snapshot_methods: tuple[str, ...] | None = None
+    snapshot_rows: bool = False
+    eval_every: int = 500
+    batch_size: int = 200
+    default_lr: float = 1e-3
+
+    def snapshots_for(self, method: str) -> tuple[int, ...]:
+        if self.snapshot_methods is None or method in self.snapshot_methods:
+            return self.snapshots
+        return ()
+
+    def checkpoint_rule(self, method: str) -> str:
+        snaps = self.snapshots_for(method)
+        if self.snapshot_rows and snaps:
+            return (
+                f"snapshots {list(snaps)} (learner-{'/'.join(map(str, snaps))}); "
+                "the last is the converged one"
+            )
+        return f"last iteration ({self.iterations})"
+
+
+@dataclass(frozen=True)
+class EvalProtocol:
+    """Evaluation on the test split.
+
+    Attributes:
+        horizon: Rollout steps per suite (0: the env's registered horizon).
+        online_period_s: Seconds between the online-loss checkpoints along a rollout.
+        path_metrics: Time to goal, path lengths and final goal distance as ratios to the expert.
+        timeout_s: Time counted for a trajectory that never reaches the goal (path metrics).
+    """
+
+    horizon: Mapping[str, int] = field(default_factory=lambda: {"paper": 0, "quick": 0})
+    online_period_s: float = 1.0
+    path_metrics: bool = False
+    timeout_s: float = 10.0
+
+
+@dataclass(frozen=True)
+class GeneralizeProtocol:
+    """Evaluation of the trained policies on variants of the env without retraining.
+
+    Attributes:
+        variants: ``env_kwargs`` of each variant (e.g. ``{"n_obstacles": 2}``).
+        tasks: ``"module:function"`` of ``tasks(seed, n, env_kwargs) -> episodes``.
+        n_tasks: Tasks per variant per suite.
+        horizon: Steps per suite.
+        seed: Base seed (``seed + n_obstacles``).
+    """
+
+    variants: tuple[Mapping[str, Any], ...]
+    tasks: str
+    n_tasks: Mapping[str, int] = field(default_factory=lambda: {"paper": 20, "quick": 3})
+    horizon: Mapping[str, int] = field(default_factory=lambda: {"paper": 500, "quick": 150})
+    seed: int = 3000
+
+
+@dataclass(frozen=True)
+class TaskProtocol:
+    """The benchmark protocol of one task.
+
+    Attributes:
+        env_id: Gymnasium id (registered in :mod:`rmp_envs` or by outside code).
+        data: Datasets.
+        train: Suite -> training protocol.
+        eval: Evaluation protocol.
+        finetune_timesteps: PPO budget (env steps) of ``rmp-bench finetune``.
+        generalize: Variants evaluated without retraining (``None``: none).
+        plot_view: ``"plane"`` (2-D positions) or ``"top"`` (end-effector x-y, ``ee`` arrays).
+        env_kwargs: Arguments of ``gym.make`` (a variant of a registered env).
+    """
+
+    env_id: str
+    data: DataProtocol
+    train: Mapping[str, TrainProtocol]
+    eval: EvalProtocol = field(default_factory=EvalProtocol)
+    finetune_timesteps: int = 60_000
+    generalize: GeneralizeProtocol | None = None
+    plot_view: str = "plane"
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def short(self) -> str:
+        from policies.registry import short_name
+
+        return short_name(self.env_id)
+
+    def train_for(self, suite: str) -> TrainProtocol:
+        return self.train[suite]
+
+    def replace(self, **changes: Any) -> TaskProtocol:
+        return dataclasses.replace(self, **changes)
+
+
+_PROTOCOLS: dict[str, TaskProtocol] = {}
+
+
+def register_protocol(protocol: TaskProtocol, *, overwrite: bool = False) -> TaskProtocol:
+    """Register the benchmark protocol of a task (keyed by its env id).
+
+    Raises:
+        ValueError: the id is already registered (``overwrite=True`` replaces it), or a suite of
+            :data:`SIZES` lacks a training protocol or dataset sizes.
+    """
+    if protocol.env_id in _PROTOCOLS and not overwrite:
+        raise ValueError(f"a protocol for {protocol.env_id!r} is already registered")
+    for size in SIZES:
+        if size not in protocol.train or size not in protocol.data.sizes:
+            raise ValueError(
+                f"protocol of {protocol.env_id!r}: suite {size!r} needs a TrainProtocol and "
+                "dataset sizes (train/test)"
+            )
+    _PROTOCOLS[protocol.env_id] = protocol
+    return protocol
+
+
+def get_protocol(env: str) -> TaskProtocol:
+    """The protocol of an env id or short name.
+
+    Raises:
+        ValueError: no protocol is registered (the message lists the registered envs).
+    """
+    from policies.registry import short_name
+
+    if env in _PROTOCOLS:
+        return _PROTOCOLS[env]
+    for p in _PROTOCOLS.values():
+        if short_name(p.env_id) == short_name(env):
+            return p
+    raise ValueError(
+        f"unknown env {env!r}; registered envs: {[short_name(e) for e in _PROTOCOLS]} "
+        "(outside code: benchmarks.tasks.register_protocol)"
+    )
+
+
+def protocol_ids() -> tuple[str, ...]:
+    """Env ids with a registered protocol (registration order)."""
+    return tuple(_PROTOCOLS)
+
+
+def _point2d_train(suite: str) -> TrainProtocol:
+    its = 20_000 if suite == "paper" else 300
+    return TrainProtocol(
+        "rmsprop",
+        its,
+        snapshots=(0, 2_000, its) if suite == "paper" else (0, its),
+        snapshot_methods=("rmpfusion",),
+        eval_every=500 if suite == "paper" else 50,
+    )
+
+
+def _point2d_protocol(env_id: str, **kw: Any) -> TaskProtocol:
+    return TaskProtocol(
+        env_id,
+        DataProtocol(
+            "benchmarks.generate:generate_point2d",
+            {
+                "paper": {"train": (20, 50), "test": (5, 10)},
+                "quick": {"train": (4, 10), "test": (2, 4)},
+            },
+            n_samples=60,
+        ),
+        {s: _point2d_train(s) for s in SIZES},
+        EvalProtocol(horizon={"paper": 0, "quick": 1500}),
+        finetune_timesteps=60_000,
+        **kw,
+    )
+
+
+register_protocol(_point2d_protocol("rmp_envs/2d1level-v0"))
+register_protocol(_point2d_protocol("rmp_envs/2d2level-v0"))
+register_protocol(
+    TaskProtocol(
+        "rmp_envs/FrankaObstacle-v0",
+        DataProtocol(
+            "benchmarks.generate:generate_franka",
+            {
+                "paper": {"train": (1, 110), "test": (1, 20)},
+                "quick": {"train": (1, 6), "test": (1, 3)},
+            },
+            sample_period=0.1,
+            layouts={"train": "train", "test": "test"},
+            max_steps={"paper": 0, "quick": 150},
+        ),
+        {
+            "paper": TrainProtocol("adam", 1500, (0, 300, 1200), snapshot_rows=True, eval_every=50),
+            "quick": TrainProtocol("adam", 30, (0, 30), snapshot_rows=True, eval_every=10),
+        },
+        EvalProtocol(horizon={"paper": 0, "quick": 150}, path_metrics=True),
+        finetune_timesteps=10_000,
+        generalize=GeneralizeProtocol(
+            ({"n_obstacles": 2}, {"n_obstacles": 3}), "benchmarks.generate:franka_tasks"
+        ),
+        plot_view="top",
+    )
+)
+
+
+def resolve(ref: str) -> Callable[..., Any]:
+    """Import a ``"module:function"`` reference."""
+    import importlib
+
+    mod, _, fn = ref.partition(":")
+    return getattr(importlib.import_module(mod), fn)

@@ -1,0 +1,253 @@
+"""The one batched rollout engine of the package: ``rollout(policy, env_id, episodes)``.
+
+Every consumer (dataset generation, evaluation, generalisation, fine-tuning evaluation, plots) rolls
+policies out through :func:`rollout`; it returns one :class:`Rollout` type with one option name
+(``action_bounds``) for every env. Per env id, a *backend* does the stepping:
+
+- a batched backend registered with :func:`register_backend` (the 2-D envs: one float64 numpy batch,
+  :func:`rmp_envs.rollout2d.rollout_point2d`; FrankaObstacle: MuJoCo envs in lockstep,
+  :func:`rmp_envs.franka.rollout.rollout`), step for step equal to ``gym.make`` (tests check it);
+- otherwise the generic backend: ``gym.make(env_id, **env_kwargs)`` envs in lockstep, the policy
+  evaluated once per step on the stacked observations. Any env whose ``reset(options=...)`` takes
+  ``q, qd, goal, obstacles`` works without registration.
+
+Episodes are a dict of per-episode arrays ``q0 (N, n), qd0 (N, n), goal (N, ...), obstacles
+(N, K, ...)`` (what :meth:`benchmarks.datasets.Dataset.episodes` returns).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["Rollout", "episode_options", "register_backend", "rollout"]
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """``N`` trajectories padded to ``T`` steps (after termination the last state is repeated).
+
+    Attributes:
+        q, qd: ``(N, T + 1, n)`` states.
+        action: ``(N, T, n)`` applied actions (0 after termination).
+        raw_action: ``(N, T, n)`` the policy's actions before bound handling.
+        V: ``(N, T + 1)`` Lyapunov values of RMP policies (``record_V``), else ``None``.
+        length: ``(N,)`` steps taken.
+        success, collision: ``(N,)`` termination reasons; ``collision`` includes leaving the
+            workspace (2-D ``out_of_bounds``).
+        clipped: ``(N,)`` steps whose raw action left the action bounds.
+        returns: ``(N,)`` the env reward summed over the episode.
+        dt: Control period (s).
+        extras: Env-specific arrays (FrankaObstacle: ``ee (N, T+1, 3)``, ``goal_distance``,
+            ``min_clearance (N, T+1)``, ``time_to_goal (N,)``; 2-D: ``out_of_bounds (N,)``).
+    """
+
+    q: np.ndarray
+    qd: np.ndarray
+    action: np.ndarray
+    raw_action: np.ndarray
+    V: np.ndarray | None
+    length: np.ndarray
+    success: np.ndarray
+    collision: np.ndarray
+    clipped: np.ndarray
+    returns: np.ndarray
+    dt: float
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def take(self, index: np.ndarray) -> Rollout:
+        """The trajectories ``index`` (an integer or boolean array over ``N``)."""
+        per = ("q", "qd", "action", "raw_action", "length", "success", "collision", "clipped")
+        kw = {f: getattr(self, f)[index] for f in (*per, "returns")}
+        return Rollout(
+            **kw,
+            V=None if self.V is None else self.V[index],
+            dt=self.dt,
+            extras={k: v[index] for k, v in self.extras.items()},
+        )
+
+
+Backend = Callable[..., Rollout]
+_BACKENDS: dict[str, Backend | str] = {}
+
+
+def register_backend(env_id: str, backend: Backend | str) -> None:
+    """Register a batched backend for ``env_id`` (a callable or a ``"module:function"`` string).
+
+    The backend is called as ``backend(policy, episodes, max_steps=, action_bounds=, record_V=,
+    env_kwargs=)`` and returns a :class:`Rollout`.
+    """
+    _BACKENDS[env_id] = backend
+
+
+def _backend(env_id: str) -> Backend:
+    from rmp_envs import ROLLOUT_BACKENDS
+
+    b = _BACKENDS.get(env_id) or ROLLOUT_BACKENDS.get(env_id) or _gym_lockstep
+    if isinstance(b, str):
+        import importlib
+
+        mod, _, fn = b.partition(":")
+        b = getattr(importlib.import_module(mod), fn)
+        _BACKENDS[env_id] = b
+    return b
+
+
+def episode_options(episodes: Mapping[str, np.ndarray], i: int) -> dict[str, np.ndarray]:
+    """``env.reset(options=...)`` replaying episode ``i``."""
+    return {
+        "q": episodes["q0"][i],
+        "qd": episodes["qd0"][i],
+        "goal": episodes["goal"][i],
+        "obstacles": episodes["obstacles"][i],
+    }
+
+
+def _check_bounds(action_bounds: str) -> None:
+    if action_bounds not in ("raise", "clip"):
+        raise ValueError(f"action_bounds must be 'raise' or 'clip', got {action_bounds!r}")
+
+
+def rollout(
+    policy: Any,
+    env_id: str,
+    episodes: Mapping[str, np.ndarray],
+    *,
+    max_steps: int = 0,
+    action_bounds: str = "raise",
+    record_V: bool = True,
+    env_kwargs: Mapping[str, Any] | None = None,
+    backend: str | None = None,
+) -> Rollout:
+    """Roll ``policy`` out from every episode's task and initial state.
+
+    Args:
+        policy: A torch module mapping batched observation tensors to ``(B, n)`` (its ``act`` is
+            used when it has one); with ``evaluate`` (an RMP policy) ``V`` is recorded.
+        env_id: A registered gymnasium id.
+        episodes: ``q0, qd0, goal, obstacles`` per episode (batch first).
+        max_steps: Horizon; 0: the env's registered ``max_episode_steps``.
+        action_bounds: ``"raise"`` (as the env does: experts, dataset generation) or ``"clip"``
+            (learner evaluation: clipped to the action space as stable-baselines3 does; counted in
+            ``clipped``).
+        record_V: Record the Lyapunov value of RMP policies.
+        env_kwargs: Arguments of the env (``gym.make(env_id, **env_kwargs)``).
+        backend: ``None`` (the env's batched backend if one is registered) or ``"gym"`` (force the
+            generic ``gym.make`` lockstep backend, e.g. to cross-check a batched one).
+    """
+    _check_bounds(action_bounds)
+    if len(episodes["q0"]) == 0:
+        raise ValueError("rollout needs at least one episode")
+    if not max_steps:
+        import gymnasium as gym
+
+        max_steps = int(gym.spec(env_id).max_episode_steps or 1000)
+    if backend not in (None, "gym"):
+        raise ValueError(f"backend must be None or 'gym', got {backend!r}")
+    fn = _gym_lockstep if backend == "gym" else _backend(env_id)
+    return fn(
+        policy,
+        episodes,
+        max_steps=int(max_steps),
+        action_bounds=action_bounds,
+        record_V=record_V,
+        env_kwargs=dict(env_kwargs or {}),
+        env_id=env_id,
+    )
+
+
+def _act(policy, obs: dict[str, torch.Tensor], record_V: bool):
+    evaluate = getattr(policy, "evaluate", None) if record_V else None
+    if evaluate is not None:
+        out = evaluate(obs)
+        return out.qdd, out.V
+    act = getattr(policy, "act", None)
+    return (act(obs) if act is not None else policy(obs)), None
+
+
+def _gym_lockstep(
+    policy, episodes, *, max_steps, action_bounds, record_V, env_kwargs, env_id
+) -> Rollout:
+    """Generic backend: ``gym.make`` envs in lockstep, one batched policy call per step."""
+    import gymnasium as gym
+
+    n = len(episodes["q0"])
+    envs = [gym.make(env_id, max_episode_steps=max_steps, **env_kwargs) for _ in range(n)]
+    space = envs[0].action_space
+    low, high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
+    dt = float(getattr(envs[0].unwrapped, "dt", getattr(envs[0].unwrapped, "control_period", 0)))
+    dtype = getattr(policy, "dtype", torch.float32)
+    obs = [e.reset(options=episode_options(episodes, i))[0] for i, e in enumerate(envs)]
+    alive = np.ones(n, bool)
+    length = np.zeros(n, np.int64)
+    success, collision = np.zeros(n, bool), np.zeros(n, bool)
+    clipped = np.zeros(n, np.int64)
+    returns = np.zeros(n)
+    qs, qds, acts, raws, Vs = [], [], [], [], []
+
+    def stacked():
+        return {k: torch.as_tensor(np.stack([o[k] for o in obs]), dtype=dtype) for k in obs[0]}
+
+    try:
+        with torch.no_grad():
+            for _ in range(max_steps):
+                qs.append(np.stack([o["q"] for o in obs]).astype(np.float64))
+                qds.append(np.stack([o["qd"] for o in obs]).astype(np.float64))
+                a_t, v_t = _act(policy, stacked(), record_V)
+                if v_t is not None:
+                    Vs.append(v_t.double().numpy())
+                a = a_t.double().numpy().copy()
+                raws.append(a.copy())
+                bad = ((a < low) | (a > high) | ~np.isfinite(a)).any(-1) & alive
+                if bad.any():
+                    if action_bounds == "raise" or not np.isfinite(a[bad]).all():
+                        i = int(np.flatnonzero(bad)[0])
+                        raise ValueError(
+                            f"policy produced action {a[i]} at episode {i}, outside the action "
+                            "space (or non-finite); use action_bounds='clip' to evaluate a learner"
+                        )
+                    clipped += bad
+                    a = np.clip(a, low, high)
+                a[~alive] = 0.0
+                acts.append(a)
+                for i in np.flatnonzero(alive):
+                    o, rew, term, trunc, info = envs[i].step(a[i].astype(space.dtype))
+                    obs[i] = o
+                    returns[i] += float(rew)
+                    length[i] += 1
+                    success[i] |= bool(info.get("is_success", False))
+                    collision[i] |= bool(info.get("collision", False)) or bool(
+                        info.get("out_of_bounds", False)
+                    )
+                    alive[i] = not (term or trunc)
+                if not alive.any():
+                    break
+            qs.append(np.stack([o["q"] for o in obs]).astype(np.float64))
+            qds.append(np.stack([o["qd"] for o in obs]).astype(np.float64))
+            if Vs:
+                Vs.append(_act(policy, stacked(), record_V)[1].double().numpy())
+    finally:
+        for e in envs:
+            e.close()
+    q, qd = np.stack(qs, 1), np.stack(qds, 1)
+    idx = np.minimum(np.arange(q.shape[1])[None, :], length[:, None])
+    q = np.take_along_axis(q, idx[..., None], 1)
+    qd = np.take_along_axis(qd, idx[..., None], 1)
+    V = np.take_along_axis(np.stack(Vs, 1), idx, 1) if Vs else None
+    return Rollout(
+        q=q,
+        qd=qd,
+        action=np.stack(acts, 1),
+        raw_action=np.stack(raws, 1),
+        V=V,
+        length=length,
+        success=success,
+        collision=collision,
+        clipped=clipped,
+        returns=returns,
+        dt=dt,
+    )
