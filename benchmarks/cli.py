@@ -125,7 +125,7 @@ class UsageError(ValueError):
     """A name on the command line that no registry knows."""
 
 
-def _check_names(envs, methods=()) -> None:
+def _check_names(envs, methods=(), also: tuple[str, ...] = ()) -> None:
     from benchmarks.methods import MethodError, get_method
     from benchmarks.tasks import get_protocol
 
@@ -133,7 +133,7 @@ def _check_names(envs, methods=()) -> None:
         for e in envs or ():
             get_protocol(e)
         for m in methods or ():
-            if m != "ppo":
+            if m not in also:
                 get_method(m)
     except (MethodError, ValueError) as err:
         raise UsageError(str(err)) from err
@@ -201,7 +201,9 @@ def _dispatch(cmd) -> int:
     if isinstance(cmd, FinetuneConfig):
         from benchmarks.finetune import run_finetune
 
-        _check_names(cmd.envs, cmd.methods)
+        from benchmarks.finetune import SCRATCH
+
+        _check_names(cmd.envs, cmd.methods, also=(SCRATCH,))
         try:
             run_finetune(cmd)
             code = 0

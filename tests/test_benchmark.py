@@ -8,7 +8,7 @@ import json
 import pytest
 import torch
 
-from benchmarks import runner
+from benchmarks import cell as cellmod
 from benchmarks.cli import main
 from benchmarks.leaderboard import COLUMNS, read_leaderboard
 
@@ -68,34 +68,38 @@ def test_resume_skips_finished_cells_and_redoes_missing(quick_run, monkeypatch):
     victim = next((out / "cells").glob("2d1level__mlp__*"))
     (victim / "row.json").unlink()
     ran = []
-    real = runner.run_cell
+    real = cellmod.run_cell
 
     def spy(cell, *a, **k):
         ran.append(cell.method)
         return real(cell, *a, **k)
 
-    monkeypatch.setattr(runner, "run_cell", spy)
+    monkeypatch.setattr(cellmod, "run_cell", spy)
     code = main(_quick_run_args(out, "expert", "rmpfusion", "mlp", in_process=True))
     assert code == 0 and ran == ["mlp"]
     assert (victim / "row.json").exists()
 
 
 def test_failing_cell_is_reported_and_others_finish(tmp_path, monkeypatch):
-    real = runner.run_cell
+    real = cellmod.run_cell
 
     def flaky(cell, *a, **k):
         if cell.method == "mlp":
             raise RuntimeError("boom")
         return real(cell, *a, **k)
 
-    monkeypatch.setattr(runner, "run_cell", flaky)
+    monkeypatch.setattr(cellmod, "run_cell", flaky)
     code = main(_quick_run_args(tmp_path, "expert", "mlp", in_process=True))
     assert code == 1
     rows = read_leaderboard(tmp_path / "leaderboard.csv")
     assert [r["method"] for r in rows] == ["expert"]
 
 
-def test_cli_rejects_unknown_method(capsys):
-    with pytest.raises(SystemExit):
-        main(["run", "--method", "ppo"])
-    assert "invalid choice: 'ppo'" in capsys.readouterr().err
+def test_cli_rejects_unknown_method_and_env(capsys):
+    assert main(["run", "--method", "ppo"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown method 'ppo'; registered methods: ['expert', 'rmpfusion', 'mlp'" in err
+    assert main(["run", "--env", "3d9level"]) == 2
+    assert "unknown env '3d9level'" in capsys.readouterr().err
+    assert main(["run", "--method", "no_such_mod:make"]) == 2
+    assert "cannot import module 'no_such_mod'" in capsys.readouterr().err

@@ -223,7 +223,8 @@ def _t_cdf_inv(df: int) -> float:
 
 def test_student_t_beyond_table_and_invalid():
     assert lb.student_t_975(2) == pytest.approx(4.303, abs=1e-3)
-    assert lb.student_t_975(31) == 1.96
+    assert lb.student_t_975(31) == pytest.approx(2.0395, abs=1e-4)  # no normal cut-off at 30
+    assert lb.student_t_975(1000) == pytest.approx(1.9623, abs=1e-4)
     with pytest.raises(ValueError, match="df must be >= 1"):
         lb.student_t_975(0)
 
@@ -264,9 +265,9 @@ def _full_rows():
 
 
 def test_columns_schema_order():
-    assert lb.COLUMNS[:3] == ("env", "method", "seed")
+    assert lb.COLUMNS[:4] == ("env", "env_kwargs", "method", "seed")  # a row's identity
     assert lb.COLUMNS[-1] == "timestamp"
-    assert len(set(lb.COLUMNS)) == len(lb.COLUMNS) == 43
+    assert len(set(lb.COLUMNS)) == len(lb.COLUMNS) == 44
     for a, b in [("collision_rate", "collision_ci_high"), ("success_rate", "success_ci_low"),
                  ("episodes", "checkpoint_rule"), ("dataset", "dataset_sha256"),
                  ("config_hash", "package_version"), ("online_loss", "online_loss_median")]:  # fmt: skip

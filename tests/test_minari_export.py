@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from benchmarks.datasets import generate_dataset, load_dataset
-from benchmarks.minari_export import dataset_id_for, export_minari, import_minari, main_export
+from benchmarks.cli import main
+from benchmarks.minari_export import dataset_id_for, export_minari, import_minari
 
 needs_minari = pytest.mark.skipif(
     importlib.util.find_spec("minari") is None,
@@ -76,8 +77,10 @@ def test_round_trip_episodes_observations_actions_and_env(tmp_path, data_dir, mo
 @needs_minari
 def test_cli_exports_test_split_and_reports_missing(tmp_path, data_dir, capsys):
     generate_dataset("2d1level", "test", data_dir, size="quick")
-    code = main_export(
+    code = main(
         [
+            "data",
+            "export-minari",
             "--env",
             "2d1level",
             "2d2level",

@@ -224,27 +224,26 @@ def test_missing_bc_checkpoint_names_the_command(tmp_path):
         find_bc_checkpoint(tmp_path, "2d2level", "mlp", 4)
 
 
-def test_main_finetune_parses(monkeypatch):
+def test_finetune_command_parses(monkeypatch, tmp_path):
     import benchmarks.finetune as F
+    from benchmarks.cli import main
 
     seen = {}
     monkeypatch.setattr(F, "run_finetune", lambda cfg: seen.setdefault("cfg", cfg) and [])
-    assert (
-        F.main_finetune(["--env", "2d2level", "--method", "rmpfusion", "ppo", "--timesteps", "100"])
-        == 0
-    )
+    argv = ["finetune", "--env", "2d2level", "--method", "rmpfusion", "ppo", "--timesteps", "100"]
+    assert main([*argv, "--out", str(tmp_path)]) == 0
     cfg = seen["cfg"]
     assert (
         cfg.envs == ("2d2level",)
         and cfg.methods == ("rmpfusion", "ppo")
         and cfg.budget("2d2level") == 100
     )
-    assert F.FinetuneConfig().budget("FrankaObstacle") == F.DEFAULT_TIMESTEPS["FrankaObstacle"]
+    assert F.FinetuneConfig().budget("FrankaObstacle") == 10_000  # the task protocol's budget
 
 
 def test_gym_and_batched_evaluators_agree():
-    """The lockstep gym evaluator (Franka path) and the rollout_point2d one give the same metrics."""
-    from benchmarks.finetune import _evaluate_gym, _evaluate_point2d
+    """The generic gym.make lockstep backend and the batched 2-D one give the same metrics."""
+    from benchmarks.finetune import evaluate_actor
 
     env = gym.make(ENV)
     batch = _obs_batch(env, 2, seed=20)
@@ -255,8 +254,8 @@ def test_gym_and_batched_evaluators_agree():
         "qd0": batch["qd"],
     }
     expert = make_policy("expert", ENV).double()
-    a = _evaluate_point2d(expert, episodes, record_V=True)
-    b = _evaluate_gym(ENV, expert, episodes, record_V=True)
+    a = evaluate_actor(expert, ENV, episodes, record_V=True)
+    b = evaluate_actor(expert, ENV, episodes, record_V=True, backend="gym")
     assert a["success_rate"] == b["success_rate"] == 1.0
     assert a["collision_rate"] == b["collision_rate"] == 0.0
     assert a["lyapunov_monotone"] == b["lyapunov_monotone"] == 1.0
