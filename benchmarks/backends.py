@@ -82,6 +82,7 @@ def _cell_task(
     data_files: dict[str, bytes],
     cell_files: dict[str, bytes],
     driver_data_dir: str,
+    registrations: dict | None = None,
 ) -> dict[str, Any]:
     """Body of one Ray task: run ``cell`` in a temporary directory, return its files as bytes.
 
@@ -89,6 +90,9 @@ def _cell_task(
         ``{"ok": bool, "error": traceback | None, "files": name -> bytes, "host": str,
         "seconds": float}``; never raises for an error of the cell itself.
     """
+    from benchmarks.methods import import_registrations
+
+    import_registrations(registrations or {})
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="rmp-bench-cell-") as tmp:
         data, out = Path(tmp) / "data", Path(tmp) / "out"
@@ -168,6 +172,8 @@ def run_cells_ray(
     Raises:
         ImportError: Ray is not installed (the message says how to install it).
     """
+    from benchmarks.methods import export_registrations
+
     ray = import_ray()
     out, data_dir = Path(out), Path(data_dir)
     todo = [c for c in cells if not finished(out, c, stage)]
@@ -195,7 +201,8 @@ def run_cells_ray(
             if c.short not in data_refs:  # once per env into the object store
                 data_refs[c.short] = ray.put(_read_files(data_dir / c.short, _DATA_FILES))
             existing = _read_files(cell_dir(out, c))
-            futs[task.remote(c, stage, data_refs[c.short], existing, str(data_dir))] = c
+            regs = export_registrations([c.method])
+            futs[task.remote(c, stage, data_refs[c.short], existing, str(data_dir), regs)] = c
         t0, n_done, total = time.perf_counter(), 0, len(futs)
         pending = list(futs)
         try:
@@ -241,6 +248,14 @@ def run_cells_ray(
     return failures
 
 
+def _worker(cell, out: str, data_dir: str, stage: str, registrations: dict) -> str:
+    """A spawned worker: re-register the driver's outside methods, run the cell."""
+    from benchmarks.methods import import_registrations
+
+    import_registrations(registrations)
+    return _cell.run_cell(cell, out, data_dir, stage)
+
+
 def run_cells_local(
     cells: Sequence,
     out: str | Path,
@@ -278,8 +293,11 @@ def run_cells_local(
             except Exception:
                 done(c, traceback.format_exc())
         return failures
+    from benchmarks.methods import export_registrations
+
+    regs = export_registrations({c.method for c in cells})
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-        futs = {ex.submit(_cell.run_cell, c, str(out), str(data_dir), stage): c for c in cells}
+        futs = {ex.submit(_worker, c, str(out), str(data_dir), stage, regs): c for c in cells}
         for f in as_completed(futs):
             try:
                 f.result()

@@ -199,9 +199,7 @@ def _dispatch(cmd) -> int:
         _check_names(cmd.envs)
         return _data(cmd)
     if isinstance(cmd, FinetuneConfig):
-        from benchmarks.finetune import run_finetune
-
-        from benchmarks.finetune import SCRATCH
+        from benchmarks.finetune import SCRATCH, run_finetune
 
         _check_names(cmd.envs, cmd.methods, also=(SCRATCH,))
         try:

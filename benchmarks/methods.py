@@ -38,7 +38,9 @@ __all__ = [
     "MethodSpec",
     "ModulePolicy",
     "build_policy",
+    "export_registrations",
     "get_method",
+    "import_registrations",
     "load_checkpoint",
     "method_names",
     "register_method",
@@ -145,6 +147,37 @@ def get_method(name: str) -> MethodSpec:
 def method_names() -> list[str]:
     """Names of the registered methods (built-ins first, in registration order)."""
     return list(_METHODS)
+
+
+def export_registrations(names) -> dict[str, dict[str, Any]]:
+    """What a fresh process (a spawned worker, a Ray task) needs to re-register ``names``.
+
+    Returns:
+        ``name -> {"ref": "module:qualname", "trainable", "lr", "description"}`` for the methods
+        registered in this process by :func:`register_method` (built-ins and ``module:function``
+        names re-register themselves on import / first use).
+    """
+    out = {}
+    for name in names:
+        spec = _METHODS.get(name)
+        if spec is None or ":" in name or spec.factory.__module__ == __name__:
+            continue
+        ref = f"{spec.factory.__module__}:{spec.factory.__qualname__}"
+        out[name] = {
+            "ref": ref,
+            "trainable": spec.trainable,
+            "lr": spec.lr,
+            "description": spec.description,
+        }
+    return out
+
+
+def import_registrations(registrations: dict[str, dict[str, Any]]) -> None:
+    """Register what :func:`export_registrations` gave (names already registered are kept)."""
+    for name, r in registrations.items():
+        if name not in _METHODS:
+            kw = {k: r[k] for k in ("trainable", "lr", "description")}
+            register_method(name, _import_factory(r["ref"]), **kw)
 
 
 class ModulePolicy(BasePolicy):

@@ -8,8 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from benchmarks.datasets import generate_dataset, load_dataset
 from benchmarks.cli import main
+from benchmarks.datasets import generate_dataset, load_dataset
 from benchmarks.minari_export import dataset_id_for, export_minari, import_minari
 
 needs_minari = pytest.mark.skipif(
