@@ -100,7 +100,7 @@ class FinetuneConfig:
     """What ``rmp-bench finetune`` runs.
 
     Attributes:
-        envs: Env ids or short names.
+        envs: Env ids or short names (default: the tasks whose protocol sets finetune_by_default).
         methods: BC methods to fine-tune (registered, trainable: rmpfusion, mlp, ...) and/or ppo (from scratch).
         seeds: Seeds (BC train seed of the checkpoint, and PPO seed).
         timesteps: PPO budget in env steps for every env (0: the task protocol's finetune_timesteps).
@@ -118,7 +118,7 @@ class FinetuneConfig:
         verbose: SB3 verbosity (0 silent).
     """
 
-    envs: Annotated[tuple[str, ...], tyro.conf.arg(name="env")] = ("2d2level", "FrankaObstacle")
+    envs: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="env")] = None
     methods: Annotated[tuple[str, ...], tyro.conf.arg(name="method")] = ("rmpfusion", "mlp", "ppo")
     seeds: tuple[int, ...] = (0,)
     timesteps: int = 0
@@ -135,6 +135,13 @@ class FinetuneConfig:
     log_std_init: float = 0.0
     verbose: int = 0
     ppo_kwargs: tyro.conf.Suppress[dict] = field(default_factory=dict)
+
+    def resolved_envs(self) -> tuple[str, ...]:
+        from benchmarks.tasks import get_protocol, protocol_ids
+
+        if self.envs:
+            return tuple(self.envs)
+        return tuple(e for e in protocol_ids() if get_protocol(e).finetune_by_default)
 
     def budget(self, env: str) -> int:
         from benchmarks.tasks import get_protocol
@@ -458,7 +465,7 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> list[dict]:
     raised together at the end as a ``RuntimeError`` after ``OUT/finetune/leaderboard.csv`` is written.
     """
     rows, failures = [], []
-    for env in cfg.envs:
+    for env in cfg.resolved_envs():
         for method in cfg.methods:
             for seed in cfg.seeds:
                 try:

@@ -32,8 +32,8 @@ values look like numbers is read back as numbers unless it is added to :data:`ST
 Number format: ``int`` as is, ``float`` by ``repr`` (shortest text that round-trips exactly), bools as
 ``True``/``False``; :func:`read_leaderboard` restores the same types (``int``, ``float``, ``bool``,
 ``str``), so ``read_leaderboard(write_leaderboard(rows))`` equals the rows (NaN for missing cells).
-Only the standard library ``csv`` module is used: the core benchmark needs no pandas
-(``pandas.read_csv`` reads the file as well).
+The CSV is written with the standard library ``csv`` module and read with ``pandas.read_csv``;
+:func:`aggregate` groups with pandas and :func:`to_markdown` renders the table.
 """
 
 from __future__ import annotations
@@ -291,30 +291,28 @@ def write_leaderboard(rows: Sequence[Mapping[str, Any]], path: str | os.PathLike
 
 
 def read_leaderboard(path: str | os.PathLike) -> list[dict[str, Any]]:
-    """Read a leaderboard CSV back with its types.
+    """Read a leaderboard CSV back with its types (``pandas.read_csv`` of the text, then typed).
 
     Returns:
         One dict per row with every column of the file: ``int``/``float``/``bool`` for numbers and
         flags, ``str`` for text, ``nan`` for an empty numeric cell and ``None`` for an empty text
         cell (:data:`STRING_COLUMNS`).
+
+    Raises:
+        ValueError: a row with another number of fields than the header (the message names it).
     """
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.reader(fh)
-        try:
-            header = next(reader)
-        except StopIteration:
-            return []
-        out = []
-        for line in reader:
-            if not line:
-                continue
-            if len(line) != len(header):
-                raise ValueError(
-                    f"{os.fspath(path)}: row {reader.line_num} has {len(line)} fields, "
-                    f"header has {len(header)}"
-                )
-            out.append({c: _parse_cell(c, t) for c, t in zip(header, line, strict=True)})
-    return out
+    import pandas as pd
+
+    try:
+        df = pd.read_csv(path, dtype=str, keep_default_na=False, na_filter=False)
+    except pd.errors.EmptyDataError:
+        return []
+    except pd.errors.ParserError as err:
+        raise ValueError(f"{os.fspath(path)}: {err}") from err
+    return [
+        {c: _parse_cell(c, t) for c, t in zip(df.columns, values, strict=True)}
+        for values in df.itertuples(index=False, name=None)
+    ]
 
 
 def _row_files(cell: Path) -> list[Path]:
@@ -396,7 +394,7 @@ def _numeric(v: Any) -> float | None:
 
 
 def aggregate(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """Mean, std and 95 % CI over train seeds, per (env, method, snapshot).
+    """Mean, std and 95 % CI over train seeds, per (env, env_kwargs, method, snapshot) (pandas).
 
     For every numeric column ``m`` other than ``seed`` (bools count as 0/1, so
     ``lyapunov_monotone_mean`` is the fraction of seeds with a monotone V), over the seeds where
@@ -411,50 +409,59 @@ def aggregate(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     are joined with ``";"``. ``timestamp`` is dropped.
 
     Returns:
-        One dict per group, in (env, method, snapshot) order, with ``env, method, snapshot,
+        One dict per group, in leaderboard order, with ``env, env_kwargs, method, snapshot,
         n_seeds, seeds`` (e.g. ``"0 1 2"``) and the statistics.
     """
-    groups: dict[tuple, list[Mapping[str, Any]]] = {}
+    import pandas as pd
+    from scipy import stats
+
     for r in rows:
         validate_row(r)
-        snap = _plain(r.get("snapshot"))
-        snap = None if _is_missing(snap) or snap == "" else snap
-        kw = r.get("env_kwargs") or ""
-        groups.setdefault((r["env"], kw, r["method"], snap), []).append(r)
-
+    if not rows:
+        return []
+    ordered = sorted(rows, key=sort_key)
+    df = pd.DataFrame([{k: _plain(v) for k, v in r.items()} for r in ordered])
+    df["env_kwargs"] = df.get("env_kwargs", pd.Series([None] * len(df))).fillna("")
+    df["_snap"] = [
+        None if _is_missing(v) or v == "" else v for v in df.get("snapshot", [None] * len(df))
+    ]
+    df["_snap_key"] = df["_snap"].map(lambda v: "" if v is None else repr(v))
+    columns = [c for c in _columns_for(ordered) if c not in (*GROUP_KEYS, "seed", "timestamp")]
+    df = df.reindex(columns=[*df.columns, *(c for c in columns if c not in df.columns)])
+    text = [
+        c
+        for c in columns
+        if c in STRING_COLUMNS or any(isinstance(v, str) for v in df[c] if not _is_missing(v))
+    ]
+    numeric = [c for c in columns if c not in text]
+    values = df[numeric].apply(lambda col: pd.to_numeric(col.map(_numeric), errors="coerce"))
+    keys = ["env", "env_kwargs", "method", "_snap_key"]
     out = []
-    for (env, kw, method, snap), members in groups.items():
-        members = sorted(members, key=sort_key)
+    for _, idx in df.groupby(keys, sort=False, dropna=False).groups.items():
+        members = df.loc[idx]
+        first = members.iloc[0]
+        snap = first["_snap"]
         agg: dict[str, Any] = {
-            "env": env,
-            "env_kwargs": kw,
-            "method": method,
+            "env": first["env"],
+            "env_kwargs": first["env_kwargs"],
+            "method": first["method"],
             "snapshot": snap if snap is not None else _NAN,
             "n_seeds": len(members),
-            "seeds": " ".join(_format_cell(m.get("seed")) for m in members),
+            "seeds": " ".join(_format_cell(v) for v in members["seed"]),
         }
-        for col in _columns_for(members):
-            if col in GROUP_KEYS or col in ("seed", "timestamp"):
-                continue
-            values = [m.get(col) for m in members]
-            nums = [_numeric(v) for v in values]
-            is_text = any(isinstance(_plain(v), str) for v in values) or col in STRING_COLUMNS
-            if is_text:
-                distinct = sorted({str(v) for v in values if not _is_missing(v) and v != ""})
-                if distinct:
-                    agg[col] = ";".join(distinct)
-                continue
-            x = np.array([v for v in nums if v is not None and not math.isnan(v)], dtype=float)
-            n = x.size
-            mean = float(x.mean()) if n else _NAN
-            if n >= 2:
-                std = float(x.std(ddof=1))
-                ci = student_t_975(n - 1) * std / math.sqrt(n)
-            else:
-                std = ci = _NAN
-            agg[f"{col}_mean"] = mean
-            agg[f"{col}_std"] = std
-            agg[f"{col}_ci"] = ci
+        v = values.loc[idx]
+        n = v.count()
+        mean, std = v.mean(), v.std(ddof=1)
+        t = pd.Series(stats.t.ppf(0.975, (n - 1).clip(lower=1)), index=n.index)
+        ci = (t * std / np.sqrt(n)).where(n >= 2)
+        for c in numeric:
+            agg[f"{c}_mean"] = float(mean[c]) if n[c] else _NAN
+            agg[f"{c}_std"] = float(std[c]) if n[c] >= 2 else _NAN
+            agg[f"{c}_ci"] = float(ci[c]) if n[c] >= 2 else _NAN
+        for c in text:
+            distinct = sorted({str(x) for x in members[c] if not _is_missing(x) and x != ""})
+            if distinct:
+                agg[c] = ";".join(distinct)
         out.append(agg)
     out.sort(key=lambda a: tuple(_sort_part(a.get(k)) for k in GROUP_KEYS))
     return out

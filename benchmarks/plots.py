@@ -45,9 +45,9 @@ __all__ = [
 
 _INSTALL_HINT = 'plots need matplotlib: pip install "rmp-envs[benchmark]"'
 _DPI = 120
-#: Control period (s) per env when neither rollouts.npz nor config.json give ``dt``
-#: (= rmp_envs.point2d.DT and the Franka env's 50 Hz; literal so plots need not import the envs).
-_DEFAULT_DT = {"2d1level": 0.01, "2d2level": 0.01, "FrankaObstacle": 0.02}
+#: Control period (s) when neither rollouts.npz (``dt``, written by every evaluation) nor
+#: config.json give one.
+_FALLBACK_DT = 0.01
 _RATIO_METRICS = (
     ("time_ratio", "time to 0.05 m"),
     ("conf_length_ratio", "C-space length"),
@@ -421,8 +421,8 @@ def _read_cells(out_dir: Path) -> list[dict[str, Any]]:
             cfg = data if isinstance(data, dict) else {}
         rows = _read_rows(cell)
         # the cell's own row (row.json); rows of evaluation variants such as the multi-obstacle
-        # generalisation (env "FrankaObstacle[n_obstacles=3]") do not rename the cell
-        own = [r for r in rows if "[" not in str(r.get("env", ""))]
+        # generalisation (env_kwargs "n_obstacles=3") do not rename the cell
+        own = [r for r in rows if not r.get("env_kwargs")]
         row = own[-1] if own else (rows[-1] if rows else {})
         parts = cell.name.split("__")
         seed = row.get("seed", cfg.get("seed"))
@@ -451,7 +451,7 @@ def _dt(env: str, npz: Mapping[str, np.ndarray], cfg: Mapping[str, Any]) -> floa
     for key in ("dt", "control_dt"):
         if isinstance(cfg.get(key), (int, float)):
             return float(cfg[key])
-    return _DEFAULT_DT.get(env, 0.01)
+    return _FALLBACK_DT
 
 
 def _scene0(npz: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -595,10 +595,16 @@ def plot_all(out_dir: str | os.PathLike) -> list[Path]:
                     title=f"{env}: learning curves",
                 )
             )
-        if env == "FrankaObstacle":
-            rows = [r for c in env_cells for r in c["rows"] if r.get("env") == env]
-            if _ratio_groups(rows) and any(
-                math.isfinite(_f(r.get("time_ratio_mean"))) for r in rows
-            ):
-                written.append(plot_franka_ratios(plots / "FrankaObstacle_ratios.png", rows))
+        rows = [
+            r
+            for c in env_cells
+            for r in c["rows"]
+            if r.get("env") == env and not r.get("env_kwargs")
+        ]
+        if _ratio_groups(rows) and any(math.isfinite(_f(r.get("time_ratio_mean"))) for r in rows):
+            written.append(
+                plot_franka_ratios(
+                    plots / f"{_safe(env)}_ratios.png", rows, title=f"{env}: learner / expert"
+                )
+            )
     return written

@@ -146,6 +146,7 @@ class TaskProtocol:
         train: Suite -> training protocol.
         eval: Evaluation protocol.
         finetune_timesteps: PPO budget (env steps) of ``rmp-bench finetune``.
+        finetune_by_default: Whether ``rmp-bench finetune`` without ``--env`` runs this task.
         generalize: Variants evaluated without retraining (``None``: none).
         plot_view: ``"plane"`` (2-D positions) or ``"top"`` (end-effector x-y, ``ee`` arrays).
         env_kwargs: Arguments of ``gym.make`` (a variant of a registered env).
@@ -156,6 +157,7 @@ class TaskProtocol:
     train: Mapping[str, TrainProtocol]
     eval: EvalProtocol = field(default_factory=EvalProtocol)
     finetune_timesteps: int = 60_000
+    finetune_by_default: bool = False
     generalize: GeneralizeProtocol | None = None
     plot_view: str = "plane"
     env_kwargs: Mapping[str, Any] = field(default_factory=dict)
@@ -249,7 +251,7 @@ def _point2d_protocol(env_id: str, **kw: Any) -> TaskProtocol:
 
 
 register_protocol(_point2d_protocol("rmp_envs/2d1level-v0"))
-register_protocol(_point2d_protocol("rmp_envs/2d2level-v0"))
+register_protocol(_point2d_protocol("rmp_envs/2d2level-v0", finetune_by_default=True))
 register_protocol(
     TaskProtocol(
         "rmp_envs/FrankaObstacle-v0",
@@ -269,6 +271,7 @@ register_protocol(
         },
         EvalProtocol(horizon={"paper": 0, "quick": 150}, path_metrics=True),
         finetune_timesteps=10_000,
+        finetune_by_default=True,
         generalize=GeneralizeProtocol(
             ({"n_obstacles": 2}, {"n_obstacles": 3}), "benchmarks.generate:franka_tasks"
         ),

@@ -126,9 +126,9 @@ class BasePolicy(nn.Module, ABC):
     @staticmethod
     def load(path: str | os.PathLike) -> BasePolicy:
         """Rebuild a policy written by :meth:`save`."""
-        from policies.registry import make_policy
+        from policies import make_policy  # the package's lazy attribute: no base <-> registry cycle
 
-        payload = torch.load(Path(path), map_location="cpu", weights_only=False)
+        payload = torch.load(Path(path), map_location="cpu", weights_only=True)
         if not isinstance(payload, dict) or payload.get("format") != 1:
             raise ValueError(f"{path}: not a policy file written by BasePolicy.save")
         policy = make_policy(payload["name"], payload["env_id"], **payload["config"])
