@@ -273,11 +273,16 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         payload = torch.load(Path(path), map_location="cpu", weights_only=True)
     except Exception as err:
         raise MethodError(f"{path}: not a readable checkpoint ({err})") from err
-    keys = ("format", "method", "env_id", "seed", "state_dict")
+    keys = ("format", "name", "env_id", "config", "state_dict")
     if not isinstance(payload, dict) or any(k not in payload for k in keys):
         raise MethodError(f"{path}: not a checkpoint written by save_checkpoint (needs {keys})")
     if payload["format"] != CHECKPOINT_FORMAT:
         raise MethodError(f"{path}: checkpoint format {payload['format']!r}, expected 1")
+    if not isinstance(payload["state_dict"], dict) or not isinstance(payload["config"], dict):
+        raise MethodError(f"{path}: state_dict and config must be dicts")
+    # files of BasePolicy.save carry no method/seed: the registry name and the config's seed
+    payload.setdefault("method", payload["name"])
+    payload.setdefault("seed", int(payload["config"].get("seed", 0)))
     return payload
 
 

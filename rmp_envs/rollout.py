@@ -146,6 +146,8 @@ def rollout(
         import gymnasium as gym
 
         max_steps = int(gym.spec(env_id).max_episode_steps or 1000)
+    if not hasattr(policy, "act"):
+        policy = _PlainModule(policy)
     if backend not in (None, "gym"):
         raise ValueError(f"backend must be None or 'gym', got {backend!r}")
     fn = _gym_lockstep if backend == "gym" else _backend(env_id)
@@ -158,6 +160,27 @@ def rollout(
         env_kwargs=dict(env_kwargs or {}),
         env_id=env_id,
     )
+
+
+class _PlainModule(torch.nn.Module):
+    """A module without ``act`` (an outside policy): ``act`` = ``forward`` on batched tensors."""
+
+    def __init__(self, module: torch.nn.Module):
+        super().__init__()
+        self.module = module
+        self.name = type(module).__name__
+
+    @property
+    def dtype(self) -> torch.dtype:
+        p = next(iter(self.module.parameters()), None)
+        return p.dtype if p is not None else getattr(self.module, "dtype", torch.float32)
+
+    def act(self, obs):
+        return self.module(obs)
+
+    def forward(self, obs):
+        t = {k: torch.as_tensor(v, dtype=self.dtype) for k, v in obs.items()}
+        return self.module(t)
 
 
 def _act(policy, obs: dict[str, torch.Tensor], record_V: bool):
@@ -215,7 +238,7 @@ def _gym_lockstep(
                 a[~alive] = 0.0
                 acts.append(a)
                 for i in np.flatnonzero(alive):
-                    o, rew, term, trunc, info = envs[i].step(a[i].astype(space.dtype))
+                    o, rew, term, trunc, info = envs[i].step(a[i])
                     obs[i] = o
                     returns[i] += float(rew)
                     length[i] += 1
