@@ -220,7 +220,8 @@ def _dispatch(cmd) -> int:
         write_results(Path(cmd.out), plots=False)
         return 0
     if isinstance(cmd, LeaderboardCommand):
-        from benchmarks.leaderboard import aggregate, read_leaderboard, to_markdown
+        from benchmarks.leaderboard import read_leaderboard
+        from benchmarks.summary import aggregate, to_markdown
 
         path = Path(cmd.out) / "leaderboard.csv"
         if not path.exists():

@@ -1,5 +1,7 @@
 """The leaderboard: a long-format CSV, one row per (env, method, train seed[, snapshot]).
 
+Aggregates and the Markdown table are derived views in :mod:`benchmarks.summary`.
+
 Each benchmark cell writes ``OUT/cells/<env>__<method>__s<seed>__<hash8>/row.json`` (a flat
 ``str -> number | str | bool`` dict; extra rows, e.g. earlier Franka snapshots, in
 ``row_<tag>.json``); :func:`collect_rows` reads them all and
@@ -55,18 +57,19 @@ from benchmarks.stats import student_t_975, wilson_interval
 
 __all__ = [
     "COLUMNS",
-    "DEFAULT_MARKDOWN_METRICS",
     "GROUP_KEYS",
     "REQUIRED_KEYS",
     "STRING_COLUMNS",
-    "aggregate",
     "build_leaderboard",
     "collect_rows",
-    "format_number",
+    "columns_for",
+    "format_cell",
+    "is_missing",
+    "plain_value",
     "read_leaderboard",
     "sort_key",
+    "sort_part",
     "student_t_975",
-    "to_markdown",
     "validate_row",
     "wilson_interval",
     "write_leaderboard",
@@ -142,19 +145,6 @@ STRING_COLUMNS: frozenset[str] = frozenset(
 )
 """Columns always read back as text (a hash or version may look like a number: ``"1e51234"``)."""
 
-DEFAULT_MARKDOWN_METRICS: tuple[str, ...] = (
-    "n_params",
-    "batch_loss",
-    "online_loss",
-    "online_loss_median",
-    "collision_rate",
-    "success_rate",
-    "lyapunov_monotone",
-    "time_ratio_mean",
-    "goal_distance_ratio_mean",
-)
-"""Metrics :func:`to_markdown` shows by default."""
-
 _INT_RE = re.compile(r"^[+-]?\d+$")
 _NAN = float("nan")
 
@@ -163,11 +153,11 @@ _NAN = float("nan")
 # rows
 
 
-def _is_missing(v: Any) -> bool:
+def is_missing(v: Any) -> bool:
     return v is None or (isinstance(v, float) and math.isnan(v))
 
 
-def _plain(v: Any) -> Any:
+def plain_value(v: Any) -> Any:
     """numpy scalars -> Python scalars."""
     if isinstance(v, np.generic):
         return v.item()
@@ -189,7 +179,7 @@ def validate_row(row: Mapping[str, Any], source: str | os.PathLike | None = None
     if not isinstance(row, Mapping):
         raise ValueError(f"leaderboard row of {where} is a {type(row).__name__}, expected a dict")
     for key in REQUIRED_KEYS:
-        if key not in row or _is_missing(row[key]) or row[key] == "":
+        if key not in row or is_missing(row[key]) or row[key] == "":
             raise ValueError(
                 f"leaderboard row of {where} is missing required key {key!r} "
                 f"(required: {', '.join(REQUIRED_KEYS)}); the cell's row.json must set it"
@@ -197,7 +187,7 @@ def validate_row(row: Mapping[str, Any], source: str | os.PathLike | None = None
     for key, value in row.items():
         if not isinstance(key, str):
             raise ValueError(f"leaderboard row of {where}: key {key!r} is not a string")
-        value = _plain(value)
+        value = plain_value(value)
         if value is not None and not isinstance(value, (bool, int, float, str)):
             raise ValueError(
                 f"leaderboard row of {where}: value of {key!r} is a {type(value).__name__}; "
@@ -212,9 +202,9 @@ def _describe(row: Mapping[str, Any]) -> str:
     return "row(" + ", ".join(parts) + ")" if parts else "row(<no env/method/seed>)"
 
 
-def _sort_part(v: Any) -> tuple:
-    v = _plain(v)
-    if _is_missing(v) or v == "":
+def sort_part(v: Any) -> tuple:
+    v = plain_value(v)
+    if is_missing(v) or v == "":
         return (0,)
     if isinstance(v, (bool, int, float)):
         return (1, float(v), "")
@@ -223,20 +213,18 @@ def _sort_part(v: Any) -> tuple:
 
 def sort_key(row: Mapping[str, Any]) -> tuple:
     """Leaderboard order: (env, env_kwargs, method, seed, snapshot); missing first, numbers first."""
-    return tuple(
-        _sort_part(row.get(k)) for k in ("env", "env_kwargs", "method", "seed", "snapshot")
-    )
+    return tuple(sort_part(row.get(k)) for k in ("env", "env_kwargs", "method", "seed", "snapshot"))
 
 
-def _columns_for(rows: Iterable[Mapping[str, Any]]) -> list[str]:
+def columns_for(rows: Iterable[Mapping[str, Any]]) -> list[str]:
     extra: set[str] = set()
     for r in rows:
         extra.update(k for k in r if k not in COLUMNS)
     return [*COLUMNS, *sorted(extra)]
 
 
-def _format_cell(v: Any) -> str:
-    v = _plain(v)
+def format_cell(v: Any) -> str:
+    v = plain_value(v)
     if v is None:
         return ""
     if isinstance(v, bool):
@@ -281,12 +269,12 @@ def write_leaderboard(rows: Sequence[Mapping[str, Any]], path: str | os.PathLike
     """
     for r in rows:
         validate_row(r)
-    columns = _columns_for(rows)
+    columns = columns_for(rows)
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(columns)
     for r in sorted(rows, key=sort_key):
-        writer.writerow([_format_cell(r.get(c)) for c in columns])
+        writer.writerow([format_cell(r.get(c)) for c in columns])
     return atomic_write_text(path, buf.getvalue())
 
 
@@ -377,165 +365,3 @@ def build_leaderboard(
     rows = collect_rows(out_dir)
     target = Path(path) if path is not None else Path(out_dir) / "leaderboard.csv"
     return write_leaderboard(rows, target), rows
-
-
-# --------------------------------------------------------------------------------------------------
-# aggregation
-
-
-def _numeric(v: Any) -> float | None:
-    """Float value of a numeric cell (bools as 0/1), ``None`` for text/missing."""
-    v = _plain(v)
-    if isinstance(v, bool):
-        return float(v)
-    if isinstance(v, (int, float)):
-        return float(v)
-    return None
-
-
-def aggregate(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """Mean, std and 95 % CI over train seeds, per (env, env_kwargs, method, snapshot) (pandas).
-
-    For every numeric column ``m`` other than ``seed`` (bools count as 0/1, so
-    ``lyapunov_monotone_mean`` is the fraction of seeds with a monotone V), over the seeds where
-    ``m`` is not NaN:
-
-    - ``m_mean``; ``m_std`` (ddof=1, NaN for a single seed);
-    - ``m_ci``: the 95 % CI half-width ``t(0.975, n-1) * std / sqrt(n)`` (:func:`student_t_975`),
-      NaN for a single seed.
-
-    A column that is NaN for every seed gives NaN statistics. Text columns that agree across the
-    group are carried over (``dataset``, ``git_commit``, ...); where they differ the distinct values
-    are joined with ``";"``. ``timestamp`` is dropped.
-
-    Returns:
-        One dict per group, in leaderboard order, with ``env, env_kwargs, method, snapshot,
-        n_seeds, seeds`` (e.g. ``"0 1 2"``) and the statistics.
-    """
-    import pandas as pd
-    from scipy import stats
-
-    for r in rows:
-        validate_row(r)
-    if not rows:
-        return []
-    ordered = sorted(rows, key=sort_key)
-    df = pd.DataFrame([{k: _plain(v) for k, v in r.items()} for r in ordered])
-    df["env_kwargs"] = df.get("env_kwargs", pd.Series([None] * len(df))).fillna("")
-    df["_snap"] = [
-        None if _is_missing(v) or v == "" else v for v in df.get("snapshot", [None] * len(df))
-    ]
-    df["_snap_key"] = df["_snap"].map(lambda v: "" if v is None else repr(v))
-    columns = [c for c in _columns_for(ordered) if c not in (*GROUP_KEYS, "seed", "timestamp")]
-    df = df.reindex(columns=[*df.columns, *(c for c in columns if c not in df.columns)])
-    text = [
-        c
-        for c in columns
-        if c in STRING_COLUMNS or any(isinstance(v, str) for v in df[c] if not _is_missing(v))
-    ]
-    numeric = [c for c in columns if c not in text]
-    values = df[numeric].apply(lambda col: pd.to_numeric(col.map(_numeric), errors="coerce"))
-    keys = ["env", "env_kwargs", "method", "_snap_key"]
-    out = []
-    for _, idx in df.groupby(keys, sort=False, dropna=False).groups.items():
-        members = df.loc[idx]
-        first = members.iloc[0]
-        snap = first["_snap"]
-        agg: dict[str, Any] = {
-            "env": first["env"],
-            "env_kwargs": first["env_kwargs"],
-            "method": first["method"],
-            "snapshot": snap if snap is not None else _NAN,
-            "n_seeds": len(members),
-            "seeds": " ".join(_format_cell(v) for v in members["seed"]),
-        }
-        v = values.loc[idx]
-        n = v.count()
-        mean, std = v.mean(), v.std(ddof=1)
-        t = pd.Series(stats.t.ppf(0.975, (n - 1).clip(lower=1)), index=n.index)
-        ci = (t * std / np.sqrt(n)).where(n >= 2)
-        for c in numeric:
-            agg[f"{c}_mean"] = float(mean[c]) if n[c] else _NAN
-            agg[f"{c}_std"] = float(std[c]) if n[c] >= 2 else _NAN
-            agg[f"{c}_ci"] = float(ci[c]) if n[c] >= 2 else _NAN
-        for c in text:
-            distinct = sorted({str(x) for x in members[c] if not _is_missing(x) and x != ""})
-            if distinct:
-                agg[c] = ";".join(distinct)
-        out.append(agg)
-    out.sort(key=lambda a: tuple(_sort_part(a.get(k)) for k in GROUP_KEYS))
-    return out
-
-
-# --------------------------------------------------------------------------------------------------
-# markdown
-
-
-def format_number(x: Any, digits: int = 3) -> str:
-    """Compact number: ``digits`` significant digits, scientific below 1e-3 or from 1e4.
-
-    ``None``/NaN -> ``"—"``; integers below 1e4 as is; bools as ``True``/``False``.
-    """
-    x = _plain(x)
-    if x is None or (isinstance(x, float) and math.isnan(x)):
-        return "—"
-    if isinstance(x, bool):
-        return str(x)
-    if isinstance(x, str):
-        return x
-    if isinstance(x, int) and abs(x) < 10_000:
-        return str(x)
-    x = float(x)
-    if math.isinf(x):
-        return "inf" if x > 0 else "-inf"
-    if x != 0.0 and (abs(x) < 1e-3 or abs(x) >= 1e4):
-        return f"{x:.{digits - 1}e}"
-    return f"{x:.{digits}g}"
-
-
-def to_markdown(
-    aggregated: Sequence[Mapping[str, Any]],
-    metrics: Sequence[str] | None = None,
-    digits: int = 3,
-) -> str:
-    """Compact markdown table of :func:`aggregate`'s output (what ``rmp-bench leaderboard`` prints).
-
-    Args:
-        aggregated: rows of :func:`aggregate`.
-        metrics: base metric names (``"batch_loss"``, ...), default :data:`DEFAULT_MARKDOWN_METRICS`;
-            a metric absent from every row is left out.
-        digits: significant digits (:func:`format_number`).
-
-    Returns:
-        ``| env | method | snapshot | n | <metric> ... |`` with ``mean ± ci`` cells (just the mean for a
-        single seed, ``—`` where not applicable); the snapshot column only when some row has one.
-        Ends with a newline.
-    """
-    metrics = list(DEFAULT_MARKDOWN_METRICS if metrics is None else metrics)
-    metrics = [m for m in metrics if any(f"{m}_mean" in a for a in aggregated)] or metrics
-    has_snap = any(not _is_missing(_plain(a.get("snapshot"))) for a in aggregated)
-    header = ["env", "method", *(["snapshot"] if has_snap else []), "n", *metrics]
-    lines = [
-        "| " + " | ".join(header) + " |",
-        "|" + "|".join(["---"] * (len(header) - len(metrics)) + ["---:"] * len(metrics)) + "|",
-    ]
-    for a in aggregated:
-        cells = [str(a.get("env", "")), str(a.get("method", ""))]
-        if has_snap:
-            snap = _plain(a.get("snapshot"))
-            if _is_missing(snap):
-                cells.append("")
-            elif isinstance(snap, float) and snap.is_integer():
-                cells.append(str(int(snap)))  # an iteration count, not a measurement
-            else:
-                cells.append(str(snap) if isinstance(snap, int) else format_number(snap, digits))
-        cells.append(str(a.get("n_seeds", "")))
-        for m in metrics:
-            mean = a.get(f"{m}_mean")
-            ci = a.get(f"{m}_ci")
-            text = format_number(mean, digits)
-            if not _is_missing(_plain(mean)) and not _is_missing(_plain(ci)):
-                text += f" ± {format_number(ci, digits)}"
-            cells.append(text)
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"

@@ -26,13 +26,19 @@ import json
 import math
 import os
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from benchmarks.io import atomic_write
+from benchmarks.figures import (
+    plot_franka_ratios,
+    plot_learning_curves,
+    plot_lyapunov,
+    plot_trajectories_2d,
+    ratio_groups,
+)
 
 __all__ = [
     "plot_all",
@@ -43,179 +49,9 @@ __all__ = [
     "read_curve_csv",
 ]
 
-_INSTALL_HINT = 'plots need matplotlib: pip install "rmp-envs[benchmark]"'
-_DPI = 120
 #: Control period (s) when neither rollouts.npz (``dt``, written by every evaluation) nor
 #: config.json give one.
 _FALLBACK_DT = 0.01
-_RATIO_METRICS = (
-    ("time_ratio", "time to 0.05 m"),
-    ("conf_length_ratio", "C-space length"),
-    ("ee_length_ratio", "EE length"),
-    ("goal_distance_ratio", "final goal distance"),
-)
-
-
-def _new_figure(ncols: int = 1, nrows: int = 1, size: tuple[float, float] = (6.0, 5.0), **kw):
-    """A figure on an Agg canvas and its axes (``squeeze=False`` array)."""
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-    except ImportError as err:  # pragma: no cover - depends on the environment
-        raise ImportError(_INSTALL_HINT) from err
-    fig = Figure(figsize=size, layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(nrows, ncols, squeeze=False, **kw)
-    return fig, axes
-
-
-def _save(fig, path: str | os.PathLike) -> Path:
-    def _w(tmp: str) -> None:
-        fig.savefig(tmp, format="png", dpi=_DPI)
-
-    return atomic_write(path, _w)
-
-
-def _valid(traj: np.ndarray, length: int | None) -> np.ndarray:
-    """States ``0..length`` of a padded trajectory (``length`` = steps taken), finite rows only."""
-    traj = np.asarray(traj, dtype=float)
-    if length is not None:
-        traj = traj[: max(int(length), 0) + 1]
-    if traj.ndim == 1:
-        return traj[np.isfinite(traj)]
-    return traj[np.all(np.isfinite(traj), axis=-1)]
-
-
-# --------------------------------------------------------------------------------------------------
-# single figures
-
-
-def plot_trajectories_2d(
-    path: str | os.PathLike,
-    goal: np.ndarray,
-    obstacles: np.ndarray,
-    learner_q: np.ndarray,
-    learner_len: np.ndarray | None = None,
-    expert_q: np.ndarray | None = None,
-    expert_len: np.ndarray | None = None,
-    title: str = "",
-    learner_qd0: np.ndarray | None = None,
-    learner_label: str = "learner",
-    xlabel: str = "x [m]",
-    ylabel: str = "y [m]",
-) -> Path:
-    """Paper Fig. 3a-b/3e: trajectories of one scene in the plane.
-
-    Args:
-        path: target PNG.
-        goal: ``(2,)`` or ``(G, 2)`` (several goals, e.g. one per Franka trajectory); more entries
-            per goal are ignored (a 3-D goal seen from the top).
-        obstacles: ``(K, >=3)`` rows starting ``(cx, cy, r)`` (m), drawn as grey circles.
-        learner_q: ``(N, T+1, >=2)`` learner positions (first two coordinates are plotted), solid.
-        learner_len: ``(N,)`` steps taken per trajectory (states ``0..len`` are drawn); None: all.
-        expert_q: ``(M, T'+1, >=2)`` expert positions from the same starts, dashed; optional.
-        expert_len: ``(M,)`` like ``learner_len``.
-        title: axes title.
-        learner_qd0: ``(N, 2)`` initial velocities, drawn as arrows at the start points; optional.
-        learner_label: legend entry of the learner.
-        xlabel, ylabel: axis labels.
-
-    Returns:
-        The PNG path. Start points are black dots, the goal an orange square.
-    """
-    goal = np.asarray(goal, dtype=float)
-    goal = goal.reshape(-1, goal.shape[-1]) if goal.ndim > 1 else goal.reshape(1, -1)
-    obstacles = np.asarray(obstacles, dtype=float).reshape(-1, np.asarray(obstacles).shape[-1])
-    learner_q = np.asarray(learner_q, dtype=float)
-    if learner_q.ndim != 3 or learner_q.shape[-1] < 2:
-        raise ValueError(f"learner_q must have shape (N, T+1, >=2), got {learner_q.shape}")
-    n = learner_q.shape[0]
-    lens = [None] * n if learner_len is None else [int(v) for v in np.asarray(learner_len)]
-
-    from matplotlib.patches import Circle
-
-    fig, axes = _new_figure(size=(6.0, 6.0))
-    ax = axes[0, 0]
-    for k, ob in enumerate(obstacles):
-        ax.add_patch(
-            Circle(
-                (ob[0], ob[1]),
-                ob[2],
-                facecolor="0.75",
-                edgecolor="0.3",
-                zorder=1,
-                label="obstacle" if k == 0 else None,
-            )
-        )
-    pts: list[np.ndarray] = [
-        obstacles[:, :2] - obstacles[:, 2:3],
-        obstacles[:, :2] + obstacles[:, 2:3],
-    ]
-    for i in range(n):
-        tr = _valid(learner_q[i, :, :2], lens[i])
-        if tr.size:
-            ax.plot(
-                tr[:, 0],
-                tr[:, 1],
-                "-",
-                color="C0",
-                lw=1.2,
-                zorder=3,
-                label=learner_label if i == 0 else None,
-            )
-            pts.append(tr)
-    if expert_q is not None:
-        expert_q = np.asarray(expert_q, dtype=float)
-        elens = [None] * len(expert_q) if expert_len is None else list(np.asarray(expert_len))
-        for i in range(len(expert_q)):
-            tr = _valid(expert_q[i, :, :2], elens[i])
-            if tr.size:
-                ax.plot(
-                    tr[:, 0],
-                    tr[:, 1],
-                    "--",
-                    color="C3",
-                    lw=1.0,
-                    zorder=2,
-                    label="expert" if i == 0 else None,
-                )
-                pts.append(tr)
-    starts = learner_q[:, 0, :2]
-    ax.plot(starts[:, 0], starts[:, 1], "o", color="k", ms=4, zorder=5, label="start")
-    if goal.shape[-1] >= 2 and goal.size:
-        ax.plot(goal[:, 0], goal[:, 1], "s", color="orange", mec="k", ms=9, zorder=6, label="goal")
-        pts.append(goal[:, :2])
-    allpts = np.concatenate([p.reshape(-1, 2) for p in pts if p.size], axis=0)
-    allpts = allpts[np.all(np.isfinite(allpts), axis=1)]
-    if learner_qd0 is not None and allpts.size:
-        qd0 = np.asarray(learner_qd0, dtype=float).reshape(n, -1)[:, :2]
-        extent = float(np.max(np.ptp(allpts, axis=0))) or 1.0
-        vmax = float(np.max(np.linalg.norm(qd0, axis=1))) if n else 0.0
-        if vmax > 0:
-            s = 0.1 * extent / vmax  # longest arrow: 10 % of the plot
-            ax.quiver(
-                starts[:, 0],
-                starts[:, 1],
-                qd0[:, 0] * s,
-                qd0[:, 1] * s,
-                angles="xy",
-                scale_units="xy",
-                scale=1.0,
-                color="k",
-                width=0.004,
-                zorder=5,
-            )
-    if allpts.size:
-        lo, hi = allpts.min(axis=0), allpts.max(axis=0)
-        pad = 0.05 * float(np.max(hi - lo) or 1.0)
-        ax.set_xlim(lo[0] - pad, hi[0] + pad)
-        ax.set_ylim(lo[1] - pad, hi[1] + pad)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.legend(loc="best", fontsize="small")
-    return _save(fig, path)
 
 
 def _stage_sort_key(name: str) -> tuple:
@@ -223,166 +59,11 @@ def _stage_sort_key(name: str) -> tuple:
     return (0, int(m.group()), str(name)) if m else (1, 0, str(name))
 
 
-def plot_lyapunov(
-    path: str | os.PathLike,
-    stages: Mapping[str, tuple[np.ndarray, np.ndarray | None]],
-    dt: float,
-    title: str = "",
-) -> Path:
-    """Paper Fig. 3c/4: the Lyapunov value V(t) along rollouts, one subplot per training stage.
-
-    Args:
-        path: target PNG.
-        stages: stage label (e.g. ``"iteration 300"``) -> ``(V (N, T+1), length (N,) | None)``;
-            subplots left to right in the order given (insertion order).
-        dt: control period (s) for the time axis.
-        title: figure title.
-
-    Returns:
-        The PNG path. Each trajectory is drawn up to its length; the y axis is shared.
-    """
-    if not stages:
-        raise ValueError("plot_lyapunov: no stages given")
-    fig, axes = _new_figure(ncols=len(stages), size=(3.2 * len(stages) + 0.8, 3.6), sharey=True)
-    for ax, (label, (V, length)) in zip(axes[0], stages.items(), strict=True):
-        V = np.asarray(V, dtype=float)
-        if V.ndim == 1:
-            V = V[None]
-        lens = [None] * len(V) if length is None else [int(v) for v in np.asarray(length)]
-        for i in range(len(V)):
-            v = _valid(V[i], lens[i])
-            ax.plot(np.arange(v.size) * dt, v, lw=0.8, alpha=0.7)
-        ax.set_title(str(label))
-        ax.set_xlabel("t [s]")
-        ax.grid(alpha=0.3)
-    axes[0, 0].set_ylabel("V")
-    if title:
-        fig.suptitle(title)
-    return _save(fig, path)
-
-
-def plot_learning_curves(
-    path: str | os.PathLike,
-    curves: Mapping[str, Sequence[Mapping[str, Any]]],
-    title: str = "",
-) -> Path:
-    """Paper Fig. 3d: train (solid) and test (dashed) loss against iteration, log-scale y.
-
-    Args:
-        path: target PNG.
-        curves: label (method) -> rows with ``iteration``, ``train_loss``, ``test_loss`` (as read by
-            :func:`read_curve_csv`); NaN / non-positive losses are skipped.
-        title: axes title.
-
-    Returns:
-        The PNG path.
-    """
-    fig, axes = _new_figure(size=(6.5, 4.5))
-    ax = axes[0, 0]
-    for k, (label, rows) in enumerate(curves.items()):
-        color = f"C{k % 10}"
-        it = np.array([_f(r.get("iteration")) for r in rows], dtype=float)
-        for key, style, suffix in (("train_loss", "-", "train"), ("test_loss", "--", "test")):
-            y = np.array([_f(r.get(key)) for r in rows], dtype=float)
-            ok = np.isfinite(it) & np.isfinite(y) & (y > 0)
-            if ok.any():
-                ax.plot(it[ok], y[ok], style, color=color, lw=1.2, label=f"{label} ({suffix})")
-    ax.set_yscale("log")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("MSE loss")
-    ax.set_title(title)
-    ax.grid(alpha=0.3, which="both")
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize="small")
-    return _save(fig, path)
-
-
 def _f(v: Any) -> float:
     try:
         return float(v)
     except (TypeError, ValueError):
         return math.nan
-
-
-def _ratio_groups(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, tuple[float, float]]]:
-    """label -> metric -> (mean, std) pooled over seeds (std: sqrt(mean var + var of means))."""
-    grouped: dict[str, list[Mapping[str, Any]]] = {}
-    for r in rows:
-        if str(r.get("method")) == "expert":
-            continue
-        snap = r.get("snapshot")
-        label = str(r.get("method"))
-        if snap is not None and snap != "" and not (isinstance(snap, float) and math.isnan(snap)):
-            label += f" @{int(snap) if _f(snap).is_integer() else snap}"
-        grouped.setdefault(label, []).append(r)
-    out: dict[str, dict[str, tuple[float, float]]] = {}
-    for label, members in sorted(grouped.items(), key=lambda kv: _label_key(kv[0])):
-        stats = {}
-        for key, _ in _RATIO_METRICS:
-            means = np.array([_f(m.get(f"{key}_mean")) for m in members])
-            stds = np.array([_f(m.get(f"{key}_std")) for m in members])
-            ok = np.isfinite(means)
-            if not ok.any():
-                stats[key] = (math.nan, math.nan)
-                continue
-            mu = float(means[ok].mean())
-            s2 = np.where(np.isfinite(stds[ok]), stds[ok], 0.0) ** 2
-            stats[key] = (mu, float(np.sqrt(s2.mean() + means[ok].var())))
-        out[label] = stats
-    return out
-
-
-def _label_key(label: str) -> tuple:
-    method, _, snap = label.partition(" @")
-    return (method, *_stage_sort_key(snap)) if snap else (method, -1, 0, "")
-
-
-def plot_franka_ratios(
-    path: str | os.PathLike, rows: Sequence[Mapping[str, Any]], title: str = ""
-) -> Path:
-    """Paper Fig. 5b: learner / expert ratios on FrankaObstacle, grouped bars with std error bars.
-
-    Args:
-        path: target PNG.
-        rows: leaderboard rows (``time_ratio_mean``/``_std``, ``conf_length_ratio_*``,
-            ``ee_length_ratio_*``, ``goal_distance_ratio_*``); one bar per method (and snapshot),
-            seeds pooled; ``expert`` rows are the baseline (dotted line at 1), not bars.
-        title: axes title.
-
-    Returns:
-        The PNG path.
-
-    Raises:
-        ValueError: no non-expert rows.
-    """
-    groups = _ratio_groups(rows)
-    if not groups:
-        raise ValueError(
-            "plot_franka_ratios: no learner rows (rows of method 'expert' are skipped)"
-        )
-    fig, axes = _new_figure(size=(8.0, 4.5))
-    ax = axes[0, 0]
-    x = np.arange(len(_RATIO_METRICS), dtype=float)
-    width = 0.8 / len(groups)
-    for k, (label, stats) in enumerate(groups.items()):
-        mean = np.array([stats[m][0] for m, _ in _RATIO_METRICS])
-        std = np.array([stats[m][1] for m, _ in _RATIO_METRICS])
-        ax.bar(
-            x - 0.4 + (k + 0.5) * width,
-            mean,
-            width,
-            yerr=std,
-            capsize=3,
-            label=label,
-            color=f"C{k % 10}",
-        )
-    ax.axhline(1.0, color="k", ls=":", lw=1.2, label="expert")
-    ax.set_xticks(x, [name for _, name in _RATIO_METRICS])
-    ax.set_ylabel("ratio to expert")
-    ax.set_title(title or "FrankaObstacle: learner / expert")
-    ax.legend(fontsize="small")
-    ax.grid(axis="y", alpha=0.3)
-    return _save(fig, path)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -601,7 +282,7 @@ def plot_all(out_dir: str | os.PathLike) -> list[Path]:
             for r in c["rows"]
             if r.get("env") == env and not r.get("env_kwargs")
         ]
-        if _ratio_groups(rows) and any(math.isfinite(_f(r.get("time_ratio_mean"))) for r in rows):
+        if ratio_groups(rows) and any(math.isfinite(_f(r.get("time_ratio_mean"))) for r in rows):
             written.append(
                 plot_franka_ratios(
                     plots / f"{_safe(env)}_ratios.png", rows, title=f"{env}: learner / expert"

@@ -123,7 +123,8 @@ def rollout_point2d(
                         raise ValueError(
                             f"policy {getattr(policy, 'name', policy)!r} produced action {a[i]} at "
                             f"trajectory {i}, outside the action bounds +-{P.ACTION_BOUND} m/s^2 "
-                            "(or non-finite); use out_of_bounds_action='clip' to evaluate a learner"
+                            "(or non-finite); to evaluate a learner use action_bounds='clip' "
+                            "(rmp_envs.rollout.rollout) or out_of_bounds_action='clip' here"
                         )
                     clipped += bad
                     a = np.clip(a, -P.ACTION_BOUND, P.ACTION_BOUND)

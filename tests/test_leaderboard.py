@@ -13,6 +13,7 @@ import pytest
 
 from benchmarks import io as lb_io
 from benchmarks import leaderboard as lb
+from benchmarks import summary as sm
 from benchmarks.io import (
     atomic_savez,
     atomic_write_bytes,
@@ -384,7 +385,7 @@ def test_aggregate_mean_std_ci():
         for s, v in enumerate(vals)
     ]
     rows.append(_row(method="mlp", seed=0, batch_loss=0.5, dataset="d1"))
-    agg = lb.aggregate(rows)
+    agg = sm.aggregate(rows)
     assert [(a["method"], a["n_seeds"]) for a in agg] == [("mlp", 1), ("rmpfusion", 3)]
     mlp, rmp = agg
     mean = 7 / 3
@@ -407,7 +408,7 @@ def test_aggregate_groups_by_snapshot_and_skips_nan():
         for s in range(2)
         for snap, v in ((0, 3.0 + s), (300, math.nan if s == 0 else 1.2))
     ]
-    agg = lb.aggregate(rows)
+    agg = sm.aggregate(rows)
     assert [a["snapshot"] for a in agg] == [0, 300]
     assert agg[0]["time_ratio_mean_mean"] == 3.5
     assert agg[1]["time_ratio_mean_mean"] == 1.2  # the NaN seed is left out
@@ -420,8 +421,8 @@ def test_to_markdown():
         _row(method="mlp", seed=s, batch_loss=0.111 + 0.01 * s, collision_rate=0.28)
         for s in range(3)
     ]
-    md = lb.to_markdown(
-        lb.aggregate(rows), metrics=["batch_loss", "success_rate", "collision_rate"]
+    md = sm.to_markdown(
+        sm.aggregate(rows), metrics=["batch_loss", "success_rate", "collision_rate"]
     )
     lines = md.strip().splitlines()
     assert lines[0] == "| env | method | n | batch_loss | success_rate | collision_rate |"
@@ -430,7 +431,7 @@ def test_to_markdown():
     assert lines[2].startswith("| 2d2level | mlp | 3 | 0.121 ± 0.0248 | — | 0.28 ± 0 |")
     assert lines[3] == "| 2d2level | rmpfusion | 3 | 5.96e-05 ± 1.35e-05 | 1 ± 0 | — |"
     # default metrics, snapshot column appears only with snapshots
-    md2 = lb.to_markdown(lb.aggregate([_row(env="FrankaObstacle", snapshot=300, batch_loss=1e-2)]))
+    md2 = sm.to_markdown(sm.aggregate([_row(env="FrankaObstacle", snapshot=300, batch_loss=1e-2)]))
     assert "| snapshot |" in md2 and "| 300 | 1 |" in md2 and "| 0.01 |" in md2
     assert md2.splitlines()[0].endswith(
         "| lyapunov_monotone | time_ratio_mean | goal_distance_ratio_mean |"
@@ -438,13 +439,13 @@ def test_to_markdown():
 
 
 def test_format_number():
-    assert lb.format_number(5.4213e-5) == "5.42e-05"
-    assert lb.format_number(0.111) == "0.111"
-    assert lb.format_number(12.2034) == "12.2"
-    assert lb.format_number(123456.0) == "1.23e+05"
-    assert lb.format_number(math.nan) == "—"
-    assert lb.format_number(20000) == "2.00e+04"
-    assert lb.format_number(7) == "7"
+    assert sm.format_number(5.4213e-5) == "5.42e-05"
+    assert sm.format_number(0.111) == "0.111"
+    assert sm.format_number(12.2034) == "12.2"
+    assert sm.format_number(123456.0) == "1.23e+05"
+    assert sm.format_number(math.nan) == "—"
+    assert sm.format_number(20000) == "2.00e+04"
+    assert sm.format_number(7) == "7"
 
 
 # --------------------------------------------------------------------------------------------------

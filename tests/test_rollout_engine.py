@@ -70,7 +70,7 @@ def test_clip_counts_and_raise_names_the_fix():
     for backend in (None, "gym"):
         r = rollout(Wild(), env_id, ep, max_steps=5, action_bounds="clip", backend=backend)
         assert (r.clipped == r.length).all() and np.abs(r.action).max() == P.ACTION_BOUND
-        with pytest.raises(ValueError, match="action_bounds='clip'|out_of_bounds_action='clip'"):
+        with pytest.raises(ValueError, match="use action_bounds='clip'"):
             rollout(Wild(), env_id, ep, max_steps=5, backend=backend)
     with pytest.raises(ValueError, match="action_bounds must be 'raise' or 'clip'"):
         rollout(Wild(), env_id, ep, action_bounds="wrap")

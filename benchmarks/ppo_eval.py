@@ -1,0 +1,116 @@
+"""Evaluation of PPO models during fine-tuning (an SB3 callback), through the one rollout engine.
+
+The deterministic policy (the Gaussian mean) is rolled out from test episodes of the test dataset
+with :func:`rmp_envs.rollout.rollout` (actions clipped); the metrics are those of
+:mod:`benchmarks.evaluate` (rates, Lyapunov monotonicity) plus the mean env return.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.evaluate import lyapunov_stats, rate_metrics
+
+__all__ = ["eval_episodes", "evaluate_actor", "evaluate_sb3", "make_callback"]
+
+
+def _eval_indices(n_total: int, n: int) -> np.ndarray:
+    n = min(n, n_total)
+    return np.unique(np.round(np.linspace(0, n_total - 1, n)).astype(int))
+
+
+def eval_episodes(env_id: str, data_dir: str | Path, n: int) -> dict[str, np.ndarray]:
+    """``n`` test episodes (goal, obstacles, q0, qd0, ...) evenly spread over the test split."""
+    from benchmarks.datasets import load_dataset
+
+    ep = load_dataset(env_id, "test", data_dir).episodes()
+    idx = _eval_indices(len(ep["q0"]), n)
+    return {k: v[idx] for k, v in ep.items()}
+
+
+def _summary(r, record_V: bool) -> dict[str, float]:
+    rates = rate_metrics(r.success, r.collision)
+    mono = rises = None
+    if record_V and r.V is not None:
+        mono, rises = lyapunov_stats(r.V, r.length)
+    return {
+        "return_mean": float(np.mean(r.returns)),
+        "success_rate": rates["success_rate"],
+        "collision_rate": rates["collision_rate"],
+        "action_clip_rate": float(r.clipped.sum() / max(r.length.sum(), 1)),
+        "lyapunov_monotone": float(np.mean(mono)) if mono is not None else float("nan"),
+        "lyapunov_max_increase": float(np.max(rises)) if rises is not None else float("nan"),
+        "n_success": int(np.sum(r.success)),
+        "n_collision": int(np.sum(r.collision)),
+        "episodes": len(r.length),
+    }
+
+
+def evaluate_actor(
+    actor, env_id: str, episodes: dict[str, np.ndarray], record_V: bool, backend=None
+) -> dict[str, float]:
+    """Deterministic evaluation of an actor on test episodes (the one rollout engine)."""
+    from rmp_envs.rollout import rollout
+
+    r = rollout(actor, env_id, episodes, action_bounds="clip", record_V=record_V, backend=backend)
+    return _summary(r, record_V)
+
+
+def evaluate_sb3(model, env_id: str, episodes: dict[str, np.ndarray]) -> dict[str, float]:
+    """Evaluate the deterministic policy of a PPO ``model`` on the given test episodes.
+
+    RMP-wrapped policies are rolled out through their wrapped module (``V`` recorded for RMP
+    policies); SB3's own policies through :class:`policies.sb3.SB3ActAdapter`.
+    """
+    from policies.sb3 import RMPActorCriticPolicy, SB3ActAdapter
+
+    policy = model.policy
+    policy.set_training_mode(False)
+    if isinstance(policy, RMPActorCriticPolicy):
+        actor, record_V = policy.base, hasattr(policy.base, "evaluate")
+    else:
+        actor, record_V = SB3ActAdapter(policy), False
+    try:
+        return evaluate_actor(actor, env_id, episodes, record_V)
+    finally:
+        policy.set_training_mode(True)
+
+
+def make_callback(model_eval, eval_every: int):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class EvalCallback(BaseCallback):
+        """Evaluates before training and at the first rollout start after every ``eval_every`` steps."""
+
+        def __init__(self):
+            super().__init__()
+            self.curve: list[dict] = []
+            self.eval_seconds = 0.0
+            self._last = None
+
+        def evaluate(self):
+            t0 = time.perf_counter()
+            r = model_eval(self.model)
+            self.eval_seconds += time.perf_counter() - t0
+            r["timesteps"] = int(self.model.num_timesteps)
+            log_std = getattr(self.model.policy, "log_std", None)
+            r["log_std_mean"] = (
+                float(log_std.detach().mean()) if log_std is not None else float("nan")
+            )
+            self.curve.append(r)
+            self._last = self.model.num_timesteps
+
+        def _on_training_start(self) -> None:
+            self.evaluate()
+
+        def _on_rollout_start(self) -> None:
+            if self._last is not None and self.model.num_timesteps - self._last >= eval_every:
+                self.evaluate()
+
+        def _on_step(self) -> bool:
+            return True
+
+    return EvalCallback()
