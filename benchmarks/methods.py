@@ -21,6 +21,7 @@ is called once before training (the MLP baselines standardise their inputs and o
 from __future__ import annotations
 
 import importlib
+import io
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,7 +31,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from benchmarks.io import atomic_write
+from benchmarks.io import atomic_write_bytes
 from policies.base import BasePolicy
 
 __all__ = [
@@ -255,16 +256,22 @@ def save_checkpoint(
     ``BasePolicy.load``.
     """
     sd = policy.state_dict() if state_dict is None else state_dict
+
+    def fresh(text: str) -> str:  # a new str object: pickle's memo (and so the bytes) must not
+        return text.encode().decode()  # depend on which strings happen to be the same object
+
     payload = {
         "format": CHECKPOINT_FORMAT,
-        "name": policy.name,
-        "env_id": policy.env_id,
+        "name": fresh(policy.name),
+        "env_id": fresh(policy.env_id),
         "config": dict(policy.config),
-        "method": method,
+        "method": fresh(method),
         "seed": int(seed),
         "state_dict": {k: v.detach().cpu() for k, v in sd.items()},
     }
-    return atomic_write(path, lambda tmp: torch.save(payload, tmp))
+    buf = io.BytesIO()  # in memory: the archive's inner name does not depend on a temporary name
+    torch.save(payload, buf)
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:

@@ -1,0 +1,184 @@
+"""The benchmark protocol tested like the core: metric definitions, online-loss sampling, the MLP's
+normaliser, row identity against a committed reference, and every stage on both env families."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from benchmarks import evaluate as E
+from benchmarks.cli import main
+from benchmarks.datasets import load_dataset
+from benchmarks.leaderboard import read_leaderboard
+from benchmarks.methods import build_policy
+from benchmarks.tasks import EvalProtocol, get_protocol
+from benchmarks.train import TrainConfig, train_policy
+from rmp_envs.rollout import Rollout
+
+torch.set_num_threads(1)
+REFERENCE = Path(__file__).parent / "data" / "quick_2d1level_reference.csv"
+
+
+def _rollout(q, raw, length, dt, **kw) -> Rollout:
+    n = len(length)
+    return Rollout(
+        q=q,
+        qd=np.zeros_like(q),
+        action=raw,
+        raw_action=raw,
+        V=kw.get("V"),
+        length=np.asarray(length),
+        success=np.asarray(kw.get("success", [True] * n)),
+        collision=np.asarray(kw.get("collision", [False] * n)),
+        clipped=np.zeros(n, np.int64),
+        returns=np.zeros(n),
+        dt=dt,
+        extras=kw.get("extras", {}),
+    )
+
+
+class _ZeroExpert(torch.nn.Module):
+    def act(self, obs):
+        return torch.zeros(obs["q"].shape[0], 2, dtype=torch.float64)
+
+
+def test_online_loss_samples_every_period_along_the_learners_own_states():
+    # raw action = step index: the checkpoints 0, 100, 200 (1 s at 100 Hz) of a 250-step rollout
+    T = 250
+    raw = np.repeat(np.arange(T, dtype=float)[None, :, None], 2, -1)
+    r = _rollout(np.zeros((1, T + 1, 2)), raw, [T], dt=0.01)
+    ep = {"goal": np.zeros((1, 2)), "obstacles": np.zeros((1, 1, 3)), "env": np.zeros(1, int)}
+    row, _ = E.rollout_metrics(r, _ZeroExpert().double(), ep, EvalProtocol())
+    assert row["online_loss"] == pytest.approx((0**2 + 100**2 + 200**2) / 3)
+    assert row["online_loss_median"] == pytest.approx(100**2)
+    half, _ = E.rollout_metrics(r, _ZeroExpert(), ep, EvalProtocol(online_period_s=2.0))
+    assert half["online_loss"] == pytest.approx((0 + 200**2) / 2)
+    ii, tt = E.online_checkpoints(np.array([3, 0, 5]), 2)
+    assert ii.tolist() == [0, 0, 2, 2, 2] and tt.tolist() == [0, 2, 0, 2, 4]
+    for p in ("rmp_envs/2d1level-v0", "rmp_envs/FrankaObstacle-v0"):
+        assert get_protocol(p).eval.online_period_s == 1.0  # the paper's 1 s
+
+
+def test_rates_path_metrics_and_lyapunov_definitions():
+    row = E.rate_metrics(np.array([1, 1, 0, 0], bool), np.array([0, 0, 0, 1], bool))
+    assert (row["success_rate"], row["collision_rate"], row["episodes"]) == (0.5, 0.25, 4)
+    assert row["success_ci_low"] == pytest.approx(0.1500, abs=1e-4)  # Wilson, 2 of 4
+    # a straight line of 3 unit steps in q and in the end effector, goal 1 m from the end
+    q = np.zeros((1, 4, 7))
+    q[0, :, 0] = [0, 1, 2, 3]
+    ee = np.zeros((1, 4, 3))
+    ee[0, :, 1] = [0, 1, 2, 3]
+    ext = {"ee": ee, "time_to_goal": np.array([np.inf])}
+    r = _rollout(q, np.zeros((1, 3, 7)), [3], dt=0.02, extras=ext)
+    m = E.path_metrics(r, np.array([[0.0, 4.0, 0.0]]), timeout_s=10.0)
+    assert m["conf_length"][0] == 3 and m["ee_length"][0] == 3
+    assert m["goal_distance"][0] == 1 and m["time"][0] == 10.0  # never reached: the timeout
+    V = np.array([[1.0, 0.9, 0.95, 0.5], [1.0, 1.2, 1.1, 1.0]])
+    mono, rises = E.lyapunov_stats(V, np.array([3, 3]))
+    assert mono.tolist() == [True, False]
+    np.testing.assert_allclose(rises, [0.05, 0.2])
+
+
+def test_mlp_inputs_are_standardised_by_training():
+    env = "rmp_envs/2d1level-v0"
+    rng = np.random.default_rng(0)
+    n = 400
+    obs = {
+        "q": rng.normal(50.0, 3.0, (n, 2)),
+        "qd": rng.normal(0.0, 0.1, (n, 2)),
+        "goal": rng.normal(-20.0, 2.0, (n, 2)),
+        "obstacles": rng.normal(1.0, 0.5, (n, 1, 3)),
+    }
+    actions = rng.normal(5.0, 4.0, (n, 2))
+    ds = type("DS", (), {"observations": lambda self: obs, "actions": actions})()
+    policy = build_policy("mlp", env, seed=0)
+    cfg = TrainConfig("mlp", env, 0, iterations=1, lr=1e-9, eval_every=1)
+    import benchmarks.train as TR
+
+    orig = TR.batch_loss
+    TR.batch_loss = lambda p, d, chunk=4096: 0.0
+    try:
+        train_policy(cfg, policy, ds, ds)
+    finally:
+        TR.batch_loss = orig
+    t = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in obs.items()}
+    z = (policy.flatten(t) - policy.in_mean) / policy.in_std
+    np.testing.assert_allclose(z.mean(0).numpy(), 0.0, atol=1e-3)
+    np.testing.assert_allclose(z.std(0).numpy(), 1.0, atol=1e-3)
+    with torch.no_grad():
+        out = policy.act(t)
+        raw = policy.action_net(policy.policy_net(policy.flatten(t)))
+    assert not torch.allclose(out, raw * policy.out_std + policy.out_mean)  # inputs standardised
+    np.testing.assert_allclose(policy.out_mean.numpy(), actions.mean(0), rtol=1e-5)
+
+
+def test_quick_rows_equal_the_reference(tmp_path):
+    """Same rows (identity) and metrics as before the restructure (timing/provenance excluded)."""
+    args = ["run", "--suite", "quick", "--env", "2d1level", "--method", "expert", "rmpfusion"]
+    args += ["mlp", "--seeds", "0", "--out", str(tmp_path), "--no-plots", "--workers", "1"]
+    assert main(args) == 0
+    ref = pd.read_csv(REFERENCE)
+    got = pd.DataFrame(read_leaderboard(tmp_path / "leaderboard.csv"))
+    key = ["env", "method", "seed"]
+    ref, got = ref.sort_values(key).reset_index(drop=True), got.sort_values(key)
+    got = got.reset_index(drop=True)
+    assert got[key].to_dict("records") == ref[key].to_dict("records")
+    assert got["env_kwargs"].isna().all()  # the base env, no variant
+    for c in ref.columns:
+        if ref[c].dtype.kind in "fi":
+            np.testing.assert_allclose(
+                got[c].astype(float), ref[c].astype(float), rtol=1e-6, atol=1e-12, err_msg=c
+            )
+        else:
+            assert (
+                got[c].fillna("").astype(str).tolist() == ref[c].fillna("").astype(str).tolist()
+            ), c
+
+
+@pytest.mark.mujoco
+def test_franka_stages_end_to_end(tmp_path):
+    """Franka: dataset generation, BC with snapshots, evaluation with path metrics, generalisation."""
+    args = ["run", "--suite", "quick", "--env", "FrankaObstacle", "--method", "expert", "mlp"]
+    assert main([*args, "--seeds", "0", "--out", str(tmp_path), "--workers", "1"]) == 0
+    train = load_dataset("FrankaObstacle", "train", tmp_path / "data")
+    assert {"ee", "goal_distance", "obstacle_distance"} <= set(train.observations())
+    t = train.arrays["time"][train.arrays["episode"] == 0]
+    np.testing.assert_allclose(np.diff(t), 0.1)  # a sample every 0.1 s
+    assert len(train.episodes()["q0"]) == 6 and (train.arrays["step"] < 150).all()
+    rows = read_leaderboard(tmp_path / "leaderboard.csv")
+    snap = [None if np.isnan(r["snapshot"]) else r["snapshot"] for r in rows]
+    ident = [(r["env"], r["env_kwargs"], r["method"], s) for r, s in zip(rows, snap, strict=True)]
+    base = [(e, k, m, s) for e, k, m, s in ident if k is None]
+    assert [(m, s) for _, _, m, s in base] == [("expert", None), ("mlp", 0), ("mlp", 30)]
+    variants = {(k, m) for _, k, m, _ in ident if k is not None}
+    assert variants == {
+        (f"n_obstacles={n}", m) for n in (2, 3) for m in ("expert", "mlp[first-obstacle]")
+    }
+    expert = next(r for r in rows if r["method"] == "expert" and r["env_kwargs"] is None)
+    for k in ("time", "conf_length", "ee_length", "goal_distance"):
+        assert expert[f"{k}_ratio_mean"] == 1.0  # the expert against itself
+    assert expert["success_rate"] == 1.0 and expert["lyapunov_monotone"] == 1.0
+    cell = next((tmp_path / "cells").glob("FrankaObstacle__mlp__s0__*"))
+    cfg = json.loads((cell / "config.json").read_text())
+    assert cfg["train"]["optimizer"] == "adam" and cfg["stages"] == [0, 30]
+    assert (tmp_path / "plots" / "FrankaObstacle_ratios.png").is_file()
+
+
+def test_protocol_registry_refuses_incomplete_and_duplicate():
+    from benchmarks.tasks import register_protocol
+
+    p = get_protocol("2d1level")
+    with pytest.raises(ValueError, match="already registered"):
+        register_protocol(p)
+    broken = p.replace(env_id="x/y-v0", train={"paper": p.train["paper"]})
+    with pytest.raises(ValueError, match="suite 'quick' needs a TrainProtocol"):
+        register_protocol(broken)
+    with pytest.raises(ValueError, match="unknown env 'nope'"):
+        get_protocol("nope")
+    assert dataclasses.is_dataclass(p) and p.short == "2d1level"
