@@ -163,7 +163,7 @@ def test_franka_stages_end_to_end(tmp_path):
     expert = next(r for r in rows if r["method"] == "expert" and r["env_kwargs"] is None)
     for k in ("time", "conf_length", "ee_length", "goal_distance"):
         assert expert[f"{k}_ratio_mean"] == 1.0  # the expert against itself
-    assert expert["success_rate"] == 1.0 and expert["lyapunov_monotone"] == 1.0
+    assert expert["collision_rate"] == 0.0 and expert["lyapunov_monotone"] == 1.0  # 3 s horizon
     cell = next((tmp_path / "cells").glob("FrankaObstacle__mlp__s0__*"))
     cfg = json.loads((cell / "config.json").read_text())
     assert cfg["train"]["optimizer"] == "adam" and cfg["stages"] == [0, 30]
@@ -182,3 +182,42 @@ def test_protocol_registry_refuses_incomplete_and_duplicate():
     with pytest.raises(ValueError, match="unknown env 'nope'"):
         get_protocol("nope")
     assert dataclasses.is_dataclass(p) and p.short == "2d1level"
+
+
+def test_cli_stages_train_evaluate_leaderboard_plot_data(tmp_path, capsys):
+    """Every subcommand on a small 2-D suite: train, evaluate, leaderboard, plot, data, generalize."""
+    out, data = tmp_path / "out", tmp_path / "data"
+    sel = ["--suite", "quick", "--env", "2d1level", "--method", "mlp", "--seeds", "1"]
+    sel += ["--out", str(out), "--data-dir", str(data), "--workers", "1"]
+    assert main(["train", *sel]) == 0
+    (cell,) = (out / "cells").glob("2d1level__mlp__s1__*")
+    assert (cell / "policy.pt").is_file() and not (cell / "row.json").exists()
+    assert main(["evaluate", *sel]) == 0
+    assert (cell / "row.json").is_file()
+    capsys.readouterr()
+    assert main(["leaderboard", "--out", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert (
+        table.startswith("| env | method | snapshot | n | n_params |")
+        and "| 2d1level | mlp |" in table
+    )
+    assert main(["leaderboard", "--out", str(tmp_path / "none")]) == 1
+    assert "no leaderboard at" in capsys.readouterr().err
+    assert main(["plot", "--out", str(out)]) == 0
+    assert "2d1level_learning_curves.png" in capsys.readouterr().out
+    assert main(["data", "verify", "--env", "2d1level", "--data-dir", str(data)]) == 0
+    assert "2d1level test: OK sha256" in capsys.readouterr().out
+    (data / "2d1level" / "test.npz").write_bytes(b"corrupt")
+    assert main(["data", "verify", "--env", "2d1level", "--data-dir", str(data)]) == 1
+    assert "2d1level test: FAILED" in capsys.readouterr().out
+    argv = ["data", "generate", "--env", "2d1level", "--split", "test", "--size", "quick"]
+    assert main([*argv, "--data-dir", str(data)]) == 0
+    printed = capsys.readouterr().out
+    assert "2d1level test:" in printed and "2d1level train:" not in printed  # --split works
+    assert main(["data", "verify", "--env", "2d1level", "--data-dir", str(data)]) == 0
+    assert main(["generalize", "--out", str(out), "--suite", "quick"]) == 0  # no 2-D variants
+    # a paper-size dataset is refused by the quick suite
+    argv = ["data", "generate", "--env", "2d1level", "--split", "test", "--size", "paper"]
+    assert main([*argv, "--data-dir", str(data)]) == 0
+    with pytest.raises(RuntimeError, match="the quick suite needs"):
+        main(["evaluate", *sel])
