@@ -2,7 +2,14 @@
 
 - ``batch_loss``: mean squared error on the whole test dataset.
 - ``online_loss``: the learner runs from every test initial state in its test environment; every
-  1 s its action is compared with the expert's action at the learner's own state; averaged.
+  :data:`ONLINE_PERIOD_S` (1 s) of its rollout, the action it EXECUTED (its output clipped to the
+  action space) is compared with the action the expert would execute at the learner's own state
+  (the expert's output clipped the same way): the mean over action dims of the squared difference,
+  averaged over those states. Only states before contact are sampled (``t < length``: the state a
+  collision or success ends on is never one of them), so the figure is bounded by the action box,
+  ``mean_j (2 * bound_j)^2`` (4e4 on the 2-D envs); ``online_loss_median`` is its median over the
+  same states and ``online_loss_raw`` the unclipped mean (learner's raw output vs the expert's
+  barrier acceleration, which diverges near contact: not comparable across methods).
 - ``collision_rate`` / ``success_rate`` over those rollouts, with 95 % Wilson intervals.
 - ``lyapunov_monotone``: share of RMP-policy rollouts whose ``V`` never rises by more than
   :data:`LYAPUNOV_RTOL` times its initial value between two control steps (the integration-error
@@ -27,10 +34,19 @@ from benchmarks.datasets import Dataset
 from benchmarks.leaderboard import wilson_interval
 from benchmarks.train import batch_loss
 
-__all__ = ["LYAPUNOV_RTOL", "evaluate_policy", "franka_tasks", "lyapunov_stats"]
+__all__ = [
+    "LYAPUNOV_RTOL",
+    "ONLINE_PERIOD_S",
+    "evaluate_policy",
+    "franka_tasks",
+    "lyapunov_stats",
+    "online_loss",
+    "online_sample_indices",
+]
 
 LYAPUNOV_RTOL = 0.1
 ONLINE_PERIOD_S = 1.0
+"""Seconds between the online-loss states along a rollout (the paper: \"1 second interval\")."""
 
 
 def lyapunov_stats(
@@ -67,25 +83,60 @@ def _rates(success: np.ndarray, collision: np.ndarray) -> dict[str, float]:
     }
 
 
-def _online_loss(
-    expert, obs_at: dict[str, np.ndarray], learner_actions: np.ndarray
-) -> dict[str, float]:
-    """``online_loss`` (the paper's mean) and ``online_loss_median`` over the 1 s checkpoints.
+def online_sample_indices(length: np.ndarray, every: int) -> tuple[np.ndarray, np.ndarray]:
+    """Online-loss states of a padded rollout: ``t = 0, every, 2 every, ... < length[i]``.
 
-    The median is reported too because the mean is dominated by the few states where a learner is
-    about to hit an obstacle, where the expert's barrier acceleration diverges (``d^-4``).
+    Args:
+        length: ``(N,)`` steps taken per trajectory (its states are ``0 .. length[i]``).
+        every: Control steps between two samples (``round(ONLINE_PERIOD_S / dt)``).
+
+    Returns:
+        ``(traj, step)`` index arrays of equal length. The terminal state ``length[i]`` (a
+        collision, success or the horizon) is never sampled: every state has an action.
     """
+    if every < 1:
+        raise ValueError(f"online_sample_indices: every must be >= 1 control step, got {every}")
+    pairs = [(i, t) for i in range(len(length)) for t in range(0, int(length[i]), every)]
+    ii = np.array([i for i, _ in pairs], dtype=np.int64)
+    tt = np.array([t for _, t in pairs], dtype=np.int64)
+    return ii, tt
+
+
+def online_loss(
+    expert, obs_at: dict[str, np.ndarray], learner_actions: np.ndarray, bound
+) -> dict[str, float]:
+    """Online loss of executed actions at the sampled learner states.
+
+    Args:
+        expert: The task's expert (its ``act`` is evaluated in float64 at the states).
+        obs_at: Observations ``(S, ...)`` of the ``S`` sampled learner states.
+        learner_actions: ``(S, d)`` the learner's raw outputs there.
+        bound: Action-space half-widths, a scalar or ``(d,)``; both actions are clipped to it.
+
+    Returns:
+        ``online_loss`` (mean over states of the mean over dims of the squared difference of the
+        clipped actions, at most ``mean_j (2 bound_j)^2``), ``online_loss_median`` (median over
+        states, clipped) and ``online_loss_raw`` (mean, unclipped); NaN without states.
+    """
+    keys = ("online_loss", "online_loss_median", "online_loss_raw")
     if not len(learner_actions):
-        return {"online_loss": float("nan"), "online_loss_median": float("nan")}
+        return dict.fromkeys(keys, float("nan"))
     with torch.no_grad():
         ex = expert.double().act(
             {k: torch.as_tensor(v, dtype=torch.float64) for k, v in obs_at.items()}
         )
-    per_state = np.mean((learner_actions - ex.numpy()) ** 2, axis=-1)
-    return {
-        "online_loss": float(per_state.mean()),
-        "online_loss_median": float(np.median(per_state)),
-    }
+    ex = ex.numpy()
+    learner_actions = np.asarray(learner_actions, dtype=np.float64)
+    b = np.asarray(bound, dtype=np.float64)
+    raw = np.mean((learner_actions - ex) ** 2, axis=-1)
+    per_state = np.mean((np.clip(learner_actions, -b, b) - np.clip(ex, -b, b)) ** 2, axis=-1)
+    return dict(
+        zip(
+            keys,
+            (float(per_state.mean()), float(np.median(per_state)), float(raw.mean())),
+            strict=True,
+        )
+    )
 
 
 def _evaluate_point2d(policy, expert, test: Dataset, max_steps: int = 0) -> tuple[dict, dict]:
@@ -104,17 +155,14 @@ def _evaluate_point2d(policy, expert, test: Dataset, max_steps: int = 0) -> tupl
         record_V=is_rmp,
         max_steps=max_steps or P.MAX_EPISODE_STEPS,
     )
-    every = round(ONLINE_PERIOD_S / P.DT)
-    idx = [(i, t) for i in range(len(r.length)) for t in range(0, int(r.length[i]), every)]
-    ii = np.array([i for i, _ in idx])
-    tt = np.array([t for _, t in idx])
+    ii, tt = online_sample_indices(r.length, round(ONLINE_PERIOD_S / P.DT))
     obs_at = {
         "q": r.q[ii, tt],
         "qd": r.qd[ii, tt],
         "goal": ep["goal"][ii],
         "obstacles": ep["obstacles"][ii],
     }
-    row = _online_loss(expert, obs_at, r.raw_action[ii, tt])
+    row = online_loss(expert, obs_at, r.raw_action[ii, tt], P.ACTION_BOUND)
     row.update(_rates(r.success, r.collision | r.out_of_bounds))
     row["action_clip_rate"] = float(r.clipped.sum() / max(r.length.sum(), 1))
     arrays = {
@@ -163,6 +211,7 @@ def franka_tasks(episodes: dict[str, np.ndarray]) -> list[dict[str, np.ndarray]]
 def _evaluate_franka(
     policy, expert, test: Dataset, expert_rollout: dict | None, max_steps: int = 0
 ) -> tuple[dict, dict]:
+    from policies.panda import ACCELERATION_LIMITS
     from rmp_envs.franka.rollout import rollout
 
     ep = test.episodes()
@@ -171,20 +220,14 @@ def _evaluate_franka(
     r = rollout(
         policy, tasks, n_obstacles=ep["obstacles"].shape[1], action_bounds="clip", max_steps=steps
     )
-    every = round(ONLINE_PERIOD_S / 0.02)
-    ii, tt = [], []
-    for i in range(len(tasks)):
-        for t in range(0, int(r["length"][i]), every):
-            ii.append(i)
-            tt.append(t)
-    ii, tt = np.array(ii), np.array(tt)
+    ii, tt = online_sample_indices(r["length"], round(ONLINE_PERIOD_S / float(r["dt"])))
     obs_at = {
         "q": r["q"][ii, tt],
         "qd": r["qd"][ii, tt],
         "goal": ep["goal"][ii],
         "obstacles": ep["obstacles"][ii],
     }
-    row = _online_loss(expert, obs_at, r["raw_action"][ii, tt])
+    row = online_loss(expert, obs_at, r["raw_action"][ii, tt], ACCELERATION_LIMITS)
     row.update(_rates(r["success"], r["collision"]))
     row["action_clip_rate"] = float(r["clipped"].sum() / max(r["length"].sum(), 1))
     m = _path_metrics(r["q"], r["ee"], ep["goal"], r["length"], r["time_to_goal"])

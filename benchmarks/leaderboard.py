@@ -11,8 +11,13 @@ Schema (:data:`COLUMNS`, in this order):
 - identity: ``env, method, seed`` (required in every row), ``snapshot`` (training iteration of a
   Franka snapshot, empty for the final policy of a 2-D run);
 - size: ``n_params``;
-- losses: ``batch_loss`` (MSE on the test set), ``online_loss`` (expert vs learner action along the
-  learner's own rollouts);
+- losses: ``batch_loss`` (MSE on the test set); ``online_loss`` (the paper's online loss on
+  EXECUTED actions: learner's and expert's actions, both clipped to the env's action space, compared
+  every 1 s along the learner's own rollouts at its states before contact; mean over states of the
+  mean over action dims of the squared difference, so at most ``mean_j (2 bound_j)^2``: 4e4 on the
+  2-D envs, 893 (rad/s^2)^2 on the Franka), ``online_loss_median`` (its median over the same
+  states), ``online_loss_raw`` (the same mean on the unclipped outputs: the learner's raw action vs
+  the expert's barrier acceleration, which grows without bound near contact; for diagnosis only);
 - rates with Wilson 95 % intervals (:func:`wilson_interval`): ``collision_rate, collision_ci_low,
   collision_ci_high, success_rate, success_ci_low, success_ci_high``;
 - stability: ``lyapunov_monotone`` (bool), ``lyapunov_max_increase``, ``action_clip_rate``;
@@ -79,6 +84,7 @@ COLUMNS: tuple[str, ...] = (
     "batch_loss",
     "online_loss",
     "online_loss_median",
+    "online_loss_raw",
     "collision_rate",
     "collision_ci_low",
     "collision_ci_high",

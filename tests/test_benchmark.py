@@ -4,13 +4,20 @@ from __future__ import annotations
 
 import csv
 import json
+import math
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from benchmarks import runner
 from benchmarks.cli import main
+from benchmarks.datasets import Dataset
+from benchmarks.evaluate import ONLINE_PERIOD_S, evaluate_policy, online_loss, online_sample_indices
 from benchmarks.leaderboard import COLUMNS, read_leaderboard
+from policies import make_policy
+from policies.base import BasePolicy
 
 torch.set_num_threads(1)
 
@@ -99,3 +106,96 @@ def test_cli_rejects_unknown_method(capsys):
     with pytest.raises(SystemExit):
         main(["run", "--method", "ppo"])
     assert "invalid choice: 'ppo'" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------------
+# online loss: executed (clipped) actions, 1 s period, states before contact
+
+
+class _HugeBrake(BasePolicy):
+    """Brakes with a huge gain: raw outputs ~1e9 m/s^2, executed bang-bang (+-100), stays put."""
+
+    def __init__(self):
+        super().__init__("huge", "rmp_envs/2d1level-v0", ("q", "qd", "goal", "obstacles"))
+
+    def act(self, obs):
+        return -1e9 * obs["qd"]
+
+
+def _tiny_2d_dataset() -> Dataset:
+    """Two hand-made 2d1level episodes: one far from its obstacle (holds 2.5 s), one aimed at it."""
+    goal = np.array([[4.0, 4.0], [4.0, 0.0]])
+    obstacles = np.array([[[-3.0, -3.0, 0.5]], [[1.0, 0.0, 0.5]]])
+    q0 = np.array([[0.0, 0.0], [0.0, 0.0]])
+    qd0 = np.array([[0.5, -0.3], [30.0, 0.0]])  # the second hits the obstacle within 0.1 s
+    arrays = {
+        "q": q0,
+        "qd": qd0,
+        "goal": goal,
+        "obstacles": obstacles,
+        "action": np.zeros((2, 2)),
+        "episode_goal": goal,
+        "episode_obstacles": obstacles,
+        "episode_q0": q0,
+        "episode_qd0": qd0,
+        "episode_env": np.array([0, 1]),
+    }
+    return Dataset(arrays, {"env_id": "rmp_envs/2d1level-v0"}, "0" * 64, Path("tiny.npz"))
+
+
+def test_online_loss_is_bounded_by_the_action_box_and_matches_a_hand_computation():
+    from rmp_envs import point2d as P
+    from rmp_envs.rollout2d import rollout_point2d
+
+    expert = make_policy("expert", "2d1level").double()
+    policy, test = _HugeBrake(), _tiny_2d_dataset()
+    row, _ = evaluate_policy(policy, expert, test, max_steps=250)
+    ep = test.episodes()
+    r = rollout_point2d(
+        policy, ep["goal"], ep["obstacles"], ep["q0"], ep["qd0"], max_steps=250,
+        out_of_bounds_action="clip", record_V=False,
+    )  # fmt: skip
+    assert list(r.length) == [250, int(r.length[1])] and r.collision.tolist() == [False, True]
+    assert r.length[1] < 100  # the collision ends it before the 1 s state
+    # by hand: states at 0, 1 and 2 s of the first rollout, the start of the second (the terminal
+    # collision state is not sampled); both actions clipped to +-100 m/s^2
+    ii, tt = np.array([0, 0, 0, 1]), np.array([0, 100, 200, 0])
+    obs = {"q": r.q[ii, tt], "qd": r.qd[ii, tt], "goal": ep["goal"][ii]}
+    obs["obstacles"] = ep["obstacles"][ii]
+    with torch.no_grad():
+        ex = expert.act({k: torch.as_tensor(v) for k, v in obs.items()}).numpy()
+    learner = -1e9 * obs["qd"]
+    per_state = ((np.clip(learner, -100, 100) - np.clip(ex, -100, 100)) ** 2).mean(-1)
+    assert row["online_loss"] == pytest.approx(per_state.mean(), rel=1e-12)
+    assert row["online_loss_median"] == pytest.approx(np.median(per_state), rel=1e-12)
+    assert row["online_loss_raw"] == pytest.approx(((learner - ex) ** 2).mean(-1).mean(), rel=1e-9)
+    bound = (2 * P.ACTION_BOUND) ** 2
+    assert 0 < row["online_loss"] <= bound < 1e-6 * row["online_loss_raw"]
+
+
+def test_online_loss_samples_every_second_and_never_the_terminal_state():
+    from rmp_envs import point2d as P
+
+    assert ONLINE_PERIOD_S == 1.0  # the paper's "1 second interval"
+    every = round(ONLINE_PERIOD_S / P.DT)
+    ii, tt = online_sample_indices(np.array([250, 100, 0, 1]), every)
+    assert ii.tolist() == [0, 0, 0, 1, 3] and tt.tolist() == [0, 100, 200, 0, 0]
+    with pytest.raises(ValueError, match="every must be >= 1 control step, got 0"):
+        online_sample_indices(np.array([3]), 0)
+
+
+def test_online_loss_clips_both_actions_per_dimension():
+    class Const(BasePolicy):
+        def __init__(self, value):
+            super().__init__("c", "rmp_envs/2d1level-v0", ("q", "qd", "goal", "obstacles"))
+            self.value = value
+
+        def act(self, obs):
+            return torch.full_like(obs["q"], self.value)
+
+    obs = {k: v for k, v in _tiny_2d_dataset().observations().items()}
+    got = online_loss(Const(1e30), obs, np.array([[-1e30, 3.0], [0.0, 0.0]]), np.array([10.0, 2.0]))
+    # state 0: (-10 - 10)^2 and (2 - 2)^2; state 1: (0 - 10)^2 and (0 - 2)^2
+    assert got["online_loss"] == pytest.approx(np.mean([200.0, 52.0]))
+    assert got["online_loss_median"] == pytest.approx(126.0)
+    assert math.isinf(got["online_loss_raw"]) or got["online_loss_raw"] > 1e59

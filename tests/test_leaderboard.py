@@ -266,10 +266,11 @@ def _full_rows():
 def test_columns_schema_order():
     assert lb.COLUMNS[:3] == ("env", "method", "seed")
     assert lb.COLUMNS[-1] == "timestamp"
-    assert len(set(lb.COLUMNS)) == len(lb.COLUMNS) == 43
+    assert len(set(lb.COLUMNS)) == len(lb.COLUMNS) == 44
     for a, b in [("collision_rate", "collision_ci_high"), ("success_rate", "success_ci_low"),
                  ("episodes", "checkpoint_rule"), ("dataset", "dataset_sha256"),
-                 ("config_hash", "package_version"), ("online_loss", "online_loss_median")]:  # fmt: skip
+                 ("config_hash", "package_version"), ("online_loss", "online_loss_median"),
+                 ("online_loss_median", "online_loss_raw")]:  # fmt: skip
         assert lb.COLUMNS.index(a) < lb.COLUMNS.index(b)
 
 
