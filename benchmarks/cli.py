@@ -13,12 +13,19 @@ Subcommands (each a typed dataclass turned into argparse options):
 - ``rmp-bench finetune``: PPO from the BC checkpoints (``rmpfusion+ppo``, ``mlp+ppo``) and from
   scratch (``ppo``) on the env reward; rows land in the same leaderboard.
 - ``rmp-bench data export-minari``: the datasets as Minari datasets.
+
+Expected failures (bad arguments, a dataset that fails its checksum, a missing file or checkpoint, an
+invalid cell file, an output directory another run holds) end the command with ONE line on stderr,
+``rmp-bench <command>: error: <what was wrong and how to fix it>``, and exit code 2 (arguments) or 1
+(everything else); set ``RMP_BENCH_TRACEBACK=1`` to get the traceback instead. Anything else is a bug
+and keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 from pathlib import Path
 
@@ -65,8 +72,37 @@ def _suite(args) -> SuiteConfig:
     return SuiteConfig(**kw)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (``prog: error: ... (see prog --help)``), exit 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
+def _expected_errors() -> tuple[type[BaseException], ...]:
+    """Exceptions the package raises with a message meant for the user (no traceback needed)."""
+    from benchmarks.datasets import DatasetChecksumError
+
+    return (DatasetChecksumError, FileNotFoundError, NotADirectoryError, ValueError, ImportError)
+
+
+def _one_line(err: BaseException) -> str:
+    """The message on one line; an OS error the system raised gets its file name spelled out."""
+    if isinstance(err, OSError) and err.strerror and err.filename is not None:
+        return f"{err.strerror}: {os.fspath(err.filename)}"
+    return " ".join(str(err).split()) or type(err).__name__
+
+
+def _require_cells(out: Path) -> None:
+    if not (out / "cells").is_dir():
+        raise FileNotFoundError(
+            f"no benchmark cells in {out}/cells; run `rmp-bench run --out {out}` first "
+            "(or pass the --out of an earlier run)"
+        )
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rmp-bench", description="RMPfusion imitation benchmark")
+    p = _Parser(prog="rmp-bench", description="RMPfusion imitation benchmark")
     sub = p.add_subparsers(dest="command", required=True)
     for name, text in (
         ("run", "data -> train -> evaluate -> leaderboard -> plots"),
@@ -99,7 +135,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``rmp-bench`` with ``argv`` (default ``sys.argv[1:]``); returns the exit code.
+
+    Raises:
+        SystemExit: For ``--help`` and bad arguments (code 2, one line on stderr).
+    """
     args = build_parser().parse_args(argv)
+    try:
+        return _main(args)
+    except _expected_errors() as err:
+        if os.environ.get("RMP_BENCH_TRACEBACK"):
+            raise
+        print(f"rmp-bench {args.command}: error: {_one_line(err)}", file=sys.stderr)
+        return 1
+
+
+def _main(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(1)
@@ -165,6 +216,7 @@ def main(argv: list[str] | None = None) -> int:
         from benchmarks.generalize import run_generalization
         from benchmarks.runner import write_results
 
+        _require_cells(Path(args.out))
         run_generalization(Path(args.out), tuple(args.n_obstacles))
         write_results(Path(args.out), plots=False)
         return 0
@@ -183,6 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "plot":
         from benchmarks.plots import plot_all
 
+        _require_cells(Path(args.out))
         for p in plot_all(Path(args.out)):
             print(p)
         return 0

@@ -199,3 +199,68 @@ def test_online_loss_clips_both_actions_per_dimension():
     assert got["online_loss"] == pytest.approx(np.mean([200.0, 52.0]))
     assert got["online_loss_median"] == pytest.approx(126.0)
     assert math.isinf(got["online_loss_raw"]) or got["online_loss_raw"] > 1e59
+
+
+# --------------------------------------------------------------------------------------------------
+# CLI: expected failures are one line on stderr and a non-zero exit code
+
+
+def _one_error_line(capsys, command: str) -> str:
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith(f"rmp-bench {command}: error: "), err
+    return err
+
+
+def test_cli_corrupted_dataset_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch):
+    from benchmarks.datasets import generate_dataset
+
+    monkeypatch.delenv("RMP_BENCH_TRACEBACK", raising=False)
+    for split in ("train", "test"):
+        generate_dataset("2d1level", split, tmp_path / "data", size="quick")
+    with open(tmp_path / "data/2d1level/test.npz", "ab") as fh:
+        fh.write(b"x")
+    args = _quick_run_args(tmp_path / "out", "expert", in_process=True)
+    capsys.readouterr()
+    assert main([*args, "--data-dir", str(tmp_path / "data")]) == 1
+    err = _one_error_line(capsys, "run")
+    assert f"{tmp_path}/data/2d1level/test.npz: sha256 " in err
+    assert "does not match the manifest" in err and "rmp-bench data generate --env 2d1level" in err
+    # the traceback on request
+    monkeypatch.setenv("RMP_BENCH_TRACEBACK", "1")
+    from benchmarks.datasets import DatasetChecksumError
+
+    with pytest.raises(DatasetChecksumError):
+        main([*args, "--data-dir", str(tmp_path / "data")])
+
+
+def test_cli_bad_arguments_are_one_line_and_exit_2(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["run", "--seeds", "zero"])
+    assert exc.value.code == 2
+    err = _one_error_line(capsys, "run")
+    assert err == (
+        "rmp-bench run: error: argument --seeds: invalid int value: 'zero' "
+        "(see `rmp-bench run --help`)\n"
+    )
+    assert main(["run", "--env", "nonsense", "--suite", "quick", "--out", str(tmp_path)]) == 1
+    assert _one_error_line(capsys, "run").startswith(
+        "rmp-bench run: error: unknown env id 'nonsense'; valid ids: "
+    )
+
+
+def test_cli_missing_cells_or_checkpoint_is_one_line(tmp_path, capsys):
+    for command in ("plot", "generalize"):
+        assert main([command, "--out", str(tmp_path)]) == 1
+        assert _one_error_line(capsys, command) == (
+            f"rmp-bench {command}: error: no benchmark cells in {tmp_path}/cells; run "
+            f"`rmp-bench run --out {tmp_path}` first (or pass the --out of an earlier run)\n"
+        )
+    cell = tmp_path / "cells" / "FrankaObstacle__mlp__s0__00000000"
+    cell.mkdir(parents=True)
+    (cell / "row.json").write_text(
+        json.dumps({"env": "FrankaObstacle", "method": "mlp", "seed": 0})
+    )
+    assert main(["generalize", "--out", str(tmp_path), "--n-obstacles", "2"]) == 1
+    err = _one_error_line(capsys, "generalize")
+    assert f"{cell}/policy.pt" in err and "No such file or directory" in err
