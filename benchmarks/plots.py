@@ -210,7 +210,9 @@ def plot_trajectories_2d(
         pad = 0.05 * float(np.max(hi - lo) or 1.0)
         ax.set_xlim(lo[0] - pad, hi[0] + pad)
         ax.set_ylim(lo[1] - pad, hi[1] + pad)
-    ax.set_aspect("equal", adjustable="datalim")
+    # equal axes by shrinking the box: the limits just set stay as they are ("datalim" would have
+    # to move them, which matplotlib refuses with an "Ignoring fixed y limits" warning)
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)

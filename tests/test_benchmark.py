@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -30,10 +32,24 @@ def _quick_run_args(out, *methods: str, in_process: bool = False) -> list[str]:
     return args + (["--no-plots", "--workers", "1"] if in_process else [])
 
 
+_NOISE: list[str] = []  # what the quick run's driver warned
+
+
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
+    """The quick run, with the warnings and matplotlib log warnings its driver emitted."""
     out = tmp_path_factory.mktemp("results")
-    code = main(_quick_run_args(out, "expert", "rmpfusion", "mlp"))
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler(logging.WARNING)
+    handler.emit = records.append
+    logging.getLogger("matplotlib").addHandler(handler)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            code = main(_quick_run_args(out, "expert", "rmpfusion", "mlp"))
+    finally:
+        logging.getLogger("matplotlib").removeHandler(handler)
+    _NOISE[:] = [str(w.message) for w in caught] + [r.getMessage() for r in records]
     return out, code
 
 
@@ -68,6 +84,7 @@ def test_quick_suite_end_to_end(quick_run):
     assert cfg["train"]["iterations"] == 300 and cfg["train"]["optimizer"] == "rmsprop"
     assert (cell / "curve.csv").read_text().startswith("iteration,train_loss,test_loss")
     assert list((out / "plots").glob("*.png"))
+    assert _NOISE == []  # a normal run is quiet (no warnings, no matplotlib log warnings)
 
 
 def test_resume_skips_finished_cells_and_redoes_missing(quick_run, monkeypatch):

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
+import logging
 import math
 import re
+import warnings
 
 import numpy as np
 import pytest
@@ -500,6 +503,38 @@ def test_plot_functions_write_png(tmp_path):
     _assert_png(plots.plot_franka_ratios(tmp_path / "ratios.png", ratios))
     with pytest.raises(ValueError, match="no learner rows"):
         plots.plot_franka_ratios(tmp_path / "none.png", ratios[-2:])
+
+
+@contextlib.contextmanager
+def _no_warnings():
+    """Python warnings become errors; matplotlib's logged warnings are collected and must be none
+    (matplotlib reports e.g. "Ignoring fixed y limits" through ``logging``, not ``warnings``)."""
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler(logging.WARNING)
+    handler.emit = records.append
+    logger = logging.getLogger("matplotlib")
+    logger.addHandler(handler)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            yield
+    finally:
+        logger.removeHandler(handler)
+    assert [r.getMessage() for r in records] == []
+
+
+def test_plots_are_quiet(tmp_path):
+    from benchmarks import plots
+
+    goal, q, length = _synthetic_2d()
+    wide = q * np.array([3.0, 0.3])  # a wide, flat scene: equal axes must not fight the limits
+    obstacles = np.array([[1.0, 0.2, 0.3], [-1.0, 0.5, 0.2]])
+    with _no_warnings():
+        p = plots.plot_trajectories_2d(
+            tmp_path / "wide.png", goal, obstacles, wide, length, wide * 0.9, length, "wide",
+            learner_qd0=np.ones((4, 2)),
+        )  # fmt: skip
+    _assert_png(p)
 
 
 def test_plot_all_from_cells(tmp_path):
