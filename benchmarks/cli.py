@@ -24,6 +24,7 @@ and keeps its traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import sys
@@ -82,8 +83,16 @@ class _Parser(argparse.ArgumentParser):
 def _expected_errors() -> tuple[type[BaseException], ...]:
     """Exceptions the package raises with a message meant for the user (no traceback needed)."""
     from benchmarks.datasets import DatasetChecksumError
+    from benchmarks.runner import RunLockedError
 
-    return (DatasetChecksumError, FileNotFoundError, NotADirectoryError, ValueError, ImportError)
+    return (
+        DatasetChecksumError,
+        RunLockedError,
+        FileNotFoundError,
+        NotADirectoryError,
+        ValueError,
+        ImportError,
+    )
 
 
 def _one_line(err: BaseException) -> str:
@@ -141,13 +150,44 @@ def main(argv: list[str] | None = None) -> int:
         SystemExit: For ``--help`` and bad arguments (code 2, one line on stderr).
     """
     args = build_parser().parse_args(argv)
+    from benchmarks.runner import output_lock
+
+    out = getattr(args, "out", None) if args.command in _WRITING_COMMANDS else None
     try:
-        return _main(args)
+        with output_lock(out) if out is not None else contextlib.nullcontext():
+            return _main(args)
+    except KeyboardInterrupt as err:
+        if os.environ.get("RMP_BENCH_TRACEBACK"):
+            raise
+        sys.stderr.write("\n")  # not on the line of an unfinished progress bar
+        print(
+            f"rmp-bench {args.command}: interrupted: {_interrupt_summary(err, out)}",
+            file=sys.stderr,
+        )
+        return 130
     except _expected_errors() as err:
         if os.environ.get("RMP_BENCH_TRACEBACK"):
             raise
         print(f"rmp-bench {args.command}: error: {_one_line(err)}", file=sys.stderr)
         return 1
+
+
+_WRITING_COMMANDS = ("run", "train", "evaluate", "generalize", "finetune")
+"""Commands that write into ``--out``: they hold its lock (one run per output directory)."""
+
+
+def _interrupt_summary(err: KeyboardInterrupt, out: str | None) -> str:
+    from benchmarks.runner import RunInterrupted
+
+    if isinstance(err, RunInterrupted):
+        return str(err)
+    if out is None:
+        return "stopped by Ctrl-C; rerun the same command"
+    done = len(list(Path(out).glob("cells/*/row.json")))
+    return (
+        f"stopped by Ctrl-C; {done} finished cells are kept in {out}/cells. Rerun the same command "
+        "to resume: finished cells are skipped"
+    )
 
 
 def _main(args: argparse.Namespace) -> int:

@@ -7,12 +7,28 @@ learning curve, ``row*.json`` (leaderboard rows) and ``rollouts.npz``. Every fil
 atomically and a finished cell is skipped on rerun, so Ctrl-C or a crash loses at most the cell
 in progress. Cells run in local worker processes (``workers``); a failing cell is reported and
 the others go on.
+
+Interrupts and concurrency:
+
+- Ctrl-C (SIGINT) stops a run within a few seconds: the workers ignore SIGINT and the driver kills
+  them (no waiting for the cells in progress), then raises :class:`RunInterrupted` saying how many
+  cells finished; ``rmp-bench`` prints that as one line (rerunning resumes).
+- Workers die with their driver, even after a SIGKILL of it: on Linux each worker asks the kernel
+  for SIGKILL when its parent dies (``prctl(PR_SET_PDEATHSIG)``), and everywhere a watchdog thread
+  exits the worker once its parent process is gone.
+- One run per output directory: :func:`output_lock` holds ``fcntl.flock`` on ``OUT/.lock`` for the
+  whole run (the kernel drops it when the process dies, so a killed run never leaves it stuck); a
+  second run on the same directory gets :class:`RunLockedError`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import signal
+import sys
+import threading
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -26,7 +42,17 @@ from benchmarks.datasets import SHORT, dataset_spec, generate_dataset, load_data
 from benchmarks.io import atomic_savez, atomic_write_json, config_hash
 from benchmarks.train import LEARNING_RATES, TrainConfig, save_curve, train_policy
 
-__all__ = ["CellConfig", "SuiteConfig", "cell_configs", "ensure_data", "run_cells", "run_suite"]
+__all__ = [
+    "CellConfig",
+    "RunInterrupted",
+    "RunLockedError",
+    "SuiteConfig",
+    "cell_configs",
+    "ensure_data",
+    "output_lock",
+    "run_cells",
+    "run_suite",
+]
 
 METHODS = ("expert", "rmpfusion", "mlp", "mlp-large")
 ENVS = ("rmp_envs/2d1level-v0", "rmp_envs/2d2level-v0", "rmp_envs/FrankaObstacle-v0")
@@ -287,7 +313,175 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
     return str(d)
 
 
+class RunLockedError(RuntimeError):
+    """Another process holds the output directory's lock (``OUT/.lock``)."""
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """A run stopped by Ctrl-C; the message says what finished and how to resume."""
+
+
+_HELD_LOCKS: dict[str, list] = {}  # resolved directory -> [open lock file, depth] (re-entrant)
+
+
+@contextlib.contextmanager
+def output_lock(out: str | os.PathLike):
+    """Hold the exclusive lock of an output directory for the ``with`` block.
+
+    ``fcntl.flock(LOCK_EX | LOCK_NB)`` on ``out/.lock`` (created; it keeps the holder's pid and
+    command line for the message). The kernel releases the lock when the holder's process ends, in
+    any way, so a crashed or killed run never leaves the directory locked. Re-entrant within a
+    process. Where ``fcntl`` is missing (Windows), no lock is taken.
+
+    Raises:
+        RunLockedError: Another process holds the lock; the message names its pid and command.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    key = str(out.resolve())
+    try:
+        import fcntl
+    except ImportError:  # Windows: no advisory locks here
+        yield
+        return
+    held = _HELD_LOCKS.get(key)
+    if held is not None:
+        held[1] += 1
+        try:
+            yield
+        finally:
+            held[1] -= 1
+        return
+    fh = open(out / ".lock", "a+", encoding="utf-8")  # noqa: SIM115 (held across the yield)
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.seek(0)
+        holder = " ".join(fh.read().split()) or "another process"
+        fh.close()
+        raise RunLockedError(
+            f"{out} is in use by another rmp-bench run ({holder}); wait for it to finish, stop "
+            "it, or use another --out"
+        ) from None
+    try:
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()}: {' '.join(sys.argv)}\n")
+        fh.flush()
+        _HELD_LOCKS[key] = [fh, 1]
+        yield
+    finally:
+        _HELD_LOCKS.pop(key, None)
+        fh.close()  # releases the flock
+
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Worker initializer: ignore SIGINT (the driver handles Ctrl-C) and die with the driver."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl: the watchdog below still works
+            pass
+
+    def watchdog() -> None:
+        while True:
+            if os.getppid() != parent_pid:  # re-parented: the driver is gone
+                os._exit(1)
+            time.sleep(0.5)
+
+    if os.getppid() != parent_pid:  # the driver died before the worker started
+        os._exit(1)
+    threading.Thread(target=watchdog, name="rmp-bench-parent-watchdog", daemon=True).start()
+
+
+@contextlib.contextmanager
+def _worker_pool(workers: int):
+    """``submit(fn, *args) -> Future`` on spawned workers that ignore SIGINT and die with the driver.
+
+    On an exception in the block (Ctrl-C included) the workers are killed at once instead of being
+    waited for; their cells are simply not finished (every file is written atomically).
+    """
+    import multiprocessing as mp
+
+    ex = ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=mp.get_context("spawn"),
+        initializer=_die_with_parent,
+        initargs=(os.getpid(),),
+    )
+
+    def submit(fn, *args):
+        # a worker is spawned inside submit: it inherits an ignored SIGINT from its very start
+        # (before its initializer runs); the driver's own handler is back right after
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if _main_thread() else None
+        try:
+            return ex.submit(fn, *args)
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+
+    try:
+        yield submit
+    except BaseException:
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if _main_thread() else None
+        try:  # a second Ctrl-C must not cut the cleanup short
+            procs = list((getattr(ex, "_processes", None) or {}).values())
+            for p in procs:
+                with contextlib.suppress(OSError, ValueError):
+                    p.kill()
+            ex.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                with contextlib.suppress(OSError, ValueError, AssertionError):
+                    p.join(timeout=2)
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+        raise
+    else:
+        ex.shutdown(wait=True)
+
+
+def _main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
+
+
+def _interrupted(out: Path, cells: list[CellConfig], stage: str, before: int) -> RunInterrupted:
+    target = "policy.pt" if stage == "train" else "row.json"
+    done = sum((cell_dir(out, c) / target).exists() for c in cells)
+    return RunInterrupted(
+        f"{done} of {len(cells)} cells finished ({done - before} in this run, kept in "
+        f"{out}/cells); the cells in progress were stopped. Rerun the same command to resume: "
+        "finished cells are skipped"
+    )
+
+
 def run_cells(
+    cells: list[CellConfig], out: Path, data_dir: Path, *, stage: str = "all", **kwargs
+) -> list[tuple[CellConfig, str]]:
+    """:func:`_run_cells` (the arguments are documented there); Ctrl-C -> :class:`RunInterrupted`.
+
+    Raises:
+        RunInterrupted: On Ctrl-C (SIGINT): the workers are stopped at once and the message says how
+            many cells finished and how to resume.
+    """
+    target = "policy.pt" if stage == "train" else "row.json"
+    before = sum((cell_dir(Path(out), c) / target).exists() for c in cells)
+    try:
+        return _run_cells(cells, out, data_dir, stage=stage, **kwargs)
+    except RunInterrupted:
+        raise
+    except KeyboardInterrupt:
+        raise _interrupted(Path(out), cells, stage, before) from None
+
+
+def _run_cells(
     cells: list[CellConfig],
     out: Path,
     data_dir: Path,
@@ -346,10 +540,8 @@ def run_cells(
                 log(f"[run] cell {c.short}/{c.method}/s{c.seed} FAILED:\n{failures[-1][1]}")
             bar(c)
     else:
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-            futs = {ex.submit(run_cell, c, str(out), str(data_dir), stage): c for c in todo}
+        with _worker_pool(workers) as submit:
+            futs = {submit(run_cell, c, str(out), str(data_dir), stage): c for c in todo}
             for f in as_completed(futs):
                 c = futs[f]
                 try:
@@ -409,7 +601,17 @@ def write_results(out: Path, log=print, plots: bool = True) -> Path:
 
 
 def run_suite(cfg: SuiteConfig, log=print) -> int:
-    """``rmp-bench run``: returns the number of failed cells."""
+    """``rmp-bench run``: returns the number of failed cells.
+
+    Raises:
+        RunLockedError: Another run holds ``cfg.out`` (:func:`output_lock`).
+        RunInterrupted: Ctrl-C during the cells stage (see :func:`run_cells`).
+    """
+    with output_lock(cfg.out):
+        return _run_suite(cfg, log)
+
+
+def _run_suite(cfg: SuiteConfig, log=print) -> int:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     data_dir = cfg.resolved_data_dir()
