@@ -10,6 +10,13 @@ Every artifact the benchmark writes (``config.json``, ``row.json``, ``curve.csv`
 
 Also here: :func:`sha256_file` (dataset checksums) and :func:`config_hash` (the ``<hash8>`` of a
 cell directory and the ``config_hash`` leaderboard column).
+
+Reading back: every file the benchmark reads again (cell files, curves, rows) is *data*, parsed and
+validated before use: :func:`read_json` (JSON, an object with the expected keys and types),
+:func:`read_npz` (``numpy.load(allow_pickle=False)``: a pickled or object array is refused, never
+unpickled), :func:`read_csv_numbers` (a CSV of numbers with the expected header). A file that is not
+what ``rmp-bench`` writes raises :class:`BenchmarkFileError` naming the file, what was wrong and how
+to regenerate it.
 """
 
 from __future__ import annotations
@@ -29,13 +36,19 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "NUMBER",
+    "BenchmarkFileError",
     "atomic_savez",
     "atomic_write",
     "atomic_write_bytes",
     "atomic_write_json",
     "atomic_write_text",
     "canonical_json",
+    "check_value",
     "config_hash",
+    "read_csv_numbers",
+    "read_json",
+    "read_npz",
     "sha256_bytes",
     "sha256_file",
     "to_jsonable",
@@ -214,3 +227,161 @@ def config_hash(obj: Any, length: int = 12) -> str:
     """
     text = canonical_json(obj)
     return sha256_bytes(text.encode("utf-8"))[:length]
+
+
+# --------------------------------------------------------------------------------------------------
+# reading back (validated)
+
+
+class BenchmarkFileError(ValueError):
+    """A file the benchmark reads back is not what ``rmp-bench`` writes (the message names it)."""
+
+
+NUMBER: tuple[type, ...] = (int, float)
+"""Expected type of a numeric JSON value (a bool is not a number here)."""
+
+_REGENERATE = "delete it (or its cell directory) and rerun the command to regenerate it"
+
+
+def _bad(path: str | os.PathLike, problem: str, expected: str) -> BenchmarkFileError:
+    return BenchmarkFileError(f"{os.fspath(path)}: {problem}; expected {expected}; {_REGENERATE}")
+
+
+_TYPE_NAMES = {"str": "a string", "dict": "an object", "list": "a list", "bool": "a bool"}
+
+
+def _type_names(types: type | tuple[type, ...]) -> str:
+    types = types if isinstance(types, tuple) else (types,)
+    if types == NUMBER:
+        return "a number"
+    return " or ".join(_TYPE_NAMES.get(t.__name__, t.__name__) for t in types)
+
+
+def check_value(path, key: str, value: Any, types: type | tuple[type, ...], expected: str) -> None:
+    """Raise :class:`BenchmarkFileError` unless ``value`` is of ``types`` (bools only if listed)."""
+    types_t = types if isinstance(types, tuple) else (types,)
+    if (isinstance(value, bool) and bool not in types_t) or not isinstance(value, types_t):
+        raise _bad(
+            path,
+            f"{key!r} is {type(value).__name__} {value!r:.40}, not {_type_names(types)}",
+            expected,
+        )
+
+
+def read_json(
+    path: str | os.PathLike,
+    expected: str,
+    *,
+    keys: Mapping[str, type | tuple[type, ...]] | None = None,
+) -> dict[str, Any]:
+    """Read a JSON object written by the benchmark and check its keys.
+
+    Args:
+        path: The file.
+        expected: What the file should be (for the message), e.g. ``"a cell's train.json"``.
+        keys: Required keys and their types (:data:`NUMBER` for numbers); other keys are allowed.
+
+    Returns:
+        The object.
+
+    Raises:
+        FileNotFoundError: The file does not exist.
+        BenchmarkFileError: Not UTF-8 JSON, not an object, a key missing or of the wrong type.
+    """
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+        data = json.loads(text)
+    except UnicodeDecodeError as err:
+        raise _bad(path, f"is not UTF-8 text ({err.reason})", expected) from None
+    except json.JSONDecodeError as err:
+        raise _bad(path, f"is not valid JSON ({err})", expected) from None
+    if not isinstance(data, dict):
+        raise _bad(path, f"holds a JSON {type(data).__name__}, not an object", expected)
+    for key, types in (keys or {}).items():
+        if key not in data:
+            raise _bad(path, f"has no {key!r}", expected)
+        check_value(path, key, data[key], types, expected)
+    return data
+
+
+def read_npz(
+    path: str | os.PathLike, expected: str, *, required: tuple[str, ...] = ()
+) -> dict[str, np.ndarray]:
+    """Read a ``.npz`` of numeric arrays without pickle.
+
+    Args:
+        path: The file.
+        expected: What the file should be (for the message).
+        required: Array names that must be present.
+
+    Returns:
+        name -> array (bool, integer or float dtype).
+
+    Raises:
+        FileNotFoundError: The file does not exist.
+        BenchmarkFileError: Not an ``.npz`` archive, a pickled / object / text array (refused, never
+            unpickled), or a required array missing.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise _bad(path, "is a single .npy array, not an .npz archive", expected)
+            arrays = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise
+    except BenchmarkFileError:
+        raise
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+        raise _bad(
+            path, f"cannot be read as numeric arrays without pickle ({err})", expected
+        ) from None
+    for name, arr in arrays.items():
+        if arr.dtype.kind not in "biuf":
+            raise _bad(path, f"array {name!r} has dtype {arr.dtype}, not a number type", expected)
+    missing = [k for k in required if k not in arrays]
+    if missing:
+        raise _bad(path, f"has no array(s) {missing}", expected)
+    return arrays
+
+
+def read_csv_numbers(
+    path: str | os.PathLike, expected: str, *, columns: tuple[str, ...]
+) -> list[dict[str, float]]:
+    """Read a CSV of numbers whose header starts with ``columns`` (empty cells -> NaN).
+
+    Raises:
+        FileNotFoundError: The file does not exist.
+        BenchmarkFileError: Another header, a row with another number of fields, or a cell that is
+            not a number (the message names the line).
+    """
+    import csv
+
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            lines = list(csv.reader(fh))
+    except UnicodeDecodeError as err:
+        raise _bad(path, f"is not UTF-8 text ({err.reason})", expected) from None
+    except csv.Error as err:
+        raise _bad(path, f"is not valid CSV ({err})", expected) from None
+    if not lines or tuple(lines[0][: len(columns)]) != columns:
+        got = lines[0] if lines else "nothing"
+        raise _bad(path, f"has header {got}, not {list(columns)}", expected)
+    header = lines[0]
+    rows = []
+    for lineno, line in enumerate(lines[1:], start=2):
+        if not line:
+            continue
+        if len(line) != len(header):
+            raise _bad(
+                path, f"line {lineno} has {len(line)} fields, the header {len(header)}", expected
+            )
+        row = {}
+        for name, text in zip(header, line, strict=True):
+            try:
+                row[name] = float(text) if text != "" else float("nan")
+            except ValueError:
+                raise _bad(
+                    path, f"line {lineno}: {name} = {text!r} is not a number", expected
+                ) from None
+        rows.append(row)
+    return rows

@@ -55,7 +55,8 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.io import atomic_write_text
+from benchmarks.io import _REGENERATE, BenchmarkFileError, atomic_write_text
+from benchmarks.io import _bad as _bad_file
 
 __all__ = [
     "COLUMNS",
@@ -68,6 +69,7 @@ __all__ = [
     "collect_rows",
     "format_number",
     "read_leaderboard",
+    "read_row_file",
     "sort_key",
     "student_t_975",
     "to_markdown",
@@ -271,6 +273,14 @@ def validate_row(row: Mapping[str, Any], source: str | os.PathLike | None = None
                 f"leaderboard row of {where} is missing required key {key!r} "
                 f"(required: {', '.join(REQUIRED_KEYS)}); the cell's row.json must set it"
             )
+    for key, types in (("env", str), ("method", str), ("seed", (int, np.integer))):
+        value = row[key]
+        if isinstance(value, bool) or not isinstance(value, types):
+            kind = "an integer" if key == "seed" else "a string"
+            raise ValueError(
+                f"leaderboard row of {where}: {key!r} is {type(value).__name__} {value!r}, "
+                f"expected {kind}"
+            )
     for key, value in row.items():
         if not isinstance(key, str):
             raise ValueError(f"leaderboard row of {where}: key {key!r} is not a string")
@@ -379,6 +389,13 @@ def read_leaderboard(path: str | os.PathLike) -> list[dict[str, Any]]:
             header = next(reader)
         except StopIteration:
             return []
+        missing = [k for k in REQUIRED_KEYS if k not in header]
+        if missing:
+            raise _bad_file(
+                path,
+                f"has no column(s) {missing}",
+                "a leaderboard CSV (header env,method,seed,...)",
+            )
         out = []
         for line in reader:
             if not line:
@@ -423,16 +440,7 @@ def collect_rows(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
     cells = (p for p in sorted(Path(out_dir).glob("cells/*")) if p.is_dir())
     for cell in cells:
         for path in _row_files(cell):
-            try:
-                data = json.loads(path.read_text(encoding="utf-8"))
-            except json.JSONDecodeError as err:
-                raise ValueError(f"cell {cell}: {path.name} is not valid JSON ({err})") from err
-            for item in data if isinstance(data, list) else [data]:
-                if not isinstance(item, dict):
-                    raise ValueError(
-                        f"cell {cell}: {path.name} holds a {type(item).__name__}, expected an object"
-                    )
-                validate_row(item, source=cell)
+            for item in read_row_file(path):
                 rows.append(
                     {
                         k: (_NAN if v is None and k not in STRING_COLUMNS else v)
@@ -441,6 +449,33 @@ def collect_rows(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
                 )
     rows.sort(key=sort_key)
     return rows
+
+
+_ROW_FILE = "a leaderboard row file (a JSON object, or a list of them, with env, method, seed)"
+
+
+def read_row_file(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """The rows of one ``row*.json`` file, validated (:func:`validate_row`).
+
+    Raises:
+        benchmarks.io.BenchmarkFileError: Not UTF-8 JSON, not an object or a list of objects, or a
+            row that :func:`validate_row` refuses; the message names the file.
+    """
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise _bad_file(path, f"is not UTF-8 text ({err.reason})", _ROW_FILE) from None
+    except json.JSONDecodeError as err:
+        raise _bad_file(path, f"is not valid JSON ({err})", _ROW_FILE) from None
+    items = data if isinstance(data, list) else [data]
+    for item in items:
+        if not isinstance(item, dict):
+            raise _bad_file(path, f"holds a {type(item).__name__}, not an object", _ROW_FILE)
+        try:
+            validate_row(item, source=path)
+        except ValueError as err:
+            raise BenchmarkFileError(f"{err}; {_REGENERATE}") from None
+    return items
 
 
 def build_leaderboard(

@@ -21,8 +21,6 @@ values use the lowest seed.
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import os
 import re
@@ -32,7 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.io import atomic_write
+from benchmarks.io import atomic_write, read_csv_numbers, read_json, read_npz
+from benchmarks.leaderboard import read_row_file
 
 __all__ = [
     "plot_all",
@@ -391,16 +390,24 @@ def plot_franka_ratios(
 # a results directory
 
 
+CURVE_COLUMNS = ("iteration", "train_loss", "test_loss")
+
+
 def read_curve_csv(path: str | os.PathLike) -> list[dict[str, float]]:
-    """Rows of a cell's ``curve.csv`` (``iteration, train_loss, test_loss``) as floats (NaN if empty)."""
-    with open(path, newline="", encoding="utf-8") as fh:
-        return [
-            {k: _f(v) if v != "" else math.nan for k, v in r.items()} for r in csv.DictReader(fh)
-        ]
+    """Rows of a cell's ``curve.csv`` (``iteration, train_loss, test_loss``) as floats (NaN if empty).
+
+    Raises:
+        benchmarks.io.BenchmarkFileError: Another header or a value that is not a number.
+    """
+    return read_csv_numbers(path, "a cell's learning curve", columns=CURVE_COLUMNS)
 
 
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "-", str(name)).strip("-") or "x"
+
+
+def _read_rollouts(path: Path) -> dict[str, np.ndarray]:
+    return read_npz(path, "a cell's rollouts (numeric arrays)", required=("goal", "obstacles"))
 
 
 def _read_rows(cell: Path) -> list[dict[str, Any]]:
@@ -409,8 +416,7 @@ def _read_rows(cell: Path) -> list[dict[str, Any]]:
     for f in sorted(cell.glob("row*.json")):
         if f.name != "row.json" and not f.name.startswith("row_"):
             continue
-        data = json.loads(f.read_text(encoding="utf-8"))
-        rows.extend(d for d in (data if isinstance(data, list) else [data]) if isinstance(d, dict))
+        rows.extend(read_row_file(f))
     return rows
 
 
@@ -419,8 +425,7 @@ def _read_cells(out_dir: Path) -> list[dict[str, Any]]:
     for cell in sorted(p for p in (out_dir / "cells").glob("*") if p.is_dir()):
         cfg: dict[str, Any] = {}
         if (cell / "config.json").exists():
-            data = json.loads((cell / "config.json").read_text(encoding="utf-8"))
-            cfg = data if isinstance(data, dict) else {}
+            cfg = read_json(cell / "config.json", "a cell's configuration")
         rows = _read_rows(cell)
         # the cell's own row (row.json); rows of evaluation variants such as the multi-obstacle
         # generalisation (env "FrankaObstacle[n_obstacles=3]") do not rename the cell
@@ -554,11 +559,9 @@ def plot_all(out_dir: str | os.PathLike) -> list[Path]:
                 first.setdefault(c["method"], c)
         expert_npz: dict[str, np.ndarray] = {}
         if "expert" in first:  # 2-D learner cells do not repeat the expert's rollouts
-            with np.load(first["expert"]["dir"] / "rollouts.npz", allow_pickle=False) as z:
-                expert_npz = {k: z[k] for k in z.files}
+            expert_npz = _read_rollouts(first["expert"]["dir"] / "rollouts.npz")
         for method, c in first.items():
-            with np.load(c["dir"] / "rollouts.npz", allow_pickle=False) as z:
-                npz = {k: z[k] for k in z.files}
+            npz = _read_rollouts(c["dir"] / "rollouts.npz")
             if method != "expert" and "expert_q" not in npz and "q" in expert_npz:
                 npz["expert_q"], npz["expert_length"] = expert_npz["q"], expert_npz["length"]
             target = plots / f"{_safe(env)}_trajectories_{_safe(method)}.png"

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from benchmarks.datasets import SHORT, dataset_spec, generate_dataset, load_dataset, verify_dataset
-from benchmarks.io import atomic_savez, atomic_write_json, config_hash
+from benchmarks.io import NUMBER, atomic_savez, atomic_write_json, config_hash, read_json
 from benchmarks.train import LEARNING_RATES, TrainConfig, save_curve, train_policy
 
 __all__ = [
@@ -258,7 +258,9 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
     if cell.train is not None and not ckpt.exists():
         raise FileNotFoundError(f"{d}: no checkpoint; run `rmp-bench train` first")
     if (d / "train.json").exists():
-        train_seconds = json.loads((d / "train.json").read_text())["train_seconds"]
+        train_seconds = read_json(
+            d / "train.json", "a cell's train.json", keys={"train_seconds": NUMBER}
+        )["train_seconds"]
     expert = make_policy("expert", cell.env_id).double()
     policy = expert if cell.train is None else BasePolicy.load(ckpt)
     base = _row_base(cell, policy, data_p)

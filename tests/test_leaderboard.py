@@ -8,6 +8,7 @@ import dataclasses
 import json
 import logging
 import math
+import pickle
 import re
 import warnings
 
@@ -610,3 +611,119 @@ def test_atomic_write_gives_default_permissions(tmp_path):
 def test_string_columns_cover_provenance():
     assert set(lb.PROVENANCE_COLUMNS) <= lb.STRING_COLUMNS
     assert {"env", "method", "checkpoint_rule"} <= lb.STRING_COLUMNS
+
+
+# --------------------------------------------------------------------------------------------------
+# files read back are data: parsed and validated, errors name the file
+
+_REGEN = "delete it (or its cell directory) and rerun the command to regenerate it"
+
+
+class _Exploit:
+    """Unpickling this would create a marker file: the readers must never unpickle."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_read_npz_refuses_pickles_without_running_them(tmp_path):
+    marker = tmp_path / "pwned"
+    bad = tmp_path / "rollouts.npz"
+    np.savez(bad, q=np.array([_Exploit(marker)], dtype=object), goal=np.zeros(2))
+    with pytest.raises(lb_io.BenchmarkFileError) as exc:
+        lb_io.read_npz(bad, "a cell's rollouts")
+    assert str(exc.value).startswith(f"{bad}: cannot be read as numeric arrays without pickle (")
+    assert str(exc.value).endswith(f"; expected a cell's rollouts; {_REGEN}")
+    raw = tmp_path / "raw.npz"  # a bare pickle named .npz
+    raw.write_bytes(pickle.dumps(_Exploit(marker)))
+    with pytest.raises(lb_io.BenchmarkFileError, match="without pickle"):
+        lb_io.read_npz(raw, "a cell's rollouts")
+    assert not marker.exists()
+    # plot_all reads the cells' rollouts through it
+    cell = tmp_path / "out" / "cells" / "2d1level__expert__s0__00000000"
+    cell.mkdir(parents=True)
+    atomic_write_json(cell / "row.json", {"env": "2d1level", "method": "expert", "seed": 0})
+    (cell / "rollouts.npz").write_bytes(bad.read_bytes())
+    from benchmarks import plots
+
+    with pytest.raises(lb_io.BenchmarkFileError, match=re.escape(f"{cell}/rollouts.npz: ")):
+        plots.plot_all(tmp_path / "out")
+    assert not marker.exists()
+    np.savez(bad, q=np.zeros((1, 2, 2)), goal=np.array(["a"]))
+    with pytest.raises(lb_io.BenchmarkFileError, match="array 'goal' has dtype <U1, not a number"):
+        lb_io.read_npz(bad, "x")
+    np.savez(bad, q=np.zeros((1, 2, 2)))
+    with pytest.raises(lb_io.BenchmarkFileError, match=r"has no array\(s\) \['goal'\]"):
+        lb_io.read_npz(bad, "x", required=("q", "goal"))
+
+
+def test_read_json_checks_keys_and_types(tmp_path):
+    f = tmp_path / "train.json"
+    want = "a cell's train.json"
+    for text, problem in [
+        ('{"train_seconds": "fast"}', "'train_seconds' is str 'fast', not a number"),
+        ('{"train_seconds": true}', "'train_seconds' is bool True, not a number"),
+        ("{}", "has no 'train_seconds'"),
+        ("[1.5]", "holds a JSON list, not an object"),
+        ('{"train_seconds": 1', "is not valid JSON (Expecting ',' delimiter: line 1 column 20 (char 19))"),
+    ]:  # fmt: skip
+        f.write_text(text)
+        with pytest.raises(lb_io.BenchmarkFileError) as exc:
+            lb_io.read_json(f, want, keys={"train_seconds": lb_io.NUMBER})
+        assert str(exc.value) == f"{f}: {problem}; expected {want}; {_REGEN}"
+    f.write_bytes(b'{"train_seconds": 1.5, "note": "\xff"}')
+    with pytest.raises(lb_io.BenchmarkFileError, match="is not UTF-8 text"):
+        lb_io.read_json(f, want)
+    f.write_text('{"train_seconds": 1.5}')
+    assert lb_io.read_json(f, want, keys={"train_seconds": lb_io.NUMBER}) == {"train_seconds": 1.5}
+
+
+def test_curve_csv_is_validated(tmp_path):
+    from benchmarks import plots
+
+    f = tmp_path / "curve.csv"
+    f.write_text("iteration,train_loss,test_loss\n0,1.5,\n50,0.5,0.25\n")
+    assert [r["iteration"] for r in plots.read_curve_csv(f)] == [0.0, 50.0]
+    assert math.isnan(plots.read_curve_csv(f)[0]["test_loss"])
+    want = "a cell's learning curve"
+    for text, problem in [
+        ("step,loss\n0,1\n", "has header ['step', 'loss'], not ['iteration', 'train_loss', 'test_loss']"),
+        ("iteration,train_loss,test_loss\n0,1.5,nope\n", "line 2: test_loss = 'nope' is not a number"),
+        ("iteration,train_loss,test_loss\n0,1.5\n", "line 2 has 2 fields, the header 3"),
+        ("", "has header nothing, not ['iteration', 'train_loss', 'test_loss']"),
+    ]:  # fmt: skip
+        f.write_text(text)
+        with pytest.raises(lb_io.BenchmarkFileError) as exc:
+            plots.read_curve_csv(f)
+        assert str(exc.value) == f"{f}: {problem}; expected {want}; {_REGEN}"
+
+
+def test_row_files_and_leaderboard_csv_are_validated(tmp_path):
+    cell = tmp_path / "cells" / "2d1level__mlp__s0__00000000"
+    cell.mkdir(parents=True)
+    f = cell / "row.json"
+    f.write_text('{"env": "2d1level", "method": "mlp", "seed": "0"}')
+    with pytest.raises(lb_io.BenchmarkFileError) as exc:
+        lb.collect_rows(tmp_path)
+    assert str(exc.value) == (
+        f"leaderboard row of cell {f}: 'seed' is str '0', expected an integer; {_REGEN}"
+    )
+    f.write_text('["a row"]')
+    with pytest.raises(
+        lb_io.BenchmarkFileError, match=re.escape(f"{f}: holds a str, not an object")
+    ):
+        lb.collect_rows(tmp_path)
+    f.write_text('{"env": "2d1level", "method": "mlp", "seed": 0, "x": {"nested": 1}}')
+    with pytest.raises(lb_io.BenchmarkFileError, match="value of 'x' is a dict"):
+        lb.collect_rows(tmp_path)
+    csv_path = tmp_path / "leaderboard.csv"
+    csv_path.write_text("method,seed\nmlp,0\n")
+    with pytest.raises(lb_io.BenchmarkFileError) as exc:
+        lb.read_leaderboard(csv_path)
+    assert str(exc.value) == (
+        f"{csv_path}: has no column(s) ['env']; expected a leaderboard CSV "
+        f"(header env,method,seed,...); {_REGEN}"
+    )
