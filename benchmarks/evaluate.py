@@ -11,10 +11,21 @@
   same states and ``online_loss_raw`` the unclipped mean (learner's raw output vs the expert's
   barrier acceleration, which diverges near contact: not comparable across methods).
 - ``collision_rate`` / ``success_rate`` over those rollouts, with 95 % Wilson intervals.
-- ``lyapunov_monotone``: share of RMP-policy rollouts whose ``V`` never rises by more than
-  :data:`LYAPUNOV_RTOL` times its initial value between two control steps (the integration-error
-  allowance of the zero-order-hold control period; the expert's largest rise is ~0.045 on
-  2d2level at 100 Hz), and ``lyapunov_max_increase``, the largest such relative rise.
+- ``lyapunov_monotone``: share of RMP-policy rollouts whose ``V`` never rises by more than the
+  env's allowance :func:`lyapunov_rtol` (a fraction of ``|V0|``) between two control steps, and
+  ``lyapunov_max_increase``, the largest such rise (relative to ``|V0|``) over the row's rollouts.
+  The allowance is what the zero-order hold explains. Theorem 2 makes ``V`` non-increasing in
+  continuous time; with the action held for a control period, the sampled ``V`` can rise by an
+  integration error that shrinks with the period. ``python -m benchmarks.lyapunov_zoh`` measures
+  it: on 3,000 fresh tasks at 10 ms the 2d1level expert rises by at most 0.20 % of ``|V0|``, the
+  2d2level expert by 3.2 % (1.9 % of its rollouts rise by more than 1 %: fast passes by its stiff
+  barriers), and both fall 5-10 times per halving of the period (2d2level's worst eight: 2.3-3.2 %
+  -> 0.45-0.58 % -> 0.02-0.11 % -> 0 at 10, 5, 2.5, 1.25 ms); the Franka expert at 20 ms by at most
+  1.8 % (40 train-layout tasks) and 3.5 % (40 test-layout tasks), its worst five 6-150 times less at
+  10 ms. Hence 1 % for 2d1level, 5 % for 2d2level and the Franka (:data:`LYAPUNOV_RTOL_PER_ENV`;
+  :data:`LYAPUNOV_RTOL` = 5 % for an env not measured). A larger rise is not the hold's: a kink of
+  the potential, a collision, a learner's own error (one Franka task rises 0.24 % at 4 ms after
+  0.009 % at 10 ms: not a hold error, the finite-cylinder distance is only C1 at the rim).
 - Franka: time to reach 0.05 m (10 s timeout: never reaching counts 10 s), configuration-space
   length, end-effector path length and final goal distance, each as the ratio to the expert's on
   the same task (mean and std across trajectories).
@@ -36,15 +47,35 @@ from benchmarks.train import batch_loss
 
 __all__ = [
     "LYAPUNOV_RTOL",
+    "LYAPUNOV_RTOL_PER_ENV",
     "ONLINE_PERIOD_S",
     "evaluate_policy",
     "franka_tasks",
+    "lyapunov_rtol",
     "lyapunov_stats",
     "online_loss",
     "online_sample_indices",
 ]
 
-LYAPUNOV_RTOL = 0.1
+LYAPUNOV_RTOL = 0.05
+"""Default allowed rise of ``V`` per control step, relative to ``|V0|``: the largest of
+:data:`LYAPUNOV_RTOL_PER_ENV` (zero-order hold; see the module docstring)."""
+
+LYAPUNOV_RTOL_PER_ENV: dict[str, float] = {
+    "rmp_envs/2d1level-v0": 0.01,  # expert: <= 0.20 % on 3,000 fresh tasks at 10 ms
+    "rmp_envs/2d2level-v0": 0.05,  # expert: <= 3.2 % on 3,000 fresh tasks (stiff barriers)
+    "rmp_envs/FrankaObstacle-v0": 0.05,  # expert: <= 3.5 % on 80 fresh tasks at 20 ms
+}
+"""Allowed rise of ``V`` per control step, relative to ``|V0|``, per env id: about 1.5 times or more
+the largest rise of the env's expert at its control period, which ``benchmarks/lyapunov_zoh.py``
+shows to be the hold's integration error (it falls with the period)."""
+
+
+def lyapunov_rtol(env_id: str) -> float:
+    """The zero-order-hold allowance of ``env_id`` (:data:`LYAPUNOV_RTOL` for an unlisted env)."""
+    return LYAPUNOV_RTOL_PER_ENV.get(env_id, LYAPUNOV_RTOL)
+
+
 ONLINE_PERIOD_S = 1.0
 """Seconds between the online-loss states along a rollout (the paper: \"1 second interval\")."""
 
@@ -174,7 +205,7 @@ def _evaluate_point2d(policy, expert, test: Dataset, max_steps: int = 0) -> tupl
         "collision": r.collision,
     }
     if is_rmp:
-        mono, rises = lyapunov_stats(r.V, r.length)
+        mono, rises = lyapunov_stats(r.V, r.length, lyapunov_rtol(test.manifest["env_id"]))
         row["lyapunov_monotone"] = float(mono.mean())
         row["lyapunov_max_increase"] = float(rises.max())
         arrays["V"] = r.V.astype(np.float32)
@@ -253,7 +284,7 @@ def _evaluate_franka(
         "expert_length": er["length"],
     }
     if "V" in r:
-        mono, rises = lyapunov_stats(r["V"], r["length"])
+        mono, rises = lyapunov_stats(r["V"], r["length"], lyapunov_rtol(test.manifest["env_id"]))
         row["lyapunov_monotone"] = float(mono.mean())
         row["lyapunov_max_increase"] = float(rises.max())
         arrays["V"] = r["V"].astype(np.float32)

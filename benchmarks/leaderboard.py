@@ -20,7 +20,12 @@ Schema (:data:`COLUMNS`, in this order):
   the expert's barrier acceleration, which grows without bound near contact; for diagnosis only);
 - rates with Wilson 95 % intervals (:func:`wilson_interval`): ``collision_rate, collision_ci_low,
   collision_ci_high, success_rate, success_ci_low, success_ci_high``;
-- stability: ``lyapunov_monotone`` (bool), ``lyapunov_max_increase``, ``action_clip_rate``;
+- stability: ``lyapunov_monotone`` (share of the row's rollouts whose ``V`` never rises by more
+  than the env's zero-order-hold allowance between control steps, a fraction of ``|V0|``: 1 % on
+  2d1level, 5 % on 2d2level and the Franka, :func:`benchmarks.evaluate.lyapunov_rtol`, measured
+  by ``python -m benchmarks.lyapunov_zoh``),
+  ``lyapunov_max_increase`` (the largest rise per step over the row's rollouts, relative to
+  ``|V0|``), ``action_clip_rate``;
 - Franka ratios to the expert (mean, std over test trajectories): ``time_ratio_*``,
   ``conf_length_ratio_*``, ``ee_length_ratio_*``, ``goal_distance_ratio_*``; ``final_goal_distance``;
 - cost: ``train_seconds, eval_seconds``;
@@ -148,6 +153,7 @@ DEFAULT_MARKDOWN_METRICS: tuple[str, ...] = (
     "collision_rate",
     "success_rate",
     "lyapunov_monotone",
+    "lyapunov_max_increase",
     "time_ratio_mean",
     "goal_distance_ratio_mean",
 )

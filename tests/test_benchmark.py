@@ -281,3 +281,42 @@ def test_cli_missing_cells_or_checkpoint_is_one_line(tmp_path, capsys):
     assert main(["generalize", "--out", str(tmp_path), "--n-obstacles", "2"]) == 1
     err = _one_error_line(capsys, "generalize")
     assert f"{cell}/policy.pt" in err and "No such file or directory" in err
+
+
+# --------------------------------------------------------------------------------------------------
+# Lyapunov allowance: what the zero-order hold explains
+
+
+def test_lyapunov_allowance_per_env_is_what_the_hold_explains():
+    from benchmarks.evaluate import LYAPUNOV_RTOL, lyapunov_rtol, lyapunov_stats
+
+    # measured by benchmarks/lyapunov_zoh.py (see benchmarks.evaluate's docstring)
+    assert lyapunov_rtol("rmp_envs/2d1level-v0") == 0.01
+    assert lyapunov_rtol("rmp_envs/2d2level-v0") == 0.05
+    assert lyapunov_rtol("rmp_envs/FrankaObstacle-v0") == 0.05
+    assert lyapunov_rtol("someone/else-v0") == LYAPUNOV_RTOL == 0.05
+    V = np.array(
+        [
+            [10.0, 9.0, 9.09, 5.0, 5.0],  # +0.9 % of V0 once: inside a 1 % allowance
+            [10.0, 9.0, 9.11, 5.0, 5.0],  # +1.1 %: not monotone
+            [10.0, 9.0, 9.5, 9.5, 9.5],  # +5 % but after its last step (length 1): not counted
+        ]
+    )
+    mono, rises = lyapunov_stats(V, np.array([4, 4, 1]), 0.01)
+    assert mono.tolist() == [True, False, True]
+    np.testing.assert_allclose(rises, [0.009, 0.011, -0.1], rtol=1e-9)
+
+
+def test_V_rise_of_expert_and_rmpfusion_is_hold_error_shrinking_with_dt():
+    from benchmarks.evaluate import lyapunov_rtol
+    from benchmarks.lyapunov_zoh import _tasks_2d, max_rise_2d
+    from rmp_envs import point2d as P
+
+    tasks = _tasks_2d(2, 3, 2, seed=5)
+    for policy in (make_policy("expert", "2d2level"), make_policy("rmpfusion", "2d2level")):
+        at_dt, at_half = (
+            max_rise_2d(policy, tasks, dt, horizon_s=8.0).max() for dt in (P.DT, P.DT / 2)
+        )
+        assert at_dt < lyapunov_rtol("rmp_envs/2d2level-v0") / 10  # a margin over the hold
+        if policy.name == "expert":  # (the untrained tree does not rise at all on these tasks)
+            assert at_dt > 0 and at_half < at_dt / 2  # the rise is the hold's: it falls with dt

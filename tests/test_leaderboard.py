@@ -437,7 +437,7 @@ def test_to_markdown():
     md2 = lb.to_markdown(lb.aggregate([_row(env="FrankaObstacle", snapshot=300, batch_loss=1e-2)]))
     assert "| snapshot |" in md2 and "| 300 | 1 |" in md2 and "| 0.01 |" in md2
     assert md2.splitlines()[0].endswith(
-        "| lyapunov_monotone | time_ratio_mean | goal_distance_ratio_mean |"
+        "| lyapunov_monotone | lyapunov_max_increase | time_ratio_mean | goal_distance_ratio_mean |"
     )
 
 
