@@ -24,7 +24,6 @@ Interrupts and concurrency:
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import signal
 import sys
@@ -39,7 +38,14 @@ import numpy as np
 import torch
 
 from benchmarks.datasets import SHORT, dataset_spec, generate_dataset, load_dataset, verify_dataset
-from benchmarks.io import NUMBER, atomic_savez, atomic_write_json, config_hash, read_json
+from benchmarks.io import (
+    NUMBER,
+    BenchmarkFileError,
+    atomic_savez,
+    atomic_write_json,
+    config_hash,
+    read_json,
+)
 from benchmarks.train import LEARNING_RATES, TrainConfig, save_curve, train_policy
 
 __all__ = [
@@ -190,9 +196,16 @@ def ensure_data(env_ids, data_dir: Path, size: str, log=print) -> dict[str, dict
         for split in ("train", "test"):
             try:
                 digest = verify_dataset(env_id, split, data_dir)
-                manifest = json.loads((data_dir / SHORT[env_id] / "manifest.json").read_text())
+                mpath = data_dir / SHORT[env_id] / "manifest.json"
+                manifest = read_json(mpath, "a dataset manifest", keys={"files": dict})
+                entry = manifest["files"].get(f"{split}.npz")
+                if not isinstance(entry, dict) or not isinstance(entry.get("spec"), dict):
+                    raise BenchmarkFileError(
+                        f"{mpath}: has no generator spec of {split}.npz; regenerate the dataset "
+                        f"with `rmp-bench data generate --env {SHORT[env_id]}`"
+                    )
                 want = asdict(dataset_spec(env_id, split, size))
-                got = manifest["files"][f"{split}.npz"]["spec"]
+                got = entry["spec"]
                 if got != want:
                     raise RuntimeError(
                         f"{data_dir}/{SHORT[env_id]}/{split}.npz was generated with {got}, but the "

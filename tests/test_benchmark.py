@@ -320,3 +320,21 @@ def test_V_rise_of_expert_and_rmpfusion_is_hold_error_shrinking_with_dt():
         assert at_dt < lyapunov_rtol("rmp_envs/2d2level-v0") / 10  # a margin over the hold
         if policy.name == "expert":  # (the untrained tree does not rise at all on these tasks)
             assert at_dt > 0 and at_half < at_dt / 2  # the rise is the hold's: it falls with dt
+
+
+def test_dataset_manifest_without_spec_is_one_clear_line(tmp_path, capsys):
+    from benchmarks.datasets import generate_dataset
+
+    for split in ("train", "test"):
+        generate_dataset("2d1level", split, tmp_path / "data", size="quick")
+    mpath = tmp_path / "data/2d1level/manifest.json"
+    manifest = json.loads(mpath.read_text())
+    del manifest["files"]["train.npz"]["spec"]
+    mpath.write_text(json.dumps(manifest))
+    args = _quick_run_args(tmp_path / "out", "expert", in_process=True)
+    capsys.readouterr()
+    assert main([*args, "--data-dir", str(tmp_path / "data")]) == 1
+    assert _one_error_line(capsys, "run") == (
+        f"rmp-bench run: error: {mpath}: has no generator spec of train.npz; regenerate the "
+        "dataset with `rmp-bench data generate --env 2d1level`\n"
+    )
