@@ -1,7 +1,8 @@
 """Execution backends of the benchmark: where the independent cells of ``rmp-bench run`` run.
 
 - ``local`` (default, :func:`run_cells_local`): the driver process (``--workers 1``) or
-  ``--workers N`` local processes.
+  ``--workers N`` spawned local processes that ignore SIGINT (the driver handles Ctrl-C and kills
+  them at once) and die with the driver (``prctl(PR_SET_PDEATHSIG)`` and a watchdog thread).
 - ``ray`` (:func:`run_cells_ray`): one Ray task per cell on an existing Ray cluster
   (``--backend ray --address ADDR``, ``ADDR`` e.g. ``auto`` or ``ray://head:10001``) or, without an
   address, on a local Ray instance started for the run and shut down after it. Needs the ``ray``
@@ -26,12 +27,18 @@ backend leaves them on disk. Rerunning skips finished cells.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import signal
 import socket
+import sys
 import tempfile
+import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -248,6 +255,83 @@ def run_cells_ray(
     return failures
 
 
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Worker initializer: ignore SIGINT (the driver handles Ctrl-C) and die with the driver."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl: the watchdog below still works
+            pass
+
+    def watchdog() -> None:
+        while True:
+            if os.getppid() != parent_pid:  # re-parented: the driver is gone
+                os._exit(1)
+            time.sleep(0.5)
+
+    if os.getppid() != parent_pid:  # the driver died before the worker started
+        os._exit(1)
+    threading.Thread(target=watchdog, name="rmp-bench-parent-watchdog", daemon=True).start()
+
+
+@contextlib.contextmanager
+def _worker_pool(workers: int):
+    """``submit(fn, *args) -> Future`` on spawned workers that ignore SIGINT and die with the driver.
+
+    On an exception in the block (Ctrl-C included) the workers are killed at once instead of being
+    waited for; their cells are simply not finished (every file is written atomically).
+    """
+    import multiprocessing as mp
+
+    ex = ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=mp.get_context("spawn"),
+        initializer=_die_with_parent,
+        initargs=(os.getpid(),),
+    )
+
+    def submit(fn, *args):
+        # a worker is spawned inside submit: it inherits an ignored SIGINT from its very start
+        # (before its initializer runs); the driver's own handler is back right after
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if _main_thread() else None
+        try:
+            return ex.submit(fn, *args)
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+
+    try:
+        yield submit
+    except BaseException:
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if _main_thread() else None
+        try:  # a second Ctrl-C must not cut the cleanup short
+            procs = list((getattr(ex, "_processes", None) or {}).values())
+            for p in procs:
+                with contextlib.suppress(OSError, ValueError):
+                    p.kill()
+            ex.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                with contextlib.suppress(OSError, ValueError, AssertionError):
+                    p.join(timeout=2)
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+        raise
+    else:
+        ex.shutdown(wait=True)
+
+
+def _main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
+
+
 def _worker(cell, out: str, data_dir: str, stage: str, registrations: dict) -> str:
     """A spawned worker: re-register the driver's outside methods, run the cell."""
     from benchmarks.methods import import_registrations
@@ -271,8 +355,7 @@ def run_cells_local(
     Returns:
         The failures ``[(cell, traceback)]``; a failing cell is logged and the others go on.
     """
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
 
     failures: list[tuple[Any, str]] = []
 
@@ -296,8 +379,8 @@ def run_cells_local(
     from benchmarks.methods import export_registrations
 
     regs = export_registrations({c.method for c in cells})
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-        futs = {ex.submit(_worker, c, str(out), str(data_dir), stage, regs): c for c in cells}
+    with _worker_pool(workers) as submit:
+        futs = {submit(_worker, c, str(out), str(data_dir), stage, regs): c for c in cells}
         for f in as_completed(futs):
             try:
                 f.result()

@@ -9,7 +9,6 @@ holds ``config.json``, the checkpoint(s), the learning curve, ``row*.json`` (lea
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -17,8 +16,8 @@ import numpy as np
 import torch
 
 from benchmarks.datasets import load_dataset
-from benchmarks.evaluate import evaluate_policy
-from benchmarks.io import atomic_savez, atomic_write_json, config_hash
+from benchmarks.evaluate import evaluate
+from benchmarks.io import NUMBER, atomic_savez, atomic_write_json, config_hash, read_json
 from benchmarks.methods import build_policy, get_method, load_checkpoint, save_checkpoint
 from benchmarks.tasks import get_protocol
 from benchmarks.train import TrainConfig, save_curve, train_policy
@@ -136,7 +135,9 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
         raise FileNotFoundError(f"{d}: no checkpoint; run `rmp-bench train` first")
     train_seconds = 0.0
     if (d / "train.json").exists():
-        train_seconds = json.loads((d / "train.json").read_text())["train_seconds"]
+        train_seconds = read_json(
+            d / "train.json", "a cell's train.json", keys={"train_seconds": NUMBER}
+        )["train_seconds"]
     expert = build_policy("expert", cell.env_id).double()
     policy = expert if cell.train is None else load_checkpoint(ckpt)
     base = _row_base(cell, policy, data_p)
@@ -149,7 +150,7 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
         expert_roll = None
         for it in cell.stages:
             snap = load_checkpoint(d / f"snapshot_{it}.pt")
-            r, a, expert_roll = evaluate_policy(
+            r, a, expert_roll = evaluate(
                 snap, expert, test, protocol.eval, expert_rollout=expert_roll, **kw
             )
             rows.append({**base, **r, "snapshot": it, "train_seconds": train_seconds})
@@ -157,7 +158,7 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
             if it == cell.stages[-1]:
                 arrays.update(a)
     else:
-        r, a, _ = evaluate_policy(policy, expert, test, protocol.eval, **kw)
+        r, a, _ = evaluate(policy, expert, test, protocol.eval, **kw)
         arrays.update(a)
         snapshot = cell.train.iterations if cell.train else ""
         rows.append({**base, **r, "snapshot": snapshot, "train_seconds": train_seconds})
@@ -166,7 +167,7 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
             arrays[f"stage_{last}_V"], arrays[f"stage_{last}_length"] = a["V"], a["length"]
             for it in cell.stages[:-1]:
                 snap = load_checkpoint(d / f"snapshot_{it}.pt")
-                _, a, _ = evaluate_policy(snap, expert, test, protocol.eval, **kw)
+                _, a, _ = evaluate(snap, expert, test, protocol.eval, **kw)
                 arrays[f"stage_{it}_V"], arrays[f"stage_{it}_length"] = a["V"], a["length"]
     atomic_savez(d / "rollouts.npz", **arrays)
     for r in rows[:-1]:

@@ -13,10 +13,19 @@ Subcommands:
 - ``rmp-bench plot [--out results]``: redraws the plots from the cells' saved rollouts.
 - ``rmp-bench generalize``: the trained cells on their task's variants (Franka: 2 and 3 cylinders).
 - ``rmp-bench finetune``: PPO from the BC checkpoints (``<method>+ppo``) and from scratch (``ppo``).
+
+Expected failures (bad arguments, a dataset that fails its checksum, a missing file or checkpoint, an
+invalid cell file, an output directory another run holds) end the command with ONE line on stderr,
+``rmp-bench <command>: error: <what was wrong and how to fix it>``, and exit code 2 (arguments, unknown env or method
+names) or 1
+(everything else); set ``RMP_BENCH_TRACEBACK=1`` to get the traceback instead. Anything else is a bug
+and keeps its traceback.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -121,6 +130,36 @@ _COMMANDS = {
 }
 
 
+def _expected_errors() -> tuple[type[BaseException], ...]:
+    """Exceptions the package raises with a message meant for the user (no traceback needed)."""
+    from benchmarks.datasets import DatasetChecksumError
+    from benchmarks.runner import RunLockedError
+
+    return (
+        DatasetChecksumError,
+        RunLockedError,
+        FileNotFoundError,
+        NotADirectoryError,
+        ValueError,
+        ImportError,
+    )
+
+
+def _one_line(err: BaseException) -> str:
+    """The message on one line; an OS error the system raised gets its file name spelled out."""
+    if isinstance(err, OSError) and err.strerror and err.filename is not None:
+        return f"{err.strerror}: {os.fspath(err.filename)}"
+    return " ".join(str(err).split()) or type(err).__name__
+
+
+def _require_cells(out: Path) -> None:
+    if not (out / "cells").is_dir():
+        raise FileNotFoundError(
+            f"no benchmark cells in {out}/cells; run `rmp-bench run --out {out}` first "
+            "(or pass the --out of an earlier run)"
+        )
+
+
 class UsageError(ValueError):
     """A name on the command line that no registry knows."""
 
@@ -213,6 +252,7 @@ def _dispatch(cmd) -> int:
     if isinstance(cmd, GeneralizeCommand):
         from benchmarks.generalize import run_generalization
 
+        _require_cells(Path(cmd.out))
         variants = (
             None if cmd.n_obstacles is None else [{"n_obstacles": n} for n in cmd.n_obstacles]
         )
@@ -234,22 +274,95 @@ def _dispatch(cmd) -> int:
         return 0
     from benchmarks.plots import plot_all
 
+    _require_cells(Path(cmd.out))
     for p in plot_all(Path(cmd.out)):
         print(p)
     return 0
 
 
+def _parse(argv: list[str] | None):
+    """tyro's parse; a usage error becomes ONE line ``rmp-bench <cmd>: error: ...``, exit 2."""
+    import io
+
+    args = sys.argv[1:] if argv is None else list(argv)
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return tyro.extras.subcommand_cli_from_dict(_COMMANDS, prog="rmp-bench", args=args)
+    except SystemExit as exit_:
+        text = err.getvalue()
+        if exit_.code in (0, None) or not text.strip():
+            sys.stderr.write(text)
+            raise
+        command = f"rmp-bench {args[0]}" if args and args[0] in _COMMANDS else "rmp-bench"
+        first: list[str] = []  # the first paragraph inside tyro's error box
+        for raw in text.splitlines():
+            if raw.lstrip().startswith(("╭", "╰")):
+                continue  # the box's top (its title) and bottom
+            line = raw.strip().strip("│").strip()
+            if not line or set(line) <= set("─ "):
+                if first:
+                    break
+                continue
+            first.append(line)
+        message = " ".join(" ".join(first).split()) or "invalid arguments"
+        print(f"{command}: error: {message} (see `{command} --help`)", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+_WRITING = (SuiteConfig, FinetuneConfig, GeneralizeCommand)
+"""Commands that write into ``--out``: they hold its lock (one run per output directory)."""
+
+
+def _name(cmd) -> str:
+    return next((k for k, v in _COMMANDS.items() if type(cmd) is v), "run")
+
+
+def _interrupt_summary(err: KeyboardInterrupt, out: str | None) -> str:
+    from benchmarks.runner import RunInterrupted
+
+    if isinstance(err, RunInterrupted):
+        return str(err)
+    if out is None:
+        return "stopped by Ctrl-C; rerun the same command"
+    done = len(list(Path(out).glob("cells/*/row.json")))
+    return (
+        f"stopped by Ctrl-C; {done} finished cells are kept in {out}/cells. Rerun the same command "
+        "to resume: finished cells are skipped"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Parse ``argv`` (default ``sys.argv[1:]``) and run the subcommand; returns the exit code."""
-    cmd = tyro.extras.subcommand_cli_from_dict(_COMMANDS, prog="rmp-bench", args=argv)
+    """Parse ``argv`` (default ``sys.argv[1:]``) and run the subcommand; returns the exit code.
+
+    Raises:
+        SystemExit: For ``--help`` and bad arguments (code 2).
+    """
+    cmd = _parse(argv)
     import torch
 
+    from benchmarks.runner import output_lock
+
     torch.set_num_threads(1)
+    name = _name(cmd)
+    out = cmd.out if isinstance(cmd, _WRITING) else None
     try:
-        return _dispatch(cmd)
+        with output_lock(out) if out is not None else contextlib.nullcontext():
+            return _dispatch(cmd)
     except UsageError as err:
-        print(f"rmp-bench: error: {err}", file=sys.stderr)
+        print(f"rmp-bench {name}: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as err:
+        if os.environ.get("RMP_BENCH_TRACEBACK"):
+            raise
+        sys.stderr.write("\n")  # not on the line of an unfinished progress bar
+        print(f"rmp-bench {name}: interrupted: {_interrupt_summary(err, out)}", file=sys.stderr)
+        return 130
+    except _expected_errors() as err:
+        if os.environ.get("RMP_BENCH_TRACEBACK"):
+            raise
+        print(f"rmp-bench {name}: error: {_one_line(err)}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

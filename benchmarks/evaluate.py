@@ -5,13 +5,30 @@ test episodes; which metrics apply is the task's :class:`~benchmarks.tasks.EvalP
 
 - ``batch_loss``: mean squared error on the whole test dataset.
 - ``online_loss``: the learner runs from every test initial state in its test environment; every
-  ``online_period_s`` (1 s) its action is compared with the expert's action at the learner's own
-  state; averaged (``online_loss_median``: the median).
+  :data:`ONLINE_PERIOD_S` (1 s) of its rollout, the action it EXECUTED (its output clipped to the
+  action space) is compared with the action the expert would execute at the learner's own state
+  (the expert's output clipped the same way): the mean over action dims of the squared difference,
+  averaged over those states. Only states before contact are sampled (``t < length``: the state a
+  collision or success ends on is never one of them), so the figure is bounded by the action box,
+  ``mean_j (2 * bound_j)^2`` (4e4 on the 2-D envs); ``online_loss_median`` is its median over the
+  same states and ``online_loss_raw`` the unclipped mean (learner's raw output vs the expert's
+  barrier acceleration, which diverges near contact: not comparable across methods).
 - ``collision_rate`` / ``success_rate`` over those rollouts, with 95 % Wilson intervals.
-- ``lyapunov_monotone``: share of RMP-policy rollouts whose ``V`` never rises by more than
-  :data:`LYAPUNOV_RTOL` times its initial value between two control steps (the integration-error
-  allowance of the zero-order-hold control period; the expert's largest rise is ~0.045 on
-  2d2level at 100 Hz), and ``lyapunov_max_increase``, the largest such relative rise.
+- ``lyapunov_monotone``: share of RMP-policy rollouts whose ``V`` never rises by more than the
+  env's allowance :func:`lyapunov_rtol` (the task protocol's ``EvalProtocol.lyapunov_rtol``) (a fraction of ``|V0|``) between two control steps, and
+  ``lyapunov_max_increase``, the largest such rise (relative to ``|V0|``) over the row's rollouts.
+  The allowance is what the zero-order hold explains. Theorem 2 makes ``V`` non-increasing in
+  continuous time; with the action held for a control period, the sampled ``V`` can rise by an
+  integration error that shrinks with the period. ``python -m benchmarks.lyapunov_zoh`` measures
+  it: on 3,000 fresh tasks at 10 ms the 2d1level expert rises by at most 0.20 % of ``|V0|``, the
+  2d2level expert by 3.2 % (1.9 % of its rollouts rise by more than 1 %: fast passes by its stiff
+  barriers), and both fall 5-10 times per halving of the period (2d2level's worst eight: 2.3-3.2 %
+  -> 0.45-0.58 % -> 0.02-0.11 % -> 0 at 10, 5, 2.5, 1.25 ms); the Franka expert at 20 ms by at most
+  1.8 % (40 train-layout tasks) and 3.5 % (40 test-layout tasks), its worst five 6-150 times less at
+  10 ms. Hence 1 % for 2d1level, 5 % for 2d2level and the Franka (``EvalProtocol.lyapunov_rtol`` of
+  each task; :data:`LYAPUNOV_RTOL` = 5 % for a task that sets none). A larger rise is not the hold's: a kink of
+  the potential, a collision, a learner's own error (one Franka task rises 0.24 % at 4 ms after
+  0.009 % at 10 ms: not a hold error, the finite-cylinder distance is only C1 at the rim).
 - path metrics (``EvalProtocol.path_metrics``): time to reach the goal (``timeout_s`` when never),
   configuration-space length, end-effector path length and final goal distance, each as the ratio
   to the expert's on the same task (mean and std across trajectories).
@@ -36,14 +53,36 @@ from benchmarks.train import batch_loss
 
 __all__ = [
     "LYAPUNOV_RTOL",
+    "ONLINE_PERIOD_S",
+    "evaluate",
     "evaluate_policy",
+    "lyapunov_rtol",
     "lyapunov_stats",
+    "online_loss",
+    "online_sample_indices",
     "path_metrics",
     "rate_metrics",
     "rollout_metrics",
 ]
 
-LYAPUNOV_RTOL = 0.1
+LYAPUNOV_RTOL = 0.05
+"""Default allowed rise of ``V`` per control step, relative to ``|V0|`` (``EvalProtocol``)."""
+
+ONLINE_PERIOD_S = 1.0
+"""Seconds between the online-loss states along a rollout (the paper: \"1 second interval\")."""
+
+
+def lyapunov_rtol(env_id: str) -> float:
+    """The zero-order-hold allowance of a task (its protocol's ``EvalProtocol.lyapunov_rtol``;
+    :data:`LYAPUNOV_RTOL` for an env without a registered protocol)."""
+    from benchmarks.tasks import get_protocol
+
+    try:
+        return get_protocol(env_id).eval.lyapunov_rtol
+    except ValueError:
+        return LYAPUNOV_RTOL
+
+
 PATH_METRICS = ("time", "conf_length", "ee_length", "goal_distance")
 
 
@@ -82,31 +121,60 @@ def rate_metrics(success: np.ndarray, collision: np.ndarray) -> dict[str, float]
     }
 
 
-def _online_loss(
-    expert, obs_at: dict[str, np.ndarray], learner_actions: np.ndarray
-) -> dict[str, float]:
-    """``online_loss`` (the paper's mean) and ``online_loss_median`` over the checkpoints.
+def online_sample_indices(length: np.ndarray, every: int) -> tuple[np.ndarray, np.ndarray]:
+    """Online-loss states of a padded rollout: ``t = 0, every, 2 every, ... < length[i]``.
 
-    The median is reported too because the mean is dominated by the few states where a learner is
-    about to hit an obstacle, where the expert's barrier acceleration diverges (``d^-4``).
+    Args:
+        length: ``(N,)`` steps taken per trajectory (its states are ``0 .. length[i]``).
+        every: Control steps between two samples (``round(ONLINE_PERIOD_S / dt)``).
+
+    Returns:
+        ``(traj, step)`` index arrays of equal length. The terminal state ``length[i]`` (a
+        collision, success or the horizon) is never sampled: every state has an action.
     """
+    if every < 1:
+        raise ValueError(f"online_sample_indices: every must be >= 1 control step, got {every}")
+    pairs = [(i, t) for i in range(len(length)) for t in range(0, int(length[i]), every)]
+    ii = np.array([i for i, _ in pairs], dtype=np.int64)
+    tt = np.array([t for _, t in pairs], dtype=np.int64)
+    return ii, tt
+
+
+def online_loss(
+    expert, obs_at: dict[str, np.ndarray], learner_actions: np.ndarray, bound
+) -> dict[str, float]:
+    """Online loss of executed actions at the sampled learner states.
+
+    Args:
+        expert: The task's expert (its ``act`` is evaluated in float64 at the states).
+        obs_at: Observations ``(S, ...)`` of the ``S`` sampled learner states.
+        learner_actions: ``(S, d)`` the learner's raw outputs there.
+        bound: Action-space half-widths, a scalar or ``(d,)``; both actions are clipped to it.
+
+    Returns:
+        ``online_loss`` (mean over states of the mean over dims of the squared difference of the
+        clipped actions, at most ``mean_j (2 bound_j)^2``), ``online_loss_median`` (median over
+        states, clipped) and ``online_loss_raw`` (mean, unclipped); NaN without states.
+    """
+    keys = ("online_loss", "online_loss_median", "online_loss_raw")
     if not len(learner_actions):
-        return {"online_loss": float("nan"), "online_loss_median": float("nan")}
+        return dict.fromkeys(keys, float("nan"))
     with torch.no_grad():
         ex = expert.double().act(
             {k: torch.as_tensor(v, dtype=torch.float64) for k, v in obs_at.items()}
         )
-    per_state = np.mean((learner_actions - ex.numpy()) ** 2, axis=-1)
-    return {
-        "online_loss": float(per_state.mean()),
-        "online_loss_median": float(np.median(per_state)),
-    }
-
-
-def online_checkpoints(length: np.ndarray, every: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(episode, step)`` indices of the online-loss checkpoints: steps ``0, every, ...`` < length."""
-    idx = [(i, t) for i in range(len(length)) for t in range(0, int(length[i]), every)]
-    return np.array([i for i, _ in idx], np.int64), np.array([t for _, t in idx], np.int64)
+    ex = ex.numpy()
+    learner_actions = np.asarray(learner_actions, dtype=np.float64)
+    b = np.asarray(bound, dtype=np.float64)
+    raw = np.mean((learner_actions - ex) ** 2, axis=-1)
+    per_state = np.mean((np.clip(learner_actions, -b, b) - np.clip(ex, -b, b)) ** 2, axis=-1)
+    return dict(
+        zip(
+            keys,
+            (float(per_state.mean()), float(np.median(per_state)), float(raw.mean())),
+            strict=True,
+        )
+    )
 
 
 def path_metrics(r, goal: np.ndarray, timeout_s: float) -> dict[str, np.ndarray]:
@@ -127,15 +195,14 @@ def rollout_metrics(
     r, expert, episodes: Mapping[str, np.ndarray], protocol: EvalProtocol, expert_rollout=None
 ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """The metrics of one evaluation rollout (everything but ``batch_loss``) and its arrays."""
-    every = max(1, round(protocol.online_period_s / r.dt))
-    ii, tt = online_checkpoints(r.length, every)
+    ii, tt = online_sample_indices(r.length, max(1, round(protocol.online_period_s / r.dt)))
     obs_at = {
         "q": r.q[ii, tt],
         "qd": r.qd[ii, tt],
         "goal": episodes["goal"][ii],
         "obstacles": episodes["obstacles"][ii],
     }
-    row: dict[str, Any] = _online_loss(expert, obs_at, r.raw_action[ii, tt])
+    row: dict[str, Any] = online_loss(expert, obs_at, r.raw_action[ii, tt], r.action_bound)
     row.update(rate_metrics(r.success, r.collision))
     row["action_clip_rate"] = float(r.clipped.sum() / max(r.length.sum(), 1))
     arrays = {
@@ -162,18 +229,24 @@ def rollout_metrics(
         if "ee" in expert_rollout.extras:
             arrays["expert_ee"] = expert_rollout.extras["ee"].astype(np.float32)
     if r.V is not None:
-        mono, rises = lyapunov_stats(r.V, r.length)
+        mono, rises = lyapunov_stats(r.V, r.length, protocol.lyapunov_rtol)
         row["lyapunov_monotone"] = float(mono.mean())
         row["lyapunov_max_increase"] = float(rises.max())
         arrays["V"] = r.V.astype(np.float32)
     return row, arrays
 
 
-def evaluate_policy(
+def evaluate_policy(policy, expert, test: Dataset, protocol: EvalProtocol | None = None, **kw):
+    """:func:`evaluate` without the expert rollout: ``(metrics row, arrays for plots)``."""
+    row, arrays, _ = evaluate(policy, expert, test, protocol, **kw)
+    return row, arrays
+
+
+def evaluate(
     policy,
     expert,
     test: Dataset,
-    protocol: EvalProtocol,
+    protocol: EvalProtocol | None = None,
     *,
     max_steps: int = 0,
     expert_rollout=None,
@@ -185,7 +258,7 @@ def evaluate_policy(
         policy: The policy to evaluate.
         expert: The task's expert (online loss, path-metric ratios).
         test: The test dataset (its episodes give the initial states and tasks).
-        protocol: The task's evaluation protocol.
+        protocol: The evaluation protocol (default: the task's registered one).
         max_steps: Rollout horizon; 0 means the env's registered horizon.
         expert_rollout: A precomputed expert rollout on the same episodes (path metrics); made
             here when the protocol needs one and none is given.
@@ -198,6 +271,10 @@ def evaluate_policy(
 
     t0 = time.perf_counter()
     env_id = test.manifest["env_id"]
+    if protocol is None:
+        from benchmarks.tasks import get_protocol
+
+        protocol = get_protocol(env_id).eval
     ep = test.episodes()
     row: dict[str, Any] = {"batch_loss": batch_loss(policy, test)}
     kw = {"max_steps": max_steps, "env_kwargs": env_kwargs}

@@ -13,11 +13,21 @@ Schema (:data:`COLUMNS`, in this order):
 - identity: ``env, method, seed`` (required in every row), ``snapshot`` (training iteration of a
   Franka snapshot, empty for the final policy of a 2-D run);
 - size: ``n_params``;
-- losses: ``batch_loss`` (MSE on the test set), ``online_loss`` (expert vs learner action along the
-  learner's own rollouts);
+- losses: ``batch_loss`` (MSE on the test set); ``online_loss`` (the paper's online loss on
+  EXECUTED actions: learner's and expert's actions, both clipped to the env's action space, compared
+  every 1 s along the learner's own rollouts at its states before contact; mean over states of the
+  mean over action dims of the squared difference, so at most ``mean_j (2 bound_j)^2``: 4e4 on the
+  2-D envs, 893 (rad/s^2)^2 on the Franka), ``online_loss_median`` (its median over the same
+  states), ``online_loss_raw`` (the same mean on the unclipped outputs: the learner's raw action vs
+  the expert's barrier acceleration, which grows without bound near contact; for diagnosis only);
 - rates with Wilson 95 % intervals (:func:`wilson_interval`): ``collision_rate, collision_ci_low,
   collision_ci_high, success_rate, success_ci_low, success_ci_high``;
-- stability: ``lyapunov_monotone`` (bool), ``lyapunov_max_increase``, ``action_clip_rate``;
+- stability: ``lyapunov_monotone`` (share of the row's rollouts whose ``V`` never rises by more
+  than the env's zero-order-hold allowance between control steps, a fraction of ``|V0|``: 1 % on
+  2d1level, 5 % on 2d2level and the Franka, :func:`benchmarks.evaluate.lyapunov_rtol`, measured
+  by ``python -m benchmarks.lyapunov_zoh``),
+  ``lyapunov_max_increase`` (the largest rise per step over the row's rollouts, relative to
+  ``|V0|``), ``action_clip_rate``;
 - Franka ratios to the expert (mean, std over test trajectories): ``time_ratio_*``,
   ``conf_length_ratio_*``, ``ee_length_ratio_*``, ``goal_distance_ratio_*``; ``final_goal_distance``;
 - cost: ``train_seconds, eval_seconds``;
@@ -52,7 +62,8 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.io import atomic_write_text
+from benchmarks.io import _REGENERATE, BenchmarkFileError, atomic_write_text
+from benchmarks.io import _bad as _bad_file
 from benchmarks.stats import student_t_975, wilson_interval
 
 __all__ = [
@@ -67,6 +78,7 @@ __all__ = [
     "is_missing",
     "plain_value",
     "read_leaderboard",
+    "read_row_file",
     "sort_key",
     "sort_part",
     "student_t_975",
@@ -84,6 +96,7 @@ COLUMNS: tuple[str, ...] = (
     "batch_loss",
     "online_loss",
     "online_loss_median",
+    "online_loss_raw",
     "collision_rate",
     "collision_ci_low",
     "collision_ci_high",
@@ -183,6 +196,14 @@ def validate_row(row: Mapping[str, Any], source: str | os.PathLike | None = None
             raise ValueError(
                 f"leaderboard row of {where} is missing required key {key!r} "
                 f"(required: {', '.join(REQUIRED_KEYS)}); the cell's row.json must set it"
+            )
+    for key, types in (("env", str), ("method", str), ("seed", (int, np.integer))):
+        value = row[key]
+        if isinstance(value, bool) or not isinstance(value, types):
+            kind = "an integer" if key == "seed" else "a string"
+            raise ValueError(
+                f"leaderboard row of {where}: {key!r} is {type(value).__name__} {value!r}, "
+                f"expected {kind}"
             )
     for key, value in row.items():
         if not isinstance(key, str):
@@ -289,18 +310,6 @@ def read_leaderboard(path: str | os.PathLike) -> list[dict[str, Any]]:
     Raises:
         ValueError: a row with another number of fields than the header (the message names it).
     """
-    import pandas as pd
-
-    try:
-        df = pd.read_csv(path, dtype=str, keep_default_na=False, na_filter=False)
-    except pd.errors.EmptyDataError:
-        return []
-    except pd.errors.ParserError as err:
-        raise ValueError(f"{os.fspath(path)}: {err}") from err
-    return [
-        {c: _parse_cell(c, t) for c, t in zip(df.columns, values, strict=True)}
-        for values in df.itertuples(index=False, name=None)
-    ]
 
 
 def _row_files(cell: Path) -> list[Path]:
@@ -334,16 +343,7 @@ def collect_rows(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
     cells = (p for p in sorted(Path(out_dir).glob("cells/*")) if p.is_dir())
     for cell in cells:
         for path in _row_files(cell):
-            try:
-                data = json.loads(path.read_text(encoding="utf-8"))
-            except json.JSONDecodeError as err:
-                raise ValueError(f"cell {cell}: {path.name} is not valid JSON ({err})") from err
-            for item in data if isinstance(data, list) else [data]:
-                if not isinstance(item, dict):
-                    raise ValueError(
-                        f"cell {cell}: {path.name} holds a {type(item).__name__}, expected an object"
-                    )
-                validate_row(item, source=cell)
+            for item in read_row_file(path):
                 rows.append(
                     {
                         k: (_NAN if v is None and k not in STRING_COLUMNS else v)
@@ -352,6 +352,33 @@ def collect_rows(out_dir: str | os.PathLike) -> list[dict[str, Any]]:
                 )
     rows.sort(key=sort_key)
     return rows
+
+
+_ROW_FILE = "a leaderboard row file (a JSON object, or a list of them, with env, method, seed)"
+
+
+def read_row_file(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """The rows of one ``row*.json`` file, validated (:func:`validate_row`).
+
+    Raises:
+        benchmarks.io.BenchmarkFileError: Not UTF-8 JSON, not an object or a list of objects, or a
+            row that :func:`validate_row` refuses; the message names the file.
+    """
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise _bad_file(path, f"is not UTF-8 text ({err.reason})", _ROW_FILE) from None
+    except json.JSONDecodeError as err:
+        raise _bad_file(path, f"is not valid JSON ({err})", _ROW_FILE) from None
+    items = data if isinstance(data, list) else [data]
+    for item in items:
+        if not isinstance(item, dict):
+            raise _bad_file(path, f"holds a {type(item).__name__}, not an object", _ROW_FILE)
+        try:
+            validate_row(item, source=path)
+        except ValueError as err:
+            raise BenchmarkFileError(f"{err}; {_REGENERATE}") from None
+    return items
 
 
 def build_leaderboard(

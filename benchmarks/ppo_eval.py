@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.evaluate import lyapunov_stats, rate_metrics
+from benchmarks.evaluate import lyapunov_rtol, lyapunov_stats, rate_metrics
 
 __all__ = ["eval_episodes", "evaluate_actor", "evaluate_sb3", "make_callback"]
 
@@ -31,11 +31,11 @@ def eval_episodes(env_id: str, data_dir: str | Path, n: int) -> dict[str, np.nda
     return {k: v[idx] for k, v in ep.items()}
 
 
-def _summary(r, record_V: bool) -> dict[str, float]:
+def _summary(r, record_V: bool, rtol: float) -> dict[str, float]:
     rates = rate_metrics(r.success, r.collision)
     mono = rises = None
     if record_V and r.V is not None:
-        mono, rises = lyapunov_stats(r.V, r.length)
+        mono, rises = lyapunov_stats(r.V, r.length, rtol)
     return {
         "return_mean": float(np.mean(r.returns)),
         "success_rate": rates["success_rate"],
@@ -56,7 +56,7 @@ def evaluate_actor(
     from rmp_envs.rollout import rollout
 
     r = rollout(actor, env_id, episodes, action_bounds="clip", record_V=record_V, backend=backend)
-    return _summary(r, record_V)
+    return _summary(r, record_V, lyapunov_rtol(env_id))
 
 
 def evaluate_sb3(model, env_id: str, episodes: dict[str, np.ndarray]) -> dict[str, float]:

@@ -7,12 +7,24 @@ learning curve, ``row*.json`` (leaderboard rows) and ``rollouts.npz``. Every fil
 atomically and a finished cell is skipped on rerun, so Ctrl-C or a crash loses at most the cell
 in progress. Cells run in local worker processes (``workers``); a failing cell is reported and
 the others go on.
+Interrupts and concurrency:
+
+- Ctrl-C (SIGINT) stops a run within a few seconds: the workers ignore SIGINT and the driver kills
+  them (no waiting for the cells in progress), then raises :class:`RunInterrupted` saying how many
+  cells finished; ``rmp-bench`` prints that as one line (rerunning resumes).
+- Workers die with their driver, even after a SIGKILL of it: on Linux each worker asks the kernel
+  for SIGKILL when its parent dies (``prctl(PR_SET_PDEATHSIG)``), and everywhere a watchdog thread
+  exits the worker once its parent process is gone.
+- One run per output directory: :func:`output_lock` holds ``fcntl.flock`` on ``OUT/.lock`` for the
+  whole run (the kernel drops it when the process dies, so a killed run never leaves it stuck); a
+  second run on the same directory gets :class:`RunLockedError`.
 """
 
 from __future__ import annotations
 
-import json
+import contextlib
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -20,21 +32,30 @@ from typing import Annotated, Literal
 
 import tyro
 
-from benchmarks.backends import BACKENDS, finished, run_cells_local, run_cells_ray
+from benchmarks.backends import (  # noqa: F401  (_die_with_parent: the workers' initializer)
+    BACKENDS,
+    _die_with_parent,
+    finished,
+    run_cells_local,
+    run_cells_ray,
+)
 from benchmarks.cell import CellConfig, cell_dir, make_cell, run_cell
 from benchmarks.datasets import dataset_spec, generate_dataset, verify_dataset
-from benchmarks.io import atomic_write_json, config_hash
+from benchmarks.io import BenchmarkFileError, atomic_write_json, config_hash, read_json
 from benchmarks.methods import get_method, method_names
 from benchmarks.tasks import get_protocol, protocol_ids
 
 __all__ = [
     "CellConfig",
+    "RunInterrupted",
+    "RunLockedError",
     "SuiteConfig",
     "cell_configs",
     "cell_dir",
     "default_envs",
     "default_methods",
     "ensure_data",
+    "output_lock",
     "run_cell",
     "run_cells",
     "run_suite",
@@ -125,9 +146,16 @@ def ensure_data(env_ids, data_dir: Path, size: str, log=print) -> dict[str, dict
         for split in ("train", "test"):
             try:
                 digest = verify_dataset(env_id, split, data_dir)
-                manifest = json.loads((data_dir / short / "manifest.json").read_text())
+                mpath = data_dir / short / "manifest.json"
+                manifest = read_json(mpath, "a dataset manifest", keys={"files": dict})
+                entry = manifest["files"].get(f"{split}.npz")
+                if not isinstance(entry, dict) or not isinstance(entry.get("spec"), dict):
+                    raise BenchmarkFileError(
+                        f"{mpath}: has no generator spec of {split}.npz; regenerate the dataset "
+                        f"with `rmp-bench data generate --env {short}`"
+                    )
                 want = asdict(dataset_spec(env_id, split, size))
-                got = manifest["files"][f"{split}.npz"]["spec"]
+                got = entry["spec"]
                 if got != want:
                     raise RuntimeError(
                         f"{data_dir}/{short}/{split}.npz was generated with {got}, but the "
@@ -141,7 +169,98 @@ def ensure_data(env_ids, data_dir: Path, size: str, log=print) -> dict[str, dict
     return shas
 
 
+class RunLockedError(RuntimeError):
+    """Another process holds the output directory's lock (``OUT/.lock``)."""
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """A run stopped by Ctrl-C; the message says what finished and how to resume."""
+
+
+_HELD_LOCKS: dict[str, list] = {}  # resolved directory -> [open lock file, depth] (re-entrant)
+
+
+@contextlib.contextmanager
+def output_lock(out: str | os.PathLike):
+    """Hold the exclusive lock of an output directory for the ``with`` block.
+
+    ``fcntl.flock(LOCK_EX | LOCK_NB)`` on ``out/.lock`` (created; it keeps the holder's pid and
+    command line for the message). The kernel releases the lock when the holder's process ends, in
+    any way, so a crashed or killed run never leaves the directory locked. Re-entrant within a
+    process. Where ``fcntl`` is missing (Windows), no lock is taken.
+
+    Raises:
+        RunLockedError: Another process holds the lock; the message names its pid and command.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    key = str(out.resolve())
+    try:
+        import fcntl
+    except ImportError:  # Windows: no advisory locks here
+        yield
+        return
+    held = _HELD_LOCKS.get(key)
+    if held is not None:
+        held[1] += 1
+        try:
+            yield
+        finally:
+            held[1] -= 1
+        return
+    fh = open(out / ".lock", "a+", encoding="utf-8")  # noqa: SIM115 (held across the yield)
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.seek(0)
+        holder = " ".join(fh.read().split()) or "another process"
+        fh.close()
+        raise RunLockedError(
+            f"{out} is in use by another rmp-bench run ({holder}); wait for it to finish, stop "
+            "it, or use another --out"
+        ) from None
+    try:
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()}: {' '.join(sys.argv)}\n")
+        fh.flush()
+        _HELD_LOCKS[key] = [fh, 1]
+        yield
+    finally:
+        _HELD_LOCKS.pop(key, None)
+        fh.close()  # releases the flock
+
+
+def _interrupted(out: Path, cells: list[CellConfig], stage: str, before: int) -> RunInterrupted:
+    target = "policy.pt" if stage == "train" else "row.json"
+    done = sum((cell_dir(out, c) / target).exists() for c in cells)
+    return RunInterrupted(
+        f"{done} of {len(cells)} cells finished ({done - before} in this run, kept in "
+        f"{out}/cells); the cells in progress were stopped. Rerun the same command to resume: "
+        "finished cells are skipped"
+    )
+
+
 def run_cells(
+    cells: list[CellConfig], out: Path, data_dir: Path, *, stage: str = "all", **kwargs
+) -> list[tuple[CellConfig, str]]:
+    """:func:`_run_cells` (the arguments are documented there); Ctrl-C -> :class:`RunInterrupted`.
+
+    Raises:
+        RunInterrupted: On Ctrl-C (SIGINT): the workers are stopped at once and the message says how
+            many cells finished and how to resume.
+    """
+    target = "policy.pt" if stage == "train" else "row.json"
+    before = sum((cell_dir(Path(out), c) / target).exists() for c in cells)
+    try:
+        return _run_cells(cells, out, data_dir, stage=stage, **kwargs)
+    except RunInterrupted:
+        raise
+    except KeyboardInterrupt:
+        raise _interrupted(Path(out), cells, stage, before) from None
+
+
+def _run_cells(
     cells: list[CellConfig],
     out: Path,
     data_dir: Path,
@@ -221,7 +340,17 @@ def write_results(out: Path, log=print, plots: bool = True) -> Path:
 
 
 def run_suite(cfg: SuiteConfig, log=print) -> int:
-    """``rmp-bench run``: returns the number of failed cells."""
+    """``rmp-bench run``: returns the number of failed cells.
+
+    Raises:
+        RunLockedError: Another run holds ``cfg.out`` (:func:`output_lock`).
+        RunInterrupted: Ctrl-C during the cells stage (see :func:`run_cells`).
+    """
+    with output_lock(cfg.out):
+        return _run_suite(cfg, log)
+
+
+def _run_suite(cfg: SuiteConfig, log=print) -> int:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     data_dir = cfg.resolved_data_dir()

@@ -37,6 +37,7 @@ DEFAULT_MARKDOWN_METRICS: tuple[str, ...] = (
     "collision_rate",
     "success_rate",
     "lyapunov_monotone",
+    "lyapunov_max_increase",
     "time_ratio_mean",
     "goal_distance_ratio_mean",
 )

@@ -109,12 +109,16 @@ class EvalProtocol:
         online_period_s: Seconds between the online-loss checkpoints along a rollout.
         path_metrics: Time to goal, path lengths and final goal distance as ratios to the expert.
         timeout_s: Time counted for a trajectory that never reaches the goal (path metrics).
+        lyapunov_rtol: Allowed rise of ``V`` per control step relative to ``|V0|``: what the
+            zero-order hold explains (``python -m benchmarks.lyapunov_zoh`` measures the expert's
+            largest rise; the allowance is about 1.5 times it or more).
     """
 
     horizon: Mapping[str, int] = field(default_factory=lambda: {"paper": 0, "quick": 0})
     online_period_s: float = 1.0
     path_metrics: bool = False
     timeout_s: float = 10.0
+    lyapunov_rtol: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -232,7 +236,7 @@ def _point2d_train(suite: str) -> TrainProtocol:
     )
 
 
-def _point2d_protocol(env_id: str, **kw: Any) -> TaskProtocol:
+def _point2d_protocol(env_id: str, lyapunov_rtol: float, **kw: Any) -> TaskProtocol:
     return TaskProtocol(
         env_id,
         DataProtocol(
@@ -244,14 +248,17 @@ def _point2d_protocol(env_id: str, **kw: Any) -> TaskProtocol:
             n_samples=60,
         ),
         {s: _point2d_train(s) for s in SIZES},
-        EvalProtocol(horizon={"paper": 0, "quick": 1500}),
+        EvalProtocol(horizon={"paper": 0, "quick": 1500}, lyapunov_rtol=lyapunov_rtol),
         finetune_timesteps=60_000,
         **kw,
     )
 
 
-register_protocol(_point2d_protocol("rmp_envs/2d1level-v0"))
-register_protocol(_point2d_protocol("rmp_envs/2d2level-v0", finetune_by_default=True))
+# Lyapunov allowances: the 2d1level expert rises by at most 0.20 % of |V0| on 3,000 fresh tasks at
+# 10 ms, the 2d2level expert by 3.2 % (stiff barriers), the Franka expert by 3.5 % at 20 ms
+# (80 tasks); see benchmarks.evaluate and benchmarks/lyapunov_zoh.py.
+register_protocol(_point2d_protocol("rmp_envs/2d1level-v0", 0.01))
+register_protocol(_point2d_protocol("rmp_envs/2d2level-v0", 0.05, finetune_by_default=True))
 register_protocol(
     TaskProtocol(
         "rmp_envs/FrankaObstacle-v0",
@@ -269,7 +276,7 @@ register_protocol(
             "paper": TrainProtocol("adam", 1500, (0, 300, 1200), snapshot_rows=True, eval_every=50),
             "quick": TrainProtocol("adam", 30, (0, 30), snapshot_rows=True, eval_every=10),
         },
-        EvalProtocol(horizon={"paper": 0, "quick": 150}, path_metrics=True),
+        EvalProtocol(horizon={"paper": 0, "quick": 150}, path_metrics=True, lyapunov_rtol=0.05),
         finetune_timesteps=10_000,
         finetune_by_default=True,
         generalize=GeneralizeProtocol(

@@ -41,6 +41,7 @@ class Rollout:
             workspace (2-D ``out_of_bounds``).
         clipped: ``(N,)`` steps whose raw action left the action bounds.
         returns: ``(N,)`` the env reward summed over the episode.
+        action_bound: ``(n,)`` half-widths of the (symmetric) action space.
         dt: Control period (s).
         extras: Env-specific arrays (FrankaObstacle: ``ee (N, T+1, 3)``, ``goal_distance``,
             ``min_clearance (N, T+1)``, ``time_to_goal (N,)``; 2-D: ``out_of_bounds (N,)``).
@@ -56,6 +57,7 @@ class Rollout:
     collision: np.ndarray
     clipped: np.ndarray
     returns: np.ndarray
+    action_bound: np.ndarray
     dt: float
     extras: dict[str, np.ndarray] = field(default_factory=dict)
 
@@ -66,6 +68,7 @@ class Rollout:
         return Rollout(
             **kw,
             V=None if self.V is None else self.V[index],
+            action_bound=self.action_bound,
             dt=self.dt,
             extras={k: v[index] for k, v in self.extras.items()},
         )
@@ -272,5 +275,6 @@ def _gym_lockstep(
         collision=collision,
         clipped=clipped,
         returns=returns,
+        action_bound=np.maximum(np.abs(low), np.abs(high)),
         dt=dt,
     )

@@ -206,6 +206,7 @@ def batched_backend(policy, episodes, *, max_steps, action_bounds, record_V, env
             - P.COLLISION_PENALTY * r.collision
             + P.SUCCESS_BONUS * r.success
         ),
+        action_bound=np.full(r.q.shape[-1], float(P.ACTION_BOUND)),
         dt=P.DT,
         extras={"out_of_bounds": r.out_of_bounds, "hit_obstacle": r.collision},
     )

@@ -38,6 +38,7 @@ def _rollout(q, raw, length, dt, **kw) -> Rollout:
         collision=np.asarray(kw.get("collision", [False] * n)),
         clipped=np.zeros(n, np.int64),
         returns=np.zeros(n),
+        action_bound=np.full(q.shape[-1], 1e3),
         dt=dt,
         extras=kw.get("extras", {}),
     )
@@ -55,11 +56,11 @@ def test_online_loss_samples_every_period_along_the_learners_own_states():
     r = _rollout(np.zeros((1, T + 1, 2)), raw, [T], dt=0.01)
     ep = {"goal": np.zeros((1, 2)), "obstacles": np.zeros((1, 1, 3)), "env": np.zeros(1, int)}
     row, _ = E.rollout_metrics(r, _ZeroExpert().double(), ep, EvalProtocol())
-    assert row["online_loss"] == pytest.approx((0**2 + 100**2 + 200**2) / 3)
+    assert row["online_loss"] == pytest.approx((0**2 + 100**2 + 200**2) / 3)  # within the box
     assert row["online_loss_median"] == pytest.approx(100**2)
     half, _ = E.rollout_metrics(r, _ZeroExpert(), ep, EvalProtocol(online_period_s=2.0))
     assert half["online_loss"] == pytest.approx((0 + 200**2) / 2)
-    ii, tt = E.online_checkpoints(np.array([3, 0, 5]), 2)
+    ii, tt = E.online_sample_indices(np.array([3, 0, 5]), 2)
     assert ii.tolist() == [0, 0, 2, 2, 2] and tt.tolist() == [0, 2, 0, 2, 4]
     for p in ("rmp_envs/2d1level-v0", "rmp_envs/FrankaObstacle-v0"):
         assert get_protocol(p).eval.online_period_s == 1.0  # the paper's 1 s

@@ -244,6 +244,7 @@ def batched_backend(policy, episodes, *, max_steps, action_bounds, record_V, env
         collision=r["collision"],
         clipped=r["clipped"],
         returns=r["returns"],
+        action_bound=np.asarray(ACCELERATION_LIMITS, dtype=np.float64),
         dt=float(r["dt"]),
         extras=extras,
     )
