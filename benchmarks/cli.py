@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -295,12 +296,19 @@ def _parse(argv: list[str] | None):
             sys.stderr.write(text)
             raise
         command = f"rmp-bench {args[0]}" if args and args[0] in _COMMANDS else "rmp-bench"
-        first: list[str] = []  # the first paragraph inside tyro's error box
+        items = []  # (text, is_rule) inside tyro's error box, rich or ASCII style
         for raw in text.splitlines():
-            if raw.lstrip().startswith(("╭", "╰")):
-                continue  # the box's top (its title) and bottom
-            line = raw.strip().strip("│").strip()
-            if not line or set(line) <= set("─ "):
+            line = raw.strip().strip("│|╭╮╰╯+").strip()
+            rule = re.fullmatch(r"[─\-\s]*", line) is not None  # blank or a separator
+            if not rule and re.search(r"[─\-]{3,}$", line):  # rich title: "─ Value error ───"
+                continue
+            if items or not rule:
+                items.append((line, rule))
+        if len(items) > 1 and set(items[1][0]) == {"-"}:  # ASCII style: a title over "-----"
+            items = items[2:]
+        first: list[str] = []
+        for line, rule in items:
+            if rule:
                 if first:
                     break
                 continue

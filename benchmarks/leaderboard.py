@@ -310,6 +310,23 @@ def read_leaderboard(path: str | os.PathLike) -> list[dict[str, Any]]:
     Raises:
         ValueError: a row with another number of fields than the header (the message names it).
     """
+    import pandas as pd
+
+    try:
+        df = pd.read_csv(path, dtype=str, keep_default_na=False, na_filter=False)
+    except pd.errors.EmptyDataError:
+        return []
+    except pd.errors.ParserError as err:
+        raise ValueError(f"{os.fspath(path)}: {err}") from err
+    missing = [k for k in REQUIRED_KEYS if k not in df.columns]
+    if missing:
+        raise _bad_file(
+            path, f"has no column(s) {missing}", "a leaderboard CSV (header env,method,seed,...)"
+        )
+    return [
+        {c: _parse_cell(c, t) for c, t in zip(df.columns, values, strict=True)}
+        for values in df.itertuples(index=False, name=None)
+    ]
 
 
 def _row_files(cell: Path) -> list[Path]:
