@@ -34,7 +34,6 @@ from benchmarks.tasks import get_protocol, resolve
 __all__ = ["format_env_kwargs", "load_for_obstacles", "run_generalization"]
 
 _KEEP = ("seed", "n_params", "snapshot", "train_seconds", "train_iterations")
-_GROWING = ("expert", "rmpfusion")  # trees that grow with the obstacles, parameters shared
 
 
 def format_env_kwargs(kwargs: Mapping[str, Any]) -> str:
@@ -76,11 +75,12 @@ class _FirstObstacle(torch.nn.Module):
 
 
 def _variant_policy(cell: Path, method: str, expert, n: int):
-    from benchmarks.methods import load_checkpoint
+    from benchmarks.methods import get_method, load_checkpoint
 
-    if method == "expert":
+    spec = get_method(method)
+    if method == "expert":  # the protocol's reference policy, rebuilt for the variant
         return expert, method
-    if method in _GROWING:
+    if spec.scales_to_variants:
         return load_for_obstacles(cell / "policy.pt", n), method
     return _FirstObstacle(load_checkpoint(cell / "policy.pt")), f"{method}[first-obstacle]"
 

@@ -65,6 +65,9 @@ class MethodSpec:
         trainable: ``False`` for a fixed policy (the expert): evaluated, never trained.
         lr: Initial learning rate; ``None``: the task protocol's default for new methods.
         description: One line for ``rmp-bench`` help and the README.
+        scales_to_variants: Its policies grow with an env variant's objects (more obstacles)
+            with the same learnable parameters, so a checkpoint loads into the variant's policy
+            (generalisation); otherwise a variant is seen through the first obstacle only.
     """
 
     name: str
@@ -72,6 +75,7 @@ class MethodSpec:
     trainable: bool = True
     lr: float | None = None
     description: str = ""
+    scales_to_variants: bool = False
 
 
 _METHODS: dict[str, MethodSpec] = {}
@@ -84,6 +88,7 @@ def register_method(
     trainable: bool = True,
     lr: float | None = None,
     description: str = "",
+    scales_to_variants: bool = False,
     overwrite: bool = False,
 ) -> MethodSpec:
     """Register a method under ``name`` (see the module docstring for the factory contract).
@@ -104,7 +109,7 @@ def register_method(
         raise MethodError(
             f"method {name!r} is already registered; pick another name or pass overwrite=True"
         )
-    spec = MethodSpec(name, factory, trainable, lr, description)
+    spec = MethodSpec(name, factory, trainable, lr, description, scales_to_variants)
     _METHODS[name] = spec
     return spec
 
@@ -169,6 +174,7 @@ def export_registrations(names) -> dict[str, dict[str, Any]]:
             "trainable": spec.trainable,
             "lr": spec.lr,
             "description": spec.description,
+            "scales_to_variants": spec.scales_to_variants,
         }
     return out
 
@@ -177,7 +183,7 @@ def import_registrations(registrations: dict[str, dict[str, Any]]) -> None:
     """Register what :func:`export_registrations` gave (names already registered are kept)."""
     for name, r in registrations.items():
         if name not in _METHODS:
-            kw = {k: r[k] for k in ("trainable", "lr", "description")}
+            kw = {k: r[k] for k in ("trainable", "lr", "description", "scales_to_variants")}
             register_method(name, _import_factory(r["ref"]), **kw)
 
 
@@ -316,7 +322,19 @@ def _builtin(name: str) -> Callable[..., nn.Module]:
 # final test batch loss: rmpfusion 1e-3: 9.9e-4, 3e-3: 7.4e-4, 1e-2: 1.9e-3; mlp 3e-4: 1.61,
 # 1e-3: 1.59, 3e-3: 1.55, 1e-2: 1.55; mlp-large 3e-4: 1.58, 1e-3: 1.61, 3e-3: 1.65. The MLPs
 # (standardised inputs and outputs) are insensitive over 3e-4..1e-2, so they keep 1e-3.
-register_method("expert", _builtin("expert"), trainable=False, description="the task's expert")
-register_method("rmpfusion", _builtin("rmpfusion"), lr=3e-3, description="learnable RMP-tree*")
+register_method(
+    "expert",
+    _builtin("expert"),
+    trainable=False,
+    description="the task's expert",
+    scales_to_variants=True,
+)
+register_method(
+    "rmpfusion",
+    _builtin("rmpfusion"),
+    lr=3e-3,
+    description="learnable RMP-tree*",
+    scales_to_variants=True,
+)
 register_method("mlp", _builtin("mlp"), lr=1e-3, description="MLP, as many params as rmpfusion")
 register_method("mlp-large", _builtin("mlp-large"), lr=1e-3, description="MLP, 5.8x the params")
