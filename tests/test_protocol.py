@@ -23,6 +23,7 @@ from rmp_envs.rollout import Rollout
 
 torch.set_num_threads(1)
 REFERENCE = Path(__file__).parent / "data" / "quick_2d1level_reference.csv"
+FRANKA_REFERENCE = Path(__file__).parent / "data" / "quick_franka_reference.csv"
 
 
 def _rollout(q, raw, length, dt, **kw) -> Rollout:
@@ -119,19 +120,19 @@ def test_mlp_inputs_are_standardised_by_training():
     np.testing.assert_allclose(policy.out_mean.numpy(), actions.mean(0), rtol=1e-5)
 
 
-def test_quick_rows_equal_the_reference(tmp_path):
-    """Same rows (identity) and metrics as before the restructure (timing/provenance excluded)."""
-    args = ["run", "--suite", "quick", "--env", "2d1level", "--method", "expert", "rmpfusion"]
-    args += ["mlp", "--seeds", "0", "--out", str(tmp_path), "--no-plots", "--workers", "1"]
-    assert main(args) == 0
-    ref = pd.read_csv(REFERENCE)
-    got = pd.DataFrame(read_leaderboard(tmp_path / "leaderboard.csv"))
-    key = ["env", "method", "seed"]
-    ref, got = ref.sort_values(key).reset_index(drop=True), got.sort_values(key)
-    got = got.reset_index(drop=True)
+def _assert_rows_equal_reference(rows: list[dict], reference: Path) -> None:
+    """Same row identities and metrics as a committed reference (timing/provenance excluded)."""
+    ref = pd.read_csv(reference)
+    got = pd.DataFrame(rows)
+    key = [k for k in ("env", "env_kwargs", "method", "seed", "snapshot") if k in ref]
+    norm = {k: (lambda col: col.map(lambda v: "" if pd.isna(v) else str(v))) for k in key}
+    ref = ref.assign(**{k: f(ref[k]) for k, f in norm.items()}).sort_values(key)
+    got = got.assign(**{k: f(got[k]) for k, f in norm.items()}).sort_values(key)
+    ref, got = ref.reset_index(drop=True), got.reset_index(drop=True)
     assert got[key].to_dict("records") == ref[key].to_dict("records")
-    assert got["env_kwargs"].isna().all()  # the base env, no variant
     for c in ref.columns:
+        if c in key:
+            continue
         if ref[c].dtype.kind in "fi":
             np.testing.assert_allclose(
                 got[c].astype(float), ref[c].astype(float), rtol=1e-6, atol=1e-12, err_msg=c
@@ -140,6 +141,16 @@ def test_quick_rows_equal_the_reference(tmp_path):
             assert (
                 got[c].fillna("").astype(str).tolist() == ref[c].fillna("").astype(str).tolist()
             ), c
+
+
+def test_quick_rows_equal_the_reference(tmp_path):
+    """Same rows (identity) and metrics as before the restructure (timing/provenance excluded)."""
+    args = ["run", "--suite", "quick", "--env", "2d1level", "--method", "expert", "rmpfusion"]
+    args += ["mlp", "--seeds", "0", "--out", str(tmp_path), "--no-plots", "--workers", "1"]
+    assert main(args) == 0
+    rows = read_leaderboard(tmp_path / "leaderboard.csv")
+    assert all(r["env_kwargs"] is None for r in rows)  # the base env, no variant
+    _assert_rows_equal_reference(rows, REFERENCE)
 
 
 @pytest.mark.mujoco
@@ -169,6 +180,8 @@ def test_franka_stages_end_to_end(tmp_path):
     cfg = json.loads((cell / "config.json").read_text())
     assert cfg["train"]["optimizer"] == "adam" and cfg["stages"] == [0, 30]
     assert (tmp_path / "plots" / "FrankaObstacle_ratios.png").is_file()
+    # the same rows and metrics as the pipeline before the restructure (generalisation included)
+    _assert_rows_equal_reference(rows, FRANKA_REFERENCE)
 
 
 def test_protocol_registry_refuses_incomplete_and_duplicate():
