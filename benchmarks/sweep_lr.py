@@ -1,4 +1,4 @@
-"""Learning-rate sweep behind :data:`benchmarks.train.LEARNING_RATES` (a script, not a test).
+"""Learning-rate sweep behind the built-in methods' learning rates (:mod:`benchmarks.methods`) (a script, not a test).
 
 ``python -m benchmarks.sweep_lr --env 2d2level --method mlp --lrs 3e-4 1e-3 3e-3 1e-2``
 trains for ``--iterations`` (5,000) with the paper's optimiser and minibatch on the committed
@@ -13,8 +13,8 @@ import time
 import torch
 
 from benchmarks.datasets import load_dataset
+from benchmarks.methods import build_policy
 from benchmarks.train import TrainConfig, train_policy
-from policies import make_policy
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> None:
     test = load_dataset(args.env, "test", args.data_dir)
     for lr in args.lrs:
         t0 = time.perf_counter()
-        policy = make_policy(args.method, args.env, seed=0)
+        policy = build_policy(args.method, args.env, seed=0)
         cfg = TrainConfig(
             args.method,
             args.env,

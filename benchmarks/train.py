@@ -1,8 +1,9 @@
 """Behaviour cloning (paper Sec. 4): MSE between the learner's and the expert's acceleration.
 
-2-D: RMSprop, minibatch 200, 20,000 iterations. Franka: Adam, minibatch 200, 1,500 iterations with
-snapshots at 0, 300 and 1,200 (learner-0/300/1200). Learning rates (documented in
-:data:`LEARNING_RATES`) decay with a cosine schedule to 1 % of their initial value. Every random
+The protocol of each task (:mod:`benchmarks.tasks`): 2-D: RMSprop, minibatch 200, 20,000
+iterations. Franka: Adam, minibatch 200, 1,500 iterations with snapshots at 0, 300 and 1,200
+(learner-0/300/1200). Learning rates (per method, ``register_method(..., lr=)`` in
+:mod:`benchmarks.methods`) decay with a cosine schedule to 1 % of their initial value. Every random
 choice (initialisation, minibatches) flows from the seed.
 """
 
@@ -20,21 +21,7 @@ import torch
 from benchmarks.datasets import Dataset
 from policies.base import BasePolicy
 
-__all__ = ["LEARNING_RATES", "TrainConfig", "TrainResult", "batch_loss", "train_policy"]
-
-LEARNING_RATES = {
-    # method -> initial learning rate. From `python -m benchmarks.sweep_lr` on the 2d2level paper
-    # data (RMSprop, 5,000 iterations, seed 0), final test batch loss:
-    #   rmpfusion  1e-3: 9.9e-4   3e-3: 7.4e-4   1e-2: 1.9e-3
-    #   mlp        3e-4: 1.61     1e-3: 1.59     3e-3: 1.55    1e-2: 1.55
-    #   mlp-large  3e-4: 1.58     1e-3: 1.61     3e-3: 1.65
-    # The MLPs (standardised inputs and outputs) are insensitive over 3e-4..1e-2 (their test loss
-    # is limited by generalisation across the 20 training environments: the train loss keeps
-    # falling), so they keep the common 1e-3; rmpfusion takes its best, 3e-3.
-    "rmpfusion": 3e-3,
-    "mlp": 1e-3,
-    "mlp-large": 1e-3,
-}
+__all__ = ["TrainConfig", "TrainResult", "batch_loss", "train_policy"]
 
 
 @dataclass(frozen=True)
