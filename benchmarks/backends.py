@@ -332,12 +332,12 @@ def _main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
 
 
-def _worker(cell, out: str, data_dir: str, stage: str, registrations: dict) -> str:
+def _worker(cell, out: str, data_dir: str, stage: str, registrations: dict, fn=None):
     """A spawned worker: re-register the driver's outside methods, run the cell."""
     from benchmarks.methods import import_registrations
 
     import_registrations(registrations)
-    return _cell.run_cell(cell, out, data_dir, stage)
+    return (fn or _cell.run_cell)(cell, out, data_dir, stage)
 
 
 def run_cells_local(
@@ -349,8 +349,12 @@ def run_cells_local(
     workers: int = 1,
     log: Callable[[str], Any] = print,
     on_done: Callable[[Any], Any] | None = None,
+    fn: Callable[..., Any] | None = None,
 ) -> list[tuple[Any, str]]:
     """Run cells in this process (``workers <= 1``) or in ``workers`` spawned processes.
+
+    ``fn(cell, out, data_dir, stage)`` runs one cell (a module-level function, so it pickles to the
+    workers): :func:`benchmarks.cell.run_cell` by default; fine-tuning passes its own stage.
 
     Returns:
         The failures ``[(cell, traceback)]``; a failing cell is logged and the others go on.
@@ -369,7 +373,7 @@ def run_cells_local(
     if workers <= 1:
         for c in cells:
             try:
-                _cell.run_cell(c, str(out), str(data_dir), stage)
+                (fn or _cell.run_cell)(c, str(out), str(data_dir), stage)
                 done(c, None)
             except KeyboardInterrupt:
                 raise
@@ -380,7 +384,7 @@ def run_cells_local(
 
     regs = export_registrations({c.method for c in cells})
     with _worker_pool(workers) as submit:
-        futs = {submit(_worker, c, str(out), str(data_dir), stage, regs): c for c in cells}
+        futs = {submit(_worker, c, str(out), str(data_dir), stage, regs, fn): c for c in cells}
         for f in as_completed(futs):
             try:
                 f.result()

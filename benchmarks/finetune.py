@@ -117,6 +117,7 @@ class FinetuneConfig:
         gamma: Discount factor.
         log_std_init: Initial log standard deviation of the Gaussian (action units).
         verbose: SB3 verbosity (0 silent).
+        workers: Local worker processes for the cells (1: in this process).
     """
 
     envs: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="env")] = None
@@ -135,6 +136,7 @@ class FinetuneConfig:
     gamma: float = 0.99
     log_std_init: float = 0.0
     verbose: int = 0
+    workers: int = 1
     ppo_kwargs: tyro.conf.Suppress[dict] = field(default_factory=dict)
 
     def resolved_envs(self) -> tuple[str, ...]:
@@ -356,21 +358,71 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     return row
 
 
+@dataclass(frozen=True)
+class FinetuneCell:
+    """One fine-tuning cell, run by the pipeline's local backend (:func:`run_cells_local`)."""
+
+    cfg: FinetuneConfig
+    env: str
+    method: str
+    seed: int
+
+    @property
+    def short(self) -> str:
+        from benchmarks.tasks import get_protocol
+
+        return get_protocol(self.env).short
+
+
+def run_finetune_cell(cell: FinetuneCell, out: str, data_dir: str, stage: str) -> str:
+    """The fine-tuning stage of one cell (``fn`` of :func:`benchmarks.backends.run_cells_local`)."""
+    run_cell(cell.cfg, cell.env, cell.method, cell.seed, log=_LOG[0])
+    return out
+
+
+_LOG = [print]  # the in-process log of run_finetune (spawned workers print)
+
+
 def run_finetune(cfg: FinetuneConfig, log=print) -> list[dict]:
     """Run every cell of ``cfg`` (finished ones are read back); returns the rows.
 
-    A failing cell (e.g. a missing BC checkpoint) is reported and the others go on; the failures are
-    raised together at the end as a ``RuntimeError`` after ``OUT/finetune/leaderboard.csv`` is written.
+    Cells run through the pipeline's local backend: in this process (``workers <= 1``) or in
+    ``workers`` spawned processes. A failing cell (e.g. a missing BC checkpoint) is reported and the
+    others go on; the failures are raised together at the end as a ``RuntimeError`` after
+    ``OUT/finetune/leaderboard.csv`` is written.
     """
-    rows, failures = [], []
-    for env in cfg.resolved_envs():
-        for method in cfg.methods:
-            for seed in cfg.seeds:
-                try:
-                    rows.append(run_cell(cfg, env, method, seed, log=log))
-                except Exception as err:  # report every cell, then fail
-                    failures.append(f"{env}/{method}/s{seed}: {type(err).__name__}: {err}")
-                    log(f"[finetune] FAILED {failures[-1]}")
+    from benchmarks.backends import run_cells_local
+
+    cells = [
+        FinetuneCell(cfg, env, method, seed)
+        for env in cfg.resolved_envs()
+        for method in cfg.methods
+        for seed in cfg.seeds
+    ]
+    _LOG[0] = log
+    try:
+        errors = run_cells_local(
+            cells,
+            cfg.out,
+            cfg.data_dir,
+            "finetune",
+            workers=cfg.workers,
+            log=lambda *a: None,
+            fn=run_finetune_cell,
+        )
+    finally:
+        _LOG[0] = print
+    failures = []
+    for c, tb in errors:
+        last = tb.strip().splitlines()[-1] if tb.strip() else "error"
+        failures.append(f"{c.env}/{c.method}/s{c.seed}: {last}")
+        log(f"[finetune] FAILED {failures[-1]}")
+    failed = {(c.env, c.method, c.seed) for c, _ in errors}
+    rows = [
+        run_cell(cfg, c.env, c.method, c.seed, log=lambda *a: None)  # finished: read back
+        for c in cells
+        if (c.env, c.method, c.seed) not in failed
+    ]
     write_finetune_leaderboard(cfg.out)
     if failures:
         raise RuntimeError("finetune cells failed:\n" + "\n".join(failures))

@@ -265,3 +265,20 @@ def test_gym_and_batched_evaluators_agree():
     np.testing.assert_allclose(
         a["lyapunov_max_increase"], b["lyapunov_max_increase"], rtol=0, atol=1e-9
     )
+
+
+def test_finetune_failures_are_reported_together(tmp_path):
+    import benchmarks.finetune as F
+
+    cfg = F.FinetuneConfig(
+        envs=("2d1level",), methods=("mlp", "rmpfusion"), bc_dir=str(tmp_path), out=str(tmp_path)
+    )
+    logs: list[str] = []
+    with pytest.raises(RuntimeError) as exc:
+        F.run_finetune(cfg, log=logs.append)
+    text = str(exc.value)
+    assert text.startswith("finetune cells failed:\n2d1level/mlp/s0: FileNotFoundError: no BC")
+    assert "2d1level/rmpfusion/s0: FileNotFoundError" in text
+    assert sum(line.startswith("[finetune] FAILED") for line in logs) == 2
+    with pytest.raises(ValueError, match="'expert' is not trainable"):
+        F.run_cell(cfg, "2d1level", "expert", 0)
