@@ -73,9 +73,18 @@ import numpy as np
 import torch
 import tyro
 
-from benchmarks.io import atomic_write_json, atomic_write_text, config_hash
+from benchmarks.io import atomic_write_json, config_hash
 from benchmarks.leaderboard import validate_row, write_leaderboard
-from benchmarks.ppo_eval import eval_episodes, evaluate_actor, evaluate_sb3, make_callback
+from benchmarks.ppo_eval import (
+    _critic_stats,
+    _n_params,
+    _save_curve,
+    eval_episodes,
+    evaluate_actor,
+    evaluate_sb3,
+    find_bc_checkpoint,
+    make_callback,
+)
 
 __all__ = [
     "FinetuneConfig",
@@ -154,57 +163,6 @@ class FinetuneConfig:
 
 # --------------------------------------------------------------------------------------------------
 # cells
-
-
-def find_bc_checkpoint(bc_dir: str | Path, short: str, method: str, seed: int) -> Path:
-    """The BC checkpoint of a cell; raises ``FileNotFoundError`` naming the command that makes it."""
-    hits = sorted(Path(bc_dir).glob(f"cells/{short}__{method}__s{seed}__*/policy.pt"))
-    if not hits:
-        raise FileNotFoundError(
-            f"no BC checkpoint {bc_dir}/cells/{short}__{method}__s{seed}__*/policy.pt; create it with "
-            f"`rmp-bench run --env {short} --method {method} --seeds {seed} --out {bc_dir}`"
-        )
-    if len(hits) > 1:  # several configurations of the same cell: take the newest
-        hits.sort(key=lambda p: p.stat().st_mtime)
-    return hits[-1]
-
-
-def _critic_stats(env_id: str, data_dir: str | Path) -> dict | None:
-    from benchmarks.datasets import load_dataset
-    from policies.sb3 import observation_stats
-
-    try:
-        return observation_stats(load_dataset(env_id, "train", data_dir).observations())
-    except FileNotFoundError:
-        return None
-
-
-def _n_params(model) -> tuple[int, int]:
-    from policies.sb3 import RMPActorCriticPolicy
-
-    p = model.policy
-    total = sum(x.numel() for x in p.parameters() if x.requires_grad)
-    if isinstance(p, RMPActorCriticPolicy):
-        return p.base.n_params, total
-    actor = [*p.mlp_extractor.policy_net.parameters(), *p.action_net.parameters()]
-    return sum(x.numel() for x in actor), total
-
-
-def _save_curve(path: Path, curve: list[dict]) -> None:
-    cols = [
-        "timesteps",
-        "return_mean",
-        "success_rate",
-        "collision_rate",
-        "lyapunov_monotone",
-        "lyapunov_max_increase",
-        "action_clip_rate",
-        "log_std_mean",
-    ]
-    lines = [",".join(cols)] + [
-        ",".join(repr(r[c]) if isinstance(r[c], float) else str(r[c]) for c in cols) for r in curve
-    ]
-    atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -> dict:
