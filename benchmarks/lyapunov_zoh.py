@@ -135,10 +135,7 @@ def _report(
     for k in shorter:
         sub = measure(select(tasks, worst), period / k)
         line.append(f"{period / k * 1e3:g} ms: " + " ".join(f"{100 * x:.3f}" for x in sub))
-    print(
-        f"|   worst {len(worst)} at shorter periods (%) | " + "; ".join(line) + " |||||||",
-        flush=True,
-    )
+    print(f"|  | worst {len(worst)}, % at " + "; ".join(line) + " | | | | | | | |", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
