@@ -21,11 +21,13 @@
   2d2level expert by 3.2 % (1.9 % of its rollouts rise by more than 1 %: fast passes by its stiff
   barriers), and both fall 5-10 times per halving of the period (2d2level's worst eight: 2.3-3.2 %
   -> 0.45-0.58 % -> 0.02-0.11 % -> 0 at 10, 5, 2.5, 1.25 ms); the Franka expert at 20 ms by at most
-  1.8 % (40 train-layout tasks) and 3.5 % (40 test-layout tasks), its worst five 6-150 times less at
-  10 ms. Hence 1 % for 2d1level, 5 % for 2d2level and the Franka (:data:`LYAPUNOV_RTOL_PER_ENV`;
+  1.8 % (40 train-layout tasks) and 3.5 % (40 test-layout tasks), the worst of each 6 and 150 times
+  less at 10 ms. Hence 1 % for 2d1level, 5 % for 2d2level and the Franka (:data:`LYAPUNOV_RTOL_PER_ENV`;
   :data:`LYAPUNOV_RTOL` = 5 % for an env not measured). A larger rise is not the hold's: a kink of
-  the potential, a collision, a learner's own error (one Franka task rises 0.24 % at 4 ms after
-  0.009 % at 10 ms: not a hold error, the finite-cylinder distance is only C1 at the rim).
+  the potential, a collision, a learner's own error. (Some Franka rises do not fall with the period:
+  a train-layout task rises 0.25 % at 20 ms but 2.2 % at 10 ms and 2.8 % at 4 ms, likely at the
+  rim of the cylinder, where the finite-cylinder distance is only C1. They stay inside 5 % and show in
+  ``lyapunov_max_increase``; re-measure when the Franka tree changes.)
 - Franka: time to reach 0.05 m (10 s timeout: never reaching counts 10 s), configuration-space
   length, end-effector path length and final goal distance, each as the ratio to the expert's on
   the same task (mean and std across trajectories).
