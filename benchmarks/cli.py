@@ -159,7 +159,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as err:
         if os.environ.get("RMP_BENCH_TRACEBACK"):
             raise
-        sys.stderr.write("\n")  # not on the line of an unfinished progress bar
         print(
             f"rmp-bench {args.command}: interrupted: {_interrupt_summary(err, out)}",
             file=sys.stderr,

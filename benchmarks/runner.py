@@ -493,6 +493,7 @@ def run_cells(
     except RunInterrupted:
         raise
     except KeyboardInterrupt:
+        _close_bars()  # its last state, then a newline: the interrupt message comes below it
         raise _interrupted(Path(out), cells, stage, before) from None
 
 
@@ -569,6 +570,14 @@ def _run_cells(
     return failures
 
 
+_OPEN_BARS: list = []  # tqdm bars of run_cells not yet closed (closed before an interrupt message)
+
+
+def _close_bars() -> None:
+    while _OPEN_BARS:
+        _OPEN_BARS.pop().close()
+
+
 def _progress(total: int, unit: str):
     try:
         from tqdm import tqdm
@@ -587,12 +596,13 @@ def _progress(total: int, unit: str):
 
         return step
     bar = tqdm(total=total, unit=unit, dynamic_ncols=True)
+    _OPEN_BARS.append(bar)
 
     def step(c):
         bar.set_postfix_str(f"{c.short}/{c.method}/s{c.seed}")
         bar.update(1)
         if bar.n == total:
-            bar.close()
+            _close_bars()
 
     return step
 

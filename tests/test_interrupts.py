@@ -143,11 +143,13 @@ def test_ctrl_c_stops_within_seconds_with_one_line_and_resumes(tmp_path, data_di
     stdout, stderr = proc.communicate(timeout=20)  # the slow cell would take 120 s
     assert proc.returncode == 130
     assert "Traceback" not in stderr + stdout and "KeyboardInterrupt" not in stderr + stdout
-    assert [line for line in stderr.splitlines() if "interrupted" in line] == [
+    message = (
         f"rmp-bench run: interrupted: 1 of 2 cells finished (1 in this run, kept in {out}/cells); "
         "the cells in progress were stopped. Rerun the same command to resume: finished cells "
         "are skipped"
-    ]
+    )
+    assert [line for line in stderr.splitlines() if "interrupted" in line] == [message]
+    assert stderr.splitlines()[-1] == message  # the last word, below the closed progress bar
     assert _wait_gone(kids) == set()  # workers and multiprocessing's resource tracker
     assert not list(out.glob("cells/2d1level__mlp__*/row.json"))
     # resume: the finished cell is skipped, the stopped one runs (here without the slow wrapper)
