@@ -363,7 +363,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as err:
         if os.environ.get("RMP_BENCH_TRACEBACK"):
             raise
-        sys.stderr.write("\n")  # not on the line of an unfinished progress bar
         print(f"rmp-bench {name}: interrupted: {_interrupt_summary(err, out)}", file=sys.stderr)
         return 130
     except _expected_errors() as err:
