@@ -151,6 +151,11 @@ def test_quick_rows_equal_the_reference(tmp_path):
     rows = read_leaderboard(tmp_path / "leaderboard.csv")
     assert all(r["env_kwargs"] is None for r in rows)  # the base env, no variant
     _assert_rows_equal_reference(rows, REFERENCE)
+    # the datasets are byte for byte those of the generator before the restructure
+    assert {r["dataset_sha256"] for r in rows} == {
+        "train:cd42608c2c651444d4d1ad67cd3744956833e0bcccd69062a16c41a78ffae03e "
+        "test:9b3e0181b4abd526c202ec083753907fdcdc7e1797318ab093c288062e98d1c1"
+    }
 
 
 @pytest.mark.mujoco
