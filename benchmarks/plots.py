@@ -164,11 +164,21 @@ def _scene0(npz: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.n
     return goal.reshape(-1, goal.shape[-1]), obstacles, mask
 
 
+def _plot_view(env: str, npz: Mapping[str, np.ndarray]) -> str:
+    """The task protocol's plot hint; for an env without a protocol, ``"top"`` when it has ``ee``."""
+    from benchmarks.tasks import get_protocol
+
+    try:
+        return get_protocol(env).plot_view
+    except ValueError:
+        return "top" if "ee" in npz else "plane"
+
+
 def _trajectory_plot(
     cell: Mapping[str, Any], npz: Mapping[str, np.ndarray], target: Path
 ) -> Path | None:
     env, method = cell["env"], cell["method"]
-    franka = "ee" in npz
+    franka = _plot_view(env, npz) == "top"  # end-effector paths seen from above
     key, ekey = ("ee", "expert_ee") if franka else ("q", "expert_q")
     if key not in npz or "goal" not in npz or "obstacles" not in npz:
         return None

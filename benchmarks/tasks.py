@@ -153,7 +153,11 @@ class TaskProtocol:
         finetune_by_default: Whether ``rmp-bench finetune`` without ``--env`` runs this task.
         generalize: Variants evaluated without retraining (``None``: none).
         plot_view: ``"plane"`` (2-D positions) or ``"top"`` (end-effector x-y, ``ee`` arrays).
-        env_kwargs: Arguments of ``gym.make`` (a variant of a registered env).
+
+    A variant of an env that is benchmarked on its own (trained and evaluated) is its own gymnasium
+    registration (``gym.register(id, entry_point, kwargs=...)``) with its own protocol; variants
+    evaluated without retraining are :class:`GeneralizeProtocol` ``variants`` (rows carry them in
+    the ``env_kwargs`` column).
     """
 
     env_id: str
@@ -164,7 +168,6 @@ class TaskProtocol:
     finetune_by_default: bool = False
     generalize: GeneralizeProtocol | None = None
     plot_view: str = "plane"
-    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
 
     @property
     def short(self) -> str:
