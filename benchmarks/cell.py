@@ -20,7 +20,7 @@ from benchmarks.evaluate import evaluate
 from benchmarks.io import NUMBER, atomic_savez, atomic_write_json, config_hash, read_json
 from benchmarks.methods import build_policy, get_method, load_checkpoint, save_checkpoint
 from benchmarks.tasks import get_protocol
-from benchmarks.train import TrainConfig, save_curve, train_policy
+from benchmarks.train import TrainConfig, get_algorithm, save_curve
 
 __all__ = ["CellConfig", "cell_dir", "make_cell", "run_cell"]
 
@@ -75,6 +75,7 @@ def make_cell(env: str, method: str, seed: int, suite: str, shas: dict) -> CellC
         lr=spec.lr if spec.lr is not None else tp.default_lr,
         snapshots=stages,
         eval_every=tp.eval_every,
+        algorithm=tp.algorithm,
     )
     rule = tp.checkpoint_rule(method)
     return CellConfig(protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon)
@@ -109,7 +110,7 @@ def _row_base(cell: CellConfig, policy, data_dir: Path) -> dict:
 def _train(cell: CellConfig, d: Path, data_dir: Path, test) -> None:
     train = load_dataset(cell.env_id, "train", data_dir)
     policy = build_policy(cell.method, cell.env_id, seed=cell.seed)
-    res = train_policy(cell.train, policy, train, test)
+    res = get_algorithm(cell.train.algorithm)(cell.train, policy, train, test)
     for it, sd in res.snapshots.items():
         save_checkpoint(d / f"snapshot_{it}.pt", policy, cell.method, cell.seed, state_dict=sd)
     save_curve(d / "curve.csv", res.curve)

@@ -74,6 +74,7 @@ class TrainProtocol:
         eval_every: Iterations between learning-curve points.
         batch_size: Minibatch size.
         default_lr: Learning rate of a method that registers none.
+        algorithm: The training algorithm (:func:`benchmarks.train.register_algorithm`; ``"bc"``).
     """
 
     optimizer: str
@@ -84,6 +85,7 @@ class TrainProtocol:
     eval_every: int = 500
     batch_size: int = 200
     default_lr: float = 1e-3
+    algorithm: str = "bc"
 
     def snapshots_for(self, method: str) -> tuple[int, ...]:
         if self.snapshot_methods is None or method in self.snapshot_methods:

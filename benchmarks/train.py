@@ -21,7 +21,14 @@ import torch
 from benchmarks.datasets import Dataset
 from policies.base import BasePolicy
 
-__all__ = ["TrainConfig", "TrainResult", "batch_loss", "train_policy"]
+__all__ = [
+    "TrainConfig",
+    "TrainResult",
+    "batch_loss",
+    "get_algorithm",
+    "register_algorithm",
+    "train_policy",
+]
 
 
 @dataclass(frozen=True)
@@ -40,6 +47,7 @@ class TrainConfig:
     eval_every: int = 500
     dtype: str = "float32"
     extra: dict = field(default_factory=dict)
+    algorithm: str = "bc"
 
 
 @dataclass
@@ -150,3 +158,32 @@ def save_curve(path: Path, curve: list[dict]) -> None:
         f"{r['iteration']},{r['train_loss']!r},{r['test_loss']!r}" for r in curve
     ]
     atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+_ALGORITHMS: dict[str, Callable[..., TrainResult]] = {"bc": train_policy}
+
+
+def register_algorithm(name: str, fn: Callable[..., TrainResult], *, overwrite: bool = False):
+    """Register a training algorithm ``fn(cfg, policy, train, test) -> TrainResult``.
+
+    Behaviour cloning (``"bc"``, :func:`train_policy`) is the built-in one; a task protocol's
+    ``TrainProtocol.algorithm`` names the one its cells use (room for DAgger and friends: same
+    cells, checkpoints, curves and rows).
+
+    Raises:
+        ValueError: ``name`` is registered already (``overwrite=True`` replaces it).
+    """
+    if name in _ALGORITHMS and not overwrite:
+        raise ValueError(f"training algorithm {name!r} is already registered")
+    _ALGORITHMS[name] = fn
+
+
+def get_algorithm(name: str) -> Callable[..., TrainResult]:
+    """The registered training algorithm ``name``.
+
+    Raises:
+        ValueError: unknown name (the message lists the registered ones).
+    """
+    if name not in _ALGORITHMS:
+        raise ValueError(f"unknown training algorithm {name!r}; registered: {list(_ALGORITHMS)}")
+    return _ALGORITHMS[name]

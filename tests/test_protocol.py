@@ -240,3 +240,16 @@ def test_cli_stages_train_evaluate_leaderboard_plot_data(tmp_path, capsys):
     assert main([*argv, "--data-dir", str(data)]) == 0
     with pytest.raises(RuntimeError, match="the quick suite needs"):
         main(["evaluate", *sel])
+
+
+def test_training_algorithms_are_registered():
+    from benchmarks import train as TR
+
+    assert TR.get_algorithm("bc") is TR.train_policy
+    with pytest.raises(ValueError, match="'bc' is already registered"):
+        TR.register_algorithm("bc", TR.train_policy)
+    with pytest.raises(
+        ValueError, match=r"unknown training algorithm 'dagger'; registered: \['bc'\]"
+    ):
+        TR.get_algorithm("dagger")
+    assert get_protocol("FrankaObstacle").train_for("paper").algorithm == "bc"
