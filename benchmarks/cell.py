@@ -22,7 +22,7 @@ from benchmarks.methods import build_policy, get_method, load_checkpoint, save_c
 from benchmarks.tasks import get_protocol
 from benchmarks.train import TrainConfig, get_algorithm, save_curve
 
-__all__ = ["CellConfig", "cell_dir", "make_cell", "run_cell"]
+__all__ = ["CellConfig", "cell_dir", "make_cell", "path_safe", "run_cell"]
 
 
 @dataclass(frozen=True)
@@ -81,9 +81,14 @@ def make_cell(env: str, method: str, seed: int, suite: str, shas: dict) -> CellC
     return CellConfig(protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon)
 
 
+def path_safe(method: str) -> str:
+    """A method name as it appears in directory names (``module.path:function`` -> ``...-function``)."""
+    return method.replace(":", "-").replace("/", "-")
+
+
 def cell_dir(out: Path, cell: CellConfig) -> Path:
-    safe = cell.method.replace(":", "-").replace("/", "-")
-    return Path(out) / "cells" / f"{cell.short}__{safe}__s{cell.seed}__{config_hash(cell)[:8]}"
+    name = f"{cell.short}__{path_safe(cell.method)}__s{cell.seed}__{config_hash(cell)[:8]}"
+    return Path(out) / "cells" / name
 
 
 def _row_base(cell: CellConfig, policy, data_dir: Path) -> dict:

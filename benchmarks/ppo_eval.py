@@ -125,7 +125,9 @@ def make_callback(model_eval, eval_every: int):
 
 def find_bc_checkpoint(bc_dir: str | Path, short: str, method: str, seed: int) -> Path:
     """The BC checkpoint of a cell; raises ``FileNotFoundError`` naming the command that makes it."""
-    hits = sorted(Path(bc_dir).glob(f"cells/{short}__{method}__s{seed}__*/policy.pt"))
+    from benchmarks.cell import path_safe
+
+    hits = sorted(Path(bc_dir).glob(f"cells/{short}__{path_safe(method)}__s{seed}__*/policy.pt"))
     if not hits:
         raise FileNotFoundError(
             f"no BC checkpoint {bc_dir}/cells/{short}__{method}__s{seed}__*/policy.pt; create it with "
