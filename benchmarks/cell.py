@@ -102,7 +102,7 @@ def _row_base(cell: CellConfig, policy, data_dir: Path) -> dict:
         "seed": cell.seed,
         "n_params": policy.n_params,
         "checkpoint_rule": cell.checkpoint_rule,
-        "eval_seeds": "test split (seed 2000)",
+        "eval_seeds": f"test split (seed {get_protocol(cell.env_id).data.seeds['test']})",
         "dataset": f"{data_dir}/{cell.short}",
         "config_hash": config_hash(cell),
         "train_iterations": cell.train.iterations if cell.train else 0,
