@@ -253,3 +253,20 @@ def test_training_algorithms_are_registered():
     ):
         TR.get_algorithm("dagger")
     assert get_protocol("FrankaObstacle").train_for("paper").algorithm == "bc"
+
+
+def test_ray_task_body_runs_a_cell_in_a_temporary_directory(tmp_path):
+    """The body of a Ray task, in process: files in, files out, the dataset path rewritten."""
+    from benchmarks import backends, runner
+    from benchmarks.cell import make_cell
+
+    data = tmp_path / "data"
+    shas = runner.ensure_data(["2d1level"], data, "quick", log=lambda *a: None)
+    cell = make_cell("2d1level", "expert", 0, "quick", shas["rmp_envs/2d1level-v0"])
+    files = backends._read_files(data / "2d1level", backends._DATA_FILES)
+    res = backends._cell_task(cell, "all", files, {}, str(data))
+    assert res["ok"] and res["error"] is None and {"row.json", "rollouts.npz"} <= set(res["files"])
+    assert json.loads(res["files"]["row.json"])["dataset"] == f"{data}/2d1level"
+    broken = backends._cell_task(cell, "all", {}, {}, str(data))  # no dataset shipped
+    assert not broken["ok"] and "FileNotFoundError" in broken["error"]
+    assert sorted(["row.json", "a.pt", "row_s0.json"], key=backends._write_order)[-1] == "row.json"
