@@ -77,7 +77,9 @@ def evaluate_sb3(model, env_id: str, episodes: dict[str, np.ndarray]) -> dict[st
     policy = model.policy
     policy.set_training_mode(False)
     if isinstance(policy, RMPActorCriticPolicy):
-        actor, record_V = policy.base, hasattr(policy.base, "evaluate")
+        from rmp_envs.rollout import rmp_output_fn
+
+        actor, record_V = policy.base, rmp_output_fn(policy.base) is not None
     else:
         actor, record_V = SB3ActAdapter(policy), False
     try:

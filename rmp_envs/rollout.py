@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["Rollout", "episode_options", "register_backend", "rollout"]
+__all__ = ["Rollout", "episode_options", "register_backend", "rmp_output_fn", "rollout"]
 
 
 @dataclass(frozen=True)
@@ -186,8 +186,15 @@ class _PlainModule(torch.nn.Module):
         return self.module(t)
 
 
-def _act(policy, obs: dict[str, torch.Tensor], record_V: bool):
+def rmp_output_fn(policy, record_V: bool = True):
+    """The one test for "an RMP policy": its ``evaluate(obs)`` (an output with ``.qdd`` and the
+    Lyapunov value ``.V``), or ``None`` for any other policy (or when ``record_V`` is off)."""
     evaluate = getattr(policy, "evaluate", None) if record_V else None
+    return evaluate if callable(evaluate) else None
+
+
+def _act(policy, obs: dict[str, torch.Tensor], record_V: bool):
+    evaluate = rmp_output_fn(policy, record_V)
     if evaluate is not None:
         out = evaluate(obs)
         return out.qdd, out.V

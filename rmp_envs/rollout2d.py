@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from rmp_envs import point2d as P
+from rmp_envs.rollout import rmp_output_fn
 
 __all__ = ["Rollout2D", "rollout_point2d"]
 
@@ -88,7 +89,7 @@ def rollout_point2d(
         )
     prev_dtype = policy.dtype
     policy.to(dtype)
-    evaluate = getattr(policy, "evaluate", None) if record_V else None
+    evaluate = rmp_output_fn(policy, record_V)
     tg = torch.as_tensor(goal, dtype=dtype)
     to = torch.as_tensor(obstacles, dtype=dtype)
     qs, qds, acts, raws, Vs = [q.copy()], [qd.copy()], [], [], []

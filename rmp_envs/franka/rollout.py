@@ -17,6 +17,7 @@ import torch
 
 from policies.panda import ACCELERATION_LIMITS
 from rmp_envs.franka.env import SUCCESS_DISTANCE, FrankaObstacleEnv, sample_task
+from rmp_envs.rollout import rmp_output_fn
 
 __all__ = ["rollout", "tasks_for_protocol"]
 
@@ -100,7 +101,7 @@ def rollout(
         for _ in range(n)
     ]
     dt = envs[0].control_period
-    has_v = hasattr(policy, "evaluate")
+    has_v = rmp_output_fn(policy) is not None
     obs = [env.reset(options=dict(task))[0] for env, task in zip(envs, tasks, strict=True)]
 
     T = max_steps
