@@ -1,7 +1,8 @@
 """Execution backends of the benchmark: where the independent cells of ``rmp-bench run`` run.
 
-- ``local`` (default, :func:`benchmarks.runner.run_cells`): the driver process (``--workers 1``) or
-  ``--workers N`` local processes.
+- ``local`` (default, :func:`run_cells_local`): the driver process (``--workers 1``) or
+  ``--workers N`` spawned local processes that ignore SIGINT (the driver handles Ctrl-C and kills
+  them at once) and die with the driver (``prctl(PR_SET_PDEATHSIG)`` and a watchdog thread).
 - ``ray`` (:func:`run_cells_ray`): one Ray task per cell on an existing Ray cluster
   (``--backend ray --address ADDR``, ``ADDR`` e.g. ``auto`` or ``ray://head:10001``) or, without an
   address, on a local Ray instance started for the run and shut down after it. Needs the ``ray``
@@ -26,18 +27,26 @@ backend leaves them on disk. Rerunning skips finished cells.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import signal
 import socket
+import sys
 import tempfile
+import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
+from benchmarks import cell as _cell
+from benchmarks.cell import cell_dir
 from benchmarks.io import atomic_write_bytes, canonical_json
 
-__all__ = ["BACKENDS", "import_ray", "run_cells_ray"]
+__all__ = ["BACKENDS", "finished", "import_ray", "run_cells_local", "run_cells_ray"]
 
 BACKENDS = ("local", "ray")
 
@@ -80,6 +89,7 @@ def _cell_task(
     data_files: dict[str, bytes],
     cell_files: dict[str, bytes],
     driver_data_dir: str,
+    registrations: dict | None = None,
 ) -> dict[str, Any]:
     """Body of one Ray task: run ``cell`` in a temporary directory, return its files as bytes.
 
@@ -87,8 +97,9 @@ def _cell_task(
         ``{"ok": bool, "error": traceback | None, "files": name -> bytes, "host": str,
         "seconds": float}``; never raises for an error of the cell itself.
     """
-    from benchmarks.runner import cell_dir, run_cell
+    from benchmarks.methods import import_registrations
 
+    import_registrations(registrations or {})
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="rmp-bench-cell-") as tmp:
         data, out = Path(tmp) / "data", Path(tmp) / "out"
@@ -102,7 +113,7 @@ def _cell_task(
             (d / name).write_bytes(blob)
         error = None
         try:
-            run_cell(cell, str(out), str(data), stage)
+            _cell.run_cell(cell, str(out), str(data), stage)
         except Exception:
             error = traceback.format_exc()
         files = _read_files(d)
@@ -123,9 +134,8 @@ def _cell_task(
     }
 
 
-def _finished(out: Path, cell, stage: str) -> bool:
-    from benchmarks.runner import cell_dir
-
+def finished(out: Path, cell, stage: str) -> bool:
+    """Whether ``cell`` has finished ``stage`` (``row.json``; ``policy.pt`` for ``"train"``)."""
     if stage == "train" and cell.train is None:
         return True
     return (cell_dir(out, cell) / ("policy.pt" if stage == "train" else "row.json")).exists()
@@ -169,11 +179,11 @@ def run_cells_ray(
     Raises:
         ImportError: Ray is not installed (the message says how to install it).
     """
-    from benchmarks.runner import cell_dir
+    from benchmarks.methods import export_registrations
 
     ray = import_ray()
     out, data_dir = Path(out), Path(data_dir)
-    todo = [c for c in cells if not _finished(out, c, stage)]
+    todo = [c for c in cells if not finished(out, c, stage)]
     if not todo:
         return []
     started = False
@@ -198,7 +208,8 @@ def run_cells_ray(
             if c.short not in data_refs:  # once per env into the object store
                 data_refs[c.short] = ray.put(_read_files(data_dir / c.short, _DATA_FILES))
             existing = _read_files(cell_dir(out, c))
-            futs[task.remote(c, stage, data_refs[c.short], existing, str(data_dir))] = c
+            regs = export_registrations([c.method])
+            futs[task.remote(c, stage, data_refs[c.short], existing, str(data_dir), regs)] = c
         t0, n_done, total = time.perf_counter(), 0, len(futs)
         pending = list(futs)
         try:
@@ -241,4 +252,143 @@ def run_cells_ray(
     finally:
         if started:
             ray.shutdown()
+    return failures
+
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Worker initializer: ignore SIGINT (the driver handles Ctrl-C) and die with the driver."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl: the watchdog below still works
+            pass
+
+    def watchdog() -> None:
+        while True:
+            if os.getppid() != parent_pid:  # re-parented: the driver is gone
+                os._exit(1)
+            time.sleep(0.5)
+
+    if os.getppid() != parent_pid:  # the driver died before the worker started
+        os._exit(1)
+    threading.Thread(target=watchdog, name="rmp-bench-parent-watchdog", daemon=True).start()
+
+
+@contextlib.contextmanager
+def _worker_pool(workers: int):
+    """``submit(fn, *args) -> Future`` on spawned workers that ignore SIGINT and die with the driver.
+
+    On an exception in the block (Ctrl-C included) the workers are killed at once instead of being
+    waited for; their cells are simply not finished (every file is written atomically).
+    """
+    import multiprocessing as mp
+
+    ex = ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=mp.get_context("spawn"),
+        initializer=_die_with_parent,
+        initargs=(os.getpid(),),
+    )
+
+    def submit(fn, *args):
+        # a worker is spawned inside submit: it inherits an ignored SIGINT from its very start
+        # (before its initializer runs); the driver's own handler is back right after
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if _main_thread() else None
+        try:
+            return ex.submit(fn, *args)
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+
+    try:
+        yield submit
+    except BaseException:
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if _main_thread() else None
+        try:  # a second Ctrl-C must not cut the cleanup short
+            procs = list((getattr(ex, "_processes", None) or {}).values())
+            for p in procs:
+                with contextlib.suppress(OSError, ValueError):
+                    p.kill()
+            ex.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                with contextlib.suppress(OSError, ValueError, AssertionError):
+                    p.join(timeout=2)
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+        raise
+    else:
+        ex.shutdown(wait=True)
+
+
+def _main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
+
+
+def _worker(cell, out: str, data_dir: str, stage: str, registrations: dict, fn=None):
+    """A spawned worker: re-register the driver's outside methods, run the cell."""
+    from benchmarks.methods import import_registrations
+
+    import_registrations(registrations)
+    return (fn or _cell.run_cell)(cell, out, data_dir, stage)
+
+
+def run_cells_local(
+    cells: Sequence,
+    out: str | Path,
+    data_dir: str | Path,
+    stage: str = "all",
+    *,
+    workers: int = 1,
+    log: Callable[[str], Any] = print,
+    on_done: Callable[[Any], Any] | None = None,
+    fn: Callable[..., Any] | None = None,
+) -> list[tuple[Any, str]]:
+    """Run cells in this process (``workers <= 1``) or in ``workers`` spawned processes.
+
+    ``fn(cell, out, data_dir, stage)`` runs one cell (a module-level function, so it pickles to the
+    workers): :func:`benchmarks.cell.run_cell` by default; fine-tuning passes its own stage.
+
+    Returns:
+        The failures ``[(cell, traceback)]``; a failing cell is logged and the others go on.
+    """
+    from concurrent.futures import as_completed
+
+    failures: list[tuple[Any, str]] = []
+
+    def done(c, error: str | None) -> None:
+        if error is not None:
+            failures.append((c, error))
+            log(f"[run] cell {c.short}/{c.method}/s{c.seed} FAILED:\n{error}")
+        if on_done is not None:
+            on_done(c)
+
+    if workers <= 1:
+        for c in cells:
+            try:
+                (fn or _cell.run_cell)(c, str(out), str(data_dir), stage)
+                done(c, None)
+            except KeyboardInterrupt:
+                raise
+            except Exception:
+                done(c, traceback.format_exc())
+        return failures
+    from benchmarks.methods import export_registrations
+
+    regs = export_registrations({c.method for c in cells})
+    with _worker_pool(workers) as submit:
+        futs = {submit(_worker, c, str(out), str(data_dir), stage, regs, fn): c for c in cells}
+        for f in as_completed(futs):
+            try:
+                f.result()
+                done(futs[f], None)
+            except Exception:
+                done(futs[f], traceback.format_exc())
     return failures

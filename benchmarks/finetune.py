@@ -10,7 +10,7 @@ For every (env, method, seed) cell:
 - ``ppo``: PPO from scratch with SB3's ``MultiInputPolicy`` (default net_arch 64x64 tanh, same
   log-std init), same budget and hyper-parameters: the reference.
 
-Budgets (:data:`DEFAULT_TIMESTEPS`, env steps of PPO data collection), measured on the shared
+Budgets (``TaskProtocol.finetune_timesteps`` of :mod:`benchmarks.tasks`, env steps of PPO data collection), measured on the shared
 2-core CPU (torch 1 thread, a BC benchmark running beside it), PPO training without evaluation:
 
 ==============  =========  =================  ===========  ===========
@@ -39,9 +39,8 @@ is rolled out from ``n_eval_episodes`` test episodes of the test dataset
 scene is used): mean return (the env reward summed), success rate, collision rate (collision or
 out of bounds, as in the BC evaluation), the share of clipped actions and, for RMP policies, the
 share of rollouts whose Lyapunov value ``V`` is monotone (:func:`benchmarks.evaluate.lyapunov_stats`,
-``V`` from ``base.evaluate(obs).V``). 2-D rollouts use :func:`rmp_envs.rollout2d.rollout_point2d`
-(float64, actions clipped, step for step the env's semantics, and the return follows from the
-telescoping reward); other envs are stepped through ``gym.make`` in lockstep.
+``V`` from ``base.evaluate(obs).V``), all through the one rollout engine
+:func:`rmp_envs.rollout.rollout` (actions clipped, step for step the env's semantics).
 
 Outputs, per cell ``OUT/finetune/<env>__<method>__s<seed>/``: ``config.json``, ``curve.csv``
 (``timesteps, return_mean, success_rate, collision_rate, lyapunov_monotone,
@@ -64,42 +63,41 @@ returns the exit code), :func:`add_finetune_arguments` (to attach the options to
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
+import tyro
 
-from benchmarks.io import atomic_write_json, atomic_write_text, config_hash
-from benchmarks.leaderboard import validate_row, wilson_interval, write_leaderboard
+from benchmarks.io import atomic_write_json, config_hash
+from benchmarks.leaderboard import validate_row, write_leaderboard
+from benchmarks.ppo_eval import (
+    _critic_stats,
+    _n_params,
+    _save_curve,
+    eval_episodes,
+    evaluate_actor,
+    evaluate_sb3,
+    find_bc_checkpoint,
+    make_callback,
+)
 
 __all__ = [
-    "DEFAULT_TIMESTEPS",
-    "FINETUNE_METHODS",
     "FinetuneConfig",
-    "add_finetune_arguments",
     "collect_finetune_rows",
+    "evaluate_actor",
     "evaluate_sb3",
     "find_bc_checkpoint",
-    "main_finetune",
     "run_finetune",
     "write_finetune_leaderboard",
 ]
 
-FINETUNE_METHODS = ("rmpfusion", "mlp", "mlp-large", "ppo")
-"""Accepted ``methods``: BC methods to fine-tune, or ``ppo`` (from scratch)."""
-
-DEFAULT_TIMESTEPS: dict[str, int] = {
-    "2d1level": 60_000,
-    "2d2level": 60_000,
-    "FrankaObstacle": 10_000,
-}
-"""PPO budget (env steps) per env short name; see the module docstring for the measurements."""
+SCRATCH = "ppo"
+"""The method name of PPO from scratch (the other methods are fine-tuned from their BC cells)."""
 
 
 def leaderboard_method(method: str) -> str:
@@ -112,10 +110,10 @@ class FinetuneConfig:
     """What ``rmp-bench finetune`` runs.
 
     Attributes:
-        envs: Env ids or short names.
-        methods: BC methods to fine-tune (rmpfusion, mlp, mlp-large) and/or ppo (from scratch).
+        envs: Env ids or short names (default: the tasks whose protocol sets finetune_by_default).
+        methods: BC methods to fine-tune (registered, trainable: rmpfusion, mlp, ...) and/or ppo (from scratch).
         seeds: Seeds (BC train seed of the checkpoint, and PPO seed).
-        timesteps: PPO budget in env steps for every env (0: the per-env default DEFAULT_TIMESTEPS).
+        timesteps: PPO budget in env steps for every env (0: the task protocol's finetune_timesteps).
         eval_every: Evaluate at the first rollout boundary after every this many timesteps.
         n_eval_episodes: Test episodes per evaluation (evenly spread over the test split).
         bc_dir: Where the BC cells are (BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt).
@@ -128,10 +126,11 @@ class FinetuneConfig:
         gamma: Discount factor.
         log_std_init: Initial log standard deviation of the Gaussian (action units).
         verbose: SB3 verbosity (0 silent).
+        workers: Local worker processes for the cells (1: in this process).
     """
 
-    envs: tuple[str, ...] = ("2d2level", "FrankaObstacle")
-    methods: tuple[str, ...] = ("rmpfusion", "mlp", "ppo")
+    envs: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="env")] = None
+    methods: Annotated[tuple[str, ...], tyro.conf.arg(name="method")] = ("rmpfusion", "mlp", "ppo")
     seeds: tuple[int, ...] = (0,)
     timesteps: int = 0
     eval_every: int = 5_000
@@ -146,260 +145,24 @@ class FinetuneConfig:
     gamma: float = 0.99
     log_std_init: float = 0.0
     verbose: int = 0
-    ppo_kwargs: dict = field(default_factory=dict)
+    workers: int = 1
+    ppo_kwargs: tyro.conf.Suppress[dict] = field(default_factory=dict)
 
-    def budget(self, short: str) -> int:
-        return int(self.timesteps) if self.timesteps else DEFAULT_TIMESTEPS.get(short, 60_000)
+    def resolved_envs(self) -> tuple[str, ...]:
+        from benchmarks.tasks import get_protocol, protocol_ids
 
+        if self.envs:
+            return tuple(self.envs)
+        return tuple(e for e in protocol_ids() if get_protocol(e).finetune_by_default)
 
-# --------------------------------------------------------------------------------------------------
-# evaluation
+    def budget(self, env: str) -> int:
+        from benchmarks.tasks import get_protocol
 
-
-def _eval_indices(n_total: int, n: int) -> np.ndarray:
-    n = min(n, n_total)
-    return np.unique(np.round(np.linspace(0, n_total - 1, n)).astype(int))
-
-
-def eval_episodes(env_id: str, data_dir: str | Path, n: int) -> dict[str, np.ndarray]:
-    """``n`` test episodes (goal, obstacles, q0, qd0, ...) evenly spread over the test split."""
-    from benchmarks.datasets import load_dataset
-
-    ep = load_dataset(env_id, "test", data_dir).episodes()
-    idx = _eval_indices(len(ep["q0"]), n)
-    return {k: v[idx] for k, v in ep.items()}
-
-
-def _summary(ret, success, collision, clipped_share, mono=None, rises=None) -> dict[str, float]:
-    row = {
-        "return_mean": float(np.mean(ret)),
-        "success_rate": float(np.mean(success)),
-        "collision_rate": float(np.mean(collision)),
-        "action_clip_rate": float(clipped_share),
-        "lyapunov_monotone": float(np.mean(mono)) if mono is not None else float("nan"),
-        "lyapunov_max_increase": float(np.max(rises)) if rises is not None else float("nan"),
-        "n_success": int(np.sum(success)),
-        "n_collision": int(np.sum(collision)),
-        "episodes": len(ret),
-    }
-    return row
-
-
-def _evaluate_point2d(actor, episodes: dict[str, np.ndarray], record_V: bool) -> dict[str, float]:
-    from benchmarks.evaluate import lyapunov_stats
-    from rmp_envs import point2d as P
-    from rmp_envs.rollout2d import rollout_point2d
-
-    r = rollout_point2d(
-        actor,
-        episodes["goal"],
-        episodes["obstacles"],
-        episodes["q0"],
-        episodes["qd0"],
-        out_of_bounds_action="clip",
-        record_V=record_V,
-    )
-    idx = np.arange(len(r.length))
-    q_end = r.q[idx, r.length]
-    d0 = P.goal_distance(episodes["q0"], episodes["goal"])
-    d1 = P.goal_distance(q_end, episodes["goal"])
-    ret = d0 - d1 - P.COLLISION_PENALTY * r.collision + P.SUCCESS_BONUS * r.success
-    mono = rises = None
-    if record_V and r.V is not None:
-        mono, rises = lyapunov_stats(r.V, r.length)
-    clip = float(r.clipped.sum() / max(r.length.sum(), 1))
-    return _summary(ret, r.success, r.collision | r.out_of_bounds, clip, mono, rises)
-
-
-def _evaluate_gym(
-    env_id: str, actor, episodes: dict[str, np.ndarray], record_V: bool
-) -> dict[str, float]:
-    """Lockstep rollouts through ``gym.make`` (any env whose ``reset`` takes the task as options)."""
-    import gymnasium as gym
-
-    import rmp_envs  # noqa: F401  (registers the ids)
-    from benchmarks.evaluate import lyapunov_stats
-
-    n = len(episodes["q0"])
-    envs = [gym.make(env_id) for _ in range(n)]
-    low, high = envs[0].action_space.low, envs[0].action_space.high
-    obs = [
-        e.reset(
-            options={
-                "q": episodes["q0"][i],
-                "qd": episodes["qd0"][i],
-                "goal": episodes["goal"][i],
-                "obstacles": episodes["obstacles"][i],
-            }
-        )[0]
-        for i, e in enumerate(envs)
-    ]
-    alive = np.ones(n, bool)
-    ret = np.zeros(n)
-    success = np.zeros(n, bool)
-    collision = np.zeros(n, bool)
-    length = np.zeros(n, np.int64)
-    clipped = 0
-    Vs: list[np.ndarray] = []
-    evaluate = getattr(actor, "evaluate", None) if record_V else None
-    try:
-        with torch.no_grad():
-            while alive.any():
-                batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
-                t = {k: torch.as_tensor(v, dtype=actor.dtype) for k, v in batch.items()}
-                if evaluate is not None:
-                    out = evaluate(t)
-                    a = out.qdd
-                    Vs.append(
-                        out.V.double().numpy()
-                    )  # finished envs keep their terminal obs: V frozen
-                else:
-                    a = actor.act(t)
-                a = a.double().numpy()
-                bad = (np.abs(a) > high) | (a < low)
-                clipped += int((bad.any(-1) & alive).sum())
-                a = np.clip(a, low, high).astype(np.float32)
-                for i in np.flatnonzero(alive):
-                    o, rew, term, trunc, info = envs[i].step(a[i])
-                    obs[i] = o
-                    ret[i] += rew
-                    length[i] += 1
-                    success[i] |= bool(info.get("is_success", False))
-                    collision[i] |= bool(info.get("collision", False)) or bool(
-                        info.get("out_of_bounds", False)
-                    )
-                    if term or trunc:
-                        alive[i] = False
-            if evaluate is not None:
-                batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
-                Vs.append(
-                    evaluate({k: torch.as_tensor(v, dtype=actor.dtype) for k, v in batch.items()})
-                    .V.double()
-                    .numpy()
-                )
-    finally:
-        for e in envs:
-            e.close()
-    mono = rises = None
-    if evaluate is not None:
-        V = np.stack(Vs, 1)
-        # V[:, t] of finished rollouts is frozen at their terminal value; lyapunov_stats reads up to length
-        mono, rises = lyapunov_stats(V, length)
-    return _summary(ret, success, collision, clipped / max(int(length.sum()), 1), mono, rises)
-
-
-def evaluate_sb3(model, env_id: str, episodes: dict[str, np.ndarray]) -> dict[str, float]:
-    """Evaluate the deterministic policy of a PPO ``model`` on the given test episodes.
-
-    RMP-wrapped policies are rolled out through their wrapped module (``V`` recorded for RMP
-    policies); SB3's own policies through :class:`policies.sb3.SB3ActAdapter`.
-    """
-    from policies.sb3 import RMPActorCriticPolicy, SB3ActAdapter
-
-    policy = model.policy
-    policy.set_training_mode(False)
-    if isinstance(policy, RMPActorCriticPolicy):
-        actor, record_V = policy.base, hasattr(policy.base, "evaluate")
-    else:
-        actor, record_V = SB3ActAdapter(policy), False
-    try:
-        if "2d" in env_id:
-            return _evaluate_point2d(actor, episodes, record_V)
-        return _evaluate_gym(env_id, actor, episodes, record_V)
-    finally:
-        policy.set_training_mode(True)
-
-
-def _make_callback(model_eval, eval_every: int):
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class EvalCallback(BaseCallback):
-        """Evaluates before training and at the first rollout start after every ``eval_every`` steps."""
-
-        def __init__(self):
-            super().__init__()
-            self.curve: list[dict] = []
-            self.eval_seconds = 0.0
-            self._last = None
-
-        def evaluate(self):
-            t0 = time.perf_counter()
-            r = model_eval(self.model)
-            self.eval_seconds += time.perf_counter() - t0
-            r["timesteps"] = int(self.model.num_timesteps)
-            log_std = getattr(self.model.policy, "log_std", None)
-            r["log_std_mean"] = (
-                float(log_std.detach().mean()) if log_std is not None else float("nan")
-            )
-            self.curve.append(r)
-            self._last = self.model.num_timesteps
-
-        def _on_training_start(self) -> None:
-            self.evaluate()
-
-        def _on_rollout_start(self) -> None:
-            if self._last is not None and self.model.num_timesteps - self._last >= eval_every:
-                self.evaluate()
-
-        def _on_step(self) -> bool:
-            return True
-
-    return EvalCallback()
+        return int(self.timesteps) if self.timesteps else get_protocol(env).finetune_timesteps
 
 
 # --------------------------------------------------------------------------------------------------
 # cells
-
-
-def find_bc_checkpoint(bc_dir: str | Path, short: str, method: str, seed: int) -> Path:
-    """The BC checkpoint of a cell; raises ``FileNotFoundError`` naming the command that makes it."""
-    hits = sorted(Path(bc_dir).glob(f"cells/{short}__{method}__s{seed}__*/policy.pt"))
-    if not hits:
-        raise FileNotFoundError(
-            f"no BC checkpoint {bc_dir}/cells/{short}__{method}__s{seed}__*/policy.pt; create it with "
-            f"`rmp-bench run --env {short} --method {method} --seeds {seed} --out {bc_dir}`"
-        )
-    if len(hits) > 1:  # several configurations of the same cell: take the newest
-        hits.sort(key=lambda p: p.stat().st_mtime)
-    return hits[-1]
-
-
-def _critic_stats(env_id: str, data_dir: str | Path) -> dict | None:
-    from benchmarks.datasets import load_dataset
-    from policies.sb3 import observation_stats
-
-    try:
-        return observation_stats(load_dataset(env_id, "train", data_dir).observations())
-    except FileNotFoundError:
-        return None
-
-
-def _n_params(model) -> tuple[int, int]:
-    from policies.sb3 import RMPActorCriticPolicy
-
-    p = model.policy
-    total = sum(x.numel() for x in p.parameters() if x.requires_grad)
-    if isinstance(p, RMPActorCriticPolicy):
-        return p.base.n_params, total
-    actor = [*p.mlp_extractor.policy_net.parameters(), *p.action_net.parameters()]
-    return sum(x.numel() for x in actor), total
-
-
-def _save_curve(path: Path, curve: list[dict]) -> None:
-    cols = [
-        "timesteps",
-        "return_mean",
-        "success_rate",
-        "collision_rate",
-        "lyapunov_monotone",
-        "lyapunov_max_increase",
-        "action_clip_rate",
-        "log_std_mean",
-    ]
-    lines = [",".join(cols)] + [
-        ",".join(repr(r[c]) if isinstance(r[c], float) else str(r[c]) for c in cols) for r in curve
-    ]
-    atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -> dict:
@@ -408,19 +171,22 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     from stable_baselines3 import PPO
 
     import rmp_envs  # noqa: F401
-    from benchmarks.datasets import SHORT, verify_dataset
+    from benchmarks.datasets import verify_dataset
+    from benchmarks.methods import get_method
     from benchmarks.provenance import provenance
-    from policies.registry import canonical_env_id
+    from benchmarks.tasks import get_protocol
     from policies.sb3 import base_policy_kwargs
 
     torch.set_num_threads(1)
-    if method not in FINETUNE_METHODS:
-        raise ValueError(f"unknown finetune method {method!r}; valid: {list(FINETUNE_METHODS)}")
-    env_id = canonical_env_id(env)
-    short = SHORT[env_id]
+    if method != SCRATCH and not get_method(method).trainable:
+        raise ValueError(
+            f"finetune method {method!r} is not trainable; give a BC method or {SCRATCH!r}"
+        )
+    env_id = get_protocol(env).env_id
+    short = get_protocol(env).short
     lb_method = leaderboard_method(method)
     d = Path(cfg.out) / "finetune" / f"{short}__{lb_method}__s{seed}"
-    budget = cfg.budget(short)
+    budget = cfg.budget(env_id)
     hyper = dict(
         n_steps=cfg.n_steps,
         batch_size=cfg.batch_size,
@@ -479,7 +245,7 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
             policy_kwargs=pk,
             **hyper,
         )
-    cb = _make_callback(lambda m: evaluate_sb3(m, env_id, episodes), cfg.eval_every)
+    cb = make_callback(lambda m: evaluate_sb3(m, env_id, episodes), cfg.eval_every)
     t0 = time.perf_counter()
     model.learn(total_timesteps=budget, callback=cb, progress_bar=False)
     wall = time.perf_counter() - t0
@@ -492,12 +258,15 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     before, after = cb.curve[0], cb.curve[-1]
     n_actor, n_total = _n_params(model)
     n = after["episodes"]
+    from benchmarks.stats import wilson_interval
+
     sl, sh = wilson_interval(after["n_success"], n)
     cl, ch = wilson_interval(after["n_collision"], n)
     monos = [r["lyapunov_monotone"] for r in cb.curve]
     has_V = not any(np.isnan(m) for m in monos)
     row: dict[str, Any] = {
         "env": short,
+        "env_kwargs": "",
         "method": lb_method,
         "seed": seed,
         "snapshot": int(model.num_timesteps),
@@ -547,21 +316,71 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     return row
 
 
+@dataclass(frozen=True)
+class FinetuneCell:
+    """One fine-tuning cell, run by the pipeline's local backend (:func:`run_cells_local`)."""
+
+    cfg: FinetuneConfig
+    env: str
+    method: str
+    seed: int
+
+    @property
+    def short(self) -> str:
+        from benchmarks.tasks import get_protocol
+
+        return get_protocol(self.env).short
+
+
+def run_finetune_cell(cell: FinetuneCell, out: str, data_dir: str, stage: str) -> str:
+    """The fine-tuning stage of one cell (``fn`` of :func:`benchmarks.backends.run_cells_local`)."""
+    run_cell(cell.cfg, cell.env, cell.method, cell.seed, log=_LOG[0])
+    return out
+
+
+_LOG = [print]  # the in-process log of run_finetune (spawned workers print)
+
+
 def run_finetune(cfg: FinetuneConfig, log=print) -> list[dict]:
     """Run every cell of ``cfg`` (finished ones are read back); returns the rows.
 
-    A failing cell (e.g. a missing BC checkpoint) is reported and the others go on; the failures are
-    raised together at the end as a ``RuntimeError`` after ``OUT/finetune/leaderboard.csv`` is written.
+    Cells run through the pipeline's local backend: in this process (``workers <= 1``) or in
+    ``workers`` spawned processes. A failing cell (e.g. a missing BC checkpoint) is reported and the
+    others go on; the failures are raised together at the end as a ``RuntimeError`` after
+    ``OUT/finetune/leaderboard.csv`` is written.
     """
-    rows, failures = [], []
-    for env in cfg.envs:
-        for method in cfg.methods:
-            for seed in cfg.seeds:
-                try:
-                    rows.append(run_cell(cfg, env, method, seed, log=log))
-                except Exception as err:  # report every cell, then fail
-                    failures.append(f"{env}/{method}/s{seed}: {type(err).__name__}: {err}")
-                    log(f"[finetune] FAILED {failures[-1]}")
+    from benchmarks.backends import run_cells_local
+
+    cells = [
+        FinetuneCell(cfg, env, method, seed)
+        for env in cfg.resolved_envs()
+        for method in cfg.methods
+        for seed in cfg.seeds
+    ]
+    _LOG[0] = log
+    try:
+        errors = run_cells_local(
+            cells,
+            cfg.out,
+            cfg.data_dir,
+            "finetune",
+            workers=cfg.workers,
+            log=lambda *a: None,
+            fn=run_finetune_cell,
+        )
+    finally:
+        _LOG[0] = print
+    failures = []
+    for c, tb in errors:
+        last = tb.strip().splitlines()[-1] if tb.strip() else "error"
+        failures.append(f"{c.env}/{c.method}/s{c.seed}: {last}")
+        log(f"[finetune] FAILED {failures[-1]}")
+    failed = {(c.env, c.method, c.seed) for c, _ in errors}
+    rows = [
+        run_cell(cfg, c.env, c.method, c.seed, log=lambda *a: None)  # finished: read back
+        for c in cells
+        if (c.env, c.method, c.seed) not in failed
+    ]
     write_finetune_leaderboard(cfg.out)
     if failures:
         raise RuntimeError("finetune cells failed:\n" + "\n".join(failures))
@@ -585,71 +404,3 @@ def write_finetune_leaderboard(out: str | Path) -> Path | None:
     """``OUT/finetune/leaderboard.csv`` from :func:`collect_finetune_rows` (``None`` when no rows)."""
     rows = collect_finetune_rows(out)
     return write_leaderboard(rows, Path(out) / "finetune" / "leaderboard.csv") if rows else None
-
-
-# --------------------------------------------------------------------------------------------------
-# command line
-
-
-def add_finetune_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the :class:`FinetuneConfig` options to ``parser`` (e.g. an ``rmp-bench finetune`` sub-parser)."""
-    d = FinetuneConfig()
-    parser.add_argument(
-        "--env", dest="envs", nargs="+", default=list(d.envs), help="env ids or short names"
-    )
-    parser.add_argument(
-        "--method",
-        dest="methods",
-        nargs="+",
-        default=list(d.methods),
-        choices=FINETUNE_METHODS,
-        help="BC methods to fine-tune and/or ppo (from scratch)",
-    )
-    parser.add_argument("--seeds", nargs="+", type=int, default=list(d.seeds))
-    parser.add_argument(
-        "--timesteps",
-        type=int,
-        default=d.timesteps,
-        help=f"PPO budget for every env (default per env: {DEFAULT_TIMESTEPS})",
-    )
-    for name in ("eval_every", "n_eval_episodes", "n_steps", "batch_size", "n_epochs", "verbose"):
-        parser.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(d, name))
-    for name in ("learning_rate", "gamma", "log_std_init"):
-        parser.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(d, name))
-    for name in ("bc_dir", "out", "data_dir"):
-        parser.add_argument("--" + name.replace("_", "-"), default=getattr(d, name))
-    return parser
-
-
-def config_from_args(args: argparse.Namespace) -> FinetuneConfig:
-    names = {f for f in FinetuneConfig.__dataclass_fields__ if f != "ppo_kwargs"}
-    kw = {k: v for k, v in vars(args).items() if k in names}
-    for k in ("envs", "methods", "seeds"):
-        kw[k] = tuple(kw[k])
-    return FinetuneConfig(**kw)
-
-
-def main_finetune(argv: Sequence[str] | argparse.Namespace | None = None) -> int:
-    """``rmp-bench finetune [options]``: argv list (or an already parsed namespace); exit code."""
-    if isinstance(argv, argparse.Namespace):
-        args = argv
-    else:
-        parser = add_finetune_arguments(
-            argparse.ArgumentParser(
-                prog="rmp-bench finetune", description="PPO fine-tuning of the BC policies"
-            )
-        )
-        args = parser.parse_args(None if argv is None else list(argv))
-    torch.set_num_threads(1)
-    try:
-        run_finetune(config_from_args(args))
-    except RuntimeError as err:
-        print(err)
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    import sys
-
-    sys.exit(main_finetune())

@@ -1,8 +1,9 @@
 """Behaviour cloning (paper Sec. 4): MSE between the learner's and the expert's acceleration.
 
-2-D: RMSprop, minibatch 200, 20,000 iterations. Franka: Adam, minibatch 200, 1,500 iterations with
-snapshots at 0, 300 and 1,200 (learner-0/300/1200). Learning rates (documented in
-:data:`LEARNING_RATES`) decay with a cosine schedule to 1 % of their initial value. Every random
+The protocol of each task (:mod:`benchmarks.tasks`): 2-D: RMSprop, minibatch 200, 20,000
+iterations. Franka: Adam, minibatch 200, 1,500 iterations with snapshots at 0, 300 and 1,200
+(learner-0/300/1200). Learning rates (per method, ``register_method(..., lr=)`` in
+:mod:`benchmarks.methods`) decay with a cosine schedule to 1 % of their initial value. Every random
 choice (initialisation, minibatches) flows from the seed.
 """
 
@@ -20,21 +21,14 @@ import torch
 from benchmarks.datasets import Dataset
 from policies.base import BasePolicy
 
-__all__ = ["LEARNING_RATES", "TrainConfig", "TrainResult", "batch_loss", "train_policy"]
-
-LEARNING_RATES = {
-    # method -> initial learning rate. From `python -m benchmarks.sweep_lr` on the 2d2level paper
-    # data (RMSprop, 5,000 iterations, seed 0), final test batch loss:
-    #   rmpfusion  1e-3: 9.9e-4   3e-3: 7.4e-4   1e-2: 1.9e-3
-    #   mlp        3e-4: 1.61     1e-3: 1.59     3e-3: 1.55    1e-2: 1.55
-    #   mlp-large  3e-4: 1.58     1e-3: 1.61     3e-3: 1.65
-    # The MLPs (standardised inputs and outputs) are insensitive over 3e-4..1e-2 (their test loss
-    # is limited by generalisation across the 20 training environments: the train loss keeps
-    # falling), so they keep the common 1e-3; rmpfusion takes its best, 3e-3.
-    "rmpfusion": 3e-3,
-    "mlp": 1e-3,
-    "mlp-large": 1e-3,
-}
+__all__ = [
+    "TrainConfig",
+    "TrainResult",
+    "batch_loss",
+    "get_algorithm",
+    "register_algorithm",
+    "train_policy",
+]
 
 
 @dataclass(frozen=True)
@@ -53,6 +47,7 @@ class TrainConfig:
     eval_every: int = 500
     dtype: str = "float32"
     extra: dict = field(default_factory=dict)
+    algorithm: str = "bc"
 
 
 @dataclass
@@ -163,3 +158,32 @@ def save_curve(path: Path, curve: list[dict]) -> None:
         f"{r['iteration']},{r['train_loss']!r},{r['test_loss']!r}" for r in curve
     ]
     atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+_ALGORITHMS: dict[str, Callable[..., TrainResult]] = {"bc": train_policy}
+
+
+def register_algorithm(name: str, fn: Callable[..., TrainResult], *, overwrite: bool = False):
+    """Register a training algorithm ``fn(cfg, policy, train, test) -> TrainResult``.
+
+    Behaviour cloning (``"bc"``, :func:`train_policy`) is the built-in one; a task protocol's
+    ``TrainProtocol.algorithm`` names the one its cells use (room for DAgger and friends: same
+    cells, checkpoints, curves and rows).
+
+    Raises:
+        ValueError: ``name`` is registered already (``overwrite=True`` replaces it).
+    """
+    if name in _ALGORITHMS and not overwrite:
+        raise ValueError(f"training algorithm {name!r} is already registered")
+    _ALGORITHMS[name] = fn
+
+
+def get_algorithm(name: str) -> Callable[..., TrainResult]:
+    """The registered training algorithm ``name``.
+
+    Raises:
+        ValueError: unknown name (the message lists the registered ones).
+    """
+    if name not in _ALGORITHMS:
+        raise ValueError(f"unknown training algorithm {name!r}; registered: {list(_ALGORITHMS)}")
+    return _ALGORITHMS[name]

@@ -6,7 +6,7 @@ benchmark.
 
 from __future__ import annotations
 
-__all__ = ["POLICY_NAMES", "make_policy"]
+__all__ = ["POLICY_NAMES", "action_bounds", "canonical_env_id", "make_policy"]
 
 
 def __getattr__(name: str):

@@ -153,7 +153,7 @@ class BasePolicy(nn.Module, ABC):
         self.config = dict(config or {})
         self.register_buffer("_anchor", torch.zeros(()), persistent=False)
         if action_bounds is None:
-            from policies.registry import action_bounds as task_bounds
+            from policies import action_bounds as task_bounds  # lazy package attribute: no cycle
 
             action_bounds = task_bounds(env_id)
         self.action_low: np.ndarray | None = None
@@ -415,7 +415,7 @@ class PolicyFile:
 
     def build(self) -> BasePolicy:
         """``make_policy(name, env_id, **config)`` in the file's dtype with its weights loaded."""
-        from policies.registry import make_policy
+        from policies import make_policy  # lazy package attribute: no base <-> registry cycle
 
         try:
             policy = make_policy(self.name, self.env_id, **self.config)
@@ -527,7 +527,7 @@ def _validated(path: Path, version: int, header: Any, state_dict: Any) -> Policy
     if missing or extra:
         raise bad(f"missing keys {missing}, unknown keys {extra}")
     name, env_id, config = header["name"], header["env_id"], header["config"]
-    from policies.registry import POLICY_NAMES, canonical_env_id
+    from policies import POLICY_NAMES, canonical_env_id  # lazy package attributes
 
     if not isinstance(name, str) or name not in POLICY_NAMES:
         raise bad(f"name {name!r} is not one of {list(POLICY_NAMES)}")

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from rmp_envs import point2d as P
+from rmp_envs.rollout import rmp_output_fn
 
 __all__ = ["Rollout2D", "rollout_point2d"]
 
@@ -88,7 +89,7 @@ def rollout_point2d(
         )
     prev_dtype = policy.dtype
     policy.to(dtype)
-    evaluate = getattr(policy, "evaluate", None) if record_V else None
+    evaluate = rmp_output_fn(policy, record_V)
     tg = torch.as_tensor(goal, dtype=dtype)
     to = torch.as_tensor(obstacles, dtype=dtype)
     qs, qds, acts, raws, Vs = [q.copy()], [qd.copy()], [], [], []
@@ -123,7 +124,8 @@ def rollout_point2d(
                         raise ValueError(
                             f"policy {getattr(policy, 'name', policy)!r} produced action {a[i]} at "
                             f"trajectory {i}, outside the action bounds +-{P.ACTION_BOUND} m/s^2 "
-                            "(or non-finite); use out_of_bounds_action='clip' to evaluate a learner"
+                            "(or non-finite); to evaluate a learner use action_bounds='clip' "
+                            "(rmp_envs.rollout.rollout) or out_of_bounds_action='clip' here"
                         )
                     clipped += bad
                     a = np.clip(a, -P.ACTION_BOUND, P.ACTION_BOUND)
@@ -172,4 +174,40 @@ def rollout_point2d(
         collision=collision,
         out_of_bounds=oob,
         clipped=clipped,
+    )
+
+
+def batched_backend(policy, episodes, *, max_steps, action_bounds, record_V, env_kwargs, env_id):
+    """Backend of :func:`rmp_envs.rollout.rollout` for the 2-D envs (float64, one numpy batch)."""
+    from rmp_envs.rollout import Rollout
+
+    r = rollout_point2d(
+        policy,
+        episodes["goal"],
+        episodes["obstacles"],
+        episodes["q0"],
+        episodes["qd0"],
+        max_steps=max_steps,
+        record_V=record_V,
+        out_of_bounds_action=action_bounds,
+    )
+    return Rollout(
+        q=r.q,
+        qd=r.qd,
+        action=r.action,
+        raw_action=r.raw_action,
+        V=r.V,
+        length=r.length,
+        success=r.success,
+        collision=r.collision | r.out_of_bounds,
+        clipped=r.clipped,
+        returns=(
+            P.goal_distance(episodes["q0"], episodes["goal"])
+            - P.goal_distance(r.q[np.arange(len(r.length)), r.length], episodes["goal"])
+            - P.COLLISION_PENALTY * r.collision
+            + P.SUCCESS_BONUS * r.success
+        ),
+        action_bound=np.full(r.q.shape[-1], float(P.ACTION_BOUND)),
+        dt=P.DT,
+        extras={"out_of_bounds": r.out_of_bounds, "hit_obstacle": r.collision},
     )

@@ -524,11 +524,12 @@ def test_dataset_generator_records_every_drawn_task():
     """No task rejection: episode i of the quick Franka dataset is draw i of the protocol stream,
     and its recorded actions are the expert's raw outputs (inside the bounds, nothing clipped)."""
     pytest.importorskip("mujoco")
-    from benchmarks.datasets import _generate_franka, dataset_spec
+    from benchmarks.datasets import dataset_spec
+    from benchmarks.generate import generate_franka
     from rmp_envs.franka.rollout import tasks_for_protocol
 
     spec = dataset_spec(ENV_ID, "train", "quick")
-    arrays = _generate_franka(spec)
+    arrays = generate_franka(spec)
     tasks = tasks_for_protocol(spec.seed, spec.n_traj, spec.layout)
     np.testing.assert_array_equal(arrays["episode_q0"], np.array([t["q"] for t in tasks]))
     np.testing.assert_array_equal(arrays["episode_goal"], np.array([t["goal"] for t in tasks]))
