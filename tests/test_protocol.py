@@ -151,10 +151,12 @@ def test_quick_rows_equal_the_reference(tmp_path):
     rows = read_leaderboard(tmp_path / "leaderboard.csv")
     assert all(r["env_kwargs"] is None for r in rows)  # the base env, no variant
     _assert_rows_equal_reference(rows, REFERENCE)
-    # the datasets are byte for byte those of the generator before the restructure
+    # the datasets are byte for byte those of the generator when the reference was recorded (the
+    # restructure of issue 10 kept them; the grouped 2-D trees of issue 9 moved them by ~1e-11,
+    # float64 summation order, and the reference was re-recorded then)
     assert {r["dataset_sha256"] for r in rows} == {
-        "train:cd42608c2c651444d4d1ad67cd3744956833e0bcccd69062a16c41a78ffae03e "
-        "test:9b3e0181b4abd526c202ec083753907fdcdc7e1797318ab093c288062e98d1c1"
+        "train:e2db3a4523be92aa29187fada96063a15e6da0e9ab2ac72f345b587a1625a4e9 "
+        "test:efdd91a11bf0ef89e562a6f1f614d3e68c69f37ec19ae59aa9c73f729cb678b0"
     }
 
 
