@@ -9,7 +9,7 @@ Tree (node names in quotes; every name is visible in ``evaluate(obs, nodes=True)
      |-- JointLimitMap(j, lower) --> "joint{j}_lower" (1): JointLimit
      |-- PandaPointMap(cp_i) --> "cp{i}" (3)                                   i = 0..23
      |     `-- cylinder distance, w_i(cp_i, obstacle k) --> "cp{i}_obstacle{k}" (1): CollisionAvoidance
-     |-- PandaFloorMap --> "floor" (24): DiagonalBarrier        heights of the 24 spheres
+     |-- PandaFloorMap(i) --> "floor{i}" (1): CollisionAvoidance   height of sphere i, i = 0..23
      |-- IdentityMap --> "damper" (7): JointSpeedLimit           inertia/damping growing with speed
      `-- IdentityMap --> "identity" (7): IdentityMetric
 
@@ -43,10 +43,13 @@ both ways on load) and the fused evaluation of the control-point group.
   above its top it lets the arm pass over it. With the infinite cylinder the expert reached only
   about 40 % of the goals in 10 s (it had to swing the whole arm around the virtual column);
   ``build_tree(..., finite_height=False)`` keeps that variant.
-* ``floor``: one 24-D node, the normalised heights ``(z_i - rho_i) / 0.1 m`` of the control-point
-  spheres above the floor (:class:`PandaFloorMap`), with a diagonal barrier
-  (:class:`policies.limits.DiagonalBarrier`, CollisionAvoidance's form per sphere). Without it a
-  low goal with three cylinders let the expert put its hand on the floor (a collision).
+* ``floor{i}``: the normalised height ``(z_i - rho_i) / 0.1 m`` of control-point sphere ``i`` above
+  the floor (:class:`PandaFloorMap`), each with a 1-D :class:`~policies.rmp.CollisionAvoidance`
+  barrier; in the grouped tree ONE group of 24 copies (:class:`FloorGroupMap`, node ``"floor"``,
+  the copies also recorded as ``floor{i}``). Without it a low goal with three cylinders let the
+  expert put its hand on the floor (a collision). (The same barriers as one 24-D node with a
+  diagonal metric, :class:`policies.limits.DiagonalBarrier`, give the same RMP but pull back a
+  dense 24 x 24 metric: 27 % of the batch time.)
 * ``damper``: :class:`policies.limits.JointSpeedLimit`, a joint-space inertia and damping that
   grow with the joint speeds relative to Franka's velocity limits, and an inertia at rest
   inversely proportional to each joint's acceleration limit: what keeps the expert inside the
@@ -90,7 +93,7 @@ import torch
 from torch import Tensor, nn
 
 from policies import panda
-from policies.limits import DiagonalBarrier, JointSpeedLimit
+from policies.limits import JointSpeedLimit
 from policies.panda import _mm
 from policies.point2d import GoalProximityWeight
 from policies.rmp import (
@@ -185,7 +188,7 @@ N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 #:   ``alpha`` 1e-5 (acts only within about 0.2 rad of a limit), damping ``eta`` 1 per unit
 #:   metric: a joint drifting into its limit is braked over a longer way (before: eps 0.02, no
 #:   damping, and a bounce off the limit reached 1.05x joint 5's acceleration bound).
-#: * ``floor`` (DiagonalBarrier on the 24 sphere heights / ``scale`` 0.1 m): as ``obstacle``.
+#: * ``floor`` (CollisionAvoidance on each of the 24 sphere heights / ``scale`` 0.1 m): as ``obstacle``.
 #: * ``damper`` (JointSpeedLimit, ``s_j = qd_j / VELOCITY_LIMITS[j]``): inertia at rest
 #:   ``metric * min(A) / A_j`` (0.25 on joint 2, the lowest acceleration limit A_j = 7.5 rad/s^2,
 #:   down to 0.094 on joints 6-7), growing by ``metric_gain`` 1 * s^2 (M by 2 s^2); damping
@@ -448,33 +451,79 @@ class CylinderDistanceMap(TaskMap):
 
 
 class PandaFloorMap(TaskMap):
-    """Normalised heights of the 24 control-point spheres above the floor, one 24-D node.
+    """Normalised heights of the control-point spheres above the floor.
 
     ``y_i = (z_i - rho_i) / scale`` (0 at contact of sphere ``i`` with the floor ``z = 0``), from
-    the shared kinematics (:class:`SharedPandaFK`); Jacobian ``J_i[z] / scale``.
+    the shared kinematics (:class:`SharedPandaFK`); Jacobian ``J_i[z] / scale``, curvature
+    ``(Jdot_i qd)[z] / scale``. With ``index=None`` all 24 heights (a 24-D map); with an index the
+    1-D height of that sphere (one edge of the unrolled tree's ``floor{i}`` nodes).
+
+    Args:
+        fk: The shared kinematics (a private one if ``None``).
+        scale: Normalising length, m (> 0).
+        index: Control point ``i`` (0..23), or ``None`` for all of them.
+    """
+
+    in_dim = panda.N_JOINTS
+
+    def __init__(
+        self, fk: SharedPandaFK | None = None, scale: float = 0.1, index: int | None = None
+    ):
+        if not scale > 0:
+            raise ShapeError(f"PandaFloorMap: scale must be > 0, got {scale!r}")
+        if index is not None and not 0 <= index < N_CONTROL_POINTS:
+            raise ShapeError(
+                f"PandaFloorMap: index must lie in [0, {N_CONTROL_POINTS}) or be None, got {index!r}"
+            )
+        self.fk = fk if fk is not None else SharedPandaFK()
+        self.scale = float(scale)
+        self.index = index
+        self.out_dim = N_CONTROL_POINTS if index is None else 1
+        self._radii: dict = {}
+
+    def heights(self, x: Tensor, xd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """All 24 heights: ``y (B, 24)``, ``J (B, 24, 7)``, ``Jdot_qd (B, 24)``."""
+        p, J, Jd = self.fk(x, xd)
+        key = (x.dtype, x.device)
+        radii = self._radii.get(key)
+        if radii is None:
+            with torch.inference_mode(False):
+                radii = torch.tensor(panda.CONTROL_POINT_RADII, dtype=x.dtype, device=x.device)
+            self._radii[key] = radii
+        s = self.scale
+        return (p[..., 1:, 2] - radii) / s, J[..., 1:, 2, :] / s, Jd[..., 1:, 2] / s
+
+    def forward(self, x, xd, aux):
+        y, J, Jd = self.heights(x, xd)
+        if self.index is None:
+            return y, J, Jd
+        i = self.index
+        return y[:, i : i + 1], J[:, i : i + 1], Jd[:, i : i + 1]
+
+    def __repr__(self) -> str:
+        at = "" if self.index is None else f", index={self.index}"
+        return f"PandaFloorMap(scale={self.scale}{at})"
+
+
+class FloorGroupMap(GroupMap):
+    """The 24 sphere heights above the floor as ONE group map of 1-D copies: ``y (B, 24, 1)``,
+    ``J (B, 24, 1, 7)``, ``Jdot_qd (B, 24, 1)`` (:class:`PandaFloorMap`, shared kinematics).
 
     Args:
         fk: The shared kinematics (a private one if ``None``).
         scale: Normalising length, m (> 0).
     """
 
+    n = N_CONTROL_POINTS
     in_dim = panda.N_JOINTS
-    out_dim = len(panda.CONTROL_POINT_LINKS)
+    out_dim = 1
 
     def __init__(self, fk: SharedPandaFK | None = None, scale: float = 0.1):
-        if not scale > 0:
-            raise ShapeError(f"PandaFloorMap: scale must be > 0, got {scale!r}")
-        self.fk = fk if fk is not None else SharedPandaFK()
-        self.scale = float(scale)
+        self.heights = PandaFloorMap(fk, scale)
 
     def forward(self, x, xd, aux):
-        p, J, Jd = self.fk(x, xd)
-        radii = torch.tensor(panda.CONTROL_POINT_RADII, dtype=x.dtype, device=x.device)
-        s = self.scale
-        return (p[..., 1:, 2] - radii) / s, J[..., 1:, 2, :] / s, Jd[..., 1:, 2] / s
-
-    def __repr__(self) -> str:
-        return f"PandaFloorMap(scale={self.scale})"
+        y, J, Jd = self.heights.heights(x, xd)
+        return y.unsqueeze(-1), J.unsqueeze(-2), Jd.unsqueeze(-1)
 
 
 class FrankaTree(RMPTree):
@@ -1292,12 +1341,21 @@ def build_tree(
         _add_groups(root, fk, n_obstacles, stacked, p, finite_height)
     else:
         _add_unrolled(root, fk, n_obstacles, cp_weights, p, finite_height)
+    # the floor: one 1-D barrier per control-point sphere (a group of 24 copies, or 24 edges)
     fl = dict(p["floor"])
     scale = fl.pop("scale")
-    root.add(
-        Node("floor", N_CONTROL_POINTS, DiagonalBarrier(N_CONTROL_POINTS, **fl)),
-        PandaFloorMap(fk, scale),
-    )
+    if grouped:
+        root.add_group(
+            Node("floor", 1, CollisionAvoidance(**fl)),
+            FloorGroupMap(fk, scale),
+            copy_names="floor{}",
+        )
+    else:
+        for i in range(N_CONTROL_POINTS):
+            root.add(
+                Node(f"floor{i}", 1, CollisionAvoidance(**fl)),
+                PandaFloorMap(fk, scale, index=i),
+            )
     root.add(Node("damper", n, _damper_leaf(p["damper"])), IdentityMap(n))
     root.add(Node("identity", n, IdentityMetric(n, **p["identity"])), IdentityMap(n))
     return FrankaTree(

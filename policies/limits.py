@@ -87,11 +87,28 @@ class JointSpeedLimit(GDSLeaf):
         self.damping0 = _vector(name, "damping", damping, dim, False)
         self.damping_gain = _vector(name, "damping_gain", damping_gain, 1, False)[0]
 
+    def _constants(self, xd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``1 / velocity_limits``, ``metric``, ``damping`` as tensors of ``xd``'s dtype/device,
+        made once per dtype/device (no host-to-tensor copies on the hot path)."""
+        key = (xd.dtype, xd.device)
+        cache = self.__dict__.setdefault("_cache", {})
+        c = cache.get(key)
+        if c is None:
+            t = dict(dtype=xd.dtype, device=xd.device)
+            with torch.inference_mode(False):  # plain tensors: usable under autograd later
+                c = (
+                    1.0 / torch.tensor(self.velocity_limits, **t),
+                    torch.tensor(self.metric0, **t),
+                    torch.tensor(self.damping0, **t),
+                )
+            cache[key] = c
+        return c
+
     def _terms(self, xd: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        t = dict(dtype=xd.dtype, device=xd.device)
-        s2 = (xd / torch.tensor(self.velocity_limits, **t)) ** 2
-        g = torch.tensor(self.metric0, **t) + self.metric_gain * s2
-        b = torch.tensor(self.damping0, **t) + self.damping_gain * s2
+        inv_v, metric0, damping0 = self._constants(xd)
+        s2 = (xd * inv_v) ** 2
+        g = metric0 + self.metric_gain * s2
+        b = damping0 + self.damping_gain * s2
         return s2, g, b, self.metric_gain * s2
 
     def metric(self, x, xd, aux):

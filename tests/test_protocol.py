@@ -134,8 +134,10 @@ def _assert_rows_equal_reference(rows: list[dict], reference: Path) -> None:
         if c in key:
             continue
         if ref[c].dtype.kind in "fi":
+            # atol: an expert's batch loss is float32 rounding noise (~1e-11) that moves with the
+            # summation order of its tree; every real metric is far above it
             np.testing.assert_allclose(
-                got[c].astype(float), ref[c].astype(float), rtol=1e-6, atol=1e-12, err_msg=c
+                got[c].astype(float), ref[c].astype(float), rtol=1e-6, atol=1e-9, err_msg=c
             )
         else:
             assert (
