@@ -503,8 +503,20 @@ def read_policy_file(path: str | os.PathLike) -> PolicyFile:
         return _validated(path, FORMAT_VERSION, header, payload["state_dict"])
     if payload.get("format") == 1:  # the pre-JSON layout: same contents, loaded just as safely
         keys = set(payload) - {"format"}
-        if keys != {"name", "env_id", "config", "state_dict"}:
+        # the benchmark's cell checkpoints (benchmarks.methods.save_checkpoint) add the method
+        # name (str) and the train seed (int) to the same layout
+        extra = keys - {"name", "env_id", "config", "state_dict"}
+        if not {"name", "env_id", "config", "state_dict"} <= keys or not extra <= {
+            "method",
+            "seed",
+        }:
             raise _not_ours(path, f"a version-1 file with keys {sorted(map(str, payload))}")
+        if "method" in extra and not isinstance(payload["method"], str):
+            raise _not_ours(path, f"its method is a {type(payload['method']).__name__}, not a str")
+        if "seed" in extra and (
+            isinstance(payload["seed"], bool) or not isinstance(payload["seed"], int)
+        ):
+            raise _not_ours(path, f"its seed is a {type(payload['seed']).__name__}, not an int")
         header = {k: payload[k] for k in ("name", "env_id", "config")}
         return _validated(path, 1, header, payload["state_dict"])
     if payload and all(isinstance(v, Tensor) for v in payload.values()):

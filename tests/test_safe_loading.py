@@ -393,3 +393,28 @@ def test_config_must_be_json(tmp_path):
     with pytest.raises(ValueError, match=r"must hold JSON values only"):
         pol.save(tmp_path / "p.pt")
     assert not (tmp_path / "p.pt").exists()
+
+
+def test_benchmark_cell_checkpoints_load_through_the_safe_reader(tmp_path):
+    """Cell checkpoints (benchmarks.methods.save_checkpoint: the version-1 layout plus method and
+    seed) are read by read_policy_file, so `rmp-bench generalize` loads them into a bigger tree."""
+    import torch
+
+    from benchmarks.generalize import load_for_obstacles
+    from benchmarks.methods import save_checkpoint
+    from policies import make_policy
+    from policies.base import CheckpointError, read_policy_file
+
+    env = "rmp_envs/FrankaObstacle-v0"
+    pol = make_policy("rmpfusion", env, seed=3)
+    path = save_checkpoint(tmp_path / "policy.pt", pol, "rmpfusion", 3)
+    f = read_policy_file(path)
+    assert (f.version, f.name, f.env_id) == (1, "rmpfusion", env)
+    big = load_for_obstacles(path, 2)
+    for k, v in pol.state_dict().items():
+        torch.testing.assert_close(big.state_dict()[k], v, rtol=0, atol=0)
+    payload = torch.load(path, weights_only=True)
+    payload["seed"] = "3"
+    torch.save(payload, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="its seed is a str, not an int"):
+        read_policy_file(tmp_path / "bad.pt")
