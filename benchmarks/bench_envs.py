@@ -19,6 +19,7 @@ import torch
 
 import rmp_envs  # noqa: F401
 from policies import make_policy
+from policies.registry import task_info
 from rmp_envs import point2d as P
 from rmp_envs.rollout2d import rollout_point2d
 
@@ -42,7 +43,7 @@ def env_steps_per_s(env_id: str, steps: int, expert: bool) -> float:
 
 
 def rollout_states_per_s(env_id: str, n: int) -> float:
-    k = 1 if "1level" in env_id else 2
+    k = task_info(env_id).obs_dims["obstacles"][0]  # the task's number of obstacles
     rng = np.random.default_rng(0)
     scenes = [P.sample_scene(rng, k) for _ in range(n)]
     st = [P.sample_initial_state(rng, s) for s in scenes]
