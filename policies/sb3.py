@@ -394,5 +394,9 @@ class SB3ActAdapter:
         with torch.no_grad():
             return self.policy._predict(t, deterministic=True).float()
 
+    def __call__(self, obs: Mapping[str, Tensor]) -> Tensor:
+        """The same as :meth:`act` (the MuJoCo backend calls the policy as a module)."""
+        return self.act(obs)
+
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         return self.policy.predict(observation, deterministic=True)

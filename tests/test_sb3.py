@@ -373,3 +373,24 @@ def test_finetune_failures_are_reported_together(tmp_path):
     assert sum(line.startswith("[finetune] FAILED") for line in logs) == 2
     with pytest.raises(ValueError, match="'expert' is not trainable"):
         F.run_cell(cfg, "2d1level", "expert", 0)
+
+
+@pytest.mark.mujoco
+def test_sb3_native_ppo_policy_evaluates_on_the_mujoco_backend():
+    """A from-scratch PPO policy (SB3's own MultiInputPolicy) goes through the one rollout engine
+    on the MuJoCo backend, which calls the actor as a module (it raised TypeError before)."""
+    from stable_baselines3 import PPO
+
+    from benchmarks.generate import franka_tasks
+    from benchmarks.ppo_eval import evaluate_sb3
+    from policies.sb3 import SB3ActAdapter
+
+    env_id = "rmp_envs/FrankaObstacle-v0"
+    model = PPO("MultiInputPolicy", gym.make(env_id), n_steps=64, batch_size=32, seed=0)
+    episodes = franka_tasks(7, 2)
+    out = evaluate_sb3(model, env_id, episodes)
+    assert out["episodes"] == 2
+    obs = {k: np.stack([v, v]) for k, v in gym.make(env_id).reset(seed=3)[0].items()}
+    adapter = SB3ActAdapter(model.policy)
+    np.testing.assert_array_equal(adapter(obs).numpy(), adapter.act(obs).numpy())
+    assert adapter(obs).shape == (2, 7)
