@@ -168,20 +168,31 @@ def to_markdown(
         digits: significant digits (:func:`format_number`).
 
     Returns:
-        ``| env | method | snapshot | n | <metric> ... |`` with ``mean ± ci`` cells (just the mean for a
-        single seed, ``—`` where not applicable); the snapshot column only when some row has one.
+        ``| env | env_kwargs | method | snapshot | n | <metric> ... |`` with ``mean ± ci`` cells (just
+        the mean for a single seed, ``—`` where not applicable); the env_kwargs and snapshot columns
+        only when some row has one.
         Ends with a newline.
     """
     metrics = list(DEFAULT_MARKDOWN_METRICS if metrics is None else metrics)
     metrics = [m for m in metrics if any(f"{m}_mean" in a for a in aggregated)] or metrics
     has_snap = any(not is_missing(plain_value(a.get("snapshot"))) for a in aggregated)
-    header = ["env", "method", *(["snapshot"] if has_snap else []), "n", *metrics]
+
+    def variant(a: Mapping[str, Any]) -> str:
+        kw = plain_value(a.get("env_kwargs"))
+        return "" if is_missing(kw) else str(kw)
+
+    has_kw = any(variant(a) for a in aggregated)
+    header = ["env", *(["env_kwargs"] if has_kw else []), "method"]
+    header += [*(["snapshot"] if has_snap else []), "n", *metrics]
     lines = [
         "| " + " | ".join(header) + " |",
         "|" + "|".join(["---"] * (len(header) - len(metrics)) + ["---:"] * len(metrics)) + "|",
     ]
     for a in aggregated:
-        cells = [str(a.get("env", "")), str(a.get("method", ""))]
+        cells = [str(a.get("env", ""))]
+        if has_kw:  # a variant of the env (e.g. n_obstacles=3), part of the row's identity
+            cells.append(variant(a))
+        cells.append(str(a.get("method", "")))
         if has_snap:
             snap = plain_value(a.get("snapshot"))
             if is_missing(snap):

@@ -441,6 +441,13 @@ def test_to_markdown():
     assert md2.splitlines()[0].endswith(
         "| lyapunov_monotone | lyapunov_max_increase | time_ratio_mean | goal_distance_ratio_mean |"
     )
+    # a variant (env_kwargs) is part of the row's identity: its column appears with one
+    md3 = sm.to_markdown(
+        sm.aggregate([_row(env="FrankaObstacle", env_kwargs="n_obstacles=3", success_rate=0.95)]),
+        metrics=["success_rate"],
+    )
+    assert md3.splitlines()[0] == "| env | env_kwargs | method | n | success_rate |"
+    assert md3.splitlines()[2] == "| FrankaObstacle | n_obstacles=3 | rmpfusion | 1 | 0.95 |"
 
 
 def test_format_number():
