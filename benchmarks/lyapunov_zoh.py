@@ -31,20 +31,10 @@ __all__ = ["main", "max_rise_2d", "max_rise_franka"]
 
 def _tasks_2d(k: int, n_scenes: int, per_scene: int, seed: int):
     """``n_scenes`` fresh scenes with ``k`` obstacles, ``per_scene`` start states each (the envs'
-    own samplers, :func:`rmp_envs.point2d.sample_scene` / ``sample_initial_state``)."""
+    own samplers, :func:`rmp_envs.point2d.sample_tasks`)."""
     from rmp_envs import point2d as P
 
-    rng = np.random.default_rng(seed)
-    g, o, q, qd = [], [], [], []
-    for _ in range(n_scenes):
-        s = P.sample_scene(rng, k)
-        for _ in range(per_scene):
-            a, b = P.sample_initial_state(rng, s)
-            g.append(s["goal"])
-            o.append(s["obstacles"])
-            q.append(a)
-            qd.append(b)
-    return np.array(g), np.array(o), np.array(q), np.array(qd)
+    return P.sample_tasks(np.random.default_rng(seed), k, n_scenes, per_scene)
 
 
 def max_rise_2d(policy, tasks, dt: float, horizon_s: float = 40.0) -> np.ndarray:

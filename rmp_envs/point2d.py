@@ -63,6 +63,7 @@ __all__ = [
     "reached_goal",
     "sample_initial_state",
     "sample_scene",
+    "sample_tasks",
     "step_dynamics",
 ]
 
@@ -422,6 +423,28 @@ def sample_initial_state(
     else:
         qd0 = np.array(qd, dtype=np.float64)
     return q0, qd0
+
+
+def sample_tasks(
+    np_random: np.random.Generator, num_obstacles: int, n_scenes: int, per_scene: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``n_scenes`` scenes (:func:`sample_scene`) with ``per_scene`` start states each
+    (:func:`sample_initial_state`), drawn in that order from ``np_random``.
+
+    Returns:
+        ``goal (N, 2)``, ``obstacles (N, K, 3)``, ``q0 (N, 2)``, ``qd0 (N, 2)`` with
+        ``N = n_scenes * per_scene`` (the arguments of the batched 2-D rollout).
+    """
+    g, o, q, qd = [], [], [], []
+    for _ in range(n_scenes):
+        scene = sample_scene(np_random, num_obstacles)
+        for _ in range(per_scene):
+            a, b = sample_initial_state(np_random, scene)
+            g.append(scene["goal"])
+            o.append(scene["obstacles"])
+            q.append(a)
+            qd.append(b)
+    return np.array(g), np.array(o), np.array(q), np.array(qd)
 
 
 # --------------------------------------------------------------------------------------------------

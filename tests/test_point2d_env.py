@@ -606,3 +606,20 @@ def test_2d2level_option_goal_checked_against_constructor_obstacles():
         obs, info = env.reset(seed=seed, options={"goal": [0.0, 4.0]})
         assert np.min(p2.clearances(obs["goal"], obs["obstacles"])) >= p2.GOAL_CLEARANCE
         assert info["min_clearance"] >= p2.START_CLEARANCE
+
+
+def test_sample_tasks_is_seeded_and_draws_scenes_then_their_starts():
+    from rmp_envs.point2d import sample_tasks
+
+    g, o, q, qd = sample_tasks(np.random.default_rng(5), 2, 3, 4)
+    assert g.shape == (12, 2) and o.shape == (12, 2, 3) and q.shape == qd.shape == (12, 2)
+    again = sample_tasks(np.random.default_rng(5), 2, 3, 4)
+    for a, b in zip((g, o, q, qd), again, strict=True):
+        np.testing.assert_array_equal(a, b)
+    # four starts per scene, in order: the same goal and obstacles within a scene, new ones after
+    np.testing.assert_array_equal(g[0], g[3])
+    assert not np.array_equal(g[3], g[4])
+    rng = np.random.default_rng(5)
+    scene = sample_scene(rng, 2)
+    np.testing.assert_array_equal(scene["goal"], g[0])
+    np.testing.assert_array_equal(sample_initial_state(rng, scene)[0], q[0])

@@ -21,17 +21,7 @@ torch.set_num_threads(1)
 
 
 def _tasks(k: int, n_scenes: int, per_scene: int, seed: int):
-    rng = np.random.default_rng(seed)
-    g, o, q, qd = [], [], [], []
-    for _ in range(n_scenes):
-        s = P.sample_scene(rng, k)
-        for _ in range(per_scene):
-            a, b = P.sample_initial_state(rng, s)
-            g.append(s["goal"])
-            o.append(s["obstacles"])
-            q.append(a)
-            qd.append(b)
-    return np.array(g), np.array(o), np.array(q), np.array(qd)
+    return P.sample_tasks(np.random.default_rng(seed), k, n_scenes, per_scene)
 
 
 def _check(env_id: str, k: int, n_scenes: int, per_scene: int, seed: int):
