@@ -21,6 +21,7 @@ import numpy as np
 from benchmarks.io import atomic_write
 
 __all__ = [
+    "plot_finetune_curves",
     "plot_franka_ratios",
     "plot_learning_curves",
     "plot_lyapunov",
@@ -369,4 +370,68 @@ def plot_franka_ratios(
     ax.set_title(title or "FrankaObstacle: learner / expert")
     ax.legend(fontsize="small")
     ax.grid(axis="y", alpha=0.3)
+    return _save(fig, path)
+
+
+#: Panels of :func:`plot_finetune_curves`: curve.csv column, y label.
+FINETUNE_PANELS = (
+    ("objective_mean", "return - time cost"),
+    ("time_ratio_mean", "time to goal / expert's"),
+    ("success_rate", "success rate"),
+    ("lyapunov_monotone", "V-monotone share"),
+)
+
+
+def plot_finetune_curves(
+    path: str | os.PathLike,
+    curves: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]],
+    title: str = "",
+) -> Path:
+    """PPO fine-tuning over its updates: objective, time ratio, success, V-monotone share.
+
+    Args:
+        path: target PNG.
+        curves: label (method) -> one curve per seed, each the rows of a fine-tuning
+            ``curve.csv`` (``timesteps`` and the :data:`FINETUNE_PANELS` columns); the mean over
+            seeds is drawn as a line, each seed thinly. Missing (NaN) values are skipped (the
+            V-monotone share of a policy without ``V``).
+        title: figure title.
+
+    Returns:
+        The PNG path.
+    """
+    fig, axes = _new_figure(ncols=len(FINETUNE_PANELS), size=(4.0 * len(FINETUNE_PANELS), 3.6))
+    for k, (label, seeds) in enumerate(curves.items()):
+        color = f"C{k % 10}"
+        for j, (key, ylabel) in enumerate(FINETUNE_PANELS):
+            ax = axes[0, j]
+            ys = []
+            for rows in seeds:
+                t = np.array([_f(r.get("timesteps")) for r in rows], dtype=float)
+                y = np.array([_f(r.get(key)) for r in rows], dtype=float)
+                ok = np.isfinite(t) & np.isfinite(y)
+                if ok.any():
+                    ax.plot(t[ok], y[ok], "-", color=color, lw=0.5, alpha=0.35)
+                    ys.append((t, y))
+            if ys:
+                n = min(len(t) for t, _ in ys)
+                t0 = ys[0][0][:n]
+                y = np.stack([y[:n] for _, y in ys])
+                ok = np.isfinite(y).all(0)
+                if ok.any():
+                    ax.plot(
+                        t0[ok],
+                        y[:, ok].mean(0),
+                        "-",
+                        color=color,
+                        lw=1.6,
+                        label=f"{label} (n={len(ys)})",
+                    )
+            ax.set_xlabel("PPO env steps")
+            ax.set_ylabel(ylabel)
+            ax.grid(alpha=0.3)
+    if axes[0, 0].get_legend_handles_labels()[0]:
+        axes[0, 0].legend(fontsize="small")
+    if title:
+        fig.suptitle(title)
     return _save(fig, path)

@@ -63,6 +63,7 @@ returns the exit code), :func:`add_finetune_arguments` (to attach the options to
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -73,12 +74,13 @@ import numpy as np
 import torch
 import tyro
 
-from benchmarks.io import atomic_write_json, config_hash
+from benchmarks.io import atomic_savez, atomic_write_json, config_hash
 from benchmarks.leaderboard import validate_row, write_leaderboard
 from benchmarks.ppo_eval import (
     _critic_stats,
     _n_params,
     _save_curve,
+    episode_times,
     eval_episodes,
     evaluate_actor,
     evaluate_sb3,
@@ -105,26 +107,48 @@ def leaderboard_method(method: str) -> str:
     return method if method == "ppo" else f"{method}+ppo"
 
 
+_SETTINGS = (
+    "n_envs",
+    "n_steps",
+    "batch_size",
+    "n_epochs",
+    "learning_rate",
+    "gamma",
+    "gae_lambda",
+    "time_cost",
+    "log_std_init",
+    "eval_every",
+    "n_eval_episodes",
+)
+"""The PPO settings a :class:`FinetuneConfig` can override (fields of ``FinetuneProtocol``)."""
+
+
 @dataclass(frozen=True)
 class FinetuneConfig:
     """What ``rmp-bench finetune`` runs.
 
+    Every PPO setting left unset (``None``; ``timesteps`` 0) is the task protocol's
+    (:class:`benchmarks.tasks.FinetuneProtocol`, see the module docstring for the values and why).
+
     Attributes:
-        envs: Env ids or short names (default: the tasks whose protocol sets finetune_by_default).
+        envs: Env ids or short names (default: the tasks whose protocol sets by_default).
         methods: BC methods to fine-tune (registered, trainable: rmpfusion, mlp, ...) and/or ppo (from scratch).
         seeds: Seeds (BC train seed of the checkpoint, and PPO seed).
-        timesteps: PPO budget in env steps for every env (0: the task protocol's finetune_timesteps).
-        eval_every: Evaluate at the first rollout boundary after every this many timesteps.
-        n_eval_episodes: Test episodes per evaluation (evenly spread over the test split).
-        bc_dir: Where the BC cells are (BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt).
-        out: Output directory (OUT/finetune/<env>__<method>__s<seed>/).
-        data_dir: Dataset directory (test episodes; train statistics for the critic).
-        n_steps: PPO rollout length per update.
+        timesteps: PPO budget in env steps (0: the task protocol's).
+        n_envs: Envs collected in lockstep (SB3 DummyVecEnv).
+        n_steps: Steps per env per PPO update.
         batch_size: PPO minibatch size.
         n_epochs: PPO epochs per update.
         learning_rate: Adam learning rate (all parameters).
-        gamma: Discount factor.
+        gamma: Discount factor per control step.
+        gae_lambda: GAE parameter.
+        time_cost: Reward per second subtracted during training (rmp_envs.wrappers.TimeCost).
         log_std_init: Initial log standard deviation of the Gaussian (action units).
+        eval_every: Evaluate every this many PPO updates.
+        n_eval_episodes: Test episodes per evaluation during training (evenly spread over the test split).
+        bc_dir: Where the BC cells are (BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt).
+        out: Output directory (OUT/finetune/<env>__<method>__s<seed>/).
+        data_dir: Dataset directory (test episodes; train statistics for the critic).
         verbose: SB3 verbosity (0 silent).
         workers: Local worker processes for the cells (1: in this process).
     """
@@ -133,17 +157,20 @@ class FinetuneConfig:
     methods: Annotated[tuple[str, ...], tyro.conf.arg(name="method")] = ("rmpfusion", "mlp", "ppo")
     seeds: tuple[int, ...] = (0,)
     timesteps: int = 0
-    eval_every: int = 5_000
-    n_eval_episodes: int = 8
+    n_envs: int | None = None
+    n_steps: int | None = None
+    batch_size: int | None = None
+    n_epochs: int | None = None
+    learning_rate: float | None = None
+    gamma: float | None = None
+    gae_lambda: float | None = None
+    time_cost: float | None = None
+    log_std_init: float | None = None
+    eval_every: int | None = None
+    n_eval_episodes: int | None = None
     bc_dir: str = "results"
     out: str = "results"
     data_dir: str = "data"
-    n_steps: int = 1024
-    batch_size: int = 64
-    n_epochs: int = 10
-    learning_rate: float = 3e-4
-    gamma: float = 0.99
-    log_std_init: float = 0.0
     verbose: int = 0
     workers: int = 1
     ppo_kwargs: tyro.conf.Suppress[dict] = field(default_factory=dict)
@@ -153,58 +180,149 @@ class FinetuneConfig:
 
         if self.envs:
             return tuple(self.envs)
-        return tuple(e for e in protocol_ids() if get_protocol(e).finetune_by_default)
+        return tuple(e for e in protocol_ids() if get_protocol(e).finetune.by_default)
 
     def budget(self, env: str) -> int:
+        return self.settings(env).timesteps
+
+    def settings(self, env: str):
+        """The task's :class:`~benchmarks.tasks.FinetuneProtocol` with this config's overrides.
+
+        Raises:
+            ValueError: a setting is out of range (says which and what it must be).
+        """
+        import dataclasses
+
         from benchmarks.tasks import get_protocol
 
-        return int(self.timesteps) if self.timesteps else get_protocol(env).finetune_timesteps
+        ft = get_protocol(env).finetune
+        changes = {k: getattr(self, k) for k in _SETTINGS if getattr(self, k) is not None}
+        if self.timesteps:
+            changes["timesteps"] = int(self.timesteps)
+        ft = dataclasses.replace(ft, **changes)
+        positive = ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate")
+        for k in (*positive, "eval_every", "n_eval_episodes"):
+            if not getattr(ft, k) > 0:
+                raise ValueError(f"finetune {k} must be > 0, got {getattr(ft, k)!r}")
+        if not (0 < ft.gamma <= 1 and 0 < ft.gae_lambda <= 1):
+            raise ValueError(
+                f"finetune gamma and gae_lambda must be in (0, 1], got {ft.gamma!r}, {ft.gae_lambda!r}"
+            )
+        if not ft.time_cost >= 0:
+            raise ValueError(f"finetune time_cost must be >= 0, got {ft.time_cost!r}")
+        return ft
 
 
 # --------------------------------------------------------------------------------------------------
 # cells
 
 
-def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -> dict:
-    """Fine-tune (or train from scratch) one cell; returns its leaderboard row (skips finished cells)."""
-    import gymnasium as gym
+def _make_model(cfg: FinetuneConfig, ft, env_id: str, method: str, seed: int, bc_ckpt, train_env):
     from stable_baselines3 import PPO
 
+    from policies.sb3 import base_policy_kwargs
+
+    hyper = dict(
+        n_steps=ft.n_steps,
+        batch_size=ft.batch_size,
+        n_epochs=ft.n_epochs,
+        learning_rate=ft.learning_rate,
+        gamma=ft.gamma,
+        gae_lambda=ft.gae_lambda,
+        **cfg.ppo_kwargs,
+    )
+    if method == SCRATCH:
+        return PPO(
+            "MultiInputPolicy",
+            train_env,
+            seed=seed,
+            verbose=cfg.verbose,
+            policy_kwargs={"log_std_init": ft.log_std_init},
+            **hyper,
+        )
+    from policies.sb3 import RMPActorCriticPolicy
+
+    pk = base_policy_kwargs(
+        bc_ckpt,
+        log_std_init=ft.log_std_init,
+        critic_obs_stats=_critic_stats(env_id, cfg.data_dir),
+    )
+    return PPO(
+        RMPActorCriticPolicy, train_env, seed=seed, verbose=cfg.verbose, policy_kwargs=pk, **hyper
+    )
+
+
+def _actor(model):
+    """The deterministic actor of a PPO model for the rollout engine (the wrapped module or SB3's)."""
+    from policies.sb3 import RMPActorCriticPolicy, SB3ActAdapter
+
+    if isinstance(model.policy, RMPActorCriticPolicy):
+        return model.policy.base
+    return SB3ActAdapter(model.policy)
+
+
+_BEFORE_KEYS = (
+    "success_rate",
+    "collision_rate",
+    "batch_loss",
+    "online_loss",
+    "lyapunov_monotone",
+    "time_ratio_mean",
+)
+"""Test-protocol figures of the initial (BC) policy kept in a row as ``<key>_before``."""
+
+
+def _test_evaluation(actor, expert, test, protocol, expert_rollout):
+    """The BC cells' evaluation (:func:`benchmarks.evaluate.evaluate`) on the whole test split.
+
+    Envs without path metrics (2-D) also get ``time_ratio_mean``: the time to success over the
+    expert's on the same task (:func:`benchmarks.ppo_eval.episode_times`; a failure counts the
+    horizon). Returns ``(row, arrays, expert rollout)``.
+    """
+    from benchmarks.evaluate import evaluate
+    from rmp_envs.rollout import rollout
+
+    row, arrays, er = evaluate(actor, expert, test, protocol.eval, expert_rollout=expert_rollout)
+    if er is None:
+        env_id = test.manifest["env_id"]
+        er = rollout(expert, env_id, test.episodes(), action_bounds="clip")
+    if "time_ratio_mean" not in row:
+        horizon = arrays["q"].shape[1] - 1
+        t = np.where(arrays["success"], arrays["length"], horizon) * float(arrays["dt"])
+        row["time_ratio_mean"] = float(np.mean(t / episode_times(er)))
+    return row, arrays, er
+
+
+def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -> dict:
+    """Fine-tune (or train from scratch) one cell; returns its leaderboard row (skips finished cells)."""
+    from stable_baselines3.common.env_util import make_vec_env
+
     import rmp_envs  # noqa: F401
-    from benchmarks.datasets import verify_dataset
-    from benchmarks.methods import get_method
+    from benchmarks.datasets import load_dataset, verify_dataset
+    from benchmarks.methods import build_policy, get_method, save_checkpoint
     from benchmarks.provenance import provenance
     from benchmarks.tasks import get_protocol
-    from policies.sb3 import base_policy_kwargs
+    from rmp_envs.rollout import rollout
+    from rmp_envs.wrappers import TimeCost
 
     torch.set_num_threads(1)
     if method != SCRATCH and not get_method(method).trainable:
         raise ValueError(
             f"finetune method {method!r} is not trainable; give a BC method or {SCRATCH!r}"
         )
-    env_id = get_protocol(env).env_id
-    short = get_protocol(env).short
+    protocol = get_protocol(env)
+    env_id, short = protocol.env_id, protocol.short
     lb_method = leaderboard_method(method)
     d = Path(cfg.out) / "finetune" / f"{short}__{lb_method}__s{seed}"
-    budget = cfg.budget(env_id)
-    hyper = dict(
-        n_steps=cfg.n_steps,
-        batch_size=cfg.batch_size,
-        n_epochs=cfg.n_epochs,
-        learning_rate=cfg.learning_rate,
-        gamma=cfg.gamma,
-        **cfg.ppo_kwargs,
-    )
-    bc_ckpt = None if method == "ppo" else find_bc_checkpoint(cfg.bc_dir, short, method, seed)
+    ft = cfg.settings(env_id)
+    bc_ckpt = None if method == SCRATCH else find_bc_checkpoint(cfg.bc_dir, short, method, seed)
     cell_cfg = {
         "env_id": env_id,
         "method": lb_method,
         "seed": seed,
-        "timesteps": budget,
-        "eval_every": cfg.eval_every,
-        "n_eval_episodes": cfg.n_eval_episodes,
-        "log_std_init": cfg.log_std_init,
-        "ppo": hyper,
+        "finetune": dataclasses.asdict(ft),
+        "ppo_kwargs": dict(cfg.ppo_kwargs),
+        "reward": f"env reward - {ft.time_cost} per second (rmp_envs.wrappers.TimeCost)",
         "bc_checkpoint": None if bc_ckpt is None else str(bc_ckpt),
     }
     if (d / "row.json").exists():
@@ -217,51 +335,41 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
         return json.loads((d / "row.json").read_text())
     d.mkdir(parents=True, exist_ok=True)
     atomic_write_json(d / "config.json", cell_cfg)
-    episodes = eval_episodes(env_id, cfg.data_dir, cfg.n_eval_episodes)
+    test = load_dataset(env_id, "test", cfg.data_dir)
     test_sha = verify_dataset(env_id, "test", cfg.data_dir)
-    train_env = gym.make(env_id)
-    if method == "ppo":
-        model = PPO(
-            "MultiInputPolicy",
-            train_env,
-            seed=seed,
-            verbose=cfg.verbose,
-            policy_kwargs={"log_std_init": cfg.log_std_init},
-            **hyper,
-        )
-    else:
-        from policies.sb3 import RMPActorCriticPolicy
-
-        pk = base_policy_kwargs(
-            bc_ckpt,
-            log_std_init=cfg.log_std_init,
-            critic_obs_stats=_critic_stats(env_id, cfg.data_dir),
-        )
-        model = PPO(
-            RMPActorCriticPolicy,
-            train_env,
-            seed=seed,
-            verbose=cfg.verbose,
-            policy_kwargs=pk,
-            **hyper,
-        )
-    cb = make_callback(lambda m: evaluate_sb3(m, env_id, episodes), cfg.eval_every)
+    episodes = eval_episodes(env_id, cfg.data_dir, ft.n_eval_episodes)
+    expert = build_policy("expert", env_id).double()
+    expert_times = episode_times(rollout(expert, env_id, episodes, action_bounds="clip"))
+    train_env = make_vec_env(
+        env_id,
+        n_envs=ft.n_envs,
+        seed=seed,
+        wrapper_class=TimeCost,
+        wrapper_kwargs={"cost_per_second": ft.time_cost},
+    )
+    model = _make_model(cfg, ft, env_id, method, seed, bc_ckpt, train_env)
+    # the BC (or initial) policy on the whole test protocol, for the before/after comparison
+    before_row, _, expert_roll = _test_evaluation(_actor(model), expert, test, protocol, None)
+    cb = make_callback(
+        lambda m: evaluate_sb3(m, env_id, episodes, expert_times, ft.time_cost),
+        ft.eval_every * ft.n_steps * ft.n_envs,
+    )
     t0 = time.perf_counter()
-    model.learn(total_timesteps=budget, callback=cb, progress_bar=False)
+    model.learn(total_timesteps=ft.timesteps, callback=cb, progress_bar=False)
     wall = time.perf_counter() - t0
     train_seconds = wall - cb.eval_seconds
     if cb.curve[-1]["timesteps"] != model.num_timesteps:
         cb.evaluate()
     model.save(d / "model.zip")
+    if method != SCRATCH:  # the fine-tuned module as a safe checkpoint (load_checkpoint, video)
+        save_checkpoint(d / "policy.pt", model.policy.base, method, seed)
     _save_curve(d / "curve.csv", cb.curve)
     train_env.close()
-    before, after = cb.curve[0], cb.curve[-1]
+    model.policy.set_training_mode(False)
+    after_row, arrays, _ = _test_evaluation(_actor(model), expert, test, protocol, expert_roll)
+    atomic_savez(d / "rollouts.npz", **arrays)
+    first, last = cb.curve[0], cb.curve[-1]
     n_actor, n_total = _n_params(model)
-    n = after["episodes"]
-    from benchmarks.stats import wilson_interval
-
-    sl, sh = wilson_interval(after["n_success"], n)
-    cl, ch = wilson_interval(after["n_collision"], n)
     monos = [r["lyapunov_monotone"] for r in cb.curve]
     has_V = not any(np.isnan(m) for m in monos)
     row: dict[str, Any] = {
@@ -270,35 +378,28 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
         "method": lb_method,
         "seed": seed,
         "snapshot": int(model.num_timesteps),
+        **after_row,
         "timesteps": int(model.num_timesteps),
         "n_params": n_actor,
         "n_params_total": n_total,
-        "success_rate": after["success_rate"],
-        "success_ci_low": sl,
-        "success_ci_high": sh,
-        "collision_rate": after["collision_rate"],
-        "collision_ci_low": cl,
-        "collision_ci_high": ch,
-        "lyapunov_monotone": float(min(monos)) if has_V else None,
-        "lyapunov_monotone_final": after["lyapunov_monotone"] if has_V else None,
-        "lyapunov_monotone_before": before["lyapunov_monotone"] if has_V else None,
-        "lyapunov_max_increase": float(max(r["lyapunov_max_increase"] for r in cb.curve))
+        "lyapunov_monotone_training_min": float(min(monos)) if has_V else None,
+        "lyapunov_max_increase_training": float(max(r["lyapunov_max_increase"] for r in cb.curve))
         if has_V
         else None,
-        "action_clip_rate": after["action_clip_rate"],
-        "return_before": before["return_mean"],
-        "return_after": after["return_mean"],
-        "success_before": before["success_rate"],
-        "collision_before": before["collision_rate"],
+        "return_before": first["return_mean"],
+        "return_after": last["return_mean"],
+        "objective_before": first["objective_mean"],
+        "objective_after": last["objective_mean"],
+        **{f"{k}_before": before_row.get(k) for k in _BEFORE_KEYS},
+        "time_cost": ft.time_cost,
         "n_evaluations": len(cb.curve),
         "train_seconds": train_seconds,
-        "eval_seconds": cb.eval_seconds,
+        "eval_seconds_training": cb.eval_seconds,
         "steps_per_second": model.num_timesteps / max(train_seconds, 1e-9),
-        "episodes": n,
-        "eval_seeds": f"test split, {n} episodes evenly spread",
-        "checkpoint_rule": f"last PPO update ({int(model.num_timesteps)} timesteps); "
-        "lyapunov_monotone = min over all evaluations",
-        "train_iterations": int(model.num_timesteps // (cfg.n_steps * model.n_envs)),
+        "eval_seeds": f"test split (seed {protocol.data.seeds['test']}); during training "
+        f"{first['episodes']} test episodes evenly spread",
+        "checkpoint_rule": f"last PPO update ({int(model.num_timesteps)} timesteps)",
+        "train_iterations": int(model.num_timesteps // (ft.n_steps * ft.n_envs)),
         "bc_checkpoint": "" if bc_ckpt is None else str(bc_ckpt),
         "dataset": f"{cfg.data_dir}/{short}",
         "dataset_sha256": f"test:{test_sha}",
@@ -308,10 +409,11 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     validate_row(row, source=d)
     atomic_write_json(d / "row.json", row)  # last: marks the cell finished
     log(
-        f"[finetune] {d.name}: return {row['return_before']:.3f} -> {row['return_after']:.3f}, "
-        f"success {row['success_before']:.2f} -> {row['success_rate']:.2f}, collision "
-        f"{row['collision_before']:.2f} -> {row['collision_rate']:.2f}, V monotone (min) "
-        f"{row['lyapunov_monotone']}, {row['steps_per_second']:.0f} steps/s"
+        f"[finetune] {d.name}: success {row['success_rate_before']:.2f} -> {row['success_rate']:.2f}, "
+        f"collision {row['collision_rate_before']:.2f} -> {row['collision_rate']:.2f}, "
+        f"objective {row['objective_before']:.3f} -> {row['objective_after']:.3f}, V monotone "
+        f"{row.get('lyapunov_monotone')} (training min {row['lyapunov_monotone_training_min']}), "
+        f"{row['steps_per_second']:.0f} steps/s"
     )
     return row
 

@@ -71,6 +71,8 @@ def _f(v: Any) -> float:
 
 
 CURVE_COLUMNS = ("iteration", "train_loss", "test_loss")
+FINETUNE_CURVE_COLUMNS = ("timesteps", "return_mean", "objective_mean", "time_ratio_mean")
+"""The first columns of a fine-tuning cell's ``curve.csv`` (:mod:`benchmarks.finetune`)."""
 
 
 def read_curve_csv(path: str | os.PathLike) -> list[dict[str, float]]:
@@ -302,4 +304,25 @@ def plot_all(out_dir: str | os.PathLike) -> list[Path]:
                     plots / f"{_safe(env)}_ratios.png", rows, title=f"{env}: learner / expert"
                 )
             )
+    written += _finetune_plots(out_dir, plots)
     return written
+
+
+def _finetune_plots(out_dir: Path, plots: Path) -> list[Path]:
+    """``<env>_finetune.png`` from the fine-tuning cells' ``curve.csv`` (one line per method)."""
+    from benchmarks.figures import plot_finetune_curves
+
+    by_env: dict[str, dict[str, list[list[dict[str, float]]]]] = {}
+    for f in sorted(out_dir.glob("finetune/*__*__s*/curve.csv")):
+        env, method, _ = f.parent.name.split("__")
+        rows = read_csv_numbers(f, "a fine-tuning curve", columns=FINETUNE_CURVE_COLUMNS)
+        if rows:
+            by_env.setdefault(env, {}).setdefault(method, []).append(rows)
+    return [
+        plot_finetune_curves(
+            plots / f"{_safe(env)}_finetune.png",
+            curves,
+            title=f"{env}: PPO fine-tuning (test episodes)",
+        )
+        for env, curves in sorted(by_env.items())
+    ]

@@ -16,6 +16,7 @@ from benchmarks.evaluate import lyapunov_rtol, lyapunov_stats, rate_metrics
 from benchmarks.io import atomic_write_text
 
 __all__ = [
+    "episode_times",
     "eval_episodes",
     "evaluate_actor",
     "evaluate_sb3",
@@ -38,13 +39,27 @@ def eval_episodes(env_id: str, data_dir: str | Path, n: int) -> dict[str, np.nda
     return {k: v[idx] for k, v in ep.items()}
 
 
-def _summary(r, record_V: bool, rtol: float) -> dict[str, float]:
+def episode_times(r) -> np.ndarray:
+    """Per trajectory of a :class:`rmp_envs.rollout.Rollout`: the time to success (s), or the
+    rollout's horizon ``T * dt`` where it did not succeed (collision, timeout)."""
+    horizon = r.q.shape[1] - 1
+    return np.where(r.success, r.length, horizon) * float(r.dt)
+
+
+def _summary(
+    r, record_V: bool, rtol: float, expert_times=None, time_cost: float = 0.0
+) -> dict[str, float]:
     rates = rate_metrics(r.success, r.collision)
     mono = rises = None
     if record_V and r.V is not None:
         mono, rises = lyapunov_stats(r.V, r.length, rtol)
     return {
         "return_mean": float(np.mean(r.returns)),
+        "objective_mean": float(np.mean(r.returns - time_cost * r.length * r.dt)),
+        "time_mean": float(np.mean(episode_times(r))),
+        "time_ratio_mean": float(np.mean(episode_times(r) / expert_times))
+        if expert_times is not None
+        else float("nan"),
         "success_rate": rates["success_rate"],
         "collision_rate": rates["collision_rate"],
         "action_clip_rate": float(r.clipped.sum() / max(r.length.sum(), 1)),
@@ -57,20 +72,46 @@ def _summary(r, record_V: bool, rtol: float) -> dict[str, float]:
 
 
 def evaluate_actor(
-    actor, env_id: str, episodes: dict[str, np.ndarray], record_V: bool, backend=None
+    actor,
+    env_id: str,
+    episodes: dict[str, np.ndarray],
+    record_V: bool,
+    backend=None,
+    expert_times: np.ndarray | None = None,
+    time_cost: float = 0.0,
 ) -> dict[str, float]:
-    """Deterministic evaluation of an actor on test episodes (the one rollout engine)."""
+    """Deterministic evaluation of an actor on test episodes (the one rollout engine).
+
+    Args:
+        actor: The policy (``act`` on batched observation tensors).
+        env_id: Its env.
+        episodes: Test episodes (:func:`eval_episodes`).
+        record_V: Record the Lyapunov value (RMP policies).
+        backend: Rollout backend (``None``: the env's registered one).
+        expert_times: ``(N,)`` the expert's :func:`episode_times` on the same episodes
+            (``time_ratio_mean``; NaN without).
+        time_cost: Cost per second of the fine-tuning reward (``objective_mean`` = the mean env
+            return minus ``time_cost`` times the episode time).
+    """
     from rmp_envs.rollout import rollout
 
     r = rollout(actor, env_id, episodes, action_bounds="clip", record_V=record_V, backend=backend)
-    return _summary(r, record_V, lyapunov_rtol(env_id))
+    return _summary(r, record_V, lyapunov_rtol(env_id), expert_times, time_cost)
 
 
-def evaluate_sb3(model, env_id: str, episodes: dict[str, np.ndarray]) -> dict[str, float]:
+def evaluate_sb3(
+    model,
+    env_id: str,
+    episodes: dict[str, np.ndarray],
+    expert_times: np.ndarray | None = None,
+    time_cost: float = 0.0,
+) -> dict[str, float]:
     """Evaluate the deterministic policy of a PPO ``model`` on the given test episodes.
 
     RMP-wrapped policies are rolled out through their wrapped module (``V`` recorded for RMP
-    policies); SB3's own policies through :class:`policies.sb3.SB3ActAdapter`.
+    policies); SB3's own policies through :class:`policies.sb3.SB3ActAdapter`. The PPO training
+    statistics of the last update (SB3's logger: approx_kl, clip_fraction, explained_variance,
+    value_loss, std) are added where present.
     """
     from policies.sb3 import RMPActorCriticPolicy, SB3ActAdapter
 
@@ -83,9 +124,17 @@ def evaluate_sb3(model, env_id: str, episodes: dict[str, np.ndarray]) -> dict[st
     else:
         actor, record_V = SB3ActAdapter(policy), False
     try:
-        return evaluate_actor(actor, env_id, episodes, record_V)
+        out = evaluate_actor(actor, env_id, episodes, record_V, None, expert_times, time_cost)
     finally:
         policy.set_training_mode(True)
+    logged = getattr(getattr(model, "_logger", None), "name_to_value", {}) or {}
+    for k in TRAIN_STATS:
+        out[k] = float(logged.get(f"train/{k}", float("nan")))
+    return out
+
+
+TRAIN_STATS = ("approx_kl", "clip_fraction", "explained_variance", "value_loss", "std")
+"""SB3's PPO statistics of the last update recorded in the fine-tuning curve."""
 
 
 def make_callback(model_eval, eval_every: int):
@@ -165,12 +214,15 @@ def _save_curve(path: Path, curve: list[dict]) -> None:
     cols = [
         "timesteps",
         "return_mean",
+        "objective_mean",
+        "time_ratio_mean",
         "success_rate",
         "collision_rate",
         "lyapunov_monotone",
         "lyapunov_max_increase",
         "action_clip_rate",
         "log_std_mean",
+        *TRAIN_STATS,
     ]
     lines = [",".join(cols)] + [
         ",".join(repr(r[c]) if isinstance(r[c], float) else str(r[c]) for c in cols) for r in curve

@@ -24,6 +24,7 @@ __all__ = [
     "SPLITS",
     "DataProtocol",
     "EvalProtocol",
+    "FinetuneProtocol",
     "GeneralizeProtocol",
     "TaskProtocol",
     "TrainProtocol",
@@ -124,6 +125,47 @@ class EvalProtocol:
 
 
 @dataclass(frozen=True)
+class FinetuneProtocol:
+    """PPO fine-tuning (``rmp-bench finetune``, stable-baselines3) of one task.
+
+    The same settings serve the three kinds of cell (``<method>+ppo`` from a BC checkpoint and
+    ``ppo`` from scratch), so the rows differ only in the initial policy.
+
+    Attributes:
+        timesteps: Budget in env steps of PPO data collection (all envs together).
+        n_envs: Envs collected in lockstep (SB3 ``DummyVecEnv``, seeds ``seed .. seed + n_envs - 1``).
+        n_steps: Steps per env per PPO update (an update sees ``n_envs * n_steps`` transitions).
+        batch_size: Minibatch size of the PPO epochs.
+        n_epochs: Epochs over each update's data.
+        learning_rate: Adam learning rate (actor, log-std and critic).
+        gamma: Discount per control step.
+        gae_lambda: GAE parameter.
+        time_cost: Reward per second of episode time subtracted during fine-tuning
+            (:class:`rmp_envs.wrappers.TimeCost`): the env reward alone is a telescoping progress
+            term whose sum is the same for every policy that reaches the goal, so without it a
+            policy that already succeeds has nothing left to gain.
+        log_std_init: Initial log standard deviation of the Gaussian (action units).
+        eval_every: Evaluate every this many updates (1: every PPO update).
+        n_eval_episodes: Test episodes per evaluation during training (evenly spread).
+        by_default: Whether ``rmp-bench finetune`` without ``--env`` runs this task.
+    """
+
+    timesteps: int
+    n_envs: int = 8
+    n_steps: int = 128
+    batch_size: int = 256
+    n_epochs: int = 5
+    learning_rate: float = 3e-3
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    time_cost: float = 1.0
+    log_std_init: float = 0.0
+    eval_every: int = 1
+    n_eval_episodes: int = 8
+    by_default: bool = False
+
+
+@dataclass(frozen=True)
 class GeneralizeProtocol:
     """Evaluation of the trained policies on variants of the env without retraining.
 
@@ -151,8 +193,7 @@ class TaskProtocol:
         data: Datasets.
         train: Suite -> training protocol.
         eval: Evaluation protocol.
-        finetune_timesteps: PPO budget (env steps) of ``rmp-bench finetune``.
-        finetune_by_default: Whether ``rmp-bench finetune`` without ``--env`` runs this task.
+        finetune: PPO fine-tuning settings of ``rmp-bench finetune``.
         generalize: Variants evaluated without retraining (``None``: none).
         plot_view: ``"plane"`` (2-D positions) or ``"top"`` (end-effector x-y, ``ee`` arrays).
 
@@ -166,8 +207,7 @@ class TaskProtocol:
     data: DataProtocol
     train: Mapping[str, TrainProtocol]
     eval: EvalProtocol = field(default_factory=EvalProtocol)
-    finetune_timesteps: int = 60_000
-    finetune_by_default: bool = False
+    finetune: FinetuneProtocol = field(default_factory=lambda: FinetuneProtocol(200_000))
     generalize: GeneralizeProtocol | None = None
     plot_view: str = "plane"
 
@@ -176,6 +216,16 @@ class TaskProtocol:
         from policies.registry import short_name
 
         return short_name(self.env_id)
+
+    @property
+    def finetune_timesteps(self) -> int:
+        """The PPO budget (``finetune.timesteps``)."""
+        return self.finetune.timesteps
+
+    @property
+    def finetune_by_default(self) -> bool:
+        """Whether ``rmp-bench finetune`` without ``--env`` runs this task."""
+        return self.finetune.by_default
 
     def train_for(self, suite: str) -> TrainProtocol:
         return self.train[suite]
@@ -241,6 +291,15 @@ def _point2d_train(suite: str) -> TrainProtocol:
     )
 
 
+# PPO settings (benchmarks/finetune.py documents how they were chosen, with the learning curves):
+# 2-D episodes take ~11 s = 1,100 steps at 100 Hz, so gamma 0.995 (a 2 s horizon) and a time cost
+# of 0.2 per second; the Franka's take ~2 s = 100 steps at 50 Hz: gamma 0.99, 1 per second.
+_POINT2D_FINETUNE = FinetuneProtocol(
+    1_000_000, n_steps=256, batch_size=512, gamma=0.995, time_cost=0.2
+)
+_FRANKA_FINETUNE = FinetuneProtocol(200_000, time_cost=1.0, by_default=True)
+
+
 def _point2d_protocol(env_id: str, lyapunov_rtol: float, **kw: Any) -> TaskProtocol:
     return TaskProtocol(
         env_id,
@@ -254,8 +313,7 @@ def _point2d_protocol(env_id: str, lyapunov_rtol: float, **kw: Any) -> TaskProto
         ),
         {s: _point2d_train(s) for s in SIZES},
         EvalProtocol(horizon={"paper": 0, "quick": 1500}, lyapunov_rtol=lyapunov_rtol),
-        finetune_timesteps=60_000,
-        **kw,
+        **{"finetune": _POINT2D_FINETUNE, **kw},
     )
 
 
@@ -263,7 +321,13 @@ def _point2d_protocol(env_id: str, lyapunov_rtol: float, **kw: Any) -> TaskProto
 # 10 ms, the 2d2level expert by 3.2 % (stiff barriers), the Franka expert by 3.5 % at 20 ms
 # (80 tasks); see benchmarks.evaluate and benchmarks/lyapunov_zoh.py.
 register_protocol(_point2d_protocol("rmp_envs/2d1level-v0", 0.01))
-register_protocol(_point2d_protocol("rmp_envs/2d2level-v0", 0.05, finetune_by_default=True))
+register_protocol(
+    _point2d_protocol(
+        "rmp_envs/2d2level-v0",
+        0.05,
+        finetune=dataclasses.replace(_POINT2D_FINETUNE, by_default=True),
+    )
+)
 register_protocol(
     TaskProtocol(
         "rmp_envs/FrankaObstacle-v0",
@@ -282,8 +346,7 @@ register_protocol(
             "quick": TrainProtocol("adam", 30, (0, 30), snapshot_rows=True, eval_every=10),
         },
         EvalProtocol(horizon={"paper": 0, "quick": 150}, path_metrics=True, lyapunov_rtol=0.05),
-        finetune_timesteps=10_000,
-        finetune_by_default=True,
+        finetune=_FRANKA_FINETUNE,
         generalize=GeneralizeProtocol(
             ({"n_obstacles": 2}, {"n_obstacles": 3}), "benchmarks.generate:franka_tasks"
         ),

@@ -189,6 +189,12 @@ N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 #:   metric: a joint drifting into its limit is braked over a longer way (before: eps 0.02, no
 #:   damping, and a bounce off the limit reached 1.05x joint 5's acceleration bound).
 #: * ``floor`` (CollisionAvoidance on each of the 24 sphere heights / ``scale`` 0.1 m): as ``obstacle``.
+#: * ``d_min`` 0.01 on the three barriers (normalised distance: ~1 mm from a cylinder or the floor,
+#:   0.01 rad from a joint limit): below it the barrier is held at its value there
+#:   (:class:`~policies.rmp.CollisionAvoidance`), so the float32 policy stays finite at and beyond
+#:   contact. Without it, a state 40 um from the cylinder (reached by PPO's exploration) gave
+#:   ``w = 4e13`` and NaN actions in float32, and a joint past its (soft) limit was pushed further
+#:   out. The expert never comes that close (its recorded actions are unchanged to 1e-8).
 #: * ``damper`` (JointSpeedLimit, ``s_j = qd_j / VELOCITY_LIMITS[j]``): inertia at rest
 #:   ``metric * min(A) / A_j`` (0.25 on joint 2, the lowest acceleration limit A_j = 7.5 rad/s^2,
 #:   down to 0.094 on joints 6-7), growing by ``metric_gain`` 1 * s^2 (M by 2 s^2); damping
@@ -209,9 +215,9 @@ N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 #: rest there after 30 s, the other 5 arrived late).
 EXPERT_LEAVES: dict[str, dict[str, float]] = {
     "attractor": {"gain": 8.0, "alpha": 5.0, "eta": 3.5, "w_u": 2.0, "w_l": 1.0, "sigma": 0.1},
-    "obstacle": {"epsilon": 0.05, "alpha": 1e-4, "eta": 0.5},
-    "joint_limit": {"epsilon": 0.1, "alpha": 1e-5, "eta": 1.0},
-    "floor": {"scale": 0.1, "epsilon": 0.05, "alpha": 1e-4, "eta": 0.5},
+    "obstacle": {"epsilon": 0.05, "alpha": 1e-4, "eta": 0.5, "d_min": 0.01},
+    "joint_limit": {"epsilon": 0.1, "alpha": 1e-5, "eta": 1.0, "d_min": 0.01},
+    "floor": {"scale": 0.1, "epsilon": 0.05, "alpha": 1e-4, "eta": 0.5, "d_min": 0.01},
     "damper": {"damping": 0.5, "damping_gain": 2.0, "metric": 0.25, "metric_gain": 1.0},
     "identity": {"scale": 0.25},
 }

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from policies import panda
+from policies import make_policy, panda
 from policies.franka import (
     CYLINDER_FILLET,
     CylinderDistanceMap,
@@ -540,3 +540,30 @@ def test_dataset_generator_records_every_drawn_task():
     with torch.no_grad():
         pred = expert(obs).numpy()
     np.testing.assert_allclose(pred, arrays["action"][:40], rtol=1e-4, atol=1e-4)
+
+
+def test_float32_trees_stay_finite_next_to_contact_and_past_a_joint_limit():
+    """A state PPO's exploration reached: 40 um from the cylinder, joint 7 0.06 rad past its
+    upper limit. Without the barriers' saturation (d_min) both float32 trees returned NaN."""
+    import copy
+
+    import policies.franka as F
+
+    obs = {
+        "q": [[2.6456351, -1.1015679, -2.6650355, -1.2746098, -2.1321349, -0.5900319, 2.9579024]],
+        "qd": [[2.5421391, -1.988157, -1.1955806, 4.3751535, -4.2731771, -5.6630836, 0.7047845]],
+        "goal": [[0.70516193, -0.23705868, 0.30388021]],
+        "obstacles": [[[0.5, 0.0, 0.06, 0.45]]],
+    }
+    obs = {k: torch.tensor(v, dtype=torch.float32) for k, v in obs.items()}
+    for name in ("expert", "rmpfusion"):
+        a = make_policy(name, ENV_ID, seed=0).act(obs)
+        assert torch.isfinite(a).all(), name
+    saved = copy.deepcopy(F.EXPERT_LEAVES)
+    try:
+        for k in ("obstacle", "joint_limit", "floor"):
+            F.EXPERT_LEAVES[k]["d_min"] = 0.0
+        assert not torch.isfinite(make_policy("expert", ENV_ID).act(obs)).all()
+    finally:
+        F.EXPERT_LEAVES.clear()
+        F.EXPERT_LEAVES.update(saved)

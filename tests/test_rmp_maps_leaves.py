@@ -268,3 +268,30 @@ def test_goal_attractor_points_to_goal_and_saturates():
     torch.testing.assert_close(
         g[1, 0], torch.tensor(10.0, dtype=DT), rtol=1e-9, atol=0
     )  # saturated
+
+
+@pytest.mark.parametrize("cls", ["CollisionAvoidance", "JointLimit"])
+def test_saturated_barrier_is_exact_above_d_min_and_finite_beyond_contact(cls):
+    import policies.rmp as R
+
+    exact = getattr(R, cls)(epsilon=0.1, alpha=1e-4, eta=0.5)
+    sat = getattr(R, cls)(epsilon=0.1, alpha=1e-4, eta=0.5, d_min=0.01)
+    x = torch.tensor([[0.5], [0.02], [0.01]], dtype=torch.float64)
+    xd = torch.tensor([[-0.3], [0.2], [-1.0]], dtype=torch.float64)
+    a, b = exact.evaluate(x, xd, {}), sat.evaluate(x, xd, {})
+    for f in ("f", "M", "G", "B", "V", "Phi"):
+        torch.testing.assert_close(getattr(a, f), getattr(b, f), rtol=0, atol=0)
+    # at and beyond contact (x <= 0) and just before it, float32: finite, the value at d_min,
+    # and a force that pushes back towards x > 0 (the exact barrier: inf/NaN or a push outwards)
+    xc = torch.tensor([[1e-4], [0.0], [-0.05]], dtype=torch.float32)
+    vc = torch.full((3, 1), -0.5, dtype=torch.float32)
+    out = sat.evaluate(xc, vc, {})
+    ref = sat.evaluate(torch.full((3, 1), 0.01), vc, {})
+    for f in ("f", "M", "V"):
+        assert torch.isfinite(getattr(out, f)).all()
+        torch.testing.assert_close(getattr(out, f), getattr(ref, f), rtol=0, atol=0)
+    assert (out.f > 0).all()
+    bad = exact.evaluate(xc, vc, {})
+    assert not (torch.isfinite(bad.f).all() and (bad.f > 0).all())
+    with pytest.raises(ValueError, match="d_min"):
+        getattr(R, cls)(d_min=-1.0)

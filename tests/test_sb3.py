@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import gymnasium as gym
@@ -153,66 +154,107 @@ def test_ppo_learns_records_V_and_round_trips(ckpts, tmp_path):
     torch.testing.assert_close(v0, v1, rtol=0, atol=0)
 
 
-def test_finetune_cell_writes_curve_model_row(ckpts, tmp_path, monkeypatch):
+@pytest.fixture(scope="module")
+def quick_data(tmp_path_factory):
+    from benchmarks.runner import ensure_data
+
+    d = tmp_path_factory.mktemp("data")
+    ensure_data([ENV], d, "quick", log=lambda *a: None)
+    return d
+
+
+def test_finetune_cell_writes_curve_model_row(ckpts, quick_data, tmp_path, monkeypatch):
     import benchmarks.finetune as F
-
-    # 3 tasks of 300 steps max keep the evaluation short; the real one uses the test split
-    env = gym.make(ENV)
-    batch = _obs_batch(env, 3, seed=10)
-    episodes = {
-        "goal": batch["goal"],
-        "obstacles": batch["obstacles"],
-        "q0": batch["q"],
-        "qd0": batch["qd"],
-    }
-    monkeypatch.setattr(F, "eval_episodes", lambda env_id, data_dir, n: episodes)
-    import benchmarks.datasets as D
-
-    monkeypatch.setattr(D, "verify_dataset", lambda *a, **k: "testsha")
     import rmp_envs.rollout2d as R
+    from benchmarks.methods import load_checkpoint
 
-    real = R.rollout_point2d
+    real = R.rollout_point2d  # 300 steps max keep the evaluations short
     monkeypatch.setattr(R, "rollout_point2d", lambda *a, **k: real(*a, **{**k, "max_steps": 300}))
     bc_dir = ckpts["rmpfusion"].parents[2]
     cfg = F.FinetuneConfig(
         envs=("2d1level",),
         methods=("rmpfusion", "ppo"),
         timesteps=256,
-        eval_every=128,
-        n_steps=128,
+        n_envs=2,
+        n_steps=64,
         batch_size=64,
         n_epochs=2,
+        eval_every=1,
+        n_eval_episodes=3,
         bc_dir=str(bc_dir),
         out=str(tmp_path),
-        data_dir=str(tmp_path / "nodata"),
+        data_dir=str(quick_data),
     )
+    assert cfg.settings("2d1level").time_cost == 0.2  # unset settings are the protocol's
     rows = F.run_finetune(cfg, log=lambda *a: None)
     assert [r["method"] for r in rows] == ["rmpfusion+ppo", "ppo"]
     rmp, ppo = rows
     assert rmp["snapshot"] == rmp["timesteps"] == 256
-    assert (
-        0.0
-        <= rmp["lyapunov_monotone"]
-        <= min(rmp["lyapunov_monotone_before"], rmp["lyapunov_monotone_final"])
-    )
-    assert ppo["lyapunov_monotone"] is None
+    assert rmp["train_iterations"] == 2 and rmp["n_evaluations"] == 3
+    assert 0.0 <= rmp["lyapunov_monotone_training_min"] <= 1.0
+    assert 0.0 <= rmp["lyapunov_monotone"] <= 1.0  # the whole test split after training
+    assert ppo["lyapunov_monotone_training_min"] is None and "lyapunov_monotone" not in ppo
     for r in rows:
         assert r["success_ci_low"] <= r["success_rate"] <= r["success_ci_high"]
-        assert r["episodes"] == 3 and r["n_params"] > 0 and r["train_seconds"] > 0
-        assert {"return_before", "return_after", "collision_before", "git_commit"} <= set(r)
+        assert r["n_params"] > 0 and r["train_seconds"] > 0 and r["time_ratio_mean"] > 0
+        assert {"online_loss", "batch_loss", "success_rate_before", "git_commit"} <= set(r)
+        # the objective is the env return minus the time cost of the episode
+        assert r["objective_before"] < r["return_before"]
     cell = tmp_path / "finetune" / "2d1level__rmpfusion+ppo__s0"
     with open(cell / "curve.csv") as fh:
         curve = list(csv.DictReader(fh))
     assert [int(c["timesteps"]) for c in curve] == [0, 128, 256]
     assert all(0.0 <= float(c["lyapunov_monotone"]) <= 1.0 for c in curve)
-    assert rmp["lyapunov_monotone"] == min(float(c["lyapunov_monotone"]) for c in curve)
-    assert (cell / "model.zip").is_file()
+    assert rmp["lyapunov_monotone_training_min"] == min(
+        float(c["lyapunov_monotone"]) for c in curve
+    )
+    assert np.isnan(float(curve[0]["approx_kl"])) and float(curve[-1]["approx_kl"]) >= 0
+    assert (cell / "model.zip").is_file() and (cell / "rollouts.npz").is_file()
+    # the fine-tuned module is a safe checkpoint whose actions are the PPO model's means
+    from stable_baselines3 import PPO
+
+    tuned = load_checkpoint(cell / "policy.pt")
+    model = PPO.load(cell / "model.zip")
+    obs = _obs_batch(gym.make(ENV), 4, seed=30)
+    np.testing.assert_array_equal(
+        np.clip(tuned.predict(obs)[0], -100, 100), model.predict(obs, deterministic=True)[0]
+    )
+    assert not (tmp_path / "finetune" / "2d1level__ppo__s0" / "policy.pt").exists()
     assert json.loads((cell / "row.json").read_text())["method"] == "rmpfusion+ppo"
     # resume: the finished cells are read back, not retrained
     again = F.run_finetune(cfg, log=lambda *a: None)
     assert [r["train_seconds"] for r in again] == [r["train_seconds"] for r in rows]
     assert len(F.collect_finetune_rows(tmp_path)) == 2
     assert (tmp_path / "finetune" / "leaderboard.csv").is_file()
+    # another configuration of a finished cell is refused, not mixed in
+    with pytest.raises(RuntimeError, match="was finished with another configuration"):
+        F.run_finetune(dataclasses.replace(cfg, time_cost=0.5), log=lambda *a: None)
+
+
+def test_finetune_settings_are_validated():
+    import benchmarks.finetune as F
+
+    with pytest.raises(ValueError, match=r"^finetune n_envs must be > 0, got 0$"):
+        F.FinetuneConfig(n_envs=0).settings("2d2level")
+    with pytest.raises(ValueError, match=r"gamma and gae_lambda must be in \(0, 1\]"):
+        F.FinetuneConfig(gamma=1.5).settings("2d2level")
+    with pytest.raises(ValueError, match=r"^finetune time_cost must be >= 0, got -1.0$"):
+        F.FinetuneConfig(time_cost=-1.0).settings("2d2level")
+
+
+def test_time_cost_wrapper_subtracts_cost_times_dt():
+    from rmp_envs.wrappers import TimeCost
+
+    env, wrapped = gym.make(ENV), TimeCost(gym.make(ENV), 0.7)
+    env.reset(seed=4), wrapped.reset(seed=4)
+    a = np.array([3.0, -2.0], np.float32)
+    o0, r0, *rest0 = env.step(a)
+    o1, r1, *rest1 = wrapped.step(a)
+    assert r1 == pytest.approx(r0 - 0.7 * env.unwrapped.dt, abs=1e-15) and r1 != r0
+    np.testing.assert_array_equal(o0["q"], o1["q"])
+    assert rest0 == rest1
+    with pytest.raises(ValueError, match=r"^TimeCost: cost_per_second must be a finite number"):
+        TimeCost(gym.make(ENV), -0.1)
 
 
 def test_missing_bc_checkpoint_names_the_command(tmp_path):
@@ -238,7 +280,7 @@ def test_finetune_command_parses(monkeypatch, tmp_path):
         and cfg.methods == ("rmpfusion", "ppo")
         and cfg.budget("2d2level") == 100
     )
-    assert F.FinetuneConfig().budget("FrankaObstacle") == 10_000  # the task protocol's budget
+    assert F.FinetuneConfig().budget("FrankaObstacle") == 200_000  # the task protocol's budget
 
 
 def test_gym_and_batched_evaluators_agree():

@@ -263,24 +263,38 @@ class _Barrier1D(GDSLeaf):
 
         Xi = 1/2 xdot w du/dxdot = xdot w min(0, xdot),   xi = 1/2 xdot^2 u dw/dx
 
-    Defined for ``x > 0`` (the envs terminate on contact before ``x`` reaches 0).
+    Defined for ``x > 0``. With ``d_min > 0`` the barrier is *saturated* below ``d_min``: every
+    term is evaluated at ``max(x, d_min)`` (a documented modelling choice, not a silent clip), so
+    the RMP stays finite, positive and pushing back towards ``x > d_min`` at and beyond contact
+    (``x <= 0``) and ``w = x^-p`` cannot overflow float32 near contact (``x = 4e-4`` gives
+    ``w = 4e13`` for ``p = 4`` and forces around 1e40: inf). Below ``d_min`` the potential is
+    constant while the force is not, so the energy identity holds only for ``x >= d_min``.
+    ``d_min = 0`` (default) keeps the exact barrier.
     """
 
     dim = 1
     _name = "Barrier1D"
 
-    def __init__(self, *, power: float, epsilon: float, alpha: float, eta: float):
+    def __init__(
+        self, *, power: float, epsilon: float, alpha: float, eta: float, d_min: float = 0.0
+    ):
         self.power = _check_gain(self._name, "power", power, strict=True)
         self.epsilon = _check_gain(self._name, "epsilon", epsilon, strict=True)
         self.alpha = _check_gain(self._name, "alpha", alpha)
         self.eta = _check_gain(self._name, "eta", eta)
+        self.d_min = _check_gain(self._name, "d_min", d_min)
+
+    def _d(self, x: Tensor) -> Tensor:
+        """The distance the barrier is evaluated at, ``(B,)``: ``max(x, d_min)``."""
+        d = x.reshape(-1)
+        return d if self.d_min == 0.0 else torch.clamp(d, min=self.d_min)
 
     def _damping(self, G: Tensor) -> Tensor:
         """``eta G``; for ``eta = 0`` a zero matrix tagged as such (pullback* skips it)."""
         return self.eta * G if self.eta != 0.0 else _zero_curvature(G)
 
     def _wu(self, x: Tensor, xd: Tensor):
-        d, v = x[:, 0], xd[:, 0]
+        d, v = self._d(x), xd[:, 0]
         w = d ** (-self.power)
         dw = -self.power * w / d
         vm = torch.clamp(v, max=0.0)  # min(0, v): part of the metric's definition, not a clip
@@ -296,19 +310,20 @@ class _Barrier1D(GDSLeaf):
         return (self.eta * w * u)[:, None, None]
 
     def potential(self, x, aux):
-        w = x[:, 0] ** (-self.power)
+        w = self._d(x) ** (-self.power)
         return 0.5 * self.alpha * w * w
 
     def potential_gradient(self, x, aux):
-        w = x[:, 0] ** (-self.power)
-        return (self.alpha * w * (-self.power * w / x[:, 0]))[:, None]
+        d = self._d(x)
+        w = d ** (-self.power)
+        return (self.alpha * w * (-self.power * w / d))[:, None]
 
     def curvature(self, x, xd, aux):
         _, v, w, dw, vm, u = self._wu(x, xd)
         return (v * w * vm)[:, None, None], (0.5 * v * v * u * dw)[:, None]
 
     def evaluate(self, x, xd, aux):
-        d, v = x.reshape(-1), xd.reshape(-1)
+        d, v = self._d(x), xd.reshape(-1)
         w = d ** (-self.power)
         vm = torch.clamp(v, max=0.0)  # min(0, v): part of the metric's definition, not a clip
         vmv = vm * v
@@ -339,12 +354,15 @@ class CollisionAvoidance(_Barrier1D):
         epsilon: Metric floor when moving away from the obstacle, > 0. Default 0.2.
         alpha: Potential gain (repulsion at rest), >= 0. Default 1e-5.
         eta: Damping per unit metric, >= 0. Default 0.
+        d_min: Saturation distance, >= 0 (see :class:`_Barrier1D`). Default 0 (exact barrier).
     """
 
     _name = "CollisionAvoidance"
 
-    def __init__(self, *, epsilon: float = 0.2, alpha: float = 1e-5, eta: float = 0.0):
-        super().__init__(power=4.0, epsilon=epsilon, alpha=alpha, eta=eta)
+    def __init__(
+        self, *, epsilon: float = 0.2, alpha: float = 1e-5, eta: float = 0.0, d_min: float = 0.0
+    ):
+        super().__init__(power=4.0, epsilon=epsilon, alpha=alpha, eta=eta, d_min=d_min)
 
 
 class JointLimit(_Barrier1D):
@@ -356,12 +374,15 @@ class JointLimit(_Barrier1D):
         epsilon: Metric floor when moving away from the limit, > 0. Default 0.05.
         alpha: Potential gain, >= 0. Default 1e-4.
         eta: Damping per unit metric, >= 0. Default 0.
+        d_min: Saturation distance (rad), >= 0 (see :class:`_Barrier1D`). Default 0.
     """
 
     _name = "JointLimit"
 
-    def __init__(self, *, epsilon: float = 0.05, alpha: float = 1e-4, eta: float = 0.0):
-        super().__init__(power=2.0, epsilon=epsilon, alpha=alpha, eta=eta)
+    def __init__(
+        self, *, epsilon: float = 0.05, alpha: float = 1e-4, eta: float = 0.0, d_min: float = 0.0
+    ):
+        super().__init__(power=2.0, epsilon=epsilon, alpha=alpha, eta=eta, d_min=d_min)
 
 
 class Damper(GDSLeaf):

@@ -734,6 +734,11 @@ class FrankaObstacleEnv(gym.Env):
             self._renderer.close()
             self._renderer = None
 
+    @property
+    def dt(self) -> float:
+        """Control period (s): ``control_period`` (gymnasium's MuJoCo envs call it ``dt``)."""
+        return self.control_period
+
     def expert(self):
         """The shipped RMP-tree* expert for this task (``policies.make_policy("expert", ...)``)."""
         from policies import make_policy
