@@ -13,6 +13,9 @@ Subcommands:
 - ``rmp-bench plot [--out results]``: redraws the plots from the cells' saved rollouts.
 - ``rmp-bench generalize``: the trained cells on their task's variants (Franka: 2 and 3 cylinders).
 - ``rmp-bench finetune``: PPO from the BC checkpoints (``<method>+ppo``) and from scratch (``ppo``).
+- ``rmp-bench video [--env ...] [--policies ...] [--task 0] [--seed 0] [--format gif mp4]``: one
+  test task per env, expert / rmpfusion / mlp / the best fine-tuned learner side by side
+  (:mod:`benchmarks.video`; ``OUT/videos``).
 
 Expected failures (bad arguments, a dataset that fails its checksum, a missing file or checkpoint, an
 invalid cell file, an output directory another run holds) end the command with ONE line on stderr,
@@ -37,6 +40,7 @@ import tyro
 
 from benchmarks.finetune import FinetuneConfig
 from benchmarks.runner import SuiteConfig
+from benchmarks.video import VideoConfig
 
 __all__ = ["main"]
 
@@ -119,6 +123,11 @@ class PlotCommand:
     out: str = "results"
 
 
+@dataclass(frozen=True)
+class VideoCommand(VideoConfig):
+    """One test task per env, several policies side by side in one GIF / MP4 (needs the video extra)."""
+
+
 _COMMANDS = {
     "run": RunCommand,
     "train": TrainCommand,
@@ -128,6 +137,7 @@ _COMMANDS = {
     "generalize": GeneralizeCommand,
     "leaderboard": LeaderboardCommand,
     "plot": PlotCommand,
+    "video": VideoCommand,
 }
 
 
@@ -259,6 +269,15 @@ def _dispatch(cmd) -> int:
         )
         run_generalization(Path(cmd.out), suite=cmd.suite, variants=variants)
         write_results(Path(cmd.out), plots=False)
+        return 0
+    if isinstance(cmd, VideoConfig):
+        from benchmarks.video import UnknownPolicyError, run_video
+
+        _check_names(cmd.envs)
+        try:
+            run_video(cmd)
+        except UnknownPolicyError as err:
+            raise UsageError(str(err)) from err
         return 0
     if isinstance(cmd, LeaderboardCommand):
         from benchmarks.leaderboard import read_leaderboard

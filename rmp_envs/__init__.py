@@ -13,7 +13,7 @@ from __future__ import annotations
 import gymnasium as gym
 
 __version__ = "0.1.0"
-__all__ = ["ENV_IDS", "__version__"]
+__all__ = ["ENV_IDS", "FRAME_RENDERERS", "__version__"]
 
 _POINT2D_STEPS = 4000  # = rmp_envs.point2d.MAX_EPISODE_STEPS (40 s at 100 Hz); literal keeps the import lazy (a test checks)
 _FRANKA_STEPS = 500  # 10 s at 50 Hz
@@ -35,6 +35,12 @@ _SPECS = {
 ENV_IDS = tuple(_SPECS)
 ROLLOUT_BACKENDS = {k: v[2] for k, v in _SPECS.items()}
 """Env id -> ``"module:function"`` batched backend of :func:`rmp_envs.rollout.rollout`."""
+FRAME_RENDERERS = {
+    "rmp_envs/2d1level-v0": "rmp_envs.render2d:PlaneFrameRenderer",
+    "rmp_envs/2d2level-v0": "rmp_envs.render2d:PlaneFrameRenderer",
+    "rmp_envs/FrankaObstacle-v0": "rmp_envs.franka.render:FrankaFrameRenderer",
+}
+"""Env id -> ``"module:Class"`` of its frame renderer (:func:`rmp_envs.frames.frame_renderer`)."""
 
 for _id, (_entry, _steps, _) in _SPECS.items():
     if _id not in gym.registry:

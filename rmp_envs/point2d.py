@@ -819,15 +819,9 @@ class Point2DEnv(gym.Env):
             return None
         if self._q is None:
             raise RuntimeError("call reset() before render()")
-        view = self._viewport
-        img = view.blank()
-        for i, (cx, cy, r) in enumerate(self._obstacles):
-            color = render2d.OBSTACLE_COLORS[i % len(render2d.OBSTACLE_COLORS)]
-            render2d.fill_circle(img, view, np.array([cx, cy]), float(r), color)
-        render2d.fill_square(img, view, self._goal, 0.15, render2d.ORANGE)
-        render2d.polyline(img, view, np.asarray(self._trail), render2d.TRAIL, thickness=2)
-        render2d.fill_circle(img, view, self._q, 0.08, render2d.BLACK)
-        return img
+        return render2d.draw_scene(
+            self._viewport, self._goal, self._obstacles, self._q, np.asarray(self._trail)
+        )
 
 
 class Point2D1LevelEnv(Point2DEnv):

@@ -147,3 +147,87 @@ def polyline(
     keep = (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
     img[rows[keep], cols[keep]] = color
     return img
+
+
+def draw_scene(
+    view: Viewport,
+    goal: np.ndarray,
+    obstacles: np.ndarray,
+    q: np.ndarray,
+    trail: np.ndarray | None = None,
+) -> np.ndarray:
+    """A fresh frame of a 2-D task: what :meth:`rmp_envs.point2d.Point2DEnv.render` shows.
+
+    Args:
+        view: The viewport.
+        goal: ``(2,)`` goal position (m), an orange square.
+        obstacles: ``(K, 3)`` discs ``(cx, cy, r)`` (m), filled with :data:`OBSTACLE_COLORS`.
+        q: ``(2,)`` robot position (m), a black dot.
+        trail: ``(k, 2)`` past positions (m), a blue polyline; ``None``: none.
+
+    Returns:
+        ``(view.height, view.width, 3)`` uint8.
+    """
+    img = view.blank()
+    for i, (cx, cy, r) in enumerate(np.asarray(obstacles, dtype=np.float64).reshape(-1, 3)):
+        color = OBSTACLE_COLORS[i % len(OBSTACLE_COLORS)]
+        fill_circle(img, view, np.array([cx, cy]), float(r), color)
+    fill_square(img, view, np.asarray(goal, dtype=np.float64), 0.15, ORANGE)
+    if trail is not None:
+        polyline(img, view, np.asarray(trail, dtype=np.float64).reshape(-1, 2), TRAIL, thickness=2)
+    fill_circle(img, view, np.asarray(q, dtype=np.float64), 0.08, BLACK)
+    return img
+
+
+class PlaneFrameRenderer:
+    """Frames of one 2-D point-robot task at any position (numpy only, no OpenGL).
+
+    Args:
+        goal: ``(2,)`` goal (m).
+        obstacles: ``(K, 3)`` discs ``(cx, cy, r)`` (m).
+        width, height: Frame size in pixels; the square ``[-half_extent, half_extent]^2`` is shown.
+        half_extent: Half-width (m) of the world window (5.5: the envs' arena of 5 m plus 10 %).
+
+    Raises:
+        ValueError: bad goal or obstacle shapes, non-finite values, a bad viewport.
+    """
+
+    trail_source = "q"
+    """The trail is the robot's own past positions (:class:`rmp_envs.rollout.Rollout` ``q``)."""
+
+    def __init__(
+        self,
+        goal: np.ndarray,
+        obstacles: np.ndarray,
+        *,
+        width: int = 320,
+        height: int = 320,
+        half_extent: float = 5.5,
+    ):
+        goal = np.asarray(goal, dtype=np.float64)
+        obstacles = np.asarray(obstacles, dtype=np.float64)
+        if goal.shape != (2,) or obstacles.ndim != 2 or obstacles.shape[1] != 3:
+            raise ValueError(
+                f"goal must have shape (2,) and obstacles (K, 3), got {goal.shape} and "
+                f"{obstacles.shape}"
+            )
+        if not (np.isfinite(goal).all() and np.isfinite(obstacles).all()):
+            raise ValueError("goal and obstacles must be finite")
+        self.goal, self.obstacles = goal, obstacles
+        self.view = Viewport(int(width), int(height), float(half_extent))
+
+    def frame(self, q: np.ndarray, trail: np.ndarray | None = None) -> np.ndarray:
+        """The ``(height, width, 3)`` uint8 frame with the robot at ``q`` ``(2,)`` and its ``trail``."""
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (2,) or not np.isfinite(q).all():
+            raise ValueError(f"q must be a finite (2,) position (m), got {q.tolist()}")
+        return draw_scene(self.view, self.goal, self.obstacles, q, trail)
+
+    def close(self) -> None:
+        """Nothing to free (the same interface as the MuJoCo renderer)."""
+
+    def __enter__(self) -> PlaneFrameRenderer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

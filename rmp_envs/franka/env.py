@@ -719,14 +719,13 @@ class FrankaObstacleEnv(gym.Env):
                 "render() called without a render_mode; create the env with render_mode='rgb_array'"
             )
             return None
+        from rmp_envs.franka.render import configure_scene, default_camera
+
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, self.height, self.width)
-            self._camera = mujoco.MjvCamera()
-            self._camera.lookat[:] = (0.35, 0.0, 0.3)
-            self._camera.distance = 1.9
-            self._camera.azimuth = 150.0
-            self._camera.elevation = -25.0
+            self._camera = default_camera()
         self._renderer.update_scene(self.data, camera=self._camera)
+        configure_scene(self._renderer.scene)
         return self._renderer.render().copy()
 
     def close(self):
