@@ -145,10 +145,12 @@ def _expected_errors() -> tuple[type[BaseException], ...]:
     """Exceptions the package raises with a message meant for the user (no traceback needed)."""
     from benchmarks.datasets import DatasetChecksumError
     from benchmarks.runner import RunLockedError
+    from rmp_envs.frames import RenderError
 
     return (
         DatasetChecksumError,
         RunLockedError,
+        RenderError,
         FileNotFoundError,
         NotADirectoryError,
         ValueError,
@@ -271,6 +273,8 @@ def _dispatch(cmd) -> int:
         write_results(Path(cmd.out), plots=False)
         return 0
     if isinstance(cmd, VideoConfig):
+        if not os.environ.get("DISPLAY"):  # headless: MuJoCo's EGL backend (read at its import)
+            os.environ.setdefault("MUJOCO_GL", "egl")
         from benchmarks.video import UnknownPolicyError, run_video
 
         _check_names(cmd.envs)

@@ -326,6 +326,8 @@ def resolve_panels(
 def _control_period(env_id: str) -> float:
     import gymnasium as gym
 
+    import rmp_envs  # noqa: F401  (registers the envs)
+
     env = gym.make(env_id)
     try:
         u = env.unwrapped

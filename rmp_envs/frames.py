@@ -20,9 +20,13 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["frame_renderer", "register_frame_renderer"]
+__all__ = ["RenderError", "frame_renderer", "register_frame_renderer"]
 
 _RENDERERS: dict[str, Any] = {}
+
+
+class RenderError(RuntimeError):
+    """A frame cannot be drawn on this machine (no OpenGL context); the message says what to set."""
 
 
 def register_frame_renderer(env_id: str, renderer: Any) -> None:

@@ -193,6 +193,26 @@ def test_franka_renderer_rejects_bad_input():
         r.frame(np.full(7, np.nan))
 
 
+@pytest.mark.mujoco
+def test_franka_renderer_without_opengl_says_what_to_set(monkeypatch):
+    mujoco = pytest.importorskip("mujoco")
+    from rmp_envs.frames import RenderError
+    from rmp_envs.franka import render
+
+    def no_context(*args, **kwargs):
+        raise mujoco.FatalError("an OpenGL platform library has not been loaded")
+
+    monkeypatch.setattr(render.mujoco, "Renderer", no_context)
+    r = render.FrankaFrameRenderer(np.array([0.5, 0.3, 0.2]), np.array([[0.45, 0.2, 0.07, 0.4]]))
+    with pytest.raises(RenderError) as err:
+        r.frame(np.zeros(7))
+    assert str(err.value) == (
+        "MuJoCo could not create an OpenGL context (an OpenGL platform library has not been "
+        "loaded); on a machine without a display set MUJOCO_GL=egl (GPU or Mesa EGL) or "
+        "MUJOCO_GL=osmesa"
+    )
+
+
 # --------------------------------------------------------------------------------------------------
 # panels: errors and the best fine-tuned learner
 

@@ -123,7 +123,16 @@ class FrankaFrameRenderer:
         if q.shape != (7,) or not np.isfinite(q).all():
             raise ValueError(f"q must be 7 finite joint angles (rad), got {q.tolist()}")
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+            try:
+                self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+            except Exception as err:  # mujoco.FatalError / RuntimeError of its GL loader
+                from rmp_envs.frames import RenderError
+
+                raise RenderError(
+                    f"MuJoCo could not create an OpenGL context ({' '.join(str(err).split())}); "
+                    "on a machine without a display set MUJOCO_GL=egl (GPU or Mesa EGL) or "
+                    "MUJOCO_GL=osmesa"
+                ) from err
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self._qpos_adr] = q
         mujoco.mj_forward(self.model, self.data)
