@@ -400,7 +400,10 @@ def _font(size: int):
 
 def _label(img: np.ndarray, title: str, stamp: str, outcome: tuple[str, Any] | None) -> np.ndarray:
     """Draw the panel's title (top left), time stamp (bottom left) and outcome (top right)."""
-    from PIL import Image, ImageDraw
+    try:
+        from PIL import Image, ImageDraw
+    except ImportError as err:
+        raise ImportError(_INSTALL) from err
 
     h = img.shape[0]
     font = _font(max(10, h // 22))
@@ -475,9 +478,22 @@ def compose_frames(
 # writing
 
 
+def _gif_images(frames: np.ndarray) -> list:
+    """The frames as palette images with ONE 256-colour palette (median cut over up to 9 frames,
+    the last included) and no dithering: per-frame palettes and dither noise change every pixel
+    of every frame, which GIF's frame differencing cannot compress (15-20 % larger files)."""
+    from PIL import Image
+
+    picks = sorted({*range(0, len(frames), max(1, len(frames) // 8)), len(frames) - 1})
+    sample = Image.fromarray(np.concatenate([frames[i] for i in picks], axis=0))
+    palette = sample.quantize(256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+    return [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
+
+
 def write_video(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
-    """Write ``frames (F, H, W, 3)`` uint8 atomically as GIF (Pillow) or MP4 (imageio-ffmpeg,
-    H.264), chosen by the suffix of ``path``.
+    """Write ``frames (F, H, W, 3)`` uint8 atomically as GIF (Pillow, one palette; identical
+    consecutive frames are merged into one longer frame) or MP4 (imageio-ffmpeg, H.264), chosen by
+    the suffix of ``path``.
 
     Raises:
         ValueError: another suffix, or frames that are not ``(F, H, W, 3)`` uint8.
@@ -494,13 +510,20 @@ def write_video(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path
         raise ValueError(f"{path}: video format {suffix!r} is not supported; use .gif or .mp4")
     try:
         import imageio.v3 as iio
+        import PIL  # noqa: F401  (GIF frames, labels)
     except ImportError as err:
         raise ImportError(_INSTALL) from err
     if suffix == ".gif":
 
         def write(tmp: str) -> None:
-            iio.imwrite(
-                tmp, frames, extension=".gif", plugin="pillow", duration=1000.0 / fps, loop=0
+            images = _gif_images(frames)
+            images[0].save(
+                tmp,
+                format="GIF",
+                save_all=True,
+                append_images=images[1:],
+                duration=1000.0 / fps,
+                loop=0,
             )
 
     else:
