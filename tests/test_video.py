@@ -124,7 +124,13 @@ def test_plane_frames_are_the_env_render():
 
 def test_recorded_trajectory_is_the_engine_rollout(out):
     one = _episode(task=2)
-    panels = resolve_panels(ENV, out, 0, ["mlp", "expert"])
+    path = out / "cells" / "2d1level__rmpfusion__s0__test" / "policy.pt"
+    panels = resolve_panels(ENV, out, 0, ["mlp", "expert", str(path)])
+    assert [(p.label, p.source) for p in panels] == [
+        ("mlp", str(out / "cells" / "2d1level__mlp__s0__test" / "policy.pt")),
+        ("expert", "built"),
+        ("rmpfusion", str(path)),  # a file's label: the method of its cell directory
+    ]
     recorded = record_panels(panels, ENV, one, max_steps=25)
     for p, rec in zip(panels, recorded, strict=True):
         ref = rollout(p.policy, ENV, one, max_steps=25, action_bounds="clip")
