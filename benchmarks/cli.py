@@ -273,8 +273,8 @@ def _dispatch(cmd) -> int:
         write_results(Path(cmd.out), plots=False)
         return 0
     if isinstance(cmd, VideoConfig):
-        if not os.environ.get("DISPLAY"):  # headless: MuJoCo's EGL backend (read at its import)
-            os.environ.setdefault("MUJOCO_GL", "egl")
+        if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+            os.environ.setdefault("MUJOCO_GL", "egl")  # headless; MuJoCo reads it at its import
         from benchmarks.video import UnknownPolicyError, run_video
 
         _check_names(cmd.envs)
