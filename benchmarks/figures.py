@@ -375,6 +375,7 @@ def plot_franka_ratios(
 
 #: Panels of :func:`plot_finetune_curves`: curve.csv column, y label.
 FINETUNE_PANELS = (
+    ("return_mean", "env return"),
     ("objective_mean", "return - time cost"),
     ("time_ratio_mean", "time to goal / expert's"),
     ("success_rate", "success rate"),
@@ -387,7 +388,7 @@ def plot_finetune_curves(
     curves: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]],
     title: str = "",
 ) -> Path:
-    """PPO fine-tuning over its updates: objective, time ratio, success, V-monotone share.
+    """PPO fine-tuning over its updates: return, objective, time ratio, success, V-monotone share.
 
     Args:
         path: target PNG.

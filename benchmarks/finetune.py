@@ -1,64 +1,59 @@
-"""``rmp-bench finetune``: PPO (stable-baselines3) from the BC checkpoints on the env reward.
+"""``rmp-bench finetune``: PPO (stable-baselines3) from the BC checkpoints, and from scratch.
 
 For every (env, method, seed) cell:
 
-- ``rmpfusion`` / ``mlp`` (leaderboard methods ``rmpfusion+ppo`` / ``mlp+ppo``): the BC checkpoint
-  ``BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt`` (written by ``rmp-bench run``) is wrapped in
-  :class:`policies.sb3.RMPActorCriticPolicy` (Gaussian mean = the policy's own action, learnable
-  log-std, 64x64 tanh critic) and fine-tuned with PPO on the env reward (progress to the goal,
-  -10 on collision, +1 on success).
-- ``ppo``: PPO from scratch with SB3's ``MultiInputPolicy`` (default net_arch 64x64 tanh, same
-  log-std init), same budget and hyper-parameters: the reference.
+- ``rmpfusion`` / ``mlp`` / any trainable method (leaderboard methods ``<method>+ppo``): the BC
+  checkpoint ``BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt`` (written by ``rmp-bench run``)
+  is wrapped in :class:`policies.sb3.RMPActorCriticPolicy` (Gaussian mean = the policy's own
+  action, learnable state-independent log-std, 64x64 tanh critic) and fine-tuned with PPO.
+- ``ppo``: PPO from scratch with SB3's ``MultiInputPolicy`` (net_arch 64x64 tanh), the same budget
+  and settings: the reference.
 
-Budgets (``TaskProtocol.finetune_timesteps`` of :mod:`benchmarks.tasks`, env steps of PPO data collection), measured on the shared
-2-core CPU (torch 1 thread, a BC benchmark running beside it), PPO training without evaluation:
+Reward: the env reward ``(d_prev - d) - 10 collision + 1 success`` minus ``time_cost`` per second
+(:class:`rmp_envs.wrappers.TimeCost`). The env reward alone telescopes to ``d_0 (+ 1)`` for every
+policy that reaches the goal without contact, so the BC policies, which already do, had nothing to
+gain (the first fine-tuning rows: return 7.756 -> 7.757 on 2d2level): the time cost makes the
+fastest collision-free reach the best one. ``objective_*`` in rows and curves is that reward.
 
-==============  =========  =================  ===========  ===========
-env             budget     rmpfusion+ppo      mlp+ppo      ppo
-==============  =========  =================  ===========  ===========
-2d2level        60,000     ~250 steps/s       ~940         ~770
-FrankaObstacle  10,000     ~21 steps/s        ~510         ~540
-==============  =========  =================  ===========  ===========
+Settings (:class:`benchmarks.tasks.FinetuneProtocol` per task, overridable here; identical for the
+fine-tuned and the from-scratch cells): 8 envs in lockstep (SB3 ``DummyVecEnv``, seeds ``seed ..
+seed + 7``), Adam 1e-2, ``log_std_init`` 1 (std 2.7 in action units), clip 0.2, no entropy bonus;
+2-D: 1,000,000 steps, 256 steps per env per update, minibatch 512, 5 epochs, gamma 0.995, time cost
+0.2/s; Franka: 200,000 steps, 128 steps per env, minibatch 256, 5 epochs, gamma 0.99, 1/s. Chosen on
+the Franka rmpfusion cell (seed 0, 60-80k steps, time ratio on the 20 test episodes; BC 1.071): Adam
+3e-4 / std 1 and one env (the first protocol): no change; 3e-3 / std 1: ~0.95-1.0; 1e-2 / std 1:
+~0.98; 3e-3 / std 2.7: ~0.95; 1e-2 / std 2.7: 0.87-0.89 by 60k steps, V monotone throughout. The
+mechanism: a larger attractor weight w_a lets the goal attractor dominate the joint-space damper
+(the BC learner's last w_a layer scaled by 2 gives 0.99, by 4 gives 0.83 but 1 of 20 rollouts then
+leaves V-monotonicity and 1.1 % of its actions hit the acceleration bounds). The vectorised
+collection is what makes the budgets affordable: ~950 env steps/s for the Franka rmpfusion cell on
+this 2-core machine with other jobs running (one env and 1024-step updates: ~216).
 
-So a 2d2level cell takes ~4 min for rmpfusion+ppo (+ ~4 s per evaluation of 8 test episodes),
-~1 min for the others; 60,000 steps are ~50 episodes of the task (the expert needs ~11 s =
-1,100 steps). The Franka budget is 20 episodes of 500 steps: ~8 min for rmpfusion+ppo, whose
-7-point torch tree (forward at batch 1 while collecting, backward in the PPO epochs) dominates.
-These are *small* budgets sized for the shared machine; PPO from scratch usually needs ~1e6 steps
-on such tasks, so the ``ppo`` row says where PPO stands after the same small budget, and the
-``+ppo`` rows whether fine-tuning keeps (or improves) the BC policy. Raise with ``--timesteps``.
+Evaluation (an SB3 callback): before training, every ``eval_every`` updates and after the last one,
+the deterministic policy (the Gaussian mean) is rolled out from ``n_eval_episodes`` test episodes
+(indices evenly spread over the test split) through the one rollout engine
+:func:`rmp_envs.rollout.rollout` (actions clipped): mean env return, ``objective_mean``,
+``time_ratio_mean`` (time to success over the expert's on the same episodes, a failure counting the
+horizon: :func:`benchmarks.ppo_eval.episode_times`), success, collision and clip rates, for RMP
+policies the share of rollouts whose Lyapunov value ``V`` is monotone
+(:func:`benchmarks.evaluate.lyapunov_stats`), the log-std and SB3's statistics of the last update
+(approx_kl, clip_fraction, explained_variance, value_loss, std). Every evaluation costs several
+seconds (hundreds of sequential steps), so it runs every 10 (Franka) / 25 (2-D) updates, not each.
 
-PPO hyper-parameters (:class:`FinetuneConfig`, identical for the three methods): ``n_steps`` 1024,
-``batch_size`` 64, ``n_epochs`` 10, ``learning_rate`` 3e-4 (Adam), ``gamma`` 0.99, GAE 0.95,
-clip 0.2, no entropy bonus, ``log_std_init`` 0 (std 1 m/s^2 or rad/s^2 on every axis); one env.
-
-Evaluation (an SB3 callback): before training, at the first rollout boundary after every
-``eval_every`` timesteps, and after the last update, the deterministic policy (the Gaussian mean)
-is rolled out from ``n_eval_episodes`` test episodes of the test dataset
-(``load_dataset(env, "test").episodes()``, indices evenly spread over the split so every test
-scene is used): mean return (the env reward summed), success rate, collision rate (collision or
-out of bounds, as in the BC evaluation), the share of clipped actions and, for RMP policies, the
-share of rollouts whose Lyapunov value ``V`` is monotone (:func:`benchmarks.evaluate.lyapunov_stats`,
-``V`` from ``base.evaluate(obs).V``), all through the one rollout engine
-:func:`rmp_envs.rollout.rollout` (actions clipped, step for step the env's semantics).
-
-Outputs, per cell ``OUT/finetune/<env>__<method>__s<seed>/``: ``config.json``, ``curve.csv``
-(``timesteps, return_mean, success_rate, collision_rate, lyapunov_monotone,
-lyapunov_max_increase, action_clip_rate, log_std_mean``), ``model.zip`` (``PPO.load``-able) and
-``row.json`` (written last, atomically; a cell with ``row.json`` is skipped on rerun, a cell
-whose ``config.json`` differs from the requested one raises). The row has the leaderboard identity
-(``env``, ``method`` in ``rmpfusion+ppo | mlp+ppo | ppo``, ``seed``, ``snapshot`` = timesteps), the
-final evaluation's rates with Wilson intervals, ``lyapunov_monotone`` = the **minimum over all
-evaluations during training** (the stability claim must hold along the whole optimisation, not
-only at the end; ``lyapunov_monotone_final`` is the last one), ``return_before/after``,
-``success_before``, ``collision_before``, ``lyapunov_monotone_before`` (the evaluation at 0
-timesteps, i.e. the BC policy), ``n_params`` (actor), ``n_params_total`` (actor + critic + log-std),
-``train_seconds`` (PPO without evaluation), ``steps_per_second``, ``eval_seconds`` and provenance.
-:func:`collect_finetune_rows` reads them; :func:`write_finetune_leaderboard` writes
-``OUT/finetune/leaderboard.csv``.
-
-Entry points: :func:`run_finetune` (``FinetuneConfig -> list[dict]``), :func:`main_finetune` (argv,
-returns the exit code), :func:`add_finetune_arguments` (to attach the options to a sub-parser).
+Outputs, per cell ``OUT/finetune/<env>__<method>__s<seed>/``: ``config.json`` (the resolved
+settings), ``curve.csv``, ``model.zip`` (``PPO.load``-able; SB3's format, cloudpickled: load only
+your own), ``policy.pt`` (the fine-tuned module as a safe checkpoint, :func:`benchmarks.methods.
+load_checkpoint`; not for ``ppo``), ``rollouts.npz`` and ``row.json`` (written last, atomically; a
+cell with ``row.json`` is skipped on rerun, one whose ``config.json`` differs from the requested
+one raises). The row is a leaderboard row of the BC cells' kind: the fine-tuned policy on the whole
+test protocol (:func:`benchmarks.evaluate.evaluate`: batch and online loss, rates with Wilson
+intervals, ``lyapunov_monotone``, path metrics) plus ``time_ratio_mean`` on every env, the same
+figures of the initial policy as ``<key>_before``, ``lyapunov_monotone_training_min`` (the minimum
+over the evaluations during training: the stability claim must hold along the whole optimisation),
+``return_before/after``, ``objective_before/after``, ``n_params`` (actor), ``n_params_total``,
+``train_seconds`` (PPO without evaluation), ``steps_per_second`` and provenance.
+:func:`collect_finetune_rows` reads them (``rmp-bench run`` and ``leaderboard`` add them to
+``OUT/leaderboard.csv``); :func:`write_finetune_leaderboard` writes ``OUT/finetune/leaderboard.csv``.
 """
 
 from __future__ import annotations

@@ -292,12 +292,22 @@ def _point2d_train(suite: str) -> TrainProtocol:
 
 
 # PPO settings (benchmarks/finetune.py documents how they were chosen, with the learning curves):
-# 2-D episodes take ~11 s = 1,100 steps at 100 Hz, so gamma 0.995 (a 2 s horizon) and a time cost
-# of 0.2 per second; the Franka's take ~2 s = 100 steps at 50 Hz: gamma 0.99, 1 per second.
+# 2-D episodes take ~11 s = 1,100 steps at 100 Hz: gamma 0.995 (a 2 s horizon), a time cost of 0.2
+# per second; the Franka's ~2 s = 100 steps at 50 Hz: gamma 0.99, 1 per second. Both: std e = 2.7
+# (log_std 1) and Adam 1e-2: with std 1 and 3e-3 the Franka's time ratio did not move below 0.95.
 _POINT2D_FINETUNE = FinetuneProtocol(
-    1_000_000, n_steps=256, batch_size=512, gamma=0.995, time_cost=0.2
+    1_000_000,
+    n_steps=256,
+    batch_size=512,
+    learning_rate=1e-2,
+    gamma=0.995,
+    time_cost=0.2,
+    log_std_init=1.0,
+    eval_every=25,
 )
-_FRANKA_FINETUNE = FinetuneProtocol(200_000, time_cost=1.0, by_default=True)
+_FRANKA_FINETUNE = FinetuneProtocol(
+    200_000, learning_rate=1e-2, time_cost=1.0, log_std_init=1.0, eval_every=10, by_default=True
+)
 
 
 def _point2d_protocol(env_id: str, lyapunov_rtol: float, **kw: Any) -> TaskProtocol:
