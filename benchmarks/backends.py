@@ -217,7 +217,7 @@ def run_cells_ray(
                 ready, pending = ray.wait(pending, num_returns=1)
                 ref = ready[0]
                 c = futs[ref]
-                name = f"{c.short}/{c.method}/s{c.seed}"
+                name = f"{c.short}/{c.label}/s{c.seed}"
                 try:
                     result = ray.get(ref)
                 except Exception:  # the worker died (OOM, node lost): the task could not report
@@ -366,7 +366,7 @@ def run_cells_local(
     def done(c, error: str | None) -> None:
         if error is not None:
             failures.append((c, error))
-            log(f"[run] cell {c.short}/{c.method}/s{c.seed} FAILED:\n{error}")
+            log(f"[run] cell {c.short}/{c.label}/s{c.seed} FAILED:\n{error}")
         if on_done is not None:
             on_done(c)
 

@@ -3,7 +3,11 @@
 A cell's resolved configuration (:class:`CellConfig`: suite sizes, training hyper-parameters,
 dataset checksums) is hashed; the cell's directory ``OUT/cells/<env>__<method>__s<seed>__<hash8>/``
 holds ``config.json``, the checkpoint(s), the learning curve, ``row*.json`` (leaderboard rows) and
-``rollouts.npz``. Every file is written atomically (:mod:`benchmarks.io`, checkpoints included) and
+``rollouts.npz`` (and the algorithm's tables, e.g. DAgger's ``dagger.csv``). A cell trained by an
+algorithm other than BC (``make_cell(..., algo="dagger")``) has its settings in
+``TrainConfig.extra`` and rows named ``<method>+<algo>`` (:attr:`CellConfig.label`), so its
+directory differs from the BC cell's, whose configuration (and hash) is what it was before
+algorithms existed. Every file is written atomically (:mod:`benchmarks.io`, checkpoints included) and
 ``row.json`` is written last: it marks the cell finished.
 """
 
@@ -15,12 +19,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from benchmarks import dagger as _dagger  # noqa: F401  (registers the "dagger" algorithm)
 from benchmarks.datasets import load_dataset
 from benchmarks.evaluate import evaluate
-from benchmarks.io import NUMBER, atomic_savez, atomic_write_json, config_hash, read_json
+from benchmarks.io import (
+    NUMBER,
+    BenchmarkFileError,
+    atomic_savez,
+    atomic_write_json,
+    atomic_write_text,
+    config_hash,
+    read_json,
+)
 from benchmarks.methods import build_policy, get_method, load_checkpoint, save_checkpoint
 from benchmarks.tasks import get_protocol
-from benchmarks.train import TrainConfig, get_algorithm, save_curve
+from benchmarks.train import TrainConfig, algorithm_settings, get_algorithm, save_curve
 
 __all__ = ["CellConfig", "cell_dir", "make_cell", "path_safe", "run_cell"]
 
@@ -45,12 +58,38 @@ class CellConfig:
 
         return short_name(self.env_id)
 
+    @property
+    def algorithm(self) -> str:
+        """The training algorithm (``"bc"``; ``""`` for a fixed method such as the expert)."""
+        return self.train.algorithm if self.train is not None else ""
 
-def make_cell(env: str, method: str, seed: int, suite: str, shas: dict) -> CellConfig:
-    """The cell of (env, method, seed) under the task's protocol for ``suite``."""
+    @property
+    def label(self) -> str:
+        """The method's name in rows and directory names: ``method`` for BC and the expert,
+        ``<method>+<algorithm>`` otherwise (``mlp+dagger``)."""
+        if self.algorithm in ("", "bc"):
+            return self.method
+        return f"{self.method}+{self.algorithm}"
+
+
+def make_cell(
+    env: str, method: str, seed: int, suite: str, shas: dict, algo: str | None = None
+) -> CellConfig:
+    """The cell of (env, method, seed) under the task's protocol for ``suite``.
+
+    Args:
+        algo: Training algorithm (:func:`benchmarks.train.register_algorithm`); ``None``: the
+            protocol's ``TrainProtocol.algorithm`` (``"bc"``). A fixed method (the expert) ignores
+            it: its cell is the same for every algorithm.
+
+    Raises:
+        ValueError: unknown algorithm.
+    """
     protocol = get_protocol(env)
     spec = get_method(method)
     tp = protocol.train_for(suite)
+    algo = tp.algorithm if algo is None else algo
+    extra = algorithm_settings(algo, protocol, suite)
     horizon = protocol.eval.horizon.get(suite, 0)
     if not spec.trainable:
         return CellConfig(
@@ -75,7 +114,8 @@ def make_cell(env: str, method: str, seed: int, suite: str, shas: dict) -> CellC
         lr=spec.lr if spec.lr is not None else tp.default_lr,
         snapshots=stages,
         eval_every=tp.eval_every,
-        algorithm=tp.algorithm,
+        extra=extra,
+        algorithm=algo,
     )
     rule = tp.checkpoint_rule(method)
     return CellConfig(protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon)
@@ -86,8 +126,17 @@ def path_safe(method: str) -> str:
     return method.replace(":", "-").replace("/", "-")
 
 
+def save_table(path: Path, rows: list[dict]) -> None:
+    """Write rows (dicts with the same keys) as CSV atomically (floats by ``repr``)."""
+    cols = list(rows[0]) if rows else []
+    lines = [",".join(cols)] + [
+        ",".join(repr(r[c]) if isinstance(r[c], float) else str(r[c]) for c in cols) for r in rows
+    ]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
 def cell_dir(out: Path, cell: CellConfig) -> Path:
-    name = f"{cell.short}__{path_safe(cell.method)}__s{cell.seed}__{config_hash(cell)[:8]}"
+    name = f"{cell.short}__{path_safe(cell.label)}__s{cell.seed}__{config_hash(cell)[:8]}"
     return Path(out) / "cells" / name
 
 
@@ -98,7 +147,7 @@ def _row_base(cell: CellConfig, policy, data_dir: Path) -> dict:
     row = {
         "env": cell.short,
         "env_kwargs": "",
-        "method": cell.method,
+        "method": cell.label,
         "seed": cell.seed,
         "n_params": policy.n_params,
         "checkpoint_rule": cell.checkpoint_rule,
@@ -119,7 +168,9 @@ def _train(cell: CellConfig, d: Path, data_dir: Path, test) -> None:
     for it, sd in res.snapshots.items():
         save_checkpoint(d / f"snapshot_{it}.pt", policy, cell.method, cell.seed, state_dict=sd)
     save_curve(d / "curve.csv", res.curve)
-    atomic_write_json(d / "train.json", {"train_seconds": res.seconds})
+    for name, table in res.tables.items():
+        save_table(d / f"{name}.csv", table)
+    atomic_write_json(d / "train.json", {"train_seconds": res.seconds, "row": res.row})
     save_checkpoint(d / "policy.pt", policy, cell.method, cell.seed)
 
 
@@ -139,14 +190,20 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
         return str(d)
     if cell.train is not None and not ckpt.exists():
         raise FileNotFoundError(f"{d}: no checkpoint; run `rmp-bench train` first")
-    train_seconds = 0.0
+    train_seconds, train_row = 0.0, {}
     if (d / "train.json").exists():
-        train_seconds = read_json(
-            d / "train.json", "a cell's train.json", keys={"train_seconds": NUMBER}
-        )["train_seconds"]
+        info = read_json(d / "train.json", "a cell's train.json", keys={"train_seconds": NUMBER})
+        train_seconds, train_row = info["train_seconds"], info.get("row", {})
+        if not isinstance(train_row, dict):
+            raise BenchmarkFileError(
+                f"{d / 'train.json'}: 'row' is a {type(train_row).__name__}, expected an object; "
+                "delete the cell directory and rerun to regenerate it"
+            )
+    if cell.train is not None and "expert_labels" not in train_row and cell.algorithm == "bc":
+        train_row = {"expert_labels": len(load_dataset(cell.env_id, "train", data_p))}
     expert = build_policy("expert", cell.env_id).double()
     policy = expert if cell.train is None else load_checkpoint(ckpt)
-    base = _row_base(cell, policy, data_p)
+    base = {**_row_base(cell, policy, data_p), **train_row}
     ep = test.episodes()
     arrays: dict[str, np.ndarray] = {"goal": ep["goal"], "obstacles": ep["obstacles"]}
     rows = []

@@ -5,7 +5,8 @@ Subcommands:
 - ``rmp-bench run``: data -> train -> evaluate -> leaderboard -> plots (default: the paper suite,
   every registered task and method, seeds 0 1 2); ``--suite quick`` for a smoke run; ``--env``,
   ``--method`` (registered names or ``module.path:function``), ``--seeds``, ``--out``, ``--workers``,
-  ``--backend ray --address auto`` select.
+  ``--backend ray --address auto`` select; ``--algo dagger`` trains the learners by DAgger (rows
+  ``<method>+dagger``, :mod:`benchmarks.dagger`) instead of behaviour cloning.
 - ``rmp-bench data generate|verify|export-minari [--env ...] [--data-dir data] [--size paper|quick]
   [--split train test]``.
 - ``rmp-bench train`` / ``rmp-bench evaluate``: the two halves of ``run`` for the selected cells.
@@ -165,9 +166,10 @@ class UsageError(ValueError):
     """A name on the command line that no registry knows."""
 
 
-def _check_names(envs, methods=(), also: tuple[str, ...] = ()) -> None:
+def _check_names(envs, methods=(), also: tuple[str, ...] = (), algo: str | None = None) -> None:
     from benchmarks.methods import MethodError, get_method
     from benchmarks.tasks import get_protocol
+    from benchmarks.train import get_algorithm
 
     try:
         for e in envs or ():
@@ -175,6 +177,8 @@ def _check_names(envs, methods=(), also: tuple[str, ...] = ()) -> None:
         for m in methods or ():
             if m not in also:
                 get_method(m)
+        if algo is not None:
+            get_algorithm(algo)
     except (MethodError, ValueError) as err:
         raise UsageError(str(err)) from err
 
@@ -232,7 +236,7 @@ def _dispatch(cmd) -> int:
     from benchmarks.runner import write_results
 
     if isinstance(cmd, SuiteConfig):
-        _check_names(cmd.envs, cmd.methods)
+        _check_names(cmd.envs, cmd.methods, algo=cmd.algo)
         stage = {TrainCommand: "train", EvaluateCommand: "evaluate"}.get(type(cmd), "run")
         return _suite(cmd, stage)
     if isinstance(cmd, DataCommand):

@@ -21,6 +21,7 @@ import numpy as np
 from benchmarks.io import atomic_write
 
 __all__ = [
+    "plot_dagger_online_loss",
     "plot_franka_ratios",
     "plot_learning_curves",
     "plot_lyapunov",
@@ -277,6 +278,54 @@ def plot_learning_curves(
     ax.set_yscale("log")
     ax.set_xlabel("iteration")
     ax.set_ylabel("MSE loss")
+    ax.set_title(title)
+    ax.grid(alpha=0.3, which="both")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize="small")
+    return _save(fig, path)
+
+
+def plot_dagger_online_loss(
+    path: str | os.PathLike,
+    curves: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]],
+    title: str = "",
+) -> Path:
+    """DAgger: the learner's online loss on its own steps of each round, log-scale y.
+
+    Args:
+        path: target PNG.
+        curves: label (method) -> one ``dagger.csv`` table per seed (rows with ``round`` and
+            ``online_loss``); one line per method, the mean over seeds per round (seeds without
+            that round or with a NaN loss left out), the seeds' range shaded.
+        title: axes title.
+
+    Returns:
+        The PNG path.
+    """
+    fig, axes = _new_figure(size=(6.5, 4.5))
+    ax = axes[0, 0]
+    for k, (label, tables) in enumerate(curves.items()):
+        per_round: dict[int, list[float]] = {}
+        for rows in tables:
+            for r in rows:
+                rnd, y = _f(r.get("round")), _f(r.get("online_loss"))
+                if math.isfinite(rnd) and math.isfinite(y) and y > 0:
+                    per_round.setdefault(int(rnd), []).append(y)
+        if not per_round:
+            continue
+        x = np.array(sorted(per_round))
+        vals = [np.asarray(per_round[i]) for i in x]
+        mean = np.array([v.mean() for v in vals])
+        n = max(len(t) for t in tables) if tables else 0
+        color = f"C{k % 10}"
+        ax.plot(x, mean, "o-", color=color, lw=1.4, label=f"{label} (mean of {n} seeds)")
+        if n > 1:
+            lo = np.array([v.min() for v in vals])
+            hi = np.array([v.max() for v in vals])
+            ax.fill_between(x, lo, hi, color=color, alpha=0.15, lw=0)
+    ax.set_yscale("log")
+    ax.set_xlabel("DAgger round")
+    ax.set_ylabel("online loss on the learner's own steps")
     ax.set_title(title)
     ax.grid(alpha=0.3, which="both")
     if ax.get_legend_handles_labels()[0]:

@@ -83,15 +83,25 @@ class _FirstObstacle(torch.nn.Module):
         return self.base(obs)
 
 
-def _variant_policy(cell: Path, method: str, expert, n: int):
+def _variant_policy(cell: Path, label: str, expert, n: int):
+    """The cell's policy on an ``n``-obstacle variant and its row's method name.
+
+    ``label`` is the row's method (``mlp+dagger`` for a DAgger cell); the factory is the cell
+    configuration's ``method`` (``mlp``).
+    """
     from benchmarks.methods import get_method, load_checkpoint
 
+    method = label
+    if (cell / "config.json").exists():
+        cfg = json.loads((cell / "config.json").read_text())
+        if isinstance(cfg, dict) and isinstance(cfg.get("method"), str):
+            method = cfg["method"]
     spec = get_method(method)
     if method == "expert":  # the protocol's reference policy, rebuilt for the variant
-        return expert, method
+        return expert, label
     if spec.scales_to_variants:
-        return load_for_obstacles(cell / "policy.pt", n), method
-    return _FirstObstacle(load_checkpoint(cell / "policy.pt")), f"{method}[first-obstacle]"
+        return load_for_obstacles(cell / "policy.pt", n), label
+    return _FirstObstacle(load_checkpoint(cell / "policy.pt")), f"{label}[first-obstacle]"
 
 
 def run_generalization(

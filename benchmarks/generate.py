@@ -15,10 +15,10 @@ import numpy as np
 if TYPE_CHECKING:
     from benchmarks.datasets import DatasetSpec
 
-__all__ = ["franka_tasks", "generate_franka", "generate_point2d"]
+__all__ = ["franka_tasks", "generate_franka", "generate_point2d", "rollout_samples"]
 
 
-def _samples(r, episodes: dict[str, np.ndarray], steps_of, extra: dict[str, str]) -> dict:
+def rollout_samples(r, episodes: dict[str, np.ndarray], steps_of, extra: dict[str, str]) -> dict:
     """Stack the samples ``steps_of(i, length)`` of every episode of a rollout."""
     keys = ("q", "qd", *extra, "goal", "obstacles", "action", "episode", "env", "step", "time")
     rows: dict[str, list] = {k: [] for k in keys}
@@ -78,7 +78,7 @@ def generate_point2d(spec: DatasetSpec) -> dict[str, np.ndarray]:
     def steps_of(i: int, L: int) -> np.ndarray:
         return np.unique(np.round(np.linspace(0, L - 1, spec.n_samples)).astype(np.int64))
 
-    return _samples(r, episodes, steps_of, {})
+    return rollout_samples(r, episodes, steps_of, {})
 
 
 def franka_tasks(seed: int, n: int, env_kwargs: dict[str, Any] | None = None, layout="test"):
@@ -104,17 +104,18 @@ def generate_franka(spec: DatasetSpec) -> dict[str, np.ndarray]:
     mode and a violation stops the generator instead of being clipped or skipped.
     """
     from benchmarks.methods import build_policy
+    from benchmarks.tasks import get_protocol
     from rmp_envs.rollout import rollout
 
     expert = build_policy("expert", spec.env_id)
     episodes = franka_tasks(spec.seed, spec.n_traj, layout=spec.layout)
     r = rollout(expert, spec.env_id, episodes, max_steps=spec.max_steps, action_bounds="raise")
     every = round(spec.sample_period / r.dt)
-    out = _samples(
+    out = rollout_samples(
         r,
         episodes,
         lambda i, L: np.arange(0, L, every),
-        {"ee": "ee", "goal_distance": "goal_distance", "obstacle_distance": "min_clearance"},
+        dict(get_protocol(spec.env_id).data.rollout_obs),
     )
     out.update(episode_success=np.asarray(r.success, bool))
     return out

@@ -31,7 +31,9 @@ Schema (:data:`COLUMNS`, in this order):
 - Franka ratios to the expert (mean, std over test trajectories): ``time_ratio_*``,
   ``conf_length_ratio_*``, ``ee_length_ratio_*``, ``goal_distance_ratio_*``; ``final_goal_distance``;
 - cost: ``train_seconds, eval_seconds``;
-- protocol: ``episodes, eval_seeds, checkpoint_rule, train_iterations``;
+- protocol: ``episodes, eval_seeds, checkpoint_rule, train_iterations``, ``expert_labels`` (the
+  expert-labelled samples the learner was trained on: the train split for BC, demonstrations plus
+  every DAgger label for ``<method>+dagger``) and ``dagger_rounds``;
 - provenance: ``dataset, dataset_sha256, config_hash, package_version, git_commit, torch_version,
   gymnasium_version, mujoco_version, numpy_version, python_version, timestamp``.
 
@@ -121,6 +123,8 @@ COLUMNS: tuple[str, ...] = (
     "eval_seeds",
     "checkpoint_rule",
     "train_iterations",
+    "expert_labels",
+    "dagger_rounds",
     "snapshot",
     "dataset",
     "dataset_sha256",

@@ -13,7 +13,9 @@ the global pyplot backend of a caller's interactive session (which ``matplotlib.
   2-D envs in the plane, ``FrankaObstacle`` as a top view (x-y) of the end-effector paths;
 - ``<env>_lyapunov.png``: V(t) of the ``rmpfusion`` training stages (``stage_<iter>_V``);
 - ``<env>_learning_curves.png``: train/test loss against iteration, one colour per method;
-- ``FrankaObstacle_ratios.png``: ratios to the expert (Fig. 5b).
+- ``FrankaObstacle_ratios.png``: ratios to the expert (Fig. 5b);
+- ``<env>_dagger_online_loss.png``: the online loss over DAgger rounds (``dagger.csv`` of the
+  ``<method>+dagger`` cells), one line per method, mean over seeds, log y.
 
 Whatever a cell lacks is skipped; with several train seeds the plots of trajectories and Lyapunov
 values use the lowest seed.
@@ -30,7 +32,9 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.dagger import DAGGER_COLUMNS
 from benchmarks.figures import (
+    plot_dagger_online_loss,
     plot_franka_ratios,
     plot_learning_curves,
     plot_lyapunov,
@@ -42,6 +46,7 @@ from benchmarks.leaderboard import read_row_file
 
 __all__ = [
     "plot_all",
+    "plot_dagger_online_loss",
     "plot_franka_ratios",
     "plot_learning_curves",
     "plot_lyapunov",
@@ -288,6 +293,20 @@ def plot_all(out_dir: str | os.PathLike) -> list[Path]:
                     plots / f"{_safe(env)}_learning_curves.png",
                     curves,
                     title=f"{env}: learning curves",
+                )
+            )
+        dagger: dict[str, list[list[dict[str, float]]]] = {}
+        for c in env_cells:
+            f = c["dir"] / "dagger.csv"
+            if f.exists():
+                table = read_csv_numbers(f, "a cell's DAgger rounds", columns=DAGGER_COLUMNS)
+                dagger.setdefault(c["method"], []).append(table)
+        if dagger:
+            written.append(
+                plot_dagger_online_loss(
+                    plots / f"{_safe(env)}_dagger_online_loss.png",
+                    dagger,
+                    title=f"{env}: DAgger online loss per round",
                 )
             )
         rows = [

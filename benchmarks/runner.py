@@ -87,6 +87,7 @@ class SuiteConfig:
         plots: Whether to draw the plots at the end.
         backend: Where cells run: local (processes, see workers) or ray (Ray tasks; needs the ray extra).
         address: Ray cluster address for backend ray (auto, HOST:6379 or ray://HOST:10001); unset: start a local Ray instance.
+        algo: Training algorithm of the learner cells: bc (behaviour cloning) or dagger (rows <method>+dagger), or any registered with benchmarks.train.register_algorithm.
     """
 
     suite: Literal["paper", "quick"] = "paper"
@@ -99,6 +100,7 @@ class SuiteConfig:
     plots: bool = True
     backend: Literal["local", "ray"] = "local"
     address: str | None = None
+    algo: str = "bc"
 
     def resolved_workers(self, n_cells: int) -> int:
         if self.workers > 0 or self.backend == "ray":
@@ -123,14 +125,17 @@ class SuiteConfig:
 
 
 def cell_configs(cfg: SuiteConfig, shas: dict[str, dict]) -> list[CellConfig]:
-    """Every (env, method, seed) cell of a suite; a fixed method (the expert) runs one seed."""
+    """Every (env, method, seed) cell of a suite; a fixed method (the expert) runs one seed.
+
+    Learner cells are trained by ``cfg.algo``; the expert's cell is the same for every algorithm.
+    """
     cells = []
     for e in cfg.resolved_envs():
         env_id = get_protocol(e).env_id
         for m in cfg.resolved_methods():
             seeds = cfg.resolved_seeds()
             for s in seeds if get_method(m).trainable else seeds[:1]:
-                cells.append(make_cell(env_id, m, s, cfg.suite, shas[env_id]))
+                cells.append(make_cell(env_id, m, s, cfg.suite, shas[env_id], cfg.algo))
     return cells
 
 
@@ -323,7 +328,7 @@ def _progress(total: int, unit: str):
     _OPEN_BARS.append(bar)
 
     def step(c):
-        bar.set_postfix_str(f"{c.short}/{c.method}/s{c.seed}")
+        bar.set_postfix_str(f"{c.short}/{c.label}/s{c.seed}")
         bar.update(1)
         if bar.n == total:
             _close_bars()

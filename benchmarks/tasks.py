@@ -22,6 +22,7 @@ from typing import Any
 __all__ = [
     "SIZES",
     "SPLITS",
+    "DaggerProtocol",
     "DataProtocol",
     "EvalProtocol",
     "GeneralizeProtocol",
@@ -49,6 +50,10 @@ class DataProtocol:
         seeds: Generator seed per split.
         layouts: Obstacle layout per split (FrankaObstacle), ``{}`` for none.
         max_steps: Demonstration horizon per size (0: the env's registered horizon).
+        rollout_obs: Observation keys beyond ``q, qd, goal, obstacles`` and the
+            :class:`~rmp_envs.rollout.Rollout` ``extras`` array each is read from (FrankaObstacle:
+            ``ee``, ``goal_distance``, ``obstacle_distance`` <- ``min_clearance``): how a visited
+            state of a rollout becomes a dataset sample (dataset generation, DAgger).
     """
 
     generator: str
@@ -58,6 +63,63 @@ class DataProtocol:
     seeds: Mapping[str, int] = field(default_factory=lambda: {"train": 1000, "test": 2000})
     layouts: Mapping[str, str] = field(default_factory=dict)
     max_steps: Mapping[str, int] = field(default_factory=dict)
+    rollout_obs: Mapping[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class DaggerProtocol:
+    """DAgger (Ross et al. 2011) of one suite (``rmp-bench run --algo dagger``, :mod:`benchmarks.dagger`).
+
+    The learner is first trained by BC on the demonstrations, then ``rounds`` times: the mixture
+    policy (per control step the expert's action with probability ``beta_i``, else the learner's)
+    is rolled out from ``tasks_per_round`` tasks of the train split, every visited state before
+    contact is labelled with the expert's action clipped to the action box, the labels are added
+    to the data and training continues. The BC protocol's iterations are split evenly over the
+    ``rounds + 1`` training phases (the same optimizer steps as BC).
+
+    Attributes:
+        rounds: DAgger rounds ``N`` (rollout + labelling + training), at least 1.
+        beta0: Expert probability of round 1, in [0, 1].
+        beta_decay: ``beta_i = beta0 * beta_decay ** (i - 1)``, in [0, 1].
+        tasks_per_round: Train-split tasks rolled out per round (a seeded random subset, without
+            replacement; all of them when the split has fewer).
+        horizon: Control steps per rollout (0: the env's registered horizon).
+    """
+
+    rounds: int = 4
+    beta0: float = 0.5
+    beta_decay: float = 0.5
+    tasks_per_round: int = 100
+    horizon: int = 0
+
+    def __post_init__(self):
+        checks = (
+            (isinstance(self.rounds, int) and self.rounds >= 1, "rounds must be an integer >= 1"),
+            (0.0 <= self.beta0 <= 1.0, "beta0 must lie in [0, 1]"),
+            (0.0 <= self.beta_decay <= 1.0, "beta_decay must lie in [0, 1]"),
+            (
+                isinstance(self.tasks_per_round, int) and self.tasks_per_round >= 1,
+                "tasks_per_round must be an integer >= 1",
+            ),
+            (
+                isinstance(self.horizon, int) and self.horizon >= 0,
+                "horizon must be an integer >= 0",
+            ),
+        )
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(f"DaggerProtocol: {msg}, got {self}")
+
+    def beta(self, i: int) -> float:
+        """The expert probability of round ``i`` (1-based)."""
+        return float(self.beta0 * self.beta_decay ** (i - 1))
+
+
+def _default_dagger() -> dict[str, DaggerProtocol]:
+    return {
+        "paper": DaggerProtocol(),
+        "quick": DaggerProtocol(rounds=2, tasks_per_round=8, horizon=300),
+    }
 
 
 @dataclass(frozen=True)
@@ -155,6 +217,7 @@ class TaskProtocol:
         finetune_by_default: Whether ``rmp-bench finetune`` without ``--env`` runs this task.
         generalize: Variants evaluated without retraining (``None``: none).
         plot_view: ``"plane"`` (2-D positions) or ``"top"`` (end-effector x-y, ``ee`` arrays).
+        dagger: Suite -> DAgger settings (:class:`DaggerProtocol`).
 
     A variant of an env that is benchmarked on its own (trained and evaluated) is its own gymnasium
     registration (``gym.register(id, entry_point, kwargs=...)``) with its own protocol; variants
@@ -170,6 +233,7 @@ class TaskProtocol:
     finetune_by_default: bool = False
     generalize: GeneralizeProtocol | None = None
     plot_view: str = "plane"
+    dagger: Mapping[str, DaggerProtocol] = field(default_factory=_default_dagger)
 
     @property
     def short(self) -> str:
@@ -179,6 +243,19 @@ class TaskProtocol:
 
     def train_for(self, suite: str) -> TrainProtocol:
         return self.train[suite]
+
+    def dagger_for(self, suite: str) -> DaggerProtocol:
+        """The DAgger settings of ``suite``.
+
+        Raises:
+            ValueError: the protocol has none for ``suite``.
+        """
+        if suite not in self.dagger:
+            raise ValueError(
+                f"protocol of {self.env_id!r} has no DaggerProtocol for suite {suite!r} "
+                f"(it has {sorted(self.dagger)}); add one to TaskProtocol.dagger"
+            )
+        return self.dagger[suite]
 
     def replace(self, **changes: Any) -> TaskProtocol:
         return dataclasses.replace(self, **changes)
@@ -276,6 +353,11 @@ register_protocol(
             sample_period=0.1,
             layouts={"train": "train", "test": "test"},
             max_steps={"paper": 0, "quick": 150},
+            rollout_obs={
+                "ee": "ee",
+                "goal_distance": "goal_distance",
+                "obstacle_distance": "min_clearance",
+            },
         ),
         {
             "paper": TrainProtocol("adam", 1500, (0, 300, 1200), snapshot_rows=True, eval_every=50),
@@ -288,6 +370,10 @@ register_protocol(
             ({"n_obstacles": 2}, {"n_obstacles": 3}), "benchmarks.generate:franka_tasks"
         ),
         plot_view="top",
+        dagger={
+            "paper": DaggerProtocol(tasks_per_round=40),
+            "quick": DaggerProtocol(rounds=2, tasks_per_round=4, horizon=150),
+        },
     )
 )
 

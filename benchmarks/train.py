@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -22,8 +23,11 @@ from benchmarks.datasets import Dataset
 from policies.base import BasePolicy
 
 __all__ = [
+    "Fitter",
     "TrainConfig",
     "TrainResult",
+    "algorithm_names",
+    "algorithm_settings",
     "batch_loss",
     "get_algorithm",
     "register_algorithm",
@@ -52,10 +56,25 @@ class TrainConfig:
 
 @dataclass
 class TrainResult:
+    """What a training algorithm returns.
+
+    Attributes:
+        policy: The trained policy (trained in place).
+        curve: Learning curve rows (iteration, train_loss, test_loss).
+        seconds: Wall time of the training.
+        snapshots: Iteration -> state dict of the protocol's snapshots.
+        row: Values added to the cell's leaderboard rows (``expert_labels``: the number of
+            expert-labelled samples the learner was trained on; DAgger adds ``dagger_rounds``).
+        tables: ``name -> rows`` written as ``<name>.csv`` into the cell directory (DAgger's
+            per-round table ``dagger``).
+    """
+
     policy: BasePolicy
     curve: list[dict]
     seconds: float
     snapshots: dict[int, dict[str, torch.Tensor]]
+    row: dict = field(default_factory=dict)
+    tables: dict[str, list[dict]] = field(default_factory=dict)
 
 
 def _tensors(ds: Dataset, dtype: torch.dtype) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
@@ -75,6 +94,133 @@ def batch_loss(policy: BasePolicy, ds: Dataset, chunk: int = 4096) -> float:
     return total / (n * act.shape[1])
 
 
+class Fitter:
+    """The behaviour-cloning loop, resumable: :func:`train_policy` runs it once; DAgger
+    (:mod:`benchmarks.dagger`) runs it in phases and grows its data in between (warm start: the same
+    optimizer state, minibatch generator and one cosine schedule over ``cfg.iterations``).
+
+    The learner's input normalisation (``fit_normalizer``) is fitted once, on ``train``.
+
+    Args:
+        cfg: The training configuration.
+        policy: A fresh policy from ``make_policy`` (seeded); trained in place.
+        train: The initial data (the expert demonstrations).
+        test: Gives the test curve.
+        progress: Called with the number of finished iterations.
+    """
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        policy: BasePolicy,
+        train: Dataset,
+        test: Dataset,
+        progress: Callable[[int], None] | None = None,
+    ):
+        self.cfg, self.policy, self.train, self.test = cfg, policy, train, test
+        self.progress = progress
+        self.dtype = getattr(torch, cfg.dtype)
+        policy.to(self.dtype)
+        if hasattr(policy, "fit_normalizer"):
+            policy.fit_normalizer(train.observations(), train.actions)
+        self.obs, self.act = _tensors(train, self.dtype)
+        self.g = torch.Generator().manual_seed(cfg.seed)
+        params = [p for p in policy.parameters() if p.requires_grad]
+        opt_cls = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}[cfg.optimizer]
+        self.opt = opt_cls(params, lr=cfg.lr)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.opt,
+            lambda it: (
+                cfg.lr_final_fraction
+                + (1 - cfg.lr_final_fraction)
+                * 0.5
+                * (1 + math.cos(math.pi * min(it, cfg.iterations) / max(cfg.iterations, 1)))
+            ),
+        )
+        self.snapshots: dict[int, dict[str, torch.Tensor]] = {}
+        self.curve: list[dict] = []
+        self.running: list[float] = []
+        self.it = 0
+        self.seconds = 0.0
+        t0 = time.perf_counter()
+        self._snap(0)
+        self._record(0)
+        self.seconds += time.perf_counter() - t0
+
+    @property
+    def n_samples(self) -> int:
+        """Samples in the training data now."""
+        return int(self.act.shape[0])
+
+    def add(self, obs: dict[str, np.ndarray], actions: np.ndarray) -> None:
+        """Aggregate samples (the same observation keys as the initial data) into the data.
+
+        Raises:
+            ValueError: the keys or the sample counts do not match.
+        """
+        if set(obs) != set(self.obs):
+            raise ValueError(
+                f"aggregated samples have observation keys {sorted(obs)}, the training data "
+                f"{sorted(self.obs)}; build them with the same keys"
+            )
+        n = len(actions)
+        for k, v in obs.items():
+            if len(v) != n or v.shape[1:] != tuple(self.obs[k].shape[1:]):
+                raise ValueError(
+                    f"aggregated samples: {k!r} has shape {v.shape}, expected ({n}, "
+                    f"{', '.join(map(str, self.obs[k].shape[1:]))})"
+                )
+        self.obs = {
+            k: torch.cat([v, torch.as_tensor(obs[k], dtype=self.dtype)])
+            for k, v in self.obs.items()
+        }
+        self.act = torch.cat([self.act, torch.as_tensor(actions, dtype=self.dtype)])
+
+    def _snap(self, it: int) -> None:
+        if it in self.cfg.snapshots:
+            sd = self.policy.state_dict()
+            self.snapshots[it] = {k: v.detach().clone() for k, v in sd.items()}
+
+    def _record(self, it: int) -> None:
+        p = self.policy
+        tr = float(np.mean(self.running)) if self.running else batch_loss(p, self.train)
+        self.curve.append(
+            {"iteration": it, "train_loss": tr, "test_loss": batch_loss(p, self.test)}
+        )
+        self.running.clear()
+
+    def run(self, stop: int) -> None:
+        """Train up to iteration ``stop`` (at most ``cfg.iterations``)."""
+        cfg, policy = self.cfg, self.policy
+        stop = min(stop, cfg.iterations)
+        t0 = time.perf_counter()
+        n = self.n_samples
+        for it in range(self.it + 1, stop + 1):
+            idx = torch.randint(0, n, (cfg.batch_size,), generator=self.g)
+            o = {k: v[idx] for k, v in self.obs.items()}
+            loss = ((policy.act(o) - self.act[idx]) ** 2).mean()
+            if not torch.isfinite(loss):
+                raise FloatingPointError(
+                    f"{cfg.method} on {cfg.env_id} seed {cfg.seed}: loss {float(loss)} at "
+                    f"iteration {it}"
+                )
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.opt.step()
+            self.sched.step()
+            self.running.append(float(loss.detach()))
+            self._snap(it)
+            if it % cfg.eval_every == 0 or it == stop:
+                self._record(it)
+            if self.progress is not None:
+                self.progress(it)
+        self.it = max(self.it, stop)
+        self.seconds += time.perf_counter() - t0
+
+    def result(self, **kw) -> TrainResult:
+        return TrainResult(self.policy, self.curve, self.seconds, self.snapshots, **kw)
+
+
 def train_policy(
     cfg: TrainConfig,
     policy: BasePolicy,
@@ -92,63 +238,12 @@ def train_policy(
         progress: Called with the number of finished iterations (progress bars).
 
     Returns:
-        :class:`TrainResult` with the learning curve (iteration, train_loss, test_loss) and the
-        state dicts at ``cfg.snapshots``.
+        :class:`TrainResult` with the learning curve (iteration, train_loss, test_loss), the
+        state dicts at ``cfg.snapshots`` and ``row = {"expert_labels": len(train)}``.
     """
-    dtype = getattr(torch, cfg.dtype)
-    policy.to(dtype)
-    if hasattr(policy, "fit_normalizer"):
-        policy.fit_normalizer(train.observations(), train.actions)
-    obs, act = _tensors(train, dtype)
-    n = act.shape[0]
-    g = torch.Generator().manual_seed(cfg.seed)
-    params = [p for p in policy.parameters() if p.requires_grad]
-    opt_cls = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}[cfg.optimizer]
-    opt = opt_cls(params, lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt,
-        lambda it: (
-            cfg.lr_final_fraction
-            + (1 - cfg.lr_final_fraction)
-            * 0.5
-            * (1 + math.cos(math.pi * min(it, cfg.iterations) / max(cfg.iterations, 1)))
-        ),
-    )
-    snapshots: dict[int, dict[str, torch.Tensor]] = {}
-    curve: list[dict] = []
-    running: list[float] = []
-
-    def snap(it: int) -> None:
-        if it in cfg.snapshots:
-            snapshots[it] = {k: v.detach().clone() for k, v in policy.state_dict().items()}
-
-    def record(it: int) -> None:
-        tr = float(np.mean(running)) if running else batch_loss(policy, train)
-        curve.append({"iteration": it, "train_loss": tr, "test_loss": batch_loss(policy, test)})
-        running.clear()
-
-    t0 = time.perf_counter()
-    snap(0)
-    record(0)
-    for it in range(1, cfg.iterations + 1):
-        idx = torch.randint(0, n, (cfg.batch_size,), generator=g)
-        o = {k: v[idx] for k, v in obs.items()}
-        loss = ((policy.act(o) - act[idx]) ** 2).mean()
-        if not torch.isfinite(loss):
-            raise FloatingPointError(
-                f"{cfg.method} on {cfg.env_id} seed {cfg.seed}: loss {float(loss)} at iteration {it}"
-            )
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        running.append(float(loss.detach()))
-        snap(it)
-        if it % cfg.eval_every == 0 or it == cfg.iterations:
-            record(it)
-        if progress is not None:
-            progress(it)
-    return TrainResult(policy, curve, time.perf_counter() - t0, snapshots)
+    fit = Fitter(cfg, policy, train, test, progress)
+    fit.run(cfg.iterations)
+    return fit.result(row={"expert_labels": fit.n_samples})
 
 
 def save_curve(path: Path, curve: list[dict]) -> None:
@@ -161,14 +256,30 @@ def save_curve(path: Path, curve: list[dict]) -> None:
 
 
 _ALGORITHMS: dict[str, Callable[..., TrainResult]] = {"bc": train_policy}
+_SETTINGS: dict[str, Callable[[Any, str], dict]] = {}
 
 
-def register_algorithm(name: str, fn: Callable[..., TrainResult], *, overwrite: bool = False):
+def register_algorithm(
+    name: str,
+    fn: Callable[..., TrainResult],
+    *,
+    settings: Callable[[Any, str], dict] | None = None,
+    overwrite: bool = False,
+):
     """Register a training algorithm ``fn(cfg, policy, train, test) -> TrainResult``.
 
-    Behaviour cloning (``"bc"``, :func:`train_policy`) is the built-in one; a task protocol's
-    ``TrainProtocol.algorithm`` names the one its cells use (room for DAgger and friends: same
-    cells, checkpoints, curves and rows).
+    Behaviour cloning (``"bc"``, :func:`train_policy`) is the built-in one; DAgger (``"dagger"``,
+    :mod:`benchmarks.dagger`) registers itself on import of the pipeline. ``rmp-bench run --algo
+    NAME`` trains every cell with it; a task protocol's ``TrainProtocol.algorithm`` is the default.
+
+    Args:
+        name: The algorithm's name (``--algo``); rows of cells trained with it are named
+            ``<method>+<name>`` (BC rows keep the method's name).
+        fn: The algorithm.
+        settings: ``settings(task_protocol, suite) -> dict`` of JSON values: the algorithm's
+            settings of a task and suite, stored as ``TrainConfig.extra[name]`` (so they are hashed
+            into the cell's directory name and saved in its ``config.json``).
+        overwrite: Replace a registered algorithm.
 
     Raises:
         ValueError: ``name`` is registered already (``overwrite=True`` replaces it).
@@ -176,6 +287,22 @@ def register_algorithm(name: str, fn: Callable[..., TrainResult], *, overwrite: 
     if name in _ALGORITHMS and not overwrite:
         raise ValueError(f"training algorithm {name!r} is already registered")
     _ALGORITHMS[name] = fn
+    if settings is not None:
+        _SETTINGS[name] = settings
+    else:
+        _SETTINGS.pop(name, None)
+
+
+def algorithm_names() -> tuple[str, ...]:
+    """The registered training algorithms (registration order)."""
+    return tuple(_ALGORITHMS)
+
+
+def algorithm_settings(name: str, protocol: Any, suite: str) -> dict:
+    """``TrainConfig.extra`` of a cell trained by ``name`` (``{}`` for BC: its hash is unchanged)."""
+    get_algorithm(name)
+    fn = _SETTINGS.get(name)
+    return {} if fn is None else {name: fn(protocol, suite)}
 
 
 def get_algorithm(name: str) -> Callable[..., TrainResult]:

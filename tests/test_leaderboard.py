@@ -272,11 +272,12 @@ def _full_rows():
 def test_columns_schema_order():
     assert lb.COLUMNS[:4] == ("env", "env_kwargs", "method", "seed")  # a row's identity
     assert lb.COLUMNS[-1] == "timestamp"
-    assert len(set(lb.COLUMNS)) == len(lb.COLUMNS) == 45
+    assert len(set(lb.COLUMNS)) == len(lb.COLUMNS) == 47
     for a, b in [("collision_rate", "collision_ci_high"), ("success_rate", "success_ci_low"),
                  ("episodes", "checkpoint_rule"), ("dataset", "dataset_sha256"),
                  ("config_hash", "package_version"), ("online_loss", "online_loss_median"),
-                 ("online_loss_median", "online_loss_raw")]:  # fmt: skip
+                 ("online_loss_median", "online_loss_raw"), ("train_iterations", "expert_labels"),
+                 ("expert_labels", "dagger_rounds"), ("dagger_rounds", "snapshot")]:  # fmt: skip
         assert lb.COLUMNS.index(a) < lb.COLUMNS.index(b)
 
 

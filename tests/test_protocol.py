@@ -252,10 +252,13 @@ def test_training_algorithms_are_registered():
     assert TR.get_algorithm("bc") is TR.train_policy
     with pytest.raises(ValueError, match="'bc' is already registered"):
         TR.register_algorithm("bc", TR.train_policy)
+    import benchmarks.dagger as D
+
+    assert TR.get_algorithm("dagger") is D.train_dagger
     with pytest.raises(
-        ValueError, match=r"unknown training algorithm 'dagger'; registered: \['bc'\]"
+        ValueError, match=r"unknown training algorithm 'ppo'; registered: \['bc', 'dagger'\]"
     ):
-        TR.get_algorithm("dagger")
+        TR.get_algorithm("ppo")
     assert get_protocol("FrankaObstacle").train_for("paper").algorithm == "bc"
 
 
