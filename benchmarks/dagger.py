@@ -29,7 +29,8 @@ DAgger labels so far), ``learner_steps`` (steps of the round where the learner a
 clipped expert label)^2: the learner's online loss on its own steps, free from the labels; NaN
 when ``beta = 1``), ``collision_rate`` and ``success_rate`` of the round's rollouts, ``test_loss``
 (test batch loss of the policy that rolled out) and ``test_loss_after`` (after training on the
-aggregated data), ``iteration`` (at the end of that training). Rows get ``expert_labels`` and
+aggregated data), ``iteration`` (at the end of that training), ``rollout_seconds`` (the round's
+rollouts and labelling). Rows get ``expert_labels`` and
 ``dagger_rounds``.
 """
 
@@ -72,6 +73,7 @@ DAGGER_COLUMNS = (
     "test_loss",
     "test_loss_after",
     "iteration",
+    "rollout_seconds",
 )
 """Columns of ``dagger.csv``."""
 
@@ -284,13 +286,18 @@ def train_dagger(
 ) -> TrainResult:
     """Train ``policy`` in place by DAgger (module docstring); settings in ``cfg.extra["dagger"]``.
 
+    Returns ``seconds`` of the whole algorithm (training, rollouts and labelling).
+
     Returns:
         :class:`~benchmarks.train.TrainResult` with BC's curve and snapshots, ``row`` =
         ``{expert_labels, dagger_rounds}`` and ``tables["dagger"]`` (one dict per round,
         :data:`DAGGER_COLUMNS`).
     """
+    import time
+
     from benchmarks.methods import build_policy
 
+    t0 = time.perf_counter()
     dp = _settings(cfg)
     ends = phase_ends(cfg.iterations, dp.rounds)
     fit = Fitter(cfg, policy, train, test, progress)
@@ -306,9 +313,11 @@ def train_dagger(
         sub = {k: v[pick] for k, v in episodes.items()}
         beta = dp.beta(i)
         test_before = batch_loss(policy, test)
+        t_round = time.perf_counter()
         data = collect_round(
             policy, expert, cfg.env_id, sub, beta, rng, horizon=dp.horizon, obs_keys=keys
         )
+        t_round = time.perf_counter() - t_round
         fit.add(data.obs, data.labels)
         fit.run(ends[i])
         r = data.rollout
@@ -326,12 +335,15 @@ def train_dagger(
                 "test_loss": test_before,
                 "test_loss_after": batch_loss(policy, test),
                 "iteration": fit.it,
+                "rollout_seconds": t_round,
             }
         )
-    return fit.result(
+    res = fit.result(
         row={"expert_labels": fit.n_samples, "dagger_rounds": dp.rounds},
         tables={"dagger": rows},
     )
+    res.seconds = time.perf_counter() - t0  # rollouts and labelling included
+    return res
 
 
 register_algorithm("dagger", train_dagger, settings=dagger_settings)
