@@ -40,7 +40,9 @@ def _obs_at(episodes, q, qd, ii):
 
 def _expert_clipped(expert, obs, bound):
     with torch.no_grad():
-        a = expert.double().act({k: torch.as_tensor(v, dtype=torch.float64) for k, v in obs.items()})
+        a = expert.double().act(
+            {k: torch.as_tensor(v, dtype=torch.float64) for k, v in obs.items()}
+        )
     return np.clip(a.numpy(), -bound, bound)
 
 
@@ -139,9 +141,7 @@ def _cfg(seed=0, iterations=30, rounds=2, snapshots=()):
 def _small(ds, n_ep=20):
     """The first ``n_ep`` episodes of a dataset (a smaller train split, same keys)."""
     keep = ds.arrays["episode"] < n_ep
-    arrays = {
-        k: (v[:n_ep] if k.startswith("episode_") else v[keep]) for k, v in ds.arrays.items()
-    }
+    arrays = {k: (v[:n_ep] if k.startswith("episode_") else v[keep]) for k, v in ds.arrays.items()}
     return type(ds)(arrays, ds.manifest, ds.sha256, ds.path)
 
 
@@ -191,7 +191,12 @@ def test_dagger_is_seeded_deterministic():
 
     (a, ta), (b, tb), (c, tc) = run(0), run(0), run(1)
     assert all(torch.equal(a[k], b[k]) for k in a)
-    assert json.dumps(ta) == json.dumps(tb)
+    drop = ("rollout_seconds",)  # wall time
+    same = [{k: v for k, v in r.items() if k not in drop} for r in ta]
+    assert json.dumps(same) == json.dumps(
+        [{k: v for k, v in r.items() if k not in drop} for r in tb]
+    )
+    assert [r["states"] for r in ta] != [r["states"] for r in tc]
     assert not all(torch.equal(a[k], c[k]) for k in a)
 
 
@@ -205,7 +210,7 @@ def test_dagger_settings_are_validated():
     assert D.phase_ends(20_000, 4) == [4000, 8000, 12000, 16000, 20000]
     assert DaggerProtocol(beta0=0.5, beta_decay=0.5).beta(3) == 0.125
     cfg = TrainConfig("mlp", ENV2D, 0, 10, algorithm="dagger")
-    with pytest.raises(ValueError, match="TrainConfig.extra has no 'dagger' settings"):
+    with pytest.raises(ValueError, match=r"TrainConfig\.extra has no 'dagger' settings"):
         D.train_dagger(cfg, None, None, None)
 
 
