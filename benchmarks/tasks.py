@@ -115,9 +115,15 @@ class DaggerProtocol:
         return float(self.beta0 * self.beta_decay ** (i - 1))
 
 
+# DAgger sizes (paper suite): 4 rounds; 2-D: 100 of the 1,000 train tasks per round, 2,000 steps
+# (20 s; the expert's slowest train demonstration takes 15-21 s, a learner that dawdles is cut
+# there); FrankaObstacle: 20 of the 110 train tasks, the env's 500 steps. Measured on 2 shared
+# cores: a round of 2d2level takes ~4 s with an mlp learner and ~7 s with rmpfusion, a Franka round
+# ~5 s, so DAgger adds ~15-30 s per cell to BC's training and the paper DAgger suite (27 cells, 2
+# workers) fits in ~10 min.
 def _default_dagger() -> dict[str, DaggerProtocol]:
     return {
-        "paper": DaggerProtocol(),
+        "paper": DaggerProtocol(horizon=2000),
         "quick": DaggerProtocol(rounds=2, tasks_per_round=8, horizon=300),
     }
 
@@ -371,7 +377,7 @@ register_protocol(
         ),
         plot_view="top",
         dagger={
-            "paper": DaggerProtocol(tasks_per_round=40),
+            "paper": DaggerProtocol(tasks_per_round=20),
             "quick": DaggerProtocol(rounds=2, tasks_per_round=4, horizon=150),
         },
     )

@@ -196,7 +196,7 @@ def test_dagger_is_seeded_deterministic():
     assert json.dumps(same) == json.dumps(
         [{k: v for k, v in r.items() if k not in drop} for r in tb]
     )
-    assert [r["states"] for r in ta] != [r["states"] for r in tc]
+    assert [r["online_loss"] for r in ta] != [r["online_loss"] for r in tc]
     assert not all(torch.equal(a[k], c[k]) for k in a)
 
 
@@ -292,3 +292,34 @@ def test_unknown_algo_is_one_line_error(tmp_path, capsys):
     assert err == (
         "rmp-bench run: error: unknown training algorithm 'foo'; registered: ['bc', 'dagger']\n"
     )
+
+
+class _Ram(torch.nn.Module):
+    """A learner that accelerates at the action bound straight at the (first) obstacle's centre."""
+
+    dtype = torch.float64
+
+    def act(self, obs):
+        d = obs["obstacles"][:, 0, :2] - obs["q"]
+        return 100.0 * d / d.norm(dim=-1, keepdim=True)
+
+
+def test_labels_near_contact_are_clipped_to_the_action_box():
+    """Ramming the obstacle reaches states where the expert's barrier acceleration leaves the
+    +-100 m/s^2 box: the labels there are the clipped values, every label is inside the box."""
+    ep = _episodes(ENV2D, 4)
+    expert = build_policy("expert", ENV2D).double()
+    data = D.collect_round(_Ram(), expert, ENV2D, ep, 0.0, np.random.default_rng(0), horizon=600)
+    r = data.rollout
+    assert r.collision.any()
+    ii = np.concatenate([np.full(int(L), i) for i, L in enumerate(r.length)])
+    with torch.no_grad():
+        raw = expert.act(
+            {k: torch.as_tensor(v, dtype=torch.float64) for k, v in data.obs.items()}
+        ).numpy()
+    b = r.action_bound
+    outside = (np.abs(raw) > b).any(-1)
+    assert outside.any()  # the expert's raw action leaves the box near contact
+    np.testing.assert_array_equal(data.labels, np.clip(raw, -b, b))
+    assert (np.abs(data.labels) <= b).all()
+    np.testing.assert_array_equal(data.obs["obstacles"], ep["obstacles"][ii])
