@@ -31,6 +31,7 @@ __all__ = ["DEFAULT_MARKDOWN_METRICS", "aggregate", "format_number", "to_markdow
 
 DEFAULT_MARKDOWN_METRICS: tuple[str, ...] = (
     "n_params",
+    "expert_labels",
     "batch_loss",
     "online_loss",
     "online_loss_median",

@@ -115,15 +115,16 @@ class DaggerProtocol:
         return float(self.beta0 * self.beta_decay ** (i - 1))
 
 
-# DAgger sizes (paper suite): 4 rounds; 2-D: 100 of the 1,000 train tasks per round, 2,000 steps
-# (20 s; the expert's slowest train demonstration takes 15-21 s, a learner that dawdles is cut
-# there); FrankaObstacle: 20 of the 110 train tasks, the env's 500 steps. Measured on 2 shared
-# cores: a round of 2d2level takes ~4 s with an mlp learner and ~7 s with rmpfusion, a Franka round
-# ~5 s, so DAgger adds ~15-30 s per cell to BC's training and the paper DAgger suite (27 cells, 2
-# workers) fits in ~10 min.
+# DAgger sizes (paper suite), chosen so that the paper DAgger suite (3 envs x rmpfusion, mlp,
+# mlp-large x 3 seeds = 27 cells, 2 workers) stays within ~12 min on 2 cores: 4 rounds; 2-D: 100
+# of the 1,000 train tasks per round, 1,500 steps (15 s: the expert's median train demonstration
+# takes ~9-11 s, its slowest 15-21 s; a learner that dawdles is cut there); FrankaObstacle: 16 of
+# the 110 train tasks, the env's 500 steps. A round's rollouts cost what a test evaluation costs
+# (one batched rollout, expert and learner evaluated per step); `python -m benchmarks.bench_dagger`
+# prints BC's and DAgger's training time of one cell per env in one process.
 def _default_dagger() -> dict[str, DaggerProtocol]:
     return {
-        "paper": DaggerProtocol(horizon=2000),
+        "paper": DaggerProtocol(horizon=1500),
         "quick": DaggerProtocol(rounds=2, tasks_per_round=8, horizon=300),
     }
 
@@ -377,7 +378,7 @@ register_protocol(
         ),
         plot_view="top",
         dagger={
-            "paper": DaggerProtocol(tasks_per_round=20),
+            "paper": DaggerProtocol(tasks_per_round=16),
             "quick": DaggerProtocol(rounds=2, tasks_per_round=4, horizon=150),
         },
     )

@@ -285,6 +285,24 @@ def test_quick_suite_dagger_end_to_end(tmp_path):
     assert (tmp_path / "plots" / "2d1level_dagger_online_loss.png").stat().st_size > 1000
 
 
+def test_train_then_evaluate_with_algo_dagger(tmp_path, capsys):
+    sel = ["--suite", "quick", "--env", "2d1level", "--method", "mlp", "--seeds", "1"]
+    sel += ["--out", str(tmp_path), "--workers", "1", "--algo", "dagger"]
+    assert main(["train", *sel]) == 0
+    (cell,) = (tmp_path / "cells").glob("2d1level__mlp+dagger__s1__*")
+    assert (cell / "dagger.csv").is_file() and not (cell / "row.json").exists()
+    assert main(["evaluate", *sel]) == 0
+    row = json.loads((cell / "row.json").read_text())
+    assert row["method"] == "mlp+dagger" and row["dagger_rounds"] == 2
+    train = json.loads((cell / "train.json").read_text())
+    assert row["expert_labels"] == train["row"]["expert_labels"] > 0
+    capsys.readouterr()
+    assert main(["leaderboard", "--out", str(tmp_path)]) == 0
+    table = capsys.readouterr().out
+    assert table.startswith("| env | method | snapshot | n | n_params | expert_labels |")
+    assert "| 2d1level | mlp+dagger | 300 | 1 |" in table
+
+
 def test_unknown_algo_is_one_line_error(tmp_path, capsys):
     code = main(["run", "--suite", "quick", "--algo", "foo", "--out", str(tmp_path)])
     assert code == 2
