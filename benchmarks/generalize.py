@@ -32,7 +32,15 @@ from benchmarks.tasks import get_protocol, resolve
 
 __all__ = ["format_env_kwargs", "load_for_obstacles", "run_generalization"]
 
-_KEEP = ("seed", "n_params", "snapshot", "train_seconds", "train_iterations")
+_KEEP = (
+    "seed",
+    "n_params",
+    "snapshot",
+    "train_seconds",
+    "train_iterations",
+    "expert_labels",
+    "dagger_rounds",
+)
 
 
 def format_env_kwargs(kwargs: Mapping[str, Any]) -> str:
