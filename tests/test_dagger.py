@@ -341,3 +341,20 @@ def test_labels_near_contact_are_clipped_to_the_action_box():
     np.testing.assert_array_equal(data.labels, np.clip(raw, -b, b))
     assert (np.abs(data.labels) <= b).all()
     np.testing.assert_array_equal(data.obs["obstacles"], ep["obstacles"][ii])
+
+
+def test_generalization_of_a_dagger_cell_builds_the_cells_method_and_keeps_its_label(tmp_path):
+    """A DAgger cell's rows say ``mlp+dagger``; its variant policy is built from config.json's
+    ``method`` (``mlp``), and the variant row keeps the label."""
+    from benchmarks.generalize import _variant_policy
+    from benchmarks.methods import save_checkpoint
+
+    cell = tmp_path / "FrankaObstacle__mlp+dagger__s0__00000000"
+    cell.mkdir()
+    policy = build_policy("mlp", FRANKA, seed=0)
+    save_checkpoint(cell / "policy.pt", policy, "mlp", 0)
+    (cell / "config.json").write_text(json.dumps({"method": "mlp"}))
+    got, label = _variant_policy(cell, "mlp+dagger", None, 2)
+    assert label == "mlp+dagger[first-obstacle]"
+    sd = got.base.state_dict()
+    assert all(torch.equal(sd[k], v) for k, v in policy.state_dict().items())
