@@ -170,7 +170,9 @@ def _train(cell: CellConfig, d: Path, data_dir: Path, test) -> None:
     save_curve(d / "curve.csv", res.curve)
     for name, table in res.tables.items():
         save_table(d / f"{name}.csv", table)
-    atomic_write_json(d / "train.json", {"train_seconds": res.seconds, "row": res.row})
+    snap_rows = {str(it): {"expert_labels": n} for it, n in res.snapshot_labels.items()}
+    info = {"train_seconds": res.seconds, "row": res.row, "snapshot_rows": snap_rows}
+    atomic_write_json(d / "train.json", info)
     save_checkpoint(d / "policy.pt", policy, cell.method, cell.seed)
 
 
@@ -190,15 +192,17 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
         return str(d)
     if cell.train is not None and not ckpt.exists():
         raise FileNotFoundError(f"{d}: no checkpoint; run `rmp-bench train` first")
-    train_seconds, train_row = 0.0, {}
+    train_seconds, train_row, snap_rows = 0.0, {}, {}
     if (d / "train.json").exists():
         info = read_json(d / "train.json", "a cell's train.json", keys={"train_seconds": NUMBER})
-        train_seconds, train_row = info["train_seconds"], info.get("row", {})
-        if not isinstance(train_row, dict):
-            raise BenchmarkFileError(
-                f"{d / 'train.json'}: 'row' is a {type(train_row).__name__}, expected an object; "
-                "delete the cell directory and rerun to regenerate it"
-            )
+        train_seconds = info["train_seconds"]
+        train_row, snap_rows = info.get("row", {}), info.get("snapshot_rows", {})
+        for key, value in (("row", train_row), ("snapshot_rows", snap_rows)):
+            if not isinstance(value, dict):
+                raise BenchmarkFileError(
+                    f"{d / 'train.json'}: {key!r} is a {type(value).__name__}, expected an "
+                    "object; delete the cell directory and rerun to regenerate it"
+                )
     if cell.train is not None and "expert_labels" not in train_row and cell.algorithm == "bc":
         train_row = {"expert_labels": len(load_dataset(cell.env_id, "train", data_p))}
     expert = build_policy("expert", cell.env_id).double()
@@ -216,7 +220,9 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
             r, a, expert_roll = evaluate(
                 snap, expert, test, protocol.eval, expert_rollout=expert_roll, **kw
             )
-            rows.append({**base, **r, "snapshot": it, "train_seconds": train_seconds})
+            at = snap_rows.get(str(it), {})  # what the snapshot was trained on
+            at = at if isinstance(at, dict) else {}
+            rows.append({**base, **r, **at, "snapshot": it, "train_seconds": train_seconds})
             arrays.update({f"stage_{it}_{k}": v for k, v in a.items()})
             if it == cell.stages[-1]:
                 arrays.update(a)

@@ -118,8 +118,10 @@ class DaggerProtocol:
 # DAgger sizes (paper suite), chosen so that the paper DAgger suite (3 envs x rmpfusion, mlp,
 # mlp-large x 3 seeds = 27 cells, 2 workers) stays within ~12 min on 2 cores: 4 rounds; 2-D: 100
 # of the 1,000 train tasks per round, 1,500 steps (15 s: the expert's median train demonstration
-# takes ~9-11 s, its slowest 15-21 s; a learner that dawdles is cut there); FrankaObstacle: 16 of
-# the 110 train tasks, the env's 500 steps. A round's rollouts cost what a test evaluation costs
+# takes ~9-11 s, its slowest 15-21 s; a learner that dawdles is cut there); FrankaObstacle: 3
+# rounds of 20 of the 110 train tasks, the env's 500 steps (3 rounds: the phases end at 375, 750,
+# 1,125 and 1,500 iterations, so the evaluated snapshot 1,200 has been trained on every round's
+# labels; with 4 rounds the last round's labels would only reach iterations 1,200-1,500). A round's rollouts cost what a test evaluation costs
 # (one batched rollout, expert and learner evaluated per step); `python -m benchmarks.bench_dagger`
 # prints BC's and DAgger's training time of one cell per env in one process.
 def _default_dagger() -> dict[str, DaggerProtocol]:
@@ -378,7 +380,7 @@ register_protocol(
         ),
         plot_view="top",
         dagger={
-            "paper": DaggerProtocol(tasks_per_round=16),
+            "paper": DaggerProtocol(rounds=3, tasks_per_round=20),
             "quick": DaggerProtocol(rounds=2, tasks_per_round=4, horizon=150),
         },
     )

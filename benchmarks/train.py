@@ -67,6 +67,8 @@ class TrainResult:
             expert-labelled samples the learner was trained on; DAgger adds ``dagger_rounds``).
         tables: ``name -> rows`` written as ``<name>.csv`` into the cell directory (DAgger's
             per-round table ``dagger``).
+        snapshot_labels: Snapshot iteration -> samples in the training data at that iteration
+            (the ``expert_labels`` of a snapshot's row; DAgger's data grows between snapshots).
     """
 
     policy: BasePolicy
@@ -75,6 +77,7 @@ class TrainResult:
     snapshots: dict[int, dict[str, torch.Tensor]]
     row: dict = field(default_factory=dict)
     tables: dict[str, list[dict]] = field(default_factory=dict)
+    snapshot_labels: dict[int, int] = field(default_factory=dict)
 
 
 def _tensors(ds: Dataset, dtype: torch.dtype) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
@@ -138,6 +141,7 @@ class Fitter:
             ),
         )
         self.snapshots: dict[int, dict[str, torch.Tensor]] = {}
+        self.snapshot_labels: dict[int, int] = {}
         self.curve: list[dict] = []
         self.running: list[float] = []
         self.it = 0
@@ -180,6 +184,7 @@ class Fitter:
         if it in self.cfg.snapshots:
             sd = self.policy.state_dict()
             self.snapshots[it] = {k: v.detach().clone() for k, v in sd.items()}
+            self.snapshot_labels[it] = self.n_samples
 
     def _record(self, it: int) -> None:
         p = self.policy
@@ -218,6 +223,7 @@ class Fitter:
         self.seconds += time.perf_counter() - t0
 
     def result(self, **kw) -> TrainResult:
+        kw.setdefault("snapshot_labels", dict(self.snapshot_labels))
         return TrainResult(self.policy, self.curve, self.seconds, self.snapshots, **kw)
 
 

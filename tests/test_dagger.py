@@ -175,6 +175,10 @@ def test_aggregated_dataset_grows_by_the_reported_labels_and_snapshots_are_globa
         assert row["tasks"] == 3 and row["learner_steps"] <= row["states"]
     assert res.row == {"expert_labels": labels, "dagger_rounds": 2}
     assert sorted(res.snapshots) == [0, 10, 25, 30]
+    n0, n1 = len(train), len(train) + table[0]["states"]
+    # the data each snapshot was trained on: phases end at 10, 20, 30
+    assert res.snapshot_labels == {0: n0, 10: n0, 25: labels, 30: labels}
+    assert n1 < labels
     assert res.curve[-1]["iteration"] == 30
     sd = policy.state_dict()
     assert all(torch.equal(sd[k], res.snapshots[30][k]) for k in sd)
