@@ -189,7 +189,7 @@ def _check_names(envs, methods=(), also: tuple[str, ...] = (), algo: str | None 
         for m in methods or ():
             if m not in also:
                 get_method(m)
-        if algo is not None:
+        if algo is not None and algo != "ppo":  # ppo: the fine-tuning stage (benchmarks.finetune)
             get_algorithm(algo)
     except (MethodError, ValueError) as err:
         raise UsageError(str(err)) from err
@@ -250,6 +250,11 @@ def _dispatch(cmd) -> int:
     if isinstance(cmd, SuiteConfig):
         _check_names(cmd.envs, cmd.methods, algo=cmd.algo)
         stage = {TrainCommand: "train", EvaluateCommand: "evaluate"}.get(type(cmd), "run")
+        if cmd.algo == "ppo" and stage != "run":
+            raise UsageError(
+                "--algo ppo (BC cells, then PPO fine-tuning) runs with `rmp-bench run` or "
+                "`rmp-bench finetune`, not with train/evaluate"
+            )
         return _suite(cmd, stage)
     if isinstance(cmd, DataCommand):
         _check_names(cmd.envs)

@@ -63,7 +63,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
@@ -141,6 +141,7 @@ class FinetuneConfig:
         log_std_init: Initial log standard deviation of the Gaussian (action units).
         eval_every: Evaluate every this many PPO updates.
         n_eval_episodes: Test episodes per evaluation during training (evenly spread over the test split).
+        suite: The evaluation protocol's suite (its rollout horizon, benchmarks.tasks.EvalProtocol).
         bc_dir: Where the BC cells are (BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt).
         out: Output directory (OUT/finetune/<env>__<method>__s<seed>/).
         data_dir: Dataset directory (test episodes; train statistics for the critic).
@@ -163,6 +164,7 @@ class FinetuneConfig:
     log_std_init: float | None = None
     eval_every: int | None = None
     n_eval_episodes: int | None = None
+    suite: Literal["paper", "quick"] = "paper"
     bc_dir: str = "results"
     out: str = "results"
     data_dir: str = "data"
@@ -267,7 +269,7 @@ _BEFORE_KEYS = (
 """Test-protocol figures of the initial (BC) policy kept in a row as ``<key>_before``."""
 
 
-def _test_evaluation(actor, expert, test, protocol, expert_rollout):
+def _test_evaluation(actor, expert, test, protocol, expert_rollout, max_steps: int = 0):
     """The BC cells' evaluation (:func:`benchmarks.evaluate.evaluate`) on the whole test split.
 
     Envs without path metrics (2-D) also get ``time_ratio_mean``: the time to success over the
@@ -277,10 +279,12 @@ def _test_evaluation(actor, expert, test, protocol, expert_rollout):
     from benchmarks.evaluate import evaluate
     from rmp_envs.rollout import rollout
 
-    row, arrays, er = evaluate(actor, expert, test, protocol.eval, expert_rollout=expert_rollout)
+    row, arrays, er = evaluate(
+        actor, expert, test, protocol.eval, expert_rollout=expert_rollout, max_steps=max_steps
+    )
     if er is None:
         env_id = test.manifest["env_id"]
-        er = rollout(expert, env_id, test.episodes(), action_bounds="clip")
+        er = rollout(expert, env_id, test.episodes(), action_bounds="clip", max_steps=max_steps)
     if "time_ratio_mean" not in row:
         horizon = arrays["q"].shape[1] - 1
         t = np.where(arrays["success"], arrays["length"], horizon) * float(arrays["dt"])
@@ -320,6 +324,9 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
         "reward": f"env reward - {ft.time_cost} per second (rmp_envs.wrappers.TimeCost)",
         "bc_checkpoint": None if bc_ckpt is None else str(bc_ckpt),
     }
+    H = protocol.eval.horizon.get(cfg.suite, 0)
+    if H:  # a shortened evaluation (the quick suite) is another configuration
+        cell_cfg["eval_horizon"] = H
     if (d / "row.json").exists():
         old = json.loads((d / "config.json").read_text()) if (d / "config.json").exists() else None
         if old is not None and old != json.loads(json.dumps(cell_cfg)):
@@ -334,7 +341,9 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     test_sha = verify_dataset(env_id, "test", cfg.data_dir)
     episodes = eval_episodes(env_id, cfg.data_dir, ft.n_eval_episodes)
     expert = build_policy("expert", env_id).double()
-    expert_times = episode_times(rollout(expert, env_id, episodes, action_bounds="clip"))
+    expert_times = episode_times(
+        rollout(expert, env_id, episodes, action_bounds="clip", max_steps=H)
+    )
     train_env = make_vec_env(
         env_id,
         n_envs=ft.n_envs,
@@ -344,9 +353,9 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     )
     model = _make_model(cfg, ft, env_id, method, seed, bc_ckpt, train_env)
     # the BC (or initial) policy on the whole test protocol, for the before/after comparison
-    before_row, _, expert_roll = _test_evaluation(_actor(model), expert, test, protocol, None)
+    before_row, _, expert_roll = _test_evaluation(_actor(model), expert, test, protocol, None, H)
     cb = make_callback(
-        lambda m: evaluate_sb3(m, env_id, episodes, expert_times, ft.time_cost),
+        lambda m: evaluate_sb3(m, env_id, episodes, expert_times, ft.time_cost, H),
         ft.eval_every * ft.n_steps * ft.n_envs,
     )
     t0 = time.perf_counter()
@@ -361,7 +370,7 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     _save_curve(d / "curve.csv", cb.curve)
     train_env.close()
     model.policy.set_training_mode(False)
-    after_row, arrays, _ = _test_evaluation(_actor(model), expert, test, protocol, expert_roll)
+    after_row, arrays, _ = _test_evaluation(_actor(model), expert, test, protocol, expert_roll, H)
     atomic_savez(d / "rollouts.npz", **arrays)
     first, last = cb.curve[0], cb.curve[-1]
     n_actor, n_total = _n_params(model)
@@ -427,6 +436,11 @@ class FinetuneCell:
         from benchmarks.tasks import get_protocol
 
         return get_protocol(self.env).short
+
+    @property
+    def label(self) -> str:
+        """The leaderboard method of the cell (``rmpfusion+ppo``, ``ppo``)."""
+        return leaderboard_method(self.method)
 
 
 def run_finetune_cell(cell: FinetuneCell, out: str, data_dir: str, stage: str) -> str:

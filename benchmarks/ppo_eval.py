@@ -79,6 +79,7 @@ def evaluate_actor(
     backend=None,
     expert_times: np.ndarray | None = None,
     time_cost: float = 0.0,
+    max_steps: int = 0,
 ) -> dict[str, float]:
     """Deterministic evaluation of an actor on test episodes (the one rollout engine).
 
@@ -92,10 +93,19 @@ def evaluate_actor(
             (``time_ratio_mean``; NaN without).
         time_cost: Cost per second of the fine-tuning reward (``objective_mean`` = the mean env
             return minus ``time_cost`` times the episode time).
+        max_steps: Rollout horizon (0: the env's registered horizon).
     """
     from rmp_envs.rollout import rollout
 
-    r = rollout(actor, env_id, episodes, action_bounds="clip", record_V=record_V, backend=backend)
+    r = rollout(
+        actor,
+        env_id,
+        episodes,
+        action_bounds="clip",
+        record_V=record_V,
+        backend=backend,
+        max_steps=max_steps,
+    )
     return _summary(r, record_V, lyapunov_rtol(env_id), expert_times, time_cost)
 
 
@@ -105,6 +115,7 @@ def evaluate_sb3(
     episodes: dict[str, np.ndarray],
     expert_times: np.ndarray | None = None,
     time_cost: float = 0.0,
+    max_steps: int = 0,
 ) -> dict[str, float]:
     """Evaluate the deterministic policy of a PPO ``model`` on the given test episodes.
 
@@ -124,7 +135,9 @@ def evaluate_sb3(
     else:
         actor, record_V = SB3ActAdapter(policy), False
     try:
-        out = evaluate_actor(actor, env_id, episodes, record_V, None, expert_times, time_cost)
+        out = evaluate_actor(
+            actor, env_id, episodes, record_V, None, expert_times, time_cost, max_steps
+        )
     finally:
         policy.set_training_mode(True)
     logged = getattr(getattr(model, "_logger", None), "name_to_value", {}) or {}

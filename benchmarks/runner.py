@@ -87,7 +87,7 @@ class SuiteConfig:
         plots: Whether to draw the plots at the end.
         backend: Where cells run: local (processes, see workers) or ray (Ray tasks; needs the ray extra).
         address: Ray cluster address for backend ray (auto, HOST:6379 or ray://HOST:10001); unset: start a local Ray instance.
-        algo: Training algorithm of the learner cells: bc (behaviour cloning) or dagger (rows <method>+dagger), or any registered with benchmarks.train.register_algorithm.
+        algo: Training algorithm of the learner cells: bc (behaviour cloning), dagger (rows <method>+dagger), any registered with benchmarks.train.register_algorithm, or ppo: the BC cells, then PPO fine-tuning from them (rows <method>+ppo) and PPO from scratch (rows ppo), as rmp-bench finetune (default envs: the tasks whose fine-tuning protocol sets by_default).
     """
 
     suite: Literal["paper", "quick"] = "paper"
@@ -365,7 +365,84 @@ def run_suite(cfg: SuiteConfig, log=print) -> int:
         return _run_suite(cfg, log)
 
 
+QUICK_FINETUNE = {
+    "timesteps": 256,
+    "n_envs": 2,
+    "n_steps": 64,
+    "batch_size": 64,
+    "n_epochs": 2,
+    "eval_every": 1,
+    "n_eval_episodes": 2,
+}
+"""The fine-tuning settings of ``--suite quick --algo ppo`` (every size shrunk, like the rest)."""
+
+FINETUNE_ALGO = "ppo"
+"""``--algo`` of the fine-tuning stage (:mod:`benchmarks.finetune`): BC cells, then PPO from them."""
+
+
+def _stage_file(name: str, algo: str) -> str:
+    """``suite.json`` / ``timings.json`` of a BC run, ``suite_<algo>.json`` of the others."""
+    stem, ext = name.split(".")
+    return name if algo == "bc" else f"{stem}_{algo}.{ext}"
+
+
+def _run_finetune_suite(cfg: SuiteConfig, log=print) -> int:
+    """``rmp-bench run --algo ppo``: the BC cells of the trainable methods, then fine-tuning."""
+    import dataclasses
+
+    from benchmarks.finetune import SCRATCH, FinetuneConfig, run_finetune
+
+    if cfg.backend != "local":
+        raise ValueError(
+            "--algo ppo runs its fine-tuning cells on the local backend only (each holds an SB3 "
+            "model and vectorised envs); use --backend local"
+        )
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data_dir = cfg.resolved_data_dir()
+    envs = cfg.envs or tuple(e for e in protocol_ids() if get_protocol(e).finetune.by_default)
+    methods = tuple(m for m in cfg.resolved_methods() if get_method(m).trainable)
+    timings = {}
+    t = time.perf_counter()
+    shas = ensure_data(envs, data_dir, "paper" if cfg.suite == "paper" else "quick", log)
+    timings["data_s"] = time.perf_counter() - t
+    bc = dataclasses.replace(cfg, envs=envs, methods=methods, algo="bc")
+    cells = cell_configs(bc, shas)
+    t = time.perf_counter()
+    failures = run_cells(cells, out, data_dir, workers=cfg.resolved_workers(len(cells)), log=log)
+    timings["bc_cells_s"] = time.perf_counter() - t
+    quick = QUICK_FINETUNE if cfg.suite == "quick" else {}
+    ft = FinetuneConfig(
+        envs=envs,
+        methods=(*methods, SCRATCH),
+        seeds=cfg.resolved_seeds(),
+        bc_dir=str(out),
+        out=str(out),
+        data_dir=str(data_dir),
+        workers=max(1, cfg.resolved_workers(len(envs) * (len(methods) + 1))),
+        suite=cfg.suite,
+        **quick,
+    )
+    atomic_write_json(out / _stage_file("suite.json", cfg.algo), {"suite": asdict(cfg)})
+    t = time.perf_counter()
+    n_failed = len(failures)
+    try:
+        run_finetune(ft, log=log)
+    except RuntimeError as err:
+        log(str(err))
+        n_failed += str(err).count("\n")
+    timings["finetune_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    write_results(out, log, cfg.plots)
+    timings["leaderboard_plots_s"] = time.perf_counter() - t
+    atomic_write_json(out / _stage_file("timings.json", cfg.algo), timings)
+    log("[run] wall time per stage: " + ", ".join(f"{k}={v:.1f}" for k, v in timings.items()))
+    return n_failed
+
+
 def _run_suite(cfg: SuiteConfig, log=print) -> int:
+    if cfg.algo == FINETUNE_ALGO:
+        return _run_finetune_suite(cfg, log)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     data_dir = cfg.resolved_data_dir()
@@ -377,7 +454,8 @@ def _run_suite(cfg: SuiteConfig, log=print) -> int:
     timings["data_s"] = time.perf_counter() - t
     cells = cell_configs(cfg, shas)
     atomic_write_json(
-        out / "suite.json", {"suite": asdict(cfg), "cells": [config_hash(c) for c in cells]}
+        out / _stage_file("suite.json", cfg.algo),
+        {"suite": asdict(cfg), "cells": [config_hash(c) for c in cells]},
     )
     t = time.perf_counter()
     failures = run_cells(
@@ -399,6 +477,6 @@ def _run_suite(cfg: SuiteConfig, log=print) -> int:
     t = time.perf_counter()
     write_results(out, log, cfg.plots)
     timings["leaderboard_plots_s"] = time.perf_counter() - t
-    atomic_write_json(out / "timings.json", timings)
+    atomic_write_json(out / _stage_file("timings.json", cfg.algo), timings)
     log("[run] wall time per stage: " + ", ".join(f"{k}={v:.1f}" for k, v in timings.items()))
     return len(failures)
