@@ -52,6 +52,7 @@ def make_cell(env: str, method: str, seed: int, suite: str, shas: dict) -> CellC
     spec = get_method(method)
     tp = protocol.train_for(suite)
     horizon = protocol.eval.horizon.get(suite, 0)
+    spec.check_env(protocol.env_id)
     if not spec.trainable:
         return CellConfig(
             protocol.env_id,
@@ -60,7 +61,7 @@ def make_cell(env: str, method: str, seed: int, suite: str, shas: dict) -> CellC
             suite,
             None,
             (),
-            "fixed expert (no training)",
+            "fixed expert (no training)" if method == "expert" else "fixed, untrained (snapshot 0)",
             shas,
             horizon,
         )
@@ -72,7 +73,8 @@ def make_cell(env: str, method: str, seed: int, suite: str, shas: dict) -> CellC
         tp.iterations,
         batch_size=tp.batch_size,
         optimizer=tp.optimizer,
-        lr=spec.lr if spec.lr is not None else tp.default_lr,
+        lr=spec.lr_for(protocol.env_id, tp.default_lr),
+        weight_decay=spec.weight_decay_for(protocol.env_id),
         snapshots=stages,
         eval_every=tp.eval_every,
         algorithm=tp.algorithm,
@@ -145,7 +147,12 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
             d / "train.json", "a cell's train.json", keys={"train_seconds": NUMBER}
         )["train_seconds"]
     expert = build_policy("expert", cell.env_id).double()
-    policy = expert if cell.train is None else load_checkpoint(ckpt)
+    if cell.train is not None:
+        policy = load_checkpoint(ckpt)
+    elif cell.method == "expert":
+        policy = expert
+    else:  # a fixed policy other than the expert (rmpflow): built, never trained
+        policy = build_policy(cell.method, cell.env_id, seed=cell.seed).double()
     base = _row_base(cell, policy, data_p)
     ep = test.episodes()
     arrays: dict[str, np.ndarray] = {"goal": ep["goal"], "obstacles": ep["obstacles"]}
@@ -166,7 +173,7 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
     else:
         r, a, _ = evaluate(policy, expert, test, protocol.eval, **kw)
         arrays.update(a)
-        snapshot = cell.train.iterations if cell.train else ""
+        snapshot = cell.train.iterations if cell.train else "" if cell.method == "expert" else 0
         rows.append({**base, **r, "snapshot": snapshot, "train_seconds": train_seconds})
         if cell.stages and "V" in a:
             last = cell.stages[-1]  # the last stage is the final policy

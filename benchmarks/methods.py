@@ -22,8 +22,9 @@ from __future__ import annotations
 
 import importlib
 import io
+import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -55,6 +56,10 @@ class MethodError(ValueError):
     """An unknown, unimportable or misbehaving method."""
 
 
+PerEnv = float | Mapping[str, float]
+"""A number for every env, or ``env short name -> number`` (the tuned baselines)."""
+
+
 @dataclass(frozen=True)
 class MethodSpec:
     """A registered method.
@@ -63,19 +68,78 @@ class MethodSpec:
         name: The leaderboard name (``method`` column).
         factory: ``factory(env_id, seed=seed) -> torch.nn.Module``.
         trainable: ``False`` for a fixed policy (the expert): evaluated, never trained.
-        lr: Initial learning rate; ``None``: the task protocol's default for new methods.
+        lr: Initial learning rate, one for every env or per env short name; ``None`` (or an env
+            the mapping lacks): the task protocol's default for new methods.
         description: One line for ``rmp-bench`` help and the README.
         scales_to_variants: Its policies grow with an env variant's objects (more obstacles)
             with the same learnable parameters, so a checkpoint loads into the variant's policy
             (generalisation); otherwise a variant is seen through the first obstacle only.
+        weight_decay: The optimizer's weight decay (one number or per env short name; 0: none).
+        envs: Env short names the method applies to (``None``: every env); the default suite
+            skips the others and asking for them raises.
+        default: Part of the default suite (``rmp-bench run`` without ``--method``); ``False``
+            for methods run on request only (the untuned ``mlp-v1`` baselines).
     """
 
     name: str
     factory: Callable[..., nn.Module]
     trainable: bool = True
-    lr: float | None = None
+    lr: PerEnv | None = None
     description: str = ""
     scales_to_variants: bool = False
+    weight_decay: PerEnv = 0.0
+    envs: tuple[str, ...] | None = None
+    default: bool = True
+
+    def lr_for(self, env_id: str, default: float) -> float:
+        """The initial learning rate on ``env_id`` (``default`` when none is registered)."""
+        v = _per_env(self.lr, env_id)
+        return default if v is None else v
+
+    def weight_decay_for(self, env_id: str) -> float:
+        """The weight decay on ``env_id`` (0 when the mapping has no entry for it)."""
+        v = _per_env(self.weight_decay, env_id)
+        return 0.0 if v is None else v
+
+    def applies_to(self, env_id: str) -> bool:
+        """Whether the method is defined on ``env_id`` (see ``envs``)."""
+        from policies.registry import short_name
+
+        return self.envs is None or short_name(env_id) in self.envs
+
+    def check_env(self, env_id: str) -> None:
+        """Raise :class:`MethodError` when the method is not defined on ``env_id``."""
+        from policies.registry import short_name
+
+        if not self.applies_to(env_id):
+            raise MethodError(
+                f"method {self.name!r} is defined on the envs {list(self.envs or ())} only, not "
+                f"on {short_name(env_id)!r}; drop it from --method or pick one of those envs"
+            )
+
+
+def _per_env(value: PerEnv | None, env_id: str) -> float | None:
+    if value is None or isinstance(value, int | float):
+        return None if value is None else float(value)
+    from policies.registry import short_name
+
+    v = value.get(short_name(env_id))
+    return None if v is None else float(v)
+
+
+def _check_per_env(name: str, what: str, value, allow_zero: bool) -> PerEnv | None:
+    if value is None:
+        return None
+    items = value.items() if isinstance(value, Mapping) else [("", value)]
+    for env, v in items:
+        ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        if not ok or not (v >= 0 if allow_zero else v > 0):
+            where = f" for env {env!r}" if env else ""
+            bound = ">= 0" if allow_zero else "> 0"
+            raise MethodError(
+                f"method {name!r}: {what}{where} must be a finite number {bound}, got {v!r}"
+            )
+    return dict(value) if isinstance(value, Mapping) else float(value)
 
 
 _METHODS: dict[str, MethodSpec] = {}
@@ -86,16 +150,25 @@ def register_method(
     factory: Callable[..., nn.Module],
     *,
     trainable: bool = True,
-    lr: float | None = None,
+    lr: PerEnv | None = None,
     description: str = "",
     scales_to_variants: bool = False,
+    weight_decay: PerEnv = 0.0,
+    envs: tuple[str, ...] | list[str] | None = None,
+    default: bool = True,
     overwrite: bool = False,
 ) -> MethodSpec:
     """Register a method under ``name`` (see the module docstring for the factory contract).
 
+    Args:
+        name, factory, trainable, lr, description, scales_to_variants, weight_decay, envs,
+            default: see :class:`MethodSpec` (``envs`` may be full ids or short names).
+        overwrite: Replace an existing registration.
+
     Raises:
         MethodError: ``name`` is empty or already registered (pass ``overwrite=True`` to replace
-            it), ``factory`` is not callable or ``lr`` is not positive.
+            it), ``factory`` is not callable, ``lr`` is not positive, ``weight_decay`` negative or
+            ``envs`` names an unknown env.
     """
     if not isinstance(name, str) or not name.strip() or "," in name:
         raise MethodError(f"method name must be a non-empty string without ',', got {name!r}")
@@ -103,13 +176,30 @@ def register_method(
         raise MethodError(
             f"method {name!r}: factory must be callable, got {type(factory).__name__}"
         )
-    if lr is not None and not lr > 0:
-        raise MethodError(f"method {name!r}: lr must be > 0, got {lr!r}")
+    lr = _check_per_env(name, "lr", lr, allow_zero=False)
+    weight_decay = _check_per_env(name, "weight_decay", weight_decay, allow_zero=True)
+    if envs is not None:
+        from policies.registry import canonical_env_id, short_name
+
+        try:
+            envs = tuple(short_name(canonical_env_id(e)) for e in envs)
+        except ValueError as err:
+            raise MethodError(f"method {name!r}: envs: {err}") from err
     if name in _METHODS and not overwrite and _METHODS[name].factory is not factory:
         raise MethodError(
             f"method {name!r} is already registered; pick another name or pass overwrite=True"
         )
-    spec = MethodSpec(name, factory, trainable, lr, description, scales_to_variants)
+    spec = MethodSpec(
+        name,
+        factory,
+        trainable,
+        lr,
+        description,
+        scales_to_variants,
+        weight_decay,
+        envs,
+        bool(default),
+    )
     _METHODS[name] = spec
     return spec
 
@@ -159,7 +249,8 @@ def export_registrations(names) -> dict[str, dict[str, Any]]:
     """What a fresh process (a spawned worker, a Ray task) needs to re-register ``names``.
 
     Returns:
-        ``name -> {"ref": "module:qualname", "trainable", "lr", "description"}`` for the methods
+        ``name -> {"ref": "module:qualname", "trainable", "lr", "description", ...}`` (every
+        :class:`MethodSpec` field but the factory) for the methods
         registered in this process by :func:`register_method` (built-ins and ``module:function``
         names re-register themselves on import / first use).
     """
@@ -175,6 +266,9 @@ def export_registrations(names) -> dict[str, dict[str, Any]]:
             "lr": spec.lr,
             "description": spec.description,
             "scales_to_variants": spec.scales_to_variants,
+            "weight_decay": spec.weight_decay,
+            "envs": spec.envs,
+            "default": spec.default,
         }
     return out
 
@@ -183,7 +277,9 @@ def import_registrations(registrations: dict[str, dict[str, Any]]) -> None:
     """Register what :func:`export_registrations` gave (names already registered are kept)."""
     for name, r in registrations.items():
         if name not in _METHODS:
-            kw = {k: r[k] for k in ("trainable", "lr", "description", "scales_to_variants")}
+            keys = ("trainable", "lr", "description", "scales_to_variants")
+            kw = {k: r[k] for k in keys}
+            kw.update({k: r[k] for k in ("weight_decay", "envs", "default") if k in r})
             register_method(name, _import_factory(r["ref"]), **kw)
 
 
@@ -238,6 +334,7 @@ def build_policy(method: str, env_id: str, seed: int = 0) -> BasePolicy:
     from policies.registry import task_info
 
     spec = get_method(method)
+    spec.check_env(env_id)
     module = spec.factory(env_id, seed=seed)
     if isinstance(module, BasePolicy):
         return module
@@ -307,21 +404,31 @@ def load_checkpoint(path: str | os.PathLike) -> BasePolicy:
     return policy
 
 
-def _builtin(name: str) -> Callable[..., nn.Module]:
+def _builtin(name: str, preset: str | None = None) -> Callable[..., nn.Module]:
     def factory(env_id: str, seed: int = 0) -> nn.Module:
         from policies import make_policy
 
-        return make_policy(name, env_id, seed=seed)
+        if preset is None:
+            return make_policy(name, env_id, seed=seed)
+        return make_policy(name, env_id, seed=seed, preset=preset)
 
-    factory.__qualname__ = f"builtin[{name}]"
+    factory.__qualname__ = f"builtin[{name}]" if preset is None else f"builtin[{name}-{preset}]"
     return factory
 
 
-# Built-in methods: registered exactly as outside code would. Learning rates from
+def _mlp_setting(name: str, what: str, preset: str = "v2") -> dict[str, float]:
+    from policies.mlp_presets import PRESETS
+
+    return {env: getattr(p, what) for (env, n), p in PRESETS[preset].items() if n == name}
+
+
+# Built-in methods: registered exactly as outside code would. rmpfusion's learning rate from
 # `python -m benchmarks.sweep_lr` on the 2d2level paper data (RMSprop, 5,000 iterations, seed 0),
-# final test batch loss: rmpfusion 1e-3: 9.9e-4, 3e-3: 7.4e-4, 1e-2: 1.9e-3; mlp 3e-4: 1.61,
-# 1e-3: 1.59, 3e-3: 1.55, 1e-2: 1.55; mlp-large 3e-4: 1.58, 1e-3: 1.61, 3e-3: 1.65. The MLPs
-# (standardised inputs and outputs) are insensitive over 3e-4..1e-2, so they keep 1e-3.
+# final test batch loss: 1e-3: 9.9e-4, 3e-3: 7.4e-4, 1e-2: 1.9e-3. The MLP baselines' learning
+# rate, weight decay, depth and input features per env come from the optuna search of
+# `python -m benchmarks.tune_mlp` (policies.mlp_presets, "v2"); `mlp-v1` / `mlp-large-v1` are
+# the untuned baselines (lr 1e-3 from the same sweep, where the MLPs were insensitive over
+# 3e-4..1e-2), run on request only.
 register_method(
     "expert",
     _builtin("expert"),
@@ -336,5 +443,38 @@ register_method(
     description="learnable RMP-tree*",
     scales_to_variants=True,
 )
-register_method("mlp", _builtin("mlp"), lr=1e-3, description="MLP, as many params as rmpfusion")
-register_method("mlp-large", _builtin("mlp-large"), lr=1e-3, description="MLP, 5.8x the params")
+register_method(
+    "rmpflow",
+    _builtin("rmpflow"),
+    trainable=False,
+    description="RMPflow: rmpfusion's tree with unit weights, untrained",
+    envs=("2d1level", "2d2level"),
+)
+register_method(
+    "mlp",
+    _builtin("mlp"),
+    lr=_mlp_setting("mlp", "lr"),
+    weight_decay=_mlp_setting("mlp", "weight_decay"),
+    description="MLP, as many params as rmpfusion (tuned)",
+)
+register_method(
+    "mlp-large",
+    _builtin("mlp-large"),
+    lr=_mlp_setting("mlp-large", "lr"),
+    weight_decay=_mlp_setting("mlp-large", "weight_decay"),
+    description="MLP, 5.8x the params (tuned)",
+)
+register_method(
+    "mlp-v1",
+    _builtin("mlp", "v1"),
+    lr=1e-3,
+    description="untuned MLP (2 layers, raw inputs), as many params as rmpfusion",
+    default=False,
+)
+register_method(
+    "mlp-large-v1",
+    _builtin("mlp-large", "v1"),
+    lr=1e-3,
+    description="untuned MLP (2 layers, raw inputs), 5.8x the params",
+    default=False,
+)

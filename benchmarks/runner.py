@@ -68,8 +68,8 @@ def default_envs() -> tuple[str, ...]:
 
 
 def default_methods() -> tuple[str, ...]:
-    """Every registered method."""
-    return tuple(method_names())
+    """Every registered method of the default suite (``register_method(..., default=True)``)."""
+    return tuple(m for m in method_names() if get_method(m).default)
 
 
 @dataclass(frozen=True)
@@ -79,7 +79,7 @@ class SuiteConfig:
     Attributes:
         suite: ``"paper"`` (the paper protocol) or ``"quick"`` (every size shrunk: a smoke run).
         envs: Env ids or short names (default: every registered task).
-        methods: Registered method names or module.path:function factories (default: every registered method).
+        methods: Registered method names or module.path:function factories (default: every method of the default suite, each on the envs it is defined on).
         seeds: Train seeds (default 0 1 2; the quick suite: 0).
         out: Results directory (leaderboard, cells, plots).
         data_dir: Dataset directory; default ``data`` for the paper suite, ``OUT/data`` for quick.
@@ -128,6 +128,8 @@ def cell_configs(cfg: SuiteConfig, shas: dict[str, dict]) -> list[CellConfig]:
     for e in cfg.resolved_envs():
         env_id = get_protocol(e).env_id
         for m in cfg.resolved_methods():
+            if not cfg.methods and not get_method(m).applies_to(env_id):
+                continue  # the default suite skips a method on envs it is not defined on
             seeds = cfg.resolved_seeds()
             for s in seeds if get_method(m).trainable else seeds[:1]:
                 cells.append(make_cell(env_id, m, s, cfg.suite, shas[env_id]))

@@ -2,9 +2,10 @@
 
 The protocol of each task (:mod:`benchmarks.tasks`): 2-D: RMSprop, minibatch 200, 20,000
 iterations. Franka: Adam, minibatch 200, 1,500 iterations with snapshots at 0, 300 and 1,200
-(learner-0/300/1200). Learning rates (per method, ``register_method(..., lr=)`` in
-:mod:`benchmarks.methods`) decay with a cosine schedule to 1 % of their initial value. Every random
-choice (initialisation, minibatches) flows from the seed.
+(learner-0/300/1200). Learning rates (per method and env,
+``register_method(..., lr=)`` in :mod:`benchmarks.methods`) decay with a cosine schedule to 1 % of
+their initial value; the optimizer's weight decay (``weight_decay=``, default 0) comes from the same
+registration. Every random choice (initialisation, minibatches) flows from the seed.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 import torch
 
 from benchmarks.datasets import Dataset
+from benchmarks.io import OMIT_DEFAULT
 from policies.base import BasePolicy
 
 __all__ = [
@@ -48,6 +50,9 @@ class TrainConfig:
     dtype: str = "float32"
     extra: dict = field(default_factory=dict)
     algorithm: str = "bc"
+    weight_decay: float = field(default=0.0, metadata={OMIT_DEFAULT: True})
+    """The optimizer's weight decay; left out of the hashed JSON while 0, so configurations
+    from before the field existed keep their hash."""
 
 
 @dataclass
@@ -104,7 +109,7 @@ def train_policy(
     g = torch.Generator().manual_seed(cfg.seed)
     params = [p for p in policy.parameters() if p.requires_grad]
     opt_cls = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}[cfg.optimizer]
-    opt = opt_cls(params, lr=cfg.lr)
+    opt = opt_cls(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt,
         lambda it: (

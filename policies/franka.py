@@ -98,6 +98,7 @@ from policies.panda import _mm
 from policies.point2d import GoalProximityWeight
 from policies.rmp import (
     CollisionAvoidance,
+    ConstantWeight,
     Features,
     GoalAttractor,
     GroupMap,
@@ -1459,7 +1460,8 @@ def franka_policy(
     grouped: bool = True,
     **kwargs,
 ) -> RMPPolicy:
-    """The Franka expert (``name="expert"``) or RMPfusion learner (``"rmpfusion"``).
+    """The Franka expert (``name="expert"``), RMPfusion learner (``"rmpfusion"``) or RMPflow
+    (``"rmpflow"``: the learner's tree with unit weights, nothing to learn).
 
     Args:
         name: ``"expert"`` or ``"rmpfusion"``.
@@ -1487,8 +1489,14 @@ def franka_policy(
         wa = _learner_attractor_weight(g)
         wcp = [_learner_cp_weight(g) for _ in range(N_CONTROL_POINTS)]
         config = {"seed": seed, "n_obstacles": n_obstacles}
+    elif name == "rmpflow":  # the learner's tree with every weight the constant 1
+        wa = ConstantWeight(1.0)
+        wcp = [ConstantWeight(1.0) for _ in range(N_CONTROL_POINTS)]
+        config = {"n_obstacles": n_obstacles}
     else:
-        raise ValueError(f"unknown Franka RMP policy {name!r}; use 'expert' or 'rmpfusion'")
+        raise ValueError(
+            f"unknown Franka RMP policy {name!r}; use 'expert', 'rmpfusion' or 'rmpflow'"
+        )
     if not grouped:
         config["grouped"] = False
     return RMPPolicy(

@@ -1,13 +1,27 @@
-"""Unstructured baselines (paper's learner-un): an MLP from the flattened observation to the action.
+"""Unstructured baselines (paper's learner-un): an MLP from the observation features to the action.
 
 ``mlp`` has about as many learnable parameters as ``rmpfusion`` on the same task (within 10 %),
 ``mlp-large`` about 5.8 times as many (paper Sec. 4.1, Appendix D.1). Inputs are standardised and
 outputs de-standardised with statistics of the training data (buffers, saved with the weights;
 :meth:`MLPPolicy.fit_normalizer`), so the baselines are trained on an equal footing.
 
-The network is ``features -> Linear -> SiLU -> Linear -> SiLU -> Linear(action)``, the same shape
-as stable-baselines3's ``ActorCriticPolicy`` actor (``mlp_extractor.policy_net`` + ``action_net``),
+The network is ``features -> (Linear -> SiLU) x depth -> Linear(action)``, the same shape as
+stable-baselines3's ``ActorCriticPolicy`` actor (``mlp_extractor.policy_net`` + ``action_net``),
 so its weights load into an SB3 policy for fine-tuning (:mod:`policies.sb3`).
+
+Input features (``features=``):
+
+- ``"raw"``: the flattened observation, every key of ``obs_dims`` in order.
+- ``"relative"``: the raw features followed by the task vectors relative to the controlled point
+  ``p`` (``p = ee`` when the observation has an ``ee`` key, the Franka end effector, else
+  ``p = q``, the 2-D point): ``goal - p`` and, per obstacle k, ``obstacles[:, k, :2] - p[:2]``
+  (obstacle centre in the plane; the Franka cylinders are vertical, so their centre is x-y).
+  The raw features are kept (added, not replaced) so the first columns are the observation
+  itself, as the SB3 critic's standardisation expects.
+
+The hidden sizes of the built-in baselines come from a preset (:mod:`policies.mlp_presets`):
+depth and features per (env, name); the equal widths are derived so that the parameter count
+hits the budget (:func:`derive_hidden`).
 """
 
 from __future__ import annotations
@@ -22,9 +36,21 @@ from torch import Tensor, nn
 
 from policies.base import BasePolicy
 
-__all__ = ["MLPPolicy", "matched_hidden", "mlp_param_count"]
+__all__ = [
+    "FEATURES",
+    "MLPPolicy",
+    "build_mlp",
+    "derive_hidden",
+    "matched_hidden",
+    "mlp_param_count",
+    "param_budget",
+    "relative_features",
+]
 
 LARGE_FACTOR = 5.8
+FEATURES = ("raw", "relative")
+BUDGET_RTOL = 0.10
+"""Allowed relative deviation of a baseline's parameter count from its budget."""
 
 
 def mlp_param_count(n_in: int, hidden: tuple[int, ...], n_out: int) -> int:
@@ -32,11 +58,47 @@ def mlp_param_count(n_in: int, hidden: tuple[int, ...], n_out: int) -> int:
     return sum(a * b + b for a, b in pairwise(sizes))
 
 
-def matched_hidden(name: str, task, seed: int = 0, **kwargs) -> tuple[int, int]:
-    """Two equal hidden widths whose MLP matches ``rmpfusion``'s parameter count (x5.8 for large)."""
+def param_budget(name: str, task, seed: int = 0, **kwargs) -> int:
+    """The parameter budget of a baseline: ``rmpfusion``'s count (x5.8 for ``mlp-large``)."""
     target = task.build_rmp("rmpfusion", seed=seed, **kwargs).n_params
-    if name == "mlp-large":
-        target = round(target * LARGE_FACTOR)
+    return round(target * LARGE_FACTOR) if name == "mlp-large" else target
+
+
+def n_features(obs_dims: Mapping[str, tuple[int, ...]], features: str) -> int:
+    """Width of the feature vector of :class:`MLPPolicy` for ``obs_dims`` and ``features``."""
+    n = sum(int(np.prod(s)) for s in obs_dims.values())
+    if features == "raw":
+        return n
+    if features != "relative":
+        raise ValueError(f"features must be one of {list(FEATURES)}, got {features!r}")
+    missing = [k for k in ("q", "goal", "obstacles") if k not in obs_dims]
+    if missing:
+        raise ValueError(
+            f"features 'relative' needs observation keys q, goal and obstacles; missing {missing}"
+        )
+    n_obstacles = int(obs_dims["obstacles"][0])
+    return n + int(np.prod(obs_dims["goal"])) + 2 * n_obstacles
+
+
+def relative_features(obs: Mapping[str, Tensor]) -> Tensor:
+    """``[goal - p, obstacles[:, k, :2] - p[:2] for each k]`` as ``(B, d_goal + 2 K)``.
+
+    ``p`` is ``obs["ee"]`` when present (Franka end effector, 3-D goal) else ``obs["q"]`` (2-D).
+    """
+    p = obs["ee"] if "ee" in obs else obs["q"]
+    goal = obs["goal"]
+    if goal.shape[-1] != p.shape[-1]:
+        raise ValueError(
+            f"relative features: goal has {goal.shape[-1]} coordinates but the controlled point "
+            f"has {p.shape[-1]}; they must agree"
+        )
+    centres = obs["obstacles"][..., :2] - p[:, None, :2]  # (B, K, 2)
+    return torch.cat([goal - p, centres.reshape(p.shape[0], -1)], -1)
+
+
+def matched_hidden(name: str, task, seed: int = 0, **kwargs) -> tuple[int, int]:
+    """Two equal hidden widths whose raw-input MLP matches the budget (the ``v1`` baselines)."""
+    target = param_budget(name, task, seed, **kwargs)
     n_in = sum(int(np.prod(s)) for s in task.obs_dims.values())
     n_out = task.action_dim
     # h^2 + (n_in + n_out + 2) h + n_out = target
@@ -49,16 +111,48 @@ def matched_hidden(name: str, task, seed: int = 0, **kwargs) -> tuple[int, int]:
     return (best, best)
 
 
+def derive_hidden(n_in: int, n_out: int, depth: int, budget: int) -> tuple[int, ...]:
+    """``depth`` equal hidden widths whose MLP's parameter count is closest to ``budget``.
+
+    Args:
+        n_in: Input features.
+        n_out: Outputs.
+        depth: Hidden layers (>= 1).
+        budget: Target number of parameters.
+
+    Returns:
+        ``(h,) * depth``.
+
+    Raises:
+        ValueError: ``depth < 1`` or no width is within :data:`BUDGET_RTOL` of the budget.
+    """
+    if not isinstance(depth, int) or depth < 1:
+        raise ValueError(f"depth must be an int >= 1, got {depth!r}")
+    # (depth - 1) h^2 + (n_in + n_out + depth) h + n_out = budget
+    a, b, c = depth - 1, n_in + n_out + depth, n_out - budget
+    h = -c / b if a == 0 else (-b + math.sqrt(b * b - 4 * a * c)) / (2 * a)
+    cands = range(max(1, int(h) - 2), int(h) + 4)
+    best = min(cands, key=lambda w: abs(mlp_param_count(n_in, (w,) * depth, n_out) - budget))
+    count = mlp_param_count(n_in, (best,) * depth, n_out)
+    if abs(count - budget) > BUDGET_RTOL * budget:
+        raise ValueError(
+            f"no {depth}-layer width gives {budget} parameters within {BUDGET_RTOL:.0%} "
+            f"(best {best} -> {count}); use fewer layers or a larger budget"
+        )
+    return (best,) * depth
+
+
 class MLPPolicy(BasePolicy):
-    """An MLP policy on the flattened observation.
+    """An MLP policy on the observation features.
 
     Args:
         name: ``"mlp"`` or ``"mlp-large"``.
         env_id: The env id.
         obs_dims: Observation key -> per-sample shape; the keys are flattened in this order.
         action_dim: Action dimension.
-        hidden: Hidden widths.
+        hidden: Hidden widths (one per layer).
         seed: Seed of the initialisation.
+        features: ``"raw"`` or ``"relative"`` (module docstring).
         config: Saved with the weights.
     """
 
@@ -71,12 +165,16 @@ class MLPPolicy(BasePolicy):
         *,
         hidden: tuple[int, ...] = (64, 64),
         seed: int = 0,
+        features: str = "raw",
         config: dict | None = None,
     ):
         super().__init__(name, env_id, tuple(obs_dims), config)
         self.obs_dims = {k: tuple(v) for k, v in obs_dims.items()}
-        self.n_in = sum(int(np.prod(s)) for s in self.obs_dims.values())
-        self.hidden = tuple(hidden)
+        self.features = features
+        self.n_in = n_features(self.obs_dims, features)
+        self.hidden = tuple(int(h) for h in hidden)
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"hidden must be one or more positive widths, got {hidden!r}")
         g = torch.Generator().manual_seed(seed)
         layers: list[nn.Module] = []
         sizes = [self.n_in, *self.hidden]
@@ -96,14 +194,18 @@ class MLPPolicy(BasePolicy):
         self.register_buffer("out_std", torch.ones(action_dim))
 
     def flatten(self, obs: Mapping[str, Tensor]) -> Tensor:
-        """Batched observation tensors -> ``(B, n_in)`` in the order of ``obs_dims``."""
+        """Batched observation tensors -> the features ``(B, n_in)`` (raw keys in the order of
+        ``obs_dims``, then the relative vectors for ``features="relative"``)."""
         B = obs["q"].shape[0]
-        return torch.cat([obs[k].reshape(B, -1) for k in self.obs_dims], -1)
+        raw = torch.cat([obs[k].reshape(B, -1) for k in self.obs_dims], -1)
+        if self.features == "raw":
+            return raw
+        return torch.cat([raw, relative_features(obs)], -1)
 
     def fit_normalizer(self, obs: Mapping[str, np.ndarray], actions: np.ndarray) -> None:
         """Set input/output standardisation from training data (constant inputs keep std 1)."""
         t, _ = self.as_tensors(obs)
-        x = self.flatten(t).to(torch.float64)
+        x = self.flatten({k: v.to(torch.float64) for k, v in t.items()})
         a = torch.as_tensor(actions, dtype=torch.float64)
         std = x.std(0)
         self.in_mean.copy_(x.mean(0))
@@ -114,3 +216,53 @@ class MLPPolicy(BasePolicy):
     def act(self, obs: dict[str, Tensor]) -> Tensor:
         z = (self.flatten(obs) - self.in_mean) / self.in_std
         return self.action_net(self.policy_net(z)) * self.out_std + self.out_mean
+
+
+def build_mlp(
+    name: str,
+    task,
+    *,
+    seed: int = 0,
+    preset: str = "v2",
+    depth: int | None = None,
+    features: str | None = None,
+    **kwargs,
+) -> MLPPolicy:
+    """The MLP baseline ``name`` of a task (what ``make_policy("mlp", ...)`` builds).
+
+    Args:
+        name: ``"mlp"`` or ``"mlp-large"``.
+        task: The :class:`~policies.registry.TaskInfo`.
+        seed: Seed of the initialisation.
+        preset: :mod:`policies.mlp_presets` name; ``"v1"`` gives exactly the untuned networks.
+        depth, features: Override the preset's (the tuning search); the widths follow the budget.
+        **kwargs: Task options (passed to the ``rmpfusion`` build of the budget; recorded).
+
+    Raises:
+        ValueError: unknown preset, features or a depth whose widths miss the budget.
+    """
+    from policies.mlp_presets import get_preset
+    from policies.registry import short_name
+
+    p = get_preset(preset, short_name(task.env_id), name)
+    depth = depth if depth is not None else (p.depth if p is not None else 2)
+    features = features if features is not None else (p.features if p is not None else "raw")
+    if depth == 2 and features == "raw" and (preset == "v1" or p is None):
+        hidden = matched_hidden(name, task, seed=seed, **kwargs)  # the untuned widths, exactly
+    else:
+        n_in = n_features(task.obs_dims, features)
+        budget = param_budget(name, task, seed, **kwargs)
+        hidden = derive_hidden(n_in, task.action_dim, depth, budget)
+    config = {"seed": seed, "preset": preset, **kwargs}
+    if p is None or depth != p.depth or features != p.features:
+        config.update(depth=depth, features=features)
+    return MLPPolicy(
+        name,
+        task.env_id,
+        task.obs_dims,
+        task.action_dim,
+        hidden=hidden,
+        seed=seed,
+        features=features,
+        config=config,
+    )

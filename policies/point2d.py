@@ -33,6 +33,8 @@ from torch import Tensor
 
 from policies.rmp import (
     CollisionAvoidance,
+    ConstantGroupWeight,
+    ConstantWeight,
     Features,
     GoalAttractor,
     GroupWeight,
@@ -236,10 +238,23 @@ def _stack_weights(ws: list[Weight]) -> GroupWeight:
     raise TypeError("no stacked form for these obstacle weights; pass weights['obstacle']")
 
 
+def _unit_weights(num_obstacles: int, grouped: bool) -> dict[str, Weight | GroupWeight]:
+    """RMPflow: the learner's edges with every weight the constant 1 (paper Sec. 3.3)."""
+    w: dict[str, Weight | GroupWeight] = {"attractor": ConstantWeight(1.0)}
+    if num_obstacles > 1:
+        w["obstacles"] = ConstantWeight(1.0)
+    if grouped:
+        w["obstacle"] = ConstantGroupWeight(1.0, num_obstacles)
+    else:
+        w.update({f"obstacle{k}": ConstantWeight(1.0) for k in range(num_obstacles)})
+    return w
+
+
 def point2d_policy(
     name: str, env_id: str, num_obstacles: int, seed: int = 0, *, grouped: bool = True
 ) -> RMPPolicy:
-    """The expert (``name="expert"``) or RMPfusion learner (``"rmpfusion"``) of a 2-D task.
+    """The expert (``name="expert"``), RMPfusion learner (``"rmpfusion"``) or RMPflow
+    (``"rmpflow"``: the learner's tree with unit weights, nothing to learn) of a 2-D task.
 
     ``grouped=False`` builds the unrolled reference tree (same functions and parameter values,
     other parameter names).
@@ -247,6 +262,11 @@ def point2d_policy(
     if name == "expert":
         weights = _expert_weights(num_obstacles)
         config = {}
+    elif name == "rmpflow":
+        weights = _unit_weights(num_obstacles, grouped)
+        config = {}
+    elif name != "rmpfusion":
+        raise ValueError(f"unknown 2-D RMP policy {name!r}; use 'expert', 'rmpfusion' or 'rmpflow'")
     else:
         g = torch.Generator().manual_seed(seed)
         keys = ["attractor"] + (["obstacle0"] if num_obstacles == 1 else ["obstacles"])

@@ -20,7 +20,7 @@ __all__ = [
     "task_info",
 ]
 
-POLICY_NAMES = ("expert", "rmpfusion", "mlp", "mlp-large")
+POLICY_NAMES = ("expert", "rmpfusion", "mlp", "mlp-large", "rmpflow")
 
 POINT2D_ACTION_BOUND = 100.0
 """Per-axis acceleration bound (m/s^2) of the 2-D tasks' action box; the same number as
@@ -143,13 +143,18 @@ def action_bounds(env_id: str) -> tuple[tuple[float, ...], tuple[float, ...]] | 
     return task.action_low, task.action_high
 
 
-def make_policy(name: str, env_id: str, *, seed: int = 0, **kwargs) -> BasePolicy:
+def make_policy(
+    name: str, env_id: str, *, seed: int = 0, preset: str | None = None, **kwargs
+) -> BasePolicy:
     """Build a policy of the benchmark.
 
     Args:
-        name: One of ``"expert"``, ``"rmpfusion"``, ``"mlp"``, ``"mlp-large"``.
+        name: One of ``"expert"``, ``"rmpfusion"``, ``"rmpflow"`` (the learner's tree with every
+            weight the constant 1: RMPflow; 2-D tasks), ``"mlp"``, ``"mlp-large"``.
         env_id: A registered id (``"rmp_envs/2d2level-v0"``) or its short name (``"2d2level"``).
         seed: Seed of the random initialisation of learnable parameters.
+        preset: MLP baselines only: the hyper-parameter preset (:mod:`policies.mlp_presets`;
+            default ``"v2"``, the tuned one; ``"v1"`` rebuilds the untuned baselines).
         **kwargs: Task options (e.g. ``n_obstacles`` for FrankaObstacle).
 
     Returns:
@@ -158,16 +163,11 @@ def make_policy(name: str, env_id: str, *, seed: int = 0, **kwargs) -> BasePolic
     if name not in POLICY_NAMES:
         raise ValueError(f"unknown policy name {name!r}; valid names: {list(POLICY_NAMES)}")
     task = _TASKS[canonical_env_id(env_id)]()
-    if name in ("expert", "rmpfusion"):
+    if name in ("expert", "rmpfusion", "rmpflow"):
+        if preset is not None:
+            raise ValueError(f"preset applies to the MLP baselines only, not to {name!r}")
         return task.build_rmp(name, seed=seed, **kwargs)
-    from policies.mlp import MLPPolicy, matched_hidden
+    from policies.mlp import build_mlp
+    from policies.mlp_presets import DEFAULT_PRESET
 
-    return MLPPolicy(
-        name,
-        task.env_id,
-        task.obs_dims,
-        task.action_dim,
-        hidden=matched_hidden(name, task, seed=seed, **kwargs),
-        seed=seed,
-        config={"seed": seed, **kwargs},
-    )
+    return build_mlp(name, task, seed=seed, preset=preset or DEFAULT_PRESET, **kwargs)
