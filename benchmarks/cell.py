@@ -66,6 +66,7 @@ def make_cell(env: str, method: str, seed: int, suite: str, shas: dict) -> CellC
             horizon,
         )
     stages = tp.snapshots_for(method)
+    settings = spec.settings_for(protocol.env_id)  # what the factory builds (MLP preset)
     train = TrainConfig(
         method,
         protocol.env_id,
@@ -75,6 +76,7 @@ def make_cell(env: str, method: str, seed: int, suite: str, shas: dict) -> CellC
         optimizer=tp.optimizer,
         lr=spec.lr_for(protocol.env_id, tp.default_lr),
         weight_decay=spec.weight_decay_for(protocol.env_id),
+        extra={"settings": settings} if settings else {},
         snapshots=stages,
         eval_every=tp.eval_every,
         algorithm=tp.algorithm,

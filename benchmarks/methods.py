@@ -79,6 +79,10 @@ class MethodSpec:
             skips the others and asking for them raises.
         default: Part of the default suite (``rmp-bench run`` without ``--method``); ``False``
             for methods run on request only (the untuned ``mlp-v1`` baselines).
+        settings: ``env short name -> {name: JSON value}``: what the factory builds on that env
+            beyond its name (the MLP baselines' preset, depth and features). Hashed into the
+            cell's configuration (``TrainConfig.extra["settings"]``), so a changed preset gives
+            new cells instead of reusing checkpoints of another network.
     """
 
     name: str
@@ -90,6 +94,15 @@ class MethodSpec:
     weight_decay: PerEnv = 0.0
     envs: tuple[str, ...] | None = None
     default: bool = True
+    settings: Mapping[str, Mapping[str, Any]] | None = None
+
+    def settings_for(self, env_id: str) -> dict[str, Any]:
+        """The build settings on ``env_id`` (``{}`` for none)."""
+        from policies.registry import short_name
+
+        if self.settings is None:
+            return {}
+        return dict(self.settings.get(short_name(env_id), {}))
 
     def lr_for(self, env_id: str, default: float) -> float:
         """The initial learning rate on ``env_id`` (``default`` when none is registered)."""
@@ -156,13 +169,14 @@ def register_method(
     weight_decay: PerEnv = 0.0,
     envs: tuple[str, ...] | list[str] | None = None,
     default: bool = True,
+    settings: Mapping[str, Mapping[str, Any]] | None = None,
     overwrite: bool = False,
 ) -> MethodSpec:
     """Register a method under ``name`` (see the module docstring for the factory contract).
 
     Args:
         name, factory, trainable, lr, description, scales_to_variants, weight_decay, envs,
-            default: see :class:`MethodSpec` (``envs`` may be full ids or short names).
+            default, settings: see :class:`MethodSpec` (``envs`` may be full ids or short names).
         overwrite: Replace an existing registration.
 
     Raises:
@@ -199,6 +213,7 @@ def register_method(
         weight_decay,
         envs,
         bool(default),
+        None if settings is None else {str(k): dict(v) for k, v in settings.items()},
     )
     _METHODS[name] = spec
     return spec
@@ -269,6 +284,7 @@ def export_registrations(names) -> dict[str, dict[str, Any]]:
             "weight_decay": spec.weight_decay,
             "envs": spec.envs,
             "default": spec.default,
+            "settings": spec.settings,
         }
     return out
 
@@ -279,7 +295,7 @@ def import_registrations(registrations: dict[str, dict[str, Any]]) -> None:
         if name not in _METHODS:
             keys = ("trainable", "lr", "description", "scales_to_variants")
             kw = {k: r[k] for k in keys}
-            kw.update({k: r[k] for k in ("weight_decay", "envs", "default") if k in r})
+            kw.update({k: r[k] for k in ("weight_decay", "envs", "default", "settings") if k in r})
             register_method(name, _import_factory(r["ref"]), **kw)
 
 
@@ -422,6 +438,16 @@ def _mlp_setting(name: str, what: str, preset: str = "v2") -> dict[str, float]:
     return {env: getattr(p, what) for (env, n), p in PRESETS[preset].items() if n == name}
 
 
+def _mlp_settings(name: str, preset: str) -> dict[str, dict[str, Any]]:
+    from policies.mlp_presets import PRESETS
+
+    return {
+        env: {"preset": preset, "depth": p.depth, "features": p.features}
+        for (env, n), p in PRESETS[preset].items()
+        if n == name
+    }
+
+
 # Built-in methods: registered exactly as outside code would. rmpfusion's learning rate from
 # `python -m benchmarks.sweep_lr` on the 2d2level paper data (RMSprop, 5,000 iterations, seed 0),
 # final test batch loss: 1e-3: 9.9e-4, 3e-3: 7.4e-4, 1e-2: 1.9e-3. The MLP baselines' learning
@@ -455,6 +481,7 @@ register_method(
     _builtin("mlp"),
     lr=_mlp_setting("mlp", "lr"),
     weight_decay=_mlp_setting("mlp", "weight_decay"),
+    settings=_mlp_settings("mlp", "v2"),
     description="MLP, as many params as rmpfusion (tuned)",
 )
 register_method(
@@ -462,12 +489,14 @@ register_method(
     _builtin("mlp-large"),
     lr=_mlp_setting("mlp-large", "lr"),
     weight_decay=_mlp_setting("mlp-large", "weight_decay"),
+    settings=_mlp_settings("mlp-large", "v2"),
     description="MLP, 5.8x the params (tuned)",
 )
 register_method(
     "mlp-v1",
     _builtin("mlp", "v1"),
     lr=1e-3,
+    settings=_mlp_settings("mlp", "v1"),
     description="untuned MLP (2 layers, raw inputs), as many params as rmpfusion",
     default=False,
 )
@@ -475,6 +504,7 @@ register_method(
     "mlp-large-v1",
     _builtin("mlp-large", "v1"),
     lr=1e-3,
+    settings=_mlp_settings("mlp-large", "v1"),
     description="untuned MLP (2 layers, raw inputs), 5.8x the params",
     default=False,
 )

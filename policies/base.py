@@ -551,6 +551,8 @@ def _validated(path: Path, version: int, header: Any, state_dict: Any) -> Policy
         raise bad(f"env_id must be a string, got {header['env_id']!r}")
     if not isinstance(config, dict) or not all(isinstance(k, str) for k in config):
         raise bad(f"config must be an object with string keys, got {config!r}")
+    if name in ("mlp", "mlp-large") and "preset" not in config:
+        config = {**config, "preset": "v1"}  # written before the presets: the untuned network
     low = high = None
     if version != 1:
         low, high = header["action_low"], header["action_high"]

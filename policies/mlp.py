@@ -223,7 +223,8 @@ def build_mlp(
     task,
     *,
     seed: int = 0,
-    preset: str = "v2",
+    preset: str | None = None,
+    setting=None,
     depth: int | None = None,
     features: str | None = None,
     **kwargs,
@@ -234,27 +235,26 @@ def build_mlp(
         name: ``"mlp"`` or ``"mlp-large"``.
         task: The :class:`~policies.registry.TaskInfo`.
         seed: Seed of the initialisation.
-        preset: :mod:`policies.mlp_presets` name; ``"v1"`` gives exactly the untuned networks.
-        depth, features: Override the preset's (the tuning search); the widths follow the budget.
+        preset: The :mod:`policies.mlp_presets` name (recorded in the config).
+        setting: That preset's :class:`~policies.mlp_presets.MLPPreset` for this task (``None``:
+            two layers, raw features). ``preset="v1"`` gives exactly the untuned networks.
+        depth, features: Override the setting's (the tuning search); the widths follow the budget.
         **kwargs: Task options (passed to the ``rmpfusion`` build of the budget; recorded).
 
     Raises:
-        ValueError: unknown preset, features or a depth whose widths miss the budget.
+        ValueError: unknown features or a depth whose widths miss the budget.
     """
-    from policies.mlp_presets import get_preset
-    from policies.registry import short_name
-
-    p = get_preset(preset, short_name(task.env_id), name)
-    depth = depth if depth is not None else (p.depth if p is not None else 2)
-    features = features if features is not None else (p.features if p is not None else "raw")
-    if depth == 2 and features == "raw" and (preset == "v1" or p is None):
+    depth = depth if depth is not None else (setting.depth if setting is not None else 2)
+    if features is None:
+        features = setting.features if setting is not None else "raw"
+    if depth == 2 and features == "raw" and (preset == "v1" or setting is None):
         hidden = matched_hidden(name, task, seed=seed, **kwargs)  # the untuned widths, exactly
     else:
         n_in = n_features(task.obs_dims, features)
         budget = param_budget(name, task, seed, **kwargs)
         hidden = derive_hidden(n_in, task.action_dim, depth, budget)
-    config = {"seed": seed, "preset": preset, **kwargs}
-    if p is None or depth != p.depth or features != p.features:
+    config = {"seed": seed, **({} if preset is None else {"preset": preset}), **kwargs}
+    if setting is None or depth != setting.depth or features != setting.features:
         config.update(depth=depth, features=features)
     return MLPPolicy(
         name,

@@ -168,6 +168,8 @@ def make_policy(
             raise ValueError(f"preset applies to the MLP baselines only, not to {name!r}")
         return task.build_rmp(name, seed=seed, **kwargs)
     from policies.mlp import build_mlp
-    from policies.mlp_presets import DEFAULT_PRESET
+    from policies.mlp_presets import DEFAULT_PRESET, get_preset
 
-    return build_mlp(name, task, seed=seed, preset=preset or DEFAULT_PRESET, **kwargs)
+    preset = preset or DEFAULT_PRESET
+    setting = get_preset(preset, short_name(task.env_id), name)
+    return build_mlp(name, task, seed=seed, preset=preset, setting=setting, **kwargs)

@@ -176,7 +176,7 @@ def test_file_is_tensors_plus_json_header(tmp_path):
     assert header == {
         "name": "mlp",
         "env_id": ENV,
-        "config": {"seed": 2},
+        "config": {"seed": 2, "preset": "v2"},
         "dtype": "float64",
         "action_low": [-100.0, -100.0],
         "action_high": [100.0, 100.0],
@@ -212,7 +212,7 @@ def test_version_1_file_loads_through_the_restricted_loader(tmp_path):
 
 
 def _write(path: Path, header: dict | str | None = None, state_dict=None, **top) -> Path:
-    pol = make_policy("mlp", ENV, seed=0)
+    pol = make_policy("mlp", ENV, seed=0, preset="v1")
     h = pol.header() if header is None else header
     payload = {
         "format": FORMAT,
@@ -226,14 +226,14 @@ def _write(path: Path, header: dict | str | None = None, state_dict=None, **top)
 
 
 def _header(**changes) -> dict:
-    h = make_policy("mlp", ENV, seed=0).header()
+    h = make_policy("mlp", ENV, seed=0, preset="v1").header()
     h.update(changes)
     return h
 
 
 def test_not_ours_messages(tmp_path):
     p = tmp_path / "x.pt"
-    torch.save(make_policy("mlp", ENV).state_dict(), p)
+    torch.save(make_policy("mlp", ENV, preset="v1").state_dict(), p)
     with pytest.raises(CheckpointError) as info:
         BasePolicy.load(p)
     assert str(info.value) == (
@@ -296,7 +296,7 @@ def test_not_ours_messages(tmp_path):
         (
             {"header": _header(name="ppo")},
             "{p}: invalid policy file header: name 'ppo' is not one of ['expert', 'rmpfusion', "
-            "'mlp', 'mlp-large']; {valid}",
+            "'mlp', 'mlp-large', 'rmpflow']; {valid}",
         ),
         (
             {"header": _header(env_id="cartpole")},
@@ -317,7 +317,7 @@ def test_not_ours_messages(tmp_path):
         (
             {"header": _header(config={"seed": 0, "width": 3})},
             "{p}: its header does not build a policy: make_policy('mlp', 'rmp_envs/2d1level-v0', "
-            "**{'seed': 0, 'width': 3}) failed: unexpected arguments ['width'] for "
+            "**{'seed': 0, 'width': 3, 'preset': 'v1'}) failed: unexpected arguments ['width'] for "
             "rmp_envs/2d1level-v0",
         ),
         (
@@ -336,7 +336,7 @@ def test_invalid_files_exact_messages(tmp_path, kwargs, message):
 
 
 def test_tensor_mismatches_are_named(tmp_path):
-    sd = make_policy("mlp", ENV, seed=0).state_dict()
+    sd = make_policy("mlp", ENV, seed=0, preset="v1").state_dict()
     wrong = dict(sd)
     wrong["action_net.weight"] = torch.zeros(3, wrong["action_net.weight"].shape[1])
     with pytest.raises(CheckpointError) as info:
@@ -353,7 +353,7 @@ def test_tensor_mismatches_are_named(tmp_path):
         BasePolicy.load(_write(tmp_path / "b.pt", state_dict=fewer))
     assert str(info.value) == (
         f"{tmp_path / 'b.pt'}: its tensors do not match the 'mlp' policy for "
-        "rmp_envs/2d1level-v0 built from its config {'seed': 0}: missing ['out_std'], "
+        "rmp_envs/2d1level-v0 built from its config {'seed': 0, 'preset': 'v1'}: missing ['out_std'], "
         "unexpected ['extra'] (10 expected); the file was written by a different version of the "
         "policy: retrain it (rmp-bench run regenerates missing cells)"
     )

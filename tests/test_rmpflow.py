@@ -1,0 +1,144 @@
+"""The untrained RMPflow row: rmpfusion's tree with unit weights (paper Sec. 3.3), a fixed method
+on the 2-D envs; the method registry's ``envs=`` / ``default=`` restrictions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from benchmarks.evaluate import lyapunov_stats
+from benchmarks.methods import MethodError, build_policy, get_method, register_method
+from benchmarks.runner import SuiteConfig, cell_configs, default_methods
+from policies import make_policy
+from policies.point2d import ATTRACTOR, aux_spec, obs_adapter
+from policies.rmp import (
+    CollisionAvoidance,
+    GoalAttractor,
+    IdentityMap,
+    Node,
+    RMPTree,
+    SphereDistanceMap,
+    TranslationMap,
+)
+from rmp_envs import point2d as P
+from rmp_envs.rollout2d import rollout_point2d
+from tests.rmp_trees import energy_residual
+
+torch.set_num_threads(1)
+
+
+def _obs(k: int, n: int = 6, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    scenes = [P.sample_scene(rng, k) for _ in range(n)]
+    starts = [P.sample_initial_state(rng, s) for s in scenes]
+    return {
+        "q": np.array([s[0] for s in starts]),
+        "qd": np.array([s[1] for s in starts]) + rng.normal(0, 0.5, (n, 2)),
+        "goal": np.array([s["goal"] for s in scenes]),
+        "obstacles": np.array([s["obstacles"] for s in scenes]),
+    }
+
+
+def _hand_built_rmpflow(k: int) -> RMPTree:
+    """The 2-D tree written out edge by edge, every edge without a weight (plain RMPflow)."""
+    root = Node("root", 2)
+    root.add(Node("attractor", 2, GoalAttractor(2, **ATTRACTOR)), TranslationMap(2, "goal"))
+    parent = root if k == 1 else root.add(Node("obstacles", 2), IdentityMap(2))
+    for i in range(k):
+        parent.add(
+            Node(f"obstacle{i}", 1, CollisionAvoidance()),
+            SphereDistanceMap(
+                2, center_key=f"obstacle{i}_center", radius_key=f"obstacle{i}_radius"
+            ),
+        )
+    return RMPTree(root, aux_spec(k))
+
+
+@pytest.mark.parametrize(("env", "k"), [("2d1level", 1), ("2d2level", 2)])
+def test_rmpflow_is_the_tree_with_unit_weights(env, k):
+    pol = make_policy("rmpflow", env).double()
+    assert pol.n_params == 0 and pol.name == "rmpflow"
+    ref = _hand_built_rmpflow(k).double()
+    t, _ = pol.as_tensors(_obs(k, seed=k))
+    q, qd, aux = obs_adapter(t)
+    out, want = pol.tree(q, qd, aux), ref(q, qd, aux)
+    torch.testing.assert_close(out.qdd, want.qdd, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(out.V, want.V, rtol=1e-12, atol=1e-12)
+    # and it differs from the expert and from an untrained rmpfusion (the weights matter)
+    for other in ("expert", "rmpfusion"):
+        assert not torch.allclose(make_policy(other, env).double().act(t), out.qdd)
+
+
+@pytest.mark.parametrize(("env", "k"), [("2d1level", 1), ("2d2level", 2)])
+def test_rmpflow_energy_identity_and_monotone_v(env, k):
+    pol = make_policy("rmpflow", env).double()
+    t, _ = pol.as_tensors(_obs(k, seed=10 + k))
+    q, qd, aux = obs_adapter(t)
+    assert energy_residual(pol.tree, q, qd, aux) <= 1e-6
+    o = _obs(k, n=6, seed=20 + k)
+    r = rollout_point2d(pol, o["goal"], o["obstacles"], o["q"], o["qd"], max_steps=1000)
+    mono, rises = lyapunov_stats(r.V, r.length)
+    assert mono.all(), rises
+
+
+def test_rmpflow_method_is_fixed_and_2d_only():
+    spec = get_method("rmpflow")
+    assert not spec.trainable and spec.envs == ("2d1level", "2d2level")
+    cells = cell_configs(SuiteConfig(), {e: {} for e in SuiteConfig().resolved_envs()})
+    got = {(c.short, c.method, c.seed) for c in cells if c.method == "rmpflow"}
+    assert got == {("2d1level", "rmpflow", 0), ("2d2level", "rmpflow", 0)}
+    rf = next(c for c in cells if c.method == "rmpflow")
+    assert rf.train is None and rf.checkpoint_rule == "fixed, untrained (snapshot 0)"
+    with pytest.raises(
+        MethodError,
+        match=r"method 'rmpflow' is defined on the envs \['2d1level', '2d2level'\] only, not on "
+        r"'FrankaObstacle'; drop it from --method or pick one of those envs",
+    ):
+        build_policy("rmpflow", "FrankaObstacle")
+    explicit = SuiteConfig(envs=("FrankaObstacle",), methods=("rmpflow",))
+    with pytest.raises(MethodError, match="defined on the envs"):
+        cell_configs(explicit, {"rmp_envs/FrankaObstacle-v0": {}})
+    a = build_policy("rmpflow", "2d2level").predict(_obs(2))[0]
+    np.testing.assert_array_equal(a, make_policy("rmpflow", "2d2level").predict(_obs(2))[0])
+
+
+def test_v1_baselines_are_not_in_the_default_suite():
+    names = default_methods()
+    assert "mlp-v1" not in names and "mlp-large-v1" not in names
+    assert {"expert", "rmpfusion", "rmpflow", "mlp", "mlp-large"} <= set(names)
+    cells = cell_configs(
+        SuiteConfig(envs=("2d1level",), methods=("mlp-v1",), seeds=(0,)),
+        {"rmp_envs/2d1level-v0": {}},
+    )
+    assert [(c.method, c.train.lr, c.train.extra) for c in cells] == [
+        ("mlp-v1", 1e-3, {"settings": {"preset": "v1", "depth": 2, "features": "raw"}})
+    ]
+
+
+def test_register_method_validates_per_env_settings():
+    def f(env_id, seed=0):
+        return make_policy("mlp", env_id, seed=seed)
+
+    with pytest.raises(
+        MethodError, match="method 'x': lr for env '2d1level' must be a finite number > 0, got 0"
+    ):
+        register_method("x", f, lr={"2d1level": 0})
+    with pytest.raises(
+        MethodError, match="method 'x': weight_decay must be a finite number >= 0, got -1"
+    ):
+        register_method("x", f, weight_decay=-1)
+    with pytest.raises(MethodError, match="method 'x': envs: unknown env id 'cartpole'"):
+        register_method("x", f, envs=("cartpole",))
+    from benchmarks.methods import _METHODS
+
+    try:
+        spec = register_method(
+            "test-per-env", f, lr={"2d1level": 2e-3}, weight_decay={"2d2level": 1e-4}, default=False
+        )
+        assert spec.lr_for("rmp_envs/2d1level-v0", 5.0) == 2e-3
+        assert spec.lr_for("2d2level", 5.0) == 5.0  # not in the mapping: the protocol's default
+        assert spec.weight_decay_for("2d2level") == 1e-4 and spec.weight_decay_for("2d1level") == 0
+        assert "test-per-env" not in default_methods()
+    finally:
+        _METHODS.pop("test-per-env", None)
