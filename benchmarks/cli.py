@@ -37,6 +37,7 @@ import tyro
 
 from benchmarks.finetune import FinetuneConfig
 from benchmarks.runner import SuiteConfig
+from benchmarks.tune_mlp import TuneConfig
 
 __all__ = ["main"]
 
@@ -49,6 +50,11 @@ class RunCommand(SuiteConfig):
 @dataclass(frozen=True)
 class FinetuneCommand(FinetuneConfig):
     """PPO (SB3) from the BC checkpoints (<method>+ppo), and from scratch (ppo)."""
+
+
+@dataclass(frozen=True)
+class TuneCommand(TuneConfig):
+    """Optuna search of the MLP baselines on a validation split of the training data."""
 
 
 @dataclass(frozen=True)
@@ -128,6 +134,7 @@ _COMMANDS = {
     "generalize": GeneralizeCommand,
     "leaderboard": LeaderboardCommand,
     "plot": PlotCommand,
+    "tune": TuneCommand,
 }
 
 
@@ -250,6 +257,12 @@ def _dispatch(cmd) -> int:
             code = 1
         write_results(Path(cmd.out), plots=False)
         return code
+    if isinstance(cmd, TuneConfig):
+        from benchmarks.tune_mlp import tune
+
+        _check_names(cmd.envs)
+        tune(cmd)
+        return 0
     if isinstance(cmd, GeneralizeCommand):
         from benchmarks.generalize import run_generalization
 

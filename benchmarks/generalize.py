@@ -5,7 +5,8 @@ The variants are the task protocol's :class:`~benchmarks.tasks.GeneralizeProtoco
 of each variant, a task sampler, sizes per suite). The expert and ``rmpfusion`` share one obstacle
 weight per control point across obstacles, so their trees grow with the obstacles while the
 learnable parameters stay the same: the one-obstacle checkpoint is loaded into the n-obstacle tree
-(every parameter is shared, checked). Other methods have a fixed input size; they are evaluated on
+(every parameter is shared, checked). A fixed method (``rmpflow``, the unit-weight tree) has no
+checkpoint: it is built for the variant. Other methods have a fixed input size; they are evaluated on
 the same tasks seeing only the first obstacle (method ``<name>[first-obstacle]``), which is what
 such a network can do without retraining.
 
@@ -83,12 +84,19 @@ class _FirstObstacle(torch.nn.Module):
         return self.base(obs)
 
 
-def _variant_policy(cell: Path, method: str, expert, n: int):
-    from benchmarks.methods import get_method, load_checkpoint
+def _variant_policy(cell: Path, method: str, expert, n: int, env_id: str):
+    from benchmarks.methods import build_policy, get_method, load_checkpoint
+    from policies import POLICY_NAMES, make_policy
 
     spec = get_method(method)
     if method == "expert":  # the protocol's reference policy, rebuilt for the variant
         return expert, method
+    if not spec.trainable:  # a fixed policy (rmpflow): nothing to load, built for the variant
+        policy = build_policy(method, env_id)
+        if spec.scales_to_variants and policy.name in POLICY_NAMES:
+            cfg = {k: v for k, v in policy.config.items() if k != "n_obstacles"}
+            return make_policy(policy.name, env_id, n_obstacles=n, **cfg), method
+        return _FirstObstacle(policy), f"{method}[first-obstacle]"
     if spec.scales_to_variants:
         return load_for_obstacles(cell / "policy.pt", n), method
     return _FirstObstacle(load_checkpoint(cell / "policy.pt")), f"{method}[first-obstacle]"
@@ -138,7 +146,7 @@ def run_generalization(
                     continue
                 base = json.loads((cell / "row.json").read_text())
                 t0 = time.perf_counter()
-                policy, method = _variant_policy(cell, base["method"], expert, n)
+                policy, method = _variant_policy(cell, base["method"], expert, n, protocol.env_id)
                 roll = dict(max_steps=steps, action_bounds="clip", env_kwargs=kw)
                 if expert_roll is None:  # clip: the expert was tuned with one obstacle
                     expert_roll = rollout(expert, protocol.env_id, episodes, **roll)

@@ -474,7 +474,7 @@ register_method(
     _builtin("rmpflow"),
     trainable=False,
     description="RMPflow: rmpfusion's tree with unit weights, untrained",
-    envs=("2d1level", "2d2level"),
+    scales_to_variants=True,
 )
 register_method(
     "mlp",

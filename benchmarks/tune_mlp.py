@@ -78,11 +78,11 @@ class TuneConfig:
 
     envs: tuple[str, ...] = ("2d1level", "2d2level", "FrankaObstacle")
     methods: tuple[str, ...] = ("mlp", "mlp-large")
-    trials: int = 24
+    trials: int = 20
     iteration_fraction: float = 0.25
     iterations: int | None = None
     full_iterations: int | None = None
-    recheck: int = 3
+    recheck: int = 2
     n_reports: int = 5
     val_fraction: float = 0.2
     seed: int = 0

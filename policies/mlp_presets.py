@@ -45,15 +45,27 @@ _NAMES = ("mlp", "mlp-large")
 
 PRESETS: dict[str, dict[tuple[str, str], MLPPreset]] = {
     "v1": {(e, n): _V1 for e in _ENVS for n in _NAMES},
-    # python -m benchmarks.tune_mlp (results/tuning/<env>__<name>.json, "best" after the
-    # full-budget re-check)
+    # python -m benchmarks.tune_mlp (results/tuning/<env>__<name>.json, "best": the lowest
+    # validation MSE at the full protocol budget among the re-checked trials; the values quoted
+    # are the validation MSE after the trial's 1/4 budget and after the full budget)
     "v2": {
-        ("2d1level", "mlp"): _V1,
-        ("2d1level", "mlp-large"): _V1,
-        ("2d2level", "mlp"): _V1,
-        ("2d2level", "mlp-large"): _V1,
-        ("FrankaObstacle", "mlp"): _V1,
-        ("FrankaObstacle", "mlp-large"): _V1,
+        # trial 4, hidden (15,)*4: val 1.478 at 5,000 its / 0.712 at 20,000 (v1: 1.709 / 1.944)
+        ("2d1level", "mlp"): MLPPreset(4, "raw", 0.01429307209389053, 0.0),
+        # trial 7, hidden (39,)*4: val 0.741 / 0.960 (v1: 1.639 / 1.566)
+        ("2d1level", "mlp-large"): MLPPreset(4, "relative", 0.003374584570073956, 0.0),
+        # trial 0 = v1, hidden (38, 38): val 1.037 / 1.260; the other re-check (trial 9: 1.036 /
+        # 1.328) did not beat it at the full budget
+        ("2d2level", "mlp"): MLPPreset(2, "raw", 0.001, 0.0),
+        # trial 3, hidden (59,)*4: val 1.031 / 1.604 (v1: 1.227 / 2.074)
+        ("2d2level", "mlp-large"): MLPPreset(
+            4, "relative", 0.0025533788451512357, 0.0012960656597279737
+        ),
+        # trial 18, hidden (34,)*4: val 0.108 at 375 its / 0.120 at 1,500 (v1: 0.273 / 0.156)
+        ("FrankaObstacle", "mlp"): MLPPreset(
+            4, "relative", 0.015413953999690675, 1.5039670901923472e-06
+        ),
+        # trial 6, hidden (151, 151): val 0.100 / 0.120 (v1: 0.207 / 0.129)
+        ("FrankaObstacle", "mlp-large"): MLPPreset(2, "raw", 0.00827695755719228, 0.0),
     },
 }
 

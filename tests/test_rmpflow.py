@@ -82,25 +82,62 @@ def test_rmpflow_energy_identity_and_monotone_v(env, k):
     assert mono.all(), rises
 
 
-def test_rmpflow_method_is_fixed_and_2d_only():
+def test_rmpflow_method_is_fixed_and_in_the_default_suite():
     spec = get_method("rmpflow")
-    assert not spec.trainable and spec.envs == ("2d1level", "2d2level")
+    assert not spec.trainable and spec.envs is None and spec.scales_to_variants
     cells = cell_configs(SuiteConfig(), {e: {} for e in SuiteConfig().resolved_envs()})
-    got = {(c.short, c.method, c.seed) for c in cells if c.method == "rmpflow"}
-    assert got == {("2d1level", "rmpflow", 0), ("2d2level", "rmpflow", 0)}
+    got = {(c.short, c.seed) for c in cells if c.method == "rmpflow"}
+    assert got == {("2d1level", 0), ("2d2level", 0), ("FrankaObstacle", 0)}  # one seed
     rf = next(c for c in cells if c.method == "rmpflow")
     assert rf.train is None and rf.checkpoint_rule == "fixed, untrained (snapshot 0)"
-    with pytest.raises(
-        MethodError,
-        match=r"method 'rmpflow' is defined on the envs \['2d1level', '2d2level'\] only, not on "
-        r"'FrankaObstacle'; drop it from --method or pick one of those envs",
-    ):
-        build_policy("rmpflow", "FrankaObstacle")
-    explicit = SuiteConfig(envs=("FrankaObstacle",), methods=("rmpflow",))
-    with pytest.raises(MethodError, match="defined on the envs"):
-        cell_configs(explicit, {"rmp_envs/FrankaObstacle-v0": {}})
     a = build_policy("rmpflow", "2d2level").predict(_obs(2))[0]
     np.testing.assert_array_equal(a, make_policy("rmpflow", "2d2level").predict(_obs(2))[0])
+
+
+def test_franka_rmpflow_is_the_unit_weight_tree_for_any_number_of_cylinders():
+    from policies.franka import build_tree, obs_dims
+    from policies.rmp import ConstantWeight
+
+    for n in (1, 3):
+        pol = make_policy("rmpflow", "FrankaObstacle", n_obstacles=n).double()
+        assert pol.n_params == 0 and pol.config == {"n_obstacles": n}
+        ref = build_tree(n, ConstantWeight(1.0), [None] * 24, grouped=False).double()
+        g = torch.Generator().manual_seed(n)
+        obs = {
+            k: torch.rand(4, *s, generator=g, dtype=torch.float64) for k, s in obs_dims(n).items()
+        }
+        obs["q"] = obs["q"] - 0.5
+        obs["obstacles"][..., :2] += 0.6  # cylinders away from the arm
+        q, qd, aux = pol.adapter(obs)
+        torch.testing.assert_close(pol.tree(q, qd, aux).qdd, ref(q, qd, aux).qdd)
+        assert energy_residual(pol.tree, q, qd, aux) <= 1e-6
+
+
+def test_method_envs_restriction():
+    from benchmarks.methods import _METHODS
+
+    def f(env_id, seed=0):
+        return make_policy("rmpflow", env_id, seed=seed)
+
+    try:
+        register_method(
+            "test-2d-only", f, trainable=False, envs=("rmp_envs/2d1level-v0", "2d2level")
+        )
+        spec = get_method("test-2d-only")
+        assert spec.envs == ("2d1level", "2d2level")
+        cells = cell_configs(SuiteConfig(), {e: {} for e in SuiteConfig().resolved_envs()})
+        assert {c.short for c in cells if c.method == "test-2d-only"} == {"2d1level", "2d2level"}
+        with pytest.raises(
+            MethodError,
+            match=r"method 'test-2d-only' is defined on the envs \['2d1level', '2d2level'\] only, "
+            r"not on 'FrankaObstacle'; drop it from --method or pick one of those envs",
+        ):
+            build_policy("test-2d-only", "FrankaObstacle")
+        explicit = SuiteConfig(envs=("FrankaObstacle",), methods=("test-2d-only",))
+        with pytest.raises(MethodError, match="defined on the envs"):
+            cell_configs(explicit, {"rmp_envs/FrankaObstacle-v0": {}})
+    finally:
+        _METHODS.pop("test-2d-only", None)
 
 
 def test_v1_baselines_are_not_in_the_default_suite():

@@ -334,3 +334,28 @@ def test_policy_file_from_before_the_presets_loads_as_v1(tmp_path):
     obs = {k: torch.randn(3, *s) for k, s in task_info("2d2level").obs_dims.items()}
     with torch.no_grad():
         assert torch.equal(back.act(obs), old.act(obs))
+
+
+def test_cli_tune_writes_a_study(tmp_path):
+    from benchmarks.cli import main
+
+    args = ["tune", "--envs", "2d1level", "--methods", "mlp", "--trials", "1", "--iterations"]
+    args += ["2", "--full-iterations", "2", "--recheck", "0", "--out", str(tmp_path)]
+    assert main(args) == 0
+    rec = json.loads((tmp_path / "2d1level__mlp.json").read_text())
+    assert [t["number"] for t in rec["trials"]] == [0] and rec["best"]["trial"] == 0
+
+
+@pytest.mark.parametrize("env", ENVS)
+@pytest.mark.parametrize("name", ["mlp", "mlp-large"])
+def test_tuned_preset_is_what_the_committed_study_chose(env, name):
+    rec = json.loads((ROOT / "results" / "tuning" / f"{env}__{name}.json").read_text())
+    best, p = rec["best"], get_preset("v2", env, name)
+    assert (p.depth, p.features, p.lr, p.weight_decay) == (
+        best["depth"],
+        best["features"],
+        best["lr"],
+        best["weight_decay"],
+    )
+    assert best["value_full"] == min(r["value_full"] for r in rec["recheck"])
+    assert list(make_policy(name, env).hidden) == best["hidden"]
