@@ -470,13 +470,6 @@ register_method(
     scales_to_variants=True,
 )
 register_method(
-    "rmpflow",
-    _builtin("rmpflow"),
-    trainable=False,
-    description="RMPflow: rmpfusion's tree with unit weights, untrained",
-    scales_to_variants=True,
-)
-register_method(
     "mlp",
     _builtin("mlp"),
     lr=_mlp_setting("mlp", "lr"),
@@ -491,6 +484,13 @@ register_method(
     weight_decay=_mlp_setting("mlp-large", "weight_decay"),
     settings=_mlp_settings("mlp-large", "v2"),
     description="MLP, 5.8x the params (tuned)",
+)
+register_method(
+    "rmpflow",
+    _builtin("rmpflow"),
+    trainable=False,
+    description="RMPflow: rmpfusion's tree with unit weights, untrained",
+    scales_to_variants=True,
 )
 register_method(
     "mlp-v1",
