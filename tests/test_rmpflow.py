@@ -179,3 +179,35 @@ def test_register_method_validates_per_env_settings():
         assert "test-per-env" not in default_methods()
     finally:
         _METHODS.pop("test-per-env", None)
+
+
+def test_rmpflow_cell_evaluates_the_unit_weight_tree_not_the_expert(tmp_path):
+    """A fixed method other than the expert is built and evaluated itself (snapshot 0)."""
+    from benchmarks.cli import main
+    from benchmarks.leaderboard import read_leaderboard
+
+    args = ["run", "--suite", "quick", "--env", "2d1level", "--method", "expert", "rmpflow"]
+    args += ["--out", str(tmp_path), "--no-plots", "--workers", "1"]
+    assert main(args) == 0
+    rows = {r["method"]: r for r in read_leaderboard(tmp_path / "leaderboard.csv")}
+    rf, ex = rows["rmpflow"], rows["expert"]
+    assert rf["snapshot"] == 0 and rf["n_params"] == 0 and rf["train_iterations"] == 0
+    assert rf["checkpoint_rule"] == "fixed, untrained (snapshot 0)"
+    assert ex["batch_loss"] < 1e-9 < rf["batch_loss"]  # its own actions, not the expert's
+    assert rf["collision_rate"] == 0.0 and rf["lyapunov_monotone"] == 1.0
+    assert not list(tmp_path.glob("cells/2d1level__rmpflow__*/policy.pt"))  # nothing trained
+
+
+@pytest.mark.mujoco
+def test_franka_rmpflow_row_and_its_cylinder_variants(tmp_path):
+    from benchmarks.cli import main
+    from benchmarks.leaderboard import read_leaderboard
+
+    args = ["run", "--suite", "quick", "--env", "FrankaObstacle", "--method", "expert", "rmpflow"]
+    assert main([*args, "--out", str(tmp_path), "--no-plots", "--workers", "1"]) == 0
+    rows = [r for r in read_leaderboard(tmp_path / "leaderboard.csv") if r["method"] == "rmpflow"]
+    kinds = sorted((r["env_kwargs"] or "") for r in rows)
+    assert kinds == ["", "n_obstacles=2", "n_obstacles=3"]  # the tree grows with the cylinders
+    base = next(r for r in rows if r["env_kwargs"] is None)
+    assert base["snapshot"] == 0 and base["batch_loss"] > 1e-9
+    assert all(r["collision_rate"] == 0.0 for r in rows)
