@@ -91,6 +91,7 @@ def make_cell(
     algo = tp.algorithm if algo is None else algo
     extra = algorithm_settings(algo, protocol, suite)
     horizon = protocol.eval.horizon.get(suite, 0)
+    spec.check_env(protocol.env_id)
     if not spec.trainable:
         return CellConfig(
             protocol.env_id,
@@ -99,11 +100,12 @@ def make_cell(
             suite,
             None,
             (),
-            "fixed expert (no training)",
+            "fixed expert (no training)" if method == "expert" else "fixed, untrained (snapshot 0)",
             shas,
             horizon,
         )
     stages = tp.snapshots_for(method)
+    settings = spec.settings_for(protocol.env_id)  # what the factory builds (MLP preset)
     train = TrainConfig(
         method,
         protocol.env_id,
@@ -111,7 +113,9 @@ def make_cell(
         tp.iterations,
         batch_size=tp.batch_size,
         optimizer=tp.optimizer,
-        lr=spec.lr if spec.lr is not None else tp.default_lr,
+        lr=spec.lr_for(protocol.env_id, tp.default_lr),
+        weight_decay=spec.weight_decay_for(protocol.env_id),
+        extra={"settings": settings} if settings else {},
         snapshots=stages,
         eval_every=tp.eval_every,
         extra=extra,
@@ -206,7 +210,12 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
     if cell.train is not None and "expert_labels" not in train_row and cell.algorithm == "bc":
         train_row = {"expert_labels": len(load_dataset(cell.env_id, "train", data_p))}
     expert = build_policy("expert", cell.env_id).double()
-    policy = expert if cell.train is None else load_checkpoint(ckpt)
+    if cell.train is not None:
+        policy = load_checkpoint(ckpt)
+    elif cell.method == "expert":
+        policy = expert
+    else:  # a fixed policy other than the expert (rmpflow): built, never trained
+        policy = build_policy(cell.method, cell.env_id, seed=cell.seed).double()
     base = {**_row_base(cell, policy, data_p), **train_row}
     ep = test.episodes()
     arrays: dict[str, np.ndarray] = {"goal": ep["goal"], "obstacles": ep["obstacles"]}
@@ -229,7 +238,7 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
     else:
         r, a, _ = evaluate(policy, expert, test, protocol.eval, **kw)
         arrays.update(a)
-        snapshot = cell.train.iterations if cell.train else ""
+        snapshot = cell.train.iterations if cell.train else "" if cell.method == "expert" else 0
         rows.append({**base, **r, "snapshot": snapshot, "train_seconds": train_seconds})
         if cell.stages and "V" in a:
             last = cell.stages[-1]  # the last stage is the final policy

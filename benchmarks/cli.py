@@ -42,6 +42,7 @@ import tyro
 from benchmarks.finetune import FinetuneConfig
 from benchmarks.runner import SuiteConfig
 from benchmarks.video import VideoConfig
+from benchmarks.tune_mlp import TuneConfig
 
 __all__ = ["main"]
 
@@ -54,6 +55,11 @@ class RunCommand(SuiteConfig):
 @dataclass(frozen=True)
 class FinetuneCommand(FinetuneConfig):
     """PPO (SB3) from the BC checkpoints (<method>+ppo), and from scratch (ppo)."""
+
+
+@dataclass(frozen=True)
+class TuneCommand(TuneConfig):
+    """Optuna search of the MLP baselines on a validation split of the training data."""
 
 
 @dataclass(frozen=True)
@@ -139,6 +145,7 @@ _COMMANDS = {
     "leaderboard": LeaderboardCommand,
     "plot": PlotCommand,
     "video": VideoCommand,
+    "tune": TuneCommand,
 }
 
 
@@ -271,6 +278,12 @@ def _dispatch(cmd) -> int:
             code = 1
         write_results(Path(cmd.out), plots=False)
         return code
+    if isinstance(cmd, TuneConfig):
+        from benchmarks.tune_mlp import tune
+
+        _check_names(cmd.envs)
+        tune(cmd)
+        return 0
     if isinstance(cmd, GeneralizeCommand):
         from benchmarks.generalize import run_generalization
 
