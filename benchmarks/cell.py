@@ -115,10 +115,9 @@ def make_cell(
         optimizer=tp.optimizer,
         lr=spec.lr_for(protocol.env_id, tp.default_lr),
         weight_decay=spec.weight_decay_for(protocol.env_id),
-        extra={"settings": settings} if settings else {},
         snapshots=stages,
         eval_every=tp.eval_every,
-        extra=extra,
+        extra={**extra, **({"settings": settings} if settings else {})},
         algorithm=algo,
     )
     rule = tp.checkpoint_rule(method)

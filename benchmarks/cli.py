@@ -41,8 +41,8 @@ import tyro
 
 from benchmarks.finetune import FinetuneConfig
 from benchmarks.runner import SuiteConfig
-from benchmarks.video import VideoConfig
 from benchmarks.tune_mlp import TuneConfig
+from benchmarks.video import VideoConfig
 
 __all__ = ["main"]
 

@@ -242,7 +242,7 @@ _SHAS = {
 @pytest.mark.parametrize(
     "env,method,seed,name",
     [
-        ("2d1level", "mlp", 0, "2d1level__mlp__s0__a8f1d76a"),
+        ("2d1level", "rmpfusion", 2, "2d1level__rmpfusion__s2__da150962"),
         ("2d2level", "rmpfusion", 0, "2d2level__rmpfusion__s0__83e45caf"),
         ("FrankaObstacle", "rmpfusion", 1, "FrankaObstacle__rmpfusion__s1__a423267a"),
         ("FrankaObstacle", "expert", 0, "FrankaObstacle__expert__s0__b6507b74"),
@@ -358,7 +358,7 @@ def test_generalization_of_a_dagger_cell_builds_the_cells_method_and_keeps_its_l
     policy = build_policy("mlp", FRANKA, seed=0)
     save_checkpoint(cell / "policy.pt", policy, "mlp", 0)
     (cell / "config.json").write_text(json.dumps({"method": "mlp"}))
-    got, label = _variant_policy(cell, "mlp+dagger", None, 2)
+    got, label = _variant_policy(cell, "mlp+dagger", None, 2, FRANKA)
     assert label == "mlp+dagger[first-obstacle]"
     sd = got.base.state_dict()
     assert all(torch.equal(sd[k], v) for k, v in policy.state_dict().items())

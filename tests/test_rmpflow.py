@@ -95,6 +95,7 @@ def test_rmpflow_method_is_fixed_and_in_the_default_suite():
 
 
 def test_franka_rmpflow_is_the_unit_weight_tree_for_any_number_of_cylinders():
+    from policies import panda
     from policies.franka import build_tree, obs_dims
     from policies.rmp import ConstantWeight
 
@@ -106,8 +107,10 @@ def test_franka_rmpflow_is_the_unit_weight_tree_for_any_number_of_cylinders():
         obs = {
             k: torch.rand(4, *s, generator=g, dtype=torch.float64) for k, s in obs_dims(n).items()
         }
-        obs["q"] = obs["q"] - 0.5
+        # near the home pose, inside the joint limits (the barriers saturate beyond d_min)
+        obs["q"] = torch.as_tensor(panda.HOME_Q, dtype=torch.float64) + 0.3 * (obs["q"] - 0.5)
         obs["obstacles"][..., :2] += 0.6  # cylinders away from the arm
+        obs["obstacles"][..., 2] = 0.05 + 0.05 * obs["obstacles"][..., 2]  # radius 5-10 cm
         q, qd, aux = pol.adapter(obs)
         torch.testing.assert_close(pol.tree(q, qd, aux).qdd, ref(q, qd, aux).qdd)
         assert energy_residual(pol.tree, q, qd, aux) <= 1e-6
