@@ -251,6 +251,18 @@ def _data(cmd: DataCommand) -> int:
     return code
 
 
+def _check_first(cmd) -> None:
+    """The registry names of a command (``UsageError`` on an unknown one)."""
+    if isinstance(cmd, SuiteConfig):
+        _check_names(cmd.envs, cmd.methods, algo=cmd.algo)
+    elif isinstance(cmd, DataCommand):
+        _check_names(cmd.envs)
+    elif isinstance(cmd, FinetuneConfig):
+        from benchmarks.finetune import SCRATCH
+
+        _check_names(cmd.envs, cmd.methods, also=(SCRATCH,))
+
+
 def _dispatch(cmd) -> int:
     from benchmarks.runner import write_results
 
@@ -400,6 +412,7 @@ def main(argv: list[str] | None = None) -> int:
     name = _name(cmd)
     out = cmd.out if isinstance(cmd, _WRITING) else None
     try:
+        _check_first(cmd)  # names before the output lock: a typo is exit 2 even when OUT is busy
         with output_lock(out) if out is not None else contextlib.nullcontext():
             return _dispatch(cmd)
     except UsageError as err:

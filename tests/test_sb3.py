@@ -436,3 +436,28 @@ def test_sb3_native_ppo_policy_evaluates_on_the_mujoco_backend():
     adapter = SB3ActAdapter(model.policy)
     np.testing.assert_array_equal(adapter(obs).numpy(), adapter.act(obs).numpy())
     assert adapter(obs).shape == (2, 7)
+
+
+def test_run_algo_ppo_is_one_pipeline_bc_cells_then_finetuning(tmp_path, capsys):
+    """``rmp-bench run --algo ppo``: the BC cell, then <method>+ppo from it and ppo from scratch,
+    all in OUT/leaderboard.csv with the BC row; train/evaluate and the ray backend refuse it."""
+    from benchmarks.cli import main
+    from benchmarks.leaderboard import read_leaderboard
+
+    args = ["run", "--suite", "quick", "--env", "2d1level", "--method", "mlp", "--seeds", "0"]
+    assert (
+        main([*args, "--algo", "ppo", "--out", str(tmp_path), "--no-plots", "--workers", "1"]) == 0
+    )
+    rows = read_leaderboard(tmp_path / "leaderboard.csv")
+    assert sorted(r["method"] for r in rows) == ["mlp", "mlp+ppo", "ppo"]
+    ft = next(r for r in rows if r["method"] == "mlp+ppo")
+    bc_ckpt = next((tmp_path / "cells").glob("2d1level__mlp__s0__*/policy.pt"))
+    assert ft["bc_checkpoint"] == str(bc_ckpt) and ft["timesteps"] == 256
+    assert (tmp_path / "timings_ppo.json").is_file() and not (tmp_path / "timings.json").exists()
+    capsys.readouterr()
+    assert main(["train", "--algo", "ppo", "--out", str(tmp_path)]) == 2
+    assert "--algo ppo (BC cells, then PPO fine-tuning) runs with `rmp-bench run`" in (
+        capsys.readouterr().err
+    )
+    assert main([*args, "--algo", "ppo", "--backend", "ray", "--out", str(tmp_path)]) == 1
+    assert "runs its fine-tuning cells on the local backend only" in capsys.readouterr().err
