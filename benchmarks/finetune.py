@@ -108,6 +108,7 @@ _SETTINGS = (
     "batch_size",
     "n_epochs",
     "learning_rate",
+    "lr_schedule",
     "gamma",
     "gae_lambda",
     "time_cost",
@@ -135,6 +136,7 @@ class FinetuneConfig:
         batch_size: PPO minibatch size.
         n_epochs: PPO epochs per update.
         learning_rate: Adam learning rate (all parameters).
+        lr_schedule: constant, or linear (to 0 over the budget).
         gamma: Discount factor per control step.
         gae_lambda: GAE parameter.
         time_cost: Reward per second subtracted during training (rmp_envs.wrappers.TimeCost).
@@ -158,6 +160,7 @@ class FinetuneConfig:
     batch_size: int | None = None
     n_epochs: int | None = None
     learning_rate: float | None = None
+    lr_schedule: Literal["constant", "linear"] | None = None
     gamma: float | None = None
     gae_lambda: float | None = None
     time_cost: float | None = None
@@ -205,6 +208,10 @@ class FinetuneConfig:
             raise ValueError(
                 f"finetune gamma and gae_lambda must be in (0, 1], got {ft.gamma!r}, {ft.gae_lambda!r}"
             )
+        if ft.lr_schedule not in ("constant", "linear"):
+            raise ValueError(
+                f"finetune lr_schedule must be 'constant' or 'linear', got {ft.lr_schedule!r}"
+            )
         if not ft.time_cost >= 0:
             raise ValueError(f"finetune time_cost must be >= 0, got {ft.time_cost!r}")
         return ft
@@ -212,6 +219,20 @@ class FinetuneConfig:
 
 # --------------------------------------------------------------------------------------------------
 # cells
+
+
+class _Linear:
+    """SB3 learning-rate schedule ``lr * progress_remaining`` (picklable, unlike a lambda)."""
+
+    def __init__(self, lr: float):
+        self.lr = float(lr)
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.lr * progress_remaining
+
+
+def _schedule(lr: float, kind: str):
+    return float(lr) if kind == "constant" else _Linear(lr)
 
 
 def _make_model(cfg: FinetuneConfig, ft, env_id: str, method: str, seed: int, bc_ckpt, train_env):
@@ -223,7 +244,7 @@ def _make_model(cfg: FinetuneConfig, ft, env_id: str, method: str, seed: int, bc
         n_steps=ft.n_steps,
         batch_size=ft.batch_size,
         n_epochs=ft.n_epochs,
-        learning_rate=ft.learning_rate,
+        learning_rate=_schedule(ft.learning_rate, ft.lr_schedule),
         gamma=ft.gamma,
         gae_lambda=ft.gae_lambda,
         **cfg.ppo_kwargs,
@@ -247,6 +268,15 @@ def _make_model(cfg: FinetuneConfig, ft, env_id: str, method: str, seed: int, bc
     return PPO(
         RMPActorCriticPolicy, train_env, seed=seed, verbose=cfg.verbose, policy_kwargs=pk, **hyper
     )
+
+
+def _settings_record(ft) -> dict:
+    """The settings as recorded in ``config.json`` (a constant schedule is left implicit, as in
+    the cells written before ``lr_schedule`` existed)."""
+    d = dataclasses.asdict(ft)
+    if d["lr_schedule"] == "constant":
+        del d["lr_schedule"]
+    return d
 
 
 def _actor(model):
@@ -319,7 +349,7 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
         "env_id": env_id,
         "method": lb_method,
         "seed": seed,
-        "finetune": dataclasses.asdict(ft),
+        "finetune": _settings_record(ft),
         "ppo_kwargs": dict(cfg.ppo_kwargs),
         "reward": f"env reward - {ft.time_cost} per second (rmp_envs.wrappers.TimeCost)",
         "bc_checkpoint": None if bc_ckpt is None else str(bc_ckpt),

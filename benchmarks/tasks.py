@@ -209,6 +209,7 @@ class FinetuneProtocol:
         batch_size: Minibatch size of the PPO epochs.
         n_epochs: Epochs over each update's data.
         learning_rate: Adam learning rate (actor, log-std and critic).
+        lr_schedule: ``"constant"`` or ``"linear"`` (from ``learning_rate`` to 0 over the budget).
         gamma: Discount per control step.
         gae_lambda: GAE parameter.
         time_cost: Reward per second of episode time subtracted during fine-tuning
@@ -227,6 +228,7 @@ class FinetuneProtocol:
     batch_size: int = 256
     n_epochs: int = 5
     learning_rate: float = 3e-3
+    lr_schedule: str = "constant"
     gamma: float = 0.99
     gae_lambda: float = 0.95
     time_cost: float = 1.0
@@ -381,15 +383,19 @@ def _point2d_train(suite: str) -> TrainProtocol:
 # 2-D episodes take ~11 s = 1,100 steps at 100 Hz: gamma 0.995 (a 2 s horizon), a time cost of 0.2
 # per second; the Franka's ~2 s = 100 steps at 50 Hz: gamma 0.99, 1 per second. Both: std e = 2.7
 # (log_std 1) and Adam 1e-2: with std 1 and 3e-3 the Franka's time ratio did not move below 0.95.
+# 2-D: 300k steps with the learning rate decaying linearly: at 1M steps and a constant 1e-2 the
+# seed-0 cell improved within 50k steps and stayed (time ratio 0.98 -> 0.80-0.92), the seed-1 cell
+# improved until ~200k and then diverged (V rises from 256k, 62 % collisions at 563k).
 _POINT2D_FINETUNE = FinetuneProtocol(
-    1_000_000,
+    300_000,
     n_steps=256,
     batch_size=512,
     learning_rate=1e-2,
+    lr_schedule="linear",
     gamma=0.995,
     time_cost=0.2,
     log_std_init=1.0,
-    eval_every=25,
+    eval_every=10,
 )
 _FRANKA_FINETUNE = FinetuneProtocol(
     200_000, learning_rate=1e-2, time_cost=1.0, log_std_init=1.0, eval_every=10, by_default=True

@@ -238,6 +238,13 @@ def test_finetune_settings_are_validated():
         F.FinetuneConfig(n_envs=0).settings("2d2level")
     with pytest.raises(ValueError, match=r"gamma and gae_lambda must be in \(0, 1\]"):
         F.FinetuneConfig(gamma=1.5).settings("2d2level")
+    with pytest.raises(ValueError, match=r"^finetune lr_schedule must be 'constant' or 'linear'"):
+        F.FinetuneConfig(lr_schedule="cosine").settings("2d2level")
+    # the 2-D protocol decays the learning rate linearly to 0 over the budget
+    from benchmarks.finetune import _schedule
+
+    assert _schedule(1e-2, "linear")(1.0) == 1e-2 and _schedule(1e-2, "linear")(0.25) == 2.5e-3
+    assert _schedule(1e-2, "constant") == 1e-2
     with pytest.raises(ValueError, match=r"^finetune time_cost must be >= 0, got -1.0$"):
         F.FinetuneConfig(time_cost=-1.0).settings("2d2level")
 
