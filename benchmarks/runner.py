@@ -434,12 +434,17 @@ def _run_finetune_suite(cfg: SuiteConfig, log=print) -> int:
         log(str(err))
         n_failed += str(err).count("\n")
     timings["finetune_s"] = time.perf_counter() - t
+    _finish(out, cfg, timings, log)
+    return n_failed
+
+
+def _finish(out: Path, cfg: SuiteConfig, timings: dict, log) -> None:
+    """Leaderboard and plots, then ``timings.json`` (per stage) of a run."""
     t = time.perf_counter()
     write_results(out, log, cfg.plots)
     timings["leaderboard_plots_s"] = time.perf_counter() - t
     atomic_write_json(out / _stage_file("timings.json", cfg.algo), timings)
     log("[run] wall time per stage: " + ", ".join(f"{k}={v:.1f}" for k, v in timings.items()))
-    return n_failed
 
 
 def _run_suite(cfg: SuiteConfig, log=print) -> int:
@@ -476,9 +481,5 @@ def _run_suite(cfg: SuiteConfig, log=print) -> int:
         t = time.perf_counter()
         run_generalization(out, suite=cfg.suite, envs=envs, log=log)
         timings["generalize_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    write_results(out, log, cfg.plots)
-    timings["leaderboard_plots_s"] = time.perf_counter() - t
-    atomic_write_json(out / _stage_file("timings.json", cfg.algo), timings)
-    log("[run] wall time per stage: " + ", ".join(f"{k}={v:.1f}" for k, v in timings.items()))
+    _finish(out, cfg, timings, log)
     return len(failures)
