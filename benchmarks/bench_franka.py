@@ -324,33 +324,31 @@ def bench_bc_step(batch: int = 200, repeats: int = 20) -> float:
     return _median_time(step, repeats)
 
 
-def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict[str, float]:
-    """Env steps/s of PPO fine-tuning rmpfusion on FrankaObstacle (rollouts and updates)."""
-    import gymnasium as gym
+def _ppo_rate(timesteps: int, seed: int, n_envs: int, **hyper) -> dict[str, float]:
     from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
 
     import rmp_envs  # noqa: F401
-    from benchmarks.finetune import FinetuneConfig
     from policies.sb3 import RMPActorCriticPolicy
+    from rmp_envs.wrappers import TimeCost
 
-    cfg = FinetuneConfig()
-    env = gym.make(ENV_ID)
+    log_std = hyper.pop("log_std_init")
+    env = make_vec_env(
+        ENV_ID, n_envs=n_envs, seed=seed, wrapper_class=TimeCost,
+        wrapper_kwargs={"cost_per_second": 1.0},
+    )  # fmt: skip
     model = PPO(
         RMPActorCriticPolicy,
         env,
         seed=seed,
         verbose=0,
-        n_steps=cfg.n_steps,
-        batch_size=cfg.batch_size,
-        n_epochs=cfg.n_epochs,
-        learning_rate=cfg.learning_rate,
-        gamma=cfg.gamma,
         policy_kwargs={
             "base_name": "rmpfusion",
             "base_env_id": ENV_ID,
             "base_config": {"seed": seed},
-            "log_std_init": cfg.log_std_init,
+            "log_std_init": log_std,
         },
+        **hyper,
     )
     t0 = time.perf_counter()
     model.learn(total_timesteps=timesteps, progress_bar=False)
@@ -361,6 +359,27 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict[str, float]:
         "seconds": wall,
         "steps_per_s": model.num_timesteps / wall,
     }
+
+
+def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict[str, float]:
+    """Env steps/s of PPO fine-tuning rmpfusion on FrankaObstacle (rollouts and updates) with the
+    pipeline's settings (:class:`benchmarks.tasks.FinetuneProtocol`: 8 envs in lockstep), and
+    with the first protocol's (one env, 1024-step updates, minibatch 64, 10 epochs) as the baseline
+    in the same process (``baseline_steps_per_s``)."""
+    from benchmarks.finetune import FinetuneConfig
+
+    ft = FinetuneConfig().settings(ENV_ID)
+    out = _ppo_rate(
+        timesteps, seed, ft.n_envs, n_steps=ft.n_steps, batch_size=ft.batch_size,
+        n_epochs=ft.n_epochs, learning_rate=ft.learning_rate, gamma=ft.gamma,
+        gae_lambda=ft.gae_lambda, log_std_init=ft.log_std_init,
+    )  # fmt: skip
+    base = _ppo_rate(
+        timesteps, seed, 1, n_steps=1024, batch_size=64, n_epochs=10, learning_rate=3e-4,
+        gamma=0.99, log_std_init=0.0,
+    )  # fmt: skip
+    out["baseline_steps_per_s"] = base["steps_per_s"]
+    return out
 
 
 def bench_pinocchio(repeats: int = 5) -> dict[str, float] | None:
@@ -545,8 +564,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.ppo_steps:
         ppo = bench_ppo(args.ppo_steps)
         print(
-            f"PPO fine-tuning rmpfusion (SB3, n_steps 1024, 10 epochs of minibatch 64): "
-            f"{ppo['steps_per_s']:.0f} env steps/s ({ppo['steps']} steps in {ppo['seconds']:.1f} s)"
+            f"PPO fine-tuning rmpfusion (SB3, the pipeline's FinetuneProtocol: 8 envs): "
+            f"{ppo['steps_per_s']:.0f} env steps/s ({ppo['steps']} steps in {ppo['seconds']:.1f} s); "
+            f"one env, 1024-step updates: {ppo['baseline_steps_per_s']:.0f} "
+            f"(ratio {ppo['steps_per_s'] / ppo['baseline_steps_per_s']:.2f})"
         )
     if args.pinocchio:
         pn = bench_pinocchio(args.repeats)
