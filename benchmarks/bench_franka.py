@@ -324,7 +324,9 @@ def bench_bc_step(batch: int = 200, repeats: int = 20) -> float:
     return _median_time(step, repeats)
 
 
-def _ppo_rate(timesteps: int, seed: int, n_envs: int, **hyper) -> dict[str, float]:
+def _ppo_rate(
+    timesteps: int, seed: int, n_envs: int, time_cost: float, **hyper
+) -> dict[str, float]:
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
 
@@ -335,7 +337,7 @@ def _ppo_rate(timesteps: int, seed: int, n_envs: int, **hyper) -> dict[str, floa
     log_std = hyper.pop("log_std_init")
     env = make_vec_env(
         ENV_ID, n_envs=n_envs, seed=seed, wrapper_class=TimeCost,
-        wrapper_kwargs={"cost_per_second": 1.0},
+        wrapper_kwargs={"cost_per_second": time_cost},
     )  # fmt: skip
     model = PPO(
         RMPActorCriticPolicy,
@@ -370,12 +372,12 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict[str, float]:
 
     ft = FinetuneConfig().settings(ENV_ID)
     out = _ppo_rate(
-        timesteps, seed, ft.n_envs, n_steps=ft.n_steps, batch_size=ft.batch_size,
+        timesteps, seed, ft.n_envs, ft.time_cost, n_steps=ft.n_steps, batch_size=ft.batch_size,
         n_epochs=ft.n_epochs, learning_rate=ft.learning_rate, gamma=ft.gamma,
         gae_lambda=ft.gae_lambda, log_std_init=ft.log_std_init,
     )  # fmt: skip
     base = _ppo_rate(
-        timesteps, seed, 1, n_steps=1024, batch_size=64, n_epochs=10, learning_rate=3e-4,
+        timesteps, seed, 1, 0.0, n_steps=1024, batch_size=64, n_epochs=10, learning_rate=3e-4,
         gamma=0.99, log_std_init=0.0,
     )  # fmt: skip
     out["baseline_steps_per_s"] = base["steps_per_s"]

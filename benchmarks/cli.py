@@ -114,9 +114,13 @@ class LeaderboardCommand:
 
     Attributes:
         out: Results directory.
+        methods: Only rows whose method matches one of these (shell patterns: '*+ppo' ppo).
+        metrics: Columns to show (default: the standard set of benchmarks.summary).
     """
 
     out: str = "results"
+    methods: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="method")] = None
+    metrics: tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -328,7 +332,16 @@ def _dispatch(cmd) -> int:
                 file=sys.stderr,
             )
             return 1
-        print(to_markdown(aggregate(read_leaderboard(path))))
+        import fnmatch
+
+        rows = read_leaderboard(path)
+        if cmd.methods:
+            rows = [
+                r for r in rows if any(fnmatch.fnmatchcase(r["method"], m) for m in cmd.methods)
+            ]
+            if not rows:
+                raise UsageError(f"no rows of {path} match --method {' '.join(cmd.methods)}")
+        print(to_markdown(aggregate(rows), cmd.metrics))
         return 0
     from benchmarks.plots import plot_all
 

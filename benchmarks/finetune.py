@@ -18,8 +18,9 @@ fastest collision-free reach the best one. ``objective_*`` in rows and curves is
 Settings (:class:`benchmarks.tasks.FinetuneProtocol` per task, overridable here; identical for the
 fine-tuned and the from-scratch cells): 8 envs in lockstep (SB3 ``DummyVecEnv``, seeds ``seed ..
 seed + 7``), Adam 1e-2, ``log_std_init`` 1 (std 2.7 in action units), clip 0.2, no entropy bonus;
-2-D: 1,000,000 steps, 256 steps per env per update, minibatch 512, 5 epochs, gamma 0.995, time cost
-0.2/s; Franka: 200,000 steps, 128 steps per env, minibatch 256, 5 epochs, gamma 0.99, 1/s. Chosen on
+2-D: 300,000 steps with the learning rate decaying linearly to 0 (at 1,000,000 steps and a constant
+rate one of two seeds diverged after ~250k steps), 256 steps per env per update, minibatch 512, 5
+epochs, gamma 0.995, time cost 0.2/s; Franka: 200,000 steps, 128 steps per env, minibatch 256, 5 epochs, gamma 0.99, 1/s. Chosen on
 the Franka rmpfusion cell (seed 0, 60-80k steps, time ratio on the 20 test episodes; BC 1.071): Adam
 3e-4 / std 1 and one env (the first protocol): no change; 3e-3 / std 1: ~0.95-1.0; 1e-2 / std 1:
 ~0.98; 3e-3 / std 2.7: ~0.95; 1e-2 / std 2.7: 0.87-0.89 by 60k steps, V monotone throughout. The
@@ -38,7 +39,7 @@ horizon: :func:`benchmarks.ppo_eval.episode_times`), success, collision and clip
 policies the share of rollouts whose Lyapunov value ``V`` is monotone
 (:func:`benchmarks.evaluate.lyapunov_stats`), the log-std and SB3's statistics of the last update
 (approx_kl, clip_fraction, explained_variance, value_loss, std). Every evaluation costs several
-seconds (hundreds of sequential steps), so it runs every 10 (Franka) / 25 (2-D) updates, not each.
+seconds (hundreds of sequential steps), so it runs every 10 updates (``eval_every``), not each.
 
 Outputs, per cell ``OUT/finetune/<env>__<method>__s<seed>/``: ``config.json`` (the resolved
 settings), ``curve.csv``, ``model.zip`` (``PPO.load``-able; SB3's format, cloudpickled: load only
@@ -69,22 +70,24 @@ import numpy as np
 import torch
 import tyro
 
-from benchmarks.io import atomic_savez, atomic_write_json, config_hash
+from benchmarks.io import atomic_savez, atomic_write_json, config_hash, to_jsonable
 from benchmarks.leaderboard import validate_row, write_leaderboard
 from benchmarks.ppo_eval import (
     _critic_stats,
     _n_params,
     _save_curve,
     episode_times,
-    eval_episodes,
+    eval_indices,
     evaluate_actor,
     evaluate_sb3,
     find_bc_checkpoint,
     make_callback,
+    success_times,
 )
 
 __all__ = [
     "FinetuneConfig",
+    "FinetuneFailed",
     "collect_finetune_rows",
     "evaluate_actor",
     "evaluate_sb3",
@@ -92,6 +95,15 @@ __all__ = [
     "run_finetune",
     "write_finetune_leaderboard",
 ]
+
+
+class FinetuneFailed(RuntimeError):
+    """Fine-tuning cells failed; ``failures`` has one ``env/method/s<seed>: <error>`` line each."""
+
+    def __init__(self, failures: list[str]):
+        self.failures = list(failures)
+        super().__init__("finetune cells failed:\n" + "\n".join(self.failures))
+
 
 SCRATCH = "ppo"
 """The method name of PPO from scratch (the other methods are fine-tuned from their BC cells)."""
@@ -191,7 +203,6 @@ class FinetuneConfig:
         Raises:
             ValueError: a setting is out of range (says which and what it must be).
         """
-        import dataclasses
 
         from benchmarks.tasks import get_protocol
 
@@ -270,15 +281,6 @@ def _make_model(cfg: FinetuneConfig, ft, env_id: str, method: str, seed: int, bc
     )
 
 
-def _settings_record(ft) -> dict:
-    """The settings as recorded in ``config.json`` (a constant schedule is left implicit, as in
-    the cells written before ``lr_schedule`` existed)."""
-    d = dataclasses.asdict(ft)
-    if d["lr_schedule"] == "constant":
-        del d["lr_schedule"]
-    return d
-
-
 def _actor(model):
     """The deterministic actor of a PPO model for the rollout engine (the wrapped module or SB3's)."""
     from policies.sb3 import RMPActorCriticPolicy, SB3ActAdapter
@@ -317,7 +319,7 @@ def _test_evaluation(actor, expert, test, protocol, expert_rollout, max_steps: i
         er = rollout(expert, env_id, test.episodes(), action_bounds="clip", max_steps=max_steps)
     if "time_ratio_mean" not in row:
         horizon = arrays["q"].shape[1] - 1
-        t = np.where(arrays["success"], arrays["length"], horizon) * float(arrays["dt"])
+        t = success_times(arrays["success"], arrays["length"], horizon, arrays["dt"])
         row["time_ratio_mean"] = float(np.mean(t / episode_times(er)))
     return row, arrays, er
 
@@ -327,11 +329,10 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     from stable_baselines3.common.env_util import make_vec_env
 
     import rmp_envs  # noqa: F401
-    from benchmarks.datasets import load_dataset, verify_dataset
+    from benchmarks.datasets import load_dataset
     from benchmarks.methods import build_policy, get_method, save_checkpoint
     from benchmarks.provenance import provenance
     from benchmarks.tasks import get_protocol
-    from rmp_envs.rollout import rollout
     from rmp_envs.wrappers import TimeCost
 
     torch.set_num_threads(1)
@@ -349,7 +350,7 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
         "env_id": env_id,
         "method": lb_method,
         "seed": seed,
-        "finetune": _settings_record(ft),
+        "finetune": to_jsonable(ft),
         "ppo_kwargs": dict(cfg.ppo_kwargs),
         "reward": f"env reward - {ft.time_cost} per second (rmp_envs.wrappers.TimeCost)",
         "bc_checkpoint": None if bc_ckpt is None else str(bc_ckpt),
@@ -367,13 +368,11 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
         return json.loads((d / "row.json").read_text())
     d.mkdir(parents=True, exist_ok=True)
     atomic_write_json(d / "config.json", cell_cfg)
-    test = load_dataset(env_id, "test", cfg.data_dir)
-    test_sha = verify_dataset(env_id, "test", cfg.data_dir)
-    episodes = eval_episodes(env_id, cfg.data_dir, ft.n_eval_episodes)
+    test = load_dataset(env_id, "test", cfg.data_dir)  # checksum verified
+    all_episodes = test.episodes()
+    idx = eval_indices(len(all_episodes["q0"]), ft.n_eval_episodes)
+    episodes = {k: v[idx] for k, v in all_episodes.items()}
     expert = build_policy("expert", env_id).double()
-    expert_times = episode_times(
-        rollout(expert, env_id, episodes, action_bounds="clip", max_steps=H)
-    )
     train_env = make_vec_env(
         env_id,
         n_envs=ft.n_envs,
@@ -384,6 +383,7 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     model = _make_model(cfg, ft, env_id, method, seed, bc_ckpt, train_env)
     # the BC (or initial) policy on the whole test protocol, for the before/after comparison
     before_row, _, expert_roll = _test_evaluation(_actor(model), expert, test, protocol, None, H)
+    expert_times = episode_times(expert_roll.take(idx))  # the expert on the evaluation episodes
     cb = make_callback(
         lambda m: evaluate_sb3(m, env_id, episodes, expert_times, ft.time_cost, H),
         ft.eval_every * ft.n_steps * ft.n_envs,
@@ -436,7 +436,7 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
         "train_iterations": int(model.num_timesteps // (ft.n_steps * ft.n_envs)),
         "bc_checkpoint": "" if bc_ckpt is None else str(bc_ckpt),
         "dataset": f"{cfg.data_dir}/{short}",
-        "dataset_sha256": f"test:{test_sha}",
+        "dataset_sha256": f"test:{test.sha256}",
         "config_hash": config_hash(cell_cfg),
     }
     row.update({k: v for k, v in provenance().items() if k != "dataset_sha256"})
@@ -487,7 +487,7 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> list[dict]:
 
     Cells run through the pipeline's local backend: in this process (``workers <= 1``) or in
     ``workers`` spawned processes. A failing cell (e.g. a missing BC checkpoint) is reported and the
-    others go on; the failures are raised together at the end as a ``RuntimeError`` after
+    others go on; the failures are raised together at the end as a :class:`FinetuneFailed` after
     ``OUT/finetune/leaderboard.csv`` is written.
     """
     from benchmarks.backends import run_cells_local
@@ -524,7 +524,7 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> list[dict]:
     ]
     write_finetune_leaderboard(cfg.out)
     if failures:
-        raise RuntimeError("finetune cells failed:\n" + "\n".join(failures))
+        raise FinetuneFailed(failures)
     return rows
 
 

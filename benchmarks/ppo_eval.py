@@ -17,7 +17,7 @@ from benchmarks.io import atomic_write_text
 
 __all__ = [
     "episode_times",
-    "eval_episodes",
+    "eval_indices",
     "evaluate_actor",
     "evaluate_sb3",
     "find_bc_checkpoint",
@@ -25,25 +25,21 @@ __all__ = [
 ]
 
 
-def _eval_indices(n_total: int, n: int) -> np.ndarray:
+def eval_indices(n_total: int, n: int) -> np.ndarray:
+    """Indices of ``n`` of ``n_total`` test episodes, evenly spread (every test scene is used)."""
     n = min(n, n_total)
     return np.unique(np.round(np.linspace(0, n_total - 1, n)).astype(int))
 
 
-def eval_episodes(env_id: str, data_dir: str | Path, n: int) -> dict[str, np.ndarray]:
-    """``n`` test episodes (goal, obstacles, q0, qd0, ...) evenly spread over the test split."""
-    from benchmarks.datasets import load_dataset
-
-    ep = load_dataset(env_id, "test", data_dir).episodes()
-    idx = _eval_indices(len(ep["q0"]), n)
-    return {k: v[idx] for k, v in ep.items()}
+def success_times(success, length, horizon: int, dt: float) -> np.ndarray:
+    """Per trajectory: the time to success ``length * dt`` (s), or the horizon ``horizon * dt``
+    where it did not succeed (collision, timeout)."""
+    return np.where(success, length, horizon) * float(dt)
 
 
 def episode_times(r) -> np.ndarray:
-    """Per trajectory of a :class:`rmp_envs.rollout.Rollout`: the time to success (s), or the
-    rollout's horizon ``T * dt`` where it did not succeed (collision, timeout)."""
-    horizon = r.q.shape[1] - 1
-    return np.where(r.success, r.length, horizon) * float(r.dt)
+    """:func:`success_times` of a :class:`rmp_envs.rollout.Rollout` (horizon: its ``T``)."""
+    return success_times(r.success, r.length, r.q.shape[1] - 1, r.dt)
 
 
 def _summary(
@@ -86,7 +82,7 @@ def evaluate_actor(
     Args:
         actor: The policy (``act`` on batched observation tensors).
         env_id: Its env.
-        episodes: Test episodes (:func:`eval_episodes`).
+        episodes: Test episodes (a subset of ``Dataset.episodes()``, :func:`eval_indices`).
         record_V: Record the Lyapunov value (RMP policies).
         backend: Rollout backend (``None``: the env's registered one).
         expert_times: ``(N,)`` the expert's :func:`episode_times` on the same episodes

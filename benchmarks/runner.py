@@ -392,7 +392,7 @@ def _run_finetune_suite(cfg: SuiteConfig, log=print) -> int:
     """``rmp-bench run --algo ppo``: the BC cells of the trainable methods, then fine-tuning."""
     import dataclasses
 
-    from benchmarks.finetune import SCRATCH, FinetuneConfig, run_finetune
+    from benchmarks.finetune import SCRATCH, FinetuneConfig, FinetuneFailed, run_finetune
 
     if cfg.backend != "local":
         raise ValueError(
@@ -430,9 +430,9 @@ def _run_finetune_suite(cfg: SuiteConfig, log=print) -> int:
     n_failed = len(failures)
     try:
         run_finetune(ft, log=log)
-    except RuntimeError as err:
+    except FinetuneFailed as err:
         log(str(err))
-        n_failed += str(err).count("\n")
+        n_failed += len(err.failures)
     timings["finetune_s"] = time.perf_counter() - t
     _finish(out, cfg, timings, log)
     return n_failed

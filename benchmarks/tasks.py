@@ -19,6 +19,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from benchmarks.io import OMIT_DEFAULT
+
 __all__ = [
     "SIZES",
     "SPLITS",
@@ -228,7 +230,7 @@ class FinetuneProtocol:
     batch_size: int = 256
     n_epochs: int = 5
     learning_rate: float = 3e-3
-    lr_schedule: str = "constant"
+    lr_schedule: str = field(default="constant", metadata={OMIT_DEFAULT: True})
     gamma: float = 0.99
     gae_lambda: float = 0.95
     time_cost: float = 1.0

@@ -737,3 +737,50 @@ def test_row_files_and_leaderboard_csv_are_validated(tmp_path):
         f"{csv_path}: has no column(s) ['env']; expected a leaderboard CSV "
         f"(header env,method,seed,...); {_REGEN}"
     )
+
+
+def test_leaderboard_command_filters_methods_and_picks_metrics(tmp_path, capsys):
+    from benchmarks.cli import main
+
+    rows = [
+        _row(method="rmpfusion", seed=s, batch_loss=0.1 * (s + 1), time_ratio_mean=1.0)
+        for s in range(2)
+    ]
+    rows += [
+        _row(method="rmpfusion+ppo", seed=s, batch_loss=1.0, time_ratio_mean=0.8 + 0.1 * s)
+        for s in range(2)
+    ]
+    rows.append(_row(method="ppo", seed=0, batch_loss=2.0, time_ratio_mean=3.0))
+    lb.write_leaderboard(rows, tmp_path / "leaderboard.csv")
+    assert main(["leaderboard", "--out", str(tmp_path), "--method", "*+ppo", "ppo",
+                 "--metrics", "time_ratio_mean"]) == 0  # fmt: skip
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0] == "| env | method | n | time_ratio_mean |"
+    assert [ln.split(" | ")[1] for ln in lines[2:]] == ["ppo", "rmpfusion+ppo"]
+    assert lines[-1].startswith("| 2d2level | rmpfusion+ppo | 2 | 0.85 ± ")
+    assert main(["leaderboard", "--out", str(tmp_path), "--method", "mlp*"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"rmp-bench leaderboard: error: no rows of {tmp_path / 'leaderboard.csv'} match "
+        "--method mlp*"
+    )
+
+
+def test_finetune_plots_from_curves_and_bad_curve_refused(tmp_path):
+    from benchmarks.io import BenchmarkFileError
+    from benchmarks.plots import FINETUNE_CURVE_COLUMNS, _finetune_plots
+
+    cols = (*FINETUNE_CURVE_COLUMNS, "success_rate", "lyapunov_monotone")
+    for method, seed in (("rmpfusion+ppo", 0), ("rmpfusion+ppo", 1), ("ppo", 0)):
+        d = tmp_path / "finetune" / f"2d2level__{method}__s{seed}"
+        d.mkdir(parents=True)
+        body = [
+            ",".join(map(str, (t, 7.0, 5.0 + t / 1e3, 1.0 - t / 1e4, 1.0, "")))
+            for t in (0, 512, 1024)
+        ]
+        (d / "curve.csv").write_text(",".join(cols) + "\n" + "\n".join(body) + "\n")
+    (png,) = _finetune_plots(tmp_path, tmp_path / "plots")
+    assert png == tmp_path / "plots" / "2d2level_finetune.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (tmp_path / "finetune" / "2d2level__ppo__s0" / "curve.csv").write_text("iteration,loss\n0,1\n")
+    with pytest.raises(BenchmarkFileError, match="a fine-tuning curve"):
+        _finetune_plots(tmp_path, tmp_path / "plots")

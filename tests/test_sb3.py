@@ -419,6 +419,8 @@ def test_finetune_failures_are_reported_together(tmp_path):
     text = str(exc.value)
     assert text.startswith("finetune cells failed:\n2d1level/mlp/s0: FileNotFoundError: no BC")
     assert "2d1level/rmpfusion/s0: FileNotFoundError" in text
+    assert isinstance(exc.value, F.FinetuneFailed) and len(exc.value.failures) == 2
+    assert exc.value.failures[0].startswith("2d1level/mlp/s0: FileNotFoundError: no BC")
     assert sum(line.startswith("[finetune] FAILED") for line in logs) == 2
     with pytest.raises(ValueError, match="'expert' is not trainable"):
         F.run_cell(cfg, "2d1level", "expert", 0)
