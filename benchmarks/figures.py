@@ -429,6 +429,7 @@ FINETUNE_PANELS = (
     ("time_ratio_mean", "time to goal / expert's"),
     ("success_rate", "success rate"),
     ("lyapunov_monotone", "V-monotone share"),
+    ("projection_violations_before", "visited states over the V bound"),
 )
 
 
@@ -437,7 +438,8 @@ def plot_finetune_curves(
     curves: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]],
     title: str = "",
 ) -> Path:
-    """PPO fine-tuning over its updates: return, objective, time ratio, success, V-monotone share.
+    """PPO fine-tuning over its updates: return, objective, time ratio, success, V-monotone share,
+    and the share of the update's states over the Lyapunov projection's bound (before it acts).
 
     Args:
         path: target PNG.

@@ -30,16 +30,30 @@ leaves V-monotonicity and 1.1 % of its actions hit the acceleration bounds). The
 collection is what makes the budgets affordable: ~950 env steps/s for the Franka rmpfusion cell on
 this 2-core machine with other jobs running (one env and 1024-step updates: ~216).
 
-Evaluation (an SB3 callback): before training, every ``eval_every`` updates and after the last one,
-the deterministic policy (the Gaussian mean) is rolled out from ``n_eval_episodes`` test episodes
-(indices evenly spread over the test split) through the one rollout engine
-:func:`rmp_envs.rollout.rollout` (actions clipped): mean env return, ``objective_mean``,
-``time_ratio_mean`` (time to success over the expert's on the same episodes, a failure counting the
-horizon: :func:`benchmarks.ppo_eval.episode_times`), success, collision and clip rates, for RMP
-policies the share of rollouts whose Lyapunov value ``V`` is monotone
-(:func:`benchmarks.evaluate.lyapunov_stats`), the log-std and SB3's statistics of the last update
-(approx_kl, clip_fraction, explained_variance, value_loss, std). Every evaluation costs several
-seconds (hundreds of sequential steps), so it runs every 10 updates (``eval_every``), not each.
+Stability along the optimisation: the RMP learners are trained with
+:class:`policies.lyapunov_ppo.LyapunovPPO`: after every PPO update the updated actor is rolled out
+deterministically from ``n_eval_episodes`` training episodes (:class:`benchmarks.ppo_eval.
+RolloutStates`, a seeded cycle through the train split: no test data), and a projection predicts,
+on the states of the last 10 updates' rollouts, the one-step change of the Lyapunov function ``V``
+under the deterministic action held for ``dt`` (the envs' exact double-integrator step) and takes
+gradient steps on the actor until no state's rise exceeds half the evaluation's allowance
+(``lyapunov_margin`` 0.5 of ``lyapunov_rtol``; Adam 1e-2, at most ``projection_steps`` 100); if
+it cannot, the PPO update is rejected (the previous actor restored and projected). Why: the fused
+policy's ``V`` decreases in continuous time whatever PPO does to the weights, but the faster
+motions PPO finds made it rise within a held step on a few test rollouts (the first fine-tuning
+runs: 59/60 and 144/150 monotone on one seed each; ``python -m benchmarks.lyapunov_zoh`` shows the
+rise shrinking with ``dt^2``). The MLPs and PPO from scratch have no ``V``: plain PPO.
+
+Evaluation (an SB3 callback): before training, after every PPO update (``eval_every`` 1) and
+after the last one, the deterministic policy (the Gaussian mean) is rolled out from
+``n_eval_episodes`` test episodes (indices evenly spread over the test split) through the one
+rollout engine :func:`rmp_envs.rollout.rollout` (actions clipped): mean env return,
+``objective_mean``, ``time_ratio_mean`` (time to success over the expert's on the same episodes, a
+failure counting the horizon: :func:`benchmarks.ppo_eval.episode_times`), success, collision and
+clip rates, for RMP policies the share of rollouts whose Lyapunov value ``V`` is monotone
+(:func:`benchmarks.evaluate.lyapunov_stats`), the log-std, SB3's statistics of the last update
+(approx_kl, clip_fraction, explained_variance, value_loss, std) and the projection's
+(``projection_*``: states, share over the bound before and after, gradient steps).
 
 Outputs, per cell ``OUT/finetune/<env>__<method>__s<seed>/``: ``config.json`` (the resolved
 settings), ``curve.csv``, ``model.zip`` (``PPO.load``-able; SB3's format, cloudpickled: load only
@@ -51,7 +65,9 @@ test protocol (:func:`benchmarks.evaluate.evaluate`: batch and online loss, rate
 intervals, ``lyapunov_monotone``, path metrics) plus ``time_ratio_mean`` on every env, the same
 figures of the initial policy as ``<key>_before``, ``lyapunov_monotone_training_min`` (the minimum
 over the evaluations during training: the stability claim must hold along the whole optimisation),
-``return_before/after``, ``objective_before/after``, ``n_params`` (actor), ``n_params_total``,
+``return_before/after``, ``objective_before/after``, ``projection_violations_max`` /
+``projection_violations_after_max`` / ``projection_steps_total`` / ``projection_rejected_updates``
+(over the updates; None without the projection), ``n_params`` (actor), ``n_params_total``,
 ``train_seconds`` (PPO without evaluation), ``steps_per_second`` and provenance.
 :func:`collect_finetune_rows` reads them (``rmp-bench run`` and ``leaderboard`` add them to
 ``OUT/leaderboard.csv``); :func:`write_finetune_leaderboard` writes ``OUT/finetune/leaderboard.csv``.
@@ -73,6 +89,7 @@ import tyro
 from benchmarks.io import atomic_savez, atomic_write_json, config_hash, to_jsonable
 from benchmarks.leaderboard import validate_row, write_leaderboard
 from benchmarks.ppo_eval import (
+    RolloutStates,
     _critic_stats,
     _n_params,
     _save_curve,
@@ -127,6 +144,8 @@ _SETTINGS = (
     "log_std_init",
     "eval_every",
     "n_eval_episodes",
+    "lyapunov_margin",
+    "projection_steps",
 )
 """The PPO settings a :class:`FinetuneConfig` can override (fields of ``FinetuneProtocol``)."""
 
@@ -155,6 +174,8 @@ class FinetuneConfig:
         log_std_init: Initial log standard deviation of the Gaussian (action units).
         eval_every: Evaluate every this many PPO updates.
         n_eval_episodes: Test episodes per evaluation during training (evenly spread over the test split).
+        lyapunov_margin: Lyapunov projection after each update of RMP policies: the predicted V rise per step bounded by this share of the evaluation allowance (0: plain PPO).
+        projection_steps: Most gradient steps of the projection per update.
         suite: The evaluation protocol's suite (its rollout horizon, benchmarks.tasks.EvalProtocol).
         bc_dir: Where the BC cells are (BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt).
         out: Output directory (OUT/finetune/<env>__<method>__s<seed>/).
@@ -179,6 +200,8 @@ class FinetuneConfig:
     log_std_init: float | None = None
     eval_every: int | None = None
     n_eval_episodes: int | None = None
+    lyapunov_margin: float | None = None
+    projection_steps: int | None = None
     suite: Literal["paper", "quick"] = "paper"
     bc_dir: str = "results"
     out: str = "results"
@@ -225,6 +248,12 @@ class FinetuneConfig:
             )
         if not ft.time_cost >= 0:
             raise ValueError(f"finetune time_cost must be >= 0, got {ft.time_cost!r}")
+        if not 0 <= ft.lyapunov_margin <= 1:
+            raise ValueError(
+                f"finetune lyapunov_margin must be in [0, 1] (0: no projection), got {ft.lyapunov_margin!r}"
+            )
+        if not ft.projection_steps >= 0:
+            raise ValueError(f"finetune projection_steps must be >= 0, got {ft.projection_steps!r}")
         return ft
 
 
@@ -246,9 +275,21 @@ def _schedule(lr: float, kind: str):
     return float(lr) if kind == "constant" else _Linear(lr)
 
 
-def _make_model(cfg: FinetuneConfig, ft, env_id: str, method: str, seed: int, bc_ckpt, train_env):
+def _make_model(
+    cfg: FinetuneConfig,
+    ft,
+    env_id: str,
+    method: str,
+    seed: int,
+    bc_ckpt,
+    train_env,
+    horizon: int = 0,
+):
     from stable_baselines3 import PPO
 
+    from benchmarks.evaluate import lyapunov_rtol
+    from policies.lyapunov_ppo import LyapunovPPO, LyapunovProjection
+    from policies.rmp_policy import RMPPolicy
     from policies.sb3 import base_policy_kwargs
 
     hyper = dict(
@@ -276,9 +317,21 @@ def _make_model(cfg: FinetuneConfig, ft, env_id: str, method: str, seed: int, bc
         log_std_init=ft.log_std_init,
         critic_obs_stats=_critic_stats(env_id, cfg.data_dir),
     )
-    return PPO(
+    model = LyapunovPPO(
         RMPActorCriticPolicy, train_env, seed=seed, verbose=cfg.verbose, policy_kwargs=pk, **hyper
     )
+    if ft.lyapunov_margin > 0 and isinstance(model.policy.base, RMPPolicy):
+        from benchmarks.datasets import load_dataset
+
+        train = load_dataset(env_id, "train", cfg.data_dir).episodes()
+        model.lyapunov_states = RolloutStates(env_id, train, ft.n_eval_episodes, seed, horizon)
+        model.lyapunov = LyapunovProjection(
+            dt=float(train_env.get_attr("dt")[0]),
+            rtol=lyapunov_rtol(env_id),
+            margin=ft.lyapunov_margin,
+            max_steps=ft.projection_steps,
+        )
+    return model
 
 
 def _actor(model):
@@ -380,7 +433,7 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
         wrapper_class=TimeCost,
         wrapper_kwargs={"cost_per_second": ft.time_cost},
     )
-    model = _make_model(cfg, ft, env_id, method, seed, bc_ckpt, train_env)
+    model = _make_model(cfg, ft, env_id, method, seed, bc_ckpt, train_env, H)
     # the BC (or initial) policy on the whole test protocol, for the before/after comparison
     before_row, _, expert_roll = _test_evaluation(_actor(model), expert, test, protocol, None, H)
     expert_times = episode_times(expert_roll.take(idx))  # the expert on the evaluation episodes
@@ -426,6 +479,7 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
         "objective_after": last["objective_mean"],
         **{f"{k}_before": before_row.get(k) for k in _BEFORE_KEYS},
         "time_cost": ft.time_cost,
+        **_projection_summary(cb.curve),
         "n_evaluations": len(cb.curve),
         "train_seconds": train_seconds,
         "eval_seconds_training": cb.eval_seconds,
@@ -450,6 +504,26 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
         f"{row['steps_per_second']:.0f} steps/s"
     )
     return row
+
+
+def _projection_summary(curve: list[dict]) -> dict[str, float | None]:
+    """Over the updates of a LyapunovPPO run: the largest share of states over the bound before
+    and after the projection, the projection's total gradient steps and the number of rejected
+    PPO updates (``None``: plain PPO)."""
+    rows = [r for r in curve if not np.isnan(r.get("projection_states", float("nan")))]
+    if not rows:
+        return {
+            "projection_violations_max": None,
+            "projection_violations_after_max": None,
+            "projection_steps_total": None,
+            "projection_rejected_updates": None,
+        }
+    return {
+        "projection_violations_max": max(r["projection_violations_before"] for r in rows),
+        "projection_violations_after_max": max(r["projection_violations_after"] for r in rows),
+        "projection_steps_total": float(sum(r["projection_projection_steps"] for r in rows)),
+        "projection_rejected_updates": float(sum(r["projection_rejected"] for r in rows)),
+    }
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from benchmarks.evaluate import lyapunov_rtol, lyapunov_stats, rate_metrics
 from benchmarks.io import atomic_write_text
 
 __all__ = [
+    "RolloutStates",
     "episode_times",
     "eval_indices",
     "evaluate_actor",
@@ -139,11 +140,97 @@ def evaluate_sb3(
     logged = getattr(getattr(model, "_logger", None), "name_to_value", {}) or {}
     for k in TRAIN_STATS:
         out[k] = float(logged.get(f"train/{k}", float("nan")))
+    for k in PROJECTION_STATS:
+        out[f"projection_{k}"] = float(logged.get(f"lyapunov/{k}", float("nan")))
     return out
 
 
 TRAIN_STATS = ("approx_kl", "clip_fraction", "explained_variance", "value_loss", "std")
 """SB3's PPO statistics of the last update recorded in the fine-tuning curve."""
+
+PROJECTION_STATS = (
+    "states",
+    "violations_before",
+    "max_excess_before",
+    "violations_after",
+    "max_excess_after",
+    "projection_steps",
+    "rejected",
+)
+"""Statistics of :class:`policies.lyapunov_ppo.LyapunovPPO`'s last projection (``projection_<k>``
+in the curve; NaN for plain PPO)."""
+
+
+class RolloutStates:
+    """The states :class:`policies.lyapunov_ppo.LyapunovPPO` constrains after each update: the
+    actor's deterministic rollouts (the one rollout engine, actions clipped) from the next ``n``
+    training episodes, in a seeded order that cycles through the split.
+
+    Args:
+        env_id: The env.
+        episodes: Training episodes (``Dataset.episodes()`` of the train split: ``q0``, ``qd0`` and
+            the task keys the policy reads, e.g. ``goal``, ``obstacles``).
+        n: Episodes per update.
+        seed: Seed of the order.
+        max_steps: Rollout horizon (0: the env's registered one).
+    """
+
+    def __init__(
+        self, env_id: str, episodes: dict[str, np.ndarray], n: int, seed: int, max_steps: int = 0
+    ):
+        if n < 1:
+            raise ValueError(f"RolloutStates: n must be >= 1, got {n}")
+        self.env_id, self.episodes, self.n, self.max_steps = (
+            env_id,
+            episodes,
+            int(n),
+            int(max_steps),
+        )
+        self.order = np.random.default_rng(seed).permutation(len(episodes["q0"]))
+        self.pos = 0
+
+    def next_indices(self) -> np.ndarray:
+        """The training episodes of the next call (and advances the cycle)."""
+        idx = np.take(self.order, np.arange(self.pos, self.pos + self.n), mode="wrap")
+        self.pos = (self.pos + self.n) % len(self.order)
+        return idx
+
+    def __call__(self, actor) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        import torch
+
+        from rmp_envs.rollout import rollout
+
+        idx = self.next_indices()
+        sub = {k: v[idx] for k, v in self.episodes.items()}
+        with torch.no_grad():
+            r = rollout(
+                actor,
+                self.env_id,
+                sub,
+                action_bounds="clip",
+                record_V=False,
+                max_steps=self.max_steps,
+            )
+        missing = [k for k in actor.obs_keys if k not in ("q", "qd") and k not in sub]
+        if missing:
+            raise KeyError(
+                f"RolloutStates: the episodes have no {missing} for the policy's observation"
+            )
+        obs: dict[str, list[np.ndarray]] = {k: [] for k in actor.obs_keys}
+        ref: list[np.ndarray] = []
+        start = 0
+        for i in range(len(idx)):
+            L = int(r.length[i])  # the states an action was taken from
+            for k in actor.obs_keys:
+                if k == "q":
+                    obs[k].append(r.q[i, :L])
+                elif k == "qd":
+                    obs[k].append(r.qd[i, :L])
+                else:
+                    obs[k].append(np.repeat(np.asarray(sub[k][i])[None], L, 0))
+            ref.append(np.full(L, start, dtype=np.int64))
+            start += L
+        return {k: np.concatenate(v) for k, v in obs.items()}, np.concatenate(ref)
 
 
 def make_callback(model_eval, eval_every: int):
@@ -232,6 +319,7 @@ def _save_curve(path: Path, curve: list[dict]) -> None:
         "action_clip_rate",
         "log_std_mean",
         *TRAIN_STATS,
+        *(f"projection_{k}" for k in PROJECTION_STATS),
     ]
     lines = [",".join(cols)] + [
         ",".join(repr(r[c]) if isinstance(r[c], float) else str(r[c]) for c in cols) for r in curve

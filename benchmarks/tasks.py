@@ -221,6 +221,12 @@ class FinetuneProtocol:
         log_std_init: Initial log standard deviation of the Gaussian (action units).
         eval_every: Evaluate every this many updates (1: every PPO update).
         n_eval_episodes: Test episodes per evaluation during training (evenly spread).
+        lyapunov_margin: Policies with a Lyapunov function (RMP policies) are trained with
+            :class:`policies.lyapunov_ppo.LyapunovPPO`: after every update a projection bounds the
+            predicted rise of ``V`` per control step on the visited states by this share of the
+            evaluation's allowance ``lyapunov_rtol`` (0: plain PPO).
+        projection_steps: Most gradient steps of that projection per update (Adam 1e-2); if
+            states stay over the bound, the PPO update is rejected.
         by_default: Whether ``rmp-bench finetune`` without ``--env`` runs this task.
     """
 
@@ -237,6 +243,8 @@ class FinetuneProtocol:
     log_std_init: float = 0.0
     eval_every: int = 1
     n_eval_episodes: int = 8
+    lyapunov_margin: float = 0.5
+    projection_steps: int = 100
     by_default: bool = False
 
 
@@ -397,10 +405,9 @@ _POINT2D_FINETUNE = FinetuneProtocol(
     gamma=0.995,
     time_cost=0.2,
     log_std_init=1.0,
-    eval_every=10,
 )
 _FRANKA_FINETUNE = FinetuneProtocol(
-    200_000, learning_rate=1e-2, time_cost=1.0, log_std_init=1.0, eval_every=10, by_default=True
+    200_000, learning_rate=1e-2, time_cost=1.0, log_std_init=1.0, by_default=True
 )
 
 

@@ -209,6 +209,18 @@ def test_finetune_cell_writes_curve_model_row(ckpts, quick_data, tmp_path, monke
         float(c["lyapunov_monotone"]) for c in curve
     )
     assert np.isnan(float(curve[0]["approx_kl"])) and float(curve[-1]["approx_kl"]) >= 0
+    # the RMP learner is trained with the Lyapunov projection (LyapunovPPO), logged per update
+    assert np.isnan(float(curve[0]["projection_states"]))
+    n1, n2 = (float(c["projection_states"]) for c in curve[1:])
+    assert 0 < n1 < n2 <= 2 * 3 * 300  # memory grows: 3 training episodes' rollouts per update
+    assert {float(c["projection_rejected"]) for c in curve[1:]} <= {0.0, 1.0}
+    assert rmp["projection_violations_max"] == max(
+        float(c["projection_violations_before"]) for c in curve[1:]
+    )
+    assert rmp["projection_steps_total"] == sum(
+        float(c["projection_projection_steps"]) for c in curve[1:]
+    )
+    assert ppo["projection_violations_max"] is None and ppo["projection_steps_total"] is None
     assert (cell / "model.zip").is_file() and (cell / "rollouts.npz").is_file()
     # the fine-tuned module is a safe checkpoint whose actions are the PPO model's means
     from stable_baselines3 import PPO
@@ -247,6 +259,13 @@ def test_finetune_settings_are_validated():
     assert _schedule(1e-2, "constant") == 1e-2
     with pytest.raises(ValueError, match=r"^finetune time_cost must be >= 0, got -1.0$"):
         F.FinetuneConfig(time_cost=-1.0).settings("2d2level")
+    with pytest.raises(
+        ValueError,
+        match=r"^finetune lyapunov_margin must be in \[0, 1\] \(0: no projection\), got 2.0$",
+    ):
+        F.FinetuneConfig(lyapunov_margin=2.0).settings("2d2level")
+    with pytest.raises(ValueError, match=r"^finetune projection_steps must be >= 0, got -1$"):
+        F.FinetuneConfig(projection_steps=-1).settings("2d2level")
 
 
 def test_time_cost_wrapper_subtracts_cost_times_dt():

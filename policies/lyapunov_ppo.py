@@ -1,0 +1,345 @@
+"""PPO that keeps the fused policy's Lyapunov function decreasing at the env's control period.
+
+RMPfusion's Lyapunov function ``V`` decreases along the continuous-time closed loop whatever the
+learned weights are (``dV/dt = -qdot^T B qdot``), but the envs apply the action as a zero-order hold
+over ``dt``, and a policy that moves faster (what PPO with a time cost finds) can make ``V`` rise
+within one held step. The benchmark's check of a rollout (:func:`benchmarks.evaluate.lyapunov_stats`)
+allows a rise per step of ``rtol * |V0|``; fine-tuned policies exceeded it on a few test rollouts
+(``python -m benchmarks.lyapunov_zoh``: the rise shrinks with ``dt^2``, so it is hold error, not
+instability of the fused policy).
+
+:class:`LyapunovPPO` adds a *projection* after every PPO update. It remembers the states of the
+last ``memory`` updates: those its ``lyapunov_states`` source returns for the updated actor (the
+benchmark: the actor's own deterministic rollouts on a few training tasks), or the rollout
+buffer's. On them it predicts, with the envs' exact double-integrator step
+``q' = q + dt qd + dt^2/2 a``, ``qd' = qd + dt a`` (``a`` = the policy's deterministic action,
+clipped to the action box as the rollouts clip it), the one-step change of ``V`` relative to
+``|V_ref|``, ``V`` at the start of the state's episode (for a buffer state whose episode began
+before the buffer, its first state there: a smaller ``|V|``, a stricter bound). While some state
+exceeds ``margin * rtol`` (the rollout check's allowance tightened by ``margin``), it takes
+``inner_steps`` Adam steps on the actor's parameters minimising
+
+    mean_i relu((V(s_i') - V(s_i)) / |V_ref,i| - margin * rtol)
+
+over the violating states, then re-checks all states; at most ``max_steps`` steps per update.
+Both ``V(s)`` and ``V(s')`` depend on the parameters; the gradient flows through both, through the
+action and through the learned weights of the tree. The critic, the log-std and PPO's optimizer are
+untouched; the next rollout is collected with the projected actor. A policy that satisfies the
+bound on every remembered state is left exactly as it is; if the projection cannot satisfy it
+within ``max_steps``, the PPO update is rejected (the actor before it restored and projected).
+
+Why not the buffer's states alone: they are the *stochastic* policy's, and exploration noise
+reaches states (fast, next to a cylinder or a joint limit) from which no action keeps a barrier's
+potential from jumping within one held step; on the Franka 2-5 % of them violated the bound by
+factors up to 10^6 after every update and the projection saturated without helping the
+deterministic policy, which never visits them.
+
+Works for actors that are :class:`~policies.rmp_policy.RMPPolicy` (an RMP-tree* whose adapter
+passes ``obs["q"], obs["qd"]`` through as ``q, qd``) on acceleration-controlled envs with a
+``dt`` (all envs of this package).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+try:
+    from stable_baselines3 import PPO
+except ImportError as err:  # pragma: no cover - exercised only without the extra
+    raise ImportError(
+        "policies.lyapunov_ppo needs stable-baselines3, which is not installed; "
+        'install the extra with: pip install "rmp-envs[sb3]"'
+    ) from err
+
+StateSource = Callable[[Any], tuple[Mapping[str, Any], Any]]
+"""``actor -> (obs, ref)``: the states a :class:`LyapunovPPO` update constrains."""
+
+__all__ = [
+    "LyapunovPPO",
+    "LyapunovProjection",
+    "StateSource",
+    "buffer_reference_index",
+    "one_step_change",
+]
+
+
+@dataclass(frozen=True)
+class LyapunovProjection:
+    """Settings of the projection step of :class:`LyapunovPPO`.
+
+    Attributes:
+        dt: Control period of the env (s): the hold time of one action.
+        rtol: The rollout check's allowed rise per step relative to ``|V0|``
+            (``EvalProtocol.lyapunov_rtol``).
+        margin: The projection bounds the predicted rise by ``margin * rtol * |V_ref|``
+            (``0 < margin <= 1``; below 1 leaves room for the states the buffer did not visit).
+        max_steps: Most gradient steps per PPO update (0: only measure).
+        inner_steps: Gradient steps on the violating states between two checks of all states.
+        memory: The projection covers the states of this many last PPO updates (the violations
+            are rare events: one update's buffer holds few of them).
+        learning_rate: Adam learning rate of the projection (its own optimizer).
+    """
+
+    dt: float
+    rtol: float
+    margin: float = 0.5
+    max_steps: int = 100
+    inner_steps: int = 10
+    memory: int = 10
+    learning_rate: float = 1e-2
+
+    def __post_init__(self) -> None:
+        if not (self.dt > 0 and np.isfinite(self.dt)):
+            raise ValueError(
+                f"LyapunovProjection: dt must be a positive number of seconds, got {self.dt!r}"
+            )
+        if not (self.rtol > 0 and np.isfinite(self.rtol)):
+            raise ValueError(f"LyapunovProjection: rtol must be positive, got {self.rtol!r}")
+        if not (0 < self.margin <= 1):
+            raise ValueError(f"LyapunovProjection: margin must be in (0, 1], got {self.margin!r}")
+        if not (isinstance(self.max_steps, int) and self.max_steps >= 0):
+            raise ValueError(
+                f"LyapunovProjection: max_steps must be an int >= 0, got {self.max_steps!r}"
+            )
+        for name in ("inner_steps", "memory"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"LyapunovProjection: {name} must be an int >= 1, got {v!r}")
+        if not (self.learning_rate > 0 and np.isfinite(self.learning_rate)):
+            raise ValueError(
+                f"LyapunovProjection: learning_rate must be positive, got {self.learning_rate!r}"
+            )
+
+    @property
+    def bound(self) -> float:
+        """The projection's bound on the predicted rise per step, relative to ``|V_ref|``."""
+        return self.margin * self.rtol
+
+
+def buffer_reference_index(episode_starts: np.ndarray) -> np.ndarray:
+    """Per buffer state, the row of its episode's first state in the buffer.
+
+    Args:
+        episode_starts: ``(T, E)`` SB3's rollout-buffer flags (1 where an episode starts).
+
+    Returns:
+        ``(T, E)`` int64: the latest ``t' <= t`` with ``episode_starts[t', e]``, else 0.
+    """
+    starts = np.asarray(episode_starts) > 0.5
+    T = starts.shape[0]
+    rows = np.where(starts, np.arange(T)[:, None], 0)
+    return np.maximum.accumulate(rows, axis=0).astype(np.int64)
+
+
+def one_step_change(
+    policy, obs: dict[str, torch.Tensor], low, high, dt: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Predicted one-step change of ``V`` under the policy's held action, and ``V`` itself.
+
+    ``s'`` is the exact double-integrator step ``q' = q + dt qd + dt^2/2 a``, ``qd' = qd + dt a``
+    of the policy's action ``a`` clipped to ``[low, high]`` (what the envs and the rollout engine
+    apply). Differentiable in the policy's parameters.
+
+    Args:
+        policy: An :class:`~policies.rmp_policy.RMPPolicy`.
+        obs: Batched observation tensors ``(N, ...)`` in the policy's dtype.
+        low, high: ``(n,)`` action bounds (tensors in the policy's dtype).
+        dt: Hold time (s).
+
+    Returns:
+        ``(V(s') - V(s), V(s))``, each ``(N,)``.
+    """
+    q, qd, aux = policy.adapter(obs)
+    out = policy.tree(q, qd, aux)
+    dt = float(dt)
+    a = torch.clamp(out.qdd, low, high)
+    q1 = q + dt * qd + (0.5 * dt**2) * a
+    qd1 = qd + dt * a
+    V1 = policy.tree(q1, qd1, aux).V
+    return V1 - out.V, out.V
+
+
+class LyapunovPPO(PPO):
+    """SB3 PPO with the Lyapunov projection after every update (module docstring).
+
+    Args:
+        *args, **kwargs: :class:`stable_baselines3.PPO`'s.
+        lyapunov: The projection's settings; ``None``: plain PPO.
+        lyapunov_states: Where the states of each update come from: called with the actor
+            (after PPO's epochs) it returns ``(obs, ref)``, batched observation tensors ``(N, ...)``
+            and the index ``(N,)`` of each state's reference state (its episode's first). ``None``:
+            the rollout buffer's states (the stochastic policy's; they include states only the
+            exploration noise reaches, where no action keeps ``V`` from rising: the benchmark
+            passes deterministic rollouts of the actor on training tasks instead).
+
+    If the projection leaves states over the bound (``max_steps`` reached), the PPO update is
+    rejected: the actor's parameters before it are restored and projected on the same states.
+
+    The statistics of every update are recorded in SB3's logger under ``lyapunov/``: ``states``
+    (remembered), ``violations_before`` / ``violations_after`` (share of them over the bound),
+    ``max_excess_before`` / ``max_excess_after`` (largest predicted rise over the bound,
+    relative to ``|V_ref|``), ``projection_steps`` and ``rejected`` (1 if the update was).
+    """
+
+    def __init__(
+        self,
+        *args: Any,
+        lyapunov: LyapunovProjection | None = None,
+        lyapunov_states: StateSource | None = None,
+        **kwargs: Any,
+    ):
+        self.lyapunov = lyapunov
+        self.lyapunov_states = lyapunov_states
+        self._projection_optimizer = None
+        self._memory: list = []
+        super().__init__(*args, **kwargs)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [
+            *super()._excluded_save_params(),
+            "_projection_optimizer",
+            "_memory",
+            "lyapunov_states",
+        ]
+
+    def train(self) -> None:
+        if self.lyapunov is None:
+            super().train()
+            return
+        params = self._actor_parameters()
+        before = [p.detach().clone() for p in params]
+        super().train()
+        stats = self.project()
+        stats["rejected"] = 0.0
+        if stats["violations_after"] > 0:  # reject the update, project the previous actor
+            with torch.no_grad():
+                for p, b in zip(params, before, strict=True):
+                    p.copy_(b)
+            retry = self.project(remember=False)
+            stats.update(
+                rejected=1.0,
+                violations_after=retry["violations_after"],
+                max_excess_after=retry["max_excess_after"],
+                projection_steps=stats["projection_steps"] + retry["projection_steps"],
+            )
+        for k, v in stats.items():
+            self.logger.record(f"lyapunov/{k}", v)
+
+    def _actor_parameters(self) -> list[torch.nn.Parameter]:
+        from policies.rmp_policy import RMPPolicy
+
+        base = getattr(self.policy, "base", None)
+        if not isinstance(base, RMPPolicy):
+            raise TypeError(
+                "LyapunovPPO's projection needs an RMPActorCriticPolicy around an RMPPolicy "
+                f"(a policy with a Lyapunov function), got {type(base).__name__}; "
+                "pass lyapunov=None for other policies"
+            )
+        return [p for p in base.parameters() if p.requires_grad]
+
+    def project(self, remember: bool = True) -> dict[str, float]:
+        """The projection on the states of the last ``memory`` rollout buffers; its statistics.
+
+        Args:
+            remember: First add the current rollout buffer's states to the memory.
+        """
+        params = self._actor_parameters()
+        base = self.policy.base
+        lp = self.lyapunov
+        if remember:
+            self._remember(base)
+        obs, ref = self._remembered(base)
+        low = torch.as_tensor(self.action_space.low, dtype=base.dtype).reshape(-1)
+        high = torch.as_tensor(self.action_space.high, dtype=base.dtype).reshape(-1)
+
+        def check() -> tuple[torch.Tensor, torch.Tensor]:
+            with torch.no_grad():
+                dV, V = one_step_change(base, obs, low, high, lp.dt)
+            V_ref = V[ref].abs().clamp_min(1e-12)
+            excess = dV / V_ref - lp.bound
+            bad = ~torch.isfinite(excess)
+            if bool(bad.any()):
+                raise FloatingPointError(
+                    "LyapunovPPO: the predicted one-step change of V is not finite on "
+                    f"{int(bad.sum())} of {excess.numel()} states; the policy produced NaN/inf"
+                )
+            return excess, V_ref
+
+        if self._projection_optimizer is None:
+            self._projection_optimizer = torch.optim.Adam(params, lr=lp.learning_rate)
+        opt = self._projection_optimizer
+        excess, V_ref = check()
+        stats = {
+            "states": float(excess.numel()),
+            "violations_before": float((excess > 0).float().mean()),
+            "max_excess_before": float(excess.max()),
+        }
+        steps = 0
+        while steps < lp.max_steps and bool((excess > 0).any()):
+            sel = excess > 0  # gradient steps on the violating states, then a full re-check
+            sub = {k: v[sel] for k, v in obs.items()}
+            sub_ref = V_ref[sel]
+            for _ in range(min(lp.inner_steps, lp.max_steps - steps)):
+                dV, _ = one_step_change(base, sub, low, high, lp.dt)
+                e = dV / sub_ref - lp.bound
+                if not bool((e > 0).any()):
+                    break
+                opt.zero_grad(set_to_none=True)
+                torch.relu(e).mean().backward()
+                opt.step()
+                steps += 1
+            excess, V_ref = check()
+        stats.update(
+            violations_after=float((excess > 0).float().mean()),
+            max_excess_after=float(excess.max()),
+            projection_steps=float(steps),
+        )
+        return stats
+
+    def _remember(self, base) -> None:
+        """Adds this update's states (and each one's reference state) to the memory of the last
+        ``memory`` updates: ``lyapunov_states(actor)``, or the rollout buffer's."""
+        if self.lyapunov_states is not None:
+            obs, ref = self.lyapunov_states(base)
+            obs = {k: torch.as_tensor(obs[k], dtype=base.dtype) for k in base.obs_keys}
+            ref = torch.as_tensor(ref, dtype=torch.int64)
+            n = len(ref)
+            if ref.shape != (n,) or any(v.shape[0] != n for v in obs.values()):
+                raise ValueError(
+                    "LyapunovPPO: lyapunov_states must return (obs, ref) with one row per state, got "
+                    f"ref {tuple(ref.shape)} and obs { ({k: tuple(v.shape) for k, v in obs.items()}) }"
+                )
+            if n and not bool(((ref >= 0) & (ref < n)).all()):
+                raise ValueError(
+                    f"LyapunovPPO: lyapunov_states returned ref indices outside [0, {n})"
+                )
+            self._memory = [*self._memory, (obs, ref)][-self.lyapunov.memory :]
+            return
+        buf = self.rollout_buffer
+        T, E = buf.episode_starts.shape
+        rows = buffer_reference_index(buf.episode_starts)  # (T, E)
+        if buf.generator_ready:  # after PPO's epochs SB3 has flattened the buffer env-major
+            ref = (rows.T + (np.arange(E) * T)[:, None]).reshape(-1)
+        else:
+            ref = (rows * E + np.arange(E)[None, :]).reshape(-1)
+        obs = {}
+        for k in base.obs_keys:
+            arr = np.asarray(buf.observations[k])
+            shape = arr.shape[(1 if buf.generator_ready else 2) :]
+            obs[k] = torch.as_tensor(arr.reshape(T * E, *shape), dtype=base.dtype)
+        self._memory = [*self._memory, (obs, torch.as_tensor(ref))][-self.lyapunov.memory :]
+
+    def _remembered(self, base) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """All remembered states ``(N, ...)`` and the index of each one's reference state."""
+        if not self._memory:
+            raise RuntimeError("LyapunovPPO: no states remembered yet (collect a rollout first)")
+        offsets = np.cumsum([0] + [len(r) for _, r in self._memory])
+        return (
+            {k: torch.cat([o[k] for o, _ in self._memory]) for k in base.obs_keys},
+            torch.cat([r + int(off) for (_, r), off in zip(self._memory, offsets, strict=False)]),
+        )
