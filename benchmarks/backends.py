@@ -28,7 +28,6 @@ backend leaves them on disk. Rerunning skips finished cells.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import signal
 import socket
@@ -43,8 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks import cell as _cell
-from benchmarks.cell import cell_dir
-from benchmarks.io import atomic_write_bytes, canonical_json
+from benchmarks.io import atomic_write_bytes
 
 __all__ = ["BACKENDS", "finished", "import_ray", "run_cells_local", "run_cells_ray"]
 
@@ -90,8 +88,16 @@ def _cell_task(
     cell_files: dict[str, bytes],
     driver_data_dir: str,
     registrations: dict | None = None,
+    fn: Callable[..., Any] | None = None,
+    task_files: dict[str, bytes] | None = None,
 ) -> dict[str, Any]:
     """Body of one Ray task: run ``cell`` in a temporary directory, return its files as bytes.
+
+    The task root holds ``data/<env>/`` (the dataset), ``task_files`` (the cell's
+    ``task_inputs``, paths relative to the root, e.g. a BC checkpoint) and ``out/`` (the cell's
+    directory with ``cell_files``); the cell runs as ``cell.for_task(root)`` with ``fn`` (default
+    :func:`benchmarks.cell.run_cell`) and its files come back with the driver's paths
+    (``cell.driver_files``).
 
     Returns:
         ``{"ok": bool, "error": traceback | None, "files": name -> bytes, "host": str,
@@ -102,33 +108,31 @@ def _cell_task(
     import_registrations(registrations or {})
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="rmp-bench-cell-") as tmp:
-        data, out = Path(tmp) / "data", Path(tmp) / "out"
+        root = Path(tmp)
+        data, out = root / "data", root / "out"
         for name, blob in data_files.items():
             p = data / cell.short / name
             p.parent.mkdir(parents=True, exist_ok=True)
             p.write_bytes(blob)
-        d = cell_dir(out, cell)
+        for rel, blob in (task_files or {}).items():
+            p = root / rel
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_bytes(blob)
+        task_cell = cell.for_task(root)
+        d = task_cell.directory(out)
         d.mkdir(parents=True, exist_ok=True)
         for name, blob in cell_files.items():
             (d / name).write_bytes(blob)
         error = None
         try:
-            _cell.run_cell(cell, str(out), str(data), stage)
+            (fn or _cell.run_cell)(task_cell, str(out), str(data), stage)
         except Exception:
             error = traceback.format_exc()
         files = _read_files(d)
-    # The one path in a row: point it at the driver's data directory (as run_cell would write it).
-    local_ds, driver_ds = f"{data}/{cell.short}", f"{Path(driver_data_dir)}/{cell.short}"
-
-    for name in [n for n in files if n.startswith("row") and n.endswith(".json")]:
-        row = json.loads(files[name])
-        if row.get("dataset") == local_ds:
-            row["dataset"] = driver_ds
-            files[name] = (canonical_json(row, indent=2) + "\n").encode("utf-8")
     return {
         "ok": error is None,
         "error": error,
-        "files": files,
+        "files": cell.driver_files(files, root, driver_data_dir),
         "host": socket.gethostname(),
         "seconds": time.perf_counter() - t0,
     }
@@ -136,9 +140,9 @@ def _cell_task(
 
 def finished(out: Path, cell, stage: str) -> bool:
     """Whether ``cell`` has finished ``stage`` (``row.json``; ``policy.pt`` for ``"train"``)."""
-    if stage == "train" and cell.train is None:
+    if stage == "train" and getattr(cell, "train", None) is None:
         return True
-    return (cell_dir(out, cell) / ("policy.pt" if stage == "train" else "row.json")).exists()
+    return (cell.directory(out) / ("policy.pt" if stage == "train" else "row.json")).exists()
 
 
 def run_cells_ray(
@@ -153,12 +157,15 @@ def run_cells_ray(
     runtime_env: dict | None = None,
     log: Callable[[str], Any] = print,
     on_done: Callable[[Any], Any] | None = None,
+    fn: Callable[..., Any] | None = None,
 ) -> list[tuple[Any, str]]:
-    """Run benchmark cells as Ray tasks; write their files under ``out/cells``.
+    """Run benchmark cells as Ray tasks; write their files into their directories under ``out``.
 
     Args:
-        cells: :class:`benchmarks.runner.CellConfig` list; finished ones (``row.json``, or
-            ``policy.pt`` for ``stage="train"``) are skipped.
+        cells: :class:`benchmarks.runner.CellConfig` list (or fine-tuning cells: anything with
+            ``short``, ``label``, ``seed``, ``method``, ``directory(out)``, ``task_inputs(out)``,
+            ``for_task(root)`` and ``driver_files(files, root, data_dir)``); finished ones
+            (``row.json``, or ``policy.pt`` for ``stage="train"``) are skipped.
         out: Results directory on the driver.
         data_dir: Dataset directory on the driver (its files are shipped to the tasks).
         stage: ``"all"`` (train + evaluate) or ``"train"``.
@@ -172,6 +179,8 @@ def run_cells_ray(
         log: Progress and failure messages.
         on_done: Called with each cell when its task has returned (a progress bar); without it,
             a count / ETA line per cell is logged.
+        fn: ``fn(cell, out, data_dir, stage)`` runs one cell in the task (a module-level
+            function): :func:`benchmarks.cell.run_cell` by default.
 
     Returns:
         The failures ``[(cell, traceback)]``; the other cells' files are written.
@@ -207,9 +216,12 @@ def run_cells_ray(
         for c in todo:
             if c.short not in data_refs:  # once per env into the object store
                 data_refs[c.short] = ray.put(_read_files(data_dir / c.short, _DATA_FILES))
-            existing = _read_files(cell_dir(out, c))
+            existing = _read_files(c.directory(out))
             regs = export_registrations([c.method])
-            futs[task.remote(c, stage, data_refs[c.short], existing, str(data_dir), regs)] = c
+            inputs = c.task_inputs(out)
+            futs[
+                task.remote(c, stage, data_refs[c.short], existing, str(data_dir), regs, fn, inputs)
+            ] = c
         t0, n_done, total = time.perf_counter(), 0, len(futs)
         pending = list(futs)
         try:
@@ -227,7 +239,7 @@ def run_cells_ray(
                         "files": {},
                         "host": "?",
                     }
-                d = cell_dir(out, c)
+                d = c.directory(out)
                 for fname in sorted(result["files"], key=_write_order):
                     atomic_write_bytes(d / fname, result["files"][fname])
                 n_done += 1

@@ -325,12 +325,12 @@ def bench_bc_step(batch: int = 200, repeats: int = 20) -> float:
 
 
 def _ppo_rate(
-    timesteps: int, seed: int, n_envs: int, time_cost: float, **hyper
+    timesteps: int, seed: int, n_envs: int, time_cost: float, projection=None, **hyper
 ) -> dict[str, float]:
-    from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
 
     import rmp_envs  # noqa: F401
+    from policies.lyapunov_ppo import LyapunovPPO
     from policies.sb3 import RMPActorCriticPolicy
     from rmp_envs.wrappers import TimeCost
 
@@ -339,7 +339,7 @@ def _ppo_rate(
         ENV_ID, n_envs=n_envs, seed=seed, wrapper_class=TimeCost,
         wrapper_kwargs={"cost_per_second": time_cost},
     )  # fmt: skip
-    model = PPO(
+    model = LyapunovPPO(  # lyapunov=None: plain SB3 PPO
         RMPActorCriticPolicy,
         env,
         seed=seed,
@@ -352,6 +352,8 @@ def _ppo_rate(
         },
         **hyper,
     )
+    if projection is not None:
+        model.lyapunov, model.lyapunov_states = projection
     t0 = time.perf_counter()
     model.learn(total_timesteps=timesteps, progress_bar=False)
     wall = time.perf_counter() - t0
@@ -365,17 +367,34 @@ def _ppo_rate(
 
 def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict[str, float]:
     """Env steps/s of PPO fine-tuning rmpfusion on FrankaObstacle (rollouts and updates) with the
-    pipeline's settings (:class:`benchmarks.tasks.FinetuneProtocol`: 8 envs in lockstep), and
-    with the first protocol's (one env, 1024-step updates, minibatch 64, 10 epochs) as the baseline
-    in the same process (``baseline_steps_per_s``)."""
+    pipeline's settings (:class:`benchmarks.tasks.FinetuneProtocol`: 8 envs in lockstep), plain
+    (``steps_per_s``) and with the pipeline's Lyapunov projection after every update
+    (``lyapunov_steps_per_s``: :class:`policies.lyapunov_ppo.LyapunovPPO` with the deterministic
+    rollouts of 8 tasks per update), and with the first protocol's (one env, 1024-step updates,
+    minibatch 64, 10 epochs) as the baseline in the same process (``baseline_steps_per_s``)."""
+    from benchmarks.evaluate import lyapunov_rtol
     from benchmarks.finetune import FinetuneConfig
+    from benchmarks.generate import franka_tasks
+    from benchmarks.ppo_eval import RolloutStates
+    from policies.lyapunov_ppo import LyapunovProjection
+    from rmp_envs.franka.env import FrankaObstacleEnv
 
     ft = FinetuneConfig().settings(ENV_ID)
-    out = _ppo_rate(
-        timesteps, seed, ft.n_envs, ft.time_cost, n_steps=ft.n_steps, batch_size=ft.batch_size,
-        n_epochs=ft.n_epochs, learning_rate=ft.learning_rate, gamma=ft.gamma,
-        gae_lambda=ft.gae_lambda, log_std_init=ft.log_std_init,
+    hyper = dict(
+        n_steps=ft.n_steps, batch_size=ft.batch_size, n_epochs=ft.n_epochs,
+        learning_rate=ft.learning_rate, gamma=ft.gamma, gae_lambda=ft.gae_lambda,
+        log_std_init=ft.log_std_init,
     )  # fmt: skip
+    out = _ppo_rate(timesteps, seed, ft.n_envs, ft.time_cost, **hyper)
+    projection = (
+        LyapunovProjection(
+            dt=FrankaObstacleEnv().dt, rtol=lyapunov_rtol(ENV_ID), margin=ft.lyapunov_margin,
+            max_steps=ft.projection_steps,
+        ),
+        RolloutStates(ENV_ID, franka_tasks(seed, 40, layout="train"), ft.n_eval_episodes, seed),
+    )  # fmt: skip
+    lp = _ppo_rate(timesteps, seed, ft.n_envs, ft.time_cost, projection, **dict(hyper))
+    out["lyapunov_steps_per_s"] = lp["steps_per_s"]
     base = _ppo_rate(
         timesteps, seed, 1, 0.0, n_steps=1024, batch_size=64, n_epochs=10, learning_rate=3e-4,
         gamma=0.99, log_std_init=0.0,
@@ -569,7 +588,8 @@ def main(argv: list[str] | None = None) -> None:
             f"PPO fine-tuning rmpfusion (SB3, the pipeline's FinetuneProtocol: 8 envs): "
             f"{ppo['steps_per_s']:.0f} env steps/s ({ppo['steps']} steps in {ppo['seconds']:.1f} s); "
             f"one env, 1024-step updates: {ppo['baseline_steps_per_s']:.0f} "
-            f"(ratio {ppo['steps_per_s'] / ppo['baseline_steps_per_s']:.2f})"
+            f"(ratio {ppo['steps_per_s'] / ppo['baseline_steps_per_s']:.2f}); with the Lyapunov "
+            f"projection (LyapunovPPO, as the pipeline runs it): {ppo['lyapunov_steps_per_s']:.0f}"
         )
     if args.pinocchio:
         pn = bench_pinocchio(args.repeats)

@@ -13,6 +13,7 @@ algorithms existed. Every file is written atomically (:mod:`benchmarks.io`, chec
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from benchmarks.io import (
     atomic_savez,
     atomic_write_json,
     atomic_write_text,
+    canonical_json,
     config_hash,
     read_json,
 )
@@ -35,7 +37,7 @@ from benchmarks.methods import build_policy, get_method, load_checkpoint, save_c
 from benchmarks.tasks import get_protocol
 from benchmarks.train import TrainConfig, algorithm_settings, get_algorithm, save_curve
 
-__all__ = ["CellConfig", "cell_dir", "make_cell", "path_safe", "run_cell"]
+__all__ = ["CellConfig", "cell_dir", "make_cell", "path_safe", "rewrite_row_paths", "run_cell"]
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,49 @@ class CellConfig:
         if self.algorithm in ("", "bc"):
             return self.method
         return f"{self.method}+{self.algorithm}"
+
+    # What the Ray backend (benchmarks.backends.run_cells_ray) asks of a cell; the fine-tuning
+    # cells (benchmarks.finetune.FinetuneCell) answer the same questions.
+    def directory(self, out: str | Path) -> Path:
+        """The cell's directory under ``out`` (:func:`cell_dir`)."""
+        return cell_dir(Path(out), self)
+
+    def task_inputs(self, out: str | Path) -> dict[str, bytes]:
+        """Files a remote task needs besides the dataset and the cell's directory (none)."""
+        return {}
+
+    def for_task(self, root: str | Path) -> CellConfig:
+        """The cell as a task rooted at ``root`` runs it (a BC cell holds no paths: itself)."""
+        return self
+
+    def driver_files(
+        self, files: dict[str, bytes], root: str | Path, driver_data_dir: str | Path
+    ) -> dict[str, bytes]:
+        """A task's files with its paths turned into the driver's: the ``dataset`` of rows."""
+        return rewrite_row_paths(
+            files, {f"{Path(root) / 'data'}/{self.short}": f"{Path(driver_data_dir)}/{self.short}"}
+        )
+
+
+def rewrite_row_paths(
+    files: dict[str, bytes], paths: dict[str, str], keys: tuple[str, ...] = ("dataset",)
+) -> dict[str, bytes]:
+    """``files`` with the values of ``keys`` in its ``row*.json`` files mapped by ``paths``
+    (a value that starts with a key of ``paths`` gets that prefix replaced)."""
+    out = dict(files)
+    for name in [n for n in files if n.startswith("row") and n.endswith(".json")]:
+        row = json.loads(files[name])
+        changed = False
+        for key in keys:
+            value = row.get(key)
+            for old, new in paths.items():
+                if isinstance(value, str) and (value == old or value.startswith(old + "/")):
+                    row[key] = new + value[len(old) :]
+                    changed = True
+                    break
+        if changed:
+            out[name] = (canonical_json(row, indent=2) + "\n").encode("utf-8")
+    return out
 
 
 def make_cell(

@@ -86,7 +86,13 @@ import numpy as np
 import torch
 import tyro
 
-from benchmarks.io import atomic_savez, atomic_write_json, config_hash, to_jsonable
+from benchmarks.io import (
+    atomic_savez,
+    atomic_write_json,
+    canonical_json,
+    config_hash,
+    to_jsonable,
+)
 from benchmarks.leaderboard import validate_row, write_leaderboard
 from benchmarks.ppo_eval import (
     RolloutStates,
@@ -181,7 +187,9 @@ class FinetuneConfig:
         out: Output directory (OUT/finetune/<env>__<method>__s<seed>/).
         data_dir: Dataset directory (test episodes; train statistics for the critic).
         verbose: SB3 verbosity (0 silent).
-        workers: Local worker processes for the cells (1: in this process).
+        workers: Local worker processes for the cells (1: in this process); with backend ray and no address, the CPUs of the local Ray instance (0 or 1: all).
+        backend: Where cells run: local (processes) or ray (Ray tasks, the BC checkpoint and the dataset shipped to each; needs the ray extra).
+        address: Ray cluster address for backend ray (auto, HOST:6379 or ray://HOST:10001); unset: start a local Ray instance.
     """
 
     envs: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="env")] = None
@@ -208,6 +216,8 @@ class FinetuneConfig:
     data_dir: str = "data"
     verbose: int = 0
     workers: int = 1
+    backend: Literal["local", "ray"] = "local"
+    address: str | None = None
     ppo_kwargs: tyro.conf.Suppress[dict] = field(default_factory=dict)
 
     def resolved_envs(self) -> tuple[str, ...]:
@@ -528,7 +538,7 @@ def _projection_summary(curve: list[dict]) -> dict[str, float | None]:
 
 @dataclass(frozen=True)
 class FinetuneCell:
-    """One fine-tuning cell, run by the pipeline's local backend (:func:`run_cells_local`)."""
+    """One fine-tuning cell, run by the pipeline's backends (:mod:`benchmarks.backends`)."""
 
     cfg: FinetuneConfig
     env: str
@@ -546,6 +556,55 @@ class FinetuneCell:
         """The leaderboard method of the cell (``rmpfusion+ppo``, ``ppo``)."""
         return leaderboard_method(self.method)
 
+    # what the Ray backend asks of a cell (see benchmarks.cell.CellConfig)
+    def directory(self, out: str | Path) -> Path:
+        """``OUT/finetune/<env>__<method>__s<seed>``."""
+        return Path(out) / "finetune" / f"{self.short}__{self.label}__s{self.seed}"
+
+    def task_inputs(self, out: str | Path) -> dict[str, bytes]:
+        """The BC checkpoint, as ``bc/<its path under bc_dir>`` (none for ``ppo``; a missing one
+        is the task's error, which names the command that makes it)."""
+        if self.method == SCRATCH:
+            return {}
+        try:
+            path = find_bc_checkpoint(self.cfg.bc_dir, self.short, self.method, self.seed)
+        except FileNotFoundError:
+            return {}
+        return {f"bc/{path.relative_to(self.cfg.bc_dir).as_posix()}": path.read_bytes()}
+
+    def for_task(self, root: str | Path) -> FinetuneCell:
+        """The cell with its directories under a task's ``root`` (``out``, ``data``, ``bc``)."""
+        r = Path(root)
+        cfg = dataclasses.replace(
+            self.cfg, out=str(r / "out"), data_dir=str(r / "data"), bc_dir=str(r / "bc"), workers=1
+        )
+        return FinetuneCell(cfg, self.env, self.method, self.seed)
+
+    def driver_files(
+        self, files: dict[str, bytes], root: str | Path, driver_data_dir: str | Path
+    ) -> dict[str, bytes]:
+        """A task's files with the driver's paths (``dataset``, ``bc_checkpoint`` of the row and
+        the config) and the row's ``config_hash`` of the config as the driver's run writes it."""
+        from benchmarks.cell import rewrite_row_paths
+
+        r = Path(root)
+        paths = {str(r / "data"): str(Path(driver_data_dir)), str(r / "bc"): str(self.cfg.bc_dir)}
+        out = dict(files)
+        config = None
+        if "config.json" in files:
+            config = json.loads(files["config.json"])
+            value = config.get("bc_checkpoint")
+            for old, new in paths.items():
+                if isinstance(value, str) and value.startswith(old + "/"):
+                    config["bc_checkpoint"] = new + value[len(old) :]
+            out["config.json"] = (canonical_json(config, indent=2) + "\n").encode("utf-8")
+        out = rewrite_row_paths(out, paths, keys=("dataset", "bc_checkpoint"))
+        if config is not None and "row.json" in out:
+            row = json.loads(out["row.json"])
+            row["config_hash"] = config_hash(config)
+            out["row.json"] = (canonical_json(row, indent=2) + "\n").encode("utf-8")
+        return out
+
 
 def run_finetune_cell(cell: FinetuneCell, out: str, data_dir: str, stage: str) -> str:
     """The fine-tuning stage of one cell (``fn`` of :func:`benchmarks.backends.run_cells_local`)."""
@@ -559,12 +618,21 @@ _LOG = [print]  # the in-process log of run_finetune (spawned workers print)
 def run_finetune(cfg: FinetuneConfig, log=print) -> list[dict]:
     """Run every cell of ``cfg`` (finished ones are read back); returns the rows.
 
-    Cells run through the pipeline's local backend: in this process (``workers <= 1``) or in
-    ``workers`` spawned processes. A failing cell (e.g. a missing BC checkpoint) is reported and the
-    others go on; the failures are raised together at the end as a :class:`FinetuneFailed` after
-    ``OUT/finetune/leaderboard.csv`` is written.
+    Cells run through the pipeline's backends: ``local``, in this process (``workers <= 1``) or in
+    ``workers`` spawned processes; ``ray``, one Ray task per cell with its BC checkpoint and
+    dataset shipped (no shared file system; the files written are the local backend's, apart from
+    timing and provenance fields). A failing cell (e.g. a missing BC checkpoint) is reported and
+    the others go on; the failures are raised together at the end as a :class:`FinetuneFailed`
+    after ``OUT/finetune/leaderboard.csv`` is written.
     """
-    from benchmarks.backends import run_cells_local
+    from benchmarks.backends import BACKENDS, run_cells_local, run_cells_ray
+
+    if cfg.backend not in BACKENDS:
+        raise ValueError(f"unknown backend {cfg.backend!r}; valid backends: {list(BACKENDS)}")
+    if cfg.address is not None and cfg.backend != "ray":
+        raise ValueError(
+            f"address={cfg.address!r} needs backend='ray' (--backend ray --address ...)"
+        )
 
     cells = [
         FinetuneCell(cfg, env, method, seed)
@@ -574,15 +642,27 @@ def run_finetune(cfg: FinetuneConfig, log=print) -> list[dict]:
     ]
     _LOG[0] = log
     try:
-        errors = run_cells_local(
-            cells,
-            cfg.out,
-            cfg.data_dir,
-            "finetune",
-            workers=cfg.workers,
-            log=lambda *a: None,
-            fn=run_finetune_cell,
-        )
+        if cfg.backend == "ray":
+            errors = run_cells_ray(
+                cells,
+                cfg.out,
+                cfg.data_dir,
+                "finetune",
+                address=cfg.address,
+                num_cpus=cfg.workers if cfg.address is None and cfg.workers > 1 else None,
+                log=log,
+                fn=run_finetune_cell,
+            )
+        else:
+            errors = run_cells_local(
+                cells,
+                cfg.out,
+                cfg.data_dir,
+                "finetune",
+                workers=cfg.workers,
+                log=lambda *a: None,
+                fn=run_finetune_cell,
+            )
     finally:
         _LOG[0] = print
     failures = []

@@ -394,11 +394,6 @@ def _run_finetune_suite(cfg: SuiteConfig, log=print) -> int:
 
     from benchmarks.finetune import SCRATCH, FinetuneConfig, FinetuneFailed, run_finetune
 
-    if cfg.backend != "local":
-        raise ValueError(
-            "--algo ppo runs its fine-tuning cells on the local backend only (each holds an SB3 "
-            "model and vectorised envs); use --backend local"
-        )
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     data_dir = cfg.resolved_data_dir()
@@ -411,7 +406,15 @@ def _run_finetune_suite(cfg: SuiteConfig, log=print) -> int:
     bc = dataclasses.replace(cfg, envs=envs, methods=methods, algo="bc")
     cells = cell_configs(bc, shas)
     t = time.perf_counter()
-    failures = run_cells(cells, out, data_dir, workers=cfg.resolved_workers(len(cells)), log=log)
+    failures = run_cells(
+        cells,
+        out,
+        data_dir,
+        workers=cfg.resolved_workers(len(cells)),
+        log=log,
+        backend=cfg.backend,
+        address=cfg.address,
+    )
     timings["bc_cells_s"] = time.perf_counter() - t
     quick = QUICK_FINETUNE if cfg.suite == "quick" else {}
     ft = FinetuneConfig(
@@ -422,6 +425,8 @@ def _run_finetune_suite(cfg: SuiteConfig, log=print) -> int:
         out=str(out),
         data_dir=str(data_dir),
         workers=max(1, cfg.resolved_workers(len(envs) * (len(methods) + 1))),
+        backend=cfg.backend,
+        address=cfg.address,
         suite=cfg.suite,
         **quick,
     )

@@ -123,3 +123,56 @@ def test_missing_ray_gives_an_actionable_import_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)
     with pytest.raises(ImportError, match=r'pip install "rmp-envs\[ray\]"'):
         import_ray()
+
+
+# the fine-tuning rows also differ in these: throughput and evaluation time
+FINETUNE_TIME_FIELDS = TIME_FIELDS | {"steps_per_second", "eval_seconds_training"}
+
+
+@needs_ray
+def test_ray_runs_the_finetuning_cells_with_the_local_files(tmp_path, data_dir):
+    """``rmp-bench run --algo ppo --backend ray``: the BC checkpoint and the dataset are shipped to
+    each task; the fine-tuning cells' files are the local backend's (paths, config hash and all)."""
+    import ray
+
+    common = dict(
+        suite="quick",
+        envs=("2d1level",),
+        methods=("rmpfusion",),
+        seeds=(0,),
+        data_dir=str(data_dir),
+        plots=False,
+        algo="ppo",
+    )
+    local, remote = tmp_path / "local", tmp_path / "ray"
+    assert runner.run_suite(runner.SuiteConfig(**common, out=str(local), workers=1)) == 0
+    assert (
+        runner.run_suite(runner.SuiteConfig(**common, out=str(remote), backend="ray", workers=2))
+        == 0
+    )
+    assert not ray.is_initialized()
+    names = sorted(p.name for p in (local / "finetune").iterdir() if p.is_dir())
+    assert names == ["2d1level__ppo__s0", "2d1level__rmpfusion+ppo__s0"]
+    assert names == sorted(p.name for p in (remote / "finetune").iterdir() if p.is_dir())
+    for name in names:
+        a, b = local / "finetune" / name, remote / "finetune" / name
+        files = sorted(p.name for p in a.iterdir())
+        assert files == sorted(p.name for p in b.iterdir())
+        for f in ("curve.csv", "rollouts.npz", "policy.pt"):
+            if (a / f).exists():
+                assert (a / f).read_bytes() == (b / f).read_bytes(), f"{name}/{f}"
+        # the config and row name each run's own BC checkpoint (OUT/cells/...): the only difference
+        ca = (a / "config.json").read_text().replace(str(local), str(remote))
+        assert ca == (b / "config.json").read_text(), name
+        ra, rb = (json.loads((d / "row.json").read_text()) for d in (a, b))
+        strip = [{k: v for k, v in r.items() if k not in FINETUNE_TIME_FIELDS} for r in (ra, rb)]
+        strip[0] = json.loads(json.dumps(strip[0]).replace(str(local), str(remote)))
+        strip[0]["config_hash"] = strip[1]["config_hash"] = None  # of the two configs
+        assert repr(strip[0]) == repr(strip[1]), name
+        from benchmarks.io import config_hash
+
+        assert rb["config_hash"] == config_hash(json.loads((b / "config.json").read_text()))
+        assert ra["config_hash"] == config_hash(json.loads((a / "config.json").read_text()))
+    row = json.loads((remote / "finetune" / names[1] / "row.json").read_text())
+    assert row["bc_checkpoint"].startswith(f"{remote}/cells/2d1level__rmpfusion__s0__")
+    assert row["dataset"] == f"{data_dir}/2d1level"

@@ -468,7 +468,8 @@ def test_sb3_native_ppo_policy_evaluates_on_the_mujoco_backend():
 
 def test_run_algo_ppo_is_one_pipeline_bc_cells_then_finetuning(tmp_path, capsys):
     """``rmp-bench run --algo ppo``: the BC cell, then <method>+ppo from it and ppo from scratch,
-    all in OUT/leaderboard.csv with the BC row; train/evaluate and the ray backend refuse it."""
+    all in OUT/leaderboard.csv with the BC row; train/evaluate refuse it (the ray backend:
+    tests/test_backends.py)."""
     from benchmarks.cli import main
     from benchmarks.leaderboard import read_leaderboard
 
@@ -487,5 +488,3 @@ def test_run_algo_ppo_is_one_pipeline_bc_cells_then_finetuning(tmp_path, capsys)
     assert "--algo ppo (BC cells, then PPO fine-tuning) runs with `rmp-bench run`" in (
         capsys.readouterr().err
     )
-    assert main([*args, "--algo", "ppo", "--backend", "ray", "--out", str(tmp_path)]) == 1
-    assert "runs its fine-tuning cells on the local backend only" in capsys.readouterr().err
