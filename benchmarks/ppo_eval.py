@@ -151,6 +151,7 @@ TRAIN_STATS = ("approx_kl", "clip_fraction", "explained_variance", "value_loss",
 PROJECTION_STATS = (
     "states",
     "violations_before",
+    "box_violations_before",
     "max_excess_before",
     "violations_after",
     "max_excess_after",

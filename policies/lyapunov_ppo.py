@@ -26,7 +26,13 @@ Both ``V(s)`` and ``V(s')`` depend on the parameters; the gradient flows through
 action and through the learned weights of the tree. The critic, the log-std and PPO's optimizer are
 untouched; the next rollout is collected with the projected actor. A policy that satisfies the
 bound on every remembered state is left exactly as it is; if the projection cannot satisfy it
-within ``max_steps``, the PPO update is rejected (the actor before it restored and projected).
+within ``max_steps``, the PPO update is rejected (the actor before it restored, this update's
+states forgotten).
+
+The projection also keeps the actor's action inside the action box on the remembered states (a
+second hinge, ``relu`` of the distance outside the box relative to its width): a clipped action is
+not the fused policy's, and on the Franka the clipped steps were where ``V`` rose by up to 2,900
+times its allowance (a barrier's deceleration cut off).
 
 Why not the buffer's states alone: they are the *stochastic* policy's, and exploration noise
 reaches states (fast, next to a cylinder or a joint limit) from which no action keeps a barrier's
@@ -63,6 +69,7 @@ __all__ = [
     "LyapunovPPO",
     "LyapunovProjection",
     "StateSource",
+    "box_excess",
     "buffer_reference_index",
     "one_step_change",
 ]
@@ -138,8 +145,8 @@ def buffer_reference_index(episode_starts: np.ndarray) -> np.ndarray:
 
 def one_step_change(
     policy, obs: dict[str, torch.Tensor], low, high, dt: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Predicted one-step change of ``V`` under the policy's held action, and ``V`` itself.
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Predicted one-step change of ``V`` under the policy's held action, ``V`` and the action.
 
     ``s'`` is the exact double-integrator step ``q' = q + dt qd + dt^2/2 a``, ``qd' = qd + dt a``
     of the policy's action ``a`` clipped to ``[low, high]`` (what the envs and the rollout engine
@@ -152,7 +159,7 @@ def one_step_change(
         dt: Hold time (s).
 
     Returns:
-        ``(V(s') - V(s), V(s))``, each ``(N,)``.
+        ``(V(s') - V(s), V(s), a)``: ``(N,)``, ``(N,)`` and the unclipped action ``(N, n)``.
     """
     q, qd, aux = policy.adapter(obs)
     out = policy.tree(q, qd, aux)
@@ -161,7 +168,14 @@ def one_step_change(
     q1 = q + dt * qd + (0.5 * dt**2) * a
     qd1 = qd + dt * a
     V1 = policy.tree(q1, qd1, aux).V
-    return V1 - out.V, out.V
+    return V1 - out.V, out.V, out.qdd
+
+
+def box_excess(a: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    """How far an action ``(N, n)`` lies outside ``[low, high]``, per state ``(N,)``: the largest
+    per-joint distance outside the box relative to its width (negative inside)."""
+    width = high - low
+    return torch.maximum((a - high) / width, (low - a) / width).amax(-1)
 
 
 class LyapunovPPO(PPO):
@@ -178,12 +192,16 @@ class LyapunovPPO(PPO):
             passes deterministic rollouts of the actor on training tasks instead).
 
     If the projection leaves states over the bound (``max_steps`` reached), the PPO update is
-    rejected: the actor's parameters before it are restored and projected on the same states.
+    rejected: the actor's parameters before it are restored and this update's states forgotten
+    (they are the rejected actor's), so the actor always satisfies the bound on the states of its
+    own last accepted rollouts.
 
     The statistics of every update are recorded in SB3's logger under ``lyapunov/``: ``states``
     (remembered), ``violations_before`` / ``violations_after`` (share of them over the bound),
     ``max_excess_before`` / ``max_excess_after`` (largest predicted rise over the bound,
-    relative to ``|V_ref|``), ``projection_steps`` and ``rejected`` (1 if the update was).
+    relative to ``|V_ref|``), ``box_violations_before`` (share of states whose action lies
+    outside the action box), ``projection_steps`` and ``rejected`` (1 if the update was;
+    ``violations_after`` is then the rejected candidate's).
     """
 
     def __init__(
@@ -216,17 +234,12 @@ class LyapunovPPO(PPO):
         super().train()
         stats = self.project()
         stats["rejected"] = 0.0
-        if stats["violations_after"] > 0:  # reject the update, project the previous actor
+        if stats["violations_after"] > 0:  # reject: the actor before the update, its own states
             with torch.no_grad():
                 for p, b in zip(params, before, strict=True):
                     p.copy_(b)
-            retry = self.project(remember=False)
-            stats.update(
-                rejected=1.0,
-                violations_after=retry["violations_after"],
-                max_excess_after=retry["max_excess_after"],
-                projection_steps=stats["projection_steps"] + retry["projection_steps"],
-            )
+            self._memory = self._memory[:-1]
+            stats["rejected"] = 1.0
         for k, v in stats.items():
             self.logger.record(f"lyapunov/{k}", v)
 
@@ -242,60 +255,57 @@ class LyapunovPPO(PPO):
             )
         return [p for p in base.parameters() if p.requires_grad]
 
-    def project(self, remember: bool = True) -> dict[str, float]:
-        """The projection on the states of the last ``memory`` rollout buffers; its statistics.
-
-        Args:
-            remember: First add the current rollout buffer's states to the memory.
-        """
+    def project(self) -> dict[str, float]:
+        """Adds this update's states to the memory and projects the actor on all remembered
+        states; returns the statistics."""
         params = self._actor_parameters()
         base = self.policy.base
         lp = self.lyapunov
-        if remember:
-            self._remember(base)
+        self._remember(base)
         obs, ref = self._remembered(base)
         low = torch.as_tensor(self.action_space.low, dtype=base.dtype).reshape(-1)
         high = torch.as_tensor(self.action_space.high, dtype=base.dtype).reshape(-1)
 
-        def check() -> tuple[torch.Tensor, torch.Tensor]:
+        def check() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
             with torch.no_grad():
-                dV, V = one_step_change(base, obs, low, high, lp.dt)
+                dV, V, a = one_step_change(base, obs, low, high, lp.dt)
             V_ref = V[ref].abs().clamp_min(1e-12)
-            excess = dV / V_ref - lp.bound
-            bad = ~torch.isfinite(excess)
+            excess, box = dV / V_ref - lp.bound, box_excess(a, low, high)
+            bad = ~(torch.isfinite(excess) & torch.isfinite(box))
             if bool(bad.any()):
                 raise FloatingPointError(
                     "LyapunovPPO: the predicted one-step change of V is not finite on "
                     f"{int(bad.sum())} of {excess.numel()} states; the policy produced NaN/inf"
                 )
-            return excess, V_ref
+            return excess, box, V_ref
 
         if self._projection_optimizer is None:
             self._projection_optimizer = torch.optim.Adam(params, lr=lp.learning_rate)
         opt = self._projection_optimizer
-        excess, V_ref = check()
+        excess, box, V_ref = check()
         stats = {
             "states": float(excess.numel()),
-            "violations_before": float((excess > 0).float().mean()),
+            "violations_before": float(((excess > 0) | (box > 0)).float().mean()),
+            "box_violations_before": float((box > 0).float().mean()),
             "max_excess_before": float(excess.max()),
         }
         steps = 0
-        while steps < lp.max_steps and bool((excess > 0).any()):
-            sel = excess > 0  # gradient steps on the violating states, then a full re-check
+        while steps < lp.max_steps and bool(((excess > 0) | (box > 0)).any()):
+            sel = (excess > 0) | (box > 0)  # steps on the violating states, then a full re-check
             sub = {k: v[sel] for k, v in obs.items()}
             sub_ref = V_ref[sel]
             for _ in range(min(lp.inner_steps, lp.max_steps - steps)):
-                dV, _ = one_step_change(base, sub, low, high, lp.dt)
-                e = dV / sub_ref - lp.bound
-                if not bool((e > 0).any()):
+                dV, _, a = one_step_change(base, sub, low, high, lp.dt)
+                e, b = dV / sub_ref - lp.bound, box_excess(a, low, high)
+                if not bool(((e > 0) | (b > 0)).any()):
                     break
                 opt.zero_grad(set_to_none=True)
-                torch.relu(e).mean().backward()
+                (torch.relu(e).mean() + torch.relu(b).mean()).backward()
                 opt.step()
                 steps += 1
-            excess, V_ref = check()
+            excess, box, V_ref = check()
         stats.update(
-            violations_after=float((excess > 0).float().mean()),
+            violations_after=float(((excess > 0) | (box > 0)).float().mean()),
             max_excess_after=float(excess.max()),
             projection_steps=float(steps),
         )

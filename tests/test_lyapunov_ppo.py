@@ -44,7 +44,7 @@ def test_one_step_change_equals_the_env_rollout(name):
     for i in range(4):
         obs, L = _obs_along(r, ep, i, pol.obs_keys, torch.float64)
         with torch.no_grad():
-            dV, V = one_step_change(pol, obs, -bound, bound, r.dt)
+            dV, V, _ = one_step_change(pol, obs, -bound, bound, r.dt)
         np.testing.assert_allclose(V.numpy(), r.V[i, :L], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(dV.numpy(), np.diff(r.V[i, : L + 1]), rtol=1e-9, atol=1e-10)
 
@@ -63,7 +63,7 @@ def test_one_step_change_clips_the_action_as_the_env_applies_it():
     }
     box = torch.full((2,), 0.5, dtype=torch.float64)
     with torch.no_grad():
-        dV, V = one_step_change(pol, obs, -box, box, 0.01)
+        dV, V, _ = one_step_change(pol, obs, -box, box, 0.01)
         a = pol.evaluate(obs).qdd.numpy()
         assert (np.abs(a) > 0.5).any()  # the clip matters
         q1, qd1 = step_dynamics(obs["q"].numpy(), obs["qd"].numpy(), np.clip(a, -0.5, 0.5), 0.01)
@@ -77,7 +77,7 @@ def test_one_step_change_is_differentiable_like_autodiff_of_a_direct_evaluation(
     o, _ = env.reset(seed=3)
     obs = {k: torch.as_tensor(o[k], dtype=torch.float64)[None] for k in pol.obs_keys}
     bound = torch.full((2,), 100.0, dtype=torch.float64)
-    dV, _ = one_step_change(pol, obs, -bound, bound, 0.01)
+    dV, _, _ = one_step_change(pol, obs, -bound, bound, 0.01)
     grads = torch.autograd.grad(dV.sum(), list(pol.parameters()), allow_unused=True)
 
     def direct():
@@ -194,11 +194,11 @@ def test_projection_states_are_the_same_before_and_after_ppo_flattens_the_buffer
 def test_learn_logs_the_projection_and_saves(tmp_path):
     from stable_baselines3 import PPO
 
-    model = _model(tmp_path, LyapunovProjection(dt=0.3, rtol=0.05, max_steps=5, memory=2))
-    model.learn(total_timesteps=2 * 128 * 4)
+    model = _model(tmp_path, LyapunovProjection(dt=0.01, rtol=0.05, max_steps=5, memory=2))
+    model.learn(total_timesteps=3 * 128 * 4)
     logged = model.logger.name_to_value
     assert {"lyapunov/violations_before", "lyapunov/projection_steps"} <= set(logged)
-    assert len(model._memory) == 2
+    assert logged["lyapunov/rejected"] == 0.0 and len(model._memory) == 2  # the last 2 of 3
     model.save(tmp_path / "m.zip")
     loaded = PPO.load(tmp_path / "m.zip")
     for a, b in zip(model.policy.parameters(), loaded.policy.parameters(), strict=True):
@@ -227,6 +227,7 @@ def test_an_update_the_projection_cannot_repair_is_rejected(tmp_path):
     assert logged["lyapunov/violations_before"] > 0 and logged["lyapunov/rejected"] == 1.0
     for a, b in zip(before, model.policy.base.parameters(), strict=True):
         assert torch.equal(a, b)  # the actor is the one before the update
+    assert model._memory == []  # and the rejected actor's states are forgotten
     assert any(  # the critic did learn
         not torch.equal(a, b)
         for a, b in zip(critic, model.policy.value_net.parameters(), strict=True)
@@ -291,3 +292,24 @@ def test_learn_constrains_the_states_of_the_state_source(tmp_path):
         match=r"^LyapunovPPO: lyapunov_states must return \(obs, ref\) with one row per state",
     ):
         model._remember(model.policy.base)
+
+
+def test_box_excess_and_the_projection_keeps_actions_inside_the_box(tmp_path):
+    from policies.lyapunov_ppo import box_excess
+
+    low, high = torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 2.0])
+    a = torch.tensor([[0.5, 0.0], [1.5, 0.0], [0.0, -3.0], [-1.0, 2.0]])
+    torch.testing.assert_close(box_excess(a, low, high), torch.tensor([-0.25, 0.25, 0.25, 0.0]))
+    # a box at 60 % of the largest action the untrained learner takes on its visited states
+    model = _model(tmp_path, LyapunovProjection(dt=0.01, rtol=0.05, max_steps=300, memory=1))
+    _collect(model)
+    model._remember(model.policy.base)
+    obs, _ = model._remembered(model.policy.base)
+    with torch.no_grad():
+        lim = 0.6 * float(model.policy.base.act(obs).abs().max())
+    model.action_space.low[:], model.action_space.high[:] = -lim, lim
+    stats = model.project()
+    assert stats["box_violations_before"] > 0
+    assert stats["violations_after"] == 0.0  # V bound and box, on every state
+    with torch.no_grad():
+        assert float(model.policy.base.act(obs).abs().max()) <= lim
