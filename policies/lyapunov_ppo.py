@@ -238,7 +238,7 @@ class LyapunovPPO(PPO):
             with torch.no_grad():
                 for p, b in zip(params, before, strict=True):
                     p.copy_(b)
-            self._memory = self._memory[:-1]
+            self._memory.pop()
             stats["rejected"] = 1.0
         for k, v in stats.items():
             self.logger.record(f"lyapunov/{k}", v)
@@ -328,7 +328,7 @@ class LyapunovPPO(PPO):
                 raise ValueError(
                     f"LyapunovPPO: lyapunov_states returned ref indices outside [0, {n})"
                 )
-            self._memory = [*self._memory, (obs, ref)][-self.lyapunov.memory :]
+            self._push((obs, ref))
             return
         buf = self.rollout_buffer
         T, E = buf.episode_starts.shape
@@ -342,14 +342,19 @@ class LyapunovPPO(PPO):
             arr = np.asarray(buf.observations[k])
             shape = arr.shape[(1 if buf.generator_ready else 2) :]
             obs[k] = torch.as_tensor(arr.reshape(T * E, *shape), dtype=base.dtype)
-        self._memory = [*self._memory, (obs, torch.as_tensor(ref))][-self.lyapunov.memory :]
+        self._push((obs, torch.as_tensor(ref)))
+
+    def _push(self, entry) -> None:
+        # one more than the window: a rejected update pops its entry and the window stays whole
+        self._memory = [*self._memory, entry][-(self.lyapunov.memory + 1) :]
 
     def _remembered(self, base) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """All remembered states ``(N, ...)`` and the index of each one's reference state."""
-        if not self._memory:
+        window = self._memory[-self.lyapunov.memory :]
+        if not window:
             raise RuntimeError("LyapunovPPO: no states remembered yet (collect a rollout first)")
-        offsets = np.cumsum([0] + [len(r) for _, r in self._memory])
+        offsets = np.cumsum([0] + [len(r) for _, r in window])
         return (
-            {k: torch.cat([o[k] for o, _ in self._memory]) for k in base.obs_keys},
-            torch.cat([r + int(off) for (_, r), off in zip(self._memory, offsets, strict=False)]),
+            {k: torch.cat([o[k] for o, _ in window]) for k in base.obs_keys},
+            torch.cat([r + int(off) for (_, r), off in zip(window, offsets, strict=False)]),
         )

@@ -198,7 +198,10 @@ def test_learn_logs_the_projection_and_saves(tmp_path):
     model.learn(total_timesteps=3 * 128 * 4)
     logged = model.logger.name_to_value
     assert {"lyapunov/violations_before", "lyapunov/projection_steps"} <= set(logged)
-    assert logged["lyapunov/rejected"] == 0.0 and len(model._memory) == 2  # the last 2 of 3
+    assert logged["lyapunov/rejected"] == 0.0
+    _, ref = model._remembered(model.policy.base)
+    assert len(ref) == logged["lyapunov/states"]  # the window: the last 2 updates' states
+    assert len(model._memory) == 3  # and one more, for a rejection to pop
     model.save(tmp_path / "m.zip")
     loaded = PPO.load(tmp_path / "m.zip")
     for a, b in zip(model.policy.parameters(), loaded.policy.parameters(), strict=True):
@@ -313,3 +316,20 @@ def test_box_excess_and_the_projection_keeps_actions_inside_the_box(tmp_path):
     assert stats["violations_after"] == 0.0  # V bound and box, on every state
     with torch.no_grad():
         assert float(model.policy.base.act(obs).abs().max()) <= lim
+
+
+def test_a_rejected_update_leaves_the_window_of_accepted_states_whole(tmp_path):
+    import dataclasses
+
+    # memory=1: accept an update (a hold so short nothing violates), then reject one (dt 0.3 on
+    # the same buffer's states); before, the rejection emptied the window
+    model = _model(tmp_path, LyapunovProjection(dt=1e-4, rtol=0.05, max_steps=0, memory=1))
+    _collect(model)
+    model.train()
+    assert model.logger.name_to_value["lyapunov/rejected"] == 0.0
+    accepted, _ = model._remembered(model.policy.base)
+    model.lyapunov = dataclasses.replace(model.lyapunov, dt=0.3)
+    model.train()
+    assert model.logger.name_to_value["lyapunov/rejected"] == 1.0
+    kept, _ = model._remembered(model.policy.base)
+    assert torch.equal(kept["q"], accepted["q"])  # not emptied by the rejected update's eviction
