@@ -37,7 +37,15 @@ from benchmarks.methods import build_policy, get_method, load_checkpoint, save_c
 from benchmarks.tasks import get_protocol
 from benchmarks.train import TrainConfig, algorithm_settings, get_algorithm, save_curve
 
-__all__ = ["CellConfig", "cell_dir", "make_cell", "path_safe", "rewrite_row_paths", "run_cell"]
+__all__ = [
+    "CellConfig",
+    "cell_dir",
+    "make_cell",
+    "map_path_prefix",
+    "path_safe",
+    "rewrite_row_paths",
+    "run_cell",
+]
 
 
 @dataclass(frozen=True)
@@ -96,23 +104,27 @@ class CellConfig:
         )
 
 
+def map_path_prefix(value, paths: dict[str, str]):
+    """``value`` with a leading directory of ``paths`` replaced by its mapping (``value`` equal
+    to one, or starting with it and ``/``); anything else unchanged."""
+    if isinstance(value, str):
+        for old, new in paths.items():
+            if value == old or value.startswith(old + "/"):
+                return new + value[len(old) :]
+    return value
+
+
 def rewrite_row_paths(
     files: dict[str, bytes], paths: dict[str, str], keys: tuple[str, ...] = ("dataset",)
 ) -> dict[str, bytes]:
-    """``files`` with the values of ``keys`` in its ``row*.json`` files mapped by ``paths``
-    (a value that starts with a key of ``paths`` gets that prefix replaced)."""
+    """``files`` with the values of ``keys`` in its ``row*.json`` files mapped by
+    :func:`map_path_prefix`."""
     out = dict(files)
     for name in [n for n in files if n.startswith("row") and n.endswith(".json")]:
         row = json.loads(files[name])
-        changed = False
-        for key in keys:
-            value = row.get(key)
-            for old, new in paths.items():
-                if isinstance(value, str) and (value == old or value.startswith(old + "/")):
-                    row[key] = new + value[len(old) :]
-                    changed = True
-                    break
-        if changed:
+        mapped = {k: map_path_prefix(row[k], paths) for k in keys if k in row}
+        if any(mapped[k] != row[k] for k in mapped):
+            row.update(mapped)
             out[name] = (canonical_json(row, indent=2) + "\n").encode("utf-8")
     return out
 

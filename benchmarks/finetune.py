@@ -585,7 +585,7 @@ class FinetuneCell:
     ) -> dict[str, bytes]:
         """A task's files with the driver's paths (``dataset``, ``bc_checkpoint`` of the row and
         the config) and the row's ``config_hash`` of the config as the driver's run writes it."""
-        from benchmarks.cell import rewrite_row_paths
+        from benchmarks.cell import map_path_prefix, rewrite_row_paths
 
         r = Path(root)
         paths = {str(r / "data"): str(Path(driver_data_dir)), str(r / "bc"): str(self.cfg.bc_dir)}
@@ -593,10 +593,7 @@ class FinetuneCell:
         config = None
         if "config.json" in files:
             config = json.loads(files["config.json"])
-            value = config.get("bc_checkpoint")
-            for old, new in paths.items():
-                if isinstance(value, str) and value.startswith(old + "/"):
-                    config["bc_checkpoint"] = new + value[len(old) :]
+            config["bc_checkpoint"] = map_path_prefix(config.get("bc_checkpoint"), paths)
             out["config.json"] = (canonical_json(config, indent=2) + "\n").encode("utf-8")
         out = rewrite_row_paths(out, paths, keys=("dataset", "bc_checkpoint"))
         if config is not None and "row.json" in out:
