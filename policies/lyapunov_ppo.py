@@ -31,8 +31,9 @@ states forgotten).
 
 The projection also keeps the actor's action inside the action box on the remembered states (a
 second hinge, ``relu`` of the distance outside the box relative to its width): a clipped action is
-not the fused policy's, and on the Franka the clipped steps were where ``V`` rose by up to 2,900
-times its allowance (a barrier's deceleration cut off).
+not the fused policy's, and on the Franka the evaluations with clipped steps were where ``V`` rose
+in one step by up to 2,936 ``|V0|`` against an allowance of 0.05 ``|V0|`` (a barrier's deceleration
+cut off).
 
 Why not the buffer's states alone: they are the *stochastic* policy's, and exploration noise
 reaches states (fast, next to a cylinder or a joint limit) from which no action keeps a barrier's
