@@ -119,6 +119,7 @@ from policies.rmp import (
     Weight,
     stacked_mlp,
 )
+from policies.rmp.algebra import scalar
 from policies.rmp_policy import RMPPolicy
 
 __all__ = [
@@ -261,7 +262,9 @@ class SharedPandaFK:
 
     @staticmethod
     def _version(t: Tensor) -> int:
-        if torch.compiler.is_compiling():  # no in-place updates inside one traced evaluation
+        # No in-place updates inside one traced evaluation; inference tensors have no version
+        # counter (reading it raises, which cost ~10 us per call, 16 calls per Franka predict).
+        if torch.compiler.is_compiling() or t.is_inference():
             return -1
         try:
             return t._version
@@ -342,14 +345,16 @@ def _fillet_square(t: Tensor, fillet: float) -> tuple[Tensor, Tensor, Tensor]:
     ``P'`` and ``P''`` are positive on ``(0, 1)`` (their quadratic factors have no real roots), so
     ``Q`` is increasing and convex.
     """
-    u = (t / fillet).clamp(0.0, 1.0)
+    k = scalar  # the numbers as cached 0-d tensors (bitwise the same arithmetic)
+    f = k(fillet, t)
+    u = (t / f).clamp(0.0, 1.0)
     u2 = u * u
-    P = u2 * u * (3.0 + u * (u - 3.0))
-    dP = u2 * (9.0 + u * (5.0 * u - 12.0))
-    ddP = u * (18.0 + u * (20.0 * u - 36.0))
-    far = t >= fillet
-    Q = torch.where(far, t * t, fillet * fillet * P)
-    dQ = torch.where(far, 2.0 * t, fillet * dP)
+    P = u2 * u * (k(3.0, t) + u * (u - k(3.0, t)))
+    dP = u2 * (k(9.0, t) + u * (k(5.0, t) * u - k(12.0, t)))
+    ddP = u * (k(18.0, t) + u * (k(20.0, t) * u - k(36.0, t)))
+    far = t >= f
+    Q = torch.where(far, t * t, k(fillet * fillet, t) * P)
+    dQ = torch.where(far, k(2.0, t) * t, f * dP)
     ddQ = torch.where(far, torch.full_like(t, 2.0), ddP)
     return Q, dQ, ddQ
 
@@ -396,13 +401,15 @@ def cylinder_distance(
     e = x[..., :2] - center
     rho = e.norm(dim=-1).clamp_min(tiny)
     u = e / rho.unsqueeze(-1)
-    a = rho - radius + fillet
-    b = x[..., 2] - height + fillet
+    f = scalar(fillet, x)
+    a = rho - radius + f
+    b = x[..., 2] - height + f
     Qa, dQa, ddQa = _fillet_square(a, fillet)
     Qb, dQb, ddQb = _fillet_square(b, fillet)
     Ds = torch.sqrt(Qa + Qb).clamp_min(tiny)
-    D = Ds - fillet
-    ga, gb = 0.5 * dQa / Ds, 0.5 * dQb / Ds
+    D = Ds - f
+    half = scalar(0.5, x)
+    ga, gb = half * dQa / Ds, half * dQb / Ds
     grad = torch.cat((ga.unsqueeze(-1) * u, gb.unsqueeze(-1)), -1)
     if xd is None:
         return D, grad, None
@@ -411,8 +418,8 @@ def cylinder_distance(
     add = ((vxy * vxy).sum(-1) - adot * adot) / rho  # d^2 a [v, v]; d^2 b [v, v] = 0
     Sdot = dQa * adot + dQb * vz
     Sdd = ddQa * adot * adot + dQa * add + ddQb * vz * vz
-    Dsdot = 0.5 * Sdot / Ds
-    curv = (0.5 * Sdd - Dsdot * Dsdot) / Ds
+    Dsdot = half * Sdot / Ds
+    curv = (half * Sdd - Dsdot * Dsdot) / Ds
     return D, grad, curv
 
 
@@ -497,7 +504,7 @@ class PandaFloorMap(TaskMap):
             with torch.inference_mode(False):
                 radii = torch.tensor(panda.CONTROL_POINT_RADII, dtype=x.dtype, device=x.device)
             self._radii[key] = radii
-        s = self.scale
+        s = scalar(self.scale, x)
         return (p[..., 1:, 2] - radii) / s, J[..., 1:, 2, :] / s, Jd[..., 1:, 2] / s
 
     def forward(self, x, xd, aux):
@@ -1114,9 +1121,9 @@ class ControlPointProximityWeights(ControlPointWeights):
         B, P = R // N_CONTROL_POINTS, N_CONTROL_POINTS
         D, gD = distance if distance is not None else _cylinder_rows(x, None, aux, K)[:2]
         base, margin = self._per_point(x)  # (P, 1)
-        g = torch.exp((D.view(B, P, K) - margin) * (-1.0 / self.length))
-        w = (base + self.amp * g).view(R, K)
-        return w, (g.view(R, K, 1) * (-self.amp / self.length)) * gD
+        g = torch.exp((D.view(B, P, K) - margin) * scalar(-1.0 / self.length, x))
+        w = (base + scalar(self.amp, x) * g).view(R, K)
+        return w, (g.view(R, K, 1) * scalar(-self.amp / self.length, x)) * gD
 
 
 class ControlPointMLPWeights(ControlPointWeights):

@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from policies.rmp import GainError, GDSLeaf, NaturalRMP, ShapeError
+from policies.rmp.algebra import scalar
 
 __all__ = ["DiagonalBarrier", "JointSpeedLimit"]
 
@@ -107,9 +108,10 @@ class JointSpeedLimit(GDSLeaf):
     def _terms(self, xd: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         inv_v, metric0, damping0 = self._constants(xd)
         s2 = (xd * inv_v) ** 2
-        g = metric0 + self.metric_gain * s2
-        b = damping0 + self.damping_gain * s2
-        return s2, g, b, self.metric_gain * s2
+        mg = scalar(self.metric_gain, xd) * s2
+        g = metric0 + mg
+        b = damping0 + scalar(self.damping_gain, xd) * s2
+        return s2, g, b, mg
 
     def metric(self, x, xd, aux):
         return _diag(self._terms(xd)[1])
@@ -128,7 +130,7 @@ class JointSpeedLimit(GDSLeaf):
 
     def evaluate(self, x, xd, aux):
         _, g, b, xi_diag = self._terms(xd)
-        ke = 0.5 * (g * xd * xd).sum(-1)
+        ke = scalar(0.5, xd) * (g * xd * xd).sum(-1)
         Phi = x.new_zeros(x.shape[:-1])
         G = _diag(g)
         return NaturalRMP(f=-b * xd, M=_diag(g + xi_diag), G=G, B=_diag(b), L=ke, V=ke, Phi=Phi)

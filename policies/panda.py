@@ -255,6 +255,8 @@ def _mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     inductor fuses into one reduction loop instead of calling a batched GEMM on tiny matrices."""
     if torch.compiler.is_compiling():
         return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
+    if a.dim() == 3 and b.dim() == 3 and a.shape[0] == b.shape[0]:
+        return torch.bmm(a, b)  # the same kernel without matmul's wrapper (4 aten calls fewer)
     return a @ b
 
 

@@ -50,7 +50,7 @@ from policies.rmp import (
     expand_rows,
     split_rows,
 )
-from policies.rmp.algebra import constant_like
+from policies.rmp.algebra import constant_like, scalar
 from policies.rmp_policy import RMPPolicy
 
 __all__ = [
@@ -79,9 +79,9 @@ class GoalProximityWeight(Weight):
 
     def value_and_grad(self, x, aux):
         e = x - aux[self.goal_key]
-        g = torch.exp(-(e * e).sum(-1) / (2 * self.length**2))
-        w = self.base + self.amp * g
-        return w, (-self.amp / self.length**2) * g[:, None] * e
+        g = torch.exp(-(e * e).sum(-1) / scalar(2 * self.length**2, x))
+        w = scalar(self.base, x) + scalar(self.amp, x) * g
+        return w, scalar(-self.amp / self.length**2, x) * g[:, None] * e
 
 
 class ObstacleProximityWeight(Weight):
@@ -98,8 +98,9 @@ class ObstacleProximityWeight(Weight):
         e = x - aux[self.center_key]
         n = e.norm(dim=-1)
         d = n - aux[self.radius_key]
-        g = torch.exp(-d / self.length)
-        return self.base + self.amp * g, (-self.amp / self.length) * (g / n)[:, None] * e
+        g = torch.exp(-d / scalar(self.length, x))
+        w = scalar(self.base, x) + scalar(self.amp, x) * g
+        return w, scalar(-self.amp / self.length, x) * (g / n)[:, None] * e
 
 
 class ObstacleProximityGroupWeight(GroupWeight):
@@ -129,9 +130,9 @@ class ObstacleProximityGroupWeight(GroupWeight):
         # (B, N, 2) as contiguous rows (a broadcast over the copy axis is slow on CPU)
         e = (expand_rows(x, N) - split_rows(aux[self.center_key])).view(B, N, 2)
         n = e.norm(dim=-1)
-        g = torch.exp(-(n - aux[self.radius_key]) / self.length)
-        w = base + self.amp * g
-        return w, ((-self.amp / self.length) * g / n).unsqueeze(-1) * e
+        g = torch.exp(-(n - aux[self.radius_key]) / scalar(self.length, x))
+        w = base + scalar(self.amp, x) * g
+        return w, (scalar(-self.amp / self.length, x) * g / n).unsqueeze(-1) * e
 
 
 def _obstacle_keys(k: int) -> tuple[str, str]:

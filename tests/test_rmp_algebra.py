@@ -167,3 +167,44 @@ def test_pullback_weighted_formula():
 def test_pullback_needs_a_term():
     with pytest.raises(ValueError, match="pullback needs at least one child term"):
         pullback([], torch.zeros(1, 2))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_scalar_constants_are_cached_and_give_the_same_bits_as_python_numbers(dtype):
+    from policies.rmp.algebra import scalar
+
+    x = torch.randn(257, 3, generator=_gen(5), dtype=dtype)
+    c = scalar(0.1, x)
+    assert c.shape == () and c.dtype == dtype and c is scalar(0.1, x)  # one tensor per key
+    assert scalar(0.1, x.float()).dtype == torch.float32
+    with torch.inference_mode():  # built outside inference mode: usable under autograd later
+        assert not scalar(0.37, x).is_inference()
+    for v in (0.1, -2.0 / 3.0, 1e-12, 7.0):
+        k = scalar(v, x)
+        for got, want in (
+            (x * k, x * v),
+            (k * x, v * x),
+            (x + k, x + v),
+            (x - k, x - v),
+            (k - x, v - x),
+            (x / k, x / v),
+        ):
+            assert got.dtype == want.dtype and torch.equal(got, want)
+    # ``v / x`` is ``x.reciprocal() * v`` in torch (two roundings): the same bits only for v = 1
+    assert torch.equal(scalar(1.0, x) / x, 1.0 / x)
+    # autograd: the constant is not a leaf that collects gradients, the input's gradient is v
+    y = x.clone().requires_grad_(True)
+    (y * scalar(3.0, y)).sum().backward()
+    assert torch.equal(y.grad, torch.full_like(x, 3.0)) and scalar(3.0, y).grad is None
+
+
+def test_matmul_takes_bmm_for_batched_3d_and_matmul_otherwise():
+    from policies.rmp.algebra import _matmul
+
+    a = torch.randn(6, 3, 7, generator=_gen(6), dtype=DT)
+    b = torch.randn(6, 7, 2, generator=_gen(7), dtype=DT)
+    assert torch.equal(_matmul(a, b), a @ b)
+    assert torch.equal(_matmul(a.transpose(1, 2), a), a.transpose(1, 2) @ a)  # strided operands
+    a4, b4 = a.view(2, 3, 3, 7), b.view(2, 3, 7, 2)
+    assert torch.equal(_matmul(a4, b4), a4 @ b4)  # 4-D: broadcasting matmul
+    assert torch.equal(_matmul(a, b[0]), a @ b[0])  # (B, m, n) @ (n, k)

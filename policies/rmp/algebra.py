@@ -93,19 +93,28 @@ def _fusing() -> bool:
     return torch.compiler.is_compiling()
 
 
+def _matmul(a: Tensor, b: Tensor) -> Tensor:
+    """``a @ b``, as ``torch.bmm`` when both are 3-D with one batch size: the same kernel without
+    ``matmul``'s broadcasting wrapper (``expand``, ``reshape``, ``_unsafe_view``: four aten calls
+    and ~1.6 us more per product for one state on this project's CPUs)."""
+    if a.dim() == 3 and b.dim() == 3 and a.shape[0] == b.shape[0]:
+        return torch.bmm(a, b)
+    return a @ b
+
+
 def bdot(A: Tensor, v: Tensor) -> Tensor:
     """``A_i . v`` for stacked rows: ``(B, N, n), (B, n) -> (B, N)`` (a batched matmul in eager,
     a fusable broadcast product under ``torch.compile``)."""
     if _fusing():
         return (A * v.unsqueeze(1)).sum(-1)
-    return (A @ v.unsqueeze(-1)).squeeze(-1)
+    return _matmul(A, v.unsqueeze(-1)).squeeze(-1)
 
 
 def _mv(A: Tensor, v: Tensor) -> Tensor:
     """Batched matrix-vector product ``(B, m, n) x (B, n) -> (B, m)``."""
     if A.shape[-1] <= _SMALL and _fusing():
         return (A * v.unsqueeze(-2)).sum(-1)
-    return (A @ v.unsqueeze(-1)).squeeze(-1)
+    return _matmul(A, v.unsqueeze(-1)).squeeze(-1)
 
 
 # Fast-path markers. The closed-form maps tag the tensors they create (a Python attribute on the
@@ -132,6 +141,32 @@ def constant_like(owner: object, name: str, value: Tensor, x: Tensor) -> Tensor:
         with torch.inference_mode(False):
             c = value.detach().to(dtype=x.dtype, device=x.device).clone()
         cache[k] = c
+    return c
+
+
+_SCALARS: dict[tuple, Tensor] = {}
+
+
+def scalar(value: float, x: Tensor) -> Tensor | float:
+    """The Python number ``value`` as a cached 0-d tensor in ``x``'s dtype and device, for
+    arithmetic with ``x`` in the eager hot path (``value`` itself under ``torch.compile``).
+
+    ``x * 2.0`` wraps the number as a float64 0-d tensor and casts it to ``x``'s dtype on every
+    call (``aten::to``, ``_to_copy``, ``empty_strided``, ``copy_``: ~1.2 us per operation for one
+    float32 state on this project's CPUs, a hundred times per Franka predict); ``x *
+    scalar(2.0, x)`` reuses one 0-d tensor. The result is bitwise the same for ``+ - *`` and
+    ``x / c``: the operation casts the number to ``x``'s dtype either way. Not for ``c / x``
+    (torch computes a number over a tensor as ``x.reciprocal() * c``; only ``c = 1`` gives the
+    same bits) nor for exponents (``pow`` has scalar fast paths).
+    """
+    if torch.compiler.is_compiling():
+        return value
+    k = (value, x.dtype, x.device)
+    c = _SCALARS.get(k)
+    if c is None:
+        with torch.inference_mode(False):
+            c = torch.tensor(value, dtype=x.dtype, device=x.device)
+        _SCALARS[k] = c
     return c
 
 
@@ -261,9 +296,9 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
             JT = J.transpose(-1, -2)
             a = r.f if getattr(c, _ZERO, False) else r.f - _mv(r.M, c)
             f_i = _mv(JT, a)
-            M_i = JT @ r.M @ J
-            G_i = M_i if same_g else JT @ r.G @ J
-            B_i = G_i if same_b else JT @ r.B @ J
+            M_i = _matmul(_matmul(JT, r.M), J)
+            G_i = M_i if same_g else _matmul(_matmul(JT, r.G), J)
+            B_i = G_i if same_b else _matmul(_matmul(JT, r.B), J)
             Gxd = None if gw is None else _mv(G_i, xd)
             if w is not None:
                 f_i = w.unsqueeze(-1) * f_i
@@ -296,10 +331,10 @@ def _solve_2x2(M: Tensor, f: Tensor) -> Tensor:
     det = ad - bc
     tiny = torch.finfo(M.dtype).tiny
     scale = torch.maximum(ad.abs(), bc.abs()).clamp_min(tiny)
-    ok = det.abs() > _rcond(M) * scale
+    ok = det.abs() > scalar(_rcond(M), M) * scale
     nrm2 = a * a + b * b + c * c + d * d
     # one denominator per entry: det where regular, |M|_F^2 (or 1 for M = 0) where singular
-    den = torch.where(ok, det, torch.where(nrm2 > tiny, nrm2, 1.0))
+    den = torch.where(ok, det, torch.where(nrm2 > scalar(tiny, M), nrm2, scalar(1.0, M)))
     x0 = torch.where(ok, d * f0 - b * f1, a * f0 + c * f1) / den
     x1 = torch.where(ok, a * f1 - c * f0, b * f0 + d * f1) / den
     return torch.stack((x0, x1), -1)
@@ -319,7 +354,7 @@ def _rcond(M: Tensor) -> float:
 def _pivots_ok(diag: Tensor, M: Tensor) -> Tensor:
     """Reject factorizations with a pivot ``|d_i| <= rcond max_j |d_j|`` (numerically singular)."""
     d = diag.abs()
-    return d.amin(-1) > _rcond(M) * d.amax(-1)
+    return d.amin(-1) > scalar(_rcond(M), M) * d.amax(-1)
 
 
 def resolve(f: Tensor, M: Tensor) -> Tensor:
@@ -362,13 +397,14 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
     if n == 2:
         return _solve_2x2(M, f)
     LU, _, info = torch.linalg.lu_factor_ex(M)
-    ok = (info == 0) & _pivots_ok(LU.diagonal(dim1=-2, dim2=-1), M)
+    ok = (info == scalar(0, info)) & _pivots_ok(LU.diagonal(dim1=-2, dim2=-1), M)
     MT = M.transpose(-1, -2)
     scale = M.abs().amax((-1, -2))
-    mu = (math.sqrt(rc) * scale * scale).clamp_min(torch.finfo(M.dtype).tiny)
+    mu = (scalar(math.sqrt(rc), M) * scale * scale).clamp_min(torch.finfo(M.dtype).tiny)
     eye = _eye(n, M)
     okm, okv = ok.view(-1, 1, 1), ok.unsqueeze(-1)
-    LU2, piv2, _ = torch.linalg.lu_factor_ex(torch.where(okm, M, MT @ M + mu.view(-1, 1, 1) * eye))
+    MTM = _matmul(MT, M)
+    LU2, piv2, _ = torch.linalg.lu_factor_ex(torch.where(okm, M, MTM + mu.view(-1, 1, 1) * eye))
 
     def step(r: Tensor) -> Tensor:
         rhs = torch.where(okv, r, _mv(MT, r))
@@ -444,10 +480,10 @@ def pullback_group(
 
         else:
             jT = j.transpose(1, 2)  # (B, n, N)
-            fp = (jT @ a.unsqueeze(-1)).squeeze(-1)
+            fp = _matmul(jT, a.unsqueeze(-1)).squeeze(-1)
 
             def contract(s: Tensor) -> Tensor:
-                return jT @ (s.unsqueeze(-1) * j)
+                return _matmul(jT, s.unsqueeze(-1) * j)
 
         Mp = contract(wM)
         Gp = Mp if wG is wM else contract(wG)
@@ -475,18 +511,18 @@ def pullback_group(
             a = a - s.unsqueeze(-1) * (G @ yd.unsqueeze(-1))[..., 0]
         J2 = J.reshape(Bsz, N * m, n)
         J2T = J2.transpose(1, 2)  # (B, n, N*m)
-        fp = (J2T @ a.reshape(Bsz, N * m, 1)).squeeze(-1)
-        Mp = J2T @ (wM @ J).reshape(Bsz, N * m, n)
-        Gp = Mp if wG is wM else J2T @ (wG @ J).reshape(Bsz, N * m, n)
+        fp = _matmul(J2T, a.reshape(Bsz, N * m, 1)).squeeze(-1)
+        Mp = _matmul(J2T, (wM @ J).reshape(Bsz, N * m, n))
+        Gp = Mp if wG is wM else _matmul(J2T, (wG @ J).reshape(Bsz, N * m, n))
         if zero_b:
             Bp = _zero_curvature(Mp)
         else:
-            Bp = Gp if wB is wG else J2T @ (wB @ J).reshape(Bsz, N * m, n)
+            Bp = Gp if wB is wG else _matmul(J2T, (wB @ J).reshape(Bsz, N * m, n))
     if grad_w is not None:
         if _fusing():
             fp = fp + (grad_w * L.unsqueeze(-1)).sum(1)
         else:
-            fp = fp + (grad_w.transpose(1, 2) @ L.unsqueeze(-1)).squeeze(-1)
+            fp = fp + _matmul(grad_w.transpose(1, 2), L.unsqueeze(-1)).squeeze(-1)
     if w is not None:
         L, V, Phi = w * L, w * V, w * Phi
     return NaturalRMP(f=fp, M=Mp, G=Gp, B=Bp, L=_sum1(L), V=_sum1(V), Phi=_sum1(Phi))

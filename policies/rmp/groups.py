@@ -98,8 +98,14 @@ def expand_rows(v: Tensor, n: int) -> Tensor:
     ``row = b * n + i``."""
     if n == 1:
         return v
-    # one stack kernel (a strided expand + reshape copies much slower on CPU)
-    return torch.stack([v] * n, 1).reshape(v.shape[0] * n, *v.shape[1:])
+    B, rest = v.shape[0], v.shape[1:]
+    if v.dim() > 1 and B >= 64:
+        # rows of vectors in a large batch: one stack kernel (the strided expand + reshape copy
+        # is ~10 % slower on CPU)
+        return torch.stack([v] * n, 1).reshape(B * n, *rest)
+    # scalars per row, or a few rows: the expand + reshape copy (stacking n 1-D tensors is ~12x
+    # slower at batch 10,000; for one state stack's n unsqueezes cost 3-4x the copy)
+    return v.unsqueeze(1).expand(B, n, *rest).reshape(B * n, *rest)
 
 
 def split_rows(v: Tensor) -> Tensor:

@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 from torch.nn.functional import softplus
 
-from policies.rmp.algebra import NaturalRMP, _zero_curvature
+from policies.rmp.algebra import NaturalRMP, _zero_curvature, scalar
 from policies.rmp.algebra import _eye as _eye_n
 from policies.rmp.errors import GainError, ShapeError
 
@@ -235,24 +235,27 @@ class GoalAttractor(GDSLeaf):
         return torch.zeros_like(_eye(x)), xi
 
     def evaluate(self, x, xd, aux):
+        k = scalar  # the numbers as cached 0-d tensors (bitwise the same arithmetic)
         x2 = (x * x).sum(-1)
-        beta = torch.exp(x2 * (-0.5 / self.sigma**2))
+        beta = torch.exp(x2 * k(-0.5 / self.sigma**2, x))
         dwu = self.w_u - self.w_l
-        w = beta * dwu + self.w_l
-        r = torch.sqrt(x2 + self.eps**2)
-        z = self.alpha * r
-        Phi = (z + softplus(-2 * z) - 0.6931471805599453) * (self.gain / self.alpha)
+        w = beta * k(dwu, x) + k(self.w_l, x)
+        r = torch.sqrt(x2 + k(self.eps**2, x))
+        z = k(self.alpha, x) * r
+        Phi = (z + softplus(k(-2.0, x) * z) - k(0.6931471805599453, x)) * k(
+            self.gain / self.alpha, x
+        )
         v2 = (xd * xd).sum(-1)
         # xi = (xd . gw) xd - 1/2 |xd|^2 gw with gw = -(dwu / sigma^2) beta x
-        cb = beta * (-dwu / self.sigma**2)
+        cb = beta * k(-dwu / self.sigma**2, x)
         xdx = (xd * x).sum(-1)
         # f = -grad Phi - eta w xd - xi, grouped per vector (x, xd)
-        cx = (self.gain * torch.tanh(z) / r) - (0.5 * cb) * v2
-        cv = self.eta * w + cb * xdx
+        cx = (k(self.gain, x) * torch.tanh(z) / r) - (k(0.5, x) * cb) * v2
+        cv = k(self.eta, x) * w + cb * xdx
         f = -(cx.unsqueeze(-1) * x + cv.unsqueeze(-1) * xd)
         G = torch.diag_embed(w.unsqueeze(-1).expand_as(x))
-        ke = 0.5 * w * v2
-        return NaturalRMP(f=f, M=G, G=G, B=self.eta * G, L=ke - Phi, V=ke + Phi, Phi=Phi)
+        ke = k(0.5, x) * w * v2
+        return NaturalRMP(f=f, M=G, G=G, B=k(self.eta, x) * G, L=ke - Phi, V=ke + Phi, Phi=Phi)
 
 
 class _Barrier1D(GDSLeaf):
@@ -291,7 +294,7 @@ class _Barrier1D(GDSLeaf):
 
     def _damping(self, G: Tensor) -> Tensor:
         """``eta G``; for ``eta = 0`` a zero matrix tagged as such (pullback* skips it)."""
-        return self.eta * G if self.eta != 0.0 else _zero_curvature(G)
+        return scalar(self.eta, G) * G if self.eta != 0.0 else _zero_curvature(G)
 
     def _wu(self, x: Tensor, xd: Tensor):
         d, v = self._d(x), xd[:, 0]
@@ -326,16 +329,17 @@ class _Barrier1D(GDSLeaf):
         d, v = self._d(x), xd.reshape(-1)
         w = d ** (-self.power)
         vm = torch.clamp(v, max=0.0)  # min(0, v): part of the metric's definition, not a clip
+        k = scalar  # the numbers as cached 0-d tensors (bitwise the same arithmetic)
         vmv = vm * v
-        u = vmv + self.epsilon
+        u = vmv + k(self.epsilon, d)
         g = w * u
-        Phi = (0.5 * self.alpha) * w * w
+        Phi = k(0.5 * self.alpha, d) * w * w
         vv = v * v
         # f = -alpha w dw - eta g v - 1/2 v^2 u dw,  dw = -power w / d
-        f = (self.power * w / d) * torch.addcmul(self.alpha * w, vv, u, value=0.5)
+        f = (k(self.power, d) * w / d) * torch.addcmul(k(self.alpha, d) * w, vv, u, value=0.5)
         if self.eta != 0.0:
-            f = f - self.eta * g * v
-        ke = 0.5 * g * vv
+            f = f - k(self.eta, d) * g * v
+        ke = k(0.5, d) * g * vv
         G = g.view(-1, 1, 1)
         # M = G + Xi = w (u + v min(0, v))
         M = (w * (u + vmv)).view(-1, 1, 1)
@@ -418,10 +422,11 @@ class Damper(GDSLeaf):
 
     def evaluate(self, x, xd, aux):
         eye = _eye(x)
-        ke = 0.5 * self.scale * (xd * xd).sum(-1)
+        ke = scalar(0.5 * self.scale, x) * (xd * xd).sum(-1)
         Phi = x.new_zeros(x.shape[0])
-        G = self.scale * eye  # M is G (the same tensor): pullback* reuses its products
-        return NaturalRMP(f=-self.gain * xd, M=G, G=G, B=self.gain * eye, L=ke, V=ke, Phi=Phi)
+        G = scalar(self.scale, x) * eye  # M is G (the same tensor): pullback* reuses its products
+        f = scalar(-self.gain, x) * xd
+        return NaturalRMP(f=f, M=G, G=G, B=scalar(self.gain, x) * eye, L=ke, V=ke, Phi=Phi)
 
 
 class IdentityMetric(Damper):

@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor
 
-from policies.rmp.algebra import _identity_jacobian, _zero_curvature, constant_like
+from policies.rmp.algebra import _identity_jacobian, _zero_curvature, constant_like, scalar
 from policies.rmp.errors import GainError, ShapeError
 
 __all__ = [
@@ -203,7 +203,7 @@ class SphereDistanceMap(TaskMap):
         s = None
         if self.radius is None:
             r = aux[self.radius_key]
-            s = (r if r.ndim == 1 else r.reshape(B)) + self.margin
+            s = (r if r.ndim == 1 else r.reshape(B)) + scalar(self.margin, x)
         if self._full:
             xa, va = x, xd
         else:
@@ -223,14 +223,15 @@ class SphereDistanceMap(TaskMap):
             ua = u
             curv = curv / n
         else:
+            one = scalar(1.0, x)
             if s is None:
-                inv = 1.0 / (self.radius + self.margin)
-                y = n * inv - 1.0
+                inv = scalar(1.0 / (self.radius + self.margin), x)
+                y = n * inv - one
                 ua = u * inv
                 curv = curv / n * inv
             else:
-                y = n / s - 1.0
-                inv = 1.0 / s
+                y = n / s - one
+                inv = one / s
                 ua = u * inv.unsqueeze(-1)
                 curv = curv / n * inv
         if self._full:
