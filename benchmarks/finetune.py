@@ -44,6 +44,18 @@ motions PPO finds made it rise within a held step on a few test rollouts (the fi
 runs: 59/60 and 144/150 monotone on one seed each; ``python -m benchmarks.lyapunov_zoh`` shows the
 rise shrinking with ``dt^2``). The MLPs and PPO from scratch have no ``V``: plain PPO.
 
+Model selection (``select``; Franka ``"train"``, 2-D ``"last"``): with ``"train"`` every
+evaluation also rolls the deterministic policy out from ``n_select_episodes`` (16) fixed training
+episodes, evenly spread over the train split (:class:`benchmarks.ppo_eval.TrainSelection`), and the
+cell keeps the policy with the fewest collisions, then failures, then non-monotone ``V``, then the
+lowest mean time ratio to the expert on them (the BC policy before the first update is a
+candidate); ``model.zip``, ``policy.pt`` and the row are that policy's, ``selected_timesteps`` and
+``checkpoint_rule`` say which. No test episode takes part. Why on Franka: its PPO runs pass through
+faster phases that drift back (the previous rows: test-episode time ratios of 0.80-0.91 during
+training, 1.09-1.18 at the end, constant Adam 1e-2 at std e); the 2-D rows, whose learning rate
+decays to 0, ended within 0.03-0.18 of their fastest evaluation and well below BC, and keep the
+last policy.
+
 Evaluation (an SB3 callback): before training, after every PPO update (``eval_every`` 1) and
 after the last one, the deterministic policy (the Gaussian mean) is rolled out from
 ``n_eval_episodes`` test episodes (indices evenly spread over the test split) through the one
@@ -152,6 +164,8 @@ _SETTINGS = (
     "n_eval_episodes",
     "lyapunov_margin",
     "projection_steps",
+    "select",
+    "n_select_episodes",
 )
 """The PPO settings a :class:`FinetuneConfig` can override (fields of ``FinetuneProtocol``)."""
 
@@ -182,6 +196,8 @@ class FinetuneConfig:
         n_eval_episodes: Test episodes per evaluation during training (evenly spread over the test split).
         lyapunov_margin: Lyapunov projection after each update of RMP policies: the predicted V rise per step bounded by this share of the evaluation allowance (0: plain PPO).
         projection_steps: Most gradient steps of the projection per update.
+        select: Which policy a cell keeps: last (after the last update) or train (the best on n_select_episodes fixed training episodes at the evaluations: fewest collisions, failures, non-monotone V, then lowest time ratio).
+        n_select_episodes: Training episodes of the train selection.
         suite: The evaluation protocol's suite (its rollout horizon, benchmarks.tasks.EvalProtocol).
         bc_dir: Where the BC cells are (BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt).
         out: Output directory (OUT/finetune/<env>__<method>__s<seed>/).
@@ -210,6 +226,8 @@ class FinetuneConfig:
     n_eval_episodes: int | None = None
     lyapunov_margin: float | None = None
     projection_steps: int | None = None
+    select: Literal["last", "train"] | None = None
+    n_select_episodes: int | None = None
     suite: Literal["paper", "quick"] = "paper"
     bc_dir: str = "results"
     out: str = "results"
@@ -245,7 +263,7 @@ class FinetuneConfig:
             changes["timesteps"] = int(self.timesteps)
         ft = dataclasses.replace(ft, **changes)
         positive = ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate")
-        for k in (*positive, "eval_every", "n_eval_episodes"):
+        for k in (*positive, "eval_every", "n_eval_episodes", "n_select_episodes"):
             if not getattr(ft, k) > 0:
                 raise ValueError(f"finetune {k} must be > 0, got {getattr(ft, k)!r}")
         if not (0 < ft.gamma <= 1 and 0 < ft.gae_lambda <= 1):
@@ -262,6 +280,8 @@ class FinetuneConfig:
             raise ValueError(
                 f"finetune lyapunov_margin must be in [0, 1] (0: no projection), got {ft.lyapunov_margin!r}"
             )
+        if ft.select not in ("last", "train"):
+            raise ValueError(f"finetune select must be 'last' or 'train', got {ft.select!r}")
         if not ft.projection_steps >= 0:
             raise ValueError(f"finetune projection_steps must be >= 0, got {ft.projection_steps!r}")
         return ft
@@ -447,9 +467,13 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     # the BC (or initial) policy on the whole test protocol, for the before/after comparison
     before_row, _, expert_roll = _test_evaluation(_actor(model), expert, test, protocol, None, H)
     expert_times = episode_times(expert_roll.take(idx))  # the expert on the evaluation episodes
+    select = None
+    if ft.select == "train":
+        select = _train_selection(cfg, ft, env_id, expert, H)
     cb = make_callback(
         lambda m: evaluate_sb3(m, env_id, episodes, expert_times, ft.time_cost, H),
         ft.eval_every * ft.n_steps * ft.n_envs,
+        select,
     )
     t0 = time.perf_counter()
     model.learn(total_timesteps=ft.timesteps, callback=cb, progress_bar=False)
@@ -457,6 +481,7 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     train_seconds = wall - cb.eval_seconds
     if cb.curve[-1]["timesteps"] != model.num_timesteps:
         cb.evaluate()
+    kept = int(model.num_timesteps) if select is None else select.restore(model)
     model.save(d / "model.zip")
     if method != SCRATCH:  # the fine-tuned module as a safe checkpoint (load_checkpoint, video)
         save_checkpoint(d / "policy.pt", model.policy.base, method, seed)
@@ -465,7 +490,8 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     model.policy.set_training_mode(False)
     after_row, arrays, _ = _test_evaluation(_actor(model), expert, test, protocol, expert_roll, H)
     atomic_savez(d / "rollouts.npz", **arrays)
-    first, last = cb.curve[0], cb.curve[-1]
+    first = cb.curve[0]
+    last = next(r for r in reversed(cb.curve) if r["timesteps"] == kept)  # the kept policy's
     n_actor, n_total = _n_params(model)
     monos = [r["lyapunov_monotone"] for r in cb.curve]
     has_V = not any(np.isnan(m) for m in monos)
@@ -474,7 +500,7 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
         "env_kwargs": "",
         "method": lb_method,
         "seed": seed,
-        "snapshot": int(model.num_timesteps),
+        "snapshot": kept,
         **after_row,
         "timesteps": int(model.num_timesteps),
         "n_params": n_actor,
@@ -496,7 +522,11 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
         "steps_per_second": model.num_timesteps / max(train_seconds, 1e-9),
         "eval_seeds": f"test split (seed {protocol.data.seeds['test']}); during training "
         f"{first['episodes']} test episodes evenly spread",
-        "checkpoint_rule": f"last PPO update ({int(model.num_timesteps)} timesteps)",
+        "checkpoint_rule": f"last PPO update ({int(model.num_timesteps)} timesteps)"
+        if select is None
+        else f"best on {len(select.expert_times)} training episodes (collisions, failures, "
+        f"non-monotone V, time ratio) over {len(cb.curve)} evaluations: {kept} timesteps",
+        "selected_timesteps": kept,
         "train_iterations": int(model.num_timesteps // (ft.n_steps * ft.n_envs)),
         "bc_checkpoint": "" if bc_ckpt is None else str(bc_ckpt),
         "dataset": f"{cfg.data_dir}/{short}",
@@ -514,6 +544,20 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
         f"{row['steps_per_second']:.0f} steps/s"
     )
     return row
+
+
+def _train_selection(cfg: FinetuneConfig, ft, env_id: str, expert, max_steps: int):
+    """The :class:`~benchmarks.ppo_eval.TrainSelection` of a cell: ``n_select_episodes``
+    training episodes evenly spread over the train split, with the expert's times on them."""
+    from benchmarks.datasets import load_dataset
+    from benchmarks.ppo_eval import TrainSelection
+    from rmp_envs.rollout import rollout
+
+    train = load_dataset(env_id, "train", cfg.data_dir).episodes()  # checksum verified
+    idx = eval_indices(len(train["q0"]), ft.n_select_episodes)
+    sub = {k: v[idx] for k, v in train.items()}
+    er = rollout(expert, env_id, sub, action_bounds="clip", max_steps=max_steps)
+    return TrainSelection(env_id, sub, episode_times(er), max_steps)
 
 
 def _projection_summary(curve: list[dict]) -> dict[str, float | None]:

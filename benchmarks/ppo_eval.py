@@ -17,6 +17,7 @@ from benchmarks.io import atomic_write_text
 
 __all__ = [
     "RolloutStates",
+    "TrainSelection",
     "episode_times",
     "eval_indices",
     "evaluate_actor",
@@ -121,6 +122,20 @@ def evaluate_sb3(
     statistics of the last update (SB3's logger: approx_kl, clip_fraction, explained_variance,
     value_loss, std) are added where present.
     """
+    out = _evaluate_deterministic(model, env_id, episodes, expert_times, time_cost, max_steps)
+    logged = getattr(getattr(model, "_logger", None), "name_to_value", {}) or {}
+    for k in TRAIN_STATS:
+        out[k] = float(logged.get(f"train/{k}", float("nan")))
+    for k in PROJECTION_STATS:
+        out[f"projection_{k}"] = float(logged.get(f"lyapunov/{k}", float("nan")))
+    return out
+
+
+def _evaluate_deterministic(
+    model, env_id: str, episodes, expert_times=None, time_cost: float = 0.0, max_steps: int = 0
+) -> dict[str, float]:
+    """:func:`evaluate_actor` on the deterministic policy of a PPO ``model`` (eval mode during the
+    rollouts, training mode restored after)."""
     from policies.sb3 import RMPActorCriticPolicy, SB3ActAdapter
 
     policy = model.policy
@@ -132,17 +147,81 @@ def evaluate_sb3(
     else:
         actor, record_V = SB3ActAdapter(policy), False
     try:
-        out = evaluate_actor(
+        return evaluate_actor(
             actor, env_id, episodes, record_V, None, expert_times, time_cost, max_steps
         )
     finally:
         policy.set_training_mode(True)
-    logged = getattr(getattr(model, "_logger", None), "name_to_value", {}) or {}
-    for k in TRAIN_STATS:
-        out[k] = float(logged.get(f"train/{k}", float("nan")))
-    for k in PROJECTION_STATS:
-        out[f"projection_{k}"] = float(logged.get(f"lyapunov/{k}", float("nan")))
-    return out
+
+
+class TrainSelection:
+    """Model selection on training data: keeps the PPO policy that does best on fixed training
+    episodes over the evaluations of a run (``FinetuneProtocol.select = "train"``).
+
+    At each call the deterministic policy is rolled out (the one rollout engine, actions clipped)
+    from the same training episodes; its score is, compared in this order, the number of
+    collisions, of failures, of rollouts whose ``V`` is not monotone (0 for policies without
+    ``V``), and the mean time ratio to the expert on those episodes. A strictly better score
+    replaces the kept state (the whole SB3 policy: actor, log-std and critic); ties keep the
+    earlier one. No test episode is involved.
+
+    Args:
+        env_id: The env.
+        episodes: The training episodes (a subset of the train split's ``Dataset.episodes()``).
+        expert_times: ``(N,)`` the expert's :func:`episode_times` on them.
+        max_steps: Rollout horizon (0: the env's registered one).
+    """
+
+    KEYS = ("time_ratio_mean", "success_rate", "collision_rate", "lyapunov_monotone")
+    """Figures of each call recorded in the curve as ``select_<key>``."""
+
+    def __init__(
+        self,
+        env_id: str,
+        episodes: dict[str, np.ndarray],
+        expert_times: np.ndarray,
+        max_steps: int = 0,
+    ):
+        n = len(episodes["q0"])
+        if len(expert_times) != n:
+            raise ValueError(
+                f"TrainSelection: {len(expert_times)} expert times for {n} episodes; give one per episode"
+            )
+        self.env_id, self.episodes, self.max_steps = env_id, episodes, int(max_steps)
+        self.expert_times = np.asarray(expert_times, dtype=np.float64)
+        self.best_score: tuple | None = None
+        self.best_state: dict | None = None
+        self.best_timesteps: int | None = None
+
+    @staticmethod
+    def score(r: dict[str, float]) -> tuple[int, int, int, float]:
+        """The score of an evaluation (lower is better; compared as a tuple)."""
+        n = int(r["episodes"])
+        mono = r["lyapunov_monotone"]
+        non_monotone = 0 if np.isnan(mono) else round((1.0 - mono) * n)
+        return (int(r["n_collision"]), n - int(r["n_success"]), non_monotone, r["time_ratio_mean"])
+
+    def __call__(self, model) -> dict[str, float]:
+        """Evaluate ``model``'s policy, keep it if best so far; returns the ``select_*`` figures."""
+        import copy
+
+        r = _evaluate_deterministic(
+            model, self.env_id, self.episodes, self.expert_times, 0.0, self.max_steps
+        )
+        s = self.score(r)
+        if self.best_score is None or s < self.best_score:
+            self.best_score, self.best_timesteps = s, int(model.num_timesteps)
+            self.best_state = copy.deepcopy(model.policy.state_dict())
+        out = {f"select_{k}": r[k] for k in self.KEYS}
+        out["select_best_timesteps"] = self.best_timesteps
+        return out
+
+    def restore(self, model) -> int:
+        """Load the kept policy into ``model``; returns the timesteps it was taken at."""
+        if self.best_state is None:
+            raise RuntimeError("TrainSelection.restore: no policy was evaluated yet")
+        model.policy.load_state_dict(self.best_state)
+        return int(self.best_timesteps)
 
 
 TRAIN_STATS = ("approx_kl", "clip_fraction", "explained_variance", "value_loss", "std")
@@ -234,11 +313,12 @@ class RolloutStates:
         return {k: np.concatenate(v) for k, v in obs.items()}, np.concatenate(ref)
 
 
-def make_callback(model_eval, eval_every: int):
+def make_callback(model_eval, eval_every: int, select: TrainSelection | None = None):
     from stable_baselines3.common.callbacks import BaseCallback
 
     class EvalCallback(BaseCallback):
-        """Evaluates before training and at the first rollout start after every ``eval_every`` steps."""
+        """Evaluates before training and at the first rollout start after every ``eval_every`` steps
+        (and offers the policy to ``select``, whose figures join the curve row)."""
 
         def __init__(self):
             super().__init__()
@@ -249,6 +329,8 @@ def make_callback(model_eval, eval_every: int):
         def evaluate(self):
             t0 = time.perf_counter()
             r = model_eval(self.model)
+            if select is not None:
+                r.update(select(self.model))
             self.eval_seconds += time.perf_counter() - t0
             r["timesteps"] = int(self.model.num_timesteps)
             log_std = getattr(self.model.policy, "log_std", None)
@@ -322,6 +404,8 @@ def _save_curve(path: Path, curve: list[dict]) -> None:
         *TRAIN_STATS,
         *(f"projection_{k}" for k in PROJECTION_STATS),
     ]
+    if curve and "select_best_timesteps" in curve[0]:
+        cols += [*(f"select_{k}" for k in TrainSelection.KEYS), "select_best_timesteps"]
     lines = [",".join(cols)] + [
         ",".join(repr(r[c]) if isinstance(r[c], float) else str(r[c]) for c in cols) for r in curve
     ]

@@ -227,6 +227,13 @@ class FinetuneProtocol:
             evaluation's allowance ``lyapunov_rtol`` (0: plain PPO).
         projection_steps: Most gradient steps of that projection per update (Adam 1e-2); if
             states stay over the bound, the PPO update is rejected.
+        select: Which policy a cell keeps: ``"last"`` (after the last update) or ``"train"``
+            (model selection on training data: at every evaluation the deterministic policy is
+            also rolled out from ``n_select_episodes`` fixed training episodes, and the cell keeps
+            the one with the fewest collisions, then failures, then non-monotone ``V``, then the
+            lowest mean time ratio to the expert; the initial policy is a candidate). No test
+            episode takes part in the choice.
+        n_select_episodes: Training episodes of that selection (evenly spread over the train split).
         by_default: Whether ``rmp-bench finetune`` without ``--env`` runs this task.
     """
 
@@ -245,6 +252,8 @@ class FinetuneProtocol:
     n_eval_episodes: int = 8
     lyapunov_margin: float = 0.5
     projection_steps: int = 100
+    select: str = field(default="last", metadata={OMIT_DEFAULT: True})
+    n_select_episodes: int = field(default=16, metadata={OMIT_DEFAULT: True})
     by_default: bool = False
 
 
@@ -407,7 +416,7 @@ _POINT2D_FINETUNE = FinetuneProtocol(
     log_std_init=1.0,
 )
 _FRANKA_FINETUNE = FinetuneProtocol(
-    200_000, learning_rate=1e-2, time_cost=1.0, log_std_init=1.0, by_default=True
+    200_000, learning_rate=1e-2, time_cost=1.0, log_std_init=1.0, select="train", by_default=True
 )
 
 
