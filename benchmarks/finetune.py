@@ -354,6 +354,8 @@ def _make_model(
         from benchmarks.datasets import load_dataset
 
         train = load_dataset(env_id, "train", cfg.data_dir).episodes()
+        if ft.tasks:  # the training envs' distribution, a pool the size of the train split
+            train = _training_tasks(ft, ft.tasks_seed + 1, len(train["q0"]))
         model.lyapunov_states = RolloutStates(env_id, train, ft.n_eval_episodes, seed, horizon)
         model.lyapunov = LyapunovProjection(
             dt=float(train_env.get_attr("dt")[0]),
@@ -460,6 +462,7 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
         env_id,
         n_envs=ft.n_envs,
         seed=seed,
+        env_kwargs=dict(ft.env_kwargs),
         wrapper_class=TimeCost,
         wrapper_kwargs={"cost_per_second": ft.time_cost},
     )
@@ -546,16 +549,27 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     return row
 
 
+def _training_tasks(ft, seed: int, n: int) -> dict[str, np.ndarray]:
+    """``n`` tasks of the PPO training envs' distribution (``ft.tasks``), seeded by ``seed``."""
+    from benchmarks.tasks import resolve
+
+    return resolve(ft.tasks)(seed, n, dict(ft.env_kwargs))
+
+
 def _train_selection(cfg: FinetuneConfig, ft, env_id: str, expert, max_steps: int):
     """The :class:`~benchmarks.ppo_eval.TrainSelection` of a cell: ``n_select_episodes``
-    training episodes evenly spread over the train split, with the expert's times on them."""
+    training episodes evenly spread over the train split (or tasks of the training envs'
+    distribution, ``ft.tasks``), with the expert's times on them."""
     from benchmarks.datasets import load_dataset
     from benchmarks.ppo_eval import TrainSelection
     from rmp_envs.rollout import rollout
 
-    train = load_dataset(env_id, "train", cfg.data_dir).episodes()  # checksum verified
-    idx = eval_indices(len(train["q0"]), ft.n_select_episodes)
-    sub = {k: v[idx] for k, v in train.items()}
+    if ft.tasks:
+        sub = _training_tasks(ft, ft.tasks_seed, ft.n_select_episodes)
+    else:
+        train = load_dataset(env_id, "train", cfg.data_dir).episodes()  # checksum verified
+        idx = eval_indices(len(train["q0"]), ft.n_select_episodes)
+        sub = {k: v[idx] for k, v in train.items()}
     er = rollout(expert, env_id, sub, action_bounds="clip", max_steps=max_steps)
     return TrainSelection(env_id, sub, episode_times(er), max_steps)
 

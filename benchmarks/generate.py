@@ -96,6 +96,11 @@ def franka_tasks(seed: int, n: int, env_kwargs: dict[str, Any] | None = None, la
     }
 
 
+def franka_random_tasks(seed: int, n: int, env_kwargs: dict[str, Any] | None = None):
+    """:func:`franka_tasks` of the ``"random"`` layout (the PPO training envs' distribution)."""
+    return franka_tasks(seed, n, env_kwargs, layout="random")
+
+
 def generate_franka(spec: DatasetSpec) -> dict[str, np.ndarray]:
     """FrankaObstacle: ``n_traj`` tasks of the split's layout, a sample every ``sample_period`` s.
 

@@ -127,6 +127,15 @@ OMIT_DEFAULT = "omit_default_from_json"
 """Dataclass field metadata key: leave the field out of the JSON form while it has its default."""
 
 
+def _default(f: dataclasses.Field) -> Any:
+    """A dataclass field's default value (``default_factory()`` for mutable defaults)."""
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return dataclasses.MISSING
+
+
 def to_jsonable(obj: Any) -> Any:
     """Convert ``obj`` to plain JSON types.
 
@@ -143,7 +152,7 @@ def to_jsonable(obj: Any) -> Any:
         return {
             f.name: to_jsonable(getattr(obj, f.name))
             for f in dataclasses.fields(obj)
-            if not (f.metadata.get(OMIT_DEFAULT) and getattr(obj, f.name) == f.default)
+            if not (f.metadata.get(OMIT_DEFAULT) and getattr(obj, f.name) == _default(f))
         }
     if isinstance(obj, Mapping):
         return {str(k): to_jsonable(v) for k, v in obj.items()}

@@ -233,7 +233,16 @@ class FinetuneProtocol:
             the one with the fewest collisions, then failures, then non-monotone ``V``, then the
             lowest mean time ratio to the expert; the initial policy is a candidate). No test
             episode takes part in the choice.
-        n_select_episodes: Training episodes of that selection (evenly spread over the train split).
+        n_select_episodes: Training episodes of that selection (evenly spread over the train split,
+            or the first of ``tasks``).
+        env_kwargs: Keyword arguments of the PPO training envs (``gym.make``); e.g. Franka
+            ``{"layout": "random"}``: PPO meets randomly placed cylinders (domain randomisation)
+            instead of the one training layout of the BC data.
+        tasks: ``"module:function"`` of ``tasks(seed, n, env_kwargs) -> episodes`` sampling tasks
+            of the training envs' distribution; when set, the projection's rollouts (a pool of
+            ``len(train split)`` tasks, seed ``tasks_seed + 1``) and the selection's episodes
+            (seed ``tasks_seed``) come from it instead of the train split. ``""``: the train split.
+        tasks_seed: Seed of those tasks (distinct from the datasets' split seeds).
         by_default: Whether ``rmp-bench finetune`` without ``--env`` runs this task.
     """
 
@@ -254,6 +263,9 @@ class FinetuneProtocol:
     projection_steps: int = 100
     select: str = field(default="last", metadata={OMIT_DEFAULT: True})
     n_select_episodes: int = field(default=16, metadata={OMIT_DEFAULT: True})
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict, metadata={OMIT_DEFAULT: True})
+    tasks: str = field(default="", metadata={OMIT_DEFAULT: True})
+    tasks_seed: int = field(default=3000, metadata={OMIT_DEFAULT: True})
     by_default: bool = False
 
 
@@ -416,7 +428,14 @@ _POINT2D_FINETUNE = FinetuneProtocol(
     log_std_init=1.0,
 )
 _FRANKA_FINETUNE = FinetuneProtocol(
-    200_000, learning_rate=1e-2, time_cost=1.0, log_std_init=1.0, select="train", by_default=True
+    200_000,
+    learning_rate=1e-2,
+    time_cost=1.0,
+    log_std_init=1.0,
+    select="train",
+    env_kwargs={"layout": "random"},
+    tasks="benchmarks.generate:franka_random_tasks",
+    by_default=True,
 )
 
 

@@ -176,3 +176,38 @@ def test_a_cell_with_train_selection_keeps_the_selected_policy(tmp_path, monkeyp
     assert any(not torch.equal(seen[2][k], seen[3][k]) for k in seen[2])
     for k, v in seen[2].items():
         torch.testing.assert_close(saved[k], v, rtol=0, atol=0)
+
+
+def test_new_protocol_fields_leave_earlier_configurations_unchanged():
+    """select, n_select_episodes, env_kwargs, tasks and tasks_seed are left out of a protocol's
+    JSON form while they hold their defaults (mutable defaults included), so the 2-D cells'
+    configuration hashes stay those of the committed rows."""
+    from benchmarks.io import to_jsonable
+    from benchmarks.tasks import FinetuneProtocol, get_protocol
+
+    new = {"select", "n_select_episodes", "env_kwargs", "tasks", "tasks_seed"}
+    assert not new & set(to_jsonable(FinetuneProtocol(1000)))
+    assert not new & set(to_jsonable(get_protocol("rmp_envs/2d2level-v0").finetune))
+    franka = to_jsonable(get_protocol("rmp_envs/FrankaObstacle-v0").finetune)
+    assert franka["select"] == "train" and franka["env_kwargs"] == {"layout": "random"}
+    assert franka["tasks"] == "benchmarks.generate:franka_random_tasks"
+    assert "tasks_seed" not in franka and "n_select_episodes" not in franka  # defaults
+
+
+def test_franka_training_tasks_are_seeded_random_layouts_apart_from_the_splits():
+    from benchmarks.finetune import _training_tasks
+    from benchmarks.tasks import get_protocol
+    from rmp_envs.franka.env import LAYOUTS
+
+    ft = get_protocol("rmp_envs/FrankaObstacle-v0").finetune
+    a, b = _training_tasks(ft, ft.tasks_seed, 12), _training_tasks(ft, ft.tasks_seed, 12)
+    assert set(a) == {"q0", "qd0", "goal", "obstacles", "env"}
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])  # seeded
+    assert a["obstacles"].shape == (12, 1, 4)
+    c = _training_tasks(ft, ft.tasks_seed + 1, 12)
+    assert not np.array_equal(a["obstacles"], c["obstacles"])
+    # random placements: none is the training or the test layout's cylinder
+    fixed = np.array([LAYOUTS["train"][0], LAYOUTS["test"][0]])
+    assert np.abs(a["obstacles"][:, 0, None, :] - fixed[None]).max(-1).min() > 1e-6
+    assert len(np.unique(a["obstacles"][:, 0, 0])) == 12
