@@ -198,6 +198,16 @@ def test_scalar_constants_are_cached_and_give_the_same_bits_as_python_numbers(dt
     assert torch.equal(y.grad, torch.full_like(x, 3.0)) and scalar(3.0, y).grad is None
 
 
+def test_scalar_cache_is_bounded(monkeypatch):
+    import policies.rmp.algebra as A
+
+    monkeypatch.setattr(A, "_SCALARS", {})
+    monkeypatch.setattr(A, "_MAX_SCALARS", 8)
+    x = torch.zeros(2, dtype=DT)
+    got = [A.scalar(float(i), x) for i in range(50)]
+    assert len(A._SCALARS) <= 8 and [float(t) for t in got] == [float(i) for i in range(50)]
+
+
 def test_matmul_takes_bmm_for_batched_3d_and_matmul_otherwise():
     from policies.rmp.algebra import _matmul
 

@@ -145,6 +145,7 @@ def constant_like(owner: object, name: str, value: Tensor, x: Tensor) -> Tensor:
 
 
 _SCALARS: dict[tuple, Tensor] = {}
+_MAX_SCALARS = 4096
 
 
 def scalar(value: float, x: Tensor) -> Tensor | float:
@@ -164,6 +165,10 @@ def scalar(value: float, x: Tensor) -> Tensor | float:
     k = (value, x.dtype, x.device)
     c = _SCALARS.get(k)
     if c is None:
+        if (
+            len(_SCALARS) >= _MAX_SCALARS
+        ):  # many distinct numbers (e.g. randomised gains): start over
+            _SCALARS.clear()
         with torch.inference_mode(False):
             c = torch.tensor(value, dtype=x.dtype, device=x.device)
         _SCALARS[k] = c
