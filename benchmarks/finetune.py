@@ -44,17 +44,20 @@ motions PPO finds made it rise within a held step on a few test rollouts (the fi
 runs: 59/60 and 144/150 monotone on one seed each; ``python -m benchmarks.lyapunov_zoh`` shows the
 rise shrinking with ``dt^2``). The MLPs and PPO from scratch have no ``V``: plain PPO.
 
-Model selection (``select``; Franka ``"train"``, 2-D ``"last"``): with ``"train"`` every
+Model selection (``select``, default ``"last"``; ``--select train``): with ``"train"`` every
 evaluation also rolls the deterministic policy out from ``n_select_episodes`` (16) fixed training
 episodes, evenly spread over the train split (:class:`benchmarks.ppo_eval.TrainSelection`), and the
 cell keeps the policy with the fewest collisions, then failures, then non-monotone ``V``, then the
 lowest mean time ratio to the expert on them (the BC policy before the first update is a
 candidate); ``model.zip``, ``policy.pt`` and the row are that policy's, ``selected_timesteps`` and
-``checkpoint_rule`` say which. No test episode takes part. Why on Franka: its PPO runs pass through
-faster phases that drift back (the previous rows: test-episode time ratios of 0.80-0.91 during
-training, 1.09-1.18 at the end, constant Adam 1e-2 at std e); the 2-D rows, whose learning rate
-decays to 0, ended within 0.03-0.18 of their fastest evaluation and well below BC, and keep the
-last policy.
+``checkpoint_rule`` say which. No test episode takes part. ``env_kwargs`` changes the PPO training
+envs (``--env-kwargs layout random``: Franka cylinders placed at random instead of the one training
+layout) and ``tasks`` draws the projection's and the selection's tasks from that distribution
+(``--tasks benchmarks.generate:franka_random_tasks``). Neither is in a task protocol: on Franka
+neither made PPO beat BC on the test layout (``results/README.md``, "PPO fine-tuning": with the
+training layout, the selected policies were 0.77-0.88 of the expert's time on the selection
+episodes and 1.04-1.10 on the test ones; with random layouts and selection, 0.95 and 1.02, the
+selection keeping policies of the first 4k-17k steps).
 
 Evaluation (an SB3 callback): before training, after every PPO update (``eval_every`` 1) and
 after the last one, the deterministic policy (the Gaussian mean) is rolled out from
@@ -166,6 +169,9 @@ _SETTINGS = (
     "projection_steps",
     "select",
     "n_select_episodes",
+    "env_kwargs",
+    "tasks",
+    "tasks_seed",
 )
 """The PPO settings a :class:`FinetuneConfig` can override (fields of ``FinetuneProtocol``)."""
 
@@ -198,6 +204,9 @@ class FinetuneConfig:
         projection_steps: Most gradient steps of the projection per update.
         select: Which policy a cell keeps: last (after the last update) or train (the best on n_select_episodes fixed training episodes at the evaluations: fewest collisions, failures, non-monotone V, then lowest time ratio).
         n_select_episodes: Training episodes of the train selection.
+        env_kwargs: Keyword arguments of the PPO training envs, e.g. --env-kwargs layout random (Franka: randomly placed cylinders).
+        tasks: module:function of tasks(seed, n, env_kwargs) sampling the training envs' tasks for the projection and the selection (e.g. benchmarks.generate:franka_random_tasks); unset: the train split.
+        tasks_seed: Seed of those tasks.
         suite: The evaluation protocol's suite (its rollout horizon, benchmarks.tasks.EvalProtocol).
         bc_dir: Where the BC cells are (BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt).
         out: Output directory (OUT/finetune/<env>__<method>__s<seed>/).
@@ -228,6 +237,9 @@ class FinetuneConfig:
     projection_steps: int | None = None
     select: Literal["last", "train"] | None = None
     n_select_episodes: int | None = None
+    env_kwargs: dict[str, str] | None = None
+    tasks: str | None = None
+    tasks_seed: int | None = None
     suite: Literal["paper", "quick"] = "paper"
     bc_dir: str = "results"
     out: str = "results"

@@ -428,14 +428,7 @@ _POINT2D_FINETUNE = FinetuneProtocol(
     log_std_init=1.0,
 )
 _FRANKA_FINETUNE = FinetuneProtocol(
-    200_000,
-    learning_rate=1e-2,
-    time_cost=1.0,
-    log_std_init=1.0,
-    select="train",
-    env_kwargs={"layout": "random"},
-    tasks="benchmarks.generate:franka_random_tasks",
-    by_default=True,
+    200_000, learning_rate=1e-2, time_cost=1.0, log_std_init=1.0, by_default=True
 )
 
 

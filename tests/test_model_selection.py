@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -108,8 +109,16 @@ def test_select_settings_are_validated():
         F.FinetuneConfig(select="best").settings("2d2level")
     with pytest.raises(ValueError, match=r"^finetune n_select_episodes must be > 0, got 0$"):
         F.FinetuneConfig(n_select_episodes=0).settings("2d2level")
-    assert F.FinetuneConfig().settings("FrankaObstacle").select == "train"
-    assert F.FinetuneConfig().settings("2d2level").select == "last"
+    assert F.FinetuneConfig().settings("FrankaObstacle").select == "last"
+    ft = F.FinetuneConfig(
+        select="train", env_kwargs={"layout": "random"}, tasks="m:f", tasks_seed=7
+    ).settings("FrankaObstacle")
+    assert (ft.select, dict(ft.env_kwargs), ft.tasks, ft.tasks_seed) == (
+        "train",
+        {"layout": "random"},
+        "m:f",
+        7,
+    )
 
 
 def test_a_cell_with_train_selection_keeps_the_selected_policy(tmp_path, monkeypatch):
@@ -187,11 +196,14 @@ def test_new_protocol_fields_leave_earlier_configurations_unchanged():
 
     new = {"select", "n_select_episodes", "env_kwargs", "tasks", "tasks_seed"}
     assert not new & set(to_jsonable(FinetuneProtocol(1000)))
-    assert not new & set(to_jsonable(get_protocol("rmp_envs/2d2level-v0").finetune))
-    franka = to_jsonable(get_protocol("rmp_envs/FrankaObstacle-v0").finetune)
-    assert franka["select"] == "train" and franka["env_kwargs"] == {"layout": "random"}
-    assert franka["tasks"] == "benchmarks.generate:franka_random_tasks"
-    assert "tasks_seed" not in franka and "n_select_episodes" not in franka  # defaults
+    for env in ("rmp_envs/2d2level-v0", "rmp_envs/FrankaObstacle-v0"):
+        assert not new & set(to_jsonable(get_protocol(env).finetune))
+    changed = dataclasses.replace(
+        FinetuneProtocol(1000), select="train", env_kwargs={"layout": "random"}, tasks="m:f"
+    )
+    got = to_jsonable(changed)
+    assert got["select"] == "train" and got["env_kwargs"] == {"layout": "random"}
+    assert got["tasks"] == "m:f" and "tasks_seed" not in got and "n_select_episodes" not in got
 
 
 def test_franka_training_tasks_are_seeded_random_layouts_apart_from_the_splits():
@@ -199,7 +211,11 @@ def test_franka_training_tasks_are_seeded_random_layouts_apart_from_the_splits()
     from benchmarks.tasks import get_protocol
     from rmp_envs.franka.env import LAYOUTS
 
-    ft = get_protocol("rmp_envs/FrankaObstacle-v0").finetune
+    ft = dataclasses.replace(
+        get_protocol("rmp_envs/FrankaObstacle-v0").finetune,
+        env_kwargs={"layout": "random"},
+        tasks="benchmarks.generate:franka_random_tasks",
+    )
     a, b = _training_tasks(ft, ft.tasks_seed, 12), _training_tasks(ft, ft.tasks_seed, 12)
     assert set(a) == {"q0", "qd0", "goal", "obstacles", "env"}
     for k in a:
