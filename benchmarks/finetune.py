@@ -55,7 +55,7 @@ envs (``--env-kwargs layout random``: Franka cylinders placed at random instead 
 layout) and ``tasks`` draws the projection's and the selection's tasks from that distribution
 (``--tasks benchmarks.generate:franka_random_tasks``). Neither is in a task protocol: on Franka
 neither made PPO beat BC on the test layout (``results/README.md``, "PPO fine-tuning": with the
-training layout, the selected policies were 0.77-0.88 of the expert's time on the selection
+training layout, the selected policies were 0.76-0.88 of the expert's time on the selection
 episodes and 1.04-1.10 on the test ones; with random layouts and selection, 0.95 and 1.02, the
 selection keeping policies of the first 4k-17k steps).
 
