@@ -167,7 +167,8 @@ class TrainSelection:
 
     Args:
         env_id: The env.
-        episodes: The training episodes (a subset of the train split's ``Dataset.episodes()``).
+        episodes: The training episodes (a subset of the train split's ``Dataset.episodes()``, or
+            tasks of the PPO envs' distribution, ``FinetuneProtocol.tasks``).
         expert_times: ``(N,)`` the expert's :func:`episode_times` on them.
         max_steps: Rollout horizon (0: the env's registered one).
     """
