@@ -56,8 +56,9 @@ layout) and ``tasks`` draws the projection's and the selection's tasks from that
 (``--tasks benchmarks.generate:franka_random_tasks``). Neither is in a task protocol: on Franka
 neither made PPO beat BC on the test layout (``results/README.md``, "PPO fine-tuning": with the
 training layout, the selected policies were 0.76-0.88 of the expert's time on the selection
-episodes and 1.04-1.10 on the test ones; with random layouts and selection, 0.95 and 1.02, the
-selection keeping policies of the first 4k-17k steps).
+episodes and 1.04-1.10 on the test ones; with random layouts and selection, 0.95, 1.02 and 1.02;
+with the initial std 1 as well, 1.01, 1.05 and 0.88, the last with one test rollout whose V rose
+over the allowance).
 
 Evaluation (an SB3 callback): before training, after every PPO update (``eval_every`` 1) and
 after the last one, the deterministic policy (the Gaussian mean) is rolled out from
