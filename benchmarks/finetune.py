@@ -53,8 +53,8 @@ candidate); ``model.zip``, ``policy.pt`` and the row are that policy's, ``select
 ``checkpoint_rule`` say which. No test episode takes part. ``env_kwargs`` changes the PPO training
 envs (``--env-kwargs layout random``: Franka cylinders placed at random instead of the one training
 layout) and ``tasks`` draws the projection's and the selection's tasks from that distribution
-(``--tasks benchmarks.generate:franka_random_tasks``). Neither is in a task protocol: on Franka
-neither made PPO beat BC on the test layout (``results/README.md``, "PPO fine-tuning": with the
+(``--tasks benchmarks.generate:franka_random_tasks``). Neither is in a task protocol: on Franka no
+variant met the time-ratio and V criteria together (``results/README.md``, "PPO fine-tuning": with the
 training layout, the selected policies were 0.76-0.88 of the expert's time on the selection
 episodes and 1.04-1.10 on the test ones; with random layouts and selection, 0.95, 1.02 and 1.02;
 with the initial std 1 as well, 1.01, 1.05 and 0.88, the last with one test rollout whose V rose
