@@ -179,6 +179,11 @@ def box_excess(a: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.
     return torch.maximum((a - high) / width, (low - a) / width).amax(-1)
 
 
+def _violating(excess: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
+    """States over the V bound or with the action outside the box, ``(N,)`` bool."""
+    return (excess > 0) | (box > 0)
+
+
 class LyapunovPPO(PPO):
     """SB3 PPO with the Lyapunov projection after every update (module docstring).
 
@@ -286,19 +291,19 @@ class LyapunovPPO(PPO):
         excess, box, V_ref = check()
         stats = {
             "states": float(excess.numel()),
-            "violations_before": float(((excess > 0) | (box > 0)).float().mean()),
+            "violations_before": float(_violating(excess, box).float().mean()),
             "box_violations_before": float((box > 0).float().mean()),
             "max_excess_before": float(excess.max()),
         }
         steps = 0
-        while steps < lp.max_steps and bool(((excess > 0) | (box > 0)).any()):
-            sel = (excess > 0) | (box > 0)  # steps on the violating states, then a full re-check
+        while steps < lp.max_steps and bool(_violating(excess, box).any()):
+            sel = _violating(excess, box)  # steps on the violating states, then a full re-check
             sub = {k: v[sel] for k, v in obs.items()}
             sub_ref = V_ref[sel]
             for _ in range(min(lp.inner_steps, lp.max_steps - steps)):
                 dV, _, a = one_step_change(base, sub, low, high, lp.dt)
                 e, b = dV / sub_ref - lp.bound, box_excess(a, low, high)
-                if not bool(((e > 0) | (b > 0)).any()):
+                if not bool(_violating(e, b).any()):
                     break
                 opt.zero_grad(set_to_none=True)
                 (torch.relu(e).mean() + torch.relu(b).mean()).backward()
@@ -306,7 +311,7 @@ class LyapunovPPO(PPO):
                 steps += 1
             excess, box, V_ref = check()
         stats.update(
-            violations_after=float(((excess > 0) | (box > 0)).float().mean()),
+            violations_after=float(_violating(excess, box).float().mean()),
             max_excess_after=float(excess.max()),
             projection_steps=float(steps),
         )

@@ -208,7 +208,7 @@ def test_scalar_cache_is_bounded(monkeypatch):
     assert len(A._SCALARS) <= 8 and [float(t) for t in got] == [float(i) for i in range(50)]
 
 
-def test_matmul_takes_bmm_for_batched_3d_and_matmul_otherwise():
+def test_matmul_equals_the_operator_for_3d_strided_4d_and_mixed_operands():
     from policies.rmp.algebra import _matmul
 
     a = torch.randn(6, 3, 7, generator=_gen(6), dtype=DT)

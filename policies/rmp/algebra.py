@@ -408,8 +408,9 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
     mu = (scalar(math.sqrt(rc), M) * scale * scale).clamp_min(torch.finfo(M.dtype).tiny)
     eye = _eye(n, M)
     okm, okv = ok.view(-1, 1, 1), ok.unsqueeze(-1)
-    MTM = _matmul(MT, M)
-    LU2, piv2, _ = torch.linalg.lu_factor_ex(torch.where(okm, M, MTM + mu.view(-1, 1, 1) * eye))
+    LU2, piv2, _ = torch.linalg.lu_factor_ex(
+        torch.where(okm, M, _matmul(MT, M) + mu.view(-1, 1, 1) * eye)
+    )
 
     def step(r: Tensor) -> Tensor:
         rhs = torch.where(okv, r, _mv(MT, r))
