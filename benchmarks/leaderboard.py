@@ -157,6 +157,7 @@ STRING_COLUMNS: frozenset[str] = frozenset(
         "checkpoint_rule",
         "eval_seeds",
         "platform",
+        "cpu",
         *PROVENANCE_COLUMNS,
     }
 )

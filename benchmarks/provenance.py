@@ -2,7 +2,9 @@
 
 :func:`provenance` gives the values of the leaderboard's provenance columns (``package_version``,
 ``git_commit``, ``dataset_sha256``, ``torch_version``, ``gymnasium_version``, ``mujoco_version``,
-``numpy_version``, ``python_version``, ``timestamp``) plus ``platform``. It never imports mujoco
+``numpy_version``, ``python_version``, ``timestamp``) plus ``platform`` and ``cpu`` (the processor
+and the SIMD level torch dispatches to: float32 results differ between CPUs in their last digits,
+and training and chaotic rollouts amplify that). It never imports mujoco
 (the version comes from the installed distribution's metadata) and never fails: what cannot be
 determined is ``"unknown"`` (``"none"`` for a library that is not installed).
 """
@@ -16,7 +18,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-__all__ = ["git_commit", "library_version", "package_version", "provenance"]
+__all__ = ["cpu_description", "git_commit", "library_version", "package_version", "provenance"]
 
 _REPO_DIR = Path(__file__).resolve().parent
 
@@ -86,6 +88,32 @@ def git_commit(path: str | Path | None = None) -> str:
     return commit
 
 
+def cpu_description() -> str:
+    """The processor model and torch's CPU capability, e.g. ``"AMD EPYC (torch AVX2)"``.
+
+    The model comes from ``/proc/cpuinfo`` (Linux) or :func:`platform.processor`; the capability
+    from ``torch.backends.cpu.get_cpu_capability()`` (the vector kernels torch uses: ``AVX2``,
+    ``AVX512``, ``DEFAULT``). Never fails: ``"unknown"`` for what cannot be determined.
+    """
+    model = ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    model = model or _platform.processor() or "unknown"
+    try:
+        import torch
+
+        capability = torch.backends.cpu.get_cpu_capability()
+    except Exception:  # provenance must not fail
+        capability = "unknown"
+    return f"{model} (torch {capability})"
+
+
 def provenance(dataset_sha256: str | None = None) -> dict[str, str | None]:
     """Where a result comes from.
 
@@ -94,7 +122,7 @@ def provenance(dataset_sha256: str | None = None) -> dict[str, str | None]:
 
     Returns:
         ``{"package_version", "git_commit", "dataset_sha256", "torch_version", "gymnasium_version",
-        "mujoco_version", "numpy_version", "python_version", "platform", "timestamp"}``; the
+        "mujoco_version", "numpy_version", "python_version", "platform", "cpu", "timestamp"}``; the
         timestamp is UTC ISO 8601 with seconds (``2024-01-31T12:00:00+00:00``).
     """
     return {
@@ -107,5 +135,6 @@ def provenance(dataset_sha256: str | None = None) -> dict[str, str | None]:
         "numpy_version": library_version("numpy"),
         "python_version": _platform.python_version(),
         "platform": _platform.platform(),
+        "cpu": cpu_description(),
         "timestamp": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }

@@ -73,6 +73,10 @@ VALID_FILE = (
 """What a valid policy file is (quoted by every :class:`CheckpointError`)."""
 
 
+_NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
+"""Policy dtypes whose numpy observations :meth:`BasePolicy.as_tensors` converts in numpy."""
+
+
 class ObservationError(ValueError):
     """An observation given to a policy is not usable (non-finite values)."""
 
@@ -198,8 +202,30 @@ class BasePolicy(nn.Module, ABC):
             )
         q = obs["q"]
         batched = np.ndim(q) == 2
+        values = [obs[k] for k in self.obs_keys]
+        np_dtype = _NUMPY_DTYPES.get(self.dtype)
+        if (
+            np_dtype is not None
+            and self.device.type == "cpu"
+            and all(isinstance(v, np.ndarray) for v in values)
+        ):
+            # numpy in (an env step): cast and check in numpy, then share the memory. The same
+            # values as torch.as_tensor (IEEE round to nearest; overflow to inf is caught below)
+            # at a third of the cost for one observation (no per-key torch ops, no host sync).
+            try:
+                with np.errstate(over="ignore"):
+                    arrays = [np.ascontiguousarray(v, dtype=np_dtype) for v in values]
+            except (TypeError, ValueError):  # not numeric: torch.as_tensor below raises
+                arrays = None
+            if arrays is not None and all(np.isfinite(a).all() for a in arrays):
+                out = {
+                    k: torch.from_numpy(a if batched else a[None])
+                    for k, a in zip(self.obs_keys, arrays, strict=True)
+                }
+                return out, batched
         out = {
-            k: torch.as_tensor(obs[k], dtype=self.dtype, device=self.device) for k in self.obs_keys
+            k: torch.as_tensor(v, dtype=self.dtype, device=self.device)
+            for k, v in zip(self.obs_keys, values, strict=True)
         }
         check_finite_observation(out, f"{self.name} policy for {self.env_id}")
         if not batched:

@@ -119,11 +119,12 @@ from policies.rmp import (
     Weight,
     stacked_mlp,
 )
-from policies.rmp.algebra import scalar
+from policies.rmp.algebra import cached, scalar
 from policies.rmp_policy import RMPPolicy
 
 __all__ = [
     "EXPERT_LEAVES",
+    "INDUCTOR_OPTIONS",
     "OBS_DIMS",
     "OBS_KEYS",
     "ControlPointCoreWeights",
@@ -498,12 +499,11 @@ class PandaFloorMap(TaskMap):
     def heights(self, x: Tensor, xd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """All 24 heights: ``y (B, 24)``, ``J (B, 24, 7)``, ``Jdot_qd (B, 24)``."""
         p, J, Jd = self.fk(x, xd)
-        key = (x.dtype, x.device)
-        radii = self._radii.get(key)
-        if radii is None:
-            with torch.inference_mode(False):
-                radii = torch.tensor(panda.CONTROL_POINT_RADII, dtype=x.dtype, device=x.device)
-            self._radii[key] = radii
+        radii = cached(
+            self._radii,
+            (x.dtype, x.device),
+            lambda: torch.tensor(panda.CONTROL_POINT_RADII, dtype=x.dtype, device=x.device),
+        )
         s = scalar(self.scale, x)
         return (p[..., 1:, 2] - radii) / s, J[..., 1:, 2, :] / s, Jd[..., 1:, 2] / s
 
@@ -952,14 +952,12 @@ class JointLimitGroupMap(GroupMap):
         self.index = torch.arange(self.n) // 2
 
     def _const(self, x: Tensor) -> dict[str, Tensor]:
-        key = (x.dtype, x.device)
-        c = self._cache.get(key)
-        if c is None:
-            with torch.inference_mode(False):
-                c = {k: v.to(dtype=x.dtype, device=x.device) for k, v in self._consts.items()}
-                c["index"] = self.index.to(x.device)
-            self._cache[key] = c
-        return c
+        def make() -> dict[str, Tensor]:
+            c = {k: v.to(dtype=x.dtype, device=x.device) for k, v in self._consts.items()}
+            c["index"] = self.index.to(x.device)
+            return c
+
+        return cached(self._cache, (x.dtype, x.device), make)
 
     def forward(self, x, xd, aux):
         c = self._const(x)
@@ -1104,16 +1102,14 @@ class ControlPointProximityWeights(ControlPointWeights):
         self._consts: dict = {}
 
     def _per_point(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        key = (x.dtype, x.device)
-        c = self._consts.get(key)
-        if c is None:
-            with torch.inference_mode(False):
-                c = tuple(
-                    torch.tensor(v, dtype=x.dtype, device=x.device).view(-1, 1)
-                    for v in (self.base, self.margin)
-                )
-            self._consts[key] = c
-        return c
+        return cached(
+            self._consts,
+            (x.dtype, x.device),
+            lambda: tuple(
+                torch.tensor(v, dtype=x.dtype, device=x.device).view(-1, 1)
+                for v in (self.base, self.margin)
+            ),
+        )
 
     def value_and_grad(self, x, aux, distance=None):
         R = x.shape[0]
@@ -1464,6 +1460,18 @@ def _damper_leaf(p: Mapping[str, float]) -> JointSpeedLimit:
     )
 
 
+INDUCTOR_OPTIONS: dict[str, int] = {
+    "realize_cpu_opcount_threshold": 8,
+    "realize_reads_threshold": 2,
+}
+"""Inductor settings of the Franka trees' compiled path (:meth:`RMPPolicy.compile`). Inductor's
+defaults (50 ops, 4 reads) inline long pointwise chains into every consumer: the Panda
+kinematics and per-point Jacobians were recomputed inside the loops over control points and
+cylinders, and one fused loop took two thirds of a batch-10,000 call. Materialising a buffer
+after 8 ops or 2 reads: expert at batch 10,000 45k -> 69k states/s, one state unchanged (AMD EPYC,
+one thread). Not for the 2-D trees: 3.9M -> 3.1M states/s there."""
+
+
 def franka_policy(
     name: str,
     env_id: str,
@@ -1519,4 +1527,5 @@ def franka_policy(
         env_id=env_id,
         obs_keys=OBS_KEYS,
         config=config,
+        inductor_options=INDUCTOR_OPTIONS,
     )

@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from policies.rmp import GainError, GDSLeaf, NaturalRMP, ShapeError
-from policies.rmp.algebra import scalar
+from policies.rmp.algebra import cached, scalar
 
 __all__ = ["DiagonalBarrier", "JointSpeedLimit"]
 
@@ -91,19 +91,16 @@ class JointSpeedLimit(GDSLeaf):
     def _constants(self, xd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``1 / velocity_limits``, ``metric``, ``damping`` as tensors of ``xd``'s dtype/device,
         made once per dtype/device (no host-to-tensor copies on the hot path)."""
-        key = (xd.dtype, xd.device)
-        cache = self.__dict__.setdefault("_cache", {})
-        c = cache.get(key)
-        if c is None:
-            t = dict(dtype=xd.dtype, device=xd.device)
-            with torch.inference_mode(False):  # plain tensors: usable under autograd later
-                c = (
-                    1.0 / torch.tensor(self.velocity_limits, **t),
-                    torch.tensor(self.metric0, **t),
-                    torch.tensor(self.damping0, **t),
-                )
-            cache[key] = c
-        return c
+        t = dict(dtype=xd.dtype, device=xd.device)
+        return cached(
+            self.__dict__.setdefault("_cache", {}),
+            (xd.dtype, xd.device),
+            lambda: (
+                1.0 / torch.tensor(self.velocity_limits, **t),
+                torch.tensor(self.metric0, **t),
+                torch.tensor(self.damping0, **t),
+            ),
+        )
 
     def _terms(self, xd: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         inv_v, metric0, damping0 = self._constants(xd)

@@ -8,7 +8,8 @@ compile per new input shape (``benchmarks.bench_rmp`` reports it), and needs a C
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -16,7 +17,13 @@ from torch import Tensor
 from policies.base import BasePolicy, ObsDict
 from policies.rmp import RMPOutput, RMPTree
 
-__all__ = ["RMPPolicy"]
+__all__ = ["CPU_INDUCTOR_OPTIONS", "RMPPolicy"]
+
+CPU_INDUCTOR_OPTIONS: dict[str, Any] = {"cpp_wrapper": True}
+"""Inductor settings of every :meth:`RMPPolicy.compile` on the CPU: the generated code calls its
+kernels from C++ instead of a Python wrapper (one compiled predict: Franka expert 398 -> 289 us,
+2d2level 107 -> 93 us; batch 10,000 and the BC step unchanged; ``benchmarks.bench_franka``,
+``benchmarks.bench_rmp``). A policy builder adds its own (``inductor_options``)."""
 
 Adapter = Callable[[dict[str, Tensor]], tuple[Tensor, Tensor, dict[str, Tensor]]]
 
@@ -28,6 +35,8 @@ class RMPPolicy(BasePolicy):
         tree: The RMP-tree*.
         adapter: Maps batched observation tensors to ``(q, qd, aux)`` of the tree.
         name, env_id, obs_keys, config: see :class:`~policies.base.BasePolicy`.
+        inductor_options: Inductor settings of :meth:`compile` on the CPU for this tree, on top
+            of :data:`CPU_INDUCTOR_OPTIONS` (e.g. the Franka builder's buffer materialisation).
     """
 
     def __init__(
@@ -39,10 +48,12 @@ class RMPPolicy(BasePolicy):
         env_id: str,
         obs_keys: tuple[str, ...],
         config: dict | None = None,
+        inductor_options: Mapping[str, Any] | None = None,
     ):
         super().__init__(name, env_id, obs_keys, config)
         self.tree = tree
         self.adapter = adapter
+        self.inductor_options = {**CPU_INDUCTOR_OPTIONS, **dict(inductor_options or {})}
         self._compiled_act = None
 
     def _act_eager(self, obs: dict[str, Tensor]) -> Tensor:
@@ -62,6 +73,12 @@ class RMPPolicy(BasePolicy):
         compiles (seconds); later calls reuse the graph. :meth:`evaluate` (the full RMP output,
         ``nodes=True``) stays eager. Call :meth:`eager` to switch back.
 
+        On the CPU the inductor settings :attr:`inductor_options` apply unless ``options`` or
+        ``mode`` is given. Dynamo keeps its graphs per code object: every policy shares
+        ``_act_eager``, so after ``torch._dynamo.config.recompile_limit`` (8) compiled policies
+        in one process the next ones run eager (with a dynamo warning); raise the limit to
+        compile more.
+
         Args:
             **options: Passed to :func:`torch.compile` (default ``dynamic=False``: one graph per
                 batch size, the fastest for the fixed sizes of control and training loops).
@@ -70,6 +87,8 @@ class RMPPolicy(BasePolicy):
             ``self``.
         """
         options.setdefault("dynamic", False)
+        if self.device.type == "cpu" and "options" not in options and "mode" not in options:
+            options["options"] = dict(self.inductor_options)
         self._compiled_act = torch.compile(self._act_eager, **options)
         return self
 

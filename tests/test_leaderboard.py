@@ -148,8 +148,10 @@ def test_provenance_keys_and_values():
         "numpy_version",
         "python_version",
         "platform",
+        "cpu",
         "timestamp",
     }
+    assert re.fullmatch(r".+ \(torch (DEFAULT|AVX2|AVX512|unknown|\w+)\)", p["cpu"]), p["cpu"]
     assert p["dataset_sha256"] == "ab" * 32
     assert provenance()["dataset_sha256"] is None
     assert p["git_commit"] == "unknown" or re.fullmatch(r"[0-9a-f]{40}(-dirty)?", p["git_commit"])

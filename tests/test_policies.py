@@ -244,6 +244,31 @@ def test_non_finite_observation_names_key_and_index():
         )
 
 
+def test_numpy_observations_convert_like_torch():
+    """as_tensors' numpy path (cast and finiteness check in numpy) gives the same tensors, bit
+    for bit, as torch.as_tensor of the same values, for float64 (rounded to float32), float32
+    (shared), int and non-contiguous inputs, single and batched, float32 and float64 policies."""
+    rng = np.random.default_rng(0)
+    for dtype in (torch.float32, torch.float64):
+        pol = make_policy("rmpfusion", "2d2level")
+        pol = pol.double() if dtype == torch.float64 else pol
+        for batched in (False, True):
+            shape = (5,) if batched else ()
+            obs = {
+                "q": rng.normal(size=(*shape, 2)) * 10.0 ** rng.integers(-30, 30, size=(*shape, 2)),
+                "qd": rng.normal(size=(*shape, 4)).astype(np.float32)[..., ::2],
+                "goal": rng.integers(-3, 3, size=(*shape, 2)),
+                "obstacles": rng.normal(size=(*shape, 2, 3)),
+            }
+            t, b = pol.as_tensors(obs)
+            assert b == batched
+            for k, v in obs.items():
+                want = torch.as_tensor(np.ascontiguousarray(v), dtype=dtype)
+                want = want if batched else want[None]
+                assert t[k].dtype == dtype and t[k].shape == want.shape
+                assert torch.equal(t[k], want), k
+
+
 def test_non_finite_action_is_an_error_not_clipped():
     pol = make_policy("mlp", "2d1level")
     with torch.no_grad():

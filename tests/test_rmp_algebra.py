@@ -46,6 +46,46 @@ def test_resolve_nonsymmetric_invertible(n):
     torch.testing.assert_close(a, torch.linalg.solve(M, f), rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("n", [3, 7, 8])
+def test_fused_lu_solve_equals_lu_solve(n):
+    """The written-out LU solve of the compiled resolve: LAPACK's row interchanges (pivoting
+    happens in most of these matrices) and both substitutions."""
+    from policies.rmp.algebra import _lu_solve_fused
+
+    g = _gen(40 + n)
+    M = torch.randn(32, n, n, generator=g, dtype=DT)
+    b = torch.randn(32, n, generator=g, dtype=DT)
+    LU, piv, _ = torch.linalg.lu_factor_ex(M)
+    assert (piv != torch.arange(1, n + 1, dtype=piv.dtype)).any(-1).float().mean() > 0.5
+    want = torch.linalg.lu_solve(LU, piv, b.unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(_lu_solve_fused(LU, piv, b), want, rtol=1e-10, atol=1e-12)
+
+
+def test_compiled_resolve_equals_eager_with_singular_entries():
+    """torch.compile'd resolve (fused LU solves) equals eager on regular and singular 7x7
+    entries, forward and gradient."""
+    import shutil
+
+    if shutil.which("g++") is None and shutil.which("c++") is None:
+        pytest.skip("torch.compile's CPU backend needs a C++ compiler")
+    g = _gen(5)
+    M = torch.randn(6, 7, 7, generator=g, dtype=DT) + 4 * torch.eye(7, dtype=DT)
+    A = torch.randn(7, 5, generator=g, dtype=DT)
+    M[0] = A @ A.T  # rank 5: the Tikhonov branch
+    M[1] = 0.0
+    f = torch.randn(6, 7, generator=g, dtype=DT)
+    Mc, fc = M.clone().requires_grad_(), f.clone().requires_grad_()
+    Me, fe = M.clone().requires_grad_(), f.clone().requires_grad_()
+    out_c = torch.compile(resolve, dynamic=False)(fc, Mc)
+    out_e = resolve(fe, Me)
+    torch.testing.assert_close(out_c, out_e, rtol=1e-9, atol=1e-10)
+    w = torch.randn(6, 7, generator=g, dtype=DT)
+    (out_c * w).sum().backward()
+    (out_e * w).sum().backward()
+    torch.testing.assert_close(fc.grad, fe.grad, rtol=1e-8, atol=1e-9)
+    torch.testing.assert_close(Mc.grad, Me.grad, rtol=1e-8, atol=1e-9)
+
+
 @pytest.mark.parametrize("n", [1, 2, 3, 5])
 def test_resolve_singular_falls_back_to_pinv(n):
     g = _gen(11 + n)

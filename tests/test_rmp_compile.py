@@ -44,3 +44,26 @@ def test_compiled_equals_eager(name):
     np.testing.assert_allclose(single, eager[0].numpy().astype(np.float32), rtol=1e-6, atol=1e-6)
     policy.eager()
     assert not policy.compiled
+
+
+def test_compiled_first_call_in_inference_mode_leaves_plain_constants():
+    """The constant caches are filled outside ``inference_mode`` and never while tracing: a
+    compiled policy called first under ``inference_mode`` (a rollout) must not leave inference
+    tensors in them, or eager training in the same process fails ("Inference tensors cannot be
+    saved for backward", seen with the Franka learner after a compiled expert rollout)."""
+    from policies.rmp import algebra
+
+    algebra._CONSTANTS.clear()
+    algebra._OUTER_INDEX.clear()
+    expert = make_policy("expert", "2d2level").compile()
+    obs = {k: v.float() for k, v in _obs(4, 2).items()}
+    with torch.inference_mode():
+        expert.act(obs)
+    cached = [*algebra._CONSTANTS.values(), *(t for v in algebra._OUTER_INDEX.values() for t in v)]
+    assert not any(t.is_inference() for t in cached)
+    learner = make_policy("rmpfusion", "2d2level", seed=0)
+    loss = learner.act(obs).square().mean()
+    loss.backward()
+    grads = [p.grad for p in learner.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert any(g.abs().sum() > 0 for g in grads)

@@ -19,8 +19,9 @@ With every ``w_i = 1`` (and ``grad w_i = 0``) this is RMPflow's pullback.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, fields
+from typing import TypeVar
 
 import torch
 from torch import Tensor
@@ -127,21 +128,39 @@ _ZERO = "_rmp_zero_curvature"
 
 _CONSTANTS: dict[tuple, Tensor] = {}
 
+_T = TypeVar("_T")
+
+
+def cached(cache: dict, key: Hashable, make: Callable[[], _T]) -> _T:
+    """``cache[key]``, made by ``make()`` on first use: the one rule of every constant cache of
+    the hot path (no per-call host-to-tensor copies).
+
+    ``make`` runs outside ``inference_mode``, so the cached tensors are plain tensors that
+    autograd can save later even when the first call was under ``inference_mode``. While
+    ``torch.compile`` traces, nothing is stored and ``make()`` is returned (a constant of the
+    graph): a value stored while tracing is an output of the graph, an inference tensor when the
+    graph first runs under ``inference_mode``, which would break eager training afterwards.
+    """
+    c = cache.get(key)
+    if c is not None:
+        return c
+    if torch.compiler.is_compiling():
+        return make()
+    with torch.inference_mode(False):
+        c = make()
+    cache[key] = c
+    return c
+
 
 def constant_like(owner: object, name: str, value: Tensor, x: Tensor) -> Tensor:
     """``value`` in ``x``'s dtype and device, converted once and cached on ``owner`` (in its
-    ``_rmp_constants`` dict, under ``(name, dtype, device)``), so the hot path makes no
-    per-edge dtype/device copies. The cached tensor is a plain tensor even when first built
-    under ``inference_mode``, so it can be saved for backward later. ``value`` must not change
-    after the first call (the constants of maps and groups are fixed at construction)."""
-    cache = owner.__dict__.setdefault("_rmp_constants", {})
-    k = (name, x.dtype, x.device)
-    c = cache.get(k)
-    if c is None:
-        with torch.inference_mode(False):
-            c = value.detach().to(dtype=x.dtype, device=x.device).clone()
-        cache[k] = c
-    return c
+    ``_rmp_constants`` dict, under ``(name, dtype, device)``; :func:`cached`). ``value`` must not
+    change after the first call (the constants of maps and groups are fixed at construction)."""
+    return cached(
+        owner.__dict__.setdefault("_rmp_constants", {}),
+        (name, x.dtype, x.device),
+        lambda: value.detach().to(dtype=x.dtype, device=x.device).clone(),
+    )
 
 
 _SCALARS: dict[tuple, Tensor] = {}
@@ -176,14 +195,12 @@ def scalar(value: float, x: Tensor) -> Tensor | float:
 
 
 def _eye(n: int, x: Tensor) -> Tensor:
-    """The identity ``(n, n)`` in ``x``'s dtype/device (cached)."""
-    k = ("eye", n, x.dtype, x.device)
-    c = _CONSTANTS.get(k)
-    if c is None:
-        with torch.inference_mode(False):
-            c = torch.eye(n, dtype=x.dtype, device=x.device)
-        _CONSTANTS[k] = c
-    return c
+    """The identity ``(n, n)`` in ``x``'s dtype/device (:func:`cached`)."""
+    return cached(
+        _CONSTANTS,
+        ("eye", n, x.dtype, x.device),
+        lambda: torch.eye(n, dtype=x.dtype, device=x.device),
+    )
 
 
 def _identity_jacobian(x: Tensor) -> Tensor:
@@ -208,14 +225,12 @@ def _outer(j: Tensor) -> Tensor:
     """``j j^T`` batched, ``(B, n) -> (B, n, n)``, as two ``index_select`` (much faster on CPU
     than a broadcast product or a bmm over tiny trailing dimensions)."""
     B, n = j.shape
-    key = (n, j.device)
-    idx = _OUTER_INDEX.get(key)
-    if idx is None:
-        # plain (non-inference) tensors, so they can be saved for backward in any mode
-        with torch.inference_mode(False):
-            r = torch.arange(n, device=j.device)
-            idx = (r.repeat_interleave(n), r.repeat(n))
-        _OUTER_INDEX[key] = idx
+
+    def make() -> tuple[Tensor, Tensor]:
+        r = torch.arange(n, device=j.device)
+        return r.repeat_interleave(n), r.repeat(n)
+
+    idx = cached(_OUTER_INDEX, (n, j.device), make)
     return (j.index_select(1, idx[0]) * j.index_select(1, idx[1])).view(B, n, n)
 
 
@@ -362,6 +377,44 @@ def _pivots_ok(diag: Tensor, M: Tensor) -> Tensor:
     return d.amin(-1) > scalar(_rcond(M), M) * d.amax(-1)
 
 
+_FUSED_LU_SOLVE = 8  # under torch.compile, LU solves up to this size are written out
+
+
+def _lu_solve_fused(LU: Tensor, piv: Tensor, b: Tensor) -> Tensor:
+    """``torch.linalg.lu_solve(LU, piv, b[..., None])[..., 0]`` for small ``n`` as elementwise
+    ops over the batch, which inductor fuses into one loop (``torch.compile`` only).
+
+    ``lu_solve`` is an extern call with host-side pivot checks (``all``, ``item``, ``cumsum``):
+    ~35 us for one 7x7 system on this project's CPUs, twice per Franka resolve. Here: LAPACK's
+    row interchanges (``piv`` 1-based, applied in order, ``piv[i] >= i + 1``) as selects, then
+    forward substitution with the unit lower factor and back substitution with the upper one.
+
+    Args:
+        LU: ``(B, n, n)`` factors of ``torch.linalg.lu_factor_ex``.
+        piv: ``(B, n)`` its pivots.
+        b: ``(B, n)`` right-hand sides.
+    """
+    n = b.shape[-1]
+    cols = torch.arange(n, device=b.device)
+    for i in range(n):
+        p = piv[:, i : i + 1].long() - 1  # (B, 1), >= i
+        bi, bp = b[:, i : i + 1], b.gather(1, p)
+        b = torch.where(cols == i, bp, torch.where(cols == p, bi, b))
+    y: list[Tensor] = []
+    for i in range(n):
+        acc = b[:, i]
+        for k in range(i):
+            acc = acc - LU[:, i, k] * y[k]
+        y.append(acc)
+    x: list[Tensor | None] = [None] * n
+    for i in reversed(range(n)):
+        acc = y[i]
+        for k in range(i + 1, n):
+            acc = acc - LU[:, i, k] * x[k]
+        x[i] = acc / LU[:, i, i]
+    return torch.stack(x, -1)
+
+
 def resolve(f: Tensor, M: Tensor) -> Tensor:
     """resolve: the acceleration ``a = M^+ f`` of a natural-form RMP, without host syncs.
 
@@ -414,6 +467,8 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
 
     def step(r: Tensor) -> Tensor:
         rhs = torch.where(okv, r, _mv(MT, r))
+        if n <= _FUSED_LU_SOLVE and _fusing():
+            return _lu_solve_fused(LU2, piv2, rhs)
         return torch.linalg.lu_solve(LU2, piv2, rhs.unsqueeze(-1)).squeeze(-1)
 
     # iterated Tikhonov (iterative refinement on the regular entries)
