@@ -33,6 +33,9 @@ from benchmarks.tasks import get_protocol, resolve
 
 __all__ = ["format_env_kwargs", "load_for_obstacles", "run_generalization"]
 
+_MACHINE = ("platform", "cpu")
+"""Provenance keys of the base row kept outside the leaderboard's provenance columns."""
+
 _KEEP = (
     "seed",
     "n_params",
@@ -174,7 +177,7 @@ def run_generalization(
                     else rollout(policy, protocol.env_id, episodes, **roll)
                 )
                 metrics, _ = rollout_metrics(r, expert, episodes, protocol.eval, expert_roll)
-                row = {k: v for k, v in base.items() if k in _KEEP + PROVENANCE_COLUMNS}
+                row = {k: v for k, v in base.items() if k in _KEEP + PROVENANCE_COLUMNS + _MACHINE}
                 row.update(
                     env=protocol.short,
                     env_kwargs=format_env_kwargs(kw),
