@@ -210,13 +210,17 @@ class BasePolicy(nn.Module, ABC):
             and all(isinstance(v, np.ndarray) for v in values)
         ):
             # numpy in (an env step): cast and check in numpy, then share the memory. The same
-            # values as torch.as_tensor (IEEE round to nearest; overflow to inf is caught below)
-            # at a third of the cost for one observation (no per-key torch ops, no host sync).
+            # values and shapes as torch.as_tensor (IEEE round to nearest; overflow to inf is
+            # caught below) at a third of the cost for one Franka observation (28 against 86 us:
+            # no per-key torch ops, no host sync). Copied where not C-contiguous (from_numpy
+            # rejects negative strides); 0-d entries stay 0-d.
             try:
                 with np.errstate(over="ignore"):
-                    arrays = [np.ascontiguousarray(v, dtype=np_dtype) for v in values]
+                    arrays = [np.asarray(v, dtype=np_dtype) for v in values]
             except (TypeError, ValueError):  # not numeric: torch.as_tensor below raises
                 arrays = None
+            else:
+                arrays = [a if a.flags.c_contiguous else a.copy() for a in arrays]
             if arrays is not None and all(np.isfinite(a).all() for a in arrays):
                 out = {
                     k: torch.from_numpy(a if batched else a[None])

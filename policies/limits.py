@@ -91,16 +91,16 @@ class JointSpeedLimit(GDSLeaf):
     def _constants(self, xd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``1 / velocity_limits``, ``metric``, ``damping`` as tensors of ``xd``'s dtype/device,
         made once per dtype/device (no host-to-tensor copies on the hot path)."""
-        t = dict(dtype=xd.dtype, device=xd.device)
-        return cached(
-            self.__dict__.setdefault("_cache", {}),
-            (xd.dtype, xd.device),
-            lambda: (
+
+        def make() -> tuple[Tensor, Tensor, Tensor]:
+            t = dict(dtype=xd.dtype, device=xd.device)
+            return (
                 1.0 / torch.tensor(self.velocity_limits, **t),
                 torch.tensor(self.metric0, **t),
                 torch.tensor(self.damping0, **t),
-            ),
-        )
+            )
+
+        return cached(self.__dict__.setdefault("_cache", {}), (xd.dtype, xd.device), make)
 
     def _terms(self, xd: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         inv_v, metric0, damping0 = self._constants(xd)

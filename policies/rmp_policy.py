@@ -21,9 +21,10 @@ __all__ = ["CPU_INDUCTOR_OPTIONS", "RMPPolicy"]
 
 CPU_INDUCTOR_OPTIONS: dict[str, Any] = {"cpp_wrapper": True}
 """Inductor settings of every :meth:`RMPPolicy.compile` on the CPU: the generated code calls its
-kernels from C++ instead of a Python wrapper (one compiled predict: Franka expert 398 -> 289 us,
-2d2level 107 -> 93 us; batch 10,000 and the BC step unchanged; ``benchmarks.bench_franka``,
-``benchmarks.bench_rmp``). A policy builder adds its own (``inductor_options``)."""
+kernels from C++ instead of a Python wrapper. Compiled ``act`` for one state, the same policy
+compiled both ways in one process (AMD EPYC, one thread): Franka expert 398 -> 289 us, 2d2level
+107 -> 93 us; the 2d2level batch 10,000 and BC step unchanged. A policy builder adds its own
+(``inductor_options``)."""
 
 Adapter = Callable[[dict[str, Tensor]], tuple[Tensor, Tensor, dict[str, Tensor]]]
 

@@ -263,10 +263,24 @@ def test_numpy_observations_convert_like_torch():
             t, b = pol.as_tensors(obs)
             assert b == batched
             for k, v in obs.items():
-                want = torch.as_tensor(np.ascontiguousarray(v), dtype=dtype)
+                want = torch.as_tensor(v, dtype=dtype)
                 want = want if batched else want[None]
                 assert t[k].dtype == dtype and t[k].shape == want.shape
                 assert torch.equal(t[k], want), k
+    # negative strides (a reversed view) and a 0-d entry keep torch.as_tensor's values and shape
+    pol = make_policy("rmpfusion", "2d2level")
+    obs = {
+        "q": np.arange(4.0)[::-2],
+        "qd": np.zeros(2),
+        "goal": np.ones(2),
+        "obstacles": np.ones((2, 3)),
+    }
+    t, _ = pol.as_tensors(obs)
+    assert torch.equal(t["q"], torch.tensor([[3.0, 1.0]]))
+    obs0 = {**obs, "extra": np.array(2.0)}
+    pol.obs_keys = (*pol.obs_keys, "extra")
+    t, _ = pol.as_tensors(obs0)
+    assert t["extra"].shape == (1,) and t["extra"].item() == 2.0
 
 
 def test_non_finite_action_is_an_error_not_clipped():

@@ -385,7 +385,7 @@ def _lu_solve_fused(LU: Tensor, piv: Tensor, b: Tensor) -> Tensor:
     ops over the batch, which inductor fuses into one loop (``torch.compile`` only).
 
     ``lu_solve`` is an extern call with host-side pivot checks (``all``, ``item``, ``cumsum``):
-    ~35 us for one 7x7 system on this project's CPUs, twice per Franka resolve. Here: LAPACK's
+    13-35 us for one 7x7 system on this project's CPUs, twice per Franka resolve. Here: LAPACK's
     row interchanges (``piv`` 1-based, applied in order, ``piv[i] >= i + 1``) as selects, then
     forward substitution with the unit lower factor and back substitution with the upper one.
 
