@@ -83,7 +83,8 @@ figures of the initial policy as ``<key>_before``, ``lyapunov_monotone_training_
 over the evaluations during training: the stability claim must hold along the whole optimisation),
 ``return_before/after``, ``objective_before/after``, ``projection_violations_max`` /
 ``projection_violations_after_max`` / ``projection_steps_total`` / ``projection_rejected_updates``
-(over the updates; None without the projection), ``n_params`` (actor), ``n_params_total``,
+(over the updates; None without the projection), ``n_params`` (actor, frozen parameters
+included), ``n_params_total`` (what PPO trains: the actor's trainable parameters, log-std, critic),
 ``train_seconds`` (PPO without evaluation), ``steps_per_second`` and provenance.
 :func:`collect_finetune_rows` reads them (``rmp-bench run`` and ``leaderboard`` add them to
 ``OUT/leaderboard.csv``); :func:`write_finetune_leaderboard` writes ``OUT/finetune/leaderboard.csv``.
@@ -208,6 +209,7 @@ class FinetuneConfig:
         env_kwargs: Keyword arguments of the PPO training envs, e.g. --env-kwargs layout random (Franka: randomly placed cylinders).
         tasks: module:function of tasks(seed, n, env_kwargs) sampling the training envs' tasks for the projection and the selection (e.g. benchmarks.generate:franka_random_tasks); unset: the train split.
         tasks_seed: Seed of those tasks.
+        trainable: fnmatch patterns of the fine-tuned policies' parameter names that PPO trains, for every method of this run (the rest frozen at the BC values; e.g. 'tree.weights.ee->attractor.*'); unset: the task protocol's (all parameters where it names none).
         suite: The evaluation protocol's suite (its rollout horizon, benchmarks.tasks.EvalProtocol).
         bc_dir: Where the BC cells are (BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt).
         out: Output directory (OUT/finetune/<env>__<method>__s<seed>/).
@@ -241,6 +243,7 @@ class FinetuneConfig:
     env_kwargs: dict[str, str] | None = None
     tasks: str | None = None
     tasks_seed: int | None = None
+    trainable: tuple[str, ...] | None = None
     suite: Literal["paper", "quick"] = "paper"
     bc_dir: str = "results"
     out: str = "results"
@@ -274,6 +277,8 @@ class FinetuneConfig:
         changes = {k: getattr(self, k) for k in _SETTINGS if getattr(self, k) is not None}
         if self.timesteps:
             changes["timesteps"] = int(self.timesteps)
+        if self.trainable is not None:
+            changes["trainable"] = {m: tuple(self.trainable) for m in self.methods if m != SCRATCH}
         ft = dataclasses.replace(ft, **changes)
         positive = ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate")
         for k in (*positive, "eval_every", "n_eval_episodes", "n_select_episodes"):
@@ -298,6 +303,14 @@ class FinetuneConfig:
         if not ft.projection_steps >= 0:
             raise ValueError(f"finetune projection_steps must be >= 0, got {ft.projection_steps!r}")
         return ft
+
+    def cell_settings(self, env: str, method: str):
+        """:meth:`settings` of one cell: ``trainable`` narrowed to ``method``'s own entry (another
+        method's patterns are not part of this cell's configuration, so a change to them leaves
+        its config hash alone)."""
+        ft = self.settings(env)
+        own = {method: tuple(ft.trainable[method])} if method in ft.trainable else {}
+        return dataclasses.replace(ft, trainable=own)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -359,6 +372,7 @@ def _make_model(
         bc_ckpt,
         log_std_init=ft.log_std_init,
         critic_obs_stats=_critic_stats(env_id, cfg.data_dir),
+        trainable=tuple(ft.trainable.get(method, ())),
     )
     model = LyapunovPPO(
         RMPActorCriticPolicy, train_env, seed=seed, verbose=cfg.verbose, policy_kwargs=pk, **hyper
@@ -442,7 +456,7 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     env_id, short = protocol.env_id, protocol.short
     lb_method = leaderboard_method(method)
     d = Path(cfg.out) / "finetune" / f"{short}__{lb_method}__s{seed}"
-    ft = cfg.settings(env_id)
+    ft = cfg.cell_settings(env_id, method)
     bc_ckpt = None if method == SCRATCH else find_bc_checkpoint(cfg.bc_dir, short, method, seed)
     cell_cfg = {
         "env_id": env_id,

@@ -384,8 +384,8 @@ def _n_params(model) -> tuple[int, int]:
 
     p = model.policy
     total = sum(x.numel() for x in p.parameters() if x.requires_grad)
-    if isinstance(p, RMPActorCriticPolicy):
-        return p.base.n_params, total
+    if isinstance(p, RMPActorCriticPolicy):  # the actor's size, frozen parameters included
+        return sum(x.numel() for x in p.base.parameters()), total
     actor = [*p.mlp_extractor.policy_net.parameters(), *p.action_net.parameters()]
     return sum(x.numel() for x in actor), total
 

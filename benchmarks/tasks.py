@@ -243,6 +243,9 @@ class FinetuneProtocol:
             ``len(train split)`` tasks, seed ``tasks_seed + 1``) and the selection's episodes
             (seed ``tasks_seed``) come from it instead of the train split. ``""``: the train split.
         tasks_seed: Seed of those tasks (distinct from the datasets' split seeds).
+        trainable: Method -> ``fnmatch`` patterns of the parameter names of its policy that PPO
+            trains (:func:`policies.sb3.freeze_parameters`; the others keep their BC values);
+            a method not in it trains all its parameters.
         by_default: Whether ``rmp-bench finetune`` without ``--env`` runs this task.
     """
 
@@ -266,6 +269,9 @@ class FinetuneProtocol:
     env_kwargs: Mapping[str, Any] = field(default_factory=dict, metadata={OMIT_DEFAULT: True})
     tasks: str = field(default="", metadata={OMIT_DEFAULT: True})
     tasks_seed: int = field(default=3000, metadata={OMIT_DEFAULT: True})
+    trainable: Mapping[str, tuple[str, ...]] = field(
+        default_factory=dict, metadata={OMIT_DEFAULT: True}
+    )
     by_default: bool = False
 
 
@@ -428,8 +434,19 @@ _POINT2D_FINETUNE = FinetuneProtocol(
     log_std_init=1.0,
 )
 _FRANKA_FINETUNE = FinetuneProtocol(
-    200_000, learning_rate=1e-2, time_cost=1.0, log_std_init=1.0, by_default=True
+    200_000,
+    learning_rate=1e-2,
+    time_cost=1.0,
+    log_std_init=1.0,
+    trainable={"rmpfusion": ("tree.weights.ee->attractor.*",)},
+    by_default=True,
 )
+"""Franka PPO: the rmpfusion learner trains only its attractor weight ``w_a(ee, goal)`` (433 of
+4,857 parameters; the 24 control-point obstacle weights keep their BC values). With every weight
+trainable, PPO on the one training layout fitted that layout's obstacle weights (selected policies
+0.76-0.88 of the expert's time on training episodes, 1.04-1.10 on the test layouts; random layouts
+did not fix it); ``w_a`` sees no obstacle, and scaling it by 2 alone gives 0.82-0.86 on the test
+split with V monotone (``results/README.md``, "PPO fine-tuning")."""
 
 
 def _point2d_protocol(env_id: str, lyapunov_rtol: float, **kw: Any) -> TaskProtocol:

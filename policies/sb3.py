@@ -65,6 +65,7 @@ __all__ = [
     "RMPActorCriticPolicy",
     "SB3ActAdapter",
     "base_policy_kwargs",
+    "freeze_parameters",
     "from_bc_checkpoint",
     "observation_stats",
 ]
@@ -119,6 +120,10 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
         critic_activation: Its activation.
         critic_obs_stats: key -> ``(mean, std)`` for the critic's input standardisation
             (:func:`observation_stats`); missing keys fall back as described in the module doc.
+        trainable: ``fnmatch`` patterns of the wrapped policy's parameter names
+            (``base.named_parameters()``, e.g. ``"tree.weights.ee->attractor.*"``) that the
+            optimiser trains; the others get ``requires_grad=False`` and stay at their initial
+            (BC) values. Empty (default): all of them. The log-std and the critic always train.
         **kwargs: Passed to ``ActorCriticPolicy`` (``optimizer_class``, ``optimizer_kwargs``,
             ``ortho_init`` ...; ``use_sde``/``squash_output`` are not supported).
     """
@@ -137,6 +142,7 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
         critic_arch: Sequence[int] = (64, 64),
         critic_activation: type[nn.Module] = nn.Tanh,
         critic_obs_stats: Mapping[str, tuple[Any, Any]] | None = None,
+        trainable: Sequence[str] = (),
         **kwargs: Any,
     ):
         if kwargs.get("use_sde") or kwargs.get("squash_output"):
@@ -146,6 +152,8 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
         for k in ("net_arch", "features_extractor_class"):
             kwargs.pop(k, None)
         base = _resolve_base(base_policy, base_name, base_env_id, base_config, bc_checkpoint)
+        trainable = tuple(str(t) for t in trainable)
+        freeze_parameters(base, trainable)
         # nn.Module attributes cannot be set before nn.Module.__init__; _build picks these up.
         object.__setattr__(
             self,
@@ -163,6 +171,7 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
                 critic_arch=tuple(int(h) for h in critic_arch),
                 critic_activation=critic_activation,
                 critic_obs_stats=None if critic_obs_stats is None else dict(critic_obs_stats),
+                trainable=trainable,
             ),
         )
         super().__init__(
@@ -214,7 +223,9 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
             self.critic.apply(lambda m: self.init_weights(m, gain=float(np.sqrt(2))))
             self.value_net.apply(lambda m: self.init_weights(m, gain=1.0))
         self.optimizer = self.optimizer_class(
-            self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+            [p for p in self.parameters() if p.requires_grad],
+            lr=lr_schedule(1),
+            **self.optimizer_kwargs,
         )
 
     def _critic_stats(self, stats) -> tuple[np.ndarray, np.ndarray]:
@@ -296,6 +307,39 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
 
     def _predict(self, observation, deterministic: bool = False) -> Tensor:
         return self._distribution(observation).get_actions(deterministic=deterministic)
+
+
+def freeze_parameters(module: nn.Module, trainable: Sequence[str]) -> list[str]:
+    """Keep only the parameters whose names match one of the ``fnmatch`` patterns trainable.
+
+    Args:
+        module: The policy (``named_parameters()`` names, e.g. ``tree.cp_weights.weight0``).
+        trainable: Patterns; empty: every parameter stays trainable (nothing is changed).
+
+    Returns:
+        The names of the trainable parameters.
+
+    Raises:
+        ValueError: a pattern matches no parameter (the message lists the names).
+    """
+    from fnmatch import fnmatchcase
+
+    names = [n for n, _ in module.named_parameters()]
+    if not trainable:
+        return names
+    for pat in trainable:
+        if not any(fnmatchcase(n, pat) for n in names):
+            raise ValueError(
+                f"trainable pattern {pat!r} matches none of the policy's parameters {names}; "
+                "give fnmatch patterns of those names (e.g. 'tree.weights.*')"
+            )
+    kept = []
+    for n, p in module.named_parameters():
+        train = any(fnmatchcase(n, pat) for pat in trainable)
+        p.requires_grad_(train)
+        if train:
+            kept.append(n)
+    return kept
 
 
 def _resolve_base(base_policy, base_name, base_env_id, base_config, bc_checkpoint) -> BasePolicy:

@@ -488,3 +488,79 @@ def test_run_algo_ppo_is_one_pipeline_bc_cells_then_finetuning(tmp_path, capsys)
     assert "--algo ppo (BC cells, then PPO fine-tuning) runs with `rmp-bench run`" in (
         capsys.readouterr().err
     )
+
+
+def test_trainable_patterns_train_only_those_parameters_and_round_trip(ckpts, tmp_path):
+    from stable_baselines3 import PPO
+
+    from policies.sb3 import from_bc_checkpoint
+
+    env = gym.make(ENV)
+    pattern = "tree.weights.root->attractor.*"
+    model = from_bc_checkpoint(
+        ckpts["rmpfusion"],
+        env,
+        policy_kwargs={"trainable": (pattern,)},
+        n_steps=128,
+        batch_size=64,
+        n_epochs=2,
+        learning_rate=1e-2,
+        seed=0,
+    )
+    base = model.policy.base
+    named = dict(base.named_parameters())
+    trained = {n for n in named if n.startswith("tree.weights.root->attractor.")}
+    assert trained and len(trained) < len(named)
+    assert {n for n, p in named.items() if p.requires_grad} == trained
+    in_optimizer = {id(p) for g in model.policy.optimizer.param_groups for p in g["params"]}
+    assert {n for n, p in named.items() if id(p) in in_optimizer} == trained
+    assert id(model.policy.log_std) in in_optimizer
+    before = {k: v.detach().clone() for k, v in base.state_dict().items()}
+    model.learn(256)
+    after = base.state_dict()
+    for k in before:
+        if k in trained:
+            continue
+        assert torch.equal(before[k], after[k]), f"frozen {k} changed"
+    assert any(not torch.equal(before[k], after[k]) for k in trained), "nothing was trained"
+    path = tmp_path / "model.zip"
+    model.save(path)
+    loaded = PPO.load(path)
+    assert {n for n, p in loaded.policy.base.named_parameters() if p.requires_grad} == trained
+    batch = _obs_batch(env, 3)
+    np.testing.assert_array_equal(
+        model.predict(batch, deterministic=True)[0], loaded.predict(batch, deterministic=True)[0]
+    )
+
+
+def test_trainable_pattern_that_matches_nothing_is_refused(ckpts):
+    from policies.sb3 import from_bc_checkpoint
+
+    names = [n for n, _ in make_policy("rmpfusion", ENV, seed=3).named_parameters()]
+    with pytest.raises(ValueError) as err:
+        from_bc_checkpoint(
+            ckpts["rmpfusion"], gym.make(ENV), policy_kwargs={"trainable": ("tree.attractor*",)}
+        )
+    assert str(err.value) == (
+        f"trainable pattern 'tree.attractor*' matches none of the policy's parameters {names}; "
+        "give fnmatch patterns of those names (e.g. 'tree.weights.*')"
+    )
+
+
+def test_trainable_setting_is_per_method_and_only_in_its_own_cell_config():
+    import benchmarks.finetune as F
+    from benchmarks.io import to_jsonable
+
+    cfg = F.FinetuneConfig()
+    franka = "rmp_envs/FrankaObstacle-v0"
+    own = cfg.cell_settings(franka, "rmpfusion")
+    assert own.trainable == {"rmpfusion": ("tree.weights.ee->attractor.*",)}
+    for method in ("mlp", "ppo"):  # configs (and hashes) as before the setting existed
+        ft = cfg.cell_settings(franka, method)
+        assert ft.trainable == {} and "trainable" not in to_jsonable(ft)
+    assert to_jsonable(own)["trainable"] == {"rmpfusion": ["tree.weights.ee->attractor.*"]}
+    over = F.FinetuneConfig(methods=("rmpfusion", "mlp", "ppo"), trainable=("tree.*",))
+    assert over.cell_settings(franka, "mlp").trainable == {"mlp": ("tree.*",)}
+    assert over.cell_settings(franka, "ppo").trainable == {}
+    assert over.cell_settings("2d2level", "rmpfusion").trainable == {"rmpfusion": ("tree.*",)}
+    assert cfg.cell_settings("2d2level", "rmpfusion").trainable == {}
