@@ -335,6 +335,7 @@ def _ppo_rate(
     from rmp_envs.wrappers import TimeCost
 
     log_std = hyper.pop("log_std_init")
+    trainable = hyper.pop("trainable", ())
     env = make_vec_env(
         ENV_ID, n_envs=n_envs, seed=seed, wrapper_class=TimeCost,
         wrapper_kwargs={"cost_per_second": time_cost},
@@ -349,6 +350,7 @@ def _ppo_rate(
             "base_env_id": ENV_ID,
             "base_config": {"seed": seed},
             "log_std_init": log_std,
+            "trainable": trainable,
         },
         **hyper,
     )
@@ -370,8 +372,11 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict[str, float]:
     pipeline's settings (:class:`benchmarks.tasks.FinetuneProtocol`: 8 envs in lockstep), plain
     (``steps_per_s``) and with the pipeline's Lyapunov projection after every update
     (``lyapunov_steps_per_s``: :class:`policies.lyapunov_ppo.LyapunovPPO` with the deterministic
-    rollouts of 8 tasks per update), and with the first protocol's (one env, 1024-step updates,
-    minibatch 64, 10 epochs) as the baseline in the same process (``baseline_steps_per_s``)."""
+    rollouts of 8 tasks per update), both training what the protocol trains (``trainable``: the
+    attractor weight), the projection also with every parameter trainable
+    (``lyapunov_all_steps_per_s``, the session-5 protocol), and with the first protocol's (one env,
+    1024-step updates, minibatch 64, 10 epochs, all parameters) as the baseline in the same
+    process (``baseline_steps_per_s``)."""
     from benchmarks.evaluate import lyapunov_rtol
     from benchmarks.finetune import FinetuneConfig
     from benchmarks.generate import franka_tasks
@@ -383,7 +388,7 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict[str, float]:
     hyper = dict(
         n_steps=ft.n_steps, batch_size=ft.batch_size, n_epochs=ft.n_epochs,
         learning_rate=ft.learning_rate, gamma=ft.gamma, gae_lambda=ft.gae_lambda,
-        log_std_init=ft.log_std_init,
+        log_std_init=ft.log_std_init, trainable=ft.trainable.get("rmpfusion", ()),
     )  # fmt: skip
     out = _ppo_rate(timesteps, seed, ft.n_envs, ft.time_cost, **hyper)
     projection = (
@@ -395,6 +400,10 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict[str, float]:
     )  # fmt: skip
     lp = _ppo_rate(timesteps, seed, ft.n_envs, ft.time_cost, projection, **dict(hyper))
     out["lyapunov_steps_per_s"] = lp["steps_per_s"]
+    every = {**hyper, "trainable": ()}
+    out["lyapunov_all_steps_per_s"] = _ppo_rate(
+        timesteps, seed, ft.n_envs, ft.time_cost, projection, **every
+    )["steps_per_s"]
     base = _ppo_rate(
         timesteps, seed, 1, 0.0, n_steps=1024, batch_size=64, n_epochs=10, learning_rate=3e-4,
         gamma=0.99, log_std_init=0.0,
@@ -585,11 +594,12 @@ def main(argv: list[str] | None = None) -> None:
     if args.ppo_steps:
         ppo = bench_ppo(args.ppo_steps)
         print(
-            f"PPO fine-tuning rmpfusion (SB3, the pipeline's FinetuneProtocol: 8 envs): "
+            f"PPO fine-tuning rmpfusion (SB3, the pipeline's FinetuneProtocol: 8 envs, attractor weight): "
             f"{ppo['steps_per_s']:.0f} env steps/s ({ppo['steps']} steps in {ppo['seconds']:.1f} s); "
             f"one env, 1024-step updates: {ppo['baseline_steps_per_s']:.0f} "
             f"(ratio {ppo['steps_per_s'] / ppo['baseline_steps_per_s']:.2f}); with the Lyapunov "
-            f"projection (LyapunovPPO, as the pipeline runs it): {ppo['lyapunov_steps_per_s']:.0f}"
+            f"projection (LyapunovPPO, as the pipeline runs it): {ppo['lyapunov_steps_per_s']:.0f}; "
+            f"the same training every parameter: {ppo['lyapunov_all_steps_per_s']:.0f}"
         )
     if args.pinocchio:
         pn = bench_pinocchio(args.repeats)
