@@ -384,11 +384,11 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict[str, float]:
     from policies.lyapunov_ppo import LyapunovProjection
     from rmp_envs.franka.env import FrankaObstacleEnv
 
-    ft = FinetuneConfig().settings(ENV_ID)
+    ft = FinetuneConfig().cell_settings(ENV_ID, "rmpfusion")
     hyper = dict(
         n_steps=ft.n_steps, batch_size=ft.batch_size, n_epochs=ft.n_epochs,
         learning_rate=ft.learning_rate, gamma=ft.gamma, gae_lambda=ft.gae_lambda,
-        log_std_init=ft.log_std_init, trainable=ft.trainable.get("rmpfusion", ()),
+        log_std_init=ft.log_std_init, trainable=ft.trainable,
     )  # fmt: skip
     out = _ppo_rate(timesteps, seed, ft.n_envs, ft.time_cost, **hyper)
     projection = (

@@ -174,6 +174,7 @@ _SETTINGS = (
     "env_kwargs",
     "tasks",
     "tasks_seed",
+    "trainable",
 )
 """The PPO settings a :class:`FinetuneConfig` can override (fields of ``FinetuneProtocol``)."""
 
@@ -265,21 +266,56 @@ class FinetuneConfig:
         return self.settings(env).timesteps
 
     def settings(self, env: str):
-        """The task's :class:`~benchmarks.tasks.FinetuneProtocol` with this config's overrides.
+        """The task's :class:`~benchmarks.tasks.FinetuneProtocol` with this config's overrides
+        (without the per-method settings: :meth:`cell_settings` adds them).
 
         Raises:
             ValueError: a setting is out of range (says which and what it must be).
         """
-
         from benchmarks.tasks import get_protocol
 
         ft = get_protocol(env).finetune
+        return self._checked(dataclasses.replace(ft, **self._changes()))
+
+    def _changes(self) -> dict[str, Any]:
+        """The settings this config sets (``None`` / 0: the protocol's)."""
         changes = {k: getattr(self, k) for k in _SETTINGS if getattr(self, k) is not None}
         if self.timesteps:
             changes["timesteps"] = int(self.timesteps)
-        if self.trainable is not None:
-            changes["trainable"] = {m: tuple(self.trainable) for m in self.methods if m != SCRATCH}
-        ft = dataclasses.replace(ft, **changes)
+        return changes
+
+    def cell_settings(self, env: str, method: str):
+        """The settings of one cell: the task protocol's, then its per-method settings
+        (``FinetuneProtocol.methods[method]``), then this config's.
+
+        The result's ``methods`` is empty: a cell's configuration holds its resolved values, so
+        another method's settings are no part of it (nor of its config hash).
+
+        Raises:
+            ValueError: a setting is out of range, or a per-method setting is not one of
+                :data:`_SETTINGS`.
+        """
+        from benchmarks.tasks import get_protocol
+
+        ft = get_protocol(env).finetune
+        own = dict(ft.methods.get(method, {}))
+        unknown = sorted(set(own) - set(_SETTINGS) - {"timesteps"})
+        if unknown:
+            raise ValueError(
+                f"finetune protocol of {env}: per-method settings {unknown} of {method!r} are not "
+                f"fine-tuning settings; use some of {sorted(_SETTINGS)}"
+            )
+        if "trainable" in own:
+            own["trainable"] = tuple(own["trainable"])
+        ft = dataclasses.replace(ft, methods={}, **own)
+        changes = self._changes()
+        if method == SCRATCH:  # SB3's own policy: no BC parameters to choose from
+            changes.pop("trainable", None)
+            ft = dataclasses.replace(ft, trainable=())
+        return self._checked(dataclasses.replace(ft, **changes))
+
+    @staticmethod
+    def _checked(ft):
         positive = ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate")
         for k in (*positive, "eval_every", "n_eval_episodes", "n_select_episodes"):
             if not getattr(ft, k) > 0:
@@ -303,14 +339,6 @@ class FinetuneConfig:
         if not ft.projection_steps >= 0:
             raise ValueError(f"finetune projection_steps must be >= 0, got {ft.projection_steps!r}")
         return ft
-
-    def cell_settings(self, env: str, method: str):
-        """:meth:`settings` of one cell: ``trainable`` narrowed to ``method``'s own entry (another
-        method's patterns are not part of this cell's configuration, so a change to them leaves
-        its config hash alone)."""
-        ft = self.settings(env)
-        own = {method: tuple(ft.trainable[method])} if method in ft.trainable else {}
-        return dataclasses.replace(ft, trainable=own)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -372,7 +400,7 @@ def _make_model(
         bc_ckpt,
         log_std_init=ft.log_std_init,
         critic_obs_stats=_critic_stats(env_id, cfg.data_dir),
-        trainable=tuple(ft.trainable.get(method, ())),
+        trainable=tuple(ft.trainable),
     )
     model = LyapunovPPO(
         RMPActorCriticPolicy, train_env, seed=seed, verbose=cfg.verbose, policy_kwargs=pk, **hyper

@@ -243,9 +243,12 @@ class FinetuneProtocol:
             ``len(train split)`` tasks, seed ``tasks_seed + 1``) and the selection's episodes
             (seed ``tasks_seed``) come from it instead of the train split. ``""``: the train split.
         tasks_seed: Seed of those tasks (distinct from the datasets' split seeds).
-        trainable: Method -> ``fnmatch`` patterns of the parameter names of its policy that PPO
+        trainable: ``fnmatch`` patterns of the parameter names of the fine-tuned policy that PPO
             trains (:func:`policies.sb3.freeze_parameters`; the others keep their BC values);
-            a method not in it trains all its parameters.
+            empty: all of them.
+        methods: Method -> settings of this protocol that differ for its cells (e.g.
+            ``{"rmpfusion": {"trainable": (...)}}``); a cell's configuration holds the resolved
+            values (:meth:`benchmarks.finetune.FinetuneConfig.cell_settings`), not this mapping.
         by_default: Whether ``rmp-bench finetune`` without ``--env`` runs this task.
     """
 
@@ -269,7 +272,8 @@ class FinetuneProtocol:
     env_kwargs: Mapping[str, Any] = field(default_factory=dict, metadata={OMIT_DEFAULT: True})
     tasks: str = field(default="", metadata={OMIT_DEFAULT: True})
     tasks_seed: int = field(default=3000, metadata={OMIT_DEFAULT: True})
-    trainable: Mapping[str, tuple[str, ...]] = field(
+    trainable: tuple[str, ...] = field(default=(), metadata={OMIT_DEFAULT: True})
+    methods: Mapping[str, Mapping[str, Any]] = field(
         default_factory=dict, metadata={OMIT_DEFAULT: True}
     )
     by_default: bool = False
@@ -438,7 +442,13 @@ _FRANKA_FINETUNE = FinetuneProtocol(
     learning_rate=1e-2,
     time_cost=1.0,
     log_std_init=1.0,
-    trainable={"rmpfusion": ("tree.weights.ee->attractor.*",)},
+    methods={
+        "rmpfusion": {
+            "trainable": ("tree.weights.ee->attractor.*",),
+            "lr_schedule": "linear",
+            "select": "train",
+        }
+    },
     by_default=True,
 )
 """Franka PPO: the rmpfusion learner trains only its attractor weight ``w_a(ee, goal)`` (433 of

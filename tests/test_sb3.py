@@ -547,20 +547,44 @@ def test_trainable_pattern_that_matches_nothing_is_refused(ckpts):
     )
 
 
-def test_trainable_setting_is_per_method_and_only_in_its_own_cell_config():
+def test_per_method_settings_resolve_into_the_cell_config_only():
     import benchmarks.finetune as F
+    import benchmarks.tasks as T
     from benchmarks.io import to_jsonable
 
     cfg = F.FinetuneConfig()
     franka = "rmp_envs/FrankaObstacle-v0"
     own = cfg.cell_settings(franka, "rmpfusion")
-    assert own.trainable == {"rmpfusion": ("tree.weights.ee->attractor.*",)}
-    for method in ("mlp", "ppo"):  # configs (and hashes) as before the setting existed
+    assert own.trainable == ("tree.weights.ee->attractor.*",)
+    assert (own.lr_schedule, own.select, own.methods) == ("linear", "train", {})
+    plain = cfg.settings(franka)  # the protocol without the per-method settings
+    assert (plain.trainable, plain.lr_schedule, plain.select) == ((), "constant", "last")
+    for method in ("mlp", "ppo"):  # configs (and hashes) as before these settings existed
         ft = cfg.cell_settings(franka, method)
-        assert ft.trainable == {} and "trainable" not in to_jsonable(ft)
-    assert to_jsonable(own)["trainable"] == {"rmpfusion": ["tree.weights.ee->attractor.*"]}
-    over = F.FinetuneConfig(methods=("rmpfusion", "mlp", "ppo"), trainable=("tree.*",))
-    assert over.cell_settings(franka, "mlp").trainable == {"mlp": ("tree.*",)}
-    assert over.cell_settings(franka, "ppo").trainable == {}
-    assert over.cell_settings("2d2level", "rmpfusion").trainable == {"rmpfusion": ("tree.*",)}
-    assert cfg.cell_settings("2d2level", "rmpfusion").trainable == {}
+        assert ft == dataclasses.replace(plain, methods={})
+        assert not {"trainable", "methods", "select", "lr_schedule"} & set(to_jsonable(ft))
+    assert to_jsonable(own)["trainable"] == ["tree.weights.ee->attractor.*"]
+    assert "methods" not in to_jsonable(own)
+    # the command line wins over the per-method settings; PPO from scratch has nothing to freeze
+    over = F.FinetuneConfig(trainable=("tree.*",), select="last")
+    assert over.cell_settings(franka, "rmpfusion").trainable == ("tree.*",)
+    assert over.cell_settings(franka, "rmpfusion").select == "last"
+    assert over.cell_settings(franka, "mlp").trainable == ("tree.*",)
+    assert over.cell_settings(franka, "ppo").trainable == ()
+    assert cfg.cell_settings("2d2level", "rmpfusion").trainable == ()
+    # a per-method entry that is not a setting is refused
+    orig = T.get_protocol(franka)
+    bad = dataclasses.replace(
+        orig,
+        finetune=dataclasses.replace(plain, methods={"rmpfusion": {"lr": 1.0}}),
+    )
+    T.register_protocol(bad, overwrite=True)
+    try:
+        with pytest.raises(ValueError) as err:
+            cfg.cell_settings(franka, "rmpfusion")
+    finally:
+        T.register_protocol(orig, overwrite=True)
+    assert str(err.value).startswith(
+        f"finetune protocol of {franka}: per-method settings ['lr'] of 'rmpfusion' are not "
+        "fine-tuning settings; use some of ['batch_size', "
+    )
