@@ -442,13 +442,7 @@ _FRANKA_FINETUNE = FinetuneProtocol(
     learning_rate=1e-2,
     time_cost=1.0,
     log_std_init=1.0,
-    methods={
-        "rmpfusion": {
-            "trainable": ("tree.weights.ee->attractor.*",),
-            "lr_schedule": "linear",
-            "select": "train",
-        }
-    },
+    methods={"rmpfusion": {"trainable": ("tree.weights.ee->attractor.layers.2.*",)}},
     by_default=True,
 )
 """Franka PPO: the rmpfusion learner trains only its attractor weight ``w_a(ee, goal)`` (433 of

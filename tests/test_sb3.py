@@ -555,20 +555,19 @@ def test_per_method_settings_resolve_into_the_cell_config_only():
     cfg = F.FinetuneConfig()
     franka = "rmp_envs/FrankaObstacle-v0"
     own = cfg.cell_settings(franka, "rmpfusion")
-    assert own.trainable == ("tree.weights.ee->attractor.*",)
-    assert (own.lr_schedule, own.select, own.methods) == ("linear", "train", {})
+    assert own.trainable == ("tree.weights.ee->attractor.layers.2.*",)
+    assert own.methods == {}
     plain = cfg.settings(franka)  # the protocol without the per-method settings
-    assert (plain.trainable, plain.lr_schedule, plain.select) == ((), "constant", "last")
+    assert plain.trainable == ()
     for method in ("mlp", "ppo"):  # configs (and hashes) as before these settings existed
         ft = cfg.cell_settings(franka, method)
         assert ft == dataclasses.replace(plain, methods={})
-        assert not {"trainable", "methods", "select", "lr_schedule"} & set(to_jsonable(ft))
-    assert to_jsonable(own)["trainable"] == ["tree.weights.ee->attractor.*"]
+        assert not {"trainable", "methods"} & set(to_jsonable(ft))
+    assert to_jsonable(own)["trainable"] == ["tree.weights.ee->attractor.layers.2.*"]
     assert "methods" not in to_jsonable(own)
     # the command line wins over the per-method settings; PPO from scratch has nothing to freeze
-    over = F.FinetuneConfig(trainable=("tree.*",), select="last")
+    over = F.FinetuneConfig(trainable=("tree.*",))
     assert over.cell_settings(franka, "rmpfusion").trainable == ("tree.*",)
-    assert over.cell_settings(franka, "rmpfusion").select == "last"
     assert over.cell_settings(franka, "mlp").trainable == ("tree.*",)
     assert over.cell_settings(franka, "ppo").trainable == ()
     assert cfg.cell_settings("2d2level", "rmpfusion").trainable == ()
