@@ -88,7 +88,9 @@ def run(bc_dir: str, seeds: Sequence[int], scales: Sequence[float], data_dir: st
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--bc-dir", default="results", help="holds cells/<env>__rmpfusion__s<seed>__*/")
+    parser.add_argument(
+        "--bc-dir", default="results", help="holds cells/<env>__rmpfusion__s<seed>__*/"
+    )
     parser.add_argument("--data-dir", default="data")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--scales", type=float, nargs="+", default=[1.0, 1.5, 2.0, 2.5])

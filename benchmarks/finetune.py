@@ -175,6 +175,7 @@ _SETTINGS = (
     "tasks",
     "tasks_seed",
     "trainable",
+    "clip_mean",
 )
 """The PPO settings a :class:`FinetuneConfig` can override (fields of ``FinetuneProtocol``)."""
 
@@ -211,6 +212,7 @@ class FinetuneConfig:
         tasks: module:function of tasks(seed, n, env_kwargs) sampling the training envs' tasks for the projection and the selection (e.g. benchmarks.generate:franka_random_tasks); unset: the train split.
         tasks_seed: Seed of those tasks.
         trainable: fnmatch patterns of the fine-tuned policies' parameter names that PPO trains, for every method of this run (the rest frozen at the BC values; e.g. 'tree.weights.ee->attractor.*'); unset: the task protocol's (all parameters where it names none).
+        clip_mean: Clip the Gaussian mean of the fine-tuned policies to the action box (policies.sb3.RMPActorCriticPolicy); unset: the task protocol's.
         suite: The evaluation protocol's suite (its rollout horizon, benchmarks.tasks.EvalProtocol).
         bc_dir: Where the BC cells are (BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt).
         out: Output directory (OUT/finetune/<env>__<method>__s<seed>/).
@@ -245,6 +247,7 @@ class FinetuneConfig:
     tasks: str | None = None
     tasks_seed: int | None = None
     trainable: tuple[str, ...] | None = None
+    clip_mean: bool | None = None
     suite: Literal["paper", "quick"] = "paper"
     bc_dir: str = "results"
     out: str = "results"
@@ -311,7 +314,8 @@ class FinetuneConfig:
         changes = self._changes()
         if method == SCRATCH:  # SB3's own policy: no BC parameters to choose from
             changes.pop("trainable", None)
-            ft = dataclasses.replace(ft, trainable=())
+            changes.pop("clip_mean", None)
+            ft = dataclasses.replace(ft, trainable=(), clip_mean=False)
         return self._checked(dataclasses.replace(ft, **changes))
 
     @staticmethod
@@ -401,6 +405,7 @@ def _make_model(
         log_std_init=ft.log_std_init,
         critic_obs_stats=_critic_stats(env_id, cfg.data_dir),
         trainable=tuple(ft.trainable),
+        clip_mean=bool(ft.clip_mean),
     )
     model = LyapunovPPO(
         RMPActorCriticPolicy, train_env, seed=seed, verbose=cfg.verbose, policy_kwargs=pk, **hyper

@@ -246,6 +246,8 @@ class FinetuneProtocol:
         trainable: ``fnmatch`` patterns of the parameter names of the fine-tuned policy that PPO
             trains (:func:`policies.sb3.freeze_parameters`; the others keep their BC values);
             empty: all of them.
+        clip_mean: The Gaussian's mean is the policy's action clipped to the action box
+            (:class:`policies.sb3.RMPActorCriticPolicy`); off: the raw action.
         methods: Method -> settings of this protocol that differ for its cells (e.g.
             ``{"rmpfusion": {"trainable": (...)}}``); a cell's configuration holds the resolved
             values (:meth:`benchmarks.finetune.FinetuneConfig.cell_settings`), not this mapping.
@@ -273,6 +275,7 @@ class FinetuneProtocol:
     tasks: str = field(default="", metadata={OMIT_DEFAULT: True})
     tasks_seed: int = field(default=3000, metadata={OMIT_DEFAULT: True})
     trainable: tuple[str, ...] = field(default=(), metadata={OMIT_DEFAULT: True})
+    clip_mean: bool = field(default=False, metadata={OMIT_DEFAULT: True})
     methods: Mapping[str, Mapping[str, Any]] = field(
         default_factory=dict, metadata={OMIT_DEFAULT: True}
     )
@@ -442,15 +445,22 @@ _FRANKA_FINETUNE = FinetuneProtocol(
     learning_rate=1e-2,
     time_cost=1.0,
     log_std_init=1.0,
-    methods={"rmpfusion": {"trainable": ("tree.weights.ee->attractor.layers.2.*",)}},
+    methods={
+        "rmpfusion": {"trainable": ("tree.weights.ee->attractor.layers.2.*",), "clip_mean": True}
+    },
     by_default=True,
 )
-"""Franka PPO: the rmpfusion learner trains only its attractor weight ``w_a(ee, goal)`` (433 of
-4,857 parameters; the 24 control-point obstacle weights keep their BC values). With every weight
-trainable, PPO on the one training layout fitted that layout's obstacle weights (selected policies
-0.76-0.88 of the expert's time on training episodes, 1.04-1.10 on the test layouts; random layouts
-did not fix it); ``w_a`` sees no obstacle, and scaling it by 2 alone gives 0.82-0.86 on the test
-split with V monotone (``results/README.md``, "PPO fine-tuning")."""
+"""Franka PPO: the rmpfusion learner trains only the output layer of its attractor weight
+``w_a(ee, goal)`` (17 of 4,857 parameters; the hidden layers and the 24 control-point obstacle
+weights keep their BC values), with the Gaussian's mean clipped to the action box. With every
+weight trainable, PPO on the one training layout fitted that layout's obstacle weights (selected
+policies 0.76-0.88 of the expert's time on training episodes, 1.04-1.10 on the test layouts;
+random layouts did not fix it). ``w_a`` sees no obstacle, and scaling it by 2 alone gives
+0.82-0.86 on the test split with V monotone (``python -m benchmarks.attractor_scale``). Training
+the whole attractor network (433 parameters) on the raw mean made jumps (approx_kl above 1 in a
+third of the updates, up to 1e14): exploration reaches states near barriers where the raw
+acceleration is up to 1.5e4 rad/s^2, and those samples set the PPO step (``clip_mean``,
+``results/README.md``, "PPO fine-tuning")."""
 
 
 def _point2d_protocol(env_id: str, lyapunov_rtol: float, **kw: Any) -> TaskProtocol:

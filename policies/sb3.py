@@ -124,6 +124,13 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
             (``base.named_parameters()``, e.g. ``"tree.weights.ee->attractor.*"``) that the
             optimiser trains; the others get ``requires_grad=False`` and stay at their initial
             (BC) values. Empty (default): all of them. The log-std and the critic always train.
+        clip_mean: Clip the Gaussian mean to the action box (the action the env executes for
+            the deterministic policy, which ``predict`` clips too). Off (default): the mean is the
+            raw action. Why: on states that exploration reaches near a barrier the raw RMP
+            acceleration can be 1000x the box (Franka: up to 1.5e4 rad/s^2 against bounds of
+            7.5-20); the log-likelihood gradient ``(a - mean) / std^2`` of those few samples then
+            sets PPO's step and ``approx_kl`` reaches 1e14. Clipped, a dimension outside the box
+            has no gradient.
         **kwargs: Passed to ``ActorCriticPolicy`` (``optimizer_class``, ``optimizer_kwargs``,
             ``ortho_init`` ...; ``use_sde``/``squash_output`` are not supported).
     """
@@ -143,6 +150,7 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
         critic_activation: type[nn.Module] = nn.Tanh,
         critic_obs_stats: Mapping[str, tuple[Any, Any]] | None = None,
         trainable: Sequence[str] = (),
+        clip_mean: bool = False,
         **kwargs: Any,
     ):
         if kwargs.get("use_sde") or kwargs.get("squash_output"):
@@ -172,6 +180,7 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
                 critic_activation=critic_activation,
                 critic_obs_stats=None if critic_obs_stats is None else dict(critic_obs_stats),
                 trainable=trainable,
+                clip_mean=bool(clip_mean),
             ),
         )
         super().__init__(
@@ -209,6 +218,13 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
                 f"low={base.action_low.tolist()}, high={base.action_high.tolist()}, but the env's "
                 f"action space is {self.action_space}; wrap the policy for the env it was built for"
             )
+        self.clip_mean = bool(self._base_kwargs["clip_mean"])
+        self.register_buffer(
+            "action_low", torch.as_tensor(self.action_space.low, dtype=torch.float32).reshape(-1)
+        )
+        self.register_buffer(
+            "action_high", torch.as_tensor(self.action_space.high, dtype=torch.float32).reshape(-1)
+        )
         mean, std = self._critic_stats(stats)
         self.register_buffer("critic_in_mean", torch.as_tensor(mean, dtype=torch.float32))
         self.register_buffer("critic_in_std", torch.as_tensor(std, dtype=torch.float32))
@@ -278,8 +294,12 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
         return out
 
     def mean_actions(self, obs: Mapping[str, Tensor]) -> Tensor:
-        """The Gaussian mean ``(B, n)``: the wrapped policy's action (float32)."""
-        return self.base.act(self.base_obs(obs)).to(self.log_std.dtype)
+        """The Gaussian mean ``(B, n)``: the wrapped policy's action (float32), clipped to the
+        action box with ``clip_mean``."""
+        a = self.base.act(self.base_obs(obs)).to(self.log_std.dtype)
+        if self.clip_mean:
+            a = torch.clamp(a, self.action_low, self.action_high)
+        return a
 
     def _distribution(self, obs) -> Distribution:
         return self.action_dist.proba_distribution(self.mean_actions(obs), self.log_std)

@@ -556,13 +556,13 @@ def test_per_method_settings_resolve_into_the_cell_config_only():
     franka = "rmp_envs/FrankaObstacle-v0"
     own = cfg.cell_settings(franka, "rmpfusion")
     assert own.trainable == ("tree.weights.ee->attractor.layers.2.*",)
-    assert own.methods == {}
+    assert own.methods == {} and own.clip_mean is True
     plain = cfg.settings(franka)  # the protocol without the per-method settings
     assert plain.trainable == ()
     for method in ("mlp", "ppo"):  # configs (and hashes) as before these settings existed
         ft = cfg.cell_settings(franka, method)
         assert ft == dataclasses.replace(plain, methods={})
-        assert not {"trainable", "methods"} & set(to_jsonable(ft))
+        assert not {"trainable", "methods", "clip_mean"} & set(to_jsonable(ft))
     assert to_jsonable(own)["trainable"] == ["tree.weights.ee->attractor.layers.2.*"]
     assert "methods" not in to_jsonable(own)
     # the command line wins over the per-method settings; PPO from scratch has nothing to freeze
@@ -587,3 +587,46 @@ def test_per_method_settings_resolve_into_the_cell_config_only():
         f"finetune protocol of {franka}: per-method settings ['lr'] of 'rmpfusion' are not "
         "fine-tuning settings; use some of ['batch_size', "
     )
+
+
+def test_clip_mean_clips_the_gaussian_mean_to_the_action_box_and_round_trips(ckpts, tmp_path):
+    from stable_baselines3 import PPO
+
+    from policies.sb3 import from_bc_checkpoint
+
+    env = gym.make(ENV)
+    raw = from_bc_checkpoint(ckpts["rmpfusion"], env, n_steps=64, batch_size=32, seed=0)
+    clipped = from_bc_checkpoint(
+        ckpts["rmpfusion"],
+        env,
+        policy_kwargs={"clip_mean": True},
+        n_steps=64,
+        batch_size=32,
+        seed=0,
+    )
+    batch = _obs_batch(env, 16)
+    batch["qd"] = np.linspace(-30.0, 30.0, 32).reshape(
+        16, 2
+    )  # fast states: some actions leave the box
+    obs, _ = clipped.policy.obs_to_tensor(batch)
+    a_raw = raw.policy.mean_actions(obs)
+    low = torch.as_tensor(env.action_space.low)
+    high = torch.as_tensor(env.action_space.high)
+    outside = (a_raw < low) | (a_raw > high)
+    assert outside.any() and (~outside).any()
+    a = clipped.policy.mean_actions(obs)
+    torch.testing.assert_close(a, torch.clamp(a_raw, low, high), rtol=0, atol=0)
+    # a dimension outside the box has no gradient; inside, the mean is the raw action's
+    g = torch.autograd.grad(a.sum(), list(clipped.policy.base.parameters()), allow_unused=True)
+    g_in = torch.autograd.grad(
+        torch.where(outside, 0.0, a_raw).sum(),
+        list(raw.policy.base.parameters()),
+        allow_unused=True,
+    )
+    for x, y in zip(g, g_in, strict=True):
+        if x is not None or y is not None:
+            torch.testing.assert_close(x, y)
+    path = tmp_path / "model.zip"
+    clipped.save(path)
+    loaded = PPO.load(path)
+    assert loaded.policy.clip_mean is True and raw.policy.clip_mean is False
