@@ -30,6 +30,21 @@ leaves V-monotonicity and 1.1 % of its actions hit the acceleration bounds). The
 collection is what makes the budgets affordable: ~950 env steps/s for the Franka rmpfusion cell on
 this 2-core machine with other jobs running (one env and 1024-step updates: ~216).
 
+Per method (``FinetuneProtocol.methods``, resolved by :meth:`FinetuneConfig.cell_settings`): the
+Franka ``rmpfusion`` cell trains only the output layer of its attractor weight (``trainable``
+``tree.weights.ee->attractor.layers.2.*``, 17 of 4,857 parameters) and clips the Gaussian's mean
+to the action box (``clip_mean``). What led there (session 6, 3 seeds, 200k steps, mean time ratio
+on the whole test split; BC 1.071, 1.008, 1.011): the whole attractor network (433 parameters),
+raw mean: 0.929, 0.867, 1.104 (seed 2 lost 1 of 20 goals after its last update); the same with
+the rate decaying linearly and ``select`` train: 0.830, 1.322, 1.278 (the selection kept 55k, 37k
+and 12k steps). In both, approx_kl exceeded 1 in a third of the updates (up to 1e14): on states
+that exploration reaches near a barrier the raw acceleration is up to 1.5e4 rad/s^2 against bounds
+of 7.5-20, and the log-likelihood gradient of those samples sets the step. Scaling ``w_a`` by 2
+without training (``python -m benchmarks.attractor_scale``) gives 0.821, 0.865, 0.863, V monotone,
+no collision: the direction PPO has to find. The output layer with the clipped mean (the protocol):
+0.932, 0.835, 0.979 (mean 0.916), success 1, no collision, V monotone throughout, largest
+approx_kl 1.38.
+
 Stability along the optimisation: the RMP learners are trained with
 :class:`policies.lyapunov_ppo.LyapunovPPO`: after every PPO update the updated actor is rolled out
 deterministically from ``n_eval_episodes`` training episodes (:class:`benchmarks.ppo_eval.
