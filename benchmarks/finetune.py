@@ -37,7 +37,7 @@ to the action box (``clip_mean``). What led there (session 6, 3 seeds, 200k step
 on the whole test split; BC 1.071, 1.008, 1.011): the whole attractor network (433 parameters),
 raw mean: 0.929, 0.867, 1.104 (seed 2 lost 1 of 20 goals after its last update); the same with
 the rate decaying linearly and ``select`` train: 0.830, 1.322, 1.278 (the selection kept 55k, 37k
-and 12k steps). In both, approx_kl exceeded 1 in a third of the updates (up to 1e14): on states
+and 12k steps). In both, approx_kl exceeded 1 in a third of the updates (up to 7e14): on states
 that exploration reaches near a barrier the raw acceleration is up to 1.5e4 rad/s^2 against bounds
 of 7.5-20, and the log-likelihood gradient of those samples sets the step. Scaling ``w_a`` by 2
 without training (``python -m benchmarks.attractor_scale``) gives 0.821, 0.865, 0.863, V monotone,

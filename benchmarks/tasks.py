@@ -458,7 +458,7 @@ policies 0.76-0.88 of the expert's time on training episodes, 1.04-1.10 on the t
 random layouts did not fix it). ``w_a`` sees no obstacle, and scaling it by 2 alone gives
 0.82-0.86 on the test split with V monotone (``python -m benchmarks.attractor_scale``). Training
 the whole attractor network (433 parameters) on the raw mean made jumps (approx_kl above 1 in a
-third of the updates, up to 1e14): exploration reaches states near barriers where the raw
+third of the updates, up to 7e14): exploration reaches states near barriers where the raw
 acceleration is up to 1.5e4 rad/s^2, and those samples set the PPO step (``clip_mean``,
 ``results/README.md``, "PPO fine-tuning")."""
 

@@ -129,7 +129,7 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
             raw action. Why: on states that exploration reaches near a barrier the raw RMP
             acceleration can be 1000x the box (Franka: up to 1.5e4 rad/s^2 against bounds of
             7.5-20); the log-likelihood gradient ``(a - mean) / std^2`` of those few samples then
-            sets PPO's step and ``approx_kl`` reaches 1e14. Clipped, a dimension outside the box
+            sets PPO's step and ``approx_kl`` reaches 7e14. Clipped, a dimension outside the box
             has no gradient.
         **kwargs: Passed to ``ActorCriticPolicy`` (``optimizer_class``, ``optimizer_kwargs``,
             ``ortho_init`` ...; ``use_sde``/``squash_output`` are not supported).
@@ -219,12 +219,14 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
                 f"action space is {self.action_space}; wrap the policy for the env it was built for"
             )
         self.clip_mean = bool(self._base_kwargs["clip_mean"])
-        self.register_buffer(
-            "action_low", torch.as_tensor(self.action_space.low, dtype=torch.float32).reshape(-1)
-        )
-        self.register_buffer(
-            "action_high", torch.as_tensor(self.action_space.high, dtype=torch.float32).reshape(-1)
-        )
+        # not persistent: the bounds come from the action space, and model.zip files written
+        # before clip_mean existed must still load (SB3 loads state dicts strictly)
+        for name, bound in (
+            ("action_low", self.action_space.low),
+            ("action_high", self.action_space.high),
+        ):
+            t = torch.as_tensor(bound, dtype=torch.float32).reshape(-1)
+            self.register_buffer(name, t, persistent=False)
         mean, std = self._critic_stats(stats)
         self.register_buffer("critic_in_mean", torch.as_tensor(mean, dtype=torch.float32))
         self.register_buffer("critic_in_std", torch.as_tensor(std, dtype=torch.float32))

@@ -630,3 +630,5 @@ def test_clip_mean_clips_the_gaussian_mean_to_the_action_box_and_round_trips(ckp
     clipped.save(path)
     loaded = PPO.load(path)
     assert loaded.policy.clip_mean is True and raw.policy.clip_mean is False
+    # the bounds are not saved: model.zip files written before clip_mean existed still load
+    assert not {"action_low", "action_high"} & set(clipped.policy.state_dict())
