@@ -446,7 +446,11 @@ _FRANKA_FINETUNE = FinetuneProtocol(
     time_cost=1.0,
     log_std_init=1.0,
     methods={
-        "rmpfusion": {"trainable": ("tree.weights.ee->attractor.layers.2.*",), "clip_mean": True}
+        "rmpfusion": {
+            "trainable": ("tree.weights.ee->attractor.layers.2.*",),
+            "clip_mean": True,
+            "gamma": 0.999,
+        }
     },
     by_default=True,
 )
