@@ -447,9 +447,8 @@ _FRANKA_FINETUNE = FinetuneProtocol(
     log_std_init=1.0,
     methods={
         "rmpfusion": {
-            "trainable": ("tree.weights.ee->attractor.layers.2.*",),
+            "trainable": ("tree.weights.ee->attractor.layers.2.bias",),
             "clip_mean": True,
-            "gamma": 0.999,
         }
     },
     by_default=True,
