@@ -31,19 +31,23 @@ collection is what makes the budgets affordable: ~950 env steps/s for the Franka
 this 2-core machine with other jobs running (one env and 1024-step updates: ~216).
 
 Per method (``FinetuneProtocol.methods``, resolved by :meth:`FinetuneConfig.cell_settings`): the
-Franka ``rmpfusion`` cell trains only the output layer of its attractor weight (``trainable``
-``tree.weights.ee->attractor.layers.2.*``, 17 of 4,857 parameters) and clips the Gaussian's mean
-to the action box (``clip_mean``). What led there (session 6, 3 seeds, 200k steps, mean time ratio
-on the whole test split; BC 1.071, 1.008, 1.011): the whole attractor network (433 parameters),
-raw mean: 0.929, 0.867, 1.104 (seed 2 lost 1 of 20 goals after its last update); the same with
-the rate decaying linearly and ``select`` train: 0.830, 1.322, 1.278 (the selection kept 55k, 37k
-and 12k steps). In both, approx_kl exceeded 1 in a third of the updates (up to 7e14): on states
-that exploration reaches near a barrier the raw acceleration is up to 1.5e4 rad/s^2 against bounds
-of 7.5-20, and the log-likelihood gradient of those samples sets the step. Scaling ``w_a`` by 2
+Franka ``rmpfusion`` cell trains only the output bias of its attractor weight (``trainable``
+``tree.weights.ee->attractor.layers.2.bias``, 1 of 4,857 parameters: ``w_a = 0.01 +
+softplus(raw)``, so the bias is a gain on ``w_a`` everywhere) and clips the Gaussian's mean to
+the action box (``clip_mean``). What led there (3 seeds, 200k steps, mean time ratio on the whole
+test split; BC 1.071, 1.008, 1.011): the whole attractor network (433 parameters), raw mean:
+0.929, 0.867, 1.104 (seed 2 lost 1 of 20 goals after its last update); the same with the rate
+decaying linearly and ``select`` train: 0.830, 1.322, 1.278 (the selection kept 55k, 37k and 12k
+steps). In both, approx_kl exceeded 1 in a third of the updates (up to 7e14): on states that
+exploration reaches near a barrier the raw acceleration is up to 1.5e4 rad/s^2 against bounds of
+7.5-20, and the log-likelihood gradient of those samples sets the step. Scaling ``w_a`` by 2
 without training (``python -m benchmarks.attractor_scale``) gives 0.821, 0.865, 0.863, V monotone,
-no collision: the direction PPO has to find. The output layer with the clipped mean (the protocol):
-0.932, 0.835, 0.979 (mean 0.916), success 1, no collision, V monotone throughout, largest
-approx_kl 1.38.
+no collision: the direction PPO has to find. With the clipped mean: the whole output layer (17
+parameters) 0.932, 0.835, 0.979 (mean 0.916, largest approx_kl 1.38); the same with ``gamma``
+0.999 (so that an earlier arrival is not discounted away over a 5 s episode): 1.051, 0.874,
+0.947; the bias alone (the protocol): 0.935, 0.838, 0.882 (mean 0.885), success 1, no
+collision, V monotone throughout, largest approx_kl 0.32, and much steadier evaluations (median
+change between updates 0.001-0.003 against 0.006-0.008).
 
 Stability along the optimisation: the RMP learners are trained with
 :class:`policies.lyapunov_ppo.LyapunovPPO`: after every PPO update the updated actor is rolled out

@@ -547,6 +547,31 @@ def test_trainable_pattern_that_matches_nothing_is_refused(ckpts):
     )
 
 
+def test_franka_protocol_trains_the_attractor_gain_of_the_shipped_learner():
+    """The Franka protocol's ``trainable`` pattern selects exactly one scalar of the shipped
+    learner: the output bias of the goal-attractor weight ``w_a = floor + softplus(raw)``, a
+    gain on ``w_a``: raising it raises ``w_a`` at every state."""
+    import benchmarks.finetune as F
+    from policies.sb3 import freeze_parameters
+
+    franka = "rmp_envs/FrankaObstacle-v0"
+    policy = make_policy("rmpfusion", franka, seed=0)
+    ft = F.FinetuneConfig().cell_settings(franka, "rmpfusion")
+    kept = freeze_parameters(policy, ft.trainable)
+    assert kept == ["tree.weights.ee->attractor.layers.2.bias"]
+    trainable = [p for p in policy.parameters() if p.requires_grad]
+    assert len(trainable) == 1 and trainable[0].numel() == 1
+    w = policy.tree.weights["ee->attractor"]
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(64, 3, generator=g) * 0.8 - 0.4
+    aux = {"goal": torch.rand(64, 3, generator=g) * 0.8 - 0.4}
+    with torch.no_grad():
+        before = w.value_and_grad(x, aux)[0]
+        trainable[0].add_(0.5)
+        after = w.value_and_grad(x, aux)[0]
+    assert bool((after > before).all())
+
+
 def test_per_method_settings_resolve_into_the_cell_config_only():
     import benchmarks.finetune as F
     import benchmarks.tasks as T
@@ -555,7 +580,7 @@ def test_per_method_settings_resolve_into_the_cell_config_only():
     cfg = F.FinetuneConfig()
     franka = "rmp_envs/FrankaObstacle-v0"
     own = cfg.cell_settings(franka, "rmpfusion")
-    assert own.trainable == ("tree.weights.ee->attractor.layers.2.*",)
+    assert own.trainable == ("tree.weights.ee->attractor.layers.2.bias",)
     assert own.methods == {} and own.clip_mean is True
     plain = cfg.settings(franka)  # the protocol without the per-method settings
     assert plain.trainable == ()
@@ -563,7 +588,7 @@ def test_per_method_settings_resolve_into_the_cell_config_only():
         ft = cfg.cell_settings(franka, method)
         assert ft == dataclasses.replace(plain, methods={})
         assert not {"trainable", "methods", "clip_mean"} & set(to_jsonable(ft))
-    assert to_jsonable(own)["trainable"] == ["tree.weights.ee->attractor.layers.2.*"]
+    assert to_jsonable(own)["trainable"] == ["tree.weights.ee->attractor.layers.2.bias"]
     assert "methods" not in to_jsonable(own)
     # the command line wins over the per-method settings; PPO from scratch has nothing to freeze
     over = F.FinetuneConfig(trainable=("tree.*",))
