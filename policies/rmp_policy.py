@@ -8,6 +8,7 @@ compile per new input shape (``benchmarks.bench_rmp`` reports it), and needs a C
 
 from __future__ import annotations
 
+import types
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -75,10 +76,10 @@ class RMPPolicy(BasePolicy):
         ``nodes=True``) stays eager. Call :meth:`eager` to switch back.
 
         On the CPU the inductor settings :attr:`inductor_options` apply unless ``options`` or
-        ``mode`` is given. Dynamo keeps its graphs per code object: every policy shares
-        ``_act_eager``, so after ``torch._dynamo.config.recompile_limit`` (8) compiled policies
-        in one process the next ones run eager (with a dynamo warning); raise the limit to
-        compile more.
+        ``mode`` is given. Each call compiles a private copy of the action function (its own code
+        object): dynamo keeps its graphs, and counts recompilations against
+        ``torch._dynamo.config.recompile_limit`` (8), per code object, so any number of compiled
+        policies can share a process, each with up to 8 input shapes.
 
         Args:
             **options: Passed to :func:`torch.compile` (default ``dynamic=False``: one graph per
@@ -90,7 +91,7 @@ class RMPPolicy(BasePolicy):
         options.setdefault("dynamic", False)
         if self.device.type == "cpu" and "options" not in options and "mode" not in options:
             options["options"] = dict(self.inductor_options)
-        self._compiled_act = torch.compile(self._act_eager, **options)
+        self._compiled_act = torch.compile(_private_copy(self._act_eager), **options)
         return self
 
     def eager(self) -> RMPPolicy:
@@ -125,3 +126,17 @@ class RMPPolicy(BasePolicy):
     def lyapunov(self, obs: ObsDict) -> Tensor:
         """The Lyapunov value ``V`` (Theorem 2) of the current state, ``(B,)``."""
         return self.evaluate(obs).V
+
+
+def _private_copy(method: types.MethodType) -> types.MethodType:
+    """``method`` bound to the same object, with a code object of its own.
+
+    Dynamo attaches its compiled graphs and its recompilation count to the code object of the
+    compiled frame; a shared ``_act_eager`` made every compiled policy of a process count against
+    one ``recompile_limit`` (after 8, the next policies silently ran eager)."""
+    f = method.__func__
+    g = types.FunctionType(
+        f.__code__.replace(), f.__globals__, f.__name__, f.__defaults__, f.__closure__
+    )
+    g.__qualname__, g.__kwdefaults__ = f.__qualname__, f.__kwdefaults__
+    return types.MethodType(g, method.__self__)

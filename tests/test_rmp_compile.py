@@ -67,3 +67,23 @@ def test_compiled_first_call_in_inference_mode_leaves_plain_constants():
     grads = [p.grad for p in learner.parameters()]
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
     assert any(g.abs().sum() > 0 for g in grads)
+
+
+def test_each_compiled_policy_has_its_own_recompile_budget(monkeypatch):
+    """Dynamo counts recompilations per code object. Every policy once compiled the shared
+    ``RMPPolicy._act_eager``, so past ``recompile_limit`` policies in one process the next ones
+    silently ran eager; ``compile`` now compiles a private copy per policy."""
+    from torch._dynamo.utils import counters
+
+    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 1)
+    obs = {k: v.float() for k, v in _obs(3, 2, seed=4).items()}
+    graphs = []
+    with torch.no_grad():
+        for seed in (0, 1):  # two learners: same structure, different parameters
+            policy = make_policy("rmpfusion", "2d2level", seed=seed)
+            eager = policy.act(obs)
+            before = counters["stats"]["unique_graphs"]
+            policy.compile()
+            torch.testing.assert_close(policy.act(obs), eager, rtol=1e-5, atol=1e-5)
+            graphs.append(counters["stats"]["unique_graphs"] - before)
+    assert graphs[0] >= 1 and graphs[1] == graphs[0]  # the second policy compiled too
