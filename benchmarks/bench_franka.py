@@ -367,13 +367,13 @@ def _ppo_rate(
     }
 
 
-def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict[str, float]:
+def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict:
     """Env steps/s of PPO fine-tuning rmpfusion on FrankaObstacle (rollouts and updates) with the
     pipeline's settings (:class:`benchmarks.tasks.FinetuneProtocol`: 8 envs in lockstep), plain
     (``steps_per_s``) and with the pipeline's Lyapunov projection after every update
     (``lyapunov_steps_per_s``: :class:`policies.lyapunov_ppo.LyapunovPPO` with the deterministic
-    rollouts of 8 tasks per update), both training what the protocol trains (``trainable``: the
-    attractor weight), the projection also with every parameter trainable
+    rollouts of 8 tasks per update), both training what the protocol trains (``trainable``,
+    returned as ``trainable``), the projection also with every parameter trainable
     (``lyapunov_all_steps_per_s``, the session-5 protocol), and with the first protocol's (one env,
     1024-step updates, minibatch 64, 10 epochs, all parameters) as the baseline in the same
     process (``baseline_steps_per_s``)."""
@@ -390,7 +390,8 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict[str, float]:
         learning_rate=ft.learning_rate, gamma=ft.gamma, gae_lambda=ft.gae_lambda,
         log_std_init=ft.log_std_init, trainable=ft.trainable,
     )  # fmt: skip
-    out = _ppo_rate(timesteps, seed, ft.n_envs, ft.time_cost, **hyper)
+    out: dict = {"trainable": ft.trainable}
+    out.update(_ppo_rate(timesteps, seed, ft.n_envs, ft.time_cost, **hyper))
     projection = (
         LyapunovProjection(
             dt=FrankaObstacleEnv().dt, rtol=lyapunov_rtol(ENV_ID), margin=ft.lyapunov_margin,
@@ -594,7 +595,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.ppo_steps:
         ppo = bench_ppo(args.ppo_steps)
         print(
-            f"PPO fine-tuning rmpfusion (SB3, the pipeline's FinetuneProtocol: 8 envs, attractor weight): "
+            "PPO fine-tuning rmpfusion (SB3, the pipeline's FinetuneProtocol: 8 envs, trainable "
+            f"{list(ppo['trainable']) or 'all'}): "
             f"{ppo['steps_per_s']:.0f} env steps/s ({ppo['steps']} steps in {ppo['seconds']:.1f} s); "
             f"one env, 1024-step updates: {ppo['baseline_steps_per_s']:.0f} "
             f"(ratio {ppo['steps_per_s'] / ppo['baseline_steps_per_s']:.2f}); with the Lyapunov "

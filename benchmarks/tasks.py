@@ -456,20 +456,12 @@ _FRANKA_FINETUNE = FinetuneProtocol(
 """Franka PPO: the rmpfusion learner trains only the output bias of its attractor weight
 ``w_a(ee, goal) = 0.01 + softplus(MLP(ee, goal))`` (1 of 4,857 parameters: a gain that moves
 ``w_a`` up or down everywhere; the rest of the network and the 24 control-point obstacle weights
-keep their BC values), with the Gaussian's mean clipped to the action box. Test time ratio
-0.935, 0.838, 0.882 (mean 0.885; BC 1.071, 1.008, 1.011), V monotone throughout (bias 0.64 ->
-1.49, 2.70, 2.71). With every weight trainable, PPO on the one training layout fitted that
-layout's obstacle weights (selected policies 0.76-0.88 of the expert's time on training
-episodes, 1.04-1.10 on the test layouts; random layouts did not fix it). ``w_a`` sees no
-obstacle, and scaling it by 2 alone gives 0.82-0.86 on the test split with V monotone (``python
--m benchmarks.attractor_scale``). Training the whole attractor network (433 parameters) on the
-raw mean made jumps (approx_kl above 1 in a third of the updates, up to 7e14): exploration
-reaches states near barriers where the raw acceleration is up to 1.5e4 rad/s^2, and those
-samples set the PPO step (``clip_mean``). The whole output layer (17 parameters) with the clipped
-mean: 0.932, 0.835, 0.979 (its 16 weights also reshape ``w_a``: from the 50th evaluation on, the 8
-evaluation episodes ranged over 0.89-1.14, 0.82-1.00 and 0.93-1.37 per seed, against 0.89-0.97,
-0.84-0.97 and 0.84-0.92 with the bias alone); the same with ``gamma`` 0.999: 1.051, 0.874, 0.947
-(``results/README.md``, "PPO fine-tuning")."""
+keep their BC values), with the Gaussian's mean clipped to the action box. ``w_a`` sees no
+obstacle, so it cannot overfit the one training layout (what full-parameter PPO did), and
+scaling it by 2 alone gives 0.82-0.86 on the test split with V monotone (``python -m
+benchmarks.attractor_scale``). Test time ratio 0.935, 0.838, 0.882 (mean 0.885; BC 1.071, 1.008,
+1.011). The protocols tried on the way and their figures: the :mod:`benchmarks.finetune`
+docstring and ``results/README.md``, "PPO fine-tuning"."""
 
 
 def _point2d_protocol(env_id: str, lyapunov_rtol: float, **kw: Any) -> TaskProtocol:
