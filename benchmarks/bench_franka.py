@@ -3,7 +3,10 @@
 Prints, one torch thread (``--threads``), float32, the median of ``--repeats`` timed repeats:
 
 * the FrankaObstacle expert at batch 10,000 (states/s), eager and compiled
-  (:meth:`policies.rmp_policy.RMPPolicy.compile`), with the compile time;
+  (:meth:`policies.rmp_policy.RMPPolicy.compile`), with the compile time. Eager is the default
+  path, the lean path of :mod:`policies.tracing` (the eager aten ops replayed from a recording,
+  bitwise the same results); the batch, predict, BC-step and LyapunovPPO figures are also printed
+  with it off (``set_tracing(False)``: plain eager) and the ratio;
 * one ``predict`` (a single observation, numpy in, numpy out), eager and compiled;
 * one rmpfusion behaviour-cloning step at batch 200 (Adam; forward, MSE, backward, step);
 * PPO fine-tuning of rmpfusion in the env loop (env steps/s of SB3's ``PPO.learn`` with
@@ -268,6 +271,7 @@ def bench_expert(batch: int = 10_000, repeats: int = 5, compiled: bool = True) -
     from policies.franka import franka_policy
 
     policy = franka_policy("expert", ENV_ID)
+    plain = franka_policy("expert", ENV_ID).set_tracing(False)
     big = _states(batch)
     obs, _ = policy.as_tensors(big)
     one = {k: v[0] for k, v in _states(1, seed=1).items()}
@@ -278,8 +282,10 @@ def bench_expert(batch: int = 10_000, repeats: int = 5, compiled: bool = True) -
     out: dict[str, float] = {}
     with torch.no_grad():
         out["batch_eager"] = batch / _median_time(lambda: policy.act(obs), repeats)
+        out["batch_plain"] = batch / _median_time(lambda: plain.act(obs), repeats)
         out["ref_batch_eager"] = batch / _median_time(lambda: reference_tree(*ref_args, C), repeats)
         out["predict_eager"] = _median_time(lambda: policy.predict(one), repeats, inner=50)
+        out["predict_plain"] = _median_time(lambda: plain.predict(one), repeats, inner=50)
         out["ref_one_eager"] = _median_time(lambda: reference_tree(*ref_one_args, C), repeats, 50)
         out["aten_calls_predict"] = aten_calls(lambda: policy.predict(one))
     if compiled:
@@ -304,11 +310,12 @@ def bench_expert(batch: int = 10_000, repeats: int = 5, compiled: bool = True) -
     return out
 
 
-def bench_bc_step(batch: int = 200, repeats: int = 20) -> float:
-    """Seconds per rmpfusion behaviour-cloning step (Adam, lr 3e-3, MSE) at ``batch``."""
+def bench_bc_step(batch: int = 200, repeats: int = 20, tracing: bool = True) -> float:
+    """Seconds per rmpfusion behaviour-cloning step (Adam, lr 3e-3, MSE) at ``batch``
+    (``tracing=False``: the lean path off)."""
     from policies.franka import franka_policy
 
-    policy = franka_policy("rmpfusion", ENV_ID, seed=0)
+    policy = franka_policy("rmpfusion", ENV_ID, seed=0).set_tracing(tracing)
     expert = franka_policy("expert", ENV_ID)
     obs, _ = policy.as_tensors(_states(batch, seed=2))
     with torch.no_grad():
@@ -325,7 +332,13 @@ def bench_bc_step(batch: int = 200, repeats: int = 20) -> float:
 
 
 def _ppo_rate(
-    timesteps: int, seed: int, n_envs: int, time_cost: float, projection=None, **hyper
+    timesteps: int,
+    seed: int,
+    n_envs: int,
+    time_cost: float,
+    projection=None,
+    tracing: bool = True,
+    **hyper,
 ) -> dict[str, float]:
     from stable_baselines3.common.env_util import make_vec_env
 
@@ -354,6 +367,7 @@ def _ppo_rate(
         },
         **hyper,
     )
+    model.policy.base.set_tracing(tracing)
     if projection is not None:
         model.lyapunov, model.lyapunov_states = projection
     t0 = time.perf_counter()
@@ -374,7 +388,8 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict:
     (``lyapunov_steps_per_s``: :class:`policies.lyapunov_ppo.LyapunovPPO` with the deterministic
     rollouts of 8 tasks per update), both training what the protocol trains (``trainable``,
     returned as ``trainable``), the projection also with every parameter trainable
-    (``lyapunov_all_steps_per_s``, the session-5 protocol), and with the first protocol's (one env,
+    (``lyapunov_all_steps_per_s``, the session-5 protocol), with the lean path off
+    (``lyapunov_plain_steps_per_s``), and with the first protocol's (one env,
     1024-step updates, minibatch 64, 10 epochs, all parameters) as the baseline in the same
     process (``baseline_steps_per_s``)."""
     from benchmarks.evaluate import lyapunov_rtol
@@ -401,6 +416,8 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict:
     )  # fmt: skip
     lp = _ppo_rate(timesteps, seed, ft.n_envs, ft.time_cost, projection, **dict(hyper))
     out["lyapunov_steps_per_s"] = lp["steps_per_s"]
+    off = _ppo_rate(timesteps, seed, ft.n_envs, ft.time_cost, projection, False, **dict(hyper))
+    out["lyapunov_plain_steps_per_s"] = off["steps_per_s"]
     every = {**hyper, "trainable": ()}
     out["lyapunov_all_steps_per_s"] = _ppo_rate(
         timesteps, seed, ft.n_envs, ft.time_cost, projection, **every
@@ -572,8 +589,16 @@ def main(argv: list[str] | None = None) -> None:
     )
     p, r1 = ex["predict_eager"], ex["ref_one_eager"]
     print(
+        f"  lean path off (plain eager): {ex['batch_plain']:,.0f} states/s (lean path "
+        f"{b / ex['batch_plain']:.2f}x faster)"
+    )
+    print(
         f"expert one predict eager: {p * 1e3:.3f} ms ({ex['aten_calls_predict']} aten calls); "
         f"reference tree one state {r1 * 1e3:.3f} ms (ratio {r1 / p:.2f})"
+    )
+    print(
+        f"  lean path off (plain eager): {ex['predict_plain'] * 1e3:.3f} ms (lean path "
+        f"{ex['predict_plain'] / p:.2f}x faster)"
     )
     if not args.no_compile:
         b, rb = ex["batch_compiled"], ex["ref_batch_compiled"]
@@ -591,7 +616,11 @@ def main(argv: list[str] | None = None) -> None:
             f"{ex['compile_s_one']:.1f} s; reference {ex['ref_compile_s']:.1f} s"
         )
     bc = bench_bc_step(repeats=4 * args.repeats)
-    print(f"rmpfusion BC step batch 200 (Adam): {bc * 1e3:.2f} ms")
+    bc_off = bench_bc_step(repeats=4 * args.repeats, tracing=False)
+    print(
+        f"rmpfusion BC step batch 200 (Adam): {bc * 1e3:.2f} ms; lean path off {bc_off * 1e3:.2f} "
+        f"ms (lean path {bc_off / bc:.2f}x faster)"
+    )
     if args.ppo_steps:
         ppo = bench_ppo(args.ppo_steps)
         print(
@@ -600,7 +629,8 @@ def main(argv: list[str] | None = None) -> None:
             f"{ppo['steps_per_s']:.0f} env steps/s ({ppo['steps']} steps in {ppo['seconds']:.1f} s); "
             f"one env, 1024-step updates: {ppo['baseline_steps_per_s']:.0f} "
             f"(ratio {ppo['steps_per_s'] / ppo['baseline_steps_per_s']:.2f}); with the Lyapunov "
-            f"projection (LyapunovPPO, as the pipeline runs it): {ppo['lyapunov_steps_per_s']:.0f}; "
+            f"projection (LyapunovPPO, as the pipeline runs it): {ppo['lyapunov_steps_per_s']:.0f} "
+            f"(lean path off: {ppo['lyapunov_plain_steps_per_s']:.0f}); "
             f"the same training every parameter: {ppo['lyapunov_all_steps_per_s']:.0f}"
         )
     if args.pinocchio:

@@ -16,8 +16,11 @@ compare across machines):
 4. The compiled path (:meth:`policies.rmp_policy.RMPPolicy.compile`): the same figures 1-2 and
    the compile times (first call per shape).
 
-Also printed: the unrolled reference tree (``grouped=False``) for figure 1-2, and the number of
-aten calls of one eager ``predict`` (``torch.profiler``). ``--profile`` adds the profiler tables.
+Eager is the default path of ``act``: the lean path of :mod:`policies.tracing` (the eager aten
+ops replayed from a recording, bitwise the same results). Also printed: figures 1-3 with the lean
+path off (``set_tracing(False)``: plain eager, Python around every op) and their ratio, the
+unrolled reference tree (``grouped=False``) for figure 1-2, and the number of aten calls of one
+eager ``predict`` (``torch.profiler``). ``--profile`` adds the profiler tables.
 
 Usage::
 
@@ -218,39 +221,60 @@ def main(argv=None) -> None:
         with torch.inference_mode():
             return plain_tree(one_t)
 
+    plain = make_policy("expert", ENV_ID).set_tracing(False)
     t_ref = median_time(ref_batch, repeats)
     t_exp = median_time(batch_fn(expert), repeats)
+    t_off = median_time(batch_fn(plain), repeats)
     t_unr = median_time(batch_fn(unrolled), repeats)
     lat = median_time(lambda: expert.predict(one), repeats, min_time=0.05) * 1e6
+    lat_off = median_time(lambda: plain.predict(one), repeats, min_time=0.05) * 1e6
     lat_unr = median_time(lambda: unrolled.predict(one), repeats, min_time=0.05) * 1e6
     lat_ref = median_time(ref_one, repeats, min_time=0.05) * 1e6
     calls = aten_calls(lambda: expert.predict(one))
 
-    learner = make_policy("rmpfusion", ENV_ID, seed=0)
     obs_b = make_obs(200, seed=1)
     target = torch.randn(200, 2, generator=torch.Generator().manual_seed(2))
-    opt = torch.optim.RMSprop(learner.parameters(), lr=1e-3)
 
-    def step():
-        opt.zero_grad(set_to_none=True)
-        loss = ((learner.act(obs_b) - target) ** 2).mean()
-        loss.backward()
-        opt.step()
+    def bc_step(learner):
+        opt = torch.optim.RMSprop(learner.parameters(), lr=1e-3)
 
-    t_step = median_time(step, repeats, min_time=0.1) * 1e3
+        def step():
+            opt.zero_grad(set_to_none=True)
+            loss = ((learner.act(obs_b) - target) ** 2).mean()
+            loss.backward()
+            opt.step()
+
+        return step
+
+    t_step = median_time(bc_step(make_policy("rmpfusion", ENV_ID, seed=0)), repeats, min_time=0.1)
+    t_step *= 1e3
+    learner_off = make_policy("rmpfusion", ENV_ID, seed=0).set_tracing(False)
+    t_step_off = median_time(bc_step(learner_off), repeats, min_time=0.1) * 1e3
 
     print("\n2d2level, float32                          eager        target")
     print(
         f"expert, batch 10,000          {10_000 / t_exp:14,.0f} states/s  "
         f"= {t_ref / t_exp:.2f}x plain torch tree ({10_000 / t_ref:,.0f}/s); target >= 1.0x"
     )
+    print(
+        f"  lean path off (plain eager) {10_000 / t_off:14,.0f} states/s  = {t_ref / t_off:.2f}x "
+        f"(lean path {t_off / t_exp:.2f}x faster)"
+    )
     print(f"  unrolled reference tree     {10_000 / t_unr:14,.0f} states/s  = {t_ref / t_unr:.2f}x")
     print(
         f"expert, one predict           {lat:14.1f} us        (plain tree {lat_ref:.1f} us, "
         f"unrolled {lat_unr:.1f} us); target <= 300 us"
     )
+    print(
+        f"  lean path off (plain eager) {lat_off:14.1f} us        "
+        f"(lean path {lat_off / lat:.2f}x faster)"
+    )
     print(f"  aten calls per predict      {calls:14d}")
     print(f"rmpfusion BC step, batch 200  {t_step:14.2f} ms        (RMSprop); target <= 3 ms")
+    print(
+        f"  lean path off (plain eager) {t_step_off:14.2f} ms        "
+        f"(lean path {t_step_off / t_step:.2f}x faster)"
+    )
 
     if not args.no_compile:
         comp = make_policy("expert", ENV_ID).compile()

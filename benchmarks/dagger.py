@@ -227,7 +227,7 @@ def collect_round(
     keys = obs_keys or ("q", "qd", "goal", "obstacles", *extra)
     obs = {k: samples[k] for k in keys}
     ii, tt = _visited(r.length)
-    with torch.no_grad():
+    with torch.inference_mode():
         ex = expert.double().act(
             {k: torch.as_tensor(obs[k], dtype=torch.float64) for k in expert.obs_keys}
         )

@@ -161,7 +161,7 @@ def online_loss(
     keys = ("online_loss", "online_loss_median", "online_loss_raw")
     if not len(learner_actions):
         return dict.fromkeys(keys, float("nan"))
-    with torch.no_grad():
+    with torch.inference_mode():
         ex = expert.double().act(
             {k: torch.as_tensor(v, dtype=torch.float64) for k, v in obs_at.items()}
         )

@@ -283,7 +283,7 @@ class RolloutStates:
 
         idx = self.next_indices()
         sub = {k: v[idx] for k, v in self.episodes.items()}
-        with torch.no_grad():
+        with torch.inference_mode():
             r = rollout(
                 actor,
                 self.env_id,

@@ -95,7 +95,7 @@ def batch_loss(policy: BasePolicy, ds: Dataset, chunk: int = 4096) -> float:
     obs, act = _tensors(ds, policy.dtype)
     n = act.shape[0]
     total = 0.0
-    with torch.no_grad():
+    with torch.inference_mode():
         for s in range(0, n, chunk):
             o = {k: v[s : s + chunk] for k, v in obs.items()}
             total += float(((policy.act(o) - act[s : s + chunk]) ** 2).sum())

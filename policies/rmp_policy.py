@@ -1,6 +1,9 @@
 """An RMP-tree* as a policy: observation adapter + tree + resolve.
 
-Eager by default. :meth:`RMPPolicy.compile` is the explicit switch to a ``torch.compile``d
+Eager by default, through the lean path of :mod:`policies.tracing`: from the second call with an
+input signature on, the eager aten ops of ``act`` are replayed without the Python around them
+(bitwise the same outputs and gradients; ``RMPPolicy(..., trace=False)`` or :meth:`set_tracing`
+turns it off). :meth:`RMPPolicy.compile` is the explicit switch to a ``torch.compile``d
 action path (adapter + tree + resolve as one graph: the core has no host syncs or data-dependent
 branches); it is numerically equal to eager up to float rounding (a test), costs a one-off
 compile per new input shape (``benchmarks.bench_rmp`` reports it), and needs a C++ compiler.
@@ -17,6 +20,7 @@ from torch import Tensor
 
 from policies.base import BasePolicy, ObsDict
 from policies.rmp import RMPOutput, RMPTree
+from policies.tracing import TracedAct
 
 __all__ = ["CPU_INDUCTOR_OPTIONS", "RMPPolicy"]
 
@@ -39,6 +43,10 @@ class RMPPolicy(BasePolicy):
         name, env_id, obs_keys, config: see :class:`~policies.base.BasePolicy`.
         inductor_options: Inductor settings of :meth:`compile` on the CPU for this tree, on top
             of :data:`CPU_INDUCTOR_OPTIONS` (e.g. the Franka builder's buffer materialisation).
+        trace: Replay ``act``'s eager ops from a recording per input signature
+            (:class:`policies.tracing.TracedAct`; the default): the same numbers, less Python.
+            After changing the tree's Python attributes or structure (a gain, an edge), call
+            :meth:`clear_traces`.
     """
 
     def __init__(
@@ -51,21 +59,66 @@ class RMPPolicy(BasePolicy):
         obs_keys: tuple[str, ...],
         config: dict | None = None,
         inductor_options: Mapping[str, Any] | None = None,
+        trace: bool = True,
     ):
         super().__init__(name, env_id, obs_keys, config)
         self.tree = tree
         self.adapter = adapter
         self.inductor_options = {**CPU_INDUCTOR_OPTIONS, **dict(inductor_options or {})}
         self._compiled_act = None
+        self._traced: TracedAct | None = TracedAct(self, self._act_eager) if trace else None
+
+    def __getstate__(self) -> dict[str, Any]:
+        # recordings are not copied (deepcopy, pickle): the copy records its own
+        state = self.__dict__.copy()
+        if state.get("_traced") is not None:
+            state["_traced"] = True
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        super().__setstate__(state)
+        if self.__dict__.get("_traced") is True:
+            self._traced = TracedAct(self, self._act_eager)
+
+    def _apply(self, fn, recurse=True):
+        # to(), double(), ...: recordings hold the old dtype's (device's) constants
+        before = (self.dtype, self.device)
+        out = super()._apply(fn, recurse)
+        if getattr(self, "_traced", None) is not None and (self.dtype, self.device) != before:
+            self._traced.clear()
+        return out
+
+    @property
+    def tracing(self) -> bool:
+        """Whether ``act`` takes the lean (recorded) path where it applies."""
+        return self._traced is not None
+
+    def set_tracing(self, enabled: bool) -> RMPPolicy:
+        """Turn the lean path of ``act`` on or off (off: plain eager every call); returns
+        ``self``."""
+        if not enabled:
+            self._traced = None
+        elif self._traced is None:
+            self._traced = TracedAct(self, self._act_eager)
+        return self
+
+    def clear_traces(self) -> None:
+        """Drop the recordings of the lean path (after changing the tree's Python attributes or
+        structure: gains, weights' methods, edges); the next calls record again."""
+        if self._traced is not None:
+            self._traced.clear()
 
     def _act_eager(self, obs: dict[str, Tensor]) -> Tensor:
         q, qd, aux = self.adapter(obs)
         return self.tree(q, qd, aux).qdd
 
     def act(self, obs: dict[str, Tensor]) -> Tensor:
-        """The resolved acceleration ``(B, n)``; the compiled path after :meth:`compile`."""
+        """The resolved acceleration ``(B, n)``; the compiled path after :meth:`compile`, else
+        the lean path (:mod:`policies.tracing`) unless :meth:`set_tracing` turned it off."""
         if self._compiled_act is not None:
             return self._compiled_act(obs)
+        if self._traced is not None:
+            return self._traced(obs)
         return self._act_eager(obs)
 
     def compile(self, **options) -> RMPPolicy:

@@ -226,7 +226,7 @@ def _gym_lockstep(
         return {k: torch.as_tensor(np.stack([o[k] for o in obs]), dtype=dtype) for k in obs[0]}
 
     try:
-        with torch.no_grad():
+        with torch.inference_mode():
             for _ in range(max_steps):
                 qs.append(np.stack([o["q"] for o in obs]).astype(np.float64))
                 qds.append(np.stack([o["qd"] for o in obs]).astype(np.float64))

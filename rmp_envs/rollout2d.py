@@ -100,7 +100,7 @@ def rollout_point2d(
     oob = np.zeros(N, bool)
     clipped = np.zeros(N, np.int64)
     try:
-        with torch.no_grad():
+        with torch.inference_mode():
             for _ in range(max_steps):
                 obs = {
                     "q": torch.as_tensor(q, dtype=dtype),

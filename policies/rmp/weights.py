@@ -203,7 +203,7 @@ class Features:
         for k in self.aux_entries:
             v = aux[k]
             rows.append((v if v.ndim == 2 else v.reshape(B, -1)).t())
-        row = sum(r.shape[0] for r in rows)
+        row = int(sum(int(r.shape[0]) for r in rows))  # a Python int (also while tracing)
         dists = []
         for c_key, r_key, axes in self.distances:
             c = aux[c_key]
@@ -221,7 +221,7 @@ class Features:
                 d = nrm - (r if r.ndim == 1 else r.reshape(B))
             rows.append(d.unsqueeze(0))
             dists.append((row, axes, es, nrm))
-            row += 1
+            row = row + 1
         return torch.cat(rows, 0), dists
 
 

@@ -139,7 +139,7 @@ def rollout(
         if idx.size == 0:
             break
         batch = _stack([obs[i] for i in idx])
-        with torch.no_grad():
+        with torch.inference_mode():
             if has_v:
                 out = policy.evaluate(batch)
                 a, v = out.qdd, out.V
@@ -175,7 +175,7 @@ def rollout(
     # the final states' V (and padding with the frozen last state)
     if has_v:
         batch = _stack(obs)
-        with torch.no_grad():
+        with torch.inference_mode():
             v_last = policy.evaluate(batch).V.detach().cpu().double().numpy()
         V[np.arange(n), length] = v_last
     T_out = t_end

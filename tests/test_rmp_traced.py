@@ -1,0 +1,210 @@
+"""The lean path of RMPPolicy.act (policies.tracing): recorded aten ops, bitwise equal to eager."""
+
+from __future__ import annotations
+
+import copy
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import rmp_envs  # noqa: F401
+from policies import make_policy
+from policies.tracing import TracedAct
+
+torch.set_num_threads(1)
+
+RMP_NAMES = ("expert", "rmpfusion", "rmpflow")
+
+
+def _point2d_obs(B: int, K: int, seed: int) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    centers = torch.rand(B, K, 2, generator=g, dtype=torch.float64) * 4 - 2
+    radii = 0.2 + 0.3 * torch.rand(B, K, 1, generator=g, dtype=torch.float64)
+    return {
+        "q": torch.rand(B, 2, generator=g, dtype=torch.float64) * 8 - 4,
+        "qd": torch.randn(B, 2, generator=g, dtype=torch.float64),
+        "goal": torch.rand(B, 2, generator=g, dtype=torch.float64) * 6 - 3,
+        "obstacles": torch.cat((centers, radii), -1),
+    }
+
+
+_FRANKA_OBS: dict[tuple[int, int, int], dict[str, np.ndarray]] = {}
+
+
+def _franka_obs(B: int, K: int, seed: int) -> dict[str, torch.Tensor]:
+    """``B`` reset observations of the env with ``K`` cylinders (random layouts), random qd."""
+    key = (B, K, seed)
+    if key not in _FRANKA_OBS:
+        env = gym.make("rmp_envs/FrankaObstacle-v0", n_obstacles=K)
+        obs = [env.reset(seed=seed * 1000 + i)[0] for i in range(B)]
+        env.close()
+        stacked = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+        stacked["qd"] = 0.5 * np.random.default_rng(seed).standard_normal(stacked["qd"].shape)
+        _FRANKA_OBS[key] = stacked
+    return {k: torch.as_tensor(v, dtype=torch.float64) for k, v in _FRANKA_OBS[key].items()}
+
+
+CASES = [("2d1level", {}, 1), ("2d2level", {}, 2)] + [
+    ("FrankaObstacle", {"n_obstacles": K}, K) for K in (1, 2, 3)
+]
+
+
+def _policy_and_obs(env: str, kw: dict, K: int, name: str, dtype: torch.dtype, B: int):
+    policy = make_policy(name, env, seed=3, **kw).to(dtype)
+    make = _franka_obs if env == "FrankaObstacle" else _point2d_obs
+    cast = lambda o: {k: v.to(dtype) for k, v in o.items()}  # noqa: E731
+    return policy, cast(make(B, K, 0)), cast(make(B, K, 1))
+
+
+def _eager(policy, obs):
+    return policy._act_eager(dict(obs))
+
+
+@pytest.mark.parametrize("env,kw,K", CASES, ids=[f"{c[0]}-{c[2]}" for c in CASES])
+@pytest.mark.parametrize("name", RMP_NAMES)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_traced_act_is_bitwise_eager_on_other_inputs(env, kw, K, name, dtype):
+    """Recorded on one batch, replayed on another (new states, goals and layouts): every bit
+    equal to eager, in inference mode, under no_grad and with grad; one recording per mode."""
+    B = 5
+    policy, rec, new = _policy_and_obs(env, kw, K, name, dtype, B)
+    for mode in (torch.inference_mode, torch.no_grad, torch.enable_grad):
+        with mode():
+            policy.act(rec)
+            policy.act(rec)  # the second call records
+            out = policy.act(new)
+            ref = _eager(policy, new)
+        assert torch.equal(out, ref), (mode, (out - ref).abs().max())
+    assert policy._traced.failure is None
+    assert len(policy._traced) == 3
+
+
+@pytest.mark.parametrize("env,kw,K", [CASES[1], CASES[3]], ids=["2d2level", "Franka-1"])
+def test_traced_gradients_are_bitwise_eager(env, kw, K):
+    """The BC loss's gradient (every parameter) and the action's gradient with respect to the
+    observation: bitwise those of eager."""
+    policy, rec, new = _policy_and_obs(env, kw, K, "rmpfusion", torch.float32, 16)
+    target = torch.randn(16, policy.act(rec).shape[-1], generator=torch.Generator().manual_seed(0))
+    policy.act(rec)
+    grads = []
+    for fn in (policy.act, lambda o: _eager(policy, o)):
+        q = new["q"].clone().requires_grad_(True)
+        policy.zero_grad(set_to_none=True)
+        loss = ((fn({**new, "q": q}) - target) ** 2).mean()
+        loss.backward()
+        grads.append([p.grad.clone() for p in policy.parameters()] + [q.grad])
+    assert len(policy._traced) == 1
+    assert len(grads[0]) == len(list(policy.parameters())) + 1
+    for a, b in zip(*grads, strict=True):
+        assert torch.equal(a, b)
+
+
+def _learner_pair():
+    a = make_policy("rmpfusion", "2d2level", seed=0).double()
+    b = make_policy("rmpfusion", "2d2level", seed=1).double()
+    return a, b, _point2d_obs(6, 2, 0), _point2d_obs(6, 2, 1)
+
+
+def test_records_on_the_second_call_of_a_signature():
+    policy, _, obs, _ = _learner_pair()
+    with torch.no_grad():
+        policy.act(obs)
+        assert len(policy._traced) == 0
+        policy.act(obs)
+        assert len(policy._traced) == 1
+        policy.act({k: v[:3] for k, v in obs.items()})  # a new batch size: eager, counted
+        assert len(policy._traced) == 1
+        policy.act(obs)
+        assert len(policy._traced) == 1
+
+
+def test_replay_reads_the_current_parameters():
+    """New values (load_state_dict) and swapped tensors (torch.func.functional_call) take
+    effect in a recording made with the old ones."""
+    a, b, obs, new = _learner_pair()
+    with torch.no_grad():
+        a.act(obs)
+        a.act(obs)
+        before = a.act(new)
+        b_out = _eager(b, new)
+        assert not torch.equal(before, b_out)
+        swapped = torch.func.functional_call(a, dict(b.named_parameters()), (new,))
+        assert torch.equal(swapped, b.forward(new))
+        a.load_state_dict(b.state_dict())
+        assert torch.equal(a.act(new), b_out)
+    assert len(a._traced) == 1
+
+
+def test_torch_func_transforms_take_the_eager_path():
+    policy, _, obs, _ = _learner_pair()
+    policy.act(obs)
+    policy.act(obs)
+    one = {k: v[:1] for k, v in obs.items()}
+
+    def act_q(q):
+        return policy.act({**one, "q": q.unsqueeze(0)})[0]
+
+    jac = torch.func.jacrev(act_q)(one["q"][0])
+    q = one["q"][0].clone().requires_grad_(True)
+    rows = [torch.autograd.grad(act_q(q)[i], q)[0] for i in range(2)]
+    torch.testing.assert_close(jac, torch.stack(rows), rtol=1e-12, atol=1e-12)
+
+
+def test_copies_record_their_own_and_dtype_changes_drop_recordings():
+    policy, _, obs, new = _learner_pair()
+    with torch.no_grad():
+        policy.act(obs)
+        policy.act(obs)
+        for clone in (copy.deepcopy(policy), pickle.loads(pickle.dumps(policy))):
+            assert clone.tracing and len(clone._traced) == 0
+            assert torch.equal(clone.act(new), policy.act(new))
+            assert clone._traced.module is clone
+        policy.float()
+        assert len(policy._traced) == 0
+        obs32 = {k: v.float() for k, v in new.items()}
+        policy.act(obs32)
+        assert torch.equal(policy.act(obs32), _eager(policy, obs32))
+
+
+def test_tracing_can_be_turned_off_and_a_failed_recording_falls_back_to_eager():
+    policy, _, obs, _ = _learner_pair()
+    assert policy.set_tracing(False) is policy and not policy.tracing
+    with torch.no_grad():
+        ref = policy.act(obs)
+        policy.act(obs)
+    assert policy._traced is None
+    policy.set_tracing(True)
+
+    def fn(o):
+        if torch.jit.is_tracing():
+            raise RuntimeError("cannot record this")
+        return o["q"] * 2
+
+    t = TracedAct(policy, fn)
+    x = {"q": obs["q"]}
+    assert torch.equal(t(x), obs["q"] * 2)
+    assert torch.equal(t(x), obs["q"] * 2)  # the recording fails here
+    assert t.failure == "RuntimeError: cannot record this"
+    assert torch.equal(t(x), obs["q"] * 2) and len(t) == 0
+    with torch.no_grad():
+        assert torch.equal(policy.act(obs), ref)
+
+
+def test_cache_bounds_and_clear():
+    policy, _, obs, _ = _learner_pair()
+    t = TracedAct(policy, policy._act_eager, min_calls=1, max_entries=2)
+    with torch.no_grad():
+        for B in (1, 2, 3):
+            t({k: v[:B] for k, v in obs.items()})
+    assert len(t) == 2
+    t.clear()
+    assert len(t) == 0
+    with pytest.raises(
+        ValueError,
+        match=r"^TracedAct: min_calls and max_entries must be >= 1, "
+        r"got 0 and 16$",
+    ):
+        TracedAct(policy, policy._act_eager, min_calls=0)
