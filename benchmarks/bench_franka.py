@@ -338,6 +338,7 @@ def _ppo_rate(
     time_cost: float,
     projection=None,
     tracing: bool = True,
+    warmup: int = 0,
     **hyper,
 ) -> dict[str, float]:
     from stable_baselines3.common.env_util import make_vec_env
@@ -370,15 +371,15 @@ def _ppo_rate(
     model.policy.base.set_tracing(tracing)
     if projection is not None:
         model.lyapunov, model.lyapunov_states = projection
+    if warmup:  # untimed: the first updates (first calls, the lean path's recordings)
+        model.learn(total_timesteps=warmup, progress_bar=False)
+    start = model.num_timesteps
     t0 = time.perf_counter()
-    model.learn(total_timesteps=timesteps, progress_bar=False)
+    model.learn(total_timesteps=timesteps, progress_bar=False, reset_num_timesteps=not warmup)
     wall = time.perf_counter() - t0
     env.close()
-    return {
-        "steps": model.num_timesteps,
-        "seconds": wall,
-        "steps_per_s": model.num_timesteps / wall,
-    }
+    steps = model.num_timesteps - start
+    return {"steps": steps, "seconds": wall, "steps_per_s": steps / wall}
 
 
 def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict:
@@ -389,7 +390,9 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict:
     rollouts of 8 tasks per update), both training what the protocol trains (``trainable``,
     returned as ``trainable``), the projection also with every parameter trainable
     (``lyapunov_all_steps_per_s``, the session-5 protocol), with the lean path off
-    (``lyapunov_plain_steps_per_s``), and with the first protocol's (one env,
+    (``lyapunov_plain_steps_per_s``), the projection's steady state (timed after one untimed
+    update: ``lyapunov_steady_steps_per_s``, lean path off ``lyapunov_steady_plain``), and with
+    the first protocol's (one env,
     1024-step updates, minibatch 64, 10 epochs, all parameters) as the baseline in the same
     process (``baseline_steps_per_s``)."""
     from benchmarks.evaluate import lyapunov_rtol
@@ -407,21 +410,28 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict:
     )  # fmt: skip
     out: dict = {"trainable": ft.trainable}
     out.update(_ppo_rate(timesteps, seed, ft.n_envs, ft.time_cost, **hyper))
-    projection = (
-        LyapunovProjection(
-            dt=FrankaObstacleEnv().dt, rtol=lyapunov_rtol(ENV_ID), margin=ft.lyapunov_margin,
-            max_steps=ft.projection_steps,
-        ),
-        RolloutStates(ENV_ID, franka_tasks(seed, 40, layout="train"), ft.n_eval_episodes, seed),
-    )  # fmt: skip
-    lp = _ppo_rate(timesteps, seed, ft.n_envs, ft.time_cost, projection, **dict(hyper))
-    out["lyapunov_steps_per_s"] = lp["steps_per_s"]
-    off = _ppo_rate(timesteps, seed, ft.n_envs, ft.time_cost, projection, False, **dict(hyper))
-    out["lyapunov_plain_steps_per_s"] = off["steps_per_s"]
-    every = {**hyper, "trainable": ()}
-    out["lyapunov_all_steps_per_s"] = _ppo_rate(
-        timesteps, seed, ft.n_envs, ft.time_cost, projection, **every
-    )["steps_per_s"]
+    tasks = franka_tasks(seed, 40, layout="train")
+
+    def projection():  # a fresh state source per run: every run sees the same episodes
+        return (
+            LyapunovProjection(
+                dt=FrankaObstacleEnv().dt, rtol=lyapunov_rtol(ENV_ID), margin=ft.lyapunov_margin,
+                max_steps=ft.projection_steps,
+            ),
+            RolloutStates(ENV_ID, tasks, ft.n_eval_episodes, seed),
+        )  # fmt: skip
+
+    def lyapunov_rate(tracing: bool = True, warmup: int = 0, **kw) -> float:
+        args = (timesteps, seed, ft.n_envs, ft.time_cost, projection(), tracing, warmup)
+        return _ppo_rate(*args, **{**hyper, **kw})["steps_per_s"]
+
+    out["lyapunov_steps_per_s"] = lyapunov_rate()
+    out["lyapunov_plain_steps_per_s"] = lyapunov_rate(False)
+    # steady state (as in a 200k-step run): timed after one untimed update, both paths
+    update = ft.n_steps * ft.n_envs
+    out["lyapunov_steady_steps_per_s"] = lyapunov_rate(True, update)
+    out["lyapunov_steady_plain"] = lyapunov_rate(False, update)
+    out["lyapunov_all_steps_per_s"] = lyapunov_rate(trainable=())
     base = _ppo_rate(
         timesteps, seed, 1, 0.0, n_steps=1024, batch_size=64, n_epochs=10, learning_rate=3e-4,
         gamma=0.99, log_std_init=0.0,
@@ -630,7 +640,9 @@ def main(argv: list[str] | None = None) -> None:
             f"one env, 1024-step updates: {ppo['baseline_steps_per_s']:.0f} "
             f"(ratio {ppo['steps_per_s'] / ppo['baseline_steps_per_s']:.2f}); with the Lyapunov "
             f"projection (LyapunovPPO, as the pipeline runs it): {ppo['lyapunov_steps_per_s']:.0f} "
-            f"(lean path off: {ppo['lyapunov_plain_steps_per_s']:.0f}); "
+            f"(lean path off: {ppo['lyapunov_plain_steps_per_s']:.0f}; after one untimed update "
+            f"{ppo['lyapunov_steady_steps_per_s']:.0f}, lean path off "
+            f"{ppo['lyapunov_steady_plain']:.0f}); "
             f"the same training every parameter: {ppo['lyapunov_all_steps_per_s']:.0f}"
         )
     if args.pinocchio:

@@ -124,7 +124,8 @@ class RMPPolicy(BasePolicy):
     def compile(self, **options) -> RMPPolicy:
         """Use a ``torch.compile``d action path from now on (``act``, ``forward``, ``predict``).
 
-        Explicit and opt-in: eager stays the default. The first call for each input shape
+        Explicit and opt-in: eager (with its lean path, :mod:`policies.tracing`) stays the
+        default. The first call for each input shape
         compiles (seconds); later calls reuse the graph. :meth:`evaluate` (the full RMP output,
         ``nodes=True``) stays eager. Call :meth:`eager` to switch back.
 

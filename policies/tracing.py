@@ -7,9 +7,13 @@ sequence of one call with :func:`torch.jit.trace` (per input signature) and repl
 TorchScript's interpreter with graph optimisation OFF (:func:`torch.jit.optimized_execution`).
 
 Replayed that way, every op is the same aten call on the same operands in the same order as eager,
-and autograd records the same nodes: outputs and gradients are BITWISE equal to eager (tests), so
-training with it gives the same rows. (With optimisation on, TorchScript differentiates with its own
-symbolic formulas, and the gradients differ in the last bits; that mode is never used.)
+and autograd records its ops as eager does: outputs are BITWISE equal to eager, and so are the
+gradients of the shipped trees (tests), so training with it gives the same rows. Before replay,
+graph passes drop work without changing any value (:func:`_merge_duplicates`: constant folding,
+dead-code elimination and, for recordings without autograd, merging duplicate ops; the ops behind
+the node values an action does not need, ``V`` or ``B``, are dead code there). (With optimisation on, TorchScript
+differentiates with its own symbolic formulas, and the gradients differ in the last bits; that
+mode is never used.)
 
 What makes a recording valid for later inputs, and how this module keeps it so:
 
@@ -51,6 +55,20 @@ def _in_transform() -> bool:
     if torch.compiler.is_compiling() or torch.jit.is_tracing() or torch.jit.is_scripting():
         return True
     return torch._C._functorch.peek_interpreter_stack() is not None
+
+
+def _merge_duplicates(graph, merge: bool) -> None:
+    """Fold ops on constants, merge duplicate ops (``merge``: the same op on the same operands,
+    e.g. a distance that a map and a weight both compute) and drop dead ones, in place.
+
+    Every kept op computes what it computed before, from the same operands: the forward values
+    are bitwise unchanged. Merging is for recordings without autograd only: a merged op would
+    receive the sum of its copies' output gradients before passing it on, which changes the order
+    in which gradient contributions are summed (seen in the last bit of an input gradient)."""
+    torch._C._jit_pass_constant_propagation(graph)
+    if merge:
+        torch._C._jit_pass_cse(graph)
+    torch._C._jit_pass_dce(graph)
 
 
 class TracedAct:
@@ -133,6 +151,7 @@ class TracedAct:
             self.failure = f"{type(e).__name__}: {e}"
             self._traces.clear()
             return None
+        _merge_duplicates(traced.graph, merge=not torch.is_grad_enabled())
         self._traces[sig] = (traced, slots)
         while len(self._traces) > self.max_entries:
             self._traces.popitem(last=False)

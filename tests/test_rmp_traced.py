@@ -208,3 +208,25 @@ def test_cache_bounds_and_clear():
         r"got 0 and 16$",
     ):
         TracedAct(policy, policy._act_eager, min_calls=0)
+
+
+def _aten_nodes(entry) -> int:
+    return sum(1 for n in entry[0].graph.nodes() if n.kind().startswith("aten::"))
+
+
+def test_recordings_without_autograd_merge_duplicate_ops():
+    """The 2d2level expert repeats some ops (shape arithmetic, a few products and differences
+    of the obstacle maps and weights): a no_grad recording keeps one of each (fewer ops than the
+    grad-mode recording, which keeps eager's summation order of gradients), with bitwise the same
+    action."""
+    policy = make_policy("expert", "2d2level")
+    obs = {k: v.float() for k, v in _point2d_obs(4, 2, 0).items()}
+    new = {k: v.float() for k, v in _point2d_obs(4, 2, 1).items()}
+    entries = {}
+    for grad in (False, True):
+        with torch.set_grad_enabled(grad):
+            policy.act(obs)
+            policy.act(obs)
+            entries[grad] = policy._traced._traces[policy._traced._signature(obs)]
+            assert torch.equal(policy.act(new), _eager(policy, new))
+    assert _aten_nodes(entries[False]) < 0.9 * _aten_nodes(entries[True])
