@@ -141,6 +141,10 @@ def cached(cache: dict, key: Hashable, make: Callable[[], _T]) -> _T:
     graph): a value stored while tracing is an output of the graph, an inference tensor when the
     graph first runs under ``inference_mode``, which would break eager training afterwards.
     """
+    if torch.jit.is_tracing() and isinstance(key, tuple):
+        # sizes read while tracing are 0-d tensors (recorded as shape ops): the key of the same
+        # constant is the one of eager, with Python ints (policies.tracing)
+        key = tuple(int(k) if isinstance(k, Tensor) and k.ndim == 0 else k for k in key)
     c = cache.get(key)
     if c is not None:
         return c
@@ -181,6 +185,8 @@ def scalar(value: float, x: Tensor) -> Tensor | float:
     """
     if torch.compiler.is_compiling():
         return value
+    if isinstance(value, Tensor):  # a number computed from a size while tracing (0-d tensor)
+        value = value.item()
     k = (value, x.dtype, x.device)
     c = _SCALARS.get(k)
     if c is None:
