@@ -230,3 +230,21 @@ def test_recordings_without_autograd_merge_duplicate_ops():
             entries[grad] = policy._traced._traces[policy._traced._signature(obs)]
             assert torch.equal(policy.act(new), _eager(policy, new))
     assert _aten_nodes(entries[False]) < 0.9 * _aten_nodes(entries[True])
+
+
+def test_recordings_reuse_the_constants_of_eager():
+    """Sizes read while tracing are 0-d tensors: the constant caches must still find eager's
+    entries (no op rebuilding an identity or a 0-d scalar in every replay, no tensor-keyed
+    cache entries)."""
+    from policies.rmp import algebra
+
+    policy, obs, _ = _policy_and_obs("FrankaObstacle", {"n_obstacles": 1}, 1, "expert",
+                                     torch.float32, 1)  # fmt: skip
+    with torch.inference_mode():
+        policy.act(obs)
+        policy.act(obs)
+    (entry,) = policy._traced._traces.values()
+    kinds = {n.kind() for n in entry[0].graph.nodes()}
+    assert not kinds & {"aten::eye", "aten::detach", "aten::lift_fresh", "aten::to"}, kinds
+    for cache in (algebra._CONSTANTS, algebra._SCALARS, algebra._OUTER_INDEX):
+        assert not any(isinstance(k, torch.Tensor) for key in cache for k in key)
