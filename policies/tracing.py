@@ -20,8 +20,9 @@ What makes a recording valid for later inputs, and how this module keeps it so:
 * The parameters and buffers of the module are inputs of the recording, read from the module at
   every call (``getattr``): new values, ``load_state_dict``, replaced tensors and
   :func:`torch.func.functional_call` all take effect.
-* Everything the code decides in Python from shapes, dtypes, devices or the grad and inference
-  modes is part of the cache key (the signature): a new signature gets its own recording.
+* Everything the code decides in Python from shapes, strides, dtypes, devices, the grad, inference
+  and autocast modes or ``training`` is part of the cache key (the signature): a new signature gets
+  its own recording.
 * The code must not decide anything in Python from tensor VALUES (``bool(t)``, ``t.item()``): the
   recording would keep the first call's decision. The RMP core has no such branch by design (no
   host syncs in the hot path); the shipped policies are checked on inputs other than the recorded
@@ -118,11 +119,12 @@ class TracedAct:
         for k, v in obs.items():
             if type(v) is not Tensor and type(v) is not nn.Parameter:
                 return None
-            parts.append((k, tuple(v.shape), v.dtype, v.device))
+            parts.append((k, tuple(v.shape), v.stride(), v.dtype, v.device))
         return (
             tuple(parts),
             torch.is_grad_enabled(),
             torch.is_inference_mode_enabled(),
+            torch.is_autocast_enabled("cpu") or torch.is_autocast_enabled("cuda"),
             self.module.training,
         )
 

@@ -248,3 +248,16 @@ def test_recordings_reuse_the_constants_of_eager():
     assert not kinds & {"aten::eye", "aten::detach", "aten::lift_fresh", "aten::to"}, kinds
     for cache in (algebra._CONSTANTS, algebra._SCALARS, algebra._OUTER_INDEX):
         assert not any(isinstance(k, torch.Tensor) for key in cache for k in key)
+
+
+def test_strided_inputs_get_their_own_recording():
+    """A recording made on contiguous rows may hold ``view``s that a strided input of the same
+    shape cannot take: strides are part of the signature, and the strided replay is eager's."""
+    policy, _, obs, new = _learner_pair()
+    wide = {k: torch.cat([v, v], 0)[::2] for k, v in new.items()}  # same shapes, other strides
+    assert any(wide[k].stride() != new[k].stride() for k in new)
+    with torch.no_grad():
+        for o in (obs, obs, wide, wide):
+            policy.act(o)
+        assert len(policy._traced) == 2
+        assert torch.equal(policy.act(wide), _eager(policy, wide))
