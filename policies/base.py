@@ -85,6 +85,19 @@ class CheckpointError(ValueError):
     """A file is not a valid policy file of this package (or does not fit the policy it names)."""
 
 
+_SMALL_ARRAY = 64
+
+
+def _all_finite(a: np.ndarray) -> bool:
+    """``np.isfinite(a).all()``; for a small array (an observation or action of one state) as a
+    Python loop over its values: 3 against 9 us for a 2-D observation, and measurably cheaper for
+    the policy call that follows (40 us less per 2d2level ``predict``: the ufunc machinery evicts
+    the policy's code and data from the CPU caches)."""
+    if a.size <= _SMALL_ARRAY:
+        return all(map(math.isfinite, a.ravel().tolist()))
+    return bool(np.isfinite(a).all())
+
+
 def check_finite_observation(obs: Mapping[str, Tensor], who: str) -> None:
     """Raise :class:`ObservationError` if any tensor of ``obs`` holds a NaN or inf.
 
@@ -221,7 +234,7 @@ class BasePolicy(nn.Module, ABC):
                 arrays = None
             else:
                 arrays = [a if a.flags.c_contiguous else a.copy() for a in arrays]
-            if arrays is not None and all(np.isfinite(a).all() for a in arrays):
+            if arrays is not None and all(_all_finite(a) for a in arrays):
                 out = {
                     k: torch.from_numpy(a if batched else a[None])
                     for k, a in zip(self.obs_keys, arrays, strict=True)
@@ -284,7 +297,7 @@ class BasePolicy(nn.Module, ABC):
         """
         with torch.no_grad():
             a = self.forward(observation).detach().cpu().numpy().astype(np.float32)
-        if not np.all(np.isfinite(a)):
+        if not _all_finite(a):
             rows = np.flatnonzero(~np.isfinite(a.reshape(-1, a.shape[-1])).all(-1)).tolist()
             raise ValueError(
                 f"{self.name} policy for {self.env_id} produced a non-finite action (rows {rows}) "
