@@ -261,3 +261,23 @@ def test_strided_inputs_get_their_own_recording():
             policy.act(o)
         assert len(policy._traced) == 2
         assert torch.equal(policy.act(wide), _eager(policy, wide))
+
+
+def test_a_recorded_policy_is_garbage_collected():
+    """The recording refers back to its policy (a cycle through TorchScript objects): it must
+    still be freed, or every policy of a long run (DAgger rounds, evaluations) would stay."""
+    import gc
+    import weakref
+
+    _, _, obs, _ = _learner_pair()
+    refs = []
+    for seed in range(3):
+        policy = make_policy("rmpfusion", "2d2level", seed=seed).double()
+        with torch.no_grad():
+            policy.act(obs)
+            policy.act(obs)
+        assert len(policy._traced) == 1
+        refs.append(weakref.ref(policy))
+        del policy
+    gc.collect()
+    assert [r() for r in refs] == [None, None, None]
