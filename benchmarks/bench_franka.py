@@ -8,7 +8,8 @@ Prints, one torch thread (``--threads``), float32, the median of ``--repeats`` t
   bitwise the same results); the batch, predict, BC-step and LyapunovPPO figures are also printed
   with it off (``set_tracing(False)``: plain eager) and the ratio;
 * one ``predict`` (a single observation, numpy in, numpy out), eager and compiled;
-* one rmpfusion behaviour-cloning step at batch 200 (Adam; forward, MSE, backward, step);
+* one rmpfusion behaviour-cloning step at batch 200 (Adam with ``foreach``, as
+  :class:`benchmarks.train.Fitter` trains; forward, MSE, backward, step);
 * PPO fine-tuning of rmpfusion in the env loop (env steps/s of SB3's ``PPO.learn`` with
   :class:`policies.sb3.RMPActorCriticPolicy`, the fine-tuning defaults of
   :class:`benchmarks.finetune.FinetuneConfig`, rollouts and updates included);
@@ -320,7 +321,7 @@ def bench_bc_step(batch: int = 200, repeats: int = 20, tracing: bool = True) -> 
     obs, _ = policy.as_tensors(_states(batch, seed=2))
     with torch.no_grad():
         target = expert.act(obs)
-    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3, foreach=True)  # as BC trains (Fitter)
 
     def step():
         opt.zero_grad(set_to_none=True)

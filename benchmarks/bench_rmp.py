@@ -12,7 +12,8 @@ compare across machines):
 2. ``one predict``: ``expert.predict(obs)`` for one numpy observation (conversion included), us.
    Target <= 300 us eager.
 3. ``BC step``: the 2d2level ``rmpfusion`` learner, MSE on the acceleration at batch 200,
-   backward, ``RMSprop`` step, ms. Target <= 3 ms.
+   backward, ``RMSprop`` step (``foreach``, as :class:`benchmarks.train.Fitter` trains), ms.
+   Target <= 3 ms.
 4. The compiled path (:meth:`policies.rmp_policy.RMPPolicy.compile`): the same figures 1-2 and
    the compile times (first call per shape).
 
@@ -236,7 +237,7 @@ def main(argv=None) -> None:
     target = torch.randn(200, 2, generator=torch.Generator().manual_seed(2))
 
     def bc_step(learner):
-        opt = torch.optim.RMSprop(learner.parameters(), lr=1e-3)
+        opt = torch.optim.RMSprop(learner.parameters(), lr=1e-3, foreach=True)  # as BC trains
 
         def step():
             opt.zero_grad(set_to_none=True)
@@ -290,7 +291,7 @@ def main(argv=None) -> None:
         with torch.inference_mode():
             err = (comp.act(big) - expert.act(big)).abs().max().item()
         learner_c = make_policy("rmpfusion", ENV_ID, seed=0).compile()
-        opt_c = torch.optim.RMSprop(learner_c.parameters(), lr=1e-3)
+        opt_c = torch.optim.RMSprop(learner_c.parameters(), lr=1e-3, foreach=True)
 
         def step_c():
             opt_c.zero_grad(set_to_none=True)
