@@ -51,11 +51,29 @@ __all__ = ["TracedAct"]
 Obs = Mapping[str, Tensor]
 
 
+_peek_functorch = getattr(getattr(torch._C, "_functorch", None), "peek_interpreter_stack", None)
+_UNSUPPORTED = (
+    None
+    if _peek_functorch is not None and hasattr(torch.jit, "optimized_execution")
+    else f"torch {torch.__version__} lacks what the lean path needs (functorch's interpreter "
+    "stack, torch.jit.optimized_execution); act runs plain eager"
+)
+
+
+def _autocast_enabled() -> bool:
+    """Whether autocast is on for the CPU or CUDA (torch >= 2.4 takes the device type; older
+    versions have one function per device)."""
+    try:
+        return torch.is_autocast_enabled("cpu") or torch.is_autocast_enabled("cuda")
+    except TypeError:
+        return torch.is_autocast_cpu_enabled() or torch.is_autocast_enabled()
+
+
 def _in_transform() -> bool:
     """True under ``torch.compile``, a ``torch.func`` transform, or a jit trace/script."""
     if torch.compiler.is_compiling() or torch.jit.is_tracing() or torch.jit.is_scripting():
         return True
-    return torch._C._functorch.peek_interpreter_stack() is not None
+    return _peek_functorch() is not None
 
 
 def _merge_duplicates(graph, merge: bool) -> None:
@@ -66,10 +84,11 @@ def _merge_duplicates(graph, merge: bool) -> None:
     are bitwise unchanged. Merging is for recordings without autograd only: a merged op would
     receive the sum of its copies' output gradients before passing it on, which changes the order
     in which gradient contributions are summed (seen in the last bit of an input gradient)."""
-    torch._C._jit_pass_constant_propagation(graph)
-    if merge:
-        torch._C._jit_pass_cse(graph)
-    torch._C._jit_pass_dce(graph)
+    passes = ["_jit_pass_constant_propagation"] + (["_jit_pass_cse"] if merge else [])
+    for name in (*passes, "_jit_pass_dce"):
+        run = getattr(torch._C, name, None)  # private passes: skipped where a torch lacks one
+        if run is not None:
+            run(graph)
 
 
 class TracedAct:
@@ -97,7 +116,7 @@ class TracedAct:
             )
         self.module, self.fn = module, fn
         self.min_calls, self.max_entries = min_calls, max_entries
-        self.failure: str | None = None
+        self.failure: str | None = _UNSUPPORTED
         self._traces: OrderedDict[tuple, tuple[Callable, list[tuple[nn.Module, str]]]] = (
             OrderedDict()
         )
@@ -112,7 +131,7 @@ class TracedAct:
         structure); a recording failure is forgotten too."""
         self._traces.clear()
         self._calls.clear()
-        self.failure = None
+        self.failure = _UNSUPPORTED
 
     def _signature(self, obs: Obs) -> tuple | None:
         parts = []
@@ -124,7 +143,7 @@ class TracedAct:
             tuple(parts),
             torch.is_grad_enabled(),
             torch.is_inference_mode_enabled(),
-            torch.is_autocast_enabled("cpu") or torch.is_autocast_enabled("cuda"),
+            _autocast_enabled(),
             self.module.training,
         )
 
