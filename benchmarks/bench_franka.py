@@ -392,10 +392,10 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict:
     returned as ``trainable``), the projection also with every parameter trainable
     (``lyapunov_all_steps_per_s``, the session-5 protocol), with the lean path off
     (``lyapunov_plain_steps_per_s``), the projection's steady state (timed after one untimed
-    update: ``lyapunov_steady_steps_per_s``, lean path off ``lyapunov_steady_plain``), and with
-    the first protocol's (one env,
-    1024-step updates, minibatch 64, 10 epochs, all parameters) as the baseline in the same
-    process (``baseline_steps_per_s``)."""
+    update: ``lyapunov_steady_steps_per_s``, lean path off
+    ``lyapunov_steady_plain_steps_per_s``), and with the first protocol's (one env, 1024-step
+    updates, minibatch 64, 10 epochs, all parameters) as the baseline in the same process
+    (``baseline_steps_per_s``)."""
     from benchmarks.evaluate import lyapunov_rtol
     from benchmarks.finetune import FinetuneConfig
     from benchmarks.generate import franka_tasks
@@ -431,7 +431,7 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict:
     # steady state (as in a 200k-step run): timed after one untimed update, both paths
     update = ft.n_steps * ft.n_envs
     out["lyapunov_steady_steps_per_s"] = lyapunov_rate(True, update)
-    out["lyapunov_steady_plain"] = lyapunov_rate(False, update)
+    out["lyapunov_steady_plain_steps_per_s"] = lyapunov_rate(False, update)
     out["lyapunov_all_steps_per_s"] = lyapunov_rate(trainable=())
     base = _ppo_rate(
         timesteps, seed, 1, 0.0, n_steps=1024, batch_size=64, n_epochs=10, learning_rate=3e-4,
@@ -643,7 +643,7 @@ def main(argv: list[str] | None = None) -> None:
             f"projection (LyapunovPPO, as the pipeline runs it): {ppo['lyapunov_steps_per_s']:.0f} "
             f"(lean path off: {ppo['lyapunov_plain_steps_per_s']:.0f}; after one untimed update "
             f"{ppo['lyapunov_steady_steps_per_s']:.0f}, lean path off "
-            f"{ppo['lyapunov_steady_plain']:.0f}); "
+            f"{ppo['lyapunov_steady_plain_steps_per_s']:.0f}); "
             f"the same training every parameter: {ppo['lyapunov_all_steps_per_s']:.0f}"
         )
     if args.pinocchio:

@@ -9,11 +9,11 @@ TorchScript's interpreter with graph optimisation OFF (:func:`torch.jit.optimize
 Replayed that way, every op is the same aten call on the same operands in the same order as eager,
 and autograd records its ops as eager does: outputs are BITWISE equal to eager, and so are the
 gradients of the shipped trees (tests), so training with it gives the same rows. Before replay,
-graph passes drop work without changing any value (:func:`_merge_duplicates`: constant folding,
+graph passes drop work without changing any value (:func:`_simplify`: constant folding,
 dead-code elimination and, for recordings without autograd, merging duplicate ops; the ops behind
-the node values an action does not need, ``V`` or ``B``, are dead code there). (With optimisation on, TorchScript
-differentiates with its own symbolic formulas, and the gradients differ in the last bits; that
-mode is never used.)
+the node values an action does not need, ``V`` or ``B``, are dead code there). (With
+optimisation on, TorchScript differentiates with its own symbolic formulas, and the gradients
+differ in the last bits; that mode is never used.)
 
 What makes a recording valid for later inputs, and how this module keeps it so:
 
@@ -60,13 +60,17 @@ _UNSUPPORTED = (
 )
 
 
-def _autocast_enabled() -> bool:
-    """Whether autocast is on for the CPU or CUDA (torch >= 2.4 takes the device type; older
-    versions have one function per device)."""
+def _autocast_query() -> Callable[[], bool]:
+    """Whether autocast is on for the CPU or CUDA, as the installed torch asks it (torch >= 2.4
+    takes the device type; older versions have one function per device). Chosen once."""
     try:
-        return torch.is_autocast_enabled("cpu") or torch.is_autocast_enabled("cuda")
+        torch.is_autocast_enabled("cpu")
     except TypeError:
-        return torch.is_autocast_cpu_enabled() or torch.is_autocast_enabled()
+        return lambda: torch.is_autocast_cpu_enabled() or torch.is_autocast_enabled()
+    return lambda: torch.is_autocast_enabled("cpu") or torch.is_autocast_enabled("cuda")
+
+
+_autocast_enabled = _autocast_query()
 
 
 def _in_transform() -> bool:
@@ -76,9 +80,10 @@ def _in_transform() -> bool:
     return _peek_functorch() is not None
 
 
-def _merge_duplicates(graph, merge: bool) -> None:
-    """Fold ops on constants, merge duplicate ops (``merge``: the same op on the same operands,
-    e.g. a distance that a map and a weight both compute) and drop dead ones, in place.
+def _simplify(graph, merge: bool) -> None:
+    """Fold ops on constants, merge duplicate ops (``merge``: the same op on the same operands;
+    in the shipped trees mostly shape arithmetic and a few products and differences) and drop
+    dead ones, in place.
 
     Every kept op computes what it computed before, from the same operands: the forward values
     are bitwise unchanged. Merging is for recordings without autograd only: a merged op would
@@ -172,7 +177,7 @@ class TracedAct:
             self.failure = f"{type(e).__name__}: {e}"
             self._traces.clear()
             return None
-        _merge_duplicates(traced.graph, merge=not torch.is_grad_enabled())
+        _simplify(traced.graph, merge=not torch.is_grad_enabled())
         self._traces[sig] = (traced, slots)
         while len(self._traces) > self.max_entries:
             self._traces.popitem(last=False)
