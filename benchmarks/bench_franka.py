@@ -8,8 +8,9 @@ Prints, one torch thread (``--threads``), float32, the median of ``--repeats`` t
   bitwise the same results); the batch, predict, BC-step and LyapunovPPO figures are also printed
   with it off (``set_tracing(False)``: plain eager) and the ratio;
 * one ``predict`` (a single observation, numpy in, numpy out), eager and compiled;
-* one rmpfusion behaviour-cloning step at batch 200 (Adam with ``foreach``, as
-  :class:`benchmarks.train.Fitter` trains; forward, MSE, backward, step);
+* one rmpfusion behaviour-cloning step at batch 200 (Adam, :class:`benchmarks.train.BCOptimizer`
+  as :class:`benchmarks.train.Fitter` trains: ``foreach`` on one flat parameter buffer; forward,
+  MSE, backward, step);
 * PPO fine-tuning of rmpfusion in the env loop (env steps/s of SB3's ``PPO.learn`` with
   :class:`policies.sb3.RMPActorCriticPolicy`, the fine-tuning defaults of
   :class:`benchmarks.finetune.FinetuneConfig`, rollouts and updates included);
@@ -311,9 +312,13 @@ def bench_expert(batch: int = 10_000, repeats: int = 5, compiled: bool = True) -
     return out
 
 
-def bench_bc_step(batch: int = 200, repeats: int = 20, tracing: bool = True) -> float:
+def bench_bc_step(
+    batch: int = 200, repeats: int = 20, tracing: bool = True, flat: bool = True
+) -> float:
     """Seconds per rmpfusion behaviour-cloning step (Adam, lr 3e-3, MSE) at ``batch``
-    (``tracing=False``: the lean path off)."""
+    (``tracing=False``: the lean path off; ``flat=False``: ``torch.optim`` on the separate
+    parameter tensors)."""
+    from benchmarks.train import BCOptimizer
     from policies.franka import franka_policy
 
     policy = franka_policy("rmpfusion", ENV_ID, seed=0).set_tracing(tracing)
@@ -321,14 +326,16 @@ def bench_bc_step(batch: int = 200, repeats: int = 20, tracing: bool = True) -> 
     obs, _ = policy.as_tensors(_states(batch, seed=2))
     with torch.no_grad():
         target = expert.act(obs)
-    opt = torch.optim.Adam(policy.parameters(), lr=3e-3, foreach=True)  # as BC trains (Fitter)
+    opt = BCOptimizer(list(policy.parameters()), "adam", 3e-3, flat=flat)  # as BC trains (Fitter)
 
     def step():
-        opt.zero_grad(set_to_none=True)
+        opt.zero_grad()
         loss = ((policy.act(obs) - target) ** 2).mean()
         loss.backward()
         opt.step()
 
+    for _ in range(5):  # the first calls record the lean path and make the optimizer
+        step()
     return _median_time(step, repeats)
 
 
@@ -628,9 +635,11 @@ def main(argv: list[str] | None = None) -> None:
         )
     bc = bench_bc_step(repeats=4 * args.repeats)
     bc_off = bench_bc_step(repeats=4 * args.repeats, tracing=False)
+    bc_sep = bench_bc_step(repeats=4 * args.repeats, flat=False)
     print(
         f"rmpfusion BC step batch 200 (Adam): {bc * 1e3:.2f} ms; lean path off {bc_off * 1e3:.2f} "
-        f"ms (lean path {bc_off / bc:.2f}x faster)"
+        f"ms (lean path {bc_off / bc:.2f}x faster); per-parameter optimizer {bc_sep * 1e3:.2f} ms "
+        f"(flat parameter buffer {bc_sep / bc:.2f}x faster)"
     )
     if args.ppo_steps:
         ppo = bench_ppo(args.ppo_steps)

@@ -12,13 +12,15 @@ compare across machines):
 2. ``one predict``: ``expert.predict(obs)`` for one numpy observation (conversion included), us.
    Target <= 300 us eager.
 3. ``BC step``: the 2d2level ``rmpfusion`` learner, MSE on the acceleration at batch 200,
-   backward, ``RMSprop`` step (``foreach``, as :class:`benchmarks.train.Fitter` trains), ms.
+   backward, ``RMSprop`` step (:class:`benchmarks.train.BCOptimizer`, as
+   :class:`benchmarks.train.Fitter` trains: ``foreach`` on one flat parameter buffer), ms.
    Target <= 3 ms.
 4. The compiled path (:meth:`policies.rmp_policy.RMPPolicy.compile`): the same figures 1-2 and
    the compile times (first call per shape).
 
 Eager is the default path of ``act``: the lean path of :mod:`policies.tracing` (the eager aten
-ops replayed from a recording, bitwise the same results). Also printed: figures 1-3 with the lean
+ops replayed from a recording, bitwise the same results). Also printed: the BC step with
+``torch.optim`` on the separate parameter tensors instead of the flat buffer, figures 1-3 with the lean
 path off (``set_tracing(False)``: plain eager, Python around every op) and their ratio, the
 unrolled reference tree (``grouped=False``) for figure 1-2, and the number of aten calls of one
 eager ``predict`` (``torch.profiler``). ``--profile`` adds the profiler tables.
@@ -236,11 +238,14 @@ def main(argv=None) -> None:
     obs_b = make_obs(200, seed=1)
     target = torch.randn(200, 2, generator=torch.Generator().manual_seed(2))
 
-    def bc_step(learner):
-        opt = torch.optim.RMSprop(learner.parameters(), lr=1e-3, foreach=True)  # as BC trains
+    def bc_step(learner, flat: bool = True):
+        from benchmarks.train import BCOptimizer
+
+        # as BC trains (Fitter); flat=False: torch.optim on the separate parameter tensors
+        opt = BCOptimizer(list(learner.parameters()), "rmsprop", 1e-3, flat=flat)
 
         def step():
-            opt.zero_grad(set_to_none=True)
+            opt.zero_grad()
             loss = ((learner.act(obs_b) - target) ** 2).mean()
             loss.backward()
             opt.step()
@@ -251,6 +256,8 @@ def main(argv=None) -> None:
     t_step *= 1e3
     learner_off = make_policy("rmpfusion", ENV_ID, seed=0).set_tracing(False)
     t_step_off = median_time(bc_step(learner_off), repeats, min_time=0.1) * 1e3
+    learner_sep = make_policy("rmpfusion", ENV_ID, seed=0)
+    t_step_sep = median_time(bc_step(learner_sep, flat=False), repeats, min_time=0.1) * 1e3
 
     print("\n2d2level, float32                          eager        target")
     print(
@@ -276,6 +283,10 @@ def main(argv=None) -> None:
         f"  lean path off (plain eager) {t_step_off:14.2f} ms        "
         f"(lean path {t_step_off / t_step:.2f}x faster)"
     )
+    print(
+        f"  per-parameter optimizer     {t_step_sep:14.2f} ms        "
+        f"(flat parameter buffer {t_step_sep / t_step:.2f}x faster)"
+    )
 
     if not args.no_compile:
         comp = make_policy("expert", ENV_ID).compile()
@@ -291,14 +302,7 @@ def main(argv=None) -> None:
         with torch.inference_mode():
             err = (comp.act(big) - expert.act(big)).abs().max().item()
         learner_c = make_policy("rmpfusion", ENV_ID, seed=0).compile()
-        opt_c = torch.optim.RMSprop(learner_c.parameters(), lr=1e-3, foreach=True)
-
-        def step_c():
-            opt_c.zero_grad(set_to_none=True)
-            loss = ((learner_c.act(obs_b) - target) ** 2).mean()
-            loss.backward()
-            opt_c.step()
-
+        step_c = bc_step(learner_c)
         t0 = time.perf_counter()
         step_c()
         c_step = time.perf_counter() - t0

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -236,6 +237,12 @@ def _train(cell: CellConfig, d: Path, data_dir: Path, test) -> None:
     save_checkpoint(d / "policy.pt", policy, cell.method, cell.seed)
 
 
+_EXPERT_ROLLOUTS: dict[tuple, Any] = {}
+"""The expert's rollout on a test set, ``(env_id, test sha256, horizon) -> Rollout``, kept by the
+process across the cells it runs. The expert is fixed and a rollout deterministic, so every cell of
+a task would compute the same one (path metrics need it: ~1 s per Franka cell)."""
+
+
 def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> str:
     """Train and/or evaluate one cell; returns its directory. Skips finished work."""
     torch.set_num_threads(1)
@@ -278,8 +285,12 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
     rows = []
     kw = {"max_steps": cell.eval_max_steps}
     tp = protocol.train_for(cell.suite)
+    # the expert's test rollout, shared by the cells a worker runs (not the expert's own cell:
+    # its rollout is the evaluated one, clipped to the action box)
+    key = (cell.env_id, test.sha256, cell.eval_max_steps)
+    shared = policy is not expert
+    expert_roll = _EXPERT_ROLLOUTS.get(key) if shared else None
     if cell.train is not None and tp.snapshot_rows and cell.stages:
-        expert_roll = None
         for it in cell.stages:
             snap = load_checkpoint(d / f"snapshot_{it}.pt")
             r, a, expert_roll = evaluate(
@@ -292,7 +303,9 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
             if it == cell.stages[-1]:
                 arrays.update(a)
     else:
-        r, a, _ = evaluate(policy, expert, test, protocol.eval, **kw)
+        r, a, expert_roll = evaluate(
+            policy, expert, test, protocol.eval, expert_rollout=expert_roll, **kw
+        )
         arrays.update(a)
         snapshot = cell.train.iterations if cell.train else "" if cell.method == "expert" else 0
         rows.append({**base, **r, "snapshot": snapshot, "train_seconds": train_seconds})
@@ -301,8 +314,13 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
             arrays[f"stage_{last}_V"], arrays[f"stage_{last}_length"] = a["V"], a["length"]
             for it in cell.stages[:-1]:
                 snap = load_checkpoint(d / f"snapshot_{it}.pt")
-                _, a, _ = evaluate(snap, expert, test, protocol.eval, **kw)
+                _, a, _ = evaluate(
+                    snap, expert, test, protocol.eval, expert_rollout=expert_roll, **kw
+                )
                 arrays[f"stage_{it}_V"], arrays[f"stage_{it}_length"] = a["V"], a["length"]
+    if shared and expert_roll is not None:
+        _EXPERT_ROLLOUTS.clear()  # one task per worker at a time: keep the latest only
+        _EXPERT_ROLLOUTS[key] = expert_roll
     atomic_savez(d / "rollouts.npz", **arrays)
     for r in rows[:-1]:
         atomic_write_json(d / f"row_s{r['snapshot']}.json", r)

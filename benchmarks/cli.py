@@ -101,11 +101,13 @@ class GeneralizeCommand:
         out: Results directory.
         n_obstacles: Numbers of obstacles of the variants (default: the task protocol's).
         suite: Sizes of the generalisation protocol.
+        workers: Local worker processes, one (task, variant) each (1: this process).
     """
 
     out: str = "results"
     n_obstacles: tuple[int, ...] | None = None
     suite: Literal["paper", "quick"] = "paper"
+    workers: int = 1
 
 
 @dataclass(frozen=True)
@@ -303,11 +305,13 @@ def _dispatch(cmd) -> int:
     if isinstance(cmd, GeneralizeCommand):
         from benchmarks.generalize import run_generalization
 
+        if cmd.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {cmd.workers}")
         _require_cells(Path(cmd.out))
         variants = (
             None if cmd.n_obstacles is None else [{"n_obstacles": n} for n in cmd.n_obstacles]
         )
-        run_generalization(Path(cmd.out), suite=cmd.suite, variants=variants)
+        run_generalization(Path(cmd.out), suite=cmd.suite, variants=variants, workers=cmd.workers)
         write_results(Path(cmd.out), plots=False)
         return 0
     if isinstance(cmd, VideoConfig):

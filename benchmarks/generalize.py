@@ -123,76 +123,130 @@ def _variant_policy(cell: Path, label: str, expert, n: int, env_id: str):
     return _FirstObstacle(load_checkpoint(cell / "policy.pt")), f"{label}[first-obstacle]"
 
 
+def _cell_methods(out: Path) -> set[str]:
+    """The methods of the cells under ``out`` (their ``config.json``), for the workers to register."""
+    methods = set()
+    for p in out.glob("cells/*/config.json"):
+        cfg = json.loads(p.read_text())
+        if isinstance(cfg, dict) and isinstance(cfg.get("method"), str):
+            methods.add(cfg["method"])
+    return methods
+
+
+def _variant_rows(
+    out: str, protocol, kw: Mapping[str, Any], suite: str, registrations: Mapping | None = None
+) -> list[tuple[dict, bool]]:
+    """Rows of every finished cell of ``protocol``'s task on one variant ``kw``.
+
+    Module-level, so that it runs in a spawned worker as well as in the driver: cells whose
+    ``row_gen<n>.json`` exists are read back, the others are evaluated and written (atomically).
+
+    Returns:
+        ``[(row, computed)]`` in the cells' sorted order; ``computed`` is false for a row read back.
+    """
+    from benchmarks.methods import import_registrations
+    from policies import make_policy
+    from rmp_envs.rollout import rollout
+
+    import_registrations(dict(registrations or {}))
+    torch.set_num_threads(1)  # as the cells and the driver (benchmarks.cli) run
+    g = protocol.generalize
+    cells = sorted(
+        p for p in Path(out).glob(f"cells/{protocol.short}__*") if (p / "row.json").exists()
+    )
+    kw = dict(kw)
+    n = int(kw.get("n_obstacles", 1))
+    seed, n_tasks, steps = g.seed + n, g.n_tasks[suite], g.horizon[suite]
+    episodes = resolve(g.tasks)(seed, n_tasks, kw)
+    expert = make_policy("expert", protocol.env_id, **kw)
+    expert_roll = None
+    rows: list[tuple[dict, bool]] = []
+    for cell in cells:
+        target = cell / f"row_gen{n}.json"
+        if target.exists():
+            rows.append((json.loads(target.read_text()), False))
+            continue
+        base = json.loads((cell / "row.json").read_text())
+        t0 = time.perf_counter()
+        policy, method = _variant_policy(cell, base["method"], expert, n, protocol.env_id)
+        roll = dict(max_steps=steps, action_bounds="clip", env_kwargs=kw)
+        if expert_roll is None:  # clip: the expert was tuned with one obstacle
+            expert_roll = rollout(expert, protocol.env_id, episodes, **roll)
+        r = expert_roll if policy is expert else rollout(policy, protocol.env_id, episodes, **roll)
+        metrics, _ = rollout_metrics(r, expert, episodes, protocol.eval, expert_roll)
+        row = {k: v for k, v in base.items() if k in _KEEP + PROVENANCE_COLUMNS + _MACHINE}
+        row.update(
+            env=protocol.short,
+            env_kwargs=format_env_kwargs(kw),
+            method=method,
+            checkpoint_rule=f"{base['checkpoint_rule']}; trained with 1 cylinder, no retraining",
+            eval_seeds=f"tasks_for_protocol(seed={seed}, n={n_tasks}, layout='test')",
+        )
+        row.update(
+            {k: v for k, v in metrics.items() if not k.startswith("online_loss")},
+            eval_seconds=time.perf_counter() - t0,
+        )
+        atomic_write_json(target, row)
+        rows.append((row, True))
+    return rows
+
+
 def run_generalization(
     out: str | Path,
     *,
     suite: str = "paper",
     envs: Iterable[str] | None = None,
     variants: Iterable[Mapping[str, Any]] | None = None,
+    workers: int = 1,
     log=print,
 ) -> list[dict]:
     """Evaluate every finished cell of ``out`` whose task has variants on those variants.
+
+    Each (task, variant) is one job: its cells share the variant's expert rollout. With
+    ``workers > 1`` the jobs run in that many spawned local processes (the variants of the Franka
+    task side by side), each writing its own ``row_gen<n>.json`` files; the rows are the same as
+    from one process, apart from ``eval_seconds``.
 
     Args:
         out: Results directory.
         suite: Sizes of the protocol (``"paper"`` or ``"quick"``).
         envs: Env ids or short names (default: every task with a generalisation protocol).
         variants: Override the protocol's variants (``env_kwargs`` dicts).
+        workers: Local worker processes (``<= 1``: this process).
+        log: Called with one line per evaluated row.
+
+    Returns:
+        The rows, task by task, variant by variant, in the cells' sorted order.
     """
+    from benchmarks.methods import export_registrations
     from benchmarks.tasks import protocol_ids
-    from policies import make_policy
-    from rmp_envs.rollout import rollout
 
     out = Path(out)
-    rows = []
+    jobs = []
     for env in envs if envs is not None else protocol_ids():
         protocol = get_protocol(env)
-        g = protocol.generalize
-        if g is None:
+        if protocol.generalize is None or not any(out.glob(f"cells/{protocol.short}__*/row.json")):
             continue
-        cells = sorted(
-            p for p in out.glob(f"cells/{protocol.short}__*") if (p / "row.json").exists()
-        )
-        for kw in variants if variants is not None else g.variants:
-            kw = dict(kw)
-            n = int(kw.get("n_obstacles", 1))
-            seed, n_tasks, steps = g.seed + n, g.n_tasks[suite], g.horizon[suite]
-            episodes = resolve(g.tasks)(seed, n_tasks, kw)
-            expert = make_policy("expert", protocol.env_id, **kw)
-            expert_roll = None
-            for cell in cells:
-                target = cell / f"row_gen{n}.json"
-                if target.exists():
-                    rows.append(json.loads(target.read_text()))
-                    continue
-                base = json.loads((cell / "row.json").read_text())
-                t0 = time.perf_counter()
-                policy, method = _variant_policy(cell, base["method"], expert, n, protocol.env_id)
-                roll = dict(max_steps=steps, action_bounds="clip", env_kwargs=kw)
-                if expert_roll is None:  # clip: the expert was tuned with one obstacle
-                    expert_roll = rollout(expert, protocol.env_id, episodes, **roll)
-                r = (
-                    expert_roll
-                    if policy is expert
-                    else rollout(policy, protocol.env_id, episodes, **roll)
-                )
-                metrics, _ = rollout_metrics(r, expert, episodes, protocol.eval, expert_roll)
-                row = {k: v for k, v in base.items() if k in _KEEP + PROVENANCE_COLUMNS + _MACHINE}
-                row.update(
-                    env=protocol.short,
-                    env_kwargs=format_env_kwargs(kw),
-                    method=method,
-                    checkpoint_rule=f"{base['checkpoint_rule']}; trained with 1 cylinder, no retraining",
-                    eval_seeds=f"tasks_for_protocol(seed={seed}, n={n_tasks}, layout='test')",
-                )
-                row.update(
-                    {k: v for k, v in metrics.items() if not k.startswith("online_loss")},
-                    eval_seconds=time.perf_counter() - t0,
-                )
-                atomic_write_json(target, row)
-                rows.append(row)
+        for kw in variants if variants is not None else protocol.generalize.variants:
+            jobs.append((protocol, dict(kw)))
+    results: list[list[tuple[dict, bool]]] = []
+    if workers <= 1 or len(jobs) <= 1:
+        results = [_variant_rows(str(out), p, kw, suite) for p, kw in jobs]
+    else:
+        from benchmarks.backends import _worker_pool
+
+        regs = export_registrations(_cell_methods(out))
+        with _worker_pool(min(workers, len(jobs))) as submit:
+            futs = [submit(_variant_rows, str(out), p, kw, suite, regs) for p, kw in jobs]
+            results = [f.result() for f in futs]
+    rows = []
+    for job in results:
+        for row, computed in job:
+            rows.append(row)
+            if computed:
                 log(
-                    f"[generalize] {row['env']}[{row['env_kwargs']}] {method} s{row['seed']}: "
-                    f"success {row['success_rate']:.2f} collisions {row['collision_rate']:.2f}"
+                    f"[generalize] {row['env']}[{row['env_kwargs']}] {row['method']} "
+                    f"s{row['seed']}: success {row['success_rate']:.2f} "
+                    f"collisions {row['collision_rate']:.2f}"
                 )
     return rows

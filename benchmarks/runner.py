@@ -484,7 +484,8 @@ def _run_suite(cfg: SuiteConfig, log=print) -> int:
         from benchmarks.generalize import run_generalization
 
         t = time.perf_counter()
-        run_generalization(out, suite=cfg.suite, envs=envs, log=log)
+        workers = cfg.resolved_workers(len(cells)) if cfg.backend == "local" else 1
+        run_generalization(out, suite=cfg.suite, envs=envs, workers=workers, log=log)
         timings["generalize_s"] = time.perf_counter() - t
     _finish(out, cfg, timings, log)
     return len(failures)

@@ -25,6 +25,7 @@ from benchmarks.io import OMIT_DEFAULT
 from policies.base import BasePolicy
 
 __all__ = [
+    "BCOptimizer",
     "Fitter",
     "TrainConfig",
     "TrainResult",
@@ -102,6 +103,137 @@ def batch_loss(policy: BasePolicy, ds: Dataset, chunk: int = 4096) -> float:
     return total / (n * act.shape[1])
 
 
+class _FlatParameters:
+    """The trainable parameters as views of one flat buffer while :class:`BCOptimizer` trains.
+
+    ``torch.optim`` then updates ONE tensor (``flat``, its gradient gathered from the parameters'
+    gradients by one ``cat``) instead of looping over the parameters in Python: the same
+    elementwise arithmetic on the same values, so bitwise the same updates as the per-parameter
+    optimizer (a test), for ~0.3 ms less per step (Adam or RMSprop on the 10-18 parameter tensors of
+    the 2-D learners: about a quarter of an MLP step).
+
+    :meth:`bind` makes the parameters views of ``flat`` (values copied in); :meth:`release` gives
+    them their own storage back (the trained policy is saved and used as an ordinary module).
+    """
+
+    def __init__(self, params: list[torch.Tensor]):
+        self.params = params
+        p0 = params[0]
+        self.flat = torch.zeros(sum(p.numel() for p in params), dtype=p0.dtype, device=p0.device)
+        self.flat.grad = torch.zeros_like(self.flat)
+        self.bound = False
+        self.bind()
+
+    @staticmethod
+    def applies(params: list[torch.Tensor]) -> bool:
+        """Whether ``params`` can share one buffer: one dtype and device, all with a gradient."""
+        return (
+            len(params) > 1
+            and len({(p.dtype, p.device) for p in params}) == 1
+            and all(p.grad is not None and p.grad.layout == torch.strided for p in params)
+        )
+
+    def bind(self) -> None:
+        if self.bound:
+            return
+        off = 0
+        with torch.no_grad():
+            for p in self.params:
+                view = self.flat[off : off + p.numel()].view_as(p)
+                view.copy_(p)
+                p.data = view
+                off += p.numel()
+        self.bound = True
+
+    def release(self) -> None:
+        if self.bound:
+            for p in self.params:
+                p.data = p.data.clone()
+            self.bound = False
+
+    def gather_grads(self) -> None:
+        """``flat.grad`` from the parameters' gradients (a parameter without one: zeros)."""
+        grads = [
+            (p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in self.params
+        ]
+        torch.cat(grads, out=self.flat.grad)
+
+
+_OPTIMIZERS = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}
+
+
+class BCOptimizer:
+    """The update of behaviour cloning: ``torch.optim`` (``foreach``) on one flat buffer of the
+    parameters (:class:`_FlatParameters`), bitwise the per-parameter optimizer's updates.
+
+    Per iteration: :meth:`zero_grad`, ``loss.backward()``, :meth:`step`. The optimizer is made at
+    the first :meth:`step`, from the first gradients: on the flat buffer when every parameter got
+    one, else (a parameter the loss does not reach, which ``torch.optim`` skips) on the parameters.
+    :class:`Fitter` trains with it, and so do the BC-step benchmarks.
+
+    Args:
+        params: The trainable parameters.
+        optimizer: ``"rmsprop"`` or ``"adam"``.
+        lr: Learning rate.
+        weight_decay: The optimizer's weight decay.
+        lr_lambda: Factor of ``lr`` after ``k`` steps (``LambdaLR``); ``None``: constant.
+        flat: ``False``: always on the separate parameters (the reference the benchmarks time).
+
+    Raises:
+        ValueError: An unknown optimizer.
+    """
+
+    def __init__(
+        self,
+        params: list[torch.Tensor],
+        optimizer: str,
+        lr: float,
+        weight_decay: float = 0.0,
+        lr_lambda: Callable[[int], float] | None = None,
+        flat: bool = True,
+    ):
+        if optimizer not in _OPTIMIZERS:
+            raise ValueError(f"unknown optimizer {optimizer!r}; valid: {sorted(_OPTIMIZERS)}")
+        self.params = list(params)
+        self.optimizer, self.lr, self.weight_decay = optimizer, lr, weight_decay
+        self.lr_lambda, self.use_flat = lr_lambda, flat
+        self.flat: _FlatParameters | None = None
+        self.opt: torch.optim.Optimizer | None = None
+        self.sched: torch.optim.lr_scheduler.LRScheduler | None = None
+
+    def zero_grad(self) -> None:
+        """Drop the parameters' gradients (``set_to_none``)."""
+        for p in self.params:
+            p.grad = None
+
+    def step(self) -> None:
+        """The update on the gradients of the last backward, then the schedule's step."""
+        if self.opt is None:
+            if self.use_flat and _FlatParameters.applies(self.params):
+                self.flat = _FlatParameters(self.params)
+                targets = [self.flat.flat]
+            else:
+                targets = self.params
+            self.opt = _OPTIMIZERS[self.optimizer](
+                targets, lr=self.lr, weight_decay=self.weight_decay, foreach=True
+            )
+            if self.lr_lambda is not None:
+                self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, self.lr_lambda)
+        elif self.flat is not None:
+            self.flat.bind()
+        if self.flat is not None:
+            self.flat.gather_grads()
+        self.opt.step()
+        if self.sched is not None:
+            self.sched.step()
+
+    def release(self) -> None:
+        """Give the parameters their own storage back (training may go on: the next
+        :meth:`step` binds them again, with the same optimizer state)."""
+        if self.flat is not None:
+            self.flat.release()
+
+
 class Fitter:
     """The behaviour-cloning loop, resumable: :func:`train_policy` runs it once; DAgger
     (:mod:`benchmarks.dagger`) runs it in phases and grows its data in between (warm start: the same
@@ -133,13 +265,11 @@ class Fitter:
             policy.fit_normalizer(train.observations(), train.actions)
         self.obs, self.act = _tensors(train, self.dtype)
         self.g = torch.Generator().manual_seed(cfg.seed)
-        params = [p for p in policy.parameters() if p.requires_grad]
-        opt_cls = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}[cfg.optimizer]
-        # foreach: one multi-tensor kernel per update step (bitwise the same as the per-parameter
-        # loop, measured; ~0.15 ms less per 2-D BC step)
-        self.opt = opt_cls(params, lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
-        self.sched = torch.optim.lr_scheduler.LambdaLR(
-            self.opt,
+        self.optim = BCOptimizer(
+            [p for p in policy.parameters() if p.requires_grad],
+            cfg.optimizer,
+            cfg.lr,
+            cfg.weight_decay,
             lambda it: (
                 cfg.lr_final_fraction
                 + (1 - cfg.lr_final_fraction)
@@ -209,18 +339,18 @@ class Fitter:
         n = self.n_samples
         for it in range(self.it + 1, stop + 1):
             idx = torch.randint(0, n, (cfg.batch_size,), generator=self.g)
-            o = {k: v[idx] for k, v in self.obs.items()}
-            loss = ((policy.act(o) - self.act[idx]) ** 2).mean()
-            if not torch.isfinite(loss):
+            # index_select: the rows of v[idx], without advanced indexing's overhead
+            o = {k: v.index_select(0, idx) for k, v in self.obs.items()}
+            loss = ((policy.act(o) - self.act.index_select(0, idx)) ** 2).mean()
+            value = float(loss.detach())
+            if not math.isfinite(value):
                 raise FloatingPointError(
-                    f"{cfg.method} on {cfg.env_id} seed {cfg.seed}: loss {float(loss)} at "
-                    f"iteration {it}"
+                    f"{cfg.method} on {cfg.env_id} seed {cfg.seed}: loss {value} at iteration {it}"
                 )
-            self.opt.zero_grad(set_to_none=True)
+            self.optim.zero_grad()
             loss.backward()
-            self.opt.step()
-            self.sched.step()
-            self.running.append(float(loss.detach()))
+            self.optim.step()
+            self.running.append(value)
             self._snap(it)
             if it % cfg.eval_every == 0 or it == stop:
                 self._record(it)
@@ -230,6 +360,7 @@ class Fitter:
         self.seconds += time.perf_counter() - t0
 
     def result(self, **kw) -> TrainResult:
+        self.optim.release()  # the trained policy's parameters get their own storage
         kw.setdefault("snapshot_labels", dict(self.snapshot_labels))
         return TrainResult(self.policy, self.curve, self.seconds, self.snapshots, **kw)
 

@@ -270,6 +270,10 @@ def test_cli_bad_arguments_are_one_line_and_exit_2(tmp_path, capsys):
 
 
 def test_cli_missing_cells_or_checkpoint_is_one_line(tmp_path, capsys):
+    assert main(["generalize", "--out", str(tmp_path), "--workers", "0"]) == 1
+    assert _one_error_line(capsys, "generalize") == (
+        "rmp-bench generalize: error: --workers must be >= 1, got 0\n"
+    )
     for command in ("plot", "generalize"):
         assert main([command, "--out", str(tmp_path)]) == 1
         assert _one_error_line(capsys, command) == (

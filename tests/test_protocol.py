@@ -184,7 +184,7 @@ def test_quick_rows_equal_the_reference(tmp_path):
 
 
 @pytest.mark.mujoco
-def test_franka_stages_end_to_end(tmp_path):
+def test_franka_stages_end_to_end(tmp_path, monkeypatch):
     """Franka: dataset generation, BC with snapshots, evaluation with path metrics, generalisation."""
     args = ["run", "--suite", "quick", "--env", "FrankaObstacle", "--method", "expert", "mlp-v1"]
     assert main([*args, "--seeds", "0", "--out", str(tmp_path), "--workers", "1"]) == 0
@@ -212,6 +212,32 @@ def test_franka_stages_end_to_end(tmp_path):
     assert (tmp_path / "plots" / "FrankaObstacle_ratios.png").is_file()
     # the same rows and metrics as the pipeline before the restructure (generalisation included)
     _assert_rows_equal_reference(rows, FRANKA_REFERENCE)
+
+    # the learner cell again, in this process: it takes the expert rollout its first run kept
+    # (no expert rollout of its own: one rollout per snapshot) and gives the same rows
+    import rmp_envs.rollout as R
+    from benchmarks import cell as C
+
+    rollout = R.rollout
+    assert len(C._EXPERT_ROLLOUTS) == 1
+    calls = []
+    monkeypatch.setattr(R, "rollout", lambda *a, **k: calls.append(a[0]) or rollout(*a, **k))
+    for p in [cell / "row.json", *cell.glob("row_s*.json")]:
+        p.unlink()
+    assert main([*args, "--seeds", "0", "--out", str(tmp_path), "--workers", "1"]) == 0
+    assert len(calls) == len(cfg["stages"]) and all(p.name != "expert" for p in calls)
+    _assert_rows_equal_reference(
+        _v1_as_mlp(read_leaderboard(tmp_path / "leaderboard.csv")), FRANKA_REFERENCE
+    )
+    monkeypatch.undo()
+    # the two variants evaluated side by side in 2 worker processes: the same rows
+    for p in (tmp_path / "cells").glob("*/row_gen*.json"):
+        p.unlink()
+    run = [*args, "--seeds", "0", "--out", str(tmp_path), "--workers", "2", "--no-plots"]
+    assert main(run) == 0
+    _assert_rows_equal_reference(
+        _v1_as_mlp(read_leaderboard(tmp_path / "leaderboard.csv")), FRANKA_REFERENCE
+    )
 
 
 def test_protocol_registry_refuses_incomplete_and_duplicate():
