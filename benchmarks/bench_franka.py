@@ -10,7 +10,7 @@ Prints, one torch thread (``--threads``), float32, the median of ``--repeats`` t
 * one ``predict`` (a single observation, numpy in, numpy out), eager and compiled;
 * one rmpfusion behaviour-cloning step at batch 200 (Adam, :class:`benchmarks.train.BCOptimizer`
   as :class:`benchmarks.train.Fitter` trains: ``foreach`` on one flat parameter buffer; forward,
-  MSE, backward, step);
+  MSE, backward, step), timed in turns with the lean path off and with the per-parameter optimizer;
 * PPO fine-tuning of rmpfusion in the env loop (env steps/s of SB3's ``PPO.learn`` with
   :class:`policies.sb3.RMPActorCriticPolicy`, the fine-tuning defaults of
   :class:`benchmarks.finetune.FinetuneConfig`, rollouts and updates included);
@@ -270,6 +270,7 @@ def compile_policy(policy) -> None:
 def bench_expert(batch: int = 10_000, repeats: int = 5, compiled: bool = True) -> dict:
     """Expert throughput (states/s at ``batch``) and one-``predict`` latency (s), eager and
     compiled, against the reference tree; compile times (s)."""
+    from benchmarks.bench_rmp import interleaved_medians
     from policies.franka import franka_policy
 
     policy = franka_policy("expert", ENV_ID)
@@ -282,13 +283,28 @@ def bench_expert(batch: int = 10_000, repeats: int = 5, compiled: bool = True) -
     obs1, _ = policy.as_tensors(one)
     ref_one_args = (obs1["q"], obs1["qd"], obs1["goal"], obs1["obstacles"][:, :1])
     out: dict[str, float] = {}
-    with torch.no_grad():
-        out["batch_eager"] = batch / _median_time(lambda: policy.act(obs), repeats)
-        out["batch_plain"] = batch / _median_time(lambda: plain.act(obs), repeats)
-        out["ref_batch_eager"] = batch / _median_time(lambda: reference_tree(*ref_args, C), repeats)
-        out["predict_eager"] = _median_time(lambda: policy.predict(one), repeats, inner=50)
-        out["predict_plain"] = _median_time(lambda: plain.predict(one), repeats, inner=50)
-        out["ref_one_eager"] = _median_time(lambda: reference_tree(*ref_one_args, C), repeats, 50)
+    with torch.no_grad():  # each figure timed in turns with its references (interleaved_medians)
+        t = interleaved_medians(
+            {
+                "batch_eager": lambda: policy.act(obs),
+                "batch_plain": lambda: plain.act(obs),
+                "ref_batch_eager": lambda: reference_tree(*ref_args, C),
+            },
+            repeats,
+            warmup=1,
+        )
+        out.update({k: batch / v for k, v in t.items()})
+        out.update(
+            interleaved_medians(
+                {
+                    "predict_eager": lambda: policy.predict(one),
+                    "predict_plain": lambda: plain.predict(one),
+                    "ref_one_eager": lambda: reference_tree(*ref_one_args, C),
+                },
+                repeats,
+                min_time=0.05,
+            )
+        )
         out["aten_calls_predict"] = aten_calls(lambda: policy.predict(one))
     if compiled:
         t0 = time.perf_counter()
@@ -312,10 +328,8 @@ def bench_expert(batch: int = 10_000, repeats: int = 5, compiled: bool = True) -
     return out
 
 
-def bench_bc_step(
-    batch: int = 200, repeats: int = 20, tracing: bool = True, flat: bool = True
-) -> float:
-    """Seconds per rmpfusion behaviour-cloning step (Adam, lr 3e-3, MSE) at ``batch``
+def bc_step_fn(batch: int = 200, tracing: bool = True, flat: bool = True) -> Callable[[], None]:
+    """One rmpfusion behaviour-cloning step (Adam, lr 3e-3, MSE) at ``batch``, as a function
     (``tracing=False``: the lean path off; ``flat=False``: ``torch.optim`` on the separate
     parameter tensors)."""
     from benchmarks.train import BCOptimizer
@@ -336,7 +350,20 @@ def bench_bc_step(
 
     for _ in range(5):  # the first calls record the lean path and make the optimizer
         step()
-    return _median_time(step, repeats)
+    return step
+
+
+def bench_bc_step(repeats: int = 20) -> dict[str, float]:
+    """Seconds per BC step (:func:`bc_step_fn`): ``lean`` (as the pipeline trains), ``off``
+    (lean path off) and ``per-parameter`` (the separate-tensor optimizer), timed in turns."""
+    from benchmarks.bench_rmp import interleaved_medians
+
+    fns = {
+        "lean": bc_step_fn(),
+        "off": bc_step_fn(tracing=False),
+        "per-parameter": bc_step_fn(flat=False),
+    }
+    return interleaved_medians(fns, repeats, warmup=1)
 
 
 def _ppo_rate(
@@ -633,9 +660,8 @@ def main(argv: list[str] | None = None) -> None:
             f"compile time: expert batch {ex['compile_s_batch']:.1f} s + one state "
             f"{ex['compile_s_one']:.1f} s; reference {ex['ref_compile_s']:.1f} s"
         )
-    bc = bench_bc_step(repeats=4 * args.repeats)
-    bc_off = bench_bc_step(repeats=4 * args.repeats, tracing=False)
-    bc_sep = bench_bc_step(repeats=4 * args.repeats, flat=False)
+    steps = bench_bc_step(repeats=4 * args.repeats)
+    bc, bc_off, bc_sep = steps["lean"], steps["off"], steps["per-parameter"]
     print(
         f"rmpfusion BC step batch 200 (Adam): {bc * 1e3:.2f} ms; lean path off {bc_off * 1e3:.2f} "
         f"ms (lean path {bc_off / bc:.2f}x faster); per-parameter optimizer {bc_sep * 1e3:.2f} ms "

@@ -19,7 +19,8 @@ compare across machines):
    the compile times (first call per shape).
 
 Eager is the default path of ``act``: the lean path of :mod:`policies.tracing` (the eager aten
-ops replayed from a recording, bitwise the same results). Also printed: the BC step with
+ops replayed from a recording, bitwise the same results). The BC-step variants are timed in
+turns (:func:`interleaved_medians`). Also printed: the BC step with
 ``torch.optim`` on the separate parameter tensors instead of the flat buffer, figures 1-3 with the lean
 path off (``set_tracing(False)``: plain eager, Python around every op) and their ratio, the
 unrolled reference tree (``grouped=False``) for figure 1-2, and the number of aten calls of one
@@ -165,6 +166,35 @@ def median_time(
     return statistics.median(samples)
 
 
+def interleaved_medians(
+    fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 3, min_time: float = 0.0
+) -> dict[str, float]:
+    """:func:`median_time` of several variants, timed in turns: each repeat times every variant
+    once, so a machine whose speed drifts (other processes, a shared host: phases of 1.5-2x seen
+    on this project's machine) slows them alike and their ratios stay fair.
+
+    Returns:
+        Variant name -> median seconds per call.
+    """
+    inner = {}
+    for name, fn in fns.items():
+        for _ in range(warmup):
+            fn()
+        inner[name] = 1
+        if min_time > 0:
+            t0 = CLOCK()
+            fn()
+            inner[name] = max(1, int(min_time / max(CLOCK() - t0, 1e-7)))
+    samples: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = CLOCK()
+            for _ in range(inner[name]):
+                fn()
+            samples[name].append((CLOCK() - t0) / inner[name])
+    return {name: statistics.median(v) for name, v in samples.items()}
+
+
 def _single(obs: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
     return {k: v[0].numpy() for k, v in obs.items()}
 
@@ -225,14 +255,26 @@ def main(argv=None) -> None:
             return plain_tree(one_t)
 
     plain = make_policy("expert", ENV_ID).set_tracing(False)
-    t_ref = median_time(ref_batch, repeats)
-    t_exp = median_time(batch_fn(expert), repeats)
-    t_off = median_time(batch_fn(plain), repeats)
-    t_unr = median_time(batch_fn(unrolled), repeats)
-    lat = median_time(lambda: expert.predict(one), repeats, min_time=0.05) * 1e6
-    lat_off = median_time(lambda: plain.predict(one), repeats, min_time=0.05) * 1e6
-    lat_unr = median_time(lambda: unrolled.predict(one), repeats, min_time=0.05) * 1e6
-    lat_ref = median_time(ref_one, repeats, min_time=0.05) * 1e6
+    # each figure in turns with its references (interleaved_medians)
+    b = interleaved_medians(
+        {
+            "ref": ref_batch,
+            "expert": batch_fn(expert),
+            "off": batch_fn(plain),
+            "unrolled": batch_fn(unrolled),
+        },
+        repeats,
+    )
+    t_ref, t_exp, t_off, t_unr = b["ref"], b["expert"], b["off"], b["unrolled"]
+    one_fns = {
+        "expert": lambda: expert.predict(one),
+        "off": lambda: plain.predict(one),
+        "unrolled": lambda: unrolled.predict(one),
+        "ref": ref_one,
+    }
+    lat, lat_off, lat_unr, lat_ref = (
+        v * 1e6 for v in interleaved_medians(one_fns, repeats, min_time=0.05).values()
+    )
     calls = aten_calls(lambda: expert.predict(one))
 
     obs_b = make_obs(200, seed=1)
@@ -252,12 +294,16 @@ def main(argv=None) -> None:
 
         return step
 
-    t_step = median_time(bc_step(make_policy("rmpfusion", ENV_ID, seed=0)), repeats, min_time=0.1)
-    t_step *= 1e3
-    learner_off = make_policy("rmpfusion", ENV_ID, seed=0).set_tracing(False)
-    t_step_off = median_time(bc_step(learner_off), repeats, min_time=0.1) * 1e3
-    learner_sep = make_policy("rmpfusion", ENV_ID, seed=0)
-    t_step_sep = median_time(bc_step(learner_sep, flat=False), repeats, min_time=0.1) * 1e3
+    steps = interleaved_medians(
+        {
+            "lean": bc_step(make_policy("rmpfusion", ENV_ID, seed=0)),
+            "off": bc_step(make_policy("rmpfusion", ENV_ID, seed=0).set_tracing(False)),
+            "per-parameter": bc_step(make_policy("rmpfusion", ENV_ID, seed=0), flat=False),
+        },
+        repeats,
+        min_time=0.1,
+    )
+    t_step, t_step_off, t_step_sep = (steps[k] * 1e3 for k in ("lean", "off", "per-parameter"))
 
     print("\n2d2level, float32                          eager        target")
     print(
