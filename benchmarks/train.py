@@ -168,8 +168,9 @@ class BCOptimizer:
 
     Per iteration: :meth:`zero_grad`, ``loss.backward()``, :meth:`step`. The optimizer is made at
     the first :meth:`step`, from the first gradients: on the flat buffer when every parameter got
-    one, else (a parameter the loss does not reach, which ``torch.optim`` skips) on the parameters.
-    :class:`Fitter` trains with it, and so do the BC-step benchmarks.
+    one, else (a parameter the loss does not reach, which ``torch.optim`` skips) on the parameters;
+    on the flat buffer, a later step where a parameter gets no gradient updates it as with a zero
+    gradient. :class:`Fitter` trains with it, and so do the BC-step benchmarks.
 
     Args:
         params: The trainable parameters.
