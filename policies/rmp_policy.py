@@ -66,26 +66,31 @@ class RMPPolicy(BasePolicy):
         self.adapter = adapter
         self.inductor_options = {**CPU_INDUCTOR_OPTIONS, **dict(inductor_options or {})}
         self._compiled_act = None
-        self._traced: TracedAct | None = TracedAct(self, self._act_eager) if trace else None
+        self._traced: TracedAct | None = None
+        self._traced_qv: TracedAct | None = None
+        self.set_tracing(trace)
 
     def __getstate__(self) -> dict[str, Any]:
         # recordings are not copied (deepcopy, pickle): the copy records its own
         state = self.__dict__.copy()
         if state.get("_traced") is not None:
             state["_traced"] = True
+        state.pop("_traced_qv", None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
+        self._traced_qv = None
         if self.__dict__.get("_traced") is True:
-            self._traced = TracedAct(self, self._act_eager)
+            self._traced = None
+            self.set_tracing(True)
 
     def _apply(self, fn, recurse=True):
         # to(), double(), ...: recordings hold the old dtype's (device's) constants
         before = (self.dtype, self.device)
         out = super()._apply(fn, recurse)
         if getattr(self, "_traced", None) is not None and (self.dtype, self.device) != before:
-            self._traced.clear()
+            self.clear_traces()
         return out
 
     @property
@@ -94,23 +99,30 @@ class RMPPolicy(BasePolicy):
         return self._traced is not None
 
     def set_tracing(self, enabled: bool) -> RMPPolicy:
-        """Turn the lean path of ``act`` on or off (off: plain eager every call); returns
-        ``self``."""
+        """Turn the lean path of ``act`` and :meth:`act_and_lyapunov` on or off (off: plain
+        eager every call); returns ``self``."""
         if not enabled:
-            self._traced = None
+            self._traced = self._traced_qv = None
         elif self._traced is None:
             self._traced = TracedAct(self, self._act_eager)
+            self._traced_qv = TracedAct(self, self._act_lyapunov_eager)
         return self
 
     def clear_traces(self) -> None:
         """Drop the recordings of the lean path (after changing the tree's Python attributes or
         structure: gains, weights' methods, edges); the next calls record again."""
-        if self._traced is not None:
-            self._traced.clear()
+        for traced in (self._traced, self._traced_qv):
+            if traced is not None:
+                traced.clear()
 
     def _act_eager(self, obs: dict[str, Tensor]) -> Tensor:
         q, qd, aux = self.adapter(obs)
         return self.tree(q, qd, aux).qdd
+
+    def _act_lyapunov_eager(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        q, qd, aux = self.adapter(obs)
+        out = self.tree(q, qd, aux)
+        return out.qdd, out.V
 
     def act(self, obs: dict[str, Tensor]) -> Tensor:
         """The resolved acceleration ``(B, n)``; the compiled path after :meth:`compile`, else
@@ -176,6 +188,19 @@ class RMPPolicy(BasePolicy):
         t, _ = self.as_tensors(obs)
         q, qd, aux = self.adapter(t)
         return self.tree(q, qd, aux, nodes=nodes)
+
+    def act_and_lyapunov(self, obs: ObsDict) -> tuple[Tensor, Tensor]:
+        """``(qdd (B, n), V (B,))`` of :meth:`evaluate`, bitwise, on the lean path
+        (:mod:`policies.tracing`; eager when it is off or after :meth:`compile`): what a rollout
+        that records ``V`` calls every control step.
+
+        Args:
+            obs: A single or batched observation (numpy or torch), as for :meth:`evaluate`.
+        """
+        t, _ = self.as_tensors(obs)
+        if self._traced_qv is not None and self._compiled_act is None:
+            return self._traced_qv(t)
+        return self._act_lyapunov_eager(t)
 
     def lyapunov(self, obs: ObsDict) -> Tensor:
         """The Lyapunov value ``V`` (Theorem 2) of the current state, ``(B,)``."""

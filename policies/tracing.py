@@ -109,7 +109,7 @@ class TracedAct:
     def __init__(
         self,
         module: nn.Module,
-        fn: Callable[[dict[str, Tensor]], Tensor],
+        fn: Callable[[dict[str, Tensor]], Tensor | tuple[Tensor, ...]],
         *,
         min_calls: int = 2,
         max_entries: int = 16,
@@ -165,7 +165,7 @@ class TracedAct:
         n = len(keys)
         fn = self.fn
 
-        def replayable(*args: Tensor) -> Tensor:
+        def replayable(*args: Tensor) -> Tensor | tuple[Tensor, ...]:
             return fn(dict(zip(keys, args[:n], strict=True)))
 
         args = tuple(obs[k] for k in keys) + tuple(getattr(m, a) for m, a in slots)
@@ -183,7 +183,7 @@ class TracedAct:
             self._traces.popitem(last=False)
         return self._traces[sig]
 
-    def __call__(self, obs: Obs) -> Tensor:
+    def __call__(self, obs: Obs) -> Tensor | tuple[Tensor, ...]:
         """``fn(obs)``, replayed from a recording where one applies (bitwise the same)."""
         if self.failure is not None or _in_transform():
             return self.fn(dict(obs))

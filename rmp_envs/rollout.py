@@ -24,7 +24,14 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["Rollout", "episode_options", "register_backend", "rmp_output_fn", "rollout"]
+__all__ = [
+    "Rollout",
+    "episode_options",
+    "qdd_and_v_fn",
+    "register_backend",
+    "rmp_output_fn",
+    "rollout",
+]
 
 
 @dataclass(frozen=True)
@@ -193,11 +200,36 @@ def rmp_output_fn(policy, record_V: bool = True):
     return evaluate if callable(evaluate) else None
 
 
-def _act(policy, obs: dict[str, torch.Tensor], record_V: bool):
+def qdd_and_v_fn(policy, record_V: bool = True, lean: bool = True):
+    """What a rollout that records ``V`` calls per step: ``obs -> (qdd, V)`` of an RMP policy
+    (:func:`rmp_output_fn`), or ``None`` for any other policy (or when ``record_V`` is off).
+
+    Args:
+        policy: The policy.
+        record_V: ``False``: ``None`` (the rollout records no ``V``).
+        lean: Use the policy's ``act_and_lyapunov`` (the lean path, bitwise ``evaluate``) where it
+            has one. A rollout whose batch shrinks as episodes end passes ``False``: each new
+            batch size would be recorded, and recordings of a big tree cost more than the few
+            steps they serve (Franka evaluation: 5.1 s eager, 9.2 s recording 31 batch sizes).
+    """
     evaluate = rmp_output_fn(policy, record_V)
-    if evaluate is not None:
+    if evaluate is None:
+        return None
+    fast = getattr(policy, "act_and_lyapunov", None) if lean else None
+    if callable(fast):
+        return fast
+
+    def qdd_v(obs):
         out = evaluate(obs)
         return out.qdd, out.V
+
+    return qdd_v
+
+
+def _act(policy, obs: dict[str, torch.Tensor], record_V: bool):
+    qdd_v = qdd_and_v_fn(policy, record_V)
+    if qdd_v is not None:
+        return qdd_v(obs)
     act = getattr(policy, "act", None)
     return (act(obs) if act is not None else policy(obs)), None
 

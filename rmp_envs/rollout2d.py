@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from rmp_envs import point2d as P
-from rmp_envs.rollout import rmp_output_fn
+from rmp_envs.rollout import qdd_and_v_fn
 
 __all__ = ["Rollout2D", "rollout_point2d"]
 
@@ -89,7 +89,7 @@ def rollout_point2d(
         )
     prev_dtype = policy.dtype
     policy.to(dtype)
-    evaluate = rmp_output_fn(policy, record_V)
+    qdd_v = qdd_and_v_fn(policy, record_V)
     tg = torch.as_tensor(goal, dtype=dtype)
     to = torch.as_tensor(obstacles, dtype=dtype)
     qs, qds, acts, raws, Vs = [q.copy()], [qd.copy()], [], [], []
@@ -108,9 +108,8 @@ def rollout_point2d(
                     "goal": tg,
                     "obstacles": to,
                 }
-                if evaluate is not None:
-                    out = evaluate(obs)
-                    a_t, V_t = out.qdd, out.V
+                if qdd_v is not None:
+                    a_t, V_t = qdd_v(obs)
                     Vs.append(V_t.to(torch.float64).numpy().copy())
                 else:
                     a_t = policy.act(obs)
@@ -146,18 +145,18 @@ def rollout_point2d(
                 acts.append(a)
                 if not alive.any():
                     break
-            if evaluate is not None:
+            if qdd_v is not None:
                 obs = {
                     "q": torch.as_tensor(q, dtype=dtype),
                     "qd": torch.as_tensor(qd, dtype=dtype),
                     "goal": tg,
                     "obstacles": to,
                 }
-                Vs.append(evaluate(obs).V.to(torch.float64).numpy().copy())
+                Vs.append(qdd_v(obs)[1].to(torch.float64).numpy().copy())
     finally:
         policy.to(prev_dtype)
     V = None
-    if evaluate is not None:
+    if qdd_v is not None:
         V = np.stack(Vs, 1)
         # freeze V after termination like the states
         T1 = V.shape[1]

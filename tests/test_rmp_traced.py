@@ -281,3 +281,38 @@ def test_a_recorded_policy_is_garbage_collected():
         del policy
     gc.collect()
     assert [r() for r in refs] == [None, None, None]
+
+
+@pytest.mark.parametrize("env,kw,K", CASES, ids=[f"{c[0]}-{c[2]}" for c in CASES])
+@pytest.mark.parametrize("name", RMP_NAMES)
+def test_act_and_lyapunov_is_bitwise_evaluate(env, kw, K, name):
+    """What the rollouts call per step when they record V: evaluate's qdd and V, every bit, from
+    a recording (inference mode, as the rollouts run), on new inputs and after a dtype change."""
+    for dtype in (torch.float32, torch.float64):
+        policy, rec, new = _policy_and_obs(env, kw, K, name, dtype, 4)
+        with torch.inference_mode():
+            policy.act_and_lyapunov(rec)
+            policy.act_and_lyapunov(rec)  # the second call records
+            qdd, V = policy.act_and_lyapunov(new)
+            ref = policy.evaluate(new)
+        assert len(policy._traced_qv) == 1 and policy._traced_qv.failure is None
+        assert torch.equal(qdd, ref.qdd) and torch.equal(V, ref.V)
+        assert V.shape == (4,)
+
+
+def test_act_and_lyapunov_follows_tracing_copies_and_compile_switches():
+    policy, _, obs, new = _learner_pair()
+    with torch.inference_mode():
+        policy.act_and_lyapunov(obs)
+        policy.act_and_lyapunov(obs)
+        assert len(policy._traced_qv) == 1
+        clone = pickle.loads(pickle.dumps(policy))  # recordings are not copied
+        assert len(clone._traced_qv) == 0
+        assert torch.equal(clone.act_and_lyapunov(new)[1], policy.act_and_lyapunov(new)[1])
+        policy.clear_traces()
+        assert len(policy._traced_qv) == 0
+        policy.set_tracing(False)
+        assert policy._traced_qv is None
+        qdd, V = policy.act_and_lyapunov(new)  # plain eager
+        ref = policy.evaluate(new)
+        assert torch.equal(qdd, ref.qdd) and torch.equal(V, ref.V)
