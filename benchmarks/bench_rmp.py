@@ -272,9 +272,8 @@ def main(argv=None) -> None:
         "unrolled": lambda: unrolled.predict(one),
         "ref": ref_one,
     }
-    lat, lat_off, lat_unr, lat_ref = (
-        v * 1e6 for v in interleaved_medians(one_fns, repeats, min_time=0.05).values()
-    )
+    one_t = interleaved_medians(one_fns, repeats, min_time=0.05)
+    lat, lat_off, lat_unr, lat_ref = (one_t[k] * 1e6 for k in ("expert", "off", "unrolled", "ref"))
     calls = aten_calls(lambda: expert.predict(one))
 
     obs_b = make_obs(200, seed=1)

@@ -200,22 +200,15 @@ def rmp_output_fn(policy, record_V: bool = True):
     return evaluate if callable(evaluate) else None
 
 
-def qdd_and_v_fn(policy, record_V: bool = True, lean: bool = True):
-    """What a rollout that records ``V`` calls per step: ``obs -> (qdd, V)`` of an RMP policy
-    (:func:`rmp_output_fn`), or ``None`` for any other policy (or when ``record_V`` is off).
-
-    Args:
-        policy: The policy.
-        record_V: ``False``: ``None`` (the rollout records no ``V``).
-        lean: Use the policy's ``act_and_lyapunov`` (the lean path, bitwise ``evaluate``) where it
-            has one. A rollout whose batch shrinks as episodes end passes ``False``: each new
-            batch size would be recorded, and recordings of a big tree cost more than the few
-            steps they serve (Franka evaluation: 5.1 s eager, 9.2 s recording 31 batch sizes).
-    """
+def qdd_and_v_fn(policy, record_V: bool = True):
+    """What a fixed-batch rollout that records ``V`` calls per step: ``obs -> (qdd, V)`` of an
+    RMP policy (:func:`rmp_output_fn`; its ``act_and_lyapunov``, the lean path and bitwise
+    ``evaluate``, where it has one), or ``None`` for any other policy (or when ``record_V`` is
+    off)."""
     evaluate = rmp_output_fn(policy, record_V)
     if evaluate is None:
         return None
-    fast = getattr(policy, "act_and_lyapunov", None) if lean else None
+    fast = getattr(policy, "act_and_lyapunov", None)
     if callable(fast):
         return fast
 

@@ -300,7 +300,7 @@ def test_act_and_lyapunov_is_bitwise_evaluate(env, kw, K, name):
         assert V.shape == (4,)
 
 
-def test_act_and_lyapunov_follows_tracing_copies_and_compile_switches():
+def test_act_and_lyapunov_follows_tracing_copies_and_clear_traces():
     policy, _, obs, new = _learner_pair()
     with torch.inference_mode():
         policy.act_and_lyapunov(obs)

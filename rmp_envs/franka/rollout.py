@@ -17,7 +17,7 @@ import torch
 
 from policies.panda import ACCELERATION_LIMITS
 from rmp_envs.franka.env import SUCCESS_DISTANCE, FrankaObstacleEnv, sample_task
-from rmp_envs.rollout import qdd_and_v_fn
+from rmp_envs.rollout import rmp_output_fn
 
 __all__ = ["rollout", "tasks_for_protocol"]
 
@@ -101,8 +101,10 @@ def rollout(
         for _ in range(n)
     ]
     dt = envs[0].control_period
-    qdd_v = qdd_and_v_fn(policy, lean=False)  # the batch shrinks as episodes end: eager
-    has_v = qdd_v is not None
+    # eager evaluate, not the lean path (rmp_envs.rollout.qdd_and_v_fn): the batch shrinks as
+    # episodes end, and a recording per batch size costs more than the few steps it serves
+    # (Franka evaluation: 5.1 s eager, 9.2 s recording 31 batch sizes)
+    has_v = rmp_output_fn(policy) is not None
     obs = [env.reset(options=dict(task))[0] for env, task in zip(envs, tasks, strict=True)]
 
     T = max_steps
@@ -142,7 +144,8 @@ def rollout(
         batch = _stack([obs[i] for i in idx])
         with torch.inference_mode():
             if has_v:
-                a, v = qdd_v(batch)
+                out = policy.evaluate(batch)
+                a, v = out.qdd, out.V
                 V[idx, t] = v.detach().cpu().double().numpy()
             else:
                 a = policy(batch)
@@ -176,7 +179,7 @@ def rollout(
     if has_v:
         batch = _stack(obs)
         with torch.inference_mode():
-            v_last = qdd_v(batch)[1].detach().cpu().double().numpy()
+            v_last = policy.evaluate(batch).V.detach().cpu().double().numpy()
         V[np.arange(n), length] = v_last
     T_out = t_end
     for i in range(n):

@@ -1,0 +1,99 @@
+"""Speed of the benchmark pipeline's inner loops: ``python -m benchmarks.bench_pipeline``.
+
+Prints, one torch thread, the median of ``--repeats`` repeats timed in turns
+(:func:`benchmarks.bench_rmp.interleaved_medians`: each repeat times every variant once, so a
+machine whose speed drifts slows them alike):
+
+* BC training, ms per iteration of :class:`benchmarks.train.Fitter` (minibatch 200, the task's
+  optimizer, the committed datasets in ``--data-dir``): the optimizer on one flat parameter buffer
+  (:class:`benchmarks.train.BCOptimizer`, as the pipeline trains) against ``torch.optim`` on the
+  separate parameter tensors, and the ratio;
+* evaluation, seconds of one :func:`benchmarks.evaluate.evaluate` of an (untrained) ``rmpfusion``
+  learner on a 2-D test set (batch loss, the rollouts that record ``V``, online loss): the lean path
+  on (``RMPPolicy.act_and_lyapunov`` replayed from a recording, as the pipeline evaluates) against
+  off (plain eager), and the ratio.
+
+Usage::
+
+    python -m benchmarks.bench_pipeline [--repeats 5] [--iterations 200] [--data-dir data]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from benchmarks.bench_rmp import interleaved_medians
+
+FIT_CASES = (
+    ("rmp_envs/2d1level-v0", "mlp", "rmsprop"),
+    ("rmp_envs/2d2level-v0", "mlp-large", "rmsprop"),
+    ("rmp_envs/2d2level-v0", "rmpfusion", "rmsprop"),
+    ("rmp_envs/FrankaObstacle-v0", "rmpfusion", "adam"),
+)
+EVAL_ENVS = ("rmp_envs/2d1level-v0", "rmp_envs/2d2level-v0")
+
+
+def bench_fitter(env: str, method: str, optimizer: str, data_dir: str, repeats: int, chunk: int):
+    """``{"flat": s, "per-parameter": s}`` per BC iteration."""
+    from benchmarks.datasets import load_dataset
+    from benchmarks.methods import build_policy
+    from benchmarks.train import Fitter, TrainConfig
+
+    ds = load_dataset(env, "train", data_dir)
+    cfg = TrainConfig(method, env, 0, 10**6, optimizer=optimizer, eval_every=10**9)
+    fits = {}
+    for name, flat in (("flat", True), ("per-parameter", False)):
+        fit = Fitter(cfg, build_policy(method, env, seed=0), ds, ds)
+        fit.optim.use_flat = flat  # before the first step, which makes the optimizer
+        fits[name] = fit
+
+    def chunk_of(fit):
+        return lambda: fit.run(fit.it + chunk)
+
+    t = interleaved_medians({k: chunk_of(f) for k, f in fits.items()}, repeats, warmup=1)
+    return {k: v / chunk for k, v in t.items()}
+
+
+def bench_evaluate(env: str, data_dir: str, repeats: int):
+    """``{"lean": s, "off": s}`` per :func:`benchmarks.evaluate.evaluate` of rmpfusion."""
+    from benchmarks.datasets import load_dataset
+    from benchmarks.evaluate import evaluate
+    from benchmarks.methods import build_policy
+
+    test = load_dataset(env, "test", data_dir)
+    expert = build_policy("expert", env).double()
+    pols = {
+        "lean": build_policy("rmpfusion", env, seed=0),
+        "off": build_policy("rmpfusion", env, seed=0).set_tracing(False),
+    }
+    fns = {k: (lambda p=p: evaluate(p, expert, test)) for k, p in pols.items()}
+    return interleaved_medians(fns, repeats, warmup=0)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--iterations", type=int, default=200, help="BC iterations per repeat")
+    parser.add_argument("--data-dir", default="data")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    print(f"torch {torch.__version__}, 1 thread, median of {args.repeats} repeats timed in turns")
+    for env, method, opt in FIT_CASES:
+        t = bench_fitter(env, method, opt, args.data_dir, args.repeats, args.iterations)
+        print(
+            f"BC iteration {env} {method} ({opt}): flat buffer {t['flat'] * 1e3:.3f} ms, "
+            f"per-parameter {t['per-parameter'] * 1e3:.3f} ms "
+            f"(flat {t['per-parameter'] / t['flat']:.2f}x faster)"
+        )
+    for env in EVAL_ENVS:
+        t = bench_evaluate(env, args.data_dir, max(3, args.repeats // 2))
+        print(
+            f"evaluate {env} rmpfusion: lean path {t['lean']:.2f} s, off {t['off']:.2f} s "
+            f"(lean {t['off'] / t['lean']:.2f}x faster)"
+        )
+
+
+if __name__ == "__main__":
+    main()
