@@ -9,8 +9,8 @@ Prints, one torch thread (``--threads``), float32, the median of ``--repeats`` t
   with it off (``set_tracing(False)``: plain eager) and the ratio;
 * one ``predict`` (a single observation, numpy in, numpy out), eager and compiled;
 * one rmpfusion behaviour-cloning step at batch 200 (Adam, :class:`benchmarks.train.BCOptimizer`
-  as :class:`benchmarks.train.Fitter` trains: ``foreach`` on one flat parameter buffer; forward,
-  MSE, backward, step), timed in turns with the lean path off and with the per-parameter optimizer;
+  as :class:`benchmarks.train.Fitter` trains: the ``foreach`` update written out on one flat
+  parameter buffer; forward, MSE, backward, step), timed in turns with the lean path off and with the per-parameter optimizer;
 * PPO fine-tuning of rmpfusion in the env loop (env steps/s of SB3's ``PPO.learn`` with
   :class:`policies.sb3.RMPActorCriticPolicy`, the fine-tuning defaults of
   :class:`benchmarks.finetune.FinetuneConfig`, rollouts and updates included);

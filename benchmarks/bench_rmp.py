@@ -13,7 +13,8 @@ compare across machines):
    Target <= 300 us eager.
 3. ``BC step``: the 2d2level ``rmpfusion`` learner, MSE on the acceleration at batch 200,
    backward, ``RMSprop`` step (:class:`benchmarks.train.BCOptimizer`, as
-   :class:`benchmarks.train.Fitter` trains: ``foreach`` on one flat parameter buffer), ms.
+   :class:`benchmarks.train.Fitter` trains: torch.optim's ``foreach`` update written out on one
+   flat parameter buffer), ms.
    Target <= 3 ms.
 4. The compiled path (:meth:`policies.rmp_policy.RMPPolicy.compile`): the same figures 1-2 and
    the compile times (first call per shape).

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -106,11 +107,11 @@ def batch_loss(policy: BasePolicy, ds: Dataset, chunk: int = 4096) -> float:
 class _FlatParameters:
     """The trainable parameters as views of one flat buffer while :class:`BCOptimizer` trains.
 
-    ``torch.optim`` then updates ONE tensor (``flat``, its gradient gathered from the parameters'
-    gradients by one ``cat``) instead of looping over the parameters in Python: the same
-    elementwise arithmetic on the same values, so bitwise the same updates as the per-parameter
-    optimizer (a test), for ~0.3 ms less per step (Adam or RMSprop on the 10-18 parameter tensors of
-    the 2-D learners: about a quarter of an MLP step).
+    The update then runs on ONE tensor (``flat``, its gradient gathered from the parameters'
+    gradients by one ``cat``; :class:`_FlatUpdate`) instead of ``torch.optim`` looping over the
+    parameters in Python: the same elementwise arithmetic on the same values, so bitwise the same
+    updates as the per-parameter optimizer (a test), for ~0.3 ms less per step (Adam or RMSprop on
+    the 10-18 parameter tensors of the 2-D learners: about a quarter of an MLP step).
 
     :meth:`bind` makes the parameters views of ``flat`` (values copied in); :meth:`release` gives
     them their own storage back (the trained policy is saved and used as an ordinary module).
@@ -162,9 +163,82 @@ class _FlatParameters:
 _OPTIMIZERS = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}
 
 
+class _FlatUpdate(ABC):
+    """``torch.optim``'s update (defaults of :data:`_OPTIMIZERS`, ``foreach=True``) on the ONE
+    tensor of a :class:`_FlatParameters`, written out without ``Optimizer.step``'s per-step Python
+    (hooks, param groups, state lookups, device grouping: ~90 us of a ~0.9 ms MLP iteration here).
+
+    The ops are those of ``torch.optim``'s ``_multi_tensor_*`` functions, in their order, with the
+    same Python-float scalars: on the CPU a ``_foreach_*`` op over one tensor is a loop over that
+    tensor's own in-place kernel, so the updates are bitwise ``torch.optim``'s (the flat-buffer tests
+    compare them with the per-parameter optimizer). Subclasses implement :meth:`update`.
+    """
+
+    def __init__(self, param: torch.Tensor, weight_decay: float):
+        self.param, self.weight_decay = param, weight_decay
+        self.steps = 0.0  # torch.optim's float32 step tensor holds the same integers
+
+    def step(self, lr: float) -> None:
+        """One update from ``param.grad`` with learning rate ``lr``."""
+        with torch.no_grad():
+            self.steps += 1.0
+            g = self.param.grad
+            if self.weight_decay != 0:
+                g = g.add(self.param, alpha=self.weight_decay)
+            self.update(g, lr)
+
+    @abstractmethod
+    def update(self, g: torch.Tensor, lr: float) -> None:
+        """The update of ``param`` (in place) from the gradient ``g`` (weight decay added)."""
+
+
+class _FlatRMSprop(_FlatUpdate):
+    """``_multi_tensor_rmsprop``: ``alpha`` 0.99, ``eps`` 1e-8, no momentum, not centred."""
+
+    alpha, eps = 0.99, 1e-8
+
+    def __init__(self, param: torch.Tensor, weight_decay: float):
+        super().__init__(param, weight_decay)
+        self.square_avg = torch.zeros_like(param, memory_format=torch.preserve_format)
+
+    def update(self, g: torch.Tensor, lr: float) -> None:
+        self.square_avg.mul_(self.alpha)
+        self.square_avg.addcmul_(g, g, value=1 - self.alpha)
+        avg = self.square_avg.sqrt()
+        avg.add_(self.eps)
+        self.param.addcdiv_(g, avg, value=-lr)
+
+
+class _FlatAdam(_FlatUpdate):
+    """``_multi_tensor_adam``: betas (0.9, 0.999), ``eps`` 1e-8, no amsgrad, coupled decay."""
+
+    beta1, beta2, eps = 0.9, 0.999, 1e-8
+
+    def __init__(self, param: torch.Tensor, weight_decay: float):
+        super().__init__(param, weight_decay)
+        self.exp_avg = torch.zeros_like(param, memory_format=torch.preserve_format)
+        self.exp_avg_sq = torch.zeros_like(param, memory_format=torch.preserve_format)
+
+    def update(self, g: torch.Tensor, lr: float) -> None:
+        b1, b2 = self.beta1, self.beta2
+        self.exp_avg.lerp_(g, 1 - b1)
+        self.exp_avg_sq.mul_(b2)
+        self.exp_avg_sq.addcmul_(g, g, value=1 - b2)
+        step_size = (lr / (1 - b1**self.steps)) * -1
+        denom = self.exp_avg_sq.sqrt()
+        denom.div_((1 - b2**self.steps) ** 0.5)
+        denom.add_(self.eps)
+        self.param.addcdiv_(self.exp_avg, denom, value=step_size)
+
+
+_FLAT_UPDATES: dict[str, type[_FlatUpdate]] = {"rmsprop": _FlatRMSprop, "adam": _FlatAdam}
+
+
 class BCOptimizer:
-    """The update of behaviour cloning: ``torch.optim`` (``foreach``) on one flat buffer of the
-    parameters (:class:`_FlatParameters`), bitwise the per-parameter optimizer's updates.
+    """The update of behaviour cloning: ``torch.optim``'s RMSprop or Adam (``foreach``), written
+    out on one flat buffer of the parameters (:class:`_FlatParameters`, :class:`_FlatUpdate`, the
+    learning-rate schedule applied as ``LambdaLR`` applies it), bitwise the per-parameter
+    optimizer's updates.
 
     Per iteration: :meth:`zero_grad`, ``loss.backward()``, :meth:`step`. The optimizer is made at
     the first :meth:`step`, from the first gradients: on the flat buffer when every parameter got
@@ -200,6 +274,7 @@ class BCOptimizer:
         self.lr_lambda, self.use_flat = lr_lambda, flat
         self.flat: _FlatParameters | None = None
         self.opt: torch.optim.Optimizer | None = None
+        self.update: _FlatUpdate | None = None
         self.sched: torch.optim.lr_scheduler.LRScheduler | None = None
 
     def zero_grad(self) -> None:
@@ -209,21 +284,24 @@ class BCOptimizer:
 
     def step(self) -> None:
         """The update on the gradients of the last backward, then the schedule's step."""
-        if self.opt is None:
+        if self.opt is None and self.update is None:
             if self.use_flat and _FlatParameters.applies(self.params):
                 self.flat = _FlatParameters(self.params)
-                targets = [self.flat.flat]
+                self.update = _FLAT_UPDATES[self.optimizer](self.flat.flat, self.weight_decay)
             else:
-                targets = self.params
-            self.opt = _OPTIMIZERS[self.optimizer](
-                targets, lr=self.lr, weight_decay=self.weight_decay, foreach=True
-            )
-            if self.lr_lambda is not None:
-                self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, self.lr_lambda)
+                self.opt = _OPTIMIZERS[self.optimizer](
+                    self.params, lr=self.lr, weight_decay=self.weight_decay, foreach=True
+                )
+                if self.lr_lambda is not None:
+                    self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, self.lr_lambda)
         elif self.flat is not None:
             self.flat.bind()
-        if self.flat is not None:
+        if self.update is not None:
             self.flat.gather_grads()
+            # LambdaLR's rule: the k-th update (k = 0, 1, ...) uses lr * lr_lambda(k)
+            k = int(self.update.steps)
+            self.update.step(self.lr if self.lr_lambda is None else self.lr * self.lr_lambda(k))
+            return
         self.opt.step()
         if self.sched is not None:
             self.sched.step()

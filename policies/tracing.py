@@ -27,8 +27,9 @@ What makes a recording valid for later inputs, and how this module keeps it so:
   recording would keep the first call's decision. The RMP core has no such branch by design (no
   host syncs in the hot path); the shipped policies are checked on inputs other than the recorded
   ones in ``tests/test_rmp_traced.py``.
-* Python numbers and structure (leaf gains, the tree's edges) are constants of a recording. Call
-  :meth:`TracedAct.clear` (``RMPPolicy.clear_traces``) after changing them.
+* Python numbers and structure (leaf gains, the tree's edges, the shapes of the parameters and
+  buffers: sizes are folded into constants, :func:`_freeze_sizes`) are constants of a recording.
+  Call :meth:`TracedAct.clear` (``RMPPolicy.clear_traces``) after changing them.
 
 A signature is recorded on its ``min_calls``-th call (default 2): workloads whose shapes never
 repeat pay nothing for it. At most ``max_entries`` recordings are kept (least recently used
@@ -80,8 +81,36 @@ def _in_transform() -> bool:
     return _peek_functorch() is not None
 
 
+def _freeze_sizes(graph) -> int:
+    """Replace every ``aten::size(t, dim)`` of a tensor whose recorded type has complete sizes by
+    that size, a constant; returns how many.
+
+    :func:`torch.jit.trace` keeps shape arithmetic dynamic (``size``, ``NumToTensor``, ``Int``
+    and arithmetic on 0-d integer tensors: ~90 ops per action of a 2-D learner, ~40 of them
+    ``aten::Int`` host reads). A recording is replayed only for its own signature (the input
+    shapes); the shapes of the parameters and buffers are structure of the module, constants of a
+    recording like the tree's edges. So the sizes are constants, and constant propagation then
+    folds the whole shape arithmetic away (:func:`_simplify`). Values are unchanged."""
+    done = 0
+    for node in list(graph.nodes()):
+        if node.kind() != "aten::size" or len(list(node.inputs())) != 2:
+            continue
+        t, dim = node.inputs()
+        typ = t.type()
+        if dim.node().kind() != "prim::Constant" or not isinstance(typ, torch._C.TensorType):
+            continue
+        sizes = typ.sizes()
+        if sizes is None or any(s is None for s in sizes):
+            continue
+        graph.setInsertPoint(node)
+        node.output().replaceAllUsesWith(graph.insertConstant(int(sizes[dim.toIValue()])))
+        done += 1
+    graph.setInsertPoint(graph.return_node())
+    return done
+
+
 def _simplify(graph, merge: bool) -> None:
-    """Fold ops on constants, merge duplicate ops (``merge``: the same op on the same operands;
+    """Fold the recorded sizes (:func:`_freeze_sizes`) and ops on constants, merge duplicate ops (``merge``: the same op on the same operands;
     in the shipped trees mostly shape arithmetic and a few products and differences) and drop
     dead ones, in place.
 
@@ -89,6 +118,7 @@ def _simplify(graph, merge: bool) -> None:
     are bitwise unchanged. Merging is for recordings without autograd only: a merged op would
     receive the sum of its copies' output gradients before passing it on, which changes the order
     in which gradient contributions are summed (seen in the last bit of an input gradient)."""
+    _freeze_sizes(graph)
     passes = ["_jit_pass_constant_propagation"] + (["_jit_pass_cse"] if merge else [])
     for name in (*passes, "_jit_pass_dce"):
         run = getattr(torch._C, name, None)  # private passes: skipped where a torch lacks one

@@ -229,7 +229,44 @@ def test_recordings_without_autograd_merge_duplicate_ops():
             policy.act(obs)
             entries[grad] = policy._traced._traces[policy._traced._signature(obs)]
             assert torch.equal(policy.act(new), _eager(policy, new))
-    assert _aten_nodes(entries[False]) < 0.9 * _aten_nodes(entries[True])
+    assert _aten_nodes(entries[False]) < 0.95 * _aten_nodes(entries[True])
+
+
+_SHAPE_OPS = {"aten::size", "aten::Int", "prim::NumToTensor"}
+
+
+@pytest.mark.parametrize("env,kw,K", CASES, ids=[f"{c[0]}-{c[2]}" for c in CASES])
+@pytest.mark.parametrize("grad", [False, True])
+def test_recordings_fold_the_shape_arithmetic(env, kw, K, grad):
+    """A recording serves one signature, so its sizes are constants: no size reads, host
+    ``Int`` conversions or integer-tensor arithmetic are left in the replayed graph (with or
+    without autograd), and the replay stays bitwise eager on other inputs."""
+    policy, obs, new = _policy_and_obs(env, kw, K, "rmpfusion", torch.float32, 5)
+    with torch.set_grad_enabled(grad):
+        policy.act(obs)
+        policy.act(obs)
+        ((traced, _),) = policy._traced._traces.values()
+        left = [n.kind() for n in traced.graph.nodes() if n.kind() in _SHAPE_OPS]
+        assert left == []
+        assert torch.equal(policy.act(new), _eager(policy, new))
+
+
+def test_freeze_sizes_replaces_every_recorded_size():
+    from policies.tracing import _freeze_sizes
+
+    def f(x):
+        B = x.shape[0]
+        return (x * 2).view(B, -1, 1).reshape(B * x.shape[1], -1)
+
+    traced = torch.jit.trace(f, (torch.randn(3, 4),), check_trace=False)
+    kinds = lambda: [n.kind() for n in traced.graph.nodes()]  # noqa: E731
+    assert kinds().count("aten::size") == 2
+    assert _freeze_sizes(traced.graph) == 2
+    torch._C._jit_pass_constant_propagation(traced.graph)
+    torch._C._jit_pass_dce(traced.graph)
+    assert not _SHAPE_OPS & set(kinds())
+    x = torch.randn(3, 4)
+    assert torch.equal(traced(x), f(x))
 
 
 def test_recordings_reuse_the_constants_of_eager():

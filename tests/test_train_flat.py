@@ -4,6 +4,7 @@ bitwise the updates of ``torch.optim`` on the separate parameters, for every shi
 from __future__ import annotations
 
 import io
+import math
 from pathlib import Path
 
 import pytest
@@ -148,3 +149,31 @@ def test_a_non_finite_loss_stops_training_with_its_iteration():
         FloatingPointError, match=r"^mlp on rmp_envs/2d1level-v0 seed 0: loss inf at iteration 3$"
     ):
         fit.run(5)
+
+
+@pytest.mark.parametrize("optimizer", ["rmsprop", "adam"])
+@pytest.mark.parametrize("weight_decay", [0.0, 1e-2])
+@pytest.mark.parametrize("schedule", [False, True])
+def test_flat_update_is_bitwise_torch_optim(optimizer, weight_decay, schedule):
+    """The written-out update (``_FlatUpdate``) against ``torch.optim`` on the same parameters:
+    every option the pipeline passes (weight decay, a LambdaLR schedule), 60 steps."""
+    lam = (lambda k: 0.5 + 0.5 * math.cos(k / 7)) if schedule else None
+    g = torch.Generator().manual_seed(1)
+    shapes = [(5, 3), (5,), (2, 5), (2,)]
+    init = [torch.randn(s, generator=g) for s in shapes]
+    grads = [[torch.randn(s, generator=g) for s in shapes] for _ in range(60)]
+    runs = []
+    for flat in (True, False):
+        params = [torch.nn.Parameter(t.clone()) for t in init]
+        opt = TR.BCOptimizer(params, optimizer, 3e-2, weight_decay, lam, flat=flat)
+        for gs in grads:
+            opt.zero_grad()
+            for p, gr in zip(params, gs, strict=True):
+                p.grad = gr.clone()
+            opt.step()
+        assert (opt.update is not None) == flat
+        opt.release()
+        runs.append(params)
+    for a, b, a0 in zip(*runs, init, strict=True):
+        assert torch.equal(a, b)
+        assert not torch.equal(a, a0)  # the updates moved every parameter

@@ -464,12 +464,13 @@ class StackedMLPWeight(GroupWeight):
             zT, dists = self.features._rows(x, aux)  # (k, B), shared by the copies
         Ws, bs = self.layer_params()
         w, delta = stacked_mlp(Ws, bs, zT, self.floor)  # (N, B), (N, k, B)
-        g = [delta[:, j] for j in range(n)] if self.features.include_x else [None] * n
+        rows = delta.unbind(1)  # one backward node for every row read (as in MLPWeight)
+        g = list(rows[:n]) if self.features.include_x else [None] * n
         for row, axes, es, nrm in dists:
             if per_copy:
                 es = [e.view(B, N).t() for e in es]
                 nrm = nrm.view(B, N).t()
-            coef = delta[:, row] / nrm
+            coef = rows[row] / nrm
             for a, e in zip(axes, es, strict=True):
                 g[a] = coef * e if g[a] is None else torch.addcmul(g[a], coef, e)
         zero = None

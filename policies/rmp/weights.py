@@ -205,11 +205,15 @@ class Features:
             rows.append((v if v.ndim == 2 else v.reshape(B, -1)).t())
         row = int(sum(int(r.shape[0]) for r in rows))  # a Python int (also while tracing)
         dists = []
+        # columns by unbind: one op per tensor instead of a slice and a select per column (the
+        # same strided views, so the same kernels and values)
+        xs = x.unbind(1) if self.distances else ()
         for c_key, r_key, axes in self.distances:
             c = aux[c_key]
             if c.ndim != 2:
                 c = c.reshape(B, -1)
-            es = [x[:, a] - c[:, i] for i, a in enumerate(axes)]
+            cs = c.unbind(1)
+            es = [xs[a] - cs[i] for i, a in enumerate(axes)]
             sq = es[0] * es[0]
             for e in es[1:]:
                 sq = torch.addcmul(sq, e, e)
@@ -301,11 +305,13 @@ class MLPWeight(Weight):
         delta = out.weight.t() * dw  # d raw / d h_last, (h, B)
         for lin, a in zip(reversed(layers[:-1]), reversed(acts), strict=True):
             delta = torch.mm(lin.weight.t(), _tanh_backward(delta, a))  # delta * (1 - a^2)
-        # delta: d w / d z, (k, B); chain with dz/dx
+        # delta: d w / d z, (k, B); chain with dz/dx. Its rows by ONE unbind: one backward node
+        # (a stack) instead of a select or slice backward (zeros + copy) per row read
         n = x.shape[1]
-        g = list(delta[:n].unbind(0)) if self.features.include_x else [None] * n
+        rows = delta.unbind(0)
+        g = list(rows[:n]) if self.features.include_x else [None] * n
         for row, axes, es, nrm in dists:
-            coef = delta[row] / nrm
+            coef = rows[row] / nrm
             for a, e in zip(axes, es, strict=True):
                 g[a] = coef * e if g[a] is None else torch.addcmul(g[a], coef, e)
         zero = None
