@@ -6,7 +6,8 @@ input signature on, the eager aten ops of ``act`` are replayed without the Pytho
 turns it off). :meth:`RMPPolicy.compile` is the explicit switch to a ``torch.compile``d
 action path (adapter + tree + resolve as one graph: the core has no host syncs or data-dependent
 branches); it is numerically equal to eager up to float rounding (a test), costs a one-off
-compile per new input shape (``benchmarks.bench_rmp`` reports it), and needs a C++ compiler.
+compile per new input shape (``benchmarks.bench_rmp`` reports it), and needs a C++ compiler. Its
+graphs keep dynamo's guards on the inputs only (``compile(guards="inputs")``, the default; see there).
 """
 
 from __future__ import annotations
@@ -32,6 +33,29 @@ compiled both ways in one process (AMD EPYC, one thread): Franka expert 398 -> 2
 (``inductor_options``)."""
 
 Adapter = Callable[[dict[str, Tensor]], tuple[Tensor, Tensor, dict[str, Tensor]]]
+
+_GLOBAL_GUARDS = frozenset(
+    {
+        "GLOBAL_STATE",  # grad mode, autocast, torch function and deterministic settings
+        "GRAD_MODE",
+        "DEFAULT_DEVICE",
+        "TORCH_FUNCTION_MODE_STACK",
+        "DETERMINISTIC_ALGORITHMS",
+        "SHAPE_ENV",
+    }
+)
+_GUARDS = ("inputs", "all")
+
+
+def _input_guards(entries) -> list[bool]:
+    """Dynamo's guard filter of ``compile(guards="inputs")``: keep the guards on the observation
+    tensors (``obs``: type, keys, dtype, device, shape, strides, requires_grad) and on the global
+    state, drop those on the module and the globals it reads (~650 for the Franka expert, about
+    100 us of guard evaluation per call here)."""
+    return [
+        e.guard_type in _GLOBAL_GUARDS or e.name == "obs" or e.name.startswith("obs[")
+        for e in entries
+    ]
 
 
 class RMPPolicy(BasePolicy):
@@ -133,7 +157,7 @@ class RMPPolicy(BasePolicy):
             return self._traced(obs)
         return self._act_eager(obs)
 
-    def compile(self, **options) -> RMPPolicy:
+    def compile(self, guards: str = "inputs", **options) -> RMPPolicy:
         """Use a ``torch.compile``d action path from now on (``act``, ``forward``, ``predict``).
 
         Explicit and opt-in: eager (with its lean path, :mod:`policies.tracing`) stays the
@@ -148,15 +172,41 @@ class RMPPolicy(BasePolicy):
         policies can share a process, each with up to 8 input shapes.
 
         Args:
+            guards: Which of dynamo's guards a compiled graph keeps. ``"inputs"`` (the default):
+                those on the observation tensors and the global state (grad mode, autocast,
+                ...). As for the lean path's recordings, the tree's Python numbers and structure
+                (gains, edges) and the parameters' shapes, dtypes and ``requires_grad`` are then
+                constants of the compiled graphs: call :meth:`compile` again after changing
+                them. Parameter and buffer VALUES are read at every call (``load_state_dict``,
+                training and in-place updates take effect). This saves dynamo's guard
+                evaluation on every call (~100 us of a 0.25-0.35 ms Franka ``predict`` here).
+                ``"all"``: dynamo's full guards (a change of the module recompiles by itself).
+                ``"inputs"`` needs the ``options`` route: with ``mode=`` give ``guards="all"``.
             **options: Passed to :func:`torch.compile` (default ``dynamic=False``: one graph per
                 batch size, the fastest for the fixed sizes of control and training loops).
 
         Returns:
             ``self``.
+
+        Raises:
+            ValueError: An unknown ``guards``, or ``guards="inputs"`` with ``mode=``.
         """
+        if guards not in _GUARDS:
+            raise ValueError(f"compile: guards must be one of {list(_GUARDS)}, got {guards!r}")
         options.setdefault("dynamic", False)
         if self.device.type == "cpu" and "options" not in options and "mode" not in options:
             options["options"] = dict(self.inductor_options)
+        if guards == "inputs":
+            if "mode" in options:
+                raise ValueError(
+                    "compile: guards='inputs' passes a guard filter through torch.compile's "
+                    "options, which mode= excludes; give guards='all' with mode=, or inductor "
+                    "options instead of a mode"
+                )
+            options["options"] = {
+                **(options.get("options") or {}),
+                "guard_filter_fn": _input_guards,
+            }
         self._compiled_act = torch.compile(_private_copy(self._act_eager), **options)
         return self
 

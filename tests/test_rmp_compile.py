@@ -69,16 +69,16 @@ def test_compiled_first_call_in_inference_mode_leaves_plain_constants():
     assert any(g.abs().sum() > 0 for g in grads)
 
 
-def test_each_compiled_policy_has_its_own_recompile_budget(monkeypatch):
+def test_each_compiled_policy_has_its_own_recompile_budget():
     """Dynamo counts recompilations per code object. Every policy once compiled the shared
     ``RMPPolicy._act_eager``, so past ``recompile_limit`` policies in one process the next ones
     silently ran eager; ``compile`` now compiles a private copy per policy."""
     from torch._dynamo.utils import counters
 
-    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 1)
+    # config.patch, not monkeypatch: monkeypatch's undo left the config without the key
     obs = {k: v.float() for k, v in _obs(3, 2, seed=4).items()}
     graphs = []
-    with torch.no_grad():
+    with torch._dynamo.config.patch(recompile_limit=1), torch.no_grad():
         for seed in (0, 1):  # two learners: same structure, different parameters
             policy = make_policy("rmpfusion", "2d2level", seed=seed)
             eager = policy.act(obs)
@@ -87,3 +87,61 @@ def test_each_compiled_policy_has_its_own_recompile_budget(monkeypatch):
             torch.testing.assert_close(policy.act(obs), eager, rtol=1e-5, atol=1e-5)
             graphs.append(counters["stats"]["unique_graphs"] - before)
     assert graphs[0] >= 1 and graphs[1] == graphs[0]  # the second policy compiled too
+
+
+def _attractor(policy):
+    (edge,) = [e for e in policy.tree.root.edges if e.child.name == "attractor"]
+    return edge.child.leaf
+
+
+def test_input_guards_recompile_for_new_shapes_and_read_the_current_parameters():
+    """``compile()`` keeps dynamo's guards on the observation only: a new batch size still gets
+    its own graph, and new parameter values (``load_state_dict``) take effect without one."""
+    policy = make_policy("rmpfusion", "2d2level", seed=1).double()
+    other = make_policy("rmpfusion", "2d2level", seed=2).double()
+    obs3, obs5 = _obs(3, 2, seed=1), _obs(5, 2, seed=2)
+    with torch.no_grad():
+        policy.compile()
+        for obs in (obs3, obs5, obs3):
+            torch.testing.assert_close(
+                policy.act(obs), policy._act_eager(obs), rtol=1e-12, atol=1e-12
+            )
+        policy.load_state_dict(other.state_dict())
+        got = policy.act(obs3)
+        torch.testing.assert_close(got, other._act_eager(obs3), rtol=1e-12, atol=1e-12)
+        assert not torch.allclose(
+            got, make_policy("rmpfusion", "2d2level", seed=1).double().act(obs3)
+        )
+
+
+def test_guards_decide_whether_a_changed_python_number_recompiles():
+    """The documented contract: with ``guards="inputs"`` a leaf gain is a constant of the
+    compiled graph until ``compile()`` again; with ``guards="all"`` dynamo recompiles by itself."""
+    obs = _obs(4, 2, seed=3)
+    results = {}
+    for guards in ("inputs", "all"):
+        policy = make_policy("expert", "2d2level").double()
+        with torch.no_grad():
+            policy.compile(guards=guards)
+            before = policy.act(obs)
+            _attractor(policy).gain *= 3.0
+            results[guards] = (before, policy.act(obs), policy._act_eager(obs))
+            policy.compile(guards=guards)
+            torch.testing.assert_close(policy.act(obs), results[guards][2], rtol=1e-12, atol=1e-12)
+    before, stale, eager = results["inputs"]
+    assert torch.equal(stale, before) and not torch.allclose(stale, eager)
+    _, followed, eager = results["all"]
+    torch.testing.assert_close(followed, eager, rtol=1e-12, atol=1e-12)
+
+
+def test_compile_refuses_unknown_guards_and_inputs_guards_with_a_mode():
+    policy = make_policy("expert", "2d2level")
+    with pytest.raises(
+        ValueError, match=r"^compile: guards must be one of \['inputs', 'all'\], got 'none'$"
+    ):
+        policy.compile(guards="none")
+    with pytest.raises(
+        ValueError, match=r"^compile: guards='inputs' passes a guard filter through"
+    ):
+        policy.compile(mode="max-autotune-no-cudagraphs")
+    assert not policy.compiled
