@@ -357,3 +357,23 @@ def test_none_options_mean_sample(env):
         np.testing.assert_array_equal(a[k], b[k])
     with pytest.raises(ValueError, match=r"options must be a dict with keys among \['goal', "):
         env.reset(options=[("q", panda.HOME_Q)])
+
+
+def test_address_slices_index_as_the_address_arrays():
+    """The substep loop indexes MjData by basic slices where the addresses are consecutive (the
+    shipped model); an env forced onto the address arrays steps bitwise the same."""
+    assert franka_env._as_index(np.array([3, 4, 5])) == slice(3, 6)
+    idx = np.array([0, 2, 3])
+    assert franka_env._as_index(idx) is idx
+    fast, ref = FrankaObstacleEnv(n_obstacles=2), FrankaObstacleEnv(n_obstacles=2)
+    assert fast._dof_ix == slice(0, 7) and fast._act_ix == slice(0, 7)
+    ref._dof_ix, ref._qpos_ix, ref._act_ix = ref._dof_adr, ref._qpos_adr, ref._act_ids
+    rng = np.random.default_rng(0)
+    for env in (fast, ref):
+        env.reset(seed=5)
+    for _ in range(40):
+        a = rng.uniform(fast.action_space.low, fast.action_space.high).astype(np.float32)
+        out = [env.step(a) for env in (fast, ref)]
+        for k, v in out[0][0].items():
+            assert np.array_equal(v, out[1][0][k]), k
+        assert out[0][1:] == out[1][1:]

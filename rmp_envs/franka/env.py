@@ -334,6 +334,14 @@ def sample_task(
 # --------------------------------------------------------------------------------------------------
 
 
+def _as_index(addresses: np.ndarray) -> slice | np.ndarray:
+    """``addresses`` as a basic slice when they are consecutive and increasing, else as they are."""
+    a = np.asarray(addresses)
+    if a.size and np.array_equal(a, np.arange(a[0], a[0] + a.size)):
+        return slice(int(a[0]), int(a[0]) + a.size)
+    return a
+
+
 class FrankaObstacleEnv(gym.Env):
     """Franka Panda reaching a goal around cylinder obstacles, acceleration-controlled.
 
@@ -506,6 +514,11 @@ class FrankaObstacleEnv(gym.Env):
         self._tau_max = np.minimum(np.abs(self._ctrl_lo), np.abs(self._ctrl_hi)) * np.abs(
             self._gear
         )
+        # the same addresses as basic slices where they are contiguous (the shipped model): the
+        # substep loop then indexes without fancy-index copies (same elements, same values)
+        self._dof_ix, self._qpos_ix, self._act_ix = (
+            _as_index(a) for a in (self._dof_adr, self._qpos_adr, self._act_ids)
+        )
         self._is_robot_geom = np.zeros(m.ngeom, dtype=bool)
         self._is_robot_geom[franka_model.robot_geom_ids(m)] = True
         self._ee_site = m.site("ee").id
@@ -602,16 +615,21 @@ class FrankaObstacleEnv(gym.Env):
         accel = self._check_action(action)
         d, m = self.data, self.model
         clipped, max_ratio, collision = False, 0.0, False
+        # MjData's arrays fetched once (views of fixed buffers), ndarray methods instead of the
+        # numpy function wrappers: the same operations on the same values, ~30 % less Python
+        qacc, qfrc, ctrl = d.qacc, d.qfrc_inverse, d.ctrl
+        dof, act = self._dof_ix, self._act_ix
+        gear, tau_max, lo, hi = self._gear, self._tau_max, self._ctrl_lo, self._ctrl_hi
         for _ in range(self.n_substeps):
-            d.qacc[:] = 0.0
-            d.qacc[self._dof_adr] = accel
+            qacc[:] = 0.0
+            qacc[dof] = accel
             mujoco.mj_inverse(m, d)
             collision = collision or self._in_collision()
-            tau = d.qfrc_inverse[self._dof_adr] / self._gear
-            ratio = float(np.max(np.abs(tau) / self._tau_max))
+            tau = qfrc[dof] / gear
+            ratio = float((np.abs(tau) / tau_max).max())
             max_ratio = max(max_ratio, ratio)
             clipped = clipped or ratio > 1.0
-            d.ctrl[self._act_ids] = np.clip(tau, self._ctrl_lo, self._ctrl_hi)
+            ctrl[act] = tau.clip(lo, hi)
             mujoco.mj_step(m, d)
         mujoco.mj_forward(m, d)
         collision = collision or self._in_collision()
@@ -690,8 +708,8 @@ class FrankaObstacleEnv(gym.Env):
             cylinder_clearance(self._control_points(), _CP_RADII, self.obstacles).min()
         )
         obs = {
-            "q": d.qpos[self._qpos_adr].copy(),
-            "qd": d.qvel[self._dof_adr].copy(),
+            "q": d.qpos[self._qpos_ix].copy(),
+            "qd": d.qvel[self._dof_ix].copy(),
             "goal": self.goal.copy(),
             "obstacles": self.obstacles.copy(),
             "ee": d.site_xpos[self._ee_site].copy(),
