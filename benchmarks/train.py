@@ -166,7 +166,8 @@ _OPTIMIZERS = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}
 class _FlatUpdate(ABC):
     """``torch.optim``'s update (defaults of :data:`_OPTIMIZERS`, ``foreach=True``) on the ONE
     tensor of a :class:`_FlatParameters`, written out without ``Optimizer.step``'s per-step Python
-    (hooks, param groups, state lookups, device grouping: ~90 us of a ~0.9 ms MLP iteration here).
+    (hooks, param groups, state lookups, device grouping: 110-130 us of a ~0.85 ms MLP iteration
+    here).
 
     The ops are those of ``torch.optim``'s ``_multi_tensor_*`` functions, in their order, with the
     same Python-float scalars: on the CPU a ``_foreach_*`` op over one tensor is a loop over that

@@ -179,7 +179,8 @@ class RMPPolicy(BasePolicy):
                 constants of the compiled graphs: call :meth:`compile` again after changing
                 them. Parameter and buffer VALUES are read at every call (``load_state_dict``,
                 training and in-place updates take effect). This saves dynamo's guard
-                evaluation on every call (~100 us of a 0.25-0.35 ms Franka ``predict`` here).
+                evaluation on every call (about 100 us for the Franka expert here: compiled
+                ``predict`` 349 -> 250 us).
                 ``"all"``: dynamo's full guards (a change of the module recompiles by itself).
                 ``"inputs"`` needs the ``options`` route: with ``mode=`` give ``guards="all"``.
             **options: Passed to :func:`torch.compile` (default ``dynamic=False``: one graph per

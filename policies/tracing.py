@@ -110,9 +110,9 @@ def _freeze_sizes(graph) -> int:
 
 
 def _simplify(graph, merge: bool) -> None:
-    """Fold the recorded sizes (:func:`_freeze_sizes`) and ops on constants, merge duplicate ops (``merge``: the same op on the same operands;
-    in the shipped trees mostly shape arithmetic and a few products and differences) and drop
-    dead ones, in place.
+    """Fold the recorded sizes (:func:`_freeze_sizes`) and ops on constants, merge duplicate ops
+    (``merge``: the same op on the same operands; in the shipped trees a few products and
+    differences) and drop dead ones, in place.
 
     Every kept op computes what it computed before, from the same operands: the forward values
     are bitwise unchanged. Merging is for recordings without autograd only: a merged op would
