@@ -5,9 +5,11 @@ Prints, one torch thread, the median of ``--repeats`` repeats timed in turns
 machine whose speed drifts slows them alike):
 
 * BC training, ms per iteration of :class:`benchmarks.train.Fitter` (minibatch 200, the task's
-  optimizer, the committed datasets in ``--data-dir``): the optimizer on one flat parameter buffer
-  (:class:`benchmarks.train.BCOptimizer`, as the pipeline trains) against ``torch.optim`` on the
-  separate parameter tensors, and the ratio;
+  optimizer, the committed datasets in ``--data-dir``), as the pipeline trains (RMP policies:
+  through ``dataset_act``, :class:`policies.tracing.DatasetAct`, the parameter-independent part
+  computed once for the dataset; the optimizer on one flat parameter buffer,
+  :class:`benchmarks.train.BCOptimizer`), without ``dataset_act``, and with ``torch.optim`` on the
+  separate parameter tensors instead of the flat buffer, and the ratios;
 * evaluation, seconds of one :func:`benchmarks.evaluate.evaluate` of an (untrained) ``rmpfusion``
   learner on a 2-D test set (batch loss, the rollouts that record ``V``, online loss): the lean path
   on (``RMPPolicy.act_and_lyapunov`` replayed from a recording, as the pipeline evaluates) against
@@ -36,7 +38,8 @@ EVAL_ENVS = ("rmp_envs/2d1level-v0", "rmp_envs/2d2level-v0")
 
 
 def bench_fitter(env: str, method: str, optimizer: str, data_dir: str, repeats: int, chunk: int):
-    """``{"flat": s, "per-parameter": s}`` per BC iteration."""
+    """``{"pipeline": s, "flat": s, "per-parameter": s}`` per BC iteration (``pipeline`` only
+    for policies with a ``dataset_act``)."""
     from benchmarks.datasets import load_dataset
     from benchmarks.methods import build_policy
     from benchmarks.train import Fitter, TrainConfig
@@ -44,10 +47,15 @@ def bench_fitter(env: str, method: str, optimizer: str, data_dir: str, repeats: 
     ds = load_dataset(env, "train", data_dir)
     cfg = TrainConfig(method, env, 0, 10**6, optimizer=optimizer, eval_every=10**9)
     fits = {}
-    for name, flat in (("flat", True), ("per-parameter", False)):
+    variants = (("pipeline", True, True), ("flat", True, False), ("per-parameter", False, False))
+    for name, flat, rows in variants:
         fit = Fitter(cfg, build_policy(method, env, seed=0), ds, ds)
         fit.optim.use_flat = flat  # before the first step, which makes the optimizer
+        fit.use_dataset_act = rows
         fits[name] = fit
+    fits["pipeline"].run(1)  # makes its dataset_act (once per data), untimed
+    if fits["pipeline"]._dataset_act() is None:  # MLPs have none: the pipeline's is "flat"
+        del fits["pipeline"]
 
     def chunk_of(fit):
         return lambda: fit.run(fit.it + chunk)
@@ -82,8 +90,14 @@ def main(argv: list[str] | None = None) -> None:
     print(f"torch {torch.__version__}, 1 thread, median of {args.repeats} repeats timed in turns")
     for env, method, opt in FIT_CASES:
         t = bench_fitter(env, method, opt, args.data_dir, args.repeats, args.iterations)
+        rows = (
+            f"with dataset_act {t['pipeline'] * 1e3:.3f} ms "
+            f"({t['flat'] / t['pipeline']:.2f}x faster than without), "
+            if "pipeline" in t
+            else ""
+        )
         print(
-            f"BC iteration {env} {method} ({opt}): flat buffer {t['flat'] * 1e3:.3f} ms, "
+            f"BC iteration {env} {method} ({opt}): {rows}flat buffer {t['flat'] * 1e3:.3f} ms, "
             f"per-parameter {t['per-parameter'] * 1e3:.3f} ms "
             f"(flat {t['per-parameter'] / t['flat']:.2f}x faster)"
         )

@@ -344,6 +344,14 @@ class Fitter:
         if hasattr(policy, "fit_normalizer"):
             policy.fit_normalizer(train.observations(), train.actions)
         self.obs, self.act = _tensors(train, self.dtype)
+        #: Evaluate the policy through its ``dataset_act`` where it has one (bitwise the same
+        #: numbers: RMP policies compute their parameter-independent part once for the data,
+        #: MLPs their standardised features); set before :meth:`run` (benchmarks compare both).
+        self.use_dataset_act = True
+        #: Why the last attempt at ``dataset_act`` gave nothing (``None``: it did, or none made).
+        self.dataset_act_failure: str | None = None
+        self._rows = None
+        self._rows_ready = False
         self.g = torch.Generator().manual_seed(cfg.seed)
         self.optim = BCOptimizer(
             [p for p in policy.parameters() if p.requires_grad],
@@ -396,6 +404,7 @@ class Fitter:
             for k, v in self.obs.items()
         }
         self.act = torch.cat([self.act, torch.as_tensor(actions, dtype=self.dtype)])
+        self._rows, self._rows_ready = None, False  # made again for the grown data
 
     def _snap(self, it: int) -> None:
         if it in self.cfg.snapshots:
@@ -411,17 +420,37 @@ class Fitter:
         )
         self.running.clear()
 
+    def _dataset_act(self):
+        """The policy's ``dataset_act`` on the training data (made once per data), or ``None``
+        (the policy has none, it is switched off, or it cannot split: ``dataset_act_failure``)."""
+        if not self._rows_ready:
+            self._rows_ready = True
+            make = getattr(self.policy, "dataset_act", None)
+            if self.use_dataset_act and make is not None:
+                from policies.tracing import DatasetActError
+
+                try:
+                    self._rows = make(self.obs, self.cfg.batch_size)
+                    self.dataset_act_failure = None
+                except DatasetActError as e:
+                    self._rows, self.dataset_act_failure = None, str(e)
+        return self._rows
+
     def run(self, stop: int) -> None:
         """Train up to iteration ``stop`` (at most ``cfg.iterations``)."""
         cfg, policy = self.cfg, self.policy
         stop = min(stop, cfg.iterations)
         t0 = time.perf_counter()
         n = self.n_samples
+        rows = self._dataset_act() if stop > self.it else None
         for it in range(self.it + 1, stop + 1):
             idx = torch.randint(0, n, (cfg.batch_size,), generator=self.g)
-            # index_select: the rows of v[idx], without advanced indexing's overhead
-            o = {k: v.index_select(0, idx) for k, v in self.obs.items()}
-            loss = ((policy.act(o) - self.act.index_select(0, idx)) ** 2).mean()
+            if rows is not None:
+                pred = rows(idx)
+            else:
+                # index_select: the rows of v[idx], without advanced indexing's overhead
+                pred = policy.act({k: v.index_select(0, idx) for k, v in self.obs.items()})
+            loss = ((pred - self.act.index_select(0, idx)) ** 2).mean()
             value = float(loss.detach())
             if not math.isfinite(value):
                 raise FloatingPointError(

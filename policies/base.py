@@ -295,8 +295,10 @@ class BasePolicy(nn.Module, ABC):
             ObservationError: the observation holds NaN or inf.
             ValueError: the policy produced a non-finite action (it is not clipped away).
         """
-        with torch.no_grad():
-            a = self.forward(observation).detach().cpu().numpy().astype(np.float32)
+        # inference mode: no autograd bookkeeping (version counters, views' metadata) on any op;
+        # the same kernels, so the same numbers as under no_grad
+        with torch.inference_mode():
+            a = self.forward(observation).cpu().numpy().astype(np.float32)
         if not _all_finite(a):
             rows = np.flatnonzero(~np.isfinite(a.reshape(-1, a.shape[-1])).all(-1)).tolist()
             raise ValueError(

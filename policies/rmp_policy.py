@@ -21,7 +21,7 @@ from torch import Tensor
 
 from policies.base import BasePolicy, ObsDict
 from policies.rmp import RMPOutput, RMPTree
-from policies.tracing import TracedAct
+from policies.tracing import DatasetAct, DatasetActError, TracedAct
 
 __all__ = ["CPU_INDUCTOR_OPTIONS", "RMPPolicy"]
 
@@ -156,6 +156,30 @@ class RMPPolicy(BasePolicy):
         if self._traced is not None:
             return self._traced(obs)
         return self._act_eager(obs)
+
+    def dataset_act(self, data: Mapping[str, Tensor], batch: int) -> DatasetAct:
+        """:meth:`act` on minibatches of rows of a fixed dataset (behaviour cloning), with what
+        does not depend on the parameters computed once for the dataset
+        (:class:`policies.tracing.DatasetAct`): ``dataset_act(data, b)(idx)`` equals
+        ``act({k: v[idx] for k, v in data.items()})`` bitwise, outputs and gradients.
+
+        The tree's Python numbers and structure are constants of it, as of the lean path's
+        recordings: make a new one after changing them (or the dataset).
+
+        Args:
+            data: The dataset, batched observation tensors ``(N, ...)`` of the policy's dtype.
+            batch: The minibatch size of the calls.
+
+        Raises:
+            policies.tracing.DatasetActError: The lean path is off (:meth:`set_tracing`),
+                :meth:`compile` is on, or the recording cannot be split (the message says why).
+        """
+        if self._compiled_act is not None or self._traced is None:
+            raise DatasetActError(
+                "dataset_act needs the lean path: it is "
+                + ("replaced by compile()" if self._compiled_act is not None else "off")
+            )
+        return self._traced.for_dataset(data, batch)
 
     def compile(self, guards: str = "inputs", **options) -> RMPPolicy:
         """Use a ``torch.compile``d action path from now on (``act``, ``forward``, ``predict``).

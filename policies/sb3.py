@@ -298,7 +298,13 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
     def mean_actions(self, obs: Mapping[str, Tensor]) -> Tensor:
         """The Gaussian mean ``(B, n)``: the wrapped policy's action (float32), clipped to the
         action box with ``clip_mean``."""
-        a = self.base.act(self.base_obs(obs)).to(self.log_std.dtype)
+        base_obs = self.base_obs(obs)
+        if torch.is_grad_enabled():
+            a = self.base.act(base_obs)
+        else:  # SB3's rollouts and predict: without autograd's bookkeeping, the same numbers
+            with torch.inference_mode():
+                a = self.base.act(base_obs)
+        a = a.to(self.log_std.dtype)
         if self.clip_mean:
             a = torch.clamp(a, self.action_low, self.action_high)
         return a

@@ -657,3 +657,29 @@ def test_clip_mean_clips_the_gaussian_mean_to_the_action_box_and_round_trips(ckp
     assert loaded.policy.clip_mean is True and raw.policy.clip_mean is False
     # the bounds are not saved: model.zip files written before clip_mean existed still load
     assert not {"action_low", "action_high"} & set(clipped.policy.state_dict())
+
+
+def test_rollout_means_are_the_training_means_bitwise():
+    """SB3 collects rollouts under no_grad: the actor then runs its base in inference mode (no
+    autograd bookkeeping); the Gaussian mean must be the one training differentiates."""
+    from stable_baselines3 import PPO
+
+    from policies.sb3 import RMPActorCriticPolicy
+
+    env = gym.make(ENV)
+    model = PPO(
+        RMPActorCriticPolicy,
+        env,
+        policy_kwargs={"base_name": "rmpfusion", "base_env_id": ENV, "base_config": {"seed": 1}},
+        n_steps=64,
+        batch_size=32,
+    )
+    obs = {k: torch.as_tensor(v) for k, v in _obs_batch(env, 8).items()}
+    for _ in range(3):  # past the lean path's recording in both modes
+        train = model.policy.mean_actions(obs)
+        with torch.no_grad():
+            rollout = model.policy.mean_actions(obs)
+            actions, values, log_prob = model.policy(obs, deterministic=True)
+    assert train.requires_grad and not rollout.requires_grad
+    assert torch.equal(train.detach(), rollout)
+    assert torch.equal(actions, rollout) and values.shape == (8, 1) and log_prob.shape == (8,)
