@@ -8,9 +8,10 @@ Prints, one torch thread (``--threads``), float32, the median of ``--repeats`` t
   bitwise the same results); the batch, predict, BC-step and LyapunovPPO figures are also printed
   with it off (``set_tracing(False)``: plain eager) and the ratio;
 * one ``predict`` (a single observation, numpy in, numpy out), eager and compiled;
-* one rmpfusion behaviour-cloning step at batch 200 (Adam, :class:`benchmarks.train.BCOptimizer`
-  as :class:`benchmarks.train.Fitter` trains: the ``foreach`` update written out on one flat
-  parameter buffer; forward, MSE, backward, step), timed in turns with the lean path off and with the per-parameter optimizer;
+* one rmpfusion behaviour-cloning step at batch 200 as :class:`benchmarks.train.Fitter` trains
+  (200 rows drawn from 2,000 states, evaluated through ``dataset_act``, Adam on one flat parameter
+  buffer, :class:`benchmarks.train.BCOptimizer`; forward, MSE, backward, step), timed in turns
+  without ``dataset_act``, with the lean path off and with the per-parameter optimizer;
 * PPO fine-tuning of rmpfusion in the env loop (env steps/s of SB3's ``PPO.learn`` with
   :class:`policies.sb3.RMPActorCriticPolicy`, the fine-tuning defaults of
   :class:`benchmarks.finetune.FinetuneConfig`, rollouts and updates included);
@@ -328,37 +329,33 @@ def bench_expert(batch: int = 10_000, repeats: int = 5, compiled: bool = True) -
     return out
 
 
-def bc_step_fn(batch: int = 200, tracing: bool = True, flat: bool = True) -> Callable[[], None]:
-    """One rmpfusion behaviour-cloning step (Adam, lr 3e-3, MSE) at ``batch``, as a function
-    (``tracing=False``: the lean path off; ``flat=False``: ``torch.optim`` on the separate
-    parameter tensors)."""
-    from benchmarks.train import BCOptimizer
+def bc_step_fn(
+    batch: int = 200, tracing: bool = True, flat: bool = True, rows: bool = False
+) -> Callable[[], None]:
+    """One rmpfusion behaviour-cloning step (Adam, lr 3e-3, MSE to the expert's acceleration)
+    as the pipeline takes it (:func:`benchmarks.bench_rmp.bc_step_fn`: ``batch`` rows drawn from
+    2,000 states), as a function (``rows=True``: through ``dataset_act``, as
+    :class:`benchmarks.train.Fitter` trains; ``tracing=False``: the lean path off;
+    ``flat=False``: ``torch.optim`` on the separate parameter tensors)."""
+    from benchmarks.bench_rmp import bc_step_fn as step_fn
     from policies.franka import franka_policy
 
     policy = franka_policy("rmpfusion", ENV_ID, seed=0).set_tracing(tracing)
     expert = franka_policy("expert", ENV_ID)
-    obs, _ = policy.as_tensors(_states(batch, seed=2))
+    obs, _ = policy.as_tensors(_states(2000, seed=2))
     with torch.no_grad():
         target = expert.act(obs)
-    opt = BCOptimizer(list(policy.parameters()), "adam", 3e-3, flat=flat)  # as BC trains (Fitter)
-
-    def step():
-        opt.zero_grad()
-        loss = ((policy.act(obs) - target) ** 2).mean()
-        loss.backward()
-        opt.step()
-
-    for _ in range(5):  # the first calls record the lean path and make the optimizer
-        step()
-    return step
+    return step_fn(policy, obs, target, "adam", 3e-3, batch=batch, rows=rows, flat=flat)
 
 
 def bench_bc_step(repeats: int = 20) -> dict[str, float]:
-    """Seconds per BC step (:func:`bc_step_fn`): ``lean`` (as the pipeline trains), ``off``
-    (lean path off) and ``per-parameter`` (the separate-tensor optimizer), timed in turns."""
+    """Seconds per BC step (:func:`bc_step_fn`): ``pipeline`` (through ``dataset_act``, as the
+    pipeline trains), ``lean`` (without it), ``off`` (lean path off) and ``per-parameter`` (the
+    separate-tensor optimizer), timed in turns."""
     from benchmarks.bench_rmp import interleaved_medians
 
     fns = {
+        "pipeline": bc_step_fn(rows=True),
         "lean": bc_step_fn(),
         "off": bc_step_fn(tracing=False),
         "per-parameter": bc_step_fn(flat=False),
@@ -661,11 +658,13 @@ def main(argv: list[str] | None = None) -> None:
             f"{ex['compile_s_one']:.1f} s; reference {ex['ref_compile_s']:.1f} s"
         )
     steps = bench_bc_step(repeats=4 * args.repeats)
-    bc, bc_off, bc_sep = steps["lean"], steps["off"], steps["per-parameter"]
+    bc, bc_lean = steps["pipeline"], steps["lean"]
+    bc_off, bc_sep = steps["off"], steps["per-parameter"]
     print(
-        f"rmpfusion BC step batch 200 (Adam): {bc * 1e3:.2f} ms; lean path off {bc_off * 1e3:.2f} "
-        f"ms (lean path {bc_off / bc:.2f}x faster); per-parameter optimizer {bc_sep * 1e3:.2f} ms "
-        f"(flat parameter buffer {bc_sep / bc:.2f}x faster)"
+        f"rmpfusion BC step batch 200 (Adam): {bc * 1e3:.2f} ms; without dataset_act "
+        f"{bc_lean * 1e3:.2f} ms (dataset_act {bc_lean / bc:.2f}x faster); without it, lean path "
+        f"off {bc_off * 1e3:.2f} ms (lean path {bc_off / bc_lean:.2f}x faster) and per-parameter "
+        f"optimizer {bc_sep * 1e3:.2f} ms (flat parameter buffer {bc_sep / bc_lean:.2f}x faster)"
     )
     if args.ppo_steps:
         ppo = bench_ppo(args.ppo_steps)

@@ -11,9 +11,11 @@ compare across machines):
    Target >= 1.0x.
 2. ``one predict``: ``expert.predict(obs)`` for one numpy observation (conversion included), us.
    Target <= 300 us eager.
-3. ``BC step``: the 2d2level ``rmpfusion`` learner, MSE on the acceleration at batch 200,
-   backward, ``RMSprop`` step (:class:`benchmarks.train.BCOptimizer`, as
-   :class:`benchmarks.train.Fitter` trains: torch.optim's ``foreach`` update written out on one
+3. ``BC step``: the 2d2level ``rmpfusion`` learner as :class:`benchmarks.train.Fitter` trains
+   it (:func:`bc_step_fn`): a minibatch of 200 rows of a 2,000-state dataset, evaluated through
+   ``dataset_act`` (:class:`policies.tracing.DatasetAct`: the parameter-independent part
+   computed once for the dataset), MSE on the acceleration, backward, ``RMSprop`` step
+   (:class:`benchmarks.train.BCOptimizer`: torch.optim's ``foreach`` update written out on one
    flat parameter buffer), ms.
    Target <= 3 ms.
 4. The compiled path (:meth:`policies.rmp_policy.RMPPolicy.compile`): the same figures 1-2 and
@@ -21,7 +23,7 @@ compare across machines):
 
 Eager is the default path of ``act``: the lean path of :mod:`policies.tracing` (the eager aten
 ops replayed from a recording, bitwise the same results). The BC-step variants are timed in
-turns (:func:`interleaved_medians`). Also printed: the BC step with
+turns (:func:`interleaved_medians`). Also printed: the BC step without ``dataset_act``, and with
 ``torch.optim`` on the separate parameter tensors instead of the flat buffer, figures 1-3 with the lean
 path off (``set_tracing(False)``: plain eager, Python around every op) and their ratio, the
 unrolled reference tree (``grouped=False``) for figure 1-2, and the number of aten calls of one
@@ -138,6 +140,52 @@ def plain_tree(obs: dict[str, torch.Tensor]) -> torch.Tensor:
 
 
 CLOCK: Callable[[], float] = time.perf_counter
+
+
+def bc_step_fn(
+    learner,
+    data: dict[str, torch.Tensor],
+    target: torch.Tensor,
+    optimizer: str,
+    lr: float,
+    *,
+    batch: int = 200,
+    rows: bool = False,
+    flat: bool = True,
+    warmup: int = 5,
+) -> Callable[[], None]:
+    """One behaviour-cloning step of ``learner`` as :class:`benchmarks.train.Fitter` takes it:
+    a minibatch of ``batch`` row indices drawn from ``data`` (a seeded generator), the MSE to
+    ``target`` on those rows, backward, the optimizer on one flat parameter buffer
+    (:class:`benchmarks.train.BCOptimizer`).
+
+    Args:
+        rows: Evaluate through ``learner.dataset_act(data, batch)`` (as the pipeline trains);
+            ``False``: ``learner.act`` on the gathered rows.
+        flat: ``False``: ``torch.optim`` on the separate parameter tensors.
+        warmup: Steps taken before returning (the lean path's recording, the optimizer).
+    """
+    from benchmarks.train import BCOptimizer
+
+    opt = BCOptimizer(list(learner.parameters()), optimizer, lr, flat=flat)
+    act = learner.dataset_act(data, batch) if rows else None
+    n = int(target.shape[0])
+    g = torch.Generator().manual_seed(0)
+
+    def step():
+        idx = torch.randint(0, n, (batch,), generator=g)
+        if act is not None:
+            pred = act(idx)
+        else:
+            pred = learner.act({k: v.index_select(0, idx) for k, v in data.items()})
+        opt.zero_grad()
+        loss = ((pred - target.index_select(0, idx)) ** 2).mean()
+        loss.backward()
+        opt.step()
+
+    for _ in range(warmup):
+        step()
+    return step
 
 
 def median_time(
@@ -277,25 +325,15 @@ def main(argv=None) -> None:
     lat, lat_off, lat_unr, lat_ref = (one_t[k] * 1e6 for k in ("expert", "off", "unrolled", "ref"))
     calls = aten_calls(lambda: expert.predict(one))
 
-    obs_b = make_obs(200, seed=1)
-    target = torch.randn(200, 2, generator=torch.Generator().manual_seed(2))
+    data = make_obs(2000, seed=1)
+    target = torch.randn(2000, 2, generator=torch.Generator().manual_seed(2))
 
-    def bc_step(learner, flat: bool = True):
-        from benchmarks.train import BCOptimizer
-
-        # as BC trains (Fitter); flat=False: torch.optim on the separate parameter tensors
-        opt = BCOptimizer(list(learner.parameters()), "rmsprop", 1e-3, flat=flat)
-
-        def step():
-            opt.zero_grad()
-            loss = ((learner.act(obs_b) - target) ** 2).mean()
-            loss.backward()
-            opt.step()
-
-        return step
+    def bc_step(learner, **kw):
+        return bc_step_fn(learner, data, target, "rmsprop", 1e-3, **kw)
 
     steps = interleaved_medians(
         {
+            "pipeline": bc_step(make_policy("rmpfusion", ENV_ID, seed=0), rows=True),
             "lean": bc_step(make_policy("rmpfusion", ENV_ID, seed=0)),
             "off": bc_step(make_policy("rmpfusion", ENV_ID, seed=0).set_tracing(False)),
             "per-parameter": bc_step(make_policy("rmpfusion", ENV_ID, seed=0), flat=False),
@@ -303,7 +341,9 @@ def main(argv=None) -> None:
         repeats,
         min_time=0.1,
     )
-    t_step, t_step_off, t_step_sep = (steps[k] * 1e3 for k in ("lean", "off", "per-parameter"))
+    t_step, t_step_lean, t_step_off, t_step_sep = (
+        steps[k] * 1e3 for k in ("pipeline", "lean", "off", "per-parameter")
+    )
 
     print("\n2d2level, float32                          eager        target")
     print(
@@ -326,12 +366,17 @@ def main(argv=None) -> None:
     print(f"  aten calls per predict      {calls:14d}")
     print(f"rmpfusion BC step, batch 200  {t_step:14.2f} ms        (RMSprop); target <= 3 ms")
     print(
+        f"  without dataset_act         {t_step_lean:14.2f} ms        "
+        f"(dataset_act {t_step_lean / t_step:.2f}x faster)"
+    )
+    print(
         f"  lean path off (plain eager) {t_step_off:14.2f} ms        "
-        f"(lean path {t_step_off / t_step:.2f}x faster)"
+        f"(lean path {t_step_off / t_step_lean:.2f}x faster)"
     )
     print(
         f"  per-parameter optimizer     {t_step_sep:14.2f} ms        "
-        f"(flat parameter buffer {t_step_sep / t_step:.2f}x faster)"
+        f"(flat parameter buffer {t_step_sep / t_step_lean:.2f}x faster; both without "
+        "dataset_act)"
     )
 
     if not args.no_compile:
@@ -348,7 +393,7 @@ def main(argv=None) -> None:
         with torch.inference_mode():
             err = (comp.act(big) - expert.act(big)).abs().max().item()
         learner_c = make_policy("rmpfusion", ENV_ID, seed=0).compile()
-        step_c = bc_step(learner_c)
+        step_c = bc_step(learner_c, warmup=0)
         t0 = time.perf_counter()
         step_c()
         c_step = time.perf_counter() - t0

@@ -108,10 +108,9 @@ def cylinder_clearance(points: np.ndarray, radii: np.ndarray, obstacles: np.ndar
     """
     points = np.asarray(points, dtype=np.float64)
     obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 4)
-    rho = (
-        np.linalg.norm(points[:, None, :2] - obstacles[None, :, :2], axis=-1)
-        - obstacles[None, :, 2]
-    )
+    e = points[:, None, :2] - obstacles[None, :, :2]
+    # what np.linalg.norm(e, axis=-1) computes for real input, without its wrapper
+    rho = np.sqrt(np.add.reduce(e * e, axis=-1)) - obstacles[None, :, 2]
     half = 0.5 * obstacles[None, :, 3]
     vert = np.abs(points[:, None, 2] - half) - half
     outside = np.hypot(np.maximum(rho, 0.0), np.maximum(vert, 0.0))
@@ -519,6 +518,9 @@ class FrankaObstacleEnv(gym.Env):
         self._dof_ix, self._qpos_ix, self._act_ix = (
             _as_index(a) for a in (self._dof_adr, self._qpos_adr, self._act_ids)
         )
+        # per-step buffers of the substep loop: the commanded qacc, the torque of each substep
+        self._qacc_cmd = np.zeros(m.nv)
+        self._taus = np.empty((self.n_substeps, len(self._gear)))
         self._is_robot_geom = np.zeros(m.ngeom, dtype=bool)
         self._is_robot_geom[franka_model.robot_geom_ids(m)] = True
         self._ee_site = m.site("ee").id
@@ -614,23 +616,34 @@ class FrankaObstacleEnv(gym.Env):
     def step(self, action):
         accel = self._check_action(action)
         d, m = self.data, self.model
-        clipped, max_ratio, collision = False, 0.0, False
-        # MjData's arrays fetched once (views of fixed buffers), ndarray methods instead of the
-        # numpy function wrappers: the same operations on the same values, ~15 % less per step
+        collision = False
+        # MjData's arrays fetched once (views of fixed buffers); per substep only what MuJoCo
+        # needs (the commanded qacc in, the clipped torque out), the torque ratios of all
+        # substeps at the end in one go: the same operations on the same values
         qacc, qfrc, ctrl = d.qacc, d.qfrc_inverse, d.ctrl
         dof, act = self._dof_ix, self._act_ix
-        gear, tau_max, lo, hi = self._gear, self._tau_max, self._ctrl_lo, self._ctrl_hi
-        for _ in range(self.n_substeps):
-            qacc[:] = 0.0
-            qacc[dof] = accel
+        gear, lo, hi, taus = self._gear, self._ctrl_lo, self._ctrl_hi, self._taus
+        cmd = self._qacc_cmd
+        cmd[dof] = accel  # zero elsewhere
+        ctrl_act = ctrl[act] if isinstance(act, slice) else None  # a view: clip writes into it
+        for i in range(self.n_substeps):
+            qacc[:] = cmd
             mujoco.mj_inverse(m, d)
-            collision = collision or self._in_collision()
-            tau = qfrc[dof] / gear
-            ratio = float((np.abs(tau) / tau_max).max())
-            max_ratio = max(max_ratio, ratio)
-            clipped = clipped or ratio > 1.0
-            ctrl[act] = tau.clip(lo, hi)
+            if not collision and d.ncon:
+                collision = self._in_collision()
+            tau = taus[i]
+            np.divide(qfrc[dof], gear, out=tau)
+            # clip(tau, lo, hi) as its ufunc computes it, min(max(tau, lo), hi), without the
+            # Python wrapper of ndarray.clip
+            if ctrl_act is None:
+                ctrl[act] = np.minimum(np.maximum(tau, lo), hi)
+            else:
+                np.minimum(np.maximum(tau, lo), hi, out=ctrl_act)
             mujoco.mj_step(m, d)
+        ratios = (np.abs(taus) / self._tau_max).max(axis=1)
+        # fmax with 0 first: the running Python max over substeps (a NaN ratio never wins)
+        max_ratio = float(np.fmax.reduce(ratios, initial=0.0))
+        clipped = bool((ratios > 1.0).any())
         mujoco.mj_forward(m, d)
         collision = collision or self._in_collision()
         prev = self._goal_distance
@@ -649,12 +662,14 @@ class FrankaObstacleEnv(gym.Env):
                 f"action must have shape (7,) (joint accelerations in rad/s^2), got shape {arr.shape}; "
                 "for a batch from a policy take one row, e.g. action[0]"
             )
-        if not np.issubdtype(arr.dtype, np.floating):
+        if arr.dtype.kind != "f":  # np.issubdtype(arr.dtype, np.floating)
             raise ValueError(
                 f"action must be a float array (joint accelerations in rad/s^2), got dtype {arr.dtype}; "
                 "convert it with np.asarray(action, dtype=np.float32)"
             )
         arr = arr.astype(np.float64)
+        if ((arr >= self._act_low) & (arr <= self._act_high)).all():  # finite and in bounds
+            return arr
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"action contains NaN or inf: {arr.tolist()}; check the policy output")
         bad = np.flatnonzero((arr < self._act_low) | (arr > self._act_high))
@@ -668,7 +683,8 @@ class FrankaObstacleEnv(gym.Env):
         return arr
 
     def _ee_goal_distance(self) -> float:
-        return float(np.linalg.norm(self.data.site_xpos[self._ee_site] - self.goal))
+        v = self.data.site_xpos[self._ee_site] - self.goal
+        return math.sqrt(v.dot(v))  # np.linalg.norm of a vector: sqrt(x.dot(x)), the same bits
 
     def _control_points(self) -> np.ndarray:
         d = self.data
