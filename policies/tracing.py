@@ -419,9 +419,11 @@ class DatasetAct:
 
     Behaviour cloning evaluates the policy on minibatches of one fixed dataset, thousands of
     times. Much of each evaluation depends on the observation rows alone (a 2-D tree's task
-    maps, the Franka tree's forward kinematics and obstacle distances: 56 % and 76 % of the
-    recorded ops). This class splits one recording (:class:`TracedAct`, at the minibatch's
-    signature) into
+    maps and leaf metrics, the Franka tree's forward kinematics and obstacle distances: 56 % and
+    76 % of the recorded ops of the shipped learners; 221 of 451 and 298 of 709 end up computed
+    once, the rest being behind a parameter, an op outside :data:`ROW_OPS` or a boundary value
+    wider than :data:`MAX_WIDTH`). This class splits one recording (:class:`TracedAct`, at the
+    minibatch's signature) into
 
     * the static part: the :data:`ROW_OPS` reachable from the observations without a parameter,
       run once per ``batch`` rows of the dataset, its boundary values (those the rest reads)

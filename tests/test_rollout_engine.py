@@ -85,3 +85,53 @@ def test_franka_backend_equals_gym():
     b = rollout(expert, env_id, ep, max_steps=40, action_bounds="clip", backend="gym")
     _same(a, b, atol=1e-12)
     assert a.extras["ee"].shape == (2, a.q.shape[1], 3) and a.dt == 0.02
+
+
+@pytest.mark.mujoco
+def test_franka_envs_are_reused_and_step_as_new_ones(monkeypatch):
+    """The lockstep engine keeps the envs of a finished rollout for the next one: a reused env,
+    reset to a full task, must give bitwise what a new env gives."""
+    import rmp_envs.franka.rollout as FR
+
+    env_id = "rmp_envs/FrankaObstacle-v0"
+    policies = [make_policy("expert", env_id), make_policy("rmpfusion", env_id, seed=2)]
+    eps = [franka_tasks(3, 3), franka_tasks(5, 2)]
+
+    def runs():
+        return [
+            rollout(p, env_id, ep, max_steps=60, action_bounds="clip")
+            for p in policies
+            for ep in eps
+        ]
+
+    monkeypatch.setattr(FR, "_POOL", {})
+    monkeypatch.setattr(FR, "_POOL_MAX", 0)  # every rollout on new envs
+    fresh = runs()
+    assert FR._POOL == {} or all(not v for v in FR._POOL.values())
+    monkeypatch.setattr(FR, "_POOL_MAX", 24)
+    made = []
+    real_init = FR.FrankaObstacleEnv.__init__
+
+    def counting_init(self, *a, **k):
+        made.append(1)
+        real_init(self, *a, **k)
+
+    monkeypatch.setattr(FR.FrankaObstacleEnv, "__init__", counting_init)
+    reused = runs()
+    assert len(made) == 3  # the first rollout's three envs serve all four rollouts
+    for a, b in zip(fresh, reused, strict=True):
+        for f in ("q", "qd", "action", "raw_action", "V", "length", "success", "collision"):
+            x, y = getattr(a, f), getattr(b, f)
+            assert (x is None and y is None) or np.array_equal(x, y), f
+        for k in a.extras:
+            assert np.array_equal(a.extras[k], b.extras[k]), k
+
+
+def test_franka_pool_key_refuses_sampled_tasks_and_unhashable_arguments():
+    import rmp_envs.franka.rollout as FR
+
+    full = {"q": 1, "qd": 2, "goal": 3, "obstacles": 4}
+    assert FR._pool_key({"n_obstacles": 1}, [full]) == (("n_obstacles", 1),)
+    assert FR._pool_key({"n_obstacles": 1}, [{**full, "goal": None}]) is None
+    assert FR._pool_key({"n_obstacles": 1}, [{"q": 1, "qd": 2, "obstacles": 4}]) is None
+    assert FR._pool_key({"fixed_obstacles": np.zeros((1, 4))}, [full]) is None

@@ -60,6 +60,10 @@ def rollout(
 ) -> dict[str, np.ndarray]:
     """Run ``policy`` on every task in lockstep.
 
+    The envs of a finished rollout are kept for the next one with the same arguments
+    (:data:`_POOL`), for tasks that give every reset option: each is reset to its task, which
+    sets its whole state, so the results are those of new envs (a test).
+
     Args:
         policy: A :class:`~policies.base.BasePolicy` (batched torch dicts in, ``(B, 7)`` out). If it
             has ``evaluate`` (an RMP policy), the Lyapunov value ``V`` is recorded as well.
@@ -92,14 +96,68 @@ def rollout(
     n = len(tasks)
     if n == 0:
         raise ValueError("rollout needs at least one task")
-    envs = [
-        FrankaObstacleEnv(
-            n_obstacles=n_obstacles,
-            terminate_on_success=terminate_on_success,
-            **(env_kwargs or {}),
+
+    def make() -> FrankaObstacleEnv:
+        return FrankaObstacleEnv(
+            n_obstacles=n_obstacles, terminate_on_success=terminate_on_success, **(env_kwargs or {})
         )
-        for _ in range(n)
-    ]
+
+    key = _pool_key(
+        {
+            **(env_kwargs or {}),
+            "n_obstacles": n_obstacles,
+            "terminate_on_success": terminate_on_success,
+        },
+        tasks,
+    )
+    envs = _take_envs(key, n, make)
+    try:
+        return _rollout(policy, tasks, envs, max_steps, stop_on_done, action_bounds)
+    finally:
+        _give_back(key, envs)
+
+
+#: Envs of finished rollouts, by their arguments, for the next rollout (creating one costs a
+#: private MjModel copy, ~25 ms here: 0.2-0.3 s per evaluation of 8-20 tasks). Reused only for
+#: tasks that give every reset option: reset then sets the whole state (obstacles and goal in the
+#: model, ``mj_resetData``, q, qd), so a reused env steps exactly as a new one.
+_POOL: dict[tuple, list[FrankaObstacleEnv]] = {}
+_POOL_MAX = 24  # envs kept per key (a few MB each)
+
+
+def _pool_key(kwargs: dict[str, Any], tasks: Sequence[dict[str, Any]]) -> tuple | None:
+    """The pool key of envs made with ``kwargs``; ``None`` (new envs) where a task leaves a
+    reset option to the env's random sampling or an argument is unhashable."""
+    if not all(t.get(k) is not None for t in tasks for k in _FULL_TASK):
+        return None
+    try:
+        key = tuple(sorted(kwargs.items()))
+        hash(key)
+    except TypeError:  # an unhashable argument (an array): new envs
+        return None
+    return key
+
+
+_FULL_TASK = frozenset({"q", "qd", "goal", "obstacles"})
+
+
+def _take_envs(key: tuple | None, n: int, make) -> list[FrankaObstacleEnv]:
+    free = _POOL.get(key, []) if key is not None else []
+    envs = [free.pop() for _ in range(min(n, len(free)))]
+    return envs + [make() for _ in range(n - len(envs))]
+
+
+def _give_back(key: tuple | None, envs: list[FrankaObstacleEnv]) -> None:
+    for env in envs:
+        env.close()
+    if key is not None:
+        free = _POOL.setdefault(key, [])
+        free.extend(envs[: max(0, _POOL_MAX - len(free))])
+
+
+def _rollout(policy, tasks, envs, max_steps, stop_on_done, action_bounds) -> dict[str, np.ndarray]:
+    """:func:`rollout` on the given envs (one per task)."""
+    n = len(tasks)
     dt = envs[0].control_period
     # eager evaluate, not the lean path (rmp_envs.rollout.qdd_and_v_fn): the batch shrinks as
     # episodes end, and a recording per batch size costs more than the few steps it serves
@@ -186,8 +244,6 @@ def rollout(
         L = length[i]
         for arr in (q, qd, ee, gd, mc, V):
             arr[i, L + 1 : T_out + 1] = arr[i, L]
-    for env in envs:
-        env.close()
     res = {
         "q": q[:, : T_out + 1],
         "qd": qd[:, : T_out + 1],
