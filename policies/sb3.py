@@ -304,6 +304,7 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
         else:  # SB3's rollouts and predict: without autograd's bookkeeping, the same numbers
             with torch.inference_mode():
                 a = self.base.act(base_obs)
+            a = a.clone()  # a normal tensor again: callers may update what they get in place
         a = a.to(self.log_std.dtype)
         if self.clip_mean:
             a = torch.clamp(a, self.action_low, self.action_high)

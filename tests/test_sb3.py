@@ -683,3 +683,5 @@ def test_rollout_means_are_the_training_means_bitwise():
     assert train.requires_grad and not rollout.requires_grad
     assert torch.equal(train.detach(), rollout)
     assert torch.equal(actions, rollout) and values.shape == (8, 1) and log_prob.shape == (8,)
+    assert not rollout.is_inference() and not actions.is_inference()
+    actions.add_(0.0)  # callers may update what they get in place
