@@ -316,16 +316,25 @@ def bench_expert(batch: int = 10_000, repeats: int = 5, compiled: bool = True) -
             t0 = time.perf_counter()
             policy.predict(one)
             out["compile_s_one"] = time.perf_counter() - t0
-            out["batch_compiled"] = batch / _median_time(lambda: policy.act(obs), repeats)
-            out["predict_compiled"] = _median_time(lambda: policy.predict(one), repeats, 50)
         ref = torch.compile(reference_tree, dynamic=False)
         t0 = time.perf_counter()
         with torch.no_grad():
             ref(*ref_args, C)
             ref(*ref_one_args, C)
             out["ref_compile_s"] = time.perf_counter() - t0
-            out["ref_batch_compiled"] = batch / _median_time(lambda: ref(*ref_args, C), repeats)
-            out["ref_one_compiled"] = _median_time(lambda: ref(*ref_one_args, C), repeats, 50)
+            # the compiled figures in turns with the compiled reference, as the eager ones
+            t = interleaved_medians(
+                {"batch": lambda: policy.act(obs), "ref": lambda: ref(*ref_args, C)},
+                repeats,
+                warmup=1,
+            )
+            out["batch_compiled"], out["ref_batch_compiled"] = batch / t["batch"], batch / t["ref"]
+            t = interleaved_medians(
+                {"one": lambda: policy.predict(one), "ref": lambda: ref(*ref_one_args, C)},
+                repeats,
+                min_time=0.02,
+            )
+            out["predict_compiled"], out["ref_one_compiled"] = t["one"], t["ref"]
     return out
 
 
