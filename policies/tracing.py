@@ -36,6 +36,11 @@ repeat pay nothing for it. At most ``max_entries`` recordings are kept (least re
 evicted). Inside ``torch.compile``, ``torch.func`` transforms and another trace, and for inputs
 that are not plain tensors, the eager function runs. If recording fails, the eager function runs
 from then on and :attr:`TracedAct.failure` says why.
+
+For behaviour cloning, :class:`DatasetAct` (:meth:`TracedAct.for_dataset`) splits one recording
+into the row-wise ops that depend on the observations alone (:data:`ROW_OPS`), computed once for a
+fixed dataset, and the rest, replayed per minibatch on the gathered rows: the same numbers, fewer
+ops per training step.
 """
 
 from __future__ import annotations
@@ -48,7 +53,7 @@ from collections.abc import Callable, Mapping
 import torch
 from torch import Tensor, nn
 
-__all__ = ["DatasetAct", "TracedAct"]
+__all__ = ["MAX_WIDTH", "ROW_OPS", "DatasetAct", "DatasetActError", "TracedAct"]
 
 Obs = Mapping[str, Tensor]
 
