@@ -37,9 +37,22 @@ FIT_CASES = (
 EVAL_ENVS = ("rmp_envs/2d1level-v0", "rmp_envs/2d2level-v0")
 
 
+class _Head:
+    """The first ``n`` samples of a dataset, read as :class:`benchmarks.train.Fitter` reads its
+    test set: each timed chunk ends with one test-curve point, which on the whole training set
+    would be timed with the iterations."""
+
+    def __init__(self, ds, n: int):
+        self._obs = ds.observations(slice(0, n))
+        self.actions = ds.actions[:n]
+
+    def observations(self):
+        return self._obs
+
+
 def bench_fitter(env: str, method: str, optimizer: str, data_dir: str, repeats: int, chunk: int):
     """``{"pipeline": s, "flat": s, "per-parameter": s}`` per BC iteration (``pipeline`` only
-    for policies with a ``dataset_act``)."""
+    for a policy with a ``dataset_act`` that splits)."""
     from benchmarks.datasets import load_dataset
     from benchmarks.methods import build_policy
     from benchmarks.train import Fitter, TrainConfig
@@ -49,12 +62,12 @@ def bench_fitter(env: str, method: str, optimizer: str, data_dir: str, repeats: 
     fits = {}
     variants = (("pipeline", True, True), ("flat", True, False), ("per-parameter", False, False))
     for name, flat, rows in variants:
-        fit = Fitter(cfg, build_policy(method, env, seed=0), ds, ds)
+        fit = Fitter(cfg, build_policy(method, env, seed=0), ds, _Head(ds, cfg.batch_size))
         fit.optim.use_flat = flat  # before the first step, which makes the optimizer
         fit.use_dataset_act = rows
         fits[name] = fit
     fits["pipeline"].run(1)  # makes its dataset_act (once per data), untimed
-    if fits["pipeline"]._dataset_act() is None:  # MLPs have none: the pipeline's is "flat"
+    if fits["pipeline"]._dataset_act() is None:  # none, or it cannot split: as "flat" trains
         del fits["pipeline"]
 
     def chunk_of(fit):

@@ -307,40 +307,34 @@ def _dense_strides(sizes) -> list[int]:
     return out[::-1]
 
 
-def _batch_layout(value, batch: int, dtype: torch.dtype) -> tuple[int, int] | None:
-    """How a recorded value holds the rows of a minibatch: ``(0, k)``, a contiguous tensor
-    ``(batch * k, ...)`` (row-major over the samples), or ``(-1, 1)``, a contiguous
-    ``(..., batch)``; ``None`` for anything else."""
+def _batch_axis(value, batch: int, dtype: torch.dtype) -> int | None:
+    """Where a recorded value holds the rows of a minibatch: ``0``, a contiguous tensor
+    ``(batch * k, ...)`` (row-major over the samples), or ``-1``, a contiguous ``(..., batch)``;
+    ``None`` for anything else (another dtype, strides or layout)."""
     t = value.type()
-    if not isinstance(t, torch._C.TensorType) or t.scalarType() is None:
+    if not isinstance(t, torch._C.TensorType) or t.dtype() != dtype:
         return None
     sizes, strides = t.sizes(), t.strides()
     if sizes is None or strides is None or any(s is None for s in (*sizes, *strides)):
         return None
-    if not sizes or str(dtype).split(".")[-1] != _SCALAR_NAMES.get(t.scalarType()):
-        return None
-    if list(strides) != _dense_strides(sizes):
+    if not sizes or list(strides) != _dense_strides(sizes):
         return None
     hits = [d for d, s in enumerate(sizes) if s % batch == 0 and s > 0]
     if len(hits) != 1:
         return None
-    d = hits[0]
-    if d == 0:
-        return 0, sizes[0] // batch
-    if d == len(sizes) - 1 and sizes[d] == batch:
-        return -1, 1
+    if hits[0] == 0:
+        return 0
+    if hits[0] == len(sizes) - 1 and sizes[-1] == batch:
+        return -1
     return None
-
-
-_SCALAR_NAMES = {"Float": "float32", "Double": "float64", "Half": "float16", "BFloat16": "bfloat16"}
 
 
 def _partition(graph, n_obs: int, batch: int, dtype: torch.dtype, max_width: int):
     """Split a recording's nodes into the static part (:data:`ROW_OPS` on observations and
     constants only) and the rest, so that every static value the rest reads (the boundary) has a
-    :func:`_batch_layout` and at most ``max_width`` numbers per sample (a wider one is left to the
+    :func:`_batch_axis` and at most ``max_width`` numbers per sample (a wider one is left to the
     per-call part: its producer moves there, and its inputs become boundary values); returns
-    ``(static nodes, dynamic nodes, boundary values, layouts)``."""
+    ``(static nodes, dynamic nodes, boundary values, their batch axes)``."""
     inputs = list(graph.inputs())
     obs_in = {v.unique() for v in inputs[:n_obs]}
     nodes = [n for n in graph.nodes() if n.kind() != "prim::Constant"]
@@ -366,14 +360,14 @@ def _partition(graph, n_obs: int, batch: int, dtype: torch.dtype, max_width: int
         boundary.update(
             (v.unique(), v) for v in graph.return_node().inputs() if v.unique() in static_vals
         )
-        layouts, bad = {}, set()
+        axes, bad = {}, set()
         for u, v in boundary.items():
-            lay = _batch_layout(v, batch, dtype)
-            wide = math.prod(v.type().sizes()) > max_width * batch if lay else False
+            axis = _batch_axis(v, batch, dtype)
+            wide = axis is not None and math.prod(v.type().sizes()) > max_width * batch
             if wide and v.unique() not in obs_in:
-                lay = None  # cheaper to compute per call than to gather (see max_width)
-            if lay is not None:
-                layouts[u] = lay
+                axis = None  # cheaper to compute per call than to gather (see max_width)
+            if axis is not None:
+                axes[u] = axis
             elif v.unique() in obs_in:
                 raise DatasetActError(
                     f"observation input {v.debugName()!r} is not a contiguous batch-first "
@@ -387,7 +381,7 @@ def _partition(graph, n_obs: int, batch: int, dtype: torch.dtype, max_width: int
                 [nodes[i] for i in static],
                 [n for i, n in enumerate(nodes) if i not in in_static],
                 values,
-                [layouts[v.unique()] for v in values],
+                [axes[v.unique()] for v in values],
             )
         forced |= bad
 
@@ -486,7 +480,7 @@ class DatasetAct:
             raise DatasetActError(f"recording failed: {type(e).__name__}: {e}") from e
         self.recording = recording
         g = recording.graph
-        static, dynamic, bound, layouts = _partition(
+        static, dynamic, bound, axes = _partition(
             g, len(self.keys), self.batch, self.dtype, max_width
         )
         if not static:
@@ -500,11 +494,11 @@ class DatasetAct:
             "dataset_dynamic",
             _subgraph(dynamic, bound + inputs[len(self.keys) :], list(g.return_node().inputs())),
         )
-        self._single = len(list(g.return_node().inputs())) == 1
+        self._single = len(list(g.return_node().inputs())) == 1  # the function returns a 1-tuple
         shapes = [list(v.type().sizes()) for v in bound]
         widths = [math.prod(s) // self.batch for s in shapes]
-        self.layouts, self.shapes, self.widths = layouts, shapes, widths
-        self._unpack = _unpack_function(layouts, widths, shapes)
+        self.axes, self.shapes, self.widths = axes, shapes, widths
+        self._unpack = _unpack_function(axes, widths, shapes)
         #: Each sample's boundary values in one row ``(N, W)`` (:func:`_unpack_function`).
         self.packed = self._precompute()
         self._check()
@@ -516,17 +510,14 @@ class DatasetAct:
         for j in _packed_order(self.widths):
             v = values[j]
             cols.append(
-                v.reshape(self.batch, -1)
-                if self.layouts[j][0] == 0
-                else v.reshape(-1, self.batch).t()
+                v.reshape(self.batch, -1) if self.axes[j] == 0 else v.reshape(-1, self.batch).t()
             )
         return torch.cat(cols, 1)
 
     def _static_rows(self, rows: Tensor) -> Tensor:
         obs = [self.data[k].index_select(0, rows) for k in self.keys]
         with torch.no_grad(), torch.jit.optimized_execution(False):
-            out = self._static(*obs)
-        return self._rows(out if isinstance(out, tuple) else (out,))
+            return self._rows(self._static(*obs))  # a tuple, also of one value
 
     def _precompute(self) -> Tensor:
         """The packed boundary values of every row ``(N, W)``, one minibatch of rows at a time;
@@ -583,7 +574,7 @@ class DatasetAct:
         with torch.jit.optimized_execution(False):
             values = self._unpack(self.packed, idx)
             out = self._dynamic(*values, *self._params())
-        return out[0] if self._single and isinstance(out, tuple) else out
+        return out[0] if self._single else out
 
     def _modes(self) -> tuple:
         return (
@@ -594,7 +585,7 @@ class DatasetAct:
         )
 
 
-def _unpack_function(layouts, widths, shapes):
+def _unpack_function(axes, widths, shapes):
     """A TorchScript function ``(packed (N, W), idx (batch,)) -> boundary values``.
 
     ``packed`` holds each sample's boundary values in one row (the wider values first, then the
@@ -611,7 +602,7 @@ def _unpack_function(layouts, widths, shapes):
     ]
     outs, off, off_c = {}, 0, 0
     for j in order:
-        (d, _), shape, w = layouts[j], shapes[j], widths[j]
+        d, shape, w = axes[j], shapes[j], widths[j]
         if w == 1:
             view = "" if len(shape) == 1 else f".view({shape})"
             lines.append(f"    v{j} = c[{off_c}]{view}")

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from policies.panda import ACCELERATION_LIMITS
-from rmp_envs.franka.env import SUCCESS_DISTANCE, FrankaObstacleEnv, sample_task
+from rmp_envs.franka.env import _OPTION_KEYS, SUCCESS_DISTANCE, FrankaObstacleEnv, sample_task
 from rmp_envs.rollout import rmp_output_fn
 
 __all__ = ["rollout", "tasks_for_protocol"]
@@ -128,7 +128,7 @@ _POOL_MAX = 24  # envs kept per key (a few MB each)
 def _pool_key(kwargs: dict[str, Any], tasks: Sequence[dict[str, Any]]) -> tuple | None:
     """The pool key of envs made with ``kwargs``; ``None`` (new envs) where a task leaves a
     reset option to the env's random sampling or an argument is unhashable."""
-    if not all(t.get(k) is not None for t in tasks for k in _FULL_TASK):
+    if not all(t.get(k) is not None for t in tasks for k in _OPTION_KEYS):
         return None
     try:
         key = tuple(sorted(kwargs.items()))
@@ -136,9 +136,6 @@ def _pool_key(kwargs: dict[str, Any], tasks: Sequence[dict[str, Any]]) -> tuple 
     except TypeError:  # an unhashable argument (an array): new envs
         return None
     return key
-
-
-_FULL_TASK = frozenset({"q", "qd", "goal", "obstacles"})
 
 
 def _take_envs(key: tuple | None, n: int, make) -> list[FrankaObstacleEnv]:
