@@ -8,7 +8,9 @@ compare across machines):
    ``torch.inference_mode`` (observation adapter + grouped tree + resolve), states/s, and the ratio
    to :func:`plain_tree`, a hand-written batched torch RMPflow tree of the same shape (attractor,
    two obstacle barriers, closed-form 2x2 solve; no weights) on the same observation tensors.
-   Target >= 1.0x.
+   Target >= 1.0x. At this batch the lean path replays its recording on contiguous ``(B,)``
+   columns (:mod:`policies.columns`); also printed: the same recording replayed batch-first
+   (``columns`` off).
 2. ``one predict``: ``expert.predict(obs)`` for one numpy observation (conversion included), us.
    Target <= 300 us eager.
 3. ``BC step``: the 2d2level ``rmpfusion`` learner as :class:`benchmarks.train.Fitter` trains
@@ -259,6 +261,7 @@ def aten_calls(fn: Callable[[], object]) -> int:
 
 def main(argv=None) -> None:
     from policies import make_policy
+    from policies.columns import ColumnReplay
     from policies.point2d import point2d_policy
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -304,17 +307,28 @@ def main(argv=None) -> None:
             return plain_tree(one_t)
 
     plain = make_policy("expert", ENV_ID).set_tracing(False)
+    rows = make_policy("expert", ENV_ID)
+    rows._traced.columns = False  # the lean path's replay of the batch-first recording
     # each figure in turns with its references (interleaved_medians)
     b = interleaved_medians(
         {
             "ref": ref_batch,
             "expert": batch_fn(expert),
+            "rows": batch_fn(rows),
             "off": batch_fn(plain),
             "unrolled": batch_fn(unrolled),
         },
         repeats,
     )
     t_ref, t_exp, t_off, t_unr = b["ref"], b["expert"], b["off"], b["unrolled"]
+    t_rows = b["rows"]
+    with torch.inference_mode():
+        entry = expert._traced._traces[expert._traced._signature(big)][0]
+    columns = (
+        f"{entry.n_ops} column ops"
+        if isinstance(entry, ColumnReplay)
+        else f"refused: {expert._traced.column_failures}"
+    )
     one_fns = {
         "expert": lambda: expert.predict(one),
         "off": lambda: plain.predict(one),
@@ -349,6 +363,11 @@ def main(argv=None) -> None:
     print(
         f"expert, batch 10,000          {10_000 / t_exp:14,.0f} states/s  "
         f"= {t_ref / t_exp:.2f}x plain torch tree ({10_000 / t_ref:,.0f}/s); target >= 1.0x"
+    )
+    print(f"  column replay               {columns}")
+    print(
+        f"  batch-first replay          {10_000 / t_rows:14,.0f} states/s  = {t_ref / t_rows:.2f}x "
+        f"(columns off; the column replay {t_rows / t_exp:.2f}x faster)"
     )
     print(
         f"  lean path off (plain eager) {10_000 / t_off:14,.0f} states/s  = {t_ref / t_off:.2f}x "

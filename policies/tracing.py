@@ -37,6 +37,13 @@ evicted). Inside ``torch.compile``, ``torch.func`` transforms and another trace,
 that are not plain tensors, the eager function runs. If recording fails, the eager function runs
 from then on and :attr:`TracedAct.failure` says why.
 
+Recordings made without autograd at a wide batch (``>= policies.columns.COLUMN_MIN_BATCH``
+rows) are replayed on contiguous ``(B,)`` columns instead (:class:`policies.columns.ColumnReplay`:
+the same numbers without the slow ops on tiny trailing dimensions; 2.3x on the 2d2level expert
+at batch 10,000) where the translation applies; :attr:`TracedAct.column_failures` says why where
+it does not (the Franka tree's values are too wide), and ``TracedAct.columns = False`` turns it
+off.
+
 For behaviour cloning, :class:`DatasetAct` (:meth:`TracedAct.for_dataset`) splits one recording
 into the row-wise ops that depend on the observations alone (:data:`ROW_OPS`), computed once for a
 fixed dataset, and the rest, replayed per minibatch on the gathered rows: the same numbers, fewer
@@ -162,6 +169,11 @@ class TracedAct:
             OrderedDict()
         )
         self._calls: dict[tuple, int] = {}
+        #: Replay recordings made without autograd at wide batches on columns
+        #: (:mod:`policies.columns`; the same numbers, fewer slow ops on tiny trailing dims).
+        self.columns = True
+        #: Why a column replay was refused, per batch size (the last few).
+        self.column_failures: dict[int, str] = {}
 
     def __len__(self) -> int:
         """Recordings held now."""
@@ -172,6 +184,7 @@ class TracedAct:
         structure); a recording failure is forgotten too."""
         self._traces.clear()
         self._calls.clear()
+        self.column_failures.clear()
         self.failure = _UNSUPPORTED
 
     def _signature(self, obs: Obs) -> tuple | None:
@@ -220,10 +233,33 @@ class TracedAct:
             self.failure = f"{type(e).__name__}: {e}"
             self._traces.clear()
             return None
-        self._traces[sig] = (traced, slots)
+        self._traces[sig] = (self._columns(traced, slots, obs), slots)
         while len(self._traces) > self.max_entries:
             self._traces.popitem(last=False)
         return self._traces[sig]
+
+    def _columns(self, traced, slots, obs: Obs):
+        """The column replay of a new recording (:class:`policies.columns.ColumnReplay`) where
+        it applies: without autograd, at batch >= :data:`policies.columns.COLUMN_MIN_BATCH`,
+        with :attr:`columns` on; else (or where it is refused, the reason kept in
+        :attr:`column_failures`) the recording itself."""
+        from policies.columns import COLUMN_MIN_BATCH, ColumnReplay, ColumnReplayError
+
+        rows = {int(v.shape[0]) if v.dim() else 0 for v in obs.values()}
+        if not self.columns or torch.is_grad_enabled() or len(rows) != 1:
+            return traced
+        (batch,) = rows
+        if batch < COLUMN_MIN_BATCH:
+            return traced
+        args = [*obs.values(), *(getattr(m, a) for m, a in slots)]
+        try:
+            with torch.jit.optimized_execution(False):
+                return ColumnReplay(traced.graph, len(obs), args, lambda: traced(*args), batch)
+        except ColumnReplayError as e:
+            self.column_failures[batch] = str(e)
+            while len(self.column_failures) > 16:
+                self.column_failures.pop(next(iter(self.column_failures)))
+            return traced
 
     def __call__(self, obs: Obs) -> Tensor | tuple[Tensor, ...]:
         """``fn(obs)``, replayed from a recording where one applies (bitwise the same)."""
