@@ -307,8 +307,7 @@ def main(argv=None) -> None:
             return plain_tree(one_t)
 
     plain = make_policy("expert", ENV_ID).set_tracing(False)
-    rows = make_policy("expert", ENV_ID)
-    rows._traced.columns = False  # the lean path's replay of the batch-first recording
+    rows = make_policy("expert", ENV_ID).set_tracing(True, columns=False)  # batch-first replay
     # each figure in turns with its references (interleaved_medians)
     b = interleaved_medians(
         {
@@ -327,7 +326,7 @@ def main(argv=None) -> None:
     columns = (
         f"{entry.n_ops} column ops"
         if isinstance(entry, ColumnReplay)
-        else f"refused: {expert._traced.column_failures}"
+        else f"refused: {expert.column_failures}"
     )
     one_fns = {
         "expert": lambda: expert.predict(one),

@@ -122,15 +122,31 @@ class RMPPolicy(BasePolicy):
         """Whether ``act`` takes the lean (recorded) path where it applies."""
         return self._traced is not None
 
-    def set_tracing(self, enabled: bool) -> RMPPolicy:
+    def set_tracing(self, enabled: bool, *, columns: bool | None = None) -> RMPPolicy:
         """Turn the lean path of ``act`` and :meth:`act_and_lyapunov` on or off (off: plain
-        eager every call); returns ``self``."""
+        eager every call); returns ``self``.
+
+        Args:
+            enabled: The lean path on or off.
+            columns: With the lean path on, whether recordings made without autograd at wide
+                batches are replayed on columns (:mod:`policies.columns`; on by default; the
+                same numbers either way). ``None`` keeps the current setting. Takes effect for
+                new recordings (:meth:`clear_traces` drops the old ones).
+        """
         if not enabled:
             self._traced = self._traced_qv = None
         elif self._traced is None:
             self._traced = TracedAct(self, self._act_eager)
             self._traced_qv = TracedAct(self, self._act_lyapunov_eager)
+        if columns is not None and self._traced is not None:
+            self._traced.columns = self._traced_qv.columns = bool(columns)
         return self
+
+    @property
+    def column_failures(self) -> dict[int, str]:
+        """Why the lean path's column replay was refused, per batch size (empty with the lean
+        path off or where nothing was refused)."""
+        return {} if self._traced is None else dict(self._traced.column_failures)
 
     def clear_traces(self) -> None:
         """Drop the recordings of the lean path (after changing the tree's Python attributes or

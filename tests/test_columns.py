@@ -166,8 +166,12 @@ def test_only_wide_batches_without_autograd_and_when_on():
     assert not isinstance(entry(narrow, torch.inference_mode), ColumnReplay)
     assert not isinstance(entry(wide, torch.enable_grad), ColumnReplay)
     policy.clear_traces()
-    policy._traced.columns = False
+    policy.set_tracing(True, columns=False)
     assert not isinstance(entry(wide, torch.inference_mode), ColumnReplay)
+    assert not policy._traced_qv.columns
+    policy.clear_traces()
+    policy.set_tracing(True, columns=True)
+    assert isinstance(entry(wide, torch.inference_mode), ColumnReplay)
 
 
 def test_the_franka_tree_is_refused_for_its_width_and_says_so():
@@ -182,11 +186,10 @@ def test_the_franka_tree_is_refused_for_its_width_and_says_so():
             policy._traced._traces[policy._traced._signature(obs)][0], ColumnReplay
         )
         assert _same(out, policy._act_eager(dict(obs)))
-    assert policy._traced.column_failures == {
-        B: "aten::mul: 21 numbers per sample, more than max_width=16"
-    }
+    assert policy.column_failures == {B: "aten::mul: 21 numbers per sample, more than max_width=16"}
     policy.clear_traces()
-    assert policy._traced.column_failures == {}
+    assert policy.column_failures == {}
+    assert policy.set_tracing(False).column_failures == {}
 
 
 class _Fn(nn.Module):
@@ -293,3 +296,18 @@ def test_same_values_counts_nans_where_both_have_them():
     assert not same_values(a, torch.tensor([1.0, 2.0, 3.0]))
     assert not same_values(a, torch.tensor([float("nan"), 1.0, 3.0]))
     assert not same_values(a, a.double())
+
+
+@pytest.mark.parametrize("name", ["expert", "rmpflow"])
+def test_act_and_lyapunov_replays_on_columns_bitwise(name):
+    """The second output (the Lyapunov function V, a sum over the tree's nodes) too."""
+    policy = make_policy(name, "2d2level", seed=3)
+    rec, new = ({k: v.float() for k, v in _point2d(B, 2, s).items()} for s in (0, 1))
+    with torch.inference_mode():
+        policy.act_and_lyapunov(rec)
+        policy.act_and_lyapunov(rec)
+        t = policy._traced_qv
+        assert isinstance(t._traces[t._signature(rec)][0], ColumnReplay), t.column_failures
+        got = policy.act_and_lyapunov(new)
+        want = policy._act_lyapunov_eager(dict(new))
+    assert len(got) == 2 and all(_same(a, b) for a, b in zip(got, want, strict=True))
