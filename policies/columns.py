@@ -50,7 +50,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["COLUMN_MAX_WIDTH", "COLUMN_MIN_BATCH", "ColumnReplay", "ColumnReplayError"]
+__all__ = [
+    "COLUMN_MAX_WIDTH",
+    "COLUMN_MIN_BATCH",
+    "ELEMENTWISE",
+    "ColumnReplay",
+    "ColumnReplayError",
+    "same_values",
+]
 
 #: The smallest batch for which :class:`policies.tracing.TracedAct` tries a column replay (below
 #: it the extra ops cost more than the contiguous columns save).
