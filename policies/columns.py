@@ -250,27 +250,29 @@ class _Translator:
         self.reps[u] = r
         return r
 
-    def width(self, arr: np.ndarray, what: str) -> None:
-        if arr.size > self.max_width:
-            raise ColumnReplayError(
-                f"{what}: {arr.size} numbers per sample, more than max_width={self.max_width}"
-            )
-
-    def cols(self, arr: np.ndarray, dtype: torch.dtype, what: str) -> _Cols:
-        self.width(arr, what)
-        return _Cols(arr, dtype)
-
-    def split(self, name: str, shape: Sequence[int], dtype: torch.dtype, what: str) -> _Cols:
-        """Columns of a batch-first tensor ``name`` of logical ``shape`` (dim 0 = B*k)."""
-        if not shape or shape[0] % self.B:
-            raise ColumnReplayError(f"{what}: shape {list(shape)} is not batch-first")
-        k = shape[0] // self.B
-        sample = (k, *shape[1:])
-        w = math.prod(sample)
+    def check_width(self, w: int, what: str) -> None:
         if w > self.max_width:
             raise ColumnReplayError(
                 f"{what}: {w} numbers per sample, more than max_width={self.max_width}"
             )
+
+    def cols(self, arr: np.ndarray, dtype: torch.dtype, what: str) -> _Cols:
+        self.check_width(arr.size, what)
+        return _Cols(arr, dtype)
+
+    def sample(self, shape: Sequence[int], what: str) -> tuple[int, ...]:
+        """The sample shape ``(k, r...)`` of a batch-first ``shape`` ``(B*k, r...)``, within
+        ``max_width``."""
+        if not shape or shape[0] % self.B:
+            raise ColumnReplayError(f"{what}: shape {list(shape)} is not batch-first")
+        sample = (shape[0] // self.B, *shape[1:])
+        self.check_width(math.prod(sample), what)
+        return sample
+
+    def split(self, name: str, shape: Sequence[int], dtype: torch.dtype, what: str) -> _Cols:
+        """Columns of a batch-first tensor ``name`` of logical ``shape`` (dim 0 = B*k)."""
+        sample = self.sample(shape, what)
+        w = math.prod(sample)
         if w == 1:
             col = self.emit(f"{name}.reshape([{self.B}])") if len(shape) != 1 else name
             return _Cols(np.array([col], dtype=object).reshape(sample), dtype)
@@ -283,15 +285,10 @@ class _Translator:
         recording's constant propagation): cut once at translation for a constant."""
         if r.name not in self.const_values:
             return self.split(r.name, r.shape, r.dtype, what)
-        val = self.const_values[r.name]
-        if not r.shape or r.shape[0] % self.B:
-            raise ColumnReplayError(f"{what}: shape {list(r.shape)} is not batch-first")
-        sample = (r.shape[0] // self.B, *r.shape[1:])
-        w = math.prod(sample)
-        if w > self.max_width:
-            raise ColumnReplayError(f"{what}: a constant of {w} numbers per sample")
+        sample = self.sample(r.shape, what)
         names = []
-        for col in val.reshape(self.B, w).t().contiguous().unbind(0):
+        cut = self.const_values[r.name].reshape(self.B, math.prod(sample)).t().contiguous()
+        for col in cut.unbind(0):
             names.append(self.emit(f"consts[{len(self.tensor_consts)}]", "k", op=False))
             self.tensor_consts.append(col)
         return _Cols(np.array(names, dtype=object).reshape(sample), r.dtype)
@@ -682,6 +679,45 @@ def _full(t, ins):
     return t.const(ins[1], "full_like value")
 
 
+def _reduce(t: _Translator, node, x: _Cols, dims, keep: bool, count: int | None, combine):
+    """A reduction over the sample dims ``dims`` as ``combine(t, columns) -> column`` per
+    output element; ``None`` where ``count`` (the number of reduced elements ``combine``
+    handles; ``None``: any) does not match."""
+    nd = x.arr.ndim
+    dims = sorted({t.dim(d, nd, node.kind()) for d in dims})
+    if 0 in dims:
+        raise ColumnReplayError(f"{node.kind()[6:]} over the batch dimension")
+    if count is not None and math.prod(x.arr.shape[d] for d in dims) != count:
+        return None
+    moved = np.moveaxis(x.arr, dims, range(nd - len(dims), nd))
+    outer = moved.shape[: nd - len(dims)]
+    flat = moved.reshape((*outer, -1))
+    out = np.empty(outer, dtype=object)
+    for idx in np.ndindex(*outer):
+        out[idx] = combine(t, list(flat[idx]))
+    if keep:
+        for d in dims:
+            out = np.expand_dims(out, d)
+    return [_Cols(out, x.dtype)]
+
+
+def _sum_in_order(t: _Translator, terms: list[str]) -> str:
+    """torch's sum of a few numbers: the first, then each next one added."""
+    acc = terms[0]
+    for c in terms[1:]:
+        acc = t.emit(f"torch.add({acc}, {c})", "c")
+    return acc
+
+
+def _norm2(t: _Translator, terms: list[str]) -> str:
+    """torch's float32 2-norm of two numbers: ``sqrt(fma(b, b, a*a))``, rounded once."""
+    a, b = terms
+    aa = t.emit(f"torch.mul({a}, {a})", "c")
+    s = t.emit(f"torch.addcmul({aa}, {b}, {b})", "c")
+    t.ops += 2  # the two conversions
+    return t.emit(f"torch.sqrt({s}.double()).float()", "c")
+
+
 def _h_sum(t, node, ins):
     x = ins[0]
     if not isinstance(x, _Cols):
@@ -689,24 +725,7 @@ def _h_sum(t, node, ins):
     dims, keep, dtype = (t.const(r, "sum arguments") for r in ins[1:4])
     if dtype is not None or dims is None:
         return t.fallback(node, ins)
-    nd = x.arr.ndim
-    dims = sorted({t.dim(d, nd, "sum") for d in dims})
-    if 0 in dims:
-        raise ColumnReplayError("sum over the batch dimension")
-    moved = np.moveaxis(x.arr, dims, range(nd - len(dims), nd))
-    outer = moved.shape[: nd - len(dims)]
-    flat = moved.reshape((*outer, -1))
-    out = np.empty(outer, dtype=object)
-    for idx in np.ndindex(*outer):
-        terms = list(flat[idx])
-        acc = terms[0]
-        for c in terms[1:]:
-            acc = t.emit(f"torch.add({acc}, {c})", "c")
-        out[idx] = acc
-    if keep:
-        for d in dims:
-            out = np.expand_dims(out, d)
-    return [_Cols(out, x.dtype)]
+    return _reduce(t, node, x, dims, keep, None, _sum_in_order)
 
 
 def _h_norm(t, node, ins):
@@ -714,26 +733,9 @@ def _h_norm(t, node, ins):
     if not isinstance(x, _Cols) or x.dtype != torch.float32:
         return t.fallback(node, ins)
     ordv, dims, keep, dtype = (t.const(r, "norm arguments") for r in ins[1:5])
-    nd = x.arr.ndim
     if ordv != 2 or dtype is not None or dims is None:
         return t.fallback(node, ins)
-    dims = sorted({t.dim(d, nd, "norm") for d in dims})
-    if 0 in dims or math.prod(x.arr.shape[d] for d in dims) != 2:
-        return t.fallback(node, ins)
-    moved = np.moveaxis(x.arr, dims, range(nd - len(dims), nd))
-    outer = moved.shape[: nd - len(dims)]
-    flat = moved.reshape((*outer, 2))
-    out = np.empty(outer, dtype=object)
-    for idx in np.ndindex(*outer):
-        a, b = flat[idx]
-        aa = t.emit(f"torch.mul({a}, {a})", "c")
-        s = t.emit(f"torch.addcmul({aa}, {b}, {b})", "c")
-        out[idx] = t.emit(f"torch.sqrt({s}.double()).float()", "c")
-        t.ops += 2  # the two conversions
-    if keep:
-        for d in dims:
-            out = np.expand_dims(out, d)
-    return [_Cols(out, x.dtype)]
+    return _reduce(t, node, x, dims, keep, 2, _norm2) or t.fallback(node, ins)
 
 
 def _h_bmm(t, node, ins):
