@@ -50,7 +50,6 @@ def scaled_attractor(policy, scale: float):
         return scale * v, None if g is None else scale * g
 
     w.value_and_grad = value_and_grad
-    policy.clear_traces()  # the lean path's recordings hold the unscaled weight
     return policy
 
 

@@ -260,8 +260,9 @@ def aten_calls(fn: Callable[[], object]) -> int:
 
 
 def main(argv=None) -> None:
-    from policies import make_policy
     from policies.columns import ColumnReplay
+
+    from policies import make_policy
     from policies.point2d import point2d_policy
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

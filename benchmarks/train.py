@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import time
-from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +25,6 @@ from benchmarks.io import OMIT_DEFAULT
 from policies.base import BasePolicy
 
 __all__ = [
-    "BCOptimizer",
     "Fitter",
     "TrainConfig",
     "TrainResult",
@@ -104,214 +102,7 @@ def batch_loss(policy: BasePolicy, ds: Dataset, chunk: int = 4096) -> float:
     return total / (n * act.shape[1])
 
 
-class _FlatParameters:
-    """The trainable parameters as views of one flat buffer while :class:`BCOptimizer` trains.
-
-    The update then runs on ONE tensor (``flat``, its gradient gathered from the parameters'
-    gradients by one ``cat``; :class:`_FlatUpdate`) instead of ``torch.optim`` looping over the
-    parameters in Python: the same elementwise arithmetic on the same values, so bitwise the same
-    updates as the per-parameter optimizer (a test), for ~0.3 ms less per step (Adam or RMSprop on
-    the 10-18 parameter tensors of the 2-D learners: about a quarter of an MLP step).
-
-    :meth:`bind` makes the parameters views of ``flat`` (values copied in); :meth:`release` gives
-    them their own storage back (the trained policy is saved and used as an ordinary module).
-    """
-
-    def __init__(self, params: list[torch.Tensor]):
-        self.params = params
-        p0 = params[0]
-        self.flat = torch.zeros(sum(p.numel() for p in params), dtype=p0.dtype, device=p0.device)
-        self.flat.grad = torch.zeros_like(self.flat)
-        self.bound = False
-        self.bind()
-
-    @staticmethod
-    def applies(params: list[torch.Tensor]) -> bool:
-        """Whether ``params`` can share one buffer: one dtype and device, all with a gradient."""
-        return (
-            len(params) > 1
-            and len({(p.dtype, p.device) for p in params}) == 1
-            and all(p.grad is not None and p.grad.layout == torch.strided for p in params)
-        )
-
-    def bind(self) -> None:
-        if self.bound:
-            return
-        off = 0
-        with torch.no_grad():
-            for p in self.params:
-                view = self.flat[off : off + p.numel()].view_as(p)
-                view.copy_(p)
-                p.data = view
-                off += p.numel()
-        self.bound = True
-
-    def release(self) -> None:
-        if self.bound:
-            for p in self.params:
-                p.data = p.data.clone()
-            self.bound = False
-
-    def gather_grads(self) -> None:
-        """``flat.grad`` from the parameters' gradients (a parameter without one: zeros)."""
-        grads = [
-            (p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in self.params
-        ]
-        torch.cat(grads, out=self.flat.grad)
-
-
 _OPTIMIZERS = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}
-
-
-class _FlatUpdate(ABC):
-    """``torch.optim``'s update (defaults of :data:`_OPTIMIZERS`, ``foreach=True``) on the ONE
-    tensor of a :class:`_FlatParameters`, written out without ``Optimizer.step``'s per-step Python
-    (hooks, param groups, state lookups, device grouping: 110-130 us of a ~0.85 ms MLP iteration
-    here).
-
-    The ops are those of ``torch.optim``'s ``_multi_tensor_*`` functions, in their order, with the
-    same Python-float scalars: on the CPU a ``_foreach_*`` op over one tensor is a loop over that
-    tensor's own in-place kernel, so the updates are bitwise ``torch.optim``'s (the flat-buffer tests
-    compare them with the per-parameter optimizer). Subclasses implement :meth:`update`.
-    """
-
-    def __init__(self, param: torch.Tensor, weight_decay: float):
-        self.param, self.weight_decay = param, weight_decay
-        self.steps = 0.0  # torch.optim's float32 step tensor holds the same integers
-
-    def step(self, lr: float) -> None:
-        """One update from ``param.grad`` with learning rate ``lr``."""
-        with torch.no_grad():
-            self.steps += 1.0
-            g = self.param.grad
-            if self.weight_decay != 0:
-                g = g.add(self.param, alpha=self.weight_decay)
-            self.update(g, lr)
-
-    @abstractmethod
-    def update(self, g: torch.Tensor, lr: float) -> None:
-        """The update of ``param`` (in place) from the gradient ``g`` (weight decay added)."""
-
-
-class _FlatRMSprop(_FlatUpdate):
-    """``_multi_tensor_rmsprop``: ``alpha`` 0.99, ``eps`` 1e-8, no momentum, not centred."""
-
-    alpha, eps = 0.99, 1e-8
-
-    def __init__(self, param: torch.Tensor, weight_decay: float):
-        super().__init__(param, weight_decay)
-        self.square_avg = torch.zeros_like(param, memory_format=torch.preserve_format)
-
-    def update(self, g: torch.Tensor, lr: float) -> None:
-        self.square_avg.mul_(self.alpha)
-        self.square_avg.addcmul_(g, g, value=1 - self.alpha)
-        avg = self.square_avg.sqrt()
-        avg.add_(self.eps)
-        self.param.addcdiv_(g, avg, value=-lr)
-
-
-class _FlatAdam(_FlatUpdate):
-    """``_multi_tensor_adam``: betas (0.9, 0.999), ``eps`` 1e-8, no amsgrad, coupled decay."""
-
-    beta1, beta2, eps = 0.9, 0.999, 1e-8
-
-    def __init__(self, param: torch.Tensor, weight_decay: float):
-        super().__init__(param, weight_decay)
-        self.exp_avg = torch.zeros_like(param, memory_format=torch.preserve_format)
-        self.exp_avg_sq = torch.zeros_like(param, memory_format=torch.preserve_format)
-
-    def update(self, g: torch.Tensor, lr: float) -> None:
-        b1, b2 = self.beta1, self.beta2
-        self.exp_avg.lerp_(g, 1 - b1)
-        self.exp_avg_sq.mul_(b2)
-        self.exp_avg_sq.addcmul_(g, g, value=1 - b2)
-        step_size = (lr / (1 - b1**self.steps)) * -1
-        denom = self.exp_avg_sq.sqrt()
-        denom.div_((1 - b2**self.steps) ** 0.5)
-        denom.add_(self.eps)
-        self.param.addcdiv_(self.exp_avg, denom, value=step_size)
-
-
-_FLAT_UPDATES: dict[str, type[_FlatUpdate]] = {"rmsprop": _FlatRMSprop, "adam": _FlatAdam}
-
-
-class BCOptimizer:
-    """The update of behaviour cloning: ``torch.optim``'s RMSprop or Adam (``foreach``), written
-    out on one flat buffer of the parameters (:class:`_FlatParameters`, :class:`_FlatUpdate`, the
-    learning-rate schedule applied as ``LambdaLR`` applies it), bitwise the per-parameter
-    optimizer's updates.
-
-    Per iteration: :meth:`zero_grad`, ``loss.backward()``, :meth:`step`. The optimizer is made at
-    the first :meth:`step`, from the first gradients: on the flat buffer when every parameter got
-    one, else (a parameter the loss does not reach, which ``torch.optim`` skips) on the parameters;
-    on the flat buffer, a later step where a parameter gets no gradient updates it as with a zero
-    gradient. :class:`Fitter` trains with it, and so do the BC-step benchmarks.
-
-    Args:
-        params: The trainable parameters.
-        optimizer: ``"rmsprop"`` or ``"adam"``.
-        lr: Learning rate.
-        weight_decay: The optimizer's weight decay.
-        lr_lambda: Factor of ``lr`` after ``k`` steps (``LambdaLR``); ``None``: constant.
-        flat: ``False``: always on the separate parameters (the reference the benchmarks time).
-
-    Raises:
-        ValueError: An unknown optimizer.
-    """
-
-    def __init__(
-        self,
-        params: list[torch.Tensor],
-        optimizer: str,
-        lr: float,
-        weight_decay: float = 0.0,
-        lr_lambda: Callable[[int], float] | None = None,
-        flat: bool = True,
-    ):
-        if optimizer not in _OPTIMIZERS:
-            raise ValueError(f"unknown optimizer {optimizer!r}; valid: {sorted(_OPTIMIZERS)}")
-        self.params = list(params)
-        self.optimizer, self.lr, self.weight_decay = optimizer, lr, weight_decay
-        self.lr_lambda, self.use_flat = lr_lambda, flat
-        self.flat: _FlatParameters | None = None
-        self.opt: torch.optim.Optimizer | None = None
-        self.update: _FlatUpdate | None = None
-        self.sched: torch.optim.lr_scheduler.LRScheduler | None = None
-
-    def zero_grad(self) -> None:
-        """Drop the parameters' gradients (``set_to_none``)."""
-        for p in self.params:
-            p.grad = None
-
-    def step(self) -> None:
-        """The update on the gradients of the last backward, then the schedule's step."""
-        if self.opt is None and self.update is None:
-            if self.use_flat and _FlatParameters.applies(self.params):
-                self.flat = _FlatParameters(self.params)
-                self.update = _FLAT_UPDATES[self.optimizer](self.flat.flat, self.weight_decay)
-            else:
-                self.opt = _OPTIMIZERS[self.optimizer](
-                    self.params, lr=self.lr, weight_decay=self.weight_decay, foreach=True
-                )
-                if self.lr_lambda is not None:
-                    self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, self.lr_lambda)
-        elif self.flat is not None:
-            self.flat.bind()
-        if self.update is not None:
-            self.flat.gather_grads()
-            # LambdaLR's rule: the k-th update (k = 0, 1, ...) uses lr * lr_lambda(k)
-            k = int(self.update.steps)
-            self.update.step(self.lr if self.lr_lambda is None else self.lr * self.lr_lambda(k))
-            return
-        self.opt.step()
-        if self.sched is not None:
-            self.sched.step()
-
-    def release(self) -> None:
-        """Give the parameters their own storage back (training may go on: the next
-        :meth:`step` binds them again, with the same optimizer state)."""
-        if self.flat is not None:
-            self.flat.release()
 
 
 class Fitter:
@@ -344,20 +135,20 @@ class Fitter:
         if hasattr(policy, "fit_normalizer"):
             policy.fit_normalizer(train.observations(), train.actions)
         self.obs, self.act = _tensors(train, self.dtype)
-        #: Evaluate the policy through its ``dataset_act`` where it has one (bitwise the same
-        #: numbers: RMP policies compute their parameter-independent part once for the data,
-        #: MLPs their standardised features); set before :meth:`run` (benchmarks compare both).
-        self.use_dataset_act = True
-        #: Why the last attempt at ``dataset_act`` gave nothing (``None``: it did, or none made).
-        self.dataset_act_failure: str | None = None
-        self._rows = None
-        self._rows_ready = False
         self.g = torch.Generator().manual_seed(cfg.seed)
-        self.optim = BCOptimizer(
+        if cfg.optimizer not in _OPTIMIZERS:
+            raise ValueError(
+                f"unknown optimizer {cfg.optimizer!r}; valid: {sorted(_OPTIMIZERS)}"
+            )
+        self.optim = _OPTIMIZERS[cfg.optimizer](
             [p for p in policy.parameters() if p.requires_grad],
-            cfg.optimizer,
-            cfg.lr,
-            cfg.weight_decay,
+            lr=cfg.lr,
+            weight_decay=cfg.weight_decay,
+            foreach=True,
+        )
+        # cosine decay from lr to lr_final_fraction * lr over the iterations
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.optim,
             lambda it: (
                 cfg.lr_final_fraction
                 + (1 - cfg.lr_final_fraction)
@@ -404,7 +195,6 @@ class Fitter:
             for k, v in self.obs.items()
         }
         self.act = torch.cat([self.act, torch.as_tensor(actions, dtype=self.dtype)])
-        self._rows, self._rows_ready = None, False  # made again for the grown data
 
     def _snap(self, it: int) -> None:
         if it in self.cfg.snapshots:
@@ -420,45 +210,25 @@ class Fitter:
         )
         self.running.clear()
 
-    def _dataset_act(self):
-        """The policy's ``dataset_act`` on the training data (made once per data), or ``None``
-        (the policy has none, it is switched off, or it cannot split: ``dataset_act_failure``)."""
-        if not self._rows_ready:
-            self._rows_ready = True
-            make = getattr(self.policy, "dataset_act", None)
-            if self.use_dataset_act and make is not None:
-                from policies.tracing import DatasetActError
-
-                try:
-                    self._rows = make(self.obs, self.cfg.batch_size)
-                    self.dataset_act_failure = None
-                except DatasetActError as e:
-                    self._rows, self.dataset_act_failure = None, str(e)
-        return self._rows
-
     def run(self, stop: int) -> None:
         """Train up to iteration ``stop`` (at most ``cfg.iterations``)."""
         cfg, policy = self.cfg, self.policy
         stop = min(stop, cfg.iterations)
         t0 = time.perf_counter()
         n = self.n_samples
-        rows = self._dataset_act() if stop > self.it else None
         for it in range(self.it + 1, stop + 1):
             idx = torch.randint(0, n, (cfg.batch_size,), generator=self.g)
-            if rows is not None:
-                pred = rows(idx)
-            else:
-                # index_select: the rows of v[idx], without advanced indexing's overhead
-                pred = policy.act({k: v.index_select(0, idx) for k, v in self.obs.items()})
+            pred = policy.act({k: v.index_select(0, idx) for k, v in self.obs.items()})
             loss = ((pred - self.act.index_select(0, idx)) ** 2).mean()
             value = float(loss.detach())
             if not math.isfinite(value):
                 raise FloatingPointError(
                     f"{cfg.method} on {cfg.env_id} seed {cfg.seed}: loss {value} at iteration {it}"
                 )
-            self.optim.zero_grad()
+            self.optim.zero_grad(set_to_none=True)
             loss.backward()
             self.optim.step()
+            self.sched.step()
             self.running.append(value)
             self._snap(it)
             if it % cfg.eval_every == 0 or it == stop:
@@ -469,7 +239,6 @@ class Fitter:
         self.seconds += time.perf_counter() - t0
 
     def result(self, **kw) -> TrainResult:
-        self.optim.release()  # the trained policy's parameters get their own storage
         kw.setdefault("snapshot_labels", dict(self.snapshot_labels))
         return TrainResult(self.policy, self.curve, self.seconds, self.snapshots, **kw)
 

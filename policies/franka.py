@@ -1104,7 +1104,7 @@ class ControlPointProximityWeights(ControlPointWeights):
     def _per_point(self, x: Tensor) -> tuple[Tensor, Tensor]:
         return cached(
             self._consts,
-            (x.dtype, x.device),
+            (x.dtype, x.device, self.base, self.margin),
             lambda: tuple(
                 torch.tensor(v, dtype=x.dtype, device=x.device).view(-1, 1)
                 for v in (self.base, self.margin)

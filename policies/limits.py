@@ -90,7 +90,7 @@ class JointSpeedLimit(GDSLeaf):
 
     def _constants(self, xd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``1 / velocity_limits``, ``metric``, ``damping`` as tensors of ``xd``'s dtype/device,
-        made once per dtype/device (no host-to-tensor copies on the hot path)."""
+        made once per dtype/device and values (no host-to-tensor copies on the hot path)."""
 
         def make() -> tuple[Tensor, Tensor, Tensor]:
             t = dict(dtype=xd.dtype, device=xd.device)
@@ -100,7 +100,8 @@ class JointSpeedLimit(GDSLeaf):
                 torch.tensor(self.damping0, **t),
             )
 
-        return cached(self.__dict__.setdefault("_cache", {}), (xd.dtype, xd.device), make)
+        key = (xd.dtype, xd.device, self.velocity_limits, self.metric0, self.damping0)
+        return cached(self.__dict__.setdefault("_cache", {}), key, make)
 
     def _terms(self, xd: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         inv_v, metric0, damping0 = self._constants(xd)

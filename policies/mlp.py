@@ -38,7 +38,6 @@ from policies.base import BasePolicy
 
 __all__ = [
     "FEATURES",
-    "FeatureRows",
     "MLPPolicy",
     "build_mlp",
     "derive_hidden",
@@ -224,60 +223,6 @@ class MLPPolicy(BasePolicy):
 
     def act(self, obs: dict[str, Tensor]) -> Tensor:
         return self.head(self.normalized(obs))
-
-    def dataset_act(self, data: Mapping[str, Tensor], batch: int) -> FeatureRows:
-        """:meth:`act` on minibatches of rows of a fixed dataset (behaviour cloning), the
-        standardised features computed once for the dataset (:class:`FeatureRows`):
-        ``dataset_act(data, b)(idx)`` equals ``act({k: v[idx] for k, v in data.items()})``
-        bitwise, outputs and gradients.
-
-        Args:
-            data: The dataset, batched observation tensors ``(N, ...)`` of the policy's dtype.
-            batch: The minibatch size of the calls.
-        """
-        return FeatureRows(self, data, batch)
-
-
-class FeatureRows:
-    """``MLPPolicy.act`` on rows of a fixed dataset with the features computed once.
-
-    The features (the flattened keys, the relative vectors, the standardisation: copies,
-    differences and quotients, exact in every row wherever it sits in a batch) are computed
-    for the whole dataset; a call gathers its rows with one ``index_select`` and runs the
-    network (:meth:`MLPPolicy.head`). The features are computed again when the standardisation
-    buffers change (``fit_normalizer``, ``load_state_dict``: their version counters).
-
-    Args:
-        policy: The MLP policy.
-        data: The dataset ``(N, ...)`` per observation key.
-        batch: The minibatch size.
-    """
-
-    def __init__(self, policy: MLPPolicy, data: Mapping[str, Tensor], batch: int):
-        if batch < 1:
-            raise ValueError(f"FeatureRows: batch must be >= 1, got {batch}")
-        self.policy, self.batch = policy, int(batch)
-        self.data = dict(data)
-        self._versions: tuple | None = None
-        self._z = self._features()
-        self.n = int(self._z.shape[0])
-
-    def _features(self) -> Tensor:
-        versions = (self.policy.in_mean._version, self.policy.in_std._version)
-        if versions != self._versions:
-            with torch.no_grad():
-                self._z = self.policy.normalized(self.data)
-            self._versions = versions
-        return self._z
-
-    def __call__(self, idx: Tensor) -> Tensor:
-        """``act({k: data[k][idx]})`` for row indices ``idx`` ``(batch,)`` (int64)."""
-        if idx.shape != (self.batch,) or idx.dtype != torch.int64:
-            raise ValueError(
-                f"FeatureRows: idx must be an int64 tensor of shape ({self.batch},), got "
-                f"{idx.dtype} {tuple(idx.shape)}"
-            )
-        return self.policy.head(self._features().index_select(0, idx))
 
 
 def build_mlp(

@@ -1,7 +1,7 @@
 """The shipped experts reproduce their recorded float64 actions (tests/data/expert_actions.npz).
 
-The states and actions were recorded with ``python -m tests.data.record_expert_actions`` before the
-RMP core was restructured (stacked groups, lean hot path); re-record (that script, ``--env NAME``)
+The states and actions were recorded with ``python -m tests.data.record_expert_actions`` with the unrolled
+reference trees in float64; re-record (that script, ``--env NAME``)
 only after an intended change of an expert, and say so in the commit.
 """
 
@@ -25,36 +25,23 @@ def _load(short: str) -> tuple[dict[str, np.ndarray], np.ndarray]:
     return arrays, action
 
 
-@pytest.mark.parametrize("short", list(ENVS))
-def test_expert_reproduces_recorded_actions(short):
+# float32: 1e-5; the Franka tree's 7x7 resolve amplifies float32 rounding to ~1.4e-5
+_FLOAT32_TOL = {"2d1level": 1e-5, "2d2level": 1e-5, "FrankaObstacle": 2e-5}
+
+
+@pytest.mark.parametrize(
+    ("short", "dtype"), [(s, d) for s in ENVS for d in (torch.float64, torch.float32)]
+)
+def test_expert_reproduces_recorded_actions(short, dtype):
+    """Per state, the deviation relative to ``1 + max |a|``: 1e-10 in float64, 1e-5 in float32
+    (:data:`_FLOAT32_TOL`)."""
     obs, want = _load(short)
     env_id = ENVS[short][0]
-    expert = make_policy("expert", env_id).double()
+    expert = make_policy("expert", env_id).to(dtype)
     assert sorted(obs) == sorted(expert.obs_keys)
     assert want.shape == (300, obs["q"].shape[1]) and np.isfinite(want).all()
     with torch.no_grad():
-        got = expert.act({k: torch.as_tensor(v) for k, v in obs.items()}).numpy()
-    err = np.abs(got - want) / (1.0 + np.abs(want))
-    assert err.max() <= 1e-8, f"{short}: max relative deviation {err.max():.3g}"
-
-
-@pytest.mark.parametrize("short", [s for s in ENVS if not ENVS[s][0].startswith("rmp_envs/Franka")])
-def test_the_column_replay_reproduces_recorded_actions(short):
-    """At a wide batch (the recorded states tiled to >= COLUMN_MIN_BATCH rows) the lean path
-    replays on columns (policies.columns): bitwise eager at that batch, and every copy of the
-    states gives the recorded actions."""
-    from policies.columns import COLUMN_MIN_BATCH, ColumnReplay
-
-    obs, want = _load(short)
-    expert = make_policy("expert", ENVS[short][0]).double()
-    reps = -(-COLUMN_MIN_BATCH // len(want))
-    wide = {k: torch.as_tensor(np.tile(v, (reps,) + (1,) * (v.ndim - 1))) for k, v in obs.items()}
-    with torch.no_grad():
-        expert.act(wide)
-        got = expert.act(wide)
-        t = expert._traced
-        assert isinstance(t._traces[t._signature(wide)][0], ColumnReplay), t.column_failures
-        assert torch.equal(got, expert._act_eager(dict(wide)))
-    got = got.numpy().reshape(reps, *want.shape)
-    err = np.abs(got - want) / (1.0 + np.abs(want))
-    assert err.max() <= 1e-8, f"{short}: max relative deviation {err.max():.3g}"
+        got = expert.act({k: torch.as_tensor(v, dtype=dtype) for k, v in obs.items()})
+    err = np.abs(got.double().numpy() - want) / (1.0 + np.abs(want).max(1, keepdims=True))
+    tol = 1e-10 if dtype == torch.float64 else _FLOAT32_TOL[short]
+    assert err.max() <= tol, f"{short} {dtype}: max relative deviation {err.max():.3g}"

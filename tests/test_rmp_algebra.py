@@ -242,7 +242,7 @@ def test_scalar_cache_is_bounded(monkeypatch):
     import policies.rmp.algebra as A
 
     monkeypatch.setattr(A, "_SCALARS", {})
-    monkeypatch.setattr(A, "_MAX_SCALARS", 8)
+    monkeypatch.setattr(A, "_MAX_ENTRIES", 8)
     x = torch.zeros(2, dtype=DT)
     got = [A.scalar(float(i), x) for i in range(50)]
     assert len(A._SCALARS) <= 8 and [float(t) for t in got] == [float(i) for i in range(50)]

@@ -41,13 +41,17 @@ def test_compiled_equals_eager(name):
         compiled = policy.act(obs)
         single, _ = policy.predict({k: v[0].numpy() for k, v in obs.items()})
     torch.testing.assert_close(compiled, eager, rtol=1e-12, atol=1e-12)
+    policy.float().compile()
+    with torch.no_grad():
+        obs32 = {k: v.float() for k, v in obs.items()}
+        torch.testing.assert_close(policy.act(obs32), eager.float(), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(single, eager[0].numpy().astype(np.float32), rtol=1e-6, atol=1e-6)
     policy.eager()
     assert not policy.compiled
 
 
 def test_compiled_first_call_in_inference_mode_leaves_plain_constants():
-    """The constant caches are filled outside ``inference_mode`` and never while tracing: a
+    """The constant caches are filled outside ``inference_mode``, never while compiling: a
     compiled policy called first under ``inference_mode`` (a rollout) must not leave inference
     tensors in them, or eager training in the same process fails ("Inference tensors cannot be
     saved for backward", seen with the Franka learner after a compiled expert rollout)."""
@@ -69,24 +73,18 @@ def test_compiled_first_call_in_inference_mode_leaves_plain_constants():
     assert any(g.abs().sum() > 0 for g in grads)
 
 
-def test_each_compiled_policy_has_its_own_recompile_budget():
-    """Dynamo counts recompilations per code object. Every policy once compiled the shared
-    ``RMPPolicy._act_eager``, so past ``recompile_limit`` policies in one process the next ones
-    silently ran eager; ``compile`` now compiles a private copy per policy."""
-    from torch._dynamo.utils import counters
-
-    # config.patch, not monkeypatch: monkeypatch's undo left the config without the key
+def test_compiled_policies_of_one_structure_share_graphs_and_keep_their_parameters():
+    """Two learners of one structure in one process: each compiled ``act`` equals its own eager
+    action (parameters are inputs of the graph), even with a recompile budget of one."""
     obs = {k: v.float() for k, v in _obs(3, 2, seed=4).items()}
-    graphs = []
     with torch._dynamo.config.patch(recompile_limit=1), torch.no_grad():
-        for seed in (0, 1):  # two learners: same structure, different parameters
-            policy = make_policy("rmpfusion", "2d2level", seed=seed)
-            eager = policy.act(obs)
-            before = counters["stats"]["unique_graphs"]
-            policy.compile()
-            torch.testing.assert_close(policy.act(obs), eager, rtol=1e-5, atol=1e-5)
-            graphs.append(counters["stats"]["unique_graphs"] - before)
-    assert graphs[0] >= 1 and graphs[1] == graphs[0]  # the second policy compiled too
+        actions = []
+        for seed in (0, 1):
+            policy = make_policy("rmpfusion", "2d2level", seed=seed).compile()
+            got = policy.act(obs)
+            torch.testing.assert_close(got, policy._act_eager(obs), rtol=1e-5, atol=1e-5)
+            actions.append(got)
+    assert not torch.allclose(actions[0], actions[1])
 
 
 def _attractor(policy):
@@ -94,9 +92,9 @@ def _attractor(policy):
     return edge.child.leaf
 
 
-def test_input_guards_recompile_for_new_shapes_and_read_the_current_parameters():
-    """``compile()`` keeps dynamo's guards on the observation only: a new batch size still gets
-    its own graph, and new parameter values (``load_state_dict``) take effect without one."""
+def test_compiled_graphs_recompile_for_new_shapes_and_read_the_current_parameters():
+    """A new batch size gets its own graph; new parameter values (``load_state_dict``) take
+    effect at the next call."""
     policy = make_policy("rmpfusion", "2d2level", seed=1).double()
     other = make_policy("rmpfusion", "2d2level", seed=2).double()
     obs3, obs5 = _obs(3, 2, seed=1), _obs(5, 2, seed=2)
@@ -114,34 +112,18 @@ def test_input_guards_recompile_for_new_shapes_and_read_the_current_parameters()
         )
 
 
-def test_guards_decide_whether_a_changed_python_number_recompiles():
-    """The documented contract: with ``guards="inputs"`` a leaf gain is a constant of the
-    compiled graph until ``compile()`` again; with ``guards="all"`` dynamo recompiles by itself."""
+def test_a_changed_gain_recompiles_instead_of_returning_a_stale_action():
+    """Dynamo's normal guards: a leaf gain changed after the first compiled call gives the
+    action of the changed tree at the next call, for this policy and for another policy of the
+    same structure compiled afterwards with the original gain."""
     obs = _obs(4, 2, seed=3)
-    results = {}
-    for guards in ("inputs", "all"):
-        policy = make_policy("expert", "2d2level").double()
-        with torch.no_grad():
-            policy.compile(guards=guards)
-            before = policy.act(obs)
-            _attractor(policy).gain *= 3.0
-            results[guards] = (before, policy.act(obs), policy._act_eager(obs))
-            policy.compile(guards=guards)
-            torch.testing.assert_close(policy.act(obs), results[guards][2], rtol=1e-12, atol=1e-12)
-    before, stale, eager = results["inputs"]
-    assert torch.equal(stale, before) and not torch.allclose(stale, eager)
-    _, followed, eager = results["all"]
-    torch.testing.assert_close(followed, eager, rtol=1e-12, atol=1e-12)
-
-
-def test_compile_refuses_unknown_guards_and_inputs_guards_with_a_mode():
-    policy = make_policy("expert", "2d2level")
-    with pytest.raises(
-        ValueError, match=r"^compile: guards must be one of \['inputs', 'all'\], got 'none'$"
-    ):
-        policy.compile(guards="none")
-    with pytest.raises(
-        ValueError, match=r"^compile: guards='inputs' passes a guard filter through"
-    ):
-        policy.compile(mode="max-autotune-no-cudagraphs")
-    assert not policy.compiled
+    policy = make_policy("expert", "2d2level").double().compile()
+    other = make_policy("expert", "2d2level").double()
+    with torch.no_grad():
+        before = policy.act(obs)
+        _attractor(policy).gain *= 3.0
+        after = policy.act(obs)
+        torch.testing.assert_close(after, policy._act_eager(obs), rtol=1e-12, atol=1e-12)
+        assert not torch.allclose(after, before)
+        other.compile()
+        torch.testing.assert_close(other.act(obs), before, rtol=1e-12, atol=1e-12)

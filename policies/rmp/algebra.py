@@ -127,24 +127,22 @@ _ZERO = "_rmp_zero_curvature"
 
 
 _CONSTANTS: dict[tuple, Tensor] = {}
+_MAX_ENTRIES = 4096
 
 _T = TypeVar("_T")
 
 
 def cached(cache: dict, key: Hashable, make: Callable[[], _T]) -> _T:
     """``cache[key]``, made by ``make()`` on first use: the one rule of every constant cache of
-    the hot path (no per-call host-to-tensor copies).
+    the hot path (no per-call host-to-tensor copies). ``key`` must hold everything ``make``
+    reads (dtype, device and the source values), so a changed source makes a new entry instead
+    of returning a stale one.
 
     ``make`` runs outside ``inference_mode``, so the cached tensors are plain tensors that
     autograd can save later even when the first call was under ``inference_mode``. While
     ``torch.compile`` traces, nothing is stored and ``make()`` is returned (a constant of the
-    graph): a value stored while tracing is an output of the graph, an inference tensor when the
-    graph first runs under ``inference_mode``, which would break eager training afterwards.
+    graph, guarded by dynamo like any other Python value the trace read).
     """
-    if torch.jit.is_tracing() and isinstance(key, tuple):
-        # sizes read while tracing are 0-d tensors (recorded as shape ops): the key of the same
-        # constant is the one of eager, with Python ints (policies.tracing)
-        key = tuple(int(k) if isinstance(k, Tensor) and k.ndim == 0 else k for k in key)
     c = cache.get(key)
     if c is not None:
         return c
@@ -152,23 +150,36 @@ def cached(cache: dict, key: Hashable, make: Callable[[], _T]) -> _T:
         return make()
     with torch.inference_mode(False):
         c = make()
+    if len(cache) >= _MAX_ENTRIES:  # many distinct sources (e.g. randomised gains): start over
+        cache.clear()
     cache[key] = c
     return c
 
 
 def constant_like(owner: object, name: str, value: Tensor, x: Tensor) -> Tensor:
-    """``value`` in ``x``'s dtype and device, converted once and cached on ``owner`` (in its
-    ``_rmp_constants`` dict, under ``(name, dtype, device)``; :func:`cached`). ``value`` must not
-    change after the first call (the constants of maps and groups are fixed at construction)."""
-    return cached(
-        owner.__dict__.setdefault("_rmp_constants", {}),
-        (name, x.dtype, x.device),
-        lambda: value.detach().to(dtype=x.dtype, device=x.device).clone(),
-    )
+    """``value`` (a constant tensor of ``owner``: a buffer, a task map's matrix) in ``x``'s
+    dtype and device.
+
+    Returned as it is when it already has them; otherwise converted and cached on ``owner``
+    under ``name``, keyed by the tensor's identity and its version counter, so assigning a new
+    tensor or changing it in place takes effect at the next call.
+    """
+    if value.dtype == x.dtype and value.device == x.device:
+        return value.detach()
+    if torch.compiler.is_compiling():
+        return value.detach().to(dtype=x.dtype, device=x.device)
+    cache = owner.__dict__.setdefault("_rmp_constants", {})
+    key = (name, x.dtype, x.device)
+    hit = cache.get(key)
+    if hit is not None and hit[0] is value and hit[1] == value._version:
+        return hit[2]
+    with torch.inference_mode(False):
+        c = value.detach().to(dtype=x.dtype, device=x.device).clone()
+    cache[key] = (value, value._version, c)
+    return c
 
 
 _SCALARS: dict[tuple, Tensor] = {}
-_MAX_SCALARS = 4096
 
 
 def scalar(value: float, x: Tensor) -> Tensor | float:
@@ -185,14 +196,10 @@ def scalar(value: float, x: Tensor) -> Tensor | float:
     """
     if torch.compiler.is_compiling():
         return value
-    if isinstance(value, Tensor):  # a number computed from a size while tracing (0-d tensor)
-        value = value.item()
     k = (value, x.dtype, x.device)
     c = _SCALARS.get(k)
     if c is None:
-        if (
-            len(_SCALARS) >= _MAX_SCALARS
-        ):  # many distinct numbers (e.g. randomised gains): start over
+        if len(_SCALARS) >= _MAX_ENTRIES:  # many distinct numbers: start over
             _SCALARS.clear()
         with torch.inference_mode(False):
             c = torch.tensor(value, dtype=x.dtype, device=x.device)
