@@ -36,7 +36,13 @@ from benchmarks.io import (
 )
 from benchmarks.methods import build_policy, get_method, load_checkpoint, save_checkpoint
 from benchmarks.tasks import get_protocol
-from benchmarks.train import TrainConfig, algorithm_settings, get_algorithm, save_curve
+from benchmarks.train import (
+    COMPILE_MIN_ITERATIONS,
+    TrainConfig,
+    algorithm_settings,
+    get_algorithm,
+    save_curve,
+)
 
 __all__ = [
     "CellConfig",
@@ -131,7 +137,13 @@ def rewrite_row_paths(
 
 
 def make_cell(
-    env: str, method: str, seed: int, suite: str, shas: dict, algo: str | None = None
+    env: str,
+    method: str,
+    seed: int,
+    suite: str,
+    shas: dict,
+    algo: str | None = None,
+    compile: bool = True,
 ) -> CellConfig:
     """The cell of (env, method, seed) under the task's protocol for ``suite``.
 
@@ -139,6 +151,8 @@ def make_cell(
         algo: Training algorithm (:func:`benchmarks.train.register_algorithm`); ``None``: the
             protocol's ``TrainProtocol.algorithm`` (``"bc"``). A fixed method (the expert) ignores
             it: its cell is the same for every algorithm.
+        compile: Train through ``torch.compile`` where it pays (runs of at least
+            :data:`benchmarks.train.COMPILE_MIN_ITERATIONS` iterations); ``--no-compile``.
 
     Raises:
         ValueError: unknown algorithm.
@@ -177,6 +191,7 @@ def make_cell(
         eval_every=tp.eval_every,
         extra={**extra, **({"settings": settings} if settings else {})},
         algorithm=algo,
+        compile=compile and tp.iterations >= COMPILE_MIN_ITERATIONS,
     )
     rule = tp.checkpoint_rule(method)
     return CellConfig(protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon)

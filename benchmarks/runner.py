@@ -88,6 +88,7 @@ class SuiteConfig:
         backend: Where cells run: local (processes, see workers) or ray (Ray tasks; needs the ray extra).
         address: Ray cluster address for backend ray (auto, HOST:6379 or ray://HOST:10001); unset: start a local Ray instance.
         algo: Training algorithm of the learner cells: bc (behaviour cloning), dagger (rows <method>+dagger), any registered with benchmarks.train.register_algorithm, or ppo: the BC cells, then PPO fine-tuning from them (rows <method>+ppo) and PPO from scratch (rows ppo), as rmp-bench finetune (default envs: the tasks whose fine-tuning protocol sets by_default).
+        compile: Train the RMP learners through torch.compile where it pays (long runs); --no-compile: eager throughout (no C++ compiler needed).
     """
 
     suite: Literal["paper", "quick"] = "paper"
@@ -101,6 +102,7 @@ class SuiteConfig:
     backend: Literal["local", "ray"] = "local"
     address: str | None = None
     algo: str = "bc"
+    compile: bool = True
 
     def resolved_workers(self, n_cells: int) -> int:
         if self.workers > 0 or self.backend == "ray":
@@ -137,7 +139,7 @@ def cell_configs(cfg: SuiteConfig, shas: dict[str, dict]) -> list[CellConfig]:
                 continue  # the default suite skips a method on envs it is not defined on
             seeds = cfg.resolved_seeds()
             for s in seeds if get_method(m).trainable else seeds[:1]:
-                cells.append(make_cell(env_id, m, s, cfg.suite, shas[env_id], cfg.algo))
+                cells.append(make_cell(env_id, m, s, cfg.suite, shas[env_id], cfg.algo, cfg.compile))
     return cells
 
 

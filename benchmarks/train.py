@@ -25,6 +25,7 @@ from benchmarks.io import OMIT_DEFAULT
 from policies.base import BasePolicy
 
 __all__ = [
+    "COMPILE_MIN_ITERATIONS",
     "Fitter",
     "TrainConfig",
     "TrainResult",
@@ -54,6 +55,10 @@ class TrainConfig:
     dtype: str = "float32"
     extra: dict = field(default_factory=dict)
     algorithm: str = "bc"
+    compile: bool = False
+    """Train through :meth:`RMPPolicy.compile <policies.rmp_policy.RMPPolicy.compile>`
+    (``torch.compile`` of the forward and backward): set by :func:`benchmarks.cell.make_cell`
+    for runs of at least :data:`COMPILE_MIN_ITERATIONS` iterations unless ``--no-compile``."""
     weight_decay: float = field(default=0.0, metadata={OMIT_DEFAULT: True})
     """The optimizer's weight decay; left out of the hashed JSON while 0, so configurations
     from before the field existed keep their hash."""
@@ -91,16 +96,25 @@ def _tensors(ds: Dataset, dtype: torch.dtype) -> tuple[dict[str, torch.Tensor], 
 
 
 def batch_loss(policy: BasePolicy, ds: Dataset, chunk: int = 4096) -> float:
-    """Mean squared error (over samples and action dims) on a whole dataset."""
+    """Mean squared error (over samples and action dims) on a whole dataset.
+
+    Evaluated eagerly (``act_eager`` where the policy has one): the chunks' sizes vary, and a
+    compiled graph per size would cost more than it saves."""
     obs, act = _tensors(ds, policy.dtype)
     n = act.shape[0]
     total = 0.0
+    act_fn = getattr(policy, "act_eager", policy.act)
     with torch.inference_mode():
         for s in range(0, n, chunk):
             o = {k: v[s : s + chunk] for k, v in obs.items()}
-            total += float(((policy.act(o) - act[s : s + chunk]) ** 2).sum())
+            total += float(((act_fn(o) - act[s : s + chunk]) ** 2).sum())
     return total / (n * act.shape[1])
 
+
+COMPILE_MIN_ITERATIONS = 2000
+"""Shortest training that compiles the learner: compiling costs tens of seconds once per worker
+process and tree structure (later learners of the structure reuse the graphs), a compiled
+2d2level ``rmpfusion`` BC step about a quarter of an eager one (``tools/perf/bench_rmp.py``)."""
 
 _OPTIMIZERS = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}
 
@@ -132,6 +146,8 @@ class Fitter:
         self.progress = progress
         self.dtype = getattr(torch, cfg.dtype)
         policy.to(self.dtype)
+        if cfg.compile and hasattr(policy, "compile"):
+            policy.compile()
         if hasattr(policy, "fit_normalizer"):
             policy.fit_normalizer(train.observations(), train.actions)
         self.obs, self.act = _tensors(train, self.dtype)

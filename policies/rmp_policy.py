@@ -9,7 +9,11 @@ the tree recompiles instead of returning a stale action.
 
 from __future__ import annotations
 
+import os
+import shutil
+import warnings
 from collections.abc import Callable, Mapping
+from functools import cache
 from typing import Any
 
 import torch
@@ -18,12 +22,24 @@ from torch import Tensor
 from policies.base import BasePolicy, ObsDict
 from policies.rmp import RMPOutput, RMPTree
 
-__all__ = ["CPU_INDUCTOR_OPTIONS", "RMPPolicy"]
+__all__ = ["CPU_INDUCTOR_OPTIONS", "RMPPolicy", "has_cpp_compiler"]
 
 CPU_INDUCTOR_OPTIONS: dict[str, Any] = {"cpp_wrapper": True}
 """Inductor settings of every :meth:`RMPPolicy.compile` on the CPU: the generated code calls its
 kernels from C++ instead of a Python wrapper (less per-call overhead for the small graphs of one
 control step). A policy builder adds its own (``inductor_options``)."""
+
+def has_cpp_compiler() -> bool:
+    """Whether a C++ compiler for torch.compile's CPU backend is on the PATH (``$CXX``,
+    ``g++``, ``c++`` or ``clang++``)."""
+    names = [os.environ.get("CXX", ""), "g++", "c++", "clang++"]
+    return any(n and shutil.which(n) for n in names)
+
+
+@cache
+def _warn_once(message: str) -> None:
+    warnings.warn(message, RuntimeWarning, stacklevel=3)
+
 
 Adapter = Callable[[dict[str, Tensor]], tuple[Tensor, Tensor, dict[str, Tensor]]]
 
@@ -55,8 +71,10 @@ class RMPPolicy(BasePolicy):
         self.adapter = adapter
         self.inductor_options = {**CPU_INDUCTOR_OPTIONS, **dict(inductor_options or {})}
         self._compiled_act: Callable[[dict[str, Tensor]], Tensor] | None = None
+        self._compiled_act_v: Callable[[dict[str, Tensor]], tuple[Tensor, Tensor]] | None = None
 
-    def _act_eager(self, obs: dict[str, Tensor]) -> Tensor:
+    def act_eager(self, obs: dict[str, Tensor]) -> Tensor:
+        """:meth:`act` on the eager path, compiled or not (batches of varying size)."""
         q, qd, aux = self.adapter(obs)
         return self.tree(q, qd, aux).qdd
 
@@ -69,7 +87,7 @@ class RMPPolicy(BasePolicy):
         """The resolved acceleration ``(B, n)`` (the compiled graph after :meth:`compile`)."""
         if self._compiled_act is not None:
             return self._compiled_act(obs)
-        return self._act_eager(obs)
+        return self.act_eager(obs)
 
     def compile(self, **options) -> RMPPolicy:
         """Use a ``torch.compile``d action path from now on (``act``, ``forward``, ``predict``).
@@ -93,15 +111,23 @@ class RMPPolicy(BasePolicy):
             ``self``.
         """
         options.setdefault("dynamic", False)
-        if self.device.type == "cpu" and "options" not in options and "mode" not in options:
-            options["options"] = dict(self.inductor_options)
-        act = self._act_eager
+        if self.device.type == "cpu":
+            if not has_cpp_compiler():
+                _warn_once(
+                    "RMPPolicy.compile: no C++ compiler found (g++, c++, clang++ or $CXX); "
+                    "torch.compile's CPU backend needs one, so this policy stays eager"
+                )
+                return self
+            if "options" not in options and "mode" not in options:
+                options["options"] = dict(self.inductor_options)
+        act, act_v = self.act_eager, self._act_lyapunov_eager
         self._compiled_act = torch.compile(lambda obs: act(obs), **options)
+        self._compiled_act_v = torch.compile(lambda obs: act_v(obs), **options)
         return self
 
     def eager(self) -> RMPPolicy:
         """Switch back to the eager action path (undoes :meth:`compile`); returns ``self``."""
-        self._compiled_act = None
+        self._compiled_act = self._compiled_act_v = None
         return self
 
     @property
@@ -129,12 +155,14 @@ class RMPPolicy(BasePolicy):
 
     def act_and_lyapunov(self, obs: ObsDict) -> tuple[Tensor, Tensor]:
         """``(qdd (B, n), V (B,))`` of :meth:`evaluate`: what a rollout that records ``V``
-        calls every control step.
+        calls every control step (compiled after :meth:`compile`).
 
         Args:
             obs: A single or batched observation (numpy or torch), as for :meth:`evaluate`.
         """
         t, _ = self.as_tensors(obs)
+        if self._compiled_act_v is not None:
+            return self._compiled_act_v(t)
         return self._act_lyapunov_eager(t)
 
     def lyapunov(self, obs: ObsDict) -> Tensor:

@@ -82,7 +82,7 @@ def test_compiled_policies_of_one_structure_share_graphs_and_keep_their_paramete
         for seed in (0, 1):
             policy = make_policy("rmpfusion", "2d2level", seed=seed).compile()
             got = policy.act(obs)
-            torch.testing.assert_close(got, policy._act_eager(obs), rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(got, policy.act_eager(obs), rtol=1e-5, atol=1e-5)
             actions.append(got)
     assert not torch.allclose(actions[0], actions[1])
 
@@ -102,11 +102,11 @@ def test_compiled_graphs_recompile_for_new_shapes_and_read_the_current_parameter
         policy.compile()
         for obs in (obs3, obs5, obs3):
             torch.testing.assert_close(
-                policy.act(obs), policy._act_eager(obs), rtol=1e-12, atol=1e-12
+                policy.act(obs), policy.act_eager(obs), rtol=1e-12, atol=1e-12
             )
         policy.load_state_dict(other.state_dict())
         got = policy.act(obs3)
-        torch.testing.assert_close(got, other._act_eager(obs3), rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(got, other.act_eager(obs3), rtol=1e-12, atol=1e-12)
         assert not torch.allclose(
             got, make_policy("rmpfusion", "2d2level", seed=1).double().act(obs3)
         )
@@ -123,7 +123,28 @@ def test_a_changed_gain_recompiles_instead_of_returning_a_stale_action():
         before = policy.act(obs)
         _attractor(policy).gain *= 3.0
         after = policy.act(obs)
-        torch.testing.assert_close(after, policy._act_eager(obs), rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(after, policy.act_eager(obs), rtol=1e-12, atol=1e-12)
         assert not torch.allclose(after, before)
         other.compile()
         torch.testing.assert_close(other.act(obs), before, rtol=1e-12, atol=1e-12)
+
+
+def test_compile_without_a_cpp_compiler_stays_eager_with_one_warning(monkeypatch):
+    from policies import rmp_policy
+
+    rmp_policy._warn_once.cache_clear()
+    monkeypatch.setenv("PATH", "")
+    monkeypatch.delenv("CXX", raising=False)
+    policy = make_policy("expert", "2d2level")
+    msg = (
+        "RMPPolicy.compile: no C++ compiler found (g++, c++, clang++ or $CXX); torch.compile's "
+        "CPU backend needs one, so this policy stays eager"
+    )
+    with pytest.warns(RuntimeWarning) as record:
+        assert policy.compile() is policy
+        make_policy("expert", "2d1level").compile()
+    assert [str(w.message) for w in record] == [msg]
+    assert not policy.compiled
+    obs = {k: v.float() for k, v in _obs(2, 2).items()}
+    with torch.no_grad():
+        torch.testing.assert_close(policy.act(obs), policy.act_eager(obs))
