@@ -51,6 +51,7 @@ from policies.rmp import (
     split_rows,
 )
 from policies.rmp.algebra import constant_like, scalar
+from policies.rmp.small import dot, norm
 from policies.rmp_policy import RMPPolicy
 
 __all__ = [
@@ -79,7 +80,7 @@ class GoalProximityWeight(Weight):
 
     def value_and_grad(self, x, aux):
         e = x - aux[self.goal_key]
-        g = torch.exp(-(e * e).sum(-1) / scalar(2 * self.length**2, x))
+        g = torch.exp(-dot(e, e) / scalar(2 * self.length**2, x))
         w = scalar(self.base, x) + scalar(self.amp, x) * g
         return w, scalar(-self.amp / self.length**2, x) * g[:, None] * e
 
@@ -96,7 +97,7 @@ class ObstacleProximityWeight(Weight):
 
     def value_and_grad(self, x, aux):
         e = x - aux[self.center_key]
-        n = e.norm(dim=-1)
+        n = norm(e)
         d = n - aux[self.radius_key]
         g = torch.exp(-d / scalar(self.length, x))
         w = scalar(self.base, x) + scalar(self.amp, x) * g
@@ -129,7 +130,7 @@ class ObstacleProximityGroupWeight(GroupWeight):
         B, N = x.shape[0], self.n
         # (B, N, 2) as contiguous rows (a broadcast over the copy axis is slow on CPU)
         e = (expand_rows(x, N) - split_rows(aux[self.center_key])).view(B, N, 2)
-        n = e.norm(dim=-1)
+        n = norm(e)
         g = torch.exp(-(n - aux[self.radius_key]) / scalar(self.length, x))
         w = base + scalar(self.amp, x) * g
         return w, (scalar(-self.amp / self.length, x) * g / n).unsqueeze(-1) * e

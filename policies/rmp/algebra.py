@@ -26,6 +26,8 @@ from typing import TypeVar
 import torch
 from torch import Tensor
 
+from policies.rmp.small import SMALL, dot, mv
+
 __all__ = [
     "NaturalRMP",
     "PullbackTerm",
@@ -84,7 +86,7 @@ class PullbackTerm:
     grad_w: Tensor | None = None
 
 
-_SMALL = 3  # contractions over dims up to this are written elementwise under torch.compile
+_SMALL = 3  # group contractions over parent dims up to this are broadcast under torch.compile
 
 
 def _fusing() -> bool:
@@ -106,15 +108,13 @@ def _matmul(a: Tensor, b: Tensor) -> Tensor:
 def bdot(A: Tensor, v: Tensor) -> Tensor:
     """``A_i . v`` for stacked rows: ``(B, N, n), (B, n) -> (B, N)`` (a batched matmul in eager,
     a fusable broadcast product under ``torch.compile``)."""
-    if _fusing():
-        return (A * v.unsqueeze(1)).sum(-1)
-    return _matmul(A, v.unsqueeze(-1)).squeeze(-1)
+    return dot(A, v.unsqueeze(1))
 
 
 def _mv(A: Tensor, v: Tensor) -> Tensor:
     """Batched matrix-vector product ``(B, m, n) x (B, n) -> (B, m)``."""
-    if A.shape[-1] <= _SMALL and _fusing():
-        return (A * v.unsqueeze(-2)).sum(-1)
+    if A.shape[-1] <= SMALL:
+        return mv(A, v)
     return _matmul(A, v.unsqueeze(-1)).squeeze(-1)
 
 
@@ -266,7 +266,7 @@ def pushforward(
     if getattr(J, _IDENTITY, False):
         return y, xd, J, Jdot_xdot
     if J.shape[-2] == 1:
-        return y, (J[:, 0] * xd).sum(-1, keepdim=True), J, Jdot_xdot
+        return y, dot(J[:, 0], xd, keepdim=True), J, Jdot_xdot
     return y, _mv(J, xd), J, Jdot_xdot
 
 
@@ -313,7 +313,7 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
             m, g, b = r.M.reshape(-1), r.G.reshape(-1), r.B.reshape(-1)
             a = r.f[:, 0] if getattr(c, _ZERO, False) else r.f[:, 0] - m * c[:, 0]
             if gw is not None:
-                Gxd_s = g * (j * xd).sum(-1)  # J^T G J xd = g (j . xd) j
+                Gxd_s = g * dot(j, xd)  # J^T G J xd = g (j . xd) j
             if w is not None:
                 a = w * a
                 m = w * m
@@ -341,7 +341,7 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
         if w is not None:
             if gw is not None:
                 # h = L grad w - (xd . grad w) J^T G J xd   (G unweighted)
-                h = L_i.unsqueeze(-1) * gw - (xd * gw).sum(-1, keepdim=True) * Gxd
+                h = L_i.unsqueeze(-1) * gw - dot(xd, gw, keepdim=True) * Gxd
                 f_i = f_i + h
             L_i, V_i, Phi_i = w * L_i, w * V_i, w * Phi_i
         g_is_m = g_is_m and G_i is M_i

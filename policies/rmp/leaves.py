@@ -24,6 +24,7 @@ from torch.nn.functional import softplus
 from policies.rmp.algebra import NaturalRMP, _zero_curvature, scalar
 from policies.rmp.algebra import _eye as _eye_n
 from policies.rmp.errors import GainError, ShapeError
+from policies.rmp.small import dot, mv
 
 __all__ = [
     "CollisionAvoidance",
@@ -50,7 +51,7 @@ def _check_gain(owner: str, name: str, value: float, *, strict: bool = False) ->
 
 def _quad(A: Tensor, v: Tensor) -> Tensor:
     """``v^T A v`` batched: ``(B, n, n), (B, n) -> (B,)``."""
-    return (v * (A @ v.unsqueeze(-1)).squeeze(-1)).sum(-1)
+    return dot(v, mv(A, v))
 
 
 class Leaf(ABC):
@@ -236,7 +237,7 @@ class GoalAttractor(GDSLeaf):
 
     def evaluate(self, x, xd, aux):
         k = scalar  # the numbers as cached 0-d tensors (bitwise the same arithmetic)
-        x2 = (x * x).sum(-1)
+        x2 = dot(x, x)
         beta = torch.exp(x2 * k(-0.5 / self.sigma**2, x))
         dwu = self.w_u - self.w_l
         w = beta * k(dwu, x) + k(self.w_l, x)
@@ -245,10 +246,10 @@ class GoalAttractor(GDSLeaf):
         Phi = (z + softplus(k(-2.0, x) * z) - k(0.6931471805599453, x)) * k(
             self.gain / self.alpha, x
         )
-        v2 = (xd * xd).sum(-1)
+        v2 = dot(xd, xd)
         # xi = (xd . gw) xd - 1/2 |xd|^2 gw with gw = -(dwu / sigma^2) beta x
         cb = beta * k(-dwu / self.sigma**2, x)
-        xdx = (xd * x).sum(-1)
+        xdx = dot(xd, x)
         # f = -grad Phi - eta w xd - xi, grouped per vector (x, xd)
         cx = (k(self.gain, x) * torch.tanh(z) / r) - (k(0.5, x) * cb) * v2
         cv = k(self.eta, x) * w + cb * xdx
@@ -422,7 +423,7 @@ class Damper(GDSLeaf):
 
     def evaluate(self, x, xd, aux):
         eye = _eye(x)
-        ke = scalar(0.5 * self.scale, x) * (xd * xd).sum(-1)
+        ke = scalar(0.5 * self.scale, x) * dot(xd, xd)
         Phi = x.new_zeros(x.shape[0])
         G = scalar(self.scale, x) * eye  # M is G (the same tensor): pullback* reuses its products
         f = scalar(-self.gain, x) * xd

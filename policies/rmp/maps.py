@@ -17,6 +17,7 @@ from torch import Tensor
 
 from policies.rmp.algebra import _identity_jacobian, _zero_curvature, constant_like, scalar
 from policies.rmp.errors import GainError, ShapeError
+from policies.rmp.small import dot, norm
 
 __all__ = [
     "AffineMap",
@@ -214,10 +215,10 @@ class SphereDistanceMap(TaskMap):
         else:
             c = aux[self.center_key]
             e = xa - (c if c.shape[-1] == len(self.axes) or self._full else c[..., list(self.axes)])
-        n = e.norm(dim=-1)
+        n = norm(e)
         u = e / n.unsqueeze(-1)
-        uv = (u * va).sum(-1)
-        curv = (va * va).sum(-1) - uv * uv
+        uv = dot(u, va)
+        curv = dot(va, va) - uv * uv
         if not self.normalize:
             y = n - (self.radius + self.margin if s is None else s)
             ua = u
