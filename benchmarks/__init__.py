@@ -11,15 +11,15 @@ __all__ = ["SuiteConfig", "register_method", "register_protocol", "run_suite"]
 
 def __getattr__(name: str):
     if name == "register_method":
-        from benchmarks.methods import register_method
+        from benchmarks.protocol.methods import register_method
 
         return register_method
     if name == "register_protocol":
-        from benchmarks.tasks import register_protocol
+        from benchmarks.protocol.tasks import register_protocol
 
         return register_protocol
     if name in ("SuiteConfig", "run_suite"):
-        from benchmarks import runner
+        from benchmarks.pipeline import runner
 
         return getattr(runner, name)
     raise AttributeError(f"module 'benchmarks' has no attribute {name!r}")

@@ -6,7 +6,7 @@ Subcommands:
   every registered task and method, seeds 0 1 2); ``--suite quick`` for a smoke run; ``--env``,
   ``--method`` (registered names or ``module.path:function``), ``--seeds``, ``--out``, ``--workers``,
   ``--backend ray --address auto`` select; ``--algo dagger`` trains the learners by DAgger (rows
-  ``<method>+dagger``, :mod:`benchmarks.dagger`) instead of behaviour cloning.
+  ``<method>+dagger``, :mod:`benchmarks.algorithms.dagger`) instead of behaviour cloning.
 - ``rmp-bench data generate|verify|export-minari [--env ...] [--data-dir data] [--size paper|quick]
   [--split train test]``.
 - ``rmp-bench train`` / ``rmp-bench evaluate``: the two halves of ``run`` for the selected cells.
@@ -16,7 +16,7 @@ Subcommands:
 - ``rmp-bench finetune``: PPO from the BC checkpoints (``<method>+ppo``) and from scratch (``ppo``).
 - ``rmp-bench video [--env ...] [--policies ...] [--task 0] [--seed 0] [--format gif mp4]``: one
   test task per env, expert / rmpfusion / mlp / the best fine-tuned learner side by side
-  (:mod:`benchmarks.video`; ``OUT/videos``).
+  (:mod:`benchmarks.report.video`; ``OUT/videos``).
 
 Expected failures (bad arguments, a dataset that fails its checksum, a missing file or checkpoint, an
 invalid cell file, an output directory another run holds) end the command with ONE line on stderr,
@@ -39,10 +39,10 @@ from typing import Annotated, Literal
 
 import tyro
 
-from benchmarks.finetune import FinetuneConfig
-from benchmarks.runner import SuiteConfig
-from benchmarks.tune_mlp import TuneConfig
-from benchmarks.video import VideoConfig
+from benchmarks.algorithms.finetune import FinetuneConfig
+from benchmarks.algorithms.tuning import TuneConfig
+from benchmarks.pipeline.runner import SuiteConfig
+from benchmarks.report.video import VideoConfig
 
 __all__ = ["main"]
 
@@ -117,7 +117,7 @@ class LeaderboardCommand:
     Attributes:
         out: Results directory.
         methods: Only rows whose method matches one of these (shell patterns: '*+ppo' ppo).
-        metrics: Columns to show (default: the standard set of benchmarks.summary).
+        metrics: Columns to show (default: the standard set of benchmarks.report.summary).
     """
 
     out: str = "results"
@@ -157,8 +157,8 @@ _COMMANDS = {
 
 def _expected_errors() -> tuple[type[BaseException], ...]:
     """Exceptions the package raises with a message meant for the user (no traceback needed)."""
-    from benchmarks.datasets import DatasetChecksumError
-    from benchmarks.runner import RunLockedError
+    from benchmarks.pipeline.runner import RunLockedError
+    from benchmarks.protocol.datasets import DatasetChecksumError
     from rmp_envs.frames import RenderError
 
     return (
@@ -192,9 +192,9 @@ class UsageError(ValueError):
 
 
 def _check_names(envs, methods=(), also: tuple[str, ...] = (), algo: str | None = None) -> None:
-    from benchmarks.methods import MethodError, get_method
-    from benchmarks.tasks import get_protocol
-    from benchmarks.train import get_algorithm
+    from benchmarks.algorithms.bc import get_algorithm
+    from benchmarks.protocol.methods import MethodError, get_method
+    from benchmarks.protocol.tasks import get_protocol
 
     try:
         for e in envs or ():
@@ -202,14 +202,21 @@ def _check_names(envs, methods=(), also: tuple[str, ...] = (), algo: str | None 
         for m in methods or ():
             if m not in also:
                 get_method(m)
-        if algo is not None and algo != "ppo":  # ppo: the fine-tuning stage (benchmarks.finetune)
+        # ppo: the fine-tuning stage (benchmarks.algorithms.finetune)
+        if algo is not None and algo != "ppo":
             get_algorithm(algo)
     except (MethodError, ValueError) as err:
         raise UsageError(str(err)) from err
 
 
 def _suite(cmd: SuiteConfig, stage: str) -> int:
-    from benchmarks.runner import cell_configs, ensure_data, run_cells, run_suite, write_results
+    from benchmarks.pipeline.runner import (
+        cell_configs,
+        ensure_data,
+        run_cells,
+        run_suite,
+        write_results,
+    )
 
     if stage == "run":
         return 1 if run_suite(SuiteConfig(**asdict(cmd))) else 0
@@ -231,12 +238,12 @@ def _suite(cmd: SuiteConfig, stage: str) -> int:
 
 
 def _data(cmd: DataCommand) -> int:
-    from benchmarks.datasets import generate_dataset, verify_dataset
-    from benchmarks.runner import default_envs
+    from benchmarks.pipeline.runner import default_envs
+    from benchmarks.protocol.datasets import generate_dataset, verify_dataset
 
     envs = cmd.envs or default_envs()
     if cmd.action == "export-minari":
-        from benchmarks.minari_export import export_all
+        from benchmarks.report.minari_export import export_all
 
         return export_all(envs, cmd.data_dir, cmd.split, cmd.minari_root)
     code = 0
@@ -264,13 +271,13 @@ def _check_first(cmd) -> None:
     elif isinstance(cmd, DataCommand):
         _check_names(cmd.envs)
     elif isinstance(cmd, FinetuneConfig):
-        from benchmarks.finetune import SCRATCH
+        from benchmarks.algorithms.finetune import SCRATCH
 
         _check_names(cmd.envs, cmd.methods, also=(SCRATCH,))
 
 
 def _dispatch(cmd) -> int:
-    from benchmarks.runner import write_results
+    from benchmarks.pipeline.runner import write_results
 
     if isinstance(cmd, SuiteConfig):
         _check_names(cmd.envs, cmd.methods, algo=cmd.algo)
@@ -285,7 +292,7 @@ def _dispatch(cmd) -> int:
         _check_names(cmd.envs)
         return _data(cmd)
     if isinstance(cmd, FinetuneConfig):
-        from benchmarks.finetune import SCRATCH, run_finetune
+        from benchmarks.algorithms.finetune import SCRATCH, run_finetune
 
         _check_names(cmd.envs, cmd.methods, also=(SCRATCH,))
         try:
@@ -297,13 +304,13 @@ def _dispatch(cmd) -> int:
         write_results(Path(cmd.out), plots=False)
         return code
     if isinstance(cmd, TuneConfig):
-        from benchmarks.tune_mlp import tune
+        from benchmarks.algorithms.tuning import tune
 
         _check_names(cmd.envs)
         tune(cmd)
         return 0
     if isinstance(cmd, GeneralizeCommand):
-        from benchmarks.generalize import run_generalization
+        from benchmarks.pipeline.generalize import run_generalization
 
         if cmd.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {cmd.workers}")
@@ -317,7 +324,7 @@ def _dispatch(cmd) -> int:
     if isinstance(cmd, VideoConfig):
         if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
             os.environ.setdefault("MUJOCO_GL", "egl")  # headless; MuJoCo reads it at its import
-        from benchmarks.video import UnknownPolicyError, run_video
+        from benchmarks.report.video import UnknownPolicyError, run_video
 
         _check_names(cmd.envs)
         try:
@@ -326,8 +333,8 @@ def _dispatch(cmd) -> int:
             raise UsageError(str(err)) from err
         return 0
     if isinstance(cmd, LeaderboardCommand):
-        from benchmarks.leaderboard import read_leaderboard
-        from benchmarks.summary import aggregate, to_markdown
+        from benchmarks.report.leaderboard import read_leaderboard
+        from benchmarks.report.summary import aggregate, to_markdown
 
         path = Path(cmd.out) / "leaderboard.csv"
         if not path.exists():
@@ -347,7 +354,7 @@ def _dispatch(cmd) -> int:
                 raise UsageError(f"no rows of {path} match --method {' '.join(cmd.methods)}")
         print(to_markdown(aggregate(rows), cmd.metrics))
         return 0
-    from benchmarks.plots import plot_all
+    from benchmarks.report.plots import plot_all
 
     _require_cells(Path(cmd.out))
     for p in plot_all(Path(cmd.out)):
@@ -401,7 +408,7 @@ def _name(cmd) -> str:
 
 
 def _interrupt_summary(err: KeyboardInterrupt, out: str | None) -> str:
-    from benchmarks.runner import RunInterrupted
+    from benchmarks.pipeline.runner import RunInterrupted
 
     if isinstance(err, RunInterrupted):
         return str(err)
@@ -423,7 +430,7 @@ def main(argv: list[str] | None = None) -> int:
     cmd = _parse(argv)
     import torch
 
-    from benchmarks.runner import output_lock
+    from benchmarks.pipeline.runner import output_lock
 
     torch.set_num_threads(1)
     name = _name(cmd)

@@ -46,6 +46,7 @@ __all__ = [
     "canonical_json",
     "check_value",
     "config_hash",
+    "path_safe",
     "read_csv_numbers",
     "read_json",
     "read_npz",
@@ -404,3 +405,8 @@ def read_csv_numbers(
                 ) from None
         rows.append(row)
     return rows
+
+
+def path_safe(method: str) -> str:
+    """A method name as it appears in directory names (``module.path:function`` -> ``...-function``)."""
+    return method.replace(":", "-").replace("/", "-")

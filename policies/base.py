@@ -548,7 +548,7 @@ def read_policy_file(path: str | os.PathLike) -> PolicyFile:
         return _validated(path, FORMAT_VERSION, header, payload["state_dict"])
     if payload.get("format") == 1:  # the pre-JSON layout: same contents, loaded just as safely
         keys = set(payload) - {"format"}
-        # the benchmark's cell checkpoints (benchmarks.methods.save_checkpoint) add the method
+        # the benchmark's cell checkpoints (benchmarks.protocol.methods.save_checkpoint) add the method
         # name (str) and the train seed (int) to the same layout
         extra = keys - {"name", "env_id", "config", "state_dict"}
         if not {"name", "env_id", "config", "state_dict"} <= keys or not extra <= {

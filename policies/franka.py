@@ -208,7 +208,7 @@ N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 #: an arm at rest (the pull on the shoulder, joint 2, against a metric of 0.25), and in the fast
 #: part of the reach past the cylinder (curvature terms grow with speed^2). The heavier slow joints
 #: take the first, the speed-dependent inertia the second; the goal pull is unchanged, so the
-#: reach keeps its speed. ``python -m benchmarks.check_franka_expert`` (raw actions, nothing
+#: reach keeps its speed. ``python -m tools.studies.check_franka_expert`` (raw actions, nothing
 #: clipped): largest |qdd_j| / A_j 0.86 on the 130 protocol tasks, 0.88 on 200 fresh ``reset``
 #: tasks, <= 0.78 with 2 and 3 cylinders; no collision and no torque saturation anywhere; success
 #: 126/130 protocol, 195/200 fresh, 20/20 and 19/20 on the 2- and 3-cylinder generalisation tasks.

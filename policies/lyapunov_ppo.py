@@ -3,9 +3,9 @@
 RMPfusion's Lyapunov function ``V`` decreases along the continuous-time closed loop whatever the
 learned weights are (``dV/dt = -qdot^T B qdot``), but the envs apply the action as a zero-order hold
 over ``dt``, and a policy that moves faster (what PPO with a time cost finds) can make ``V`` rise
-within one held step. The benchmark's check of a rollout (:func:`benchmarks.evaluate.lyapunov_stats`)
+within one held step. The benchmark's check of a rollout (:func:`benchmarks.protocol.evaluate.lyapunov_stats`)
 allows a rise per step of ``rtol * |V0|``; fine-tuned policies exceeded it on a few test rollouts
-(``python -m benchmarks.lyapunov_zoh``: the rise shrinks with ``dt^2``, so it is hold error, not
+(``python -m tools.studies.lyapunov_zoh``: the rise shrinks with ``dt^2``, so it is hold error, not
 instability of the fused policy).
 
 :class:`LyapunovPPO` adds a *projection* after every PPO update. It remembers the states of the

@@ -1,10 +1,10 @@
 """Hyper-parameter presets of the MLP baselines (``mlp``, ``mlp-large``) per task.
 
-A preset fixes what the optuna search of ``python -m benchmarks.tune_mlp`` chose per (env,
+A preset fixes what the optuna search of ``python -m benchmarks.algorithms.tuning`` chose per (env,
 baseline): the number of hidden layers (the equal widths are derived from the parameter budget,
 :func:`policies.mlp.derive_hidden`), the input features (``"raw"`` / ``"relative"``, see
 :mod:`policies.mlp`), and the behaviour-cloning learning rate and weight decay (used by the
-benchmark's method registrations, :mod:`benchmarks.methods`). The numbers are copied here from
+benchmark's method registrations, :mod:`benchmarks.protocol.methods`). The numbers are copied here from
 ``results/tuning/<env>__<name>.json`` (nothing reads ``results/`` at run time).
 
 - ``"v1"``: the baselines before tuning (two hidden layers, raw features, lr 1e-3, no weight
@@ -45,7 +45,7 @@ _NAMES = ("mlp", "mlp-large")
 
 PRESETS: dict[str, dict[tuple[str, str], MLPPreset]] = {
     "v1": {(e, n): _V1 for e in _ENVS for n in _NAMES},
-    # python -m benchmarks.tune_mlp (results/tuning/<env>__<name>.json, "best": the lowest
+    # python -m benchmarks.algorithms.tuning (results/tuning/<env>__<name>.json, "best": the lowest
     # validation MSE at the full protocol budget among the re-checked trials; the values quoted
     # are the validation MSE after the trial's 1/4 budget and after the full budget)
     "v2": {

@@ -6,7 +6,7 @@ input signature on, the eager aten ops of ``act`` are replayed without the Pytho
 turns it off). :meth:`RMPPolicy.compile` is the explicit switch to a ``torch.compile``d
 action path (adapter + tree + resolve as one graph: the core has no host syncs or data-dependent
 branches); it is numerically equal to eager up to float rounding (a test), costs a one-off
-compile per new input shape (``benchmarks.bench_rmp`` reports it), and needs a C++ compiler. Its
+compile per new input shape (``tools.perf.bench_rmp`` reports it), and needs a C++ compiler. Its
 graphs keep dynamo's guards on the inputs only (``compile(guards="inputs")``, the default; see there).
 """
 

@@ -12,7 +12,7 @@ policies out through :func:`rollout`; it returns one :class:`Rollout` type with 
   ``q, qd, goal, obstacles`` works without registration.
 
 Episodes are a dict of per-episode arrays ``q0 (N, n), qd0 (N, n), goal (N, ...), obstacles
-(N, K, ...)`` (what :meth:`benchmarks.datasets.Dataset.episodes` returns).
+(N, K, ...)`` (what :meth:`benchmarks.protocol.datasets.Dataset.episodes` returns).
 """
 
 from __future__ import annotations

@@ -8,8 +8,8 @@ import json
 import pytest
 import torch
 
-from benchmarks import runner
-from benchmarks.datasets import generate_dataset
+from benchmarks.pipeline import runner
+from benchmarks.protocol.datasets import generate_dataset
 
 needs_ray = pytest.mark.skipif(
     importlib.util.find_spec("ray") is None,
@@ -68,7 +68,7 @@ def test_ray_rows_and_files_equal_local(tmp_path, data_dir):
             elif f != "train.json":  # train.json holds train_seconds only
                 assert (a[name] / f).read_bytes() == (b[name] / f).read_bytes(), f"{name}/{f}"
     # the leaderboard rows, too (the dataset column names the driver's data directory)
-    from benchmarks.leaderboard import read_leaderboard
+    from benchmarks.report.leaderboard import read_leaderboard
 
     ra, rb = (read_leaderboard(d / "leaderboard.csv") for d in (local, remote))
     strip = (
@@ -118,7 +118,7 @@ def test_unknown_backend_and_address_without_ray_are_refused(tmp_path):
 def test_missing_ray_gives_an_actionable_import_error(monkeypatch):
     import sys
 
-    from benchmarks.backends import import_ray
+    from benchmarks.pipeline.backends import import_ray
 
     monkeypatch.setitem(sys.modules, "ray", None)
     with pytest.raises(ImportError, match=r'pip install "rmp-envs\[ray\]"'):

@@ -13,11 +13,16 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks import cell as cellmod
 from benchmarks.cli import main
-from benchmarks.datasets import Dataset
-from benchmarks.evaluate import ONLINE_PERIOD_S, evaluate_policy, online_loss, online_sample_indices
-from benchmarks.leaderboard import COLUMNS, read_leaderboard
+from benchmarks.pipeline import cell as cellmod
+from benchmarks.protocol.datasets import Dataset
+from benchmarks.protocol.evaluate import (
+    ONLINE_PERIOD_S,
+    evaluate_policy,
+    online_loss,
+    online_sample_indices,
+)
+from benchmarks.report.leaderboard import COLUMNS, read_leaderboard
 from policies import make_policy
 from policies.base import BasePolicy
 
@@ -234,7 +239,7 @@ def _one_error_line(capsys, command: str) -> str:
 
 
 def test_cli_corrupted_dataset_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch):
-    from benchmarks.datasets import generate_dataset
+    from benchmarks.protocol.datasets import generate_dataset
 
     monkeypatch.delenv("RMP_BENCH_TRACEBACK", raising=False)
     for split in ("train", "test"):
@@ -249,7 +254,7 @@ def test_cli_corrupted_dataset_is_one_line_and_exit_1(tmp_path, capsys, monkeypa
     assert "does not match the manifest" in err and "rmp-bench data generate --env 2d1level" in err
     # the traceback on request
     monkeypatch.setenv("RMP_BENCH_TRACEBACK", "1")
-    from benchmarks.datasets import DatasetChecksumError
+    from benchmarks.protocol.datasets import DatasetChecksumError
 
     with pytest.raises(DatasetChecksumError):
         main([*args, "--data-dir", str(tmp_path / "data")])
@@ -295,9 +300,9 @@ def test_cli_missing_cells_or_checkpoint_is_one_line(tmp_path, capsys):
 
 
 def test_lyapunov_allowance_per_env_is_what_the_hold_explains():
-    from benchmarks.evaluate import LYAPUNOV_RTOL, lyapunov_rtol, lyapunov_stats
+    from benchmarks.protocol.evaluate import LYAPUNOV_RTOL, lyapunov_rtol, lyapunov_stats
 
-    # measured by benchmarks/lyapunov_zoh.py (see benchmarks.evaluate's docstring)
+    # measured by tools/studies/lyapunov_zoh.py (see benchmarks.protocol.evaluate's docstring)
     assert lyapunov_rtol("rmp_envs/2d1level-v0") == 0.01
     assert lyapunov_rtol("rmp_envs/2d2level-v0") == 0.05
     assert lyapunov_rtol("rmp_envs/FrankaObstacle-v0") == 0.05
@@ -315,11 +320,11 @@ def test_lyapunov_allowance_per_env_is_what_the_hold_explains():
 
 
 def test_V_rise_of_expert_and_rmpfusion_is_hold_error_shrinking_with_dt():
-    from benchmarks.evaluate import lyapunov_rtol
-    from benchmarks.lyapunov_zoh import _tasks_2d, max_rise_2d
+    from benchmarks.protocol.evaluate import lyapunov_rtol
     from rmp_envs import point2d as P
+    from tests.hold_error import max_rise_2d, tasks_2d
 
-    tasks = _tasks_2d(2, 3, 2, seed=5)
+    tasks = tasks_2d(2, 3, 2, seed=5)
     for policy in (make_policy("expert", "2d2level"), make_policy("rmpfusion", "2d2level")):
         at_dt, at_half = (
             max_rise_2d(policy, tasks, dt, horizon_s=8.0).max() for dt in (P.DT, P.DT / 2)
@@ -330,7 +335,7 @@ def test_V_rise_of_expert_and_rmpfusion_is_hold_error_shrinking_with_dt():
 
 
 def test_dataset_manifest_without_spec_is_one_clear_line(tmp_path, capsys):
-    from benchmarks.datasets import generate_dataset
+    from benchmarks.protocol.datasets import generate_dataset
 
     for split in ("train", "test"):
         generate_dataset("2d1level", split, tmp_path / "data", size="quick")

@@ -176,7 +176,7 @@ def test_only_wide_batches_without_autograd_and_when_on():
 
 def test_the_franka_tree_is_refused_for_its_width_and_says_so():
     policy = make_policy("expert", "FrankaObstacle")
-    from benchmarks.bench_franka import _states
+    from tools.perf.bench_franka import _states
 
     obs, _ = policy.as_tensors(_states(B))
     with torch.inference_mode():

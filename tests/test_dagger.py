@@ -1,4 +1,4 @@
-"""DAgger (benchmarks.dagger): mixture rollouts, labels, aggregation, determinism, the pipeline."""
+"""DAgger (benchmarks.algorithms.dagger): mixture rollouts, labels, aggregation, determinism, the pipeline."""
 
 from __future__ import annotations
 
@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks import dagger as D
-from benchmarks.cell import cell_dir, make_cell
+from benchmarks.algorithms import dagger as D
+from benchmarks.algorithms.bc import Fitter, TrainConfig, get_algorithm
 from benchmarks.cli import main
-from benchmarks.datasets import load_dataset
-from benchmarks.leaderboard import read_leaderboard
-from benchmarks.methods import build_policy
-from benchmarks.tasks import DaggerProtocol, get_protocol
-from benchmarks.train import Fitter, TrainConfig, get_algorithm
+from benchmarks.pipeline.cell import cell_dir, make_cell
+from benchmarks.protocol.datasets import load_dataset
+from benchmarks.protocol.methods import build_policy
+from benchmarks.protocol.tasks import DaggerProtocol, get_protocol
+from benchmarks.report.leaderboard import read_leaderboard
 from rmp_envs.rollout import rollout
 
 torch.set_num_threads(1)
@@ -350,8 +350,8 @@ def test_labels_near_contact_are_clipped_to_the_action_box():
 def test_generalization_of_a_dagger_cell_builds_the_cells_method_and_keeps_its_label(tmp_path):
     """A DAgger cell's rows say ``mlp+dagger``; its variant policy is built from config.json's
     ``method`` (``mlp``), and the variant row keeps the label."""
-    from benchmarks.generalize import _variant_policy
-    from benchmarks.methods import save_checkpoint
+    from benchmarks.pipeline.generalize import _variant_policy
+    from benchmarks.protocol.methods import save_checkpoint
 
     cell = tmp_path / "FrankaObstacle__mlp+dagger__s0__00000000"
     cell.mkdir()

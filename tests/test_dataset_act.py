@@ -12,9 +12,9 @@ import torch
 from torch import nn
 
 import policies.tracing as TRC
-from benchmarks.datasets import load_dataset
-from benchmarks.methods import build_policy
-from benchmarks.train import Fitter, TrainConfig, _tensors
+from benchmarks.algorithms.bc import Fitter, TrainConfig, _tensors
+from benchmarks.protocol.datasets import load_dataset
+from benchmarks.protocol.methods import build_policy
 from policies.mlp import FeatureRows
 from policies.tracing import ROW_OPS, DatasetAct, DatasetActError, TracedAct
 

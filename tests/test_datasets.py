@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.datasets import (
+from benchmarks.io import sha256_file
+from benchmarks.protocol.datasets import (
     DatasetChecksumError,
     dataset_spec,
     generate_dataset,
     load_dataset,
     verify_dataset,
 )
-from benchmarks.io import sha256_file
 
 torch.set_num_threads(1)
 

@@ -399,8 +399,8 @@ def test_expert_lockstep_rollouts_stay_inside_the_limits():
     """The tasks that made the previous expert exceed its bounds, plus fresh ``reset`` draws:
     inside every acceleration bound (raw output, nothing clipped), no collision, all reached."""
     pytest.importorskip("mujoco")
-    from benchmarks.check_franka_expert import fresh_tasks
     from rmp_envs.franka.rollout import rollout, tasks_for_protocol
+    from tests.franka_tasks import fresh_tasks
 
     train, test = tasks_for_protocol(1000, 110, "train"), tasks_for_protocol(2000, 20, "test")
     tasks = [train[i] for i in HARD_TRAIN] + [test[i] for i in HARD_TEST]
@@ -434,11 +434,11 @@ def test_three_cylinder_expert_does_not_collide():
 @pytest.mark.mujoco
 @pytest.mark.parametrize("n_obstacles", [1, 2, 3])
 def test_expert_on_many_tasks(n_obstacles):
-    """``python -m benchmarks.check_franka_expert`` in test form: 200 fresh one-cylinder tasks
+    """``python -m tools.studies.check_franka_expert`` in test form: 200 fresh one-cylinder tasks
     plus the 130 protocol tasks; 2 and 3 cylinders on the generalisation tasks plus fresh ones."""
     pytest.importorskip("mujoco")
-    from benchmarks.check_franka_expert import task_sets
     from rmp_envs.franka.rollout import rollout
+    from tests.franka_tasks import task_sets
 
     names = (
         ["protocol", "fresh"] if n_obstacles == 1 else [f"gen{n_obstacles}", f"fresh{n_obstacles}"]
@@ -448,7 +448,7 @@ def test_expert_on_many_tasks(n_obstacles):
         franka_policy("expert", ENV_ID, n_obstacles=n_obstacles), tasks, n_obstacles=n_obstacles
     )
     # V rises up to 3.6e-2 of V0 on the fresh 2-cylinder tasks (a hand sphere braking in a
-    # cylinder's barrier at 50 Hz), measured by benchmarks.check_franka_expert
+    # cylinder's barrier at 50 Hz), measured by tools.studies.check_franka_expert
     _check_rollout(r, min_success=0.95 if n_obstacles == 1 else 0.85, v_tolerance=5e-2)
 
 
@@ -524,8 +524,8 @@ def test_dataset_generator_records_every_drawn_task():
     """No task rejection: episode i of the quick Franka dataset is draw i of the protocol stream,
     and its recorded actions are the expert's raw outputs (inside the bounds, nothing clipped)."""
     pytest.importorskip("mujoco")
-    from benchmarks.datasets import dataset_spec
-    from benchmarks.generate import generate_franka
+    from benchmarks.protocol.datasets import dataset_spec
+    from benchmarks.protocol.generate import generate_franka
     from rmp_envs.franka.rollout import tasks_for_protocol
 
     spec = dataset_spec(ENV_ID, "train", "quick")

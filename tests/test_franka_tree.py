@@ -25,6 +25,7 @@ from policies.franka import (
     stack_cp_weights,
 )
 from policies.rmp import ShapeError
+from tests.franka_reference import REFERENCE_LEAVES, RefConstants, reference_tree
 from tests.rmp_trees import energy_residual
 from tests.test_franka_expert import _random_states
 
@@ -185,13 +186,11 @@ def test_energy_identity_grouped_multi_obstacle(name):
 
 
 def test_bench_reference_tree_equals_unweighted_tree():
-    from benchmarks.bench_franka import REFERENCE_LEAVES, _RefConstants, reference_tree
-
     tree = build_tree(1, None, [None] * 24, REFERENCE_LEAVES, grouped=False).double()
     obs = _random_states(4, batch=7)
     q, qd, aux = obs_adapter(obs)
     ref = reference_tree(
-        obs["q"], obs["qd"], obs["goal"], obs["obstacles"], _RefConstants(torch.float64)
+        obs["q"], obs["qd"], obs["goal"], obs["obstacles"], RefConstants(torch.float64)
     )
     assert _rel(ref, tree(q, qd, aux).qdd) <= 1e-10
 

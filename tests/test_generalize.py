@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.generalize import load_for_obstacles
+from benchmarks.pipeline.generalize import load_for_obstacles
 from policies import make_policy
 
 pytestmark = pytest.mark.mujoco

@@ -1,6 +1,6 @@
 """Ctrl-C, SIGKILL of the driver and concurrent runs of ``rmp-bench run`` (subprocess-based).
 
-A driver script wraps :func:`benchmarks.cell.run_cell` so that the ``mlp`` cell sleeps (the spawned
+A driver script wraps :func:`benchmarks.pipeline.cell.run_cell` so that the ``mlp`` cell sleeps (the spawned
 workers re-import the driver script as ``__mp_main__``, so they run the same wrapper); the
 ``expert`` cell finishes at once. Processes are inspected through ``/proc`` (Linux only).
 """
@@ -18,8 +18,8 @@ import pytest
 import torch
 
 from benchmarks.cli import main
-from benchmarks.datasets import generate_dataset
-from benchmarks.runner import RunLockedError, output_lock
+from benchmarks.pipeline.runner import RunLockedError, output_lock
+from benchmarks.protocol.datasets import generate_dataset
 
 pytestmark = pytest.mark.skipif(
     not sys.platform.startswith("linux"), reason="uses /proc, fcntl and signals of Linux"
@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 DRIVER = """
 import functools, os, sys, time
-from benchmarks import cell as runner  # run_cell lives in benchmarks.cell
+from benchmarks.pipeline import cell as runner
 
 _real = runner.run_cell
 
@@ -202,7 +202,7 @@ def test_watchdog_alone_ends_a_worker_whose_parent_died(tmp_path):
     """The fallback where prctl is missing: the watchdog thread notices the re-parenting."""
     worker = (
         "import os, sys, time\n"
-        "from benchmarks.runner import _die_with_parent\n"
+        "from benchmarks.pipeline.runner import _die_with_parent\n"
         "sys.platform = 'no-prctl'  # skip PR_SET_PDEATHSIG: only the watchdog is left\n"
         "_die_with_parent(os.getppid())\n"
         "print('ready', flush=True)\n"

@@ -1,4 +1,4 @@
-"""Tests of benchmarks.io, benchmarks.provenance, benchmarks.leaderboard and benchmarks.plots."""
+"""Tests of benchmarks.io, benchmarks.provenance, benchmarks.report.leaderboard and benchmarks.report.plots."""
 
 from __future__ import annotations
 
@@ -16,8 +16,6 @@ import numpy as np
 import pytest
 
 from benchmarks import io as lb_io
-from benchmarks import leaderboard as lb
-from benchmarks import summary as sm
 from benchmarks.io import (
     atomic_savez,
     atomic_write_bytes,
@@ -27,6 +25,8 @@ from benchmarks.io import (
     sha256_file,
 )
 from benchmarks.provenance import provenance
+from benchmarks.report import leaderboard as lb
+from benchmarks.report import summary as sm
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -485,7 +485,7 @@ def _synthetic_2d(n=4, t=30, seed=0):
 
 
 def test_plot_functions_write_png(tmp_path):
-    from benchmarks import plots
+    from benchmarks.report import plots
 
     goal, q, length = _synthetic_2d()
     obstacles = np.array([[1.0, 1.0, 0.5], [-1.0, 2.0, 0.7]])
@@ -537,7 +537,7 @@ def _no_warnings():
 
 
 def test_plots_are_quiet(tmp_path):
-    from benchmarks import plots
+    from benchmarks.report import plots
 
     goal, q, length = _synthetic_2d()
     wide = q * np.array([3.0, 0.3])  # a wide, flat scene: equal axes must not fight the limits
@@ -551,7 +551,7 @@ def test_plots_are_quiet(tmp_path):
 
 
 def test_plot_all_from_cells(tmp_path):
-    from benchmarks import plots
+    from benchmarks.report import plots
 
     _, q, length = _synthetic_2d(n=6)
     env_index = np.array([0, 0, 0, 1, 1, 1])
@@ -659,7 +659,7 @@ def test_read_npz_refuses_pickles_without_running_them(tmp_path):
     cell.mkdir(parents=True)
     atomic_write_json(cell / "row.json", {"env": "2d1level", "method": "expert", "seed": 0})
     (cell / "rollouts.npz").write_bytes(bad.read_bytes())
-    from benchmarks import plots
+    from benchmarks.report import plots
 
     with pytest.raises(lb_io.BenchmarkFileError, match=re.escape(f"{cell}/rollouts.npz: ")):
         plots.plot_all(tmp_path / "out")
@@ -694,7 +694,7 @@ def test_read_json_checks_keys_and_types(tmp_path):
 
 
 def test_curve_csv_is_validated(tmp_path):
-    from benchmarks import plots
+    from benchmarks.report import plots
 
     f = tmp_path / "curve.csv"
     f.write_text("iteration,train_loss,test_loss\n0,1.5,\n50,0.5,0.25\n")
@@ -769,7 +769,7 @@ def test_leaderboard_command_filters_methods_and_picks_metrics(tmp_path, capsys)
 
 def test_finetune_plots_from_curves_and_bad_curve_refused(tmp_path):
     from benchmarks.io import BenchmarkFileError
-    from benchmarks.plots import FINETUNE_CURVE_COLUMNS, _finetune_plots
+    from benchmarks.report.plots import FINETUNE_CURVE_COLUMNS, _finetune_plots
 
     cols = (*FINETUNE_CURVE_COLUMNS, "success_rate", "lyapunov_monotone")
     for method, seed in (("rmpfusion+ppo", 0), ("rmpfusion+ppo", 1), ("ppo", 0)):

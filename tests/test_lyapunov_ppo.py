@@ -247,7 +247,7 @@ def test_an_update_the_projection_cannot_repair_is_rejected(tmp_path):
 
 
 def test_rollout_states_are_the_deterministic_rollouts_of_training_episodes():
-    from benchmarks.ppo_eval import RolloutStates
+    from benchmarks.algorithms.ppo_eval import RolloutStates
 
     pol = make_policy("rmpfusion", ENV, seed=1)
     ep = _episodes_2d(2, 5, seed=21)
@@ -272,7 +272,7 @@ def test_rollout_states_are_the_deterministic_rollouts_of_training_episodes():
 
 
 def test_learn_constrains_the_states_of_the_state_source(tmp_path):
-    from benchmarks.ppo_eval import RolloutStates
+    from benchmarks.algorithms.ppo_eval import RolloutStates
 
     model = _model(tmp_path, LyapunovProjection(dt=0.3, rtol=0.05, max_steps=3, memory=2))
     ep = _episodes_2d(2, 4, seed=8)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from benchmarks.cli import main
-from benchmarks.datasets import generate_dataset, load_dataset
-from benchmarks.minari_export import dataset_id_for, export_minari, import_minari
+from benchmarks.protocol.datasets import generate_dataset, load_dataset
+from benchmarks.report.minari_export import dataset_id_for, export_minari, import_minari
 
 needs_minari = pytest.mark.skipif(
     importlib.util.find_spec("minari") is None,

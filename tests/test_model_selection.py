@@ -1,4 +1,4 @@
-"""Model selection on training data for the PPO fine-tuning cells (benchmarks.ppo_eval.TrainSelection,
+"""Model selection on training data for the PPO fine-tuning cells (benchmarks.algorithms.ppo_eval.TrainSelection,
 ``FinetuneProtocol.select = "train"``)."""
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ import torch
 pytest.importorskip("stable_baselines3")
 
 import rmp_envs  # noqa: F401
-from benchmarks import ppo_eval
-from benchmarks.ppo_eval import TrainSelection
+from benchmarks.algorithms import ppo_eval
+from benchmarks.algorithms.ppo_eval import TrainSelection
 
 torch.set_num_threads(1)
 
@@ -101,7 +101,7 @@ def test_restore_before_any_evaluation_and_mismatched_expert_times_are_refused()
 
 
 def test_select_settings_are_validated():
-    import benchmarks.finetune as F
+    import benchmarks.algorithms.finetune as F
 
     with pytest.raises(
         ValueError, match=r"^finetune select must be 'last' or 'train', got 'best'$"
@@ -126,10 +126,10 @@ def test_a_cell_with_train_selection_keeps_the_selected_policy(tmp_path, monkeyp
     the row of and evaluates the kept policy, not the last one. The score is scripted to prefer
     the third evaluation (the real score is tested above): an untrained learner fails every
     short training rollout, so every evaluation would tie."""
-    import benchmarks.finetune as F
+    import benchmarks.algorithms.finetune as F
     import rmp_envs.rollout2d as R
-    from benchmarks.methods import load_checkpoint
-    from benchmarks.runner import ensure_data
+    from benchmarks.pipeline.runner import ensure_data
+    from benchmarks.protocol.methods import load_checkpoint
     from policies import make_policy
 
     data = tmp_path / "data"
@@ -192,7 +192,7 @@ def test_new_protocol_fields_leave_earlier_configurations_unchanged():
     JSON form while they hold their defaults (mutable defaults included), so the 2-D cells'
     configuration hashes stay those of the committed rows."""
     from benchmarks.io import to_jsonable
-    from benchmarks.tasks import FinetuneProtocol, get_protocol
+    from benchmarks.protocol.tasks import FinetuneProtocol, get_protocol
 
     new = {"select", "n_select_episodes", "env_kwargs", "tasks", "tasks_seed"}
     assert not new & set(to_jsonable(FinetuneProtocol(1000)))
@@ -207,14 +207,14 @@ def test_new_protocol_fields_leave_earlier_configurations_unchanged():
 
 
 def test_franka_training_tasks_are_seeded_random_layouts_apart_from_the_splits():
-    from benchmarks.finetune import _training_tasks
-    from benchmarks.tasks import get_protocol
+    from benchmarks.algorithms.finetune import _training_tasks
+    from benchmarks.protocol.tasks import get_protocol
     from rmp_envs.franka.env import LAYOUTS
 
     ft = dataclasses.replace(
         get_protocol("rmp_envs/FrankaObstacle-v0").finetune,
         env_kwargs={"layout": "random"},
-        tasks="benchmarks.generate:franka_random_tasks",
+        tasks="benchmarks.protocol.generate:franka_random_tasks",
     )
     a, b = _training_tasks(ft, ft.tasks_seed, 12), _training_tasks(ft, ft.tasks_seed, 12)
     assert set(a) == {"q0", "qd0", "goal", "obstacles", "env"}

@@ -13,12 +13,12 @@ import pytest
 import torch
 
 import rmp_envs  # noqa: F401
-from benchmarks import methods as M
-from benchmarks import tasks as T
+from benchmarks.algorithms.bc import batch_loss
 from benchmarks.cli import main
-from benchmarks.datasets import load_dataset
-from benchmarks.leaderboard import read_leaderboard
-from benchmarks.train import batch_loss
+from benchmarks.protocol import methods as M
+from benchmarks.protocol import tasks as T
+from benchmarks.protocol.datasets import load_dataset
+from benchmarks.report.leaderboard import read_leaderboard
 
 torch.set_num_threads(1)
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import rmp_envs  # noqa: F401
-from benchmarks.evaluate import LYAPUNOV_RTOL, lyapunov_stats
+from benchmarks.protocol.evaluate import LYAPUNOV_RTOL, lyapunov_stats
 from policies import make_policy
 from rmp_envs import point2d as P
 from rmp_envs.rollout2d import rollout_point2d

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import rmp_envs  # noqa: F401
-from benchmarks.evaluate import lyapunov_stats
+from benchmarks.protocol.evaluate import lyapunov_stats
 from policies import POLICY_NAMES, make_policy
 from rmp_envs import point2d as P
 from rmp_envs.rollout2d import rollout_point2d

@@ -12,13 +12,13 @@ import pandas as pd
 import pytest
 import torch
 
-from benchmarks import evaluate as E
+from benchmarks.algorithms.bc import TrainConfig, train_policy
 from benchmarks.cli import main
-from benchmarks.datasets import load_dataset
-from benchmarks.leaderboard import read_leaderboard
-from benchmarks.methods import build_policy
-from benchmarks.tasks import EvalProtocol, get_protocol
-from benchmarks.train import TrainConfig, train_policy
+from benchmarks.protocol import evaluate as E
+from benchmarks.protocol.datasets import load_dataset
+from benchmarks.protocol.methods import build_policy
+from benchmarks.protocol.tasks import EvalProtocol, get_protocol
+from benchmarks.report.leaderboard import read_leaderboard
 from rmp_envs.rollout import Rollout
 
 torch.set_num_threads(1)
@@ -102,7 +102,7 @@ def test_mlp_inputs_are_standardised_by_training():
     ds = type("DS", (), {"observations": lambda self: obs, "actions": actions})()
     policy = build_policy("mlp", env, seed=0)
     cfg = TrainConfig("mlp", env, 0, iterations=1, lr=1e-9, eval_every=1)
-    import benchmarks.train as TR
+    import benchmarks.algorithms.bc as TR
 
     orig = TR.batch_loss
     TR.batch_loss = lambda p, d, chunk=4096: 0.0
@@ -216,7 +216,7 @@ def test_franka_stages_end_to_end(tmp_path, monkeypatch):
     # the learner cell again, in this process: it takes the expert rollout its first run kept
     # (no expert rollout of its own: one rollout per snapshot) and gives the same rows
     import rmp_envs.rollout as R
-    from benchmarks import cell as C
+    from benchmarks.pipeline import cell as C
 
     rollout = R.rollout
     assert len(C._EXPERT_ROLLOUTS) == 1
@@ -241,7 +241,7 @@ def test_franka_stages_end_to_end(tmp_path, monkeypatch):
 
 
 def test_protocol_registry_refuses_incomplete_and_duplicate():
-    from benchmarks.tasks import register_protocol
+    from benchmarks.protocol.tasks import register_protocol
 
     p = get_protocol("2d1level")
     with pytest.raises(ValueError, match="already registered"):
@@ -294,12 +294,12 @@ def test_cli_stages_train_evaluate_leaderboard_plot_data(tmp_path, capsys):
 
 
 def test_training_algorithms_are_registered():
-    from benchmarks import train as TR
+    from benchmarks.algorithms import bc as TR
 
     assert TR.get_algorithm("bc") is TR.train_policy
     with pytest.raises(ValueError, match="'bc' is already registered"):
         TR.register_algorithm("bc", TR.train_policy)
-    import benchmarks.dagger as D
+    import benchmarks.algorithms.dagger as D
 
     assert TR.get_algorithm("dagger") is D.train_dagger
     with pytest.raises(
@@ -311,8 +311,8 @@ def test_training_algorithms_are_registered():
 
 def test_ray_task_body_runs_a_cell_in_a_temporary_directory(tmp_path):
     """The body of a Ray task, in process: files in, files out, the dataset path rewritten."""
-    from benchmarks import backends, runner
-    from benchmarks.cell import make_cell
+    from benchmarks.pipeline import backends, runner
+    from benchmarks.pipeline.cell import make_cell
 
     data = tmp_path / "data"
     shas = runner.ensure_data(["2d1level"], data, "quick", log=lambda *a: None)

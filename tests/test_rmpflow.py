@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.evaluate import lyapunov_stats
-from benchmarks.methods import MethodError, build_policy, get_method, register_method
-from benchmarks.runner import SuiteConfig, cell_configs, default_methods
+from benchmarks.pipeline.runner import SuiteConfig, cell_configs, default_methods
+from benchmarks.protocol.evaluate import lyapunov_stats
+from benchmarks.protocol.methods import MethodError, build_policy, get_method, register_method
 from policies import make_policy
 from policies.point2d import ATTRACTOR, aux_spec, obs_adapter
 from policies.rmp import (
@@ -117,7 +117,7 @@ def test_franka_rmpflow_is_the_unit_weight_tree_for_any_number_of_cylinders():
 
 
 def test_method_envs_restriction():
-    from benchmarks.methods import _METHODS
+    from benchmarks.protocol.methods import _METHODS
 
     def f(env_id, seed=0):
         return make_policy("rmpflow", env_id, seed=seed)
@@ -170,7 +170,7 @@ def test_register_method_validates_per_env_settings():
         register_method("x", f, weight_decay=-1)
     with pytest.raises(MethodError, match="method 'x': envs: unknown env id 'cartpole'"):
         register_method("x", f, envs=("cartpole",))
-    from benchmarks.methods import _METHODS
+    from benchmarks.protocol.methods import _METHODS
 
     try:
         spec = register_method(
@@ -187,7 +187,7 @@ def test_register_method_validates_per_env_settings():
 def test_rmpflow_cell_evaluates_the_unit_weight_tree_not_the_expert(tmp_path):
     """A fixed method other than the expert is built and evaluated itself (snapshot 0)."""
     from benchmarks.cli import main
-    from benchmarks.leaderboard import read_leaderboard
+    from benchmarks.report.leaderboard import read_leaderboard
 
     args = ["run", "--suite", "quick", "--env", "2d1level", "--method", "expert", "rmpflow"]
     args += ["--out", str(tmp_path), "--no-plots", "--workers", "1"]
@@ -204,7 +204,7 @@ def test_rmpflow_cell_evaluates_the_unit_weight_tree_not_the_expert(tmp_path):
 @pytest.mark.mujoco
 def test_franka_rmpflow_row_and_its_cylinder_variants(tmp_path):
     from benchmarks.cli import main
-    from benchmarks.leaderboard import read_leaderboard
+    from benchmarks.report.leaderboard import read_leaderboard
 
     args = ["run", "--suite", "quick", "--env", "FrankaObstacle", "--method", "expert", "rmpflow"]
     assert main([*args, "--out", str(tmp_path), "--no-plots", "--workers", "1"]) == 0

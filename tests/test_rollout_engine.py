@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import rmp_envs  # noqa: F401
-from benchmarks.generate import franka_tasks
+from benchmarks.protocol.generate import franka_tasks
 from policies import make_policy
 from rmp_envs import point2d as P
 from rmp_envs.rollout import rollout

@@ -2,7 +2,7 @@
 
 Loaders: ``BasePolicy.load`` (and subclasses), ``read_policy_file``, the SB3 loaders
 (``base_policy_kwargs``, ``from_bc_checkpoint``, ``RMPActorCriticPolicy(bc_checkpoint=...)``) and the
-generalisation loader ``benchmarks.generalize.load_for_obstacles``.
+generalisation loader ``benchmarks.pipeline.generalize.load_for_obstacles``.
 """
 
 from __future__ import annotations
@@ -110,7 +110,7 @@ def _loaders():
         )
 
     def generalize(p):
-        from benchmarks.generalize import load_for_obstacles
+        from benchmarks.pipeline.generalize import load_for_obstacles
 
         return load_for_obstacles(p, 2)
 
@@ -396,12 +396,12 @@ def test_config_must_be_json(tmp_path):
 
 
 def test_benchmark_cell_checkpoints_load_through_the_safe_reader(tmp_path):
-    """Cell checkpoints (benchmarks.methods.save_checkpoint: the version-1 layout plus method and
+    """Cell checkpoints (benchmarks.protocol.methods.save_checkpoint: the version-1 layout plus method and
     seed) are read by read_policy_file, so `rmp-bench generalize` loads them into a bigger tree."""
     import torch
 
-    from benchmarks.generalize import load_for_obstacles
-    from benchmarks.methods import save_checkpoint
+    from benchmarks.pipeline.generalize import load_for_obstacles
+    from benchmarks.protocol.methods import save_checkpoint
     from policies import make_policy
     from policies.base import CheckpointError, read_policy_file
 

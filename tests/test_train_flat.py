@@ -1,4 +1,4 @@
-"""Behaviour cloning's optimizer on one flat parameter buffer (``benchmarks.train._FlatParameters``):
+"""Behaviour cloning's optimizer on one flat parameter buffer (``benchmarks.algorithms.bc._FlatParameters``):
 bitwise the updates of ``torch.optim`` on the separate parameters, for every shipped learner."""
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 import torch
 
-import benchmarks.train as TR
-from benchmarks.datasets import load_dataset
-from benchmarks.methods import build_policy, save_checkpoint
-from benchmarks.train import Fitter, TrainConfig, train_policy
+import benchmarks.algorithms.bc as TR
+from benchmarks.algorithms.bc import Fitter, TrainConfig, train_policy
+from benchmarks.protocol.datasets import load_dataset
+from benchmarks.protocol.methods import build_policy, save_checkpoint
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]

@@ -14,12 +14,12 @@ import pytest
 import torch
 from torch import nn
 
-from benchmarks.cell import make_cell
-from benchmarks.datasets import load_dataset
+from benchmarks.algorithms.bc import TrainConfig, train_policy
+from benchmarks.algorithms.tuning import TuneConfig, run_study, split_by_group
 from benchmarks.io import canonical_json, config_hash
-from benchmarks.methods import build_policy, get_method
-from benchmarks.train import TrainConfig, train_policy
-from benchmarks.tune_mlp import TuneConfig, run_study, split_by_group
+from benchmarks.pipeline.cell import make_cell
+from benchmarks.protocol.datasets import load_dataset
+from benchmarks.protocol.methods import build_policy, get_method
 from policies import make_policy
 from policies.mlp import (
     BUDGET_RTOL,

@@ -1,4 +1,4 @@
-"""Tests of ``rmp-bench video`` (benchmarks.video) and the frame renderers (rmp_envs.frames)."""
+"""Tests of ``rmp-bench video`` (benchmarks.report.video) and the frame renderers (rmp_envs.frames)."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ import torch
 
 import rmp_envs  # noqa: F401  (registers the envs)
 from benchmarks.cli import main
-from benchmarks.datasets import load_dataset
-from benchmarks.video import (
+from benchmarks.protocol.datasets import load_dataset
+from benchmarks.report.video import (
     BEST_FINETUNED,
     Panel,
     UnknownPolicyError,
@@ -380,7 +380,7 @@ def test_cli_writes_gif_and_says_when_no_finetuned_panel(out, capsys):
 
 
 def test_cli_best_finetuned_panel_from_the_leaderboard(out, capsys):
-    from benchmarks.leaderboard import write_leaderboard
+    from benchmarks.report.leaderboard import write_leaderboard
 
     make_policy("rmpfusion", ENV, seed=0).save(
         out / "finetune" / "2d1level__rmpfusion+ppo__s0" / "policy.pt"

@@ -1,0 +1,1 @@
+"""Training algorithms: behaviour cloning (:mod:`.bc`), DAgger, PPO fine-tuning, MLP tuning."""

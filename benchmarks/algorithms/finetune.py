@@ -1,0 +1,835 @@
+"""``rmp-bench finetune``: PPO (stable-baselines3) from the BC checkpoints, and from scratch.
+
+For every (env, method, seed) cell:
+
+- ``rmpfusion`` / ``mlp`` / any trainable method (leaderboard methods ``<method>+ppo``): the BC
+  checkpoint ``BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt`` (written by ``rmp-bench run``)
+  is wrapped in :class:`policies.sb3.RMPActorCriticPolicy` (Gaussian mean = the policy's own
+  action, learnable state-independent log-std, 64x64 tanh critic) and fine-tuned with PPO.
+- ``ppo``: PPO from scratch with SB3's ``MultiInputPolicy`` (net_arch 64x64 tanh), the same budget
+  and settings: the reference.
+
+Reward: the env reward ``(d_prev - d) - 10 collision + 1 success`` minus ``time_cost`` per second
+(:class:`rmp_envs.wrappers.TimeCost`). The env reward alone telescopes to ``d_0 (+ 1)`` for every
+policy that reaches the goal without contact, so the BC policies, which already do, had nothing to
+gain (the first fine-tuning rows: return 7.756 -> 7.757 on 2d2level): the time cost makes the
+fastest collision-free reach the best one. ``objective_*`` in rows and curves is that reward.
+
+Settings (:class:`benchmarks.protocol.tasks.FinetuneProtocol` per task, overridable here; identical for the
+fine-tuned and the from-scratch cells): 8 envs in lockstep (SB3 ``DummyVecEnv``, seeds ``seed ..
+seed + 7``), Adam 1e-2, ``log_std_init`` 1 (std 2.7 in action units), clip 0.2, no entropy bonus;
+2-D: 300,000 steps with the learning rate decaying linearly to 0 (at 1,000,000 steps and a constant
+rate one of two seeds diverged after ~250k steps), 256 steps per env per update, minibatch 512, 5
+epochs, gamma 0.995, time cost 0.2/s; Franka: 200,000 steps, 128 steps per env, minibatch 256, 5 epochs, gamma 0.99, 1/s. Chosen on
+the Franka rmpfusion cell (seed 0, 60-80k steps, time ratio on the 20 test episodes; BC 1.071): Adam
+3e-4 / std 1 and one env (the first protocol): no change; 3e-3 / std 1: ~0.95-1.0; 1e-2 / std 1:
+~0.98; 3e-3 / std 2.7: ~0.95; 1e-2 / std 2.7: 0.87-0.89 by 60k steps, V monotone throughout. The
+mechanism: a larger attractor weight w_a lets the goal attractor dominate the joint-space damper
+(the BC learner's last w_a layer scaled by 2 gives 0.99, by 4 gives 0.83 but 1 of 20 rollouts then
+leaves V-monotonicity and 1.1 % of its actions hit the acceleration bounds). The vectorised
+collection is what makes the budgets affordable: ~950 env steps/s for the Franka rmpfusion cell on
+this 2-core machine with other jobs running (one env and 1024-step updates: ~216).
+
+Per method (``FinetuneProtocol.methods``, resolved by :meth:`FinetuneConfig.cell_settings`): the
+Franka ``rmpfusion`` cell trains only the output bias of its attractor weight (``trainable``
+``tree.weights.ee->attractor.layers.2.bias``, 1 of 4,857 parameters: ``w_a = 0.01 +
+softplus(raw)``, so the bias is a gain on ``w_a`` everywhere) and clips the Gaussian's mean to
+the action box (``clip_mean``). What led there (3 seeds, 200k steps, mean time ratio on the whole
+test split; BC 1.071, 1.008, 1.011): the whole attractor network (433 parameters), raw mean:
+0.929, 0.867, 1.104 (seed 2 lost 1 of 20 goals after its last update); the same with the rate
+decaying linearly and ``select`` train: 0.830, 1.322, 1.278 (the selection kept 55k, 37k and 12k
+steps). In both, approx_kl exceeded 1 in a third of the updates (up to 7e14): on states that
+exploration reaches near a barrier the raw acceleration is up to 1.5e4 rad/s^2 against bounds of
+7.5-20, and the log-likelihood gradient of those samples sets the step. Scaling ``w_a`` by 2
+without training (``python -m tools.studies.attractor_scale``) gives 0.821, 0.865, 0.863, V monotone,
+no collision: the direction PPO has to find. With the clipped mean: the whole output layer (17
+parameters) 0.932, 0.835, 0.979 (mean 0.916, largest approx_kl 1.38); the same with ``gamma``
+0.999 (so that an earlier arrival is not discounted away over a 5 s episode): 1.051, 0.874,
+0.947; the bias alone (the protocol): 0.935, 0.838, 0.882 (mean 0.885), success 1, no
+collision, V monotone throughout, largest approx_kl 0.32, and much steadier evaluations (median
+change between updates 0.001-0.003 against 0.006-0.008).
+
+Stability along the optimisation: the RMP learners are trained with
+:class:`policies.lyapunov_ppo.LyapunovPPO`: after every PPO update the updated actor is rolled out
+deterministically from ``n_eval_episodes`` training episodes (:class:`benchmarks.algorithms.ppo_eval.
+RolloutStates`, a seeded cycle through the train split: no test data), and a projection predicts,
+on the states of the last 10 updates' rollouts, the one-step change of the Lyapunov function ``V``
+under the deterministic action held for ``dt`` (the envs' exact double-integrator step) and takes
+gradient steps on the actor until no state's rise exceeds half the evaluation's allowance
+(``lyapunov_margin`` 0.5 of ``lyapunov_rtol``; Adam 1e-2, at most ``projection_steps`` 100); if
+it cannot, the PPO update is rejected (the previous actor restored and projected). Why: the fused
+policy's ``V`` decreases in continuous time whatever PPO does to the weights, but the faster
+motions PPO finds made it rise within a held step on a few test rollouts (the first fine-tuning
+runs: 59/60 and 144/150 monotone on one seed each; ``python -m tools.studies.lyapunov_zoh`` shows the
+rise shrinking with ``dt^2``). The MLPs and PPO from scratch have no ``V``: plain PPO.
+
+Model selection (``select``, default ``"last"``; ``--select train``): with ``"train"`` every
+evaluation also rolls the deterministic policy out from ``n_select_episodes`` (16) fixed training
+episodes, evenly spread over the train split (:class:`benchmarks.algorithms.ppo_eval.TrainSelection`), and the
+cell keeps the policy with the fewest collisions, then failures, then non-monotone ``V``, then the
+lowest mean time ratio to the expert on them (the BC policy before the first update is a
+candidate); ``model.zip``, ``policy.pt`` and the row are that policy's, ``selected_timesteps`` and
+``checkpoint_rule`` say which. No test episode takes part. ``env_kwargs`` changes the PPO training
+envs (``--env-kwargs layout random``: Franka cylinders placed at random instead of the one training
+layout) and ``tasks`` draws the projection's and the selection's tasks from that distribution
+(``--tasks benchmarks.protocol.generate:franka_random_tasks``). Neither is in a task protocol: on Franka no
+variant met the time-ratio and V criteria together (``results/README.md``, "PPO fine-tuning": with the
+training layout, the selected policies were 0.76-0.88 of the expert's time on the selection
+episodes and 1.04-1.10 on the test ones; with random layouts and selection, 0.95, 1.02 and 1.02;
+with the initial std 1 as well, 1.01, 1.05 and 0.88, the last with one test rollout whose V rose
+over the allowance).
+
+Evaluation (an SB3 callback): before training, after every PPO update (``eval_every`` 1) and
+after the last one, the deterministic policy (the Gaussian mean) is rolled out from
+``n_eval_episodes`` test episodes (indices evenly spread over the test split) through the one
+rollout engine :func:`rmp_envs.rollout.rollout` (actions clipped): mean env return,
+``objective_mean``, ``time_ratio_mean`` (time to success over the expert's on the same episodes, a
+failure counting the horizon: :func:`benchmarks.algorithms.ppo_eval.episode_times`), success, collision and
+clip rates, for RMP policies the share of rollouts whose Lyapunov value ``V`` is monotone
+(:func:`benchmarks.protocol.evaluate.lyapunov_stats`), the log-std, SB3's statistics of the last update
+(approx_kl, clip_fraction, explained_variance, value_loss, std) and the projection's
+(``projection_*``: states, share over the bound before and after, gradient steps).
+
+Outputs, per cell ``OUT/finetune/<env>__<method>__s<seed>/``: ``config.json`` (the resolved
+settings), ``curve.csv``, ``model.zip`` (``PPO.load``-able; SB3's format, cloudpickled: load only
+your own), ``policy.pt`` (the fine-tuned module as a safe checkpoint, :func:`benchmarks.protocol.methods.
+load_checkpoint`; not for ``ppo``), ``rollouts.npz`` and ``row.json`` (written last, atomically; a
+cell with ``row.json`` is skipped on rerun, one whose ``config.json`` differs from the requested
+one raises). The row is a leaderboard row of the BC cells' kind: the fine-tuned policy on the whole
+test protocol (:func:`benchmarks.protocol.evaluate.evaluate`: batch and online loss, rates with Wilson
+intervals, ``lyapunov_monotone``, path metrics) plus ``time_ratio_mean`` on every env, the same
+figures of the initial policy as ``<key>_before``, ``lyapunov_monotone_training_min`` (the minimum
+over the evaluations during training: the stability claim must hold along the whole optimisation),
+``return_before/after``, ``objective_before/after``, ``projection_violations_max`` /
+``projection_violations_after_max`` / ``projection_steps_total`` / ``projection_rejected_updates``
+(over the updates; None without the projection), ``n_params`` (actor, frozen parameters
+included), ``n_params_total`` (what PPO trains: the actor's trainable parameters, log-std, critic),
+``train_seconds`` (PPO without evaluation), ``steps_per_second`` and provenance.
+:func:`collect_finetune_rows` reads them (``rmp-bench run`` and ``leaderboard`` add them to
+``OUT/leaderboard.csv``); :func:`write_finetune_leaderboard` writes ``OUT/finetune/leaderboard.csv``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import torch
+import tyro
+
+from benchmarks.algorithms.ppo_eval import (
+    RolloutStates,
+    _critic_stats,
+    _n_params,
+    _save_curve,
+    episode_times,
+    eval_indices,
+    evaluate_actor,
+    evaluate_sb3,
+    find_bc_checkpoint,
+    make_callback,
+    success_times,
+)
+from benchmarks.io import (
+    atomic_savez,
+    atomic_write_json,
+    canonical_json,
+    config_hash,
+    to_jsonable,
+)
+from benchmarks.report.leaderboard import validate_row, write_leaderboard
+
+__all__ = [
+    "FinetuneConfig",
+    "FinetuneFailed",
+    "collect_finetune_rows",
+    "evaluate_actor",
+    "evaluate_sb3",
+    "find_bc_checkpoint",
+    "run_finetune",
+    "write_finetune_leaderboard",
+]
+
+
+class FinetuneFailed(RuntimeError):
+    """Fine-tuning cells failed; ``failures`` has one ``env/method/s<seed>: <error>`` line each."""
+
+    def __init__(self, failures: list[str]):
+        self.failures = list(failures)
+        super().__init__("finetune cells failed:\n" + "\n".join(self.failures))
+
+
+SCRATCH = "ppo"
+"""The method name of PPO from scratch (the other methods are fine-tuned from their BC cells)."""
+
+
+def leaderboard_method(method: str) -> str:
+    """``rmpfusion`` -> ``rmpfusion+ppo``; ``ppo`` stays ``ppo``."""
+    return method if method == "ppo" else f"{method}+ppo"
+
+
+_SETTINGS = (
+    "n_envs",
+    "n_steps",
+    "batch_size",
+    "n_epochs",
+    "learning_rate",
+    "lr_schedule",
+    "gamma",
+    "gae_lambda",
+    "time_cost",
+    "log_std_init",
+    "eval_every",
+    "n_eval_episodes",
+    "lyapunov_margin",
+    "projection_steps",
+    "select",
+    "n_select_episodes",
+    "env_kwargs",
+    "tasks",
+    "tasks_seed",
+    "trainable",
+    "clip_mean",
+)
+"""The PPO settings a :class:`FinetuneConfig` can override (fields of ``FinetuneProtocol``)."""
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    """What ``rmp-bench finetune`` runs.
+
+    Every PPO setting left unset (``None``; ``timesteps`` 0) is the task protocol's
+    (:class:`benchmarks.protocol.tasks.FinetuneProtocol`, see the module docstring for the values and why).
+
+    Attributes:
+        envs: Env ids or short names (default: the tasks whose protocol sets by_default).
+        methods: BC methods to fine-tune (registered, trainable: rmpfusion, mlp, ...) and/or ppo (from scratch).
+        seeds: Seeds (BC train seed of the checkpoint, and PPO seed).
+        timesteps: PPO budget in env steps (0: the task protocol's).
+        n_envs: Envs collected in lockstep (SB3 DummyVecEnv).
+        n_steps: Steps per env per PPO update.
+        batch_size: PPO minibatch size.
+        n_epochs: PPO epochs per update.
+        learning_rate: Adam learning rate (all parameters).
+        lr_schedule: constant, or linear (to 0 over the budget).
+        gamma: Discount factor per control step.
+        gae_lambda: GAE parameter.
+        time_cost: Reward per second subtracted during training (rmp_envs.wrappers.TimeCost).
+        log_std_init: Initial log standard deviation of the Gaussian (action units).
+        eval_every: Evaluate every this many PPO updates.
+        n_eval_episodes: Test episodes per evaluation during training (evenly spread over the test split).
+        lyapunov_margin: Lyapunov projection after each update of RMP policies: the predicted V rise per step bounded by this share of the evaluation allowance (0: plain PPO).
+        projection_steps: Most gradient steps of the projection per update.
+        select: Which policy a cell keeps: last (after the last update) or train (the best on n_select_episodes fixed training episodes at the evaluations: fewest collisions, failures, non-monotone V, then lowest time ratio).
+        n_select_episodes: Training episodes of the train selection.
+        env_kwargs: Keyword arguments of the PPO training envs, e.g. --env-kwargs layout random (Franka: randomly placed cylinders).
+        tasks: module:function of tasks(seed, n, env_kwargs) sampling the training envs' tasks for the projection and the selection (e.g. benchmarks.protocol.generate:franka_random_tasks); unset: the train split.
+        tasks_seed: Seed of those tasks.
+        trainable: fnmatch patterns of the fine-tuned policies' parameter names that PPO trains, for every method of this run (the rest frozen at the BC values; e.g. 'tree.weights.ee->attractor.*'); unset: the task protocol's (all parameters where it names none).
+        clip_mean: Clip the Gaussian mean of the fine-tuned policies to the action box (policies.sb3.RMPActorCriticPolicy); unset: the task protocol's.
+        suite: The evaluation protocol's suite (its rollout horizon, benchmarks.protocol.tasks.EvalProtocol).
+        bc_dir: Where the BC cells are (BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt).
+        out: Output directory (OUT/finetune/<env>__<method>__s<seed>/).
+        data_dir: Dataset directory (test episodes; train statistics for the critic).
+        verbose: SB3 verbosity (0 silent).
+        workers: Local worker processes for the cells (1: in this process); with backend ray and no address, the CPUs of the local Ray instance (0 or 1: all).
+        backend: Where cells run: local (processes) or ray (Ray tasks, the BC checkpoint and the dataset shipped to each; needs the ray extra).
+        address: Ray cluster address for backend ray (auto, HOST:6379 or ray://HOST:10001); unset: start a local Ray instance.
+    """
+
+    envs: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="env")] = None
+    methods: Annotated[tuple[str, ...], tyro.conf.arg(name="method")] = ("rmpfusion", "mlp", "ppo")
+    seeds: tuple[int, ...] = (0,)
+    timesteps: int = 0
+    n_envs: int | None = None
+    n_steps: int | None = None
+    batch_size: int | None = None
+    n_epochs: int | None = None
+    learning_rate: float | None = None
+    lr_schedule: Literal["constant", "linear"] | None = None
+    gamma: float | None = None
+    gae_lambda: float | None = None
+    time_cost: float | None = None
+    log_std_init: float | None = None
+    eval_every: int | None = None
+    n_eval_episodes: int | None = None
+    lyapunov_margin: float | None = None
+    projection_steps: int | None = None
+    select: Literal["last", "train"] | None = None
+    n_select_episodes: int | None = None
+    env_kwargs: dict[str, str] | None = None
+    tasks: str | None = None
+    tasks_seed: int | None = None
+    trainable: tuple[str, ...] | None = None
+    clip_mean: bool | None = None
+    suite: Literal["paper", "quick"] = "paper"
+    bc_dir: str = "results"
+    out: str = "results"
+    data_dir: str = "data"
+    verbose: int = 0
+    workers: int = 1
+    backend: Literal["local", "ray"] = "local"
+    address: str | None = None
+    ppo_kwargs: tyro.conf.Suppress[dict] = field(default_factory=dict)
+
+    def resolved_envs(self) -> tuple[str, ...]:
+        from benchmarks.protocol.tasks import get_protocol, protocol_ids
+
+        if self.envs:
+            return tuple(self.envs)
+        return tuple(e for e in protocol_ids() if get_protocol(e).finetune.by_default)
+
+    def budget(self, env: str) -> int:
+        return self.settings(env).timesteps
+
+    def settings(self, env: str):
+        """The task's :class:`~benchmarks.protocol.tasks.FinetuneProtocol` with this config's overrides
+        (without the per-method settings: :meth:`cell_settings` adds them).
+
+        Raises:
+            ValueError: a setting is out of range (says which and what it must be).
+        """
+        from benchmarks.protocol.tasks import get_protocol
+
+        ft = get_protocol(env).finetune
+        return self._checked(dataclasses.replace(ft, **self._changes()))
+
+    def _changes(self) -> dict[str, Any]:
+        """The settings this config sets (``None`` / 0: the protocol's)."""
+        changes = {k: getattr(self, k) for k in _SETTINGS if getattr(self, k) is not None}
+        if self.timesteps:
+            changes["timesteps"] = int(self.timesteps)
+        return changes
+
+    def cell_settings(self, env: str, method: str):
+        """The settings of one cell: the task protocol's, then its per-method settings
+        (``FinetuneProtocol.methods[method]``), then this config's.
+
+        The result's ``methods`` is empty: a cell's configuration holds its resolved values, so
+        another method's settings are no part of it (nor of its config hash).
+
+        Raises:
+            ValueError: a setting is out of range, or a per-method setting is not one of
+                :data:`_SETTINGS`.
+        """
+        from benchmarks.protocol.tasks import get_protocol
+
+        ft = get_protocol(env).finetune
+        own = dict(ft.methods.get(method, {}))
+        unknown = sorted(set(own) - set(_SETTINGS) - {"timesteps"})
+        if unknown:
+            raise ValueError(
+                f"finetune protocol of {env}: per-method settings {unknown} of {method!r} are not "
+                f"fine-tuning settings; use some of {sorted(_SETTINGS)}"
+            )
+        if "trainable" in own:
+            own["trainable"] = tuple(own["trainable"])
+        ft = dataclasses.replace(ft, methods={}, **own)
+        changes = self._changes()
+        if method == SCRATCH:  # SB3's own policy: no BC parameters to choose from
+            changes.pop("trainable", None)
+            changes.pop("clip_mean", None)
+            ft = dataclasses.replace(ft, trainable=(), clip_mean=False)
+        return self._checked(dataclasses.replace(ft, **changes))
+
+    @staticmethod
+    def _checked(ft):
+        positive = ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate")
+        for k in (*positive, "eval_every", "n_eval_episodes", "n_select_episodes"):
+            if not getattr(ft, k) > 0:
+                raise ValueError(f"finetune {k} must be > 0, got {getattr(ft, k)!r}")
+        if not (0 < ft.gamma <= 1 and 0 < ft.gae_lambda <= 1):
+            raise ValueError(
+                f"finetune gamma and gae_lambda must be in (0, 1], got {ft.gamma!r}, {ft.gae_lambda!r}"
+            )
+        if ft.lr_schedule not in ("constant", "linear"):
+            raise ValueError(
+                f"finetune lr_schedule must be 'constant' or 'linear', got {ft.lr_schedule!r}"
+            )
+        if not ft.time_cost >= 0:
+            raise ValueError(f"finetune time_cost must be >= 0, got {ft.time_cost!r}")
+        if not 0 <= ft.lyapunov_margin <= 1:
+            raise ValueError(
+                f"finetune lyapunov_margin must be in [0, 1] (0: no projection), got {ft.lyapunov_margin!r}"
+            )
+        if ft.select not in ("last", "train"):
+            raise ValueError(f"finetune select must be 'last' or 'train', got {ft.select!r}")
+        if not ft.projection_steps >= 0:
+            raise ValueError(f"finetune projection_steps must be >= 0, got {ft.projection_steps!r}")
+        return ft
+
+
+# --------------------------------------------------------------------------------------------------
+# cells
+
+
+class _Linear:
+    """SB3 learning-rate schedule ``lr * progress_remaining`` (picklable, unlike a lambda)."""
+
+    def __init__(self, lr: float):
+        self.lr = float(lr)
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.lr * progress_remaining
+
+
+def _schedule(lr: float, kind: str):
+    return float(lr) if kind == "constant" else _Linear(lr)
+
+
+def _make_model(
+    cfg: FinetuneConfig,
+    ft,
+    env_id: str,
+    method: str,
+    seed: int,
+    bc_ckpt,
+    train_env,
+    horizon: int = 0,
+):
+    from stable_baselines3 import PPO
+
+    from benchmarks.protocol.evaluate import lyapunov_rtol
+    from policies.lyapunov_ppo import LyapunovPPO, LyapunovProjection
+    from policies.rmp_policy import RMPPolicy
+    from policies.sb3 import base_policy_kwargs
+
+    hyper = dict(
+        n_steps=ft.n_steps,
+        batch_size=ft.batch_size,
+        n_epochs=ft.n_epochs,
+        learning_rate=_schedule(ft.learning_rate, ft.lr_schedule),
+        gamma=ft.gamma,
+        gae_lambda=ft.gae_lambda,
+        **cfg.ppo_kwargs,
+    )
+    if method == SCRATCH:
+        return PPO(
+            "MultiInputPolicy",
+            train_env,
+            seed=seed,
+            verbose=cfg.verbose,
+            policy_kwargs={"log_std_init": ft.log_std_init},
+            **hyper,
+        )
+    from policies.sb3 import RMPActorCriticPolicy
+
+    pk = base_policy_kwargs(
+        bc_ckpt,
+        log_std_init=ft.log_std_init,
+        critic_obs_stats=_critic_stats(env_id, cfg.data_dir),
+        trainable=tuple(ft.trainable),
+        clip_mean=bool(ft.clip_mean),
+    )
+    model = LyapunovPPO(
+        RMPActorCriticPolicy, train_env, seed=seed, verbose=cfg.verbose, policy_kwargs=pk, **hyper
+    )
+    if ft.lyapunov_margin > 0 and isinstance(model.policy.base, RMPPolicy):
+        from benchmarks.protocol.datasets import load_dataset
+
+        train = load_dataset(env_id, "train", cfg.data_dir).episodes()
+        if ft.tasks:  # the training envs' distribution, a pool the size of the train split
+            train = _training_tasks(ft, ft.tasks_seed + 1, len(train["q0"]))
+        model.lyapunov_states = RolloutStates(env_id, train, ft.n_eval_episodes, seed, horizon)
+        model.lyapunov = LyapunovProjection(
+            dt=float(train_env.get_attr("dt")[0]),
+            rtol=lyapunov_rtol(env_id),
+            margin=ft.lyapunov_margin,
+            max_steps=ft.projection_steps,
+        )
+    return model
+
+
+def _actor(model):
+    """The deterministic actor of a PPO model for the rollout engine (the wrapped module or SB3's)."""
+    from policies.sb3 import RMPActorCriticPolicy, SB3ActAdapter
+
+    if isinstance(model.policy, RMPActorCriticPolicy):
+        return model.policy.base
+    return SB3ActAdapter(model.policy)
+
+
+_BEFORE_KEYS = (
+    "success_rate",
+    "collision_rate",
+    "batch_loss",
+    "online_loss",
+    "lyapunov_monotone",
+    "time_ratio_mean",
+)
+"""Test-protocol figures of the initial (BC) policy kept in a row as ``<key>_before``."""
+
+
+def _test_evaluation(actor, expert, test, protocol, expert_rollout, max_steps: int = 0):
+    """The BC cells' evaluation (:func:`benchmarks.protocol.evaluate.evaluate`) on the whole test split.
+
+    Envs without path metrics (2-D) also get ``time_ratio_mean``: the time to success over the
+    expert's on the same task (:func:`benchmarks.algorithms.ppo_eval.episode_times`; a failure counts the
+    horizon). Returns ``(row, arrays, expert rollout)``.
+    """
+    from benchmarks.protocol.evaluate import evaluate
+    from rmp_envs.rollout import rollout
+
+    row, arrays, er = evaluate(
+        actor, expert, test, protocol.eval, expert_rollout=expert_rollout, max_steps=max_steps
+    )
+    if er is None:
+        env_id = test.manifest["env_id"]
+        er = rollout(expert, env_id, test.episodes(), action_bounds="clip", max_steps=max_steps)
+    if "time_ratio_mean" not in row:
+        horizon = arrays["q"].shape[1] - 1
+        t = success_times(arrays["success"], arrays["length"], horizon, arrays["dt"])
+        row["time_ratio_mean"] = float(np.mean(t / episode_times(er)))
+    return row, arrays, er
+
+
+def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -> dict:
+    """Fine-tune (or train from scratch) one cell; returns its leaderboard row (skips finished cells)."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    import rmp_envs  # noqa: F401
+    from benchmarks.protocol.datasets import load_dataset
+    from benchmarks.protocol.methods import build_policy, get_method, save_checkpoint
+    from benchmarks.protocol.tasks import get_protocol
+    from benchmarks.provenance import provenance
+    from rmp_envs.wrappers import TimeCost
+
+    torch.set_num_threads(1)
+    if method != SCRATCH and not get_method(method).trainable:
+        raise ValueError(
+            f"finetune method {method!r} is not trainable; give a BC method or {SCRATCH!r}"
+        )
+    protocol = get_protocol(env)
+    env_id, short = protocol.env_id, protocol.short
+    lb_method = leaderboard_method(method)
+    d = Path(cfg.out) / "finetune" / f"{short}__{lb_method}__s{seed}"
+    ft = cfg.cell_settings(env_id, method)
+    bc_ckpt = None if method == SCRATCH else find_bc_checkpoint(cfg.bc_dir, short, method, seed)
+    cell_cfg = {
+        "env_id": env_id,
+        "method": lb_method,
+        "seed": seed,
+        "finetune": to_jsonable(ft),
+        "ppo_kwargs": dict(cfg.ppo_kwargs),
+        "reward": f"env reward - {ft.time_cost} per second (rmp_envs.wrappers.TimeCost)",
+        "bc_checkpoint": None if bc_ckpt is None else str(bc_ckpt),
+    }
+    H = protocol.eval.horizon.get(cfg.suite, 0)
+    if H:  # a shortened evaluation (the quick suite) is another configuration
+        cell_cfg["eval_horizon"] = H
+    if (d / "row.json").exists():
+        old = json.loads((d / "config.json").read_text()) if (d / "config.json").exists() else None
+        if old is not None and old != json.loads(json.dumps(cell_cfg)):
+            raise RuntimeError(
+                f"{d} was finished with another configuration ({old}); use another --out or delete it"
+            )
+        log(f"[finetune] {d.name}: finished, skipped")
+        return json.loads((d / "row.json").read_text())
+    d.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(d / "config.json", cell_cfg)
+    test = load_dataset(env_id, "test", cfg.data_dir)  # checksum verified
+    all_episodes = test.episodes()
+    idx = eval_indices(len(all_episodes["q0"]), ft.n_eval_episodes)
+    episodes = {k: v[idx] for k, v in all_episodes.items()}
+    expert = build_policy("expert", env_id).double()
+    train_env = make_vec_env(
+        env_id,
+        n_envs=ft.n_envs,
+        seed=seed,
+        env_kwargs=dict(ft.env_kwargs),
+        wrapper_class=TimeCost,
+        wrapper_kwargs={"cost_per_second": ft.time_cost},
+    )
+    model = _make_model(cfg, ft, env_id, method, seed, bc_ckpt, train_env, H)
+    # the BC (or initial) policy on the whole test protocol, for the before/after comparison
+    before_row, _, expert_roll = _test_evaluation(_actor(model), expert, test, protocol, None, H)
+    expert_times = episode_times(expert_roll.take(idx))  # the expert on the evaluation episodes
+    select = None
+    if ft.select == "train":
+        select = _train_selection(cfg, ft, env_id, expert, H)
+    cb = make_callback(
+        lambda m: evaluate_sb3(m, env_id, episodes, expert_times, ft.time_cost, H),
+        ft.eval_every * ft.n_steps * ft.n_envs,
+        select,
+    )
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=ft.timesteps, callback=cb, progress_bar=False)
+    wall = time.perf_counter() - t0
+    train_seconds = wall - cb.eval_seconds
+    if cb.curve[-1]["timesteps"] != model.num_timesteps:
+        cb.evaluate()
+    kept = int(model.num_timesteps) if select is None else select.restore(model)
+    model.save(d / "model.zip")
+    if method != SCRATCH:  # the fine-tuned module as a safe checkpoint (load_checkpoint, video)
+        save_checkpoint(d / "policy.pt", model.policy.base, method, seed)
+    _save_curve(d / "curve.csv", cb.curve)
+    train_env.close()
+    model.policy.set_training_mode(False)
+    after_row, arrays, _ = _test_evaluation(_actor(model), expert, test, protocol, expert_roll, H)
+    atomic_savez(d / "rollouts.npz", **arrays)
+    first = cb.curve[0]
+    last = next(r for r in reversed(cb.curve) if r["timesteps"] == kept)  # the kept policy's
+    n_actor, n_total = _n_params(model)
+    monos = [r["lyapunov_monotone"] for r in cb.curve]
+    has_V = not any(np.isnan(m) for m in monos)
+    row: dict[str, Any] = {
+        "env": short,
+        "env_kwargs": "",
+        "method": lb_method,
+        "seed": seed,
+        "snapshot": kept,
+        **after_row,
+        "timesteps": int(model.num_timesteps),
+        "n_params": n_actor,
+        "n_params_total": n_total,
+        "lyapunov_monotone_training_min": float(min(monos)) if has_V else None,
+        "lyapunov_max_increase_training": float(max(r["lyapunov_max_increase"] for r in cb.curve))
+        if has_V
+        else None,
+        "return_before": first["return_mean"],
+        "return_after": last["return_mean"],
+        "objective_before": first["objective_mean"],
+        "objective_after": last["objective_mean"],
+        **{f"{k}_before": before_row.get(k) for k in _BEFORE_KEYS},
+        "time_cost": ft.time_cost,
+        **_projection_summary(cb.curve),
+        "n_evaluations": len(cb.curve),
+        "train_seconds": train_seconds,
+        "eval_seconds_training": cb.eval_seconds,
+        "steps_per_second": model.num_timesteps / max(train_seconds, 1e-9),
+        "eval_seeds": f"test split (seed {protocol.data.seeds['test']}); during training "
+        f"{first['episodes']} test episodes evenly spread",
+        "checkpoint_rule": f"last PPO update ({int(model.num_timesteps)} timesteps)"
+        if select is None
+        else f"best on {len(select.expert_times)} training episodes (collisions, failures, "
+        f"non-monotone V, time ratio) over {len(cb.curve)} evaluations: {kept} timesteps",
+        "selected_timesteps": kept,
+        "train_iterations": int(model.num_timesteps // (ft.n_steps * ft.n_envs)),
+        "bc_checkpoint": "" if bc_ckpt is None else str(bc_ckpt),
+        "dataset": f"{cfg.data_dir}/{short}",
+        "dataset_sha256": f"test:{test.sha256}",
+        "config_hash": config_hash(cell_cfg),
+    }
+    row.update({k: v for k, v in provenance().items() if k != "dataset_sha256"})
+    validate_row(row, source=d)
+    atomic_write_json(d / "row.json", row)  # last: marks the cell finished
+    log(
+        f"[finetune] {d.name}: success {row['success_rate_before']:.2f} -> {row['success_rate']:.2f}, "
+        f"collision {row['collision_rate_before']:.2f} -> {row['collision_rate']:.2f}, "
+        f"objective {row['objective_before']:.3f} -> {row['objective_after']:.3f}, V monotone "
+        f"{row.get('lyapunov_monotone')} (training min {row['lyapunov_monotone_training_min']}), "
+        f"{row['steps_per_second']:.0f} steps/s"
+    )
+    return row
+
+
+def _training_tasks(ft, seed: int, n: int) -> dict[str, np.ndarray]:
+    """``n`` tasks of the PPO training envs' distribution (``ft.tasks``), seeded by ``seed``."""
+    from benchmarks.protocol.tasks import resolve
+
+    return resolve(ft.tasks)(seed, n, dict(ft.env_kwargs))
+
+
+def _train_selection(cfg: FinetuneConfig, ft, env_id: str, expert, max_steps: int):
+    """The :class:`~benchmarks.algorithms.ppo_eval.TrainSelection` of a cell: ``n_select_episodes``
+    training episodes evenly spread over the train split (or tasks of the training envs'
+    distribution, ``ft.tasks``), with the expert's times on them."""
+    from benchmarks.algorithms.ppo_eval import TrainSelection
+    from benchmarks.protocol.datasets import load_dataset
+    from rmp_envs.rollout import rollout
+
+    if ft.tasks:
+        sub = _training_tasks(ft, ft.tasks_seed, ft.n_select_episodes)
+    else:
+        train = load_dataset(env_id, "train", cfg.data_dir).episodes()  # checksum verified
+        idx = eval_indices(len(train["q0"]), ft.n_select_episodes)
+        sub = {k: v[idx] for k, v in train.items()}
+    er = rollout(expert, env_id, sub, action_bounds="clip", max_steps=max_steps)
+    return TrainSelection(env_id, sub, episode_times(er), max_steps)
+
+
+def _projection_summary(curve: list[dict]) -> dict[str, float | None]:
+    """Over the updates of a LyapunovPPO run: the largest share of states over the bound before
+    and after the projection, the projection's total gradient steps and the number of rejected
+    PPO updates (``None``: plain PPO)."""
+    rows = [r for r in curve if not np.isnan(r.get("projection_states", float("nan")))]
+    if not rows:
+        return {
+            "projection_violations_max": None,
+            "projection_violations_after_max": None,
+            "projection_steps_total": None,
+            "projection_rejected_updates": None,
+        }
+    return {
+        "projection_violations_max": max(r["projection_violations_before"] for r in rows),
+        "projection_violations_after_max": max(r["projection_violations_after"] for r in rows),
+        "projection_steps_total": float(sum(r["projection_projection_steps"] for r in rows)),
+        "projection_rejected_updates": float(sum(r["projection_rejected"] for r in rows)),
+    }
+
+
+@dataclass(frozen=True)
+class FinetuneCell:
+    """One fine-tuning cell, run by the pipeline's backends (:mod:`benchmarks.pipeline.backends`)."""
+
+    cfg: FinetuneConfig
+    env: str
+    method: str
+    seed: int
+
+    @property
+    def short(self) -> str:
+        from benchmarks.protocol.tasks import get_protocol
+
+        return get_protocol(self.env).short
+
+    @property
+    def label(self) -> str:
+        """The leaderboard method of the cell (``rmpfusion+ppo``, ``ppo``)."""
+        return leaderboard_method(self.method)
+
+    # what the Ray backend asks of a cell (see benchmarks.pipeline.cell.CellConfig)
+    def directory(self, out: str | Path) -> Path:
+        """``OUT/finetune/<env>__<method>__s<seed>``."""
+        return Path(out) / "finetune" / f"{self.short}__{self.label}__s{self.seed}"
+
+    def task_inputs(self, out: str | Path) -> dict[str, bytes]:
+        """The BC checkpoint, as ``bc/<its path under bc_dir>`` (none for ``ppo``; a missing one
+        is the task's error, which names the command that makes it)."""
+        if self.method == SCRATCH:
+            return {}
+        try:
+            path = find_bc_checkpoint(self.cfg.bc_dir, self.short, self.method, self.seed)
+        except FileNotFoundError:
+            return {}
+        return {f"bc/{path.relative_to(self.cfg.bc_dir).as_posix()}": path.read_bytes()}
+
+    def for_task(self, root: str | Path) -> FinetuneCell:
+        """The cell with its directories under a task's ``root`` (``out``, ``data``, ``bc``)."""
+        r = Path(root)
+        cfg = dataclasses.replace(
+            self.cfg, out=str(r / "out"), data_dir=str(r / "data"), bc_dir=str(r / "bc"), workers=1
+        )
+        return FinetuneCell(cfg, self.env, self.method, self.seed)
+
+    def driver_files(
+        self, files: dict[str, bytes], root: str | Path, driver_data_dir: str | Path
+    ) -> dict[str, bytes]:
+        """A task's files with the driver's paths (``dataset``, ``bc_checkpoint`` of the row and
+        the config) and the row's ``config_hash`` of the config as the driver's run writes it."""
+        from benchmarks.pipeline.cell import map_path_prefix, rewrite_row_paths
+
+        r = Path(root)
+        paths = {str(r / "data"): str(Path(driver_data_dir)), str(r / "bc"): str(self.cfg.bc_dir)}
+        out = dict(files)
+        config = None
+        if "config.json" in files:
+            config = json.loads(files["config.json"])
+            config["bc_checkpoint"] = map_path_prefix(config.get("bc_checkpoint"), paths)
+            out["config.json"] = (canonical_json(config, indent=2) + "\n").encode("utf-8")
+        out = rewrite_row_paths(out, paths, keys=("dataset", "bc_checkpoint"))
+        if config is not None and "row.json" in out:
+            row = json.loads(out["row.json"])
+            row["config_hash"] = config_hash(config)
+            out["row.json"] = (canonical_json(row, indent=2) + "\n").encode("utf-8")
+        return out
+
+
+def run_finetune_cell(cell: FinetuneCell, out: str, data_dir: str, stage: str) -> str:
+    """The fine-tuning stage of one cell (``fn`` of :func:`benchmarks.pipeline.backends.run_cells_local`)."""
+    run_cell(cell.cfg, cell.env, cell.method, cell.seed, log=_LOG[0])
+    return out
+
+
+_LOG = [print]  # the in-process log of run_finetune (spawned workers print)
+
+
+def run_finetune(cfg: FinetuneConfig, log=print) -> list[dict]:
+    """Run every cell of ``cfg`` (finished ones are read back); returns the rows.
+
+    Cells run through the pipeline's backends: ``local``, in this process (``workers <= 1``) or in
+    ``workers`` spawned processes; ``ray``, one Ray task per cell with its BC checkpoint and
+    dataset shipped (no shared file system; the files written are the local backend's, apart from
+    timing and provenance fields). A failing cell (e.g. a missing BC checkpoint) is reported and
+    the others go on; the failures are raised together at the end as a :class:`FinetuneFailed`
+    after ``OUT/finetune/leaderboard.csv`` is written.
+    """
+    from benchmarks.pipeline.backends import BACKENDS, run_cells_local, run_cells_ray
+
+    if cfg.backend not in BACKENDS:
+        raise ValueError(f"unknown backend {cfg.backend!r}; valid backends: {list(BACKENDS)}")
+    if cfg.address is not None and cfg.backend != "ray":
+        raise ValueError(
+            f"address={cfg.address!r} needs backend='ray' (--backend ray --address ...)"
+        )
+
+    cells = [
+        FinetuneCell(cfg, env, method, seed)
+        for env in cfg.resolved_envs()
+        for method in cfg.methods
+        for seed in cfg.seeds
+    ]
+    _LOG[0] = log
+    try:
+        if cfg.backend == "ray":
+            errors = run_cells_ray(
+                cells,
+                cfg.out,
+                cfg.data_dir,
+                "finetune",
+                address=cfg.address,
+                num_cpus=cfg.workers if cfg.address is None and cfg.workers > 1 else None,
+                log=log,
+                fn=run_finetune_cell,
+            )
+        else:
+            errors = run_cells_local(
+                cells,
+                cfg.out,
+                cfg.data_dir,
+                "finetune",
+                workers=cfg.workers,
+                log=lambda *a: None,
+                fn=run_finetune_cell,
+            )
+    finally:
+        _LOG[0] = print
+    failures = []
+    for c, tb in errors:
+        last = tb.strip().splitlines()[-1] if tb.strip() else "error"
+        failures.append(f"{c.env}/{c.method}/s{c.seed}: {last}")
+        log(f"[finetune] FAILED {failures[-1]}")
+    failed = {(c.env, c.method, c.seed) for c, _ in errors}
+    rows = [
+        run_cell(cfg, c.env, c.method, c.seed, log=lambda *a: None)  # finished: read back
+        for c in cells
+        if (c.env, c.method, c.seed) not in failed
+    ]
+    write_finetune_leaderboard(cfg.out)
+    if failures:
+        raise FinetuneFailed(failures)
+    return rows
+
+
+def collect_finetune_rows(out: str | Path) -> list[dict]:
+    """Rows of the finished cells ``OUT/finetune/*/row.json`` (leaderboard order)."""
+    from benchmarks.report.leaderboard import sort_key
+
+    rows = []
+    for p in sorted(Path(out).glob("finetune/*/row.json")):
+        row = json.loads(p.read_text())
+        validate_row(row, source=p.parent)
+        rows.append({k: (float("nan") if v is None else v) for k, v in row.items()})
+    rows.sort(key=sort_key)
+    return rows
+
+
+def write_finetune_leaderboard(out: str | Path) -> Path | None:
+    """``OUT/finetune/leaderboard.csv`` from :func:`collect_finetune_rows` (``None`` when no rows)."""
+    rows = collect_finetune_rows(out)
+    return write_leaderboard(rows, Path(out) / "finetune" / "leaderboard.csv") if rows else None

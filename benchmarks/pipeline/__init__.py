@@ -1,0 +1,1 @@
+"""The pipeline: suite runner, one cell, execution backends, data generation, evaluation, files."""

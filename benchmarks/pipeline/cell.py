@@ -1,0 +1,323 @@
+"""One cell of the pipeline: (env, method, train seed) -> checkpoint(s), curve, rows, rollouts.
+
+A cell's resolved configuration (:class:`CellConfig`: suite sizes, training hyper-parameters,
+dataset checksums) is hashed; the cell's directory ``OUT/cells/<env>__<method>__s<seed>__<hash8>/``
+holds ``config.json``, the checkpoint(s), the learning curve, ``row*.json`` (leaderboard rows) and
+``rollouts.npz`` (and the algorithm's tables, e.g. DAgger's ``dagger.csv``). A cell trained by an
+algorithm other than BC (``make_cell(..., algo="dagger")``) has its settings in
+``TrainConfig.extra`` and rows named ``<method>+<algo>`` (:attr:`CellConfig.label`), so its
+directory differs from the BC cell's, whose configuration (and hash) is what it was before
+algorithms existed. Every file is written atomically (:mod:`benchmarks.io`, checkpoints included) and
+``row.json`` is written last: it marks the cell finished.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from benchmarks.algorithms import dagger as _dagger  # noqa: F401  (registers the "dagger" algorithm)
+from benchmarks.algorithms.bc import TrainConfig, algorithm_settings, get_algorithm, save_curve
+from benchmarks.io import (
+    NUMBER,
+    BenchmarkFileError,
+    atomic_savez,
+    atomic_write_json,
+    atomic_write_text,
+    canonical_json,
+    config_hash,
+    path_safe,
+    read_json,
+)
+from benchmarks.protocol.datasets import load_dataset
+from benchmarks.protocol.evaluate import evaluate
+from benchmarks.protocol.methods import build_policy, get_method, load_checkpoint, save_checkpoint
+from benchmarks.protocol.tasks import get_protocol
+
+__all__ = [
+    "CellConfig",
+    "cell_dir",
+    "make_cell",
+    "map_path_prefix",
+    "rewrite_row_paths",
+    "run_cell",
+]
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """The resolved configuration of one cell (hashed into its directory name)."""
+
+    env_id: str
+    method: str
+    seed: int
+    suite: str
+    train: TrainConfig | None
+    stages: tuple[int, ...] = ()
+    checkpoint_rule: str = "last iteration"
+    dataset_sha256: dict = field(default_factory=dict)
+    eval_max_steps: int = 0
+
+    @property
+    def short(self) -> str:
+        from policies.registry import short_name
+
+        return short_name(self.env_id)
+
+    @property
+    def algorithm(self) -> str:
+        """The training algorithm (``"bc"``; ``""`` for a fixed method such as the expert)."""
+        return self.train.algorithm if self.train is not None else ""
+
+    @property
+    def label(self) -> str:
+        """The method's name in rows and directory names: ``method`` for BC and the expert,
+        ``<method>+<algorithm>`` otherwise (``mlp+dagger``)."""
+        if self.algorithm in ("", "bc"):
+            return self.method
+        return f"{self.method}+{self.algorithm}"
+
+    # What the Ray backend (benchmarks.pipeline.backends.run_cells_ray) asks of a cell; the fine-tuning
+    # cells (benchmarks.algorithms.finetune.FinetuneCell) answer the same questions.
+    def directory(self, out: str | Path) -> Path:
+        """The cell's directory under ``out`` (:func:`cell_dir`)."""
+        return cell_dir(Path(out), self)
+
+    def task_inputs(self, out: str | Path) -> dict[str, bytes]:
+        """Files a remote task needs besides the dataset and the cell's directory (none)."""
+        return {}
+
+    def for_task(self, root: str | Path) -> CellConfig:
+        """The cell as a task rooted at ``root`` runs it (a BC cell holds no paths: itself)."""
+        return self
+
+    def driver_files(
+        self, files: dict[str, bytes], root: str | Path, driver_data_dir: str | Path
+    ) -> dict[str, bytes]:
+        """A task's files with its paths turned into the driver's: the ``dataset`` of rows."""
+        return rewrite_row_paths(
+            files, {f"{Path(root) / 'data'}/{self.short}": f"{Path(driver_data_dir)}/{self.short}"}
+        )
+
+
+def map_path_prefix(value, paths: dict[str, str]):
+    """``value`` with a leading directory of ``paths`` replaced by its mapping (``value`` equal
+    to one, or starting with it and ``/``); anything else unchanged."""
+    if isinstance(value, str):
+        for old, new in paths.items():
+            if value == old or value.startswith(old + "/"):
+                return new + value[len(old) :]
+    return value
+
+
+def rewrite_row_paths(
+    files: dict[str, bytes], paths: dict[str, str], keys: tuple[str, ...] = ("dataset",)
+) -> dict[str, bytes]:
+    """``files`` with the values of ``keys`` in its ``row*.json`` files mapped by
+    :func:`map_path_prefix`."""
+    out = dict(files)
+    for name in [n for n in files if n.startswith("row") and n.endswith(".json")]:
+        row = json.loads(files[name])
+        mapped = {k: map_path_prefix(row[k], paths) for k in keys if k in row}
+        if any(mapped[k] != row[k] for k in mapped):
+            row.update(mapped)
+            out[name] = (canonical_json(row, indent=2) + "\n").encode("utf-8")
+    return out
+
+
+def make_cell(
+    env: str, method: str, seed: int, suite: str, shas: dict, algo: str | None = None
+) -> CellConfig:
+    """The cell of (env, method, seed) under the task's protocol for ``suite``.
+
+    Args:
+        algo: Training algorithm (:func:`benchmarks.algorithms.bc.register_algorithm`); ``None``: the
+            protocol's ``TrainProtocol.algorithm`` (``"bc"``). A fixed method (the expert) ignores
+            it: its cell is the same for every algorithm.
+
+    Raises:
+        ValueError: unknown algorithm.
+    """
+    protocol = get_protocol(env)
+    spec = get_method(method)
+    tp = protocol.train_for(suite)
+    algo = tp.algorithm if algo is None else algo
+    extra = algorithm_settings(algo, protocol, suite)
+    horizon = protocol.eval.horizon.get(suite, 0)
+    spec.check_env(protocol.env_id)
+    if not spec.trainable:
+        return CellConfig(
+            protocol.env_id,
+            method,
+            seed,
+            suite,
+            None,
+            (),
+            "fixed expert (no training)" if method == "expert" else "fixed, untrained (snapshot 0)",
+            shas,
+            horizon,
+        )
+    stages = tp.snapshots_for(method)
+    settings = spec.settings_for(protocol.env_id)  # what the factory builds (MLP preset)
+    train = TrainConfig(
+        method,
+        protocol.env_id,
+        seed,
+        tp.iterations,
+        batch_size=tp.batch_size,
+        optimizer=tp.optimizer,
+        lr=spec.lr_for(protocol.env_id, tp.default_lr),
+        weight_decay=spec.weight_decay_for(protocol.env_id),
+        snapshots=stages,
+        eval_every=tp.eval_every,
+        extra={**extra, **({"settings": settings} if settings else {})},
+        algorithm=algo,
+    )
+    rule = tp.checkpoint_rule(method)
+    return CellConfig(protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon)
+
+
+def save_table(path: Path, rows: list[dict]) -> None:
+    """Write rows (dicts with the same keys) as CSV atomically (floats by ``repr``)."""
+    cols = list(rows[0]) if rows else []
+    lines = [",".join(cols)] + [
+        ",".join(repr(r[c]) if isinstance(r[c], float) else str(r[c]) for c in cols) for r in rows
+    ]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def cell_dir(out: Path, cell: CellConfig) -> Path:
+    name = f"{cell.short}__{path_safe(cell.label)}__s{cell.seed}__{config_hash(cell)[:8]}"
+    return Path(out) / "cells" / name
+
+
+def _row_base(cell: CellConfig, policy, data_dir: Path) -> dict:
+    from benchmarks.provenance import provenance
+
+    prov = provenance(cell.dataset_sha256.get("train"))
+    row = {
+        "env": cell.short,
+        "env_kwargs": "",
+        "method": cell.label,
+        "seed": cell.seed,
+        "n_params": policy.n_params,
+        "checkpoint_rule": cell.checkpoint_rule,
+        "eval_seeds": f"test split (seed {get_protocol(cell.env_id).data.seeds['test']})",
+        "dataset": f"{data_dir}/{cell.short}",
+        "config_hash": config_hash(cell),
+        "train_iterations": cell.train.iterations if cell.train else 0,
+        "dataset_sha256": f"train:{cell.dataset_sha256.get('train')} test:{cell.dataset_sha256.get('test')}",
+    }
+    row.update({k: v for k, v in prov.items() if k != "dataset_sha256"})
+    return row
+
+
+def _train(cell: CellConfig, d: Path, data_dir: Path, test) -> None:
+    train = load_dataset(cell.env_id, "train", data_dir)
+    policy = build_policy(cell.method, cell.env_id, seed=cell.seed)
+    res = get_algorithm(cell.train.algorithm)(cell.train, policy, train, test)
+    for it, sd in res.snapshots.items():
+        save_checkpoint(d / f"snapshot_{it}.pt", policy, cell.method, cell.seed, state_dict=sd)
+    save_curve(d / "curve.csv", res.curve)
+    for name, table in res.tables.items():
+        save_table(d / f"{name}.csv", table)
+    snap_rows = {str(it): {"expert_labels": n} for it, n in res.snapshot_labels.items()}
+    info = {"train_seconds": res.seconds, "row": res.row, "snapshot_rows": snap_rows}
+    atomic_write_json(d / "train.json", info)
+    save_checkpoint(d / "policy.pt", policy, cell.method, cell.seed)
+
+
+_EXPERT_ROLLOUTS: dict[tuple, Any] = {}
+"""The expert's rollout on a test set, ``(env_id, test sha256, horizon) -> Rollout``, kept by the
+process across the cells it runs. The expert is fixed and a rollout deterministic, so every cell of
+a task would compute the same one (path metrics need it: ~1 s per Franka cell)."""
+
+
+def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> str:
+    """Train and/or evaluate one cell; returns its directory. Skips finished work."""
+    torch.set_num_threads(1)
+    out_p, data_p = Path(out), Path(data_dir)
+    protocol = get_protocol(cell.env_id)
+    d = cell_dir(out_p, cell)
+    d.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(d / "config.json", asdict(cell))
+    ckpt = d / "policy.pt"
+    test = load_dataset(cell.env_id, "test", data_p)
+    if cell.train is not None and not ckpt.exists() and stage in ("all", "train"):
+        _train(cell, d, data_p, test)
+    if stage == "train" or (d / "row.json").exists():
+        return str(d)
+    if cell.train is not None and not ckpt.exists():
+        raise FileNotFoundError(f"{d}: no checkpoint; run `rmp-bench train` first")
+    train_seconds, train_row, snap_rows = 0.0, {}, {}
+    if (d / "train.json").exists():
+        info = read_json(d / "train.json", "a cell's train.json", keys={"train_seconds": NUMBER})
+        train_seconds = info["train_seconds"]
+        train_row, snap_rows = info.get("row", {}), info.get("snapshot_rows", {})
+        for key, value in (("row", train_row), ("snapshot_rows", snap_rows)):
+            if not isinstance(value, dict):
+                raise BenchmarkFileError(
+                    f"{d / 'train.json'}: {key!r} is a {type(value).__name__}, expected an "
+                    "object; delete the cell directory and rerun to regenerate it"
+                )
+    if cell.train is not None and "expert_labels" not in train_row and cell.algorithm == "bc":
+        train_row = {"expert_labels": len(load_dataset(cell.env_id, "train", data_p))}
+    expert = build_policy("expert", cell.env_id).double()
+    if cell.train is not None:
+        policy = load_checkpoint(ckpt)
+    elif cell.method == "expert":
+        policy = expert
+    else:  # a fixed policy other than the expert (rmpflow): built, never trained
+        policy = build_policy(cell.method, cell.env_id, seed=cell.seed).double()
+    base = {**_row_base(cell, policy, data_p), **train_row}
+    ep = test.episodes()
+    arrays: dict[str, np.ndarray] = {"goal": ep["goal"], "obstacles": ep["obstacles"]}
+    rows = []
+    kw = {"max_steps": cell.eval_max_steps}
+    tp = protocol.train_for(cell.suite)
+    # the expert's test rollout, shared by the cells a worker runs (not the expert's own cell:
+    # its rollout is the evaluated one, clipped to the action box)
+    key = (cell.env_id, test.sha256, cell.eval_max_steps)
+    shared = policy is not expert
+    expert_roll = _EXPERT_ROLLOUTS.get(key) if shared else None
+    if cell.train is not None and tp.snapshot_rows and cell.stages:
+        for it in cell.stages:
+            snap = load_checkpoint(d / f"snapshot_{it}.pt")
+            r, a, expert_roll = evaluate(
+                snap, expert, test, protocol.eval, expert_rollout=expert_roll, **kw
+            )
+            at = snap_rows.get(str(it), {})  # what the snapshot was trained on
+            at = at if isinstance(at, dict) else {}
+            rows.append({**base, **r, **at, "snapshot": it, "train_seconds": train_seconds})
+            arrays.update({f"stage_{it}_{k}": v for k, v in a.items()})
+            if it == cell.stages[-1]:
+                arrays.update(a)
+    else:
+        r, a, expert_roll = evaluate(
+            policy, expert, test, protocol.eval, expert_rollout=expert_roll, **kw
+        )
+        arrays.update(a)
+        snapshot = cell.train.iterations if cell.train else "" if cell.method == "expert" else 0
+        rows.append({**base, **r, "snapshot": snapshot, "train_seconds": train_seconds})
+        if cell.stages and "V" in a:
+            last = cell.stages[-1]  # the last stage is the final policy
+            arrays[f"stage_{last}_V"], arrays[f"stage_{last}_length"] = a["V"], a["length"]
+            for it in cell.stages[:-1]:
+                snap = load_checkpoint(d / f"snapshot_{it}.pt")
+                _, a, _ = evaluate(
+                    snap, expert, test, protocol.eval, expert_rollout=expert_roll, **kw
+                )
+                arrays[f"stage_{it}_V"], arrays[f"stage_{it}_length"] = a["V"], a["length"]
+    if shared and expert_roll is not None:
+        _EXPERT_ROLLOUTS.clear()  # one task per worker at a time: keep the latest only
+        _EXPERT_ROLLOUTS[key] = expert_roll
+    atomic_savez(d / "rollouts.npz", **arrays)
+    for r in rows[:-1]:
+        atomic_write_json(d / f"row_s{r['snapshot']}.json", r)
+    atomic_write_json(d / "row.json", rows[-1])  # last: marks the cell finished
+    return str(d)

@@ -1,0 +1,1 @@
+"""The benchmark protocol: tasks (:mod:`.tasks`), methods (:mod:`.methods`), datasets, statistics."""

@@ -1,0 +1,510 @@
+"""The method registry of the benchmark: every method is ONE registered factory.
+
+A method is a factory ``factory(env_id, seed=seed) -> torch.nn.Module``. The module maps a dict of
+batched observation tensors (the env's observation keys, batch first, float32) to ``(B, action_dim)``
+accelerations. The harness wraps it for ``predict`` (:class:`ModulePolicy`), trains it by behaviour
+cloning with the task's protocol (:mod:`benchmarks.protocol.tasks`), evaluates it with the same metrics and
+writes its rows (``method`` = the registered name).
+
+Outside code extends the registry in two ways::
+
+    from benchmarks import register_method
+    register_method("my-mlp", make_my_mlp)            # then: rmp-bench run --method my-mlp
+
+    rmp-bench run --suite quick --env 2d1level --method my_pkg.my_mod:make_my_mlp
+
+A ``module.path:function`` name is imported on first use and registered under that exact string.
+A module may define ``fit_normalizer(observations, actions)`` (numpy dicts of the training set): it
+is called once before training (the MLP baselines standardise their inputs and outputs this way).
+"""
+
+from __future__ import annotations
+
+import importlib
+import io
+import math
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from benchmarks.io import atomic_write_bytes
+from policies.base import BasePolicy
+
+__all__ = [
+    "MethodError",
+    "MethodSpec",
+    "ModulePolicy",
+    "build_policy",
+    "export_registrations",
+    "get_method",
+    "import_registrations",
+    "load_checkpoint",
+    "method_names",
+    "register_method",
+    "save_checkpoint",
+]
+
+CHECKPOINT_FORMAT = 1
+
+
+class MethodError(ValueError):
+    """An unknown, unimportable or misbehaving method."""
+
+
+PerEnv = float | Mapping[str, float]
+"""A number for every env, or ``env short name -> number`` (the tuned baselines)."""
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A registered method.
+
+    Attributes:
+        name: The leaderboard name (``method`` column).
+        factory: ``factory(env_id, seed=seed) -> torch.nn.Module``.
+        trainable: ``False`` for a fixed policy (the expert): evaluated, never trained.
+        lr: Initial learning rate, one for every env or per env short name; ``None`` (or an env
+            the mapping lacks): the task protocol's default for new methods.
+        description: One line for ``rmp-bench`` help and the README.
+        scales_to_variants: Its policies grow with an env variant's objects (more obstacles)
+            with the same learnable parameters, so a checkpoint loads into the variant's policy
+            (generalisation); otherwise a variant is seen through the first obstacle only.
+        weight_decay: The optimizer's weight decay (one number or per env short name; 0: none).
+        envs: Env short names the method applies to (``None``: every env); the default suite
+            skips the others and asking for them raises.
+        default: Part of the default suite (``rmp-bench run`` without ``--method``); ``False``
+            for methods run on request only (the untuned ``mlp-v1`` baselines).
+        settings: ``env short name -> {name: JSON value}``: what the factory builds on that env
+            beyond its name (the MLP baselines' preset, depth and features). Hashed into the
+            cell's configuration (``TrainConfig.extra["settings"]``), so a changed preset gives
+            new cells instead of reusing checkpoints of another network.
+    """
+
+    name: str
+    factory: Callable[..., nn.Module]
+    trainable: bool = True
+    lr: PerEnv | None = None
+    description: str = ""
+    scales_to_variants: bool = False
+    weight_decay: PerEnv = 0.0
+    envs: tuple[str, ...] | None = None
+    default: bool = True
+    settings: Mapping[str, Mapping[str, Any]] | None = None
+
+    def settings_for(self, env_id: str) -> dict[str, Any]:
+        """The build settings on ``env_id`` (``{}`` for none)."""
+        from policies.registry import short_name
+
+        if self.settings is None:
+            return {}
+        return dict(self.settings.get(short_name(env_id), {}))
+
+    def lr_for(self, env_id: str, default: float) -> float:
+        """The initial learning rate on ``env_id`` (``default`` when none is registered)."""
+        v = _per_env(self.lr, env_id)
+        return default if v is None else v
+
+    def weight_decay_for(self, env_id: str) -> float:
+        """The weight decay on ``env_id`` (0 when the mapping has no entry for it)."""
+        v = _per_env(self.weight_decay, env_id)
+        return 0.0 if v is None else v
+
+    def applies_to(self, env_id: str) -> bool:
+        """Whether the method is defined on ``env_id`` (see ``envs``)."""
+        from policies.registry import short_name
+
+        return self.envs is None or short_name(env_id) in self.envs
+
+    def check_env(self, env_id: str) -> None:
+        """Raise :class:`MethodError` when the method is not defined on ``env_id``."""
+        from policies.registry import short_name
+
+        if not self.applies_to(env_id):
+            raise MethodError(
+                f"method {self.name!r} is defined on the envs {list(self.envs or ())} only, not "
+                f"on {short_name(env_id)!r}; drop it from --method or pick one of those envs"
+            )
+
+
+def _per_env(value: PerEnv | None, env_id: str) -> float | None:
+    if value is None or isinstance(value, int | float):
+        return None if value is None else float(value)
+    from policies.registry import short_name
+
+    v = value.get(short_name(env_id))
+    return None if v is None else float(v)
+
+
+def _check_per_env(name: str, what: str, value, allow_zero: bool) -> PerEnv | None:
+    if value is None:
+        return None
+    items = value.items() if isinstance(value, Mapping) else [("", value)]
+    for env, v in items:
+        ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        if not ok or not (v >= 0 if allow_zero else v > 0):
+            where = f" for env {env!r}" if env else ""
+            bound = ">= 0" if allow_zero else "> 0"
+            raise MethodError(
+                f"method {name!r}: {what}{where} must be a finite number {bound}, got {v!r}"
+            )
+    return dict(value) if isinstance(value, Mapping) else float(value)
+
+
+_METHODS: dict[str, MethodSpec] = {}
+
+
+def register_method(
+    name: str,
+    factory: Callable[..., nn.Module],
+    *,
+    trainable: bool = True,
+    lr: PerEnv | None = None,
+    description: str = "",
+    scales_to_variants: bool = False,
+    weight_decay: PerEnv = 0.0,
+    envs: tuple[str, ...] | list[str] | None = None,
+    default: bool = True,
+    settings: Mapping[str, Mapping[str, Any]] | None = None,
+    overwrite: bool = False,
+) -> MethodSpec:
+    """Register a method under ``name`` (see the module docstring for the factory contract).
+
+    Args:
+        name, factory, trainable, lr, description, scales_to_variants, weight_decay, envs,
+            default, settings: see :class:`MethodSpec` (``envs`` may be full ids or short names).
+        overwrite: Replace an existing registration.
+
+    Raises:
+        MethodError: ``name`` is empty or already registered (pass ``overwrite=True`` to replace
+            it), ``factory`` is not callable, ``lr`` is not positive, ``weight_decay`` negative or
+            ``envs`` names an unknown env.
+    """
+    if not isinstance(name, str) or not name.strip() or "," in name:
+        raise MethodError(f"method name must be a non-empty string without ',', got {name!r}")
+    if not callable(factory):
+        raise MethodError(
+            f"method {name!r}: factory must be callable, got {type(factory).__name__}"
+        )
+    lr = _check_per_env(name, "lr", lr, allow_zero=False)
+    weight_decay = _check_per_env(name, "weight_decay", weight_decay, allow_zero=True)
+    if envs is not None:
+        from policies.registry import canonical_env_id, short_name
+
+        try:
+            envs = tuple(short_name(canonical_env_id(e)) for e in envs)
+        except ValueError as err:
+            raise MethodError(f"method {name!r}: envs: {err}") from err
+    if name in _METHODS and not overwrite and _METHODS[name].factory is not factory:
+        raise MethodError(
+            f"method {name!r} is already registered; pick another name or pass overwrite=True"
+        )
+    spec = MethodSpec(
+        name,
+        factory,
+        trainable,
+        lr,
+        description,
+        scales_to_variants,
+        weight_decay,
+        envs,
+        bool(default),
+        None if settings is None else {str(k): dict(v) for k, v in settings.items()},
+    )
+    _METHODS[name] = spec
+    return spec
+
+
+def _import_factory(ref: str) -> Callable[..., nn.Module]:
+    module_name, _, attr = ref.partition(":")
+    if not module_name or not attr:
+        raise MethodError(f"method {ref!r}: expected 'module.path:function'")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise MethodError(
+            f"method {ref!r}: cannot import module {module_name!r} ({err}); put it on PYTHONPATH "
+            "or install its package"
+        ) from err
+    factory = module
+    for part in attr.split("."):
+        if not hasattr(factory, part):
+            raise MethodError(f"method {ref!r}: module {module_name!r} has no attribute {attr!r}")
+        factory = getattr(factory, part)
+    return factory
+
+
+def get_method(name: str) -> MethodSpec:
+    """The registered method ``name``; a ``module.path:function`` is imported and registered.
+
+    Raises:
+        MethodError: unknown name (the message lists the registered ones) or an import failure.
+    """
+    spec = _METHODS.get(name)
+    if spec is not None:
+        return spec
+    if ":" in name:
+        return register_method(name, _import_factory(name), description=f"outside method {name}")
+    raise MethodError(
+        f"unknown method {name!r}; registered methods: {method_names()}; outside code: "
+        "register_method(...) or --method module.path:function"
+    )
+
+
+def method_names() -> list[str]:
+    """Names of the registered methods (built-ins first, in registration order)."""
+    return list(_METHODS)
+
+
+def export_registrations(names) -> dict[str, dict[str, Any]]:
+    """What a fresh process (a spawned worker, a Ray task) needs to re-register ``names``.
+
+    Returns:
+        ``name -> {"ref": "module:qualname", "trainable", "lr", "description", ...}`` (every
+        :class:`MethodSpec` field but the factory) for the methods
+        registered in this process by :func:`register_method` (built-ins and ``module:function``
+        names re-register themselves on import / first use).
+    """
+    out = {}
+    for name in names:
+        spec = _METHODS.get(name)
+        if spec is None or ":" in name or spec.factory.__module__ == __name__:
+            continue
+        ref = f"{spec.factory.__module__}:{spec.factory.__qualname__}"
+        out[name] = {
+            "ref": ref,
+            "trainable": spec.trainable,
+            "lr": spec.lr,
+            "description": spec.description,
+            "scales_to_variants": spec.scales_to_variants,
+            "weight_decay": spec.weight_decay,
+            "envs": spec.envs,
+            "default": spec.default,
+            "settings": spec.settings,
+        }
+    return out
+
+
+def import_registrations(registrations: dict[str, dict[str, Any]]) -> None:
+    """Register what :func:`export_registrations` gave (names already registered are kept)."""
+    for name, r in registrations.items():
+        if name not in _METHODS:
+            keys = ("trainable", "lr", "description", "scales_to_variants")
+            kw = {k: r[k] for k in keys}
+            kw.update({k: r[k] for k in ("weight_decay", "envs", "default", "settings") if k in r})
+            register_method(name, _import_factory(r["ref"]), **kw)
+
+
+class ModulePolicy(BasePolicy):
+    """Wraps a plain ``nn.Module`` of an outside method as a :class:`BasePolicy` (``predict``).
+
+    Args:
+        module: Maps ``dict[str, Tensor (B, ...)]`` to ``(B, action_dim)``.
+        name: The method name.
+        env_id: The env id.
+        obs_keys: Observation keys handed to the module.
+        action_dim: Checked on every call.
+        seed: Recorded in the config.
+    """
+
+    def __init__(
+        self,
+        module: nn.Module,
+        name: str,
+        env_id: str,
+        obs_keys: tuple[str, ...],
+        action_dim: int,
+        seed: int,
+    ):
+        super().__init__(name, env_id, obs_keys, {"seed": seed})
+        self.module = module
+        self.action_dim = action_dim
+
+    def act(self, obs: dict[str, Tensor]) -> Tensor:
+        a = self.module({k: obs[k] for k in self.obs_keys})
+        b = obs[self.obs_keys[0]].shape[0]
+        if not isinstance(a, Tensor) or tuple(a.shape) != (b, self.action_dim):
+            got = tuple(a.shape) if isinstance(a, Tensor) else type(a).__name__
+            raise MethodError(
+                f"method {self.name!r} on {self.env_id}: the module returned {got}, expected a "
+                f"tensor of shape (B, action_dim) = ({b}, {self.action_dim})"
+            )
+        return a
+
+    def fit_normalizer(self, observations, actions) -> None:
+        fit = getattr(self.module, "fit_normalizer", None)
+        if fit is not None:
+            fit(observations, actions)
+
+
+def build_policy(method: str, env_id: str, seed: int = 0) -> BasePolicy:
+    """Call the method's factory and wrap the module for the harness (float32).
+
+    Raises:
+        MethodError: the factory did not return a ``torch.nn.Module``.
+    """
+    from policies.registry import task_info
+
+    spec = get_method(method)
+    spec.check_env(env_id)
+    module = spec.factory(env_id, seed=seed)
+    if isinstance(module, BasePolicy):
+        return module
+    if not isinstance(module, nn.Module):
+        raise MethodError(
+            f"method {method!r}: factory({env_id!r}, seed={seed}) returned "
+            f"{type(module).__name__}, expected a torch.nn.Module"
+        )
+    task = task_info(env_id)
+    return ModulePolicy(module, method, env_id, tuple(task.obs_dims), task.action_dim, seed).to(
+        torch.float32
+    )
+
+
+def save_checkpoint(
+    path: str | os.PathLike, policy: BasePolicy, method: str, seed: int, state_dict=None
+) -> Path:
+    """Write a policy checkpoint atomically (tensors and plain types only: loads without pickle).
+
+    The payload has the :meth:`policies.base.BasePolicy.save` keys (``format, name, env_id, config,
+    state_dict``) plus ``method`` and ``seed``, so built-in checkpoints also load with
+    ``BasePolicy.load``.
+    """
+    sd = policy.state_dict() if state_dict is None else state_dict
+
+    def fresh(text: str) -> str:  # a new str object: pickle's memo (and so the bytes) must not
+        return text.encode().decode()  # depend on which strings happen to be the same object
+
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "name": fresh(policy.name),
+        "env_id": fresh(policy.env_id),
+        "config": dict(policy.config),
+        "method": fresh(method),
+        "seed": int(seed),
+        "state_dict": {k: v.detach().cpu() for k, v in sd.items()},
+    }
+    buf = io.BytesIO()  # in memory: the archive's inner name does not depend on a temporary name
+    torch.save(payload, buf)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """The validated payload of :func:`save_checkpoint` (``torch.load(weights_only=True)``)."""
+    try:
+        payload = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except Exception as err:
+        raise MethodError(f"{path}: not a readable checkpoint ({err})") from err
+    keys = ("format", "name", "env_id", "config", "state_dict")
+    if not isinstance(payload, dict) or any(k not in payload for k in keys):
+        raise MethodError(f"{path}: not a checkpoint written by save_checkpoint (needs {keys})")
+    if payload["format"] != CHECKPOINT_FORMAT:
+        raise MethodError(f"{path}: checkpoint format {payload['format']!r}, expected 1")
+    if not isinstance(payload["state_dict"], dict) or not isinstance(payload["config"], dict):
+        raise MethodError(f"{path}: state_dict and config must be dicts")
+    # files of BasePolicy.save carry no method/seed: the registry name and the config's seed
+    payload.setdefault("method", payload["name"])
+    payload.setdefault("seed", int(payload["config"].get("seed", 0)))
+    return payload
+
+
+def load_checkpoint(path: str | os.PathLike) -> BasePolicy:
+    """Rebuild the policy of a checkpoint (or snapshot) through its method's factory."""
+    payload = read_checkpoint(path)
+    policy = build_policy(payload["method"], payload["env_id"], seed=payload["seed"])
+    policy.load_state_dict(payload["state_dict"])
+    return policy
+
+
+def _builtin(name: str, preset: str | None = None) -> Callable[..., nn.Module]:
+    def factory(env_id: str, seed: int = 0) -> nn.Module:
+        from policies import make_policy
+
+        if preset is None:
+            return make_policy(name, env_id, seed=seed)
+        return make_policy(name, env_id, seed=seed, preset=preset)
+
+    factory.__qualname__ = f"builtin[{name}]" if preset is None else f"builtin[{name}-{preset}]"
+    return factory
+
+
+def _mlp_setting(name: str, what: str, preset: str = "v2") -> dict[str, float]:
+    from policies.mlp_presets import PRESETS
+
+    return {env: getattr(p, what) for (env, n), p in PRESETS[preset].items() if n == name}
+
+
+def _mlp_settings(name: str, preset: str) -> dict[str, dict[str, Any]]:
+    from policies.mlp_presets import PRESETS
+
+    return {
+        env: {"preset": preset, "depth": p.depth, "features": p.features}
+        for (env, n), p in PRESETS[preset].items()
+        if n == name
+    }
+
+
+# Built-in methods: registered exactly as outside code would. rmpfusion's learning rate from
+# `python -m tools.studies.sweep_lr` on the 2d2level paper data (RMSprop, 5,000 iterations, seed 0),
+# final test batch loss: 1e-3: 9.9e-4, 3e-3: 7.4e-4, 1e-2: 1.9e-3. The MLP baselines' learning
+# rate, weight decay, depth and input features per env come from the optuna search of
+# `python -m benchmarks.algorithms.tuning` (policies.mlp_presets, "v2"); `mlp-v1` / `mlp-large-v1` are
+# the untuned baselines (lr 1e-3 from the same sweep, where the MLPs were insensitive over
+# 3e-4..1e-2), run on request only.
+register_method(
+    "expert",
+    _builtin("expert"),
+    trainable=False,
+    description="the task's expert",
+    scales_to_variants=True,
+)
+register_method(
+    "rmpfusion",
+    _builtin("rmpfusion"),
+    lr=3e-3,
+    description="learnable RMP-tree*",
+    scales_to_variants=True,
+)
+register_method(
+    "mlp",
+    _builtin("mlp"),
+    lr=_mlp_setting("mlp", "lr"),
+    weight_decay=_mlp_setting("mlp", "weight_decay"),
+    settings=_mlp_settings("mlp", "v2"),
+    description="MLP, as many params as rmpfusion (tuned)",
+)
+register_method(
+    "mlp-large",
+    _builtin("mlp-large"),
+    lr=_mlp_setting("mlp-large", "lr"),
+    weight_decay=_mlp_setting("mlp-large", "weight_decay"),
+    settings=_mlp_settings("mlp-large", "v2"),
+    description="MLP, 5.8x the params (tuned)",
+)
+register_method(
+    "rmpflow",
+    _builtin("rmpflow"),
+    trainable=False,
+    description="RMPflow: rmpfusion's tree with unit weights, untrained",
+    scales_to_variants=True,
+)
+register_method(
+    "mlp-v1",
+    _builtin("mlp", "v1"),
+    lr=1e-3,
+    settings=_mlp_settings("mlp", "v1"),
+    description="untuned MLP (2 layers, raw inputs), as many params as rmpfusion",
+    default=False,
+)
+register_method(
+    "mlp-large-v1",
+    _builtin("mlp-large", "v1"),
+    lr=1e-3,
+    settings=_mlp_settings("mlp-large", "v1"),
+    description="untuned MLP (2 layers, raw inputs), 5.8x the params",
+    default=False,
+)

@@ -1,0 +1,1 @@
+"""Reporting: leaderboard, summary tables, plots and figures, videos, Minari export."""

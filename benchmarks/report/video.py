@@ -1,0 +1,649 @@
+"""``rmp-bench video``: one test task per env, several policies side by side in one GIF or MP4.
+
+For each selected env the test split's episode ``--task`` is rolled out by every panel's policy
+through the one rollout engine (:func:`rmp_envs.rollout.rollout`, actions clipped to the action
+space as in the evaluation); the recorded states are then drawn by the env's frame renderer
+(:func:`rmp_envs.frames.frame_renderer`: numpy for the 2-D envs, MuJoCo's offscreen renderer for
+FrankaObstacle, ``MUJOCO_GL=egl`` headless). Nothing steps an env a second time.
+
+Panels (``--policies``, default ``expert rmpfusion mlp best-finetuned``):
+
+- ``expert``: the task's expert (built, no file).
+- a registered method (``rmpfusion``, ``mlp``, ``mlp-large``, ``module.path:function``): its BC
+  checkpoint of seed ``--seed``, ``OUT/cells/<env>__<method>__s<seed>__*/policy.pt``.
+- a fine-tuned row name ``<method>+ppo`` / ``<method>+dagger``:
+  ``OUT/finetune/<env>__<name>__s<seed>/policy.pt`` or ``OUT/cells/<env>__<name>__s<seed>__*/policy.pt``.
+- ``best-finetuned``: of the fine-tuned rows (``<method>+<algo>``) of ``OUT/leaderboard.csv`` for
+  this env and seed whose policy file exists, the one with the highest success rate, then the
+  highest return after fine-tuning, then the lowest online loss. When there is none the panel is
+  left out and stdout says so.
+- a path to a policy file (``BasePolicy.save`` or a cell checkpoint; read without running code).
+
+Every panel is labelled with its policy and, once its episode has ended, ``SUCCESS``,
+``COLLISION`` or ``TIMEOUT`` (and a coloured frame); each shows its own time stamp. All panels
+have the same number of frames: a finished panel stays on its last state. Frame ``k`` shows the
+simulation time ``min(k * speed / fps, T)`` (``T``: the longest episode), plus ``hold_seconds``
+of the final frame.
+
+Videos need the ``video`` extra: ``pip install "rmp-envs[video]"`` (imageio, Pillow, imageio-ffmpeg
+for MP4).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import tyro
+
+__all__ = [
+    "BEST_FINETUNED",
+    "DEFAULT_PANELS",
+    "Panel",
+    "UnknownPolicyError",
+    "VideoConfig",
+    "best_finetuned",
+    "compose_frames",
+    "frame_schedule",
+    "load_policy_file",
+    "record_panels",
+    "render_video",
+    "resolve_panels",
+    "run_video",
+    "write_video",
+]
+
+BEST_FINETUNED = "best-finetuned"
+DEFAULT_PANELS = ("expert", "rmpfusion", "mlp", BEST_FINETUNED)
+_INSTALL = 'videos need imageio and Pillow: pip install "rmp-envs[video]"'
+_INSTALL_MP4 = (
+    'MP4 videos need imageio-ffmpeg: pip install "rmp-envs[video]" (or write GIFs: --format gif)'
+)
+
+
+class UnknownPolicyError(ValueError):
+    """A ``--policies`` entry that is no registered method, fine-tuned row name or file."""
+
+
+@dataclass(frozen=True)
+class VideoConfig:
+    """Render one test task per env with several policies side by side.
+
+    Attributes:
+        out: Results directory holding ``cells/`` (and ``finetune/``, ``leaderboard.csv``).
+        envs: Env ids or short names (default: every registered task).
+        policies: Panels, left to right: registered method names (BC checkpoints of ``seed``),
+            ``expert``, ``<method>+ppo`` / ``<method>+dagger``, ``best-finetuned`` or policy-file
+            paths (default: expert rmpfusion mlp best-finetuned).
+        task: Index of the test split's episode.
+        seed: Train seed of the checkpoints.
+        video_dir: Where the videos go (default ``OUT/videos``).
+        formats: File formats (gif, mp4).
+        fps: Frames per second of the video.
+        speed: Simulated seconds per video second.
+        size: Panel width and height in pixels (even, 64..480).
+        max_seconds: Cut the episodes after this many simulated seconds (0: the task's horizon).
+        hold_seconds: How long the final frame stays.
+        data_dir: Dataset directory (default ``OUT/data`` if it has the env's data, else ``data``).
+    """
+
+    out: str = "results"
+    envs: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="env")] = None
+    policies: tuple[str, ...] | None = None
+    task: int = 0
+    seed: int = 0
+    video_dir: str | None = None
+    formats: Annotated[tuple[Literal["gif", "mp4"], ...], tyro.conf.arg(name="format")] = ("gif",)
+    fps: float = 12.0
+    speed: float = 1.0
+    size: int = 320
+    max_seconds: float = 0.0
+    hold_seconds: float = 1.0
+    data_dir: str | None = None
+
+    def check(self) -> None:
+        """Raises ``ValueError`` naming the bad option and its valid range."""
+        if not (math.isfinite(self.fps) and 1 <= self.fps <= 60):
+            raise ValueError(f"--fps must be in 1..60, got {self.fps}")
+        if not (math.isfinite(self.speed) and self.speed > 0):
+            raise ValueError(f"--speed must be > 0 (simulated s per video s), got {self.speed}")
+        if not (64 <= self.size <= 480 and self.size % 2 == 0):
+            raise ValueError(f"--size must be an even number of pixels in 64..480, got {self.size}")
+        if not (math.isfinite(self.max_seconds) and self.max_seconds >= 0):
+            raise ValueError(f"--max-seconds must be >= 0 (0: the horizon), got {self.max_seconds}")
+        if not (math.isfinite(self.hold_seconds) and self.hold_seconds >= 0):
+            raise ValueError(f"--hold-seconds must be >= 0, got {self.hold_seconds}")
+        if self.task < 0:
+            raise ValueError(f"--task must be >= 0, got {self.task}")
+        if not self.formats:
+            raise ValueError("--format needs at least one of gif, mp4")
+
+
+@dataclass(frozen=True)
+class Panel:
+    """One policy of a video.
+
+    Attributes:
+        label: Shown on the panel (the method / row name).
+        policy: The policy (a torch module the rollout engine accepts).
+        source: Where it came from (a file, or ``"built"``).
+    """
+
+    label: str
+    policy: Any
+    source: str
+
+
+# --------------------------------------------------------------------------------------------------
+# panels
+
+
+def load_policy_file(path: str | os.PathLike):
+    """A policy from a file written by ``BasePolicy.save`` or a cell checkpoint (no code runs).
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        policies.base.CheckpointError: the file is not a policy file (the message says why).
+    """
+    from policies.base import CheckpointError, read_policy_file
+
+    try:
+        return read_policy_file(path).build()
+    except CheckpointError as err:  # a cell checkpoint of an outside method (not a policies name)
+        from benchmarks.protocol.methods import MethodError, load_checkpoint
+
+        try:
+            return load_checkpoint(path)
+        except (MethodError, CheckpointError):
+            raise err from None
+
+
+def _label_of(path: Path, policy: Any) -> str:
+    """The method of a cell / fine-tune directory name ``<env>__<method>__s<seed>[__hash]``."""
+    parts = path.parent.name.split("__")
+    if len(parts) >= 3 and parts[2].startswith("s"):
+        return parts[1]
+    return str(getattr(policy, "name", path.stem))
+
+
+def _find_cell(out: Path, short: str, name: str, seed: int) -> Path | None:
+    hits = sorted(
+        (out / "cells").glob(f"{short}__{name}__s{seed}__*/policy.pt"),
+        key=lambda p: (p.stat().st_mtime, str(p)),
+    )
+    return hits[-1] if hits else None
+
+
+def _finetuned_file(out: Path, short: str, name: str, seed: int) -> Path | None:
+    p = out / "finetune" / f"{short}__{name}__s{seed}" / "policy.pt"
+    return p if p.is_file() else _find_cell(out, short, name, seed)
+
+
+def _nan_last(v: Any, sign: float) -> float:
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        return math.inf
+    return math.inf if math.isnan(x) else sign * x
+
+
+def best_finetuned(
+    rows: Sequence[Mapping[str, Any]], out: Path, short: str, seed: int
+) -> tuple[str, Path] | None:
+    """The best fine-tuned row of ``short`` / ``seed`` that has a policy file, or ``None``.
+
+    Candidates are rows whose method is ``<method>+<algorithm>`` (``+ppo``, ``+dagger``) without
+    ``env_kwargs``; ranked by success rate (high first), then ``return_after`` (high first), then
+    online loss (low first); a missing value ranks last.
+
+    Returns:
+        ``(row method name, policy file)``.
+    """
+    cands = []
+    for row in rows:
+        method = str(row.get("method", ""))
+        if row.get("env") != short or "+" not in method or row.get("env_kwargs"):
+            continue
+        try:
+            if int(row.get("seed")) != seed:
+                continue
+        except (TypeError, ValueError):
+            continue
+        path = _finetuned_file(out, short, method, seed)
+        if path is None:
+            continue
+        key = (
+            _nan_last(row.get("success_rate"), -1.0),
+            _nan_last(row.get("return_after"), -1.0),
+            _nan_last(row.get("online_loss"), 1.0),
+            method,
+        )
+        cands.append((key, method, path))
+    if not cands:
+        return None
+    _, method, path = min(cands)
+    return method, path
+
+
+def _check_env(policy: Any, env_id: str, source: str) -> None:
+    got = getattr(policy, "env_id", env_id)
+    if got != env_id:
+        raise ValueError(
+            f"{source}: the policy is for {got}, not {env_id}; pick a file of {env_id}"
+        )
+
+
+def resolve_panels(
+    env_id: str,
+    out: str | os.PathLike,
+    seed: int = 0,
+    names: Sequence[str] | None = None,
+    log=print,
+) -> list[Panel]:
+    """The panels of one env's video (see the module docstring for the names).
+
+    Raises:
+        UnknownPolicyError: a name that is no registered method, fine-tuned row or existing file.
+        FileNotFoundError: the checkpoint of a named policy does not exist (the message says where
+            it was looked for and how to make it).
+    """
+    from benchmarks.protocol.methods import MethodError, build_policy, get_method
+    from policies.registry import short_name
+
+    out, short = Path(out), short_name(env_id)
+    explicit = names is not None
+    panels = []
+    for name in DEFAULT_PANELS if names is None else names:
+        if name == BEST_FINETUNED:
+            from benchmarks.report.leaderboard import read_leaderboard
+
+            board = out / "leaderboard.csv"
+            rows = read_leaderboard(board) if board.is_file() else []
+            best = best_finetuned(rows, out, short, seed)
+            if best is None:
+                log(
+                    f"{short}: no fine-tuned learner of seed {seed} with a policy file "
+                    f"(rows <method>+ppo / <method>+dagger of {board} with "
+                    f"{out}/finetune/{short}__<row>__s{seed}/policy.pt or "
+                    f"{out}/cells/{short}__<row>__s{seed}__*/policy.pt); its panel is left out"
+                )
+                continue
+            method, path = best
+            panels.append(Panel(method, load_policy_file(path), str(path)))
+            continue
+        path = Path(name)
+        if name.endswith(".pt") or os.sep in name or path.is_file():
+            policy = load_policy_file(path)  # FileNotFoundError names the path
+            _check_env(policy, env_id, name)
+            panels.append(Panel(_label_of(path, policy), policy, str(path)))
+            continue
+        if "+" in name:
+            found = _finetuned_file(out, short, name, seed)
+            if found is None:
+                raise FileNotFoundError(
+                    f"no policy file of {name} seed {seed} for {short}: looked for "
+                    f"{out}/finetune/{short}__{name}__s{seed}/policy.pt and "
+                    f"{out}/cells/{short}__{name}__s{seed}__*/policy.pt; fine-tune it first or "
+                    "pass the path of its policy file"
+                )
+            panels.append(Panel(name, load_policy_file(found), str(found)))
+            continue
+        try:
+            spec = get_method(name)
+        except MethodError as err:
+            raise UnknownPolicyError(
+                f"unknown policy {name!r} for --policies: give a registered method name, "
+                f"{BEST_FINETUNED!r}, a fine-tuned row name (<method>+ppo, <method>+dagger) or the "
+                f"path of a policy file ({err})"
+            ) from None
+        if not spec.trainable:
+            panels.append(Panel(name, build_policy(name, env_id, seed=seed), "built"))
+            continue
+        found = _find_cell(out, short, name, seed)
+        if found is None:
+            raise FileNotFoundError(
+                f"no BC checkpoint of {name} seed {seed} for {short}: looked for "
+                f"{out}/cells/{short}__{name}__s{seed}__*/policy.pt; run `rmp-bench run --env "
+                f"{short} --method {name} --seeds {seed} --out {out}` first, pass the --out of an "
+                "earlier run or the path of a policy file"
+                + ("" if explicit else " (or choose the panels with --policies)")
+            )
+        panels.append(Panel(name, load_policy_file(found), str(found)))
+    if not panels:
+        raise ValueError(f"{short}: no panel to render; choose policies with --policies")
+    return panels
+
+
+# --------------------------------------------------------------------------------------------------
+# recording and frames
+
+
+def _control_period(env_id: str) -> float:
+    import gymnasium as gym
+
+    import rmp_envs  # noqa: F401  (registers the envs)
+
+    env = gym.make(env_id)
+    try:
+        u = env.unwrapped
+        return float(getattr(u, "dt", getattr(u, "control_period", 0.0)))
+    finally:
+        env.close()
+
+
+def record_panels(
+    panels: Sequence[Panel], env_id: str, episodes: Mapping[str, np.ndarray], max_steps: int = 0
+) -> list:
+    """One :class:`rmp_envs.rollout.Rollout` per panel on ``episodes`` (the rollout engine, actions
+    clipped to the action space as the evaluation does; ``max_steps`` 0: the env's horizon)."""
+    import torch
+
+    from rmp_envs.rollout import rollout
+
+    with torch.no_grad():
+        return [
+            rollout(p.policy, env_id, episodes, max_steps=max_steps, action_bounds="clip")
+            for p in panels
+        ]
+
+
+def frame_schedule(
+    lengths: Sequence[int], dt: float, fps: float, speed: float = 1.0, hold_seconds: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which recorded state each panel shows in each frame.
+
+    Args:
+        lengths: ``(P,)`` steps taken by each panel's episode.
+        dt: Control period (s).
+        fps: Video frames per second.
+        speed: Simulated seconds per video second.
+        hold_seconds: Extra video seconds on the final frame.
+
+    Returns:
+        ``times (F,)`` simulated seconds of each frame and ``index (F, P)`` state indices (clamped
+        to each panel's length: a finished panel stays on its last state), with
+        ``F = ceil(T * fps / speed) + 1 + round(hold_seconds * fps)``, ``T = max(lengths) * dt``.
+    """
+    lengths = np.asarray(lengths, dtype=np.int64)
+    total = float(lengths.max()) * dt
+    n_play = math.ceil(total * fps / speed - 1e-9) + 1
+    n = n_play + round(hold_seconds * fps)
+    times = np.minimum(np.arange(n) * speed / fps, total)
+    index = np.minimum(np.rint(times / dt).astype(np.int64)[:, None], lengths[None, :])
+    return times, index
+
+
+_GREEN, _RED, _GRAY = (30, 160, 60), (210, 30, 30), (110, 110, 110)
+
+
+def _outcome(r, i: int = 0) -> tuple[str, tuple[int, int, int]]:
+    if bool(r.success[i]):
+        return "SUCCESS", _GREEN
+    if bool(r.collision[i]):
+        return "COLLISION", _RED
+    return "TIMEOUT", _GRAY
+
+
+def _font(size: int):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)
+    except (TypeError, OSError):  # Pillow without FreeType: the fixed bitmap font
+        return ImageFont.load_default()
+
+
+def _label(img: np.ndarray, title: str, stamp: str, outcome: tuple[str, Any] | None) -> np.ndarray:
+    """Draw the panel's title (top left), time stamp (bottom left) and outcome (top right)."""
+    try:
+        from PIL import Image, ImageDraw
+    except ImportError as err:
+        raise ImportError(_INSTALL) from err
+
+    h = img.shape[0]
+    font = _font(max(10, h // 22))
+    pil = Image.fromarray(img)
+    draw = ImageDraw.Draw(pil, "RGBA")
+    pad = max(2, h // 80)
+    for text, xy, anchor in ((title, (pad, pad), "la"), (stamp, (pad, h - pad), "ld")):
+        box = draw.textbbox(xy, text, font=font, anchor=anchor)
+        draw.rectangle((box[0] - pad, box[1] - pad, box[2] + pad, box[3] + pad), (0, 0, 0, 150))
+        draw.text(xy, text, font=font, fill=(255, 255, 255), anchor=anchor)
+    draw.line((img.shape[1] - 1, 0, img.shape[1] - 1, h - 1), fill=(190, 190, 190), width=1)
+    if outcome is not None:
+        text, color = outcome
+        w = img.shape[1]
+        box = draw.textbbox((w - pad, pad), text, font=font, anchor="ra")
+        draw.rectangle((box[0] - pad, box[1] - pad, box[2] + pad, box[3] + pad), (*color, 230))
+        draw.text((w - pad, pad), text, font=font, fill=(255, 255, 255), anchor="ra")
+        border = max(2, h // 90)
+        draw.rectangle((0, 0, w - 1, h - 1), outline=color, width=border)
+    return np.asarray(pil)
+
+
+def _trail(renderer, r, t: int) -> np.ndarray:
+    source = getattr(renderer, "trail_source", "q")
+    pts = r.q[0] if source == "q" else r.extras[source][0]
+    return pts[: t + 1]
+
+
+def compose_frames(
+    renderer,
+    labels: Sequence[str],
+    rollouts: Sequence,
+    times: np.ndarray,
+    index: np.ndarray,
+    *,
+    annotate: bool = True,
+) -> np.ndarray:
+    """The video's frames: panels side by side, left to right in ``labels`` order.
+
+    Args:
+        renderer: The task's frame renderer (:func:`rmp_envs.frames.frame_renderer`).
+        labels: ``(P,)`` panel titles.
+        rollouts: ``(P,)`` single-episode rollouts.
+        times, index: :func:`frame_schedule`.
+        annotate: Draw titles, time stamps and outcomes (``False``: the renderer's frames only).
+
+    Returns:
+        ``(F, H, P * W, 3)`` uint8.
+    """
+    frames = []
+    cache: dict[tuple[int, int], np.ndarray] = {}
+    for f in range(len(times)):
+        row = []
+        for p, r in enumerate(rollouts):
+            t = int(index[f, p])
+            length = int(r.length[0])
+            done = t >= length
+            key = (p, t)
+            if key not in cache:  # a frozen panel is drawn once
+                cache = {k: v for k, v in cache.items() if k[0] != p}
+                cache[key] = renderer.frame(r.q[0, t], trail=_trail(renderer, r, t))
+            img = cache[key]
+            if annotate:
+                stamp = f"t = {t * r.dt:5.2f} s"
+                img = _label(img, labels[p], stamp, _outcome(r) if done else None)
+            row.append(img)
+        frames.append(np.concatenate(row, axis=1))
+    return np.stack(frames)
+
+
+# --------------------------------------------------------------------------------------------------
+# writing
+
+
+def _gif_images(frames: np.ndarray) -> list:
+    """The frames as palette images with ONE 256-colour palette (median cut over up to 9 frames,
+    the last included) and no dithering: per-frame palettes and dither noise change every pixel
+    of every frame, which GIF's frame differencing cannot compress (15-20 % larger files)."""
+    from PIL import Image
+
+    picks = sorted({*range(0, len(frames), max(1, len(frames) // 8)), len(frames) - 1})
+    sample = Image.fromarray(np.concatenate([frames[i] for i in picks], axis=0))
+    palette = sample.quantize(256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+    return [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
+
+
+def write_video(path: str | os.PathLike, frames: np.ndarray, fps: float) -> Path:
+    """Write ``frames (F, H, W, 3)`` uint8 atomically as GIF (Pillow, one palette; identical
+    consecutive frames are merged into one longer frame) or MP4 (imageio-ffmpeg, H.264), chosen by
+    the suffix of ``path``.
+
+    Raises:
+        ValueError: another suffix, or frames that are not ``(F, H, W, 3)`` uint8.
+        ImportError: the ``video`` extra is missing (the message names it).
+    """
+    from benchmarks.io import atomic_write
+
+    path = Path(path)
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or not len(frames):
+        raise ValueError(f"frames must be (F, H, W, 3) uint8 with F >= 1, got {frames.shape}")
+    suffix = path.suffix.lower()
+    if suffix not in (".gif", ".mp4"):
+        raise ValueError(f"{path}: video format {suffix!r} is not supported; use .gif or .mp4")
+    try:
+        import imageio.v3 as iio
+        import PIL  # noqa: F401  (GIF frames, labels)
+    except ImportError as err:
+        raise ImportError(_INSTALL) from err
+    if suffix == ".gif":
+
+        def write(tmp: str) -> None:
+            images = _gif_images(frames)
+            images[0].save(
+                tmp,
+                format="GIF",
+                save_all=True,
+                append_images=images[1:],
+                duration=1000.0 / fps,
+                loop=0,
+            )
+
+    else:
+        try:
+            import imageio_ffmpeg  # noqa: F401  (the FFMPEG plugin's binary)
+        except ImportError as err:
+            raise ImportError(_INSTALL_MP4) from err
+        if frames.shape[1] % 2 or frames.shape[2] % 2:
+            raise ValueError(f"MP4 frames need even height and width, got {frames.shape[1:3]}")
+
+        def write(tmp: str) -> None:
+            iio.imwrite(
+                tmp,
+                frames,
+                extension=".mp4",
+                plugin="FFMPEG",
+                fps=fps,
+                codec="libx264",
+                quality=7,
+                macro_block_size=2,
+                ffmpeg_log_level="error",
+                output_params=["-f", "mp4"],  # the temporary file's name has no .mp4 suffix
+            )
+
+    return atomic_write(path, write)
+
+
+# --------------------------------------------------------------------------------------------------
+# the command
+
+
+def _data_dir(cfg: VideoConfig, short: str) -> Path:
+    if cfg.data_dir is not None:
+        return Path(cfg.data_dir)
+    own = Path(cfg.out) / "data"
+    return own if (own / short / "manifest.json").is_file() else Path("data")
+
+
+def render_video(
+    env_id: str,
+    panels: Sequence[Panel],
+    episodes: Mapping[str, np.ndarray],
+    *,
+    fps: float = 12.0,
+    speed: float = 1.0,
+    size: int = 320,
+    max_steps: int = 0,
+    hold_seconds: float = 1.0,
+    annotate: bool = True,
+) -> tuple[np.ndarray, list]:
+    """Record one episode (``episodes`` of length 1) with every panel and compose its frames.
+
+    Returns:
+        ``(frames (F, size, P * size, 3) uint8, the P rollouts)``.
+    """
+    from rmp_envs.frames import frame_renderer
+
+    if len(episodes["q0"]) != 1:
+        raise ValueError(f"render_video takes one episode, got {len(episodes['q0'])}")
+    rollouts = record_panels(panels, env_id, episodes, max_steps)
+    dt = rollouts[0].dt
+    times, index = frame_schedule(
+        [int(r.length[0]) for r in rollouts], dt, fps, speed, hold_seconds
+    )
+    with frame_renderer(
+        env_id, episodes["goal"][0], episodes["obstacles"][0], width=size, height=size
+    ) as renderer:
+        frames = compose_frames(
+            renderer, [p.label for p in panels], rollouts, times, index, annotate=annotate
+        )
+    return frames, rollouts
+
+
+def run_video(cfg: VideoConfig, log=print) -> list[Path]:
+    """``rmp-bench video``: one video per env and format; returns the written paths."""
+    from benchmarks.protocol.datasets import load_dataset
+    from benchmarks.protocol.tasks import get_protocol, protocol_ids
+    from policies.registry import short_name
+
+    cfg.check()
+    written = []
+    for env in cfg.envs or protocol_ids():
+        protocol = get_protocol(env)
+        env_id, short = protocol.env_id, short_name(protocol.env_id)
+        test = load_dataset(env_id, "test", _data_dir(cfg, short))
+        ep = test.episodes()
+        n = len(ep["q0"])
+        if cfg.task >= n:
+            raise ValueError(
+                f"--task {cfg.task}: the {short} test split has {n} episodes (0..{n - 1})"
+            )
+        one = {k: v[cfg.task : cfg.task + 1] for k, v in ep.items()}
+        panels = resolve_panels(env_id, cfg.out, cfg.seed, cfg.policies, log=log)
+        suite = test.manifest.get("files", {}).get("test.npz", {}).get("size", "paper")
+        max_steps = int(protocol.eval.horizon.get(suite, 0))
+        if cfg.max_seconds:
+            cap = max(1, round(cfg.max_seconds / _control_period(env_id)))
+            max_steps = min(max_steps, cap) if max_steps else cap
+        frames, rollouts = render_video(
+            env_id,
+            panels,
+            one,
+            fps=cfg.fps,
+            speed=cfg.speed,
+            size=cfg.size,
+            max_steps=max_steps,
+            hold_seconds=cfg.hold_seconds,
+        )
+        video_dir = Path(cfg.video_dir) if cfg.video_dir is not None else Path(cfg.out) / "videos"
+        for fmt in cfg.formats:
+            path = write_video(
+                video_dir / f"{short}__task{cfg.task}__s{cfg.seed}.{fmt}", frames, cfg.fps
+            )
+            written.append(path)
+            outcome = ", ".join(
+                f"{p.label}: {_outcome(r)[0].lower()} at {int(r.length[0]) * r.dt:.2f} s"
+                for p, r in zip(panels, rollouts, strict=True)
+            )
+            log(
+                f"{path}: {len(frames)} frames {frames.shape[2]}x{frames.shape[1]} px, "
+                f"{path.stat().st_size / 1e6:.2f} MB; {outcome}"
+            )
+    return written
