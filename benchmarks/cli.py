@@ -39,8 +39,8 @@ from typing import Annotated, Literal
 
 import tyro
 
-from benchmarks.algorithms.finetune import FinetuneConfig
 from benchmarks.algorithms.tuning import TuneConfig
+from benchmarks.pipeline.finetune import FinetuneConfig
 from benchmarks.pipeline.runner import SuiteConfig
 from benchmarks.report.video import VideoConfig
 
@@ -202,7 +202,7 @@ def _check_names(envs, methods=(), also: tuple[str, ...] = (), algo: str | None 
         for m in methods or ():
             if m not in also:
                 get_method(m)
-        # ppo: the fine-tuning stage (benchmarks.algorithms.finetune)
+        # ppo: the fine-tuning stage (benchmarks.pipeline.finetune)
         if algo is not None and algo != "ppo":
             get_algorithm(algo)
     except (MethodError, ValueError) as err:
@@ -271,7 +271,7 @@ def _check_first(cmd) -> None:
     elif isinstance(cmd, DataCommand):
         _check_names(cmd.envs)
     elif isinstance(cmd, FinetuneConfig):
-        from benchmarks.algorithms.finetune import SCRATCH
+        from benchmarks.pipeline.finetune import SCRATCH
 
         _check_names(cmd.envs, cmd.methods, also=(SCRATCH,))
 
@@ -292,7 +292,7 @@ def _dispatch(cmd) -> int:
         _check_names(cmd.envs)
         return _data(cmd)
     if isinstance(cmd, FinetuneConfig):
-        from benchmarks.algorithms.finetune import SCRATCH, run_finetune
+        from benchmarks.pipeline.finetune import SCRATCH, run_finetune
 
         _check_names(cmd.envs, cmd.methods, also=(SCRATCH,))
         try:

@@ -101,7 +101,7 @@ def test_restore_before_any_evaluation_and_mismatched_expert_times_are_refused()
 
 
 def test_select_settings_are_validated():
-    import benchmarks.algorithms.finetune as F
+    import benchmarks.pipeline.finetune as F
 
     with pytest.raises(
         ValueError, match=r"^finetune select must be 'last' or 'train', got 'best'$"
@@ -126,7 +126,7 @@ def test_a_cell_with_train_selection_keeps_the_selected_policy(tmp_path, monkeyp
     the row of and evaluates the kept policy, not the last one. The score is scripted to prefer
     the third evaluation (the real score is tested above): an untrained learner fails every
     short training rollout, so every evaluation would tie."""
-    import benchmarks.algorithms.finetune as F
+    import benchmarks.pipeline.finetune as F
     import rmp_envs.rollout2d as R
     from benchmarks.pipeline.runner import ensure_data
     from benchmarks.protocol.methods import load_checkpoint
@@ -207,7 +207,7 @@ def test_new_protocol_fields_leave_earlier_configurations_unchanged():
 
 
 def test_franka_training_tasks_are_seeded_random_layouts_apart_from_the_splits():
-    from benchmarks.algorithms.finetune import _training_tasks
+    from benchmarks.algorithms.ppo import training_tasks as _training_tasks
     from benchmarks.protocol.tasks import get_protocol
     from rmp_envs.franka.env import LAYOUTS
 

@@ -1,4 +1,4 @@
-"""The SB3 adapter (policies.sb3) and the PPO fine-tuning cell (benchmarks.algorithms.finetune)."""
+"""The SB3 adapter (policies.sb3) and the PPO fine-tuning cell (benchmarks.pipeline.finetune)."""
 
 from __future__ import annotations
 
@@ -110,7 +110,7 @@ def test_missing_sb3_is_an_actionable_import_error(monkeypatch):
 def test_ppo_learns_records_V_and_round_trips(ckpts, tmp_path):
     from stable_baselines3 import PPO
 
-    from benchmarks.algorithms.finetune import evaluate_sb3
+    from benchmarks.pipeline.finetune import evaluate_sb3
     from policies.sb3 import from_bc_checkpoint
 
     env = gym.make(ENV)
@@ -164,7 +164,7 @@ def quick_data(tmp_path_factory):
 
 
 def test_finetune_cell_writes_curve_model_row(ckpts, quick_data, tmp_path, monkeypatch):
-    import benchmarks.algorithms.finetune as F
+    import benchmarks.pipeline.finetune as F
     import rmp_envs.rollout2d as R
     from benchmarks.protocol.methods import load_checkpoint
 
@@ -244,7 +244,7 @@ def test_finetune_cell_writes_curve_model_row(ckpts, quick_data, tmp_path, monke
 
 
 def test_finetune_settings_are_validated():
-    import benchmarks.algorithms.finetune as F
+    import benchmarks.pipeline.finetune as F
 
     with pytest.raises(ValueError, match=r"^finetune n_envs must be > 0, got 0$"):
         F.FinetuneConfig(n_envs=0).settings("2d2level")
@@ -253,7 +253,7 @@ def test_finetune_settings_are_validated():
     with pytest.raises(ValueError, match=r"^finetune lr_schedule must be 'constant' or 'linear'"):
         F.FinetuneConfig(lr_schedule="cosine").settings("2d2level")
     # the 2-D protocol decays the learning rate linearly to 0 over the budget
-    from benchmarks.algorithms.finetune import _schedule
+    from benchmarks.algorithms.ppo import schedule as _schedule
 
     assert _schedule(1e-2, "linear")(1.0) == 1e-2 and _schedule(1e-2, "linear")(0.25) == 2.5e-3
     assert _schedule(1e-2, "constant") == 1e-2
@@ -284,7 +284,7 @@ def test_time_cost_wrapper_subtracts_cost_times_dt():
 
 
 def test_missing_bc_checkpoint_names_the_command(tmp_path):
-    from benchmarks.algorithms.finetune import find_bc_checkpoint
+    from benchmarks.pipeline.finetune import find_bc_checkpoint
 
     with pytest.raises(
         FileNotFoundError, match=r"rmp-bench run --env 2d2level --method mlp --seeds 4"
@@ -293,7 +293,7 @@ def test_missing_bc_checkpoint_names_the_command(tmp_path):
 
 
 def test_finetune_command_parses(monkeypatch, tmp_path):
-    import benchmarks.algorithms.finetune as F
+    import benchmarks.pipeline.finetune as F
     from benchmarks.cli import main
 
     seen = {}
@@ -311,7 +311,7 @@ def test_finetune_command_parses(monkeypatch, tmp_path):
 
 def test_gym_and_batched_evaluators_agree():
     """The generic gym.make lockstep backend and the batched 2-D one give the same metrics."""
-    from benchmarks.algorithms.finetune import evaluate_actor
+    from benchmarks.pipeline.finetune import evaluate_actor
 
     env = gym.make(ENV)
     batch = _obs_batch(env, 2, seed=20)
@@ -427,7 +427,7 @@ def test_wrapping_a_policy_of_another_task_is_refused():
 
 
 def test_finetune_failures_are_reported_together(tmp_path):
-    import benchmarks.algorithms.finetune as F
+    import benchmarks.pipeline.finetune as F
 
     cfg = F.FinetuneConfig(
         envs=("2d1level",), methods=("mlp", "rmpfusion"), bc_dir=str(tmp_path), out=str(tmp_path)
@@ -551,7 +551,7 @@ def test_franka_protocol_trains_the_attractor_gain_of_the_shipped_learner():
     """The Franka protocol's ``trainable`` pattern selects exactly one scalar of the shipped
     learner: the output bias of the goal-attractor weight ``w_a = floor + softplus(raw)``, a
     gain on ``w_a``: raising it raises ``w_a`` at every state."""
-    import benchmarks.algorithms.finetune as F
+    import benchmarks.pipeline.finetune as F
     from policies.sb3 import freeze_parameters
 
     franka = "rmp_envs/FrankaObstacle-v0"
@@ -573,7 +573,7 @@ def test_franka_protocol_trains_the_attractor_gain_of_the_shipped_learner():
 
 
 def test_per_method_settings_resolve_into_the_cell_config_only():
-    import benchmarks.algorithms.finetune as F
+    import benchmarks.pipeline.finetune as F
     import benchmarks.protocol.tasks as T
     from benchmarks.io import to_jsonable
 

@@ -83,7 +83,7 @@ class CellConfig:
         return f"{self.method}+{self.algorithm}"
 
     # What the Ray backend (benchmarks.pipeline.backends.run_cells_ray) asks of a cell; the fine-tuning
-    # cells (benchmarks.algorithms.finetune.FinetuneCell) answer the same questions.
+    # cells (benchmarks.pipeline.finetune.FinetuneCell) answer the same questions.
     def directory(self, out: str | Path) -> Path:
         """The cell's directory under ``out`` (:func:`cell_dir`)."""
         return cell_dir(Path(out), self)

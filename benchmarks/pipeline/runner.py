@@ -339,7 +339,7 @@ def _progress(total: int, unit: str):
 
 
 def write_results(out: Path, log=print, plots: bool = True) -> Path:
-    from benchmarks.algorithms.finetune import collect_finetune_rows
+    from benchmarks.pipeline.finetune import collect_finetune_rows
     from benchmarks.report.leaderboard import collect_rows, write_leaderboard
 
     rows = collect_rows(out) + collect_finetune_rows(out)
@@ -379,7 +379,7 @@ QUICK_FINETUNE = {
 """The fine-tuning settings of ``--suite quick --algo ppo`` (every size shrunk, like the rest)."""
 
 FINETUNE_ALGO = "ppo"
-"""``--algo`` of the fine-tuning stage (:mod:`benchmarks.algorithms.finetune`): BC cells, then PPO from them."""
+"""``--algo`` of the fine-tuning stage (:mod:`benchmarks.pipeline.finetune`): BC cells, then PPO from them."""
 
 
 def _stage_file(name: str, algo: str) -> str:
@@ -392,7 +392,7 @@ def _run_finetune_suite(cfg: SuiteConfig, log=print) -> int:
     """``rmp-bench run --algo ppo``: the BC cells of the trainable methods, then fine-tuning."""
     import dataclasses
 
-    from benchmarks.algorithms.finetune import SCRATCH, FinetuneConfig, FinetuneFailed, run_finetune
+    from benchmarks.pipeline.finetune import SCRATCH, FinetuneConfig, FinetuneFailed, run_finetune
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -250,7 +250,7 @@ class FinetuneProtocol:
             (:class:`policies.sb3.RMPActorCriticPolicy`); off: the raw action.
         methods: Method -> settings of this protocol that differ for its cells (e.g.
             ``{"rmpfusion": {"trainable": (...)}}``); a cell's configuration holds the resolved
-            values (:meth:`benchmarks.algorithms.finetune.FinetuneConfig.cell_settings`), not this mapping.
+            values (:meth:`benchmarks.pipeline.finetune.FinetuneConfig.cell_settings`), not this mapping.
         by_default: Whether ``rmp-bench finetune`` without ``--env`` runs this task.
     """
 
@@ -423,7 +423,7 @@ def _point2d_train(suite: str) -> TrainProtocol:
     )
 
 
-# PPO settings (benchmarks/algorithms/finetune.py documents how they were chosen, with the learning curves):
+# PPO settings (benchmarks/pipeline/finetune.py documents how they were chosen, with the learning curves):
 # 2-D episodes take ~11 s = 1,100 steps at 100 Hz: gamma 0.995 (a 2 s horizon), a time cost of 0.2
 # per second; the Franka's ~2 s = 100 steps at 50 Hz: gamma 0.99, 1 per second. Both: std e = 2.7
 # (log_std 1) and Adam 1e-2: with std 1 and 3e-3 the Franka's time ratio did not move below 0.95.
@@ -460,7 +460,7 @@ keep their BC values), with the Gaussian's mean clipped to the action box. ``w_a
 obstacle, so it cannot overfit the one training layout (what full-parameter PPO did), and
 scaling it by 2 alone gives 0.82-0.86 on the test split with V monotone (``python -m
 tools.studies.attractor_scale``). Test time ratio 0.935, 0.838, 0.882 (mean 0.885; BC 1.071, 1.008,
-1.011). The protocols tried on the way and their figures: the :mod:`benchmarks.algorithms.finetune`
+1.011). The protocols tried on the way and their figures: the :mod:`benchmarks.pipeline.finetune`
 docstring and ``results/README.md``, "PPO fine-tuning"."""
 
 

@@ -77,7 +77,7 @@ def _f(v: Any) -> float:
 
 CURVE_COLUMNS = ("iteration", "train_loss", "test_loss")
 FINETUNE_CURVE_COLUMNS = ("timesteps", "return_mean", "objective_mean", "time_ratio_mean")
-"""The first columns of a fine-tuning cell's ``curve.csv`` (:mod:`benchmarks.algorithms.finetune`)."""
+"""The first columns of a fine-tuning cell's ``curve.csv`` (:mod:`benchmarks.pipeline.finetune`)."""
 
 
 def read_curve_csv(path: str | os.PathLike) -> list[dict[str, float]]:

@@ -14,7 +14,7 @@ Prints, one torch thread (``--threads``), float32, the median of ``--repeats`` t
   without ``dataset_act``, with the lean path off and with the per-parameter optimizer;
 * PPO fine-tuning of rmpfusion in the env loop (env steps/s of SB3's ``PPO.learn`` with
   :class:`policies.sb3.RMPActorCriticPolicy`, the fine-tuning defaults of
-  :class:`benchmarks.algorithms.finetune.FinetuneConfig`, rollouts and updates included);
+  :class:`benchmarks.pipeline.finetune.FinetuneConfig`, rollouts and updates included);
 * a HAND-WRITTEN REFERENCE timed in the same process: :func:`reference_tree`, a plain fused torch
   RMPflow tree of the same work (serial-chain FK of the 25 points with Jacobians and curvature by
   velocity propagation, 24 finite-cylinder barriers, goal attractor, 14 joint-limit barriers,
@@ -266,8 +266,8 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict:
     ``lyapunov_steady_plain_steps_per_s``), and with the first protocol's (one env, 1024-step
     updates, minibatch 64, 10 epochs, all parameters) as the baseline in the same process
     (``baseline_steps_per_s``)."""
-    from benchmarks.algorithms.finetune import FinetuneConfig
     from benchmarks.algorithms.ppo_eval import RolloutStates
+    from benchmarks.pipeline.finetune import FinetuneConfig
     from benchmarks.protocol.evaluate import lyapunov_rtol
     from benchmarks.protocol.generate import franka_tasks
     from policies.lyapunov_ppo import LyapunovProjection

@@ -2,7 +2,7 @@
 
 Scales the goal-attractor weight ``w_a`` (its value and its gradient, so the RMP stays an RMP of
 the same tree) of the Franka BC ``rmpfusion`` checkpoints by fixed factors and evaluates each
-scaled policy on the whole test protocol (:func:`benchmarks.algorithms.finetune._test_evaluation`: the BC
+scaled policy on the whole test protocol (:func:`benchmarks.pipeline.finetune._test_evaluation`: the BC
 cells' evaluation plus the time ratio to the expert). No training: it shows that a policy faster
 than the expert with ``V`` monotone exists in the direction of ``w_a`` alone, which is the only
 direction the Franka protocol lets PPO move (``benchmarks.protocol.tasks``, ``trainable``).
@@ -57,8 +57,8 @@ def scaled_attractor(policy, scale: float):
 def run(bc_dir: str, seeds: Sequence[int], scales: Sequence[float], data_dir: str = "data"):
     """Yield one result dict per (seed, scale)."""
     import rmp_envs  # noqa: F401
-    from benchmarks.algorithms.finetune import _test_evaluation
     from benchmarks.algorithms.ppo_eval import find_bc_checkpoint
+    from benchmarks.pipeline.finetune import _test_evaluation
     from benchmarks.protocol.datasets import load_dataset
     from benchmarks.protocol.methods import build_policy, load_checkpoint
     from benchmarks.protocol.tasks import get_protocol
