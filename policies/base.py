@@ -10,7 +10,7 @@ SB3 loop executes: the action clipped to the task's action box, exactly as stabl
 ``BasePolicy.predict`` clips a non-squashed ``Box`` action (``np.clip(actions, low, high)`` in
 float32). The box comes from the task spec of the policy's env id in the policies layer
 (:func:`policies.registry.action_bounds`: +-100 m/s^2 per axis for the 2-D tasks,
-:data:`policies.panda.ACCELERATION_LIMITS` for FrankaObstacle), the same numbers as the env's
+:data:`policies.robots.panda.ACCELERATION_LIMITS` for FrankaObstacle), the same numbers as the env's
 ``action_space``.
 
 Observations given to ``forward``/``predict``/``evaluate`` are checked: a NaN or inf anywhere

@@ -1,8 +1,8 @@
-"""Leaf RMPs that keep a robot inside its speed and acceleration limits, and a diagonal barrier.
+"""A leaf RMP that keeps a robot inside its speed and acceleration limits.
 
-Both leaves are geometric dynamical systems (:class:`~policies.rmp.GDSLeaf`) with diagonal metrics
+It is a geometric dynamical system (:class:`~policies.rmp.GDSLeaf`) with a diagonal metric
 and closed forms for ``Xi``, ``xi`` and ``grad Phi`` (tested against the generic autodiff leaf), so
-an RMP-tree* that uses them keeps its Lyapunov function and energy identity.
+an RMP-tree* that uses it keeps its Lyapunov function and energy identity.
 
 * :class:`JointSpeedLimit`: a joint-space inertia and damping that grow with the joint speed
   relative to the velocity limits. The metric ``g_j = m_j + k_m s_j^2`` (``s_j = qd_j / vmax_j``)
@@ -11,9 +11,6 @@ an RMP-tree* that uses them keeps its Lyapunov function and energy identity.
   brakes it, ``-b_j qd_j`` growing like ``s^3`` while the inertia grows like ``s^2``. With
   ``m_j`` proportional to ``1 / amax_j`` the joints with the lowest acceleration limit are the
   heaviest at rest as well.
-* :class:`DiagonalBarrier`: ``m`` independent 1-D barriers (RMPflow's collision-avoidance form,
-  ``w = x^-p``) on an ``m``-dimensional distance space, e.g. the heights of all control points
-  above the floor in one node.
 
 Torch only; imports nothing of the package but :mod:`policies.rmp`.
 """
@@ -28,7 +25,7 @@ from torch import Tensor
 from policies.rmp import GainError, GDSLeaf, NaturalRMP, ShapeError
 from policies.rmp.algebra import cached, scalar
 
-__all__ = ["DiagonalBarrier", "JointSpeedLimit"]
+__all__ = ["JointSpeedLimit"]
 
 
 def _vector(owner: str, name: str, value: float | Sequence[float], dim: int, strict: bool):
@@ -137,74 +134,3 @@ class JointSpeedLimit(GDSLeaf):
             f"JointSpeedLimit(dim={self.dim}, metric_gain={self.metric_gain}, "
             f"damping_gain={self.damping_gain})"
         )
-
-
-class DiagonalBarrier(GDSLeaf):
-    """``m`` independent 1-D barriers on a distance space ``x > 0`` (elementwise).
-
-    Per coordinate, RMPflow's collision-avoidance form: ``w = x^-power``,
-    ``u = epsilon + min(0, xdot) xdot``, metric ``g = w u``, damping ``eta g``,
-    potential ``Phi = alpha / 2 sum w^2``::
-
-        Xi = diag(xdot w min(0, xdot)),   xi = 1/2 xdot^2 u dw/dx
-
-    Args:
-        dim: ``m``.
-        power: Barrier exponent ``p``, > 0 (4 as :class:`~policies.rmp.CollisionAvoidance`).
-        epsilon: Metric floor when moving away, > 0.
-        alpha: Potential gain, >= 0.
-        eta: Damping per unit metric, >= 0.
-    """
-
-    def __init__(
-        self, dim: int, *, power: float = 4.0, epsilon: float, alpha: float, eta: float = 0.0
-    ):
-        name = "DiagonalBarrier"
-        if not isinstance(dim, int) or dim < 1:
-            raise ShapeError(f"{name}: dim must be a positive int, got {dim!r}")
-        self.dim = dim
-        self.power = _vector(name, "power", power, 1, True)[0]
-        self.epsilon = _vector(name, "epsilon", epsilon, 1, True)[0]
-        self.alpha = _vector(name, "alpha", alpha, 1, False)[0]
-        self.eta = _vector(name, "eta", eta, 1, False)[0]
-
-    def _wu(self, x: Tensor, xd: Tensor):
-        w = x ** (-self.power)
-        dw = -self.power * w / x
-        vm = torch.clamp(xd, max=0.0)  # min(0, v): part of the metric's definition, not a clip
-        u = self.epsilon + vm * xd
-        return w, dw, vm, u
-
-    def metric(self, x, xd, aux):
-        w, _, _, u = self._wu(x, xd)
-        return _diag(w * u)
-
-    def damping(self, x, xd, aux):
-        w, _, _, u = self._wu(x, xd)
-        return _diag(self.eta * w * u)
-
-    def potential(self, x, aux):
-        w = x ** (-self.power)
-        return 0.5 * self.alpha * (w * w).sum(-1)
-
-    def potential_gradient(self, x, aux):
-        w = x ** (-self.power)
-        return self.alpha * w * (-self.power * w / x)
-
-    def curvature(self, x, xd, aux):
-        w, dw, vm, u = self._wu(x, xd)
-        return _diag(xd * w * vm), 0.5 * xd * xd * u * dw
-
-    def evaluate(self, x, xd, aux):
-        w, dw, vm, u = self._wu(x, xd)
-        g = w * u
-        Phi = 0.5 * self.alpha * (w * w).sum(-1)
-        f = -self.alpha * w * dw - self.eta * g * xd - 0.5 * xd * xd * u * dw
-        ke = 0.5 * (g * xd * xd).sum(-1)
-        G = _diag(g)
-        return NaturalRMP(
-            f=f, M=_diag(g + xd * w * vm), G=G, B=self.eta * G, L=ke - Phi, V=ke + Phi, Phi=Phi
-        )
-
-    def __repr__(self) -> str:
-        return f"DiagonalBarrier(dim={self.dim}, power={self.power}, epsilon={self.epsilon})"

@@ -51,7 +51,7 @@ class TaskInfo:
 
 def _point2d(k: int, env_id: str) -> TaskInfo:
     def build(name, seed=0, **kw):
-        from policies.point2d import point2d_policy
+        from policies.tasks.point2d import point2d_policy
 
         if kw:
             raise TypeError(f"unexpected arguments {sorted(kw)} for {env_id}")
@@ -64,12 +64,12 @@ def _point2d(k: int, env_id: str) -> TaskInfo:
 
 def _franka(env_id: str) -> TaskInfo:
     def build(name, seed=0, n_obstacles=1, **kw):
-        from policies.franka import franka_policy
+        from policies.tasks.franka import franka_policy
 
         return franka_policy(name, env_id, seed=seed, n_obstacles=n_obstacles, **kw)
 
-    from policies.franka import OBS_DIMS
-    from policies.panda import ACCELERATION_LIMITS
+    from policies.robots.panda import ACCELERATION_LIMITS
+    from policies.tasks.franka import OBS_DIMS
 
     limits = tuple(float(a) for a in ACCELERATION_LIMITS)
     return TaskInfo(env_id, build, OBS_DIMS, 7, tuple(-a for a in limits), limits)

@@ -1,5 +1,12 @@
 """Reference constructions of the Franka RMP-tree that tests compare the shipped tree with.
 
+:func:`unrolled_tree` / :func:`unrolled_policy`: the same tree as
+:func:`policies.tasks.franka.build_tree` with one edge per control point, obstacle, floor sphere and
+joint limit (``"cp{i}"``, ``"cp{i}_obstacle{k}"``, ``"floor{i}"``, ``"joint{j}_upper"`` /
+``"_lower"``), no node groups and no stacked weights: each control point's core weight shared by
+its K obstacle edges through a parameter-free :class:`ObstacleBoundWeight`, the distances from
+:class:`CylinderDistanceMap` and :class:`PandaFloorMap`.
+
 :func:`reference_tree`: a plain hand-fused torch RMPflow tree of the same work (serial-chain FK of
 the 25 points with Jacobians and curvature by velocity propagation, 24 finite-cylinder barriers,
 goal attractor, floor barriers, 14 joint-limit barriers, damper, identity metric, Cholesky solve;
@@ -11,9 +18,54 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from policies.franka import EXPERT_LEAVES, cylinder_distance
+from policies.rmp import (
+    CollisionAvoidance,
+    ConstantWeight,
+    GoalAttractor,
+    IdentityMap,
+    IdentityMetric,
+    JointLimit,
+    JointLimitMap,
+    Node,
+    ShapeError,
+    TaskMap,
+    TranslationMap,
+    Weight,
+)
+from policies.rmp.algebra import cached, scalar
+from policies.rmp_policy import RMPPolicy
+from policies.robots import panda
+from policies.tasks.franka import (
+    EXPERT_LEAVES,
+    N_CONTROL_POINTS,
+    OBS_KEYS,
+    FrankaTree,
+    PandaPointMap,
+    SharedPandaFK,
+    aux_spec,
+    cylinder_distance,
+    obs_adapter,
+)
+from policies.tasks.franka.cylinders import (
+    OBSTACLE_CENTER,
+    OBSTACLE_HEIGHT,
+    OBSTACLE_RADIUS,
+    obstacle_keys,
+)
+from policies.tasks.franka.expert import expert_attractor_weight, expert_cp_weight
+from policies.tasks.franka.learner import learner_attractor_weight, learner_cp_weight
+from policies.tasks.franka.tree import damper_leaf
 
-__all__ = ["REFERENCE_LEAVES", "RefConstants", "reference_tree"]
+__all__ = [
+    "REFERENCE_LEAVES",
+    "CylinderDistanceMap",
+    "ObstacleBoundWeight",
+    "PandaFloorMap",
+    "RefConstants",
+    "reference_tree",
+    "unrolled_policy",
+    "unrolled_tree",
+]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -35,8 +87,6 @@ REFERENCE_LEAVES: dict[str, dict[str, float]] = EXPERT_LEAVES
 
 class RefConstants:
     def __init__(self, dtype: torch.dtype):
-        from policies import panda
-
         rot = torch.tensor(
             [panda._quat_to_mat(qq) for qq in panda.BODY_QUAT], dtype=torch.float64
         )  # (8, 3, 3)
@@ -127,9 +177,9 @@ def reference_tree(
 ) -> Tensor:
     """Hand-fused RMPflow policy for the Panda (no weights): ``qdd (B, 7)``.
 
-    Leaves and parameters :data:`REFERENCE_LEAVES` (the expert's, :data:`policies.franka.EXPERT_LEAVES`),
+    Leaves and parameters :data:`REFERENCE_LEAVES` (the expert's, :data:`policies.tasks.franka.EXPERT_LEAVES`),
     one cylinder per sample (``obstacles (B, 1, 4)``: x, y, radius, height), the filleted cylinder
-    distance (:func:`policies.franka.cylinder_distance`), the floor barrier and the speed-dependent
+    distance (:func:`policies.tasks.franka.cylinder_distance`), the floor barrier and the speed-dependent
     joint inertia/damping of the shipped expert.
     """
     p = C.p
@@ -183,3 +233,201 @@ def reference_tree(
     f = f - fu + fl - bd * qd
     L, _ = torch.linalg.cholesky_ex(M)
     return torch.cholesky_solve(f[..., None], L)[..., 0]
+
+
+# --------------------------------------------------------------------------------------------------
+# The unrolled construction
+# --------------------------------------------------------------------------------------------------
+
+
+class ObstacleBoundWeight(Weight):
+    """A shared core weight bound to one obstacle: renames the generic obstacle keys.
+
+    ``core`` reads ``obstacle_center`` / ``obstacle_radius`` / ``obstacle_height`` (and e.g.
+    ``goal``, passed through); this wrapper feeds it obstacle ``k``'s entries. It has no parameters
+    of its own, so several wrappers around one core share its parameters (counted once by
+    ``parameters()``).
+
+    Args:
+        core: The shared weight of a control point.
+        k: The obstacle index.
+    """
+
+    def __init__(self, core: Weight, k: int):
+        super().__init__()
+        self.core = core
+        self.k = int(k)
+        self.mapping = {g: a for g, a in obstacle_keys(k).items() if g in core.aux_keys}
+        self.aux_keys = tuple(self.mapping.get(key, key) for key in core.aux_keys)
+        self.in_dim = core.in_dim
+
+    def value_and_grad(self, x, aux):
+        sub = {key: aux[self.mapping.get(key, key)] for key in self.core.aux_keys}
+        return self.core.value_and_grad(x, sub)
+
+    def extra_repr(self) -> str:
+        return f"k={self.k}"
+
+
+class CylinderDistanceMap(TaskMap):
+    """Normalised distance from a sphere to an upright cylinder of finite height on the floor.
+
+    ``y = (D - margin) / (r + margin)`` with ``D`` the C2 distance of :func:`cylinder_distance`
+    (the cylinder with its top rim filleted, radius :data:`CYLINDER_FILLET`): RMPflow's
+    normalised distance, 0 at contact of the sphere, and beside the cylinder (more than the
+    fillet radius below its top) exactly :class:`~policies.rmp.SphereDistanceMap` with
+    ``axes=(0, 1)``. Closed-form Jacobian and curvature, continuous everywhere outside the cylinder.
+
+    Args:
+        center_key: Auxiliary key of the centre ``(B, 2)`` (x, y), m.
+        radius_key: Auxiliary key of the radius ``(B,)``, m.
+        height_key: Auxiliary key of the height ``(B,)``, m.
+        margin: The sphere's radius, m (>= 0).
+    """
+
+    in_dim = 3
+    out_dim = 1
+
+    def __init__(self, center_key: str, radius_key: str, height_key: str, margin: float = 0.0):
+        if not margin >= 0:
+            raise ShapeError(f"CylinderDistanceMap: margin must be >= 0, got {margin!r}")
+        self.center_key, self.radius_key, self.height_key = center_key, radius_key, height_key
+        self.margin = float(margin)
+        self.aux_keys = (center_key, radius_key, height_key)
+
+    def forward(self, x, xd, aux):
+        lead = x.shape[:-1]
+        r = aux[self.radius_key].reshape(lead)
+        D, gD, curv = cylinder_distance(
+            x, aux[self.center_key], r, aux[self.height_key].reshape(lead), xd
+        )
+        s = r + self.margin
+        y = (D - self.margin) / s
+        J = (gD / s.unsqueeze(-1)).unsqueeze(-2)
+        return y.unsqueeze(-1), J, (curv / s).unsqueeze(-1)
+
+    def __repr__(self) -> str:
+        return f"CylinderDistanceMap({self.center_key!r}, margin={self.margin})"
+
+
+class PandaFloorMap(TaskMap):
+    """Normalised heights of the control-point spheres above the floor.
+
+    ``y_i = (z_i - rho_i) / scale`` (0 at contact of sphere ``i`` with the floor ``z = 0``), from
+    the shared kinematics (:class:`SharedPandaFK`); Jacobian ``J_i[z] / scale``, curvature
+    ``(Jdot_i qd)[z] / scale``. With ``index=None`` all 24 heights (a 24-D map); with an index the
+    1-D height of that sphere (one edge of the unrolled tree's ``floor{i}`` nodes).
+
+    Args:
+        fk: The shared kinematics (a private one if ``None``).
+        scale: Normalising length, m (> 0).
+        index: Control point ``i`` (0..23), or ``None`` for all of them.
+    """
+
+    in_dim = panda.N_JOINTS
+
+    def __init__(
+        self, fk: SharedPandaFK | None = None, scale: float = 0.1, index: int | None = None
+    ):
+        if not scale > 0:
+            raise ShapeError(f"PandaFloorMap: scale must be > 0, got {scale!r}")
+        if index is not None and not 0 <= index < N_CONTROL_POINTS:
+            raise ShapeError(
+                f"PandaFloorMap: index must lie in [0, {N_CONTROL_POINTS}) or be None, got {index!r}"
+            )
+        self.fk = fk if fk is not None else SharedPandaFK()
+        self.scale = float(scale)
+        self.index = index
+        self.out_dim = N_CONTROL_POINTS if index is None else 1
+        self._radii: dict = {}
+
+    def heights(self, x: Tensor, xd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """All 24 heights: ``y (B, 24)``, ``J (B, 24, 7)``, ``Jdot_qd (B, 24)``."""
+        p, J, Jd = self.fk(x, xd)
+        radii = cached(
+            self._radii,
+            (x.dtype, x.device),
+            lambda: torch.tensor(panda.CONTROL_POINT_RADII, dtype=x.dtype, device=x.device),
+        )
+        s = scalar(self.scale, x)
+        return (p[..., 1:, 2] - radii) / s, J[..., 1:, 2, :] / s, Jd[..., 1:, 2] / s
+
+    def forward(self, x, xd, aux):
+        y, J, Jd = self.heights(x, xd)
+        if self.index is None:
+            return y, J, Jd
+        i = self.index
+        return y[:, i : i + 1], J[:, i : i + 1], Jd[:, i : i + 1]
+
+    def __repr__(self) -> str:
+        at = "" if self.index is None else f", index={self.index}"
+        return f"PandaFloorMap(scale={self.scale}{at})"
+
+
+def unrolled_tree(
+    n_obstacles: int,
+    attractor_weight: Weight | None,
+    cp_weights: list[Weight | None],
+    leaves: dict | None = None,
+) -> FrankaTree:
+    """The Franka tree with one edge per control point, obstacle, floor sphere and joint limit."""
+    p = {**EXPERT_LEAVES, **(leaves or {})}
+    n = panda.N_JOINTS
+    fk = SharedPandaFK()
+    root = Node("root", n)
+    ee = root.add(Node("ee", 3), PandaPointMap(0, fk))
+    ee.add(
+        Node("attractor", 3, GoalAttractor(3, **p["attractor"])),
+        TranslationMap(3, "goal"),
+        weight=attractor_weight,
+    )
+    for j in range(n):
+        for side, limit in (("upper", panda.JOINT_UPPER[j]), ("lower", panda.JOINT_LOWER[j])):
+            root.add(
+                Node(f"joint{j}_{side}", 1, JointLimit(**p["joint_limit"])),
+                JointLimitMap(n, j, limit, side),
+            )
+    for i in range(N_CONTROL_POINTS):
+        cp = root.add(Node(f"cp{i}", 3), PandaPointMap(1 + i, fk))
+        core = cp_weights[i]
+        for k in range(n_obstacles):
+            keys = obstacle_keys(k)
+            dmap = CylinderDistanceMap(
+                keys[OBSTACLE_CENTER],
+                keys[OBSTACLE_RADIUS],
+                keys[OBSTACLE_HEIGHT],
+                panda.CONTROL_POINT_RADII[i],
+            )
+            cp.add(
+                Node(f"cp{i}_obstacle{k}", 1, CollisionAvoidance(**p["obstacle"])),
+                dmap,
+                weight=None if core is None else ObstacleBoundWeight(core, k),
+            )
+    fl = dict(p["floor"])
+    scale = fl.pop("scale")
+    for i in range(N_CONTROL_POINTS):
+        root.add(Node(f"floor{i}", 1, CollisionAvoidance(**fl)), PandaFloorMap(fk, scale, index=i))
+    root.add(Node("damper", n, damper_leaf(p["damper"])), IdentityMap(n))
+    root.add(Node("identity", n, IdentityMetric(n, **p["identity"])), IdentityMap(n))
+    return FrankaTree(root, aux_spec(n_obstacles), fk, None)
+
+
+def unrolled_policy(name: str, seed: int = 0, n_obstacles: int = 1) -> RMPPolicy:
+    """:func:`policies.tasks.franka.franka_policy` on the unrolled tree: the same weights drawn
+    from the same generator (the same parameter values for a seed)."""
+    if name == "expert":
+        wa, wcp = expert_attractor_weight(), [expert_cp_weight(i) for i in range(N_CONTROL_POINTS)]
+    elif name == "rmpfusion":
+        g = torch.Generator().manual_seed(seed)
+        wa = learner_attractor_weight(g)
+        wcp = [learner_cp_weight(g) for _ in range(N_CONTROL_POINTS)]
+    else:
+        wa, wcp = ConstantWeight(1.0), [ConstantWeight(1.0) for _ in range(N_CONTROL_POINTS)]
+    return RMPPolicy(
+        unrolled_tree(n_obstacles, wa, wcp),
+        obs_adapter,
+        name=name,
+        env_id="rmp_envs/FrankaObstacle-v0",
+        obs_keys=OBS_KEYS,
+        config={"n_obstacles": n_obstacles},
+    )

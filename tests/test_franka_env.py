@@ -16,7 +16,7 @@ pytest.importorskip("gymnasium_robotics")  # the Franka assets (found without im
 
 import gymnasium  # noqa: E402
 
-from policies import panda  # noqa: E402
+from policies.robots import panda  # noqa: E402
 from rmp_envs.franka import env as franka_env  # noqa: E402
 from rmp_envs.franka import model as franka_model  # noqa: E402
 from rmp_envs.franka.env import FrankaObstacleEnv  # noqa: E402

@@ -1,4 +1,4 @@
-"""The Franka RMP-tree* (policies.franka): energy identity, shared obstacle weights, named nodes,
+"""The Franka RMP-tree* (policies.tasks.franka): energy identity, shared obstacle weights, named nodes,
 the expert on lockstep rollouts, the untrained learner's stability, the registry round trips."""
 
 from __future__ import annotations
@@ -7,19 +7,19 @@ import numpy as np
 import pytest
 import torch
 
-from policies import make_policy, panda
-from policies.franka import (
+from policies import make_policy
+from policies.limits import JointSpeedLimit
+from policies.rmp import AutodiffMap, FunctionalGDSLeaf, GainError, ShapeError
+from policies.robots import panda
+from policies.tasks.franka import (
     CYLINDER_FILLET,
-    CylinderDistanceMap,
-    PandaFloorMap,
     PandaPointMap,
     SharedPandaFK,
     cylinder_distance,
     franka_policy,
     obs_adapter,
 )
-from policies.limits import DiagonalBarrier, JointSpeedLimit
-from policies.rmp import AutodiffMap, FunctionalGDSLeaf, GainError, ShapeError
+from tests.franka_reference import CylinderDistanceMap, PandaFloorMap, unrolled_policy
 from tests.rmp_trees import energy_residual
 
 torch.set_num_threads(1)
@@ -265,7 +265,6 @@ _LIMIT_LEAVES = [
         ),
         7,
     ),
-    ("barrier", lambda: DiagonalBarrier(5, epsilon=0.05, alpha=1e-3, eta=0.5), 5),
 ]
 
 
@@ -302,8 +301,6 @@ def test_limit_leaves_reject_bad_parameters():
         JointSpeedLimit(2, velocity_limits=(1.0, 0.0))
     with pytest.raises(GainError, match="every metric_gain must be finite and >= 0"):
         JointSpeedLimit(2, velocity_limits=(1.0, 1.0), metric_gain=-1.0)
-    with pytest.raises(GainError, match="every epsilon must be finite and > 0"):
-        DiagonalBarrier(3, epsilon=0.0, alpha=1.0)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -324,7 +321,7 @@ def test_obstacle_weight_shared_across_obstacles():
     assert p1.n_params == p2.n_params == p3.n_params > 0
     # one core per control point: the k edges of cp0 hold the same module (unrolled tree), and
     # the grouped tree registers its stacked weights once, whatever the number of cylinders
-    w = franka_policy("rmpfusion", ENV_ID, seed=0, n_obstacles=3, grouped=False).tree.weights
+    w = unrolled_policy("rmpfusion", seed=0, n_obstacles=3).tree.weights
     assert w["cp0->cp0_obstacle0"].core is w["cp0->cp0_obstacle2"].core
     assert p1.state_dict().keys() == p3.state_dict().keys()
     p1, p2 = p1.double(), p2.double()
@@ -547,7 +544,7 @@ def test_float32_trees_stay_finite_next_to_contact_and_past_a_joint_limit():
     upper limit. Without the barriers' saturation (d_min) both float32 trees returned NaN."""
     import copy
 
-    import policies.franka as F
+    import policies.tasks.franka as F
 
     obs = {
         "q": [[2.6456351, -1.1015679, -2.6650355, -1.2746098, -2.1321349, -0.5900319, 2.9579024]],

@@ -1,10 +1,10 @@
-"""The grouped Franka trees (policies.franka, ``grouped=True``) against the unrolled reference.
+"""The Franka trees (policies.tasks.franka) against the unrolled reference (tests/franka_reference.py).
 
-Float64 throughout: the grouped tree (control-point group with one FK call, nested cylinder
-group, joint-limit group, stacked weights; fused and generic evaluation) equals the unrolled tree
-in every root quantity, every recorded node and the gradient of a behaviour-cloning loss with
-respect to every learnable parameter; state dicts convert between the layouts; the benchmark's
-hand-written reference tree equals the unweighted tree.
+Float64 throughout: the shipped tree (control-point group with one FK call, nested cylinder
+group, joint-limit and floor groups, stacked weights; fused and generic evaluation) equals the
+unrolled tree in every root quantity, every recorded node and the gradient of a behaviour-cloning
+loss with respect to every learnable parameter; the hand-written reference tree equals the
+unweighted tree.
 """
 
 from __future__ import annotations
@@ -12,20 +12,25 @@ from __future__ import annotations
 import pytest
 import torch
 
-from policies import panda
-from policies.franka import (
+from policies.rmp import ShapeError
+from policies.robots import panda
+from policies.tasks.franka import (
     N_CONTROL_POINTS,
     ControlPointCoreWeights,
     ControlPointMLPWeights,
     ControlPointProximityWeights,
     build_tree,
-    convert_state_dict,
     franka_policy,
     obs_adapter,
     stack_cp_weights,
 )
-from policies.rmp import ShapeError
-from tests.franka_reference import REFERENCE_LEAVES, RefConstants, reference_tree
+from tests.franka_reference import (
+    REFERENCE_LEAVES,
+    RefConstants,
+    reference_tree,
+    unrolled_policy,
+    unrolled_tree,
+)
 from tests.rmp_trees import energy_residual
 from tests.test_franka_expert import _random_states
 
@@ -44,8 +49,23 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
 
 def _pair(name: str, k: int, seed: int = 0):
     g = franka_policy(name, ENV_ID, seed=seed, n_obstacles=k).double()
-    u = franka_policy(name, ENV_ID, seed=seed, n_obstacles=k, grouped=False).double()
+    u = unrolled_policy(name, seed=seed, n_obstacles=k).double()
     return g, u
+
+
+def _stacked(state: dict) -> dict:
+    """An unrolled tree's tensors by the shipped tree's names: control point i's shared core
+    (named by its first edge, ``weights.cp{i}->cp{i}_obstacle0.core.*``) stacked over i."""
+    out = {k: v for k, v in state.items() if "_obstacle" not in k}
+    for layer in range(3):
+        for kind in ("weight", "bias"):
+            out[f"cp_weights.{kind}{layer}"] = torch.stack(
+                [
+                    state[f"weights.cp{i}->cp{i}_obstacle0.core.layers.{layer}.{kind}"]
+                    for i in range(N_CONTROL_POINTS)
+                ]
+            )
+    return out
 
 
 def _inputs(k: int, seed: int = 3, batch: int = 6):
@@ -60,7 +80,6 @@ def _inputs(k: int, seed: int = 3, batch: int = 6):
 @pytest.mark.parametrize("k", [1, 2, 3])
 def test_grouped_equals_unrolled(name, k):
     g, u = _pair(name, k)
-    assert g.tree.grouped and not u.tree.grouped
     assert g.n_params == u.n_params
     q, qd, aux = _inputs(k)
     ref = u.tree(q, qd, aux)
@@ -109,46 +128,30 @@ def test_bc_gradients_equal_unrolled(k):
         ((pol.tree(q, qd, aux).qdd - target) ** 2).mean().backward()
         grads[tag] = {n: p.grad for n, p in pol.tree.named_parameters()}
     # the unrolled tree's shared core of control point i is one parameter (counted once)
-    conv = convert_state_dict(grads["u"], grouped=True)
+    conv = _stacked(grads["u"])
     assert sorted(conv) == sorted(grads["g"])
     for n, gg in grads["g"].items():
         assert gg is not None and float(gg.abs().max()) > 0, n
         assert _rel(gg, conv[n]) <= 1e-9, n
 
 
-def test_seeded_parameters_equal_and_state_dicts_convert():
+def test_seeded_parameters_equal_and_load_into_more_cylinders():
     g, u = _pair("rmpfusion", 1, seed=7)
-    sg, su = g.tree.state_dict(), u.tree.state_dict()
+    sg = g.tree.state_dict()
     assert {k for k in sg if k.startswith("cp_weights.")} == {
         f"cp_weights.{kind}{layer}" for kind in ("weight", "bias") for layer in range(3)
     }
     assert sg["cp_weights.weight0"].shape == (N_CONTROL_POINTS, 8, 12)
-    conv = convert_state_dict(su, grouped=True)
+    conv = _stacked(u.tree.state_dict())
     assert sorted(conv) == sorted(sg)
     for key in sg:
         torch.testing.assert_close(conv[key], sg[key], rtol=0, atol=0)
-    # load each layout into the other construction (and into more cylinders)
+    # the one-cylinder state dict loads into a tree for three (same parameters)
     other = franka_policy("rmpfusion", ENV_ID, seed=8, n_obstacles=3).double()
-    other.load_state_dict(u.state_dict())
+    other.load_state_dict(g.state_dict())
     q, qd, aux = _inputs(3)
-    ref = franka_policy("rmpfusion", ENV_ID, seed=7, n_obstacles=3, grouped=False).double()
+    ref = unrolled_policy("rmpfusion", seed=7, n_obstacles=3).double()
     assert _rel(other.tree(q, qd, aux).qdd, ref.tree(q, qd, aux).qdd) <= RTOL
-    back = franka_policy("rmpfusion", ENV_ID, seed=9, n_obstacles=2, grouped=False).double()
-    back.load_state_dict(g.state_dict())
-    q, qd, aux = _inputs(2)
-    g2 = franka_policy("rmpfusion", ENV_ID, seed=7, n_obstacles=2).double()
-    assert _rel(back.tree(q, qd, aux).qdd, g2.tree(q, qd, aux).qdd) <= RTOL
-
-
-def test_inconsistent_unrolled_copies_are_refused():
-    u = franka_policy("rmpfusion", ENV_ID, n_obstacles=2, grouped=False)
-    sd = {k: v.clone() for k, v in u.tree.state_dict().items()}
-    sd["weights.cp3->cp3_obstacle1.core.layers.0.bias"] += 1.0
-    with pytest.raises(ShapeError, match="control point 3's weight differ"):
-        convert_state_dict(sd, grouped=True)
-    bad = {"cp_weights.weight0": torch.zeros(5, 8, 12)}
-    with pytest.raises(ShapeError, match="must stack 24 control points"):
-        convert_state_dict(bad, grouped=False)
 
 
 def test_stacked_weight_kinds():
@@ -164,13 +167,13 @@ def test_stacked_weight_kinds():
 def test_generic_core_weights_equal_unrolled():
     """Any per-point core (here plain constants and the expert's own weights mixed) goes through
     the generic :class:`ControlPointCoreWeights` and still equals the unrolled tree."""
-    from policies.franka import _expert_cp_weight
     from policies.rmp import ConstantWeight
+    from policies.tasks.franka.expert import expert_cp_weight
 
-    cores = [ConstantWeight(0.5 + 0.1 * i) if i % 2 else _expert_cp_weight(i) for i in range(24)]
+    cores = [ConstantWeight(0.5 + 0.1 * i) if i % 2 else expert_cp_weight(i) for i in range(24)]
     k = 2
     g = build_tree(k, None, cores).double()
-    u = build_tree(k, None, cores, grouped=False).double()
+    u = unrolled_tree(k, None, cores).double()
     assert isinstance(g.cp_weights, ControlPointCoreWeights)
     q, qd, aux = _inputs(k)
     a, b = g(q, qd, aux), u(q, qd, aux)
@@ -186,7 +189,7 @@ def test_energy_identity_grouped_multi_obstacle(name):
 
 
 def test_bench_reference_tree_equals_unweighted_tree():
-    tree = build_tree(1, None, [None] * 24, REFERENCE_LEAVES, grouped=False).double()
+    tree = build_tree(1, None, [None] * 24, REFERENCE_LEAVES).double()
     obs = _random_states(4, batch=7)
     q, qd, aux = obs_adapter(obs)
     ref = reference_tree(

@@ -130,7 +130,7 @@ ENV3 = "rmp_envs_test/2d3level-v0"
 def env3():
     """A 2-D task with 3 obstacles, registered from outside: one call per layer."""
     from policies import registry as R
-    from policies.point2d import point2d_policy
+    from policies.tasks.point2d import point2d_policy
 
     gym.register(
         ENV3,

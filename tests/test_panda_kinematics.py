@@ -1,4 +1,4 @@
-"""policies.panda (torch) against the MuJoCo model of rmp_envs.franka."""
+"""policies.robots.panda (torch) against the MuJoCo model of rmp_envs.franka."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import torch
 mujoco = pytest.importorskip("mujoco")
 pytest.importorskip("gymnasium_robotics")  # the Franka assets (found without importing it)
 
-from policies import panda  # noqa: E402
+from policies.robots import panda  # noqa: E402
 from rmp_envs.franka import model as franka_model  # noqa: E402
 
 pytestmark = pytest.mark.mujoco

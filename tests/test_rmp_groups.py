@@ -8,7 +8,6 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from policies.point2d import point2d_policy
 from policies.rmp import (
     CollisionAvoidance,
     ConstantGroupWeight,
@@ -27,6 +26,7 @@ from policies.rmp import (
     TreeStructureError,
     algebra,
 )
+from policies.tasks.point2d import point2d_policy
 from tests.rmp_trees import energy_residual, random_group_state, random_group_trees
 
 torch.set_num_threads(1)

@@ -11,7 +11,6 @@ from benchmarks.pipeline.runner import SuiteConfig, cell_configs, default_method
 from benchmarks.protocol.evaluate import lyapunov_stats
 from benchmarks.protocol.methods import MethodError, build_policy, get_method, register_method
 from policies import make_policy
-from policies.point2d import ATTRACTOR, aux_spec, obs_adapter
 from policies.rmp import (
     CollisionAvoidance,
     GoalAttractor,
@@ -21,6 +20,7 @@ from policies.rmp import (
     SphereDistanceMap,
     TranslationMap,
 )
+from policies.tasks.point2d import ATTRACTOR, aux_spec, obs_adapter
 from rmp_envs import point2d as P
 from rmp_envs.rollout2d import rollout_point2d
 from tests.rmp_trees import energy_residual
@@ -95,14 +95,15 @@ def test_rmpflow_method_is_fixed_and_in_the_default_suite():
 
 
 def test_franka_rmpflow_is_the_unit_weight_tree_for_any_number_of_cylinders():
-    from policies import panda
-    from policies.franka import build_tree, obs_dims
     from policies.rmp import ConstantWeight
+    from policies.robots import panda
+    from policies.tasks.franka import obs_dims
+    from tests.franka_reference import unrolled_tree
 
     for n in (1, 3):
         pol = make_policy("rmpflow", "FrankaObstacle", n_obstacles=n).double()
         assert pol.n_params == 0 and pol.config == {"n_obstacles": n}
-        ref = build_tree(n, ConstantWeight(1.0), [None] * 24, grouped=False).double()
+        ref = unrolled_tree(n, ConstantWeight(1.0), [None] * 24).double()
         g = torch.Generator().manual_seed(n)
         obs = {
             k: torch.rand(4, *s, generator=g, dtype=torch.float64) for k, s in obs_dims(n).items()

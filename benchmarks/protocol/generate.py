@@ -105,7 +105,7 @@ def generate_franka(spec: DatasetSpec) -> dict[str, np.ndarray]:
     """FrankaObstacle: ``n_traj`` tasks of the split's layout, a sample every ``sample_period`` s.
 
     Every drawn task is recorded: the expert stays inside the env's acceleration bounds by the
-    design of its tree (``policies.franka.EXPERT_LEAVES``), so the rollout runs in ``"raise"``
+    design of its tree (``policies.tasks.franka.EXPERT_LEAVES``), so the rollout runs in ``"raise"``
     mode and a violation stops the generator instead of being clipped or skipped.
     """
     from benchmarks.protocol.methods import build_policy

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from policies import panda
+from policies.robots import panda
 from rmp_envs.franka import model as franka_model
 
 try:
@@ -254,7 +254,7 @@ def sample_obstacles(
 def sample_start(
     np_random: np.random.Generator, obstacles: np.ndarray, max_tries: int = 1000
 ) -> np.ndarray:
-    """A collision-free start configuration near :data:`policies.panda.HOME_Q` (rad, ``(7,)``)."""
+    """A collision-free start configuration near :data:`policies.robots.panda.HOME_Q` (rad, ``(7,)``)."""
     obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 4)
     noise = np.array(START_NOISE)
     for _ in range(max_tries):
@@ -390,16 +390,16 @@ class FrankaObstacleEnv(gym.Env):
     | `ee`              | 0-2   | end-effector position x, y, z (MuJoCo site ``ee``)      | m    |
     | `goal_distance`   | 0     | distance from end effector to goal                      | m    |
     | `obstacle_distance` | 0   | min clearance between the control-point spheres         | m    |
-    |                   |       | (:data:`policies.panda.CONTROL_POINT_RADII`) and the    |      |
+    |                   |       | (:data:`policies.robots.panda.CONTROL_POINT_RADII`) and the    |      |
     |                   |       | cylinders (negative: overlap)                           |      |
 
     ``obstacles`` has shape ``(n_obstacles, 4)`` (stable-baselines3's env checker notes that this
     is not a 1-D vector; its ``MultiInputPolicy`` flattens it). The space bounds of ``q`` (+-2 pi)
     and ``qd`` (+-100 rad/s) are numerical, not the robot's limits: the joint limits
-    :data:`policies.panda.JOINT_LOWER` / ``JOINT_UPPER`` are soft MuJoCo limits whose constraint
+    :data:`policies.robots.panda.JOINT_LOWER` / ``JOINT_UPPER`` are soft MuJoCo limits whose constraint
     force inverse dynamics cancels unless the torques saturate, so a policy must respect them
     itself (the expert has joint-limit RMPs); Franka's velocity limits are
-    :data:`policies.panda.VELOCITY_LIMITS`. Obstacles must satisfy ``|x|, |y| <= 1.5`` m,
+    :data:`policies.robots.panda.VELOCITY_LIMITS`. Obstacles must satisfy ``|x|, |y| <= 1.5`` m,
     ``0 < radius <= 0.5`` m, ``0 < height <= 1.5`` m and stay ``0.15 m + radius`` away from the
     base axis; goals ``z >= 0`` and within 0.85 m of the shoulder.
 

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from policies.panda import ACCELERATION_LIMITS
+from policies.robots.panda import ACCELERATION_LIMITS
 from rmp_envs.franka.env import _OPTION_KEYS, SUCCESS_DISTANCE, FrankaObstacleEnv, sample_task
 from rmp_envs.rollout import rmp_output_fn
 

@@ -22,7 +22,7 @@ Prints, one torch thread (``--threads``), float32, the median of ``--repeats`` t
   expert to it;
 * optionally (``--pinocchio``, needs the ``pin`` package) the one-state kinematics (frame
   positions, Jacobians and classical accelerations of the 25 points) by Pinocchio against
-  :func:`policies.panda.panda_points`;
+  :func:`policies.robots.panda.panda_points`;
 * env steps/s of ``FrankaObstacleEnv`` under random actions and lockstep expert rollouts (skip
   them with ``--skip-env`` / ``--skip-rollout``).
 
@@ -101,7 +101,7 @@ def compile_policy(policy) -> None:
 def bench_expert(batch: int = 10_000, repeats: int = 5, compiled: bool = True) -> dict:
     """Expert throughput (states/s at ``batch``) and one-``predict`` latency (s), eager and
     compiled, against the reference tree; compile times (s)."""
-    from policies.franka import franka_policy
+    from policies.tasks.franka import franka_policy
     from tools.perf.bench_rmp import interleaved_medians
 
     policy = franka_policy("expert", ENV_ID)
@@ -176,7 +176,7 @@ def bc_step_fn(
     2,000 states), as a function (``rows=True``: through ``dataset_act``, as
     :class:`benchmarks.algorithms.bc.Fitter` trains; ``tracing=False``: the lean path off;
     ``flat=False``: ``torch.optim`` on the separate parameter tensors)."""
-    from policies.franka import franka_policy
+    from policies.tasks.franka import franka_policy
     from tools.perf.bench_rmp import bc_step_fn as step_fn
 
     policy = franka_policy("rmpfusion", ENV_ID, seed=0).set_tracing(tracing)
@@ -313,17 +313,17 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict:
 
 def bench_pinocchio(repeats: int = 5) -> dict[str, float] | None:
     """One-state kinematics of the 25 points: Pinocchio (frame Jacobians + classical
-    accelerations, C++) against :func:`policies.panda.panda_points` (torch, float64 and float32).
+    accelerations, C++) against :func:`policies.robots.panda.panda_points` (torch, float64 and float32).
 
     Returns ``None`` when ``pinocchio`` is not installed. The Pinocchio model is built from
-    :mod:`policies.panda`'s constants (7 revolute-z joints, 25 frames), its results are checked
+    :mod:`policies.robots.panda`'s constants (7 revolute-z joints, 25 frames), its results are checked
     against the torch path (max abs difference reported).
     """
     try:
         import pinocchio as pin
     except ImportError:
         return None
-    from policies import panda
+    from policies.robots import panda
 
     model = pin.Model()
     parent = 0
@@ -431,7 +431,7 @@ def bench_env_steps(
 
 def bench_rollout(n_train: int = 110, n_test: int = 20) -> dict[str, float]:
     """Wall time of lockstep expert rollouts (10 s episodes) on the protocol's task counts."""
-    from policies.franka import franka_policy
+    from policies.tasks.franka import franka_policy
     from rmp_envs.franka.rollout import rollout, tasks_for_protocol
 
     tasks = tasks_for_protocol(0, n_train, "train") + tasks_for_protocol(1, n_test, "test")

@@ -130,7 +130,7 @@ def baseline_rmpflow(
 def plain_tree(obs: dict[str, torch.Tensor]) -> torch.Tensor:
     """The reference: :func:`baseline_rmpflow` with the 2d2level expert's attractor parameters,
     on the observation tensors (the same input as the policy)."""
-    from policies.point2d import ATTRACTOR
+    from policies.tasks.point2d import ATTRACTOR
 
     o = obs["obstacles"]
     aux = {"goal": obs["goal"], "c1": o[:, 0, :2], "r1": o[:, 0, 2], "c2": o[:, 1, :2]}
@@ -262,7 +262,7 @@ def aten_calls(fn: Callable[[], object]) -> int:
 def main(argv=None) -> None:
     from policies import make_policy
     from policies.columns import ColumnReplay
-    from policies.point2d import point2d_policy
+    from policies.tasks.point2d import point2d_policy
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")

@@ -34,7 +34,7 @@ __all__ = ["main", "summarize"]
 
 def summarize(r: dict, tasks: list[dict]) -> dict:
     """Figures of one :func:`~rmp_envs.franka.rollout.rollout` result (clip mode)."""
-    from policies import panda
+    from policies.robots import panda
     from rmp_envs.franka.env import cylinder_clearance
 
     limits = np.asarray(panda.ACCELERATION_LIMITS)
