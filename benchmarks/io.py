@@ -124,25 +124,11 @@ def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8
     return atomic_write_bytes(path, text.encode(encoding))
 
 
-OMIT_DEFAULT = "omit_default_from_json"
-"""Dataclass field metadata key: leave the field out of the JSON form while it has its default."""
-
-
-def _default(f: dataclasses.Field) -> Any:
-    """A dataclass field's default value (``default_factory()`` for mutable defaults)."""
-    if f.default is not dataclasses.MISSING:
-        return f.default
-    if f.default_factory is not dataclasses.MISSING:
-        return f.default_factory()
-    return dataclasses.MISSING
-
-
 def to_jsonable(obj: Any) -> Any:
     """Convert ``obj`` to plain JSON types.
 
-    Dataclasses become dicts of their fields (like :func:`dataclasses.asdict`), without the fields
-    marked ``metadata={OMIT_DEFAULT: True}`` that hold their default (a field added later with a
-    neutral default leaves earlier configurations' hashes unchanged), mappings become dicts with ``str`` keys,
+    Dataclasses become dicts of their fields (like :func:`dataclasses.asdict`), mappings become
+    dicts with ``str`` keys,
     tuples/lists/sets become lists (sets sorted), numpy scalars and arrays become Python numbers and
     lists, ``Path`` becomes ``str``. Non-finite floats are kept (``json`` writes ``NaN``/``Infinity``).
 
@@ -150,11 +136,7 @@ def to_jsonable(obj: Any) -> Any:
         TypeError: for an object of another type (the message names the type).
     """
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {
-            f.name: to_jsonable(getattr(obj, f.name))
-            for f in dataclasses.fields(obj)
-            if not (f.metadata.get(OMIT_DEFAULT) and getattr(obj, f.name) == _default(f))
-        }
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, Mapping):
         return {str(k): to_jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):

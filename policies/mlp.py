@@ -98,7 +98,7 @@ def relative_features(obs: Mapping[str, Tensor]) -> Tensor:
 
 
 def matched_hidden(name: str, task, seed: int = 0, **kwargs) -> tuple[int, int]:
-    """Two equal hidden widths whose raw-input MLP matches the budget (the ``v1`` baselines)."""
+    """Two equal hidden widths whose raw-input MLP matches the budget (a task without a preset)."""
     target = param_budget(name, task, seed, **kwargs)
     n_in = sum(int(np.prod(s)) for s in task.obs_dims.values())
     n_out = task.action_dim
@@ -299,7 +299,7 @@ def build_mlp(
         seed: Seed of the initialisation.
         preset: The :mod:`policies.mlp_presets` name (recorded in the config).
         setting: That preset's :class:`~policies.mlp_presets.MLPPreset` for this task (``None``:
-            two layers, raw features). ``preset="v1"`` gives exactly the untuned networks.
+            two layers, raw features, :func:`matched_hidden`).
         depth, features: Override the setting's (the tuning search); the widths follow the budget.
         **kwargs: Task options (passed to the ``rmpfusion`` build of the budget; recorded).
 
@@ -309,7 +309,7 @@ def build_mlp(
     depth = depth if depth is not None else (setting.depth if setting is not None else 2)
     if features is None:
         features = setting.features if setting is not None else "raw"
-    if depth == 2 and features == "raw" and (preset == "v1" or setting is None):
+    if depth == 2 and features == "raw" and setting is None:
         hidden = matched_hidden(name, task, seed=seed, **kwargs)  # the untuned widths, exactly
     else:
         n_in = n_features(task.obs_dims, features)

@@ -7,10 +7,7 @@ baseline): the number of hidden layers (the equal widths are derived from the pa
 benchmark's method registrations, :mod:`benchmarks.protocol.methods`). The numbers are copied here from
 ``results/tuning/<env>__<name>.json`` (nothing reads ``results/`` at run time).
 
-- ``"v1"``: the baselines before tuning (two hidden layers, raw features, lr 1e-3, no weight
-  decay; the widths of :func:`policies.mlp.matched_hidden`). ``make_policy("mlp", env,
-  preset="v1")`` and the benchmark methods ``mlp-v1`` / ``mlp-large-v1`` rebuild them.
-- ``"v2"``: the tuned baselines (the default, :data:`DEFAULT_PRESET`).
+- ``"v2"``: the tuned baselines (the default and only preset, :data:`DEFAULT_PRESET`).
 """
 
 from __future__ import annotations
@@ -39,12 +36,7 @@ class MLPPreset:
 
 DEFAULT_PRESET = "v2"
 
-_V1 = MLPPreset(2, "raw", 1e-3, 0.0)
-_ENVS = ("2d1level", "2d2level", "FrankaObstacle")
-_NAMES = ("mlp", "mlp-large")
-
 PRESETS: dict[str, dict[tuple[str, str], MLPPreset]] = {
-    "v1": {(e, n): _V1 for e in _ENVS for n in _NAMES},
     # python -m benchmarks.algorithms.tuning (results/tuning/<env>__<name>.json, "best": the lowest
     # validation MSE at the full protocol budget among the re-checked trials; the values quoted
     # are the validation MSE after the trial's 1/4 budget and after the full budget)

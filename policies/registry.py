@@ -9,7 +9,6 @@ from policies.base import BasePolicy
 
 __all__ = [
     "ENV_IDS",
-    "POINT2D_ACTION_BOUND",
     "POLICY_NAMES",
     "TaskInfo",
     "action_bounds",
@@ -21,10 +20,6 @@ __all__ = [
 ]
 
 POLICY_NAMES = ("expert", "rmpfusion", "mlp", "mlp-large", "rmpflow")
-
-POINT2D_ACTION_BOUND = 100.0
-"""Per-axis acceleration bound (m/s^2) of the 2-D tasks' action box; the same number as
-``rmp_envs.point2d.ACTION_BOUND`` (policies does not import rmp_envs; a test checks they agree)."""
 
 
 @dataclass(frozen=True)
@@ -57,7 +52,8 @@ def _point2d(k: int, env_id: str) -> TaskInfo:
             raise TypeError(f"unexpected arguments {sorted(kw)} for {env_id}")
         return point2d_policy(name, env_id, k, seed=seed)
 
-    b = POINT2D_ACTION_BOUND
+    from policies.tasks.point2d import ACTION_BOUND as b
+
     obs_dims = {"q": (2,), "qd": (2,), "goal": (2,), "obstacles": (k, 3)}
     return TaskInfo(env_id, build, obs_dims, 2, (-b, -b), (b, b))
 
@@ -154,7 +150,7 @@ def make_policy(
         env_id: A registered id (``"rmp_envs/2d2level-v0"``) or its short name (``"2d2level"``).
         seed: Seed of the random initialisation of learnable parameters.
         preset: MLP baselines only: the hyper-parameter preset (:mod:`policies.mlp_presets`;
-            default ``"v2"``, the tuned one; ``"v1"`` rebuilds the untuned baselines).
+            default and only ``"v2"``, the tuned one).
         **kwargs: Task options (e.g. ``n_obstacles`` for FrankaObstacle).
 
     Returns:
@@ -172,4 +168,7 @@ def make_policy(
 
     preset = preset or DEFAULT_PRESET
     setting = get_preset(preset, short_name(task.env_id), name)
-    return build_mlp(name, task, seed=seed, preset=preset, setting=setting, **kwargs)
+    policy = build_mlp(name, task, seed=seed, preset=preset, setting=setting, **kwargs)
+    if task.action_low is not None and task.action_high is not None:
+        policy.set_action_bounds(task.action_low, task.action_high)
+    return policy

@@ -24,7 +24,7 @@ The preferred way (what :func:`from_bc_checkpoint` does) is by name: ``base_name
 restores the fine-tuned weights (a moved or deleted ``bc_checkpoint`` is not needed for loading).
 Passing a module as ``base_policy`` also works, but then SB3 pickles the whole module.
 ``bc_checkpoint`` files are read with ``torch.load(weights_only=True)`` and validated
-(:func:`policies.base.read_policy_file`); note that ``PPO.load`` itself is SB3's format, whose
+(:func:`policies.files.read_policy_file`); note that ``PPO.load`` itself is SB3's format, whose
 ``data`` entry is cloudpickled: load only ``model.zip`` files you trust.
 
 Observations: SB3 hands the policy a dict of batched tensors (the rollout buffer keeps the
@@ -59,7 +59,8 @@ except ImportError as err:  # pragma: no cover - exercised only without the extr
         'install the extra with: pip install "rmp-envs[sb3]"'
     ) from err
 
-from policies.base import BasePolicy, check_finite_observation, read_policy_file
+from policies.base import BasePolicy, check_finite_observation
+from policies.files import load_policy, read_policy_file
 
 __all__ = [
     "RMPActorCriticPolicy",
@@ -384,11 +385,11 @@ def _resolve_base(base_policy, base_name, base_env_id, base_config, bc_checkpoin
         cfg = dict(base_config or {})
         base = make_policy(base_name, base_env_id, **cfg)
         if bc_checkpoint is not None and Path(bc_checkpoint).is_file():
-            loaded = BasePolicy.load(bc_checkpoint)
+            loaded = load_policy(bc_checkpoint)
             base.to(loaded.dtype)
             base.load_state_dict(loaded.state_dict())
     elif bc_checkpoint is not None:
-        base = BasePolicy.load(bc_checkpoint)
+        base = load_policy(bc_checkpoint)
     else:
         raise ValueError(
             "RMPActorCriticPolicy needs policy_kwargs base_policy=<BasePolicy>, or "
@@ -404,7 +405,7 @@ def _resolve_base(base_policy, base_name, base_env_id, base_config, bc_checkpoin
 def base_policy_kwargs(path: str | os.PathLike, **extra: Any) -> dict[str, Any]:
     """``policy_kwargs`` that re-create a BC checkpoint by name (picklable; PPO.save/load-safe).
 
-    The file is read and validated by :func:`policies.base.read_policy_file`
+    The file is read and validated by :func:`policies.files.read_policy_file`
     (``torch.load(weights_only=True)``; nothing in it runs) and must build the policy it names.
 
     Raises:

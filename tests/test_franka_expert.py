@@ -479,7 +479,7 @@ def test_tasks_for_protocol_is_deterministic():
 
 def test_make_policy_double_and_save_load(tmp_path):
     from policies import make_policy
-    from policies.base import BasePolicy
+    from policies.files import load_policy
 
     expert = make_policy("expert", ENV_ID)
     assert expert.config == {"n_obstacles": 1}
@@ -495,7 +495,7 @@ def test_make_policy_double_and_save_load(tmp_path):
             p.add_(0.01 * torch.randn_like(p))  # "trained"
     path = tmp_path / "learner.pt"
     learner.save(path)
-    loaded = BasePolicy.load(path)
+    loaded = load_policy(path)
     obs2 = _random_states(4, batch=3, n_obstacles=2, dtype=torch.float32)
     torch.testing.assert_close(loaded(obs2), learner(obs2), rtol=0, atol=0)
 

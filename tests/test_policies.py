@@ -9,6 +9,7 @@ import torch
 import rmp_envs  # noqa: F401
 from benchmarks.protocol.evaluate import lyapunov_stats
 from policies import POLICY_NAMES, make_policy
+from policies.files import load_policy
 from rmp_envs import point2d as P
 from rmp_envs.rollout2d import rollout_point2d
 
@@ -77,7 +78,7 @@ def test_save_load_roundtrip(tmp_path, name):
         for p in pol.parameters():
             p.add_(0.01 * torch.randn_like(p))
     pol.save(tmp_path / "p.pt")
-    back = type(pol).load(tmp_path / "p.pt")
+    back = load_policy(tmp_path / "p.pt", type(pol))
     obs = _obs(1)
     np.testing.assert_array_equal(back.predict(obs)[0], pol.predict(obs)[0])
     assert back.name == name and back.config["seed"] == 3
@@ -146,9 +147,9 @@ def test_action_bounds_come_from_the_task_spec(env_id):
 
 
 def test_point2d_bound_matches_the_env_constant():
-    from policies.registry import POINT2D_ACTION_BOUND
+    from policies.tasks.point2d import ACTION_BOUND
 
-    assert POINT2D_ACTION_BOUND == P.ACTION_BOUND
+    assert ACTION_BOUND == P.ACTION_BOUND
 
 
 @pytest.mark.parametrize("env_id", ENVS_2D)

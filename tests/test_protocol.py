@@ -121,11 +121,6 @@ def test_mlp_inputs_are_standardised_by_training():
     np.testing.assert_allclose(policy.out_mean.numpy(), actions.mean(0), rtol=1e-5)
 
 
-def _v1_as_mlp(rows: list[dict]) -> list[dict]:
-    """Rows of the untuned baselines (``mlp-v1``) under the name the references recorded."""
-    return [{**r, "method": r["method"].replace("mlp-v1", "mlp")} for r in rows]
-
-
 def _assert_rows_equal_reference(rows: list[dict], reference: Path) -> None:
     """Same row identities and metrics as a committed reference (timing/provenance excluded)."""
     ref = pd.read_csv(reference)
@@ -157,10 +152,9 @@ def _assert_rows_equal_reference(rows: list[dict], reference: Path) -> None:
 def test_quick_rows_equal_the_reference(tmp_path):
     """Same rows (identity) and metrics as before the restructure (timing/provenance excluded)."""
     args = ["run", "--suite", "quick", "--env", "2d1level", "--method", "expert", "rmpfusion"]
-    args += ["mlp-v1", "--seeds", "0", "--out", str(tmp_path), "--no-plots", "--workers", "1"]
+    args += ["mlp", "--seeds", "0", "--out", str(tmp_path), "--no-plots", "--workers", "1"]
     assert main(args) == 0
-    # the reference was recorded with the untuned baseline, now method mlp-v1
-    rows = _v1_as_mlp(read_leaderboard(tmp_path / "leaderboard.csv"))
+    rows = read_leaderboard(tmp_path / "leaderboard.csv")
     assert all(r["env_kwargs"] is None for r in rows)  # the base env, no variant
     _assert_rows_equal_reference(rows, REFERENCE)
     # the datasets are those of the generator when the reference was recorded: every array's
@@ -186,14 +180,14 @@ def test_quick_rows_equal_the_reference(tmp_path):
 @pytest.mark.mujoco
 def test_franka_stages_end_to_end(tmp_path, monkeypatch):
     """Franka: dataset generation, BC with snapshots, evaluation with path metrics, generalisation."""
-    args = ["run", "--suite", "quick", "--env", "FrankaObstacle", "--method", "expert", "mlp-v1"]
+    args = ["run", "--suite", "quick", "--env", "FrankaObstacle", "--method", "expert", "mlp"]
     assert main([*args, "--seeds", "0", "--out", str(tmp_path), "--workers", "1"]) == 0
     train = load_dataset("FrankaObstacle", "train", tmp_path / "data")
     assert {"ee", "goal_distance", "obstacle_distance"} <= set(train.observations())
     t = train.arrays["time"][train.arrays["episode"] == 0]
     np.testing.assert_allclose(np.diff(t), 0.1)  # a sample every 0.1 s
     assert len(train.episodes()["q0"]) == 6 and (train.arrays["step"] < 150).all()
-    rows = _v1_as_mlp(read_leaderboard(tmp_path / "leaderboard.csv"))
+    rows = read_leaderboard(tmp_path / "leaderboard.csv")
     snap = [None if np.isnan(r["snapshot"]) else r["snapshot"] for r in rows]
     ident = [(r["env"], r["env_kwargs"], r["method"], s) for r, s in zip(rows, snap, strict=True)]
     base = [(e, k, m, s) for e, k, m, s in ident if k is None]
@@ -206,7 +200,7 @@ def test_franka_stages_end_to_end(tmp_path, monkeypatch):
     for k in ("time", "conf_length", "ee_length", "goal_distance"):
         assert expert[f"{k}_ratio_mean"] == 1.0  # the expert against itself
     assert expert["collision_rate"] == 0.0 and expert["lyapunov_monotone"] == 1.0  # 3 s horizon
-    cell = next((tmp_path / "cells").glob("FrankaObstacle__mlp-v1__s0__*"))
+    cell = next((tmp_path / "cells").glob("FrankaObstacle__mlp__s0__*"))
     cfg = json.loads((cell / "config.json").read_text())
     assert cfg["train"]["optimizer"] == "adam" and cfg["stages"] == [0, 30]
     assert (tmp_path / "plots" / "FrankaObstacle_ratios.png").is_file()
@@ -226,18 +220,14 @@ def test_franka_stages_end_to_end(tmp_path, monkeypatch):
         p.unlink()
     assert main([*args, "--seeds", "0", "--out", str(tmp_path), "--workers", "1"]) == 0
     assert len(calls) == len(cfg["stages"]) and all(p.name != "expert" for p in calls)
-    _assert_rows_equal_reference(
-        _v1_as_mlp(read_leaderboard(tmp_path / "leaderboard.csv")), FRANKA_REFERENCE
-    )
+    _assert_rows_equal_reference(read_leaderboard(tmp_path / "leaderboard.csv"), FRANKA_REFERENCE)
     monkeypatch.undo()
     # the two variants evaluated side by side in 2 worker processes: the same rows
     for p in (tmp_path / "cells").glob("*/row_gen*.json"):
         p.unlink()
     run = [*args, "--seeds", "0", "--out", str(tmp_path), "--workers", "2", "--no-plots"]
     assert main(run) == 0
-    _assert_rows_equal_reference(
-        _v1_as_mlp(read_leaderboard(tmp_path / "leaderboard.csv")), FRANKA_REFERENCE
-    )
+    _assert_rows_equal_reference(read_leaderboard(tmp_path / "leaderboard.csv"), FRANKA_REFERENCE)
 
 
 def test_protocol_registry_refuses_incomplete_and_duplicate():

@@ -144,19 +144,6 @@ def test_method_envs_restriction():
         _METHODS.pop("test-2d-only", None)
 
 
-def test_v1_baselines_are_not_in_the_default_suite():
-    names = default_methods()
-    assert "mlp-v1" not in names and "mlp-large-v1" not in names
-    assert {"expert", "rmpfusion", "rmpflow", "mlp", "mlp-large"} <= set(names)
-    cells = cell_configs(
-        SuiteConfig(envs=("2d1level",), methods=("mlp-v1",), seeds=(0,)),
-        {"rmp_envs/2d1level-v0": {}},
-    )
-    assert [(c.method, c.train.lr, c.train.extra) for c in cells] == [
-        ("mlp-v1", 1e-3, {"settings": {"preset": "v1", "depth": 2, "features": "raw"}})
-    ]
-
-
 def test_register_method_validates_per_env_settings():
     def f(env_id, seed=0):
         return make_policy("mlp", env_id, seed=seed)

@@ -1,6 +1,6 @@
 """Policy files are data, never code: every loader refuses a crafted pickle before any of it runs.
 
-Loaders: ``BasePolicy.load`` (and subclasses), ``read_policy_file``, the SB3 loaders
+Loaders: ``load_policy`` (any class), ``read_policy_file``, the SB3 loaders
 (``base_policy_kwargs``, ``from_bc_checkpoint``, ``RMPActorCriticPolicy(bc_checkpoint=...)``) and the
 generalisation loader ``benchmarks.pipeline.generalize.load_for_obstacles``.
 """
@@ -18,14 +18,8 @@ import pytest
 import torch
 
 from policies import make_policy
-from policies.base import (
-    FORMAT,
-    FORMAT_VERSION,
-    VALID_FILE,
-    BasePolicy,
-    CheckpointError,
-    read_policy_file,
-)
+from policies.base import FORMAT, FORMAT_VERSION, VALID_FILE, CheckpointError
+from policies.files import load_policy, read_policy_file
 from policies.mlp import MLPPolicy
 
 torch.set_num_threads(1)
@@ -115,8 +109,8 @@ def _loaders():
         return load_for_obstacles(p, 2)
 
     return {
-        "BasePolicy.load": BasePolicy.load,
-        "MLPPolicy.load": MLPPolicy.load,
+        "load_policy": load_policy,
+        "load_policy(MLPPolicy)": lambda p: load_policy(p, MLPPolicy),
         "read_policy_file": read_policy_file,
         "sb3.base_policy_kwargs": sb3_kwargs,
         "sb3.from_bc_checkpoint": sb3_ppo,
@@ -183,36 +177,14 @@ def test_file_is_tensors_plus_json_header(tmp_path):
     }
     assert set(raw["state_dict"]) == set(pol.state_dict())
     assert all(v.dtype == torch.float64 for v in raw["state_dict"].values())
-    back = BasePolicy.load(tmp_path / "p.pt")
+    back = load_policy(tmp_path / "p.pt")
     assert back.dtype == torch.float64 and isinstance(back, MLPPolicy)
     np.testing.assert_array_equal(back.predict(_obs())[0], pol.predict(_obs())[0])
     assert not (tmp_path / "p.pt.tmp").exists()
 
 
-def test_version_1_file_loads_through_the_restricted_loader(tmp_path):
-    """A file of the old layout (no JSON header) holds plain data, so it is read just as safely."""
-    pol = make_policy("rmpfusion", ENV, seed=5)
-    with torch.no_grad():
-        for p in pol.parameters():
-            p.add_(0.01)
-    old = {
-        "format": 1,
-        "name": "rmpfusion",
-        "env_id": ENV,
-        "config": {"seed": 5},
-        "state_dict": {k: v.clone() for k, v in pol.state_dict().items()},
-    }
-    torch.save(old, tmp_path / "old.pt")
-    f = read_policy_file(tmp_path / "old.pt")
-    assert f.version == 1 and f.action_low is None
-    back = BasePolicy.load(tmp_path / "old.pt")
-    np.testing.assert_array_equal(back.predict(_obs())[0], pol.predict(_obs())[0])
-    back.save(tmp_path / "new.pt")  # the documented conversion
-    assert read_policy_file(tmp_path / "new.pt").version == 2
-
-
 def _write(path: Path, header: dict | str | None = None, state_dict=None, **top) -> Path:
-    pol = make_policy("mlp", ENV, seed=0, preset="v1")
+    pol = make_policy("mlp", ENV, seed=0)
     h = pol.header() if header is None else header
     payload = {
         "format": FORMAT,
@@ -226,36 +198,36 @@ def _write(path: Path, header: dict | str | None = None, state_dict=None, **top)
 
 
 def _header(**changes) -> dict:
-    h = make_policy("mlp", ENV, seed=0, preset="v1").header()
+    h = make_policy("mlp", ENV, seed=0).header()
     h.update(changes)
     return h
 
 
 def test_not_ours_messages(tmp_path):
     p = tmp_path / "x.pt"
-    torch.save(make_policy("mlp", ENV, preset="v1").state_dict(), p)
+    torch.save(make_policy("mlp", ENV).state_dict(), p)
     with pytest.raises(CheckpointError) as info:
-        BasePolicy.load(p)
+        load_policy(p)
     assert str(info.value) == (
-        f"{p}: not a policy file of rmp-envs (it is a bare state dict of 10 tensors (e.g. a "
+        f"{p}: not a policy file of rmp-envs (it is a bare state dict of 14 tensors (e.g. a "
         "training snapshot or another library's weights) without the header that says which "
         f"policy it is); {VALID_FILE}"
     )
     torch.save([1, 2], p)
     with pytest.raises(CheckpointError) as info:
-        BasePolicy.load(p)
+        load_policy(p)
     assert str(info.value) == (
         f"{p}: not a policy file of rmp-envs (it holds a list, not a dict); {VALID_FILE}"
     )
     torch.save({"weights": 1, "epoch": 3}, p)
     with pytest.raises(CheckpointError) as info:
-        BasePolicy.load(p)
+        load_policy(p)
     assert str(info.value) == (
         f"{p}: not a policy file of rmp-envs (a dict with keys ['epoch', 'weights']); {VALID_FILE}"
     )
     p.write_text("name,env\nmlp,2d1level\n")
     with pytest.raises(CheckpointError) as info:
-        BasePolicy.load(p)
+        load_policy(p)
     # the part in the inner parentheses is torch's own wording
     assert re.fullmatch(
         re.escape(f"{p}: not a policy file of rmp-envs (the restricted loader refused it: it is ")
@@ -265,7 +237,7 @@ def test_not_ours_messages(tmp_path):
         str(info.value),
     ), str(info.value)
     with pytest.raises(FileNotFoundError) as info:
-        BasePolicy.load(tmp_path / "missing.pt")
+        load_policy(tmp_path / "missing.pt")
     assert str(info.value) == f"{tmp_path / 'missing.pt'}: no such policy file ({VALID_FILE})"
     assert VALID_FILE == (
         "a policy file is a torch.save zip written by policies.base.BasePolicy.save: a dict "
@@ -281,7 +253,7 @@ def test_not_ours_messages(tmp_path):
         (
             {"version": 3},
             "{p}: policy file version 3 is not supported by this version of rmp-envs (it reads "
-            "versions 1 and 2); use the rmp-envs version that wrote it or retrain the policy",
+            "version 2); use the rmp-envs version that wrote it or retrain the policy",
         ),
         (
             {"header": "{not json"},
@@ -317,7 +289,7 @@ def test_not_ours_messages(tmp_path):
         (
             {"header": _header(config={"seed": 0, "width": 3})},
             "{p}: its header does not build a policy: make_policy('mlp', 'rmp_envs/2d1level-v0', "
-            "**{'seed': 0, 'width': 3, 'preset': 'v1'}) failed: unexpected arguments ['width'] for "
+            "**{'seed': 0, 'width': 3}) failed: unexpected arguments ['width'] for "
             "rmp_envs/2d1level-v0",
         ),
         (
@@ -331,16 +303,16 @@ def test_not_ours_messages(tmp_path):
 def test_invalid_files_exact_messages(tmp_path, kwargs, message):
     p = _write(tmp_path / "bad.pt", **kwargs)
     with pytest.raises(CheckpointError) as info:
-        BasePolicy.load(p)
+        load_policy(p)
     assert str(info.value) == message.replace("{p}", str(p)).replace("{valid}", VALID_FILE)
 
 
 def test_tensor_mismatches_are_named(tmp_path):
-    sd = make_policy("mlp", ENV, seed=0, preset="v1").state_dict()
+    sd = make_policy("mlp", ENV, seed=0).state_dict()
     wrong = dict(sd)
     wrong["action_net.weight"] = torch.zeros(3, wrong["action_net.weight"].shape[1])
     with pytest.raises(CheckpointError) as info:
-        BasePolicy.load(_write(tmp_path / "a.pt", state_dict=wrong))
+        load_policy(_write(tmp_path / "a.pt", state_dict=wrong))
     assert str(info.value) == (
         f"{tmp_path / 'a.pt'}: tensor shapes/dtypes do not match the 'mlp' policy for "
         f"rmp_envs/2d1level-v0: ['action_net.weight: file (3, {sd['action_net.weight'].shape[1]})"
@@ -350,29 +322,29 @@ def test_tensor_mismatches_are_named(tmp_path):
     fewer = {k: v for k, v in sd.items() if k != "out_std"}
     fewer["extra"] = torch.zeros(2)
     with pytest.raises(CheckpointError) as info:
-        BasePolicy.load(_write(tmp_path / "b.pt", state_dict=fewer))
+        load_policy(_write(tmp_path / "b.pt", state_dict=fewer))
     assert str(info.value) == (
         f"{tmp_path / 'b.pt'}: its tensors do not match the 'mlp' policy for "
-        "rmp_envs/2d1level-v0 built from its config {'seed': 0, 'preset': 'v1'}: missing ['out_std'], "
-        "unexpected ['extra'] (10 expected); the file was written by a different version of the "
+        "rmp_envs/2d1level-v0 built from its config {'seed': 0, 'preset': 'v2'}: missing ['out_std'], "
+        "unexpected ['extra'] (14 expected); the file was written by a different version of the "
         "policy: retrain it (rmp-bench run regenerates missing cells)"
     )
     ints = dict(sd)
     ints["out_std"] = torch.ones(2, dtype=torch.int64)
     with pytest.raises(CheckpointError) as info:
-        BasePolicy.load(_write(tmp_path / "e.pt", state_dict=ints))
+        load_policy(_write(tmp_path / "e.pt", state_dict=ints))
     assert "['out_std: file torch.int64 vs policy torch.float32']" in str(info.value)
     broken = dict(sd)
     broken["out_mean"] = torch.tensor([0.0, float("nan")])
     with pytest.raises(CheckpointError) as info:
-        BasePolicy.load(_write(tmp_path / "c.pt", state_dict=broken))
+        load_policy(_write(tmp_path / "c.pt", state_dict=broken))
     assert str(info.value) == (
         f"{tmp_path / 'c.pt'}: tensor 'out_mean' holds NaN or inf; the weights are broken (retrain)"
     )
     with pytest.raises(
         CheckpointError, match=r"its state_dict must map parameter names to tensors"
     ):
-        BasePolicy.load(_write(tmp_path / "d.pt", state_dict={"w": [1.0, 2.0]}))
+        load_policy(_write(tmp_path / "d.pt", state_dict={"w": [1.0, 2.0]}))
 
 
 def test_subclass_load_checks_the_class(tmp_path):
@@ -380,10 +352,10 @@ def test_subclass_load_checks_the_class(tmp_path):
 
     make_policy("mlp", ENV).save(tmp_path / "m.pt")
     with pytest.raises(CheckpointError) as info:
-        RMPPolicy.load(tmp_path / "m.pt")
+        load_policy(tmp_path / "m.pt", RMPPolicy)
     assert str(info.value) == (
         f"{tmp_path / 'm.pt'}: holds a MLPPolicy ('mlp'), not a RMPPolicy; load it with "
-        "BasePolicy.load"
+        "load_policy(path)"
     )
 
 
@@ -396,20 +368,21 @@ def test_config_must_be_json(tmp_path):
 
 
 def test_benchmark_cell_checkpoints_load_through_the_safe_reader(tmp_path):
-    """Cell checkpoints (benchmarks.protocol.methods.save_checkpoint: the version-1 layout plus method and
+    """Cell checkpoints (benchmarks.protocol.methods.save_checkpoint: a policy file plus method and
     seed) are read by read_policy_file, so `rmp-bench generalize` loads them into a bigger tree."""
     import torch
 
     from benchmarks.pipeline.generalize import load_for_obstacles
     from benchmarks.protocol.methods import save_checkpoint
     from policies import make_policy
-    from policies.base import CheckpointError, read_policy_file
+    from policies.base import CheckpointError
+    from policies.files import read_policy_file
 
     env = "rmp_envs/FrankaObstacle-v0"
     pol = make_policy("rmpfusion", env, seed=3)
     path = save_checkpoint(tmp_path / "policy.pt", pol, "rmpfusion", 3)
     f = read_policy_file(path)
-    assert (f.version, f.name, f.env_id) == (1, "rmpfusion", env)
+    assert (f.name, f.env_id) == ("rmpfusion", env)
     big = load_for_obstacles(path, 2)
     for k, v in pol.state_dict().items():
         torch.testing.assert_close(big.state_dict()[k], v, rtol=0, atol=0)

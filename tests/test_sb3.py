@@ -15,7 +15,7 @@ pytest.importorskip("stable_baselines3")
 
 import rmp_envs  # noqa: F401
 from policies import make_policy
-from policies.base import BasePolicy
+from policies.files import load_policy
 
 torch.set_num_threads(1)
 
@@ -50,7 +50,7 @@ def test_bc_checkpoint_gives_identical_actions(ckpts, name):
     from policies.sb3 import RMPActorCriticPolicy, from_bc_checkpoint
 
     env = gym.make(ENV)
-    bc = BasePolicy.load(ckpts[name])
+    bc = load_policy(ckpts[name])
     model = from_bc_checkpoint(ckpts[name], env, n_steps=64, batch_size=32, seed=0)
     assert isinstance(model.policy, RMPActorCriticPolicy)
     # the Gaussian mean is the policy itself: no extra action layer, only log_std + the critic

@@ -4,15 +4,11 @@ features, the untuned ``v1`` baselines kept, weight decay in TrainConfig (hash k
 from __future__ import annotations
 
 import json
-import math
-from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
 import torch
-from torch import nn
 
 from benchmarks.algorithms.bc import TrainConfig, train_policy
 from benchmarks.algorithms.tuning import TuneConfig, run_study, split_by_group
@@ -25,7 +21,6 @@ from policies.mlp import (
     BUDGET_RTOL,
     MLPPolicy,
     derive_hidden,
-    matched_hidden,
     mlp_param_count,
     n_features,
     param_budget,
@@ -204,62 +199,8 @@ def test_relative_features_are_goal_and_centres_minus_the_point():
 
 
 # --------------------------------------------------------------------------------------------------
-# presets: v1 exactly the untuned networks, v2 what the methods build
+# presets: v2 is what the methods build
 # --------------------------------------------------------------------------------------------------
-
-
-class _OldMLP(nn.Module):
-    """The construction of the untuned baseline before the presets (written out here)."""
-
-    def __init__(self, n_in, hidden, n_out, seed):
-        super().__init__()
-        g = torch.Generator().manual_seed(seed)
-        layers = []
-        sizes = [n_in, *hidden]
-        for a, b in pairwise(sizes):
-            layers += [nn.Linear(a, b), nn.SiLU()]
-        self.policy_net = nn.Sequential(*layers)
-        self.action_net = nn.Linear(sizes[-1], n_out)
-        with torch.no_grad():
-            for m in [*self.policy_net, self.action_net]:
-                if isinstance(m, nn.Linear):
-                    bound = 1.0 / math.sqrt(m.in_features)
-                    m.weight.uniform_(-bound, bound, generator=g)
-                    m.bias.uniform_(-bound, bound, generator=g)
-
-
-def _old_hidden(n_in, n_out, target):
-    b = n_in + n_out + 2
-    h = (-b + math.sqrt(b * b + 4 * (target - n_out))) / 2
-    return min(
-        (max(1, int(h) + d) for d in (-1, 0, 1, 2)),
-        key=lambda w: abs(mlp_param_count(n_in, (w, w), n_out) - target),
-    )
-
-
-@pytest.mark.parametrize("env", ENVS)
-@pytest.mark.parametrize("name", ["mlp", "mlp-large"])
-def test_v1_preset_and_methods_build_the_untuned_networks(env, name):
-    task = task_info(env)
-    n_in = sum(int(np.prod(s)) for s in task.obs_dims.values())
-    h = _old_hidden(n_in, task.action_dim, param_budget(name, task))
-    old = _OldMLP(n_in, (h, h), task.action_dim, seed=4)
-    for pol in (
-        make_policy(name, env, seed=4, preset="v1"),
-        build_policy(f"{name}-v1", env, seed=4),
-    ):
-        assert pol.hidden == (h, h) == matched_hidden(name, task) and pol.features == "raw"
-        assert pol.n_params == sum(p.numel() for p in old.parameters())
-        obs = {
-            k: torch.randn(7, *s, generator=torch.Generator().manual_seed(1))
-            for k, s in task.obs_dims.items()
-        }
-        with torch.no_grad():
-            x = torch.cat([obs[k].reshape(7, -1) for k in task.obs_dims], -1)
-            assert torch.equal(pol.act(obs), old.action_net(old.policy_net(x)))
-        assert pol.config["preset"] == "v1"
-    assert get_method(f"{name}-v1").lr_for(task.env_id, 0.0) == 1e-3
-    assert get_method(f"{name}-v1").weight_decay_for(task.env_id) == 0.0
 
 
 @pytest.mark.parametrize("env", ENVS)
@@ -281,8 +222,8 @@ def test_default_baselines_follow_the_tuned_preset(env, name):
     # the file round-trip rebuilds the same network from the recorded config
     back = make_policy(pol.name, pol.env_id, **pol.config)
     assert back.hidden == pol.hidden and back.features == pol.features
-    assert set(PRESETS) == {"v1", "v2"}
-    with pytest.raises(ValueError, match=r"unknown MLP preset 'v9'; known presets: \['v1', 'v2'\]"):
+    assert set(PRESETS) == {"v2"}
+    with pytest.raises(ValueError, match=r"unknown MLP preset 'v9'; known presets: \['v2'\]"):
         make_policy(name, env, preset="v9")
 
 
@@ -291,19 +232,9 @@ def test_default_baselines_follow_the_tuned_preset(env, name):
 # --------------------------------------------------------------------------------------------------
 
 
-def test_rmpfusion_and_expert_cells_keep_their_committed_config_hash():
-    board = pd.read_csv(ROOT / "results" / "leaderboard.csv")
-    rows = board[board.method.isin(["rmpfusion", "expert"]) & board.env_kwargs.isna()]
-    assert len(rows) >= 6
-    for _, r in rows.iterrows():
-        tr, te = (x.split(":")[1] for x in r.dataset_sha256.split(" "))
-        cell = make_cell(r.env, r.method, int(r.seed), "paper", {"train": tr, "test": te})
-        assert config_hash(cell) == r.config_hash, (r.env, r.method, r.seed)
-
-
-def test_weight_decay_is_hashed_only_when_set_and_reaches_the_optimizer():
+def test_weight_decay_is_hashed_and_reaches_the_optimizer():
     base = TrainConfig("rmpfusion", "rmp_envs/2d1level-v0", 0, 10)
-    assert "weight_decay" not in canonical_json(base)
+    assert '"weight_decay":0.0' in canonical_json(base)
     wd = TrainConfig("rmpfusion", "rmp_envs/2d1level-v0", 0, 10, weight_decay=1e-3)
     assert '"weight_decay":0.001' in canonical_json(wd) and config_hash(wd) != config_hash(base)
     ds = load_dataset("2d1level", "train", DATA)
@@ -312,28 +243,11 @@ def test_weight_decay_is_hashed_only_when_set_and_reaches_the_optimizer():
     )
     out = {}
     for decay in (0.0, 0.5):
-        pol = build_policy("mlp-v1", "2d1level", seed=0)
+        pol = build_policy("mlp", "2d1level", seed=0)
         cfg = TrainConfig("mlp", "rmp_envs/2d1level-v0", 0, 3, eval_every=3, weight_decay=decay)
         train_policy(cfg, pol, small, small)
         out[decay] = torch.cat([p.detach().reshape(-1) for p in pol.parameters()])
     assert not torch.equal(out[0.0], out[0.5])
-
-
-def test_policy_file_from_before_the_presets_loads_as_v1(tmp_path):
-    from policies.base import BasePolicy
-
-    old = make_policy("mlp", "2d2level", seed=1, preset="v1")
-    old.save(tmp_path / "p.pt")
-    raw = torch.load(tmp_path / "p.pt", weights_only=True)
-    header = json.loads(raw["header"])
-    header["config"] = {"seed": 1}  # what the files written before the presets hold
-    raw["header"] = json.dumps(header)
-    torch.save(raw, tmp_path / "old.pt")
-    back = BasePolicy.load(tmp_path / "old.pt")
-    assert back.hidden == old.hidden and back.config == {"seed": 1, "preset": "v1"}
-    obs = {k: torch.randn(3, *s) for k, s in task_info("2d2level").obs_dims.items()}
-    with torch.no_grad():
-        assert torch.equal(back.act(obs), old.act(obs))
 
 
 def test_cli_tune_writes_a_study(tmp_path):

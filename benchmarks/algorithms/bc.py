@@ -21,7 +21,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from benchmarks.io import OMIT_DEFAULT
 from benchmarks.protocol.datasets import Dataset
 from policies.base import BasePolicy
 
@@ -56,7 +55,7 @@ class TrainConfig:
     dtype: str = "float32"
     extra: dict = field(default_factory=dict)
     algorithm: str = "bc"
-    weight_decay: float = field(default=0.0, metadata={OMIT_DEFAULT: True})
+    weight_decay: float = 0.0
     """The optimizer's weight decay; left out of the hashed JSON while 0, so configurations
     from before the field existed keep their hash."""
 

@@ -55,12 +55,12 @@ def format_env_kwargs(kwargs: Mapping[str, Any]) -> str:
 def load_for_obstacles(checkpoint: Path, n_obstacles: int):
     """Load a one-obstacle Franka checkpoint into the tree for ``n_obstacles`` cylinders.
 
-    The file is read and validated by :func:`policies.base.read_policy_file`
+    The file is read and validated by :func:`policies.files.read_policy_file`
     (``torch.load(weights_only=True)``, nothing in it runs) and must fit the one-obstacle policy it
     names before its weights go into the bigger tree.
     """
     from policies import make_policy
-    from policies.base import read_policy_file
+    from policies.files import read_policy_file
 
     f = read_policy_file(checkpoint)
     cfg = {k: v for k, v in f.config.items() if k != "n_obstacles"}

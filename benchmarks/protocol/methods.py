@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import importlib
 import io
+import json
 import math
 import os
 from collections.abc import Callable, Mapping
@@ -33,7 +34,7 @@ import torch
 from torch import Tensor, nn
 
 from benchmarks.io import atomic_write_bytes
-from policies.base import BasePolicy
+from policies.base import FORMAT, FORMAT_VERSION, BasePolicy
 
 __all__ = [
     "MethodError",
@@ -48,8 +49,6 @@ __all__ = [
     "register_method",
     "save_checkpoint",
 ]
-
-CHECKPOINT_FORMAT = 1
 
 
 class MethodError(ValueError):
@@ -78,7 +77,7 @@ class MethodSpec:
         envs: Env short names the method applies to (``None``: every env); the default suite
             skips the others and asking for them raises.
         default: Part of the default suite (``rmp-bench run`` without ``--method``); ``False``
-            for methods run on request only (the untuned ``mlp-v1`` baselines).
+            for methods run on request only.
         settings: ``env short name -> {name: JSON value}``: what the factory builds on that env
             beyond its name (the MLP baselines' preset, depth and features). Hashed into the
             cell's configuration (``TrainConfig.extra["settings"]``), so a changed preset gives
@@ -320,7 +319,9 @@ class ModulePolicy(BasePolicy):
         action_dim: int,
         seed: int,
     ):
-        super().__init__(name, env_id, obs_keys, {"seed": seed})
+        from policies import action_bounds
+
+        super().__init__(name, env_id, obs_keys, {"seed": seed}, action_bounds(env_id))
         self.module = module
         self.action_dim = action_dim
 
@@ -370,23 +371,20 @@ def save_checkpoint(
 ) -> Path:
     """Write a policy checkpoint atomically (tensors and plain types only: loads without pickle).
 
-    The payload has the :meth:`policies.base.BasePolicy.save` keys (``format, name, env_id, config,
+    The payload is a :meth:`policies.base.BasePolicy.save` file (``format, version, header,
     state_dict``) plus ``method`` and ``seed``, so built-in checkpoints also load with
-    ``BasePolicy.load``.
+    :func:`policies.files.load_policy`. The bytes depend on the contents only.
     """
     sd = policy.state_dict() if state_dict is None else state_dict
-
-    def fresh(text: str) -> str:  # a new str object: pickle's memo (and so the bytes) must not
-        return text.encode().decode()  # depend on which strings happen to be the same object
-
     payload = {
-        "format": CHECKPOINT_FORMAT,
-        "name": fresh(policy.name),
-        "env_id": fresh(policy.env_id),
-        "config": dict(policy.config),
-        "method": fresh(method),
-        "seed": int(seed),
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        # a new str object: pickle's memo (and so the bytes) must not depend on which strings
+        # happen to be the same object
+        "header": json.dumps(policy.header(), allow_nan=False).encode().decode(),
         "state_dict": {k: v.detach().cpu() for k, v in sd.items()},
+        "method": method.encode().decode(),
+        "seed": int(seed),
     }
     buf = io.BytesIO()  # in memory: the archive's inner name does not depend on a temporary name
     torch.save(payload, buf)
@@ -394,22 +392,33 @@ def save_checkpoint(
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """The validated payload of :func:`save_checkpoint` (``torch.load(weights_only=True)``)."""
+    """The payload of :func:`save_checkpoint` (``torch.load(weights_only=True)``) as
+    ``{name, env_id, config, state_dict, method, seed}``; a file of ``BasePolicy.save`` (no
+    method, seed) reads as its registry name and its config's seed."""
     try:
         payload = torch.load(Path(path), map_location="cpu", weights_only=True)
     except Exception as err:
         raise MethodError(f"{path}: not a readable checkpoint ({err})") from err
-    keys = ("format", "name", "env_id", "config", "state_dict")
+    keys = ("format", "version", "header", "state_dict")
     if not isinstance(payload, dict) or any(k not in payload for k in keys):
         raise MethodError(f"{path}: not a checkpoint written by save_checkpoint (needs {keys})")
-    if payload["format"] != CHECKPOINT_FORMAT:
-        raise MethodError(f"{path}: checkpoint format {payload['format']!r}, expected 1")
-    if not isinstance(payload["state_dict"], dict) or not isinstance(payload["config"], dict):
+    if (payload["format"], payload["version"]) != (FORMAT, FORMAT_VERSION):
+        raise MethodError(
+            f"{path}: checkpoint format {payload['format']!r} version {payload['version']!r}, "
+            f"expected {FORMAT!r} version {FORMAT_VERSION}"
+        )
+    try:
+        header = json.loads(payload["header"])
+    except (TypeError, json.JSONDecodeError) as err:
+        raise MethodError(f"{path}: its header is not a JSON string ({err})") from err
+    if not isinstance(payload["state_dict"], dict) or not isinstance(header.get("config"), dict):
         raise MethodError(f"{path}: state_dict and config must be dicts")
+    out = {k: header.get(k) for k in ("name", "env_id", "config")}
+    out["state_dict"] = payload["state_dict"]
     # files of BasePolicy.save carry no method/seed: the registry name and the config's seed
-    payload.setdefault("method", payload["name"])
-    payload.setdefault("seed", int(payload["config"].get("seed", 0)))
-    return payload
+    out["method"] = payload.get("method", out["name"])
+    out["seed"] = payload.get("seed", int(out["config"].get("seed", 0)))
+    return out
 
 
 def load_checkpoint(path: str | os.PathLike) -> BasePolicy:
@@ -452,9 +461,7 @@ def _mlp_settings(name: str, preset: str) -> dict[str, dict[str, Any]]:
 # `python -m tools.studies.sweep_lr` on the 2d2level paper data (RMSprop, 5,000 iterations, seed 0),
 # final test batch loss: 1e-3: 9.9e-4, 3e-3: 7.4e-4, 1e-2: 1.9e-3. The MLP baselines' learning
 # rate, weight decay, depth and input features per env come from the optuna search of
-# `python -m benchmarks.algorithms.tuning` (policies.mlp_presets, "v2"); `mlp-v1` / `mlp-large-v1` are
-# the untuned baselines (lr 1e-3 from the same sweep, where the MLPs were insensitive over
-# 3e-4..1e-2), run on request only.
+# `python -m benchmarks.algorithms.tuning` (policies.mlp_presets, "v2").
 register_method(
     "expert",
     _builtin("expert"),
@@ -491,20 +498,4 @@ register_method(
     trainable=False,
     description="RMPflow: rmpfusion's tree with unit weights, untrained",
     scales_to_variants=True,
-)
-register_method(
-    "mlp-v1",
-    _builtin("mlp", "v1"),
-    lr=1e-3,
-    settings=_mlp_settings("mlp", "v1"),
-    description="untuned MLP (2 layers, raw inputs), as many params as rmpfusion",
-    default=False,
-)
-register_method(
-    "mlp-large-v1",
-    _builtin("mlp-large", "v1"),
-    lr=1e-3,
-    settings=_mlp_settings("mlp-large", "v1"),
-    description="untuned MLP (2 layers, raw inputs), 5.8x the params",
-    default=False,
 )

@@ -19,8 +19,6 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from benchmarks.io import OMIT_DEFAULT
-
 __all__ = [
     "SIZES",
     "SPLITS",
@@ -260,7 +258,7 @@ class FinetuneProtocol:
     batch_size: int = 256
     n_epochs: int = 5
     learning_rate: float = 3e-3
-    lr_schedule: str = field(default="constant", metadata={OMIT_DEFAULT: True})
+    lr_schedule: str = "constant"
     gamma: float = 0.99
     gae_lambda: float = 0.95
     time_cost: float = 1.0
@@ -269,16 +267,14 @@ class FinetuneProtocol:
     n_eval_episodes: int = 8
     lyapunov_margin: float = 0.5
     projection_steps: int = 100
-    select: str = field(default="last", metadata={OMIT_DEFAULT: True})
-    n_select_episodes: int = field(default=16, metadata={OMIT_DEFAULT: True})
-    env_kwargs: Mapping[str, Any] = field(default_factory=dict, metadata={OMIT_DEFAULT: True})
-    tasks: str = field(default="", metadata={OMIT_DEFAULT: True})
-    tasks_seed: int = field(default=3000, metadata={OMIT_DEFAULT: True})
-    trainable: tuple[str, ...] = field(default=(), metadata={OMIT_DEFAULT: True})
-    clip_mean: bool = field(default=False, metadata={OMIT_DEFAULT: True})
-    methods: Mapping[str, Mapping[str, Any]] = field(
-        default_factory=dict, metadata={OMIT_DEFAULT: True}
-    )
+    select: str = "last"
+    n_select_episodes: int = 16
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    tasks: str = ""
+    tasks_seed: int = 3000
+    trainable: tuple[str, ...] = ()
+    clip_mean: bool = False
+    methods: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     by_default: bool = False
 
 
@@ -335,16 +331,6 @@ class TaskProtocol:
         from policies.registry import short_name
 
         return short_name(self.env_id)
-
-    @property
-    def finetune_timesteps(self) -> int:
-        """The PPO budget (``finetune.timesteps``)."""
-        return self.finetune.timesteps
-
-    @property
-    def finetune_by_default(self) -> bool:
-        """Whether ``rmp-bench finetune`` without ``--env`` runs this task."""
-        return self.finetune.by_default
 
     def train_for(self, suite: str) -> TrainProtocol:
         return self.train[suite]

@@ -150,7 +150,8 @@ def load_policy_file(path: str | os.PathLike):
         FileNotFoundError: no file at ``path``.
         policies.base.CheckpointError: the file is not a policy file (the message says why).
     """
-    from policies.base import CheckpointError, read_policy_file
+    from policies.base import CheckpointError
+    from policies.files import read_policy_file
 
     try:
         return read_policy_file(path).build()

@@ -54,6 +54,7 @@ from policies.rmp.algebra import constant_like, scalar
 from policies.rmp_policy import RMPPolicy
 
 __all__ = [
+    "ACTION_BOUND",
     "GoalProximityWeight",
     "ObstacleProximityGroupWeight",
     "ObstacleProximityWeight",
@@ -61,6 +62,10 @@ __all__ = [
     "obs_adapter",
     "point2d_policy",
 ]
+
+ACTION_BOUND = 100.0
+"""Per-axis acceleration bound (m/s^2) of the 2-D tasks' action box; the same number as
+``rmp_envs.point2d.ACTION_BOUND`` (policies does not import rmp_envs; a test checks they agree)."""
 
 OBS_KEYS = ("q", "qd", "goal", "obstacles")
 LEARNER_HIDDEN = (16, 16)
@@ -274,7 +279,7 @@ def point2d_policy(
         keys += [f"obstacle{k}" for k in range(num_obstacles)] if num_obstacles > 1 else []
         weights = {k: _learner_weight(num_obstacles, g) for k in keys}
         config = {"seed": seed}
-    return RMPPolicy(
+    policy = RMPPolicy(
         build_tree(num_obstacles, weights, grouped=grouped),
         obs_adapter,
         name=name,
@@ -282,3 +287,5 @@ def point2d_policy(
         obs_keys=OBS_KEYS,
         config=config,
     )
+    policy.set_action_bounds((-ACTION_BOUND, -ACTION_BOUND), (ACTION_BOUND, ACTION_BOUND))
+    return policy

@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from benchmarks.protocol.evaluate import lyapunov_rtol
     from policies import make_policy
-    from policies.base import BasePolicy
+    from policies.files import load_policy
     from rmp_envs import point2d as P
 
     print(
@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     print("\n| env | method | tasks | dt ms | median % | p99 % | max % | % above | allowance % |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     t0 = time.perf_counter()
-    loaded = [BasePolicy.load(c) for c in args.checkpoint]
+    loaded = [load_policy(c) for c in args.checkpoint]
     pick = lambda tasks, idx: tuple(x[idx] for x in tasks)  # noqa: E731
     for env, k in (("2d1level", 1), ("2d2level", 2)):
         env_id = f"rmp_envs/{env}-v0"

@@ -6,6 +6,7 @@ import torch
 
 from policies.rmp import ConstantWeight
 from policies.rmp_policy import RMPPolicy
+from policies.robots import panda
 from policies.tasks.franka.adapter import OBS_KEYS, obs_adapter
 from policies.tasks.franka.expert import expert_attractor_weight, expert_cp_weight
 from policies.tasks.franka.learner import learner_attractor_weight, learner_cp_weight
@@ -68,7 +69,7 @@ def franka_policy(
         raise ValueError(
             f"unknown Franka RMP policy {name!r}; use 'expert', 'rmpfusion' or 'rmpflow'"
         )
-    return RMPPolicy(
+    policy = RMPPolicy(
         build_tree(n_obstacles, wa, wcp),
         obs_adapter,
         name=name,
@@ -77,3 +78,6 @@ def franka_policy(
         config=config,
         inductor_options=INDUCTOR_OPTIONS,
     )
+    limits = tuple(float(a) for a in panda.ACCELERATION_LIMITS)
+    policy.set_action_bounds(tuple(-a for a in limits), limits)
+    return policy
