@@ -13,11 +13,11 @@ import pytest
 import torch
 
 import rmp_envs  # noqa: F401
-from benchmarks.algorithms.bc import batch_loss
 from benchmarks.cli import main
 from benchmarks.protocol import methods as M
 from benchmarks.protocol import tasks as T
 from benchmarks.protocol.datasets import load_dataset
+from benchmarks.protocol.evaluate import batch_loss
 from benchmarks.report.leaderboard import read_leaderboard
 
 torch.set_num_threads(1)

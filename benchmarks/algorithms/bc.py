@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from benchmarks.protocol.datasets import Dataset
+from benchmarks.protocol.evaluate import batch_loss, dataset_tensors
 from policies.base import BasePolicy
 
 __all__ = [
@@ -31,7 +32,6 @@ __all__ = [
     "TrainResult",
     "algorithm_names",
     "algorithm_settings",
-    "batch_loss",
     "get_algorithm",
     "register_algorithm",
     "train_policy",
@@ -84,23 +84,6 @@ class TrainResult:
     row: dict = field(default_factory=dict)
     tables: dict[str, list[dict]] = field(default_factory=dict)
     snapshot_labels: dict[int, int] = field(default_factory=dict)
-
-
-def _tensors(ds: Dataset, dtype: torch.dtype) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-    obs = {k: torch.as_tensor(v, dtype=dtype) for k, v in ds.observations().items()}
-    return obs, torch.as_tensor(ds.actions, dtype=dtype)
-
-
-def batch_loss(policy: BasePolicy, ds: Dataset, chunk: int = 4096) -> float:
-    """Mean squared error (over samples and action dims) on a whole dataset."""
-    obs, act = _tensors(ds, policy.dtype)
-    n = act.shape[0]
-    total = 0.0
-    with torch.inference_mode():
-        for s in range(0, n, chunk):
-            o = {k: v[s : s + chunk] for k, v in obs.items()}
-            total += float(((policy.act(o) - act[s : s + chunk]) ** 2).sum())
-    return total / (n * act.shape[1])
 
 
 class _FlatParameters:
@@ -342,7 +325,7 @@ class Fitter:
         policy.to(self.dtype)
         if hasattr(policy, "fit_normalizer"):
             policy.fit_normalizer(train.observations(), train.actions)
-        self.obs, self.act = _tensors(train, self.dtype)
+        self.obs, self.act = dataset_tensors(train, self.dtype)
         #: Evaluate the policy through its ``dataset_act`` where it has one (bitwise the same
         #: numbers: RMP policies compute their parameter-independent part once for the data,
         #: MLPs their standardised features); set before :meth:`run` (benchmarks compare both).

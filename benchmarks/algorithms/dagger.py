@@ -44,14 +44,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from benchmarks.algorithms.bc import (
-    Fitter,
-    TrainConfig,
-    TrainResult,
-    batch_loss,
-    register_algorithm,
-)
+from benchmarks.algorithms.bc import Fitter, TrainConfig, TrainResult, register_algorithm
 from benchmarks.protocol.datasets import Dataset
+from benchmarks.protocol.evaluate import batch_loss
 from benchmarks.protocol.generate import rollout_samples
 from benchmarks.protocol.tasks import DaggerProtocol, TaskProtocol, get_protocol
 from policies.base import BasePolicy

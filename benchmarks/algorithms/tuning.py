@@ -42,9 +42,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.algorithms.bc import TrainConfig, batch_loss, train_policy
+from benchmarks.algorithms.bc import TrainConfig, train_policy
 from benchmarks.io import atomic_write_json
 from benchmarks.protocol.datasets import Dataset, load_dataset
+from benchmarks.protocol.evaluate import batch_loss
 
 __all__ = ["TuneConfig", "run_study", "split_by_group", "trial_policy", "tune"]
 

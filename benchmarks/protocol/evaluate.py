@@ -48,14 +48,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from benchmarks.algorithms.bc import batch_loss
 from benchmarks.protocol.datasets import Dataset
 from benchmarks.protocol.stats import wilson_interval
 from benchmarks.protocol.tasks import EvalProtocol
+from policies.base import BasePolicy
 
 __all__ = [
     "LYAPUNOV_RTOL",
     "ONLINE_PERIOD_S",
+    "batch_loss",
+    "dataset_tensors",
     "evaluate",
     "evaluate_policy",
     "lyapunov_rtol",
@@ -66,6 +68,27 @@ __all__ = [
     "rate_metrics",
     "rollout_metrics",
 ]
+
+
+def dataset_tensors(
+    ds: Dataset, dtype: torch.dtype
+) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """A dataset's observations (key -> ``(N, ...)``) and actions ``(N, n)`` as tensors."""
+    obs = {k: torch.as_tensor(v, dtype=dtype) for k, v in ds.observations().items()}
+    return obs, torch.as_tensor(ds.actions, dtype=dtype)
+
+
+def batch_loss(policy: BasePolicy, ds: Dataset, chunk: int = 4096) -> float:
+    """Mean squared error (over samples and action dims) on a whole dataset."""
+    obs, act = dataset_tensors(ds, policy.dtype)
+    n = act.shape[0]
+    total = 0.0
+    with torch.inference_mode():
+        for s in range(0, n, chunk):
+            o = {k: v[s : s + chunk] for k, v in obs.items()}
+            total += float(((policy.act(o) - act[s : s + chunk]) ** 2).sum())
+    return total / (n * act.shape[1])
+
 
 LYAPUNOV_RTOL = 0.05
 """Default allowed rise of ``V`` per control step, relative to ``|V0|`` (``EvalProtocol``)."""
