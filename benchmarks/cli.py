@@ -33,126 +33,42 @@ import os
 import re
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
-from typing import Annotated, Literal
-
-import tyro
-
-from benchmarks.algorithms.tuning import TuneConfig
-from benchmarks.pipeline.finetune import FinetuneConfig
-from benchmarks.pipeline.runner import SuiteConfig
-from benchmarks.report.video import VideoConfig
 
 __all__ = ["main"]
 
-
-@dataclass(frozen=True)
-class RunCommand(SuiteConfig):
-    """Data -> train -> evaluate -> leaderboard -> plots."""
-
-
-@dataclass(frozen=True)
-class FinetuneCommand(FinetuneConfig):
-    """PPO (SB3) from the BC checkpoints (<method>+ppo), and from scratch (ppo)."""
-
-
-@dataclass(frozen=True)
-class TuneCommand(TuneConfig):
-    """Optuna search of the MLP baselines on a validation split of the training data."""
-
-
-@dataclass(frozen=True)
-class TrainCommand(SuiteConfig):
-    """Train the selected cells (checkpoints, learning curves)."""
+_NAMES = (
+    "run",
+    "train",
+    "evaluate",
+    "data",
+    "finetune",
+    "generalize",
+    "leaderboard",
+    "plot",
+    "video",
+    "tune",
+)
+"""The subcommands, in the order of ``rmp-bench --help``."""
 
 
-@dataclass(frozen=True)
-class EvaluateCommand(SuiteConfig):
-    """Evaluate the trained cells (leaderboard rows)."""
+def _commands() -> dict[str, type]:
+    """Subcommand -> its configuration dataclass (:mod:`benchmarks.config`)."""
+    from benchmarks import config as C
 
-
-@dataclass(frozen=True)
-class DataCommand:
-    """Generate, verify or export (Minari) the datasets.
-
-    Attributes:
-        action: generate, verify or export-minari.
-        envs: Env ids or short names (default: every registered task).
-        data_dir: Dataset directory.
-        size: Protocol sizes (paper or quick).
-        split: Splits to act on.
-        minari_root: export-minari: Minari datasets root (default $MINARI_DATASETS_PATH).
-    """
-
-    action: tyro.conf.Positional[Literal["generate", "verify", "export-minari"]]
-    envs: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="env")] = None
-    data_dir: str = "data"
-    size: Literal["paper", "quick"] = "paper"
-    split: tuple[Literal["train", "test"], ...] = ("train", "test")
-    minari_root: str | None = None
-
-
-@dataclass(frozen=True)
-class GeneralizeCommand:
-    """Evaluate trained cells on their task's variants (Franka: 2 and 3 cylinders), no retraining.
-
-    Attributes:
-        out: Results directory.
-        n_obstacles: Numbers of obstacles of the variants (default: the task protocol's).
-        suite: Sizes of the generalisation protocol.
-        workers: Local worker processes, one (task, variant) each (1: this process).
-    """
-
-    out: str = "results"
-    n_obstacles: tuple[int, ...] | None = None
-    suite: Literal["paper", "quick"] = "paper"
-    workers: int = 1
-
-
-@dataclass(frozen=True)
-class LeaderboardCommand:
-    """Print the aggregated leaderboard.
-
-    Attributes:
-        out: Results directory.
-        methods: Only rows whose method matches one of these (shell patterns: '*+ppo' ppo).
-        metrics: Columns to show (default: the standard set of benchmarks.report.summary).
-    """
-
-    out: str = "results"
-    methods: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="method")] = None
-    metrics: tuple[str, ...] | None = None
-
-
-@dataclass(frozen=True)
-class PlotCommand:
-    """Redraw the plots from the cells' saved rollouts.
-
-    Attributes:
-        out: Results directory.
-    """
-
-    out: str = "results"
-
-
-@dataclass(frozen=True)
-class VideoCommand(VideoConfig):
-    """One test task per env, several policies side by side in one GIF / MP4 (needs the video extra)."""
-
-
-_COMMANDS = {
-    "run": RunCommand,
-    "train": TrainCommand,
-    "evaluate": EvaluateCommand,
-    "data": DataCommand,
-    "finetune": FinetuneCommand,
-    "generalize": GeneralizeCommand,
-    "leaderboard": LeaderboardCommand,
-    "plot": PlotCommand,
-    "video": VideoCommand,
-    "tune": TuneCommand,
-}
+    return {
+        "run": C.RunCommand,
+        "train": C.TrainCommand,
+        "evaluate": C.EvaluateCommand,
+        "data": C.DataCommand,
+        "finetune": C.FinetuneCommand,
+        "generalize": C.GeneralizeCommand,
+        "leaderboard": C.LeaderboardCommand,
+        "plot": C.PlotCommand,
+        "video": C.VideoCommand,
+        "tune": C.TuneCommand,
+    }
 
 
 def _expected_errors() -> tuple[type[BaseException], ...]:
@@ -209,7 +125,8 @@ def _check_names(envs, methods=(), also: tuple[str, ...] = (), algo: str | None 
         raise UsageError(str(err)) from err
 
 
-def _suite(cmd: SuiteConfig, stage: str) -> int:
+def _suite(cmd, stage: str) -> int:
+    from benchmarks.config import SuiteConfig
     from benchmarks.pipeline.runner import (
         cell_configs,
         ensure_data,
@@ -237,7 +154,7 @@ def _suite(cmd: SuiteConfig, stage: str) -> int:
     return 1 if fails else 0
 
 
-def _data(cmd: DataCommand) -> int:
+def _data(cmd) -> int:
     from benchmarks.pipeline.runner import default_envs
     from benchmarks.protocol.datasets import generate_dataset, verify_dataset
 
@@ -266,6 +183,8 @@ def _data(cmd: DataCommand) -> int:
 
 def _check_first(cmd) -> None:
     """The registry names of a command (``UsageError`` on an unknown one)."""
+    from benchmarks.config import DataCommand, FinetuneConfig, SuiteConfig
+
     if isinstance(cmd, SuiteConfig):
         _check_names(cmd.envs, cmd.methods, algo=cmd.algo)
     elif isinstance(cmd, DataCommand):
@@ -277,6 +196,17 @@ def _check_first(cmd) -> None:
 
 
 def _dispatch(cmd) -> int:
+    from benchmarks.config import (
+        DataCommand,
+        EvaluateCommand,
+        FinetuneConfig,
+        GeneralizeCommand,
+        LeaderboardCommand,
+        SuiteConfig,
+        TrainCommand,
+        TuneConfig,
+        VideoConfig,
+    )
     from benchmarks.pipeline.runner import write_results
 
     if isinstance(cmd, SuiteConfig):
@@ -366,17 +296,19 @@ def _parse(argv: list[str] | None):
     """tyro's parse; a usage error becomes ONE line ``rmp-bench <cmd>: error: ...``, exit 2."""
     import io
 
+    import tyro
+
     args = sys.argv[1:] if argv is None else list(argv)
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
-            return tyro.extras.subcommand_cli_from_dict(_COMMANDS, prog="rmp-bench", args=args)
+            return tyro.extras.subcommand_cli_from_dict(_commands(), prog="rmp-bench", args=args)
     except SystemExit as exit_:
         text = err.getvalue()
         if exit_.code in (0, None) or not text.strip():
             sys.stderr.write(text)
             raise
-        command = f"rmp-bench {args[0]}" if args and args[0] in _COMMANDS else "rmp-bench"
+        command = f"rmp-bench {args[0]}" if args and args[0] in _NAMES else "rmp-bench"
         items = []  # (text, is_rule) inside tyro's error box, rich or ASCII style
         for raw in text.splitlines():
             line = raw.strip().strip("│|╭╮╰╯+").strip()
@@ -399,18 +331,20 @@ def _parse(argv: list[str] | None):
         raise SystemExit(2) from None
 
 
-_WRITING = (SuiteConfig, FinetuneConfig, GeneralizeCommand)
-"""Commands that write into ``--out``: they hold its lock (one run per output directory)."""
+def _writes_out(cmd) -> bool:
+    """Whether a command writes into ``--out`` (it holds its lock: one run per directory)."""
+    from benchmarks.config import FinetuneConfig, GeneralizeCommand, SuiteConfig
+
+    return isinstance(cmd, (SuiteConfig, FinetuneConfig, GeneralizeCommand))
 
 
 def _name(cmd) -> str:
-    return next((k for k, v in _COMMANDS.items() if type(cmd) is v), "run")
+    return next((k for k, v in _commands().items() if type(cmd) is v), "run")
 
 
-def _interrupt_summary(err: KeyboardInterrupt, out: str | None) -> str:
-    from benchmarks.pipeline.runner import RunInterrupted
-
-    if isinstance(err, RunInterrupted):
+def _interrupt_summary(err: BaseException, out: str | None) -> str:
+    runner = sys.modules.get("benchmarks.pipeline.runner")  # imported only if a stage ran
+    if runner is not None and isinstance(err, runner.RunInterrupted):
         return str(err)
     if out is None:
         return "stopped by Ctrl-C; rerun the same command"
@@ -421,20 +355,72 @@ def _interrupt_summary(err: KeyboardInterrupt, out: str | None) -> str:
     )
 
 
+class _Interrupts:
+    """SIGINT while a command runs: raises ``KeyboardInterrupt`` as Python does, and remembers that
+    it came, so that an exception an interrupted import turns it into (e.g. a ``RecursionError`` of
+    a half-initialised numpy) still ends the command as an interrupt."""
+
+    def __init__(self) -> None:
+        self.seen = False
+        self.previous = None
+
+    def __enter__(self) -> _Interrupts:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            self.previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.previous is not None:
+            import signal
+
+            signal.signal(signal.SIGINT, self.previous)
+
+    def _handle(self, signum, frame) -> None:
+        self.seen = True
+        raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` (default ``sys.argv[1:]``) and run the subcommand; returns the exit code.
+
+    Ctrl-C at any moment (imports, parsing, a stage) ends the command with ONE line on stderr
+    and exit code 130 (returned when ``argv`` is given; the process exits at once otherwise, as an
+    extension module interrupted in its import may fail in its exit handlers).
 
     Raises:
         SystemExit: For ``--help`` and bad arguments (code 2).
     """
-    cmd = _parse(argv)
+    args = sys.argv[1:] if argv is None else list(argv)
+    name = args[0] if args and args[0] in _NAMES else None
+    out = None
+    with _Interrupts() as interrupts:
+        try:
+            cmd = _parse(args)
+            name, out = _name(cmd), (cmd.out if _writes_out(cmd) else None)
+            return _run(cmd, name, out)
+        except BaseException as err:
+            if not (isinstance(err, KeyboardInterrupt) or interrupts.seen):
+                raise
+            if os.environ.get("RMP_BENCH_TRACEBACK"):
+                raise
+            prog = "rmp-bench" if name is None else f"rmp-bench {name}"
+            print(f"{prog}: interrupted: {_interrupt_summary(err, out)}", file=sys.stderr)
+            if argv is None:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(130)
+            return 130
+
+
+def _run(cmd, name: str, out: str | None) -> int:
     import torch
 
     from benchmarks.pipeline.runner import output_lock
 
     torch.set_num_threads(1)
-    name = _name(cmd)
-    out = cmd.out if isinstance(cmd, _WRITING) else None
     try:
         _check_first(cmd)  # names before the output lock: a typo is exit 2 even when OUT is busy
         with output_lock(out) if out is not None else contextlib.nullcontext():
@@ -442,11 +428,6 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as err:
         print(f"rmp-bench {name}: error: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt as err:
-        if os.environ.get("RMP_BENCH_TRACEBACK"):
-            raise
-        print(f"rmp-bench {name}: interrupted: {_interrupt_summary(err, out)}", file=sys.stderr)
-        return 130
     except _expected_errors() as err:
         if os.environ.get("RMP_BENCH_TRACEBACK"):
             raise

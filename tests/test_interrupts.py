@@ -157,6 +157,33 @@ def test_ctrl_c_stops_within_seconds_with_one_line_and_resumes(tmp_path, data_di
     assert len(list(out.glob("cells/*/row.json"))) == 2
 
 
+@pytest.mark.parametrize("delay", [0.3, 1.0, 2.0, 3.5])
+def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(tmp_path, delay):
+    """Ctrl-C while Python imports, tyro parses, torch loads or the data stage runs: exit 130 and
+    ONE line on stderr (besides a progress bar), no traceback."""
+    out = tmp_path / "out"
+    args = _run_args(out, out / "data", "--workers", "1")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop("RMP_BENCH_TRACEBACK", None)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "benchmarks.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        start_new_session=True,
+        preexec_fn=_default_sigint,
+    )
+    time.sleep(delay)
+    assert proc.poll() is None, proc.communicate()  # still running: the signal meets it mid-way
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, (stdout, stderr)
+    assert "Traceback" not in stderr + stdout and "KeyboardInterrupt" not in stderr + stdout
+    lines = [ln for ln in stderr.splitlines() if "cells/s" not in ln and ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("rmp-bench run: interrupted: "), stderr
+
+
 def test_workers_die_with_a_sigkilled_driver(tmp_path, data_dir):
     out = tmp_path / "out"
     proc = _start(tmp_path, out, data_dir)

@@ -18,6 +18,7 @@ from benchmarks.algorithms.ppo_eval import (
     eval_indices,
     success_times,
 )
+from benchmarks.config import SCRATCH
 
 __all__ = [
     "BEFORE_KEYS",
@@ -31,9 +32,6 @@ __all__ = [
     "train_selection",
     "training_tasks",
 ]
-
-SCRATCH = "ppo"
-"""The method name of PPO from scratch (the other methods are fine-tuned from their BC cells)."""
 
 
 def leaderboard_method(method: str) -> str:

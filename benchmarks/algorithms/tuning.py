@@ -36,13 +36,13 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from benchmarks.algorithms.bc import TrainConfig, train_policy
+from benchmarks.config import TuneConfig
 from benchmarks.io import atomic_write_json
 from benchmarks.protocol.datasets import Dataset, load_dataset
 from benchmarks.protocol.evaluate import batch_loss
@@ -55,41 +55,6 @@ WEIGHT_DECAY_RANGE = (1e-6, 1e-2)
 DEPTHS = (1, 2, 3, 4)
 V1_PARAMS = {"lr": 1e-3, "depth": 2, "use_weight_decay": False, "features": "raw"}
 MIN_GROUPS = 5
-
-
-@dataclass(frozen=True)
-class TuneConfig:
-    """What ``python -m benchmarks.algorithms.tuning`` searches.
-
-    Attributes:
-        envs: Env short names or ids.
-        methods: Baselines (``mlp``, ``mlp-large``).
-        trials: Optuna trials per study (the first is the untuned ``v1`` setting).
-        iteration_fraction: Share of the protocol's iterations one trial trains for.
-        iterations: Iterations per trial (overrides ``iteration_fraction``; tests).
-        full_iterations: Iterations of the full-budget re-check (default: the protocol's).
-        recheck: Best finished trials re-trained with the full budget (plus the ``v1`` trial).
-        n_reports: Validation-loss reports per trial (pruning points).
-        val_fraction: Share of the training groups (environments or trajectories) held out.
-        seed: Seed of the split, the sampler and every trial's training.
-        suite: Protocol suite whose training protocol and datasets are used.
-        data_dir: Dataset directory.
-        out: Output directory of the study files.
-    """
-
-    envs: tuple[str, ...] = ("2d1level", "2d2level", "FrankaObstacle")
-    methods: tuple[str, ...] = ("mlp", "mlp-large")
-    trials: int = 20
-    iteration_fraction: float = 0.25
-    iterations: int | None = None
-    full_iterations: int | None = None
-    recheck: int = 2
-    n_reports: int = 5
-    val_fraction: float = 0.2
-    seed: int = 0
-    suite: str = "paper"
-    data_dir: str = "data"
-    out: str = "results/tuning"
 
 
 def _optuna():

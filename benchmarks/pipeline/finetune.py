@@ -114,13 +114,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
-import tyro
 
 from benchmarks.algorithms.ppo import (
     BEFORE_KEYS,
@@ -142,6 +141,7 @@ from benchmarks.algorithms.ppo_eval import (
     find_bc_checkpoint,
     make_callback,
 )
+from benchmarks.config import FinetuneConfig
 from benchmarks.io import (
     atomic_savez,
     atomic_write_json,
@@ -169,197 +169,6 @@ class FinetuneFailed(RuntimeError):
     def __init__(self, failures: list[str]):
         self.failures = list(failures)
         super().__init__("finetune cells failed:\n" + "\n".join(self.failures))
-
-
-_SETTINGS = (
-    "n_envs",
-    "n_steps",
-    "batch_size",
-    "n_epochs",
-    "learning_rate",
-    "lr_schedule",
-    "gamma",
-    "gae_lambda",
-    "time_cost",
-    "log_std_init",
-    "eval_every",
-    "n_eval_episodes",
-    "lyapunov_margin",
-    "projection_steps",
-    "select",
-    "n_select_episodes",
-    "env_kwargs",
-    "tasks",
-    "tasks_seed",
-    "trainable",
-    "clip_mean",
-)
-"""The PPO settings a :class:`FinetuneConfig` can override (fields of ``FinetuneProtocol``)."""
-
-
-@dataclass(frozen=True)
-class FinetuneConfig:
-    """What ``rmp-bench finetune`` runs.
-
-    Every PPO setting left unset (``None``; ``timesteps`` 0) is the task protocol's
-    (:class:`benchmarks.protocol.tasks.FinetuneProtocol`, see the module docstring for the values and why).
-
-    Attributes:
-        envs: Env ids or short names (default: the tasks whose protocol sets by_default).
-        methods: BC methods to fine-tune (registered, trainable: rmpfusion, mlp, ...) and/or ppo (from scratch).
-        seeds: Seeds (BC train seed of the checkpoint, and PPO seed).
-        timesteps: PPO budget in env steps (0: the task protocol's).
-        n_envs: Envs collected in lockstep (SB3 DummyVecEnv).
-        n_steps: Steps per env per PPO update.
-        batch_size: PPO minibatch size.
-        n_epochs: PPO epochs per update.
-        learning_rate: Adam learning rate (all parameters).
-        lr_schedule: constant, or linear (to 0 over the budget).
-        gamma: Discount factor per control step.
-        gae_lambda: GAE parameter.
-        time_cost: Reward per second subtracted during training (rmp_envs.wrappers.TimeCost).
-        log_std_init: Initial log standard deviation of the Gaussian (action units).
-        eval_every: Evaluate every this many PPO updates.
-        n_eval_episodes: Test episodes per evaluation during training (evenly spread over the test split).
-        lyapunov_margin: Lyapunov projection after each update of RMP policies: the predicted V rise per step bounded by this share of the evaluation allowance (0: plain PPO).
-        projection_steps: Most gradient steps of the projection per update.
-        select: Which policy a cell keeps: last (after the last update) or train (the best on n_select_episodes fixed training episodes at the evaluations: fewest collisions, failures, non-monotone V, then lowest time ratio).
-        n_select_episodes: Training episodes of the train selection.
-        env_kwargs: Keyword arguments of the PPO training envs, e.g. --env-kwargs layout random (Franka: randomly placed cylinders).
-        tasks: module:function of tasks(seed, n, env_kwargs) sampling the training envs' tasks for the projection and the selection (e.g. benchmarks.protocol.generate:franka_random_tasks); unset: the train split.
-        tasks_seed: Seed of those tasks.
-        trainable: fnmatch patterns of the fine-tuned policies' parameter names that PPO trains, for every method of this run (the rest frozen at the BC values; e.g. 'tree.weights.ee->attractor.*'); unset: the task protocol's (all parameters where it names none).
-        clip_mean: Clip the Gaussian mean of the fine-tuned policies to the action box (policies.sb3.RMPActorCriticPolicy); unset: the task protocol's.
-        suite: The evaluation protocol's suite (its rollout horizon, benchmarks.protocol.tasks.EvalProtocol).
-        bc_dir: Where the BC cells are (BC_DIR/cells/<env>__<method>__s<seed>__*/policy.pt).
-        out: Output directory (OUT/finetune/<env>__<method>__s<seed>/).
-        data_dir: Dataset directory (test episodes; train statistics for the critic).
-        verbose: SB3 verbosity (0 silent).
-        workers: Local worker processes for the cells (1: in this process); with backend ray and no address, the CPUs of the local Ray instance (0 or 1: all).
-        backend: Where cells run: local (processes) or ray (Ray tasks, the BC checkpoint and the dataset shipped to each; needs the ray extra).
-        address: Ray cluster address for backend ray (auto, HOST:6379 or ray://HOST:10001); unset: start a local Ray instance.
-    """
-
-    envs: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="env")] = None
-    methods: Annotated[tuple[str, ...], tyro.conf.arg(name="method")] = ("rmpfusion", "mlp", "ppo")
-    seeds: tuple[int, ...] = (0,)
-    timesteps: int = 0
-    n_envs: int | None = None
-    n_steps: int | None = None
-    batch_size: int | None = None
-    n_epochs: int | None = None
-    learning_rate: float | None = None
-    lr_schedule: Literal["constant", "linear"] | None = None
-    gamma: float | None = None
-    gae_lambda: float | None = None
-    time_cost: float | None = None
-    log_std_init: float | None = None
-    eval_every: int | None = None
-    n_eval_episodes: int | None = None
-    lyapunov_margin: float | None = None
-    projection_steps: int | None = None
-    select: Literal["last", "train"] | None = None
-    n_select_episodes: int | None = None
-    env_kwargs: dict[str, str] | None = None
-    tasks: str | None = None
-    tasks_seed: int | None = None
-    trainable: tuple[str, ...] | None = None
-    clip_mean: bool | None = None
-    suite: Literal["paper", "quick"] = "paper"
-    bc_dir: str = "results"
-    out: str = "results"
-    data_dir: str = "data"
-    verbose: int = 0
-    workers: int = 1
-    backend: Literal["local", "ray"] = "local"
-    address: str | None = None
-    ppo_kwargs: tyro.conf.Suppress[dict] = field(default_factory=dict)
-
-    def resolved_envs(self) -> tuple[str, ...]:
-        from benchmarks.protocol.tasks import get_protocol, protocol_ids
-
-        if self.envs:
-            return tuple(self.envs)
-        return tuple(e for e in protocol_ids() if get_protocol(e).finetune.by_default)
-
-    def budget(self, env: str) -> int:
-        return self.settings(env).timesteps
-
-    def settings(self, env: str):
-        """The task's :class:`~benchmarks.protocol.tasks.FinetuneProtocol` with this config's overrides
-        (without the per-method settings: :meth:`cell_settings` adds them).
-
-        Raises:
-            ValueError: a setting is out of range (says which and what it must be).
-        """
-        from benchmarks.protocol.tasks import get_protocol
-
-        ft = get_protocol(env).finetune
-        return self._checked(dataclasses.replace(ft, **self._changes()))
-
-    def _changes(self) -> dict[str, Any]:
-        """The settings this config sets (``None`` / 0: the protocol's)."""
-        changes = {k: getattr(self, k) for k in _SETTINGS if getattr(self, k) is not None}
-        if self.timesteps:
-            changes["timesteps"] = int(self.timesteps)
-        return changes
-
-    def cell_settings(self, env: str, method: str):
-        """The settings of one cell: the task protocol's, then its per-method settings
-        (``FinetuneProtocol.methods[method]``), then this config's.
-
-        The result's ``methods`` is empty: a cell's configuration holds its resolved values, so
-        another method's settings are no part of it (nor of its config hash).
-
-        Raises:
-            ValueError: a setting is out of range, or a per-method setting is not one of
-                :data:`_SETTINGS`.
-        """
-        from benchmarks.protocol.tasks import get_protocol
-
-        ft = get_protocol(env).finetune
-        own = dict(ft.methods.get(method, {}))
-        unknown = sorted(set(own) - set(_SETTINGS) - {"timesteps"})
-        if unknown:
-            raise ValueError(
-                f"finetune protocol of {env}: per-method settings {unknown} of {method!r} are not "
-                f"fine-tuning settings; use some of {sorted(_SETTINGS)}"
-            )
-        if "trainable" in own:
-            own["trainable"] = tuple(own["trainable"])
-        ft = dataclasses.replace(ft, methods={}, **own)
-        changes = self._changes()
-        if method == SCRATCH:  # SB3's own policy: no BC parameters to choose from
-            changes.pop("trainable", None)
-            changes.pop("clip_mean", None)
-            ft = dataclasses.replace(ft, trainable=(), clip_mean=False)
-        return self._checked(dataclasses.replace(ft, **changes))
-
-    @staticmethod
-    def _checked(ft):
-        positive = ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate")
-        for k in (*positive, "eval_every", "n_eval_episodes", "n_select_episodes"):
-            if not getattr(ft, k) > 0:
-                raise ValueError(f"finetune {k} must be > 0, got {getattr(ft, k)!r}")
-        if not (0 < ft.gamma <= 1 and 0 < ft.gae_lambda <= 1):
-            raise ValueError(
-                f"finetune gamma and gae_lambda must be in (0, 1], got {ft.gamma!r}, {ft.gae_lambda!r}"
-            )
-        if ft.lr_schedule not in ("constant", "linear"):
-            raise ValueError(
-                f"finetune lr_schedule must be 'constant' or 'linear', got {ft.lr_schedule!r}"
-            )
-        if not ft.time_cost >= 0:
-            raise ValueError(f"finetune time_cost must be >= 0, got {ft.time_cost!r}")
-        if not 0 <= ft.lyapunov_margin <= 1:
-            raise ValueError(
-                f"finetune lyapunov_margin must be in [0, 1] (0: no projection), got {ft.lyapunov_margin!r}"
-            )
-        if ft.select not in ("last", "train"):
-            raise ValueError(f"finetune select must be 'last' or 'train', got {ft.select!r}")
-        if not ft.projection_steps >= 0:
-            raise ValueError(f"finetune projection_steps must be >= 0, got {ft.projection_steps!r}")
-        return ft
 
 
 # --------------------------------------------------------------------------------------------------

@@ -26,12 +26,10 @@ import contextlib
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
-from typing import Annotated, Literal
 
-import tyro
-
+from benchmarks.config import SuiteConfig, default_envs, default_methods
 from benchmarks.io import BenchmarkFileError, atomic_write_json, config_hash, read_json
 from benchmarks.pipeline.backends import (  # noqa: F401  (_die_with_parent: the workers' initializer)
     BACKENDS,
@@ -42,7 +40,7 @@ from benchmarks.pipeline.backends import (  # noqa: F401  (_die_with_parent: the
 )
 from benchmarks.pipeline.cell import CellConfig, cell_dir, make_cell, run_cell
 from benchmarks.protocol.datasets import dataset_spec, generate_dataset, verify_dataset
-from benchmarks.protocol.methods import get_method, method_names
+from benchmarks.protocol.methods import get_method
 from benchmarks.protocol.tasks import get_protocol, protocol_ids
 
 __all__ = [
@@ -60,68 +58,6 @@ __all__ = [
     "run_cells",
     "run_suite",
 ]
-
-
-def default_envs() -> tuple[str, ...]:
-    """Every env with a registered protocol."""
-    return protocol_ids()
-
-
-def default_methods() -> tuple[str, ...]:
-    """Every registered method of the default suite (``register_method(..., default=True)``)."""
-    return tuple(m for m in method_names() if get_method(m).default)
-
-
-@dataclass(frozen=True)
-class SuiteConfig:
-    """What ``rmp-bench run`` runs.
-
-    Attributes:
-        suite: ``"paper"`` (the paper protocol) or ``"quick"`` (every size shrunk: a smoke run).
-        envs: Env ids or short names (default: every registered task).
-        methods: Registered method names or module.path:function factories (default: every method of the default suite, each on the envs it is defined on).
-        seeds: Train seeds (default 0 1 2; the quick suite: 0).
-        out: Results directory (leaderboard, cells, plots).
-        data_dir: Dataset directory; default ``data`` for the paper suite, ``OUT/data`` for quick.
-        workers: Local worker processes for independent cells (backend local; 0: one per CPU, at most the number of cells); with backend ray and no address, the CPUs of the local Ray instance (0 or 1: all).
-        plots: Whether to draw the plots at the end.
-        backend: Where cells run: local (processes, see workers) or ray (Ray tasks; needs the ray extra).
-        address: Ray cluster address for backend ray (auto, HOST:6379 or ray://HOST:10001); unset: start a local Ray instance.
-        algo: Training algorithm of the learner cells: bc (behaviour cloning), dagger (rows <method>+dagger), any registered with benchmarks.algorithms.bc.register_algorithm, or ppo: the BC cells, then PPO fine-tuning from them (rows <method>+ppo) and PPO from scratch (rows ppo), as rmp-bench finetune (default envs: the tasks whose fine-tuning protocol sets by_default).
-    """
-
-    suite: Literal["paper", "quick"] = "paper"
-    envs: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="env")] = None
-    methods: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="method")] = None
-    seeds: tuple[int, ...] | None = None
-    out: str = "results"
-    data_dir: str | None = None
-    workers: int = 0
-    plots: bool = True
-    backend: Literal["local", "ray"] = "local"
-    address: str | None = None
-    algo: str = "bc"
-
-    def resolved_workers(self, n_cells: int) -> int:
-        if self.workers > 0 or self.backend == "ray":
-            return self.workers
-        return max(1, min(os.cpu_count() or 1, n_cells))
-
-    def resolved_envs(self) -> tuple[str, ...]:
-        return tuple(self.envs) if self.envs else default_envs()
-
-    def resolved_methods(self) -> tuple[str, ...]:
-        return tuple(self.methods) if self.methods else default_methods()
-
-    def resolved_seeds(self) -> tuple[int, ...]:
-        if self.seeds is not None:
-            return tuple(self.seeds)
-        return (0, 1, 2) if self.suite == "paper" else (0,)
-
-    def resolved_data_dir(self) -> Path:
-        if self.data_dir is not None:
-            return Path(self.data_dir)
-        return Path("data") if self.suite == "paper" else Path(self.out) / "data"
 
 
 def cell_configs(cfg: SuiteConfig, shas: dict[str, dict]) -> list[CellConfig]:

@@ -36,10 +36,11 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import numpy as np
-import tyro
+
+from benchmarks.config import VideoConfig
 
 __all__ = [
     "BEST_FINETUNED",
@@ -68,60 +69,6 @@ _INSTALL_MP4 = (
 
 class UnknownPolicyError(ValueError):
     """A ``--policies`` entry that is no registered method, fine-tuned row name or file."""
-
-
-@dataclass(frozen=True)
-class VideoConfig:
-    """Render one test task per env with several policies side by side.
-
-    Attributes:
-        out: Results directory holding ``cells/`` (and ``finetune/``, ``leaderboard.csv``).
-        envs: Env ids or short names (default: every registered task).
-        policies: Panels, left to right: registered method names (BC checkpoints of ``seed``),
-            ``expert``, ``<method>+ppo`` / ``<method>+dagger``, ``best-finetuned`` or policy-file
-            paths (default: expert rmpfusion mlp best-finetuned).
-        task: Index of the test split's episode.
-        seed: Train seed of the checkpoints.
-        video_dir: Where the videos go (default ``OUT/videos``).
-        formats: File formats (gif, mp4).
-        fps: Frames per second of the video.
-        speed: Simulated seconds per video second.
-        size: Panel width and height in pixels (even, 64..480).
-        max_seconds: Cut the episodes after this many simulated seconds (0: the task's horizon).
-        hold_seconds: How long the final frame stays.
-        data_dir: Dataset directory (default ``OUT/data`` if it has the env's data, else ``data``).
-    """
-
-    out: str = "results"
-    envs: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="env")] = None
-    policies: tuple[str, ...] | None = None
-    task: int = 0
-    seed: int = 0
-    video_dir: str | None = None
-    formats: Annotated[tuple[Literal["gif", "mp4"], ...], tyro.conf.arg(name="format")] = ("gif",)
-    fps: float = 12.0
-    speed: float = 1.0
-    size: int = 320
-    max_seconds: float = 0.0
-    hold_seconds: float = 1.0
-    data_dir: str | None = None
-
-    def check(self) -> None:
-        """Raises ``ValueError`` naming the bad option and its valid range."""
-        if not (math.isfinite(self.fps) and 1 <= self.fps <= 60):
-            raise ValueError(f"--fps must be in 1..60, got {self.fps}")
-        if not (math.isfinite(self.speed) and self.speed > 0):
-            raise ValueError(f"--speed must be > 0 (simulated s per video s), got {self.speed}")
-        if not (64 <= self.size <= 480 and self.size % 2 == 0):
-            raise ValueError(f"--size must be an even number of pixels in 64..480, got {self.size}")
-        if not (math.isfinite(self.max_seconds) and self.max_seconds >= 0):
-            raise ValueError(f"--max-seconds must be >= 0 (0: the horizon), got {self.max_seconds}")
-        if not (math.isfinite(self.hold_seconds) and self.hold_seconds >= 0):
-            raise ValueError(f"--hold-seconds must be >= 0, got {self.hold_seconds}")
-        if self.task < 0:
-            raise ValueError(f"--task must be >= 0, got {self.task}")
-        if not self.formats:
-            raise ValueError("--format needs at least one of gif, mp4")
 
 
 @dataclass(frozen=True)
