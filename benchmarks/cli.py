@@ -118,11 +118,15 @@ class LeaderboardCommand:
         out: Results directory.
         methods: Only rows whose method matches one of these (shell patterns: '*+ppo' ppo).
         metrics: Columns to show (default: the standard set of benchmarks.summary).
+        update: Markdown files whose generated blocks (<!-- results:start [view] --> ...
+            <!-- results:end -->) are rewritten from OUT, e.g. README.md results/README.md
+            docs/results.md.
     """
 
     out: str = "results"
     methods: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="method")] = None
     metrics: tuple[str, ...] | None = None
+    update: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -346,6 +350,11 @@ def _dispatch(cmd) -> int:
             if not rows:
                 raise UsageError(f"no rows of {path} match --method {' '.join(cmd.methods)}")
         print(to_markdown(aggregate(rows), cmd.metrics))
+        if cmd.update:
+            from benchmarks.summary import update_results_docs
+
+            for p in update_results_docs(cmd.out, cmd.update):
+                print(f"updated {p}", file=sys.stderr)
         return 0
     from benchmarks.plots import plot_all
 

@@ -2,13 +2,15 @@
 
 Nothing here is written by hand into results: :func:`aggregate` derives mean, std and 95 % CI over
 train seeds from the CSV rows, :func:`to_markdown` renders them (what ``rmp-bench leaderboard``
-prints).
+prints), and :func:`update_results_docs` rewrites the generated blocks of the Markdown docs.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,7 +29,17 @@ from benchmarks.leaderboard import (
 
 _NAN = float("nan")
 
-__all__ = ["DEFAULT_MARKDOWN_METRICS", "aggregate", "format_number", "to_markdown"]
+__all__ = [
+    "DEFAULT_MARKDOWN_METRICS",
+    "RESULTS_VIEWS",
+    "aggregate",
+    "format_number",
+    "headline_sentence",
+    "results_block",
+    "to_markdown",
+    "update_markdown",
+    "update_results_docs",
+]
 
 DEFAULT_MARKDOWN_METRICS: tuple[str, ...] = (
     "n_params",
@@ -212,3 +224,196 @@ def to_markdown(
             cells.append(text)
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------------------------------
+# generated blocks of the Markdown docs
+
+_BLOCK_RE = re.compile(r"(<!-- results:start(?: ([\w-]+))? -->\n).*?(<!-- results:end -->)", re.S)
+
+_HEADLINE_METRICS = (
+    "n_params",
+    "batch_loss",
+    "online_loss",
+    "collision_rate",
+    "success_rate",
+    "lyapunov_monotone",
+    "time_ratio_mean",
+)
+_FINETUNE_METRICS = (
+    "timesteps",
+    "time_ratio_mean_before",
+    "time_ratio_mean",
+    "success_rate_before",
+    "success_rate",
+    "collision_rate",
+    "lyapunov_monotone",
+    "lyapunov_monotone_training_min",
+    "projection_rejected_updates",
+    "objective_before",
+    "objective_after",
+)
+
+
+def _is_bc(row: Mapping[str, Any]) -> bool:
+    """A row of the default suite: a behaviour-cloned (or fixed) method on the env as registered."""
+    method = str(row["method"])
+    return not any(c in method for c in "+[") and method != "ppo" and not row.get("env_kwargs")
+
+
+RESULTS_VIEWS: dict[str, tuple[Any, tuple[str, ...], bool]] = {
+    "headline": (_is_bc, _HEADLINE_METRICS, True),
+    "suite": (_is_bc, DEFAULT_MARKDOWN_METRICS, False),
+    "generalize": (lambda r: bool(r.get("env_kwargs")), DEFAULT_MARKDOWN_METRICS, False),
+    "dagger": (lambda r: str(r["method"]).endswith("+dagger"), DEFAULT_MARKDOWN_METRICS, False),
+    "finetune": (
+        lambda r: str(r["method"]).endswith("+ppo") or r["method"] == "ppo",
+        _FINETUNE_METRICS,
+        False,
+    ),
+}
+"""Block name -> (row filter, metrics, last snapshot only) of :func:`update_markdown`."""
+
+
+def _last_snapshots(aggregated: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """Per (env, env_kwargs, method) the aggregate of the largest snapshot (the final policy)."""
+
+    def snap(a: Mapping[str, Any]) -> float:
+        v = _numeric(a.get("snapshot"))
+        return -math.inf if v is None or math.isnan(v) else v
+
+    last: dict[tuple, Mapping[str, Any]] = {}
+    for a in aggregated:
+        key = (a["env"], a["env_kwargs"], a["method"])
+        if key not in last or snap(a) > snap(last[key]):
+            last[key] = a
+    kept = {id(a) for a in last.values()}
+    return [a for a in aggregated if id(a) in kept]
+
+
+def _percent_range(values: Sequence[float]) -> str:
+    lo, hi = (round(100 * v) for v in (min(values), max(values)))
+    return f"{lo} %" if lo == hi else f"{lo}-{hi} %"
+
+
+def headline_sentence(final: Sequence[Mapping[str, Any]]) -> str:
+    """One sentence comparing ``rmpfusion`` with the MLP baselines on the final policies.
+
+    Args:
+        final: aggregates of the headline view (last snapshots of the default suite).
+
+    Returns:
+        The sentence, or ``""`` when the rows hold no ``rmpfusion`` or no ``mlp*`` aggregate.
+    """
+
+    def rates(pred, metric):
+        return [
+            float(a[f"{metric}_mean"])
+            for a in final
+            if pred(str(a["method"])) and not is_missing(plain_value(a.get(f"{metric}_mean")))
+        ]
+
+    fusion, mlp = (lambda m: m == "rmpfusion"), (lambda m: m.startswith("mlp"))
+    if not rates(fusion, "success_rate") or not rates(mlp, "success_rate"):
+        return ""
+    envs = sorted({str(a["env"]) for a in final})
+    return (
+        f"On the test tasks of {', '.join(envs)}, `rmpfusion` (the expert's tree with learned "
+        f"weights) succeeds in {_percent_range(rates(fusion, 'success_rate'))} of the episodes with "
+        f"{_percent_range(rates(fusion, 'collision_rate'))} collisions; the MLP baselines succeed "
+        f"in {_percent_range(rates(mlp, 'success_rate'))} with "
+        f"{_percent_range(rates(mlp, 'collision_rate'))} collisions (mean over train seeds, final "
+        "policies)."
+    )
+
+
+def _machine_line(rows: Sequence[Mapping[str, Any]], timings: Mapping[str, float] | None) -> str:
+    """Which command on which machine made these rows, and how long its stages took."""
+    cpus = sorted({str(r["cpu"]) for r in rows if not is_missing(plain_value(r.get("cpu")))})
+    torch_versions = sorted({str(r["torch_version"]) for r in rows if r.get("torch_version")})
+    line = "Made by `rmp-bench run`"
+    if cpus:
+        line += f" on {' / '.join(cpus)}"
+    if torch_versions:
+        line += f" with torch {' / '.join(torch_versions)}"
+    if timings:
+        total = sum(float(v) for v in timings.values())
+        line += f", {int(total // 60)} min {round(total % 60)} s wall time (`timings.json`)"
+    return line + "."
+
+
+def results_block(
+    rows: Sequence[Mapping[str, Any]],
+    view: str,
+    timings: Mapping[str, float] | None = None,
+) -> str:
+    """The Markdown of one generated block (:data:`RESULTS_VIEWS`) from leaderboard rows.
+
+    Args:
+        rows: leaderboard rows (:func:`benchmarks.leaderboard.read_leaderboard`).
+        view: a key of :data:`RESULTS_VIEWS`.
+        timings: the run's stage times in s (``OUT/timings.json``), named in the headline.
+
+    Raises:
+        ValueError: ``view`` is unknown.
+    """
+    if view not in RESULTS_VIEWS:
+        raise ValueError(f"unknown results block {view!r}; known: {', '.join(RESULTS_VIEWS)}")
+    keep, metrics, last_only = RESULTS_VIEWS[view]
+    picked = [r for r in rows if keep(r)]
+    aggregated = aggregate(picked)
+    if last_only:
+        aggregated = _last_snapshots(aggregated)
+    parts = [to_markdown(aggregated, metrics)] if aggregated else ["(no rows)\n"]
+    if view == "headline":
+        sentence = headline_sentence(aggregated)
+        parts = [
+            f"{sentence}\n\n" if sentence else "",
+            *parts,
+            f"\n{_machine_line(picked, timings)}\n",
+        ]
+    return "".join(parts)
+
+
+def update_markdown(text: str, rows: Sequence[Mapping[str, Any]], timings=None) -> str:
+    """Rewrite every ``<!-- results:start [view] -->`` ... ``<!-- results:end -->`` block of ``text``.
+
+    A start marker without a view name is the ``headline`` block; the markers stay, what lies
+    between them is replaced by :func:`results_block`.
+    """
+    return _BLOCK_RE.sub(
+        lambda m: m.group(1) + results_block(rows, m.group(2) or "headline", timings) + m.group(3),
+        text,
+    )
+
+
+def update_results_docs(out: str | Path, paths: Sequence[str | Path]) -> list[Path]:
+    """Regenerate the marked blocks of the Markdown files ``paths`` from ``OUT/leaderboard.csv``.
+
+    What ``rmp-bench leaderboard --update README.md results/README.md docs/results.md`` runs.
+
+    Raises:
+        FileNotFoundError: a file of ``paths`` does not exist.
+        ValueError: a file has no marked block, or a block names an unknown view.
+
+    Returns:
+        The paths whose text changed.
+    """
+    import json
+
+    from benchmarks.leaderboard import read_leaderboard
+
+    out = Path(out)
+    rows = read_leaderboard(out / "leaderboard.csv")
+    timing_file = out / "timings.json"
+    timings = json.loads(timing_file.read_text()) if timing_file.exists() else None
+    changed = []
+    for p in map(Path, paths):
+        text = p.read_text(encoding="utf-8")
+        if not _BLOCK_RE.search(text):
+            raise ValueError(f"{p} has no <!-- results:start --> ... <!-- results:end --> block")
+        new = update_markdown(text, rows, timings)
+        if new != text:
+            p.write_text(new, encoding="utf-8")
+            changed.append(p)
+    return changed
