@@ -17,8 +17,9 @@ markdown_extensions:
   - toc:
       permalink: true
   - pymdownx.superfences
-  - pymdownx.arithmatex:
-      generic: true
+  - pymdownx.snippets:
+      base_path: [.]
+      check_paths: true
 plugins:
   - search
   - mkdocstrings:
