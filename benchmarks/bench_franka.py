@@ -69,7 +69,7 @@ def _cross(a: Tensor, b: Tensor) -> Tensor:
     return torch.stack((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx), -1)
 
 
-#: The reference tree's leaf parameters (the expert's of issue 9's measurement; fixed here so that
+#: The reference tree's leaf parameters (the expert's, fixed here so that
 #: the reference stays the same work when the expert is retuned).
 REFERENCE_LEAVES: dict[str, dict[str, float]] = EXPERT_LEAVES
 
@@ -430,10 +430,10 @@ def bench_ppo(timesteps: int = 2048, seed: int = 0) -> dict:
     (``lyapunov_steps_per_s``: :class:`policies.lyapunov_ppo.LyapunovPPO` with the deterministic
     rollouts of 8 tasks per update), both training what the protocol trains (``trainable``,
     returned as ``trainable``), the projection also with every parameter trainable
-    (``lyapunov_all_steps_per_s``, the session-5 protocol), with the lean path off
+    (``lyapunov_all_steps_per_s``), with the lean path off
     (``lyapunov_plain_steps_per_s``), the projection's steady state (timed after one untimed
     update: ``lyapunov_steady_steps_per_s``, lean path off
-    ``lyapunov_steady_plain_steps_per_s``), and with the first protocol's (one env, 1024-step
+    ``lyapunov_steady_plain_steps_per_s``), and with a one-env protocol (1024-step
     updates, minibatch 64, 10 epochs, all parameters) as the baseline in the same process
     (``baseline_steps_per_s``)."""
     from benchmarks.evaluate import lyapunov_rtol

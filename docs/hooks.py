@@ -34,7 +34,9 @@ def _spaces(env) -> str:
 def _docstring(cls) -> str:
     text = inspect.getdoc(cls) or ""
     text = _ROLE.sub(lambda m: f"`{m.group(1)}`", text)
-    text = re.sub(r"^(#+) ", lambda m: "#" + m.group(1) + " ", text, flags=re.M)  # below the page's h2
+    text = re.sub(
+        r"^(#+) ", lambda m: "#" + m.group(1) + " ", text, flags=re.M
+    )  # below the page's h2
     return text.replace("``", "`")
 
 
