@@ -9,104 +9,34 @@ For every (env, method, seed) cell:
 - ``ppo``: PPO from scratch with SB3's ``MultiInputPolicy`` (net_arch 64x64 tanh), the same budget
   and settings: the reference.
 
-Reward: the env reward ``(d_prev - d) - 10 collision + 1 success`` minus ``time_cost`` per second
-(:class:`rmp_envs.wrappers.TimeCost`). The env reward alone telescopes to ``d_0 (+ 1)`` for every
-policy that reaches the goal without contact, so the BC policies, which already do, had nothing to
-gain (the first fine-tuning rows: return 7.756 -> 7.757 on 2d2level): the time cost makes the
-fastest collision-free reach the best one. ``objective_*`` in rows and curves is that reward.
+Reward: the env reward minus ``time_cost`` per second (:class:`rmp_envs.wrappers.TimeCost`);
+``objective_*`` in rows and curves is that reward. Settings: :class:`benchmarks.tasks.
+FinetuneProtocol` per task (per method: ``FinetuneProtocol.methods``, resolved by
+:meth:`FinetuneConfig.cell_settings`), overridable here. RMP learners are trained with
+:class:`policies.lyapunov_ppo.LyapunovPPO` on the deterministic rollouts of training episodes
+(:class:`benchmarks.ppo_eval.RolloutStates`); the MLPs and PPO from scratch with plain PPO. Why the
+settings are what they are, and the alternatives measured: ``docs/design/finetune.md``.
 
-Settings (:class:`benchmarks.tasks.FinetuneProtocol` per task, overridable here; identical for the
-fine-tuned and the from-scratch cells): 8 envs in lockstep (SB3 ``DummyVecEnv``, seeds ``seed ..
-seed + 7``), Adam 1e-2, ``log_std_init`` 1 (std 2.7 in action units), clip 0.2, no entropy bonus;
-2-D: 300,000 steps with the learning rate decaying linearly to 0 (at 1,000,000 steps and a constant
-rate one of two seeds diverged after ~250k steps), 256 steps per env per update, minibatch 512, 5
-epochs, gamma 0.995, time cost 0.2/s; Franka: 200,000 steps, 128 steps per env, minibatch 256, 5 epochs, gamma 0.99, 1/s. Chosen on
-the Franka rmpfusion cell (seed 0, 60-80k steps, time ratio on the 20 test episodes; BC 1.071): Adam
-3e-4 / std 1 and one env (the first protocol): no change; 3e-3 / std 1: ~0.95-1.0; 1e-2 / std 1:
-~0.98; 3e-3 / std 2.7: ~0.95; 1e-2 / std 2.7: 0.87-0.89 by 60k steps, V monotone throughout. The
-mechanism: a larger attractor weight w_a lets the goal attractor dominate the joint-space damper
-(the BC learner's last w_a layer scaled by 2 gives 0.99, by 4 gives 0.83 but 1 of 20 rollouts then
-leaves V-monotonicity and 1.1 % of its actions hit the acceleration bounds). The vectorised
-collection is what makes the budgets affordable: ~950 env steps/s for the Franka rmpfusion cell on
-this 2-core machine with other jobs running (one env and 1024-step updates: ~216).
+Model selection (``select``, default ``"last"``): with ``"train"`` every evaluation also rolls the
+deterministic policy out from ``n_select_episodes`` fixed training episodes
+(:class:`benchmarks.ppo_eval.TrainSelection`) and the cell keeps the best policy on them (the BC
+policy a candidate); no test episode takes part. ``env_kwargs`` changes the PPO training envs and
+``tasks`` draws the projection's and the selection's tasks from another distribution.
 
-Per method (``FinetuneProtocol.methods``, resolved by :meth:`FinetuneConfig.cell_settings`): the
-Franka ``rmpfusion`` cell trains only the output bias of its attractor weight (``trainable``
-``tree.weights.ee->attractor.layers.2.bias``, 1 of 4,857 parameters: ``w_a = 0.01 +
-softplus(raw)``, so the bias is a gain on ``w_a`` everywhere) and clips the Gaussian's mean to
-the action box (``clip_mean``). What led there (3 seeds, 200k steps, mean time ratio on the whole
-test split; BC 1.071, 1.008, 1.011): the whole attractor network (433 parameters), raw mean:
-0.929, 0.867, 1.104 (seed 2 lost 1 of 20 goals after its last update); the same with the rate
-decaying linearly and ``select`` train: 0.830, 1.322, 1.278 (the selection kept 55k, 37k and 12k
-steps). In both, approx_kl exceeded 1 in a third of the updates (up to 7e14): on states that
-exploration reaches near a barrier the raw acceleration is up to 1.5e4 rad/s^2 against bounds of
-7.5-20, and the log-likelihood gradient of those samples sets the step. Scaling ``w_a`` by 2
-without training (``python -m benchmarks.attractor_scale``) gives 0.821, 0.865, 0.863, V monotone,
-no collision: the direction PPO has to find. With the clipped mean: the whole output layer (17
-parameters) 0.932, 0.835, 0.979 (mean 0.916, largest approx_kl 1.38); the same with ``gamma``
-0.999 (so that an earlier arrival is not discounted away over a 5 s episode): 1.051, 0.874,
-0.947; the bias alone (the protocol): 0.935, 0.838, 0.882 (mean 0.885), success 1, no
-collision, V monotone throughout, largest approx_kl 0.32, and much steadier evaluations (median
-change between updates 0.001-0.003 against 0.006-0.008).
-
-Stability along the optimisation: the RMP learners are trained with
-:class:`policies.lyapunov_ppo.LyapunovPPO`: after every PPO update the updated actor is rolled out
-deterministically from ``n_eval_episodes`` training episodes (:class:`benchmarks.ppo_eval.
-RolloutStates`, a seeded cycle through the train split: no test data), and a projection predicts,
-on the states of the last 10 updates' rollouts, the one-step change of the Lyapunov function ``V``
-under the deterministic action held for ``dt`` (the envs' exact double-integrator step) and takes
-gradient steps on the actor until no state's rise exceeds half the evaluation's allowance
-(``lyapunov_margin`` 0.5 of ``lyapunov_rtol``; Adam 1e-2, at most ``projection_steps`` 100); if
-it cannot, the PPO update is rejected (the previous actor restored and projected). Why: the fused
-policy's ``V`` decreases in continuous time whatever PPO does to the weights, but the faster
-motions PPO finds made it rise within a held step on a few test rollouts (the first fine-tuning
-runs: 59/60 and 144/150 monotone on one seed each; ``python -m benchmarks.lyapunov_zoh`` shows the
-rise shrinking with ``dt^2``). The MLPs and PPO from scratch have no ``V``: plain PPO.
-
-Model selection (``select``, default ``"last"``; ``--select train``): with ``"train"`` every
-evaluation also rolls the deterministic policy out from ``n_select_episodes`` (16) fixed training
-episodes, evenly spread over the train split (:class:`benchmarks.ppo_eval.TrainSelection`), and the
-cell keeps the policy with the fewest collisions, then failures, then non-monotone ``V``, then the
-lowest mean time ratio to the expert on them (the BC policy before the first update is a
-candidate); ``model.zip``, ``policy.pt`` and the row are that policy's, ``selected_timesteps`` and
-``checkpoint_rule`` say which. No test episode takes part. ``env_kwargs`` changes the PPO training
-envs (``--env-kwargs layout random``: Franka cylinders placed at random instead of the one training
-layout) and ``tasks`` draws the projection's and the selection's tasks from that distribution
-(``--tasks benchmarks.generate:franka_random_tasks``). Neither is in a task protocol: on Franka no
-variant met the time-ratio and V criteria together (``results/README.md``, "PPO fine-tuning": with the
-training layout, the selected policies were 0.76-0.88 of the expert's time on the selection
-episodes and 1.04-1.10 on the test ones; with random layouts and selection, 0.95, 1.02 and 1.02;
-with the initial std 1 as well, 1.01, 1.05 and 0.88, the last with one test rollout whose V rose
-over the allowance).
-
-Evaluation (an SB3 callback): before training, after every PPO update (``eval_every`` 1) and
-after the last one, the deterministic policy (the Gaussian mean) is rolled out from
-``n_eval_episodes`` test episodes (indices evenly spread over the test split) through the one
-rollout engine :func:`rmp_envs.rollout.rollout` (actions clipped): mean env return,
-``objective_mean``, ``time_ratio_mean`` (time to success over the expert's on the same episodes, a
-failure counting the horizon: :func:`benchmarks.ppo_eval.episode_times`), success, collision and
-clip rates, for RMP policies the share of rollouts whose Lyapunov value ``V`` is monotone
-(:func:`benchmarks.evaluate.lyapunov_stats`), the log-std, SB3's statistics of the last update
-(approx_kl, clip_fraction, explained_variance, value_loss, std) and the projection's
-(``projection_*``: states, share over the bound before and after, gradient steps).
+Evaluation (an SB3 callback): before training, after every PPO update (``eval_every``) and after
+the last one, the deterministic policy is rolled out from ``n_eval_episodes`` test episodes through
+:func:`rmp_envs.rollout.rollout` (return, objective, time ratio to the expert, success, collision
+and clip rates, V-monotone share, SB3's and the projection's statistics: ``curve.csv``).
 
 Outputs, per cell ``OUT/finetune/<env>__<method>__s<seed>/``: ``config.json`` (the resolved
 settings), ``curve.csv``, ``model.zip`` (``PPO.load``-able; SB3's format, cloudpickled: load only
-your own), ``policy.pt`` (the fine-tuned module as a safe checkpoint, :func:`benchmarks.methods.
-load_checkpoint`; not for ``ppo``), ``rollouts.npz`` and ``row.json`` (written last, atomically; a
-cell with ``row.json`` is skipped on rerun, one whose ``config.json`` differs from the requested
-one raises). The row is a leaderboard row of the BC cells' kind: the fine-tuned policy on the whole
-test protocol (:func:`benchmarks.evaluate.evaluate`: batch and online loss, rates with Wilson
-intervals, ``lyapunov_monotone``, path metrics) plus ``time_ratio_mean`` on every env, the same
-figures of the initial policy as ``<key>_before``, ``lyapunov_monotone_training_min`` (the minimum
-over the evaluations during training: the stability claim must hold along the whole optimisation),
-``return_before/after``, ``objective_before/after``, ``projection_violations_max`` /
-``projection_violations_after_max`` / ``projection_steps_total`` / ``projection_rejected_updates``
-(over the updates; None without the projection), ``n_params`` (actor, frozen parameters
-included), ``n_params_total`` (what PPO trains: the actor's trainable parameters, log-std, critic),
-``train_seconds`` (PPO without evaluation), ``steps_per_second`` and provenance.
-:func:`collect_finetune_rows` reads them (``rmp-bench run`` and ``leaderboard`` add them to
-``OUT/leaderboard.csv``); :func:`write_finetune_leaderboard` writes ``OUT/finetune/leaderboard.csv``.
+your own), ``policy.pt`` (the fine-tuned module as a safe checkpoint, not for ``ppo``),
+``rollouts.npz`` and ``row.json`` (written last, atomically; a cell with ``row.json`` is skipped on
+rerun, one whose ``config.json`` differs from the requested one raises). The row is the fine-tuned
+policy on the whole test protocol (:func:`benchmarks.evaluate.evaluate`) plus the fine-tuning
+columns (``docs/protocol.md``). :func:`collect_finetune_rows` reads them (``rmp-bench run`` and
+``leaderboard`` add them to ``OUT/leaderboard.csv``); :func:`write_finetune_leaderboard` writes
+``OUT/finetune/leaderboard.csv``.
 """
 
 from __future__ import annotations

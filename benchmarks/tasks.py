@@ -423,7 +423,7 @@ def _point2d_train(suite: str) -> TrainProtocol:
     )
 
 
-# PPO settings (benchmarks/finetune.py documents how they were chosen, with the learning curves):
+# PPO settings (docs/design/finetune.md says how they were chosen):
 # 2-D episodes take ~11 s = 1,100 steps at 100 Hz: gamma 0.995 (a 2 s horizon), a time cost of 0.2
 # per second; the Franka's ~2 s = 100 steps at 50 Hz: gamma 0.99, 1 per second. Both: std e = 2.7
 # (log_std 1) and Adam 1e-2: with std 1 and 3e-3 the Franka's time ratio did not move below 0.95.
@@ -460,8 +460,7 @@ keep their BC values), with the Gaussian's mean clipped to the action box. ``w_a
 obstacle, so it cannot overfit the one training layout (what full-parameter PPO did), and
 scaling it by 2 alone gives 0.82-0.86 on the test split with V monotone (``python -m
 benchmarks.attractor_scale``). Test time ratio 0.935, 0.838, 0.882 (mean 0.885; BC 1.071, 1.008,
-1.011). The protocols tried on the way and their figures: the :mod:`benchmarks.finetune`
-docstring and ``results/README.md``, "PPO fine-tuning"."""
+1.011). The alternatives measured and their figures: ``docs/design/finetune.md``."""
 
 
 def _point2d_protocol(env_id: str, lyapunov_rtol: float, **kw: Any) -> TaskProtocol:
