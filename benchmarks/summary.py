@@ -316,9 +316,9 @@ def headline_sentence(final: Sequence[Mapping[str, Any]]) -> str:
     fusion, mlp = (lambda m: m == "rmpfusion"), (lambda m: m.startswith("mlp"))
     if not rates(fusion, "success_rate") or not rates(mlp, "success_rate"):
         return ""
-    envs = sorted({str(a["env"]) for a in final})
+    envs = list(dict.fromkeys(str(a["env"]) for a in final))
     return (
-        f"On the test tasks of {', '.join(envs)}, `rmpfusion` (the expert's tree with learned "
+        f"On the test tasks of every env ({', '.join(envs)}), `rmpfusion` (the expert's tree with learned "
         f"weights) succeeds in {_percent_range(rates(fusion, 'success_rate'))} of the episodes with "
         f"{_percent_range(rates(fusion, 'collision_rate'))} collisions; the MLP baselines succeed "
         f"in {_percent_range(rates(mlp, 'success_rate'))} with "
@@ -327,7 +327,9 @@ def headline_sentence(final: Sequence[Mapping[str, Any]]) -> str:
     )
 
 
-def _machine_line(rows: Sequence[Mapping[str, Any]], timings: Mapping[str, float] | None) -> str:
+def _machine_line(
+    rows: Sequence[Mapping[str, Any]], timings: Mapping[str, float] | None, workers: int | None
+) -> str:
     """Which command on which machine made these rows, and how long its stages took."""
     cpus = sorted({str(r["cpu"]) for r in rows if not is_missing(plain_value(r.get("cpu")))})
     torch_versions = sorted({str(r["torch_version"]) for r in rows if r.get("torch_version")})
@@ -336,9 +338,12 @@ def _machine_line(rows: Sequence[Mapping[str, Any]], timings: Mapping[str, float
         line += f" on {' / '.join(cpus)}"
     if torch_versions:
         line += f" with torch {' / '.join(torch_versions)}"
+    if workers:
+        line += f" in {workers} worker processes"
     if timings:
         total = sum(float(v) for v in timings.values())
-        line += f", {int(total // 60)} min {round(total % 60)} s wall time (`timings.json`)"
+        line += f"; its stages took {int(total // 60)} min {round(total % 60)} s"
+        line += " (`results/timings.json`)"
     return line + "."
 
 
@@ -346,6 +351,7 @@ def results_block(
     rows: Sequence[Mapping[str, Any]],
     view: str,
     timings: Mapping[str, float] | None = None,
+    workers: int | None = None,
 ) -> str:
     """The Markdown of one generated block (:data:`RESULTS_VIEWS`) from leaderboard rows.
 
@@ -353,6 +359,7 @@ def results_block(
         rows: leaderboard rows (:func:`benchmarks.leaderboard.read_leaderboard`).
         view: a key of :data:`RESULTS_VIEWS`.
         timings: the run's stage times in s (``OUT/timings.json``), named in the headline.
+        workers: the run's local worker processes (``OUT/suite.json``), named in the headline.
 
     Raises:
         ValueError: ``view`` is unknown.
@@ -370,34 +377,52 @@ def results_block(
         parts = [
             f"{sentence}\n\n" if sentence else "",
             *parts,
-            f"\n{_machine_line(picked, timings)}\n",
+            f"\n{_machine_line(picked, timings, workers)}\n",
         ]
     return "".join(parts)
 
 
-def update_markdown(text: str, rows: Sequence[Mapping[str, Any]], timings=None) -> str:
+def update_markdown(
+    text: str,
+    rows: Sequence[Mapping[str, Any]],
+    timings: Mapping[str, float] | None = None,
+    workers: int | None = None,
+) -> str:
     """Rewrite every ``<!-- results:start [view] -->`` ... ``<!-- results:end -->`` block of ``text``.
 
     A start marker without a view name is the ``headline`` block; the markers stay, what lies
     between them is replaced by :func:`results_block`.
     """
     return _BLOCK_RE.sub(
-        lambda m: m.group(1) + results_block(rows, m.group(2) or "headline", timings) + m.group(3),
+        lambda m: (
+            m.group(1)
+            + results_block(rows, m.group(2) or "headline", timings, workers)
+            + m.group(3)
+        ),
         text,
     )
 
 
-def update_results_docs(out: str | Path, paths: Sequence[str | Path]) -> list[Path]:
+def update_results_docs(
+    out: str | Path, paths: Sequence[str | Path], *, write: bool = True
+) -> list[Path]:
     """Regenerate the marked blocks of the Markdown files ``paths`` from ``OUT/leaderboard.csv``.
 
-    What ``rmp-bench leaderboard --update README.md results/README.md docs/results.md`` runs.
+    What ``rmp-bench leaderboard --update README.md results/README.md docs/results.md`` runs. The
+    headline names the run's machine (``cpu``, ``torch_version`` of the rows), its workers
+    (``OUT/suite.json``) and stage times (``OUT/timings.json``).
+
+    Args:
+        out: Results directory.
+        paths: Markdown files with ``<!-- results:start [view] -->`` blocks.
+        write: ``False``: only report which files are stale.
 
     Raises:
         FileNotFoundError: a file of ``paths`` does not exist.
         ValueError: a file has no marked block, or a block names an unknown view.
 
     Returns:
-        The paths whose text changed.
+        The paths whose text changed (or would change).
     """
     import json
 
@@ -407,13 +432,17 @@ def update_results_docs(out: str | Path, paths: Sequence[str | Path]) -> list[Pa
     rows = read_leaderboard(out / "leaderboard.csv")
     timing_file = out / "timings.json"
     timings = json.loads(timing_file.read_text()) if timing_file.exists() else None
+    suite_file = out / "suite.json"
+    suite = json.loads(suite_file.read_text()).get("suite", {}) if suite_file.exists() else {}
+    workers = suite.get("workers") if suite.get("backend", "local") == "local" else None
     changed = []
     for p in map(Path, paths):
         text = p.read_text(encoding="utf-8")
         if not _BLOCK_RE.search(text):
             raise ValueError(f"{p} has no <!-- results:start --> ... <!-- results:end --> block")
-        new = update_markdown(text, rows, timings)
+        new = update_markdown(text, rows, timings, workers)
         if new != text:
-            p.write_text(new, encoding="utf-8")
+            if write:
+                p.write_text(new, encoding="utf-8")
             changed.append(p)
     return changed

@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import importlib.util
-import json
 import os
 import re
 import subprocess
@@ -155,16 +154,13 @@ def test_readme_env_table_matches_the_observation_spaces():
 def test_generated_blocks_match_results():
     pytest.importorskip("pandas")
     pytest.importorskip("scipy")
-    from benchmarks.leaderboard import read_leaderboard
-    from benchmarks.summary import update_markdown
+    from benchmarks.summary import update_results_docs
 
-    rows = read_leaderboard(ROOT / "results" / "leaderboard.csv")
-    timings = json.loads((ROOT / "results" / "timings.json").read_text())
-    fix = "rmp-bench leaderboard --update " + " ".join(str(p.relative_to(ROOT)) for p in GENERATED)
     for path in GENERATED:
-        text = path.read_text(encoding="utf-8")
-        assert "<!-- results:start" in text, f"{path} has no generated block"
-        assert update_markdown(text, rows, timings) == text, f"{path} is stale: run `{fix}`"
+        assert "<!-- results:start" in path.read_text(encoding="utf-8"), path
+    stale = update_results_docs(ROOT / "results", GENERATED, write=False)
+    fix = "rmp-bench leaderboard --update " + " ".join(str(p.relative_to(ROOT)) for p in GENERATED)
+    assert not stale, f"{[str(p) for p in stale]} differ from results/: run `{fix}`"
 
 
 def test_update_markdown_rewrites_only_the_blocks():
