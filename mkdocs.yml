@@ -1,6 +1,5 @@
 site_name: rmp-envs
 site_description: RMPfusion policies, gymnasium environments and an imitation benchmark
-repo_url: https://github.com/rmp-envs/rmp-envs
 docs_dir: docs
 exclude_docs: |
   hooks.py

@@ -265,7 +265,11 @@ RESULTS_VIEWS: dict[str, tuple[Any, tuple[str, ...], bool]] = {
     "headline": (_is_bc, _HEADLINE_METRICS, True),
     "suite": (_is_bc, DEFAULT_MARKDOWN_METRICS, False),
     "generalize": (lambda r: bool(r.get("env_kwargs")), DEFAULT_MARKDOWN_METRICS, False),
-    "dagger": (lambda r: str(r["method"]).endswith("+dagger"), DEFAULT_MARKDOWN_METRICS, False),
+    "dagger": (
+        lambda r: str(r["method"]).endswith("+dagger") and not r.get("env_kwargs"),
+        DEFAULT_MARKDOWN_METRICS,
+        False,
+    ),
     "finetune": (
         lambda r: str(r["method"]).endswith("+ppo") or r["method"] == "ppo",
         _FINETUNE_METRICS,

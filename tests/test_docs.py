@@ -247,3 +247,27 @@ def test_no_project_history_in_tracked_files():
             if HISTORY.search(line):
                 hits.append(f"{name}:{n}: {line.strip()[:120]}")
     assert not hits, "say what is, not how it came to be:\n" + "\n".join(hits)
+
+
+def test_leaderboard_update_command(tmp_path, capsys):
+    pytest.importorskip("pandas")
+    pytest.importorskip("scipy")
+    pytest.importorskip("tyro")
+    import shutil
+
+    from benchmarks.cli import main
+
+    out = tmp_path / "results"
+    out.mkdir()
+    shutil.copy(ROOT / "results" / "leaderboard.csv", out / "leaderboard.csv")
+    page = tmp_path / "page.md"
+    page.write_text("# x\n<!-- results:start dagger -->\nstale\n<!-- results:end -->\n")
+    assert main(["leaderboard", "--out", str(out), "--update", str(page)]) == 0
+    text = page.read_text()
+    assert "stale" not in text and "| 2d1level | mlp+dagger |" in text
+    assert "| 2d1level | mlp |" not in text  # the dagger view holds only DAgger rows
+    plain = tmp_path / "plain.md"
+    plain.write_text("no blocks\n")
+    capsys.readouterr()
+    assert main(["leaderboard", "--out", str(out), "--update", str(plain)]) == 1
+    assert "has no <!-- results:start --> ... <!-- results:end --> block" in capsys.readouterr().err
