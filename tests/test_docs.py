@@ -154,7 +154,7 @@ def test_readme_env_table_matches_the_observation_spaces():
 def test_generated_blocks_match_results():
     pytest.importorskip("pandas")
     pytest.importorskip("scipy")
-    from benchmarks.summary import update_results_docs
+    from benchmarks.report.summary import update_results_docs
 
     for path in GENERATED:
         assert "<!-- results:start" in path.read_text(encoding="utf-8"), path
@@ -166,7 +166,7 @@ def test_generated_blocks_match_results():
 def test_update_markdown_rewrites_only_the_blocks():
     pytest.importorskip("pandas")
     pytest.importorskip("scipy")
-    from benchmarks.summary import results_block, update_markdown
+    from benchmarks.report.summary import results_block, update_markdown
 
     rows = [
         {"env": "2d1level", "method": m, "seed": s, "success_rate": v, "collision_rate": 1 - v}

@@ -1,4 +1,4 @@
-"""The Franka RMP-tree* (policies.franka): energy identity, shared obstacle weights, named nodes,
+"""The Franka RMP-tree* (policies.tasks.franka): energy identity, shared obstacle weights, named nodes,
 the expert on lockstep rollouts, the untrained learner's stability, the registry round trips."""
 
 from __future__ import annotations
@@ -7,19 +7,19 @@ import numpy as np
 import pytest
 import torch
 
-from policies import make_policy, panda
-from policies.franka import (
+from policies import make_policy
+from policies.limits import JointSpeedLimit
+from policies.rmp import AutodiffMap, FunctionalGDSLeaf, GainError, ShapeError
+from policies.robots import panda
+from policies.tasks.franka import (
     CYLINDER_FILLET,
-    CylinderDistanceMap,
-    PandaFloorMap,
     PandaPointMap,
     SharedPandaFK,
     cylinder_distance,
     franka_policy,
     obs_adapter,
 )
-from policies.limits import DiagonalBarrier, JointSpeedLimit
-from policies.rmp import AutodiffMap, FunctionalGDSLeaf, GainError, ShapeError
+from tests.franka_reference import CylinderDistanceMap, PandaFloorMap, unrolled_policy
 from tests.rmp_trees import energy_residual
 
 torch.set_num_threads(1)
@@ -265,7 +265,6 @@ _LIMIT_LEAVES = [
         ),
         7,
     ),
-    ("barrier", lambda: DiagonalBarrier(5, epsilon=0.05, alpha=1e-3, eta=0.5), 5),
 ]
 
 
@@ -302,8 +301,6 @@ def test_limit_leaves_reject_bad_parameters():
         JointSpeedLimit(2, velocity_limits=(1.0, 0.0))
     with pytest.raises(GainError, match="every metric_gain must be finite and >= 0"):
         JointSpeedLimit(2, velocity_limits=(1.0, 1.0), metric_gain=-1.0)
-    with pytest.raises(GainError, match="every epsilon must be finite and > 0"):
-        DiagonalBarrier(3, epsilon=0.0, alpha=1.0)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -324,7 +321,7 @@ def test_obstacle_weight_shared_across_obstacles():
     assert p1.n_params == p2.n_params == p3.n_params > 0
     # one core per control point: the k edges of cp0 hold the same module (unrolled tree), and
     # the grouped tree registers its stacked weights once, whatever the number of cylinders
-    w = franka_policy("rmpfusion", ENV_ID, seed=0, n_obstacles=3, grouped=False).tree.weights
+    w = unrolled_policy("rmpfusion", seed=0, n_obstacles=3).tree.weights
     assert w["cp0->cp0_obstacle0"].core is w["cp0->cp0_obstacle2"].core
     assert p1.state_dict().keys() == p3.state_dict().keys()
     p1, p2 = p1.double(), p2.double()
@@ -399,8 +396,8 @@ def test_expert_lockstep_rollouts_stay_inside_the_limits():
     """The tasks that made the previous expert exceed its bounds, plus fresh ``reset`` draws:
     inside every acceleration bound (raw output, nothing clipped), no collision, all reached."""
     pytest.importorskip("mujoco")
-    from benchmarks.check_franka_expert import fresh_tasks
     from rmp_envs.franka.rollout import rollout, tasks_for_protocol
+    from tests.franka_tasks import fresh_tasks
 
     train, test = tasks_for_protocol(1000, 110, "train"), tasks_for_protocol(2000, 20, "test")
     tasks = [train[i] for i in HARD_TRAIN] + [test[i] for i in HARD_TEST]
@@ -434,11 +431,11 @@ def test_three_cylinder_expert_does_not_collide():
 @pytest.mark.mujoco
 @pytest.mark.parametrize("n_obstacles", [1, 2, 3])
 def test_expert_on_many_tasks(n_obstacles):
-    """``python -m benchmarks.check_franka_expert`` in test form: 200 fresh one-cylinder tasks
+    """``python -m tools.studies.check_franka_expert`` in test form: 200 fresh one-cylinder tasks
     plus the 130 protocol tasks; 2 and 3 cylinders on the generalisation tasks plus fresh ones."""
     pytest.importorskip("mujoco")
-    from benchmarks.check_franka_expert import task_sets
     from rmp_envs.franka.rollout import rollout
+    from tests.franka_tasks import task_sets
 
     names = (
         ["protocol", "fresh"] if n_obstacles == 1 else [f"gen{n_obstacles}", f"fresh{n_obstacles}"]
@@ -448,7 +445,7 @@ def test_expert_on_many_tasks(n_obstacles):
         franka_policy("expert", ENV_ID, n_obstacles=n_obstacles), tasks, n_obstacles=n_obstacles
     )
     # V rises up to 3.6e-2 of V0 on the fresh 2-cylinder tasks (a hand sphere braking in a
-    # cylinder's barrier at 50 Hz), measured by benchmarks.check_franka_expert
+    # cylinder's barrier at 50 Hz), measured by tools.studies.check_franka_expert
     _check_rollout(r, min_success=0.95 if n_obstacles == 1 else 0.85, v_tolerance=5e-2)
 
 
@@ -482,7 +479,7 @@ def test_tasks_for_protocol_is_deterministic():
 
 def test_make_policy_double_and_save_load(tmp_path):
     from policies import make_policy
-    from policies.base import BasePolicy
+    from policies.files import load_policy
 
     expert = make_policy("expert", ENV_ID)
     assert expert.config == {"n_obstacles": 1}
@@ -498,7 +495,7 @@ def test_make_policy_double_and_save_load(tmp_path):
             p.add_(0.01 * torch.randn_like(p))  # "trained"
     path = tmp_path / "learner.pt"
     learner.save(path)
-    loaded = BasePolicy.load(path)
+    loaded = load_policy(path)
     obs2 = _random_states(4, batch=3, n_obstacles=2, dtype=torch.float32)
     torch.testing.assert_close(loaded(obs2), learner(obs2), rtol=0, atol=0)
 
@@ -524,8 +521,8 @@ def test_dataset_generator_records_every_drawn_task():
     """No task rejection: episode i of the quick Franka dataset is draw i of the protocol stream,
     and its recorded actions are the expert's raw outputs (inside the bounds, nothing clipped)."""
     pytest.importorskip("mujoco")
-    from benchmarks.datasets import dataset_spec
-    from benchmarks.generate import generate_franka
+    from benchmarks.protocol.datasets import dataset_spec
+    from benchmarks.protocol.generate import generate_franka
     from rmp_envs.franka.rollout import tasks_for_protocol
 
     spec = dataset_spec(ENV_ID, "train", "quick")
@@ -547,7 +544,7 @@ def test_float32_trees_stay_finite_next_to_contact_and_past_a_joint_limit():
     upper limit. Without the barriers' saturation (d_min) both float32 trees returned NaN."""
     import copy
 
-    import policies.franka as F
+    import policies.tasks.franka as F
 
     obs = {
         "q": [[2.6456351, -1.1015679, -2.6650355, -1.2746098, -2.1321349, -0.5900319, 2.9579024]],

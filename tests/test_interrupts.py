@@ -1,6 +1,6 @@
 """Ctrl-C, SIGKILL of the driver and concurrent runs of ``rmp-bench run`` (subprocess-based).
 
-A driver script wraps :func:`benchmarks.cell.run_cell` so that the ``mlp`` cell sleeps (the spawned
+A driver script wraps :func:`benchmarks.pipeline.cell.run_cell` so that the ``mlp`` cell sleeps (the spawned
 workers re-import the driver script as ``__mp_main__``, so they run the same wrapper); the
 ``expert`` cell finishes at once. Processes are inspected through ``/proc`` (Linux only).
 """
@@ -18,8 +18,8 @@ import pytest
 import torch
 
 from benchmarks.cli import main
-from benchmarks.datasets import generate_dataset
-from benchmarks.runner import RunLockedError, output_lock
+from benchmarks.pipeline.runner import RunLockedError, output_lock
+from benchmarks.protocol.datasets import generate_dataset
 
 pytestmark = pytest.mark.skipif(
     not sys.platform.startswith("linux"), reason="uses /proc, fcntl and signals of Linux"
@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 DRIVER = """
 import functools, os, sys, time
-from benchmarks import cell as runner  # run_cell lives in benchmarks.cell
+from benchmarks.pipeline import cell as runner
 
 _real = runner.run_cell
 
@@ -157,6 +157,33 @@ def test_ctrl_c_stops_within_seconds_with_one_line_and_resumes(tmp_path, data_di
     assert len(list(out.glob("cells/*/row.json"))) == 2
 
 
+@pytest.mark.parametrize("delay", [0.3, 1.0, 2.0, 3.5])
+def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(tmp_path, delay):
+    """Ctrl-C while Python imports, tyro parses, torch loads or the data stage runs: exit 130 and
+    ONE line on stderr (besides a progress bar), no traceback."""
+    out = tmp_path / "out"
+    args = _run_args(out, out / "data", "--workers", "1")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop("RMP_BENCH_TRACEBACK", None)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "benchmarks.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        start_new_session=True,
+        preexec_fn=_default_sigint,
+    )
+    time.sleep(delay)
+    assert proc.poll() is None, proc.communicate()  # still running: the signal meets it mid-way
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, (stdout, stderr)
+    assert "Traceback" not in stderr + stdout and "KeyboardInterrupt" not in stderr + stdout
+    lines = [ln for ln in stderr.splitlines() if "cells/s" not in ln and ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("rmp-bench run: interrupted: "), stderr
+
+
 def test_workers_die_with_a_sigkilled_driver(tmp_path, data_dir):
     out = tmp_path / "out"
     proc = _start(tmp_path, out, data_dir)
@@ -202,7 +229,7 @@ def test_watchdog_alone_ends_a_worker_whose_parent_died(tmp_path):
     """The fallback where prctl is missing: the watchdog thread notices the re-parenting."""
     worker = (
         "import os, sys, time\n"
-        "from benchmarks.runner import _die_with_parent\n"
+        "from benchmarks.pipeline.runner import _die_with_parent\n"
         "sys.platform = 'no-prctl'  # skip PR_SET_PDEATHSIG: only the watchdog is left\n"
         "_die_with_parent(os.getppid())\n"
         "print('ready', flush=True)\n"

@@ -13,12 +13,12 @@ import pytest
 import torch
 
 import rmp_envs  # noqa: F401
-from benchmarks import methods as M
-from benchmarks import tasks as T
 from benchmarks.cli import main
-from benchmarks.datasets import load_dataset
-from benchmarks.leaderboard import read_leaderboard
-from benchmarks.train import batch_loss
+from benchmarks.protocol import methods as M
+from benchmarks.protocol import tasks as T
+from benchmarks.protocol.datasets import load_dataset
+from benchmarks.protocol.evaluate import batch_loss
+from benchmarks.report.leaderboard import read_leaderboard
 
 torch.set_num_threads(1)
 
@@ -130,7 +130,7 @@ ENV3 = "rmp_envs_test/2d3level-v0"
 def env3():
     """A 2-D task with 3 obstacles, registered from outside: one call per layer."""
     from policies import registry as R
-    from policies.point2d import point2d_policy
+    from policies.tasks.point2d import point2d_policy
 
     gym.register(
         ENV3,

@@ -12,13 +12,13 @@ import pandas as pd
 import pytest
 import torch
 
-from benchmarks import evaluate as E
+from benchmarks.algorithms.bc import TrainConfig, train_policy
 from benchmarks.cli import main
-from benchmarks.datasets import load_dataset
-from benchmarks.leaderboard import read_leaderboard
-from benchmarks.methods import build_policy
-from benchmarks.tasks import EvalProtocol, get_protocol
-from benchmarks.train import TrainConfig, train_policy
+from benchmarks.protocol import evaluate as E
+from benchmarks.protocol.datasets import load_dataset
+from benchmarks.protocol.methods import build_policy
+from benchmarks.protocol.tasks import EvalProtocol, get_protocol
+from benchmarks.report.leaderboard import read_leaderboard
 from rmp_envs.rollout import Rollout
 
 torch.set_num_threads(1)
@@ -102,7 +102,7 @@ def test_mlp_inputs_are_standardised_by_training():
     ds = type("DS", (), {"observations": lambda self: obs, "actions": actions})()
     policy = build_policy("mlp", env, seed=0)
     cfg = TrainConfig("mlp", env, 0, iterations=1, lr=1e-9, eval_every=1)
-    import benchmarks.train as TR
+    import benchmarks.algorithms.bc as TR
 
     orig = TR.batch_loss
     TR.batch_loss = lambda p, d, chunk=4096: 0.0
@@ -119,11 +119,6 @@ def test_mlp_inputs_are_standardised_by_training():
         raw = policy.action_net(policy.policy_net(policy.flatten(t)))
     assert not torch.allclose(out, raw * policy.out_std + policy.out_mean)  # inputs standardised
     np.testing.assert_allclose(policy.out_mean.numpy(), actions.mean(0), rtol=1e-5)
-
-
-def _v1_as_mlp(rows: list[dict]) -> list[dict]:
-    """Rows of the untuned baselines (``mlp-v1``) under the name the references recorded."""
-    return [{**r, "method": r["method"].replace("mlp-v1", "mlp")} for r in rows]
 
 
 def _assert_rows_equal_reference(rows: list[dict], reference: Path) -> None:
@@ -157,10 +152,9 @@ def _assert_rows_equal_reference(rows: list[dict], reference: Path) -> None:
 def test_quick_rows_equal_the_reference(tmp_path):
     """Same rows (identity) and metrics as before the restructure (timing/provenance excluded)."""
     args = ["run", "--suite", "quick", "--env", "2d1level", "--method", "expert", "rmpfusion"]
-    args += ["mlp-v1", "--seeds", "0", "--out", str(tmp_path), "--no-plots", "--workers", "1"]
+    args += ["mlp", "--seeds", "0", "--out", str(tmp_path), "--no-plots", "--workers", "1"]
     assert main(args) == 0
-    # the reference was recorded with the untuned baseline, now method mlp-v1
-    rows = _v1_as_mlp(read_leaderboard(tmp_path / "leaderboard.csv"))
+    rows = read_leaderboard(tmp_path / "leaderboard.csv")
     assert all(r["env_kwargs"] is None for r in rows)  # the base env, no variant
     _assert_rows_equal_reference(rows, REFERENCE)
     # the datasets are those of the generator when the reference was recorded: every array's
@@ -186,14 +180,14 @@ def test_quick_rows_equal_the_reference(tmp_path):
 @pytest.mark.mujoco
 def test_franka_stages_end_to_end(tmp_path, monkeypatch):
     """Franka: dataset generation, BC with snapshots, evaluation with path metrics, generalisation."""
-    args = ["run", "--suite", "quick", "--env", "FrankaObstacle", "--method", "expert", "mlp-v1"]
+    args = ["run", "--suite", "quick", "--env", "FrankaObstacle", "--method", "expert", "mlp"]
     assert main([*args, "--seeds", "0", "--out", str(tmp_path), "--workers", "1"]) == 0
     train = load_dataset("FrankaObstacle", "train", tmp_path / "data")
     assert {"ee", "goal_distance", "obstacle_distance"} <= set(train.observations())
     t = train.arrays["time"][train.arrays["episode"] == 0]
     np.testing.assert_allclose(np.diff(t), 0.1)  # a sample every 0.1 s
     assert len(train.episodes()["q0"]) == 6 and (train.arrays["step"] < 150).all()
-    rows = _v1_as_mlp(read_leaderboard(tmp_path / "leaderboard.csv"))
+    rows = read_leaderboard(tmp_path / "leaderboard.csv")
     snap = [None if np.isnan(r["snapshot"]) else r["snapshot"] for r in rows]
     ident = [(r["env"], r["env_kwargs"], r["method"], s) for r, s in zip(rows, snap, strict=True)]
     base = [(e, k, m, s) for e, k, m, s in ident if k is None]
@@ -206,7 +200,7 @@ def test_franka_stages_end_to_end(tmp_path, monkeypatch):
     for k in ("time", "conf_length", "ee_length", "goal_distance"):
         assert expert[f"{k}_ratio_mean"] == 1.0  # the expert against itself
     assert expert["collision_rate"] == 0.0 and expert["lyapunov_monotone"] == 1.0  # 3 s horizon
-    cell = next((tmp_path / "cells").glob("FrankaObstacle__mlp-v1__s0__*"))
+    cell = next((tmp_path / "cells").glob("FrankaObstacle__mlp__s0__*"))
     cfg = json.loads((cell / "config.json").read_text())
     assert cfg["train"]["optimizer"] == "adam" and cfg["stages"] == [0, 30]
     assert (tmp_path / "plots" / "FrankaObstacle_ratios.png").is_file()
@@ -216,7 +210,7 @@ def test_franka_stages_end_to_end(tmp_path, monkeypatch):
     # the learner cell again, in this process: it takes the expert rollout its first run kept
     # (no expert rollout of its own: one rollout per snapshot) and gives the same rows
     import rmp_envs.rollout as R
-    from benchmarks import cell as C
+    from benchmarks.pipeline import cell as C
 
     rollout = R.rollout
     assert len(C._EXPERT_ROLLOUTS) == 1
@@ -226,22 +220,18 @@ def test_franka_stages_end_to_end(tmp_path, monkeypatch):
         p.unlink()
     assert main([*args, "--seeds", "0", "--out", str(tmp_path), "--workers", "1"]) == 0
     assert len(calls) == len(cfg["stages"]) and all(p.name != "expert" for p in calls)
-    _assert_rows_equal_reference(
-        _v1_as_mlp(read_leaderboard(tmp_path / "leaderboard.csv")), FRANKA_REFERENCE
-    )
+    _assert_rows_equal_reference(read_leaderboard(tmp_path / "leaderboard.csv"), FRANKA_REFERENCE)
     monkeypatch.undo()
     # the two variants evaluated side by side in 2 worker processes: the same rows
     for p in (tmp_path / "cells").glob("*/row_gen*.json"):
         p.unlink()
     run = [*args, "--seeds", "0", "--out", str(tmp_path), "--workers", "2", "--no-plots"]
     assert main(run) == 0
-    _assert_rows_equal_reference(
-        _v1_as_mlp(read_leaderboard(tmp_path / "leaderboard.csv")), FRANKA_REFERENCE
-    )
+    _assert_rows_equal_reference(read_leaderboard(tmp_path / "leaderboard.csv"), FRANKA_REFERENCE)
 
 
 def test_protocol_registry_refuses_incomplete_and_duplicate():
-    from benchmarks.tasks import register_protocol
+    from benchmarks.protocol.tasks import register_protocol
 
     p = get_protocol("2d1level")
     with pytest.raises(ValueError, match="already registered"):
@@ -294,12 +284,12 @@ def test_cli_stages_train_evaluate_leaderboard_plot_data(tmp_path, capsys):
 
 
 def test_training_algorithms_are_registered():
-    from benchmarks import train as TR
+    from benchmarks.algorithms import bc as TR
 
     assert TR.get_algorithm("bc") is TR.train_policy
     with pytest.raises(ValueError, match="'bc' is already registered"):
         TR.register_algorithm("bc", TR.train_policy)
-    import benchmarks.dagger as D
+    import benchmarks.algorithms.dagger as D
 
     assert TR.get_algorithm("dagger") is D.train_dagger
     with pytest.raises(
@@ -311,8 +301,8 @@ def test_training_algorithms_are_registered():
 
 def test_ray_task_body_runs_a_cell_in_a_temporary_directory(tmp_path):
     """The body of a Ray task, in process: files in, files out, the dataset path rewritten."""
-    from benchmarks import backends, runner
-    from benchmarks.cell import make_cell
+    from benchmarks.pipeline import backends, runner
+    from benchmarks.pipeline.cell import make_cell
 
     data = tmp_path / "data"
     shas = runner.ensure_data(["2d1level"], data, "quick", log=lambda *a: None)

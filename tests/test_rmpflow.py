@@ -7,11 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.evaluate import lyapunov_stats
-from benchmarks.methods import MethodError, build_policy, get_method, register_method
-from benchmarks.runner import SuiteConfig, cell_configs, default_methods
+from benchmarks.pipeline.runner import SuiteConfig, cell_configs, default_methods
+from benchmarks.protocol.evaluate import lyapunov_stats
+from benchmarks.protocol.methods import MethodError, build_policy, get_method, register_method
 from policies import make_policy
-from policies.point2d import ATTRACTOR, aux_spec, obs_adapter
 from policies.rmp import (
     CollisionAvoidance,
     GoalAttractor,
@@ -21,6 +20,7 @@ from policies.rmp import (
     SphereDistanceMap,
     TranslationMap,
 )
+from policies.tasks.point2d import ATTRACTOR, aux_spec, obs_adapter
 from rmp_envs import point2d as P
 from rmp_envs.rollout2d import rollout_point2d
 from tests.rmp_trees import energy_residual
@@ -95,14 +95,15 @@ def test_rmpflow_method_is_fixed_and_in_the_default_suite():
 
 
 def test_franka_rmpflow_is_the_unit_weight_tree_for_any_number_of_cylinders():
-    from policies import panda
-    from policies.franka import build_tree, obs_dims
     from policies.rmp import ConstantWeight
+    from policies.robots import panda
+    from policies.tasks.franka import obs_dims
+    from tests.franka_reference import unrolled_tree
 
     for n in (1, 3):
         pol = make_policy("rmpflow", "FrankaObstacle", n_obstacles=n).double()
         assert pol.n_params == 0 and pol.config == {"n_obstacles": n}
-        ref = build_tree(n, ConstantWeight(1.0), [None] * 24, grouped=False).double()
+        ref = unrolled_tree(n, ConstantWeight(1.0), [None] * 24).double()
         g = torch.Generator().manual_seed(n)
         obs = {
             k: torch.rand(4, *s, generator=g, dtype=torch.float64) for k, s in obs_dims(n).items()
@@ -117,7 +118,7 @@ def test_franka_rmpflow_is_the_unit_weight_tree_for_any_number_of_cylinders():
 
 
 def test_method_envs_restriction():
-    from benchmarks.methods import _METHODS
+    from benchmarks.protocol.methods import _METHODS
 
     def f(env_id, seed=0):
         return make_policy("rmpflow", env_id, seed=seed)
@@ -143,19 +144,6 @@ def test_method_envs_restriction():
         _METHODS.pop("test-2d-only", None)
 
 
-def test_v1_baselines_are_not_in_the_default_suite():
-    names = default_methods()
-    assert "mlp-v1" not in names and "mlp-large-v1" not in names
-    assert {"expert", "rmpfusion", "rmpflow", "mlp", "mlp-large"} <= set(names)
-    cells = cell_configs(
-        SuiteConfig(envs=("2d1level",), methods=("mlp-v1",), seeds=(0,)),
-        {"rmp_envs/2d1level-v0": {}},
-    )
-    assert [(c.method, c.train.lr, c.train.extra) for c in cells] == [
-        ("mlp-v1", 1e-3, {"settings": {"preset": "v1", "depth": 2, "features": "raw"}})
-    ]
-
-
 def test_register_method_validates_per_env_settings():
     def f(env_id, seed=0):
         return make_policy("mlp", env_id, seed=seed)
@@ -170,7 +158,7 @@ def test_register_method_validates_per_env_settings():
         register_method("x", f, weight_decay=-1)
     with pytest.raises(MethodError, match="method 'x': envs: unknown env id 'cartpole'"):
         register_method("x", f, envs=("cartpole",))
-    from benchmarks.methods import _METHODS
+    from benchmarks.protocol.methods import _METHODS
 
     try:
         spec = register_method(
@@ -187,7 +175,7 @@ def test_register_method_validates_per_env_settings():
 def test_rmpflow_cell_evaluates_the_unit_weight_tree_not_the_expert(tmp_path):
     """A fixed method other than the expert is built and evaluated itself (snapshot 0)."""
     from benchmarks.cli import main
-    from benchmarks.leaderboard import read_leaderboard
+    from benchmarks.report.leaderboard import read_leaderboard
 
     args = ["run", "--suite", "quick", "--env", "2d1level", "--method", "expert", "rmpflow"]
     args += ["--out", str(tmp_path), "--no-plots", "--workers", "1"]
@@ -204,7 +192,7 @@ def test_rmpflow_cell_evaluates_the_unit_weight_tree_not_the_expert(tmp_path):
 @pytest.mark.mujoco
 def test_franka_rmpflow_row_and_its_cylinder_variants(tmp_path):
     from benchmarks.cli import main
-    from benchmarks.leaderboard import read_leaderboard
+    from benchmarks.report.leaderboard import read_leaderboard
 
     args = ["run", "--suite", "quick", "--env", "FrankaObstacle", "--method", "expert", "rmpflow"]
     assert main([*args, "--out", str(tmp_path), "--no-plots", "--workers", "1"]) == 0

@@ -1,0 +1,331 @@
+"""Behaviour cloning (paper Sec. 4): MSE between the learner's and the expert's acceleration.
+
+The protocol of each task (:mod:`benchmarks.protocol.tasks`): 2-D: RMSprop, minibatch 200, 20,000
+iterations. Franka: Adam, minibatch 200, 1,500 iterations with snapshots at 0, 300 and 1,200
+(learner-0/300/1200). Learning rates (per method and env,
+``register_method(..., lr=)`` in :mod:`benchmarks.protocol.methods`) decay with a cosine schedule to 1 % of
+their initial value; the optimizer's weight decay (``weight_decay=``, default 0) comes from the same
+registration. Every random choice (initialisation, minibatches) flows from the seed.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from benchmarks.protocol.datasets import Dataset
+from benchmarks.protocol.evaluate import batch_loss, dataset_tensors
+from policies.base import BasePolicy
+
+__all__ = [
+    "COMPILE_MIN_ITERATIONS",
+    "Fitter",
+    "TrainConfig",
+    "TrainResult",
+    "algorithm_names",
+    "algorithm_settings",
+    "get_algorithm",
+    "register_algorithm",
+    "train_policy",
+]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Resolved training configuration of one cell (saved with every result)."""
+
+    method: str
+    env_id: str
+    seed: int
+    iterations: int
+    batch_size: int = 200
+    optimizer: str = "rmsprop"
+    lr: float = 1e-3
+    lr_final_fraction: float = 0.01
+    snapshots: tuple[int, ...] = ()
+    eval_every: int = 500
+    dtype: str = "float32"
+    extra: dict = field(default_factory=dict)
+    algorithm: str = "bc"
+    compile: bool = False
+    """Train through :meth:`RMPPolicy.compile <policies.rmp_policy.RMPPolicy.compile>`
+    (``torch.compile`` of the forward and backward): set by
+    :func:`benchmarks.pipeline.cell.make_cell` for runs of at least
+    :data:`COMPILE_MIN_ITERATIONS` iterations unless ``--no-compile``."""
+    weight_decay: float = 0.0
+    """The optimizer's weight decay; left out of the hashed JSON while 0, so configurations
+    from before the field existed keep their hash."""
+
+
+@dataclass
+class TrainResult:
+    """What a training algorithm returns.
+
+    Attributes:
+        policy: The trained policy (trained in place).
+        curve: Learning curve rows (iteration, train_loss, test_loss).
+        seconds: Wall time of the training.
+        snapshots: Iteration -> state dict of the protocol's snapshots.
+        row: Values added to the cell's leaderboard rows (``expert_labels``: the number of
+            expert-labelled samples the learner was trained on; DAgger adds ``dagger_rounds``).
+        tables: ``name -> rows`` written as ``<name>.csv`` into the cell directory (DAgger's
+            per-round table ``dagger``).
+        snapshot_labels: Snapshot iteration -> samples in the training data at that iteration
+            (the ``expert_labels`` of a snapshot's row; DAgger's data grows between snapshots).
+    """
+
+    policy: BasePolicy
+    curve: list[dict]
+    seconds: float
+    snapshots: dict[int, dict[str, torch.Tensor]]
+    row: dict = field(default_factory=dict)
+    tables: dict[str, list[dict]] = field(default_factory=dict)
+    snapshot_labels: dict[int, int] = field(default_factory=dict)
+
+
+COMPILE_MIN_ITERATIONS = 2000
+"""Shortest training that compiles the learner: compiling costs tens of seconds once per worker
+process and tree structure (later learners of the structure reuse the graphs), a compiled
+2d2level ``rmpfusion`` BC step about a quarter of an eager one (``tools/perf/bench_rmp.py``)."""
+
+_OPTIMIZERS = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}
+
+
+class Fitter:
+    """The behaviour-cloning loop, resumable: :func:`train_policy` runs it once; DAgger
+    (:mod:`benchmarks.algorithms.dagger`) runs it in phases and grows its data in between (warm start: the same
+    optimizer state, minibatch generator and one cosine schedule over ``cfg.iterations``).
+
+    The learner's input normalisation (``fit_normalizer``) is fitted once, on ``train``.
+
+    Args:
+        cfg: The training configuration.
+        policy: A fresh policy from ``make_policy`` (seeded); trained in place.
+        train: The initial data (the expert demonstrations).
+        test: Gives the test curve.
+        progress: Called with the number of finished iterations.
+    """
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        policy: BasePolicy,
+        train: Dataset,
+        test: Dataset,
+        progress: Callable[[int], None] | None = None,
+    ):
+        self.cfg, self.policy, self.train, self.test = cfg, policy, train, test
+        self.progress = progress
+        self.dtype = getattr(torch, cfg.dtype)
+        policy.to(self.dtype)
+        if cfg.compile and hasattr(policy, "compile"):
+            policy.compile()
+        if hasattr(policy, "fit_normalizer"):
+            policy.fit_normalizer(train.observations(), train.actions)
+        self.obs, self.act = dataset_tensors(train, self.dtype)
+        self.g = torch.Generator().manual_seed(cfg.seed)
+        if cfg.optimizer not in _OPTIMIZERS:
+            raise ValueError(f"unknown optimizer {cfg.optimizer!r}; valid: {sorted(_OPTIMIZERS)}")
+        self.optim = _OPTIMIZERS[cfg.optimizer](
+            [p for p in policy.parameters() if p.requires_grad],
+            lr=cfg.lr,
+            weight_decay=cfg.weight_decay,
+            foreach=True,
+        )
+        # cosine decay from lr to lr_final_fraction * lr over the iterations
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.optim,
+            lambda it: (
+                cfg.lr_final_fraction
+                + (1 - cfg.lr_final_fraction)
+                * 0.5
+                * (1 + math.cos(math.pi * min(it, cfg.iterations) / max(cfg.iterations, 1)))
+            ),
+        )
+        self.snapshots: dict[int, dict[str, torch.Tensor]] = {}
+        self.snapshot_labels: dict[int, int] = {}
+        self.curve: list[dict] = []
+        self.running: list[float] = []
+        self.it = 0
+        self.seconds = 0.0
+        t0 = time.perf_counter()
+        self._snap(0)
+        self._record(0)
+        self.seconds += time.perf_counter() - t0
+
+    @property
+    def n_samples(self) -> int:
+        """Samples in the training data now."""
+        return int(self.act.shape[0])
+
+    def add(self, obs: dict[str, np.ndarray], actions: np.ndarray) -> None:
+        """Aggregate samples (the same observation keys as the initial data) into the data.
+
+        Raises:
+            ValueError: the keys or the sample counts do not match.
+        """
+        if set(obs) != set(self.obs):
+            raise ValueError(
+                f"aggregated samples have observation keys {sorted(obs)}, the training data "
+                f"{sorted(self.obs)}; build them with the same keys"
+            )
+        n = len(actions)
+        for k, v in obs.items():
+            if len(v) != n or v.shape[1:] != tuple(self.obs[k].shape[1:]):
+                raise ValueError(
+                    f"aggregated samples: {k!r} has shape {v.shape}, expected ({n}, "
+                    f"{', '.join(map(str, self.obs[k].shape[1:]))})"
+                )
+        self.obs = {
+            k: torch.cat([v, torch.as_tensor(obs[k], dtype=self.dtype)])
+            for k, v in self.obs.items()
+        }
+        self.act = torch.cat([self.act, torch.as_tensor(actions, dtype=self.dtype)])
+
+    def _snap(self, it: int) -> None:
+        if it in self.cfg.snapshots:
+            sd = self.policy.state_dict()
+            self.snapshots[it] = {k: v.detach().clone() for k, v in sd.items()}
+            self.snapshot_labels[it] = self.n_samples
+
+    def _record(self, it: int) -> None:
+        p = self.policy
+        tr = float(np.mean(self.running)) if self.running else batch_loss(p, self.train)
+        self.curve.append(
+            {"iteration": it, "train_loss": tr, "test_loss": batch_loss(p, self.test)}
+        )
+        self.running.clear()
+
+    def run(self, stop: int) -> None:
+        """Train up to iteration ``stop`` (at most ``cfg.iterations``)."""
+        cfg, policy = self.cfg, self.policy
+        stop = min(stop, cfg.iterations)
+        t0 = time.perf_counter()
+        n = self.n_samples
+        for it in range(self.it + 1, stop + 1):
+            idx = torch.randint(0, n, (cfg.batch_size,), generator=self.g)
+            pred = policy.act({k: v.index_select(0, idx) for k, v in self.obs.items()})
+            loss = ((pred - self.act.index_select(0, idx)) ** 2).mean()
+            value = float(loss.detach())
+            if not math.isfinite(value):
+                raise FloatingPointError(
+                    f"{cfg.method} on {cfg.env_id} seed {cfg.seed}: loss {value} at iteration {it}"
+                )
+            self.optim.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optim.step()
+            self.sched.step()
+            self.running.append(value)
+            self._snap(it)
+            if it % cfg.eval_every == 0 or it == stop:
+                self._record(it)
+            if self.progress is not None:
+                self.progress(it)
+        self.it = max(self.it, stop)
+        self.seconds += time.perf_counter() - t0
+
+    def result(self, **kw) -> TrainResult:
+        kw.setdefault("snapshot_labels", dict(self.snapshot_labels))
+        return TrainResult(self.policy, self.curve, self.seconds, self.snapshots, **kw)
+
+
+def train_policy(
+    cfg: TrainConfig,
+    policy: BasePolicy,
+    train: Dataset,
+    test: Dataset,
+    *,
+    progress: Callable[[int], None] | None = None,
+) -> TrainResult:
+    """Train ``policy`` in place by behaviour cloning.
+
+    Args:
+        cfg: The training configuration.
+        policy: A fresh policy from ``make_policy`` (seeded).
+        train, test: Datasets; ``test`` gives the test curve.
+        progress: Called with the number of finished iterations (progress bars).
+
+    Returns:
+        :class:`TrainResult` with the learning curve (iteration, train_loss, test_loss), the
+        state dicts at ``cfg.snapshots`` and ``row = {"expert_labels": len(train)}``.
+    """
+    fit = Fitter(cfg, policy, train, test, progress)
+    fit.run(cfg.iterations)
+    return fit.result(row={"expert_labels": fit.n_samples})
+
+
+def save_curve(path: Path, curve: list[dict]) -> None:
+    from benchmarks.io import atomic_write_text
+
+    lines = ["iteration,train_loss,test_loss"] + [
+        f"{r['iteration']},{r['train_loss']!r},{r['test_loss']!r}" for r in curve
+    ]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+_ALGORITHMS: dict[str, Callable[..., TrainResult]] = {"bc": train_policy}
+_SETTINGS: dict[str, Callable[[Any, str], dict]] = {}
+
+
+def register_algorithm(
+    name: str,
+    fn: Callable[..., TrainResult],
+    *,
+    settings: Callable[[Any, str], dict] | None = None,
+    overwrite: bool = False,
+):
+    """Register a training algorithm ``fn(cfg, policy, train, test) -> TrainResult``.
+
+    Behaviour cloning (``"bc"``, :func:`train_policy`) is the built-in one; DAgger (``"dagger"``,
+    :mod:`benchmarks.algorithms.dagger`) registers itself on import of the pipeline. ``rmp-bench run --algo
+    NAME`` trains every cell with it; a task protocol's ``TrainProtocol.algorithm`` is the default.
+
+    Args:
+        name: The algorithm's name (``--algo``); rows of cells trained with it are named
+            ``<method>+<name>`` (BC rows keep the method's name).
+        fn: The algorithm.
+        settings: ``settings(task_protocol, suite) -> dict`` of JSON values: the algorithm's
+            settings of a task and suite, stored as ``TrainConfig.extra[name]`` (so they are hashed
+            into the cell's directory name and saved in its ``config.json``).
+        overwrite: Replace a registered algorithm.
+
+    Raises:
+        ValueError: ``name`` is registered already (``overwrite=True`` replaces it).
+    """
+    if name in _ALGORITHMS and not overwrite:
+        raise ValueError(f"training algorithm {name!r} is already registered")
+    _ALGORITHMS[name] = fn
+    if settings is not None:
+        _SETTINGS[name] = settings
+    else:
+        _SETTINGS.pop(name, None)
+
+
+def algorithm_names() -> tuple[str, ...]:
+    """The registered training algorithms (registration order)."""
+    return tuple(_ALGORITHMS)
+
+
+def algorithm_settings(name: str, protocol: Any, suite: str) -> dict:
+    """``TrainConfig.extra`` of a cell trained by ``name`` (``{}`` for BC: its hash is unchanged)."""
+    get_algorithm(name)
+    fn = _SETTINGS.get(name)
+    return {} if fn is None else {name: fn(protocol, suite)}
+
+
+def get_algorithm(name: str) -> Callable[..., TrainResult]:
+    """The registered training algorithm ``name``.
+
+    Raises:
+        ValueError: unknown name (the message lists the registered ones).
+    """
+    if name not in _ALGORITHMS:
+        raise ValueError(f"unknown training algorithm {name!r}; registered: {list(_ALGORITHMS)}")
+    return _ALGORITHMS[name]

@@ -1,0 +1,236 @@
+"""Speed of the 2d2level RMP trees against a plain hand-written torch tree:
+``python -m tools.perf.bench_rmp``.
+
+Every figure is a ratio of variants timed in turns in one process (:mod:`tools.perf.timing`),
+one torch thread, float32:
+
+1. the expert at batch 10,000, eager ``act`` and ``evaluate`` (inference mode), as the speed of
+   :func:`plain_tree` (a batched torch RMPflow tree of the same shape, written inline: attractor,
+   two obstacle barriers, closed-form 2x2 solve, no weights) over the policy's time;
+2. the same with the compiled ``act`` (:meth:`policies.rmp_policy.RMPPolicy.compile`);
+3. one ``predict`` (numpy in, numpy out) over :func:`plain_tree` for one state;
+4. one behaviour-cloning step of ``rmpfusion`` at batch 200 (``act`` -> MSE -> backward ->
+   ``torch.optim.RMSprop``), eager and compiled, over the no-grad eager forward at batch 200.
+
+Usage::
+
+    python -m tools.perf.bench_rmp [--repeats 9] [--no-compile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from tools.perf.timing import interleaved_medians, ratio_line
+
+ENV_ID = "rmp_envs/2d2level-v0"
+
+
+def make_obs(B: int, dtype: torch.dtype = torch.float32, seed: int = 0) -> dict[str, torch.Tensor]:
+    """2d2level-like observations: states outside both obstacles, random velocities and goals."""
+    g = torch.Generator().manual_seed(seed)
+    ang = torch.rand(B, generator=g, dtype=torch.float64) * 6.283
+    rad = 1.0 + torch.rand(B, generator=g, dtype=torch.float64) * 2.0
+    q = torch.stack([rad * torch.cos(ang), rad * torch.sin(ang)], -1)
+    obstacles = torch.tensor([[0.0, 0.0, 0.6], [4.0, 4.0, 0.5]], dtype=torch.float64)
+    obs = {
+        "q": q,
+        "qd": torch.randn(B, 2, generator=g, dtype=torch.float64),
+        "goal": torch.tensor([-3.0, 3.0], dtype=torch.float64).expand(B, 2).clone(),
+        "obstacles": obstacles.expand(B, 2, 3).clone(),
+    }
+    return {k: v.to(dtype) for k, v in obs.items()}
+
+
+# ---------------------------------------------------------------------------- reference
+
+
+def baseline_rmpflow(
+    q,
+    qd,
+    aux,
+    *,
+    gain=10.0,
+    alpha=1.0,
+    eta=2.0,
+    w_u=10.0,
+    w_l=1.0,
+    sigma=1.0,
+    eps=1e-6,
+    c_eps=0.2,
+    c_alpha=1e-5,
+    c_eta=0.0,
+    scale=0.0,
+):
+    """RMPflow on the 2d2level shape with unit weights, written inline (GoalAttractor and
+    CollisionAvoidance forms, optional identity metric ``scale``). ``aux``: ``goal``, ``c1, r1,
+    c2, r2``. Returns qdd ``(B, 2)``."""
+    x = q - aux["goal"]
+    x2 = (x * x).sum(-1)
+    beta = torch.exp(-x2 / (2 * sigma**2))
+    w = (w_u - w_l) * beta + w_l
+    gw = (-(w_u - w_l) / sigma**2) * beta[:, None] * x
+    r = torch.sqrt(x2 + eps**2)
+    v2 = (qd * qd).sum(-1)
+    xi = (qd * gw).sum(-1, keepdim=True) * qd - 0.5 * v2[:, None] * gw
+    f = -(gain * torch.tanh(alpha * r) / r)[:, None] * x - (eta * w)[:, None] * qd - xi
+    m00 = w + scale
+    m11 = w + scale
+    m01 = torch.zeros_like(w)
+    for c_key, r_key in (("c1", "r1"), ("c2", "r2")):
+        s = aux[r_key]
+        e = q - aux[c_key]
+        n = e.norm(dim=-1)
+        u = e / n[:, None]
+        d = n / s - 1.0
+        J = u / s[:, None]
+        dd = (J * qd).sum(-1)
+        uv = (u * qd).sum(-1)
+        curv = (v2 - uv * uv) / n / s
+        wd = d ** (-4.0)
+        dw = -4.0 * wd / d
+        vm = torch.clamp(dd, max=0.0)
+        uu = c_eps + vm * dd
+        g = wd * uu
+        m = g + dd * wd * vm
+        fo = -(c_alpha * wd * dw) - c_eta * g * dd - 0.5 * dd * dd * uu * dw
+        f = f + J * (fo - m * curv)[:, None]
+        m00 = m00 + m * J[:, 0] * J[:, 0]
+        m11 = m11 + m * J[:, 1] * J[:, 1]
+        m01 = m01 + m * J[:, 0] * J[:, 1]
+    det = m00 * m11 - m01 * m01
+    return torch.stack(
+        ((m11 * f[:, 0] - m01 * f[:, 1]) / det, (m00 * f[:, 1] - m01 * f[:, 0]) / det), -1
+    )
+
+
+def plain_tree(obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The reference: :func:`baseline_rmpflow` with the 2d2level expert's attractor parameters,
+    on the observation tensors (the same input as the policy)."""
+    from policies.tasks.point2d import ATTRACTOR
+
+    o = obs["obstacles"]
+    aux = {"goal": obs["goal"], "c1": o[:, 0, :2], "r1": o[:, 0, 2], "c2": o[:, 1, :2]}
+    aux["r2"] = o[:, 1, 2]
+    return baseline_rmpflow(obs["q"], obs["qd"], aux, **ATTRACTOR)
+
+
+def bc_step(learner, data: dict[str, torch.Tensor], target: torch.Tensor, optimizer, batch: int):
+    """One BC step as :class:`benchmarks.algorithms.bc.Fitter` takes it, as a closure."""
+    g = torch.Generator().manual_seed(0)
+    n = target.shape[0]
+
+    def step() -> None:
+        idx = torch.randint(0, n, (batch,), generator=g)
+        pred = learner.act({k: v.index_select(0, idx) for k, v in data.items()})
+        loss = ((pred - target.index_select(0, idx)) ** 2).mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    return step
+
+
+def main(argv: list[str] | None = None) -> None:
+    from policies import make_policy
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=9)
+    ap.add_argument("--no-compile", action="store_true")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    compile_ = not args.no_compile
+    expert = make_policy("expert", ENV_ID)
+    big, one_t = make_obs(10_000), make_obs(1, seed=1)
+    one = {k: v[0].numpy() for k, v in one_t.items()}
+    with torch.inference_mode():
+        t = interleaved_medians(
+            {
+                "act": lambda: expert.act(big),
+                "evaluate": lambda: expert.evaluate(big),
+                "plain": lambda: plain_tree(big),
+            },
+            args.repeats,
+        )
+        print(
+            ratio_line("2d2level expert batch 10,000, eager act", t["plain"] / t["act"], ">= 1.0")
+        )
+        print(
+            ratio_line(
+                "2d2level expert batch 10,000, eager evaluate", t["plain"] / t["evaluate"], ">= 1.0"
+            )
+        )
+        t = interleaved_medians(
+            {"predict": lambda: expert.predict(one), "plain": lambda: plain_tree(one_t)},
+            args.repeats,
+            min_time=0.05,
+        )
+        print(
+            ratio_line(
+                "2d2level one predict, eager (time / plain tree)",
+                t["predict"] / t["plain"],
+                "<= 1.5",
+            )
+        )
+    learner = make_policy("rmpfusion", ENV_ID, seed=0)
+    data, target = make_obs(2_000, seed=2), torch.randn(2_000, 2, generator=torch.Generator())
+    b200 = make_obs(200, seed=3)
+
+    def forward() -> None:
+        with torch.no_grad():
+            learner.act_eager(b200)
+
+    fns = {
+        "step": bc_step(
+            learner, data, target, torch.optim.RMSprop(learner.parameters(), foreach=True), 200
+        ),
+        "forward": forward,
+    }
+    if compile_:
+        expert.compile()
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            expert.act(big)
+        print(f"compile expert batch 10,000: {time.perf_counter() - t0:.1f} s")
+        with torch.inference_mode():
+            t = interleaved_medians(
+                {"act": lambda: expert.act(big), "plain": lambda: plain_tree(big)}, args.repeats
+            )
+        print(
+            ratio_line(
+                "2d2level expert batch 10,000, compiled act", t["plain"] / t["act"], ">= 1.5"
+            )
+        )
+        compiled = make_policy("rmpfusion", ENV_ID, seed=0).compile()
+        opt = torch.optim.RMSprop(compiled.parameters(), foreach=True)
+        fns["compiled_step"] = bc_step(compiled, data, target, opt, 200)
+        t0 = time.perf_counter()
+        fns["compiled_step"]()
+        print(f"compile rmpfusion BC step: {time.perf_counter() - t0:.1f} s")
+    t = interleaved_medians(fns, args.repeats)
+    print(
+        ratio_line(
+            "rmpfusion BC step batch 200, eager (time / no-grad forward)",
+            t["step"] / t["forward"],
+            "<= 2.5",
+        )
+    )
+    if compile_:
+        print(
+            ratio_line(
+                "rmpfusion BC step batch 200, compiled (time / no-grad forward)",
+                t["compiled_step"] / t["forward"],
+                "<= 2.5",
+            )
+        )
+    print(
+        f"BC step: eager {t['step'] * 1e3:.2f} ms"
+        + (f", compiled {t['compiled_step'] * 1e3:.2f} ms" if compile_ else "")
+    )
+
+
+if __name__ == "__main__":
+    main()
