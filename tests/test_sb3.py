@@ -588,7 +588,7 @@ def test_per_method_settings_resolve_into_the_cell_config_only():
         ft = cfg.cell_settings(franka, method)
         assert ft == dataclasses.replace(plain, methods={})
     assert to_jsonable(own)["trainable"] == ["tree.weights.ee->attractor.layers.2.bias"]
-    assert "methods" not in to_jsonable(own)
+    assert to_jsonable(own)["methods"] == {}  # resolved: the cell holds its own settings only
     # the command line wins over the per-method settings; PPO from scratch has nothing to freeze
     over = F.FinetuneConfig(trainable=("tree.*",))
     assert over.cell_settings(franka, "rmpfusion").trainable == ("tree.*",)
