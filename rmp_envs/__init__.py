@@ -6,6 +6,9 @@ Importing the package registers (string entry points, gymnasium 1.x has no plugi
 - ``rmp_envs/2d2level-v0``: 2-D point robot, goal + 2 circular obstacles.
 - ``rmp_envs/FrankaObstacle-v0``: MuJoCo Franka Panda reaching around a cylinder (needs the
   ``mujoco`` extra at ``gym.make`` time only).
+
+Each id also has a native batched ``vector_entry_point``:
+``gym.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point")``.
 """
 
 from __future__ import annotations
@@ -22,14 +25,26 @@ _POINT2D_ROLLOUT = "rmp_envs.rollout2d:batched_backend"
 _FRANKA_ROLLOUT = "rmp_envs.franka.rollout:batched_backend"
 
 # The one registration of each task in this layer: gymnasium id -> (entry point, horizon, batched
-# rollout backend of rmp_envs.rollout; None: the generic gym.make lockstep backend).
+# rollout backend of rmp_envs.rollout; None: the generic gym.make lockstep backend, vector entry
+# point of gym.make_vec).
 _SPECS = {
-    "rmp_envs/2d1level-v0": ("rmp_envs.point2d:Point2D1LevelEnv", _POINT2D_STEPS, _POINT2D_ROLLOUT),
-    "rmp_envs/2d2level-v0": ("rmp_envs.point2d:Point2D2LevelEnv", _POINT2D_STEPS, _POINT2D_ROLLOUT),
+    "rmp_envs/2d1level-v0": (
+        "rmp_envs.point2d:Point2D1LevelEnv",
+        _POINT2D_STEPS,
+        _POINT2D_ROLLOUT,
+        "rmp_envs.point2d_vector:Point2D1LevelVectorEnv",
+    ),
+    "rmp_envs/2d2level-v0": (
+        "rmp_envs.point2d:Point2D2LevelEnv",
+        _POINT2D_STEPS,
+        _POINT2D_ROLLOUT,
+        "rmp_envs.point2d_vector:Point2D2LevelVectorEnv",
+    ),
     "rmp_envs/FrankaObstacle-v0": (
         "rmp_envs.franka.env:FrankaObstacleEnv",
         _FRANKA_STEPS,
         _FRANKA_ROLLOUT,
+        "rmp_envs.franka.vector:FrankaObstacleVectorEnv",
     ),
 }
 ENV_IDS = tuple(_SPECS)
@@ -42,6 +57,8 @@ FRAME_RENDERERS = {
 }
 """Env id -> ``"module:Class"`` of its frame renderer (:func:`rmp_envs.frames.frame_renderer`)."""
 
-for _id, (_entry, _steps, _) in _SPECS.items():
+for _id, (_entry, _steps, _, _vector) in _SPECS.items():
     if _id not in gym.registry:
-        gym.register(id=_id, entry_point=_entry, max_episode_steps=_steps)
+        gym.register(
+            id=_id, entry_point=_entry, vector_entry_point=_vector, max_episode_steps=_steps
+        )

@@ -55,16 +55,21 @@ __all__ = [
     "Point2D1LevelEnv",
     "Point2D2LevelEnv",
     "Point2DEnv",
+    "check_reset_options",
     "clearances",
     "collided",
     "compute_reward",
     "goal_distance",
     "out_of_bounds",
     "reached_goal",
+    "reset_task",
     "sample_initial_state",
     "sample_scene",
     "sample_tasks",
+    "status",
     "step_dynamics",
+    "transition",
+    "validate_action",
 ]
 
 # --------------------------------------------------------------------------------------------------
@@ -447,6 +452,155 @@ def sample_tasks(
     return np.array(g), np.array(o), np.array(q), np.array(qd)
 
 
+def status(
+    q: np.ndarray, qd: np.ndarray, goal: np.ndarray, obstacles: np.ndarray
+) -> dict[str, np.ndarray]:
+    """The termination flags and diagnostics of states ``(..., 2)`` in their tasks.
+
+    Returns:
+        ``dict(is_success, collision, out_of_bounds, goal_distance, min_clearance)``, each of
+        shape ``(...)`` (bool / float64 m): :func:`reached_goal`, :func:`collided`,
+        :func:`out_of_bounds`, :func:`goal_distance` and the smallest :func:`clearances`,
+        evaluated by the same expressions.
+    """
+    d = goal_distance(q, goal)
+    clear = clearances(q, obstacles)
+    return {
+        "is_success": d < GOAL_TOLERANCE,
+        "collision": np.any(clear <= 0.0, axis=-1),
+        "out_of_bounds": out_of_bounds(q, qd),
+        "goal_distance": d,
+        "min_clearance": np.min(clear, axis=-1),
+    }
+
+
+def transition(
+    q: np.ndarray,
+    qd: np.ndarray,
+    a: np.ndarray,
+    goal: np.ndarray,
+    obstacles: np.ndarray,
+    prev_goal_distance: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """One env step of any batch shape: the single env and the vector env both call exactly this.
+
+    Args:
+        q, qd: States ``(..., 2)`` (m, m/s).
+        a: Accelerations ``(..., 2)`` (m/s^2), already validated.
+        goal: ``(..., 2)``; obstacles: ``(..., K, 3)`` (m).
+        prev_goal_distance: ``(...)`` goal distance before the step (m).
+
+    Returns:
+        ``(q_next, qd_next, reward, terminated, status)``: :func:`step_dynamics`,
+        :func:`compute_reward`, ``collision | is_success | out_of_bounds`` and :func:`status` of
+        the new state.
+    """
+    q, qd = step_dynamics(q, qd, a)
+    st = status(q, qd, goal, obstacles)
+    reward = compute_reward(
+        prev_goal_distance, st["goal_distance"], st["collision"], st["is_success"]
+    )
+    terminated = st["is_success"] | st["collision"] | st["out_of_bounds"]
+    return q, qd, reward, terminated, st
+
+
+def check_reset_options(options: Any, num_obstacles: int) -> dict[str, np.ndarray | None]:
+    """Validate one env's ``reset`` options (keys :data:`RESET_OPTION_KEYS`, ``None`` = sample).
+
+    Returns:
+        The four keys, each a validated float64 array or ``None``.
+
+    Raises:
+        ValueError: not a dict, an unknown key, or a value of the wrong shape / out of range.
+    """
+    if options is None:
+        options = {}
+    if not isinstance(options, dict):
+        raise ValueError(
+            f"options must be a dict with keys among {list(RESET_OPTION_KEYS)} or None, "
+            f"got {type(options).__name__}"
+        )
+    unknown = sorted(set(options) - set(RESET_OPTION_KEYS), key=str)
+    if unknown:
+        raise ValueError(
+            f"unknown reset option(s) {unknown}; valid keys are {list(RESET_OPTION_KEYS)}"
+        )
+    out: dict[str, np.ndarray | None] = dict.fromkeys(RESET_OPTION_KEYS)
+    if options.get("goal") is not None:
+        out["goal"] = _validate_point(options["goal"], "options['goal']", POSITION_LIMIT, "m")
+    if options.get("obstacles") is not None:
+        out["obstacles"] = _validate_obstacles(
+            options["obstacles"], "options['obstacles']", num_obstacles
+        )
+    if options.get("q") is not None:
+        out["q"] = _validate_point(options["q"], "options['q']", POSITION_LIMIT, "m")
+    if options.get("qd") is not None:
+        out["qd"] = _validate_point(options["qd"], "options['qd']", VELOCITY_LIMIT, "m/s")
+    return out
+
+
+def reset_task(
+    np_random: np.random.Generator,
+    num_obstacles: int,
+    opts: dict[str, np.ndarray | None],
+    fixed_goal: np.ndarray | None = None,
+    fixed_obstacles: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One env's task and initial state at reset (the single and the vector env call this).
+
+    Args:
+        np_random: The env's generator.
+        num_obstacles: K.
+        opts: Validated options (:func:`check_reset_options`); they override ``fixed_*``.
+        fixed_goal, fixed_obstacles: The env's constructor arguments (validated).
+
+    Returns:
+        ``(goal (2,), obstacles (K, 3), q0 (2,), qd0 (2,))``, fresh float64 arrays.
+    """
+    goal = opts["goal"] if opts["goal"] is not None else fixed_goal
+    obstacles = opts["obstacles"] if opts["obstacles"] is not None else fixed_obstacles
+    if goal is not None and obstacles is not None:
+        _check_outside(goal, obstacles, "goal", "move the goal or the obstacle")
+    if opts["q"] is not None and obstacles is not None:
+        _check_outside(
+            opts["q"], obstacles, "initial position q", "choose a q outside every obstacle"
+        )
+    scene = sample_scene(
+        np_random, num_obstacles, goal=goal, obstacles=obstacles, start_center=opts["q"]
+    )
+    q0, qd0 = sample_initial_state(np_random, scene, q=opts["q"], qd=opts["qd"])
+    return scene["goal"], scene["obstacles"], q0, qd0
+
+
+def validate_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """The action as float64 of ``shape`` (``(2,)`` or ``(N, 2)``), checked, never clipped.
+
+    Raises:
+        ValueError: not numeric, wrong shape, non-finite or outside ``+-ACTION_BOUND``.
+    """
+    try:
+        raw = np.asarray(action)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"action must be a numeric array of shape {shape}, got {action!r}") from e
+    if raw.dtype.kind not in "iuf":
+        raise ValueError(
+            f"action must be a numeric (float32/float64) array of shape {shape}, got dtype {raw.dtype}"
+        )
+    if raw.shape != shape:
+        raise ValueError(f"action must have shape {shape}, got {raw.shape}")
+    a = raw.astype(np.float64)
+    if not np.all(np.isfinite(a)):
+        bad = a if a.ndim == 1 else a[~np.isfinite(a).all(-1)][0]
+        raise ValueError(f"action must be finite, got {bad.tolist()}")
+    if np.any(np.abs(a) > ACTION_BOUND):
+        bad = a if a.ndim == 1 else a[(np.abs(a) > ACTION_BOUND).any(-1)][0]
+        raise ValueError(
+            f"action must lie within [-{ACTION_BOUND}, {ACTION_BOUND}] m/s^2 per axis, got "
+            f"{bad.tolist()}; nothing is clipped, so scale or clip it before step()"
+        )
+    return a
+
+
 # --------------------------------------------------------------------------------------------------
 # Validation helpers
 # --------------------------------------------------------------------------------------------------
@@ -693,103 +847,35 @@ class Point2DEnv(gym.Env):
         )
 
     # ----------------------------------------------------------------------------------------------
-    def _validate_options(self, options: dict[str, Any] | None) -> dict[str, np.ndarray | None]:
-        if options is None:
-            options = {}
-        if not isinstance(options, dict):
-            raise ValueError(
-                f"options must be a dict with keys among {list(RESET_OPTION_KEYS)} or None, "
-                f"got {type(options).__name__}"
-            )
-        unknown = sorted(set(options) - set(RESET_OPTION_KEYS), key=str)
-        if unknown:
-            raise ValueError(
-                f"unknown reset option(s) {unknown}; valid keys are {list(RESET_OPTION_KEYS)}"
-            )
-        k = self.num_obstacles
-        out: dict[str, np.ndarray | None] = dict.fromkeys(RESET_OPTION_KEYS)
-        if options.get("goal") is not None:
-            out["goal"] = _validate_point(options["goal"], "options['goal']", POSITION_LIMIT, "m")
-        if options.get("obstacles") is not None:
-            out["obstacles"] = _validate_obstacles(options["obstacles"], "options['obstacles']", k)
-        if options.get("q") is not None:
-            out["q"] = _validate_point(options["q"], "options['q']", POSITION_LIMIT, "m")
-        if options.get("qd") is not None:
-            out["qd"] = _validate_point(options["qd"], "options['qd']", VELOCITY_LIMIT, "m/s")
-        return out
-
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Start an episode; see the class docstring for ``options``."""
         super().reset(seed=seed)
-        opts = self._validate_options(options)
-        goal = opts["goal"] if opts["goal"] is not None else self._fixed_goal
-        obstacles = opts["obstacles"] if opts["obstacles"] is not None else self._fixed_obstacles
-        if goal is not None and obstacles is not None:
-            _check_outside(goal, obstacles, "goal", "move the goal or the obstacle")
-        if opts["q"] is not None and obstacles is not None:
-            _check_outside(
-                opts["q"], obstacles, "initial position q", "choose a q outside every obstacle"
-            )
-        scene = sample_scene(
-            self.np_random,
-            self.num_obstacles,
-            goal=goal,
-            obstacles=obstacles,
-            start_center=opts["q"],
+        opts = check_reset_options(options, self.num_obstacles)
+        goal, obstacles, q0, qd0 = reset_task(
+            self.np_random, self.num_obstacles, opts, self._fixed_goal, self._fixed_obstacles
         )
-        q0, qd0 = sample_initial_state(self.np_random, scene, q=opts["q"], qd=opts["qd"])
-        self._goal = scene["goal"]
-        self._obstacles = scene["obstacles"]
+        self._goal, self._obstacles = goal, obstacles
         self._q, self._qd = q0, qd0
         self._q0, self._qd0 = q0.copy(), qd0.copy()
-        self._goal_distance = float(goal_distance(q0, self._goal))
         self._trail = [q0.copy()]
-        info = self._info(
-            success=bool(reached_goal(q0, self._goal)),
-            collision=bool(collided(q0, self._obstacles)),
-            oob=bool(out_of_bounds(q0, qd0)),
-        )
-        return self._obs(), info
-
-    def _validate_action(self, action: Any) -> np.ndarray:
-        try:
-            raw = np.asarray(action)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"action must be a numeric array of shape (2,), got {action!r}") from e
-        if raw.dtype.kind not in "iuf":
-            raise ValueError(
-                f"action must be a numeric (float32/float64) array of shape (2,), got dtype {raw.dtype}"
-            )
-        if raw.shape != (2,):
-            raise ValueError(f"action must have shape (2,), got {raw.shape}")
-        a = raw.astype(np.float64)
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {a.tolist()}")
-        if np.any(np.abs(a) > ACTION_BOUND):
-            raise ValueError(
-                f"action must lie within [-{ACTION_BOUND}, {ACTION_BOUND}] m/s^2 per axis, got "
-                f"{a.tolist()}; nothing is clipped, so scale or clip it before step()"
-            )
-        return a
+        st = status(q0, qd0, goal, obstacles)
+        self._goal_distance = st["goal_distance"]
+        return self._obs(), self._info(st)
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         """Apply the acceleration ``action`` (2,) (m/s^2) for ``dt`` s; see the class docstring."""
         if self._q is None:
             raise RuntimeError("call reset() before step()")
-        a = self._validate_action(action)
-        q, qd = step_dynamics(self._q, self._qd, a)
-        prev = self._goal_distance
+        a = validate_action(action, (2,))
+        q, qd, reward, terminated, st = transition(
+            self._q, self._qd, a, self._goal, self._obstacles, self._goal_distance
+        )
         self._q, self._qd = q, qd
-        self._goal_distance = float(goal_distance(q, self._goal))
+        self._goal_distance = st["goal_distance"]
         self._trail.append(q.copy())
-        success = bool(reached_goal(q, self._goal))
-        collision = bool(collided(q, self._obstacles))
-        oob = bool(out_of_bounds(q, qd))
-        reward = float(compute_reward(prev, self._goal_distance, collision, success))
-        info = self._info(success=success, collision=collision, oob=oob)
-        return self._obs(), reward, success or collision or oob, False, info
+        return self._obs(), float(reward), bool(terminated), False, self._info(st)
 
     def _obs(self) -> dict[str, np.ndarray]:
         return {
@@ -799,13 +885,14 @@ class Point2DEnv(gym.Env):
             "obstacles": self._obstacles.copy(),
         }
 
-    def _info(self, *, success: bool, collision: bool, oob: bool) -> dict[str, Any]:
+    @staticmethod
+    def _info(st: dict[str, np.ndarray]) -> dict[str, Any]:
         return {
-            "is_success": success,
-            "collision": collision,
-            "out_of_bounds": oob,
-            "goal_distance": self._goal_distance,
-            "min_clearance": float(np.min(clearances(self._q, self._obstacles))),
+            "is_success": bool(st["is_success"]),
+            "collision": bool(st["collision"]),
+            "out_of_bounds": bool(st["out_of_bounds"]),
+            "goal_distance": float(st["goal_distance"]),
+            "min_clearance": float(st["min_clearance"]),
         }
 
     # ----------------------------------------------------------------------------------------------
