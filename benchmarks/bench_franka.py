@@ -232,7 +232,7 @@ def reference_tree(
 
 
 def _states(batch: int, seed: int = 0) -> dict[str, np.ndarray]:
-    from rmp_envs.franka.rollout import tasks_for_protocol
+    from rmp_envs.franka.env import tasks_for_protocol
 
     tasks = tasks_for_protocol(seed, min(batch, 50), "train")
     rng = np.random.default_rng(seed)
@@ -602,7 +602,8 @@ def bench_env_steps(
 def bench_rollout(n_train: int = 110, n_test: int = 20) -> dict[str, float]:
     """Wall time of lockstep expert rollouts (10 s episodes) on the protocol's task counts."""
     from policies.franka import franka_policy
-    from rmp_envs.franka.rollout import rollout, tasks_for_protocol
+    from rmp_envs.franka.env import tasks_for_protocol
+    from rmp_envs.franka.vector import rollout_tasks as rollout
 
     tasks = tasks_for_protocol(0, n_train, "train") + tasks_for_protocol(1, n_test, "test")
     policy = franka_policy("expert", ENV_ID)

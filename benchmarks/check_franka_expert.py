@@ -7,7 +7,7 @@ instead of raised), how many tasks exceed a bound, torque saturation, the larges
 the Lyapunov value ``V`` relative to ``V0``, and for each miss its final distance and the control
 point closest to a cylinder.
 
-Task sets (``--sets``; every rollout is one lockstep batch, :func:`rmp_envs.franka.rollout.rollout`):
+Task sets (``--sets``; every rollout is one lockstep batch, :func:`rmp_envs.franka.vector.rollout_tasks`):
 
 * ``protocol``: the dataset protocol, ``tasks_for_protocol(1000, 110, "train")`` and
   ``tasks_for_protocol(2000, 20, "test")``.
@@ -49,7 +49,7 @@ def task_sets(
     names: list[str], n_fresh: int = 200, n_fresh_multi: int = 20, fresh_seed: int = 90_000
 ) -> dict[str, tuple[int, list[dict]]]:
     """Name -> ``(n_obstacles, tasks)`` for the sets of the module docstring."""
-    from rmp_envs.franka.rollout import tasks_for_protocol
+    from rmp_envs.franka.env import tasks_for_protocol
 
     out: dict[str, tuple[int, list[dict]]] = {}
     for name in names:
@@ -73,7 +73,7 @@ def task_sets(
 
 
 def summarize(r: dict, tasks: list[dict]) -> dict:
-    """Figures of one :func:`~rmp_envs.franka.rollout.rollout` result (clip mode)."""
+    """Figures of one :func:`~rmp_envs.franka.vector.rollout_tasks` result (clip mode)."""
     from policies import panda
     from rmp_envs.franka.env import cylinder_clearance
 
@@ -145,7 +145,7 @@ def _print(name: str, n_obstacles: int, s: dict, seconds: float) -> None:
 
 def main(argv: list[str] | None = None) -> dict[str, dict]:
     from policies import make_policy
-    from rmp_envs.franka.rollout import rollout
+    from rmp_envs.franka.vector import rollout_tasks as rollout
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sets", nargs="+", default=list(SETS), choices=SETS)

@@ -85,10 +85,10 @@ def max_rise_franka(
 
     The MuJoCo plant of :class:`rmp_envs.franka.env.FrankaObstacleEnv` with
     ``control_period=dt`` (a multiple of its 2 ms timestep), via
-    :func:`rmp_envs.franka.rollout.rollout` (actions clipped to the acceleration limits).
+    :func:`rmp_envs.franka.vector.rollout_tasks` (actions clipped to the acceleration limits).
     """
     from benchmarks.evaluate import lyapunov_stats
-    from rmp_envs.franka.rollout import rollout
+    from rmp_envs.franka.vector import rollout_tasks as rollout
 
     r = rollout(
         policy,
@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
             measure = functools.partial(_measure_2d, pol)
             _report(env, name, P.DT, measure, tasks, pick, lyapunov_rtol(env_id))
     if not args.skip_franka:
-        from rmp_envs.franka.rollout import tasks_for_protocol
+        from rmp_envs.franka.env import tasks_for_protocol
 
         expert = make_policy("expert", "FrankaObstacle")
         measure = lambda ts, dt: max_rise_franka(expert, ts, dt)[0]  # noqa: E731

@@ -21,8 +21,8 @@ __all__ = ["ENV_IDS", "FRAME_RENDERERS", "__version__"]
 _POINT2D_STEPS = 4000  # = rmp_envs.point2d.MAX_EPISODE_STEPS (40 s at 100 Hz); literal keeps the import lazy (a test checks)
 _FRANKA_STEPS = 500  # 10 s at 50 Hz
 
-_POINT2D_ROLLOUT = "rmp_envs.rollout2d:batched_backend"
-_FRANKA_ROLLOUT = "rmp_envs.franka.rollout:batched_backend"
+_POINT2D_ROLLOUT = "rmp_envs.point2d_vector:rollout_backend"
+_FRANKA_ROLLOUT = "rmp_envs.franka.vector:rollout_backend"
 
 # The one registration of each task in this layer: gymnasium id -> (entry point, horizon, batched
 # rollout backend of rmp_envs.rollout; None: the generic gym.make lockstep backend, vector entry

@@ -11,7 +11,12 @@ from rmp_envs import point2d as P
 from rmp_envs import render2d
 from rmp_envs.vector import BatchedVectorEnv
 
-__all__ = ["Point2D1LevelVectorEnv", "Point2D2LevelVectorEnv", "Point2DVectorEnv"]
+__all__ = [
+    "Point2D1LevelVectorEnv",
+    "Point2D2LevelVectorEnv",
+    "Point2DVectorEnv",
+    "rollout_backend",
+]
 
 
 class Point2DVectorEnv(BatchedVectorEnv):
@@ -216,3 +221,39 @@ class Point2D2LevelVectorEnv(Point2DVectorEnv):
 
     def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
         super().__init__(num_envs, num_obstacles=2, **kwargs)
+
+
+def _rollout_extras(obs: dict, info: dict, dt: float) -> dict[str, np.ndarray]:
+    """``Rollout.extras`` of the 2-D envs: the two reasons behind ``collision``."""
+    return {
+        "out_of_bounds": info["out_of_bounds"][:, 1:].any(1),
+        "hit_obstacle": info["collision"][:, 1:].any(1),
+    }
+
+
+def rollout_backend(policy, episodes, *, max_steps, action_bounds, record_V, env_kwargs, env_id):
+    """Backend of :func:`rmp_envs.rollout.rollout` for the 2-D envs: their vector env, the policy
+    in float64."""
+    import gymnasium as gym
+    import torch
+
+    from rmp_envs import rollout as R
+
+    venv = gym.make_vec(
+        env_id,
+        num_envs=len(episodes["q0"]),
+        vectorization_mode="vector_entry_point",
+        max_episode_steps=max_steps,
+        autoreset_mode=AutoresetMode.DISABLED,
+        **env_kwargs,
+    )
+    return R.vector_rollout(
+        policy,
+        venv,
+        episodes,
+        max_steps=max_steps,
+        action_bounds=action_bounds,
+        record_V=record_V,
+        dtype=torch.float64,
+        extras=_rollout_extras,
+    )

@@ -4,9 +4,9 @@ Every consumer (dataset generation, evaluation, generalisation, fine-tuning eval
 policies out through :func:`rollout`; it returns one :class:`Rollout` type with one option name
 (``action_bounds``) for every env. Per env id, a *backend* does the stepping:
 
-- a batched backend registered with :func:`register_backend` (the 2-D envs: one float64 numpy batch,
-  :func:`rmp_envs.rollout2d.rollout_point2d`; FrankaObstacle: MuJoCo envs in lockstep,
-  :func:`rmp_envs.franka.rollout.rollout`), step for step equal to ``gym.make`` (tests check it);
+- a batched backend registered with :func:`register_backend` (the package's envs: their native
+  vector envs, ``autoreset_mode=DISABLED``, stepped by :func:`vector_rollout`; the 2-D envs' policy
+  in float64), step for step equal to ``gym.make`` (tests check it);
 - otherwise the generic backend: ``gym.make(env_id, **env_kwargs)`` envs in lockstep, the policy
   evaluated once per step on the stacked observations. Any env whose ``reset(options=...)`` takes
   ``q, qd, goal, obstacles`` works without registration.
@@ -31,6 +31,7 @@ __all__ = [
     "register_backend",
     "rmp_output_fn",
     "rollout",
+    "vector_rollout",
 ]
 
 
@@ -309,4 +310,129 @@ def _gym_lockstep(
         returns=returns,
         action_bound=np.maximum(np.abs(low), np.abs(high)),
         dt=dt,
+    )
+
+
+def _episode_options_batch(episodes: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Vector-env ``reset`` options ``(N, ...)`` of the episodes."""
+    return {
+        "q": np.asarray(episodes["q0"]),
+        "qd": np.asarray(episodes["qd0"]),
+        "goal": np.asarray(episodes["goal"]),
+        "obstacles": np.asarray(episodes["obstacles"]),
+    }
+
+
+def vector_rollout(
+    policy,
+    venv,
+    episodes: Mapping[str, np.ndarray],
+    *,
+    max_steps: int,
+    action_bounds: str = "raise",
+    record_V: bool = True,
+    dtype: torch.dtype | None = None,
+    extras: Callable[[dict[str, np.ndarray], dict[str, np.ndarray], float], dict] | None = None,
+) -> Rollout:
+    """Roll ``policy`` out on a native vector env, one env per episode, one policy call per step.
+
+    Args:
+        policy: A module with ``act`` (and ``evaluate`` for ``V``), see :func:`rollout`.
+        venv: A :class:`rmp_envs.vector.BatchedVectorEnv` with ``num_envs = N`` episodes,
+            ``autoreset_mode=DISABLED`` (an ended env holds its last state) and
+            ``max_episode_steps >= max_steps``.
+        episodes: ``q0, qd0, goal, obstacles`` ``(N, ...)``.
+        max_steps: Horizon.
+        action_bounds: ``"raise"`` or ``"clip"`` (see :func:`rollout`).
+        record_V: Record the Lyapunov value of RMP policies.
+        dtype: The policy's dtype for the rollout (restored afterwards); ``None``: its own.
+        extras: ``(obs_history, info_history, dt) -> Rollout.extras``; histories are
+            ``(N, T + 1, ...)`` per key (step 0: the reset), frozen after each episode's end.
+
+    Returns:
+        :class:`Rollout`.
+    """
+    from gymnasium.vector import AutoresetMode
+
+    if venv.metadata.get("autoreset_mode") != AutoresetMode.DISABLED:
+        raise ValueError("vector_rollout needs a vector env made with autoreset_mode=DISABLED")
+    n = venv.num_envs
+    space = venv.single_action_space
+    low, high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
+    prev_dtype = getattr(policy, "dtype", None)
+    if dtype is not None:
+        policy.to(dtype)
+    pdtype = getattr(policy, "dtype", torch.float32)
+    obs, info = venv.reset(options=_episode_options_batch(episodes))
+    obs_hist = {k: [v] for k, v in obs.items()}
+    info_hist = {k: [v] for k, v in info.items() if not k.startswith("_")}
+    alive = np.ones(n, bool)
+    length = np.zeros(n, np.int64)
+    success, collision = np.zeros(n, bool), np.zeros(n, bool)
+    clipped = np.zeros(n, np.int64)
+    returns = np.zeros(n)
+    acts, raws, Vs = [], [], []
+
+    def tensors(o):
+        return {k: torch.as_tensor(v, dtype=pdtype) for k, v in o.items()}
+
+    try:
+        with torch.inference_mode():
+            for _ in range(max_steps):
+                a_t, v_t = _act(policy, tensors(obs), record_V)
+                if v_t is not None:
+                    Vs.append(v_t.double().numpy())
+                a = a_t.double().numpy().copy()
+                raws.append(a.copy())
+                bad = ((a < low) | (a > high) | ~np.isfinite(a)).any(-1) & alive
+                if bad.any():
+                    if action_bounds == "raise" or not np.isfinite(a[bad]).all():
+                        i = int(np.flatnonzero(bad)[0])
+                        raise ValueError(
+                            f"policy {getattr(policy, 'name', type(policy).__name__)!r} produced "
+                            f"action {a[i]} at episode {i}, outside the action space (or "
+                            "non-finite); use action_bounds='clip' to evaluate a learner"
+                        )
+                    clipped += bad
+                    a = np.clip(a, low, high)
+                a[~alive] = 0.0
+                acts.append(a)
+                obs, rew, term, trunc, info = venv.step(a)  # float64: no float32 round trip
+                returns += np.where(alive, rew, 0.0)
+                length += alive
+                success |= info["is_success"] & alive
+                collision |= (info["collision"] | info.get("out_of_bounds", False)) & alive
+                alive &= ~(term | trunc)
+                for k, v in obs.items():
+                    obs_hist[k].append(v)
+                for k in info_hist:
+                    info_hist[k].append(info[k])
+                if not alive.any():
+                    break
+            if Vs:
+                Vs.append(_act(policy, tensors(obs), record_V)[1].double().numpy())
+    finally:
+        if dtype is not None and prev_dtype is not None:
+            policy.to(prev_dtype)
+        venv.close()
+    obs_h = {k: np.stack(v, 1) for k, v in obs_hist.items()}
+    info_h = {k: np.stack(v, 1) for k, v in info_hist.items()}
+    V = None
+    if Vs:
+        idx = np.minimum(np.arange(len(Vs))[None, :], length[:, None])
+        V = np.take_along_axis(np.stack(Vs, 1), idx, 1)
+    return Rollout(
+        q=obs_h["q"].astype(np.float64),
+        qd=obs_h["qd"].astype(np.float64),
+        action=np.stack(acts, 1),
+        raw_action=np.stack(raws, 1),
+        V=V,
+        length=length,
+        success=success,
+        collision=collision,
+        clipped=clipped,
+        returns=returns,
+        action_bound=np.maximum(np.abs(low), np.abs(high)),
+        dt=float(venv.dt),
+        extras={} if extras is None else extras(obs_h, info_h, float(venv.dt)),
     )

@@ -166,16 +166,15 @@ def _tiny_2d_dataset() -> Dataset:
 
 def test_online_loss_is_bounded_by_the_action_box_and_matches_a_hand_computation():
     from rmp_envs import point2d as P
-    from rmp_envs.rollout2d import rollout_point2d
+    from rmp_envs.rollout import rollout
 
     expert = make_policy("expert", "2d1level").double()
     policy, test = _HugeBrake(), _tiny_2d_dataset()
     row, _ = evaluate_policy(policy, expert, test, max_steps=250)
     ep = test.episodes()
-    r = rollout_point2d(
-        policy, ep["goal"], ep["obstacles"], ep["q0"], ep["qd0"], max_steps=250,
-        out_of_bounds_action="clip", record_V=False,
-    )  # fmt: skip
+    r = rollout(
+        policy, "rmp_envs/2d1level-v0", ep, max_steps=250, action_bounds="clip", record_V=False
+    )
     assert list(r.length) == [250, int(r.length[1])] and r.collision.tolist() == [False, True]
     assert r.length[1] < 100  # the collision ends it before the 1 s state
     # by hand: states at 0, 1 and 2 s of the first rollout, the start of the second (the terminal

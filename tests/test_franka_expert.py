@@ -400,7 +400,8 @@ def test_expert_lockstep_rollouts_stay_inside_the_limits():
     inside every acceleration bound (raw output, nothing clipped), no collision, all reached."""
     pytest.importorskip("mujoco")
     from benchmarks.check_franka_expert import fresh_tasks
-    from rmp_envs.franka.rollout import rollout, tasks_for_protocol
+    from rmp_envs.franka.env import tasks_for_protocol
+    from rmp_envs.franka.vector import rollout_tasks as rollout
 
     train, test = tasks_for_protocol(1000, 110, "train"), tasks_for_protocol(2000, 20, "test")
     tasks = [train[i] for i in HARD_TRAIN] + [test[i] for i in HARD_TEST]
@@ -422,7 +423,8 @@ def test_three_cylinder_expert_does_not_collide():
     """Generalisation task 1 with 3 cylinders: the old expert put its hand on the floor (no floor
     barrier; torques then saturated at 5x). Now: no contact, inside the bounds."""
     pytest.importorskip("mujoco")
-    from rmp_envs.franka.rollout import rollout, tasks_for_protocol
+    from rmp_envs.franka.env import tasks_for_protocol
+    from rmp_envs.franka.vector import rollout_tasks as rollout
 
     tasks = tasks_for_protocol(3003, 20, "test", n_obstacles=3)[:3]
     r = rollout(franka_policy("expert", ENV_ID, n_obstacles=3), tasks, n_obstacles=3)
@@ -438,7 +440,7 @@ def test_expert_on_many_tasks(n_obstacles):
     plus the 130 protocol tasks; 2 and 3 cylinders on the generalisation tasks plus fresh ones."""
     pytest.importorskip("mujoco")
     from benchmarks.check_franka_expert import task_sets
-    from rmp_envs.franka.rollout import rollout
+    from rmp_envs.franka.vector import rollout_tasks as rollout
 
     names = (
         ["protocol", "fresh"] if n_obstacles == 1 else [f"gen{n_obstacles}", f"fresh{n_obstacles}"]
@@ -455,7 +457,8 @@ def test_expert_on_many_tasks(n_obstacles):
 @pytest.mark.mujoco
 def test_untrained_learner_is_stable():
     pytest.importorskip("mujoco")
-    from rmp_envs.franka.rollout import rollout, tasks_for_protocol
+    from rmp_envs.franka.env import tasks_for_protocol
+    from rmp_envs.franka.vector import rollout_tasks as rollout
 
     tasks = tasks_for_protocol(7, 4, "test")
     for seed in (0, 1):
@@ -467,7 +470,7 @@ def test_untrained_learner_is_stable():
 
 def test_tasks_for_protocol_is_deterministic():
     pytest.importorskip("mujoco")
-    from rmp_envs.franka.rollout import tasks_for_protocol
+    from rmp_envs.franka.env import tasks_for_protocol
 
     a, b = tasks_for_protocol(3, 2, "test"), tasks_for_protocol(3, 2, "test")
     for ta, tb in zip(a, b, strict=True):
@@ -526,7 +529,7 @@ def test_dataset_generator_records_every_drawn_task():
     pytest.importorskip("mujoco")
     from benchmarks.datasets import dataset_spec
     from benchmarks.generate import generate_franka
-    from rmp_envs.franka.rollout import tasks_for_protocol
+    from rmp_envs.franka.env import tasks_for_protocol
 
     spec = dataset_spec(ENV_ID, "train", "quick")
     arrays = generate_franka(spec)

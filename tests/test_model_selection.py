@@ -127,7 +127,7 @@ def test_a_cell_with_train_selection_keeps_the_selected_policy(tmp_path, monkeyp
     the third evaluation (the real score is tested above): an untrained learner fails every
     short training rollout, so every evaluation would tie."""
     import benchmarks.finetune as F
-    import rmp_envs.rollout2d as R
+    import rmp_envs.rollout as R
     from benchmarks.methods import load_checkpoint
     from benchmarks.runner import ensure_data
     from policies import make_policy
@@ -136,8 +136,8 @@ def test_a_cell_with_train_selection_keeps_the_selected_policy(tmp_path, monkeyp
     ensure_data([ENV], data, "quick", log=lambda *a: None)
     bc = tmp_path / "bc" / "cells" / "2d1level__mlp__s0__test" / "policy.pt"
     make_policy("mlp", ENV, seed=3).save(bc)
-    real = R.rollout_point2d  # 300 steps max keep the evaluations short
-    monkeypatch.setattr(R, "rollout_point2d", lambda *a, **k: real(*a, **{**k, "max_steps": 300}))
+    real = R.vector_rollout  # 300 steps max keep the evaluations short
+    monkeypatch.setattr(R, "vector_rollout", lambda *a, **k: real(*a, **{**k, "max_steps": 300}))
     calls = iter(range(100))
     monkeypatch.setattr(
         TrainSelection, "score", staticmethod(lambda r: (0,) if next(calls) == 2 else (1,))

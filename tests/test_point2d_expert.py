@@ -15,7 +15,7 @@ import rmp_envs  # noqa: F401
 from benchmarks.evaluate import LYAPUNOV_RTOL, lyapunov_stats
 from policies import make_policy
 from rmp_envs import point2d as P
-from rmp_envs.rollout2d import rollout_point2d
+from rmp_envs.rollout import rollout
 
 torch.set_num_threads(1)
 
@@ -26,7 +26,8 @@ def _tasks(k: int, n_scenes: int, per_scene: int, seed: int):
 
 def _check(env_id: str, k: int, n_scenes: int, per_scene: int, seed: int):
     expert = make_policy("expert", env_id)
-    r = rollout_point2d(expert, *_tasks(k, n_scenes, per_scene, seed))
+    g, o, q, qd = _tasks(k, n_scenes, per_scene, seed)
+    r = rollout(expert, env_id, {"goal": g, "obstacles": o, "q0": q, "qd0": qd})
     assert r.success.all(), np.flatnonzero(~r.success)
     assert not r.collision.any()
     assert np.abs(r.action).max() <= P.ACTION_BOUND  # raise-mode would have refused anyway

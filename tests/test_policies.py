@@ -10,7 +10,7 @@ import rmp_envs  # noqa: F401
 from benchmarks.evaluate import lyapunov_stats
 from policies import POLICY_NAMES, make_policy
 from rmp_envs import point2d as P
-from rmp_envs.rollout2d import rollout_point2d
+from rmp_envs.rollout import rollout
 
 torch.set_num_threads(1)
 ENVS_2D = ["rmp_envs/2d1level-v0", "rmp_envs/2d2level-v0"]
@@ -96,7 +96,8 @@ def test_untrained_rmpfusion_is_stable(env_id, k):
     for seed in (0, 1):
         pol = make_policy("rmpfusion", env_id, seed=seed)
         o = _obs(k, n=8, seed=seed)
-        r = rollout_point2d(pol, o["goal"], o["obstacles"], o["q"], o["qd"], max_steps=1500)
+        ep = {"goal": o["goal"], "obstacles": o["obstacles"], "q0": o["q"], "qd0": o["qd"]}
+        r = rollout(pol, env_id, ep, max_steps=1500)
         mono, rises = lyapunov_stats(r.V, r.length)
         assert mono.all(), rises
         assert not r.collision.any()

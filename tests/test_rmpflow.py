@@ -22,7 +22,7 @@ from policies.rmp import (
     TranslationMap,
 )
 from rmp_envs import point2d as P
-from rmp_envs.rollout2d import rollout_point2d
+from rmp_envs.rollout import rollout
 from tests.rmp_trees import energy_residual
 
 torch.set_num_threads(1)
@@ -77,7 +77,8 @@ def test_rmpflow_energy_identity_and_monotone_v(env, k):
     q, qd, aux = obs_adapter(t)
     assert energy_residual(pol.tree, q, qd, aux) <= 1e-6
     o = _obs(k, n=6, seed=20 + k)
-    r = rollout_point2d(pol, o["goal"], o["obstacles"], o["q"], o["qd"], max_steps=1000)
+    ep = {"goal": o["goal"], "obstacles": o["obstacles"], "q0": o["q"], "qd0": o["qd"]}
+    r = rollout(pol, f"rmp_envs/{env}-v0", ep, max_steps=1000)
     mono, rises = lyapunov_stats(r.V, r.length)
     assert mono.all(), rises
 

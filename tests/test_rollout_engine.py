@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
+import gymnasium as gym
 import pytest
 import torch
 
 import rmp_envs  # noqa: F401
-from benchmarks.generate import franka_tasks
+from benchmarks.generate import franka_random_tasks, franka_tasks
 from policies import make_policy
 from rmp_envs import point2d as P
 from rmp_envs.rollout import rollout
@@ -77,61 +78,42 @@ def test_clip_counts_and_raise_names_the_fix():
 
 
 @pytest.mark.mujoco
-def test_franka_backend_equals_gym():
+@pytest.mark.parametrize("tasks", [franka_tasks, franka_random_tasks])
+def test_franka_backend_equals_gym(tasks):
+    """Fixed and random layouts (the vector env reloads each env's obstacles into its one model)."""
     env_id = "rmp_envs/FrankaObstacle-v0"
     expert = make_policy("expert", env_id)
-    ep = franka_tasks(7, 2)
+    ep = tasks(7, 2)
     a = rollout(expert, env_id, ep, max_steps=40, action_bounds="clip")
     b = rollout(expert, env_id, ep, max_steps=40, action_bounds="clip", backend="gym")
     _same(a, b, atol=1e-12)
     assert a.extras["ee"].shape == (2, a.q.shape[1], 3) and a.dt == 0.02
 
 
-@pytest.mark.mujoco
-def test_franka_envs_are_reused_and_step_as_new_ones(monkeypatch):
-    """The lockstep engine keeps the envs of a finished rollout for the next one: a reused env,
-    reset to a full task, must give bitwise what a new env gives."""
-    import rmp_envs.franka.rollout as FR
-
-    env_id = "rmp_envs/FrankaObstacle-v0"
-    policies = [make_policy("expert", env_id), make_policy("rmpfusion", env_id, seed=2)]
-    eps = [franka_tasks(3, 3), franka_tasks(5, 2)]
-
-    def runs():
-        return [
-            rollout(p, env_id, ep, max_steps=60, action_bounds="clip")
-            for p in policies
-            for ep in eps
-        ]
-
-    monkeypatch.setattr(FR, "_POOL", {})
-    monkeypatch.setattr(FR, "_POOL_MAX", 0)  # every rollout on new envs
-    fresh = runs()
-    assert FR._POOL == {} or all(not v for v in FR._POOL.values())
-    monkeypatch.setattr(FR, "_POOL_MAX", 24)
-    made = []
-    real_init = FR.FrankaObstacleEnv.__init__
-
-    def counting_init(self, *a, **k):
-        made.append(1)
-        real_init(self, *a, **k)
-
-    monkeypatch.setattr(FR.FrankaObstacleEnv, "__init__", counting_init)
-    reused = runs()
-    assert len(made) == 3  # the first rollout's three envs serve all four rollouts
-    for a, b in zip(fresh, reused, strict=True):
-        for f in ("q", "qd", "action", "raw_action", "V", "length", "success", "collision"):
-            x, y = getattr(a, f), getattr(b, f)
-            assert (x is None and y is None) or np.array_equal(x, y), f
-        for k in a.extras:
-            assert np.array_equal(a.extras[k], b.extras[k]), k
-
-
-def test_franka_pool_key_refuses_sampled_tasks_and_unhashable_arguments():
-    import rmp_envs.franka.rollout as FR
-
-    full = {"q": 1, "qd": 2, "goal": 3, "obstacles": 4}
-    assert FR._pool_key({"n_obstacles": 1}, [full]) == (("n_obstacles", 1),)
-    assert FR._pool_key({"n_obstacles": 1}, [{**full, "goal": None}]) is None
-    assert FR._pool_key({"n_obstacles": 1}, [{"q": 1, "qd": 2, "obstacles": 4}]) is None
-    assert FR._pool_key({"fixed_obstacles": np.zeros((1, 4))}, [full]) is None
+@pytest.mark.parametrize("env_id", ["rmp_envs/2d1level-v0", "rmp_envs/2d2level-v0"])
+def test_point2d_backend_matches_the_gym_env_to_the_end(env_id):
+    """Whole expert episodes (to success, 4000-step horizon) against ``gym.make`` stepped by hand
+    with float64 actions."""
+    expert = make_policy("expert", env_id).double()
+    env = gym.make(env_id)
+    ep: dict[str, list] = {"goal": [], "obstacles": [], "q0": [], "qd0": []}
+    trajs = []
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        for key, k in (("goal", "goal"), ("obstacles", "obstacles"), ("q0", "q"), ("qd0", "qd")):
+            ep[key].append(obs[k])
+        qs = [obs["q"]]
+        for _ in range(P.MAX_EPISODE_STEPS):
+            with torch.no_grad():
+                a = expert(obs).numpy()  # float64 action, no float32 round trip
+            obs, _, term, trunc, info = env.step(a)
+            qs.append(obs["q"])
+            if term or trunc:
+                break
+        trajs.append((np.array(qs), info))
+    r = rollout(expert, env_id, {k: np.array(v) for k, v in ep.items()})
+    for i, (qs, info) in enumerate(trajs):
+        assert r.length[i] == len(qs) - 1
+        np.testing.assert_allclose(r.q[i, : len(qs)], qs, rtol=0, atol=1e-9)
+        assert bool(r.success[i]) == info["is_success"] and r.success[i]
+        assert bool(r.collision[i]) == info["collision"]

@@ -124,7 +124,7 @@ def test_ppo_learns_records_V_and_round_trips(ckpts, tmp_path):
     assert any(not torch.equal(before[k], after[k]) for k in before), (
         "PPO did not update the RMP weights"
     )
-    # evaluation rollouts on a few fixed tasks record V (short horizon through rollout_point2d)
+    # evaluation rollouts on a few fixed tasks record V (short horizon through rmp_envs.rollout)
     batch = _obs_batch(env, 3)
     episodes = {
         "goal": batch["goal"],
@@ -165,11 +165,11 @@ def quick_data(tmp_path_factory):
 
 def test_finetune_cell_writes_curve_model_row(ckpts, quick_data, tmp_path, monkeypatch):
     import benchmarks.finetune as F
-    import rmp_envs.rollout2d as R
+    import rmp_envs.rollout as R
     from benchmarks.methods import load_checkpoint
 
-    real = R.rollout_point2d  # 300 steps max keep the evaluations short
-    monkeypatch.setattr(R, "rollout_point2d", lambda *a, **k: real(*a, **{**k, "max_steps": 300}))
+    real = R.vector_rollout  # 300 steps max keep the evaluations short
+    monkeypatch.setattr(R, "vector_rollout", lambda *a, **k: real(*a, **{**k, "max_steps": 300}))
     bc_dir = ckpts["rmpfusion"].parents[2]
     cfg = F.FinetuneConfig(
         envs=("2d1level",),

@@ -32,6 +32,7 @@ __all__ = [
     "sample_obstacles",
     "sample_start",
     "sample_task",
+    "tasks_for_protocol",
     "validate_goal",
     "validate_obstacles",
 ]
@@ -326,6 +327,25 @@ def sample_task(
     q = sample_start(np_random, obstacles)
     goal = sample_goal(np_random, obstacles, start_q=q)
     return {"q": q, "qd": np.zeros(7), "goal": goal, "obstacles": obstacles}
+
+
+def tasks_for_protocol(
+    seed: int, n: int, layout: str = "train", n_obstacles: int = 1
+) -> list[dict[str, np.ndarray]]:
+    """``n`` tasks from :func:`sample_task`, deterministic in ``seed``.
+
+    Args:
+        seed: Seed of ``np.random.default_rng(seed)``, the only source of randomness.
+        n: Number of tasks.
+        layout: ``"train"``, ``"test"`` or ``"random"`` obstacle layout.
+        n_obstacles: Cylinders per task.
+
+    Returns:
+        A list of ``dict(q (7,), qd (7,), goal (3,), obstacles (n_obstacles, 4))``, usable as
+        ``env.reset(options=task)``.
+    """
+    rng = np.random.default_rng(seed)
+    return [sample_task(rng, n_obstacles, layout) for _ in range(n)]
 
 
 # --------------------------------------------------------------------------------------------------

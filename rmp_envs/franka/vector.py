@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from rmp_envs.franka.env import FrankaObstacleEnv
+from rmp_envs.franka.env import SUCCESS_DISTANCE, FrankaObstacleEnv
 from rmp_envs.franka.model import set_goal, set_obstacles
 from rmp_envs.vector import BatchedVectorEnv
 
@@ -18,7 +19,7 @@ except ImportError as exc:  # pragma: no cover - depends on the environment
         'The Franka environment needs MuJoCo: pip install "rmp-envs[mujoco]"'
     ) from exc
 
-__all__ = ["FrankaObstacleVectorEnv"]
+__all__ = ["FrankaObstacleVectorEnv", "rollout_backend", "rollout_tasks"]
 
 _INFO_KEYS = (
     ("is_success", bool),
@@ -205,3 +206,90 @@ class FrankaObstacleVectorEnv(BatchedVectorEnv):
     def close_extras(self, **kwargs: Any) -> None:
         """Free the renderer."""
         self.sim.close()
+
+
+def _rollout_extras(obs: dict, info: dict, dt: float) -> dict[str, np.ndarray]:
+    """``Rollout.extras`` of FrankaObstacle: end-effector path, distances, torque saturation."""
+    gd = obs["goal_distance"][..., 0]
+    reached = gd < SUCCESS_DISTANCE
+    first = np.argmax(reached, axis=1)
+    return {
+        "ee": obs["ee"],
+        "goal_distance": gd,
+        "min_clearance": obs["obstacle_distance"][..., 0],
+        "time_to_goal": np.where(reached.any(1), first * dt, np.inf),
+        "max_torque_ratio": info["max_torque_ratio"].max(1),
+        "torque_clipped_any": info["torque_clipped"].any(1),
+    }
+
+
+def rollout_backend(policy, episodes, *, max_steps, action_bounds, record_V, env_kwargs, env_id):
+    """Backend of :func:`rmp_envs.rollout.rollout` for FrankaObstacle: its vector env."""
+    from rmp_envs import rollout as R
+
+    kw = dict(env_kwargs)
+    kw.setdefault("n_obstacles", np.shape(episodes["obstacles"])[1])
+    venv = FrankaObstacleVectorEnv(
+        len(episodes["q0"]),
+        max_episode_steps=max_steps,
+        autoreset_mode=AutoresetMode.DISABLED,
+        **kw,
+    )
+    return R.vector_rollout(
+        policy,
+        venv,
+        episodes,
+        max_steps=max_steps,
+        action_bounds=action_bounds,
+        record_V=record_V,
+        extras=_rollout_extras,
+    )
+
+
+def rollout_tasks(
+    policy: Any,
+    tasks: Sequence[Mapping[str, Any]],
+    *,
+    n_obstacles: int = 1,
+    max_steps: int = 500,
+    env_kwargs: Mapping[str, Any] | None = None,
+    action_bounds: str = "raise",
+) -> dict[str, np.ndarray]:
+    """:func:`rmp_envs.rollout.rollout` of a list of task dicts (``env.reset(options=task)``, e.g.
+    from :func:`~rmp_envs.franka.env.tasks_for_protocol`), flattened into one dict.
+
+    Returns:
+        The :class:`~rmp_envs.rollout.Rollout` fields (``q``, ``qd``, ``action``, ``raw_action``,
+        ``V``, ``length``, ``success``, ``collision``, ``clipped``, ``returns``) and extras
+        (``ee``, ``goal_distance``, ``min_clearance``, ``time_to_goal``, ``max_torque_ratio``,
+        ``torque_clipped_any``), plus the tasks' ``goal``, ``obstacles`` and ``dt`` (s).
+    """
+    from rmp_envs.rollout import rollout
+
+    if len(tasks) == 0:
+        raise ValueError("rollout_tasks needs at least one task")
+    episodes = {
+        "q0": np.stack([np.asarray(t["q"], np.float64) for t in tasks]),
+        "qd0": np.stack([np.asarray(t["qd"], np.float64) for t in tasks]),
+        "goal": np.stack([np.asarray(t["goal"], np.float64) for t in tasks]),
+        "obstacles": np.stack(
+            [np.asarray(t["obstacles"], np.float64).reshape(-1, 4) for t in tasks]
+        ),
+    }
+    r = rollout(
+        policy,
+        "rmp_envs/FrankaObstacle-v0",
+        episodes,
+        max_steps=max_steps,
+        action_bounds=action_bounds,
+        env_kwargs={**(env_kwargs or {}), "n_obstacles": n_obstacles},
+    )
+    out = {
+        f: getattr(r, f)
+        for f in ("q", "qd", "action", "raw_action", "length", "success", "collision", "clipped")
+    }
+    out.update(returns=r.returns, goal=episodes["goal"], obstacles=episodes["obstacles"])
+    out.update(r.extras, dt=np.float64(r.dt))
+    if r.V is not None:
+        out["V"] = r.V
+    return out
