@@ -16,12 +16,12 @@ import time
 import gymnasium as gym
 import numpy as np
 import torch
+from rmp_envs.rollout2d import rollout_point2d
 
 import rmp_envs  # noqa: F401
 from policies import make_policy
 from policies.registry import task_info
 from rmp_envs import point2d as P
-from rmp_envs.rollout2d import rollout_point2d
 
 
 def _median(fn, repeats: int) -> float:
