@@ -1,0 +1,197 @@
+"""Speed of the native vector envs against gymnasium / SB3 stepping single envs (a script, not a test).
+
+``python tools/perf/bench_envs.py`` prints the targets of issue 29 as ratios, every pair timed in
+turns (interleaved repeats, medians) in this one process, torch on one thread:
+
+1. ``rmp_envs/2d2level-v0`` vector env, N = 1,024, zero actions, against gymnasium's
+   ``SyncVectorEnv`` of the same N (target >= 100x);
+2. the same with the expert in the loop: one batched ``expert.predict`` per step against the sync
+   vector env with a ``predict`` per env (target >= 20x);
+3. ``FrankaObstacle-v0`` vector env, N = 64, against 64 ``gym.make`` envs stepped in a Python loop
+   (target >= 1.5x); beside it two threads of 32 envs each, and the bare MuJoCo calls of a step
+   (``mj_inverse`` + ``mj_step`` per substep, nothing else), the floor of any per-substep scheme;
+4. SB3 PPO (``MultiInputPolicy``) env steps/s on 2d2level, N = 64, through
+   :class:`rmp_envs.sb3.SB3VecEnv` against SB3's ``DummyVecEnv`` of 64 envs (target >= 5x).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import threading
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import rmp_envs  # noqa: F401
+
+ID2 = "rmp_envs/2d2level-v0"
+IDF = "rmp_envs/FrankaObstacle-v0"
+
+
+def _turns(fns: dict, repeats: int) -> dict[str, float]:
+    """Median rate of each ``fn() -> (units, seconds)``, the fns timed in turns."""
+    out: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            units, secs = fn()
+            out[k].append(units / secs)
+    return {k: statistics.median(v) for k, v in out.items()}
+
+
+def _timed_steps(env, actions_fn, steps: int) -> tuple[int, float]:
+    obs, _ = env.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        obs, *_ = env.step(actions_fn(obs))
+    return steps * env.num_envs, time.perf_counter() - t0
+
+
+def point2d(n: int, repeats: int) -> None:
+    native = gym.make_vec(ID2, num_envs=n, vectorization_mode="vector_entry_point")
+    sync = gym.make_vec(ID2, num_envs=n, vectorization_mode="sync")
+    zeros = np.zeros((n, 2), np.float32)
+    r = _turns(
+        {
+            "native": lambda: _timed_steps(native, lambda o: zeros, 200),
+            "sync": lambda: _timed_steps(sync, lambda o: zeros, 4),
+        },
+        repeats,
+    )
+    print(
+        f"2d2level N={n} zero actions: vector env {r['native']:,.0f} steps/s | gymnasium sync "
+        f"{r['sync']:,.0f} steps/s | ratio {r['native'] / r['sync']:.0f}x (target >= 100x)"
+    )
+    expert = native.unwrapped.expert()
+
+    def per_env(o):
+        return np.stack([expert.predict({k: v[i] for k, v in o.items()})[0] for i in range(n)])
+
+    r = _turns(
+        {
+            "native": lambda: _timed_steps(native, lambda o: expert.predict(o)[0], 20),
+            "sync": lambda: _timed_steps(sync, per_env, 1),
+        },
+        repeats,
+    )
+    print(
+        f"2d2level N={n} expert in the loop: vector env + batched predict {r['native']:,.0f} "
+        f"steps/s | sync + per-env predict {r['sync']:,.0f} steps/s | ratio "
+        f"{r['native'] / r['sync']:.0f}x (target >= 20x)"
+    )
+
+
+def franka(n: int, repeats: int, steps: int) -> None:
+    import mujoco
+
+    from rmp_envs.franka.vector import FrankaObstacleVectorEnv
+
+    native = FrankaObstacleVectorEnv(n, max_episode_steps=10_000)
+    halves = [FrankaObstacleVectorEnv(n // 2, max_episode_steps=10_000) for _ in range(2)]
+    singles = [gym.make(IDF, max_episode_steps=10_000) for _ in range(n)]
+    rng = np.random.default_rng(0)
+    acts = 0.2 * rng.uniform(-1, 1, (steps, n, 7)) * np.asarray(
+        native.single_action_space.high, np.float64
+    )
+    acts = acts.astype(np.float32)
+
+    def run_native():
+        native.reset(seed=0)
+        t0 = time.perf_counter()
+        for t in range(steps):
+            native.step(acts[t])
+        return steps * n, time.perf_counter() - t0
+
+    def run_singles():
+        for i, e in enumerate(singles):
+            e.reset(seed=i)
+        t0 = time.perf_counter()
+        for t in range(steps):
+            for i, e in enumerate(singles):
+                e.step(acts[t, i])
+        return steps * n, time.perf_counter() - t0
+
+    def run_threads():
+        for h in halves:
+            h.reset(seed=0)
+
+        def work(j):
+            for t in range(steps):
+                halves[j].step(acts[t, j * (n // 2) : (j + 1) * (n // 2)])
+
+        ts = [threading.Thread(target=work, args=(j,)) for j in range(2)]
+        t0 = time.perf_counter()
+        for th in ts:
+            th.start()
+        for th in ts:
+            th.join()
+        return steps * n, time.perf_counter() - t0
+
+    def run_bare():
+        native.reset(seed=0)
+        m, sub = native.model, native.sim.n_substeps
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            for d in native.datas:
+                for _ in range(sub):
+                    mujoco.mj_inverse(m, d)
+                    mujoco.mj_step(m, d)
+                mujoco.mj_forward(m, d)
+        return steps * n, time.perf_counter() - t0
+
+    r = _turns(
+        {"native": run_native, "singles": run_singles, "threads": run_threads, "bare": run_bare},
+        repeats,
+    )
+    print(
+        f"FrankaObstacle N={n}: vector env {r['native']:,.0f} steps/s | {n} gym.make envs in a "
+        f"loop {r['singles']:,.0f} steps/s | ratio {r['native'] / r['singles']:.2f}x (target >= "
+        f"1.5x) | 2 threads x {n // 2} envs {r['threads']:,.0f} steps/s "
+        f"({r['threads'] / r['native']:.2f}x the vector env) | bare MuJoCo calls "
+        f"{r['bare']:,.0f} steps/s (the vector env spends {r['native'] / r['bare']:.0%} of its "
+        "time in them)"
+    )
+
+
+def ppo(n: int, repeats: int, steps_per_env: int) -> None:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from rmp_envs.sb3 import make_sb3_vec_env
+
+    total = n * steps_per_env
+
+    def learn(env):
+        model = PPO("MultiInputPolicy", env, n_steps=steps_per_env, batch_size=256, n_epochs=1,
+                    seed=0, device="cpu")  # fmt: skip
+        t0 = time.perf_counter()
+        model.learn(total)
+        return total, time.perf_counter() - t0
+
+    native = make_sb3_vec_env(ID2, n, seed=0)
+    dummy = make_vec_env(ID2, n_envs=n, seed=0)
+    r = _turns({"native": lambda: learn(native), "dummy": lambda: learn(dummy)}, repeats)
+    print(
+        f"SB3 PPO 2d2level N={n} (n_steps={steps_per_env}, 1 epoch): SB3VecEnv {r['native']:,.0f} "
+        f"env steps/s | DummyVecEnv {r['dummy']:,.0f} env steps/s | ratio "
+        f"{r['native'] / r['dummy']:.1f}x (target >= 5x)"
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--skip-franka", action="store_true")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    print(f"torch threads: 1; medians of {args.repeats} interleaved repeats")
+    point2d(1024, args.repeats)
+    if not args.skip_franka:
+        franka(64, args.repeats, steps=10)
+    ppo(64, args.repeats, steps_per_env=64)
+
+
+if __name__ == "__main__":
+    main()
