@@ -86,8 +86,10 @@ class SB3VecEnv(VecEnv):
         return {k: np.stack([np.asarray(o[k]) for o in self._options]) for k in keys}
 
     def _rows(self, info: dict[str, Any]) -> list[dict[str, Any]]:
+        """Per-env info dicts of Python scalars (as a single env's info holds them)."""
         keys = [k for k in info if not k.startswith("_") and k not in ("final_obs", "final_info")]
-        return [{k: info[k][i] for k in keys} for i in range(self.num_envs)]
+        columns = [info[k].tolist() for k in keys]
+        return [dict(zip(keys, row, strict=True)) for row in zip(*columns, strict=True)]
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = actions
@@ -101,8 +103,8 @@ class SB3VecEnv(VecEnv):
             for i in np.flatnonzero(dones):
                 self.reset_infos[i] = infos[i]  # the rows of reset envs are their reset infos
                 infos[i] = {**final[i], "terminal_observation": info["final_obs"][i]}
-        for i in range(self.num_envs):
-            infos[i]["TimeLimit.truncated"] = bool(trunc[i] and not term[i])
+        for row, t in zip(infos, (trunc & ~term).tolist(), strict=True):
+            row["TimeLimit.truncated"] = t
         return obs, rew.astype(np.float32), dones, infos
 
     def close(self) -> None:

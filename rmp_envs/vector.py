@@ -208,9 +208,9 @@ class BatchedVectorEnv(VectorEnv):
         mask, per_env = self._split_options(options)
         if not self._was_reset and not mask.all():
             raise ValueError("the first reset must reset every env: omit options['reset_mask']")
-        infos: list[dict[str, Any] | None] = [None] * self.num_envs
-        for i in np.flatnonzero(mask):
-            infos[i] = self._reset_one(int(i), seeds[i], per_env[i])
+        infos = {
+            int(i): self._reset_one(int(i), seeds[i], per_env[i]) for i in np.flatnonzero(mask)
+        }
         self._was_reset = True
         info = self._current_info()
         self._write_rows(info, infos)
@@ -246,11 +246,11 @@ class BatchedVectorEnv(VectorEnv):
         terminated = terminated & active
         truncated = (self._steps >= self.max_episode_steps) & active
         done = terminated | truncated
-        infos: list[dict[str, Any] | None] = [None] * self.num_envs
+        infos: dict[int, dict[str, Any]] = {}
         extra: dict[str, Any] = {}
         if mode == AutoresetMode.NEXT_STEP:
             for i in np.flatnonzero(self._needs_reset):
-                infos[i] = self._reset_one(int(i), None, {})
+                infos[int(i)] = self._reset_one(int(i), None, {})
             self._needs_reset = done
         elif mode == AutoresetMode.SAME_STEP:
             if done.any():
@@ -268,7 +268,7 @@ class BatchedVectorEnv(VectorEnv):
                     "_final_info": done.copy(),
                 }
                 for i in np.flatnonzero(done):
-                    infos[i] = self._reset_one(int(i), None, {})
+                    infos[int(i)] = self._reset_one(int(i), None, {})
         else:
             frozen = self._ended
             terminated = np.where(frozen, self._last_term, terminated)
@@ -288,17 +288,17 @@ class BatchedVectorEnv(VectorEnv):
         return info
 
     @staticmethod
-    def _write_rows(info: dict[str, np.ndarray], rows: list[dict[str, Any] | None]) -> None:
-        for i, row in enumerate(rows):
-            if row is not None:
-                for k, v in row.items():
-                    info[k][i] = v
+    def _write_rows(info: dict[str, np.ndarray], rows: dict[int, dict[str, Any]]) -> None:
+        for i, row in rows.items():
+            for k, v in row.items():
+                info[k][i] = v
 
     def _with_masks(self, info: dict[str, np.ndarray]) -> dict[str, Any]:
         out: dict[str, Any] = {}
+        every = np.ones(self.num_envs, dtype=bool)
         for k, v in info.items():
             out[k] = v
-            out[f"_{k}"] = np.ones(self.num_envs, dtype=bool)
+            out[f"_{k}"] = every.copy()
         return out
 
     def render(self) -> np.ndarray | None:

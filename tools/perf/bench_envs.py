@@ -92,8 +92,10 @@ def franka(n: int, repeats: int, steps: int) -> None:
     halves = [FrankaObstacleVectorEnv(n // 2, max_episode_steps=10_000) for _ in range(2)]
     singles = [gym.make(IDF, max_episode_steps=10_000) for _ in range(n)]
     rng = np.random.default_rng(0)
-    acts = 0.2 * rng.uniform(-1, 1, (steps, n, 7)) * np.asarray(
-        native.single_action_space.high, np.float64
+    acts = (
+        0.2
+        * rng.uniform(-1, 1, (steps, n, 7))
+        * np.asarray(native.single_action_space.high, np.float64)
     )
     acts = acts.astype(np.float32)
 
