@@ -16,8 +16,8 @@ gain (the first fine-tuning rows: return 7.756 -> 7.757 on 2d2level): the time c
 fastest collision-free reach the best one. ``objective_*`` in rows and curves is that reward.
 
 Settings (:class:`benchmarks.tasks.FinetuneProtocol` per task, overridable here; identical for the
-fine-tuned and the from-scratch cells): 8 envs in lockstep (SB3 ``DummyVecEnv``, seeds ``seed ..
-seed + 7``), Adam 1e-2, ``log_std_init`` 1 (std 2.7 in action units), clip 0.2, no entropy bonus;
+fine-tuned and the from-scratch cells): 8 envs in lockstep (the native vector env through
+:class:`rmp_envs.sb3.SB3VecEnv`, seeds ``seed .. seed + 7``), Adam 1e-2, ``log_std_init`` 1 (std 2.7 in action units), clip 0.2, no entropy bonus;
 2-D: 300,000 steps with the learning rate decaying linearly to 0 (at 1,000,000 steps and a constant
 rate one of two seeds diverged after ~250k steps), 256 steps per env per update, minibatch 512, 5
 epochs, gamma 0.995, time cost 0.2/s; Franka: 200,000 steps, 128 steps per env, minibatch 256, 5 epochs, gamma 0.99, 1/s. Chosen on
@@ -211,7 +211,7 @@ class FinetuneConfig:
         methods: BC methods to fine-tune (registered, trainable: rmpfusion, mlp, ...) and/or ppo (from scratch).
         seeds: Seeds (BC train seed of the checkpoint, and PPO seed).
         timesteps: PPO budget in env steps (0: the task protocol's).
-        n_envs: Envs collected in lockstep (SB3 DummyVecEnv).
+        n_envs: Envs collected in lockstep (the native vector env, rmp_envs.sb3.SB3VecEnv).
         n_steps: Steps per env per PPO update.
         batch_size: PPO minibatch size.
         n_epochs: PPO epochs per update.
@@ -490,14 +490,12 @@ def _test_evaluation(actor, expert, test, protocol, expert_rollout, max_steps: i
 
 def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -> dict:
     """Fine-tune (or train from scratch) one cell; returns its leaderboard row (skips finished cells)."""
-    from stable_baselines3.common.env_util import make_vec_env
-
     import rmp_envs  # noqa: F401
     from benchmarks.datasets import load_dataset
     from benchmarks.methods import build_policy, get_method, save_checkpoint
     from benchmarks.provenance import provenance
     from benchmarks.tasks import get_protocol
-    from rmp_envs.wrappers import TimeCost
+    from rmp_envs.sb3 import make_sb3_vec_env
 
     torch.set_num_threads(1)
     if method != SCRATCH and not get_method(method).trainable:
@@ -537,13 +535,8 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     idx = eval_indices(len(all_episodes["q0"]), ft.n_eval_episodes)
     episodes = {k: v[idx] for k, v in all_episodes.items()}
     expert = build_policy("expert", env_id).double()
-    train_env = make_vec_env(
-        env_id,
-        n_envs=ft.n_envs,
-        seed=seed,
-        env_kwargs=dict(ft.env_kwargs),
-        wrapper_class=TimeCost,
-        wrapper_kwargs={"cost_per_second": ft.time_cost},
+    train_env = make_sb3_vec_env(
+        env_id, ft.n_envs, seed=seed, cost_per_second=ft.time_cost, **dict(ft.env_kwargs)
     )
     model = _make_model(cfg, ft, env_id, method, seed, bc_ckpt, train_env, H)
     # the BC (or initial) policy on the whole test protocol, for the before/after comparison

@@ -21,11 +21,15 @@ __all__ = ["SB3VecEnv", "make_sb3_vec_env"]
 
 
 def make_sb3_vec_env(
-    env_id: str, n_envs: int, seed: int | None = None, **env_kwargs: Any
+    env_id: str,
+    n_envs: int,
+    seed: int | None = None,
+    cost_per_second: float = 0.0,
+    **env_kwargs: Any,
 ) -> SB3VecEnv:
     """``SB3VecEnv`` of ``gym.make_vec(env_id, n_envs, vectorization_mode="vector_entry_point",
     autoreset_mode=SAME_STEP, **env_kwargs)``; ``seed`` seeds env ``i`` with ``seed + i`` (as SB3's
-    ``make_vec_env``)."""
+    ``make_vec_env``); ``cost_per_second`` as :class:`SB3VecEnv`'s."""
     import gymnasium as gym
 
     venv = gym.make_vec(
@@ -35,7 +39,7 @@ def make_sb3_vec_env(
         autoreset_mode=AutoresetMode.SAME_STEP,
         **env_kwargs,
     )
-    out = SB3VecEnv(venv)
+    out = SB3VecEnv(venv, cost_per_second=cost_per_second)
     if seed is not None:
         out.seed(seed)
     return out
@@ -47,18 +51,28 @@ class SB3VecEnv(VecEnv):
     Args:
         venv: A :class:`rmp_envs.vector.BatchedVectorEnv` (any gymnasium ``VectorEnv`` with
             SAME_STEP autoreset and per-key info arrays works).
+        cost_per_second: :class:`rmp_envs.wrappers.TimeCost`'s reward: ``reward - cost_per_second
+            * dt`` every step (``dt`` the vector env's control period), in float64 before SB3's
+            float32 rewards, as ``TimeCost`` inside a ``DummyVecEnv`` computes it.
 
     Raises:
-        ValueError: the vector env autoresets in another mode.
+        ValueError: the vector env autoresets in another mode, or a bad ``cost_per_second``.
     """
 
-    def __init__(self, venv: Any) -> None:
+    def __init__(self, venv: Any, cost_per_second: float = 0.0) -> None:
         mode = venv.metadata.get("autoreset_mode")
         if mode != AutoresetMode.SAME_STEP:
             raise ValueError(
                 f"SB3VecEnv needs a vector env with autoreset_mode=SAME_STEP (SB3's convention), got "
                 f"{mode}; make it with gym.make_vec(..., autoreset_mode=AutoresetMode.SAME_STEP)"
             )
+        c = float(cost_per_second)
+        if not (c >= 0.0 and c != float("inf")):
+            raise ValueError(
+                f"cost_per_second must be a finite number >= 0, got {cost_per_second!r}"
+            )
+        self.cost_per_second = c
+        self.step_cost = c * float(venv.dt)
         self.venv = venv
         super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
         self._actions: np.ndarray | None = None
@@ -105,6 +119,8 @@ class SB3VecEnv(VecEnv):
                 infos[i] = {**final[i], "terminal_observation": info["final_obs"][i]}
         for row, t in zip(infos, (trunc & ~term).tolist(), strict=True):
             row["TimeLimit.truncated"] = t
+        if self.step_cost:
+            rew = rew - self.step_cost
         return obs, rew.astype(np.float32), dones, infos
 
     def close(self) -> None:

@@ -14,15 +14,24 @@ from stable_baselines3.common.env_util import make_vec_env
 
 import rmp_envs  # noqa: F401
 from rmp_envs.sb3 import SB3VecEnv, make_sb3_vec_env
+from rmp_envs.wrappers import TimeCost
 
 torch.set_num_threads(1)
 ENV_ID = "rmp_envs/2d2level-v0"
 
 
 def test_adapter_steps_as_dummy_vec_env_with_resets():
+    """With the fine-tuning reward (TimeCost of 0.3 per second) on both sides."""
     n, horizon = 4, 20
-    ours = make_sb3_vec_env(ENV_ID, n, seed=3, max_episode_steps=horizon)
-    ref = make_vec_env(ENV_ID, n_envs=n, seed=3, env_kwargs={"max_episode_steps": horizon})
+    ours = make_sb3_vec_env(ENV_ID, n, seed=3, cost_per_second=0.3, max_episode_steps=horizon)
+    ref = make_vec_env(
+        ENV_ID,
+        n_envs=n,
+        seed=3,
+        env_kwargs={"max_episode_steps": horizon},
+        wrapper_class=TimeCost,
+        wrapper_kwargs={"cost_per_second": 0.3},
+    )
     o1, o2 = ours.reset(), ref.reset()
     assert all(np.array_equal(o1[k], o2[k]) for k in o2)
     for a, b in zip(ours.reset_infos, ref.reset_infos, strict=True):
@@ -51,6 +60,8 @@ def test_adapter_refuses_other_autoreset_modes_and_uneven_options():
     venv = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="vector_entry_point")
     with pytest.raises(ValueError, match="autoreset_mode=SAME_STEP"):
         SB3VecEnv(venv)
+    with pytest.raises(ValueError, match="cost_per_second must be a finite number >= 0"):
+        make_sb3_vec_env(ENV_ID, 2, cost_per_second=-1.0)
     env = make_sb3_vec_env(ENV_ID, 2)
     env.set_options([{"qd": np.zeros(2)}, {}])
     with pytest.raises(ValueError, match="every env the same keys"):
