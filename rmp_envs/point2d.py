@@ -5,10 +5,12 @@ avoiding circular obstacles: one obstacle in ``rmp_envs/2d1level-v0`` (:class:`P
 and two in ``rmp_envs/2d2level-v0`` (:class:`Point2D2LevelEnv`); both share :class:`Point2DEnv`.
 
 The dynamics, the geometric checks, the reward and the task samplers are module-level, pure,
-vectorised numpy functions (any leading batch shape) that the env itself calls, so that a batched
-re-implementation (e.g. a torch rollout engine) can reproduce an episode bit for bit by evaluating the
-same expressions, documented in each function, in float64:
+vectorised numpy functions (any leading batch shape). The single env and the native vector env
+(:mod:`rmp_envs.point2d_vector`, ``gym.make_vec``) call the same ones, :func:`transition` for a
+step, :func:`check_reset_options` and :func:`reset_task` for a reset, so there is one
+implementation of the task; each function documents the float64 expressions it evaluates:
 
+* :func:`transition` -- one step: dynamics, :func:`status` of the new state, reward, termination,
 * :func:`step_dynamics` -- exact zero-order-hold double integrator,
 * :func:`clearances`, :func:`goal_distance` -- signed distances,
 * :func:`collided`, :func:`reached_goal`, :func:`out_of_bounds` -- termination predicates,

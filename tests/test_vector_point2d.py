@@ -121,6 +121,15 @@ def test_disabled_mode_freezes_ended_envs_until_a_masked_reset():
     assert term4.tolist() == [False, True, True, term2[3]]
 
 
+@pytest.mark.parametrize(("env_id", "k"), IDS)
+def test_make_vec_picks_the_native_env_by_default(env_id, k):
+    venv = gym.make_vec(env_id, num_envs=3)
+    assert isinstance(venv, Point2DVectorEnv) and venv.num_obstacles == k
+    assert venv.max_episode_steps == P.MAX_EPISODE_STEPS  # the registered horizon
+    assert venv.observation_space["obstacles"].shape == (3, k, 3)
+    assert venv.action_space.shape == (3, 2)
+
+
 def test_episode_options_replay_and_seed_lists():
     venv = Point2D2LevelVectorEnv(3)
     obs, _ = venv.reset(seed=[4, 9, 2])
