@@ -17,6 +17,7 @@ turns (interleaved repeats, medians) in this one process, torch on one thread:
 from __future__ import annotations
 
 import argparse
+import gc
 import statistics
 import threading
 import time
@@ -34,8 +35,11 @@ IDF = "rmp_envs/FrankaObstacle-v0"
 def _turns(fns: dict, repeats: int) -> dict[str, float]:
     """Median rate of each ``fn() -> (units, seconds)``, the fns timed in turns."""
     out: dict[str, list[float]] = {k: [] for k in fns}
+    gc.collect()
+    gc.freeze()  # the contenders' long-lived objects: never rescanned by a collection in a timing
     for _ in range(repeats):
         for k, fn in fns.items():
+            gc.collect()  # no collection of the other contender's garbage inside a timing
             units, secs = fn()
             out[k].append(units / secs)
     return {k: statistics.median(v) for k, v in out.items()}
