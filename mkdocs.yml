@@ -52,6 +52,7 @@ nav:
       - Fine-tuning with PPO: design/finetune.md
       - MLP baselines: design/baselines.md
       - Lyapunov allowance: design/lyapunov.md
+      - Batched envs on an accelerator: design/accelerator.md
   - API reference:
       - policies: api/policies.md
       - policies.rmp: api/rmp.md

@@ -108,14 +108,12 @@ class FinetuneFailed(RuntimeError):
 
 def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -> dict:
     """Fine-tune (or train from scratch) one cell; returns its leaderboard row (skips finished cells)."""
-    from stable_baselines3.common.env_util import make_vec_env
-
     import rmp_envs  # noqa: F401
     from benchmarks.protocol.datasets import load_dataset
     from benchmarks.protocol.methods import build_policy, get_method, save_checkpoint
     from benchmarks.protocol.tasks import get_protocol
     from benchmarks.provenance import provenance
-    from rmp_envs.wrappers import TimeCost
+    from rmp_envs.sb3 import make_sb3_vec_env
 
     torch.set_num_threads(1)
     if method != SCRATCH and not get_method(method).trainable:
@@ -155,13 +153,8 @@ def run_cell(cfg: FinetuneConfig, env: str, method: str, seed: int, log=print) -
     idx = eval_indices(len(all_episodes["q0"]), ft.n_eval_episodes)
     episodes = {k: v[idx] for k, v in all_episodes.items()}
     expert = build_policy("expert", env_id).double()
-    train_env = make_vec_env(
-        env_id,
-        n_envs=ft.n_envs,
-        seed=seed,
-        env_kwargs=dict(ft.env_kwargs),
-        wrapper_class=TimeCost,
-        wrapper_kwargs={"cost_per_second": ft.time_cost},
+    train_env = make_sb3_vec_env(
+        env_id, ft.n_envs, seed=seed, cost_per_second=ft.time_cost, **dict(ft.env_kwargs)
     )
     model = make_model(cfg, ft, env_id, method, seed, bc_ckpt, train_env, H)
     # the BC (or initial) policy on the whole test protocol, for the before/after comparison
