@@ -446,7 +446,8 @@ def from_bc_checkpoint(
 class SB3ActAdapter:
     """A batched ``act`` view of any SB3 policy's deterministic action, for the rollout engines.
 
-    the rollout engine (:func:`rmp_envs.rollout.rollout`) calls ``policy.act(obs)`` on ``(B, ...)`` tensors, ``policy.dtype`` and
+    The rollout engine (:func:`rmp_envs.rollout.rollout`) calls ``policy.act(obs)`` on
+    ``(B, ...)`` tensors, ``policy.dtype`` and
     ``policy.to(dtype)``; this adapter runs the SB3 policy's ``_predict`` (deterministic mean) in
     float32 and returns float32 tensors (the rollout converts).
     """
