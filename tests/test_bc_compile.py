@@ -1,5 +1,6 @@
 """Behaviour cloning through ``torch.compile`` (``TrainConfig.compile``) trains the same policy
-as eager BC, within float32 rounding; make_cell compiles only runs that are long enough."""
+as eager BC, within float32 rounding; make_cell compiles training and evaluation only for runs
+that are long enough."""
 
 from __future__ import annotations
 
@@ -28,9 +29,12 @@ def _small(split: str, n: int):
 def test_make_cell_compiles_long_runs_unless_told_not_to():
     paper = make_cell("2d1level", "rmpfusion", 0, "paper", {})
     assert paper.train.iterations >= COMPILE_MIN_ITERATIONS and paper.train.compile
-    assert not make_cell("2d1level", "rmpfusion", 0, "paper", {}, compile=False).train.compile
+    assert paper.compile and make_cell("2d1level", "expert", 0, "paper", {}).compile
+    off = make_cell("2d1level", "rmpfusion", 0, "paper", {}, compile=False)
+    assert not off.compile and not off.train.compile
     quick = make_cell("2d1level", "rmpfusion", 0, "quick", {})
     assert quick.train.iterations < COMPILE_MIN_ITERATIONS and not quick.train.compile
+    assert not quick.compile
 
 
 @pytest.mark.skipif(

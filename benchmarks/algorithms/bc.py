@@ -23,6 +23,7 @@ import torch
 from benchmarks.protocol.datasets import Dataset
 from benchmarks.protocol.evaluate import batch_loss, dataset_tensors
 from policies.base import BasePolicy
+from policies.rmp_policy import RMPPolicy
 
 __all__ = [
     "COMPILE_MIN_ITERATIONS",
@@ -125,7 +126,7 @@ class Fitter:
         self.progress = progress
         self.dtype = getattr(torch, cfg.dtype)
         policy.to(self.dtype)
-        if cfg.compile and hasattr(policy, "compile"):
+        if cfg.compile and isinstance(policy, RMPPolicy):
             policy.compile()
         if hasattr(policy, "fit_normalizer"):
             policy.fit_normalizer(train.observations(), train.actions)

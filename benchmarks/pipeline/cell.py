@@ -68,6 +68,9 @@ class CellConfig:
     checkpoint_rule: str = "last iteration"
     dataset_sha256: dict = field(default_factory=dict)
     eval_max_steps: int = 0
+    compile: bool = False
+    """Evaluate the RMP policies through ``torch.compile`` (fixed-batch rollouts reuse one graph
+    per structure and batch size); set by :func:`make_cell` where training compiles too."""
 
     @property
     def short(self) -> str:
@@ -162,6 +165,7 @@ def make_cell(
     tp = protocol.train_for(suite)
     algo = tp.algorithm if algo is None else algo
     extra = algorithm_settings(algo, protocol, suite)
+    compile = compile and tp.iterations >= COMPILE_MIN_ITERATIONS  # where it pays: long runs
     horizon = protocol.eval.horizon.get(suite, 0)
     spec.check_env(protocol.env_id)
     if not spec.trainable:
@@ -175,6 +179,7 @@ def make_cell(
             "fixed expert (no training)" if method == "expert" else "fixed, untrained (snapshot 0)",
             shas,
             horizon,
+            compile,
         )
     stages = tp.snapshots_for(method)
     settings = spec.settings_for(protocol.env_id)  # what the factory builds (MLP preset)
@@ -191,10 +196,12 @@ def make_cell(
         eval_every=tp.eval_every,
         extra={**extra, **({"settings": settings} if settings else {})},
         algorithm=algo,
-        compile=compile and tp.iterations >= COMPILE_MIN_ITERATIONS,
+        compile=compile,
     )
     rule = tp.checkpoint_rule(method)
-    return CellConfig(protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon)
+    return CellConfig(
+        protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon, compile
+    )
 
 
 def save_table(path: Path, rows: list[dict]) -> None:
@@ -253,6 +260,15 @@ process across the cells it runs. The expert is fixed and a rollout deterministi
 a task would compute the same one (path metrics need it: ~1 s per Franka cell)."""
 
 
+def _for_eval(cell: CellConfig, policy):
+    """``policy``, compiled for the rollouts where the cell says so (RMP policies only)."""
+    from policies.rmp_policy import RMPPolicy
+
+    if cell.compile and isinstance(policy, RMPPolicy):
+        policy.compile()
+    return policy
+
+
 def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> str:
     """Train and/or evaluate one cell; returns its directory. Skips finished work."""
     torch.set_num_threads(1)
@@ -282,13 +298,13 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
                 )
     if cell.train is not None and "expert_labels" not in train_row and cell.algorithm == "bc":
         train_row = {"expert_labels": len(load_dataset(cell.env_id, "train", data_p))}
-    expert = build_policy("expert", cell.env_id).double()
+    expert = _for_eval(cell, build_policy("expert", cell.env_id).double())
     if cell.train is not None:
-        policy = load_checkpoint(ckpt)
+        policy = _for_eval(cell, load_checkpoint(ckpt))
     elif cell.method == "expert":
         policy = expert
     else:  # a fixed policy other than the expert (rmpflow): built, never trained
-        policy = build_policy(cell.method, cell.env_id, seed=cell.seed).double()
+        policy = _for_eval(cell, build_policy(cell.method, cell.env_id, seed=cell.seed).double())
     base = {**_row_base(cell, policy, data_p), **train_row}
     ep = test.episodes()
     arrays: dict[str, np.ndarray] = {"goal": ep["goal"], "obstacles": ep["obstacles"]}
@@ -302,7 +318,7 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
     expert_roll = _EXPERT_ROLLOUTS.get(key) if shared else None
     if cell.train is not None and tp.snapshot_rows and cell.stages:
         for it in cell.stages:
-            snap = load_checkpoint(d / f"snapshot_{it}.pt")
+            snap = _for_eval(cell, load_checkpoint(d / f"snapshot_{it}.pt"))
             r, a, expert_roll = evaluate(
                 snap, expert, test, protocol.eval, expert_rollout=expert_roll, **kw
             )
@@ -323,7 +339,7 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
             last = cell.stages[-1]  # the last stage is the final policy
             arrays[f"stage_{last}_V"], arrays[f"stage_{last}_length"] = a["V"], a["length"]
             for it in cell.stages[:-1]:
-                snap = load_checkpoint(d / f"snapshot_{it}.pt")
+                snap = _for_eval(cell, load_checkpoint(d / f"snapshot_{it}.pt"))
                 _, a, _ = evaluate(
                     snap, expert, test, protocol.eval, expert_rollout=expert_roll, **kw
                 )
