@@ -203,9 +203,9 @@ def rmp_output_fn(policy, record_V: bool = True):
 
 def qdd_and_v_fn(policy, record_V: bool = True):
     """What a fixed-batch rollout that records ``V`` calls per step: ``obs -> (qdd, V)`` of an
-    RMP policy (:func:`rmp_output_fn`; its ``act_and_lyapunov``, the lean path and bitwise
-    ``evaluate``, where it has one), or ``None`` for any other policy (or when ``record_V`` is
-    off)."""
+    RMP policy (:func:`rmp_output_fn`; its ``act_and_lyapunov`` where it has one: ``evaluate``'s
+    ``qdd`` and ``V``, compiled after ``compile()``), or ``None`` for any other policy (or when
+    ``record_V`` is off)."""
     evaluate = rmp_output_fn(policy, record_V)
     if evaluate is None:
         return None
