@@ -140,14 +140,15 @@ def cached(cache: dict, key: Hashable, make: Callable[[], _T]) -> _T:
 
     ``make`` runs outside ``inference_mode``, so the cached tensors are plain tensors that
     autograd can save later even when the first call was under ``inference_mode``. While
-    ``torch.compile`` traces, nothing is stored and ``make()`` is returned (a constant of the
-    graph, guarded by dynamo like any other Python value the trace read).
+    ``torch.compile`` traces, the cache is not read and ``make()`` is returned: a constant of the
+    graph built from the sources, which dynamo guards like any other value the trace read (a
+    cache lookup inside the graph would add guards on the whole dict to every call).
     """
+    if torch.compiler.is_compiling():
+        return make()
     c = cache.get(key)
     if c is not None:
         return c
-    if torch.compiler.is_compiling():
-        return make()
     with torch.inference_mode(False):
         c = make()
     if len(cache) >= _MAX_ENTRIES:  # many distinct sources (e.g. randomised gains): start over
