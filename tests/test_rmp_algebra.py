@@ -50,7 +50,7 @@ def test_resolve_nonsymmetric_invertible(n):
 def test_fused_lu_solve_equals_lu_solve(n):
     """The written-out LU solve of the compiled resolve: LAPACK's row interchanges (pivoting
     happens in most of these matrices) and both substitutions."""
-    from policies.rmp.algebra import _lu_solve_fused
+    from policies.rmp.resolve import _lu_solve_fused
 
     g = _gen(40 + n)
     M = torch.randn(32, n, n, generator=g, dtype=DT)

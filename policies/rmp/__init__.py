@@ -10,7 +10,6 @@ from policies.rmp.algebra import (
     pullback,
     pullback_group,
     pushforward,
-    resolve,
 )
 from policies.rmp.errors import (
     AuxKeyError,
@@ -56,6 +55,7 @@ from policies.rmp.maps import (
     TaskMap,
     TranslationMap,
 )
+from policies.rmp.resolve import resolve
 from policies.rmp.tree import Edge, Node, NodeOutput, RMPOutput, RMPTree
 from policies.rmp.weights import (
     ConstantWeight,

@@ -34,7 +34,6 @@ from policies.rmp.algebra import (
     pullback,
     pullback_group,
     pushforward,
-    resolve,
 )
 from policies.rmp.errors import (
     MissingAuxError,
@@ -45,6 +44,7 @@ from policies.rmp.errors import (
 from policies.rmp.groups import Group, GroupMap, as_group_weight
 from policies.rmp.leaves import Leaf
 from policies.rmp.maps import TaskMap
+from policies.rmp.resolve import resolve
 from policies.rmp.weights import Weight, as_weight
 
 __all__ = ["Edge", "Node", "NodeOutput", "RMPOutput", "RMPTree"]
