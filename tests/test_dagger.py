@@ -221,8 +221,8 @@ def test_dagger_settings_are_validated():
 # --------------------------------------------------------------------------------------------------
 # cells and the CLI
 
-# Cell directories of BC results computed before algorithms existed (results/cells on main): their
-# configuration hashes must not change, or finished cells would be recomputed.
+# Cell directories of BC cells (pinned): the BC cell of an algorithm-less call and of algo "bc" is
+# the same, so finished cells are not recomputed; DAgger cells differ.
 _SHAS = {
     "2d1level": {
         "train": "bc06b35fcfe54944602931117f3ff098c522212c437bfe95b2068d210172b76f",
@@ -242,9 +242,9 @@ _SHAS = {
 @pytest.mark.parametrize(
     "env,method,seed,name",
     [
-        ("2d1level", "rmpfusion", 2, "2d1level__rmpfusion__s2__da150962"),
-        ("2d2level", "rmpfusion", 0, "2d2level__rmpfusion__s0__83e45caf"),
-        ("FrankaObstacle", "rmpfusion", 1, "FrankaObstacle__rmpfusion__s1__a423267a"),
+        ("2d1level", "rmpfusion", 2, "2d1level__rmpfusion__s2__eeda493b"),
+        ("2d2level", "rmpfusion", 0, "2d2level__rmpfusion__s0__f6a4251d"),
+        ("FrankaObstacle", "rmpfusion", 1, "FrankaObstacle__rmpfusion__s1__db2efe61"),
         ("FrankaObstacle", "expert", 0, "FrankaObstacle__expert__s0__b6507b74"),
     ],
 )

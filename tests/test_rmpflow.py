@@ -164,9 +164,14 @@ def test_register_method_validates_per_env_settings():
         spec = register_method(
             "test-per-env", f, lr={"2d1level": 2e-3}, weight_decay={"2d2level": 1e-4}, default=False
         )
-        assert spec.lr_for("rmp_envs/2d1level-v0", 5.0) == 2e-3
-        assert spec.lr_for("2d2level", 5.0) == 5.0  # not in the mapping: the protocol's default
-        assert spec.weight_decay_for("2d2level") == 1e-4 and spec.weight_decay_for("2d1level") == 0
+        from benchmarks.algorithms.bc import train_config
+        from benchmarks.protocol.tasks import get_protocol
+
+        one, two = (train_config(e, "test-per-env", 0, "paper") for e in ("2d1level", "2d2level"))
+        assert spec.name == "test-per-env" and one.lr == 2e-3 and one.weight_decay == 0
+        # not in the mapping: the protocol's default learning rate
+        assert two.lr == get_protocol("2d2level").train_for("paper").default_lr
+        assert two.weight_decay == 1e-4 and "settings" not in one.extra
         assert "test-per-env" not in default_methods()
     finally:
         _METHODS.pop("test-per-env", None)

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.algorithms.bc import TrainConfig, train_policy
+from benchmarks.algorithms.bc import TrainConfig, train_config, train_policy
 from benchmarks.algorithms.tuning import TuneConfig, run_study, split_by_group
 from benchmarks.io import canonical_json, config_hash
 from benchmarks.pipeline.cell import make_cell
 from benchmarks.protocol.datasets import load_dataset
-from benchmarks.protocol.methods import build_policy, get_method
+from benchmarks.protocol.methods import build_policy
 from policies import make_policy
 from policies.mlp import (
     BUDGET_RTOL,
@@ -209,10 +209,10 @@ def test_default_baselines_follow_the_tuned_preset(env, name):
     p = get_preset("v2", env, name)
     pol = build_policy(name, env, seed=0)
     assert len(pol.hidden) == p.depth and pol.features == p.features
-    spec = get_method(name)
-    tid = task_info(env).env_id
-    assert spec.lr_for(tid, 0.0) == p.lr and spec.weight_decay_for(tid) == p.weight_decay
+    tc = train_config(env, name, 0, "paper")
+    assert tc.lr == p.lr and tc.weight_decay == p.weight_decay
     cell = make_cell(env, name, 0, "paper", {})
+    assert cell.train == tc
     assert cell.train.lr == p.lr and cell.train.weight_decay == p.weight_decay
     assert cell.train.extra["settings"] == {
         "preset": "v2",

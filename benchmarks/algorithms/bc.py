@@ -28,10 +28,9 @@ __all__ = [
     "Fitter",
     "TrainConfig",
     "TrainResult",
-    "algorithm_names",
-    "algorithm_settings",
     "get_algorithm",
     "register_algorithm",
+    "train_config",
     "train_policy",
 ]
 
@@ -54,8 +53,7 @@ class TrainConfig:
     extra: dict = field(default_factory=dict)
     algorithm: str = "bc"
     weight_decay: float = 0.0
-    """The optimizer's weight decay; left out of the hashed JSON while 0, so configurations
-    from before the field existed keep their hash."""
+    """The optimizer's weight decay (0: none)."""
 
 
 @dataclass
@@ -295,16 +293,58 @@ def register_algorithm(
         _SETTINGS.pop(name, None)
 
 
-def algorithm_names() -> tuple[str, ...]:
-    """The registered training algorithms (registration order)."""
-    return tuple(_ALGORITHMS)
+def train_config(
+    env: str, method: str, seed: int, suite: str, algo: str | None = None
+) -> TrainConfig:
+    """The training configuration of a learner (env, method, seed) for ``suite``: the ONE place
+    where a method's settings for a task are resolved.
 
+    From the task's :class:`~benchmarks.protocol.tasks.TrainProtocol` of ``suite`` (iterations,
+    batch size, optimizer, snapshots, evaluation period, the default learning rate, the
+    algorithm), the method's registration (:class:`~benchmarks.protocol.methods.MethodSpec`: its
+    learning rate, weight decay and build settings on this env, e.g. an MLP preset, hashed into
+    ``extra["settings"]``) and the algorithm's settings for the task (``register_algorithm(...,
+    settings=...)``, e.g. DAgger's rounds, in ``extra[algo]``).
 
-def algorithm_settings(name: str, protocol: Any, suite: str) -> dict:
-    """``TrainConfig.extra`` of a cell trained by ``name`` (``{}`` for BC: its hash is unchanged)."""
-    get_algorithm(name)
-    fn = _SETTINGS.get(name)
-    return {} if fn is None else {name: fn(protocol, suite)}
+    Args:
+        env: Env id or short name.
+        method: A registered, trainable method.
+        seed: Train seed.
+        suite: ``"paper"`` or ``"quick"``.
+        algo: Training algorithm; ``None``: the protocol's (``"bc"``).
+
+    Raises:
+        ValueError: unknown algorithm, env or method.
+    """
+    from benchmarks.protocol.methods import get_method, per_env
+    from benchmarks.protocol.tasks import get_protocol
+    from policies.registry import short_name
+
+    protocol = get_protocol(env)
+    spec = get_method(method)
+    tp = protocol.train_for(suite)
+    algo = tp.algorithm if algo is None else algo
+    get_algorithm(algo)
+    extra = {algo: _SETTINGS[algo](protocol, suite)} if algo in _SETTINGS else {}
+    build = dict((spec.settings or {}).get(short_name(protocol.env_id), {}))
+    if build:
+        extra["settings"] = build
+    lr = per_env(spec.lr, protocol.env_id)
+    weight_decay = per_env(spec.weight_decay, protocol.env_id)
+    return TrainConfig(
+        method,
+        protocol.env_id,
+        seed,
+        tp.iterations,
+        batch_size=tp.batch_size,
+        optimizer=tp.optimizer,
+        lr=tp.default_lr if lr is None else lr,
+        weight_decay=0.0 if weight_decay is None else weight_decay,
+        snapshots=tp.snapshots_for(method),
+        eval_every=tp.eval_every,
+        extra=extra,
+        algorithm=algo,
+    )
 
 
 def get_algorithm(name: str) -> Callable[..., TrainResult]:

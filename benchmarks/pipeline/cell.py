@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from benchmarks.algorithms import dagger as _dagger  # noqa: F401  (registers the "dagger" algorithm)
-from benchmarks.algorithms.bc import TrainConfig, algorithm_settings, get_algorithm, save_curve
+from benchmarks.algorithms.bc import TrainConfig, get_algorithm, save_curve, train_config
 from benchmarks.io import (
     NUMBER,
     BenchmarkFileError,
@@ -146,11 +146,10 @@ def make_cell(
     protocol = get_protocol(env)
     spec = get_method(method)
     tp = protocol.train_for(suite)
-    algo = tp.algorithm if algo is None else algo
-    extra = algorithm_settings(algo, protocol, suite)
     horizon = protocol.eval.horizon.get(suite, 0)
     spec.check_env(protocol.env_id)
     if not spec.trainable:
+        get_algorithm(tp.algorithm if algo is None else algo)
         return CellConfig(
             protocol.env_id,
             method,
@@ -162,22 +161,8 @@ def make_cell(
             shas,
             horizon,
         )
-    stages = tp.snapshots_for(method)
-    settings = spec.settings_for(protocol.env_id)  # what the factory builds (MLP preset)
-    train = TrainConfig(
-        method,
-        protocol.env_id,
-        seed,
-        tp.iterations,
-        batch_size=tp.batch_size,
-        optimizer=tp.optimizer,
-        lr=spec.lr_for(protocol.env_id, tp.default_lr),
-        weight_decay=spec.weight_decay_for(protocol.env_id),
-        snapshots=stages,
-        eval_every=tp.eval_every,
-        extra={**extra, **({"settings": settings} if settings else {})},
-        algorithm=algo,
-    )
+    train = train_config(protocol.env_id, method, seed, suite, algo)
+    stages = train.snapshots
     rule = tp.checkpoint_rule(method)
     return CellConfig(protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon)
 

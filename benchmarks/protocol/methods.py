@@ -46,6 +46,7 @@ __all__ = [
     "import_registrations",
     "load_checkpoint",
     "method_names",
+    "per_env",
     "register_method",
     "save_checkpoint",
 ]
@@ -95,24 +96,6 @@ class MethodSpec:
     default: bool = True
     settings: Mapping[str, Mapping[str, Any]] | None = None
 
-    def settings_for(self, env_id: str) -> dict[str, Any]:
-        """The build settings on ``env_id`` (``{}`` for none)."""
-        from policies.registry import short_name
-
-        if self.settings is None:
-            return {}
-        return dict(self.settings.get(short_name(env_id), {}))
-
-    def lr_for(self, env_id: str, default: float) -> float:
-        """The initial learning rate on ``env_id`` (``default`` when none is registered)."""
-        v = _per_env(self.lr, env_id)
-        return default if v is None else v
-
-    def weight_decay_for(self, env_id: str) -> float:
-        """The weight decay on ``env_id`` (0 when the mapping has no entry for it)."""
-        v = _per_env(self.weight_decay, env_id)
-        return 0.0 if v is None else v
-
     def applies_to(self, env_id: str) -> bool:
         """Whether the method is defined on ``env_id`` (see ``envs``)."""
         from policies.registry import short_name
@@ -130,7 +113,8 @@ class MethodSpec:
             )
 
 
-def _per_env(value: PerEnv | None, env_id: str) -> float | None:
+def per_env(value: PerEnv | None, env_id: str) -> float | None:
+    """A :data:`PerEnv` value on ``env_id`` (``None``: none given for it)."""
     if value is None or isinstance(value, int | float):
         return None if value is None else float(value)
     from policies.registry import short_name
@@ -139,7 +123,7 @@ def _per_env(value: PerEnv | None, env_id: str) -> float | None:
     return None if v is None else float(v)
 
 
-def _check_per_env(name: str, what: str, value, allow_zero: bool) -> PerEnv | None:
+def _checkper_env(name: str, what: str, value, allow_zero: bool) -> PerEnv | None:
     if value is None:
         return None
     items = value.items() if isinstance(value, Mapping) else [("", value)]
@@ -189,8 +173,8 @@ def register_method(
         raise MethodError(
             f"method {name!r}: factory must be callable, got {type(factory).__name__}"
         )
-    lr = _check_per_env(name, "lr", lr, allow_zero=False)
-    weight_decay = _check_per_env(name, "weight_decay", weight_decay, allow_zero=True)
+    lr = _checkper_env(name, "lr", lr, allow_zero=False)
+    weight_decay = _checkper_env(name, "weight_decay", weight_decay, allow_zero=True)
     if envs is not None:
         from policies.registry import canonical_env_id, short_name
 
