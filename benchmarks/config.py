@@ -71,6 +71,7 @@ class SuiteConfig:
         backend: Where cells run: local (processes, see workers) or ray (Ray tasks; needs the ray extra).
         address: Ray cluster address for backend ray (auto, HOST:6379 or ray://HOST:10001); unset: start a local Ray instance.
         algo: Training algorithm of the learner cells: bc (behaviour cloning), dagger (rows <method>+dagger), any registered with benchmarks.algorithms.bc.register_algorithm, or ppo: the BC cells, then PPO fine-tuning from them (rows <method>+ppo) and PPO from scratch (rows ppo), as rmp-bench finetune (default envs: the tasks whose fine-tuning protocol sets by_default).
+        compile: Train the RMP learners through torch.compile where it pays (long runs); --no-compile: eager throughout (no C++ compiler needed).
     """
 
     suite: Literal["paper", "quick"] = "paper"
@@ -84,6 +85,7 @@ class SuiteConfig:
     backend: Literal["local", "ray"] = "local"
     address: str | None = None
     algo: str = "bc"
+    compile: bool = True
 
     def resolved_workers(self, n_cells: int) -> int:
         if self.workers > 0 or self.backend == "ray":

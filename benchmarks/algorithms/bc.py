@@ -25,6 +25,7 @@ from benchmarks.protocol.evaluate import batch_loss, dataset_tensors
 from policies.base import BasePolicy
 
 __all__ = [
+    "COMPILE_MIN_ITERATIONS",
     "Fitter",
     "TrainConfig",
     "TrainResult",
@@ -52,6 +53,11 @@ class TrainConfig:
     dtype: str = "float32"
     extra: dict = field(default_factory=dict)
     algorithm: str = "bc"
+    compile: bool = False
+    """Train through :meth:`RMPPolicy.compile <policies.rmp_policy.RMPPolicy.compile>`
+    (``torch.compile`` of the forward and backward): set by
+    :func:`train_config` for runs of at least
+    :data:`COMPILE_MIN_ITERATIONS` iterations unless ``--no-compile``."""
     weight_decay: float = 0.0
     """The optimizer's weight decay (0: none)."""
 
@@ -81,6 +87,11 @@ class TrainResult:
     tables: dict[str, list[dict]] = field(default_factory=dict)
     snapshot_labels: dict[int, int] = field(default_factory=dict)
 
+
+COMPILE_MIN_ITERATIONS = 2000
+"""Shortest training that compiles the learner: compiling costs tens of seconds once per worker
+process and tree structure (later learners of the structure reuse the graphs), a compiled
+2d2level ``rmpfusion`` BC step about a quarter of an eager one (``tools/perf/bench_rmp.py``)."""
 
 _OPTIMIZERS = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}
 
@@ -112,6 +123,8 @@ class Fitter:
         self.progress = progress
         self.dtype = getattr(torch, cfg.dtype)
         policy.to(self.dtype)
+        if cfg.compile and hasattr(policy, "compile"):
+            policy.compile()
         if hasattr(policy, "fit_normalizer"):
             policy.fit_normalizer(train.observations(), train.actions)
         self.obs, self.act = dataset_tensors(train, self.dtype)
@@ -294,7 +307,12 @@ def register_algorithm(
 
 
 def train_config(
-    env: str, method: str, seed: int, suite: str, algo: str | None = None
+    env: str,
+    method: str,
+    seed: int,
+    suite: str,
+    algo: str | None = None,
+    compile: bool = True,
 ) -> TrainConfig:
     """The training configuration of a learner (env, method, seed) for ``suite``: the ONE place
     where a method's settings for a task are resolved.
@@ -312,6 +330,8 @@ def train_config(
         seed: Train seed.
         suite: ``"paper"`` or ``"quick"``.
         algo: Training algorithm; ``None``: the protocol's (``"bc"``).
+        compile: Train through ``torch.compile`` where it pays (runs of at least
+            :data:`COMPILE_MIN_ITERATIONS` iterations); ``--no-compile``.
 
     Raises:
         ValueError: unknown algorithm, env or method.
@@ -344,6 +364,7 @@ def train_config(
         eval_every=tp.eval_every,
         extra=extra,
         algorithm=algo,
+        compile=compile and tp.iterations >= COMPILE_MIN_ITERATIONS,
     )
 
 

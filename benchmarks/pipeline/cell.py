@@ -131,7 +131,13 @@ def rewrite_row_paths(
 
 
 def make_cell(
-    env: str, method: str, seed: int, suite: str, shas: dict, algo: str | None = None
+    env: str,
+    method: str,
+    seed: int,
+    suite: str,
+    shas: dict,
+    algo: str | None = None,
+    compile: bool = True,
 ) -> CellConfig:
     """The cell of (env, method, seed) under the task's protocol for ``suite``.
 
@@ -139,6 +145,8 @@ def make_cell(
         algo: Training algorithm (:func:`benchmarks.algorithms.bc.register_algorithm`); ``None``: the
             protocol's ``TrainProtocol.algorithm`` (``"bc"``). A fixed method (the expert) ignores
             it: its cell is the same for every algorithm.
+        compile: Train through ``torch.compile`` where it pays (runs of at least
+            :data:`benchmarks.algorithms.bc.COMPILE_MIN_ITERATIONS` iterations); ``--no-compile``.
 
     Raises:
         ValueError: unknown algorithm.
@@ -161,7 +169,7 @@ def make_cell(
             shas,
             horizon,
         )
-    train = train_config(protocol.env_id, method, seed, suite, algo)
+    train = train_config(protocol.env_id, method, seed, suite, algo, compile)
     stages = train.snapshots
     rule = tp.checkpoint_rule(method)
     return CellConfig(protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon)

@@ -73,7 +73,9 @@ def cell_configs(cfg: SuiteConfig, shas: dict[str, dict]) -> list[CellConfig]:
                 continue  # the default suite skips a method on envs it is not defined on
             seeds = cfg.resolved_seeds()
             for s in seeds if get_method(m).trainable else seeds[:1]:
-                cells.append(make_cell(env_id, m, s, cfg.suite, shas[env_id], cfg.algo))
+                cells.append(
+                    make_cell(env_id, m, s, cfg.suite, shas[env_id], cfg.algo, cfg.compile)
+                )
     return cells
 
 

@@ -79,14 +79,18 @@ def dataset_tensors(
 
 
 def batch_loss(policy: BasePolicy, ds: Dataset, chunk: int = 4096) -> float:
-    """Mean squared error (over samples and action dims) on a whole dataset."""
+    """Mean squared error (over samples and action dims) on a whole dataset.
+
+    Evaluated eagerly (``act_eager`` where the policy has one): the chunks' sizes vary, and a
+    compiled graph per size would cost more than it saves."""
     obs, act = dataset_tensors(ds, policy.dtype)
     n = act.shape[0]
     total = 0.0
+    act_fn = getattr(policy, "act_eager", policy.act)
     with torch.inference_mode():
         for s in range(0, n, chunk):
             o = {k: v[s : s + chunk] for k, v in obs.items()}
-            total += float(((policy.act(o) - act[s : s + chunk]) ** 2).sum())
+            total += float(((act_fn(o) - act[s : s + chunk]) ** 2).sum())
     return total / (n * act.shape[1])
 
 
