@@ -27,6 +27,7 @@ from policies.rmp import (
     algebra,
 )
 from policies.tasks.point2d import point2d_policy
+from tests.point2d_reference import unrolled_policy
 from tests.rmp_trees import energy_residual, random_group_state, random_group_trees
 
 torch.set_num_threads(1)
@@ -80,10 +81,10 @@ def _unrolled_name(name: str, index: tuple[int, ...]) -> str:
 
 
 @pytest.mark.parametrize("K", [1, 2, 3])
-@pytest.mark.parametrize("name", ["expert", "rmpfusion"])
+@pytest.mark.parametrize("name", ["expert", "rmpfusion", "rmpflow"])
 def test_point2d_grouped_equals_unrolled(name, K):
     grouped = point2d_policy(name, "x", K, seed=4).double()
-    unrolled = point2d_policy(name, "x", K, seed=4, grouped=False).double()
+    unrolled = unrolled_policy(name, "x", K, seed=4).double()
     assert grouped.n_params == unrolled.n_params
     obs = _obs(K, seed=K)
     a, b = grouped.evaluate(obs, nodes=True), unrolled.evaluate(obs, nodes=True)

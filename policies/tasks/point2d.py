@@ -18,12 +18,11 @@ parent configuration inside the tree.
 
 The K obstacle leaves are built as ONE stacked group (:mod:`policies.rmp.groups`): template node
 ``"obstacle"`` (``out.nodes["obstacle"].x`` is ``(B, K, 1)``, ``out.node("obstacle", k)`` copy k),
-copies also recorded as ``"obstacle{k}"`` like the unrolled tree; group map
-``PerCopyMap(SphereDistanceMap)`` on the per-copy ``center``/``radius``, the expert's K
-weights as one :class:`ObstacleProximityGroupWeight`, the learner's K MLP weights as one
-:class:`~policies.rmp.StackedMLPWeight`. ``build_tree(..., grouped=False)`` /
-``point2d_policy(..., grouped=False)`` build the unrolled tree (nodes ``"obstacle{k}"``), the
-reference of the tests; both have the same functions and parameter values.
+copies also recorded as ``"obstacle{k}"``; group map ``PerCopyMap(SphereDistanceMap)`` on the
+per-copy ``center``/``radius``, the expert's K weights as one
+:class:`ObstacleProximityGroupWeight`, the learner's K MLP weights as one
+:class:`~policies.rmp.StackedMLPWeight` (the tests compare the tree with the same tree built
+with one edge per obstacle, ``tests/point2d_reference.py``).
 """
 
 from __future__ import annotations
@@ -59,7 +58,11 @@ __all__ = [
     "GoalProximityWeight",
     "ObstacleProximityGroupWeight",
     "ObstacleProximityWeight",
+    "aux_spec",
     "build_tree",
+    "expert_weights",
+    "learner_weight",
+    "learner_weights",
     "obs_adapter",
     "point2d_policy",
 ]
@@ -164,7 +167,8 @@ def obs_adapter(obs: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict[str, Tenso
     return obs["q"], obs["qd"], aux
 
 
-def _learner_weight(num_obstacles: int, generator: torch.Generator) -> MLPWeight:
+def learner_weight(num_obstacles: int, generator: torch.Generator) -> MLPWeight:
+    """One learner weight of a 2-D tree (an MLP of the configuration, the task and distances)."""
     spec = aux_spec(num_obstacles)
     keys = list(spec)
     sizes = {k: max(1, int(torch.tensor(spec[k]).prod())) if spec[k] else 1 for k in keys}
@@ -173,7 +177,8 @@ def _learner_weight(num_obstacles: int, generator: torch.Generator) -> MLPWeight
     return MLPWeight(feats, hidden=LEARNER_HIDDEN, generator=generator, floor=1e-2)
 
 
-def _expert_weights(num_obstacles: int) -> dict[str, Weight]:
+def expert_weights(num_obstacles: int) -> dict[str, Weight]:
+    """The expert's edge weights by child name (``"obstacle{k}"`` per obstacle)."""
     # The attractor weight grows away from the goal (1 at the goal, 2 far away): a weight that
     # grew towards the goal would, through Phi_a grad w_a in the reshaped potential, create a
     # spurious minimum ring around the goal.
@@ -187,18 +192,15 @@ def _expert_weights(num_obstacles: int) -> dict[str, Weight]:
     return w
 
 
-def build_tree(num_obstacles: int, weights: dict[str, Weight], *, grouped: bool = True) -> RMPTree:
-    """The 2-D tree: depth 1 for one obstacle, depth 2 (all-obstacle node) for two or more.
+def build_tree(num_obstacles: int, weights: dict[str, Weight]) -> RMPTree:
+    """The 2-D tree: depth 1 for one obstacle, depth 2 (all-obstacle node) for two or more; the
+    K obstacle leaves ONE stacked group (node ``"obstacle"``, recorded as ``(B, K, ...)``).
 
     Args:
         num_obstacles: Number of obstacles ``K``.
         weights: Edge weights by child name: ``"attractor"``, ``"obstacles"`` (K >= 2) and
-            ``"obstacle{k}"`` (one per obstacle), or, for ``grouped=True``, ``"obstacle"`` (a
-            :class:`~policies.rmp.GroupWeight` of the K copies; stacked from the per-obstacle
-            weights when those are given instead).
-        grouped: Build the K obstacle leaves as ONE stacked group (node ``"obstacle"``, recorded
-            as ``(B, K, ...)``; the default) or unrolled as K edges ``"obstacle{k}"`` (the
-            reference the tests compare against).
+            ``"obstacle"`` (a :class:`~policies.rmp.GroupWeight` of the K copies) or
+            ``"obstacle{k}"`` (one per obstacle, stacked into one group weight).
     """
     root = Node("root", 2)
     root.add(
@@ -209,33 +211,22 @@ def build_tree(num_obstacles: int, weights: dict[str, Weight], *, grouped: bool 
     parent = root
     if num_obstacles > 1:
         parent = root.add(Node("obstacles", 2), IdentityMap(2), weight=weights["obstacles"])
-    if grouped:
-        w = weights.get("obstacle")
-        if w is None:
-            w = _stack_weights([weights[f"obstacle{k}"] for k in range(num_obstacles)])
-        keys = [_obstacle_keys(k) for k in range(num_obstacles)]
-        parent.add_group(
-            Node("obstacle", 1, CollisionAvoidance()),
-            PerCopyMap(
-                SphereDistanceMap(2, center_key="center", radius_key="radius"), num_obstacles
-            ),
-            weight=w,
-            per_copy_aux={"center": [c for c, _ in keys], "radius": [r for _, r in keys]},
-            copy_names="obstacle{}",
-        )
-    else:
-        for k in range(num_obstacles):
-            c, r = _obstacle_keys(k)
-            parent.add(
-                Node(f"obstacle{k}", 1, CollisionAvoidance()),
-                SphereDistanceMap(2, center_key=c, radius_key=r),
-                weight=weights[f"obstacle{k}"],
-            )
+    w = weights.get("obstacle")
+    if w is None:
+        w = _stack_weights([weights[f"obstacle{k}"] for k in range(num_obstacles)])
+    keys = [_obstacle_keys(k) for k in range(num_obstacles)]
+    parent.add_group(
+        Node("obstacle", 1, CollisionAvoidance()),
+        PerCopyMap(SphereDistanceMap(2, center_key="center", radius_key="radius"), num_obstacles),
+        weight=w,
+        per_copy_aux={"center": [c for c, _ in keys], "radius": [r for _, r in keys]},
+        copy_names="obstacle{}",
+    )
     return RMPTree(root, aux_spec(num_obstacles))
 
 
 def _stack_weights(ws: list[Weight]) -> GroupWeight:
-    """The per-obstacle weights of the unrolled tree as one group weight (same functions)."""
+    """Per-obstacle weights as one group weight (the same functions)."""
     if all(isinstance(w, MLPWeight) for w in ws):
         return StackedMLPWeight.from_weights(ws)
     if all(isinstance(w, ObstacleProximityWeight) for w in ws):
@@ -245,43 +236,39 @@ def _stack_weights(ws: list[Weight]) -> GroupWeight:
     raise TypeError("no stacked form for these obstacle weights; pass weights['obstacle']")
 
 
-def _unit_weights(num_obstacles: int, grouped: bool) -> dict[str, Weight | GroupWeight]:
+def _unit_weights(num_obstacles: int) -> dict[str, Weight | GroupWeight]:
     """RMPflow: the learner's edges with every weight the constant 1 (paper Sec. 3.3)."""
     w: dict[str, Weight | GroupWeight] = {"attractor": ConstantWeight(1.0)}
     if num_obstacles > 1:
         w["obstacles"] = ConstantWeight(1.0)
-    if grouped:
-        w["obstacle"] = ConstantGroupWeight(1.0, num_obstacles)
-    else:
-        w.update({f"obstacle{k}": ConstantWeight(1.0) for k in range(num_obstacles)})
+    w["obstacle"] = ConstantGroupWeight(1.0, num_obstacles)
     return w
 
 
-def point2d_policy(
-    name: str, env_id: str, num_obstacles: int, seed: int = 0, *, grouped: bool = True
-) -> RMPPolicy:
-    """The expert (``name="expert"``), RMPfusion learner (``"rmpfusion"``) or RMPflow
-    (``"rmpflow"``: the learner's tree with unit weights, nothing to learn) of a 2-D task.
+def learner_weights(num_obstacles: int, seed: int) -> dict[str, Weight]:
+    """The learner's edge weights by child name, initialised from ``seed`` (in this order)."""
+    g = torch.Generator().manual_seed(seed)
+    keys = ["attractor"] + (["obstacle0"] if num_obstacles == 1 else ["obstacles"])
+    keys += [f"obstacle{k}" for k in range(num_obstacles)] if num_obstacles > 1 else []
+    return {k: learner_weight(num_obstacles, g) for k in keys}
 
-    ``grouped=False`` builds the unrolled reference tree (same functions and parameter values,
-    other parameter names).
-    """
+
+def point2d_policy(name: str, env_id: str, num_obstacles: int, seed: int = 0) -> RMPPolicy:
+    """The expert (``name="expert"``), RMPfusion learner (``"rmpfusion"``) or RMPflow
+    (``"rmpflow"``: the learner's tree with unit weights, nothing to learn) of a 2-D task."""
     if name == "expert":
-        weights = _expert_weights(num_obstacles)
+        weights = expert_weights(num_obstacles)
         config = {}
     elif name == "rmpflow":
-        weights = _unit_weights(num_obstacles, grouped)
+        weights = _unit_weights(num_obstacles)
         config = {}
     elif name != "rmpfusion":
         raise ValueError(f"unknown 2-D RMP policy {name!r}; use 'expert', 'rmpfusion' or 'rmpflow'")
     else:
-        g = torch.Generator().manual_seed(seed)
-        keys = ["attractor"] + (["obstacle0"] if num_obstacles == 1 else ["obstacles"])
-        keys += [f"obstacle{k}" for k in range(num_obstacles)] if num_obstacles > 1 else []
-        weights = {k: _learner_weight(num_obstacles, g) for k in keys}
+        weights = learner_weights(num_obstacles, seed)
         config = {"seed": seed}
     policy = RMPPolicy(
-        build_tree(num_obstacles, weights, grouped=grouped),
+        build_tree(num_obstacles, weights),
         obs_adapter,
         name=name,
         env_id=env_id,

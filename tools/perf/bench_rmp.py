@@ -28,7 +28,7 @@ ops replayed from a recording, bitwise the same results). The BC-step variants a
 turns (:func:`interleaved_medians`). Also printed: the BC step without ``dataset_act``, and with
 ``torch.optim`` on the separate parameter tensors instead of the flat buffer, figures 1-3 with the lean
 path off (``set_tracing(False)``: plain eager, Python around every op) and their ratio, the
-unrolled reference tree (``grouped=False``) for figure 1-2, and the number of aten calls of one
+unrolled reference tree (``tests/point2d_reference.py``) for figure 1-2, and the number of aten calls of one
 eager ``predict`` (``torch.profiler``). ``--profile`` adds the profiler tables.
 
 Usage::
@@ -263,7 +263,7 @@ def main(argv=None) -> None:
     from policies.columns import ColumnReplay
 
     from policies import make_policy
-    from policies.tasks.point2d import point2d_policy
+    from tests.point2d_reference import unrolled_policy
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
@@ -287,7 +287,7 @@ def main(argv=None) -> None:
     )
 
     expert = make_policy("expert", ENV_ID)
-    unrolled = point2d_policy("expert", ENV_ID, 2, grouped=False)
+    unrolled = unrolled_policy("expert", ENV_ID, 2)
     big = make_obs(10_000)
     one = _single(make_obs(1, seed=3))
     one_t = make_obs(1, seed=3)
