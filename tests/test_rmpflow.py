@@ -167,7 +167,9 @@ def test_register_method_validates_per_env_settings():
         from benchmarks.algorithms.bc import train_config
         from benchmarks.protocol.tasks import get_protocol
 
-        one, two = (train_config(e, "test-per-env", 0, "paper") for e in ("2d1level", "2d2level"))
+        one, two = (
+            train_config(get_protocol(e), spec, 0, "paper") for e in ("2d1level", "2d2level")
+        )
         assert spec.name == "test-per-env" and one.lr == 2e-3 and one.weight_decay == 0
         # not in the mapping: the protocol's default learning rate
         assert two.lr == get_protocol("2d2level").train_for("paper").default_lr

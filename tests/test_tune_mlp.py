@@ -15,7 +15,8 @@ from benchmarks.algorithms.tuning import TuneConfig, run_study, split_by_group
 from benchmarks.io import canonical_json, config_hash
 from benchmarks.pipeline.cell import make_cell
 from benchmarks.protocol.datasets import load_dataset
-from benchmarks.protocol.methods import build_policy
+from benchmarks.protocol.methods import build_policy, get_method
+from benchmarks.protocol.tasks import get_protocol
 from policies import make_policy
 from policies.mlp import (
     BUDGET_RTOL,
@@ -209,7 +210,7 @@ def test_default_baselines_follow_the_tuned_preset(env, name):
     p = get_preset("v2", env, name)
     pol = build_policy(name, env, seed=0)
     assert len(pol.hidden) == p.depth and pol.features == p.features
-    tc = train_config(env, name, 0, "paper")
+    tc = train_config(get_protocol(env), get_method(name), 0, "paper")
     assert tc.lr == p.lr and tc.weight_decay == p.weight_decay
     cell = make_cell(env, name, 0, "paper", {})
     assert cell.train == tc

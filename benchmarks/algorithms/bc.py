@@ -307,8 +307,8 @@ def register_algorithm(
 
 
 def train_config(
-    env: str,
-    method: str,
+    protocol: Any,
+    spec: Any,
     seed: int,
     suite: str,
     algo: str | None = None,
@@ -325,8 +325,8 @@ def train_config(
     settings=...)``, e.g. DAgger's rounds, in ``extra[algo]``).
 
     Args:
-        env: Env id or short name.
-        method: A registered, trainable method.
+        protocol: The task's :class:`~benchmarks.protocol.tasks.TaskProtocol`.
+        spec: The method's :class:`~benchmarks.protocol.methods.MethodSpec` (trainable).
         seed: Train seed.
         suite: ``"paper"`` or ``"quick"``.
         algo: Training algorithm; ``None``: the protocol's (``"bc"``).
@@ -334,33 +334,26 @@ def train_config(
             :data:`COMPILE_MIN_ITERATIONS` iterations); ``--no-compile``.
 
     Raises:
-        ValueError: unknown algorithm, env or method.
+        ValueError: unknown algorithm.
     """
-    from benchmarks.protocol.methods import get_method, per_env
-    from benchmarks.protocol.tasks import get_protocol
-    from policies.registry import short_name
-
-    protocol = get_protocol(env)
-    spec = get_method(method)
     tp = protocol.train_for(suite)
+    snapshots = tp.snapshots_for(spec.name)
     algo = tp.algorithm if algo is None else algo
     get_algorithm(algo)
     extra = {algo: _SETTINGS[algo](protocol, suite)} if algo in _SETTINGS else {}
-    build = dict((spec.settings or {}).get(short_name(protocol.env_id), {}))
+    lr, weight_decay, build = spec.on_env(protocol.env_id)
     if build:
         extra["settings"] = build
-    lr = per_env(spec.lr, protocol.env_id)
-    weight_decay = per_env(spec.weight_decay, protocol.env_id)
     return TrainConfig(
-        method,
+        spec.name,
         protocol.env_id,
         seed,
         tp.iterations,
         batch_size=tp.batch_size,
         optimizer=tp.optimizer,
         lr=tp.default_lr if lr is None else lr,
-        weight_decay=0.0 if weight_decay is None else weight_decay,
-        snapshots=tp.snapshots_for(method),
+        weight_decay=weight_decay,
+        snapshots=snapshots,
         eval_every=tp.eval_every,
         extra=extra,
         algorithm=algo,

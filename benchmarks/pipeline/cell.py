@@ -152,9 +152,10 @@ def make_cell(
         ValueError: unknown algorithm.
     """
     protocol = get_protocol(env)
-    spec = get_method(method)
     tp = protocol.train_for(suite)
+    rule = tp.checkpoint_rule(method)
     horizon = protocol.eval.horizon.get(suite, 0)
+    spec = get_method(method)
     spec.check_env(protocol.env_id)
     if not spec.trainable:
         get_algorithm(tp.algorithm if algo is None else algo)
@@ -169,9 +170,8 @@ def make_cell(
             shas,
             horizon,
         )
-    train = train_config(protocol.env_id, method, seed, suite, algo, compile)
+    train = train_config(protocol, spec, seed, suite, algo, compile)
     stages = train.snapshots
-    rule = tp.checkpoint_rule(method)
     return CellConfig(protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon)
 
 

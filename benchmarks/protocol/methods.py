@@ -96,6 +96,15 @@ class MethodSpec:
     default: bool = True
     settings: Mapping[str, Mapping[str, Any]] | None = None
 
+    def on_env(self, env_id: str) -> tuple[float | None, float, dict[str, Any]]:
+        """``(lr, weight_decay, build settings)`` registered for ``env_id``: ``lr`` ``None`` when
+        none is (the task protocol's default applies), weight decay 0 and no settings by default."""
+        from policies.registry import short_name
+
+        wd = per_env(self.weight_decay, env_id)
+        build = dict((self.settings or {}).get(short_name(env_id), {}))
+        return per_env(self.lr, env_id), 0.0 if wd is None else wd, build
+
     def applies_to(self, env_id: str) -> bool:
         """Whether the method is defined on ``env_id`` (see ``envs``)."""
         from policies.registry import short_name
