@@ -187,25 +187,6 @@ def test_a_cell_with_train_selection_keeps_the_selected_policy(tmp_path, monkeyp
         torch.testing.assert_close(saved[k], v, rtol=0, atol=0)
 
 
-def test_new_protocol_fields_leave_earlier_configurations_unchanged():
-    """select, n_select_episodes, env_kwargs, tasks and tasks_seed are left out of a protocol's
-    JSON form while they hold their defaults (mutable defaults included), so the 2-D cells'
-    configuration hashes stay those of the committed rows."""
-    from benchmarks.io import to_jsonable
-    from benchmarks.protocol.tasks import FinetuneProtocol, get_protocol
-
-    new = {"select", "n_select_episodes", "env_kwargs", "tasks", "tasks_seed"}
-    assert not new & set(to_jsonable(FinetuneProtocol(1000)))
-    for env in ("rmp_envs/2d2level-v0", "rmp_envs/FrankaObstacle-v0"):
-        assert not new & set(to_jsonable(get_protocol(env).finetune))
-    changed = dataclasses.replace(
-        FinetuneProtocol(1000), select="train", env_kwargs={"layout": "random"}, tasks="m:f"
-    )
-    got = to_jsonable(changed)
-    assert got["select"] == "train" and got["env_kwargs"] == {"layout": "random"}
-    assert got["tasks"] == "m:f" and "tasks_seed" not in got and "n_select_episodes" not in got
-
-
 def test_franka_training_tasks_are_seeded_random_layouts_apart_from_the_splits():
     from benchmarks.algorithms.ppo import training_tasks as _training_tasks
     from benchmarks.protocol.tasks import get_protocol

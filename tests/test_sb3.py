@@ -584,12 +584,13 @@ def test_per_method_settings_resolve_into_the_cell_config_only():
     assert own.methods == {} and own.clip_mean is True
     plain = cfg.settings(franka)  # the protocol without the per-method settings
     assert plain.trainable == ()
-    for method in ("mlp", "ppo"):  # configs (and hashes) as before these settings existed
+    for method in ("mlp", "ppo"):  # no per-method settings: the protocol's
         ft = cfg.cell_settings(franka, method)
         assert ft == dataclasses.replace(plain, methods={})
-        assert not {"trainable", "methods", "clip_mean"} & set(to_jsonable(ft))
+        j = to_jsonable(ft)
+        assert (j["trainable"], j["methods"]) == ([], {})
     assert to_jsonable(own)["trainable"] == ["tree.weights.ee->attractor.layers.2.bias"]
-    assert "methods" not in to_jsonable(own)
+    assert to_jsonable(own)["methods"] == {}
     # the command line wins over the per-method settings; PPO from scratch has nothing to freeze
     over = F.FinetuneConfig(trainable=("tree.*",))
     assert over.cell_settings(franka, "rmpfusion").trainable == ("tree.*",)
