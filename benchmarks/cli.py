@@ -283,6 +283,11 @@ def _dispatch(cmd) -> int:
             if not rows:
                 raise UsageError(f"no rows of {path} match --method {' '.join(cmd.methods)}")
         print(to_markdown(aggregate(rows), cmd.metrics))
+        if cmd.update:
+            from benchmarks.report.summary import update_results_docs
+
+            for p in update_results_docs(cmd.out, cmd.update):
+                print(f"updated {p}", file=sys.stderr)
         return 0
     from benchmarks.report.plots import plot_all
 

@@ -464,11 +464,15 @@ class LeaderboardCommand:
         out: Results directory.
         methods: Only rows whose method matches one of these (shell patterns: '*+ppo' ppo).
         metrics: Columns to show (default: the standard set of benchmarks.report.summary).
+        update: Markdown files whose generated blocks (<!-- results:start [view] --> ...
+            <!-- results:end -->) are rewritten from OUT, e.g. README.md results/README.md
+            docs/results.md.
     """
 
     out: str = "results"
     methods: Annotated[tuple[str, ...] | None, tyro.conf.arg(name="method")] = None
     metrics: tuple[str, ...] | None = None
+    update: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

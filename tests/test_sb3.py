@@ -124,7 +124,7 @@ def test_ppo_learns_records_V_and_round_trips(ckpts, tmp_path):
     assert any(not torch.equal(before[k], after[k]) for k in before), (
         "PPO did not update the RMP weights"
     )
-    # evaluation rollouts on a few fixed tasks record V (short horizon through rollout_point2d)
+    # evaluation rollouts on a few fixed tasks record V (short horizon through rmp_envs.rollout)
     batch = _obs_batch(env, 3)
     episodes = {
         "goal": batch["goal"],
@@ -165,11 +165,11 @@ def quick_data(tmp_path_factory):
 
 def test_finetune_cell_writes_curve_model_row(ckpts, quick_data, tmp_path, monkeypatch):
     import benchmarks.pipeline.finetune as F
-    import rmp_envs.rollout2d as R
+    import rmp_envs.rollout as R
     from benchmarks.protocol.methods import load_checkpoint
 
-    real = R.rollout_point2d  # 300 steps max keep the evaluations short
-    monkeypatch.setattr(R, "rollout_point2d", lambda *a, **k: real(*a, **{**k, "max_steps": 300}))
+    real = R.vector_rollout  # 300 steps max keep the evaluations short
+    monkeypatch.setattr(R, "vector_rollout", lambda *a, **k: real(*a, **{**k, "max_steps": 300}))
     bc_dir = ckpts["rmpfusion"].parents[2]
     cfg = F.FinetuneConfig(
         envs=("2d1level",),
@@ -584,13 +584,11 @@ def test_per_method_settings_resolve_into_the_cell_config_only():
     assert own.methods == {} and own.clip_mean is True
     plain = cfg.settings(franka)  # the protocol without the per-method settings
     assert plain.trainable == ()
-    for method in ("mlp", "ppo"):  # no per-method settings: the protocol's
+    for method in ("mlp", "ppo"):  # the per-method settings reach only their method
         ft = cfg.cell_settings(franka, method)
         assert ft == dataclasses.replace(plain, methods={})
-        j = to_jsonable(ft)
-        assert (j["trainable"], j["methods"]) == ([], {})
     assert to_jsonable(own)["trainable"] == ["tree.weights.ee->attractor.layers.2.bias"]
-    assert to_jsonable(own)["methods"] == {}
+    assert to_jsonable(own)["methods"] == {}  # resolved: the cell holds its own settings only
     # the command line wins over the per-method settings; PPO from scratch has nothing to freeze
     over = F.FinetuneConfig(trainable=("tree.*",))
     assert over.cell_settings(franka, "rmpfusion").trainable == ("tree.*",)

@@ -7,7 +7,7 @@ instead of raised), how many tasks exceed a bound, torque saturation, the larges
 the Lyapunov value ``V`` relative to ``V0``, and for each miss its final distance and the control
 point closest to a cylinder.
 
-Task sets (``--sets``; every rollout is one lockstep batch, :func:`rmp_envs.franka.rollout.rollout`):
+Task sets (``--sets``; every rollout is one lockstep batch, :func:`rmp_envs.franka.vector.rollout_tasks`):
 
 * ``protocol``: the dataset protocol, ``tasks_for_protocol(1000, 110, "train")`` and
   ``tasks_for_protocol(2000, 20, "test")``.
@@ -33,7 +33,7 @@ __all__ = ["main", "summarize"]
 
 
 def summarize(r: dict, tasks: list[dict]) -> dict:
-    """Figures of one :func:`~rmp_envs.franka.rollout.rollout` result (clip mode)."""
+    """Figures of one :func:`~rmp_envs.franka.vector.rollout_tasks` result (clip mode)."""
     from policies.robots import panda
     from rmp_envs.franka.env import cylinder_clearance
 
@@ -105,7 +105,7 @@ def _print(name: str, n_obstacles: int, s: dict, seconds: float) -> None:
 
 def main(argv: list[str] | None = None) -> dict[str, dict]:
     from policies import make_policy
-    from rmp_envs.franka.rollout import rollout
+    from rmp_envs.franka.vector import rollout_tasks as rollout
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sets", nargs="+", default=list(SETS), choices=SETS)
