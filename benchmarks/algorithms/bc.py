@@ -30,10 +30,9 @@ __all__ = [
     "Fitter",
     "TrainConfig",
     "TrainResult",
-    "algorithm_names",
-    "algorithm_settings",
     "get_algorithm",
     "register_algorithm",
+    "train_config",
     "train_policy",
 ]
 
@@ -58,11 +57,10 @@ class TrainConfig:
     compile: bool = False
     """Train through :meth:`RMPPolicy.compile <policies.rmp_policy.RMPPolicy.compile>`
     (``torch.compile`` of the forward and backward): set by
-    :func:`benchmarks.pipeline.cell.make_cell` for runs of at least
+    :func:`train_config` for runs of at least
     :data:`COMPILE_MIN_ITERATIONS` iterations unless ``--no-compile``."""
     weight_decay: float = 0.0
-    """The optimizer's weight decay; left out of the hashed JSON while 0, so configurations
-    from before the field existed keep their hash."""
+    """The optimizer's weight decay (0: none)."""
 
 
 @dataclass
@@ -309,16 +307,59 @@ def register_algorithm(
         _SETTINGS.pop(name, None)
 
 
-def algorithm_names() -> tuple[str, ...]:
-    """The registered training algorithms (registration order)."""
-    return tuple(_ALGORITHMS)
+def train_config(
+    protocol: Any,
+    spec: Any,
+    seed: int,
+    suite: str,
+    algo: str | None = None,
+    compile: bool = True,
+) -> TrainConfig:
+    """The training configuration of a learner (env, method, seed) for ``suite``: the ONE place
+    where a method's settings for a task are resolved.
 
+    From the task's :class:`~benchmarks.protocol.tasks.TrainProtocol` of ``suite`` (iterations,
+    batch size, optimizer, snapshots, evaluation period, the default learning rate, the
+    algorithm), the method's registration (:class:`~benchmarks.protocol.methods.MethodSpec`: its
+    learning rate, weight decay and build settings on this env, e.g. an MLP preset, hashed into
+    ``extra["settings"]``) and the algorithm's settings for the task (``register_algorithm(...,
+    settings=...)``, e.g. DAgger's rounds, in ``extra[algo]``).
 
-def algorithm_settings(name: str, protocol: Any, suite: str) -> dict:
-    """``TrainConfig.extra`` of a cell trained by ``name`` (``{}`` for BC: its hash is unchanged)."""
-    get_algorithm(name)
-    fn = _SETTINGS.get(name)
-    return {} if fn is None else {name: fn(protocol, suite)}
+    Args:
+        protocol: The task's :class:`~benchmarks.protocol.tasks.TaskProtocol`.
+        spec: The method's :class:`~benchmarks.protocol.methods.MethodSpec` (trainable).
+        seed: Train seed.
+        suite: ``"paper"`` or ``"quick"``.
+        algo: Training algorithm; ``None``: the protocol's (``"bc"``).
+        compile: Train through ``torch.compile`` where it pays (runs of at least
+            :data:`COMPILE_MIN_ITERATIONS` iterations); ``--no-compile``.
+
+    Raises:
+        ValueError: unknown algorithm.
+    """
+    tp = protocol.train_for(suite)
+    snapshots = tp.snapshots_for(spec.name)
+    algo = tp.algorithm if algo is None else algo
+    get_algorithm(algo)
+    extra = {algo: _SETTINGS[algo](protocol, suite)} if algo in _SETTINGS else {}
+    lr, weight_decay, build = spec.on_env(protocol.env_id)
+    if build:
+        extra["settings"] = build
+    return TrainConfig(
+        spec.name,
+        protocol.env_id,
+        seed,
+        tp.iterations,
+        batch_size=tp.batch_size,
+        optimizer=tp.optimizer,
+        lr=tp.default_lr if lr is None else lr,
+        weight_decay=weight_decay,
+        snapshots=snapshots,
+        eval_every=tp.eval_every,
+        extra=extra,
+        algorithm=algo,
+        compile=compile and tp.iterations >= COMPILE_MIN_ITERATIONS,
+    )
 
 
 def get_algorithm(name: str) -> Callable[..., TrainResult]:

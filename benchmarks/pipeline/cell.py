@@ -25,9 +25,9 @@ from benchmarks.algorithms import dagger as _dagger  # noqa: F401  (registers th
 from benchmarks.algorithms.bc import (
     COMPILE_MIN_ITERATIONS,
     TrainConfig,
-    algorithm_settings,
     get_algorithm,
     save_curve,
+    train_config,
 )
 from benchmarks.io import (
     NUMBER,
@@ -161,14 +161,14 @@ def make_cell(
         ValueError: unknown algorithm.
     """
     protocol = get_protocol(env)
-    spec = get_method(method)
     tp = protocol.train_for(suite)
-    algo = tp.algorithm if algo is None else algo
-    extra = algorithm_settings(algo, protocol, suite)
+    rule = tp.checkpoint_rule(method)
     compile = compile and tp.iterations >= COMPILE_MIN_ITERATIONS  # where it pays: long runs
     horizon = protocol.eval.horizon.get(suite, 0)
+    spec = get_method(method)
     spec.check_env(protocol.env_id)
     if not spec.trainable:
+        get_algorithm(tp.algorithm if algo is None else algo)
         return CellConfig(
             protocol.env_id,
             method,
@@ -181,24 +181,8 @@ def make_cell(
             horizon,
             compile,
         )
-    stages = tp.snapshots_for(method)
-    settings = spec.settings_for(protocol.env_id)  # what the factory builds (MLP preset)
-    train = TrainConfig(
-        method,
-        protocol.env_id,
-        seed,
-        tp.iterations,
-        batch_size=tp.batch_size,
-        optimizer=tp.optimizer,
-        lr=spec.lr_for(protocol.env_id, tp.default_lr),
-        weight_decay=spec.weight_decay_for(protocol.env_id),
-        snapshots=stages,
-        eval_every=tp.eval_every,
-        extra={**extra, **({"settings": settings} if settings else {})},
-        algorithm=algo,
-        compile=compile,
-    )
-    rule = tp.checkpoint_rule(method)
+    train = train_config(protocol, spec, seed, suite, algo, compile)
+    stages = train.snapshots
     return CellConfig(
         protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon, compile
     )
