@@ -46,7 +46,7 @@ import torch
 
 from benchmarks.algorithms.bc import Fitter, TrainConfig, TrainResult, register_algorithm
 from benchmarks.protocol.datasets import Dataset
-from benchmarks.protocol.evaluate import batch_loss
+from benchmarks.protocol.evaluate import batch_loss, eager_act
 from benchmarks.protocol.generate import rollout_samples
 from benchmarks.protocol.tasks import DaggerProtocol, TaskProtocol, get_protocol
 from policies.base import BasePolicy
@@ -229,8 +229,9 @@ def collect_round(
     obs = {k: samples[k] for k in keys}
     ii, tt = _visited(r.length)
     with torch.inference_mode():
-        ex = expert.double().act(
-            {k: torch.as_tensor(obs[k], dtype=torch.float64) for k in expert.obs_keys}
+        ex = eager_act(
+            expert.double(),
+            {k: torch.as_tensor(obs[k], dtype=torch.float64) for k in expert.obs_keys},
         )
     b = np.asarray(r.action_bound, np.float64)
     labels = np.clip(ex.numpy(), -b, b)

@@ -256,6 +256,9 @@ def _for_eval(cell: CellConfig, policy):
 def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> str:
     """Train and/or evaluate one cell; returns its directory. Skips finished work."""
     torch.set_num_threads(1)
+    # one graph per (tree structure, batch size, dtype, grad mode): a worker's cells need more
+    # than dynamo's default budget of 8 per compiled function
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
     out_p, data_p = Path(out), Path(data_dir)
     protocol = get_protocol(cell.env_id)
     d = cell_dir(out_p, cell)

@@ -58,6 +58,7 @@ __all__ = [
     "ONLINE_PERIOD_S",
     "batch_loss",
     "dataset_tensors",
+    "eager_act",
     "evaluate",
     "evaluate_policy",
     "lyapunov_rtol",
@@ -78,19 +79,24 @@ def dataset_tensors(
     return obs, torch.as_tensor(ds.actions, dtype=dtype)
 
 
+def eager_act(policy, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    """``policy.act(obs)`` on the eager path (``act_eager`` where the policy has one, compiled
+    or not): for batches whose size varies (labels of visited states, dataset chunks), where a
+    compiled graph per size would cost more than it saves."""
+    return getattr(policy, "act_eager", policy.act)(obs)
+
+
 def batch_loss(policy: BasePolicy, ds: Dataset, chunk: int = 4096) -> float:
     """Mean squared error (over samples and action dims) on a whole dataset.
 
-    Evaluated eagerly (``act_eager`` where the policy has one): the chunks' sizes vary, and a
-    compiled graph per size would cost more than it saves."""
+    Evaluated eagerly (:func:`eager_act`): the chunks' sizes vary."""
     obs, act = dataset_tensors(ds, policy.dtype)
     n = act.shape[0]
     total = 0.0
-    act_fn = getattr(policy, "act_eager", policy.act)
     with torch.inference_mode():
         for s in range(0, n, chunk):
             o = {k: v[s : s + chunk] for k, v in obs.items()}
-            total += float(((act_fn(o) - act[s : s + chunk]) ** 2).sum())
+            total += float(((eager_act(policy, o) - act[s : s + chunk]) ** 2).sum())
     return total / (n * act.shape[1])
 
 
@@ -189,8 +195,8 @@ def online_loss(
     if not len(learner_actions):
         return dict.fromkeys(keys, float("nan"))
     with torch.inference_mode():
-        ex = expert.double().act(
-            {k: torch.as_tensor(v, dtype=torch.float64) for k, v in obs_at.items()}
+        ex = eager_act(
+            expert.double(), {k: torch.as_tensor(v, dtype=torch.float64) for k, v in obs_at.items()}
         )
     ex = ex.numpy()
     learner_actions = np.asarray(learner_actions, dtype=np.float64)
