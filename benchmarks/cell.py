@@ -162,13 +162,15 @@ def make_cell(
             shas,
             horizon,
         )
-    stages = tp.snapshots_for(method)
+    iterations = tp.iterations if spec.iterations is None else spec.iterations
+    validation = spec.validation if algo == "bc" else 0.0  # model selection of BC cells only
+    stages = tuple(s for s in tp.snapshots_for(method) if s <= iterations)
     settings = spec.settings_for(protocol.env_id)  # what the factory builds (MLP preset)
     train = TrainConfig(
         method,
         protocol.env_id,
         seed,
-        tp.iterations,
+        iterations,
         batch_size=tp.batch_size,
         optimizer=tp.optimizer,
         lr=spec.lr_for(protocol.env_id, tp.default_lr),
@@ -177,8 +179,17 @@ def make_cell(
         eval_every=tp.eval_every,
         extra={**extra, **({"settings": settings} if settings else {})},
         algorithm=algo,
+        validation=validation,
     )
     rule = tp.checkpoint_rule(method)
+    if iterations != tp.iterations:
+        rule = f"closed-form fit ({iterations} iterations)" if iterations == 0 else rule
+    if validation > 0:
+        held = f"{validation:.0%} of the training scenes (or trajectories) held out"
+        if tp.snapshot_rows and stages:
+            rule = f"snapshots {list(stages)}, each the lowest validation MSE up to it ({held})"
+        else:
+            rule = f"lowest validation MSE within {iterations} iterations ({held})"
     return CellConfig(protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon)
 
 

@@ -34,6 +34,7 @@ from torch import Tensor, nn
 
 from benchmarks.io import atomic_write_bytes
 from policies.base import BasePolicy
+from policies.mlp_presets import DEFAULT_PRESET as DEFAULT_MLP_PRESET
 
 __all__ = [
     "MethodError",
@@ -83,6 +84,11 @@ class MethodSpec:
             beyond its name (the MLP baselines' preset, depth and features). Hashed into the
             cell's configuration (``TrainConfig.extra["settings"]``), so a changed preset gives
             new cells instead of reusing checkpoints of another network.
+        validation: Share of the training scenes (2-D) or trajectories (one-scene data) held out
+            for model selection: the cell keeps the policy of the lowest validation MSE
+            (:mod:`benchmarks.validation`); 0: the last iteration's.
+        iterations: BC iterations instead of the protocol's (0: a closed-form fit in
+            ``fit_normalizer``, the ``linear`` baseline); ``None``: the protocol's.
     """
 
     name: str
@@ -95,6 +101,8 @@ class MethodSpec:
     envs: tuple[str, ...] | None = None
     default: bool = True
     settings: Mapping[str, Mapping[str, Any]] | None = None
+    validation: float = 0.0
+    iterations: int | None = None
 
     def settings_for(self, env_id: str) -> dict[str, Any]:
         """The build settings on ``env_id`` (``{}`` for none)."""
@@ -170,19 +178,23 @@ def register_method(
     envs: tuple[str, ...] | list[str] | None = None,
     default: bool = True,
     settings: Mapping[str, Mapping[str, Any]] | None = None,
+    validation: float = 0.0,
+    iterations: int | None = None,
     overwrite: bool = False,
 ) -> MethodSpec:
     """Register a method under ``name`` (see the module docstring for the factory contract).
 
     Args:
         name, factory, trainable, lr, description, scales_to_variants, weight_decay, envs,
-            default, settings: see :class:`MethodSpec` (``envs`` may be full ids or short names).
+            default, settings, validation, iterations: see :class:`MethodSpec` (``envs`` may be
+            full ids or short names).
         overwrite: Replace an existing registration.
 
     Raises:
         MethodError: ``name`` is empty or already registered (pass ``overwrite=True`` to replace
             it), ``factory`` is not callable, ``lr`` is not positive, ``weight_decay`` negative or
-            ``envs`` names an unknown env.
+            ``envs`` names an unknown env, ``validation`` lies outside [0, 1) or ``iterations``
+            is negative.
     """
     if not isinstance(name, str) or not name.strip() or "," in name:
         raise MethodError(f"method name must be a non-empty string without ',', got {name!r}")
@@ -192,6 +204,10 @@ def register_method(
         )
     lr = _check_per_env(name, "lr", lr, allow_zero=False)
     weight_decay = _check_per_env(name, "weight_decay", weight_decay, allow_zero=True)
+    if not (isinstance(validation, int | float) and 0.0 <= validation < 1.0):
+        raise MethodError(f"method {name!r}: validation must lie in [0, 1), got {validation!r}")
+    if iterations is not None and not (isinstance(iterations, int) and iterations >= 0):
+        raise MethodError(f"method {name!r}: iterations must be an int >= 0, got {iterations!r}")
     if envs is not None:
         from policies.registry import canonical_env_id, short_name
 
@@ -214,6 +230,8 @@ def register_method(
         envs,
         bool(default),
         None if settings is None else {str(k): dict(v) for k, v in settings.items()},
+        float(validation),
+        iterations,
     )
     _METHODS[name] = spec
     return spec
@@ -285,8 +303,13 @@ def export_registrations(names) -> dict[str, dict[str, Any]]:
             "envs": spec.envs,
             "default": spec.default,
             "settings": spec.settings,
+            "validation": spec.validation,
+            "iterations": spec.iterations,
         }
     return out
+
+
+_OPTIONAL_FIELDS = ("weight_decay", "envs", "default", "settings", "validation", "iterations")
 
 
 def import_registrations(registrations: dict[str, dict[str, Any]]) -> None:
@@ -295,7 +318,7 @@ def import_registrations(registrations: dict[str, dict[str, Any]]) -> None:
         if name not in _METHODS:
             keys = ("trainable", "lr", "description", "scales_to_variants")
             kw = {k: r[k] for k in keys}
-            kw.update({k: r[k] for k in ("weight_decay", "envs", "default", "settings") if k in r})
+            kw.update({k: r[k] for k in _OPTIONAL_FIELDS if k in r})
             register_method(name, _import_factory(r["ref"]), **kw)
 
 
@@ -432,6 +455,36 @@ def _builtin(name: str, preset: str | None = None) -> Callable[..., nn.Module]:
     return factory
 
 
+VALIDATION_FRACTION = 0.2
+"""Share of the training scenes (trajectories on one-scene data) the MLP baselines validate on."""
+
+
+def _mlp_envs(name: str, preset: str) -> tuple[str, ...]:
+    from policies.mlp_presets import PRESETS
+
+    return tuple(env for (env, n) in PRESETS[preset] if n == name)
+
+
+def _zero(env_id: str, seed: int = 0) -> nn.Module:
+    from policies.linear import ZeroPolicy
+    from policies.registry import task_info
+
+    task = task_info(env_id)
+    return ZeroPolicy(task.env_id, tuple(task.obs_dims), task.action_dim, seed=seed)
+
+
+def _linear(env_id: str, seed: int = 0) -> nn.Module:
+    """Least squares on the features of the ``mlp`` baseline's preset on the env."""
+    from policies.linear import LinearPolicy
+    from policies.mlp_presets import DEFAULT_PRESET, get_preset
+    from policies.registry import short_name, task_info
+
+    task = task_info(env_id)
+    setting = get_preset(DEFAULT_PRESET, short_name(task.env_id), "mlp")
+    features = setting.features if setting is not None else "raw"
+    return LinearPolicy(task.env_id, task.obs_dims, task.action_dim, features=features, seed=seed)
+
+
 def _mlp_setting(name: str, what: str, preset: str = "v2") -> dict[str, float]:
     from policies.mlp_presets import PRESETS
 
@@ -469,21 +522,32 @@ register_method(
     description="learnable RMP-tree*",
     scales_to_variants=True,
 )
+for _name, _what in (
+    ("mlp", "MLP, as many params as rmpfusion (tuned, early-stopped)"),
+    ("mlp-large", "MLP, 5.8x the params (tuned, early-stopped)"),
+    ("mlp-ego", "MLP in the goal-aligned frame (symmetry prior), rmpfusion's budget; 2-D"),
+):
+    register_method(
+        _name,
+        _builtin(_name),
+        lr=_mlp_setting(_name, "lr", DEFAULT_MLP_PRESET),
+        weight_decay=_mlp_setting(_name, "weight_decay", DEFAULT_MLP_PRESET),
+        settings=_mlp_settings(_name, DEFAULT_MLP_PRESET),
+        description=_what,
+        envs=_mlp_envs(_name, DEFAULT_MLP_PRESET),
+        validation=VALIDATION_FRACTION,
+    )
 register_method(
-    "mlp",
-    _builtin("mlp"),
-    lr=_mlp_setting("mlp", "lr"),
-    weight_decay=_mlp_setting("mlp", "weight_decay"),
-    settings=_mlp_settings("mlp", "v2"),
-    description="MLP, as many params as rmpfusion (tuned)",
+    "zero",
+    _zero,
+    trainable=False,
+    description="predicts zero acceleration (the floor of the batch loss)",
 )
 register_method(
-    "mlp-large",
-    _builtin("mlp-large"),
-    lr=_mlp_setting("mlp-large", "lr"),
-    weight_decay=_mlp_setting("mlp-large", "weight_decay"),
-    settings=_mlp_settings("mlp-large", "v2"),
-    description="MLP, 5.8x the params (tuned)",
+    "linear",
+    _linear,
+    iterations=0,
+    description="least squares on the mlp features (closed form)",
 )
 register_method(
     "rmpflow",

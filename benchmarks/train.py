@@ -59,6 +59,9 @@ class TrainConfig:
     weight_decay: float = field(default=0.0, metadata={OMIT_DEFAULT: True})
     """The optimizer's weight decay; left out of the hashed JSON while 0, so configurations
     from before the field existed keep their hash."""
+    validation: float = field(default=0.0, metadata={OMIT_DEFAULT: True})
+    """Share of the training scenes (or trajectories) held out for model selection
+    (:mod:`benchmarks.validation`); 0: none, the last iteration's policy is kept."""
 
 
 @dataclass
@@ -492,8 +495,14 @@ def train_policy(
 
     Returns:
         :class:`TrainResult` with the learning curve (iteration, train_loss, test_loss), the
-        state dicts at ``cfg.snapshots`` and ``row = {"expert_labels": len(train)}``.
+        state dicts at ``cfg.snapshots`` and ``row = {"expert_labels": len(train)}``. With
+        ``cfg.validation > 0``: the policy of the lowest validation MSE
+        (:func:`benchmarks.validation.train_selected`; the test split only gives the curve).
     """
+    if cfg.validation > 0:
+        from benchmarks.validation import train_selected
+
+        return train_selected(cfg, policy, train, test, progress=progress)
     fit = Fitter(cfg, policy, train, test, progress)
     fit.run(cfg.iterations)
     return fit.result(row={"expert_labels": fit.n_samples})
@@ -502,9 +511,10 @@ def train_policy(
 def save_curve(path: Path, curve: list[dict]) -> None:
     from benchmarks.io import atomic_write_text
 
-    lines = ["iteration,train_loss,test_loss"] + [
-        f"{r['iteration']},{r['train_loss']!r},{r['test_loss']!r}" for r in curve
-    ]
+    cols = ["iteration", "train_loss", "test_loss"] + (
+        ["val_loss"] if "val_loss" in curve[0] else []
+    )
+    lines = [",".join(cols)] + [",".join(repr(r[c]) for c in cols) for r in curve]
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 

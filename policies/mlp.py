@@ -18,6 +18,18 @@ Input features (``features=``):
   (obstacle centre in the plane; the Franka cylinders are vertical, so their centre is x-y).
   The raw features are kept (added, not replaced) so the first columns are the observation
   itself, as the SB3 critic's standardisation expects.
+- ``"egocentric"``: the task positions replaced by their offsets from ``p``: every key but
+  ``p``'s own, ``goal`` and ``obstacles``, then ``goal - p`` and, per obstacle,
+  ``obstacles[:, k, :2] - p[:2]`` followed by its other columns (radius, height). The network
+  never sees where in the workspace the scene lies, only where its parts are from the point it
+  controls (the Franka keeps its joint state ``q``, ``qd``: ``p`` is the end effector).
+- ``"goal-frame"`` (planar tasks, ``q`` and ``goal`` 2-D): the egocentric features in the
+  goal-aligned frame, whose x axis points from ``q`` to the goal: ``|goal - q|``, ``R qd`` and
+  per obstacle ``R (centre_k - q)`` and its radius, with ``R`` the rotation onto that frame; the
+  network's output is an acceleration in that frame, rotated back (``R^T``). This builds in the
+  task's symmetry under rotations and translations of the whole scene (the expert is
+  equivariant), a strong prior a generic unstructured learner does not have: the ``mlp-ego``
+  baseline.
 
 The hidden sizes of the built-in baselines come from a preset (:mod:`policies.mlp_presets`):
 depth and features per (env, name); the equal widths are derived so that the parameter count
@@ -42,6 +54,8 @@ __all__ = [
     "MLPPolicy",
     "build_mlp",
     "derive_hidden",
+    "feature_vector",
+    "goal_frame",
     "matched_hidden",
     "mlp_param_count",
     "param_budget",
@@ -49,7 +63,7 @@ __all__ = [
 ]
 
 LARGE_FACTOR = 5.8
-FEATURES = ("raw", "relative")
+FEATURES = ("raw", "relative", "egocentric", "goal-frame")
 BUDGET_RTOL = 0.10
 """Allowed relative deviation of a baseline's parameter count from its budget."""
 
@@ -65,20 +79,84 @@ def param_budget(name: str, task, seed: int = 0, **kwargs) -> int:
     return round(target * LARGE_FACTOR) if name == "mlp-large" else target
 
 
+def _controlled_key(keys) -> str:
+    return "ee" if "ee" in keys else "q"
+
+
 def n_features(obs_dims: Mapping[str, tuple[int, ...]], features: str) -> int:
     """Width of the feature vector of :class:`MLPPolicy` for ``obs_dims`` and ``features``."""
+    if features not in FEATURES:
+        raise ValueError(f"features must be one of {list(FEATURES)}, got {features!r}")
     n = sum(int(np.prod(s)) for s in obs_dims.values())
     if features == "raw":
         return n
-    if features != "relative":
-        raise ValueError(f"features must be one of {list(FEATURES)}, got {features!r}")
     missing = [k for k in ("q", "goal", "obstacles") if k not in obs_dims]
     if missing:
         raise ValueError(
-            f"features 'relative' needs observation keys q, goal and obstacles; missing {missing}"
+            f"features {features!r} needs observation keys q, goal and obstacles; missing {missing}"
         )
-    n_obstacles = int(obs_dims["obstacles"][0])
-    return n + int(np.prod(obs_dims["goal"])) + 2 * n_obstacles
+    n_obstacles, obstacle_cols = (int(c) for c in obs_dims["obstacles"])
+    n_goal = int(np.prod(obs_dims["goal"]))
+    if features == "relative":
+        return n + n_goal + 2 * n_obstacles
+    p = _controlled_key(obs_dims)
+    if features == "goal-frame":
+        planar = set(obs_dims) == {"q", "qd", "goal", "obstacles"} and n_goal == 2
+        if not planar or tuple(obs_dims["q"]) != (2,) or obstacle_cols < 2:
+            raise ValueError(
+                "features 'goal-frame' apply to planar tasks (observation keys q, qd, goal, "
+                f"obstacles with 2-D q and goal), got {dict(obs_dims)}; use 'egocentric'"
+            )
+    # egocentric (and goal-frame: |goal - q| instead of goal - q): the other keys, offsets, rest
+    kept = sum(int(np.prod(s)) for k, s in obs_dims.items() if k not in (p, "goal", "obstacles"))
+    goal = 1 if features == "goal-frame" else n_goal
+    return kept + goal + n_obstacles * obstacle_cols
+
+
+def goal_frame(obs: Mapping[str, Tensor]) -> Tensor:
+    """The rotation ``R`` ``(B, 2, 2)`` onto the goal-aligned frame (x axis from ``q`` to the
+    goal; the world frame where ``q`` is at the goal): ``R @ v`` maps a world vector into it."""
+    v = obs["goal"] - obs["q"]
+    dist = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    at_goal = dist < 1e-12
+    e = torch.where(
+        at_goal, torch.tensor([1.0, 0.0], dtype=v.dtype), v / torch.where(at_goal, 1, dist)
+    )
+    c, s = e[:, 0], e[:, 1]
+    return torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], 1)
+
+
+def feature_vector(
+    obs: Mapping[str, Tensor], keys, features: str, frame: Tensor | None = None
+) -> Tensor:
+    """The features ``(B, n)`` of ``obs`` for ``features`` (module docstring).
+
+    Args:
+        obs: Batched observation tensors.
+        keys: The observation keys in their flattening order.
+        features: One of :data:`FEATURES`.
+        frame: ``"goal-frame"`` only: :func:`goal_frame` of ``obs`` (computed when ``None``).
+    """
+    B = obs["q"].shape[0]
+    if features == "raw":
+        return torch.cat([obs[k].reshape(B, -1) for k in keys], -1)
+    if features == "relative":
+        raw = torch.cat([obs[k].reshape(B, -1) for k in keys], -1)
+        return torch.cat([raw, relative_features(obs)], -1)
+    if features not in FEATURES:
+        raise ValueError(f"features must be one of {list(FEATURES)}, got {features!r}")
+    pk = _controlled_key(keys)
+    p, ob = obs[pk], obs["obstacles"]
+    kept = [obs[k].reshape(B, -1) for k in keys if k not in (pk, "goal", "obstacles")]
+    goal = obs["goal"] - p
+    centres = ob[..., :2] - p[:, None, :2]  # (B, K, 2)
+    if features == "goal-frame":
+        R = goal_frame(obs) if frame is None else frame
+        goal = torch.linalg.vector_norm(goal, dim=-1, keepdim=True)
+        kept = [torch.einsum("bij,bj->bi", R, obs["qd"])]
+        centres = torch.einsum("bij,bkj->bki", R, centres)
+    per_obstacle = torch.cat([centres, ob[..., 2:]], -1).reshape(B, -1)
+    return torch.cat([*kept, goal, per_obstacle], -1)
 
 
 def relative_features(obs: Mapping[str, Tensor]) -> Tensor:
@@ -153,7 +231,8 @@ class MLPPolicy(BasePolicy):
         action_dim: Action dimension.
         hidden: Hidden widths (one per layer).
         seed: Seed of the initialisation.
-        features: ``"raw"`` or ``"relative"`` (module docstring).
+        features: One of :data:`FEATURES` (module docstring); ``"goal-frame"`` also rotates
+            the output back from the goal-aligned frame.
         config: Saved with the weights.
     """
 
@@ -195,19 +274,18 @@ class MLPPolicy(BasePolicy):
         self.register_buffer("out_std", torch.ones(action_dim))
 
     def flatten(self, obs: Mapping[str, Tensor]) -> Tensor:
-        """Batched observation tensors -> the features ``(B, n_in)`` (raw keys in the order of
-        ``obs_dims``, then the relative vectors for ``features="relative"``)."""
-        B = obs["q"].shape[0]
-        raw = torch.cat([obs[k].reshape(B, -1) for k in self.obs_dims], -1)
-        if self.features == "raw":
-            return raw
-        return torch.cat([raw, relative_features(obs)], -1)
+        """Batched observation tensors -> the features ``(B, n_in)`` (:func:`feature_vector`)."""
+        return feature_vector(obs, tuple(self.obs_dims), self.features)
 
     def fit_normalizer(self, obs: Mapping[str, np.ndarray], actions: np.ndarray) -> None:
-        """Set input/output standardisation from training data (constant inputs keep std 1)."""
+        """Set input/output standardisation from training data (constant inputs keep std 1;
+        ``"goal-frame"``: the outputs' statistics in the goal-aligned frame)."""
         t, _ = self.as_tensors(obs)
-        x = self.flatten({k: v.to(torch.float64) for k, v in t.items()})
+        t = {k: v.to(torch.float64) for k, v in t.items()}
+        x = self.flatten(t)
         a = torch.as_tensor(actions, dtype=torch.float64)
+        if self.features == "goal-frame":
+            a = torch.einsum("bij,bj->bi", goal_frame(t), a)
         std = x.std(0)
         self.in_mean.copy_(x.mean(0))
         self.in_std.copy_(torch.where(std > 1e-8, std, torch.ones_like(std)))
@@ -223,7 +301,13 @@ class MLPPolicy(BasePolicy):
         return self.action_net(self.policy_net(z)) * self.out_std + self.out_mean
 
     def act(self, obs: dict[str, Tensor]) -> Tensor:
-        return self.head(self.normalized(obs))
+        if self.features != "goal-frame":
+            return self.head(self.normalized(obs))
+        R = goal_frame(obs)
+        z = (
+            feature_vector(obs, tuple(self.obs_dims), self.features, R) - self.in_mean
+        ) / self.in_std
+        return torch.einsum("bji,bj->bi", R, self.head(z))  # R^T: back to the world frame
 
     def dataset_act(self, data: Mapping[str, Tensor], batch: int) -> FeatureRows:
         """:meth:`act` on minibatches of rows of a fixed dataset (behaviour cloning), the
@@ -234,7 +318,15 @@ class MLPPolicy(BasePolicy):
         Args:
             data: The dataset, batched observation tensors ``(N, ...)`` of the policy's dtype.
             batch: The minibatch size of the calls.
+
+        Raises:
+            policies.tracing.DatasetActError: ``"goal-frame"`` features (the output rotation is
+                per row; the minibatch path is used instead).
         """
+        if self.features == "goal-frame":
+            from policies.tracing import DatasetActError
+
+            raise DatasetActError("goal-frame features rotate the output per row")
         return FeatureRows(self, data, batch)
 
 

@@ -10,7 +10,11 @@ benchmark's method registrations, :mod:`benchmarks.methods`). The numbers are co
 - ``"v1"``: the baselines before tuning (two hidden layers, raw features, lr 1e-3, no weight
   decay; the widths of :func:`policies.mlp.matched_hidden`). ``make_policy("mlp", env,
   preset="v1")`` and the benchmark methods ``mlp-v1`` / ``mlp-large-v1`` rebuild them.
-- ``"v2"``: the tuned baselines (the default, :data:`DEFAULT_PRESET`).
+- ``"v2"``: the baselines tuned for a fixed budget of iterations (the last iteration kept).
+- ``"v3"``: the baselines tuned with model selection on held-out training scenes (the benchmark
+  keeps the policy of the lowest validation MSE, :mod:`benchmarks.validation`), features
+  ``raw`` / ``relative`` / ``egocentric`` searched (the default, :data:`DEFAULT_PRESET`); and
+  ``mlp-ego`` (``goal-frame`` features, ``mlp``'s budget, planar tasks only).
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ class MLPPreset:
 
     Attributes:
         depth: Hidden layers (equal widths at the parameter budget).
-        features: ``"raw"`` or ``"relative"``.
+        features: One of :data:`policies.mlp.FEATURES`.
         lr: Initial behaviour-cloning learning rate (cosine decay, task optimizer).
         weight_decay: The optimizer's weight decay (L2 coefficient; 0: none).
     """
@@ -37,11 +41,12 @@ class MLPPreset:
     weight_decay: float = 0.0
 
 
-DEFAULT_PRESET = "v2"
+DEFAULT_PRESET = "v3"
 
 _V1 = MLPPreset(2, "raw", 1e-3, 0.0)
 _ENVS = ("2d1level", "2d2level", "FrankaObstacle")
 _NAMES = ("mlp", "mlp-large")
+_PLANAR = ("2d1level", "2d2level")
 
 PRESETS: dict[str, dict[tuple[str, str], MLPPreset]] = {
     "v1": {(e, n): _V1 for e in _ENVS for n in _NAMES},
@@ -66,6 +71,17 @@ PRESETS: dict[str, dict[tuple[str, str], MLPPreset]] = {
         ),
         # trial 6, hidden (151, 151): val 0.100 / 0.120 (v1: 0.207 / 0.129)
         ("FrankaObstacle", "mlp-large"): MLPPreset(2, "raw", 0.00827695755719228, 0.0),
+    },
+    # python -m benchmarks.tune_mlp with model selection (results/tuning/<env>__<name>.json);
+    # mlp-ego: not searched, the setting of mlp's first trial in the goal-aligned frame
+    "v3": {
+        ("2d1level", "mlp"): MLPPreset(2, "egocentric", 3e-3, 0.0),
+        ("2d1level", "mlp-large"): MLPPreset(2, "egocentric", 3e-3, 0.0),
+        ("2d2level", "mlp"): MLPPreset(2, "egocentric", 3e-3, 0.0),
+        ("2d2level", "mlp-large"): MLPPreset(2, "egocentric", 3e-3, 0.0),
+        ("FrankaObstacle", "mlp"): MLPPreset(2, "egocentric", 3e-3, 0.0),
+        ("FrankaObstacle", "mlp-large"): MLPPreset(2, "egocentric", 3e-3, 0.0),
+        **{(e, "mlp-ego"): MLPPreset(2, "goal-frame", 3e-3, 0.0) for e in _PLANAR},
     },
 }
 

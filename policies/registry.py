@@ -20,7 +20,7 @@ __all__ = [
     "task_info",
 ]
 
-POLICY_NAMES = ("expert", "rmpfusion", "mlp", "mlp-large", "rmpflow")
+POLICY_NAMES = ("expert", "rmpfusion", "mlp", "mlp-large", "mlp-ego", "rmpflow")
 
 POINT2D_ACTION_BOUND = 100.0
 """Per-axis acceleration bound (m/s^2) of the 2-D tasks' action box; the same number as
@@ -150,7 +150,8 @@ def make_policy(
 
     Args:
         name: One of ``"expert"``, ``"rmpfusion"``, ``"rmpflow"`` (the learner's tree with every
-            weight the constant 1: RMPflow; 2-D tasks), ``"mlp"``, ``"mlp-large"``.
+            weight the constant 1: RMPflow; 2-D tasks), ``"mlp"``, ``"mlp-large"``, ``"mlp-ego"``
+            (``mlp``'s budget in the goal-aligned frame; planar tasks).
         env_id: A registered id (``"rmp_envs/2d2level-v0"``) or its short name (``"2d2level"``).
         seed: Seed of the random initialisation of learnable parameters.
         preset: MLP baselines only: the hyper-parameter preset (:mod:`policies.mlp_presets`;

@@ -251,8 +251,8 @@ class RMPActorCriticPolicy(ActorCriticPolicy):
 
         stats = dict(stats or {})
         mlp_stats: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        if isinstance(self.base, MLPPolicy):
-            i = 0
+        if isinstance(self.base, MLPPolicy) and self.base.features in ("raw", "relative"):
+            i = 0  # these features start with the flattened observation
             m, s = self.base.in_mean.double().numpy(), self.base.in_std.double().numpy()
             for k, shape in self.base.obs_dims.items():
                 n = int(np.prod(shape))
