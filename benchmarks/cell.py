@@ -26,6 +26,7 @@ from benchmarks.datasets import load_dataset
 from benchmarks.evaluate import evaluate
 from benchmarks.io import (
     NUMBER,
+    OMIT_DEFAULT,
     BenchmarkFileError,
     atomic_savez,
     atomic_write_json,
@@ -62,6 +63,16 @@ class CellConfig:
     checkpoint_rule: str = "last iteration"
     dataset_sha256: dict = field(default_factory=dict)
     eval_max_steps: int = 0
+    scenes: int | None = field(default=None, metadata={OMIT_DEFAULT: True})
+    """Training scenes when not the protocol's (``train_scenes<N>.npz``); ``None``: the protocol's."""
+
+    @property
+    def n_scenes(self) -> int:
+        """The number of scenes of the training data (the ``scenes`` column of the rows)."""
+        from benchmarks.datasets import dataset_spec
+
+        size = "paper" if self.suite == "paper" else "quick"
+        return self.scenes or dataset_spec(self.env_id, "train", size).n_envs
 
     @property
     def short(self) -> str:
@@ -131,11 +142,19 @@ def rewrite_row_paths(
 
 
 def make_cell(
-    env: str, method: str, seed: int, suite: str, shas: dict, algo: str | None = None
+    env: str,
+    method: str,
+    seed: int,
+    suite: str,
+    shas: dict,
+    algo: str | None = None,
+    scenes: int | None = None,
 ) -> CellConfig:
     """The cell of (env, method, seed) under the task's protocol for ``suite``.
 
     Args:
+        scenes: Training scenes (:func:`benchmarks.datasets.scenes_spec`); ``None`` or the
+            protocol's own number: the default data (the cell's hash is unchanged).
         algo: Training algorithm (:func:`benchmarks.train.register_algorithm`); ``None``: the
             protocol's ``TrainProtocol.algorithm`` (``"bc"``). A fixed method (the expert) ignores
             it: its cell is the same for every algorithm.
@@ -150,6 +169,9 @@ def make_cell(
     extra = algorithm_settings(algo, protocol, suite)
     horizon = protocol.eval.horizon.get(suite, 0)
     spec.check_env(protocol.env_id)
+    from benchmarks.datasets import own_scenes
+
+    scenes = own_scenes(protocol.env_id, "train", scenes, "paper" if suite == "paper" else "quick")
     if not spec.trainable:
         return CellConfig(
             protocol.env_id,
@@ -161,6 +183,7 @@ def make_cell(
             "fixed expert (no training)" if method == "expert" else "fixed, untrained (snapshot 0)",
             shas,
             horizon,
+            scenes,
         )
     iterations = tp.iterations if spec.iterations is None else spec.iterations
     validation = spec.validation if algo == "bc" else 0.0  # model selection of BC cells only
@@ -190,7 +213,9 @@ def make_cell(
             rule = f"snapshots {list(stages)}, each the lowest validation MSE up to it ({held})"
         else:
             rule = f"lowest validation MSE within {iterations} iterations ({held})"
-    return CellConfig(protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon)
+    return CellConfig(
+        protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon, scenes
+    )
 
 
 def path_safe(method: str) -> str:
@@ -227,6 +252,7 @@ def _row_base(cell: CellConfig, policy, data_dir: Path) -> dict:
         "dataset": f"{data_dir}/{cell.short}",
         "config_hash": config_hash(cell),
         "train_iterations": cell.train.iterations if cell.train else 0,
+        "scenes": cell.n_scenes,
         "dataset_sha256": f"train:{cell.dataset_sha256.get('train')} test:{cell.dataset_sha256.get('test')}",
     }
     row.update({k: v for k, v in prov.items() if k != "dataset_sha256"})
@@ -234,7 +260,7 @@ def _row_base(cell: CellConfig, policy, data_dir: Path) -> dict:
 
 
 def _train(cell: CellConfig, d: Path, data_dir: Path, test) -> None:
-    train = load_dataset(cell.env_id, "train", data_dir)
+    train = load_dataset(cell.env_id, "train", data_dir, cell.scenes)
     policy = build_policy(cell.method, cell.env_id, seed=cell.seed)
     res = get_algorithm(cell.train.algorithm)(cell.train, policy, train, test)
     for it, sd in res.snapshots.items():
@@ -282,7 +308,7 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
                     "object; delete the cell directory and rerun to regenerate it"
                 )
     if cell.train is not None and "expert_labels" not in train_row and cell.algorithm == "bc":
-        train_row = {"expert_labels": len(load_dataset(cell.env_id, "train", data_p))}
+        train_row = {"expert_labels": len(load_dataset(cell.env_id, "train", data_p, cell.scenes))}
     expert = build_policy("expert", cell.env_id).double()
     if cell.train is not None:
         policy = load_checkpoint(ckpt)

@@ -214,7 +214,7 @@ def _suite(cmd: SuiteConfig, stage: str) -> int:
     if stage == "run":
         return 1 if run_suite(SuiteConfig(**asdict(cmd))) else 0
     data_dir = cmd.resolved_data_dir()
-    shas = ensure_data(cmd.resolved_envs(), data_dir, cmd.suite)
+    shas = ensure_data(cmd.resolved_envs(), data_dir, cmd.suite, scenes=cmd.scenes)
     cells = cell_configs(cmd, shas)
     fails = run_cells(
         cells,

@@ -9,10 +9,15 @@ Samples (one row per recorded state): ``q``, ``qd``, the auxiliary task state (`
 ``obstacles``), the expert acceleration ``action``, and the indices ``episode``, ``env``
 (environment / scene index), ``step`` and ``time`` (s). Per-episode arrays (``episode_*``) hold the
 initial state and the task of every trajectory, so test episodes can be replayed (online loss).
+
+The data axis: a training set of another number of scenes at the same number of samples
+(``scenes=``; 2-D: the paper's 20 scenes x 50 trajectories, or e.g. 200 x 5) is its own file
+``train_scenes<N>.npz`` with its own manifest entry, generated on demand (:func:`scenes_spec`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -27,8 +32,11 @@ __all__ = [
     "DatasetChecksumError",
     "DatasetSpec",
     "dataset_spec",
+    "file_name",
     "generate_dataset",
     "load_dataset",
+    "own_scenes",
+    "scenes_spec",
     "verify_dataset",
 ]
 
@@ -93,6 +101,38 @@ def dataset_spec(env_id: str, split: str, size: str = "paper") -> DatasetSpec:
     )
 
 
+def scenes_spec(spec: DatasetSpec, scenes: int | None) -> DatasetSpec:
+    """``spec`` with its trajectories spread over ``scenes`` scenes (the same number of
+    trajectories and samples); ``None`` or the protocol's own number: ``spec`` itself.
+
+    Raises:
+        ValueError: not the train split, a one-scene protocol (FrankaObstacle), or a number of
+            scenes that does not divide the trajectories (the message lists the valid ones).
+    """
+    if scenes is None or scenes == spec.n_envs:
+        return spec
+    total = spec.n_envs * spec.n_traj
+    if spec.split != "train":
+        raise ValueError(f"scenes applies to the train split only, got split {spec.split!r}")
+    if spec.n_envs < 2:
+        raise ValueError(
+            f"{spec.env_id}: its training data has one scene (obstacle placement); the number "
+            "of scenes is a protocol option of the multi-scene (2-D) tasks"
+        )
+    valid = [d for d in range(2, total + 1) if total % d == 0]
+    if not isinstance(scenes, int) or scenes not in valid:
+        raise ValueError(
+            f"scenes must divide the {total} training trajectories of {spec.env_id} (the same "
+            f"samples spread over the scenes); got {scenes!r}, valid: {valid}"
+        )
+    return dataclasses.replace(spec, n_envs=scenes, n_traj=total // scenes)
+
+
+def file_name(split: str, scenes: int | None = None) -> str:
+    """The dataset file of ``split`` (``train_scenes<N>.npz`` for a non-default scene count)."""
+    return f"{split}.npz" if scenes is None else f"{split}_scenes{scenes}.npz"
+
+
 @dataclass
 class Dataset:
     """A loaded dataset: ``arrays`` (name -> ndarray), its ``manifest`` and file ``sha256``."""
@@ -130,9 +170,22 @@ def _short(env_id: str) -> str:
     return short_name(env_id)
 
 
-def _paths(data_dir: Path, env_id: str, split: str) -> tuple[Path, Path]:
+def own_scenes(env_id: str, split: str, scenes: int | None, size: str = "paper") -> int | None:
+    """``scenes`` checked against the protocol of ``size``; ``None`` when it is the protocol's
+    own number (the default file).
+
+    Raises:
+        ValueError: as :func:`scenes_spec`.
+    """
+    if scenes is None:
+        return None
+    spec = dataset_spec(env_id, split, size)
+    return None if scenes_spec(spec, scenes) is spec else scenes
+
+
+def _paths(data_dir: Path, env_id: str, split: str, scenes: int | None = None) -> tuple[Path, Path]:
     d = Path(data_dir) / _short(env_id)
-    return d / f"{split}.npz", d / "manifest.json"
+    return d / file_name(split, scenes), d / "manifest.json"
 
 
 def _versions() -> dict[str, str]:
@@ -153,16 +206,24 @@ def _versions() -> dict[str, str]:
 
 
 def generate_dataset(
-    env_id: str, split: str, data_dir: str | Path = "data", size: str = "paper"
+    env_id: str,
+    split: str,
+    data_dir: str | Path = "data",
+    size: str = "paper",
+    scenes: int | None = None,
 ) -> Dataset:
-    """Generate one dataset with the expert, write it and update the env's manifest."""
+    """Generate one dataset with the expert, write it and update the env's manifest.
+
+    ``scenes``: the train split's trajectories spread over that many scenes (:func:`scenes_spec`).
+    """
     from benchmarks.tasks import get_protocol, resolve
 
     protocol = get_protocol(env_id)
     env_id = protocol.env_id
-    spec = dataset_spec(env_id, split, size)
+    scenes = own_scenes(env_id, split, scenes, size)
+    spec = scenes_spec(dataset_spec(env_id, split, size), scenes)
     arrays = resolve(protocol.data.generator)(spec)
-    npz, manifest_path = _paths(Path(data_dir), env_id, split)
+    npz, manifest_path = _paths(Path(data_dir), env_id, split, scenes)
     npz.parent.mkdir(parents=True, exist_ok=True)
     atomic_savez(npz, **arrays)
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
@@ -180,19 +241,25 @@ def generate_dataset(
         "versions": _versions(),
     }
     atomic_write_json(manifest_path, manifest)
-    return load_dataset(env_id, split, data_dir)
+    return load_dataset(env_id, split, data_dir, scenes)
 
 
-def verify_dataset(env_id: str, split: str, data_dir: str | Path = "data") -> str:
+def verify_dataset(
+    env_id: str, split: str, data_dir: str | Path = "data", scenes: int | None = None
+) -> str:
     """Check a dataset file against its manifest; return its sha256 or raise."""
     from benchmarks.tasks import get_protocol
 
     env_id = get_protocol(env_id).env_id
-    npz, manifest_path = _paths(Path(data_dir), env_id, split)
+    npz, manifest_path = _paths(Path(data_dir), env_id, split, scenes)
     if not manifest_path.exists() or not npz.exists():
-        raise FileNotFoundError(
-            f"dataset {_short(env_id)}/{split} not found under {data_dir}; "
+        how = (
             f"run `rmp-bench data generate --env {_short(env_id)}`"
+            if scenes is None
+            else f"`rmp-bench run --env {_short(env_id)} --scenes {scenes}` generates it"
+        )
+        raise FileNotFoundError(
+            f"dataset {_short(env_id)}/{npz.name} not found under {data_dir}; {how}"
         )
     manifest = json.loads(manifest_path.read_text())
     if manifest.get("schema_version") != SCHEMA_VERSION:
@@ -214,13 +281,17 @@ def verify_dataset(env_id: str, split: str, data_dir: str | Path = "data") -> st
     return digest
 
 
-def load_dataset(env_id: str, split: str, data_dir: str | Path = "data") -> Dataset:
-    """Load a dataset after verifying its checksum (raises :class:`DatasetChecksumError`)."""
+def load_dataset(
+    env_id: str, split: str, data_dir: str | Path = "data", scenes: int | None = None
+) -> Dataset:
+    """Load a dataset after verifying its checksum (raises :class:`DatasetChecksumError`);
+    ``scenes``: the file of that many training scenes (:func:`file_name`; ``None``: the default
+    file, :func:`own_scenes` maps the protocol's own number to it)."""
     from benchmarks.tasks import get_protocol
 
     env_id = get_protocol(env_id).env_id
-    digest = verify_dataset(env_id, split, data_dir)
-    npz, manifest_path = _paths(Path(data_dir), env_id, split)
+    digest = verify_dataset(env_id, split, data_dir, scenes)
+    npz, manifest_path = _paths(Path(data_dir), env_id, split, scenes)
     with np.load(npz, allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
     return Dataset(arrays, json.loads(manifest_path.read_text()), digest, npz)

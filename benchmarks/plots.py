@@ -14,6 +14,8 @@ the global pyplot backend of a caller's interactive session (which ``matplotlib.
 - ``<env>_lyapunov.png``: V(t) of the ``rmpfusion`` training stages (``stage_<iter>_V``);
 - ``<env>_learning_curves.png``: train/test loss against iteration, one colour per method;
 - ``FrankaObstacle_ratios.png``: ratios to the expert (Fig. 5b);
+- ``<env>_scenes.png``: test loss and collision rate against the number of training scenes, when
+  the rows hold several (:mod:`benchmarks.data_axis`);
 - ``<env>_dagger_online_loss.png``: the online loss over DAgger rounds (``dagger.csv`` of the
   ``<method>+dagger`` cells), one line per method, mean over seeds, log y.
 
@@ -33,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.dagger import DAGGER_COLUMNS
+from benchmarks.data_axis import plot_scenes, scene_counts
 from benchmarks.figures import (
     plot_dagger_online_loss,
     plot_franka_ratios,
@@ -317,6 +320,12 @@ def plot_all(out_dir: str | os.PathLike) -> list[Path]:
             for r in c["rows"]
             if r.get("env") == env and not r.get("env_kwargs")
         ]
+        if len(scene_counts(rows)) > 1:
+            written.append(
+                plot_scenes(
+                    plots / f"{_safe(env)}_scenes.png", rows, title=f"{env}: training scenes"
+                )
+            )
         if ratio_groups(rows) and any(math.isfinite(_f(r.get("time_ratio_mean"))) for r in rows):
             written.append(
                 plot_franka_ratios(

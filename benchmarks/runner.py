@@ -87,6 +87,7 @@ class SuiteConfig:
         plots: Whether to draw the plots at the end.
         backend: Where cells run: local (processes, see workers) or ray (Ray tasks; needs the ray extra).
         address: Ray cluster address for backend ray (auto, HOST:6379 or ray://HOST:10001); unset: start a local Ray instance.
+        scenes: Training scenes of the multi-scene (2-D) tasks at the protocol's number of trajectories and samples (default: the paper's 20 scenes x 50 trajectories; 200 gives 200 x 5); the datasets of another number are generated on demand. Rows carry it in the scenes column.
         algo: Training algorithm of the learner cells: bc (behaviour cloning), dagger (rows <method>+dagger), any registered with benchmarks.train.register_algorithm, or ppo: the BC cells, then PPO fine-tuning from them (rows <method>+ppo) and PPO from scratch (rows ppo), as rmp-bench finetune (default envs: the tasks whose fine-tuning protocol sets by_default).
     """
 
@@ -101,6 +102,7 @@ class SuiteConfig:
     backend: Literal["local", "ray"] = "local"
     address: str | None = None
     algo: str = "bc"
+    scenes: int | None = None
 
     def resolved_workers(self, n_cells: int) -> int:
         if self.workers > 0 or self.backend == "ray":
@@ -137,12 +139,21 @@ def cell_configs(cfg: SuiteConfig, shas: dict[str, dict]) -> list[CellConfig]:
                 continue  # the default suite skips a method on envs it is not defined on
             seeds = cfg.resolved_seeds()
             for s in seeds if get_method(m).trainable else seeds[:1]:
-                cells.append(make_cell(env_id, m, s, cfg.suite, shas[env_id], cfg.algo))
+                cells.append(
+                    make_cell(env_id, m, s, cfg.suite, shas[env_id], cfg.algo, scenes=cfg.scenes)
+                )
     return cells
 
 
-def ensure_data(env_ids, data_dir: Path, size: str, log=print) -> dict[str, dict]:
-    """Generate missing datasets, verify existing ones; return their sha256 per env and split."""
+def ensure_data(
+    env_ids, data_dir: Path, size: str, log=print, scenes: int | None = None
+) -> dict[str, dict]:
+    """Generate missing datasets, verify existing ones; return their sha256 per env and split.
+
+    ``scenes``: the training sets of that many scenes (:func:`benchmarks.datasets.scenes_spec`;
+    ``None``: the protocol's).
+    """
+    from benchmarks.datasets import file_name, own_scenes, scenes_spec
     from policies.registry import short_name
 
     shas = {}
@@ -151,27 +162,29 @@ def ensure_data(env_ids, data_dir: Path, size: str, log=print) -> dict[str, dict
         short = short_name(env_id)
         shas[env_id] = {}
         for split in ("train", "test"):
+            n = own_scenes(env_id, split, scenes, size) if split == "train" else None
+            name = file_name(split, n)
             try:
-                digest = verify_dataset(env_id, split, data_dir)
+                digest = verify_dataset(env_id, split, data_dir, n)
                 mpath = data_dir / short / "manifest.json"
                 manifest = read_json(mpath, "a dataset manifest", keys={"files": dict})
-                entry = manifest["files"].get(f"{split}.npz")
+                entry = manifest["files"].get(name)
                 if not isinstance(entry, dict) or not isinstance(entry.get("spec"), dict):
                     raise BenchmarkFileError(
-                        f"{mpath}: has no generator spec of {split}.npz; regenerate the dataset "
+                        f"{mpath}: has no generator spec of {name}; regenerate the dataset "
                         f"with `rmp-bench data generate --env {short}`"
                     )
-                want = asdict(dataset_spec(env_id, split, size))
+                want = asdict(scenes_spec(dataset_spec(env_id, split, size), n))
                 got = entry["spec"]
                 if got != want:
                     raise RuntimeError(
-                        f"{data_dir}/{short}/{split}.npz was generated with {got}, but the "
+                        f"{data_dir}/{short}/{name} was generated with {got}, but the "
                         f"{size} suite needs {want}; use another --data-dir or regenerate"
                     )
             except FileNotFoundError:
                 t0 = time.perf_counter()
-                digest = generate_dataset(env_id, split, data_dir, size).sha256
-                log(f"[data] generated {short}/{split} in {time.perf_counter() - t0:.1f} s")
+                digest = generate_dataset(env_id, split, data_dir, size, n).sha256
+                log(f"[data] generated {short}/{name} in {time.perf_counter() - t0:.1f} s")
             shas[env_id][split] = digest
     return shas
 
@@ -390,6 +403,8 @@ def _stage_file(name: str, algo: str) -> str:
 
 def _run_finetune_suite(cfg: SuiteConfig, log=print) -> int:
     """``rmp-bench run --algo ppo``: the BC cells of the trainable methods, then fine-tuning."""
+    if cfg.scenes is not None:
+        raise ValueError("--scenes applies to the BC and DAgger cells, not to --algo ppo")
     import dataclasses
 
     from benchmarks.finetune import SCRATCH, FinetuneConfig, FinetuneFailed, run_finetune
@@ -462,7 +477,7 @@ def _run_suite(cfg: SuiteConfig, log=print) -> int:
     t = time.perf_counter()
     size = "paper" if cfg.suite == "paper" else "quick"
     envs = cfg.resolved_envs()
-    shas = ensure_data(envs, data_dir, size, log)
+    shas = ensure_data(envs, data_dir, size, log, scenes=cfg.scenes)
     timings["data_s"] = time.perf_counter() - t
     cells = cell_configs(cfg, shas)
     atomic_write_json(

@@ -88,6 +88,9 @@ def aggregate(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         None if is_missing(v) or v == "" else v for v in df.get("snapshot", [None] * len(df))
     ]
     df["_snap_key"] = df["_snap"].map(lambda v: "" if v is None else repr(v))
+    # rows of another number of training scenes (the data axis) are other groups
+    scenes = df.get("scenes", pd.Series([None] * len(df)))
+    df["_scenes_key"] = scenes.map(lambda v: "" if is_missing(v) else repr(plain_value(v)))
     columns = [c for c in columns_for(ordered) if c not in (*GROUP_KEYS, "seed", "timestamp")]
     df = df.reindex(columns=[*df.columns, *(c for c in columns if c not in df.columns)])
     text = [
@@ -97,7 +100,7 @@ def aggregate(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     ]
     numeric = [c for c in columns if c not in text]
     values = df[numeric].apply(lambda col: pd.to_numeric(col.map(_numeric), errors="coerce"))
-    keys = ["env", "env_kwargs", "method", "_snap_key"]
+    keys = ["env", "env_kwargs", "method", "_snap_key", "_scenes_key"]
     out = []
     for _, idx in df.groupby(keys, sort=False, dropna=False).groups.items():
         members = df.loc[idx]

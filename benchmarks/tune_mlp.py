@@ -12,13 +12,17 @@ Search space (per study):
   within 10 %, :func:`policies.mlp.derive_hidden`);
 - ``weight_decay``: 0 (``use_weight_decay=False``) or log-uniform in [1e-6, 1e-2], the task
   optimizer's own ``weight_decay``;
-- ``features``: ``raw`` (the flattened observation) or ``relative`` (raw plus goal and obstacle
-  centres relative to the controlled point, :mod:`policies.mlp`).
+- ``features``: ``raw`` (the flattened observation), ``relative`` (raw plus goal and obstacle
+  centres relative to the controlled point) or ``egocentric`` (the task positions replaced by
+  those offsets), :mod:`policies.mlp`.
 
 Objective: the mean squared acceleration error (``batch_loss``) on a VALIDATION split of the
 TRAINING data, split by whole groups so no trajectory is on both sides: by environment (scene) where
 the dataset has at least 5 (2-D: 4 of 20 environments), else by trajectory (Franka: 22 of 110
-trajectories of its one layout); seeded. The test split is never read. Each trial trains with the
+trajectories of its one layout); drawn with :data:`benchmarks.validation.SPLIT_SEED`, the same
+split the benchmark's model selection holds out. The test split is never read. A trial's value
+is the lowest validation MSE over its learning-curve points: the benchmark keeps that policy
+(:class:`benchmarks.validation.SelectingFitter`), so the search tunes what the benchmark trains. Each trial trains with the
 task's protocol (optimizer, minibatch, cosine schedule) for ``iteration_fraction`` of its
 iterations on the rest of the training data, reporting the validation loss ``n_reports`` times to
 a :class:`optuna.pruners.MedianPruner`; the sampler is a seeded
@@ -44,7 +48,8 @@ import torch
 
 from benchmarks.datasets import Dataset, load_dataset
 from benchmarks.io import atomic_write_json
-from benchmarks.train import TrainConfig, batch_loss, train_policy
+from benchmarks.train import TrainConfig
+from benchmarks.validation import SPLIT_SEED
 
 __all__ = ["TuneConfig", "run_study", "split_by_group", "trial_policy", "tune"]
 
@@ -54,6 +59,7 @@ WEIGHT_DECAY_RANGE = (1e-6, 1e-2)
 DEPTHS = (1, 2, 3, 4)
 V1_PARAMS = {"lr": 1e-3, "depth": 2, "use_weight_decay": False, "features": "raw"}
 MIN_GROUPS = 5
+FEATURES = ("raw", "relative", "egocentric")
 
 
 @dataclass(frozen=True)
@@ -168,6 +174,7 @@ def _weight_decay(params: dict) -> float:
 
 def _train(cfg: TuneConfig, env_id, method, params, iterations, train, val, report=None):
     from benchmarks.tasks import get_protocol
+    from benchmarks.validation import SelectingFitter
 
     tp = get_protocol(env_id).train_for(cfg.suite)
     policy = trial_policy(method, env_id, params, seed=cfg.seed)
@@ -179,26 +186,37 @@ def _train(cfg: TuneConfig, env_id, method, params, iterations, train, val, repo
         batch_size=tp.batch_size,
         optimizer=tp.optimizer,
         lr=float(params["lr"]),
-        eval_every=iterations,
+        eval_every=max(1, min(tp.eval_every, iterations // max(1, cfg.n_reports))),
         weight_decay=_weight_decay(params),
     )
-    every = max(1, iterations // max(1, cfg.n_reports))
+    fits = []
 
     def progress(it: int) -> None:
-        if report is not None and it % every == 0 and it < iterations:
-            report(it, batch_loss(policy, val))
+        if report is not None and it % tc.eval_every == 0 and it < iterations:
+            report(it, fits[0].curve[-1]["val_loss"])
 
     t0 = time.perf_counter()
-    res = train_policy(tc, policy, train, val, progress=progress)
-    return res.curve[-1]["test_loss"], policy, time.perf_counter() - t0
+    # the validation data stands in for the test curve: the tuner never reads the test split
+    fits.append(SelectingFitter(tc, policy, train, val, val, progress))
+    fits[0].run(iterations)
+    fits[0].result()
+    return fits[0].best_loss, policy, time.perf_counter() - t0
 
 
-def _suggest(trial) -> dict:
+def search_features(ds: Dataset) -> tuple[str, ...]:
+    """The feature sets a study searches: all of :data:`FEATURES` on multi-scene data; on data of
+    one scene (FrankaObstacle: one obstacle placement) ``egocentric`` only, a prior: trajectories
+    of the one placement cannot tell features that carry over to a new placement (the test
+    split's) from features that memorise it, and absolute obstacle coordinates are constant there."""
+    return FEATURES if len(np.unique(ds.arrays["env"])) > 1 else ("egocentric",)
+
+
+def _suggest(trial, features: tuple[str, ...] = FEATURES) -> dict:
     params = {
         "lr": trial.suggest_float("lr", *LR_RANGE, log=True),
         "depth": trial.suggest_int("depth", DEPTHS[0], DEPTHS[-1]),
         "use_weight_decay": trial.suggest_categorical("use_weight_decay", [False, True]),
-        "features": trial.suggest_categorical("features", ["raw", "relative"]),
+        "features": trial.suggest_categorical("features", list(features)),
     }
     if params["use_weight_decay"]:
         params["weight_decay"] = trial.suggest_float("weight_decay", *WEIGHT_DECAY_RANGE, log=True)
@@ -235,11 +253,13 @@ def run_study(cfg: TuneConfig, env: str, method: str, log=print) -> dict:
     full = cfg.full_iterations or tp.iterations
     short_its = cfg.iterations or max(1, round(cfg.iteration_fraction * tp.iterations))
     data = load_dataset(env_id, "train", cfg.data_dir)
-    train, val, split = split_by_group(data, cfg.val_fraction, cfg.seed)
+    train, val, split = split_by_group(data, cfg.val_fraction, SPLIT_SEED)
     torch.set_num_threads(1)
 
+    features = search_features(data)
+
     def objective(trial) -> float:
-        params = _suggest(trial)
+        params = _suggest(trial, features)
 
         def report(step: int, value: float) -> None:
             trial.report(value, step)
@@ -259,7 +279,7 @@ def run_study(cfg: TuneConfig, env: str, method: str, log=print) -> dict:
         pruner=optuna.pruners.MedianPruner(n_startup_trials=5, n_warmup_steps=0),
         study_name=f"{short}__{method}",
     )
-    study.enqueue_trial(V1_PARAMS)
+    study.enqueue_trial({**V1_PARAMS, "features": "raw" if "raw" in features else features[0]})
     study.optimize(objective, n_trials=cfg.trials, catch=(FloatingPointError,))
     search_s = time.perf_counter() - t0
 
@@ -297,7 +317,7 @@ def run_study(cfg: TuneConfig, env: str, method: str, log=print) -> dict:
             "lr": {"log_uniform": list(LR_RANGE)},
             "depth": list(DEPTHS),
             "weight_decay": {"zero_or_log_uniform": list(WEIGHT_DECAY_RANGE)},
-            "features": ["raw", "relative"],
+            "features": list(features),
             "width": "derived: parameter count at the budget (+-10 %)",
             "budget_n_params": int(param_budget(method, task_info(env_id))),
         },
