@@ -149,12 +149,16 @@ def make_cell(
     shas: dict,
     algo: str | None = None,
     scenes: int | None = None,
+    iterations: int | None = None,
 ) -> CellConfig:
     """The cell of (env, method, seed) under the task's protocol for ``suite``.
 
     Args:
         scenes: Training scenes (:func:`benchmarks.datasets.scenes_spec`); ``None`` or the
             protocol's own number: the default data (the cell's hash is unchanged).
+        iterations: Training iterations instead of the protocol's (smoke runs of a protocol;
+            a method's own count, the closed-form ``linear``'s 0, wins); snapshots past it are
+            dropped and a final-iteration snapshot moves to it.
         algo: Training algorithm (:func:`benchmarks.train.register_algorithm`); ``None``: the
             protocol's ``TrainProtocol.algorithm`` (``"bc"``). A fixed method (the expert) ignores
             it: its cell is the same for every algorithm.
@@ -185,9 +189,14 @@ def make_cell(
             horizon,
             scenes,
         )
-    iterations = tp.iterations if spec.iterations is None else spec.iterations
+    if iterations is not None and (not isinstance(iterations, int) or iterations < 1):
+        raise ValueError(f"iterations must be an int >= 1, got {iterations!r}")
+    own = tp.iterations if iterations is None else iterations
+    iterations = own if spec.iterations is None else spec.iterations
     validation = spec.validation if algo == "bc" else 0.0  # model selection of BC cells only
     stages = tuple(s for s in tp.snapshots_for(method) if s <= iterations)
+    if iterations not in stages and tp.iterations in tp.snapshots_for(method) and iterations:
+        stages = (*(s for s in stages if s < iterations), iterations)
     settings = spec.settings_for(protocol.env_id)  # what the factory builds (MLP preset)
     train = TrainConfig(
         method,
@@ -205,8 +214,10 @@ def make_cell(
         validation=validation,
     )
     rule = tp.checkpoint_rule(method)
-    if iterations != tp.iterations:
-        rule = f"closed-form fit ({iterations} iterations)" if iterations == 0 else rule
+    if iterations == 0:
+        rule = "closed-form fit (0 iterations)"
+    elif iterations != tp.iterations and not (tp.snapshot_rows and stages):
+        rule = f"last iteration ({iterations})"
     if validation > 0:
         held = f"{validation:.0%} of the training scenes (or trajectories) held out"
         if tp.snapshot_rows and stages:

@@ -45,8 +45,19 @@ def rollout_samples(r, episodes: dict[str, np.ndarray], steps_of, extra: dict[st
     return out
 
 
+MAX_REDRAWS = 20
+"""Rounds of redrawing the starts whose expert demonstration fails or leaves the action box."""
+
+
 def generate_point2d(spec: DatasetSpec) -> dict[str, np.ndarray]:
-    """2-D: ``n_envs`` random scenes x ``n_traj`` unique starts, ``n_samples`` equidistant samples."""
+    """2-D: ``n_envs`` random scenes x ``n_traj`` unique starts, ``n_samples`` equidistant samples.
+
+    A start whose expert rollout would leave the action box or miss the goal is redrawn in its
+    scene (after the first draws, from the same generator): the data holds only demonstrations
+    the env accepts unclipped. The paper's splits (20 and 5 scenes) need no redraw; spreading the
+    trajectories over other scene counts meets the rare start from which the expert's barrier
+    accelerations exceed the bounds (their number is the ``rejected_starts`` array).
+    """
     from benchmarks.methods import build_policy
     from policies.registry import task_info
     from rmp_envs import point2d as P
@@ -55,8 +66,10 @@ def generate_point2d(spec: DatasetSpec) -> dict[str, np.ndarray]:
     k = task_info(spec.env_id).obs_dims["obstacles"][0]
     rng = np.random.default_rng(spec.seed)
     ep: dict[str, list] = {"goal": [], "obstacles": [], "q0": [], "qd0": [], "env": []}
+    scenes = []
     for e in range(spec.n_envs):
         scene = P.sample_scene(rng, k)
+        scenes.append(scene)
         starts: list[np.ndarray] = []
         while len(starts) < spec.n_traj:  # unique initial states (positions differ)
             q, qd = P.sample_initial_state(rng, scene)
@@ -70,15 +83,34 @@ def generate_point2d(spec: DatasetSpec) -> dict[str, np.ndarray]:
     episodes = {k_: np.array(v) for k_, v in ep.items()}
     episodes["env"] = episodes["env"].astype(np.int64)
     expert = build_policy("expert", spec.env_id)
-    r = rollout(expert, spec.env_id, episodes, max_steps=spec.max_steps, action_bounds="raise")
-    if not r.success.all():
-        bad = np.flatnonzero(~r.success)
-        raise RuntimeError(f"expert failed on {len(bad)} trajectories of {spec}: {bad[:10]}")
+    redrawn = 0
+    for _ in range(MAX_REDRAWS + 1):
+        r = rollout(expert, spec.env_id, episodes, max_steps=spec.max_steps, action_bounds="clip")
+        bad = np.flatnonzero((r.clipped > 0) | ~r.success)
+        if len(bad) == 0:
+            break
+        for i in bad:  # a new unique start in the same scene
+            e = int(episodes["env"][i])
+            others = episodes["q0"][episodes["env"] == e]
+            while True:
+                q, qd = P.sample_initial_state(rng, scenes[e])
+                if all(np.any(q != s) for s in others):
+                    break
+            episodes["q0"][i], episodes["qd0"][i] = q, qd
+        redrawn += len(bad)
+    else:
+        raise RuntimeError(
+            f"expert failed or left the action box on {len(bad)} trajectories of {spec} after "
+            f"{MAX_REDRAWS} rounds of redrawing their starts: {bad[:10]}"
+        )
 
     def steps_of(i: int, L: int) -> np.ndarray:
         return np.unique(np.round(np.linspace(0, L - 1, spec.n_samples)).astype(np.int64))
 
-    return rollout_samples(r, episodes, steps_of, {})
+    out = rollout_samples(r, episodes, steps_of, {})
+    if redrawn:
+        out["rejected_starts"] = np.asarray(redrawn, np.int64)
+    return out
 
 
 def franka_tasks(seed: int, n: int, env_kwargs: dict[str, Any] | None = None, layout="test"):

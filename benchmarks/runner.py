@@ -88,6 +88,7 @@ class SuiteConfig:
         backend: Where cells run: local (processes, see workers) or ray (Ray tasks; needs the ray extra).
         address: Ray cluster address for backend ray (auto, HOST:6379 or ray://HOST:10001); unset: start a local Ray instance.
         scenes: Training scenes of the multi-scene (2-D) tasks at the protocol's number of trajectories and samples (default: the paper's 20 scenes x 50 trajectories; 200 gives 200 x 5); the datasets of another number are generated on demand. Rows carry it in the scenes column.
+        iterations: Training iterations of every learner cell instead of the protocol's (a smoke run of the paper protocol; rows record train_iterations).
         algo: Training algorithm of the learner cells: bc (behaviour cloning), dagger (rows <method>+dagger), any registered with benchmarks.train.register_algorithm, or ppo: the BC cells, then PPO fine-tuning from them (rows <method>+ppo) and PPO from scratch (rows ppo), as rmp-bench finetune (default envs: the tasks whose fine-tuning protocol sets by_default).
     """
 
@@ -103,6 +104,7 @@ class SuiteConfig:
     address: str | None = None
     algo: str = "bc"
     scenes: int | None = None
+    iterations: int | None = None
 
     def resolved_workers(self, n_cells: int) -> int:
         if self.workers > 0 or self.backend == "ray":
@@ -140,7 +142,16 @@ def cell_configs(cfg: SuiteConfig, shas: dict[str, dict]) -> list[CellConfig]:
             seeds = cfg.resolved_seeds()
             for s in seeds if get_method(m).trainable else seeds[:1]:
                 cells.append(
-                    make_cell(env_id, m, s, cfg.suite, shas[env_id], cfg.algo, scenes=cfg.scenes)
+                    make_cell(
+                        env_id,
+                        m,
+                        s,
+                        cfg.suite,
+                        shas[env_id],
+                        cfg.algo,
+                        scenes=cfg.scenes,
+                        iterations=cfg.iterations,
+                    )
                 )
     return cells
 
