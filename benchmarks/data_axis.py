@@ -68,8 +68,11 @@ def plot_scenes(
         rows: Leaderboard rows of one env (and no ``env_kwargs``), several scene counts.
         title: Figure title.
     """
+    from matplotlib.ticker import NullLocator
+
     from benchmarks.figures import _new_figure, _save
 
+    counts = scene_counts(rows)
     fig, axes = _new_figure(ncols=len(SWEEP_METRICS), size=(10.0, 4.0))
     for ax, (metric, label, log) in zip(axes[0], SWEEP_METRICS, strict=True):
         for k, (method, by_n) in enumerate(sorted(scenes_table(rows, metric).items())):
@@ -80,6 +83,8 @@ def plot_scenes(
             err = np.stack([mean - lo, hi - mean])
             ax.errorbar(ns, mean, yerr=err, marker="o", capsize=3, color=f"C{k % 10}", label=method)
         ax.set_xscale("log")
+        ax.set_xticks(counts, [str(n) for n in counts])
+        ax.xaxis.set_minor_locator(NullLocator())
         if log:
             ax.set_yscale("log")
         ax.set_xlabel("training scenes (same samples)")
