@@ -30,7 +30,7 @@ from policies.mlp import (
     n_features,
     param_budget,
 )
-from policies.mlp_presets import PRESETS, get_preset
+from policies.mlp_presets import DEFAULT_PRESET, PRESETS, get_preset
 from policies.registry import task_info
 
 torch.set_num_threads(1)
@@ -197,7 +197,7 @@ def test_relative_features_are_goal_and_centres_minus_the_point():
     z = pol.flatten(obs)
     assert torch.equal(z[:, -5:-2], obs["goal"] - obs["ee"])
     assert torch.equal(z[:, -2:], obs["obstacles"][:, 0, :2] - obs["ee"][:, :2])
-    with pytest.raises(ValueError, match="features must be one of \\['raw', 'relative'\\]"):
+    with pytest.raises(ValueError, match="features must be one of \\['raw', 'relative', 'ego"):
         MLPPolicy("mlp", "x/y-v0", {"q": (2,)}, 2, features="polar")
     with pytest.raises(ValueError, match="needs observation keys q, goal and obstacles"):
         MLPPolicy("mlp", "x/y-v0", {"q": (2,)}, 2, features="relative")
@@ -265,7 +265,7 @@ def test_v1_preset_and_methods_build_the_untuned_networks(env, name):
 @pytest.mark.parametrize("env", ENVS)
 @pytest.mark.parametrize("name", ["mlp", "mlp-large"])
 def test_default_baselines_follow_the_tuned_preset(env, name):
-    p = get_preset("v2", env, name)
+    p = get_preset(DEFAULT_PRESET, env, name)
     pol = build_policy(name, env, seed=0)
     assert len(pol.hidden) == p.depth and pol.features == p.features
     spec = get_method(name)
@@ -274,15 +274,15 @@ def test_default_baselines_follow_the_tuned_preset(env, name):
     cell = make_cell(env, name, 0, "paper", {})
     assert cell.train.lr == p.lr and cell.train.weight_decay == p.weight_decay
     assert cell.train.extra["settings"] == {
-        "preset": "v2",
+        "preset": DEFAULT_PRESET,
         "depth": p.depth,
         "features": p.features,
     }
     # the file round-trip rebuilds the same network from the recorded config
     back = make_policy(pol.name, pol.env_id, **pol.config)
     assert back.hidden == pol.hidden and back.features == pol.features
-    assert set(PRESETS) == {"v1", "v2"}
-    with pytest.raises(ValueError, match=r"unknown MLP preset 'v9'; known presets: \['v1', 'v2'\]"):
+    assert set(PRESETS) == {"v1", "v2", "v3"} and DEFAULT_PRESET == "v3"
+    with pytest.raises(ValueError, match=r"known presets: \['v1', 'v2', 'v3'\]"):
         make_policy(name, env, preset="v9")
 
 
@@ -350,7 +350,7 @@ def test_cli_tune_writes_a_study(tmp_path):
 @pytest.mark.parametrize("name", ["mlp", "mlp-large"])
 def test_tuned_preset_is_what_the_committed_study_chose(env, name):
     rec = json.loads((ROOT / "results" / "tuning" / f"{env}__{name}.json").read_text())
-    best, p = rec["best"], get_preset("v2", env, name)
+    best, p = rec["best"], get_preset(DEFAULT_PRESET, env, name)
     assert (p.depth, p.features, p.lr, p.weight_decay) == (
         best["depth"],
         best["features"],

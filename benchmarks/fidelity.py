@@ -1,0 +1,186 @@
+"""The paper's numbers beside ours: the fidelity table of ``docs/fidelity.md``.
+
+:data:`PAPER` lists every figure the paper (Mukadam et al., CoRL 2019) reports for the benchmark's
+tasks, with where it is reported; :func:`fidelity_table` puts the mean (95 % CI, seeds) of the
+matching leaderboard rows beside each. The Franka ratios of Fig. 5b are drawn, not printed: their
+entries carry the paper's words instead of a number.
+
+``python -m benchmarks.fidelity [--leaderboard results/leaderboard.csv] [--write docs/fidelity.md]``
+prints the table, or writes it between the ``<!-- fidelity:begin -->`` and
+``<!-- fidelity:end -->`` markers of a markdown file (the text around it is kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = ["MARKERS", "PAPER", "PaperFigure", "fidelity_table", "main", "write_section"]
+
+MARKERS = ("<!-- fidelity:begin -->", "<!-- fidelity:end -->")
+
+
+@dataclass(frozen=True)
+class PaperFigure:
+    """One figure of the paper.
+
+    Attributes:
+        env, method: The leaderboard's names (``mlp`` is the paper's learner-un, ``mlp-large``
+            learner-un-large, ``rmpfusion`` learner-rmp).
+        metric: The leaderboard column.
+        value: The paper's number (``None``: drawn in a figure only).
+        where: Where the paper reports it.
+        snapshot: The Franka snapshot (learner-0/300/1200); ``None``: the final policy.
+        words: What the paper says where it gives no number.
+    """
+
+    env: str
+    method: str
+    metric: str
+    value: float | None
+    where: str
+    snapshot: int | None = None
+    words: str = ""
+
+
+_SEC41 = "Sec. 4.1 Results"
+_APPD = "Appendix D.1"
+_FIG5 = "Fig. 5b, Sec. 4.2"
+_RATIOS = (
+    "time_ratio_mean",
+    "conf_length_ratio_mean",
+    "ee_length_ratio_mean",
+    "goal_distance_ratio_mean",
+)
+_FRANKA_WORDS = {
+    0: "the robot barely moves, high goal distance, times out",
+    300: "goal error reduced, still often times out",
+    1200: "converged towards the expert (ratios near 1)",
+}
+"""What Sec. 4.2 says of Fig. 5b's learner-0/300/1200 (mean and std of the ratios to the expert
+across the 20 test trajectories, drawn as bars)."""
+PAPER: tuple[PaperFigure, ...] = (
+    PaperFigure("2d1level", "rmpfusion", "batch_loss", 5.42e-5, _SEC41),
+    PaperFigure("2d1level", "rmpfusion", "online_loss", 5.82e-5, _SEC41),
+    PaperFigure("2d2level", "rmpfusion", "batch_loss", 2.45e-4, f"{_SEC41} (ERRATA: 2d2level)"),
+    PaperFigure("2d2level", "rmpfusion", "online_loss", 2.78e-4, f"{_SEC41} (ERRATA: 2d2level)"),
+    PaperFigure("2d2level", "rmpfusion", "success_rate", 1.0, _SEC41),
+    PaperFigure("2d2level", "rmpfusion", "collision_rate", 0.0, _SEC41),
+    PaperFigure("2d2level", "mlp", "batch_loss", 0.111, _SEC41),
+    PaperFigure("2d2level", "mlp", "online_loss", 12.203, _SEC41),
+    PaperFigure("2d2level", "mlp", "collision_rate", 0.28, _SEC41),
+    PaperFigure("2d2level", "mlp", "success_rate", 0.0, _SEC41),
+    PaperFigure("2d2level", "mlp-large", "batch_loss", 0.065, _APPD),
+    PaperFigure("2d2level", "mlp-large", "online_loss", 0.393, _APPD),
+    PaperFigure("2d2level", "mlp-large", "collision_rate", 0.16, _APPD),
+    PaperFigure("2d2level", "mlp-large", "success_rate", 0.0, _APPD),
+    *(
+        PaperFigure("FrankaObstacle", "rmpfusion", "collision_rate", 0.0, _FIG5, s)
+        for s in (0, 300, 1200)
+    ),
+    *(
+        PaperFigure("FrankaObstacle", "rmpfusion", m, None, _FIG5, snap, words)
+        for snap, words in _FRANKA_WORDS.items()
+        for m in _RATIOS
+    ),
+)
+
+
+def _num(v: Any) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _fmt(v: float) -> str:
+    if not math.isfinite(v):
+        return "—"
+    if v == 0 or 1e-2 <= abs(v) < 1e3:
+        return f"{v:.3g}"
+    return f"{v:.2e}"
+
+
+def _default_protocol(g: Mapping[str, Any]) -> bool:
+    """A group of the paper protocol: no env variant and the protocol's number of scenes (rows
+    without a ``scenes`` column are of the default protocol)."""
+    from benchmarks.datasets import dataset_spec
+
+    scenes = _num(g.get("scenes_mean"))
+    default = dataset_spec(g["env"], "train").n_envs
+    return not g.get("env_kwargs") and (not math.isfinite(scenes) or scenes == default)
+
+
+def _ours(groups: Sequence[Mapping[str, Any]], fig: PaperFigure) -> str:
+    for g in groups:
+        snap = _num(g.get("snapshot"))
+        same_snap = fig.snapshot is None or (math.isfinite(snap) and int(snap) == fig.snapshot)
+        mine = g["env"] == fig.env and g["method"] == fig.method and same_snap
+        if mine and _default_protocol(g):
+            mean, ci = _num(g.get(f"{fig.metric}_mean")), _num(g.get(f"{fig.metric}_ci"))
+            if not math.isfinite(mean):
+                return "—"
+            tail = f" ± {_fmt(ci)}" if math.isfinite(ci) else ""
+            return f"{_fmt(mean)}{tail} (n={int(g['n_seeds'])})"
+    return "not run"
+
+
+def fidelity_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """The markdown table of :data:`PAPER` beside the leaderboard ``rows`` (mean ± 95 % CI over
+    the seeds of the default protocol's rows)."""
+    from benchmarks.summary import aggregate
+
+    groups = aggregate(list(rows))
+    lines = [
+        "| env | method | snapshot | metric | paper | ours | where in the paper |",
+        "|---|---|---:|---|---:|---:|---|",
+    ]
+    for f in PAPER:
+        paper = _fmt(f.value) if f.value is not None else f"drawn: {f.words}"
+        snap = "" if f.snapshot is None else str(f.snapshot)
+        lines.append(
+            f"| {f.env} | {f.method} | {snap} | {f.metric} | {paper} | {_ours(groups, f)} | "
+            f"{f.where} |"
+        )
+    return "\n".join(lines)
+
+
+def write_section(path: str | Path, table: str) -> Path:
+    """Replace the text between :data:`MARKERS` in ``path`` by ``table``.
+
+    Raises:
+        ValueError: the file lacks the markers (the message names them).
+    """
+    path = Path(path)
+    text = path.read_text(encoding="utf-8")
+    begin, end = (re.escape(m) for m in MARKERS)
+    pattern = re.compile(f"{begin}.*?{end}", re.S)
+    if not pattern.search(text):
+        raise ValueError(f"{path} has no {MARKERS[0]} ... {MARKERS[1]} section to fill")
+    new = pattern.sub(lambda _: f"{MARKERS[0]}\n{table}\n{MARKERS[1]}", text, count=1)
+    path.write_text(new, encoding="utf-8")
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    from benchmarks.leaderboard import read_leaderboard
+
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.fidelity", description=__doc__)
+    ap.add_argument("--leaderboard", default="results/leaderboard.csv")
+    ap.add_argument("--write", default=None, help="markdown file with the fidelity markers")
+    args = ap.parse_args(argv)
+    table = fidelity_table(read_leaderboard(args.leaderboard))
+    if args.write:
+        print(write_section(args.write, table))
+    else:
+        print(table)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
