@@ -31,7 +31,7 @@ def _obs(k: int, n: int = 5, seed: int = 0):
 def test_unknown_name_lists_valid_names():
     with pytest.raises(
         ValueError,
-        match=r"unknown policy name 'ppo'; valid names: \['expert', 'rmpfusion', 'mlp', 'mlp-large', 'rmpflow'\]",
+        match=r"unknown policy name 'ppo'; valid names: \['expert', 'rmpfusion', 'mlp', 'mlp-large', 'mlp-ego', 'rmpflow'\]",
     ):
         make_policy("ppo", "2d1level")
     with pytest.raises(ValueError, match="unknown env id 'cartpole'"):

@@ -176,7 +176,7 @@ def test_file_is_tensors_plus_json_header(tmp_path):
     assert header == {
         "name": "mlp",
         "env_id": ENV,
-        "config": {"seed": 2, "preset": "v2"},
+        "config": {"seed": 2, "preset": "v3"},
         "dtype": "float64",
         "action_low": [-100.0, -100.0],
         "action_high": [100.0, 100.0],
@@ -296,7 +296,7 @@ def test_not_ours_messages(tmp_path):
         (
             {"header": _header(name="ppo")},
             "{p}: invalid policy file header: name 'ppo' is not one of ['expert', 'rmpfusion', "
-            "'mlp', 'mlp-large', 'rmpflow']; {valid}",
+            "'mlp', 'mlp-large', 'mlp-ego', 'rmpflow']; {valid}",
         ),
         (
             {"header": _header(env_id="cartpole")},
