@@ -19,6 +19,7 @@ benchmark's method registrations, :mod:`benchmarks.methods`). The numbers are co
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 __all__ = ["DEFAULT_PRESET", "PRESETS", "MLPPreset", "get_preset"]
@@ -72,18 +73,34 @@ PRESETS: dict[str, dict[tuple[str, str], MLPPreset]] = {
         # trial 6, hidden (151, 151): val 0.100 / 0.120 (v1: 0.207 / 0.129)
         ("FrankaObstacle", "mlp-large"): MLPPreset(2, "raw", 0.00827695755719228, 0.0),
     },
-    # python -m benchmarks.tune_mlp with model selection (results/tuning/<env>__<name>.json);
-    # mlp-ego: not searched, the setting of mlp's first trial in the goal-aligned frame
+    # python -m benchmarks.tune_mlp with model selection (results/tuning/<env>__<name>.json,
+    # "best"; 10 trials per study at 1/4 of the iterations, the best and the first re-checked at
+    # the full budget; values: validation MSE of the selected policy)
     "v3": {
-        ("2d1level", "mlp"): MLPPreset(2, "egocentric", 3e-3, 0.0),
-        ("2d1level", "mlp-large"): MLPPreset(2, "egocentric", 3e-3, 0.0),
-        ("2d2level", "mlp"): MLPPreset(2, "egocentric", 3e-3, 0.0),
-        ("2d2level", "mlp-large"): MLPPreset(2, "egocentric", 3e-3, 0.0),
-        ("FrankaObstacle", "mlp"): MLPPreset(2, "egocentric", 3e-3, 0.0),
-        ("FrankaObstacle", "mlp-large"): MLPPreset(2, "egocentric", 3e-3, 0.0),
-        **{(e, "mlp-ego"): MLPPreset(2, "goal-frame", 3e-3, 0.0) for e in _PLANAR},
+        # trial 2, hidden (15, 15, 15, 15): val 0.704 at 5,000 its / 0.683 at 20,000 (first trial: 1.241 / 1.243)
+        ("2d1level", "mlp"): MLPPreset(4, "egocentric", 0.016181912728325778, 1.92373050965465e-06),
+        # trial 2, hidden (40, 40, 40, 40): val 0.442 at 5,000 its / 0.420 at 20,000 (first trial: 1.325 / 1.327)
+        ("2d1level", "mlp-large"): MLPPreset(
+            4, "egocentric", 0.016181912728325778, 1.92373050965465e-06
+        ),
+        # trial 2, hidden (24, 24, 24, 24): val 0.910 at 5,000 its / 0.885 at 20,000 (first trial: 1.103 / 1.104)
+        ("2d2level", "mlp"): MLPPreset(4, "egocentric", 0.016181912728325778, 1.92373050965465e-06),
+        # trial 1, hidden (72, 72, 72): val 0.923 at 5,000 its / 0.930 at 20,000 (first trial: 1.042 / 1.039)
+        ("2d2level", "mlp-large"): MLPPreset(3, "relative", 0.0022881136684755237, 0.0),
+        # trial 7, hidden (42, 42, 42): val 0.109 at 375 its / 0.111 at 1,500 (first trial: 0.204 / 0.136)
+        ("FrankaObstacle", "mlp"): MLPPreset(3, "egocentric", 0.021880611398582373, 0.0),
+        # trial 7, hidden (111, 111, 111): val 0.096 at 375 its / 0.097 at 1,500 (first trial: 0.173 / 0.119)
+        ("FrankaObstacle", "mlp-large"): MLPPreset(3, "egocentric", 0.021880611398582373, 0.0),
     },
 }
+# mlp-ego: mlp's tuned setting with the goal-aligned frame's features (not searched: the rows then
+# differ from mlp's by the frame alone)
+PRESETS["v3"].update(
+    {
+        (e, "mlp-ego"): dataclasses.replace(PRESETS["v3"][(e, "mlp")], features="goal-frame")
+        for e in _PLANAR
+    }
+)
 
 
 def get_preset(preset: str, env: str, name: str) -> MLPPreset | None:
