@@ -460,6 +460,7 @@ VALIDATION_FRACTION = 0.2
 
 
 def _mlp_envs(name: str, preset: str) -> tuple[str, ...]:
+    """The envs the preset has a setting for (``mlp-ego``: the planar tasks)."""
     from policies.mlp_presets import PRESETS
 
     return tuple(env for (env, n) in PRESETS[preset] if n == name)
@@ -534,7 +535,7 @@ for _name, _what in (
         weight_decay=_mlp_setting(_name, "weight_decay", DEFAULT_MLP_PRESET),
         settings=_mlp_settings(_name, DEFAULT_MLP_PRESET),
         description=_what,
-        envs=_mlp_envs(_name, DEFAULT_MLP_PRESET),
+        envs=_mlp_envs(_name, DEFAULT_MLP_PRESET) if _name == "mlp-ego" else None,
         validation=VALIDATION_FRACTION,
     )
 register_method(

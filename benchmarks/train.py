@@ -28,6 +28,7 @@ from policies.base import BasePolicy
 __all__ = [
     "BCOptimizer",
     "Fitter",
+    "SelectingFitter",
     "TrainConfig",
     "TrainResult",
     "algorithm_names",
@@ -36,6 +37,7 @@ __all__ = [
     "get_algorithm",
     "register_algorithm",
     "train_policy",
+    "train_selected",
 ]
 
 
@@ -500,12 +502,85 @@ def train_policy(
         (:func:`benchmarks.validation.train_selected`; the test split only gives the curve).
     """
     if cfg.validation > 0:
-        from benchmarks.validation import train_selected
-
         return train_selected(cfg, policy, train, test, progress=progress)
     fit = Fitter(cfg, policy, train, test, progress)
     fit.run(cfg.iterations)
     return fit.result(row={"expert_labels": fit.n_samples})
+
+
+class SelectingFitter(Fitter):
+    """:class:`Fitter` that keeps the policy with the lowest validation MSE (model selection,
+    :mod:`benchmarks.validation`); a snapshot at ``s`` is the best policy up to ``s``.
+
+    Args:
+        cfg, policy, train, test, progress: As :class:`Fitter` (``train`` is
+            the fit part: the normaliser is fitted on it).
+        val: The validation data (never the test split).
+    """
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        policy,
+        train: Dataset,
+        test: Dataset,
+        val: Dataset,
+        progress: Callable[[int], None] | None = None,
+    ):
+        self.val = val
+        self.best_loss, self.best_iteration = math.inf, 0
+        self.best_state: dict[str, torch.Tensor] | None = None
+        super().__init__(cfg, policy, train, test, progress)
+
+    def _record(self, it: int) -> None:
+        super()._record(it)
+        v = batch_loss(self.policy, self.val)
+        self.curve[-1]["val_loss"] = v
+        if v < self.best_loss:  # the first minimum is kept on ties
+            self.best_loss, self.best_iteration = v, it
+            sd = self.policy.state_dict()
+            self.best_state = {k: t.detach().clone() for k, t in sd.items()}
+        if it in self.cfg.snapshots:  # the best policy of the evaluations up to it
+            self.snapshots[it] = {k: t.clone() for k, t in self.best_state.items()}
+            self.snapshot_labels[it] = self.n_samples
+
+    def _snap(self, it: int) -> None:
+        if it in self.cfg.snapshots and it % self.cfg.eval_every and it != self.cfg.iterations:
+            raise ValueError(
+                f"snapshot {it} is not a learning-curve point (eval_every "
+                f"{self.cfg.eval_every}): model selection evaluates the validation loss only there"
+            )
+
+    def result(self, **kw) -> TrainResult:
+        """The selected policy (loaded into ``policy``); ``row`` gets ``selected_iteration`` and
+        ``val_loss``."""
+        if self.best_state is not None:
+            self.policy.load_state_dict(self.best_state)
+        row = {
+            **kw.pop("row", {}),
+            "selected_iteration": self.best_iteration,
+            "val_loss": self.best_loss,
+        }
+        return super().result(row=row, **kw)
+
+
+def train_selected(
+    cfg: TrainConfig,
+    policy,
+    train: Dataset,
+    test: Dataset,
+    *,
+    progress: Callable[[int], None] | None = None,
+) -> TrainResult:
+    """Behaviour cloning with model selection: ``cfg.validation`` of the training groups held out
+    (:func:`benchmarks.validation.holdout_split`), the policy of the lowest validation MSE
+    returned (what :func:`train_policy` runs when ``cfg.validation > 0``)."""
+    from benchmarks.validation import holdout_split
+
+    fit_part, val = holdout_split(train, cfg.validation)
+    fit = SelectingFitter(cfg, policy, fit_part, test, val, progress)
+    fit.run(cfg.iterations)
+    return fit.result(row={"expert_labels": len(train)})
 
 
 def save_curve(path: Path, curve: list[dict]) -> None:

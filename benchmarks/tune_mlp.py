@@ -174,7 +174,7 @@ def _weight_decay(params: dict) -> float:
 
 def _train(cfg: TuneConfig, env_id, method, params, iterations, train, val, report=None):
     from benchmarks.tasks import get_protocol
-    from benchmarks.validation import SelectingFitter
+    from benchmarks.train import SelectingFitter
 
     tp = get_protocol(env_id).train_for(cfg.suite)
     policy = trial_policy(method, env_id, params, seed=cfg.seed)

@@ -13,8 +13,8 @@ import torch
 from benchmarks.cell import make_cell
 from benchmarks.datasets import Dataset, load_dataset
 from benchmarks.methods import build_policy, get_method
-from benchmarks.train import TrainConfig, batch_loss, train_policy
-from benchmarks.validation import SPLIT_SEED, SelectingFitter, holdout_split
+from benchmarks.train import SelectingFitter, TrainConfig, batch_loss, train_policy
+from benchmarks.validation import SPLIT_SEED, holdout_split
 
 torch.set_num_threads(1)
 DATA = Path(__file__).resolve().parents[1] / "data"
