@@ -2,10 +2,10 @@
 
 A preset fixes what the optuna search of ``python -m benchmarks.tune_mlp`` chose per (env,
 baseline): the number of hidden layers (the equal widths are derived from the parameter budget,
-:func:`policies.mlp.derive_hidden`), the input features (``"raw"`` / ``"relative"``, see
-:mod:`policies.mlp`), and the behaviour-cloning learning rate and weight decay (used by the
-benchmark's method registrations, :mod:`benchmarks.methods`). The numbers are copied here from
-``results/tuning/<env>__<name>.json`` (nothing reads ``results/`` at run time).
+:func:`policies.mlp.derive_hidden`), the input features (:data:`policies.mlp.FEATURES`), and the behaviour-cloning learning rate and weight decay (used by the
+benchmark's method registrations, :mod:`benchmarks.methods`). The numbers of the default preset
+are copied here from ``results/tuning/<env>__<name>.json`` (nothing reads ``results/`` at run
+time).
 
 - ``"v1"``: the baselines before tuning (two hidden layers, raw features, lr 1e-3, no weight
   decay; the widths of :func:`policies.mlp.matched_hidden`). ``make_policy("mlp", env,
@@ -51,9 +51,9 @@ _PLANAR = ("2d1level", "2d2level")
 
 PRESETS: dict[str, dict[tuple[str, str], MLPPreset]] = {
     "v1": {(e, n): _V1 for e in _ENVS for n in _NAMES},
-    # python -m benchmarks.tune_mlp (results/tuning/<env>__<name>.json, "best": the lowest
-    # validation MSE at the full protocol budget among the re-checked trials; the values quoted
-    # are the validation MSE after the trial's 1/4 budget and after the full budget)
+    # a search of raw / relative features without model selection (20 trials per study; the
+    # policy of the last iteration kept; the values quoted are the validation MSE after the
+    # trial's 1/4 budget and after the full budget)
     "v2": {
         # trial 4, hidden (15,)*4: val 1.478 at 5,000 its / 0.712 at 20,000 (v1: 1.709 / 1.944)
         ("2d1level", "mlp"): MLPPreset(4, "raw", 0.01429307209389053, 0.0),
