@@ -96,3 +96,28 @@ def test_mlp_beats_zero_and_linear_on_small_data(env, iterations):
             pol = train_policy(cfg, pol, train, test).policy
         losses[m] = batch_loss(pol, test)
     assert losses["mlp"] < losses["linear"] < losses["zero"], losses
+
+
+def test_committed_mlp_rows_beat_the_floors():
+    """The bar of the leaderboard: on every env with ``zero`` and ``linear`` rows, every ``mlp*``
+    BC row (mean over seeds; Franka: every snapshot but 0) has a lower test batch loss."""
+    import pandas as pd
+
+    board = pd.read_csv(Path(__file__).resolve().parents[1] / "results" / "leaderboard.csv")
+    board = board[board.env_kwargs.isna()]
+    if "scenes" in board:
+        board = board[
+            board.scenes.isna() | (board.scenes == board.groupby("env").scenes.transform("min"))
+        ]
+    checked = 0
+    for env, rows in board.groupby("env"):
+        floors = rows[rows.method.isin(["zero", "linear"])]
+        if set(floors.method) != {"zero", "linear"}:
+            continue
+        floor = floors.groupby("method").batch_loss.mean().min()
+        mlp = rows[rows.method.str.fullmatch(r"mlp(-large|-ego)?") & (rows.snapshot != 0)]
+        for (method, snap), r in mlp.groupby(["method", "snapshot"]):
+            assert r.batch_loss.mean() < floor, (env, method, snap, r.batch_loss.mean(), floor)
+            checked += 1
+    if not checked:
+        pytest.skip("results/leaderboard.csv has no zero and linear rows yet (rmp-bench run)")
