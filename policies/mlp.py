@@ -50,7 +50,6 @@ from policies.base import BasePolicy
 
 __all__ = [
     "FEATURES",
-    "FeatureRows",
     "MLPPolicy",
     "build_mlp",
     "derive_hidden",
@@ -176,7 +175,7 @@ def relative_features(obs: Mapping[str, Tensor]) -> Tensor:
 
 
 def matched_hidden(name: str, task, seed: int = 0, **kwargs) -> tuple[int, int]:
-    """Two equal hidden widths whose raw-input MLP matches the budget (the ``v1`` baselines)."""
+    """Two equal hidden widths whose raw-input MLP matches the budget (a task without a preset)."""
     target = param_budget(name, task, seed, **kwargs)
     n_in = sum(int(np.prod(s)) for s in task.obs_dims.values())
     n_out = task.action_dim
@@ -309,68 +308,6 @@ class MLPPolicy(BasePolicy):
         ) / self.in_std
         return torch.einsum("bji,bj->bi", R, self.head(z))  # R^T: back to the world frame
 
-    def dataset_act(self, data: Mapping[str, Tensor], batch: int) -> FeatureRows:
-        """:meth:`act` on minibatches of rows of a fixed dataset (behaviour cloning), the
-        standardised features computed once for the dataset (:class:`FeatureRows`):
-        ``dataset_act(data, b)(idx)`` equals ``act({k: v[idx] for k, v in data.items()})``
-        bitwise, outputs and gradients.
-
-        Args:
-            data: The dataset, batched observation tensors ``(N, ...)`` of the policy's dtype.
-            batch: The minibatch size of the calls.
-
-        Raises:
-            policies.tracing.DatasetActError: ``"goal-frame"`` features (the output rotation is
-                per row; the minibatch path is used instead).
-        """
-        if self.features == "goal-frame":
-            from policies.tracing import DatasetActError
-
-            raise DatasetActError("goal-frame features rotate the output per row")
-        return FeatureRows(self, data, batch)
-
-
-class FeatureRows:
-    """``MLPPolicy.act`` on rows of a fixed dataset with the features computed once.
-
-    The features (the flattened keys, the relative vectors, the standardisation: copies,
-    differences and quotients, exact in every row wherever it sits in a batch) are computed
-    for the whole dataset; a call gathers its rows with one ``index_select`` and runs the
-    network (:meth:`MLPPolicy.head`). The features are computed again when the standardisation
-    buffers change (``fit_normalizer``, ``load_state_dict``: their version counters).
-
-    Args:
-        policy: The MLP policy.
-        data: The dataset ``(N, ...)`` per observation key.
-        batch: The minibatch size.
-    """
-
-    def __init__(self, policy: MLPPolicy, data: Mapping[str, Tensor], batch: int):
-        if batch < 1:
-            raise ValueError(f"FeatureRows: batch must be >= 1, got {batch}")
-        self.policy, self.batch = policy, int(batch)
-        self.data = dict(data)
-        self._versions: tuple | None = None
-        self._z = self._features()
-        self.n = int(self._z.shape[0])
-
-    def _features(self) -> Tensor:
-        versions = (self.policy.in_mean._version, self.policy.in_std._version)
-        if versions != self._versions:
-            with torch.no_grad():
-                self._z = self.policy.normalized(self.data)
-            self._versions = versions
-        return self._z
-
-    def __call__(self, idx: Tensor) -> Tensor:
-        """``act({k: data[k][idx]})`` for row indices ``idx`` ``(batch,)`` (int64)."""
-        if idx.shape != (self.batch,) or idx.dtype != torch.int64:
-            raise ValueError(
-                f"FeatureRows: idx must be an int64 tensor of shape ({self.batch},), got "
-                f"{idx.dtype} {tuple(idx.shape)}"
-            )
-        return self.policy.head(self._features().index_select(0, idx))
-
 
 def build_mlp(
     name: str,
@@ -391,7 +328,7 @@ def build_mlp(
         seed: Seed of the initialisation.
         preset: The :mod:`policies.mlp_presets` name (recorded in the config).
         setting: That preset's :class:`~policies.mlp_presets.MLPPreset` for this task (``None``:
-            two layers, raw features). ``preset="v1"`` gives exactly the untuned networks.
+            two layers, raw features, :func:`matched_hidden`).
         depth, features: Override the setting's (the tuning search); the widths follow the budget.
         **kwargs: Task options (passed to the ``rmpfusion`` build of the budget; recorded).
 
@@ -401,7 +338,7 @@ def build_mlp(
     depth = depth if depth is not None else (setting.depth if setting is not None else 2)
     if features is None:
         features = setting.features if setting is not None else "raw"
-    if depth == 2 and features == "raw" and (preset == "v1" or setting is None):
+    if depth == 2 and features == "raw" and setting is None:
         hidden = matched_hidden(name, task, seed=seed, **kwargs)  # the untuned widths, exactly
     else:
         n_in = n_features(task.obs_dims, features)

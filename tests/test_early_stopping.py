@@ -1,4 +1,4 @@
-"""Model selection of the MLP baselines (benchmarks.validation): held-out training scenes or
+"""Model selection of the MLP baselines (benchmarks.protocol.validation): held-out training scenes or
 trajectories, the policy of the lowest validation MSE, the test split never read."""
 
 from __future__ import annotations
@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.cell import make_cell
-from benchmarks.datasets import Dataset, load_dataset
-from benchmarks.methods import build_policy, get_method
-from benchmarks.train import SelectingFitter, TrainConfig, batch_loss, train_policy
-from benchmarks.validation import SPLIT_SEED, holdout_split
+from benchmarks.algorithms.bc import SelectingFitter, TrainConfig, batch_loss, train_policy
+from benchmarks.pipeline.cell import make_cell
+from benchmarks.protocol.datasets import Dataset, load_dataset
+from benchmarks.protocol.methods import build_policy, get_method
+from benchmarks.protocol.validation import SPLIT_SEED, holdout_split
 
 torch.set_num_threads(1)
 DATA = Path(__file__).resolve().parents[1] / "data"

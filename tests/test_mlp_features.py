@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from benchmarks.cell import make_cell
-from benchmarks.methods import build_policy
+from benchmarks.pipeline.cell import make_cell
+from benchmarks.protocol.methods import build_policy
 from policies import make_policy
 from policies.mlp import FEATURES, build_mlp, feature_vector, goal_frame, n_features
 from policies.mlp_presets import DEFAULT_PRESET, get_preset

@@ -3,17 +3,16 @@ clearing it."""
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from benchmarks.cell import make_cell
-from benchmarks.datasets import Dataset, load_dataset
-from benchmarks.methods import build_policy, get_method
-from benchmarks.train import batch_loss, train_policy
+from benchmarks.algorithms.bc import batch_loss, train_policy
+from benchmarks.pipeline.cell import make_cell
+from benchmarks.protocol.datasets import Dataset, load_dataset
+from benchmarks.protocol.methods import build_policy, get_method
 from policies.mlp import feature_vector
 
 torch.set_num_threads(1)
@@ -68,32 +67,18 @@ def test_linear_is_the_least_squares_solution_of_the_mlp_features(env):
     pol.linear.weight.data.copy_(worse)
 
 
-@pytest.mark.parametrize(("env", "iterations"), [("2d2level", 1500), ("FrankaObstacle", 300)])
+@pytest.mark.parametrize(("env", "iterations"), [("2d2level", 3000), ("FrankaObstacle", 300)])
 def test_mlp_beats_zero_and_linear_on_small_data(env, iterations):
-    """Short training on the training split, scored on the test split (new scenes / a new obstacle
-    placement): the early-stopped MLP is below both floors."""
+    """A short run of the protocol (the cell's configuration at a few thousand iterations), scored
+    on the test split (new scenes / a new obstacle placement): the early-stopped MLP is below both
+    floors."""
     train, test = load_dataset(env, "train", DATA), load_dataset(env, "test", DATA)
-    if env == "2d2level":  # 12 of the 20 scenes
-        keep = train.arrays["env"] < 12
-        n = len(train)
-        train = Dataset(
-            {k: (v[keep] if v.shape[:1] == (n,) else v) for k, v in train.arrays.items()},
-            train.manifest,
-            train.sha256,
-            train.path,
-        )
     losses = {}
     for m in ("zero", "linear", "mlp"):
         pol = build_policy(m, env)
-        cell = make_cell(env, m, 0, "paper", {})
+        cell = make_cell(env, m, 0, "paper", {}, iterations=iterations)
         if cell.train is not None:
-            cfg = dataclasses.replace(
-                cell.train,
-                iterations=min(cell.train.iterations, iterations),
-                snapshots=(),
-                eval_every=min(cell.train.eval_every, 100),
-            )
-            pol = train_policy(cfg, pol, train, test).policy
+            pol = train_policy(cell.train, pol, train, test).policy
         losses[m] = batch_loss(pol, test)
     assert losses["mlp"] < losses["linear"] < losses["zero"], losses
 

@@ -9,8 +9,10 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks.cell import make_cell
-from benchmarks.datasets import (
+from benchmarks.io import canonical_json, config_hash
+from benchmarks.pipeline.cell import make_cell
+from benchmarks.pipeline.runner import ensure_data
+from benchmarks.protocol.datasets import (
     DatasetChecksumError,
     dataset_spec,
     file_name,
@@ -18,9 +20,7 @@ from benchmarks.datasets import (
     own_scenes,
     scenes_spec,
 )
-from benchmarks.io import canonical_json, config_hash
-from benchmarks.leaderboard import read_leaderboard
-from benchmarks.runner import ensure_data
+from benchmarks.report.leaderboard import read_leaderboard
 
 
 def test_scenes_spec_spreads_the_same_trajectories():
@@ -45,8 +45,7 @@ def test_the_default_scene_count_is_the_default_cell():
     other = make_cell("2d2level", "mlp", 0, "paper", {}, scenes=200)
     assert other.scenes == 200 and other.n_scenes == 200 and base.n_scenes == 20
     assert config_hash(other) != config_hash(base)
-    # the default leaves the hashed JSON (and so every existing cell's directory) unchanged
-    assert '"scenes"' not in canonical_json(base) and '"scenes":200' in canonical_json(other)
+    assert '"scenes":null' in canonical_json(base) and '"scenes":200' in canonical_json(other)
 
 
 def test_ensure_data_generates_checks_and_refuses_a_modified_scene_set(tmp_path):

@@ -1,0 +1,292 @@
+"""The RMP-trees* of the 2-D tasks (paper Appendix D.1, Fig. 2b-c): expert and learner.
+
+``2d1level`` (depth 1)::
+
+    q --(x - goal, w_a)--> attractor space: GoalAttractor
+    q --(|x - c| / r - 1, w_o)--> obstacle distance: CollisionAvoidance
+
+``2d2level`` (depth 2)::
+
+    q --(x - goal, w_a)--> attractor space: GoalAttractor
+    q --(identity, w_o)--> all-obstacle node --(|x - c_k| / r_k - 1, w_ok)--> CollisionAvoidance, k = 0, 1
+
+The expert's weights are fixed, hand-designed functions (below; hidden from the learner): the
+attractor is emphasised near the goal and each obstacle near its surface. The learner
+(``rmpfusion``) has the same tree and leaves with every weight an :class:`~policies.rmp.MLPWeight`
+of the parent configuration and the static task parameters, plus distances computed from the
+parent configuration inside the tree.
+
+The K obstacle leaves are built as ONE stacked group (:mod:`policies.rmp.groups`): template node
+``"obstacle"`` (``out.nodes["obstacle"].x`` is ``(B, K, 1)``, ``out.node("obstacle", k)`` copy k),
+copies also recorded as ``"obstacle{k}"`` like the unrolled tree; group map
+``PerCopyMap(SphereDistanceMap)`` on the per-copy ``center``/``radius``, the expert's K
+weights as one :class:`ObstacleProximityGroupWeight`, the learner's K MLP weights as one
+:class:`~policies.rmp.StackedMLPWeight`. ``build_tree(..., grouped=False)`` /
+``point2d_policy(..., grouped=False)`` build the unrolled tree (nodes ``"obstacle{k}"``), the
+reference of the tests; both have the same functions and parameter values.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from policies.rmp import (
+    CollisionAvoidance,
+    ConstantGroupWeight,
+    ConstantWeight,
+    Features,
+    GoalAttractor,
+    GroupWeight,
+    IdentityMap,
+    MLPWeight,
+    Node,
+    PerCopyMap,
+    RMPTree,
+    SphereDistanceMap,
+    StackedMLPWeight,
+    TranslationMap,
+    Weight,
+    expand_rows,
+    split_rows,
+)
+from policies.rmp.algebra import constant_like, scalar
+from policies.rmp.small import dot, norm
+from policies.rmp_policy import RMPPolicy
+
+__all__ = [
+    "ACTION_BOUND",
+    "GoalProximityWeight",
+    "ObstacleProximityGroupWeight",
+    "ObstacleProximityWeight",
+    "build_tree",
+    "obs_adapter",
+    "point2d_policy",
+]
+
+ACTION_BOUND = 100.0
+"""Per-axis acceleration bound (m/s^2) of the 2-D tasks' action box; the same number as
+``rmp_envs.point2d.ACTION_BOUND`` (policies does not import rmp_envs; a test checks they agree)."""
+
+OBS_KEYS = ("q", "qd", "goal", "obstacles")
+LEARNER_HIDDEN = (16, 16)
+ATTRACTOR: dict[str, float] = {"gain": 5.0, "alpha": 2.0, "eta": 2.0}
+"""Attractor leaf parameters of the 2-D tasks (the core defaults: spring 1 s^-2 near the goal, critically damped)."""
+
+
+class GoalProximityWeight(Weight):
+    """Expert weight ``w = base + amp * exp(-|x - goal|^2 / (2 length^2))``, closed-form gradient."""
+
+    def __init__(self, base: float, amp: float, length: float, goal_key: str = "goal"):
+        super().__init__()
+        self.base, self.amp, self.length = base, amp, length
+        self.aux_keys = (goal_key,)
+        self.goal_key = goal_key
+
+    def value_and_grad(self, x, aux):
+        e = x - aux[self.goal_key]
+        g = torch.exp(-dot(e, e) / scalar(2 * self.length**2, x))
+        w = scalar(self.base, x) + scalar(self.amp, x) * g
+        return w, scalar(-self.amp / self.length**2, x) * g[:, None] * e
+
+
+class ObstacleProximityWeight(Weight):
+    """Expert weight ``w = base + amp * exp(-d / length)``, ``d = |x - c| - r`` the clearance of the
+    parent configuration to one obstacle (computed from ``x``); closed-form gradient."""
+
+    def __init__(self, base: float, amp: float, length: float, center_key: str, radius_key: str):
+        super().__init__()
+        self.base, self.amp, self.length = base, amp, length
+        self.center_key, self.radius_key = center_key, radius_key
+        self.aux_keys = (center_key, radius_key)
+
+    def value_and_grad(self, x, aux):
+        e = x - aux[self.center_key]
+        n = norm(e)
+        d = n - aux[self.radius_key]
+        g = torch.exp(-d / scalar(self.length, x))
+        w = scalar(self.base, x) + scalar(self.amp, x) * g
+        return w, scalar(-self.amp / self.length, x) * (g / n)[:, None] * e
+
+
+class ObstacleProximityGroupWeight(GroupWeight):
+    """:class:`ObstacleProximityWeight` for N obstacles at once (a stacked group's weight):
+    ``w_k = base_k + amp * exp(-d_k / length)`` with ``d_k = |x - c_k| - r_k`` from the per-copy
+    entries ``center (B, N, 2)`` and ``radius (B, N)``; ``(B, N)`` and ``(B, N, 2)``."""
+
+    def __init__(
+        self,
+        base,
+        amp: float,
+        length: float,
+        center_key: str = "center",
+        radius_key: str = "radius",
+    ):
+        super().__init__()
+        b = torch.as_tensor(base, dtype=torch.float64).reshape(-1)
+        self.n = b.numel()
+        self.register_buffer("base", b, persistent=False)
+        self.amp, self.length = amp, length
+        self.center_key, self.radius_key = center_key, radius_key
+        self.aux_keys = (center_key, radius_key)
+
+    def value_and_grad(self, x, aux):
+        base = constant_like(self, "base", self.base, x)  # converted once per dtype/device
+        B, N = x.shape[0], self.n
+        # (B, N, 2) as contiguous rows (a broadcast over the copy axis is slow on CPU)
+        e = (expand_rows(x, N) - split_rows(aux[self.center_key])).view(B, N, 2)
+        n = norm(e)
+        g = torch.exp(-(n - aux[self.radius_key]) / scalar(self.length, x))
+        w = base + scalar(self.amp, x) * g
+        return w, (scalar(-self.amp / self.length, x) * g / n).unsqueeze(-1) * e
+
+
+def _obstacle_keys(k: int) -> tuple[str, str]:
+    return f"obstacle{k}_center", f"obstacle{k}_radius"
+
+
+def aux_spec(num_obstacles: int) -> dict[str, tuple[int, ...]]:
+    spec: dict[str, tuple[int, ...]] = {"goal": (2,)}
+    for k in range(num_obstacles):
+        c, r = _obstacle_keys(k)
+        spec[c], spec[r] = (2,), ()
+    return spec
+
+
+def obs_adapter(obs: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
+    """Batched observation -> ``(q, qd, aux)`` of the 2-D trees."""
+    aux = {"goal": obs["goal"]}
+    obstacles = obs["obstacles"]
+    for k in range(obstacles.shape[1]):
+        c, r = _obstacle_keys(k)
+        aux[c] = obstacles[:, k, :2]
+        aux[r] = obstacles[:, k, 2]
+    return obs["q"], obs["qd"], aux
+
+
+def _learner_weight(num_obstacles: int, generator: torch.Generator) -> MLPWeight:
+    spec = aux_spec(num_obstacles)
+    keys = list(spec)
+    sizes = {k: max(1, int(torch.tensor(spec[k]).prod())) if spec[k] else 1 for k in keys}
+    distances = [("goal", None, None)] + [(*_obstacle_keys(k), None) for k in range(num_obstacles)]
+    feats = Features(2, aux_keys=keys, aux_sizes=sizes, distances=distances)
+    return MLPWeight(feats, hidden=LEARNER_HIDDEN, generator=generator, floor=1e-2)
+
+
+def _expert_weights(num_obstacles: int) -> dict[str, Weight]:
+    # The attractor weight grows away from the goal (1 at the goal, 2 far away): a weight that
+    # grew towards the goal would, through Phi_a grad w_a in the reshaped potential, create a
+    # spurious minimum ring around the goal.
+    w = {"attractor": GoalProximityWeight(base=2.0, amp=-1.0, length=1.5)}
+    if num_obstacles == 1:
+        w["obstacle0"] = ObstacleProximityWeight(1.0, 4.0, 0.5, *_obstacle_keys(0))
+    else:
+        w["obstacles"] = GoalProximityWeight(base=1.5, amp=-1.0, length=1.0)  # relax near the goal
+        for k in range(num_obstacles):
+            w[f"obstacle{k}"] = ObstacleProximityWeight(0.5 + 0.5 * k, 3.0, 0.6, *_obstacle_keys(k))
+    return w
+
+
+def build_tree(num_obstacles: int, weights: dict[str, Weight], *, grouped: bool = True) -> RMPTree:
+    """The 2-D tree: depth 1 for one obstacle, depth 2 (all-obstacle node) for two or more.
+
+    Args:
+        num_obstacles: Number of obstacles ``K``.
+        weights: Edge weights by child name: ``"attractor"``, ``"obstacles"`` (K >= 2) and
+            ``"obstacle{k}"`` (one per obstacle), or, for ``grouped=True``, ``"obstacle"`` (a
+            :class:`~policies.rmp.GroupWeight` of the K copies; stacked from the per-obstacle
+            weights when those are given instead).
+        grouped: Build the K obstacle leaves as ONE stacked group (node ``"obstacle"``, recorded
+            as ``(B, K, ...)``; the default) or unrolled as K edges ``"obstacle{k}"`` (the
+            reference the tests compare against).
+    """
+    root = Node("root", 2)
+    root.add(
+        Node("attractor", 2, GoalAttractor(2, **ATTRACTOR)),
+        TranslationMap(2, "goal"),
+        weight=weights["attractor"],
+    )
+    parent = root
+    if num_obstacles > 1:
+        parent = root.add(Node("obstacles", 2), IdentityMap(2), weight=weights["obstacles"])
+    if grouped:
+        w = weights.get("obstacle")
+        if w is None:
+            w = _stack_weights([weights[f"obstacle{k}"] for k in range(num_obstacles)])
+        keys = [_obstacle_keys(k) for k in range(num_obstacles)]
+        parent.add_group(
+            Node("obstacle", 1, CollisionAvoidance()),
+            PerCopyMap(
+                SphereDistanceMap(2, center_key="center", radius_key="radius"), num_obstacles
+            ),
+            weight=w,
+            per_copy_aux={"center": [c for c, _ in keys], "radius": [r for _, r in keys]},
+            copy_names="obstacle{}",
+        )
+    else:
+        for k in range(num_obstacles):
+            c, r = _obstacle_keys(k)
+            parent.add(
+                Node(f"obstacle{k}", 1, CollisionAvoidance()),
+                SphereDistanceMap(2, center_key=c, radius_key=r),
+                weight=weights[f"obstacle{k}"],
+            )
+    return RMPTree(root, aux_spec(num_obstacles))
+
+
+def _stack_weights(ws: list[Weight]) -> GroupWeight:
+    """The per-obstacle weights of the unrolled tree as one group weight (same functions)."""
+    if all(isinstance(w, MLPWeight) for w in ws):
+        return StackedMLPWeight.from_weights(ws)
+    if all(isinstance(w, ObstacleProximityWeight) for w in ws):
+        amp, length = {w.amp for w in ws}, {w.length for w in ws}
+        if len(amp) == 1 and len(length) == 1:
+            return ObstacleProximityGroupWeight([w.base for w in ws], amp.pop(), length.pop())
+    raise TypeError("no stacked form for these obstacle weights; pass weights['obstacle']")
+
+
+def _unit_weights(num_obstacles: int, grouped: bool) -> dict[str, Weight | GroupWeight]:
+    """RMPflow: the learner's edges with every weight the constant 1 (paper Sec. 3.3)."""
+    w: dict[str, Weight | GroupWeight] = {"attractor": ConstantWeight(1.0)}
+    if num_obstacles > 1:
+        w["obstacles"] = ConstantWeight(1.0)
+    if grouped:
+        w["obstacle"] = ConstantGroupWeight(1.0, num_obstacles)
+    else:
+        w.update({f"obstacle{k}": ConstantWeight(1.0) for k in range(num_obstacles)})
+    return w
+
+
+def point2d_policy(
+    name: str, env_id: str, num_obstacles: int, seed: int = 0, *, grouped: bool = True
+) -> RMPPolicy:
+    """The expert (``name="expert"``), RMPfusion learner (``"rmpfusion"``) or RMPflow
+    (``"rmpflow"``: the learner's tree with unit weights, nothing to learn) of a 2-D task.
+
+    ``grouped=False`` builds the unrolled reference tree (same functions and parameter values,
+    other parameter names).
+    """
+    if name == "expert":
+        weights = _expert_weights(num_obstacles)
+        config = {}
+    elif name == "rmpflow":
+        weights = _unit_weights(num_obstacles, grouped)
+        config = {}
+    elif name != "rmpfusion":
+        raise ValueError(f"unknown 2-D RMP policy {name!r}; use 'expert', 'rmpfusion' or 'rmpflow'")
+    else:
+        g = torch.Generator().manual_seed(seed)
+        keys = ["attractor"] + (["obstacle0"] if num_obstacles == 1 else ["obstacles"])
+        keys += [f"obstacle{k}" for k in range(num_obstacles)] if num_obstacles > 1 else []
+        weights = {k: _learner_weight(num_obstacles, g) for k in keys}
+        config = {"seed": seed}
+    policy = RMPPolicy(
+        build_tree(num_obstacles, weights, grouped=grouped),
+        obs_adapter,
+        name=name,
+        env_id=env_id,
+        obs_keys=OBS_KEYS,
+        config=config,
+    )
+    policy.set_action_bounds((-ACTION_BOUND, -ACTION_BOUND), (ACTION_BOUND, ACTION_BOUND))
+    return policy
