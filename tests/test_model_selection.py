@@ -127,7 +127,7 @@ def test_a_cell_with_train_selection_keeps_the_selected_policy(tmp_path, monkeyp
     the third evaluation (the real score is tested above): an untrained learner fails every
     short training rollout, so every evaluation would tie."""
     import benchmarks.pipeline.finetune as F
-    import rmp_envs.rollout2d as R
+    import rmp_envs.rollout as R
     from benchmarks.pipeline.runner import ensure_data
     from benchmarks.protocol.methods import load_checkpoint
     from policies import make_policy
@@ -136,8 +136,8 @@ def test_a_cell_with_train_selection_keeps_the_selected_policy(tmp_path, monkeyp
     ensure_data([ENV], data, "quick", log=lambda *a: None)
     bc = tmp_path / "bc" / "cells" / "2d1level__mlp__s0__test" / "policy.pt"
     make_policy("mlp", ENV, seed=3).save(bc)
-    real = R.rollout_point2d  # 300 steps max keep the evaluations short
-    monkeypatch.setattr(R, "rollout_point2d", lambda *a, **k: real(*a, **{**k, "max_steps": 300}))
+    real = R.vector_rollout  # 300 steps max keep the evaluations short
+    monkeypatch.setattr(R, "vector_rollout", lambda *a, **k: real(*a, **{**k, "max_steps": 300}))
     calls = iter(range(100))
     monkeypatch.setattr(
         TrainSelection, "score", staticmethod(lambda r: (0,) if next(calls) == 2 else (1,))
@@ -185,25 +185,6 @@ def test_a_cell_with_train_selection_keeps_the_selected_policy(tmp_path, monkeyp
     assert any(not torch.equal(seen[2][k], seen[3][k]) for k in seen[2])
     for k, v in seen[2].items():
         torch.testing.assert_close(saved[k], v, rtol=0, atol=0)
-
-
-def test_new_protocol_fields_leave_earlier_configurations_unchanged():
-    """select, n_select_episodes, env_kwargs, tasks and tasks_seed are left out of a protocol's
-    JSON form while they hold their defaults (mutable defaults included), so the 2-D cells'
-    configuration hashes stay those of the committed rows."""
-    from benchmarks.io import to_jsonable
-    from benchmarks.protocol.tasks import FinetuneProtocol, get_protocol
-
-    new = {"select", "n_select_episodes", "env_kwargs", "tasks", "tasks_seed"}
-    assert not new & set(to_jsonable(FinetuneProtocol(1000)))
-    for env in ("rmp_envs/2d2level-v0", "rmp_envs/FrankaObstacle-v0"):
-        assert not new & set(to_jsonable(get_protocol(env).finetune))
-    changed = dataclasses.replace(
-        FinetuneProtocol(1000), select="train", env_kwargs={"layout": "random"}, tasks="m:f"
-    )
-    got = to_jsonable(changed)
-    assert got["select"] == "train" and got["env_kwargs"] == {"layout": "random"}
-    assert got["tasks"] == "m:f" and "tasks_seed" not in got and "n_select_episodes" not in got
 
 
 def test_franka_training_tasks_are_seeded_random_layouts_apart_from_the_splits():

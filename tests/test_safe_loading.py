@@ -325,7 +325,7 @@ def test_tensor_mismatches_are_named(tmp_path):
         load_policy(_write(tmp_path / "b.pt", state_dict=fewer))
     assert str(info.value) == (
         f"{tmp_path / 'b.pt'}: its tensors do not match the 'mlp' policy for "
-        "rmp_envs/2d1level-v0 built from its config {'seed': 0, 'preset': 'v2'}: missing ['out_std'], "
+        "rmp_envs/2d1level-v0 built from its config {'seed': 0, 'preset': 'v3'}: missing ['out_std'], "
         "unexpected ['extra'] (14 expected); the file was written by a different version of the "
         "policy: retrain it (rmp-bench run regenerates missing cells)"
     )

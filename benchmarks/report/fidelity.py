@@ -1,28 +1,21 @@
-"""The paper's numbers beside ours: the fidelity table of ``docs/fidelity.md``.
+"""The paper's numbers beside ours: the ``fidelity`` block of ``docs/fidelity.md``.
 
 :data:`PAPER` lists every figure the paper (Mukadam et al., CoRL 2019) reports for the benchmark's
 tasks, with where it is reported; :func:`fidelity_table` puts the mean (95 % CI, seeds) of the
-matching leaderboard rows beside each. The Franka ratios of Fig. 5b are drawn, not printed: their
-entries carry the paper's words instead of a number.
-
-``python -m benchmarks.report.fidelity [--leaderboard results/leaderboard.csv] [--write docs/fidelity.md]``
-prints the table, or writes it between the ``<!-- fidelity:begin -->`` and
-``<!-- fidelity:end -->`` markers of a markdown file (the text around it is kept).
+matching leaderboard aggregates beside each. The Franka ratios of Fig. 5b are drawn, not printed:
+their entries carry the paper's words instead of a number. ``rmp-bench leaderboard --update
+docs/fidelity.md`` fills the ``<!-- results:start fidelity -->`` block
+(:func:`benchmarks.report.summary.results_block`).
 """
 
 from __future__ import annotations
 
-import argparse
 import math
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
-__all__ = ["MARKERS", "PAPER", "PaperFigure", "fidelity_table", "main", "write_section"]
-
-MARKERS = ("<!-- fidelity:begin -->", "<!-- fidelity:end -->")
+__all__ = ["PAPER", "PaperFigure", "fidelity_table"]
 
 
 @dataclass(frozen=True)
@@ -130,12 +123,10 @@ def _ours(groups: Sequence[Mapping[str, Any]], fig: PaperFigure) -> str:
     return "not run"
 
 
-def fidelity_table(rows: Sequence[Mapping[str, Any]]) -> str:
-    """The markdown table of :data:`PAPER` beside the leaderboard ``rows`` (mean ± 95 % CI over
-    the seeds of the default protocol's rows)."""
-    from benchmarks.report.summary import aggregate
-
-    groups = aggregate(list(rows))
+def fidelity_table(groups: Sequence[Mapping[str, Any]]) -> str:
+    """The markdown table of :data:`PAPER` beside the aggregates of the leaderboard
+    (:func:`benchmarks.report.summary.aggregate`: mean ± 95 % CI over the seeds of the default
+    protocol's rows)."""
     lines = [
         "| env | method | snapshot | metric | paper | ours | where in the paper |",
         "|---|---|---:|---|---:|---:|---|",
@@ -147,40 +138,4 @@ def fidelity_table(rows: Sequence[Mapping[str, Any]]) -> str:
             f"| {f.env} | {f.method} | {snap} | {f.metric} | {paper} | {_ours(groups, f)} | "
             f"{f.where} |"
         )
-    return "\n".join(lines)
-
-
-def write_section(path: str | Path, table: str) -> Path:
-    """Replace the text between :data:`MARKERS` in ``path`` by ``table``.
-
-    Raises:
-        ValueError: the file lacks the markers (the message names them).
-    """
-    path = Path(path)
-    text = path.read_text(encoding="utf-8")
-    begin, end = (re.escape(m) for m in MARKERS)
-    pattern = re.compile(f"{begin}.*?{end}", re.S)
-    if not pattern.search(text):
-        raise ValueError(f"{path} has no {MARKERS[0]} ... {MARKERS[1]} section to fill")
-    new = pattern.sub(lambda _: f"{MARKERS[0]}\n{table}\n{MARKERS[1]}", text, count=1)
-    path.write_text(new, encoding="utf-8")
-    return path
-
-
-def main(argv: list[str] | None = None) -> int:
-    from benchmarks.report.leaderboard import read_leaderboard
-
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.report.fidelity", description=__doc__)
-    ap.add_argument("--leaderboard", default="results/leaderboard.csv")
-    ap.add_argument("--write", default=None, help="markdown file with the fidelity markers")
-    args = ap.parse_args(argv)
-    table = fidelity_table(read_leaderboard(args.leaderboard))
-    if args.write:
-        print(write_section(args.write, table))
-    else:
-        print(table)
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())
+    return "\n".join(lines) + "\n"
