@@ -259,7 +259,8 @@ def verify_dataset(
             else f"`rmp-bench run --env {_short(env_id)} --scenes {scenes}` generates it"
         )
         raise FileNotFoundError(
-            f"dataset {_short(env_id)}/{npz.name} not found under {data_dir}; {how}"
+            f"dataset {_short(env_id)}/{split if scenes is None else npz.stem} not found under "
+            f"{data_dir}; {how}"
         )
     manifest = json.loads(manifest_path.read_text())
     if manifest.get("schema_version") != SCHEMA_VERSION:
