@@ -29,6 +29,7 @@ CPU_INDUCTOR_OPTIONS: dict[str, Any] = {"cpp_wrapper": True}
 kernels from C++ instead of a Python wrapper (less per-call overhead for the small graphs of one
 control step). A policy builder adds its own (``inductor_options``)."""
 
+
 def has_cpp_compiler() -> bool:
     """Whether a C++ compiler for torch.compile's CPU backend is on the PATH (``$CXX``,
     ``g++``, ``c++`` or ``clang++``)."""

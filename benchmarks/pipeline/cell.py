@@ -13,6 +13,7 @@ algorithms existed. Every file is written atomically (:mod:`benchmarks.io`, chec
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -25,9 +26,9 @@ from benchmarks.algorithms import dagger as _dagger  # noqa: F401  (registers th
 from benchmarks.algorithms.bc import (
     COMPILE_MIN_ITERATIONS,
     TrainConfig,
-    algorithm_settings,
     get_algorithm,
     save_curve,
+    train_config,
 )
 from benchmarks.io import (
     NUMBER,
@@ -178,17 +179,17 @@ def make_cell(
         ValueError: unknown algorithm.
     """
     protocol = get_protocol(env)
-    spec = get_method(method)
     tp = protocol.train_for(suite)
-    algo = tp.algorithm if algo is None else algo
-    extra = algorithm_settings(algo, protocol, suite)
+    rule = tp.checkpoint_rule(method)
     compile = compile and tp.iterations >= COMPILE_MIN_ITERATIONS  # where it pays: long runs
     horizon = protocol.eval.horizon.get(suite, 0)
+    spec = get_method(method)
     spec.check_env(protocol.env_id)
     from benchmarks.protocol.datasets import own_scenes
 
     scenes = own_scenes(protocol.env_id, "train", scenes, "paper" if suite == "paper" else "quick")
     if not spec.trainable:
+        get_algorithm(tp.algorithm if algo is None else algo)
         return CellConfig(
             protocol.env_id,
             method,
@@ -202,43 +203,33 @@ def make_cell(
             compile,
             scenes,
         )
+    train = train_config(protocol, spec, seed, suite, algo, compile)
     if iterations is not None and (not isinstance(iterations, int) or iterations < 1):
         raise ValueError(f"iterations must be an int >= 1, got {iterations!r}")
-    own = tp.iterations if iterations is None else iterations
-    iterations = own if spec.iterations is None else spec.iterations
-    validation = spec.validation if algo == "bc" else 0.0  # model selection of BC cells only
-    compile = compile and iterations >= COMPILE_MIN_ITERATIONS
-    stages = tuple(s for s in tp.snapshots_for(method) if s <= iterations)
-    if iterations not in stages and tp.iterations in tp.snapshots_for(method) and iterations:
-        stages = (*(s for s in stages if s < iterations), iterations)
-    settings = spec.settings_for(protocol.env_id)  # what the factory builds (MLP preset)
-    train = TrainConfig(
-        method,
-        protocol.env_id,
-        seed,
-        iterations,
-        batch_size=tp.batch_size,
-        optimizer=tp.optimizer,
-        lr=spec.lr_for(protocol.env_id, tp.default_lr),
-        weight_decay=spec.weight_decay_for(protocol.env_id),
-        snapshots=stages,
-        eval_every=tp.eval_every,
-        extra={**extra, **({"settings": settings} if settings else {})},
-        algorithm=algo,
-        compile=compile,
-        validation=validation,
-    )
-    rule = tp.checkpoint_rule(method)
-    if iterations == 0:
+    its = tp.iterations if iterations is None else iterations
+    its = its if spec.iterations is None else spec.iterations
+    stages = tuple(s for s in train.snapshots if s <= its)
+    if its not in stages and tp.iterations in train.snapshots and its:
+        stages = (*(s for s in stages if s < its), its)
+    if its != train.iterations:
+        train = dataclasses.replace(
+            train,
+            iterations=its,
+            snapshots=stages,
+            compile=train.compile and its >= COMPILE_MIN_ITERATIONS,
+        )
+    validation = train.validation
+    if its == 0:
         rule = "closed-form fit (0 iterations)"
-    elif iterations != tp.iterations and not (tp.snapshot_rows and stages):
-        rule = f"last iteration ({iterations})"
+    elif its != tp.iterations and not (tp.snapshot_rows and stages):
+        rule = f"last iteration ({its})"
     if validation > 0:
         held = f"{validation:.0%} of the training scenes (or trajectories) held out"
         if tp.snapshot_rows and stages:
             rule = f"snapshots {list(stages)}, each the lowest validation MSE up to it ({held})"
         else:
-            rule = f"lowest validation MSE within {iterations} iterations ({held})"
+            rule = f"lowest validation MSE within {its} iterations ({held})"
+    compile = compile and train.compile  # evaluation compiles where training does
     return CellConfig(
         protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon, compile, scenes
     )
