@@ -46,6 +46,7 @@ nav:
   - The RMP library: rmp.md
   - Benchmark protocol and metrics: protocol.md
   - Results: results.md
+  - "Fidelity: the paper beside ours": fidelity.md
   - Extending: extending.md
   - Design notes:
       - design/index.md

@@ -70,6 +70,8 @@ class SuiteConfig:
         plots: Whether to draw the plots at the end.
         backend: Where cells run: local (processes, see workers) or ray (Ray tasks; needs the ray extra).
         address: Ray cluster address for backend ray (auto, HOST:6379 or ray://HOST:10001); unset: start a local Ray instance.
+        scenes: Training scenes of the multi-scene (2-D) tasks at the protocol's number of trajectories and samples (default: the paper's 20 scenes x 50 trajectories; 200 gives 200 x 5); the datasets of another number are generated on demand. Rows carry it in the scenes column.
+        iterations: Training iterations of every learner cell instead of the protocol's (a smoke run of the paper protocol; rows record train_iterations).
         algo: Training algorithm of the learner cells: bc (behaviour cloning), dagger (rows <method>+dagger), any registered with benchmarks.algorithms.bc.register_algorithm, or ppo: the BC cells, then PPO fine-tuning from them (rows <method>+ppo) and PPO from scratch (rows ppo), as rmp-bench finetune (default envs: the tasks whose fine-tuning protocol sets by_default).
         compile: Train the RMP learners through torch.compile where it pays (long runs); --no-compile: eager throughout (no C++ compiler needed).
     """
@@ -86,6 +88,8 @@ class SuiteConfig:
     address: str | None = None
     algo: str = "bc"
     compile: bool = True
+    scenes: int | None = None
+    iterations: int | None = None
 
     def resolved_workers(self, n_cells: int) -> int:
         if self.workers > 0 or self.backend == "ray":

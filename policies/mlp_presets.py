@@ -1,17 +1,22 @@
-"""Hyper-parameter presets of the MLP baselines (``mlp``, ``mlp-large``) per task.
+"""Hyper-parameter presets of the MLP baselines (``mlp``, ``mlp-large``, ``mlp-ego``) per task.
 
 A preset fixes what the optuna search of ``python -m benchmarks.algorithms.tuning`` chose per (env,
 baseline): the number of hidden layers (the equal widths are derived from the parameter budget,
-:func:`policies.mlp.derive_hidden`), the input features (``"raw"`` / ``"relative"``, see
-:mod:`policies.mlp`), and the behaviour-cloning learning rate and weight decay (used by the
-benchmark's method registrations, :mod:`benchmarks.protocol.methods`). The numbers are copied here from
+:func:`policies.mlp.derive_hidden`), the input features (:data:`policies.mlp.FEATURES`), and the
+behaviour-cloning learning rate and weight decay (used by the benchmark's method registrations,
+:mod:`benchmarks.protocol.methods`). The numbers are copied here from
 ``results/tuning/<env>__<name>.json`` (nothing reads ``results/`` at run time).
 
-- ``"v2"``: the tuned baselines (the default and only preset, :data:`DEFAULT_PRESET`).
+- ``"v3"`` (the default and only preset, :data:`DEFAULT_PRESET`): tuned with model selection on
+  held-out training scenes (the benchmark keeps the policy of the lowest validation MSE,
+  :mod:`benchmarks.protocol.validation`), features ``raw`` / ``relative`` / ``egocentric``
+  searched (``egocentric`` only on one-scene data, FrankaObstacle); ``mlp-ego`` takes ``mlp``'s
+  setting with ``goal-frame`` features (planar tasks only).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 __all__ = ["DEFAULT_PRESET", "PRESETS", "MLPPreset", "get_preset"]
@@ -23,7 +28,7 @@ class MLPPreset:
 
     Attributes:
         depth: Hidden layers (equal widths at the parameter budget).
-        features: ``"raw"`` or ``"relative"``.
+        features: One of :data:`policies.mlp.FEATURES`.
         lr: Initial behaviour-cloning learning rate (cosine decay, task optimizer).
         weight_decay: The optimizer's weight decay (L2 coefficient; 0: none).
     """
@@ -34,32 +39,39 @@ class MLPPreset:
     weight_decay: float = 0.0
 
 
-DEFAULT_PRESET = "v2"
+DEFAULT_PRESET = "v3"
+
+_PLANAR = ("2d1level", "2d2level")
 
 PRESETS: dict[str, dict[tuple[str, str], MLPPreset]] = {
-    # python -m benchmarks.algorithms.tuning (results/tuning/<env>__<name>.json, "best": the lowest
-    # validation MSE at the full protocol budget among the re-checked trials; the values quoted
-    # are the validation MSE after the trial's 1/4 budget and after the full budget)
-    "v2": {
-        # trial 4, hidden (15,)*4: val 1.478 at 5,000 its / 0.712 at 20,000 (v1: 1.709 / 1.944)
-        ("2d1level", "mlp"): MLPPreset(4, "raw", 0.01429307209389053, 0.0),
-        # trial 7, hidden (39,)*4: val 0.741 / 0.960 (v1: 1.639 / 1.566)
-        ("2d1level", "mlp-large"): MLPPreset(4, "relative", 0.003374584570073956, 0.0),
-        # trial 0 = v1, hidden (38, 38): val 1.037 / 1.260; the other re-check (trial 9: 1.036 /
-        # 1.328) did not beat it at the full budget
-        ("2d2level", "mlp"): MLPPreset(2, "raw", 0.001, 0.0),
-        # trial 3, hidden (59,)*4: val 1.031 / 1.604 (v1: 1.227 / 2.074)
-        ("2d2level", "mlp-large"): MLPPreset(
-            4, "relative", 0.0025533788451512357, 0.0012960656597279737
+    # python -m benchmarks.algorithms.tuning with model selection (results/tuning/<env>__<name>.json,
+    # "best"; 10 trials per study at 1/4 of the iterations, the best and the first re-checked at
+    # the full budget; values: validation MSE of the selected policy)
+    "v3": {
+        # trial 2, hidden (15, 15, 15, 15): val 0.704 at 5,000 its / 0.683 at 20,000 (first trial: 1.241 / 1.243)
+        ("2d1level", "mlp"): MLPPreset(4, "egocentric", 0.016181912728325778, 1.92373050965465e-06),
+        # trial 2, hidden (40, 40, 40, 40): val 0.442 at 5,000 its / 0.420 at 20,000 (first trial: 1.325 / 1.327)
+        ("2d1level", "mlp-large"): MLPPreset(
+            4, "egocentric", 0.016181912728325778, 1.92373050965465e-06
         ),
-        # trial 18, hidden (34,)*4: val 0.108 at 375 its / 0.120 at 1,500 (v1: 0.273 / 0.156)
-        ("FrankaObstacle", "mlp"): MLPPreset(
-            4, "relative", 0.015413953999690675, 1.5039670901923472e-06
-        ),
-        # trial 6, hidden (151, 151): val 0.100 / 0.120 (v1: 0.207 / 0.129)
-        ("FrankaObstacle", "mlp-large"): MLPPreset(2, "raw", 0.00827695755719228, 0.0),
+        # trial 2, hidden (24, 24, 24, 24): val 0.910 at 5,000 its / 0.885 at 20,000 (first trial: 1.103 / 1.104)
+        ("2d2level", "mlp"): MLPPreset(4, "egocentric", 0.016181912728325778, 1.92373050965465e-06),
+        # trial 1, hidden (72, 72, 72): val 0.923 at 5,000 its / 0.930 at 20,000 (first trial: 1.042 / 1.039)
+        ("2d2level", "mlp-large"): MLPPreset(3, "relative", 0.0022881136684755237, 0.0),
+        # trial 7, hidden (42, 42, 42): val 0.109 at 375 its / 0.111 at 1,500 (first trial: 0.204 / 0.136)
+        ("FrankaObstacle", "mlp"): MLPPreset(3, "egocentric", 0.021880611398582373, 0.0),
+        # trial 7, hidden (111, 111, 111): val 0.096 at 375 its / 0.097 at 1,500 (first trial: 0.173 / 0.119)
+        ("FrankaObstacle", "mlp-large"): MLPPreset(3, "egocentric", 0.021880611398582373, 0.0),
     },
 }
+# mlp-ego: mlp's tuned setting with the goal-aligned frame's features (not searched: the rows then
+# differ from mlp's by the frame alone)
+PRESETS["v3"].update(
+    {
+        (e, "mlp-ego"): dataclasses.replace(PRESETS["v3"][(e, "mlp")], features="goal-frame")
+        for e in _PLANAR
+    }
+)
 
 
 def get_preset(preset: str, env: str, name: str) -> MLPPreset | None:

@@ -22,7 +22,12 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC_FILES = sorted([ROOT / "README.md", *(ROOT / "docs").rglob("*.md")])
-GENERATED = [ROOT / "README.md", ROOT / "results" / "README.md", ROOT / "docs" / "results.md"]
+GENERATED = [
+    ROOT / "README.md",
+    ROOT / "results" / "README.md",
+    ROOT / "docs" / "results.md",
+    ROOT / "docs" / "fidelity.md",
+]
 
 _FENCE = re.compile(r"^```python\n(.*?)^```$", re.S | re.M)
 _NO_TEST = re.compile(r"<!-- no-test\b[^>]*-->\s*$")

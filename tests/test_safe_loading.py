@@ -170,7 +170,7 @@ def test_file_is_tensors_plus_json_header(tmp_path):
     assert header == {
         "name": "mlp",
         "env_id": ENV,
-        "config": {"seed": 2, "preset": "v2"},
+        "config": {"seed": 2, "preset": "v3"},
         "dtype": "float64",
         "action_low": [-100.0, -100.0],
         "action_high": [100.0, 100.0],
@@ -268,7 +268,7 @@ def test_not_ours_messages(tmp_path):
         (
             {"header": _header(name="ppo")},
             "{p}: invalid policy file header: name 'ppo' is not one of ['expert', 'rmpfusion', "
-            "'mlp', 'mlp-large', 'rmpflow']; {valid}",
+            "'mlp', 'mlp-large', 'mlp-ego', 'rmpflow']; {valid}",
         ),
         (
             {"header": _header(env_id="cartpole")},
@@ -325,7 +325,7 @@ def test_tensor_mismatches_are_named(tmp_path):
         load_policy(_write(tmp_path / "b.pt", state_dict=fewer))
     assert str(info.value) == (
         f"{tmp_path / 'b.pt'}: its tensors do not match the 'mlp' policy for "
-        "rmp_envs/2d1level-v0 built from its config {'seed': 0, 'preset': 'v2'}: missing ['out_std'], "
+        "rmp_envs/2d1level-v0 built from its config {'seed': 0, 'preset': 'v3'}: missing ['out_std'], "
         "unexpected ['extra'] (14 expected); the file was written by a different version of the "
         "policy: retrain it (rmp-bench run regenerates missing cells)"
     )

@@ -13,6 +13,7 @@ algorithms existed. Every file is written atomically (:mod:`benchmarks.io`, chec
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -71,6 +72,16 @@ class CellConfig:
     compile: bool = False
     """Evaluate the RMP policies through ``torch.compile`` (fixed-batch rollouts reuse one graph
     per structure and batch size); set by :func:`make_cell` where training compiles too."""
+    scenes: int | None = None
+    """Training scenes when not the protocol's (``train_scenes<N>.npz``); ``None``: the protocol's."""
+
+    @property
+    def n_scenes(self) -> int:
+        """The number of scenes of the training data (the ``scenes`` column of the rows)."""
+        from benchmarks.protocol.datasets import dataset_spec
+
+        size = "paper" if self.suite == "paper" else "quick"
+        return self.scenes or dataset_spec(self.env_id, "train", size).n_envs
 
     @property
     def short(self) -> str:
@@ -147,6 +158,8 @@ def make_cell(
     shas: dict,
     algo: str | None = None,
     compile: bool = True,
+    scenes: int | None = None,
+    iterations: int | None = None,
 ) -> CellConfig:
     """The cell of (env, method, seed) under the task's protocol for ``suite``.
 
@@ -156,6 +169,11 @@ def make_cell(
             it: its cell is the same for every algorithm.
         compile: Train through ``torch.compile`` where it pays (runs of at least
             :data:`benchmarks.algorithms.bc.COMPILE_MIN_ITERATIONS` iterations); ``--no-compile``.
+        scenes: Training scenes (:func:`benchmarks.protocol.datasets.scenes_spec`); ``None`` or the
+            protocol's own number: the default data (the cell's hash is unchanged).
+        iterations: Training iterations instead of the protocol's (smoke runs of a protocol;
+            a method's own count, the closed-form ``linear``'s 0, wins); snapshots past it are
+            dropped and a final-iteration snapshot moves to it.
 
     Raises:
         ValueError: unknown algorithm.
@@ -167,6 +185,9 @@ def make_cell(
     horizon = protocol.eval.horizon.get(suite, 0)
     spec = get_method(method)
     spec.check_env(protocol.env_id)
+    from benchmarks.protocol.datasets import own_scenes
+
+    scenes = own_scenes(protocol.env_id, "train", scenes, "paper" if suite == "paper" else "quick")
     if not spec.trainable:
         get_algorithm(tp.algorithm if algo is None else algo)
         return CellConfig(
@@ -180,11 +201,37 @@ def make_cell(
             shas,
             horizon,
             compile,
+            scenes,
         )
     train = train_config(protocol, spec, seed, suite, algo, compile)
-    stages = train.snapshots
+    if iterations is not None and (not isinstance(iterations, int) or iterations < 1):
+        raise ValueError(f"iterations must be an int >= 1, got {iterations!r}")
+    its = tp.iterations if iterations is None else iterations
+    its = its if spec.iterations is None else spec.iterations
+    stages = tuple(s for s in train.snapshots if s <= its)
+    if its not in stages and tp.iterations in train.snapshots and its:
+        stages = (*(s for s in stages if s < its), its)
+    if its != train.iterations:
+        train = dataclasses.replace(
+            train,
+            iterations=its,
+            snapshots=stages,
+            compile=train.compile and its >= COMPILE_MIN_ITERATIONS,
+        )
+    validation = train.validation
+    if its == 0:
+        rule = "closed-form fit (0 iterations)"
+    elif its != tp.iterations and not (tp.snapshot_rows and stages):
+        rule = f"last iteration ({its})"
+    if validation > 0:
+        held = f"{validation:.0%} of the training scenes (or trajectories) held out"
+        if tp.snapshot_rows and stages:
+            rule = f"snapshots {list(stages)}, each the lowest validation MSE up to it ({held})"
+        else:
+            rule = f"lowest validation MSE within {its} iterations ({held})"
+    compile = compile and train.compile  # evaluation compiles where training does
     return CellConfig(
-        protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon, compile
+        protocol.env_id, method, seed, suite, train, stages, rule, shas, horizon, compile, scenes
     )
 
 
@@ -217,6 +264,7 @@ def _row_base(cell: CellConfig, policy, data_dir: Path) -> dict:
         "dataset": f"{data_dir}/{cell.short}",
         "config_hash": config_hash(cell),
         "train_iterations": cell.train.iterations if cell.train else 0,
+        "scenes": cell.n_scenes,
         "dataset_sha256": f"train:{cell.dataset_sha256.get('train')} test:{cell.dataset_sha256.get('test')}",
     }
     row.update({k: v for k, v in prov.items() if k != "dataset_sha256"})
@@ -224,7 +272,7 @@ def _row_base(cell: CellConfig, policy, data_dir: Path) -> dict:
 
 
 def _train(cell: CellConfig, d: Path, data_dir: Path, test) -> None:
-    train = load_dataset(cell.env_id, "train", data_dir)
+    train = load_dataset(cell.env_id, "train", data_dir, cell.scenes)
     policy = build_policy(cell.method, cell.env_id, seed=cell.seed)
     res = get_algorithm(cell.train.algorithm)(cell.train, policy, train, test)
     for it, sd in res.snapshots.items():
@@ -284,7 +332,8 @@ def run_cell(cell: CellConfig, out: str, data_dir: str, stage: str = "all") -> s
                     "object; delete the cell directory and rerun to regenerate it"
                 )
     if cell.train is not None and "expert_labels" not in train_row and cell.algorithm == "bc":
-        train_row = {"expert_labels": len(load_dataset(cell.env_id, "train", data_p))}
+        n = len(load_dataset(cell.env_id, "train", data_p, cell.scenes))
+        train_row = {"expert_labels": n}
     expert = _for_eval(cell, build_policy("expert", cell.env_id).double())
     if cell.train is not None:
         policy = _for_eval(cell, load_checkpoint(ckpt))

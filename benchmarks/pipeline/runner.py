@@ -74,13 +74,30 @@ def cell_configs(cfg: SuiteConfig, shas: dict[str, dict]) -> list[CellConfig]:
             seeds = cfg.resolved_seeds()
             for s in seeds if get_method(m).trainable else seeds[:1]:
                 cells.append(
-                    make_cell(env_id, m, s, cfg.suite, shas[env_id], cfg.algo, cfg.compile)
+                    make_cell(
+                        env_id,
+                        m,
+                        s,
+                        cfg.suite,
+                        shas[env_id],
+                        cfg.algo,
+                        cfg.compile,
+                        scenes=cfg.scenes,
+                        iterations=cfg.iterations,
+                    )
                 )
     return cells
 
 
-def ensure_data(env_ids, data_dir: Path, size: str, log=print) -> dict[str, dict]:
-    """Generate missing datasets, verify existing ones; return their sha256 per env and split."""
+def ensure_data(
+    env_ids, data_dir: Path, size: str, log=print, scenes: int | None = None
+) -> dict[str, dict]:
+    """Generate missing datasets, verify existing ones; return their sha256 per env and split.
+
+    ``scenes``: the training sets of that many scenes (:func:`benchmarks.protocol.datasets.scenes_spec`;
+    ``None``: the protocol's).
+    """
+    from benchmarks.protocol.datasets import file_name, own_scenes, scenes_spec
     from policies.registry import short_name
 
     shas = {}
@@ -89,27 +106,29 @@ def ensure_data(env_ids, data_dir: Path, size: str, log=print) -> dict[str, dict
         short = short_name(env_id)
         shas[env_id] = {}
         for split in ("train", "test"):
+            n = own_scenes(env_id, split, scenes, size) if split == "train" else None
+            name = file_name(split, n)
             try:
-                digest = verify_dataset(env_id, split, data_dir)
+                digest = verify_dataset(env_id, split, data_dir, n)
                 mpath = data_dir / short / "manifest.json"
                 manifest = read_json(mpath, "a dataset manifest", keys={"files": dict})
-                entry = manifest["files"].get(f"{split}.npz")
+                entry = manifest["files"].get(name)
                 if not isinstance(entry, dict) or not isinstance(entry.get("spec"), dict):
                     raise BenchmarkFileError(
-                        f"{mpath}: has no generator spec of {split}.npz; regenerate the dataset "
+                        f"{mpath}: has no generator spec of {name}; regenerate the dataset "
                         f"with `rmp-bench data generate --env {short}`"
                     )
-                want = asdict(dataset_spec(env_id, split, size))
+                want = asdict(scenes_spec(dataset_spec(env_id, split, size), n))
                 got = entry["spec"]
                 if got != want:
                     raise RuntimeError(
-                        f"{data_dir}/{short}/{split}.npz was generated with {got}, but the "
+                        f"{data_dir}/{short}/{name} was generated with {got}, but the "
                         f"{size} suite needs {want}; use another --data-dir or regenerate"
                     )
             except FileNotFoundError:
                 t0 = time.perf_counter()
-                digest = generate_dataset(env_id, split, data_dir, size).sha256
-                log(f"[data] generated {short}/{split} in {time.perf_counter() - t0:.1f} s")
+                digest = generate_dataset(env_id, split, data_dir, size, n).sha256
+                log(f"[data] generated {short}/{name} in {time.perf_counter() - t0:.1f} s")
             shas[env_id][split] = digest
     return shas
 
@@ -328,6 +347,8 @@ def _stage_file(name: str, algo: str) -> str:
 
 def _run_finetune_suite(cfg: SuiteConfig, log=print) -> int:
     """``rmp-bench run --algo ppo``: the BC cells of the trainable methods, then fine-tuning."""
+    if cfg.scenes is not None:
+        raise ValueError("--scenes applies to the BC and DAgger cells, not to --algo ppo")
     import dataclasses
 
     from benchmarks.pipeline.finetune import SCRATCH, FinetuneConfig, FinetuneFailed, run_finetune
@@ -400,7 +421,7 @@ def _run_suite(cfg: SuiteConfig, log=print) -> int:
     t = time.perf_counter()
     size = "paper" if cfg.suite == "paper" else "quick"
     envs = cfg.resolved_envs()
-    shas = ensure_data(envs, data_dir, size, log)
+    shas = ensure_data(envs, data_dir, size, log, scenes=cfg.scenes)
     timings["data_s"] = time.perf_counter() - t
     cells = cell_configs(cfg, shas)
     atomic_write_json(

@@ -100,6 +100,9 @@ def aggregate(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         None if is_missing(v) or v == "" else v for v in df.get("snapshot", [None] * len(df))
     ]
     df["_snap_key"] = df["_snap"].map(lambda v: "" if v is None else repr(v))
+    # rows of another number of training scenes (the data axis) are other groups
+    scenes = df.get("scenes", pd.Series([None] * len(df)))
+    df["_scenes_key"] = scenes.map(lambda v: "" if is_missing(v) else repr(plain_value(v)))
     columns = [c for c in columns_for(ordered) if c not in (*GROUP_KEYS, "seed", "timestamp")]
     df = df.reindex(columns=[*df.columns, *(c for c in columns if c not in df.columns)])
     text = [
@@ -109,7 +112,7 @@ def aggregate(rows: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     ]
     numeric = [c for c in columns if c not in text]
     values = df[numeric].apply(lambda col: pd.to_numeric(col.map(_numeric), errors="coerce"))
-    keys = ["env", "env_kwargs", "method", "_snap_key"]
+    keys = ["env", "env_kwargs", "method", "_snap_key", "_scenes_key"]
     out = []
     for _, idx in df.groupby(keys, sort=False, dropna=False).groups.items():
         members = df.loc[idx]
@@ -361,15 +364,21 @@ def results_block(
 
     Args:
         rows: leaderboard rows (:func:`benchmarks.report.leaderboard.read_leaderboard`).
-        view: a key of :data:`RESULTS_VIEWS`.
+        view: a key of :data:`RESULTS_VIEWS`, or ``"fidelity"``: the paper's figures beside ours
+            (:func:`benchmarks.report.fidelity.fidelity_table`).
         timings: the run's stage times in s (``OUT/timings.json``), named in the headline.
         workers: the run's local worker processes (``OUT/suite.json``), named in the headline.
 
     Raises:
         ValueError: ``view`` is unknown.
     """
+    if view == "fidelity":  # the paper's figures beside the default protocol's rows
+        from benchmarks.report.fidelity import fidelity_table
+
+        return fidelity_table(aggregate(list(rows)))
     if view not in RESULTS_VIEWS:
-        raise ValueError(f"unknown results block {view!r}; known: {', '.join(RESULTS_VIEWS)}")
+        known = ", ".join([*RESULTS_VIEWS, "fidelity"])
+        raise ValueError(f"unknown results block {view!r}; known: {known}")
     keep, metrics, last_only = RESULTS_VIEWS[view]
     picked = [r for r in rows if keep(r)]
     aggregated = aggregate(picked)
