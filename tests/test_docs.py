@@ -258,13 +258,15 @@ def test_leaderboard_update_command(tmp_path, capsys):
     pytest.importorskip("pandas")
     pytest.importorskip("scipy")
     pytest.importorskip("tyro")
-    import shutil
-
     from benchmarks.cli import main
 
     out = tmp_path / "results"
     out.mkdir()
-    shutil.copy(ROOT / "results" / "leaderboard.csv", out / "leaderboard.csv")
+    import pandas as pd
+
+    board = pd.read_csv(ROOT / "results" / "leaderboard.csv")
+    dagger = board[(board.env == "2d1level") & (board.method == "mlp")].assign(method="mlp+dagger")
+    pd.concat([board, dagger]).to_csv(out / "leaderboard.csv", index=False)
     page = tmp_path / "page.md"
     page.write_text("# x\n<!-- results:start dagger -->\nstale\n<!-- results:end -->\n")
     assert main(["leaderboard", "--out", str(out), "--update", str(page)]) == 0
