@@ -228,6 +228,26 @@ def _act(policy, obs: dict[str, torch.Tensor], record_V: bool):
     return (act(obs) if act is not None else policy(obs)), None
 
 
+def _executed(policy, raw, low, high, alive, clipped, action_bounds: str) -> np.ndarray:
+    """The action the envs execute for the policy's ``raw (N, n)``: checked against the box
+    (``"raise"``) or clipped into it (``"clip"``, counted in ``clipped`` in place); 0 for
+    ended episodes. A non-finite action always raises."""
+    a = raw.copy()
+    bad = ((a < low) | (a > high) | ~np.isfinite(a)).any(-1) & alive
+    if bad.any():
+        if action_bounds == "raise" or not np.isfinite(a[bad]).all():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"policy {getattr(policy, 'name', type(policy).__name__)!r} produced "
+                f"action {a[i]} at episode {i}, outside the action space (or "
+                "non-finite); use action_bounds='clip' to evaluate a learner"
+            )
+        clipped += bad
+        a = np.clip(a, low, high)
+    a[~alive] = 0.0
+    return a
+
+
 def _gym_lockstep(
     policy, episodes, *, max_steps, action_bounds, record_V, env_kwargs, env_id
 ) -> Rollout:
@@ -259,19 +279,8 @@ def _gym_lockstep(
                 a_t, v_t = _act(policy, stacked(), record_V)
                 if v_t is not None:
                     Vs.append(v_t.double().numpy())
-                a = a_t.double().numpy().copy()
-                raws.append(a.copy())
-                bad = ((a < low) | (a > high) | ~np.isfinite(a)).any(-1) & alive
-                if bad.any():
-                    if action_bounds == "raise" or not np.isfinite(a[bad]).all():
-                        i = int(np.flatnonzero(bad)[0])
-                        raise ValueError(
-                            f"policy produced action {a[i]} at episode {i}, outside the action "
-                            "space (or non-finite); use action_bounds='clip' to evaluate a learner"
-                        )
-                    clipped += bad
-                    a = np.clip(a, low, high)
-                a[~alive] = 0.0
+                raws.append(a_t.double().numpy().copy())
+                a = _executed(policy, raws[-1], low, high, alive, clipped, action_bounds)
                 acts.append(a)
                 for i in np.flatnonzero(alive):
                     o, rew, term, trunc, info = envs[i].step(a[i])
@@ -382,20 +391,8 @@ def vector_rollout(
                 a_t, v_t = _act(policy, tensors(obs), record_V)
                 if v_t is not None:
                     Vs.append(v_t.double().numpy())
-                a = a_t.double().numpy().copy()
-                raws.append(a.copy())
-                bad = ((a < low) | (a > high) | ~np.isfinite(a)).any(-1) & alive
-                if bad.any():
-                    if action_bounds == "raise" or not np.isfinite(a[bad]).all():
-                        i = int(np.flatnonzero(bad)[0])
-                        raise ValueError(
-                            f"policy {getattr(policy, 'name', type(policy).__name__)!r} produced "
-                            f"action {a[i]} at episode {i}, outside the action space (or "
-                            "non-finite); use action_bounds='clip' to evaluate a learner"
-                        )
-                    clipped += bad
-                    a = np.clip(a, low, high)
-                a[~alive] = 0.0
+                raws.append(a_t.double().numpy().copy())
+                a = _executed(policy, raws[-1], low, high, alive, clipped, action_bounds)
                 acts.append(a)
                 obs, rew, term, trunc, info = venv.step(a)  # float64: no float32 round trip
                 returns += np.where(alive, rew, 0.0)
