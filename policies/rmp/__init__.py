@@ -21,20 +21,22 @@ from policies.rmp.errors import (
     UnknownAuxError,
     WeightTypeError,
 )
-from policies.rmp.groups import (
+from policies.rmp.group_weights import (
     ConstantGroupWeight,
-    CopyMaps,
     CopyWeights,
-    Group,
-    GroupMap,
     GroupWeight,
-    PerCopyMap,
     SharedWeight,
     StackedMLPWeight,
     as_group_weight,
+    stacked_mlp,
+)
+from policies.rmp.groups import (
+    CopyMaps,
+    Group,
+    GroupMap,
+    PerCopyMap,
     expand_rows,
     split_rows,
-    stacked_mlp,
 )
 from policies.rmp.leaves import (
     CollisionAvoidance,

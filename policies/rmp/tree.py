@@ -41,7 +41,8 @@ from policies.rmp.errors import (
     TreeStructureError,
     UnknownAuxError,
 )
-from policies.rmp.groups import Group, GroupMap, as_group_weight
+from policies.rmp.group_weights import as_group_weight
+from policies.rmp.groups import Group, GroupMap
 from policies.rmp.leaves import Leaf
 from policies.rmp.maps import TaskMap
 from policies.rmp.resolve import resolve
