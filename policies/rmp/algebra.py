@@ -224,8 +224,9 @@ def _identity_jacobian(x: Tensor) -> Tensor:
 
 
 def _zero_curvature(y: Tensor) -> Tensor:
-    """``zeros_like(y)``, tagged as a zero curvature term."""
-    z = torch.zeros_like(y)
+    """Zeros of ``y``'s shape (one expanded 0-d tensor: nothing allocated per row), tagged as a
+    zero term (a curvature, a damping) that pullback* skips."""
+    z = torch.zeros((), dtype=y.dtype, device=y.device).expand(y.shape)
     setattr(z, _ZERO, True)
     return z
 
@@ -295,6 +296,7 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
         L_i, V_i, Phi_i = r.L, r.V, r.Phi
         same_g = r.G is r.M
         same_b = r.B is r.G
+        zero_b = getattr(r.B, _ZERO, False)
         if getattr(J, _IDENTITY, False):
             # J = I: J^T A J = A, J^T v = v
             a = r.f if getattr(c, _ZERO, False) else r.f - _mv(r.M, c)
@@ -305,7 +307,7 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
                 f_i = w.unsqueeze(-1) * a
                 M_i = _scale(w, r.M)
                 G_i = M_i if same_g else _scale(w, r.G)
-                B_i = G_i if same_b else _scale(w, r.B)
+                B_i = G_i if same_b else (r.B if zero_b else _scale(w, r.B))
         elif J.shape[-2] == 1:
             # one-dimensional child: J^T a J = a j j^T with j = J[:, 0]
             j = J[:, 0]
@@ -322,7 +324,7 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
             f_i = a.unsqueeze(-1) * j
             M_i = _scale(m, jj)
             G_i = M_i if same_g else _scale(g, jj)
-            B_i = G_i if same_b else _scale(b, jj)
+            B_i = G_i if same_b else (_zero_curvature(M_i) if zero_b else _scale(b, jj))
             Gxd = None if gw is None else Gxd_s.unsqueeze(-1) * j
         else:
             JT = J.transpose(-1, -2)
@@ -330,13 +332,16 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
             f_i = _mv(JT, a)
             M_i = _matmul(_matmul(JT, r.M), J)
             G_i = M_i if same_g else _matmul(_matmul(JT, r.G), J)
-            B_i = G_i if same_b else _matmul(_matmul(JT, r.B), J)
+            if same_b:
+                B_i = G_i
+            else:
+                B_i = _zero_curvature(M_i) if zero_b else _matmul(_matmul(JT, r.B), J)
             Gxd = None if gw is None else _mv(G_i, xd)
             if w is not None:
                 f_i = w.unsqueeze(-1) * f_i
                 M_i = _scale(w, M_i)
                 G_i = M_i if same_g else _scale(w, G_i)
-                B_i = G_i if same_b else _scale(w, B_i)
+                B_i = G_i if same_b else (B_i if zero_b else _scale(w, B_i))
         if w is not None:
             if gw is not None:
                 # h = L grad w - (xd . grad w) J^T G J xd   (G unweighted)
@@ -347,7 +352,7 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
         if f is None:
             f, M, G, Bm, L, V, Phi = f_i, M_i, G_i, B_i, L_i, V_i, Phi_i
         else:
-            f, M, Bm = f + f_i, M + M_i, Bm + B_i
+            f, M, Bm = f + f_i, M + M_i, _add_b(Bm, B_i)
             G = M if g_is_m else G + G_i
             L, V, Phi = L + L_i, V + V_i, Phi + Phi_i
     return NaturalRMP(f=f, M=M, G=G, B=Bm, L=L, V=V, Phi=Phi)
@@ -414,6 +419,27 @@ def pullback_group(
             def contract(s: Tensor) -> Tensor:
                 return (s.view(Bsz, N, 1, 1) * jj).sum(1)
 
+        elif n <= SMALL and N <= SMALL:
+            # small parent and few copies in eager: the sums over N written out on the (B,)
+            # columns (a batched matmul or a broadcast over trailing dims of 2-4 runs several
+            # times slower on CPU); matrices assembled batch-last, (B, n, n) views
+            cols = [[j[:, i, p] for p in range(n)] for i in range(N)]
+            fp = _cols_sum([[c * a[:, i] for c in cols[i]] for i in range(N)])
+            if grad_w is not None:
+                gL = _cols_sum([[grad_w[:, i, p] * L[:, i] for p in range(n)] for i in range(N)])
+                fp = [u + v for u, v in zip(fp, gL, strict=True)]
+                grad_w = None  # added here
+            fp = torch.stack(fp, 0).t()
+
+            def contract(s: Tensor) -> Tensor:
+                sc = [[c * s[:, i] for c in cols[i]] for i in range(N)]
+                ent = {}
+                for p in range(n):
+                    for q in range(p, n):
+                        ent[p, q] = _sum_list([sc[i][p] * cols[i][q] for i in range(N)])
+                rows = [ent[min(p, q), max(p, q)] for p in range(n) for q in range(n)]
+                return torch.stack(rows, 0).view(n, n, -1).permute(2, 0, 1)
+
         else:
             jT = j.transpose(1, 2)  # (B, n, N)
             fp = _matmul(jT, a.unsqueeze(-1)).squeeze(-1)
@@ -464,6 +490,18 @@ def pullback_group(
     return NaturalRMP(f=fp, M=Mp, G=Gp, B=Bp, L=_sum1(L), V=_sum1(V), Phi=_sum1(Phi))
 
 
+def _sum_list(ts: list[Tensor]) -> Tensor:
+    out = ts[0]
+    for t in ts[1:]:
+        out = out + t
+    return out
+
+
+def _cols_sum(terms: list[list[Tensor]]) -> list[Tensor]:
+    """Per column ``p``: the sum over ``i`` of ``terms[i][p]``."""
+    return [_sum_list([t[p] for t in terms]) for p in range(len(terms[0]))]
+
+
 def _sum1(t: Tensor) -> Tensor:
     """``t.sum(1)`` for ``(B, N)``; a few contiguous-column adds for small N in eager (a
     reduction over a tiny axis is slow on CPU)."""
@@ -476,16 +514,16 @@ def _sum1(t: Tensor) -> Tensor:
     return out
 
 
+def _add_b(a: Tensor, b: Tensor) -> Tensor:
+    """``a + b`` for damping matrices, skipping tagged zeros."""
+    if getattr(a, _ZERO, False):
+        return b
+    return a if getattr(b, _ZERO, False) else a + b
+
+
 def add_rmps(a: NaturalRMP, b: NaturalRMP) -> NaturalRMP:
     """The sum of two children's pulled-back contributions (``G is M`` kept where both have it)."""
     M = a.M + b.M
     G = M if (a.G is a.M and b.G is b.M) else a.G + b.G
-    if a.B is a.G and b.B is b.G:
-        Bm = G
-    elif getattr(a.B, _ZERO, False):
-        Bm = b.B
-    elif getattr(b.B, _ZERO, False):
-        Bm = a.B
-    else:
-        Bm = a.B + b.B
+    Bm = G if (a.B is a.G and b.B is b.G) else _add_b(a.B, b.B)
     return NaturalRMP(f=a.f + b.f, M=M, G=G, B=Bm, L=a.L + b.L, V=a.V + b.V, Phi=a.Phi + b.Phi)

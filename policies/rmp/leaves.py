@@ -254,7 +254,9 @@ class GoalAttractor(GDSLeaf):
         cx = (k(self.gain, x) * torch.tanh(z) / r) - (k(0.5, x) * cb) * v2
         cv = k(self.eta, x) * w + cb * xdx
         f = -(cx.unsqueeze(-1) * x + cv.unsqueeze(-1) * xd)
-        G = torch.diag_embed(w.unsqueeze(-1).expand_as(x))
+        # w I as a (B, m, m) view of batch-last storage (one contiguous product; the pullback's
+        # small group contractions assemble their matrices the same way)
+        G = (_eye_n(x.shape[-1], x).unsqueeze(-1) * w).permute(2, 0, 1)
         ke = k(0.5, x) * w * v2
         return NaturalRMP(f=f, M=G, G=G, B=k(self.eta, x) * G, L=ke - Phi, V=ke + Phi, Phi=Phi)
 
