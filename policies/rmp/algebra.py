@@ -410,7 +410,17 @@ def pullback_group(
             s = bdot(grad_w, xd)  # xd . grad w_i, (B, N)
             a = a - s * Gs * yd[..., 0]
         j = J.view(Bsz, N, n)
-        if n <= _SMALL and _fusing():
+        if j.stride(0) == 0 and not _fusing():
+            # one Jacobian for every sample (an expanded constant, e.g. joint-limit selectors):
+            # the sums over N are plain matrix products with the (N, n) and (N, n*n) constants
+            j0 = j[0]
+            jj0 = (j0.unsqueeze(-1) * j0.unsqueeze(-2)).reshape(N, n * n)
+            fp = a @ j0
+
+            def contract(s: Tensor) -> Tensor:
+                return (s @ jj0).view(Bsz, n, n)
+
+        elif n <= _SMALL and _fusing():
             # tiny parent under torch.compile: broadcast products summed over N, which inductor
             # fuses (eager runs them slower than the batched matmuls below)
             fp = (j * a.unsqueeze(-1)).sum(1)

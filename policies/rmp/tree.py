@@ -186,16 +186,6 @@ class Node:
         self.groups.append(Group(child, group_map, n, w, per_copy, copy_names=copy_names))
         return child
 
-    def walk(self):
-        """Yield ``(parent_or_None, edge_or_group_or_None, node)`` depth first (a group's
-        template once)."""
-        stack = [(None, None, self)]
-        while stack:
-            parent, edge, node = stack.pop()
-            yield parent, edge, node
-            stack.extend((node, g, g.child) for g in reversed(node.groups))
-            stack.extend((node, e, e.child) for e in reversed(node.edges))
-
     def __repr__(self) -> str:
         return (
             f"Node({self.name!r}, dim={self.dim}, leaf={self.leaf!r}, children={len(self.edges)}, "

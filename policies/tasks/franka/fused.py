@@ -89,13 +89,16 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
         wM, wG, wB = Ms, Gs, Bs
     # level 2: j_ik = J_i^T g_ik, (B, P*K, n); on the FK's contiguous (B, 25, 3, n) Jacobians
     # with a zero row for the ee (J is their slice [:, 1:]; reshaping it to rows would copy it)
-    Jf = g.group_map.fk(x, xd)[1]  # the kinematics of this evaluation (cached)
-    if Jf.shape == (B, P + 1, 3, n) and Jf.is_contiguous():
-        gp = torch.cat((gk.new_zeros(B, 1, K, 3), gk.view(B, P, K, 3)), 1).view(B * (P + 1), K, 3)
-        j = _mm(gp, Jf.view(B * (P + 1), 3, n)).view(B, P + 1, K, n)[:, 1:]
-        j = j.reshape(B, P * K, n)
-    else:
+    # (the sum over the 3 task coordinates written out: a batched matmul with an inner size of
+    # 3 runs about twice slower on CPU)
+    if torch.compiler.is_compiling():
         j = _mm(gk, J.reshape(R, 3, n)).view(B, P * K, n)
+    else:
+        gq = gk.view(B, P, K, 3)
+        j = gq[..., 0:1] * J[:, :, None, 0]
+        for ax in (1, 2):
+            j = j + gq[..., ax : ax + 1] * J[:, :, None, ax]
+        j = j.view(B, P * K, n)
     alpha = a - wM * (gk * c.reshape(R, 1, 3)).sum(-1)  # (R, K)
     fi = (gk * alpha.unsqueeze(-1)).sum(1)  # (R, 3)
     if gw is not None:  # h's L grad w, with the unweighted L
