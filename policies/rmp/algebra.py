@@ -84,6 +84,7 @@ class PullbackTerm:
     grad_w: Tensor | None = None
 
 
+_ROWS = 64  # from this batch size, small group contractions are written out on columns
 _SMALL = 3  # group contractions over parent dims up to this are broadcast under torch.compile
 
 
@@ -429,10 +430,11 @@ def pullback_group(
             def contract(s: Tensor) -> Tensor:
                 return (s.view(Bsz, N, 1, 1) * jj).sum(1)
 
-        elif n <= SMALL and N <= SMALL:
-            # small parent and few copies in eager: the sums over N written out on the (B,)
-            # columns (a batched matmul or a broadcast over trailing dims of 2-4 runs several
-            # times slower on CPU); matrices assembled batch-last, (B, n, n) views
+        elif n <= SMALL and N <= SMALL and Bsz >= _ROWS:
+            # small parent, few copies, a large batch in eager: the sums over N written out on
+            # the (B,) columns (a batched matmul or a broadcast over trailing dims of 2-4 runs
+            # several times slower on CPU; for a few rows the matmuls' fewer calls win);
+            # matrices assembled batch-last, (B, n, n) views
             cols = [[j[:, i, p] for p in range(n)] for i in range(N)]
             fp = _cols_sum([[c * a[:, i] for c in cols[i]] for i in range(N)])
             if grad_w is not None:

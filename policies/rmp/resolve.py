@@ -22,7 +22,7 @@ def _solve_2x2(M: Tensor, f: Tensor) -> Tensor:
     """``M^+ f`` for ``(B, 2, 2)``: ``adj(M) f / det M``, or ``M^T f / |M|_F^2`` where ``M`` is
     numerically singular (the exact pseudo-inverse of a rank <= 1 matrix; 0 for ``M = 0``).
     Elementwise on the four entries (no batched matmul: fusable by ``torch.compile``)."""
-    a, b, c, d = M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1]  # views in any layout
+    a, b, c, d = M.reshape(-1, 4).unbind(-1)  # a view for batch-first and batch-last layouts
     f0, f1 = f.unbind(-1)
     ad, bc = a * d, b * c
     det = ad - bc

@@ -73,6 +73,10 @@ ACTION_BOUND = 100.0
 
 OBS_KEYS = ("q", "qd", "goal", "obstacles")
 LEARNER_HIDDEN = (16, 16)
+INDUCTOR_OPTIONS = {"cpp.enable_tiling_heuristics": False}
+"""Inductor settings of the 2-D policies' :meth:`~policies.rmp_policy.RMPPolicy.compile`: the
+CPU backend's tiling heuristics vectorise the loops of these trees along their trailing axes of
+size 2 (masked vectors, a few lanes busy); without them the generated code runs faster."""
 ATTRACTOR: dict[str, float] = {"gain": 5.0, "alpha": 2.0, "eta": 2.0}
 """Attractor leaf parameters of the 2-D tasks (the core defaults: spring 1 s^-2 near the goal, critically damped)."""
 
@@ -274,6 +278,7 @@ def point2d_policy(name: str, env_id: str, num_obstacles: int, seed: int = 0) ->
         env_id=env_id,
         obs_keys=OBS_KEYS,
         config=config,
+        inductor_options=INDUCTOR_OPTIONS,
     )
     policy.set_action_bounds((-ACTION_BOUND, -ACTION_BOUND), (ACTION_BOUND, ACTION_BOUND))
     return policy
