@@ -392,6 +392,7 @@ def pullback_group(
     same_g = rmp.G is rmp.M
     same_b = rmp.B is rmp.G
     zero_b = getattr(rmp.B, _ZERO, False)  # a leaf without damping (tagged zeros)
+    gw_added = False  # h's L grad w already in fp
     f = rmp.f.view(Bsz, N, m)
     L, V, Phi = rmp.L.view(Bsz, N), rmp.V.view(Bsz, N), rmp.Phi.view(Bsz, N)
     if m == 1:
@@ -436,19 +437,25 @@ def pullback_group(
             # several times slower on CPU; for a few rows the matmuls' fewer calls win);
             # matrices assembled batch-last, (B, n, n) views
             cols = [[j[:, i, p] for p in range(n)] for i in range(N)]
-            fp = _cols_sum([[c * a[:, i] for c in cols[i]] for i in range(N)])
-            if grad_w is not None:
-                gL = _cols_sum([[grad_w[:, i, p] * L[:, i] for p in range(n)] for i in range(N)])
-                fp = [u + v for u, v in zip(fp, gL, strict=True)]
-                grad_w = None  # added here
+
+            def total(terms: list[Tensor]) -> Tensor:
+                return sum(terms[1:], terms[0])
+
+            fp = [total([cols[i][p] * a[:, i] for i in range(N)]) for p in range(n)]
+            if grad_w is not None:  # h's L grad w, with the unweighted L
+                fp = [
+                    fp[p] + total([grad_w[:, i, p] * L[:, i] for i in range(N)]) for p in range(n)
+                ]
+                gw_added = True
             fp = torch.stack(fp, 0).t()
 
             def contract(s: Tensor) -> Tensor:
                 sc = [[c * s[:, i] for c in cols[i]] for i in range(N)]
-                ent = {}
-                for p in range(n):
-                    for q in range(p, n):
-                        ent[p, q] = _sum_list([sc[i][p] * cols[i][q] for i in range(N)])
+                ent = {
+                    (p, q): total([sc[i][p] * cols[i][q] for i in range(N)])
+                    for p in range(n)
+                    for q in range(p, n)
+                }
                 rows = [ent[min(p, q), max(p, q)] for p in range(n) for q in range(n)]
                 return torch.stack(rows, 0).view(n, n, -1).permute(2, 0, 1)
 
@@ -492,7 +499,7 @@ def pullback_group(
             Bp = _zero_curvature(Mp)
         else:
             Bp = Gp if wB is wG else _matmul(J2T, (wB @ J).reshape(Bsz, N * m, n))
-    if grad_w is not None:
+    if grad_w is not None and not gw_added:
         if _fusing():
             fp = fp + (grad_w * L.unsqueeze(-1)).sum(1)
         else:
@@ -500,18 +507,6 @@ def pullback_group(
     if w is not None:
         L, V, Phi = w * L, w * V, w * Phi
     return NaturalRMP(f=fp, M=Mp, G=Gp, B=Bp, L=_sum1(L), V=_sum1(V), Phi=_sum1(Phi))
-
-
-def _sum_list(ts: list[Tensor]) -> Tensor:
-    out = ts[0]
-    for t in ts[1:]:
-        out = out + t
-    return out
-
-
-def _cols_sum(terms: list[list[Tensor]]) -> list[Tensor]:
-    """Per column ``p``: the sum over ``i`` of ``terms[i][p]``."""
-    return [_sum_list([t[p] for t in terms]) for p in range(len(terms[0]))]
 
 
 def _sum1(t: Tensor) -> Tensor:
