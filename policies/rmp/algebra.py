@@ -119,10 +119,27 @@ def _mv(A: Tensor, v: Tensor) -> Tensor:
 
 # Fast-path markers. The closed-form maps tag the tensors they create (a Python attribute on the
 # tensor object, invisible to torch) when the Jacobian is an expanded identity or the curvature
-# is identically zero; pullback* and pushforward then skip the products with them. Any other
-# tensor (a user map, a test replacing the curvature by ``zeros_like``) takes the general path.
+# is identically zero, and the 1-D barrier leaves tag their damping ``B = c G`` with ``(c, G)``;
+# pullback* and pushforward then skip the products with them. Any other tensor (a user map, a
+# test replacing the curvature by ``zeros_like``) takes the general path.
 _IDENTITY = "_rmp_identity_jacobian"
 _ZERO = "_rmp_zero_curvature"
+_SCALED = "_rmp_scaled_metric"
+
+
+def scaled_metric(c: float, G: Tensor) -> Tensor:
+    """The damping ``c G`` of a leaf with metric ``G``, tagged so that a group pullback* scales
+    the pulled-back metric instead of contracting ``B`` again (the tag holds ``G`` itself: it
+    counts only for an RMP whose ``G`` is that tensor)."""
+    Bd = scalar(c, G) * G
+    setattr(Bd, _SCALED, (c, G))
+    return Bd
+
+
+def metric_scale(rmp: NaturalRMP) -> float | None:
+    """``c`` where ``rmp.B`` is :func:`scaled_metric` of ``rmp.G``, else ``None``."""
+    tag = getattr(rmp.B, _SCALED, None)
+    return tag[0] if tag is not None and tag[1] is rmp.G else None
 
 
 _CONSTANTS: dict[tuple, Tensor] = {}
@@ -472,6 +489,8 @@ def pullback_group(
             Bp = _zero_curvature(Mp)
         elif wB is wG or wB is wM:
             Bp = Gp if wB is wG else Mp
+        elif metric_scale(rmp) is not None:  # B = c G on every row
+            Bp = scalar(metric_scale(rmp), Gp) * Gp
         else:
             Bp = contract(wB)
     else:

@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 from torch.nn.functional import softplus
 
-from policies.rmp.algebra import NaturalRMP, _zero_curvature, scalar
+from policies.rmp.algebra import NaturalRMP, _zero_curvature, scalar, scaled_metric
 from policies.rmp.algebra import _eye as _eye_n
 from policies.rmp.errors import GainError, ShapeError
 from policies.rmp.small import dot, mv
@@ -297,7 +297,7 @@ class _Barrier1D(GDSLeaf):
 
     def _damping(self, G: Tensor) -> Tensor:
         """``eta G``; for ``eta = 0`` a zero matrix tagged as such (pullback* skips it)."""
-        return scalar(self.eta, G) * G if self.eta != 0.0 else _zero_curvature(G)
+        return scaled_metric(self.eta, G) if self.eta != 0.0 else _zero_curvature(G)
 
     def _wu(self, x: Tensor, xd: Tensor):
         d, v = self._d(x), xd[:, 0]
