@@ -350,10 +350,15 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
             f_i = _mv(JT, a)
             M_i = _matmul(_matmul(JT, r.M), J)
             G_i = M_i if same_g else _matmul(_matmul(JT, r.G), J)
+            c_b = None if same_b or zero_b else metric_scale(r)
             if same_b:
                 B_i = G_i
+            elif zero_b:
+                B_i = _zero_curvature(M_i)
+            elif c_b is not None:  # B = c G: J^T B J = c J^T G J
+                B_i = scalar(c_b, G_i) * G_i
             else:
-                B_i = _zero_curvature(M_i) if zero_b else _matmul(_matmul(JT, r.B), J)
+                B_i = _matmul(_matmul(JT, r.B), J)
             Gxd = None if gw is None else _mv(G_i, xd)
             if w is not None:
                 f_i = w.unsqueeze(-1) * f_i

@@ -258,7 +258,8 @@ class GoalAttractor(GDSLeaf):
         # small group contractions assemble their matrices the same way)
         G = (_eye_n(x.shape[-1], x).unsqueeze(-1) * w).permute(2, 0, 1)
         ke = k(0.5, x) * w * v2
-        return NaturalRMP(f=f, M=G, G=G, B=k(self.eta, x) * G, L=ke - Phi, V=ke + Phi, Phi=Phi)
+        Bd = scaled_metric(self.eta, G)
+        return NaturalRMP(f=f, M=G, G=G, B=Bd, L=ke - Phi, V=ke + Phi, Phi=Phi)
 
 
 class _Barrier1D(GDSLeaf):
