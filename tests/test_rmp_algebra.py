@@ -258,3 +258,53 @@ def test_matmul_equals_the_operator_for_3d_strided_4d_and_mixed_operands():
     a4, b4 = a.view(2, 3, 3, 7), b.view(2, 3, 7, 2)
     assert torch.equal(_matmul(a4, b4), a4 @ b4)  # 4-D: broadcasting matmul
     assert torch.equal(_matmul(a, b[0]), a @ b[0])  # (B, m, n) @ (n, k)
+
+
+def test_scaled_damping_tag_counts_only_with_its_own_metric():
+    """A damping tagged ``c G`` pulls back as ``c J^T G J`` in both pullbacks*; the same tensor
+    beside another metric (e.g. after a sum) is contracted like any other damping."""
+    from policies.rmp.algebra import metric_scale, pullback_group, scaled_metric
+
+    g = torch.Generator().manual_seed(3)
+    B, N, n = 5, 3, 4
+    G = torch.rand(B * N, 1, 1, generator=g, dtype=torch.float64) + 0.1
+    Bd = scaled_metric(0.7, G)
+    r = NaturalRMP(
+        f=torch.randn(B * N, 1, generator=g, dtype=torch.float64),
+        M=G + 0.2,
+        G=G,
+        B=Bd,
+        L=torch.randn(B * N, dtype=torch.float64),
+        V=torch.randn(B * N, dtype=torch.float64),
+        Phi=torch.randn(B * N, dtype=torch.float64),
+    )
+    other = NaturalRMP(**{**r.as_dict(), "G": G.clone()})  # B is no longer 0.7 x this G
+    assert metric_scale(r) == 0.7 and metric_scale(other) is None
+    J = torch.randn(B, N, 1, n, generator=g, dtype=torch.float64)
+    c = torch.randn(B, N, 1, generator=g, dtype=torch.float64)
+    xd = torch.randn(B, n, generator=g, dtype=torch.float64)
+    yd = (J @ xd.view(B, 1, n, 1)).squeeze(-1)
+    w = torch.rand(B, N, generator=g, dtype=torch.float64)
+    want = torch.einsum("bi,bin,bim->bnm", w * Bd.view(B, N), J[:, :, 0], J[:, :, 0])
+    for rmp in (r, other):
+        got = pullback_group(rmp, J, c, yd, xd, w).B
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=0)
+    # a wrong tag would show: B tagged as 0.7 G but beside a metric twice as large
+    wrong = NaturalRMP(**{**r.as_dict(), "G": 2 * G})
+    got = pullback_group(wrong, J, c, yd, xd, w).B
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=0)
+    # the plain pullback* of one 1-D child and of a 2-D one (general Jacobian)
+    Jd = torch.randn(B, 2, n, generator=g, dtype=torch.float64)
+    G2 = torch.rand(B, 2, 2, generator=g, dtype=torch.float64)
+    G2 = G2 @ G2.transpose(1, 2) + torch.eye(2, dtype=torch.float64)
+    r2 = NaturalRMP(
+        f=torch.randn(B, 2, dtype=torch.float64),
+        M=G2,
+        G=G2,
+        B=scaled_metric(0.3, G2),
+        L=r.L[:B],
+        V=r.V[:B],
+        Phi=r.Phi[:B],
+    )
+    out = pullback([PullbackTerm(r2, Jd, torch.zeros(B, 2, dtype=torch.float64))], xd)
+    torch.testing.assert_close(out.B, Jd.transpose(1, 2) @ (0.3 * G2) @ Jd, rtol=1e-12, atol=1e-14)
