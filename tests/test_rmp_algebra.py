@@ -263,7 +263,8 @@ def test_matmul_equals_the_operator_for_3d_strided_4d_and_mixed_operands():
 def test_scaled_damping_tag_counts_only_with_its_own_metric():
     """A damping tagged ``c G`` pulls back as ``c J^T G J`` in both pullbacks*; the same tensor
     beside another metric (e.g. after a sum) is contracted like any other damping."""
-    from policies.rmp.algebra import metric_scale, pullback_group, scaled_metric
+    from policies.rmp.algebra import metric_scale, scaled_metric
+    from policies.rmp.group_pullback import pullback_group
 
     g = torch.Generator().manual_seed(3)
     B, N, n = 5, 3, 4

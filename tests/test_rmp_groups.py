@@ -24,7 +24,7 @@ from policies.rmp import (
     SphereDistanceMap,
     StackedMLPWeight,
     TreeStructureError,
-    algebra,
+    group_pullback,
 )
 from policies.tasks.point2d import point2d_policy
 from tests.point2d_reference import unrolled_policy
@@ -179,7 +179,7 @@ def test_energy_identity_fails_without_h_inside_group(monkeypatch):
     grouped = grouped.double()
     q, qd, aux = random_group_state(11, spec)
     assert energy_residual(grouped, q, qd, aux) <= 1e-6
-    original = algebra.pullback_group
+    original = group_pullback.pullback_group
 
     def without_h(rmp, J, Jdot_xdot, yd, xd, w=None, grad_w=None):
         return original(rmp, J, Jdot_xdot, yd, xd, w, None)

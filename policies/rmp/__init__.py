@@ -8,7 +8,6 @@ from policies.rmp.algebra import (
     NaturalRMP,
     PullbackTerm,
     pullback,
-    pullback_group,
     pushforward,
 )
 from policies.rmp.errors import (
@@ -21,6 +20,7 @@ from policies.rmp.errors import (
     UnknownAuxError,
     WeightTypeError,
 )
+from policies.rmp.group_pullback import pullback_group
 from policies.rmp.group_weights import (
     ConstantGroupWeight,
     CopyWeights,

@@ -40,7 +40,7 @@ Semantics (exactly the unrolled tree with K children ``obstacle[k]``, each a cop
   :class:`ConstantGroupWeight` and :class:`StackedMLPWeight` (per-copy MLP parameters ``(N, ...)``
   applied with batched matmuls, closed-form gradient; same parameter count as N
   :class:`~policies.rmp.MLPWeight`). ``weight=None`` is the constant 1 for every copy.
-* **pullback***: :func:`policies.rmp.algebra.pullback_group` sums over N in one contraction with
+* **pullback***: :func:`policies.rmp.group_pullback.pullback_group` sums over N in one contraction with
   ``h``, ``B``, ``L``, ``V`` exactly as the unrolled tree (up to summation order).
 * **Recorded nodes**: ``evaluate(..., nodes=True)`` records a node inside a group under its
   template name with the group axes after the batch axis: ``out.nodes["obstacle"].x`` is

@@ -32,7 +32,6 @@ from policies.rmp.algebra import (
     add_rmps,
     bdot,
     pullback,
-    pullback_group,
     pushforward,
 )
 from policies.rmp.errors import (
@@ -41,6 +40,7 @@ from policies.rmp.errors import (
     TreeStructureError,
     UnknownAuxError,
 )
+from policies.rmp.group_pullback import pullback_group
 from policies.rmp.group_weights import as_group_weight
 from policies.rmp.groups import Group, GroupMap
 from policies.rmp.leaves import Leaf
