@@ -21,7 +21,7 @@ __all__ = ["ENV_IDS", "FRAME_RENDERERS", "__version__"]
 _POINT2D_STEPS = 4000  # = rmp_envs.point2d.MAX_EPISODE_STEPS (40 s at 100 Hz); literal keeps the import lazy (a test checks)
 _FRANKA_STEPS = 500  # 10 s at 50 Hz
 
-_POINT2D_ROLLOUT = "rmp_envs.point2d_vector:rollout_backend"
+_POINT2D_ROLLOUT = "rmp_envs.point2d.vector:rollout_backend"
 _FRANKA_ROLLOUT = "rmp_envs.franka.vector:rollout_backend"
 
 # The one registration of each task in this layer: gymnasium id -> (entry point, horizon, batched
@@ -32,13 +32,13 @@ _SPECS = {
         "rmp_envs.point2d:Point2D1LevelEnv",
         _POINT2D_STEPS,
         _POINT2D_ROLLOUT,
-        "rmp_envs.point2d_vector:Point2D1LevelVectorEnv",
+        "rmp_envs.point2d.vector:Point2D1LevelVectorEnv",
     ),
     "rmp_envs/2d2level-v0": (
         "rmp_envs.point2d:Point2D2LevelEnv",
         _POINT2D_STEPS,
         _POINT2D_ROLLOUT,
-        "rmp_envs.point2d_vector:Point2D2LevelVectorEnv",
+        "rmp_envs.point2d.vector:Point2D2LevelVectorEnv",
     ),
     "rmp_envs/FrankaObstacle-v0": (
         "rmp_envs.franka.env:FrankaObstacleEnv",

@@ -32,7 +32,8 @@ def test_import_contracts_hold():
         timeout=300,
     )
     assert res.returncode == 0, res.stdout + res.stderr
-    assert "6 kept, 0 broken" in res.stdout
+    n = (ROOT / "pyproject.toml").read_text().count("[[tool.importlinter.contracts]]")
+    assert f"{n} kept, 0 broken" in res.stdout
 
 
 def test_declared_dependencies_match_imports():

@@ -9,7 +9,7 @@ from gymnasium.vector import AutoresetMode
 
 import rmp_envs  # noqa: F401
 from rmp_envs import point2d as P
-from rmp_envs.point2d_vector import Point2D2LevelVectorEnv, Point2DVectorEnv
+from rmp_envs.point2d.vector import Point2D2LevelVectorEnv, Point2DVectorEnv
 
 IDS = [("rmp_envs/2d1level-v0", 1), ("rmp_envs/2d2level-v0", 2)]
 KEYS = ("is_success", "collision", "out_of_bounds", "goal_distance", "min_clearance")

@@ -7,8 +7,11 @@ from typing import Any, ClassVar
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from rmp_envs import point2d as P
 from rmp_envs import render2d
+from rmp_envs.point2d.dynamics import DT, status, transition
+from rmp_envs.point2d.env import MAX_EPISODE_STEPS, Point2DEnv
+from rmp_envs.point2d.scenes import reset_task
+from rmp_envs.point2d.validation import check_reset_options, validate_action
 from rmp_envs.vector import BatchedVectorEnv
 
 __all__ = [
@@ -20,11 +23,11 @@ __all__ = [
 
 
 class Point2DVectorEnv(BatchedVectorEnv):
-    """``num_envs`` point-robot envs (:class:`~rmp_envs.point2d.Point2DEnv`) as one numpy batch.
+    """``num_envs`` point-robot envs (:class:`~rmp_envs.point2d.env.Point2DEnv`) as one numpy batch.
 
     ## Description
     The same task, dynamics, checks, rewards and infos as the single env, computed for all envs at
-    once by the same function, :func:`rmp_envs.point2d.transition` (exact zero-order-hold double
+    once by the same function, :func:`rmp_envs.point2d.dynamics.transition` (exact zero-order-hold double
     integrator, collision / goal / out-of-bounds checks, reward): env ``i`` of a vector env reset
     with ``seed=s`` steps bit for bit as ``gym.make(id)`` reset with ``seed=s + i`` under the same
     actions (a test). Made by ``gym.make_vec("rmp_envs/2d2level-v0", num_envs=N,
@@ -37,7 +40,7 @@ class Point2DVectorEnv(BatchedVectorEnv):
 
     ## Observation Space
     The single env's ``Dict`` batched: ``q (N, 2)``, ``qd (N, 2)``, ``goal (N, 2)``,
-    ``obstacles (N, K, 3)``, float64, units as in :class:`~rmp_envs.point2d.Point2DEnv`.
+    ``obstacles (N, K, 3)``, float64, units as in :class:`~rmp_envs.point2d.env.Point2DEnv`.
 
     ## Rewards
     Per env, the single env's ``(d_prev - d) - 10 * collision + 1 * success``; ``(N,)`` float64.
@@ -88,14 +91,14 @@ class Point2DVectorEnv(BatchedVectorEnv):
         self,
         num_envs: int = 1,
         num_obstacles: int = 1,
-        max_episode_steps: int = P.MAX_EPISODE_STEPS,
+        max_episode_steps: int = MAX_EPISODE_STEPS,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
         render_envs: int = 16,
         goal: np.ndarray | None = None,
         obstacles: np.ndarray | None = None,
     ) -> None:
-        single = P.Point2DEnv(
+        single = Point2DEnv(
             num_obstacles=num_obstacles, render_mode=render_mode, goal=goal, obstacles=obstacles
         )
         super().__init__(
@@ -122,7 +125,7 @@ class Point2DVectorEnv(BatchedVectorEnv):
     @property
     def dt(self) -> float:
         """Control period (s)."""
-        return P.DT
+        return DT
 
     def expert(self) -> Any:
         """The shipped RMP-tree* expert (batched: ``expert.predict(obs)`` takes the vector obs)."""
@@ -148,40 +151,40 @@ class Point2DVectorEnv(BatchedVectorEnv):
     def _reset_env(
         self, i: int, rng: np.random.Generator, options: dict[str, Any]
     ) -> dict[str, Any]:
-        opts = P.check_reset_options(options, self.num_obstacles)
-        goal, obstacles, q0, qd0 = P.reset_task(
+        opts = check_reset_options(options, self.num_obstacles)
+        goal, obstacles, q0, qd0 = reset_task(
             rng, self.num_obstacles, opts, self._fixed_goal, self._fixed_obstacles
         )
         self.goal[i], self.obstacles[i] = goal, obstacles
         self.q[i], self.qd[i] = q0, qd0
         self._q0[i], self._qd0[i] = q0, qd0
-        st = P.status(q0, qd0, goal, obstacles)
+        st = status(q0, qd0, goal, obstacles)
         self._goal_distance[i] = st["goal_distance"]
         if self.render_mode is not None:
             self._trails[i] = [q0.copy()]
-        return P.Point2DEnv._info(st)
+        return Point2DEnv._info(st)
 
     def _check_actions(self, actions: Any) -> np.ndarray:
-        return P.validate_action(actions, (self.num_envs, 2))
+        return validate_action(actions, (self.num_envs, 2))
 
     def _step_envs(
         self, actions: np.ndarray, active: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         if active.all():
-            q, qd, reward, terminated, st = P.transition(
+            q, qd, reward, terminated, st = transition(
                 self.q, self.qd, actions, self.goal, self.obstacles, self._goal_distance
             )
         elif not active.any():
             q, qd = self.q, self.qd
-            st = P.status(q, qd, self.goal, self.obstacles)
+            st = status(q, qd, self.goal, self.obstacles)
             reward, terminated = np.zeros(self.num_envs), np.zeros(self.num_envs, dtype=bool)
         else:
-            q, qd, reward, terminated, _ = P.transition(
+            q, qd, reward, terminated, _ = transition(
                 self.q, self.qd, actions, self.goal, self.obstacles, self._goal_distance
             )
             q = np.where(active[:, None], q, self.q)
             qd = np.where(active[:, None], qd, self.qd)
-            st = P.status(q, qd, self.goal, self.obstacles)
+            st = status(q, qd, self.goal, self.obstacles)
         self.q, self.qd = q, qd
         self._goal_distance = st["goal_distance"]
         if self.render_mode is not None:
