@@ -18,6 +18,8 @@ from benchmarks.protocol import methods as M
 from benchmarks.protocol import tasks as T
 from benchmarks.protocol.datasets import load_dataset
 from benchmarks.protocol.evaluate import batch_loss
+from benchmarks.protocol.methods.registry import _METHODS
+from benchmarks.protocol.tasks.registry import _PROTOCOLS
 from benchmarks.report.leaderboard import read_leaderboard
 
 torch.set_num_threads(1)
@@ -63,10 +65,10 @@ TOY = textwrap.dedent(
 def toy_mod(tmp_path, monkeypatch):
     (tmp_path / "toy_mod.py").write_text(TOY)
     monkeypatch.syspath_prepend(str(tmp_path))
-    saved = dict(M._METHODS)
+    saved = dict(_METHODS)
     yield tmp_path
-    M._METHODS.clear()
-    M._METHODS.update(saved)
+    _METHODS.clear()
+    _METHODS.update(saved)
 
 
 def _run(out, env: str, *methods: str, workers: int = 1) -> int:
@@ -154,7 +156,7 @@ def env3():
     gym.registry.pop(ENV3)
     R._TASKS.pop(ENV3)
     R._SHORT.pop("2d3level")
-    T._PROTOCOLS.pop(ENV3)
+    _PROTOCOLS.pop(ENV3)
 
 
 def test_outside_env_is_benchmarked(env3, tmp_path):

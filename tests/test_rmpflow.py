@@ -119,7 +119,7 @@ def test_franka_rmpflow_is_the_unit_weight_tree_for_any_number_of_cylinders():
 
 
 def test_method_envs_restriction():
-    from benchmarks.protocol.methods import _METHODS
+    from benchmarks.protocol.methods.registry import _METHODS
 
     def f(env_id, seed=0):
         return make_policy("rmpflow", env_id, seed=seed)
@@ -159,7 +159,7 @@ def test_register_method_validates_per_env_settings():
         register_method("x", f, weight_decay=-1)
     with pytest.raises(MethodError, match="method 'x': envs: unknown env id 'cartpole'"):
         register_method("x", f, envs=("cartpole",))
-    from benchmarks.protocol.methods import _METHODS
+    from benchmarks.protocol.methods.registry import _METHODS
 
     try:
         spec = register_method(

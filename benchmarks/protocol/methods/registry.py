@@ -1,56 +1,31 @@
-"""The method registry of the benchmark: every method is ONE registered factory.
-
-A method is a factory ``factory(env_id, seed=seed) -> torch.nn.Module``. The module maps a dict of
-batched observation tensors (the env's observation keys, batch first, float32) to ``(B, action_dim)``
-accelerations. The harness wraps it for ``predict`` (:class:`ModulePolicy`), trains it by behaviour
-cloning with the task's protocol (:mod:`benchmarks.protocol.tasks`), evaluates it with the same metrics and
-writes its rows (``method`` = the registered name).
-
-Outside code extends the registry in two ways::
-
-    from benchmarks import register_method
-    register_method("my-mlp", make_my_mlp)            # then: rmp-bench run --method my-mlp
-
-    rmp-bench run --suite quick --env 2d1level --method my_pkg.my_mod:make_my_mlp
-
-A ``module.path:function`` name is imported on first use and registered under that exact string.
-A module may define ``fit_normalizer(observations, actions)`` (numpy dicts of the training set): it
-is called once before training (the MLP baselines standardise their inputs and outputs this way).
-"""
+"""The method registry: :class:`MethodSpec`, :func:`register_method`, :func:`get_method`, and
+the registrations a fresh process (a spawned worker, a Ray task) re-registers."""
 
 from __future__ import annotations
 
 import importlib
-import io
-import json
 import math
-import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
-from torch import Tensor, nn
-
-from benchmarks.io import atomic_write_bytes
-from policies.base import FORMAT, FORMAT_VERSION, BasePolicy
-from policies.mlp_presets import DEFAULT_PRESET as DEFAULT_MLP_PRESET
+if TYPE_CHECKING:
+    from torch import nn
 
 __all__ = [
     "MethodError",
     "MethodSpec",
-    "ModulePolicy",
-    "build_policy",
+    "PerEnv",
     "export_registrations",
     "get_method",
     "import_registrations",
-    "load_checkpoint",
     "method_names",
     "per_env",
     "register_method",
-    "save_checkpoint",
 ]
+
+_BUILTIN_MODULE = "benchmarks.protocol.methods.builtin"
+"""The module of the built-in factories: they re-register on import, so they are not exported."""
 
 
 class MethodError(ValueError):
@@ -282,7 +257,7 @@ def export_registrations(names) -> dict[str, dict[str, Any]]:
     out = {}
     for name in names:
         spec = _METHODS.get(name)
-        if spec is None or ":" in name or spec.factory.__module__ == __name__:
+        if spec is None or ":" in name or spec.factory.__module__ == _BUILTIN_MODULE:
             continue
         ref = f"{spec.factory.__module__}:{spec.factory.__qualname__}"
         out[name] = {
@@ -312,249 +287,3 @@ def import_registrations(registrations: dict[str, dict[str, Any]]) -> None:
             kw = {k: r[k] for k in keys}
             kw.update({k: r[k] for k in _OPTIONAL_FIELDS if k in r})
             register_method(name, _import_factory(r["ref"]), **kw)
-
-
-class ModulePolicy(BasePolicy):
-    """Wraps a plain ``nn.Module`` of an outside method as a :class:`BasePolicy` (``predict``).
-
-    Args:
-        module: Maps ``dict[str, Tensor (B, ...)]`` to ``(B, action_dim)``.
-        name: The method name.
-        env_id: The env id.
-        obs_keys: Observation keys handed to the module.
-        action_dim: Checked on every call.
-        seed: Recorded in the config.
-    """
-
-    def __init__(
-        self,
-        module: nn.Module,
-        name: str,
-        env_id: str,
-        obs_keys: tuple[str, ...],
-        action_dim: int,
-        seed: int,
-    ):
-        from policies import action_bounds
-
-        super().__init__(name, env_id, obs_keys, {"seed": seed}, action_bounds(env_id))
-        self.module = module
-        self.action_dim = action_dim
-
-    def act(self, obs: dict[str, Tensor]) -> Tensor:
-        a = self.module({k: obs[k] for k in self.obs_keys})
-        b = obs[self.obs_keys[0]].shape[0]
-        if not isinstance(a, Tensor) or tuple(a.shape) != (b, self.action_dim):
-            got = tuple(a.shape) if isinstance(a, Tensor) else type(a).__name__
-            raise MethodError(
-                f"method {self.name!r} on {self.env_id}: the module returned {got}, expected a "
-                f"tensor of shape (B, action_dim) = ({b}, {self.action_dim})"
-            )
-        return a
-
-    def fit_normalizer(self, observations, actions) -> None:
-        fit = getattr(self.module, "fit_normalizer", None)
-        if fit is not None:
-            fit(observations, actions)
-
-
-def build_policy(method: str, env_id: str, seed: int = 0) -> BasePolicy:
-    """Call the method's factory and wrap the module for the harness (float32).
-
-    Raises:
-        MethodError: the factory did not return a ``torch.nn.Module``.
-    """
-    from policies.registry import task_info
-
-    spec = get_method(method)
-    spec.check_env(env_id)
-    module = spec.factory(env_id, seed=seed)
-    if isinstance(module, BasePolicy):
-        return module
-    if not isinstance(module, nn.Module):
-        raise MethodError(
-            f"method {method!r}: factory({env_id!r}, seed={seed}) returned "
-            f"{type(module).__name__}, expected a torch.nn.Module"
-        )
-    task = task_info(env_id)
-    return ModulePolicy(module, method, env_id, tuple(task.obs_dims), task.action_dim, seed).to(
-        torch.float32
-    )
-
-
-def save_checkpoint(
-    path: str | os.PathLike, policy: BasePolicy, method: str, seed: int, state_dict=None
-) -> Path:
-    """Write a policy checkpoint atomically (tensors and plain types only: loads without pickle).
-
-    The payload is a :meth:`policies.base.BasePolicy.save` file (``format, version, header,
-    state_dict``) plus ``method`` and ``seed``, so built-in checkpoints also load with
-    :func:`policies.files.load_policy`. The bytes depend on the contents only.
-    """
-    sd = policy.state_dict() if state_dict is None else state_dict
-    payload = {
-        "format": FORMAT,
-        "version": FORMAT_VERSION,
-        # a new str object: pickle's memo (and so the bytes) must not depend on which strings
-        # happen to be the same object
-        "header": json.dumps(policy.header(), allow_nan=False).encode().decode(),
-        "state_dict": {k: v.detach().cpu() for k, v in sd.items()},
-        "method": method.encode().decode(),
-        "seed": int(seed),
-    }
-    buf = io.BytesIO()  # in memory: the archive's inner name does not depend on a temporary name
-    torch.save(payload, buf)
-    return atomic_write_bytes(path, buf.getvalue())
-
-
-def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """The payload of :func:`save_checkpoint` (``torch.load(weights_only=True)``) as
-    ``{name, env_id, config, state_dict, method, seed}``; a file of ``BasePolicy.save`` (no
-    method, seed) reads as its registry name and its config's seed."""
-    try:
-        payload = torch.load(Path(path), map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise MethodError(f"{path}: not a readable checkpoint ({err})") from err
-    keys = ("format", "version", "header", "state_dict")
-    if not isinstance(payload, dict) or any(k not in payload for k in keys):
-        raise MethodError(f"{path}: not a checkpoint written by save_checkpoint (needs {keys})")
-    if (payload["format"], payload["version"]) != (FORMAT, FORMAT_VERSION):
-        raise MethodError(
-            f"{path}: checkpoint format {payload['format']!r} version {payload['version']!r}, "
-            f"expected {FORMAT!r} version {FORMAT_VERSION}"
-        )
-    try:
-        header = json.loads(payload["header"])
-    except (TypeError, json.JSONDecodeError) as err:
-        raise MethodError(f"{path}: its header is not a JSON string ({err})") from err
-    if not isinstance(payload["state_dict"], dict) or not isinstance(header.get("config"), dict):
-        raise MethodError(f"{path}: state_dict and config must be dicts")
-    out = {k: header.get(k) for k in ("name", "env_id", "config")}
-    out["state_dict"] = payload["state_dict"]
-    # files of BasePolicy.save carry no method/seed: the registry name and the config's seed
-    out["method"] = payload.get("method", out["name"])
-    out["seed"] = payload.get("seed", int(out["config"].get("seed", 0)))
-    return out
-
-
-def load_checkpoint(path: str | os.PathLike) -> BasePolicy:
-    """Rebuild the policy of a checkpoint (or snapshot) through its method's factory."""
-    payload = read_checkpoint(path)
-    policy = build_policy(payload["method"], payload["env_id"], seed=payload["seed"])
-    policy.load_state_dict(payload["state_dict"])
-    return policy
-
-
-def _builtin(name: str, preset: str | None = None) -> Callable[..., nn.Module]:
-    def factory(env_id: str, seed: int = 0) -> nn.Module:
-        from policies import make_policy
-
-        if preset is None:
-            return make_policy(name, env_id, seed=seed)
-        return make_policy(name, env_id, seed=seed, preset=preset)
-
-    factory.__qualname__ = f"builtin[{name}]" if preset is None else f"builtin[{name}-{preset}]"
-    return factory
-
-
-VALIDATION_FRACTION = 0.2
-"""Share of the training scenes (trajectories on one-scene data) the MLP baselines validate on."""
-
-
-def _mlp_envs(name: str, preset: str) -> tuple[str, ...]:
-    """The envs the preset has a setting for (``mlp-ego``: the planar tasks)."""
-    from policies.mlp_presets import PRESETS
-
-    return tuple(env for (env, n) in PRESETS[preset] if n == name)
-
-
-def _zero(env_id: str, seed: int = 0) -> nn.Module:
-    from policies.linear import ZeroPolicy
-    from policies.registry import task_info
-
-    task = task_info(env_id)
-    return ZeroPolicy(task.env_id, tuple(task.obs_dims), task.action_dim, seed=seed)
-
-
-def _linear(env_id: str, seed: int = 0) -> nn.Module:
-    """Least squares on the features of the ``mlp`` baseline's preset on the env."""
-    from policies.linear import LinearPolicy
-    from policies.mlp_presets import DEFAULT_PRESET, get_preset
-    from policies.registry import short_name, task_info
-
-    task = task_info(env_id)
-    setting = get_preset(DEFAULT_PRESET, short_name(task.env_id), "mlp")
-    features = setting.features if setting is not None else "raw"
-    return LinearPolicy(task.env_id, task.obs_dims, task.action_dim, features=features, seed=seed)
-
-
-def _mlp_setting(name: str, what: str, preset: str = DEFAULT_MLP_PRESET) -> dict[str, float]:
-    from policies.mlp_presets import PRESETS
-
-    return {env: getattr(p, what) for (env, n), p in PRESETS[preset].items() if n == name}
-
-
-def _mlp_settings(name: str, preset: str) -> dict[str, dict[str, Any]]:
-    from policies.mlp_presets import PRESETS
-
-    return {
-        env: {"preset": preset, "depth": p.depth, "features": p.features}
-        for (env, n), p in PRESETS[preset].items()
-        if n == name
-    }
-
-
-# Built-in methods: registered exactly as outside code would. rmpfusion's learning rate from
-# `python -m tools.studies.sweep_lr` on the 2d2level paper data (RMSprop, 5,000 iterations, seed 0),
-# final test batch loss: 1e-3: 9.9e-4, 3e-3: 7.4e-4, 1e-2: 1.9e-3. The MLP baselines' learning
-# rate, weight decay, depth and input features per env come from the optuna search of
-# `python -m benchmarks.algorithms.tuning` (policies.mlp_presets, "v3"); `zero` and `linear` are
-# the floors every learner must clear.
-register_method(
-    "expert",
-    _builtin("expert"),
-    trainable=False,
-    description="the task's expert",
-    scales_to_variants=True,
-)
-register_method(
-    "rmpfusion",
-    _builtin("rmpfusion"),
-    lr=3e-3,
-    description="learnable RMP-tree*",
-    scales_to_variants=True,
-)
-for _name, _what in (
-    ("mlp", "MLP, as many params as rmpfusion (tuned, early-stopped)"),
-    ("mlp-large", "MLP, 5.8x the params (tuned, early-stopped)"),
-    ("mlp-ego", "MLP in the goal-aligned frame (symmetry prior), rmpfusion's budget; 2-D"),
-):
-    register_method(
-        _name,
-        _builtin(_name),
-        lr=_mlp_setting(_name, "lr", DEFAULT_MLP_PRESET),
-        weight_decay=_mlp_setting(_name, "weight_decay", DEFAULT_MLP_PRESET),
-        settings=_mlp_settings(_name, DEFAULT_MLP_PRESET),
-        description=_what,
-        envs=_mlp_envs(_name, DEFAULT_MLP_PRESET) if _name == "mlp-ego" else None,
-        validation=VALIDATION_FRACTION,
-    )
-register_method(
-    "zero",
-    _zero,
-    trainable=False,
-    description="predicts zero acceleration (the floor of the batch loss)",
-)
-register_method(
-    "linear",
-    _linear,
-    iterations=0,
-    description="least squares on the mlp features (closed form)",
-)
-register_method(
-    "rmpflow",
-    _builtin("rmpflow"),
-    trainable=False,
-    description="RMPflow: rmpfusion's tree with unit weights, untrained",
-    scales_to_variants=True,
-)
