@@ -152,9 +152,20 @@ def register_method(
     """Register a method under ``name`` (see the module docstring for the factory contract).
 
     Args:
-        name, factory, trainable, lr, description, scales_to_variants, weight_decay, envs,
-            default, settings, validation, iterations: see :class:`MethodSpec` (``envs`` may be
-            full ids or short names).
+        name: The method's name (``--method``), non-empty and without ``,``.
+        factory: ``factory(env_id, seed=seed) -> torch.nn.Module``.
+        trainable: ``False`` for a fixed policy (the expert): evaluated, never trained.
+        lr: Learning rate, one number or per env short name; ``None``: the protocol's.
+        description: One line for ``rmp-bench`` help and the README.
+        scales_to_variants: Its policies grow with an env variant's objects with the same
+            learnable parameters (generalisation loads the checkpoint into the variant's policy).
+        weight_decay: Weight decay, one number or per env short name.
+        envs: The envs the method is defined on (full ids or short names); ``None``: all.
+        default: Part of the default suite (``rmp-bench run`` without ``--method``).
+        settings: ``env short name -> {name: JSON value}``: what the factory builds on that env
+            beyond its name; hashed into the cell's configuration.
+        validation: Held-out share for model selection, in [0, 1).
+        iterations: BC iterations instead of the protocol's; ``None``: the protocol's.
         overwrite: Replace an existing registration.
 
     Raises:
