@@ -34,7 +34,7 @@ def task_sets(
     names: list[str], n_fresh: int = 200, n_fresh_multi: int = 20, fresh_seed: int = 90_000
 ) -> dict[str, tuple[int, list[dict]]]:
     """Name -> ``(n_obstacles, tasks)`` for the sets of the module docstring."""
-    from rmp_envs.franka.env import tasks_for_protocol
+    from rmp_envs.franka.tasks import tasks_for_protocol
 
     out: dict[str, tuple[int, list[dict]]] = {}
     for name in names:

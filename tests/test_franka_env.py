@@ -17,8 +17,9 @@ pytest.importorskip("gymnasium_robotics")  # the Franka assets (found without im
 import gymnasium  # noqa: E402
 
 from policies.robots import panda  # noqa: E402
-from rmp_envs.franka import env as franka_env  # noqa: E402
 from rmp_envs.franka import model as franka_model  # noqa: E402
+from rmp_envs.franka import sim as franka_sim  # noqa: E402
+from rmp_envs.franka import tasks as franka_tasks  # noqa: E402
 from rmp_envs.franka.env import FrankaObstacleEnv  # noqa: E402
 
 pytestmark = pytest.mark.mujoco
@@ -144,6 +145,63 @@ def test_inverse_dynamics_realises_commanded_acceleration(env):
     assert checked >= 8
 
 
+def _reference_step(env, action):
+    """One step by the route the env's manual states: per substep ``qacc = action``,
+    ``mj_inverse``, ``ctrl = clip(torque)``, ``mj_step``; then ``mj_forward``. Returns the
+    torques ``(n_substeps, 7)`` and whether a substep had a constraint (contact, joint limit)."""
+    m, d = env.model, env.data
+    lo, hi = m.actuator_ctrlrange.T
+    taus, constrained = [], False
+    for _ in range(env.n_substeps):
+        d.qacc[:] = action
+        mujoco.mj_inverse(m, d)
+        constrained |= d.nefc > 0
+        taus.append(d.qfrc_inverse.copy())
+        d.ctrl[:] = np.clip(taus[-1], lo, hi)
+        mujoco.mj_step(m, d)
+    mujoco.mj_forward(m, d)
+    return np.array(taus), constrained
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        # into a joint-4 limit (a constraint without contact), asset damping: torques clip
+        dict(q=(0.0, -0.3, 0.0, -0.6, 0.0, 1.5, 0.8), qd=(0, 0, 0, 3.0, 0, 0, 0), damping=None),
+        # turning about joint 1 into an obstacle: contact substeps, then the collision step
+        dict(q=panda.HOME_Q, qd=(0,) * 7, damping=1.0, hit=True),
+    ],
+    ids=["joint-limit", "contact"],
+)
+def test_step_is_inverse_dynamics_then_mj_step_bitwise(case):
+    """The env's mj_step1 / mj_inverseSkip / mj_step2 calls are mj_inverse + mj_step of the same
+    state, operation for operation: the MjData of both routes stay equal bit for bit."""
+    obstacle = (0.3 * np.cos(np.pi / 4), 0.3 * np.sin(np.pi / 4), 0.05, 0.6)
+    task = dict(q=case["q"], qd=case["qd"], goal=(0.5, -0.2, 0.4), obstacles=[obstacle])
+    env, ref = (FrankaObstacleEnv(joint_damping=case["damping"]) for _ in range(2))
+    env.reset(options=task)
+    ref.reset(options=task)
+    rng = np.random.default_rng(0)
+    constrained = clipped = False
+    for _ in range(60):
+        a = rng.uniform(-0.5, 0.5, 7) * np.array(panda.ACCELERATION_LIMITS)
+        if case.get("hit"):
+            a[0] = 5.0
+        a = a.astype(np.float32)
+        _, _, terminated, _, info = env.step(a)
+        taus, con = _reference_step(ref, a.astype(np.float64))
+        constrained |= con
+        clipped |= info["torque_clipped"]
+        for field in ("qpos", "qvel", "qacc_warmstart", "xpos", "site_xpos", "actuator_force"):
+            assert np.array_equal(getattr(env.data, field), getattr(ref.data, field)), field
+        assert env.data.ncon == ref.data.ncon
+        assert info["max_torque_ratio"] == (np.abs(taus) / env.sim.tau_max).max()
+        if terminated:
+            break
+    assert constrained and clipped
+    assert terminated == bool(case.get("hit")) and info["collision"] == terminated
+
+
 def test_torque_clipping_reported():
     """With the asset's heavy damping (100 Ns/rad) holding 2 rad/s needs 200 Nm > 87 Nm."""
     e = FrankaObstacleEnv(joint_damping=None)
@@ -152,7 +210,7 @@ def test_torque_clipping_reported():
     obs, _, _, _, info = e.step(np.zeros(7, np.float32))
     assert info["torque_clipped"] and info["max_torque_ratio"] > 2.0
     assert obs["qd"][0] < 2.0 - 0.1  # the clipped torque cannot hold the velocity
-    np.testing.assert_allclose(e.data.ctrl[0], 87.0)  # pushes against the damping
+    np.testing.assert_allclose(e.data.actuator_force[0], 87.0)  # pushes against the damping
 
 
 def test_info_keys_and_fresh_objects(env):
@@ -184,24 +242,24 @@ def test_replay_task_with_options():
     for key in ("q", "goal", "obstacles"):
         np.testing.assert_array_equal(again[key], obs[key])
     np.testing.assert_array_equal(again["qd"], options["qd"])
-    task = franka_env.sample_task(np.random.default_rng(0), 3, "test")
+    task = franka_tasks.sample_task(np.random.default_rng(0), 3, "test")
     assert set(task) == {"q", "qd", "goal", "obstacles"} and task["obstacles"].shape == (3, 4)
-    np.testing.assert_array_equal(task["obstacles"], np.array(franka_env.LAYOUTS["test"]))
+    np.testing.assert_array_equal(task["obstacles"], np.array(franka_tasks.LAYOUTS["test"]))
 
 
 def test_sampled_tasks_are_valid():
     rng = np.random.default_rng(0)
     for layout in ("train", "test", "random"):
         for n in (1, 2, 3):
-            task = franka_env.sample_task(rng, n, layout)
-            franka_env.validate_goal(task["goal"])
-            franka_env.validate_obstacles(task["obstacles"], n)
+            task = franka_tasks.sample_task(rng, n, layout)
+            franka_tasks.validate_goal(task["goal"])
+            franka_tasks.validate_obstacles(task["obstacles"], n)
             pts = panda.panda_fk(torch.tensor(task["q"])).points.numpy()[1:]
-            clear = franka_env.cylinder_clearance(
+            clear = franka_tasks.cylinder_clearance(
                 pts, np.array(panda.CONTROL_POINT_RADII), task["obstacles"]
             )
-            assert clear.min() >= franka_env.START_CLEARANCE
-    assert not np.array_equal(franka_env.LAYOUTS["train"], franka_env.LAYOUTS["test"])
+            assert clear.min() >= franka_tasks.START_CLEARANCE
+    assert not np.array_equal(franka_tasks.LAYOUTS["train"], franka_tasks.LAYOUTS["test"])
 
 
 @pytest.mark.parametrize(
@@ -320,7 +378,7 @@ def test_goal_inside_an_obstacle_is_refused(env):
         "move options['goal'] out of the cylinder (sampled goals keep 0.08 m) or move the obstacle"
     )
     two = FrankaObstacleEnv(n_obstacles=2, layout="test")
-    rows = np.array(franka_env.LAYOUTS["test"][:2])
+    rows = np.array(franka_tasks.LAYOUTS["test"][:2])
     goal = (rows[1, 0], rows[1, 1] + 0.02, 0.1)  # in the second cylinder
     with pytest.raises(ValueError, match=r"lies inside obstacle 1 \[0.55, -0.25, 0.05, 0.3\]"):
         two.reset(seed=0, options={"goal": goal})
@@ -362,12 +420,13 @@ def test_none_options_mean_sample(env):
 def test_address_slices_index_as_the_address_arrays():
     """The substep loop indexes MjData by basic slices where the addresses are consecutive (the
     shipped model); an env forced onto the address arrays steps bitwise the same."""
-    assert franka_env._as_index(np.array([3, 4, 5])) == slice(3, 6)
+    assert franka_sim._as_index(np.array([3, 4, 5])) == slice(3, 6)
     idx = np.array([0, 2, 3])
-    assert franka_env._as_index(idx) is idx
+    assert franka_sim._as_index(idx) is idx
     fast, ref = FrankaObstacleEnv(n_obstacles=2), FrankaObstacleEnv(n_obstacles=2)
-    assert fast._dof_ix == slice(0, 7) and fast._act_ix == slice(0, 7)
-    ref._dof_ix, ref._qpos_ix, ref._act_ix = ref._dof_adr, ref._qpos_adr, ref._act_ids
+    assert fast.sim._dof_ix == slice(0, 7) and fast.sim._act_ix == slice(0, 7)
+    s = ref.sim
+    s._dof_ix, s._qpos_ix, s._act_ix = s._dof_adr, s._qpos_adr, s._act_ids
     rng = np.random.default_rng(0)
     for env in (fast, ref):
         env.reset(seed=5)

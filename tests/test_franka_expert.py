@@ -396,7 +396,7 @@ def test_expert_lockstep_rollouts_stay_inside_the_limits():
     """The tasks that made the previous expert exceed its bounds, plus fresh ``reset`` draws:
     inside every acceleration bound (raw output, nothing clipped), no collision, all reached."""
     pytest.importorskip("mujoco")
-    from rmp_envs.franka.env import tasks_for_protocol
+    from rmp_envs.franka.tasks import tasks_for_protocol
     from rmp_envs.franka.vector import rollout_tasks as rollout
     from tests.franka_tasks import fresh_tasks
 
@@ -420,7 +420,7 @@ def test_three_cylinder_expert_does_not_collide():
     """Generalisation task 1 with 3 cylinders: the old expert put its hand on the floor (no floor
     barrier; torques then saturated at 5x). Now: no contact, inside the bounds."""
     pytest.importorskip("mujoco")
-    from rmp_envs.franka.env import tasks_for_protocol
+    from rmp_envs.franka.tasks import tasks_for_protocol
     from rmp_envs.franka.vector import rollout_tasks as rollout
 
     tasks = tasks_for_protocol(3003, 20, "test", n_obstacles=3)[:3]
@@ -454,7 +454,7 @@ def test_expert_on_many_tasks(n_obstacles):
 @pytest.mark.mujoco
 def test_untrained_learner_is_stable():
     pytest.importorskip("mujoco")
-    from rmp_envs.franka.env import tasks_for_protocol
+    from rmp_envs.franka.tasks import tasks_for_protocol
     from rmp_envs.franka.vector import rollout_tasks as rollout
 
     tasks = tasks_for_protocol(7, 4, "test")
@@ -467,7 +467,7 @@ def test_untrained_learner_is_stable():
 
 def test_tasks_for_protocol_is_deterministic():
     pytest.importorskip("mujoco")
-    from rmp_envs.franka.env import tasks_for_protocol
+    from rmp_envs.franka.tasks import tasks_for_protocol
 
     a, b = tasks_for_protocol(3, 2, "test"), tasks_for_protocol(3, 2, "test")
     for ta, tb in zip(a, b, strict=True):
@@ -526,7 +526,7 @@ def test_dataset_generator_records_every_drawn_task():
     pytest.importorskip("mujoco")
     from benchmarks.protocol.datasets import dataset_spec
     from benchmarks.protocol.generate import generate_franka
-    from rmp_envs.franka.env import tasks_for_protocol
+    from rmp_envs.franka.tasks import tasks_for_protocol
 
     spec = dataset_spec(ENV_ID, "train", "quick")
     arrays = generate_franka(spec)

@@ -190,7 +190,7 @@ def test_a_cell_with_train_selection_keeps_the_selected_policy(tmp_path, monkeyp
 def test_franka_training_tasks_are_seeded_random_layouts_apart_from_the_splits():
     from benchmarks.algorithms.ppo import training_tasks as _training_tasks
     from benchmarks.protocol.tasks import get_protocol
-    from rmp_envs.franka.env import LAYOUTS
+    from rmp_envs.franka.tasks import LAYOUTS
 
     ft = dataclasses.replace(
         get_protocol("rmp_envs/FrankaObstacle-v0").finetune,

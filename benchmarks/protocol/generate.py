@@ -115,7 +115,7 @@ def generate_point2d(spec: DatasetSpec) -> dict[str, np.ndarray]:
 
 def franka_tasks(seed: int, n: int, env_kwargs: dict[str, Any] | None = None, layout="test"):
     """``n`` FrankaObstacle episodes (``q0, qd0, goal, obstacles, env``) deterministic in ``seed``."""
-    from rmp_envs.franka.env import tasks_for_protocol
+    from rmp_envs.franka.tasks import tasks_for_protocol
 
     n_obstacles = int((env_kwargs or {}).get("n_obstacles", 1))
     tasks = tasks_for_protocol(seed, n, layout, n_obstacles=n_obstacles)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
@@ -12,6 +11,21 @@ from gymnasium import spaces
 
 from policies.robots import panda
 from rmp_envs.franka import model as franka_model
+from rmp_envs.franka.sim import INFO_KEYS, FrankaSim
+from rmp_envs.franka.tasks import (
+    _MAX_HEIGHT,
+    _MAX_RADIUS,
+    _WORKSPACE_XY,
+    MAX_REACH,
+    START_CLEARANCE,
+    _check_goal_outside,
+    _validate_joint_vector,
+    sample_goal,
+    sample_obstacles,
+    sample_start,
+    validate_goal,
+    validate_obstacles,
+)
 
 try:
     import mujoco
@@ -20,345 +34,11 @@ except ImportError as exc:  # pragma: no cover - depends on the environment
         'The Franka environment needs MuJoCo: pip install "rmp-envs[mujoco]"'
     ) from exc
 
-__all__ = [
-    "BASE_CLEARANCE",
-    "GOAL_REGION",
-    "LAYOUTS",
-    "MAX_REACH",
-    "SUCCESS_DISTANCE",
-    "FrankaObstacleEnv",
-    "cylinder_clearance",
-    "sample_goal",
-    "sample_obstacles",
-    "sample_start",
-    "sample_task",
-    "tasks_for_protocol",
-    "validate_goal",
-    "validate_obstacles",
-]
+__all__ = ["FrankaObstacleEnv"]
 
-#: Success threshold on the end-effector to goal distance, m.
-SUCCESS_DISTANCE = 0.05
-#: Obstacles must keep their surface this far from the robot base axis (x = y = 0), m.
-BASE_CLEARANCE = 0.15
-#: Goals must lie within this distance of the shoulder (joint 2 origin, (0, 0, 0.333)), m.
-MAX_REACH = 0.85
-#: Fixed obstacle layouts, rows ``(x, y, radius, height)`` in m; ``n_obstacles`` takes the first rows.
-LAYOUTS: dict[str, tuple[tuple[float, float, float, float], ...]] = {
-    "train": ((0.50, 0.00, 0.06, 0.45), (0.40, -0.35, 0.05, 0.35), (0.40, 0.35, 0.05, 0.35)),
-    "test": ((0.45, 0.20, 0.07, 0.40), (0.55, -0.25, 0.05, 0.30), (0.25, 0.45, 0.05, 0.35)),
-}
-#: Goal region, relative to the first obstacle in polar coordinates about the base axis: radial
-#: distance ``rho_obstacle + radius + rho_offset`` (the goal is behind the obstacle as seen from the
-#: robot), azimuth ``phi_obstacle + phi_offset`` (rad), height ``z`` (m). Goals closer than
-#: ``min_obstacle_clearance`` to any obstacle, farther than ``max_reach`` from the shoulder or
-#: closer than ``min_start_distance`` to the start end effector are resampled.
-GOAL_REGION: dict[str, tuple[float, float] | float] = {
-    "rho_offset": (0.08, 0.20),
-    "phi_offset": (-0.45, 0.45),
-    "z": (0.15, 0.50),
-    "min_obstacle_clearance": 0.08,
-    "max_reach": 0.80,
-    "min_start_distance": 0.20,
-}
-#: Random layout ("random"): first obstacle at rho in [0.40, 0.55] m, phi in [-0.5, 0.5] rad; the
-#: others at rho in [0.30, 0.60], phi in [-1.3, 1.3], at least 0.15 m apart (surface to surface).
-RANDOM_LAYOUT: dict[str, tuple[float, float]] = {
-    "rho_first": (0.40, 0.55),
-    "phi_first": (-0.5, 0.5),
-    "rho_other": (0.30, 0.60),
-    "phi_other": (-1.3, 1.3),
-    "radius": (0.04, 0.07),
-    "height": (0.30, 0.50),
-}
-#: Start configuration: HOME_Q plus uniform noise of these half-widths (rad), rejection-sampled to be
-#: 0.05 rad inside the joint limits and collision free with a clearance >= 0.03 m.
-START_NOISE = (0.5, 0.15, 0.15, 0.15, 0.15, 0.15, 0.15)
-START_CLEARANCE = 0.03
-#: Numerical bounds of the observation space (validated for obstacles; q and qd are not limits).
-_WORKSPACE_XY = 1.5
-_MAX_RADIUS = 0.5
-_MAX_HEIGHT = 1.5
+#: Numerical bound of the ``qd`` observation (not a limit of the robot), rad/s.
 _QD_BOUND = 100.0
 _OPTION_KEYS = frozenset({"q", "qd", "goal", "obstacles"})
-
-_LOWER = np.array(panda.JOINT_LOWER)
-_UPPER = np.array(panda.JOINT_UPPER)
-_HOME = np.array(panda.HOME_Q)
-_SHOULDER = np.array(panda.SHOULDER)
-_CP_LINKS = np.array(panda.CONTROL_POINT_LINKS)
-_CP_OFFSETS = np.array(panda.CONTROL_POINT_OFFSETS)
-_CP_RADII = np.array(panda.CONTROL_POINT_RADII)
-
-
-# --------------------------------------------------------------------------------------------------
-# Task helpers (numpy; shared with the dataset generator)
-# --------------------------------------------------------------------------------------------------
-
-
-def cylinder_clearance(points: np.ndarray, radii: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
-    """Signed clearance between spheres and upright cylinders standing on the floor.
-
-    Args:
-        points: ``(K, 3)`` sphere centres, m.
-        radii: ``(K,)`` sphere radii, m.
-        obstacles: ``(n, 4)`` rows ``(x, y, radius, height)``, m.
-
-    Returns:
-        ``(K, n)`` signed distance from each sphere surface to each cylinder (negative: overlap), m.
-    """
-    points = np.asarray(points, dtype=np.float64)
-    obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 4)
-    e = points[:, None, :2] - obstacles[None, :, :2]
-    # what np.linalg.norm(e, axis=-1) computes for real input, without its wrapper
-    rho = np.sqrt(np.add.reduce(e * e, axis=-1)) - obstacles[None, :, 2]
-    half = 0.5 * obstacles[None, :, 3]
-    vert = np.abs(points[:, None, 2] - half) - half
-    outside = np.hypot(np.maximum(rho, 0.0), np.maximum(vert, 0.0))
-    inside = np.minimum(np.maximum(rho, vert), 0.0)
-    return outside + inside - np.asarray(radii, dtype=np.float64)[:, None]
-
-
-def _control_points_numpy(q: np.ndarray) -> np.ndarray:
-    import torch
-
-    with torch.no_grad():
-        fk = panda.panda_fk(torch.as_tensor(np.asarray(q, dtype=np.float64)))
-    return fk.points.numpy()
-
-
-def validate_obstacles(obstacles: Any, n_obstacles: int | None = None) -> np.ndarray:
-    """Check an obstacle array and return it as a float64 ``(n, 4)`` array.
-
-    Raises:
-        ValueError: wrong shape, non-finite values, non-positive radius/height, or an obstacle
-            closer than ``BASE_CLEARANCE + radius`` to the robot base axis.
-    """
-    arr = np.array(obstacles, dtype=np.float64)
-    if arr.ndim == 1 and arr.shape == (4,):
-        arr = arr[None]
-    if arr.ndim != 2 or arr.shape[1] != 4:
-        raise ValueError(
-            f"obstacles must have shape (n_obstacles, 4) with rows (x, y, radius, height) in m, "
-            f"got shape {arr.shape}"
-        )
-    if n_obstacles is not None and arr.shape[0] != n_obstacles:
-        raise ValueError(
-            f"expected {n_obstacles} obstacles (n_obstacles={n_obstacles}), got {arr.shape[0]}; "
-            "pass one row (x, y, radius, height) per obstacle or change n_obstacles"
-        )
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"obstacles must be finite, got {arr.tolist()}")
-    for i, (x, y, radius, height) in enumerate(arr):
-        if radius <= 0.0 or height <= 0.0:
-            raise ValueError(
-                f"obstacle {i}: radius and height must be > 0 m, got radius={radius}, height={height}"
-            )
-        if not (0.0 < radius <= _MAX_RADIUS and 0.0 < height <= _MAX_HEIGHT):
-            raise ValueError(
-                f"obstacle {i}: radius must be in (0, {_MAX_RADIUS}] m and height in "
-                f"(0, {_MAX_HEIGHT}] m, got radius={radius}, height={height}"
-            )
-        if max(abs(x), abs(y)) > _WORKSPACE_XY:
-            raise ValueError(
-                f"obstacle {i} at (x={x}, y={y}) is outside the workspace |x|, |y| <= {_WORKSPACE_XY} m"
-            )
-        if math.hypot(x, y) < BASE_CLEARANCE + radius:
-            raise ValueError(
-                f"obstacle {i} at (x={x:.3f}, y={y:.3f}) with radius {radius:.3f} m goes through the "
-                f"robot base: its centre must be at least {BASE_CLEARANCE} m + radius "
-                f"= {BASE_CLEARANCE + radius:.3f} m from the base axis (x = y = 0)"
-            )
-    return arr
-
-
-def validate_goal(goal: Any) -> np.ndarray:
-    """Check a goal position and return it as float64 ``(3,)``.
-
-    Raises:
-        ValueError: wrong shape, non-finite, below the floor or farther than ``MAX_REACH`` from the
-            shoulder.
-    """
-    arr = np.array(goal, dtype=np.float64)
-    if arr.shape != (3,):
-        raise ValueError(
-            f"goal must be a position (x, y, z) in m of shape (3,), got shape {arr.shape}"
-        )
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"goal must be finite, got {arr.tolist()}")
-    if arr[2] < 0.0:
-        raise ValueError(f"goal z = {arr[2]:.3f} m is below the floor (z = 0); use z >= 0")
-    reach = float(np.linalg.norm(arr - _SHOULDER))
-    if reach > MAX_REACH:
-        raise ValueError(
-            f"goal {arr.tolist()} is out of reach: {reach:.3f} m from the shoulder (0, 0, 0.333), "
-            f"the limit is {MAX_REACH} m"
-        )
-    return arr
-
-
-def _check_goal_outside(goal: np.ndarray, obstacles: np.ndarray) -> None:
-    clear = cylinder_clearance(goal[None], np.zeros(1), obstacles)[0]
-    bad = np.flatnonzero(clear <= 0.0)
-    if bad.size:
-        i = int(bad[0])
-        raise ValueError(
-            f"goal {goal.tolist()} lies inside obstacle {i} {obstacles[i].tolist()} (rows x, y, "
-            f"radius, height; clearance {clear[i]:.4g} m <= 0): the end effector cannot reach it "
-            "without a collision; move options['goal'] out of the cylinder (sampled goals keep "
-            f"{GOAL_REGION['min_obstacle_clearance']} m) or move the obstacle"
-        )
-
-
-def _validate_joint_vector(value: Any, name: str, within_limits: bool) -> np.ndarray:
-    arr = np.array(value, dtype=np.float64)
-    if arr.shape != (7,):
-        raise ValueError(f"{name} must have shape (7,) (one value per arm joint), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
-    if within_limits and (np.any(arr < _LOWER) or np.any(arr > _UPPER)):
-        bad = np.flatnonzero((arr < _LOWER) | (arr > _UPPER)).tolist()
-        raise ValueError(
-            f"{name} is outside the joint limits at joints {bad}: limits are "
-            f"JOINT_LOWER={panda.JOINT_LOWER}, JOINT_UPPER={panda.JOINT_UPPER} (rad)"
-        )
-    return arr
-
-
-def sample_obstacles(
-    np_random: np.random.Generator, n_obstacles: int, obstacle_layout: str = "train"
-) -> np.ndarray:
-    """Obstacles ``(n_obstacles, 4)`` for a layout: ``"train"``/``"test"`` fixed, ``"random"`` sampled."""
-    if obstacle_layout in LAYOUTS:
-        return np.array(LAYOUTS[obstacle_layout][:n_obstacles], dtype=np.float64)
-    if obstacle_layout != "random":
-        raise ValueError(
-            f"unknown obstacle layout {obstacle_layout!r}; use one of 'train', 'test', 'random'"
-        )
-    cfg = RANDOM_LAYOUT
-    rows: list[tuple[float, float, float, float]] = []
-    while len(rows) < n_obstacles:
-        first = not rows
-        rho = np_random.uniform(*(cfg["rho_first"] if first else cfg["rho_other"]))
-        phi = np_random.uniform(*(cfg["phi_first"] if first else cfg["phi_other"]))
-        radius = np_random.uniform(*cfg["radius"])
-        height = np_random.uniform(*cfg["height"])
-        x, y = rho * math.cos(phi), rho * math.sin(phi)
-        if math.hypot(x, y) < BASE_CLEARANCE + radius + 0.05:
-            continue
-        if any(math.hypot(x - ox, y - oy) < radius + orad + 0.15 for ox, oy, orad, _ in rows):
-            continue
-        rows.append((x, y, radius, height))
-    return np.array(rows, dtype=np.float64)
-
-
-def sample_start(
-    np_random: np.random.Generator, obstacles: np.ndarray, max_tries: int = 1000
-) -> np.ndarray:
-    """A collision-free start configuration near :data:`policies.robots.panda.HOME_Q` (rad, ``(7,)``)."""
-    obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 4)
-    noise = np.array(START_NOISE)
-    for _ in range(max_tries):
-        q = np.clip(_HOME + np_random.uniform(-noise, noise), _LOWER + 0.05, _UPPER - 0.05)
-        points = _control_points_numpy(q)[1:]
-        if np.min(points[:, 2] - _CP_RADII) < START_CLEARANCE:
-            continue
-        if (
-            obstacles.size
-            and cylinder_clearance(points, _CP_RADII, obstacles).min() < START_CLEARANCE
-        ):
-            continue
-        return q
-    raise RuntimeError(
-        f"no collision-free start configuration found in {max_tries} tries; move the obstacles "
-        "away from the home pose"
-    )
-
-
-def sample_goal(
-    np_random: np.random.Generator,
-    obstacles: np.ndarray,
-    start_q: np.ndarray | None = None,
-    max_tries: int = 1000,
-) -> np.ndarray:
-    """A goal ``(3,)`` (m) in :data:`GOAL_REGION` behind the first obstacle."""
-    obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 4)
-    cfg = GOAL_REGION
-    x0, y0, r0, _ = obstacles[0]
-    rho0, phi0 = math.hypot(x0, y0), math.atan2(y0, x0)
-    start_ee = None if start_q is None else _control_points_numpy(start_q)[0]
-    for _ in range(max_tries):
-        rho = rho0 + r0 + np_random.uniform(*cfg["rho_offset"])
-        phi = phi0 + np_random.uniform(*cfg["phi_offset"])
-        goal = np.array([rho * math.cos(phi), rho * math.sin(phi), np_random.uniform(*cfg["z"])])
-        if np.linalg.norm(goal - _SHOULDER) > cfg["max_reach"]:
-            continue
-        clearance = cylinder_clearance(goal[None], np.zeros(1), obstacles).min()
-        if clearance < cfg["min_obstacle_clearance"]:
-            continue
-        if start_ee is not None and np.linalg.norm(goal - start_ee) < cfg["min_start_distance"]:
-            continue
-        return goal
-    raise RuntimeError(
-        f"no goal found in GOAL_REGION in {max_tries} tries for obstacles {obstacles.tolist()}"
-    )
-
-
-def sample_task(
-    np_random: np.random.Generator,
-    n_obstacles: int = 1,
-    obstacle_layout: str = "train",
-    obstacles: np.ndarray | None = None,
-) -> dict[str, np.ndarray]:
-    """Sample a task: start state, goal and obstacles, drawing only from ``np_random``.
-
-    Args:
-        np_random: the generator (the env passes ``self.np_random``).
-        n_obstacles: 1, 2 or 3.
-        obstacle_layout: ``"train"``, ``"test"`` (fixed placements, :data:`LAYOUTS`) or ``"random"``.
-        obstacles: fixed ``(n_obstacles, 4)`` obstacles; overrides the layout.
-
-    Returns:
-        ``dict(q=(7,), qd=(7,), goal=(3,), obstacles=(n_obstacles, 4))``, float64 arrays; ``qd`` is 0.
-    """
-    if obstacles is None:
-        obstacles = sample_obstacles(np_random, n_obstacles, obstacle_layout)
-    obstacles = validate_obstacles(obstacles, n_obstacles)
-    q = sample_start(np_random, obstacles)
-    goal = sample_goal(np_random, obstacles, start_q=q)
-    return {"q": q, "qd": np.zeros(7), "goal": goal, "obstacles": obstacles}
-
-
-def tasks_for_protocol(
-    seed: int, n: int, layout: str = "train", n_obstacles: int = 1
-) -> list[dict[str, np.ndarray]]:
-    """``n`` tasks from :func:`sample_task`, deterministic in ``seed``.
-
-    Args:
-        seed: Seed of ``np.random.default_rng(seed)``, the only source of randomness.
-        n: Number of tasks.
-        layout: ``"train"``, ``"test"`` or ``"random"`` obstacle layout.
-        n_obstacles: Cylinders per task.
-
-    Returns:
-        A list of ``dict(q (7,), qd (7,), goal (3,), obstacles (n_obstacles, 4))``, usable as
-        ``env.reset(options=task)``.
-    """
-    rng = np.random.default_rng(seed)
-    return [sample_task(rng, n_obstacles, layout) for _ in range(n)]
-
-
-# --------------------------------------------------------------------------------------------------
-# The environment
-# --------------------------------------------------------------------------------------------------
-
-
-def _as_index(addresses: np.ndarray) -> slice | np.ndarray:
-    """``addresses`` as a basic slice when they are consecutive and increasing, else as they are."""
-    a = np.asarray(addresses)
-    if a.size and np.array_equal(a, np.arange(a[0], a[0] + a.size)):
-        return slice(int(a[0]), int(a[0]) + a.size)
-    return a
 
 
 class FrankaObstacleEnv(gym.Env):
@@ -374,10 +54,13 @@ class FrankaObstacleEnv(gym.Env):
     action.
 
     The robot is feedback-linearised: the action is a joint acceleration, realised by inverse
-    dynamics. Every 2 ms physics substep sets ``qacc`` to the (held) action, calls ``mj_inverse``
-    (with ``mjENBL_INVDISCRETE``, so the Euler integrator applies it exactly), clips the joint
-    torques to the actuator range and calls ``mj_step``. Without clipping (and without contact) the
-    velocity changes by exactly ``control_period * action`` per step.
+    dynamics. Every 2 ms physics substep sets ``qacc`` to the (held) action, computes the joint
+    torques by inverse dynamics (``mj_inverse``, with ``mjENBL_INVDISCRETE``, so the Euler
+    integrator applies it exactly), clips them to the actuator range and steps (``mj_step``); the
+    calls are MuJoCo's ``mj_step1`` / ``mj_step2`` control pattern of
+    :class:`~rmp_envs.franka.sim.FrankaSim`, the one implementation this env and the vector env
+    step. Without clipping (and without contact) the velocity changes by exactly
+    ``control_period * action`` per step.
 
     ## Action Space
     ``Box(-ACCELERATION_LIMITS, ACCELERATION_LIMITS, (7,), float32)``: joint accelerations.
@@ -429,10 +112,10 @@ class FrankaObstacleEnv(gym.Env):
     success bonus on every step that ends within ``SUCCESS_DISTANCE`` of the goal.
 
     ## Starting State
-    Drawn from ``self.np_random`` by :func:`sample_task`: obstacles from the layout (``"train"``
-    and ``"test"`` are fixed placements, :data:`LAYOUTS`; ``"random"`` samples them), a start
+    Drawn from ``self.np_random`` by :func:`~rmp_envs.franka.tasks.sample_task`: obstacles from the layout (``"train"``
+    and ``"test"`` are fixed placements, :data:`~rmp_envs.franka.tasks.LAYOUTS`; ``"random"`` samples them), a start
     configuration ``HOME_Q + U(-START_NOISE, START_NOISE)`` inside the joint limits with control-point
-    clearance >= 0.03 m, zero velocity, and a goal from :data:`GOAL_REGION` behind the first obstacle.
+    clearance >= 0.03 m, zero velocity, and a goal from :data:`~rmp_envs.franka.tasks.GOAL_REGION` behind the first obstacle.
     ``reset(options=...)`` can fix any of ``q`` (7,), ``qd`` (7,), ``goal`` (3,) and ``obstacles``
     (n_obstacles, 4) to replay a task exactly; the others are sampled (goal and start consistent with
     the given obstacles; a ``None`` value means "sample it"). Fixed values are validated and raise
@@ -515,37 +198,7 @@ class FrankaObstacleEnv(gym.Env):
 
         self.model = franka_model.get_model(self.n_obstacles, joint_damping)
         self.data = mujoco.MjData(self.model)
-        m = self.model
-        self._qpos_adr = np.array(
-            [m.jnt_qposadr[m.joint(n).id] for n in franka_model.ARM_JOINT_NAMES], dtype=np.int64
-        )
-        self._dof_adr = np.array(
-            [m.jnt_dofadr[m.joint(n).id] for n in franka_model.ARM_JOINT_NAMES], dtype=np.int64
-        )
-        act_joint = m.actuator_trnid[:, 0]
-        order = [
-            int(np.flatnonzero(act_joint == m.joint(n).id)[0]) for n in franka_model.ARM_JOINT_NAMES
-        ]
-        self._act_ids = np.array(order, dtype=np.int64)
-        self._gear = m.actuator_gear[self._act_ids, 0].copy()
-        self._ctrl_lo = m.actuator_ctrlrange[self._act_ids, 0].copy()
-        self._ctrl_hi = m.actuator_ctrlrange[self._act_ids, 1].copy()
-        self._tau_max = np.minimum(np.abs(self._ctrl_lo), np.abs(self._ctrl_hi)) * np.abs(
-            self._gear
-        )
-        # the same addresses as basic slices where they are contiguous (the shipped model): the
-        # substep loop then indexes without fancy-index copies (same elements, same values)
-        self._dof_ix, self._qpos_ix, self._act_ix = (
-            _as_index(a) for a in (self._dof_adr, self._qpos_adr, self._act_ids)
-        )
-        # per-step buffers of the substep loop: the commanded qacc, the torque of each substep
-        self._qacc_cmd = np.zeros(m.nv)
-        self._taus = np.empty((self.n_substeps, len(self._gear)))
-        self._is_robot_geom = np.zeros(m.ngeom, dtype=bool)
-        self._is_robot_geom[franka_model.robot_geom_ids(m)] = True
-        self._ee_site = m.site("ee").id
-        link_body = np.array([m.body(f"panda0_link{i}").id for i in range(8)])
-        self._cp_body = link_body[_CP_LINKS]
+        self.sim = FrankaSim(self.model, self.n_substeps)
 
         acc = np.array(panda.ACCELERATION_LIMITS, dtype=np.float32)
         self.action_space = spaces.Box(-acc, acc, dtype=np.float32)
@@ -613,13 +266,10 @@ class FrankaObstacleEnv(gym.Env):
 
         self.obstacles = obstacles.copy()
         self.goal = goal.copy()
-        franka_model.set_obstacles(self.model, self.obstacles)
+        self.sim.load_obstacles(self.obstacles)
         franka_model.set_goal(self.model, self.goal)
-        mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[self._qpos_adr] = q
-        self.data.qvel[self._dof_adr] = qd
-        mujoco.mj_forward(self.model, self.data)
-        contacts = self._collision_pairs()
+        self.sim.reset_data(self.data, q, qd)
+        contacts = self.sim.collision_pairs(self.data, self.obstacles)
         if contacts:
             given = "options['q']" if "q" in options else "the sampled start"
             raise ValueError(
@@ -628,51 +278,23 @@ class FrankaObstacleEnv(gym.Env):
                 f"floor (sampled starts keep {START_CLEARANCE} m between the control-point spheres "
                 "and the obstacles), or move the obstacles. Reset again before stepping."
             )
-        self._goal_distance = self._ee_goal_distance()
-        obs, clearance = self._obs()
-        info = self._info(clearance, collision=False, clipped=False, ratio=0.0)
-        return obs, info
+        obs = self.sim.observe([self.data], self.goal[None], self.obstacles[None])
+        info = self.sim.info(obs, np.zeros(1, dtype=bool), np.zeros((1, 0)))
+        self._goal_distance = float(info["goal_distance"][0])
+        return _row(obs), _row_info(info)
 
     def step(self, action):
         accel = self._check_action(action)
-        d, m = self.data, self.model
-        collision = False
-        # MjData's arrays fetched once (views of fixed buffers); per substep only what MuJoCo
-        # needs (the commanded qacc in, the clipped torque out), the torque ratios of all
-        # substeps at the end in one go: the same operations on the same values
-        qacc, qfrc, ctrl = d.qacc, d.qfrc_inverse, d.ctrl
-        dof, act = self._dof_ix, self._act_ix
-        gear, lo, hi, taus = self._gear, self._ctrl_lo, self._ctrl_hi, self._taus
-        cmd = self._qacc_cmd
-        cmd[dof] = accel  # zero elsewhere
-        ctrl_act = ctrl[act] if isinstance(act, slice) else None  # a view: clip writes into it
-        for i in range(self.n_substeps):
-            qacc[:] = cmd
-            mujoco.mj_inverse(m, d)
-            if not collision and d.ncon:
-                collision = self._in_collision()
-            tau = taus[i]
-            np.divide(qfrc[dof], gear, out=tau)
-            # clip(tau, lo, hi) as its ufunc computes it, min(max(tau, lo), hi), without the
-            # Python wrapper of ndarray.clip
-            if ctrl_act is None:
-                ctrl[act] = np.minimum(np.maximum(tau, lo), hi)
-            else:
-                np.minimum(np.maximum(tau, lo), hi, out=ctrl_act)
-            mujoco.mj_step(m, d)
-        ratios = (np.abs(taus) / self._tau_max).max(axis=1)
-        # fmax with 0 first: the running Python max over substeps (a NaN ratio never wins)
-        max_ratio = float(np.fmax.reduce(ratios, initial=0.0))
-        clipped = bool((ratios > 1.0).any())
-        mujoco.mj_forward(m, d)
-        collision = collision or self._in_collision()
-        prev = self._goal_distance
-        self._goal_distance = self._ee_goal_distance()
-        obs, clearance = self._obs()
-        info = self._info(clearance, collision=collision, clipped=clipped, ratio=max_ratio)
-        reward = (prev - self._goal_distance) - 10.0 * collision + 1.0 * info["is_success"]
-        terminated = collision or (self.terminate_on_success and info["is_success"])
-        return obs, float(reward), bool(terminated), False, info
+        obs, reward, terminated, info = self.sim.step(
+            [self.data],
+            accel[None],
+            self.goal[None],
+            self.obstacles[None],
+            np.array([self._goal_distance]),
+            self.terminate_on_success,
+        )
+        self._goal_distance = float(info["goal_distance"][0])
+        return _row(obs), float(reward[0]), bool(terminated[0]), False, _row_info(info)
 
     # ---------------------------------------------------------------------------------------------
     def _check_action(self, action) -> np.ndarray:
@@ -701,70 +323,6 @@ class FrankaObstacleEnv(gym.Env):
                 "(a package policy's predict() returns it clipped so, as stable-baselines3 does)"
             )
         return arr
-
-    def _ee_goal_distance(self) -> float:
-        v = self.data.site_xpos[self._ee_site] - self.goal
-        return math.sqrt(v.dot(v))  # np.linalg.norm of a vector: sqrt(x.dot(x)), the same bits
-
-    def _control_points(self) -> np.ndarray:
-        d = self.data
-        rot = d.xmat[self._cp_body].reshape(-1, 3, 3)
-        return d.xpos[self._cp_body] + np.einsum("kij,kj->ki", rot, _CP_OFFSETS)
-
-    def _in_collision(self) -> bool:
-        ncon = self.data.ncon
-        if ncon == 0:
-            return False
-        geoms = self.data.contact.geom[:ncon]
-        robot = self._is_robot_geom[geoms]
-        return bool(np.any(robot[:, 0] ^ robot[:, 1]))
-
-    def _collision_pairs(self) -> list[str]:
-        """``"<robot body> touches <obstacle i | the floor>"`` for every robot/world contact."""
-        m, d = self.model, self.data
-        deepest: dict[tuple[str, str], float] = {}
-        for c in d.contact[: d.ncon]:
-            g0, g1 = int(c.geom[0]), int(c.geom[1])
-            if self._is_robot_geom[g0] == self._is_robot_geom[g1]:
-                continue
-            robot, other = (g0, g1) if self._is_robot_geom[g0] else (g1, g0)
-            name = m.geom(other).name
-            if name.startswith("obstacle"):
-                i = int(name.removeprefix("obstacle"))
-                what = f"obstacle {i} {np.round(self.obstacles[i], 4).tolist()}"
-            else:
-                what = "the floor" if name == "ground" else f"geom {name or other}"
-            key = (m.body(int(m.geom_bodyid[robot])).name, what)
-            deepest[key] = max(deepest.get(key, 0.0), -float(c.dist))
-        return [f"{b} touches {w} (penetration {p:.4g} m)" for (b, w), p in deepest.items()]
-
-    def _obs(self) -> tuple[dict[str, np.ndarray], float]:
-        d = self.data
-        clearance = float(
-            cylinder_clearance(self._control_points(), _CP_RADII, self.obstacles).min()
-        )
-        obs = {
-            "q": d.qpos[self._qpos_ix].copy(),
-            "qd": d.qvel[self._dof_ix].copy(),
-            "goal": self.goal.copy(),
-            "obstacles": self.obstacles.copy(),
-            "ee": d.site_xpos[self._ee_site].copy(),
-            "goal_distance": np.array([self._goal_distance]),
-            "obstacle_distance": np.array([clearance]),
-        }
-        return obs, clearance
-
-    def _info(
-        self, clearance: float, collision: bool, clipped: bool, ratio: float
-    ) -> dict[str, Any]:
-        return {
-            "is_success": bool(self._goal_distance < SUCCESS_DISTANCE),
-            "collision": bool(collision),
-            "goal_distance": float(self._goal_distance),
-            "min_clearance": float(clearance),
-            "torque_clipped": bool(clipped),
-            "max_torque_ratio": float(ratio),
-        }
 
     # ---------------------------------------------------------------------------------------------
     def render(self):
@@ -797,3 +355,13 @@ class FrankaObstacleEnv(gym.Env):
         from policies import make_policy
 
         return make_policy("expert", "rmp_envs/FrankaObstacle-v0", n_obstacles=self.n_obstacles)
+
+
+def _row(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The single env's observation: row 0 of a batch of one."""
+    return {k: v[0] for k, v in obs.items()}
+
+
+def _row_info(info: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The single env's info: row 0 of a batch of one, as Python bools and floats."""
+    return {k: info[k][0].item() for k, _ in INFO_KEYS}

@@ -8,8 +8,10 @@ from typing import Any
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from rmp_envs.franka.env import SUCCESS_DISTANCE, FrankaObstacleEnv
-from rmp_envs.franka.model import set_goal, set_obstacles
+from rmp_envs.franka.env import FrankaObstacleEnv
+from rmp_envs.franka.model import set_goal
+from rmp_envs.franka.sim import INFO_KEYS
+from rmp_envs.franka.tasks import SUCCESS_DISTANCE
 from rmp_envs.vector import BatchedVectorEnv
 
 try:
@@ -21,33 +23,24 @@ except ImportError as exc:  # pragma: no cover - depends on the environment
 
 __all__ = ["FrankaObstacleVectorEnv", "rollout_backend", "rollout_tasks"]
 
-_INFO_KEYS = (
-    ("is_success", bool),
-    ("collision", bool),
-    ("goal_distance", np.float64),
-    ("min_clearance", np.float64),
-    ("torque_clipped", bool),
-    ("max_torque_ratio", np.float64),
-)
-
 
 class FrankaObstacleVectorEnv(BatchedVectorEnv):
     """``num_envs`` :class:`~rmp_envs.franka.env.FrankaObstacleEnv` tasks stepped in lockstep.
 
     ## Description
-    One simulator (a :class:`~rmp_envs.franka.env.FrankaObstacleEnv`: one ``MjModel``, its
-    addresses and buffers) and ``num_envs`` ``MjData`` of its model. Each step runs the single
-    env's own ``step`` (inverse dynamics per 2 ms substep, torque clipping, collision check,
-    observation, reward, info) on each env's ``MjData`` and task in turn, loading that env's
-    obstacles into the model where they differ from the previous env's (the fixed ``"train"`` /
-    ``"test"`` layouts never reload). So env ``i`` of a vector env reset with ``seed=s`` steps bit
-    for bit as ``gym.make("rmp_envs/FrankaObstacle-v0")`` reset with ``seed=s + i`` (a test).
-    Made by ``gym.make_vec("rmp_envs/FrankaObstacle-v0", num_envs=N,
-    vectorization_mode="vector_entry_point")``.
+    One ``MjModel`` and ``num_envs`` ``MjData`` of it, stepped by the single env's
+    :class:`~rmp_envs.franka.sim.FrankaSim` as one batch: per env and 2 ms substep only MuJoCo's
+    calls (``mj_step1``, inverse dynamics of the commanded acceleration, ``mj_step2``), each env's
+    obstacles loaded into the model where they differ from the previous env's (the fixed
+    ``"train"`` / ``"test"`` layouts never reload); observations, rewards and infos in numpy on the
+    batch. Resets run the single env's ``reset`` (sampling, validation) on the env's ``MjData``. So
+    env ``i`` of a vector env reset with ``seed=s`` steps bit for bit as
+    ``gym.make("rmp_envs/FrankaObstacle-v0")`` reset with ``seed=s + i`` (a test). Made by
+    ``gym.make_vec("rmp_envs/FrankaObstacle-v0", num_envs=N, vectorization_mode="vector_entry_point")``.
 
-    Stepping is one Python loop over the envs: ``mujoco.rollout`` cannot run the state-dependent
-    inverse-dynamics control inside its substeps, and threads gain little where the substep's
-    numpy work holds the GIL (``tools/perf/bench_envs.py`` measures the loop against single envs).
+    The envs step in one loop in this thread: ``mujoco.rollout`` cannot run the state-dependent
+    inverse-dynamics control inside its substeps (``tools/perf/bench_envs.py`` measures the loop
+    against single envs and against two threads of half the envs).
 
     ## Action Space
     ``Box(-ACCELERATION_LIMITS, ACCELERATION_LIMITS, (N, 7), float32)``: row ``i`` is env ``i``'s
@@ -98,36 +91,39 @@ class FrankaObstacleVectorEnv(BatchedVectorEnv):
         render_envs: int = 16,
         **env_kwargs: Any,
     ) -> None:
-        sim = FrankaObstacleEnv(render_mode=render_mode, **env_kwargs)
+        env = FrankaObstacleEnv(render_mode=render_mode, **env_kwargs)
         super().__init__(
             num_envs,
-            sim,
+            env,
             max_episode_steps=max_episode_steps,
             autoreset_mode=autoreset_mode,
             render_mode=render_mode,
             render_envs=render_envs,
         )
-        self.sim = sim
-        self.model = sim.model
+        self.env = env  # resets (task sampling, validation) and rendering, on env i's MjData
+        self.sim = env.sim
+        self.model = env.model
         n = self.num_envs
-        self.datas = [mujoco.MjData(sim.model) for _ in range(n)]
+        self.datas = [mujoco.MjData(env.model) for _ in range(n)]
         self.goal = np.zeros((n, 3))
-        self.obstacles = np.zeros((n, sim.n_obstacles, 4))
+        self.obstacles = np.zeros((n, env.n_obstacles, 4))
         self._goal_distance = np.zeros(n)
         self._q0 = np.zeros((n, 7))
         self._qd0 = np.zeros((n, 7))
-        self._loaded: np.ndarray | None = None  # the obstacles now in the model
-        self._obs: list[dict[str, np.ndarray] | None] = [None] * n
-        self._info = {k: np.zeros(n, dtype=t) for k, t in _INFO_KEYS}
+        self._obs = {
+            k: np.zeros((n, *space.shape), dtype=space.dtype)
+            for k, space in env.observation_space.spaces.items()
+        }
+        self._info = {k: np.zeros(n, dtype=t) for k, t in INFO_KEYS}
 
     @property
     def dt(self) -> float:
         """Control period (s)."""
-        return self.sim.control_period
+        return self.env.control_period
 
     def expert(self) -> Any:
         """The shipped RMP-tree* expert (batched: ``expert.predict(obs)`` takes the vector obs)."""
-        return self.sim.expert()
+        return self.env.expert()
 
     def episode_options(self) -> dict[str, np.ndarray]:
         """``reset`` options ``(N, ...)`` that replay the current episodes' tasks and starts."""
@@ -138,31 +134,20 @@ class FrankaObstacleVectorEnv(BatchedVectorEnv):
             obstacles=self.obstacles.copy(),
         )
 
-    def _select(self, i: int) -> FrankaObstacleEnv:
-        """The simulator on env ``i``: its MjData, task and goal distance; its obstacles in the model."""
-        sim = self.sim
-        sim.data = self.datas[i]
-        sim.goal, sim.obstacles = self.goal[i], self.obstacles[i]
-        sim._goal_distance = float(self._goal_distance[i])
-        if self._loaded is None or not np.array_equal(self._loaded, self.obstacles[i]):
-            set_obstacles(self.model, self.obstacles[i])
-            self._loaded = self.obstacles[i].copy()
-        return sim
-
     # -- hooks -----------------------------------------------------------------------------------
     def _reset_env(
         self, i: int, rng: np.random.Generator, options: dict[str, Any]
     ) -> dict[str, Any]:
-        sim = self.sim
-        sim.data = self.datas[i]
-        sim._np_random = rng
-        obs, info = sim.reset(options=options)  # loads the task's obstacles into the model
-        self._loaded = sim.obstacles.copy()
-        self.goal[i], self.obstacles[i] = sim.goal, sim.obstacles
-        self._goal_distance[i] = sim._goal_distance
+        env = self.env
+        env.data = self.datas[i]
+        env._np_random = rng
+        obs, info = env.reset(options=options)  # loads the task's obstacles into the model
+        self.goal[i], self.obstacles[i] = env.goal, env.obstacles
+        self._goal_distance[i] = env._goal_distance
         self._q0[i], self._qd0[i] = obs["q"], obs["qd"]
-        self._obs[i] = obs
-        for k, _ in _INFO_KEYS:
+        for k, v in obs.items():
+            self._obs[k][i] = v
+        for k, _ in INFO_KEYS:
             self._info[k][i] = info[k]
         return info
 
@@ -182,30 +167,55 @@ class FrankaObstacleVectorEnv(BatchedVectorEnv):
         n = self.num_envs
         reward = np.zeros(n)
         terminated = np.zeros(n, dtype=bool)
-        for i in np.flatnonzero(active):
-            sim = self._select(int(i))
-            try:
-                obs, r, term, _, info = sim.step(actions[i])
-            except ValueError as e:
-                raise ValueError(f"env {i}: {e}") from e
-            self._goal_distance[i] = sim._goal_distance
-            self._obs[i] = obs
-            reward[i], terminated[i] = r, term
-            for k, _ in _INFO_KEYS:
-                self._info[k][i] = info[k]
+        idx = np.flatnonzero(active)
+        if idx.size:
+            accel = self._checked_rows(actions, idx)
+            obs, reward[idx], terminated[idx], info = self.sim.step(
+                [self.datas[i] for i in idx],
+                accel,
+                self.goal[idx],
+                self.obstacles[idx],
+                self._goal_distance[idx],
+                self.env.terminate_on_success,
+            )
+            for k, v in obs.items():
+                self._obs[k][idx] = v
+            for k, v in info.items():
+                self._info[k][idx] = v
+            self._goal_distance[idx] = info["goal_distance"]
         return reward, terminated, {k: v.copy() for k, v in self._info.items()}
 
+    def _checked_rows(self, actions: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """The float64 action rows ``idx``, checked in one go; a bad row raises the single env's
+        error, prefixed by the env's index."""
+        env = self.env
+        rows = actions[idx]
+        if rows.dtype.kind == "f":
+            rows = rows.astype(np.float64)
+            ok = ((rows >= env._act_low) & (rows <= env._act_high)).all(axis=1)  # finite, in bounds
+            if ok.all():
+                return rows
+            idx = idx[~ok]
+        for i in idx:
+            try:
+                env._check_action(actions[i])
+            except ValueError as e:
+                raise ValueError(f"env {i}: {e}") from e
+        return rows
+
     def _observe(self) -> dict[str, np.ndarray]:
-        return {k: np.stack([o[k] for o in self._obs]) for k in self._obs[0]}
+        return {k: v.copy() for k, v in self._obs.items()}
 
     def _frame(self, i: int) -> np.ndarray:
-        sim = self._select(i)
+        env = self.env
+        env.data = self.datas[i]
+        self.sim.load_obstacles(self.obstacles[i])
         set_goal(self.model, self.goal[i])
-        return sim.render()
+        return env.render()
 
     def close_extras(self, **kwargs: Any) -> None:
         """Free the renderer."""
-        self.sim.close()
+        self.env.close()
 
 
 def _rollout_extras(obs: dict, info: dict, dt: float) -> dict[str, np.ndarray]:
@@ -256,7 +266,7 @@ def rollout_tasks(
     action_bounds: str = "raise",
 ) -> dict[str, np.ndarray]:
     """:func:`rmp_envs.rollout.rollout` of a list of task dicts (``env.reset(options=task)``, e.g.
-    from :func:`~rmp_envs.franka.env.tasks_for_protocol`), flattened into one dict.
+    from :func:`~rmp_envs.franka.tasks.tasks_for_protocol`), flattened into one dict.
 
     Returns:
         The :class:`~rmp_envs.rollout.Rollout` fields (``q``, ``qd``, ``action``, ``raw_action``,

@@ -9,7 +9,8 @@ turns (interleaved repeats, medians) in this one process, torch on one thread:
    vector env with a ``predict`` per env (target >= 20x);
 3. ``FrankaObstacle-v0`` vector env, N = 64, against 64 ``gym.make`` envs stepped in a Python loop
    (target >= 1.5x); beside it two threads of 32 envs each, and the bare MuJoCo calls of a step
-   (``mj_inverse`` + ``mj_step`` per substep, nothing else), the floor of any per-substep scheme;
+   (per substep ``mj_step1``, ``mj_inverseSkip``, ``mj_step2``, as
+   :class:`rmp_envs.franka.sim.FrankaSim` calls them, nothing else), the floor of this scheme;
 4. SB3 PPO (``MultiInputPolicy``) env steps/s on 2d2level, N = 64, through
    :class:`rmp_envs.sb3.SB3VecEnv` against SB3's ``DummyVecEnv`` of 64 envs (target >= 5x).
 """
@@ -137,14 +138,16 @@ def franka(n: int, repeats: int, steps: int) -> None:
 
     def run_bare():
         native.reset(seed=0)
-        m, sub = native.model, native.sim.n_substeps
+        m, sub, vel = native.model, native.sim.n_substeps, mujoco.mjtStage.mjSTAGE_VEL
         t0 = time.perf_counter()
         for _ in range(steps):
             for d in native.datas:
-                for _ in range(sub):
-                    mujoco.mj_inverse(m, d)
-                    mujoco.mj_step(m, d)
-                mujoco.mj_forward(m, d)
+                for s in range(sub):
+                    if s:
+                        mujoco.mj_step1(m, d)
+                    mujoco.mj_inverseSkip(m, d, vel, 1)
+                    mujoco.mj_step2(m, d)
+                mujoco.mj_step1(m, d)
         return steps * n, time.perf_counter() - t0
 
     r = _turns(

@@ -35,7 +35,7 @@ __all__ = ["main", "summarize"]
 def summarize(r: dict, tasks: list[dict]) -> dict:
     """Figures of one :func:`~rmp_envs.franka.vector.rollout_tasks` result (clip mode)."""
     from policies.robots import panda
-    from rmp_envs.franka.env import cylinder_clearance
+    from rmp_envs.franka.tasks import cylinder_clearance
 
     limits = np.asarray(panda.ACCELERATION_LIMITS)
     n = len(tasks)

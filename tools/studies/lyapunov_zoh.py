@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
             measure = functools.partial(_measure_2d, pol)
             _report(env, name, P.DT, measure, tasks, pick, lyapunov_rtol(env_id))
     if not args.skip_franka:
-        from rmp_envs.franka.env import tasks_for_protocol
+        from rmp_envs.franka.tasks import tasks_for_protocol
 
         expert = make_policy("expert", "FrankaObstacle")
         measure = lambda ts, dt: max_rise_franka(expert, ts, dt)[0]  # noqa: E731
