@@ -99,11 +99,15 @@ class SB3VecEnv(VecEnv):
             )
         return {k: np.stack([np.asarray(o[k]) for o in self._options]) for k in keys}
 
+    @staticmethod
+    def _keys(info: dict[str, Any]) -> list[str]:
+        return [k for k in info if k[0] != "_" and k not in ("final_obs", "final_info")]
+
     def _rows(self, info: dict[str, Any]) -> list[dict[str, Any]]:
         """Per-env info dicts of Python scalars (as a single env's info holds them)."""
-        keys = [k for k in info if not k.startswith("_") and k not in ("final_obs", "final_info")]
+        keys = self._keys(info)
         columns = [info[k].tolist() for k in keys]
-        return [dict(zip(keys, row, strict=True)) for row in zip(*columns, strict=True)]
+        return [dict(zip(keys, row, strict=False)) for row in zip(*columns, strict=False)]
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = actions
@@ -111,14 +115,22 @@ class SB3VecEnv(VecEnv):
     def step_wait(self) -> VecEnvStepReturn:
         obs, rew, term, trunc, info = self.venv.step(self._actions)
         dones = term | trunc
-        infos = self._rows(info)
+        keys = self._keys(info)
+        # one pass of zip/dict over the columns (equal lengths), "TimeLimit.truncated" among them
+        columns = [info[k].tolist() for k in keys]
+        columns.append((trunc & ~term).tolist())
+        row_keys = [*keys, "TimeLimit.truncated"]
+        infos = [dict(zip(row_keys, row, strict=False)) for row in zip(*columns, strict=False)]
         if dones.any():
-            final = self._rows(info["final_info"])
-            for i in np.flatnonzero(dones):
-                self.reset_infos[i] = infos[i]  # the rows of reset envs are their reset infos
-                infos[i] = {**final[i], "terminal_observation": info["final_obs"][i]}
-        for row, t in zip(infos, (trunc & ~term).tolist(), strict=True):
-            row["TimeLimit.truncated"] = t
+            final = info["final_info"]
+            for i in np.flatnonzero(dones).tolist():
+                # the rows of reset envs are their reset infos, the step's row their final info
+                self.reset_infos[i] = {k: info[k][i].item() for k in keys}
+                infos[i] = {
+                    **{k: final[k][i].item() for k in keys},
+                    "TimeLimit.truncated": infos[i]["TimeLimit.truncated"],
+                    "terminal_observation": info["final_obs"][i],
+                }
         if self.step_cost:
             rew = rew - self.step_cost
         return obs, rew.astype(np.float32), dones, infos

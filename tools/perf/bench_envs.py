@@ -12,7 +12,9 @@ turns (interleaved repeats, medians) in this one process, torch on one thread:
    (per substep ``mj_step1``, ``mj_inverseSkip``, ``mj_step2``, as
    :class:`rmp_envs.franka.sim.FrankaSim` calls them, nothing else), the floor of this scheme;
 4. SB3 PPO (``MultiInputPolicy``) env steps/s on 2d2level, N = 64, through
-   :class:`rmp_envs.sb3.SB3VecEnv` against SB3's ``DummyVecEnv`` of 64 envs (target >= 5x).
+   :class:`rmp_envs.sb3.SB3VecEnv` against SB3's ``DummyVecEnv`` of 64 envs (target >= 5x): the
+   whole ``learn`` (4 rollouts of 64 steps per env, one epoch of updates each) and its rollout
+   collection alone; SB3's update is the same work on both sides and bounds the first ratio.
 """
 
 from __future__ import annotations
@@ -164,28 +166,54 @@ def franka(n: int, repeats: int, steps: int) -> None:
     )
 
 
-def ppo(n: int, repeats: int, steps_per_env: int) -> None:
+def ppo(n: int, repeats: int, steps_per_env: int, rollouts: int) -> None:
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
 
     from rmp_envs.sb3 import make_sb3_vec_env
 
-    total = n * steps_per_env
+    total = n * steps_per_env * rollouts
 
-    def learn(env):
+    def learn(env) -> tuple[float, float]:
+        """``learn(total)`` seconds, and of them the seconds in ``collect_rollouts``."""
         model = PPO("MultiInputPolicy", env, n_steps=steps_per_env, batch_size=256, n_epochs=1,
                     seed=0, device="cpu")  # fmt: skip
+        collect, spent = model.collect_rollouts, [0.0]
+
+        def timed(*args, **kwargs):
+            t0 = time.perf_counter()
+            out = collect(*args, **kwargs)
+            spent[0] += time.perf_counter() - t0
+            return out
+
+        model.collect_rollouts = timed
         t0 = time.perf_counter()
         model.learn(total)
-        return total, time.perf_counter() - t0
+        return time.perf_counter() - t0, spent[0]
 
-    native = make_sb3_vec_env(ID2, n, seed=0)
-    dummy = make_vec_env(ID2, n_envs=n, seed=0)
-    r = _turns({"native": lambda: learn(native), "dummy": lambda: learn(dummy)}, repeats)
+    envs = {
+        "native": make_sb3_vec_env(ID2, n, seed=0),
+        "dummy": make_vec_env(ID2, n_envs=n, seed=0),
+    }
+    runs: dict[str, list[tuple[float, float]]] = {k: [] for k in envs}
+    gc.collect()
+    for _ in range(repeats):
+        for k, env in envs.items():
+            gc.collect()
+            runs[k].append(learn(env))
+    rate = {k: statistics.median(total / s for s, _ in v) for k, v in runs.items()}
+    collect = {k: statistics.median(total / c for _, c in v) for k, v in runs.items()}
+    rest = statistics.median(s - c for s, c in runs["native"])
+    share = rest / statistics.median(s for s, _ in runs["native"])
     print(
-        f"SB3 PPO 2d2level N={n} (n_steps={steps_per_env}, 1 epoch): SB3VecEnv {r['native']:,.0f} "
-        f"env steps/s | DummyVecEnv {r['dummy']:,.0f} env steps/s | ratio "
-        f"{r['native'] / r['dummy']:.1f}x (target >= 5x)"
+        f"SB3 PPO 2d2level N={n} (MultiInputPolicy, n_steps={steps_per_env}, {rollouts} rollouts = "
+        f"{total:,} env steps, batch 256, 1 epoch, cpu): learn() with SB3VecEnv "
+        f"{rate['native']:,.0f} env steps/s | with DummyVecEnv of {n} gym.make envs "
+        f"{rate['dummy']:,.0f} env steps/s | ratio {rate['native'] / rate['dummy']:.1f}x (target >= "
+        f"5x) | collect_rollouts alone (policy forward + env + buffer) {collect['native']:,.0f} vs "
+        f"{collect['dummy']:,.0f} env steps/s, ratio {collect['native'] / collect['dummy']:.1f}x | "
+        f"SB3's update and setup (train, first reset: the same work on both sides) are "
+        f"{share:.0%} of the SB3VecEnv run"
     )
 
 
@@ -199,7 +227,7 @@ def main(argv: list[str] | None = None) -> None:
     point2d(1024, args.repeats)
     if not args.skip_franka:
         franka(64, args.repeats, steps=10)
-    ppo(64, args.repeats, steps_per_env=64)
+    ppo(64, args.repeats, steps_per_env=64, rollouts=4)
 
 
 if __name__ == "__main__":
