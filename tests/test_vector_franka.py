@@ -13,6 +13,9 @@ import gymnasium as gym
 from gymnasium.vector import AutoresetMode
 
 import rmp_envs  # noqa: F401
+from policies.robots import panda
+from rmp_envs.franka.env import FrankaObstacleEnv
+from rmp_envs.franka.tasks import LAYOUTS
 from rmp_envs.franka.vector import FrankaObstacleVectorEnv
 
 pytestmark = pytest.mark.mujoco
@@ -88,6 +91,42 @@ def test_vector_equals_single_envs_with_autoreset(mode):
             _assert_row(obs, rew, term, trunc, info, i, single)
         done = term | trunc
     assert resets >= n
+
+
+def test_shared_and_own_obstacles_step_as_single_envs():
+    """Envs sharing their obstacles between envs with their own: the model is reloaded between
+    them and after a masked reset, and contacts (a collision in one obstacle, none in the other)
+    show which obstacles the model held for each env."""
+    a = np.array(LAYOUTS["train"][:1])
+    c = np.array([[0.3 * np.cos(np.pi / 4), 0.3 * np.sin(np.pi / 4), 0.05, 0.6]])  # on the path
+    n = 4
+    task = dict(q=np.tile(panda.HOME_Q, (n, 1)), goal=np.tile((0.5, -0.2, 0.4), (n, 1)))
+    venv = FrankaObstacleVectorEnv(n, max_episode_steps=100, autoreset_mode=AutoresetMode.DISABLED)
+    obs, info = venv.reset(seed=7, options={**task, "obstacles": np.stack([a, a, c, a])})
+    singles = [FrankaObstacleEnv() for _ in range(n)]
+    for i, e in enumerate(singles):
+        s_obs, s_info = e.reset(
+            seed=7 + i, options={k: v[i] for k, v in venv.episode_options().items()}
+        )
+        _assert_row(
+            obs, np.zeros(n), *np.zeros((2, n), bool), info, i, (s_obs, 0.0, False, False, s_info)
+        )
+    rng = np.random.default_rng(2)
+    ended = np.zeros(n, bool)
+    for t in range(100):
+        if t == 3:  # env 1 turns into c too, after a reset between envs 0 and 2 of obstacles a
+            mask = np.array([False, True, False, False])
+            venv.reset(options={**task, "obstacles": np.stack([c] * n), "reset_mask": mask})
+            singles[1].reset(options={k: v[1] for k, v in venv.episode_options().items()})
+        act = rng.uniform(-0.5, 0.5, (n, 7)).astype(np.float32)
+        act[:, 0] = 5.0  # joint 1 turns the arm towards +y, through c
+        obs, rew, term, trunc, info = venv.step(act)
+        for i in np.flatnonzero(~ended):  # DISABLED: an ended env holds its last state
+            _assert_row(obs, rew, term, trunc, info, i, singles[i].step(act[i]))
+        ended |= term | trunc
+        if ended[1:3].all():
+            break
+    assert info["collision"].tolist() == [False, True, True, False] and not ended[[0, 3]].any()
 
 
 def test_per_env_options_replay_and_expert_acts_on_the_batch():

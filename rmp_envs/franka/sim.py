@@ -100,7 +100,8 @@ class FrankaSim:
     # -- state ------------------------------------------------------------------------------------
     def load_obstacles(self, obstacles: np.ndarray) -> None:
         """Put ``(n_obstacles, 4)`` obstacles into the model unless they are the ones in it."""
-        if self._loaded is None or not np.array_equal(self._loaded, obstacles):
+        loaded = self._loaded
+        if loaded is None or loaded.shape != obstacles.shape or not (loaded == obstacles).all():
             franka_model.set_obstacles(self.model, obstacles)
             self._loaded = np.array(obstacles, dtype=np.float64)
 
@@ -164,12 +165,8 @@ class FrankaSim:
         cmd[:, dof] = accel
         taus = np.empty((n, n_sub, len(self._act_ids)))
         collision = np.zeros(n, dtype=bool)
-        # env i's obstacles are in the model when they equal env i-1's (one comparison per step)
-        same = np.zeros(n, dtype=bool)
-        same[1:] = (obstacles[1:] == obstacles[:-1]).all(axis=(1, 2))
         for i, d in enumerate(datas):
-            if not same[i]:
-                self.load_obstacles(obstacles[i])
+            self.load_obstacles(obstacles[i])
             qacc, qfrc, ctrl, c, tau = d.qacc, d.qfrc_inverse, d.ctrl, cmd[i], taus[i]
             hit = False
             for s in range(n_sub):
