@@ -202,6 +202,23 @@ def test_step_is_inverse_dynamics_then_mj_step_bitwise(case):
     assert terminated == bool(case.get("hit")) and info["collision"] == terminated
 
 
+def test_step_recomputes_the_state_written_between_steps():
+    """A step starts from qpos / qvel as they are: a state written into MjData without
+    mj_forward steps as the same state with mj_forward."""
+    envs = [FrankaObstacleEnv() for _ in range(2)]
+    a = np.full(7, 0.5, np.float32)
+    for e in envs:
+        e.reset(seed=1)
+        e.step(a)
+        e.data.qpos[1] += 0.05
+        e.data.qvel[0] += 0.3
+    mujoco.mj_forward(envs[0].model, envs[0].data)
+    out = [e.step(a) for e in envs]
+    for k, v in out[0][0].items():
+        assert np.array_equal(v, out[1][0][k]), k
+    assert out[0][1:] == out[1][1:]
+
+
 def test_torque_clipping_reported():
     """With the asset's heavy damping (100 Ns/rad) holding 2 rad/s needs 200 Nm > 87 Nm."""
     e = FrankaObstacleEnv(joint_damping=None)

@@ -11,9 +11,9 @@ without recomputing what ``mj_step1`` computed), the torque into ``ctrl`` (MuJoC
 actuator's ``ctrlrange``: the torque limit) and the acceleration stage and Euler integration
 (``mj_step2``). Together these are ``mj_inverse`` + ``mj_step`` of the same state, operation for
 operation (a test holds the two bitwise equal). Each step ends with ``mj_step1`` of the new state:
-the kinematics and contacts of the observation, and the first substep of the next step. Everything
-else (control points, clearances, distances, torque ratios, rewards, infos) is numpy on the
-``(N, ...)`` batch.
+the kinematics and contacts of the observation (a step computes everything from ``qpos`` and
+``qvel``, whatever was done to ``MjData`` between steps). Everything else (control points,
+clearances, distances, torque ratios, rewards, infos) is numpy on the ``(N, ...)`` batch.
 """
 
 from __future__ import annotations
@@ -147,8 +147,7 @@ class FrankaSim:
         """Run one control step of substeps on each ``MjData`` with its row of ``accel``.
 
         Args:
-            datas: ``N`` ``MjData`` whose position and velocity stages are current (after
-                :meth:`reset_data` or :meth:`advance`).
+            datas: ``N`` ``MjData`` of the model.
             accel: ``(N, 7)`` float64 commanded joint accelerations, rad/s^2.
             obstacles: ``(N, n_obstacles, 4)`` each env's obstacles (loaded for its substeps).
 
@@ -170,8 +169,7 @@ class FrankaSim:
             qacc, qfrc, ctrl, c, tau = d.qacc, d.qfrc_inverse, d.ctrl, cmd[i], taus[i]
             hit = False
             for s in range(n_sub):
-                if s:
-                    step1(m, d)
+                step1(m, d)
                 if not hit and d.ncon:
                     hit = self.in_collision(d)
                 qacc[:] = c

@@ -144,9 +144,8 @@ def franka(n: int, repeats: int, steps: int) -> None:
         t0 = time.perf_counter()
         for _ in range(steps):
             for d in native.datas:
-                for s in range(sub):
-                    if s:
-                        mujoco.mj_step1(m, d)
+                for _ in range(sub):
+                    mujoco.mj_step1(m, d)
                     mujoco.mj_inverseSkip(m, d, vel, 1)
                     mujoco.mj_step2(m, d)
                 mujoco.mj_step1(m, d)
