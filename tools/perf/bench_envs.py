@@ -168,6 +168,7 @@ def franka(n: int, repeats: int, steps: int) -> None:
 def ppo(n: int, repeats: int, steps_per_env: int, rollouts: int) -> None:
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecMonitor
 
     from rmp_envs.sb3 import make_sb3_vec_env
 
@@ -190,8 +191,9 @@ def ppo(n: int, repeats: int, steps_per_env: int, rollouts: int) -> None:
         model.learn(total)
         return time.perf_counter() - t0, spent[0]
 
+    # episode statistics on both sides: make_vec_env wraps each env in a Monitor
     envs = {
-        "native": make_sb3_vec_env(ID2, n, seed=0),
+        "native": VecMonitor(make_sb3_vec_env(ID2, n, seed=0)),
         "dummy": make_vec_env(ID2, n_envs=n, seed=0),
     }
     runs: dict[str, list[tuple[float, float]]] = {k: [] for k in envs}
@@ -206,8 +208,8 @@ def ppo(n: int, repeats: int, steps_per_env: int, rollouts: int) -> None:
     share = rest / statistics.median(s for s, _ in runs["native"])
     print(
         f"SB3 PPO 2d2level N={n} (MultiInputPolicy, n_steps={steps_per_env}, {rollouts} rollouts = "
-        f"{total:,} env steps, batch 256, 1 epoch, cpu): learn() with SB3VecEnv "
-        f"{rate['native']:,.0f} env steps/s | with DummyVecEnv of {n} gym.make envs "
+        f"{total:,} env steps, batch 256, 1 epoch, cpu): learn() with VecMonitor(SB3VecEnv) "
+        f"{rate['native']:,.0f} env steps/s | with make_vec_env's DummyVecEnv of {n} Monitor envs "
         f"{rate['dummy']:,.0f} env steps/s | ratio {rate['native'] / rate['dummy']:.1f}x (target >= "
         f"5x) | collect_rollouts alone (policy forward + env + buffer) {collect['native']:,.0f} vs "
         f"{collect['dummy']:,.0f} env steps/s, ratio {collect['native'] / collect['dummy']:.1f}x | "
