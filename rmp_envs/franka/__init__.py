@@ -1,7 +1,8 @@
 """Franka Panda obstacle-avoidance task in MuJoCo (needs the ``mujoco`` extra).
 
-Importing this package does not import MuJoCo; the submodules :mod:`rmp_envs.franka.model` and
-:mod:`rmp_envs.franka.env` do.
+Importing this package does not import MuJoCo, nor does :mod:`rmp_envs.franka.tasks` (the task
+constants, sampling and validation); :mod:`~rmp_envs.franka.model`, :mod:`~rmp_envs.franka.sim`,
+:mod:`~rmp_envs.franka.env` and :mod:`~rmp_envs.franka.vector` do.
 """
 
 __all__ = ["FrankaObstacleEnv"]
