@@ -60,6 +60,7 @@ __all__ = [
     "build_spec",
     "franka_assets_dir",
     "get_model",
+    "obstacle_ids",
     "robot_geom_ids",
     "set_goal",
     "set_obstacles",
@@ -226,21 +227,38 @@ def robot_geom_ids(model) -> np.ndarray:
     )
 
 
-def set_obstacles(model, obstacles: Sequence[Sequence[float]] | np.ndarray) -> None:
+def obstacle_ids(model) -> tuple[np.ndarray, np.ndarray]:
+    """Body and geom ids ``(n_obstacles,)`` of the cylinders ``obstacle0``, ``obstacle1``, ..."""
+    bodies, geoms = [], []
+    while (b := mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"obstacle{len(bodies)}")) >= 0:
+        geoms.append(model.geom(f"obstacle{len(bodies)}").id)
+        bodies.append(b)
+    return np.array(bodies, dtype=np.int64), np.array(geoms, dtype=np.int64)
+
+
+def set_obstacles(
+    model,
+    obstacles: Sequence[Sequence[float]] | np.ndarray,
+    ids: tuple[np.ndarray, np.ndarray] | None = None,
+) -> None:
     """Move and resize the cylinder obstacles in place.
 
     Args:
         model: a model from :func:`get_model` / :func:`build_model`.
         obstacles: ``(n_obstacles, 4)`` rows ``(x, y, radius, height)`` in m; each cylinder stands
             on the floor (z from 0 to height).
+        ids: :func:`obstacle_ids` of ``model``, if at hand (else looked up by name).
 
     Updates ``body_pos``, ``geom_pos``, ``geom_size``, ``geom_rbound``, ``geom_aabb`` and the body's
     bounding-volume node so broad- and mid-phase collision stay exact. Call ``mj_forward`` after.
     """
     obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 4)
-    for i, (x, y, radius, height) in enumerate(obstacles):
-        body = model.body(f"obstacle{i}").id
-        geom = model.geom(f"obstacle{i}").id
+    bodies, geoms = obstacle_ids(model) if ids is None else ids
+    if len(obstacles) > len(bodies):
+        raise ValueError(
+            f"the model has {len(bodies)} obstacles, got {len(obstacles)} rows of obstacles"
+        )
+    for (x, y, radius, height), body, geom in zip(obstacles.tolist(), bodies, geoms, strict=False):
         half = 0.5 * height
         model.body_pos[body] = (x, y, 0.0)
         model.geom_pos[geom] = (0.0, 0.0, half)

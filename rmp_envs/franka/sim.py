@@ -95,6 +95,7 @@ class FrankaSim:
         self._ee_site = m.site("ee").id
         link_body = np.array([m.body(f"panda0_link{i}").id for i in range(8)])
         self._cp_body = link_body[_CP_LINKS]
+        self._obstacle_ids = franka_model.obstacle_ids(m)
         self._loaded: np.ndarray | None = None  # the obstacles now in the model
 
     # -- state ------------------------------------------------------------------------------------
@@ -102,7 +103,7 @@ class FrankaSim:
         """Put ``(n_obstacles, 4)`` obstacles into the model unless they are the ones in it."""
         loaded = self._loaded
         if loaded is None or loaded.shape != obstacles.shape or not (loaded == obstacles).all():
-            franka_model.set_obstacles(self.model, obstacles)
+            franka_model.set_obstacles(self.model, obstacles, self._obstacle_ids)
             self._loaded = np.array(obstacles, dtype=np.float64)
 
     def reset_data(self, data: Any, q: np.ndarray, qd: np.ndarray) -> None:
