@@ -12,8 +12,9 @@ turns (interleaved repeats, medians) in this one process, torch on one thread:
    (per substep ``mj_step1``, ``mj_inverseSkip``, ``mj_step2``, as
    :class:`rmp_envs.franka.sim.FrankaSim` calls them, nothing else), the floor of this scheme;
 4. SB3 PPO (``MultiInputPolicy``) env steps/s on 2d2level, N = 64, through
-   :class:`rmp_envs.sb3.SB3VecEnv` against SB3's ``DummyVecEnv`` of 64 envs (target >= 5x): the
-   whole ``learn`` (4 rollouts of 64 steps per env, one epoch of updates each) and its rollout
+   :class:`rmp_envs.sb3.SB3VecEnv` against SB3's ``DummyVecEnv`` of 64 envs (target >= 5x), episode
+   statistics on both sides (``VecMonitor`` / ``make_vec_env``'s ``Monitor``): the whole ``learn``
+   (4 rollouts of 64 steps per env, one epoch of updates each) and its rollout
    collection alone; SB3's update is the same work on both sides and bounds the first ratio.
 """
 
