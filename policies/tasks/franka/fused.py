@@ -16,7 +16,6 @@ import torch
 from torch import Tensor
 
 from policies.rmp import NaturalRMP
-from policies.rmp.algebra import metric_scale, scalar
 from policies.robots.panda import _mm
 from policies.tasks.franka.maps import CylinderGroupMap, PandaPointsGroupMap
 
@@ -105,18 +104,13 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
     if gw is not None:  # h's L grad w, with the unweighted L
         fi = fi + (gw * leaf.L.view(R, K, 1)).sum(1)
     fp = _mm(J2.transpose(1, 2), fi.view(B, P * 3, 1)).squeeze(-1)
-    b_scale = metric_scale(leaf)  # B = c G: the pulled-back B is c Gp
-    skip_b = wB is wG or wB is wM or b_scale is not None
-    cols = [wM] + ([] if wG is wM else [wG]) + ([] if skip_b else [wB])
+    cols = [wM] + ([] if wG is wM else [wG]) + ([] if (wB is wG or wB is wM) else [wB])
     jT = j.transpose(1, 2).contiguous()  # (B, n, P*K)
     wts = torch.stack([cc.view(B, P * K) for cc in cols], 1).unsqueeze(2)  # (B, |cols|, 1, P*K)
     prods = _mm((wts * jT.unsqueeze(1)).view(B, len(cols) * n, P * K), j).split(n, 1)
     Mp = prods[0]
     Gp = Mp if wG is wM else prods[1]
-    if wB is wG or wB is wM:
-        Bp = Gp if wB is wG else Mp
-    else:
-        Bp = scalar(b_scale, Gp) * Gp if skip_b else prods[-1]
+    Bp = Gp if wB is wG else (Mp if wB is wM else prods[-1])
     return NaturalRMP(
         f=fp,
         M=Mp,
