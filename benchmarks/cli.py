@@ -363,10 +363,17 @@ def _interrupt_summary(err: BaseException, out: str | None) -> str:
 class _Interrupts:
     """SIGINT while a command runs: raises ``KeyboardInterrupt`` as Python does, and remembers that
     it came, so that an exception an interrupted import turns it into (e.g. a ``RecursionError`` of
-    a half-initialised numpy) still ends the command as an interrupt."""
+    a half-initialised numpy) still ends the command as an interrupt.
+
+    Inside :meth:`deferred` the interrupt is only remembered and raised when the block ends: torch's
+    C extension imports numpy while it loads and drops any error of that import, a
+    ``KeyboardInterrupt`` included, so an interrupt there would be lost (or leave a half-loaded
+    torch that aborts).
+    """
 
     def __init__(self) -> None:
         self.seen = False
+        self.defer = False
         self.previous = None
 
     def __enter__(self) -> _Interrupts:
@@ -383,9 +390,21 @@ class _Interrupts:
 
             signal.signal(signal.SIGINT, self.previous)
 
+    @contextlib.contextmanager
+    def deferred(self):
+        """An interrupt in the block is raised when the block ends, not inside it."""
+        self.defer = True
+        try:
+            yield
+        finally:
+            self.defer = False
+        if self.seen:
+            raise KeyboardInterrupt
+
     def _handle(self, signum, frame) -> None:
         self.seen = True
-        raise KeyboardInterrupt
+        if not self.defer:
+            raise KeyboardInterrupt
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -405,6 +424,9 @@ def main(argv: list[str] | None = None) -> int:
         try:
             cmd = _parse(args)
             name, out = _name(cmd), (cmd.out if _writes_out(cmd) else None)
+            with interrupts.deferred():
+                import numpy  # noqa: F401  (numpy first: torch would import it inside its loader)
+                import torch  # noqa: F401
             return _run(cmd, name, out)
         except BaseException as err:
             if not (isinstance(err, KeyboardInterrupt) or interrupts.seen):

@@ -184,6 +184,51 @@ def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(tmp_path, delay):
     assert len(lines) == 1 and lines[0].startswith("rmp-bench run: interrupted: "), stderr
 
 
+SIGINT_AT_NUMPY_IMPORT = """
+import importlib.abc, os, signal, sys
+
+
+class _SigintAtNumpyImport(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name == "numpy._core":  # the first import of numpy, wherever it comes from
+            sys.meta_path.remove(self)
+            os.kill(os.getpid(), signal.SIGINT)
+        return None
+
+
+sys.meta_path.insert(0, _SigintAtNumpyImport())
+if __name__ == "__main__":
+    from benchmarks.cli import main
+
+    sys.exit(main())
+"""
+
+
+def test_ctrl_c_while_numpy_loads_is_not_lost(tmp_path):
+    """torch's C extension imports numpy while it loads and drops that import's errors: an interrupt
+    that lands there must still end the run (exit 130, one line), not be lost."""
+    script = tmp_path / "sigint_at_numpy_import.py"
+    script.write_text(SIGINT_AT_NUMPY_IMPORT)
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop("RMP_BENCH_TRACEBACK", None)
+    proc = subprocess.run(
+        [sys.executable, str(script), *_run_args(out, out / "data", "--workers", "1")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+        preexec_fn=_default_sigint,
+    )
+    assert proc.returncode == 130, (proc.stdout, proc.stderr)
+    assert "Traceback" not in proc.stderr + proc.stdout
+    assert proc.stderr.strip().splitlines() == [
+        f"rmp-bench run: interrupted: stopped by Ctrl-C; 0 finished cells are kept in {out}/cells. "
+        "Rerun the same command to resume: finished cells are skipped"
+    ]
+    assert not (out / "data").exists()  # stopped before the data stage
+
+
 def test_workers_die_with_a_sigkilled_driver(tmp_path, data_dir):
     out = tmp_path / "out"
     proc = _start(tmp_path, out, data_dir)
