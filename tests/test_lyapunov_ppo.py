@@ -10,13 +10,13 @@ import torch
 pytest.importorskip("stable_baselines3")
 
 import rmp_envs  # noqa: F401
-from policies import make_policy
-from policies.lyapunov_ppo import (
+from benchmarks.algorithms.lyapunov_ppo import (
     LyapunovPPO,
     LyapunovProjection,
     buffer_reference_index,
     one_step_change,
 )
+from policies import make_policy
 from rmp_envs.rollout import rollout
 from tests.test_rollout_engine import _episodes_2d
 
@@ -298,7 +298,7 @@ def test_learn_constrains_the_states_of_the_state_source(tmp_path):
 
 
 def test_box_excess_and_the_projection_keeps_actions_inside_the_box(tmp_path):
-    from policies.lyapunov_ppo import box_excess
+    from benchmarks.algorithms.lyapunov_ppo import box_excess
 
     low, high = torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 2.0])
     a = torch.tensor([[0.5, 0.0], [1.5, 0.0], [0.0, -3.0], [-1.0, 2.0]])

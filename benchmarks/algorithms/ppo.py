@@ -1,7 +1,7 @@
 """PPO fine-tuning of one cell (stable-baselines3): the model, its schedule, the test evaluation.
 
 :func:`make_model` builds SB3's ``PPO`` for PPO from scratch (:data:`SCRATCH`) and
-:class:`policies.lyapunov_ppo.LyapunovPPO` around a BC checkpoint (with the Lyapunov projection of
+:class:`benchmarks.algorithms.lyapunov_ppo.LyapunovPPO` around a BC checkpoint (with the Lyapunov projection of
 RMP policies); the fine-tuning stage (:mod:`benchmarks.pipeline.finetune`) runs it per cell.
 ``cfg`` is that stage's :class:`~benchmarks.pipeline.finetune.FinetuneConfig` (``verbose``,
 ``data_dir``, ``ppo_kwargs``), ``ft`` a resolved :class:`~benchmarks.protocol.tasks.FinetuneProtocol`.
@@ -65,8 +65,8 @@ def make_model(
 ):
     from stable_baselines3 import PPO
 
+    from benchmarks.algorithms.lyapunov_ppo import LyapunovPPO, LyapunovProjection
     from benchmarks.protocol.evaluate import lyapunov_rtol
-    from policies.lyapunov_ppo import LyapunovPPO, LyapunovProjection
     from policies.rmp_policy import RMPPolicy
     from policies.sb3 import base_policy_kwargs
 

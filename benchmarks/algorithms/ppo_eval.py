@@ -238,12 +238,12 @@ PROJECTION_STATS = (
     "projection_steps",
     "rejected",
 )
-"""Statistics of :class:`policies.lyapunov_ppo.LyapunovPPO`'s last projection (``projection_<k>``
+"""Statistics of :class:`benchmarks.algorithms.lyapunov_ppo.LyapunovPPO`'s last projection (``projection_<k>``
 in the curve; NaN for plain PPO)."""
 
 
 class RolloutStates:
-    """The states :class:`policies.lyapunov_ppo.LyapunovPPO` constrains after each update: the
+    """The states :class:`benchmarks.algorithms.lyapunov_ppo.LyapunovPPO` constrains after each update: the
     actor's deterministic rollouts (the one rollout engine, actions clipped) from the next ``n``
     training episodes, in a seeded order that cycles through the split.
 

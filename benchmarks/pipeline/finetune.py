@@ -13,7 +13,7 @@ Reward: the env reward minus ``time_cost`` per second (:class:`rmp_envs.wrappers
 ``objective_*`` in rows and curves is that reward. Settings:
 :class:`benchmarks.protocol.tasks.FinetuneProtocol` per task (per method:
 ``FinetuneProtocol.methods``, resolved by :meth:`benchmarks.config.FinetuneConfig.cell_settings`),
-overridable here. RMP learners are trained with :class:`policies.lyapunov_ppo.LyapunovPPO` on the
+overridable here. RMP learners are trained with :class:`benchmarks.algorithms.lyapunov_ppo.LyapunovPPO` on the
 deterministic rollouts of training episodes (:class:`benchmarks.algorithms.ppo_eval.RolloutStates`);
 the MLPs and PPO from scratch with plain PPO. Why the settings are what they are, and the
 alternatives measured: ``docs/design/finetune.md``.

@@ -206,7 +206,7 @@ class FinetuneProtocol:
         eval_every: Evaluate every this many updates (1: every PPO update).
         n_eval_episodes: Test episodes per evaluation during training (evenly spread).
         lyapunov_margin: Policies with a Lyapunov function (RMP policies) are trained with
-            :class:`policies.lyapunov_ppo.LyapunovPPO`: after every update a projection bounds the
+            :class:`benchmarks.algorithms.lyapunov_ppo.LyapunovPPO`: after every update a projection bounds the
             predicted rise of ``V`` per control step on the visited states by this share of the
             evaluation's allowance ``lyapunov_rtol`` (0: plain PPO).
         projection_steps: Most gradient steps of that projection per update (Adam 1e-2); if

@@ -59,7 +59,7 @@ try:
     from stable_baselines3 import PPO
 except ImportError as err:  # pragma: no cover - exercised only without the extra
     raise ImportError(
-        "policies.lyapunov_ppo needs stable-baselines3, which is not installed; "
+        "benchmarks.algorithms.lyapunov_ppo needs stable-baselines3, which is not installed; "
         'install the extra with: pip install "rmp-envs[sb3]"'
     ) from err
 
