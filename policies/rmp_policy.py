@@ -136,12 +136,6 @@ class RMPPolicy(BasePolicy):
         """Whether :meth:`compile` is in effect."""
         return self._compiled_act is not None
 
-    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
-        """:meth:`BasePolicy.predict <policies.base.BasePolicy.predict>` under
-        ``torch.inference_mode`` (no autograd bookkeeping); same result."""
-        with torch.inference_mode():
-            return super().predict(observation, state, episode_start, deterministic)
-
     def evaluate(self, obs: ObsDict, nodes: bool = False) -> RMPOutput:
         """The RMP output (``qdd, f, M, G, B, L, V, Phi`` and optionally every node).
 

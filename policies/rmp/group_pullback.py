@@ -23,7 +23,7 @@ from policies.rmp.algebra import (
     metric_scale,
     scalar,
 )
-from policies.rmp.small import SMALL
+from policies.rmp.small import ROWS, SMALL
 
 __all__ = ["pullback_group"]
 
@@ -184,10 +184,10 @@ def pullback_group(
 
 
 def _sum1(t: Tensor) -> Tensor:
-    """``t.sum(1)`` for ``(B, N)``; a few contiguous-column adds for small N in eager (a
-    reduction over a tiny axis is slow on CPU)."""
+    """``t.sum(1)`` for ``(B, N)``; a few contiguous-column adds for small N and many rows in
+    eager (a reduction over a tiny axis is slow on CPU for many rows; the same sums in order)."""
     N = t.shape[1]
-    if N > 4 or _fusing():
+    if N > 4 or t.shape[0] < ROWS or _fusing():
         return t.sum(1)
     out = t[:, 0]
     for i in range(1, N):

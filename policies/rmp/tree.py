@@ -393,20 +393,21 @@ class RMPTree(nn.Module):
             raise ShapeError(f"q must have shape (B, {n}), got {tuple(q.shape)}")
         if qd.shape != q.shape:
             raise ShapeError(f"qd must have the shape of q {tuple(q.shape)}, got {tuple(qd.shape)}")
-        missing = sorted(set(self.aux_spec) - set(aux))
-        if missing:
-            raise MissingAuxError(
-                f"aux is missing keys {missing}; the tree needs {sorted(self.aux_spec)}"
-            )
-        unknown = sorted(set(aux) - set(self.aux_spec))
-        if unknown:
+        if aux.keys() != self.aux_spec.keys():
+            missing = sorted(set(self.aux_spec) - set(aux))
+            if missing:
+                raise MissingAuxError(
+                    f"aux is missing keys {missing}; the tree needs {sorted(self.aux_spec)}"
+                )
+            unknown = sorted(set(aux) - set(self.aux_spec))
             raise UnknownAuxError(
                 f"aux has unknown keys {unknown}; the tree takes {sorted(self.aux_spec)}"
             )
+        B = q.shape[0]
         for k, shape in self.aux_spec.items():
-            want = (q.shape[0], *shape)
-            if tuple(aux[k].shape) != want:
-                raise ShapeError(f"aux[{k!r}] must have shape {want}, got {tuple(aux[k].shape)}")
+            got, want = aux[k].shape, (B, *shape)
+            if got != want:
+                raise ShapeError(f"aux[{k!r}] must have shape {want}, got {tuple(got)}")
 
     def _eval(self, node: Node, x: Tensor, xd: Tensor, aux, record) -> NaturalRMP:
         if node.leaf is not None:
