@@ -64,6 +64,7 @@ def pullback_group(
     same_g = rmp.G is rmp.M
     same_b = rmp.B is rmp.G
     zero_b = getattr(rmp.B, _ZERO, False)  # a leaf without damping (tagged zeros)
+    c_b = None if same_b or zero_b else metric_scale(rmp)  # B = c G on every row
     gw_added = False  # h's L grad w already in fp
     f = rmp.f.view(Bsz, N, m)
     L, V, Phi = rmp.L.view(Bsz, N), rmp.V.view(Bsz, N), rmp.Phi.view(Bsz, N)
@@ -77,7 +78,7 @@ def pullback_group(
             a = w * a
             wM = w * Ms
             wG = wM if same_g else w * Gs
-            wB = wG if same_b else (Bs if zero_b else w * Bs)
+            wB = wG if same_b else (Bs if zero_b or c_b is not None else w * Bs)
         else:
             wM, wG, wB = Ms, Gs, Bs
         if grad_w is not None:
@@ -144,8 +145,8 @@ def pullback_group(
             Bp = _zero_curvature(Mp)
         elif wB is wG or wB is wM:
             Bp = Gp if wB is wG else Mp
-        elif metric_scale(rmp) is not None:  # B = c G on every row
-            Bp = scalar(metric_scale(rmp), Gp) * Gp
+        elif c_b is not None:
+            Bp = scalar(c_b, Gp) * Gp
         else:
             Bp = contract(wB)
     else:

@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 
 from policies.rmp.algebra import _eye, _fusing, _matmul, _mv, scalar
+from policies.rmp.small import dot
 
 __all__ = ["resolve"]
 
@@ -22,14 +23,15 @@ def _solve_2x2(M: Tensor, f: Tensor) -> Tensor:
     """``M^+ f`` for ``(B, 2, 2)``: ``adj(M) f / det M``, or ``M^T f / |M|_F^2`` where ``M`` is
     numerically singular (the exact pseudo-inverse of a rank <= 1 matrix; 0 for ``M = 0``).
     Elementwise on the four entries (no batched matmul: fusable by ``torch.compile``)."""
-    a, b, c, d = M.reshape(-1, 4).unbind(-1)  # a view for batch-first and batch-last layouts
+    entries = M.reshape(-1, 4)  # a view for batch-first and batch-last layouts
+    a, b, c, d = entries.unbind(-1)
     f0, f1 = f.unbind(-1)
     ad, bc = a * d, b * c
     det = ad - bc
     tiny = torch.finfo(M.dtype).tiny
     scale = torch.maximum(ad.abs(), bc.abs()).clamp_min(tiny)
     ok = det.abs() > scalar(_rcond(M), M) * scale
-    nrm2 = a * a + b * b + c * c + d * d
+    nrm2 = dot(entries, entries)  # a * a + b * b + c * c + d * d
     # one denominator per entry: det where regular, |M|_F^2 (or 1 for M = 0) where singular
     den = torch.where(ok, det, torch.where(nrm2 > scalar(tiny, M), nrm2, scalar(1.0, M)))
     x0 = torch.where(ok, d * f0 - b * f1, a * f0 + c * f1) / den
