@@ -28,7 +28,7 @@ ROWS = 512
 def _closed_form(a: Tensor, b: Tensor, n: int) -> bool:
     """Whether the contraction of ``a`` and ``b`` over a trailing size ``n`` (<= SMALL) is
     written out: many rows, or while ``torch.compile`` traces."""
-    return max(a.numel(), b.numel()) >= ROWS * n or torch.compiler.is_compiling()
+    return torch.compiler.is_compiling() or max(a.numel(), b.numel()) >= ROWS * n
 
 
 def dot(a: Tensor, b: Tensor, keepdim: bool = False) -> Tensor:
