@@ -90,12 +90,12 @@ def expand_rows(v: Tensor, n: int) -> Tensor:
     if n == 1:
         return v
     B, rest = v.shape[0], v.shape[1:]
-    if v.dim() > 1 and B >= 64:
-        # rows of vectors in a large batch: one stack kernel (the strided expand + reshape copy
-        # is ~10 % slower on CPU)
+    if v.dim() > 1:
+        # rows of vectors: one stack kernel (the strided expand + reshape copy is ~10 % slower
+        # on CPU for a large batch, and one call more for a few rows)
         return torch.stack([v] * n, 1).reshape(B * n, *rest)
-    # scalars per row, or a few rows: the expand + reshape copy (stacking n 1-D tensors is ~12x
-    # slower at batch 10,000; for one state stack's n unsqueezes cost 3-4x the copy)
+    # scalars per row: the expand + reshape copy (stacking n 1-D tensors is ~12x slower at
+    # batch 10,000)
     return v.unsqueeze(1).expand(B, n, *rest).reshape(B * n, *rest)
 
 
