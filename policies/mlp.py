@@ -55,7 +55,6 @@ __all__ = [
     "derive_hidden",
     "feature_vector",
     "goal_frame",
-    "matched_hidden",
     "mlp_param_count",
     "param_budget",
     "relative_features",
@@ -172,21 +171,6 @@ def relative_features(obs: Mapping[str, Tensor]) -> Tensor:
         )
     centres = obs["obstacles"][..., :2] - p[:, None, :2]  # (B, K, 2)
     return torch.cat([goal - p, centres.reshape(p.shape[0], -1)], -1)
-
-
-def matched_hidden(name: str, task, seed: int = 0, **kwargs) -> tuple[int, int]:
-    """Two equal hidden widths whose raw-input MLP matches the budget (a task without a preset)."""
-    target = param_budget(name, task, seed, **kwargs)
-    n_in = sum(int(np.prod(s)) for s in task.obs_dims.values())
-    n_out = task.action_dim
-    # h^2 + (n_in + n_out + 2) h + n_out = target
-    b = n_in + n_out + 2
-    h = (-b + math.sqrt(b * b + 4 * (target - n_out))) / 2
-    best = min(
-        (max(1, int(h) + d) for d in (-1, 0, 1, 2)),
-        key=lambda w: abs(mlp_param_count(n_in, (w, w), n_out) - target),
-    )
-    return (best, best)
 
 
 def derive_hidden(n_in: int, n_out: int, depth: int, budget: int) -> tuple[int, ...]:
@@ -328,7 +312,7 @@ def build_mlp(
         seed: Seed of the initialisation.
         preset: The :mod:`policies.mlp_presets` name (recorded in the config).
         setting: That preset's :class:`~policies.mlp_presets.MLPPreset` for this task (``None``:
-            two layers, raw features, :func:`matched_hidden`).
+            two layers, raw features).
         depth, features: Override the setting's (the tuning search); the widths follow the budget.
         **kwargs: Task options (passed to the ``rmpfusion`` build of the budget; recorded).
 
@@ -338,12 +322,9 @@ def build_mlp(
     depth = depth if depth is not None else (setting.depth if setting is not None else 2)
     if features is None:
         features = setting.features if setting is not None else "raw"
-    if depth == 2 and features == "raw" and setting is None:
-        hidden = matched_hidden(name, task, seed=seed, **kwargs)  # the untuned widths, exactly
-    else:
-        n_in = n_features(task.obs_dims, features)
-        budget = param_budget(name, task, seed, **kwargs)
-        hidden = derive_hidden(n_in, task.action_dim, depth, budget)
+    n_in = n_features(task.obs_dims, features)
+    budget = param_budget(name, task, seed, **kwargs)
+    hidden = derive_hidden(n_in, task.action_dim, depth, budget)
     config = {"seed": seed, **({} if preset is None else {"preset": preset}), **kwargs}
     if setting is None or depth != setting.depth or features != setting.features:
         config.update(depth=depth, features=features)

@@ -94,28 +94,36 @@ class Node:
             weight: ``None`` (constant 1), a number, a callable ``(x, aux) -> (B,)`` or a
                 :class:`~policies.rmp.weights.Weight`.
         """
+        self._check_parent()
+        w = as_weight(weight)
+        self._check_dims(f"edge {self.name!r} -> {child.name!r}", child, task_map, w)
+        self.edges.append(Edge(child, task_map, w))
+        return child
+
+    def _check_parent(self) -> None:
         if self.leaf is not None:
             raise TreeStructureError(
                 f"node {self.name!r} is a leaf node; put its RMP on a child with IdentityMap instead"
             )
+
+    def _check_dims(self, edge: str, child: Node, task_map, weight) -> None:
+        """Map and weight dimensions that fit this node and ``child`` (``edge`` names the edge or
+        group in the messages)."""
         if task_map.in_dim is not None and task_map.in_dim != self.dim:
             raise ShapeError(
-                f"edge {self.name!r} -> {child.name!r}: {task_map!r} takes dim {task_map.in_dim} "
-                f"but node {self.name!r} has dim {self.dim}"
+                f"{edge}: {task_map!r} takes dim {task_map.in_dim} but node {self.name!r} has "
+                f"dim {self.dim}"
             )
         if task_map.out_dim is not None and task_map.out_dim != child.dim:
             raise ShapeError(
-                f"edge {self.name!r} -> {child.name!r}: {task_map!r} gives dim {task_map.out_dim} "
-                f"but node {child.name!r} has dim {child.dim}"
+                f"{edge}: {task_map!r} gives dim {task_map.out_dim} but node {child.name!r} has "
+                f"dim {child.dim}"
             )
-        w = as_weight(weight)
-        if w is not None and w.in_dim is not None and w.in_dim != self.dim:
+        if weight is not None and weight.in_dim is not None and weight.in_dim != self.dim:
             raise ShapeError(
-                f"edge {self.name!r} -> {child.name!r}: the weight takes dim {w.in_dim} but node "
-                f"{self.name!r} has dim {self.dim}"
+                f"{edge}: the weight takes dim {weight.in_dim} but node {self.name!r} has dim "
+                f"{self.dim}"
             )
-        self.edges.append(Edge(child, task_map, w))
-        return child
 
     def add_group(
         self,
@@ -145,36 +153,18 @@ class Node:
                 ``evaluate(..., nodes=True)``: a ``str.format`` pattern over the copy indices of
                 the enclosing groups and this one (e.g. ``"obstacle{}"``), or N names.
         """
-        if self.leaf is not None:
-            raise TreeStructureError(
-                f"node {self.name!r} is a leaf node; put its RMP on a child with IdentityMap instead"
-            )
+        self._check_parent()
+        edge = f"group {self.name!r} -> {child.name!r}"
         if not isinstance(group_map, GroupMap):
             raise TreeStructureError(
-                f"group {self.name!r} -> {child.name!r}: group_map must be a GroupMap (e.g. "
-                f"PerCopyMap(task_map, n)), got {type(group_map).__name__}"
+                f"{edge}: group_map must be a GroupMap (e.g. PerCopyMap(task_map, n)), got "
+                f"{type(group_map).__name__}"
             )
         n = group_map.n
-        edge = f"group {self.name!r} -> {child.name!r}"
-        if group_map.in_dim is not None and group_map.in_dim != self.dim:
-            raise ShapeError(
-                f"{edge}: {group_map!r} takes dim {group_map.in_dim} but node {self.name!r} has "
-                f"dim {self.dim}"
-            )
-        if group_map.out_dim is not None and group_map.out_dim != child.dim:
-            raise ShapeError(
-                f"{edge}: {group_map!r} gives dim {group_map.out_dim} but node {child.name!r} has "
-                f"dim {child.dim}"
-            )
         w = as_group_weight(weight, n)
-        if w is not None:
-            if w.n != n:
-                raise ShapeError(f"{edge}: the weight has {w.n} copies but the map has {n}")
-            if w.in_dim is not None and w.in_dim != self.dim:
-                raise ShapeError(
-                    f"{edge}: the weight takes dim {w.in_dim} but node {self.name!r} has dim "
-                    f"{self.dim}"
-                )
+        if w is not None and w.n != n:
+            raise ShapeError(f"{edge}: the weight has {w.n} copies but the map has {n}")
+        self._check_dims(edge, child, group_map, w)
         per_copy = dict(per_copy_aux or {})
         for comp in (group_map, w):
             if comp is not None and getattr(comp, "per_copy_keys", None) is None:
