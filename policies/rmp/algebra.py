@@ -237,9 +237,9 @@ def _identity_jacobian(x: Tensor) -> Tensor:
 
 
 def _zero_curvature(y: Tensor) -> Tensor:
-    """Zeros of ``y``'s shape (one expanded 0-d tensor: nothing allocated per row), tagged as a
-    zero term (a curvature, a damping) that pullback* skips."""
-    z = torch.zeros((), dtype=y.dtype, device=y.device).expand(y.shape)
+    """Zeros of ``y``'s shape (one expanded cached 0-d tensor: nothing allocated per call),
+    tagged as a zero term (a curvature, a damping) that pullback* skips."""
+    z = cached(_CONSTANTS, ("zero", y.dtype, y.device), lambda: y.new_zeros(())).expand(y.shape)
     setattr(z, _ZERO, True)
     return z
 
@@ -317,10 +317,10 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
             if w is None:
                 f_i, M_i, G_i, B_i = a, r.M, r.G, r.B
             else:
-                f_i = w.unsqueeze(-1) * a
-                M_i = _scale(w, r.M)
-                G_i = M_i if same_g else _scale(w, r.G)
-                B_i = G_i if same_b else (r.B if zero_b else _scale(w, r.B))
+                f_i, w3 = w.unsqueeze(-1) * a, w.reshape(-1, 1, 1)
+                M_i = w3 * r.M
+                G_i = M_i if same_g else w3 * r.G
+                B_i = G_i if same_b else (r.B if zero_b else w3 * r.B)
         elif J.shape[-2] == 1:
             # one-dimensional child: J^T a J = a j j^T with j = J[:, 0]
             j = J[:, 0]
@@ -363,7 +363,7 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
         if w is not None:
             if gw is not None:
                 # h = L grad w - (xd . grad w) J^T G J xd   (G unweighted)
-                h = L_i.unsqueeze(-1) * gw - dot(xd, gw, keepdim=True) * Gxd
+                h = torch.addcmul(L_i.unsqueeze(-1) * gw, dot(xd, gw, keepdim=True), Gxd, value=-1)
                 f_i = f_i + h
             L_i, V_i, Phi_i = w * L_i, w * V_i, w * Phi_i
         g_is_m = g_is_m and G_i is M_i

@@ -250,10 +250,10 @@ class GoalAttractor(GDSLeaf):
         # xi = (xd . gw) xd - 1/2 |xd|^2 gw with gw = -(dwu / sigma^2) beta x
         cb = beta * k(-dwu / self.sigma**2, x)
         xdx = dot(xd, x)
-        # f = -grad Phi - eta w xd - xi, grouped per vector (x, xd)
-        cx = (k(self.gain, x) * torch.tanh(z) / r) - (k(0.5, x) * cb) * v2
-        cv = k(self.eta, x) * w + cb * xdx
-        f = -(cx.unsqueeze(-1) * x + cv.unsqueeze(-1) * xd)
+        # f = -grad Phi - eta w xd - xi = cx x + cv xd, grouped per vector (x, xd)
+        cx = (k(0.5, x) * cb) * v2 - k(self.gain, x) * torch.tanh(z) / r
+        cv = k(-self.eta, x) * w - cb * xdx
+        f = torch.addcmul(cx.unsqueeze(-1) * x, cv.unsqueeze(-1), xd)
         # w I as a (B, m, m) view of batch-last storage (one contiguous product; the pullback's
         # small group contractions assemble their matrices the same way)
         G = (_eye_n(x.shape[-1], x).unsqueeze(-1) * w).permute(2, 0, 1)

@@ -204,7 +204,8 @@ class SphereDistanceMap(TaskMap):
         s = None
         if self.radius is None:
             r = aux[self.radius_key]
-            s = (r if r.ndim == 1 else r.reshape(B)) + scalar(self.margin, x)
+            s = r if r.ndim == 1 else r.reshape(B)
+            s = s + scalar(self.margin, x) if self.margin else s
         if self._full:
             xa, va = x, xd
         else:
@@ -232,9 +233,8 @@ class SphereDistanceMap(TaskMap):
                 curv = curv / n * inv
             else:
                 y = n / s - one
-                inv = one / s
-                ua = u * inv.unsqueeze(-1)
-                curv = curv / n * inv
+                ua = u / s.unsqueeze(-1)
+                curv = curv / (n * s)
         if self._full:
             J = ua.unsqueeze(1)
         else:

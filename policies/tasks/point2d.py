@@ -92,7 +92,7 @@ class GoalProximityWeight(Weight):
 
     def value_and_grad(self, x, aux):
         e = x - aux[self.goal_key]
-        g = torch.exp(-dot(e, e) / scalar(2 * self.length**2, x))
+        g = torch.exp(dot(e, e) * scalar(-0.5 / self.length**2, x))
         w = scalar(self.base, x) + scalar(self.amp, x) * g
         return w, scalar(-self.amp / self.length**2, x) * g[:, None] * e
 
@@ -143,7 +143,7 @@ class ObstacleProximityGroupWeight(GroupWeight):
         # (B, N, 2) as contiguous rows (a broadcast over the copy axis is slow on CPU)
         e = (expand_rows(x, N) - split_rows(aux[self.center_key])).view(B, N, 2)
         n = norm(e)
-        g = torch.exp(-(n - aux[self.radius_key]) / scalar(self.length, x))
+        g = torch.exp((aux[self.radius_key] - n) * scalar(1.0 / self.length, x))
         w = base + scalar(self.amp, x) * g
         return w, (scalar(-self.amp / self.length, x) * g / n).unsqueeze(-1) * e
 
