@@ -35,10 +35,11 @@ def dot(a: Tensor, b: Tensor, keepdim: bool = False) -> Tensor:
     """``(a * b).sum(-1)``: ``(..., n), (..., n) -> (...)`` (broadcasting)."""
     n = a.shape[-1]
     if n > SMALL or b.shape[-1] != n or not _closed_form(a, b, n):
-        return (a * b).sum(-1, keepdim=keepdim)
-    out = a[..., 0] * b[..., 0]
-    for k in range(1, n):
-        out = out + a[..., k] * b[..., k]
+        out = torch.linalg.vecdot(a, b)  # (a * b).sum(-1) in one call
+    else:
+        out = a[..., 0] * b[..., 0]
+        for k in range(1, n):
+            out = out + a[..., k] * b[..., k]
     return out.unsqueeze(-1) if keepdim else out
 
 

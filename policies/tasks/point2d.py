@@ -47,10 +47,9 @@ from policies.rmp import (
     TranslationMap,
     Weight,
     expand_rows,
-    split_rows,
 )
 from policies.rmp.algebra import constant_like, scalar
-from policies.rmp.small import dot, norm
+from policies.rmp.small import ROWS, dot, norm
 from policies.rmp_policy import RMPPolicy
 
 __all__ = [
@@ -140,8 +139,10 @@ class ObstacleProximityGroupWeight(GroupWeight):
     def value_and_grad(self, x, aux):
         base = constant_like(self, "base", self.base, x)  # converted once per dtype/device
         B, N = x.shape[0], self.n
-        # (B, N, 2) as contiguous rows (a broadcast over the copy axis is slow on CPU)
-        e = (expand_rows(x, N) - split_rows(aux[self.center_key])).view(B, N, 2)
+        # (B, N, 2) from contiguous rows for many rows (a broadcast over the copy axis is slow
+        # on CPU), by a broadcast for a few (fewer calls)
+        xr = x.unsqueeze(1) if B < ROWS else expand_rows(x, N).view(B, N, 2)
+        e = xr - aux[self.center_key]
         n = norm(e)
         g = torch.exp((aux[self.radius_key] - n) * scalar(1.0 / self.length, x))
         w = base + scalar(self.amp, x) * g
@@ -163,11 +164,9 @@ def aux_spec(num_obstacles: int) -> dict[str, tuple[int, ...]]:
 def obs_adapter(obs: dict[str, Tensor]) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
     """Batched observation -> ``(q, qd, aux)`` of the 2-D trees."""
     aux = {"goal": obs["goal"]}
-    obstacles = obs["obstacles"]
-    for k in range(obstacles.shape[1]):
+    for k, o in enumerate(obs["obstacles"].unbind(1)):
         c, r = _obstacle_keys(k)
-        aux[c] = obstacles[:, k, :2]
-        aux[r] = obstacles[:, k, 2]
+        aux[c], aux[r] = o[:, :2], o[:, 2]
     return obs["q"], obs["qd"], aux
 
 
