@@ -237,9 +237,10 @@ def _identity_jacobian(x: Tensor) -> Tensor:
 
 
 def _zero_curvature(y: Tensor) -> Tensor:
-    """Zeros of ``y``'s shape (one expanded cached 0-d tensor: nothing allocated per call),
-    tagged as a zero term (a curvature, a damping) that pullback* skips."""
-    z = cached(_CONSTANTS, ("zero", y.dtype, y.device), lambda: y.new_zeros(())).expand(y.shape)
+    """Zeros of ``y``'s shape (one expanded 0-d tensor: nothing allocated per row), tagged as a
+    zero term (a curvature, a damping) that pullback* skips. A new 0-d tensor per call: a shared
+    one would carry an in-place write on a returned term into every later call."""
+    z = y.new_zeros(()).expand(y.shape)
     setattr(z, _ZERO, True)
     return z
 
