@@ -400,7 +400,7 @@ def _points_flat(q: torch.Tensor, qd: torch.Tensor | None):
     zo = torch.cat((z, _cross(o, z)), -1)  # (B, 7, 6)
     Zj = _mm(zo, c["Z"]).transpose(1, 2).reshape(B, 4, 3 * N_JOINTS)  # (B, 4 (e), 3 * 7 (a, j))
     xh = torch.cat((x, x.new_ones(B, K, 1)), -1)  # (B, K, 4)
-    jac = _mm(xh, Zj).view(B, K, 3, N_JOINTS) * c["mask"]
+    jac = _mm(xh, Zj).view(B, K, 3, N_JOINTS).mul_(c["mask"])  # in place: bmm keeps no output
     if qd is None:
         return x.contiguous(), jac, None
     return x.contiguous(), jac, pts[..., 3:].contiguous()

@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from policies.rmp import NaturalRMP
+from policies.rmp.algebra import metric_scale, scalar
 from policies.robots.panda import _mm
 from policies.tasks.franka.maps import CylinderGroupMap, PandaPointsGroupMap
 
@@ -104,6 +105,8 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
     if gw is not None:  # h's L grad w, with the unweighted L
         fi = fi + (gw * leaf.L.view(R, K, 1)).sum(1)
     fp = _mm(J2.transpose(1, 2), fi.view(B, P * 3, 1)).squeeze(-1)
+    c_b = None if leaf.B is leaf.G else metric_scale(leaf)  # B = c G: G's product, scaled
+    wB = wG if c_b is not None else wB
     cols = [wM] + ([] if wG is wM else [wG]) + ([] if (wB is wG or wB is wM) else [wB])
     jT = j.transpose(1, 2).contiguous()  # (B, n, P*K)
     wts = torch.stack([cc.view(B, P * K) for cc in cols], 1).unsqueeze(2)  # (B, |cols|, 1, P*K)
@@ -115,7 +118,7 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
         f=fp,
         M=Mp,
         G=Gp,
-        B=Bp,
+        B=Bp if c_b is None else scalar(c_b, Gp) * Gp,
         L=L.view(B, -1).sum(1),
         V=V.view(B, -1).sum(1),
         Phi=Phi.view(B, -1).sum(1),
