@@ -375,7 +375,7 @@ def _points_flat(q: torch.Tensor, qd: torch.Tensor | None):
     rot, pos, delta = _chain(q, c)
     R, o = rot[:, 1:], pos[:, 1:]  # links 1..7: (B, 7, 3, 3), (B, 7, 3)
     z = R[..., 2]  # (B, 7, 3) joint axes
-    top = torch.cat((R, o.unsqueeze(-1)), -1)  # (B, 7, 3, 4)
+    top = torch.cat((R, o.unsqueeze(-1)), -1).transpose(1, 2)  # (B, 3, 7, 4)
     if qd is not None:
         u = z * qd.unsqueeze(-1)  # (B, 7, 3)
         w = torch.cumsum(u, 1)  # angular velocities of links 1..7
@@ -391,9 +391,9 @@ def _points_flat(q: torch.Tensor, qd: torch.Tensor | None):
             _mm(alpha, c["S"]).view(B, N_JOINTS, 3, 3), w.unsqueeze(-1), w.unsqueeze(-2)
         ) - ((w * w).sum(-1, keepdim=True) * c["eye"]).view(B, N_JOINTS, 3, 3)
         WR = _mm(W, R)  # (B, 7, 3, 3)
-        top = torch.cat((top, torch.cat((WR, acc.unsqueeze(-1)), -1)), 2)  # (B, 7, 6, 4)
-    rows = top.shape[2]
-    H = top.permute(0, 2, 1, 3).reshape(B * rows, 4 * N_JOINTS)
+        top = torch.cat((top, torch.cat((WR, acc.unsqueeze(-1)), -1).transpose(1, 2)), 1)
+    rows = top.shape[1]
+    H = top.reshape(B * rows, 4 * N_JOINTS)  # (B * rows, 28): rows of the (B, rows, 7, 4) blocks
     pts = (H @ c["P"]).reshape(B, rows, K).transpose(1, 2)  # (B, K, rows)
     x = pts[..., :3]
     # Jacobians: J[k, a, j] = sum_e [x_k, 1]_e Zj[e, a, j], Zj from [z_j, o_j x z_j]

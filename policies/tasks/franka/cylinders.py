@@ -55,18 +55,16 @@ def _fillet_square(t: Tensor, fillet: float) -> tuple[Tensor, Tensor, Tensor]:
     ``P'`` and ``P''`` are positive on ``(0, 1)`` (their quadratic factors have no real roots), so
     ``Q`` is increasing and convex.
     """
-    k = scalar  # the numbers as cached 0-d tensors (bitwise the same arithmetic)
+    k = scalar  # the numbers as cached 0-d tensors
     f = k(fillet, t)
-    u = (t / f).clamp(0.0, 1.0)
+    u = (t / f).clamp_(0.0, 1.0)
+    d = (t - f).clamp_(min=0.0)  # beyond the fillet, t^2 = f^2 P(1) + d (2 f + d)
     u2 = u * u
     P = u2 * u * (k(3.0, t) + u * (u - k(3.0, t)))
     dP = u2 * (k(9.0, t) + u * (k(5.0, t) * u - k(12.0, t)))
     ddP = u * (k(18.0, t) + u * (k(20.0, t) * u - k(36.0, t)))
-    far = t >= f
-    Q = torch.where(far, t * t, k(fillet * fillet, t) * P)
-    dQ = torch.where(far, k(2.0, t) * t, f * dP)
-    ddQ = torch.where(far, torch.full_like(t, 2.0), ddP)
-    return Q, dQ, ddQ
+    Q = torch.addcmul(k(fillet * fillet, t) * P, d, d + k(2.0 * fillet, t))
+    return Q, torch.add(f * dP, d, alpha=2.0), ddP  # P'(1) = P''(1) = 2
 
 
 def cylinder_distance(

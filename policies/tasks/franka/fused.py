@@ -62,7 +62,7 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
     y, J, c = g.group_map(x, xd, stacked)  # (B, P, 3), (B, P, 3, 7), (B, P, 3)
     n = x.shape[1]
     J2 = J.reshape(B, P * 3, n)  # a view when J is a slice of the FK's (B, 25, 3, n)
-    v = _mm(J2, xd.unsqueeze(-1)).view(B, P, 3)
+    v = _mm(xd.unsqueeze(1), J2.transpose(1, 2)).view(B, P, 3)  # as a row: bmm is faster
     R = B * P
     xr, vr = y.reshape(R, 3), v.reshape(R, 3)
     inner = g.child.groups[0]
@@ -98,13 +98,13 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
         gq = gk.view(B, P, K, 3)
         j = gq[..., 0:1] * J[:, :, None, 0]
         for ax in (1, 2):
-            j = j + gq[..., ax : ax + 1] * J[:, :, None, ax]
+            j.addcmul_(gq[..., ax : ax + 1], J[:, :, None, ax])  # in place: j is fresh
         j = j.view(B, P * K, n)
     alpha = a - wM * (gk * c.reshape(R, 1, 3)).sum(-1)  # (R, K)
     fi = (gk * alpha.unsqueeze(-1)).sum(1)  # (R, 3)
     if gw is not None:  # h's L grad w, with the unweighted L
         fi = fi + (gw * leaf.L.view(R, K, 1)).sum(1)
-    fp = _mm(J2.transpose(1, 2), fi.view(B, P * 3, 1)).squeeze(-1)
+    fp = _mm(fi.view(B, 1, P * 3), J2).view(B, n)
     c_b = None if leaf.B is leaf.G else metric_scale(leaf)  # B = c G: G's product, scaled
     wB = wG if c_b is not None else wB
     cols = [wM] + ([] if wG is wM else [wG]) + ([] if (wB is wG or wB is wM) else [wB])
