@@ -94,12 +94,14 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
     # 3 runs about twice slower on CPU)
     if torch.compiler.is_compiling():
         j = _mm(gk, J.reshape(R, 3, n)).view(B, P * K, n)
-    else:
-        gq = gk.view(B, P, K, 3)
-        j = gq[..., 0:1] * J[:, :, None, 0]
-        for ax in (1, 2):
-            j.addcmul_(gq[..., ax : ax + 1], J[:, :, None, ax])  # in place: j is fresh
-        j = j.view(B, P * K, n)
+        jT = j.transpose(1, 2).contiguous()
+    else:  # summed straight into j^T's (B, n, P, K) layout, which the contraction reads
+        gq, Jt = gk.view(B, 1, P, K, 3), J.permute(0, 3, 1, 2).unsqueeze(-2)  # (B, n, P, 1, 3)
+        jT = x.new_zeros(B, n, P, K)
+        for ax in range(3):
+            jT.addcmul_(gq[..., ax], Jt[..., ax])
+        jT = jT.view(B, n, P * K)
+        j = jT.transpose(1, 2)  # (B, P*K, n)
     alpha = a - wM * (gk * c.reshape(R, 1, 3)).sum(-1)  # (R, K)
     fi = (gk * alpha.unsqueeze(-1)).sum(1)  # (R, 3)
     if gw is not None:  # h's L grad w, with the unweighted L
@@ -108,7 +110,6 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
     c_b = None if leaf.B is leaf.G else metric_scale(leaf)  # B = c G: G's product, scaled
     wB = wG if c_b is not None else wB
     cols = [wM] + ([] if wG is wM else [wG]) + ([] if (wB is wG or wB is wM) else [wB])
-    jT = j.transpose(1, 2).contiguous()  # (B, n, P*K)
     wts = torch.stack([cc.view(B, P * K) for cc in cols], 1).unsqueeze(2)  # (B, |cols|, 1, P*K)
     prods = _mm((wts * jT.unsqueeze(1)).view(B, len(cols) * n, P * K), j).split(n, 1)
     Mp = prods[0]
