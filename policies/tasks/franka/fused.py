@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from policies.rmp import NaturalRMP
+from policies.rmp.algebra import metric_scale, scalar
 from policies.robots.panda import _mm
 from policies.tasks.franka.maps import CylinderGroupMap, PandaPointsGroupMap
 
@@ -61,7 +62,7 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
     y, J, c = g.group_map(x, xd, stacked)  # (B, P, 3), (B, P, 3, 7), (B, P, 3)
     n = x.shape[1]
     J2 = J.reshape(B, P * 3, n)  # a view when J is a slice of the FK's (B, 25, 3, n)
-    v = _mm(J2, xd.unsqueeze(-1)).view(B, P, 3)
+    v = _mm(xd.unsqueeze(1), J2.transpose(1, 2)).view(B, P, 3)  # as a row: bmm is faster
     R = B * P
     xr, vr = y.reshape(R, 3), v.reshape(R, 3)
     inner = g.child.groups[0]
@@ -93,19 +94,22 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
     # 3 runs about twice slower on CPU)
     if torch.compiler.is_compiling():
         j = _mm(gk, J.reshape(R, 3, n)).view(B, P * K, n)
-    else:
-        gq = gk.view(B, P, K, 3)
-        j = gq[..., 0:1] * J[:, :, None, 0]
-        for ax in (1, 2):
-            j = j + gq[..., ax : ax + 1] * J[:, :, None, ax]
-        j = j.view(B, P * K, n)
+        jT = j.transpose(1, 2).contiguous()
+    else:  # summed straight into j^T's (B, n, P, K) layout, which the contraction reads
+        gq, Jt = gk.view(B, 1, P, K, 3), J.permute(0, 3, 1, 2).unsqueeze(-2)  # (B, n, P, 1, 3)
+        jT = x.new_zeros(B, n, P, K)
+        for ax in range(3):
+            jT.addcmul_(gq[..., ax], Jt[..., ax])
+        jT = jT.view(B, n, P * K)
+        j = jT.transpose(1, 2)  # (B, P*K, n)
     alpha = a - wM * (gk * c.reshape(R, 1, 3)).sum(-1)  # (R, K)
     fi = (gk * alpha.unsqueeze(-1)).sum(1)  # (R, 3)
     if gw is not None:  # h's L grad w, with the unweighted L
         fi = fi + (gw * leaf.L.view(R, K, 1)).sum(1)
-    fp = _mm(J2.transpose(1, 2), fi.view(B, P * 3, 1)).squeeze(-1)
+    fp = _mm(fi.view(B, 1, P * 3), J2).view(B, n)
+    c_b = None if leaf.B is leaf.G else metric_scale(leaf)  # B = c G: G's product, scaled
+    wB = wG if c_b is not None else wB
     cols = [wM] + ([] if wG is wM else [wG]) + ([] if (wB is wG or wB is wM) else [wB])
-    jT = j.transpose(1, 2).contiguous()  # (B, n, P*K)
     wts = torch.stack([cc.view(B, P * K) for cc in cols], 1).unsqueeze(2)  # (B, |cols|, 1, P*K)
     prods = _mm((wts * jT.unsqueeze(1)).view(B, len(cols) * n, P * K), j).split(n, 1)
     Mp = prods[0]
@@ -115,7 +119,7 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
         f=fp,
         M=Mp,
         G=Gp,
-        B=Bp,
+        B=Bp if c_b is None else scalar(c_b, Gp) * Gp,
         L=L.view(B, -1).sum(1),
         V=V.view(B, -1).sum(1),
         Phi=Phi.view(B, -1).sum(1),
