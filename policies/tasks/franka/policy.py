@@ -20,11 +20,10 @@ INDUCTOR_OPTIONS: dict[str, int] = {
     "realize_reads_threshold": 2,
 }
 """Inductor settings of the Franka trees' compiled path (:meth:`RMPPolicy.compile`). Inductor's
-defaults (50 ops, 4 reads) inline long pointwise chains into every consumer: the Panda
-kinematics and per-point Jacobians were recomputed inside the loops over control points and
-cylinders, and one fused loop took two thirds of a batch-10,000 call. Materialising a buffer
-after 8 ops or 2 reads: expert at batch 10,000 45k -> 69k states/s, one state unchanged (AMD EPYC,
-one thread). Not for the 2-D trees: 3.9M -> 3.1M states/s there."""
+defaults (50 ops, 4 reads) inline long pointwise chains into every consumer, so the Panda
+kinematics and per-point Jacobians would be recomputed inside the loops over control points and
+cylinders; a buffer is materialised after 8 ops or 2 reads instead. Not for the 2-D trees, whose
+short chains run faster inlined."""
 
 
 def franka_policy(
