@@ -311,17 +311,19 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
         same_g = r.G is r.M
         same_b = r.B is r.G
         zero_b = getattr(r.B, _ZERO, False)
+        c_b = None if same_b or zero_b else metric_scale(r)  # B = c G: J^T B J = c J^T G J
         if getattr(J, _IDENTITY, False):
             # J = I: J^T A J = A, J^T v = v
             a = r.f if getattr(c, _ZERO, False) else r.f - _mv(r.M, c)
             Gxd = None if gw is None else _mv(r.G, xd)
             if w is None:
                 f_i, M_i, G_i, B_i = a, r.M, r.G, r.B
+                c_b = None  # r.B is c G_i already
             else:
                 f_i, w3 = w.unsqueeze(-1) * a, w.reshape(-1, 1, 1)
                 M_i = w3 * r.M
                 G_i = M_i if same_g else w3 * r.G
-                B_i = G_i if same_b else (r.B if zero_b else w3 * r.B)
+                B_i = G_i if same_b or c_b is not None else (r.B if zero_b else w3 * r.B)
         elif J.shape[-2] == 1:
             # one-dimensional child: J^T a J = a j j^T with j = J[:, 0]
             j = J[:, 0]
@@ -333,12 +335,15 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
                 a = w * a
                 m = w * m
                 g = m if same_g else w * g
-                b = g if same_b else w * b
+                b = g if same_b or c_b is not None else w * b
             jj = _outer(j)
             f_i = a.unsqueeze(-1) * j
             M_i = _scale(m, jj)
             G_i = M_i if same_g else _scale(g, jj)
-            B_i = G_i if same_b else (_zero_curvature(M_i) if zero_b else _scale(b, jj))
+            if same_b or c_b is not None:
+                B_i = G_i  # c G: tagged below
+            else:
+                B_i = _zero_curvature(M_i) if zero_b else _scale(b, jj)
             Gxd = None if gw is None else Gxd_s.unsqueeze(-1) * j
         else:
             JT = J.transpose(-1, -2)
@@ -346,21 +351,18 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
             f_i = _mv(JT, a)
             M_i = _matmul(_matmul(JT, r.M), J)
             G_i = M_i if same_g else _matmul(_matmul(JT, r.G), J)
-            c_b = None if same_b or zero_b else metric_scale(r)
-            if same_b:
+            if same_b or c_b is not None:
                 B_i = G_i
-            elif zero_b:
-                B_i = _zero_curvature(M_i)
-            elif c_b is not None:  # B = c G: J^T B J = c J^T G J
-                B_i = scalar(c_b, G_i) * G_i
             else:
-                B_i = _matmul(_matmul(JT, r.B), J)
+                B_i = _zero_curvature(M_i) if zero_b else _matmul(_matmul(JT, r.B), J)
             Gxd = None if gw is None else _mv(G_i, xd)
             if w is not None:
                 f_i = w.unsqueeze(-1) * f_i
                 M_i = _scale(w, M_i)
                 G_i = M_i if same_g else _scale(w, G_i)
-                B_i = G_i if same_b else (B_i if zero_b else _scale(w, B_i))
+                B_i = G_i if same_b or c_b is not None else (B_i if zero_b else _scale(w, B_i))
+        if c_b is not None:
+            B_i = scaled_metric(c_b, G_i)
         if w is not None:
             if gw is not None:
                 # h = L grad w - (xd . grad w) J^T G J xd   (G unweighted)
