@@ -25,7 +25,7 @@ from typing import TypeVar
 import torch
 from torch import Tensor
 
-from policies.rmp.small import SMALL, dot, mv
+from policies.rmp.small import dot, mv
 
 __all__ = [
     "NaturalRMP",
@@ -103,13 +103,6 @@ def bdot(A: Tensor, v: Tensor) -> Tensor:
     """``A_i . v`` for stacked rows: ``(B, N, n), (B, n) -> (B, N)`` (a batched matmul in eager,
     a fusable broadcast product under ``torch.compile``)."""
     return dot(A, v.unsqueeze(1))
-
-
-def _mv(A: Tensor, v: Tensor) -> Tensor:
-    """Batched matrix-vector product ``(B, m, n) x (B, n) -> (B, m)``."""
-    if A.shape[-1] <= SMALL:
-        return mv(A, v)
-    return _matmul(A, v.unsqueeze(-1)).squeeze(-1)
 
 
 # Fast-path markers. The closed-form maps tag the tensors they create (a Python attribute on the
@@ -281,7 +274,7 @@ def pushforward(
         return y, xd, J, Jdot_xdot
     if J.shape[-2] == 1:
         return y, dot(J[:, 0], xd, keepdim=True), J, Jdot_xdot
-    return y, _mv(J, xd), J, Jdot_xdot
+    return y, mv(J, xd), J, Jdot_xdot
 
 
 def _scale(s: Tensor, A: Tensor) -> Tensor:
@@ -314,8 +307,8 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
         c_b = None if same_b or zero_b else metric_scale(r)  # B = c G: J^T B J = c J^T G J
         if getattr(J, _IDENTITY, False):
             # J = I: J^T A J = A, J^T v = v
-            a = r.f if getattr(c, _ZERO, False) else r.f - _mv(r.M, c)
-            Gxd = None if gw is None else _mv(r.G, xd)
+            a = r.f if getattr(c, _ZERO, False) else r.f - mv(r.M, c)
+            Gxd = None if gw is None else mv(r.G, xd)
             if w is None:
                 f_i, M_i, G_i, B_i = a, r.M, r.G, r.B
                 c_b = None  # r.B is c G_i already
@@ -347,15 +340,15 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
             Gxd = None if gw is None else Gxd_s.unsqueeze(-1) * j
         else:
             JT = J.transpose(-1, -2)
-            a = r.f if getattr(c, _ZERO, False) else r.f - _mv(r.M, c)
-            f_i = _mv(JT, a)
+            a = r.f if getattr(c, _ZERO, False) else r.f - mv(r.M, c)
+            f_i = mv(JT, a)
             M_i = _matmul(_matmul(JT, r.M), J)
             G_i = M_i if same_g else _matmul(_matmul(JT, r.G), J)
             if same_b or c_b is not None:
                 B_i = G_i
             else:
                 B_i = _zero_curvature(M_i) if zero_b else _matmul(_matmul(JT, r.B), J)
-            Gxd = None if gw is None else _mv(G_i, xd)
+            Gxd = None if gw is None else mv(G_i, xd)
             if w is not None:
                 f_i = w.unsqueeze(-1) * f_i
                 M_i = _scale(w, M_i)

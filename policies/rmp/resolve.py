@@ -13,8 +13,8 @@ import math
 import torch
 from torch import Tensor
 
-from policies.rmp.algebra import _eye, _fusing, _matmul, _mv, scalar
-from policies.rmp.small import dot
+from policies.rmp.algebra import _eye, _fusing, _matmul, scalar
+from policies.rmp.small import dot, mv
 
 __all__ = ["resolve"]
 
@@ -145,7 +145,7 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
     )
 
     def step(r: Tensor) -> Tensor:
-        rhs = torch.where(okv, r, _mv(MT, r))
+        rhs = torch.where(okv, r, mv(MT, r))
         if n <= _FUSED_LU_SOLVE and _fusing():
             return _lu_solve_fused(LU2, piv2, rhs)
         return torch.linalg.lu_solve(LU2, piv2, rhs.unsqueeze(-1)).squeeze(-1)
@@ -153,5 +153,5 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
     # iterated Tikhonov (iterative refinement on the regular entries)
     a = step(f)
     for _ in range(_TIKHONOV_STEPS - 1):
-        a = a + step(f - _mv(M, a))
+        a = a + step(f - mv(M, a))
     return a

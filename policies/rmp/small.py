@@ -36,10 +36,11 @@ def dot(a: Tensor, b: Tensor, keepdim: bool = False) -> Tensor:
     n = a.shape[-1]
     if n > SMALL or b.shape[-1] != n or not _closed_form(a, b, n):
         out = torch.linalg.vecdot(a, b)  # (a * b).sum(-1) in one call
-    else:
-        out = a[..., 0] * b[..., 0]
+    else:  # equal shapes: one product, its columns added (a broadcast product is slow here)
+        p = a * b if a.shape == b.shape else None
+        out = a[..., 0] * b[..., 0] if p is None else p[..., 0]
         for k in range(1, n):
-            out = out + a[..., k] * b[..., k]
+            out = out + (a[..., k] * b[..., k] if p is None else p[..., k])
     return out.unsqueeze(-1) if keepdim else out
 
 
