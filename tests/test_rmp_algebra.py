@@ -309,3 +309,40 @@ def test_scaled_damping_tag_counts_only_with_its_own_metric():
     )
     out = pullback([PullbackTerm(r2, Jd, torch.zeros(B, 2, dtype=torch.float64))], xd)
     torch.testing.assert_close(out.B, Jd.transpose(1, 2) @ (0.3 * G2) @ Jd, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("jacobian", ["identity", "one-row", "general"])
+def test_scaled_damping_stays_tagged_through_weighted_edges(jacobian):
+    """A child damping ``B = c G`` pulls back through a weighted edge (identity, 1-D and general
+    Jacobian) as ``w J^T B J``, and the result is again tagged ``c G`` of the pulled-back metric,
+    so an ancestor scales instead of contracting."""
+    from policies.rmp.algebra import _identity_jacobian, metric_scale, scaled_metric
+
+    g = torch.Generator().manual_seed(11)
+    B, n = 6, 3
+    m = {"identity": n, "one-row": 1, "general": 2}[jacobian]
+    A = torch.randn(B, m, m, generator=g, dtype=DT)
+    G = A @ A.transpose(1, 2) + torch.eye(m, dtype=DT)
+    child = NaturalRMP(
+        f=torch.randn(B, m, generator=g, dtype=DT),
+        M=G + 0.5 * torch.eye(m, dtype=DT),
+        G=G,
+        B=scaled_metric(0.4, G),
+        L=torch.randn(B, generator=g, dtype=DT),
+        V=torch.randn(B, generator=g, dtype=DT),
+        Phi=torch.randn(B, generator=g, dtype=DT),
+    )
+    x = torch.randn(B, n, generator=g, dtype=DT)
+    J = (
+        _identity_jacobian(x)
+        if jacobian == "identity"
+        else torch.randn(B, m, n, generator=g, dtype=DT)
+    )
+    w = torch.rand(B, generator=g, dtype=DT) + 0.5
+    gw = torch.randn(B, n, generator=g, dtype=DT)
+    term = PullbackTerm(child, J, torch.randn(B, m, generator=g, dtype=DT), w, gw)
+    out = pullback([term], torch.randn(B, n, generator=g, dtype=DT))
+    Jf = J.contiguous()
+    want = w.view(-1, 1, 1) * (Jf.transpose(1, 2) @ (0.4 * G) @ Jf)
+    torch.testing.assert_close(out.B, want, rtol=1e-12, atol=1e-14)
+    assert metric_scale(out) == 0.4
