@@ -14,6 +14,7 @@ import torch
 from torch import Tensor
 
 from policies.rmp.algebra import scalar
+from policies.rmp.small import dot, norm
 
 __all__ = [
     "CYLINDER_FILLET",
@@ -107,7 +108,7 @@ def cylinder_distance(
     """
     tiny = torch.finfo(x.dtype).tiny
     e = x[..., :2] - center
-    rho = e.norm(dim=-1).clamp_min(tiny)
+    rho = norm(e).clamp_min(tiny)
     u = e / rho.unsqueeze(-1)
     f = scalar(fillet, x)
     a = rho - radius + f
@@ -122,8 +123,8 @@ def cylinder_distance(
     if xd is None:
         return D, grad, None
     vxy, vz = xd[..., :2], xd[..., 2]
-    adot = (u * vxy).sum(-1)
-    add = ((vxy * vxy).sum(-1) - adot * adot) / rho  # d^2 a [v, v]; d^2 b [v, v] = 0
+    adot = dot(u, vxy)
+    add = (dot(vxy, vxy) - adot * adot) / rho  # d^2 a [v, v]; d^2 b [v, v] = 0
     Sdot = dQa * adot + dQb * vz
     Sdd = ddQa * adot * adot + dQa * add + ddQb * vz * vz
     Dsdot = half * Sdot / Ds

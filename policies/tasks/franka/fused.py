@@ -17,6 +17,7 @@ from torch import Tensor
 
 from policies.rmp import NaturalRMP
 from policies.rmp.algebra import metric_scale, scalar
+from policies.rmp.small import dot, mv
 from policies.robots.panda import _mm
 from policies.tasks.franka.maps import CylinderGroupMap, PandaPointsGroupMap
 
@@ -70,7 +71,7 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
     istacked = inner.stacked_aux(xr, g.row_aux(stacked))
     yo, Jo, co = inner.group_map(xr, vr, istacked)  # (R, K, 1), (R, K, 1, 3), (R, K, 1)
     gk = Jo.view(R, K, 3)
-    yd = (gk * vr.unsqueeze(1)).sum(-1)  # (R, K)
+    yd = dot(gk, vr.unsqueeze(1))  # (R, K)
     leaf = inner.child.leaf.evaluate(yo.reshape(R * K, 1), yd.reshape(R * K, 1), {})
     f = leaf.f.view(R, K)
     Ms = leaf.M.view(R, K)
@@ -83,7 +84,7 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
         a = w * a
         wM, wG, wB = w * Ms, w * Gs, w * Bs
         if gw is not None:
-            a = a - (gw * vr.unsqueeze(1)).sum(-1) * Gs * yd
+            a = a - dot(gw, vr.unsqueeze(1)) * Gs * yd
         L, V, Phi = w * L, w * V, w * Phi
     else:
         gw = None
@@ -102,16 +103,15 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
             jT.addcmul_(gq[..., ax], Jt[..., ax])
         jT = jT.view(B, n, P * K)
         j = jT.transpose(1, 2)  # (B, P*K, n)
-    alpha = a - wM * (gk * c.reshape(R, 1, 3)).sum(-1)  # (R, K)
-    fi = (gk * alpha.unsqueeze(-1)).sum(1)  # (R, 3)
+    alpha = a - wM * dot(gk.view(B, P, K, 3), c.unsqueeze(2)).view(R, K)  # (R, K)
+    fi = mv(gk.transpose(1, 2), alpha)  # (R, 3)
     if gw is not None:  # h's L grad w, with the unweighted L
-        fi = fi + (gw * leaf.L.view(R, K, 1)).sum(1)
+        fi = fi + mv(gw.transpose(1, 2), leaf.L.view(R, K))
     fp = _mm(fi.view(B, 1, P * 3), J2).view(B, n)
     c_b = None if leaf.B is leaf.G else metric_scale(leaf)  # B = c G: G's product, scaled
     wB = wG if c_b is not None else wB
     cols = [wM] + ([] if wG is wM else [wG]) + ([] if (wB is wG or wB is wM) else [wB])
-    wts = torch.stack([cc.view(B, P * K) for cc in cols], 1).unsqueeze(2)  # (B, |cols|, 1, P*K)
-    prods = _mm((wts * jT.unsqueeze(1)).view(B, len(cols) * n, P * K), j).split(n, 1)
+    prods = [_mm(jT * cc.view(B, 1, P * K), j) for cc in cols]  # one weighted copy at a time
     Mp = prods[0]
     Gp = Mp if wG is wM else prods[1]
     Bp = Gp if wB is wG else (Mp if wB is wM else prods[-1])
