@@ -89,10 +89,9 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
     else:
         gw = None
         wM, wG, wB = Ms, Gs, Bs
-    # level 2: j_ik = J_i^T g_ik, (B, P*K, n); on the FK's contiguous (B, 25, 3, n) Jacobians
-    # with a zero row for the ee (J is their slice [:, 1:]; reshaping it to rows would copy it)
-    # (the sum over the 3 task coordinates written out: a batched matmul with an inner size of
-    # 3 runs about twice slower on CPU)
+    # level 2: j_ik = J_i^T g_ik, (B, P*K, n), on the FK's contiguous (B, 25, 3, n) Jacobians (J is
+    # their slice [:, 1:]; reshaping it to rows would copy it), the sum over the 3 task coordinates
+    # written out (a batched matmul with an inner size of 3 runs about twice slower on CPU)
     if torch.compiler.is_compiling():
         j = _mm(gk, J.reshape(R, 3, n)).view(B, P * K, n)
         jT = j.transpose(1, 2).contiguous()
