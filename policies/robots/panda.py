@@ -287,12 +287,6 @@ def _chain(q: torch.Tensor, c: dict[str, torch.Tensor]):
     return rot, pos, delta
 
 
-def _frames(q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Link origins (B, 8, 3) and rotations (B, 8, 3, 3) for flat q (B, 7)."""
-    rot, pos, _ = _chain(q, _constants(q.dtype, q.device))
-    return pos, rot
-
-
 def _points_from_frames(pos: torch.Tensor, rot: torch.Tensor) -> torch.Tensor:
     c = _constants(pos.dtype, pos.device)
     links = c["links"]
@@ -311,7 +305,7 @@ def panda_fk(q: torch.Tensor) -> PandaFK:
     _check_q(q)
     batch = q.shape[:-1]
     flat = q.reshape(-1, N_JOINTS)
-    pos, rot = _frames(flat)
+    rot, pos, _ = _chain(flat, _constants(flat.dtype, flat.device))
     pts = _points_from_frames(pos, rot)
     return PandaFK(
         pos.reshape(*batch, 8, 3),
@@ -375,7 +369,9 @@ def _points_flat(q: torch.Tensor, qd: torch.Tensor | None):
     rot, pos, delta = _chain(q, c)
     R, o = rot[:, 1:], pos[:, 1:]  # links 1..7: (B, 7, 3, 3), (B, 7, 3)
     z = R[..., 2]  # (B, 7, 3) joint axes
-    top = torch.cat((R, o.unsqueeze(-1)), -1).transpose(1, 2)  # (B, 3, 7, 4)
+    rows = 3 if qd is None else 6  # the blocks' rows, written straight into H's (B, rows, 7, 4)
+    H = q.new_empty(B, rows // 3, 3, N_JOINTS, 4)
+    H[:, 0, ..., :3], H[:, 0, ..., 3] = R.transpose(1, 2), o.transpose(1, 2)
     if qd is not None:
         u = z * qd.unsqueeze(-1)  # (B, 7, 3)
         w = torch.cumsum(u, 1)  # angular velocities of links 1..7
@@ -391,9 +387,8 @@ def _points_flat(q: torch.Tensor, qd: torch.Tensor | None):
             _mm(alpha, c["S"]).view(B, N_JOINTS, 3, 3), w.unsqueeze(-1), w.unsqueeze(-2)
         ) - ((w * w).sum(-1, keepdim=True) * c["eye"]).view(B, N_JOINTS, 3, 3)
         WR = _mm(W, R)  # (B, 7, 3, 3)
-        top = torch.cat((top, torch.cat((WR, acc.unsqueeze(-1)), -1).transpose(1, 2)), 1)
-    rows = top.shape[1]
-    H = top.reshape(B * rows, 4 * N_JOINTS)  # (B * rows, 28): rows of the (B, rows, 7, 4) blocks
+        H[:, 1, ..., :3], H[:, 1, ..., 3] = WR.transpose(1, 2), acc.transpose(1, 2)
+    H = H.view(B * rows, 4 * N_JOINTS)
     pts = (H @ c["P"]).reshape(B, rows, K).transpose(1, 2)  # (B, K, rows)
     x = pts[..., :3]
     # Jacobians: J[k, a, j] = sum_e [x_k, 1]_e Zj[e, a, j], Zj from [z_j, o_j x z_j]
