@@ -79,11 +79,11 @@ class RMPPolicy(BasePolicy):
     def act_eager(self, obs: dict[str, Tensor]) -> Tensor:
         """:meth:`act` on the eager path, compiled or not (batches of varying size)."""
         q, qd, aux = self.adapter(obs)
-        return self.tree(q, qd, aux).qdd
+        return self.tree(q, qd, aux, metrics=False).qdd
 
     def _act_lyapunov_eager(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         q, qd, aux = self.adapter(obs)
-        out = self.tree(q, qd, aux)
+        out = self.tree(q, qd, aux, metrics=False)
         return out.qdd, out.V
 
     def act(self, obs: dict[str, Tensor]) -> Tensor:

@@ -29,9 +29,9 @@ def test_energy_identity_fails_without_h(monkeypatch):
 
     original = algebra.pullback
 
-    def pullback_without_h(terms, xd):
+    def pullback_without_h(terms, xd, **kw):
         stripped = [algebra.PullbackTerm(t.rmp, t.J, t.Jdot_xdot, t.w, None) for t in terms]
-        return original(stripped, xd)
+        return original(stripped, xd, **kw)
 
     monkeypatch.setattr("policies.rmp.tree.pullback", pullback_without_h)
     assert energy_residual(tree, q, qd, aux) > 1e-3
@@ -43,12 +43,12 @@ def test_energy_identity_fails_without_curvature(monkeypatch):
     q, qd, aux = random_state(5)
     original = algebra.pullback
 
-    def pullback_flat(terms, xd):
+    def pullback_flat(terms, xd, **kw):
         stripped = [
             algebra.PullbackTerm(t.rmp, t.J, torch.zeros_like(t.Jdot_xdot), t.w, t.grad_w)
             for t in terms
         ]
-        return original(stripped, xd)
+        return original(stripped, xd, **kw)
 
     monkeypatch.setattr("policies.rmp.tree.pullback", pullback_flat)
     assert energy_residual(tree, q, qd, aux) > 1e-3

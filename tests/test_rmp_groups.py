@@ -181,8 +181,8 @@ def test_energy_identity_fails_without_h_inside_group(monkeypatch):
     assert energy_residual(grouped, q, qd, aux) <= 1e-6
     original = group_pullback.pullback_group
 
-    def without_h(rmp, J, Jdot_xdot, yd, xd, w=None, grad_w=None):
-        return original(rmp, J, Jdot_xdot, yd, xd, w, None)
+    def without_h(rmp, J, Jdot_xdot, yd, xd, w=None, grad_w=None, **kw):
+        return original(rmp, J, Jdot_xdot, yd, xd, w, None, **kw)
 
     monkeypatch.setattr("policies.rmp.tree.pullback_group", without_h)
     assert energy_residual(grouped, q, qd, aux) > 1e-3

@@ -163,12 +163,12 @@ def one_step_change(
         ``(V(s') - V(s), V(s), a)``: ``(N,)``, ``(N,)`` and the unclipped action ``(N, n)``.
     """
     q, qd, aux = policy.adapter(obs)
-    out = policy.tree(q, qd, aux)
+    out = policy.tree(q, qd, aux, metrics=False)
     dt = float(dt)
     a = torch.clamp(out.qdd, low, high)
     q1 = q + dt * qd + (0.5 * dt**2) * a
     qd1 = qd + dt * a
-    V1 = policy.tree(q1, qd1, aux).V
+    V1 = policy.tree(q1, qd1, aux, metrics=False).V
     return V1 - out.V, out.V, out.qdd
 
 

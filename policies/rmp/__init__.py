@@ -4,12 +4,7 @@ Batch-first torch throughout; see :mod:`policies.rmp.algebra` for the equations 
 :mod:`policies.rmp.groups` for stacked groups of N identical children (``Node.add_group``).
 """
 
-from policies.rmp.algebra import (
-    NaturalRMP,
-    PullbackTerm,
-    pullback,
-    pushforward,
-)
+from policies.rmp.algebra import NaturalRMP, PullbackTerm, pullback, pushforward
 from policies.rmp.errors import (
     AuxKeyError,
     GainError,
@@ -30,14 +25,7 @@ from policies.rmp.group_weights import (
     as_group_weight,
     stacked_mlp,
 )
-from policies.rmp.groups import (
-    CopyMaps,
-    Group,
-    GroupMap,
-    PerCopyMap,
-    expand_rows,
-    split_rows,
-)
+from policies.rmp.groups import CopyMaps, Group, GroupMap, PerCopyMap, expand_rows, split_rows
 from policies.rmp.leaves import (
     CollisionAvoidance,
     Damper,

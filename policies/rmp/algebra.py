@@ -27,13 +27,7 @@ from torch import Tensor
 
 from policies.rmp.small import dot, mv
 
-__all__ = [
-    "NaturalRMP",
-    "PullbackTerm",
-    "add_rmps",
-    "pullback",
-    "pushforward",
-]
+__all__ = ["NaturalRMP", "PullbackTerm", "add_rmps", "pullback", "pushforward"]
 
 
 @dataclass(frozen=True)
@@ -43,8 +37,8 @@ class NaturalRMP:
     Attributes:
         f: Force map, ``(B, n)``.
         M: Inertia matrix, ``(B, n, n)``.
-        G: Metric of the (pulled-back) GDS, ``(B, n, n)``.
-        B: Damping matrix of the (pulled-back) GDS, ``(B, n, n)``.
+        G: Metric of the (pulled-back) GDS, ``(B, n, n)``; ``None`` if not formed (``metrics``).
+        B: Damping matrix of the (pulled-back) GDS, ``(B, n, n)``; ``None`` as ``G``.
         L: Lagrangian-like value ``1/2 xdot^T G xdot - Phi`` (weighted sums above leaves), ``(B,)``.
         V: Lyapunov value ``1/2 xdot^T G xdot + Phi`` (weighted sums above leaves), ``(B,)``.
         Phi: Potential (weighted sums above leaves), ``(B,)``.
@@ -52,8 +46,8 @@ class NaturalRMP:
 
     f: Tensor
     M: Tensor
-    G: Tensor
-    B: Tensor
+    G: Tensor | None
+    B: Tensor | None
     L: Tensor
     V: Tensor
     Phi: Tensor
@@ -282,12 +276,14 @@ def _scale(s: Tensor, A: Tensor) -> Tensor:
     return s.reshape(-1, 1, 1) * A
 
 
-def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
+def pullback(terms: Sequence[PullbackTerm], xd: Tensor, *, metrics: bool = True) -> NaturalRMP:
     """pullback* (paper Eq. 5): combine the children of one node into the node's RMP.
 
     Args:
         terms: One :class:`PullbackTerm` per child (at least one).
         xd: The parent velocity, ``(B, n)``; needed by the correction ``h_i``.
+        metrics: Form ``G`` and ``B``. They feed neither the node's ``f``, ``M`` nor ``V``, only
+            its parent's pullback*: ``False`` (the root of an action) leaves them ``None``.
 
     Returns:
         The parent's :class:`NaturalRMP`.
@@ -301,8 +297,10 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
         J, c, w = t.J, t.Jdot_xdot, t.w
         gw = None if w is None else t.grad_w
         L_i, V_i, Phi_i = r.L, r.V, r.Phi
-        same_g = r.G is r.M
-        same_b = r.B is r.G
+        # without metrics, G_i and B_i alias M_i (never formed) unless h reads J^T G_i J below
+        alias = not metrics and (gw is None or getattr(J, _IDENTITY, False) or J.shape[-2] == 1)
+        same_g = alias or r.G is r.M
+        same_b = alias or r.B is r.G
         zero_b = getattr(r.B, _ZERO, False)
         c_b = None if same_b or zero_b else metric_scale(r)  # B = c G: J^T B J = c J^T G J
         if getattr(J, _IDENTITY, False):
@@ -366,9 +364,12 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor) -> NaturalRMP:
         if f is None:
             f, M, G, Bm, L, V, Phi = f_i, M_i, G_i, B_i, L_i, V_i, Phi_i
         else:
-            f, M, Bm = f + f_i, M + M_i, _add_b(Bm, B_i)
-            G = M if g_is_m else G + G_i
+            f, M = f + f_i, M + M_i
+            if metrics:
+                G, Bm = (M if g_is_m else G + G_i), _add_b(Bm, B_i)
             L, V, Phi = L + L_i, V + V_i, Phi + Phi_i
+    if not metrics:
+        G = Bm = None
     return NaturalRMP(f=f, M=M, G=G, B=Bm, L=L, V=V, Phi=Phi)
 
 
@@ -380,8 +381,11 @@ def _add_b(a: Tensor, b: Tensor) -> Tensor:
 
 
 def add_rmps(a: NaturalRMP, b: NaturalRMP) -> NaturalRMP:
-    """The sum of two children's pulled-back contributions (``G is M`` kept where both have it)."""
+    """The sum of two children's pulled-back contributions (``G is M`` kept where both have it;
+    without metrics, ``G`` and ``B`` are ``None`` in both and in the sum)."""
     M = a.M + b.M
-    G = M if (a.G is a.M and b.G is b.M) else a.G + b.G
-    Bm = G if (a.B is a.G and b.B is b.G) else _add_b(a.B, b.B)
+    G = Bm = None
+    if a.G is not None:
+        G = M if (a.G is a.M and b.G is b.M) else a.G + b.G
+        Bm = G if (a.B is a.G and b.B is b.G) else _add_b(a.B, b.B)
     return NaturalRMP(f=a.f + b.f, M=M, G=G, B=Bm, L=a.L + b.L, V=a.V + b.V, Phi=a.Phi + b.Phi)

@@ -39,6 +39,8 @@ def pullback_group(
     xd: Tensor,
     w: Tensor | None = None,
     grad_w: Tensor | None = None,
+    *,
+    metrics: bool = True,
 ) -> NaturalRMP:
     """pullback* of a stacked group of N children in one contraction over N.
 
@@ -55,6 +57,7 @@ def pullback_group(
         w: Weights ``(B, N)``; ``None`` is the constant 1.
         grad_w: Weight gradients with respect to the parent configuration ``(B, N, n)``;
             ``None`` is zero.
+        metrics: Form ``G`` and ``B`` (``False``: ``None``, as in :func:`pullback`).
 
     Returns:
         The group's contribution to the parent's :class:`NaturalRMP` (to be added to the other
@@ -64,7 +67,7 @@ def pullback_group(
     same_g = rmp.G is rmp.M
     same_b = rmp.B is rmp.G
     zero_b = getattr(rmp.B, _ZERO, False)  # a leaf without damping (tagged zeros)
-    c_b = None if same_b or zero_b else metric_scale(rmp)  # B = c G on every row
+    c_b = None if same_b or zero_b or not metrics else metric_scale(rmp)  # B = c G on every row
     gw_added = False  # h's L grad w already in fp
     f = rmp.f.view(Bsz, N, m)
     L, V, Phi = rmp.L.view(Bsz, N), rmp.V.view(Bsz, N), rmp.Phi.view(Bsz, N)
@@ -77,10 +80,10 @@ def pullback_group(
         if w is not None:
             a = w * a
             wM = w * Ms
-            wG = wM if same_g else w * Gs
-            wB = wG if same_b else (Bs if zero_b or c_b is not None else w * Bs)
+            wG = wM if same_g or not metrics else w * Gs
+            wB = wG if same_b or not metrics else (Bs if zero_b or c_b is not None else w * Bs)
         else:
-            wM, wG, wB = Ms, Gs, Bs
+            wM, wG, wB = (Ms, Gs, Bs) if metrics else (Ms, Ms, Ms)
         if grad_w is not None:
             s = bdot(grad_w, xd)  # xd . grad w_i, (B, N)
             a = a - s * Gs * yd[..., 0]
@@ -141,7 +144,7 @@ def pullback_group(
 
         Mp = contract(wM)
         Gp = Mp if wG is wM else contract(wG)
-        if zero_b:
+        if zero_b and metrics:
             Bp = _zero_curvature(Mp)
         elif wB is wG or wB is wM:
             Bp = Gp if wB is wG else Mp
@@ -158,10 +161,10 @@ def pullback_group(
             a = w.unsqueeze(-1) * a
             w4 = w.view(Bsz, N, 1, 1)
             wM = w4 * M
-            wG = wM if same_g else w4 * G
-            wB = wG if same_b else (Bd if zero_b else w4 * Bd)
+            wG = wM if same_g or not metrics else w4 * G
+            wB = wG if same_b or not metrics else (Bd if zero_b else w4 * Bd)
         else:
-            wM, wG, wB = M, G, Bd
+            wM, wG, wB = (M, G, Bd) if metrics else (M, M, M)
         if grad_w is not None:
             s = bdot(grad_w, xd)
             a = a - s.unsqueeze(-1) * (G @ yd.unsqueeze(-1))[..., 0]
@@ -170,7 +173,7 @@ def pullback_group(
         fp = _matmul(J2T, a.reshape(Bsz, N * m, 1)).squeeze(-1)
         Mp = _matmul(J2T, (wM @ J).reshape(Bsz, N * m, n))
         Gp = Mp if wG is wM else _matmul(J2T, (wG @ J).reshape(Bsz, N * m, n))
-        if zero_b:
+        if zero_b and metrics:
             Bp = _zero_curvature(Mp)
         else:
             Bp = Gp if wB is wG else _matmul(J2T, (wB @ J).reshape(Bsz, N * m, n))
@@ -181,6 +184,8 @@ def pullback_group(
             fp = fp + _matmul(grad_w.transpose(1, 2), L.unsqueeze(-1)).squeeze(-1)
     if w is not None:
         L, V, Phi = w * L, w * V, w * Phi
+    if not metrics:
+        Gp = Bp = None
     return NaturalRMP(f=fp, M=Mp, G=Gp, B=Bp, L=_sum1(L), V=_sum1(V), Phi=_sum1(Phi))
 
 

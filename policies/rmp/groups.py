@@ -65,14 +65,7 @@ from policies.rmp.algebra import constant_like
 from policies.rmp.errors import ShapeError, TreeStructureError
 from policies.rmp.maps import TaskMap
 
-__all__ = [
-    "CopyMaps",
-    "Group",
-    "GroupMap",
-    "PerCopyMap",
-    "expand_rows",
-    "split_rows",
-]
+__all__ = ["CopyMaps", "Group", "GroupMap", "PerCopyMap", "expand_rows", "split_rows"]
 
 Aux = dict[str, Tensor]
 AuxSource = str | Sequence[str] | Tensor

@@ -26,20 +26,8 @@ from dataclasses import dataclass, fields
 
 from torch import Tensor, nn
 
-from policies.rmp.algebra import (
-    NaturalRMP,
-    PullbackTerm,
-    add_rmps,
-    bdot,
-    pullback,
-    pushforward,
-)
-from policies.rmp.errors import (
-    MissingAuxError,
-    ShapeError,
-    TreeStructureError,
-    UnknownAuxError,
-)
+from policies.rmp.algebra import NaturalRMP, PullbackTerm, add_rmps, bdot, pullback, pushforward
+from policies.rmp.errors import MissingAuxError, ShapeError, TreeStructureError, UnknownAuxError
 from policies.rmp.group_pullback import pullback_group
 from policies.rmp.group_weights import as_group_weight
 from policies.rmp.groups import Group, GroupMap
@@ -211,8 +199,8 @@ class RMPOutput:
         qdd: The resolved acceleration ``M^+ f``, ``(B, n)``.
         f: Root force ``(B, n)``.
         M: Root inertia ``(B, n, n)``.
-        G: Root metric ``(B, n, n)``.
-        B: Root (pulled-back, weighted) damping ``(B, n, n)``.
+        G: Root metric ``(B, n, n)``; ``None`` from ``forward(metrics=False)``.
+        B: Root (pulled-back, weighted) damping ``(B, n, n)``; ``None`` as ``G``.
         L: Root Lagrangian value ``(B,)``.
         V: Root Lyapunov value (Theorem 2) ``(B,)``.
         Phi: Root potential ``(B,)``.
@@ -222,8 +210,8 @@ class RMPOutput:
     qdd: Tensor
     f: Tensor
     M: Tensor
-    G: Tensor
-    B: Tensor
+    G: Tensor | None
+    B: Tensor | None
     L: Tensor
     V: Tensor
     Phi: Tensor
@@ -399,7 +387,7 @@ class RMPTree(nn.Module):
             if got != want:
                 raise ShapeError(f"aux[{k!r}] must have shape {want}, got {tuple(got)}")
 
-    def _eval(self, node: Node, x: Tensor, xd: Tensor, aux, record) -> NaturalRMP:
+    def _eval(self, node: Node, x: Tensor, xd: Tensor, aux, record, metrics=True) -> NaturalRMP:
         if node.leaf is not None:
             out = node.leaf.evaluate(x, xd, aux)
         else:
@@ -414,15 +402,15 @@ class RMPTree(nn.Module):
                     else:
                         w, gw = e.weight.value_and_grad(x, aux)
                         terms.append(PullbackTerm(child, J, Jdxd, w, gw))
-                out = pullback(terms, xd)
+                out = pullback(terms, xd, metrics=metrics)
             for g in node.groups:
-                part = self._eval_group(g, x, xd, aux, record)
+                part = self._eval_group(g, x, xd, aux, record, metrics)
                 out = part if out is None else add_rmps(out, part)
         if record is not None:
             record[node.name] = NodeOutput(x=x, xd=xd, **out.as_dict())
         return out
 
-    def _eval_group(self, g: Group, x: Tensor, xd: Tensor, aux, record) -> NaturalRMP:
+    def _eval_group(self, g: Group, x: Tensor, xd: Tensor, aux, record, metrics=True) -> NaturalRMP:
         """One stacked group: map, evaluate the copy subtree once on ``B*N`` rows, pull back."""
         Bsz, N = x.shape[0], g.n
         stacked = g.stacked_aux(x, aux)
@@ -439,13 +427,17 @@ class RMPTree(nn.Module):
         if sub:
             for name, rec in sub.items():
                 record[name] = _stack_record(rec, Bsz, N)
-        if g.weight is None:
-            return pullback_group(child, J, Jdxd, yd, xd)
-        w, gw = g.weight.value_and_grad(x, stacked)
-        return pullback_group(child, J, Jdxd, yd, xd, w, gw)
+        w, gw = (None, None) if g.weight is None else g.weight.value_and_grad(x, stacked)
+        return pullback_group(child, J, Jdxd, yd, xd, w, gw, metrics=metrics)
 
     def forward(
-        self, q: Tensor, qd: Tensor, aux: Mapping[str, Tensor] | None = None, *, nodes: bool = False
+        self,
+        q: Tensor,
+        qd: Tensor,
+        aux: Mapping[str, Tensor] | None = None,
+        *,
+        nodes: bool = False,
+        metrics: bool = True,
     ) -> RMPOutput:
         """Evaluate the tree and resolve the root.
 
@@ -454,6 +446,9 @@ class RMPTree(nn.Module):
             qd: Velocity ``(B, n)``.
             aux: Auxiliary task state, ``aux[k]`` of shape ``(B, *aux_spec[k])``.
             nodes: Also return every node's state and RMP.
+            metrics: Form the root's ``G`` and ``B`` (``(B, n, n)`` sums over every child that
+                feed neither ``qdd`` nor ``V``); ``False``, what an action takes, leaves them
+                ``None`` (with ``nodes``, they are formed).
 
         Returns:
             :class:`RMPOutput`.
@@ -461,7 +456,7 @@ class RMPTree(nn.Module):
         aux = dict(aux or {})
         self.check_inputs(q, qd, aux)
         record: dict[str, NodeOutput] | None = {} if nodes else None
-        r = self._eval(self.root, q, qd, aux, record)
+        r = self._eval(self.root, q, qd, aux, record, metrics or nodes)
         if record is not None:
             for tmpl, lst in self._copy_names.items():
                 rec = record[tmpl]

@@ -43,8 +43,11 @@ def fusable_cp_group(g) -> bool:
     )
 
 
-def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> NaturalRMP:
-    """The control-point group's contribution to the root RMP, fused (module docstring).
+def fused_cp_group(
+    g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor], metrics: bool = True
+) -> NaturalRMP:
+    """The control-point group's contribution to the root RMP, fused (module docstring); without
+    ``metrics``, ``G`` and ``B`` are not formed (``None``, as in :func:`~policies.rmp.pullback`).
 
     Exactly the two pullback* levels of the generic evaluation: level 1, the K barriers
     ``y_ik`` (``(B*24*K,)`` rows, Jacobian ``g_ik^T (1, 3)``, curvature ``c1_ik``) to control
@@ -110,15 +113,19 @@ def fused_cp_group(g, x: Tensor, xd: Tensor, aux: Mapping[str, Tensor]) -> Natur
     c_b = None if leaf.B is leaf.G else metric_scale(leaf)  # B = c G: G's product, scaled
     wB = wG if c_b is not None else wB
     cols = [wM] + ([] if wG is wM else [wG]) + ([] if (wB is wG or wB is wM) else [wB])
+    cols = cols if metrics else cols[:1]
     prods = [_mm(jT * cc.view(B, 1, P * K), j) for cc in cols]  # one weighted copy at a time
     Mp = prods[0]
-    Gp = Mp if wG is wM else prods[1]
-    Bp = Gp if wB is wG else (Mp if wB is wM else prods[-1])
+    Gp = Bp = None
+    if metrics:
+        Gp = Mp if wG is wM else prods[1]
+        Bp = Gp if wB is wG else (Mp if wB is wM else prods[-1])
+        Bp = Bp if c_b is None else scalar(c_b, Gp) * Gp
     return NaturalRMP(
         f=fp,
         M=Mp,
         G=Gp,
-        B=Bp if c_b is None else scalar(c_b, Gp) * Gp,
+        B=Bp,
         L=L.view(B, -1).sum(1),
         V=V.view(B, -1).sum(1),
         Phi=Phi.view(B, -1).sum(1),

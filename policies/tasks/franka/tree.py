@@ -172,16 +172,16 @@ class FrankaTree(RMPTree):
         self.fused = True
         self._cp_group = next((g for g in root.groups if fusable_cp_group(g)), None)
 
-    def forward(self, q, qd, aux=None, *, nodes: bool = False) -> RMPOutput:
+    def forward(self, q, qd, aux=None, *, nodes: bool = False, metrics: bool = True) -> RMPOutput:
         with self.fk.scope():
-            return super().forward(q, qd, aux, nodes=nodes)
+            return super().forward(q, qd, aux, nodes=nodes, metrics=metrics)
 
     evaluate = forward
 
-    def _eval_group(self, g, x, xd, aux, record):
+    def _eval_group(self, g, x, xd, aux, record, metrics=True):
         if record is None and self.fused and g is self._cp_group:
-            return fused_cp_group(g, x, xd, aux)
-        return super()._eval_group(g, x, xd, aux, record)
+            return fused_cp_group(g, x, xd, aux, metrics)
+        return super()._eval_group(g, x, xd, aux, record, metrics)
 
 
 def stack_cp_weights(weights: Sequence[Weight | None]) -> ControlPointWeights | None:
