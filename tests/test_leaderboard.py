@@ -504,7 +504,9 @@ def test_plot_functions_write_png(tmp_path):
         {"iteration": i, "train_loss": 1 / (i + 1), "test_loss": 2 / (i + 1)} for i in range(50)
     ]
     _assert_png(
-        plots.plot_learning_curves(tmp_path / "lc.png", {"mlp": curve, "rmpfusion": curve[::2]})
+        plots.plot_learning_curves(
+            tmp_path / "lc.png", {"mlp": [curve], "rmpfusion": [curve[::2], curve]}
+        )
     )
     ratios = [
         _row("FrankaObstacle", m, s, snapshot=snap, time_ratio_mean=1.1, time_ratio_std=0.1,
@@ -548,6 +550,17 @@ def test_plots_are_quiet(tmp_path):
             learner_qd0=np.ones((4, 2)),
         )  # fmt: skip
     _assert_png(p)
+    # the default suite with DAgger: 9 methods x 3 seeds on one axes (the legend must fit)
+    curves = {
+        f"method{m}": [
+            [{"iteration": i, "train_loss": (m + s + 1) / (i + 1), "test_loss": 2 / (i + 1)}
+             for i in range(0, 20_000, 500)]
+            for s in range(3)
+        ]
+        for m in range(9)
+    }  # fmt: skip
+    with _no_warnings():
+        _assert_png(plots.plot_learning_curves(tmp_path / "lc.png", curves, "many"))
 
 
 def test_plot_all_from_cells(tmp_path):

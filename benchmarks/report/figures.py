@@ -250,39 +250,66 @@ def plot_lyapunov(
     return _save(fig, path)
 
 
+def _seed_band(ax, tables, x_key: str, y_key: str, color: str, style: str, label: str | None):
+    """One method's line over its seeds: the mean of ``y_key`` per ``x_key`` (seeds without that
+    x or with a NaN / non-positive value left out), the seeds' range shaded. Returns whether
+    anything was drawn."""
+    per_x: dict[float, list[float]] = {}
+    for rows in tables:
+        for r in rows:
+            x, y = _f(r.get(x_key)), _f(r.get(y_key))
+            if math.isfinite(x) and math.isfinite(y) and y > 0:
+                per_x.setdefault(x, []).append(y)
+    if not per_x:
+        return False
+    x = np.array(sorted(per_x))
+    vals = [np.asarray(per_x[i]) for i in x]
+    style += "o" if len(x) == 1 and "o" not in style else ""  # one point (a closed-form fit)
+    ax.plot(x, [v.mean() for v in vals], style, color=color, lw=1.3, label=label)
+    if len(tables) > 1:
+        lo, hi = [v.min() for v in vals], [v.max() for v in vals]
+        ax.fill_between(x, lo, hi, color=color, alpha=0.15, lw=0)
+    return True
+
+
 def plot_learning_curves(
     path: str | os.PathLike,
-    curves: Mapping[str, Sequence[Mapping[str, Any]]],
+    curves: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]],
     title: str = "",
 ) -> Path:
     """Paper Fig. 3d: train (solid) and test (dashed) loss against iteration, log-scale y.
 
     Args:
         path: target PNG.
-        curves: label (method) -> rows with ``iteration``, ``train_loss``, ``test_loss`` (as read by
-            :func:`read_curve_csv`); NaN / non-positive losses are skipped.
+        curves: label (method) -> one ``curve.csv`` table per seed (rows with ``iteration``,
+            ``train_loss``, ``test_loss``, as read by :func:`read_curve_csv`); one colour per
+            method, the mean over seeds per iteration (NaN / non-positive losses left out), the
+            seeds' range shaded; the legend beside the axes.
         title: axes title.
 
     Returns:
         The PNG path.
     """
-    fig, axes = _new_figure(size=(6.5, 4.5))
+    from matplotlib.lines import Line2D
+
+    fig, axes = _new_figure(size=(8.0, 4.5))
     ax = axes[0, 0]
-    for k, (label, rows) in enumerate(curves.items()):
-        color = f"C{k % 10}"
-        it = np.array([_f(r.get("iteration")) for r in rows], dtype=float)
-        for key, style, suffix in (("train_loss", "-", "train"), ("test_loss", "--", "test")):
-            y = np.array([_f(r.get(key)) for r in rows], dtype=float)
-            ok = np.isfinite(it) & np.isfinite(y) & (y > 0)
-            if ok.any():
-                ax.plot(it[ok], y[ok], style, color=color, lw=1.2, label=f"{label} ({suffix})")
+    for k, (label, tables) in enumerate(curves.items()):
+        color, n = f"C{k % 10}", len(tables)
+        name = f"{label} ({n} seed{'s' if n > 1 else ''})"
+        _seed_band(ax, tables, "iteration", "train_loss", color, "-", name)
+        _seed_band(ax, tables, "iteration", "test_loss", color, "--", None)
     ax.set_yscale("log")
     ax.set_xlabel("iteration")
     ax.set_ylabel("MSE loss")
     ax.set_title(title)
     ax.grid(alpha=0.3, which="both")
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize="small")
+    handles = ax.get_legend_handles_labels()[0]
+    if handles:
+        handles += [
+            Line2D([], [], color="0.3", ls=s, label=t) for s, t in (("-", "train"), ("--", "test"))
+        ]
+        ax.legend(handles=handles, fontsize="small", loc="center left", bbox_to_anchor=(1.02, 0.5))
     return _save(fig, path)
 
 
@@ -306,24 +333,8 @@ def plot_dagger_online_loss(
     fig, axes = _new_figure(size=(6.5, 4.5))
     ax = axes[0, 0]
     for k, (label, tables) in enumerate(curves.items()):
-        per_round: dict[int, list[float]] = {}
-        for rows in tables:
-            for r in rows:
-                rnd, y = _f(r.get("round")), _f(r.get("online_loss"))
-                if math.isfinite(rnd) and math.isfinite(y) and y > 0:
-                    per_round.setdefault(int(rnd), []).append(y)
-        if not per_round:
-            continue
-        x = np.array(sorted(per_round))
-        vals = [np.asarray(per_round[i]) for i in x]
-        mean = np.array([v.mean() for v in vals])
-        n = max(len(t) for t in tables) if tables else 0
-        color = f"C{k % 10}"
-        ax.plot(x, mean, "o-", color=color, lw=1.4, label=f"{label} (mean of {n} seeds)")
-        if n > 1:
-            lo = np.array([v.min() for v in vals])
-            hi = np.array([v.max() for v in vals])
-            ax.fill_between(x, lo, hi, color=color, alpha=0.15, lw=0)
+        name = f"{label} (mean of {len(tables)} seeds)"
+        _seed_band(ax, tables, "round", "online_loss", f"C{k % 10}", "o-", name)
     ax.set_yscale("log")
     ax.set_xlabel("DAgger round")
     ax.set_ylabel("online loss on the learner's own steps")

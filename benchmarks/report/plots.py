@@ -12,7 +12,8 @@ the global pyplot backend of a caller's interactive session (which ``matplotlib.
 - ``<env>_trajectories_<method>.png``: learner (solid) vs expert (dashed) in test environment 0;
   2-D envs in the plane, ``FrankaObstacle`` as a top view (x-y) of the end-effector paths;
 - ``<env>_lyapunov.png``: V(t) of the ``rmpfusion`` training stages (``stage_<iter>_V``);
-- ``<env>_learning_curves.png``: train/test loss against iteration, one colour per method;
+- ``<env>_learning_curves.png``: train/test loss against iteration, one colour per method (mean
+  over seeds, their range shaded);
 - ``FrankaObstacle_ratios.png``: ratios to the expert (Fig. 5b);
 - ``<env>_scenes.png``: test loss and collision rate against the number of training scenes, when
   the rows hold several (:mod:`benchmarks.report.data_axis`);
@@ -279,19 +280,12 @@ def plot_all(out_dir: str | os.PathLike) -> list[Path]:
                             title=f"{env}: rmpfusion Lyapunov value (seed {c['seed']})",
                         )
                     )
-        curves: dict[str, list[dict[str, float]]] = {}
-        seeds_per_method: dict[str, int] = {}
-        for c in env_cells:
-            seeds_per_method[c["method"]] = seeds_per_method.get(c["method"], 0) + 1
+        curves: dict[str, list[list[dict[str, float]]]] = {}
         for c in env_cells:
             f = c["dir"] / "curve.csv"
-            if f.exists():
-                rows = read_curve_csv(f)
-                if rows:
-                    label = c["method"]
-                    if seeds_per_method[c["method"]] > 1:
-                        label += f" s{c['seed']}"
-                    curves[label] = rows
+            rows = read_curve_csv(f) if f.exists() else []
+            if rows:
+                curves.setdefault(c["method"], []).append(rows)
         if curves:
             written.append(
                 plot_learning_curves(
