@@ -250,10 +250,12 @@ def plot_lyapunov(
     return _save(fig, path)
 
 
-def _seed_band(ax, tables, x_key: str, y_key: str, color: str, style: str, label: str | None):
+def _seed_band(
+    ax, tables, x_key: str, y_key: str, color: str, style: str, label: str | None
+) -> None:
     """One method's line over its seeds: the mean of ``y_key`` per ``x_key`` (seeds without that
-    x or with a NaN / non-positive value left out), the seeds' range shaded. Returns whether
-    anything was drawn."""
+    x or with a NaN / non-positive value left out), the seeds' range shaded; nothing without
+    such values."""
     per_x: dict[float, list[float]] = {}
     for rows in tables:
         for r in rows:
@@ -261,7 +263,7 @@ def _seed_band(ax, tables, x_key: str, y_key: str, color: str, style: str, label
             if math.isfinite(x) and math.isfinite(y) and y > 0:
                 per_x.setdefault(x, []).append(y)
     if not per_x:
-        return False
+        return
     x = np.array(sorted(per_x))
     vals = [np.asarray(per_x[i]) for i in x]
     style += "o" if len(x) == 1 and "o" not in style else ""  # one point (a closed-form fit)
@@ -269,7 +271,6 @@ def _seed_band(ax, tables, x_key: str, y_key: str, color: str, style: str, label
     if len(tables) > 1:
         lo, hi = [v.min() for v in vals], [v.max() for v in vals]
         ax.fill_between(x, lo, hi, color=color, alpha=0.15, lw=0)
-    return True
 
 
 def plot_learning_curves(

@@ -297,10 +297,11 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor, *, metrics: bool = True)
         J, c, w = t.J, t.Jdot_xdot, t.w
         gw = None if w is None else t.grad_w
         L_i, V_i, Phi_i = r.L, r.V, r.Phi
-        # without metrics, G_i and B_i alias M_i (never formed) unless h reads J^T G_i J below
-        alias = not metrics and (gw is None or getattr(J, _IDENTITY, False) or J.shape[-2] == 1)
-        same_g = alias or r.G is r.M
-        same_b = alias or r.B is r.G
+        # without metrics, B_i is never formed, and G_i (aliased to M_i) only where h reads
+        # J^T G_i J: a general edge with a weight gradient
+        general_h = gw is not None and not getattr(J, _IDENTITY, False) and J.shape[-2] > 1
+        same_g = r.G is r.M or not (metrics or general_h)
+        same_b = r.B is r.G or not metrics
         zero_b = getattr(r.B, _ZERO, False)
         c_b = None if same_b or zero_b else metric_scale(r)  # B = c G: J^T B J = c J^T G J
         if getattr(J, _IDENTITY, False):
