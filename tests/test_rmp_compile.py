@@ -50,6 +50,51 @@ def test_compiled_equals_eager(name):
     assert not policy.compiled
 
 
+def _clear_obs(B: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    """States clear of both obstacles (well-conditioned metrics), float64."""
+    g = torch.Generator().manual_seed(seed)
+    ang = torch.rand(B, generator=g, dtype=torch.float64) * 6.283
+    rad = 1.0 + torch.rand(B, generator=g, dtype=torch.float64) * 2.0
+    obstacles = torch.tensor([[0.0, 0.0, 0.6], [4.0, 4.0, 0.5]], dtype=torch.float64)
+    return {
+        "q": torch.stack([rad * torch.cos(ang), rad * torch.sin(ang)], -1),
+        "qd": torch.randn(B, 2, generator=g, dtype=torch.float64),
+        "goal": torch.rand(B, 2, generator=g, dtype=torch.float64) * 6 - 3,
+        "obstacles": obstacles.expand(B, 2, 3).clone(),
+    }
+
+
+def test_batch_innermost_keeps_values_and_moves_only_wide_batches():
+    from policies.rmp.small import ROWS
+    from policies.rmp_policy import batch_innermost
+
+    wide, narrow = _clear_obs(ROWS), _clear_obs(ROWS - 1)
+    got = batch_innermost(wide)
+    for k, v in wide.items():
+        assert got[k].shape == v.shape and torch.equal(got[k], v)
+        assert got[k].stride(0) == 1
+    assert got["obstacles"].stride() == (1, 3 * ROWS, ROWS)
+    kept = batch_innermost(narrow)
+    assert all(kept[k] is v for k, v in narrow.items())
+
+
+@pytest.mark.parametrize("name", ["expert", "rmpfusion"])
+def test_compiled_wide_batch_equals_eager(name):
+    """From ROWS rows, a 2-D policy's compiled graph takes batch-innermost inputs
+    (batch_innermost): the same actions as eager, and the same values of V."""
+    from policies.rmp.small import ROWS
+
+    policy = make_policy(name, "2d2level", seed=1).double()
+    obs = _clear_obs(ROWS + 88)
+    with torch.no_grad():
+        eager, (_, V) = policy.act(obs), policy._act_lyapunov_eager(obs)
+        policy.compile()
+        compiled, (qdd, V_c) = policy.act(obs), policy._compiled_act_v(obs)
+    torch.testing.assert_close(compiled, eager, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(qdd, eager, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(V_c, V, rtol=1e-12, atol=1e-12)
+
+
 def test_compiled_first_call_in_inference_mode_leaves_plain_constants():
     """The constant caches are filled outside ``inference_mode``, never while compiling: a
     compiled policy called first under ``inference_mode`` (a rollout) must not leave inference
