@@ -87,9 +87,9 @@ def test_compiled_wide_batch_equals_eager(name):
     policy = make_policy(name, "2d2level", seed=1).double()
     obs = _clear_obs(ROWS + 88)
     with torch.no_grad():
-        eager, (_, V) = policy.act(obs), policy._act_lyapunov_eager(obs)
+        eager, (_, V) = policy.act(obs), policy.act_and_lyapunov(obs)
         policy.compile()
-        compiled, (qdd, V_c) = policy.act(obs), policy._compiled_act_v(obs)
+        compiled, (qdd, V_c) = policy.act(obs), policy.act_and_lyapunov(obs)
     torch.testing.assert_close(compiled, eager, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(qdd, eager, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(V_c, V, rtol=1e-12, atol=1e-12)

@@ -305,8 +305,7 @@ def plot_learning_curves(
     ax.set_ylabel("MSE loss")
     ax.set_title(title)
     ax.grid(alpha=0.3, which="both")
-    handles = ax.get_legend_handles_labels()[0]
-    if handles:
+    if handles := ax.get_legend_handles_labels()[0]:
         handles += [
             Line2D([], [], color="0.3", ls=s, label=t) for s, t in (("-", "train"), ("--", "test"))
         ]
