@@ -54,6 +54,7 @@ nav:
       - MLP baselines: design/baselines.md
       - Lyapunov allowance: design/lyapunov.md
       - Batched envs on an accelerator: design/accelerator.md
+      - The RMP core's memory layout: design/core-layout.md
   - API reference:
       - policies: api/policies.md
       - policies.rmp: api/rmp.md

@@ -16,6 +16,7 @@ from benchmarks.protocol.evaluate import LYAPUNOV_RTOL, lyapunov_stats
 from policies import make_policy
 from rmp_envs import point2d as P
 from rmp_envs.rollout import rollout
+from tests.point2d_reference import fused_expert
 
 torch.set_num_threads(1)
 
@@ -83,3 +84,19 @@ def test_env_expert_and_make_policy_agree():
     assert a1.dtype == np.float32 and a1.shape == (2,)
     obs, *_ = env.step(a1)
     assert env.observation_space.contains(obs)
+
+
+def test_bench_fused_expert_is_the_2d2level_expert():
+    """The hand-fused expert of tools/perf/bench_rmp.py computes the expert's action (float64):
+    weights, their gradients and the h terms included."""
+    pol = make_policy("expert", "2d2level").double()
+    g, o, q, qd = _tasks(2, 16, 4, seed=7)
+    t, _ = pol.as_tensors(
+        {
+            "q": q,
+            "qd": qd + np.random.default_rng(0).normal(0, 1, qd.shape),
+            "goal": g,
+            "obstacles": o,
+        }
+    )
+    torch.testing.assert_close(fused_expert()(t), pol.act(t), rtol=1e-10, atol=1e-10)

@@ -23,6 +23,7 @@ from policies.rmp import (
 from policies.tasks.point2d import ATTRACTOR, aux_spec, obs_adapter
 from rmp_envs import point2d as P
 from rmp_envs.rollout import rollout
+from tests.point2d_reference import plain_tree
 from tests.rmp_trees import energy_residual
 
 torch.set_num_threads(1)
@@ -68,6 +69,14 @@ def test_rmpflow_is_the_tree_with_unit_weights(env, k):
     # and it differs from the expert and from an untrained rmpfusion (the weights matter)
     for other in ("expert", "rmpfusion"):
         assert not torch.allclose(make_policy(other, env).double().act(t), out.qdd)
+
+
+def test_bench_plain_tree_is_the_2d2level_rmpflow():
+    """The speed reference of tools/perf/bench_rmp.py computes RMPflow's action (float64)."""
+    pol = make_policy("rmpflow", "2d2level").double()
+    t, _ = pol.as_tensors(_obs(2, n=64, seed=5))
+    want = pol.act(t)
+    torch.testing.assert_close(plain_tree()(t), want, rtol=1e-10, atol=1e-10)
 
 
 @pytest.mark.parametrize(("env", "k"), [("2d1level", 1), ("2d2level", 2)])

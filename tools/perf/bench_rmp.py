@@ -5,12 +5,18 @@ Every figure is a ratio of variants timed in turns in one process (:mod:`tools.p
 one torch thread, float32:
 
 1. the expert at batch 10,000, eager ``act`` and ``evaluate`` (inference mode), as the speed of
-   :func:`plain_tree` (a batched torch RMPflow tree of the same shape, written inline: attractor,
-   two obstacle barriers, closed-form 2x2 solve, no weights) over the policy's time;
+   the reference :func:`tests.point2d_reference.plain_tree` (a batched torch RMPflow tree of the
+   same shape, written inline: attractor, two obstacle barriers, closed-form 2x2 solve, no
+   weights) over the policy's time;
 2. the same with the compiled ``act`` (:meth:`policies.rmp_policy.RMPPolicy.compile`);
-3. one ``predict`` (numpy in, numpy out) over :func:`plain_tree` for one state;
+3. one ``predict`` (numpy in, numpy out) over the reference for one state;
 4. one behaviour-cloning step of ``rmpfusion`` at batch 200 (``act`` -> MSE -> backward ->
    ``torch.optim.RMSprop``), eager and compiled, over the no-grad eager forward at batch 200.
+
+Beside 1 and 3 it prints, without a target, the hand-fused expert
+(:func:`tests.point2d_reference.fused_expert`: the expert's own math written inline on ``(B,)``
+columns) against the same reference: how fast this math runs in eager torch when nothing but the
+arithmetic is left.
 
 Usage::
 
@@ -24,6 +30,7 @@ import time
 
 import torch
 
+from tests.point2d_reference import fused_expert, plain_tree
 from tools.perf.timing import interleaved_medians, ratio_line
 
 ENV_ID = "rmp_envs/2d2level-v0"
@@ -43,79 +50,6 @@ def make_obs(B: int, dtype: torch.dtype = torch.float32, seed: int = 0) -> dict[
         "obstacles": obstacles.expand(B, 2, 3).clone(),
     }
     return {k: v.to(dtype) for k, v in obs.items()}
-
-
-# ---------------------------------------------------------------------------- reference
-
-
-def baseline_rmpflow(
-    q,
-    qd,
-    aux,
-    *,
-    gain=10.0,
-    alpha=1.0,
-    eta=2.0,
-    w_u=10.0,
-    w_l=1.0,
-    sigma=1.0,
-    eps=1e-6,
-    c_eps=0.2,
-    c_alpha=1e-5,
-    c_eta=0.0,
-    scale=0.0,
-):
-    """RMPflow on the 2d2level shape with unit weights, written inline (GoalAttractor and
-    CollisionAvoidance forms, optional identity metric ``scale``). ``aux``: ``goal``, ``c1, r1,
-    c2, r2``. Returns qdd ``(B, 2)``."""
-    x = q - aux["goal"]
-    x2 = (x * x).sum(-1)
-    beta = torch.exp(-x2 / (2 * sigma**2))
-    w = (w_u - w_l) * beta + w_l
-    gw = (-(w_u - w_l) / sigma**2) * beta[:, None] * x
-    r = torch.sqrt(x2 + eps**2)
-    v2 = (qd * qd).sum(-1)
-    xi = (qd * gw).sum(-1, keepdim=True) * qd - 0.5 * v2[:, None] * gw
-    f = -(gain * torch.tanh(alpha * r) / r)[:, None] * x - (eta * w)[:, None] * qd - xi
-    m00 = w + scale
-    m11 = w + scale
-    m01 = torch.zeros_like(w)
-    for c_key, r_key in (("c1", "r1"), ("c2", "r2")):
-        s = aux[r_key]
-        e = q - aux[c_key]
-        n = e.norm(dim=-1)
-        u = e / n[:, None]
-        d = n / s - 1.0
-        J = u / s[:, None]
-        dd = (J * qd).sum(-1)
-        uv = (u * qd).sum(-1)
-        curv = (v2 - uv * uv) / n / s
-        wd = d ** (-4.0)
-        dw = -4.0 * wd / d
-        vm = torch.clamp(dd, max=0.0)
-        uu = c_eps + vm * dd
-        g = wd * uu
-        m = g + dd * wd * vm
-        fo = -(c_alpha * wd * dw) - c_eta * g * dd - 0.5 * dd * dd * uu * dw
-        f = f + J * (fo - m * curv)[:, None]
-        m00 = m00 + m * J[:, 0] * J[:, 0]
-        m11 = m11 + m * J[:, 1] * J[:, 1]
-        m01 = m01 + m * J[:, 0] * J[:, 1]
-    det = m00 * m11 - m01 * m01
-    return torch.stack(
-        ((m11 * f[:, 0] - m01 * f[:, 1]) / det, (m00 * f[:, 1] - m01 * f[:, 0]) / det), -1
-    )
-
-
-def plain_tree(obs: dict[str, torch.Tensor]) -> torch.Tensor:
-    """The reference: :func:`baseline_rmpflow` with the 2d2level expert's attractor parameters,
-    on the observation tensors (the same input as the policy)."""
-    from policies.tasks.point2d import ATTRACTOR
-
-    o = obs["obstacles"]
-    aux = {"goal": obs["goal"], "c1": o[:, 0, :2], "r1": o[:, 0, 2], "c2": o[:, 1, :2]}
-    aux["r2"] = o[:, 1, 2]
-    return baseline_rmpflow(obs["q"], obs["qd"], aux, **ATTRACTOR)
 
 
 def bc_step(learner, data: dict[str, torch.Tensor], target: torch.Tensor, optimizer, batch: int):
@@ -144,6 +78,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)
     compile_ = not args.no_compile
     expert = make_policy("expert", ENV_ID)
+    plain, fused = plain_tree(), fused_expert()
     big, one_t = make_obs(10_000), make_obs(1, seed=1)
     one = {k: v[0].numpy() for k, v in one_t.items()}
     with torch.inference_mode():
@@ -151,7 +86,8 @@ def main(argv: list[str] | None = None) -> None:
             {
                 "act": lambda: expert.act(big),
                 "evaluate": lambda: expert.evaluate(big),
-                "plain": lambda: plain_tree(big),
+                "fused": lambda: fused(big),
+                "plain": lambda: plain(big),
             },
             args.repeats,
         )
@@ -163,8 +99,13 @@ def main(argv: list[str] | None = None) -> None:
                 "2d2level expert batch 10,000, eager evaluate", t["plain"] / t["evaluate"], ">= 1.0"
             )
         )
+        print(ratio_line("2d2level hand-fused expert batch 10,000", t["plain"] / t["fused"], None))
         t = interleaved_medians(
-            {"predict": lambda: expert.predict(one), "plain": lambda: plain_tree(one_t)},
+            {
+                "predict": lambda: expert.predict(one),
+                "fused": lambda: fused(one_t),
+                "plain": lambda: plain(one_t),
+            },
             args.repeats,
             min_time=0.05,
         )
@@ -173,6 +114,13 @@ def main(argv: list[str] | None = None) -> None:
                 "2d2level one predict, eager (time / plain tree)",
                 t["predict"] / t["plain"],
                 "<= 1.5",
+            )
+        )
+        print(
+            ratio_line(
+                "2d2level hand-fused expert one state (time / plain tree)",
+                t["fused"] / t["plain"],
+                None,
             )
         )
     learner = make_policy("rmpfusion", ENV_ID, seed=0)
@@ -197,7 +145,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"compile expert batch 10,000: {time.perf_counter() - t0:.1f} s")
         with torch.inference_mode():
             t = interleaved_medians(
-                {"act": lambda: expert.act(big), "plain": lambda: plain_tree(big)}, args.repeats
+                {"act": lambda: expert.act(big), "plain": lambda: plain(big)}, args.repeats
             )
         print(
             ratio_line(

@@ -41,6 +41,9 @@ def interleaved_medians(
     return {name: statistics.median(v) for name, v in samples.items()}
 
 
-def ratio_line(figure: str, value: float, target: str) -> str:
-    """One printed figure: ``figure  value  (target ...)``."""
-    return f"{figure:<62} {value:6.2f}x   (target {target})"
+def ratio_line(figure: str, value: float, target: str | None) -> str:
+    """One printed figure: ``figure  value  (target ...)``; ``target=None`` for a figure printed
+    for comparison only."""
+    return f"{figure:<62} {value:6.2f}x   " + (
+        "(no target)" if target is None else f"(target {target})"
+    )
