@@ -43,7 +43,8 @@ def _vector(owner: str, name: str, value: float | Sequence[float], dim: int, str
 
 
 def _diag(v: Tensor) -> Tensor:
-    return torch.diag_embed(v)
+    """``diag(v)`` per sample, dims-first: ``(n, B) -> (n, n, B)``."""
+    return torch.diag_embed(v.t(), dim1=0, dim2=1)
 
 
 class JointSpeedLimit(GDSLeaf):
@@ -54,6 +55,9 @@ class JointSpeedLimit(GDSLeaf):
         G = diag(metric + metric_gain * s^2),   B = diag(damping + damping_gain * s^2)
         Xi = diag(metric_gain * s^2),           xi = 0,   Phi = 0
         M = G + Xi = diag(metric + 2 metric_gain s^2),    f = -B xdot
+
+    Evaluated dims-first, as every leaf of :mod:`policies.rmp`: ``x, xdot (n, B)``, ``G, B, M
+    (n, n, B)``, ``f (n, B)``, ``L, V, Phi (B,)``.
 
     Args:
         dim: Number of joints ``n``.
@@ -86,15 +90,16 @@ class JointSpeedLimit(GDSLeaf):
         self.damping_gain = _vector(name, "damping_gain", damping_gain, 1, False)[0]
 
     def _constants(self, xd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``1 / velocity_limits``, ``metric``, ``damping`` as tensors of ``xd``'s dtype/device,
-        made once per dtype/device and values (no host-to-tensor copies on the hot path)."""
+        """``1 / velocity_limits``, ``metric``, ``damping`` as ``(n, 1)`` columns of ``xd``'s
+        dtype/device (they broadcast over the batch of ``xd (n, B)``), made once per dtype/device
+        and values (no host-to-tensor copies on the hot path)."""
 
         def make() -> tuple[Tensor, Tensor, Tensor]:
             t = dict(dtype=xd.dtype, device=xd.device)
             return (
-                1.0 / torch.tensor(self.velocity_limits, **t),
-                torch.tensor(self.metric0, **t),
-                torch.tensor(self.damping0, **t),
+                1.0 / torch.tensor(self.velocity_limits, **t).unsqueeze(-1),
+                torch.tensor(self.metric0, **t).unsqueeze(-1),
+                torch.tensor(self.damping0, **t).unsqueeze(-1),
             )
 
         key = (xd.dtype, xd.device, self.velocity_limits, self.metric0, self.damping0)
@@ -115,7 +120,7 @@ class JointSpeedLimit(GDSLeaf):
         return _diag(self._terms(xd)[2])
 
     def potential(self, x, aux):
-        return x.new_zeros(x.shape[:-1])
+        return x.new_zeros(x.shape[1:])
 
     def potential_gradient(self, x, aux):
         return torch.zeros_like(x)
@@ -125,8 +130,8 @@ class JointSpeedLimit(GDSLeaf):
 
     def evaluate(self, x, xd, aux):
         _, g, b, xi_diag = self._terms(xd)
-        ke = scalar(0.5, xd) * (g * xd * xd).sum(-1)
-        Phi = x.new_zeros(x.shape[:-1])
+        ke = scalar(0.5, xd) * (g * xd * xd).sum(0)
+        Phi = x.new_zeros(x.shape[1:])
         G = _diag(g)
         return NaturalRMP(f=-b * xd, M=_diag(g + xi_diag), G=G, B=_diag(b), L=ke, V=ke, Phi=Phi)
 

@@ -21,9 +21,8 @@ from torch import Tensor
 
 from policies.base import BasePolicy, ObsDict
 from policies.rmp import RMPOutput, RMPTree
-from policies.rmp.small import ROWS, SMALL
 
-__all__ = ["CPU_INDUCTOR_OPTIONS", "RMPPolicy", "batch_innermost", "has_cpp_compiler"]
+__all__ = ["CPU_INDUCTOR_OPTIONS", "RMPPolicy", "has_cpp_compiler"]
 
 CPU_INDUCTOR_OPTIONS: dict[str, Any] = {"cpp_wrapper": True, "cpp.enable_loop_tail_vec": False}
 """Inductor settings of every :meth:`RMPPolicy.compile` on the CPU: the generated code calls its
@@ -46,18 +45,6 @@ def _warn_once(message: str) -> None:
 
 
 Adapter = Callable[[dict[str, Tensor]], tuple[Tensor, Tensor, dict[str, Tensor]]]
-
-
-def batch_innermost(obs: dict[str, Tensor]) -> dict[str, Tensor]:
-    """``obs`` with the batch axis innermost in memory in its tensors of at least ``ROWS`` rows and
-    more axes than one (the same values): inductor then vectorises a 2-D tree along the batch."""
-    out = {}
-    for k, v in obs.items():
-        B = v.shape[0] if v.dim() > 1 else 0
-        if B >= ROWS and v.stride(0) != 1:
-            v = torch.stack(v.reshape(B, -1).unbind(1)).view(*v.shape[1:], B).movedim(-1, 0)
-        out[k] = v
-    return out
 
 
 class RMPPolicy(BasePolicy):
@@ -115,9 +102,7 @@ class RMPPolicy(BasePolicy):
         share their graphs (parameters are graph inputs). Each new shape or structure counts
         against ``torch._dynamo.config.recompile_limit``; past it, dynamo runs that call eagerly
         (with a warning): keep batch sizes fixed in hot loops. :meth:`evaluate` (the full RMP
-        output) stays eager. :meth:`eager` switches back. For a tree of at most
-        :data:`~policies.rmp.small.SMALL` dimensions, wide batches enter the graph
-        batch-innermost (:func:`batch_innermost`: one copy per observation tensor).
+        output) stays eager. :meth:`eager` switches back.
 
         Args:
             **options: Passed to :func:`torch.compile` (default ``dynamic=False``: one graph
@@ -139,11 +124,8 @@ class RMPPolicy(BasePolicy):
             if "options" not in options and "mode" not in options:
                 options["options"] = dict(self.inductor_options)
         eager, eager_v = self.act_eager, self._act_lyapunov_eager
-        act = torch.compile(lambda obs: eager(obs), **options)
-        act_v = torch.compile(lambda obs: eager_v(obs), **options)
-        prep = batch_innermost if self.tree.dim <= SMALL else dict
-        self._compiled_act = lambda obs: act(prep(obs))
-        self._compiled_act_v = lambda obs: act_v(prep(obs))
+        self._compiled_act = torch.compile(lambda obs: eager(obs), **options)
+        self._compiled_act_v = torch.compile(lambda obs: eager_v(obs), **options)
         return self
 
     def eager(self) -> RMPPolicy:

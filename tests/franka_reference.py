@@ -203,7 +203,11 @@ def reference_tree(
     xc, vc, Jc, cc = x[:, 1:], v[:, 1:], J[:, 1:], c[:, 1:]
     ob = obstacles[:, 0]
     ctr, rad, hgt = ob[:, None, :2], ob[:, None, 2], ob[:, None, 3]
-    D, grad, curv = cylinder_distance(xc, ctr, rad, hgt, vc)  # filleted rim, (B, 24, 3)
+    # filleted rim; the distance takes the coordinates first: (3, B, 24) -> D (B, 24)
+    D, grad, curv = cylinder_distance(
+        xc.movedim(-1, 0), ctr.movedim(-1, 0), rad, hgt, vc.movedim(-1, 0)
+    )
+    grad = grad.movedim(0, -1)  # (B, 24, 3)
     s = rad + C.radii
     y = (D - C.radii) / s
     g = grad / s[..., None]
@@ -278,8 +282,10 @@ class CylinderDistanceMap(TaskMap):
     fillet radius below its top) exactly :class:`~policies.rmp.SphereDistanceMap` with
     ``axes=(0, 1)``. Closed-form Jacobian and curvature, continuous everywhere outside the cylinder.
 
+    Dims-first, as every task map of the core: ``x (3, B)`` -> ``y (1, B)``, ``J (1, 3, B)``.
+
     Args:
-        center_key: Auxiliary key of the centre ``(B, 2)`` (x, y), m.
+        center_key: Auxiliary key of the centre ``(2, B)`` (x, y), m.
         radius_key: Auxiliary key of the radius ``(B,)``, m.
         height_key: Auxiliary key of the height ``(B,)``, m.
         margin: The sphere's radius, m (>= 0).
@@ -296,15 +302,14 @@ class CylinderDistanceMap(TaskMap):
         self.aux_keys = (center_key, radius_key, height_key)
 
     def forward(self, x, xd, aux):
-        lead = x.shape[:-1]
-        r = aux[self.radius_key].reshape(lead)
+        trail = x.shape[1:]
+        r = aux[self.radius_key].reshape(trail)
         D, gD, curv = cylinder_distance(
-            x, aux[self.center_key], r, aux[self.height_key].reshape(lead), xd
+            x, aux[self.center_key], r, aux[self.height_key].reshape(trail), xd
         )
         s = r + self.margin
         y = (D - self.margin) / s
-        J = (gD / s.unsqueeze(-1)).unsqueeze(-2)
-        return y.unsqueeze(-1), J, (curv / s).unsqueeze(-1)
+        return y.unsqueeze(0), (gD / s).unsqueeze(0), (curv / s).unsqueeze(0)
 
     def __repr__(self) -> str:
         return f"CylinderDistanceMap({self.center_key!r}, margin={self.margin})"
@@ -342,22 +347,25 @@ class PandaFloorMap(TaskMap):
         self._radii: dict = {}
 
     def heights(self, x: Tensor, xd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """All 24 heights: ``y (B, 24)``, ``J (B, 24, 7)``, ``Jdot_qd (B, 24)``."""
-        p, J, Jd = self.fk(x, xd)
+        """All 24 heights of the dims-first ``x, xd (7, B)``: ``y (24, B)``, ``J (24, 7, B)``,
+        ``Jdot_qd (24, B)``."""
+        p, J, Jd = self.fk(x, xd)  # (3, 25, B), (3, 7, 25, B), (3, 25, B)
         radii = cached(
             self._radii,
             (x.dtype, x.device),
-            lambda: torch.tensor(panda.CONTROL_POINT_RADII, dtype=x.dtype, device=x.device),
+            lambda: torch.tensor(
+                panda.CONTROL_POINT_RADII, dtype=x.dtype, device=x.device
+            ).unsqueeze(-1),
         )
         s = scalar(self.scale, x)
-        return (p[..., 1:, 2] - radii) / s, J[..., 1:, 2, :] / s, Jd[..., 1:, 2] / s
+        return (p[2, 1:] - radii) / s, J[2, :, 1:].transpose(0, 1) / s, Jd[2, 1:] / s
 
     def forward(self, x, xd, aux):
         y, J, Jd = self.heights(x, xd)
         if self.index is None:
             return y, J, Jd
         i = self.index
-        return y[:, i : i + 1], J[:, i : i + 1], Jd[:, i : i + 1]
+        return y[i : i + 1], J[i : i + 1], Jd[i : i + 1]
 
     def __repr__(self) -> str:
         at = "" if self.index is None else f", index={self.index}"

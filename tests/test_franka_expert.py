@@ -71,6 +71,7 @@ def test_point_maps_share_one_fk_and_match_panda_points():
     maps = [PandaPointMap(i, fk) for i in range(len(panda.POINT_NAMES))]
     obs = _random_states(0, batch=4)
     x, J, Jd = panda.panda_points(obs["q"], obs["qd"])
+    q, qd = obs["q"].t(), obs["qd"].t()  # the maps take the core's dims-first (7, B)
     calls = []
     orig = panda.panda_points
 
@@ -81,16 +82,16 @@ def test_point_maps_share_one_fk_and_match_panda_points():
     panda.panda_points = counting
     try:
         with fk.scope():
-            outs = [m(obs["q"], obs["qd"], {}) for m in maps]
+            outs = [m(q, qd, {}) for m in maps]
         assert len(calls) == 1  # once per evaluation
-        maps[3](obs["q"], obs["qd"], {})  # outside a scope: computed afresh
+        maps[3](q, qd, {})  # outside a scope: computed afresh
         assert len(calls) == 2
     finally:
         panda.panda_points = orig
-    for i, (y, Ji, Jdi) in enumerate(outs):
-        torch.testing.assert_close(y, x[:, i], rtol=0, atol=0)
-        torch.testing.assert_close(Ji, J[:, i], rtol=0, atol=0)
-        torch.testing.assert_close(Jdi, Jd[:, i], rtol=0, atol=0)
+    for i, (y, Ji, Jdi) in enumerate(outs):  # (3, B), (3, 7, B), (3, B)
+        torch.testing.assert_close(y, x[:, i].t(), rtol=0, atol=0)
+        torch.testing.assert_close(Ji, J[:, i].permute(1, 2, 0), rtol=0, atol=0)
+        torch.testing.assert_close(Jdi, Jd[:, i].t(), rtol=0, atol=0)
 
 
 def _fillet_reference(x, c, r, h, f):
@@ -129,38 +130,51 @@ def _cylinder_points(n: int, seed: int, near_rim: bool = False):
     return x, c.expand(n, 2), torch.full((n,), r, dtype=torch.float64), torch.full((n,), h)
 
 
-def test_cylinder_distance_matches_autodiff_on_any_leading_shape():
+def test_cylinder_distance_matches_autodiff_on_any_trailing_shape():
     f = CYLINDER_FILLET
     x, c, r, h = _cylinder_points(240, seed=0)
     xd = torch.randn(240, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
-    D, gD, curv = cylinder_distance(x, c, r, h.double(), xd)
+    # coordinates first (the core's dims-first layout): x (3, 240), grad D (3, 240)
+    D, gD, curv = cylinder_distance(x.t(), c.t(), r, h.double(), xd.t())
     for i in range(len(x)):
         args = (c[i], r[i], h[i].double(), f)
         ref = _fillet_reference(x[i], *args)
         grad = torch.func.grad(lambda z, a=args: _fillet_reference(z, *a))(x[i])
         hess = torch.func.hessian(lambda z, a=args: _fillet_reference(z, *a))(x[i])
         torch.testing.assert_close(D[i], ref, rtol=1e-12, atol=1e-12)
-        torch.testing.assert_close(gD[i], grad, rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(gD[:, i], grad, rtol=1e-10, atol=1e-10)
         torch.testing.assert_close(curv[i], xd[i] @ hess @ xd[i], rtol=1e-8, atol=1e-8)
-    # the same rows as (2, 24, 5) blocks, as the grouped tree calls it
+    # the same rows as (2, 24, 5) blocks
     shape = (2, 24, 5)
     D2, g2, c2 = cylinder_distance(
-        x.reshape(*shape, 3),
-        c.reshape(*shape, 2),
+        x.t().reshape(3, *shape),
+        c.t().reshape(2, *shape),
         r.reshape(shape),
         h.double().reshape(shape),
-        xd.reshape(*shape, 3),
+        xd.t().reshape(3, *shape),
     )
     torch.testing.assert_close(D2.reshape(-1), D, rtol=0, atol=0)
-    torch.testing.assert_close(g2.reshape(-1, 3), gD, rtol=0, atol=0)
+    torch.testing.assert_close(g2.reshape(3, -1), gD, rtol=0, atol=0)
     torch.testing.assert_close(c2.reshape(-1), curv, rtol=0, atol=0)
+    # points (3, 1, R) against K = 2 cylinders (2, K, R), as the nested obstacle group calls it
+    far = torch.stack((c.t(), c.t() + 0.7), 1)  # (2, 2, 240)
+    rk, hk = r.expand(2, 240), h.double().expand(2, 240)
+    D3, g3, c3 = cylinder_distance(x.t().unsqueeze(1), far, rk, hk, xd.t().unsqueeze(1))
+    assert D3.shape == (2, 240) and g3.shape == (3, 2, 240) and c3.shape == (2, 240)
+    torch.testing.assert_close(D3[0], D, rtol=0, atol=0)
+    torch.testing.assert_close(g3[:, 0], gD, rtol=0, atol=0)
+    torch.testing.assert_close(c3[0], curv, rtol=0, atol=0)
+    D4, g4, c4 = cylinder_distance(x.t(), far[:, 1], r, h.double(), xd.t())
+    torch.testing.assert_close(D3[1], D4, rtol=0, atol=0)
+    torch.testing.assert_close(g3[:, 1], g4, rtol=0, atol=0)
+    torch.testing.assert_close(c3[1], c4, rtol=0, atol=0)
 
 
 def test_cylinder_distance_is_exact_away_from_the_rim():
     f = CYLINDER_FILLET
     x, c, r, h = _cylinder_points(400, seed=2)
     h = h.double()
-    D, _, _ = cylinder_distance(x, c, r, h)
+    D, _, _ = cylinder_distance(x.t(), c.t(), r, h)
     a = (x[:, :2] - c).norm(dim=-1) - r
     b = x[:, 2] - h
     side, top, rim = b <= -f, a <= -f, (a >= 0) & (b >= 0)
@@ -170,7 +184,7 @@ def test_cylinder_distance_is_exact_away_from_the_rim():
     torch.testing.assert_close(D[rim], torch.hypot(a[rim] + f, b[rim] + f) - f, rtol=0, atol=1e-12)
     # at the rim edge itself the filleted body is (sqrt 2 - 1) f inside the true cylinder
     edge = torch.tensor([[0.56, 0.0, 0.45]], dtype=torch.float64)
-    De, _, _ = cylinder_distance(edge, c[:1], r[:1], h[:1])
+    De, _, _ = cylinder_distance(edge.t(), c[:1].t(), r[:1], h[:1])
     torch.testing.assert_close(De, torch.tensor([(2**0.5 - 1) * f], dtype=torch.float64))
 
 
@@ -200,8 +214,8 @@ def test_cylinder_distance_is_c2_across_the_rim(boundary):
         base = torch.tensor([0.56 + a0, 0.0, 0.45 + b0], dtype=torch.float64)
         xd = torch.randn(1, 3, generator=g, dtype=torch.float64)
         lo, hi = base - eps * normal.double(), base + eps * normal.double()
-        out_lo = cylinder_distance(lo[None], c, r, h, xd)
-        out_hi = cylinder_distance(hi[None], c, r, h, xd)
+        out_lo = cylinder_distance(lo[:, None], c.t(), r, h, xd.t())
+        out_hi = cylinder_distance(hi[:, None], c.t(), r, h, xd.t())
         for k, (u, v) in enumerate(zip(out_lo, out_hi, strict=True)):
             # a jump would be O(1) (O(1/t) for the curvature); continuity gives O(eps) changes
             # (the third derivative reaches ~3e4 where Q'' starts at t = 0: 18 / f / (2 D))
@@ -227,22 +241,27 @@ def test_cylinder_distance_map_matches_autodiff():
     ad = AutodiffMap(fn, 3, 1, ("c", "r", "h"))
     x, c, r, h = _cylinder_points(200, seed=4)
     xd = torch.randn(200, 3, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
-    aux = {"c": c, "r": r, "h": h.double()}
-    for a, b in zip(m(x, xd, aux), ad(x, xd, aux), strict=True):
+    aux = {"c": c.t(), "r": r, "h": h.double()}  # dims-first, as the tree passes them
+    for a, b in zip(m(x.t(), xd.t(), aux), ad(x.t(), xd.t(), aux), strict=True):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
 
 
 def test_floor_map_matches_panda_points():
     obs = _random_states(6, batch=4)
     q, qd = obs["q"], obs["qd"]
-    y, J, Jd = PandaFloorMap(scale=0.1)(q, qd, {})
+
+    def heights(q):  # the map is dims-first: (24, B), (24, 7, B), (24, B) in batch-first views
+        y, J, Jd = PandaFloorMap(scale=0.1)(q.t(), qd.t(), {})
+        return y.t(), J.permute(2, 0, 1), Jd.t()
+
+    y, J, Jd = heights(q)
     p, _, _ = panda.panda_points(q, qd)
     radii = torch.tensor(panda.CONTROL_POINT_RADII, dtype=torch.float64)
     torch.testing.assert_close(y, (p[:, 1:, 2] - radii) / 0.1, rtol=0, atol=1e-14)
     # Jacobian and curvature against finite differences along qd
     h = 1e-4
-    yp, _, _ = PandaFloorMap(scale=0.1)(q + h * qd, qd, {})
-    ym, _, _ = PandaFloorMap(scale=0.1)(q - h * qd, qd, {})
+    yp, _, _ = heights(q + h * qd)
+    ym, _, _ = heights(q - h * qd)
     Jqd = (J @ qd[..., None])[..., 0]
     torch.testing.assert_close((yp - ym) / (2 * h), Jqd, rtol=1e-6, atol=1e-7)
     torch.testing.assert_close((yp - 2 * y + ym) / h**2, Jd, rtol=1e-5, atol=1e-6)
@@ -273,10 +292,16 @@ def test_limit_leaves_equal_the_generic_gds(case):
     _, make, dim = case
     leaf = make()
     g = torch.Generator().manual_seed(7)
-    x = 0.2 + torch.rand(6, dim, generator=g, dtype=torch.float64)
-    xd = 2.0 * torch.randn(6, dim, generator=g, dtype=torch.float64)
+    # the leaf is dims-first (x (dim, 6)); FunctionalGDSLeaf takes batch-first callables
+    x = (0.2 + torch.rand(6, dim, generator=g, dtype=torch.float64)).t()
+    xd = (2.0 * torch.randn(6, dim, generator=g, dtype=torch.float64)).t()
     closed = leaf.evaluate(x, xd, {})
-    generic = FunctionalGDSLeaf(dim, leaf.metric, leaf.damping, leaf.potential).evaluate(x, xd, {})
+    generic = FunctionalGDSLeaf(
+        dim,
+        lambda x, xd, aux: leaf.metric(x.t(), xd.t(), aux).permute(2, 0, 1),
+        lambda x, xd, aux: leaf.damping(x.t(), xd.t(), aux).permute(2, 0, 1),
+        lambda x, aux: leaf.potential(x.t(), aux),
+    ).evaluate(x, xd, {})
     for k in ("f", "M", "G", "B", "L", "V", "Phi"):
         torch.testing.assert_close(getattr(closed, k), getattr(generic, k), rtol=1e-10, atol=1e-10)
 
@@ -285,13 +310,13 @@ def test_speed_limit_leaf_inertia_grows_with_speed():
     leaf = JointSpeedLimit(
         2, velocity_limits=(2.0, 1.0), metric=0.5, metric_gain=3.0, damping=0.1, damping_gain=1.0
     )
-    x = torch.zeros(1, 2, dtype=torch.float64)
-    out = leaf.evaluate(x, torch.tensor([[1.0, 1.0]], dtype=torch.float64), {})
+    x = torch.zeros(2, 1, dtype=torch.float64)  # dims-first (2, B)
+    out = leaf.evaluate(x, torch.tensor([[1.0], [1.0]], dtype=torch.float64), {})
     # s = (0.5, 1): M = 0.5 + 2 * 3 s^2, B = 0.1 + s^2, f = -B v
     torch.testing.assert_close(
-        torch.diagonal(out.M[0]), torch.tensor([2.0, 6.5], dtype=torch.float64)
+        torch.diagonal(out.M[..., 0]), torch.tensor([2.0, 6.5], dtype=torch.float64)
     )
-    torch.testing.assert_close(out.f[0], -torch.tensor([0.35, 1.1], dtype=torch.float64))
+    torch.testing.assert_close(out.f[:, 0], -torch.tensor([0.35, 1.1], dtype=torch.float64))
 
 
 def test_limit_leaves_reject_bad_parameters():

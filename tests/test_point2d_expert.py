@@ -17,7 +17,6 @@ from policies import make_policy
 from rmp_envs import point2d as P
 from rmp_envs.rollout import rollout
 from tests.point2d_reference import fused_expert
-from tools.studies.dims_first_core import ExpertTree
 
 torch.set_num_threads(1)
 
@@ -101,13 +100,3 @@ def test_bench_fused_expert_is_the_2d2level_expert():
         }
     )
     torch.testing.assert_close(fused_expert()(t), pol.act(t), rtol=1e-10, atol=1e-10)
-
-
-def test_dims_first_study_is_the_2d2level_expert():
-    """The dims-first core of tools/studies/dims_first_core.py (docs/design/core-layout.md)
-    computes the expert's action (float64), in its (n, B) layout and copy-major group rows."""
-    pol = make_policy("expert", "2d2level").double()
-    g, o, q, qd = _tasks(2, 16, 4, seed=8)
-    qd = qd + np.random.default_rng(1).normal(0, 1, qd.shape)
-    t, _ = pol.as_tensors({"q": q, "qd": qd, "goal": g, "obstacles": o})
-    torch.testing.assert_close(ExpertTree().act(t), pol.act(t), rtol=1e-10, atol=1e-10)

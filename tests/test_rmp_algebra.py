@@ -25,11 +25,26 @@ def _pinv_solve(M: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
     return (torch.linalg.pinv(M) @ f.unsqueeze(-1)).squeeze(-1)
 
 
+def _df(t: torch.Tensor) -> torch.Tensor:
+    """A batch-first test value ``(B, ...)`` in the core's layout ``(..., B)``."""
+    return t.movedim(0, -1)
+
+
+def _bf(t: torch.Tensor) -> torch.Tensor:
+    """A core value ``(..., B)`` batch-first, ``(B, ...)``."""
+    return t.movedim(-1, 0)
+
+
+def _resolve(f: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
+    """:func:`resolve` on batch-first test values."""
+    return _bf(resolve(_df(f), _df(M)))
+
+
 @pytest.mark.parametrize("n", [1, 2, 3, 7])
 def test_resolve_spd_equals_linalg_solve(n):
     M = _spd(16, n, n)
     f = torch.randn(16, n, generator=_gen(100 + n), dtype=DT)
-    a = resolve(f, M)
+    a = _resolve(f, M)
     torch.testing.assert_close(a, torch.linalg.solve(M, f), rtol=1e-10, atol=1e-12)
     # and it really solves the system
     torch.testing.assert_close((M @ a.unsqueeze(-1)).squeeze(-1), f, rtol=1e-10, atol=1e-10)
@@ -42,7 +57,7 @@ def test_resolve_nonsymmetric_invertible(n):
     if n > 1:
         assert (M - M.transpose(-1, -2)).abs().max() > 0.1
     f = torch.randn(8, n, generator=g, dtype=DT)
-    a = resolve(f, M)
+    a = _resolve(f, M)
     torch.testing.assert_close(a, torch.linalg.solve(M, f), rtol=1e-10, atol=1e-12)
 
 
@@ -76,8 +91,8 @@ def test_compiled_resolve_equals_eager_with_singular_entries():
     f = torch.randn(6, 7, generator=g, dtype=DT)
     Mc, fc = M.clone().requires_grad_(), f.clone().requires_grad_()
     Me, fe = M.clone().requires_grad_(), f.clone().requires_grad_()
-    out_c = torch.compile(resolve, dynamic=False)(fc, Mc)
-    out_e = resolve(fe, Me)
+    out_c = torch.compile(_resolve, dynamic=False)(fc, Mc)
+    out_e = _resolve(fe, Me)
     torch.testing.assert_close(out_c, out_e, rtol=1e-9, atol=1e-10)
     w = torch.randn(6, 7, generator=g, dtype=DT)
     (out_c * w).sum().backward()
@@ -109,7 +124,7 @@ def test_resolve_singular_falls_back_to_pinv(n):
     M[1] = _spd(1, n, 3)[0]
     M[2] = torch.randn(n, n, generator=g, dtype=DT) + 3 * torch.eye(n, dtype=DT)
     f = torch.randn(B, n, generator=g, dtype=DT)
-    a = resolve(f, M)
+    a = _resolve(f, M)
     assert torch.isfinite(a).all()
     torch.testing.assert_close(a[1:3], torch.linalg.solve(M[1:3], f[1:3]), rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(a[0], torch.zeros(n, dtype=DT))
@@ -125,9 +140,9 @@ def test_resolve_singular_float32_and_gradient_finite():
     M = torch.stack([torch.outer(v, v), torch.tensor([[1.0, 2.0], [2.0, 4.0]]), torch.eye(2)])
     f = torch.tensor([[1.0, 2.0], [1.0, 2.0], [1.0, 1.0]], requires_grad=True)
     M3 = (torch.outer(u, u) + torch.outer(u.flip(0), u.flip(0))).expand(2, 3, 3)
-    a3 = resolve(torch.ones(2, 3), M3)
+    a3 = _resolve(torch.ones(2, 3), M3)
     torch.testing.assert_close(a3, _pinv_solve(M3, torch.ones(2, 3)), rtol=1e-3, atol=1e-3)
-    a = resolve(f, M)
+    a = _resolve(f, M)
     assert a.dtype == torch.float32 and torch.isfinite(a).all()
     torch.testing.assert_close(a, _pinv_solve(M, f.detach()), rtol=1e-4, atol=1e-5)
     a.sum().backward()
@@ -135,6 +150,7 @@ def test_resolve_singular_float32_and_gradient_finite():
 
 
 def _rand_rmp(B: int, m: int, seed: int) -> NaturalRMP:
+    """A random RMP, batch-first (the test's reference formulas); :func:`_df_rmp` for the core."""
     g = _gen(seed)
     A = torch.randn(B, m, m, generator=g, dtype=DT)
     return NaturalRMP(
@@ -146,6 +162,10 @@ def _rand_rmp(B: int, m: int, seed: int) -> NaturalRMP:
         V=torch.rand(B, generator=g, dtype=DT),
         Phi=torch.rand(B, generator=g, dtype=DT),
     )
+
+
+def _df_rmp(r: NaturalRMP) -> NaturalRMP:
+    return NaturalRMP(**{k: _df(v) for k, v in r.as_dict().items()})
 
 
 def test_pullback_unit_weights_is_rmpflow():
@@ -161,17 +181,21 @@ def test_pullback_unit_weights_is_rmpflow():
     rmps = [_rand_rmp(B, 2, 1), _rand_rmp(B, 1, 2)]
     terms, one, f_ref, M_ref, G_ref = [], [], 0.0, 0.0, 0.0
     for mp, r in zip(maps, rmps, strict=True):
-        _, _, J, Jdxd = pushforward(mp, x, xd, {})
-        terms.append(PullbackTerm(r, J, Jdxd))
-        one.append(PullbackTerm(r, J, Jdxd, torch.ones(B, dtype=DT), torch.zeros(B, n, dtype=DT)))
+        _, _, Jd, Jdxd_d = pushforward(mp, _df(x), _df(xd), {})
+        rd = _df_rmp(r)
+        terms.append(PullbackTerm(rd, Jd, Jdxd_d))
+        one.append(
+            PullbackTerm(rd, Jd, Jdxd_d, torch.ones(B, dtype=DT), torch.zeros(n, B, dtype=DT))
+        )
+        J, Jdxd = _bf(Jd), _bf(Jdxd_d)
         JT = J.transpose(-1, -2)
         f_ref = f_ref + torch.einsum("bij,bj->bi", JT, r.f - torch.einsum("bij,bj->bi", r.M, Jdxd))
         M_ref = M_ref + JT @ r.M @ J
         G_ref = G_ref + JT @ r.G @ J
-    out, out1 = pullback(terms, xd), pullback(one, xd)
-    torch.testing.assert_close(out.f, f_ref, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(out.M, M_ref, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(out.G, G_ref, rtol=1e-12, atol=1e-12)
+    out, out1 = pullback(terms, _df(xd)), pullback(one, _df(xd))
+    torch.testing.assert_close(_bf(out.f), f_ref, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(_bf(out.M), M_ref, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(_bf(out.G), G_ref, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(out.V, rmps[0].V + rmps[1].V, rtol=1e-12, atol=1e-12)
     for k, v in out.as_dict().items():
         torch.testing.assert_close(getattr(out1, k), v, rtol=1e-12, atol=1e-12)
@@ -187,7 +211,8 @@ def test_pullback_weighted_formula():
     w = torch.rand(B, generator=g, dtype=DT) + 0.1
     gw = torch.randn(B, n, generator=g, dtype=DT)
     r = _rand_rmp(B, 2, 9)
-    out = pullback([PullbackTerm(r, J, Jdxd, w, gw)], xd)
+    out = pullback([PullbackTerm(_df_rmp(r), _df(J), _df(Jdxd), w, _df(gw))], _df(xd))
+    out = NaturalRMP(**{k: _bf(v) for k, v in out.as_dict().items()})
     JT = J.transpose(-1, -2)
     Gp = JT @ r.G @ J
     f_ref = w[:, None] * torch.einsum("bij,bj->bi", JT, r.f - torch.einsum("bij,bj->bi", r.M, Jdxd))
@@ -206,7 +231,7 @@ def test_pullback_weighted_formula():
 
 def test_pullback_needs_a_term():
     with pytest.raises(ValueError, match="pullback needs at least one child term"):
-        pullback([], torch.zeros(1, 2))
+        pullback([], torch.zeros(2, 1))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -248,18 +273,6 @@ def test_scalar_cache_is_bounded(monkeypatch):
     assert len(A._SCALARS) <= 8 and [float(t) for t in got] == [float(i) for i in range(50)]
 
 
-def test_matmul_equals_the_operator_for_3d_strided_4d_and_mixed_operands():
-    from policies.rmp.algebra import _matmul
-
-    a = torch.randn(6, 3, 7, generator=_gen(6), dtype=DT)
-    b = torch.randn(6, 7, 2, generator=_gen(7), dtype=DT)
-    assert torch.equal(_matmul(a, b), a @ b)
-    assert torch.equal(_matmul(a.transpose(1, 2), a), a.transpose(1, 2) @ a)  # strided operands
-    a4, b4 = a.view(2, 3, 3, 7), b.view(2, 3, 7, 2)
-    assert torch.equal(_matmul(a4, b4), a4 @ b4)  # 4-D: broadcasting matmul
-    assert torch.equal(_matmul(a, b[0]), a @ b[0])  # (B, m, n) @ (n, k)
-
-
 def test_scaled_damping_tag_counts_only_with_its_own_metric():
     """A damping tagged ``c G`` pulls back as ``c J^T G J`` in both pullbacks*; the same tensor
     beside another metric (e.g. after a sum) is contracted like any other damping."""
@@ -268,25 +281,25 @@ def test_scaled_damping_tag_counts_only_with_its_own_metric():
 
     g = torch.Generator().manual_seed(3)
     B, N, n = 5, 3, 4
-    G = torch.rand(B * N, 1, 1, generator=g, dtype=torch.float64) + 0.1
+    G = torch.rand(1, 1, N * B, generator=g, dtype=DT) + 0.1  # rows i * B + b
     Bd = scaled_metric(0.7, G)
     r = NaturalRMP(
-        f=torch.randn(B * N, 1, generator=g, dtype=torch.float64),
+        f=torch.randn(1, N * B, generator=g, dtype=DT),
         M=G + 0.2,
         G=G,
         B=Bd,
-        L=torch.randn(B * N, dtype=torch.float64),
-        V=torch.randn(B * N, dtype=torch.float64),
-        Phi=torch.randn(B * N, dtype=torch.float64),
+        L=torch.randn(N * B, dtype=DT),
+        V=torch.randn(N * B, dtype=DT),
+        Phi=torch.randn(N * B, dtype=DT),
     )
     other = NaturalRMP(**{**r.as_dict(), "G": G.clone()})  # B is no longer 0.7 x this G
     assert metric_scale(r) == 0.7 and metric_scale(other) is None
-    J = torch.randn(B, N, 1, n, generator=g, dtype=torch.float64)
-    c = torch.randn(B, N, 1, generator=g, dtype=torch.float64)
-    xd = torch.randn(B, n, generator=g, dtype=torch.float64)
-    yd = (J @ xd.view(B, 1, n, 1)).squeeze(-1)
-    w = torch.rand(B, N, generator=g, dtype=torch.float64)
-    want = torch.einsum("bi,bin,bim->bnm", w * Bd.view(B, N), J[:, :, 0], J[:, :, 0])
+    J = torch.randn(1, n, N, B, generator=g, dtype=DT)
+    c = torch.randn(1, N, B, generator=g, dtype=DT)
+    xd = torch.randn(n, B, generator=g, dtype=DT)
+    yd = (J * xd.view(1, n, 1, B)).sum(1)
+    w = torch.rand(N, B, generator=g, dtype=DT)
+    want = torch.einsum("ib,nib,mib->nmb", w * Bd.view(N, B), J[0], J[0])
     for rmp in (r, other):
         got = pullback_group(rmp, J, c, yd, xd, w).B
         torch.testing.assert_close(got, want, rtol=1e-12, atol=0)
@@ -294,21 +307,23 @@ def test_scaled_damping_tag_counts_only_with_its_own_metric():
     wrong = NaturalRMP(**{**r.as_dict(), "G": 2 * G})
     got = pullback_group(wrong, J, c, yd, xd, w).B
     torch.testing.assert_close(got, want, rtol=1e-12, atol=0)
-    # the plain pullback* of one 1-D child and of a 2-D one (general Jacobian)
-    Jd = torch.randn(B, 2, n, generator=g, dtype=torch.float64)
-    G2 = torch.rand(B, 2, 2, generator=g, dtype=torch.float64)
-    G2 = G2 @ G2.transpose(1, 2) + torch.eye(2, dtype=torch.float64)
+    # the plain pullback* of a 2-D child (general Jacobian)
+    Jd = torch.randn(B, 2, n, generator=g, dtype=DT)
+    G2 = torch.rand(B, 2, 2, generator=g, dtype=DT)
+    G2 = G2 @ G2.transpose(1, 2) + torch.eye(2, dtype=DT)
+    G2d = _df(G2)
     r2 = NaturalRMP(
-        f=torch.randn(B, 2, dtype=torch.float64),
-        M=G2,
-        G=G2,
-        B=scaled_metric(0.3, G2),
+        f=torch.randn(2, B, dtype=DT),
+        M=G2d,
+        G=G2d,
+        B=scaled_metric(0.3, G2d),
         L=r.L[:B],
         V=r.V[:B],
         Phi=r.Phi[:B],
     )
-    out = pullback([PullbackTerm(r2, Jd, torch.zeros(B, 2, dtype=torch.float64))], xd)
-    torch.testing.assert_close(out.B, Jd.transpose(1, 2) @ (0.3 * G2) @ Jd, rtol=1e-12, atol=1e-14)
+    out = pullback([PullbackTerm(r2, _df(Jd), torch.zeros(2, B, dtype=DT))], xd)
+    want2 = Jd.transpose(1, 2) @ (0.3 * G2) @ Jd
+    torch.testing.assert_close(_bf(out.B), want2, rtol=1e-12, atol=1e-14)
 
 
 @pytest.mark.parametrize("jacobian", ["identity", "one-row", "general"])
@@ -323,26 +338,27 @@ def test_scaled_damping_stays_tagged_through_weighted_edges(jacobian):
     m = {"identity": n, "one-row": 1, "general": 2}[jacobian]
     A = torch.randn(B, m, m, generator=g, dtype=DT)
     G = A @ A.transpose(1, 2) + torch.eye(m, dtype=DT)
+    Gd = _df(G)
     child = NaturalRMP(
-        f=torch.randn(B, m, generator=g, dtype=DT),
-        M=G + 0.5 * torch.eye(m, dtype=DT),
-        G=G,
-        B=scaled_metric(0.4, G),
+        f=torch.randn(m, B, generator=g, dtype=DT),
+        M=Gd + 0.5 * torch.eye(m, dtype=DT).unsqueeze(-1),
+        G=Gd,
+        B=scaled_metric(0.4, Gd),
         L=torch.randn(B, generator=g, dtype=DT),
         V=torch.randn(B, generator=g, dtype=DT),
         Phi=torch.randn(B, generator=g, dtype=DT),
     )
-    x = torch.randn(B, n, generator=g, dtype=DT)
+    x = torch.randn(n, B, generator=g, dtype=DT)
     J = (
         _identity_jacobian(x)
         if jacobian == "identity"
-        else torch.randn(B, m, n, generator=g, dtype=DT)
+        else torch.randn(m, n, B, generator=g, dtype=DT)
     )
     w = torch.rand(B, generator=g, dtype=DT) + 0.5
-    gw = torch.randn(B, n, generator=g, dtype=DT)
-    term = PullbackTerm(child, J, torch.randn(B, m, generator=g, dtype=DT), w, gw)
-    out = pullback([term], torch.randn(B, n, generator=g, dtype=DT))
-    Jf = J.contiguous()
+    gw = torch.randn(n, B, generator=g, dtype=DT)
+    term = PullbackTerm(child, J, torch.randn(m, B, generator=g, dtype=DT), w, gw)
+    out = pullback([term], torch.randn(n, B, generator=g, dtype=DT))
+    Jf = _bf(J).contiguous()
     want = w.view(-1, 1, 1) * (Jf.transpose(1, 2) @ (0.4 * G) @ Jf)
-    torch.testing.assert_close(out.B, want, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(_bf(out.B), want, rtol=1e-12, atol=1e-14)
     assert metric_scale(out) == 0.4

@@ -64,28 +64,12 @@ def _clear_obs(B: int, seed: int = 0) -> dict[str, torch.Tensor]:
     }
 
 
-def test_batch_innermost_keeps_values_and_moves_only_wide_batches():
-    from policies.rmp.small import ROWS
-    from policies.rmp_policy import batch_innermost
-
-    wide, narrow = _clear_obs(ROWS), _clear_obs(ROWS - 1)
-    got = batch_innermost(wide)
-    for k, v in wide.items():
-        assert got[k].shape == v.shape and torch.equal(got[k], v)
-        assert got[k].stride(0) == 1
-    assert got["obstacles"].stride() == (1, 3 * ROWS, ROWS)
-    kept = batch_innermost(narrow)
-    assert all(kept[k] is v for k, v in narrow.items())
-
-
 @pytest.mark.parametrize("name", ["expert", "rmpfusion"])
 def test_compiled_wide_batch_equals_eager(name):
-    """From ROWS rows, a 2-D policy's compiled graph takes batch-innermost inputs
-    (batch_innermost): the same actions as eager, and the same values of V."""
-    from policies.rmp.small import ROWS
-
+    """At a wide batch a 2-D policy's compiled graph gives the same actions as eager, and the
+    same values of V."""
     policy = make_policy(name, "2d2level", seed=1).double()
-    obs = _clear_obs(ROWS + 88)
+    obs = _clear_obs(600)
     with torch.no_grad():
         eager, (_, V) = policy.act(obs), policy.act_and_lyapunov(obs)
         policy.compile()
@@ -103,12 +87,11 @@ def test_compiled_first_call_in_inference_mode_leaves_plain_constants():
     from policies.rmp import algebra
 
     algebra._CONSTANTS.clear()
-    algebra._OUTER_INDEX.clear()
     expert = make_policy("expert", "2d2level").compile()
     obs = {k: v.float() for k, v in _obs(4, 2).items()}
     with torch.inference_mode():
         expert.act(obs)
-    cached = [*algebra._CONSTANTS.values(), *(t for v in algebra._OUTER_INDEX.values() for t in v)]
+    cached = list(algebra._CONSTANTS.values())
     assert not any(t.is_inference() for t in cached)
     learner = make_policy("rmpfusion", "2d2level", seed=0)
     loss = learner.act(obs).square().mean()

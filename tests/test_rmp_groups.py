@@ -198,52 +198,82 @@ def test_stacked_mlp_weight_equals_copies():
     assert sum(p.numel() for p in stacked.parameters()) == sum(
         p.numel() for w in copies for p in w.parameters()
     )
-    B = 9
+    B = 9  # dims-first: x (n, B), aux (*s, B), per-copy aux (*s, N, B)
     gen = torch.Generator().manual_seed(1)
-    x = torch.randn(B, 2, generator=gen, dtype=torch.float64)
+    x = torch.randn(2, B, generator=gen, dtype=torch.float64)
     aux = {
-        "goal": torch.randn(B, 2, generator=gen, dtype=torch.float64),
-        "center": torch.randn(B, 2, generator=gen, dtype=torch.float64) + 3,
+        "goal": torch.randn(2, B, generator=gen, dtype=torch.float64),
+        "center": torch.randn(2, B, generator=gen, dtype=torch.float64) + 3,
         "radius": torch.rand(B, generator=gen, dtype=torch.float64),
     }
     w, gw = stacked.value_and_grad(x, aux)
-    assert w.shape == (B, 4) and gw.shape == (B, 4, 2)
+    assert w.shape == (4, B) and gw.shape == (2, 4, B)
     for i, c in enumerate(copies):
         wi, gi = c.value_and_grad(x, aux)
-        _close(w[:, i], wi, f"w[{i}]", 1e-12)
+        _close(w[i], wi, f"w[{i}]", 1e-12)
         _close(gw[:, i], gi, f"grad w[{i}]", 1e-12)
     # per-copy features (the distance reads a per-copy key): copy i sees its own centre
     stacked.per_copy_keys = frozenset({"center"})
-    centers = torch.randn(B, 4, 2, generator=gen, dtype=torch.float64) + 3
+    centers = torch.randn(2, 4, B, generator=gen, dtype=torch.float64) + 3
     w2, g2 = stacked.value_and_grad(x, {**aux, "center": centers})
+    assert w2.shape == (4, B) and g2.shape == (2, 4, B)
     for i, c in enumerate(copies):
         wi, gi = c.value_and_grad(x, {**aux, "center": centers[:, i]})
-        _close(w2[:, i], wi, f"per-copy w[{i}]", 1e-12)
+        _close(w2[i], wi, f"per-copy w[{i}]", 1e-12)
         _close(g2[:, i], gi, f"per-copy grad w[{i}]", 1e-12)
 
 
-def test_group_maps_agree_and_copy_weights():
-    """PerCopyMap (one map on the rows) == CopyMaps (N maps), and the weight forms agree."""
+def test_group_maps_agree():
+    """PerCopyMap (one map on the rows) == CopyMaps (N maps). Dims-first: x (n, B), per-copy
+    aux (*s, N, B)."""
     B, N = 6, 3
     gen = torch.Generator().manual_seed(2)
-    x = torch.randn(B, 2, generator=gen, dtype=torch.float64) * 3
-    xd = torch.randn(B, 2, generator=gen, dtype=torch.float64)
-    c = torch.randn(B, N, 2, generator=gen, dtype=torch.float64) * 0.1
-    r = 0.2 + torch.rand(B, N, generator=gen, dtype=torch.float64)
+    x = torch.randn(2, B, generator=gen, dtype=torch.float64) * 3
+    xd = torch.randn(2, B, generator=gen, dtype=torch.float64)
+    c = torch.randn(2, N, B, generator=gen, dtype=torch.float64) * 0.1
+    r = 0.2 + torch.rand(N, B, generator=gen, dtype=torch.float64)
     aux = {"c": c, "r": r}
     per = PerCopyMap(SphereDistanceMap(2, center_key="c", radius_key="r"), N, ["c", "r"])
     maps = [SphereDistanceMap(2, center_key="c", radius_key="r") for _ in range(N)]
     loop = CopyMaps(maps, ["c", "r"])
     for u, v in zip(per(x, xd, aux), loop(x, xd, aux), strict=True):
         _close(u, v, "PerCopyMap vs CopyMaps", 1e-14)
-    feats = Features(2)
+
+
+@pytest.mark.parametrize("per_copy", [False, True])
+def test_group_weight_forms_agree(per_copy):
+    """SharedWeight (one core on the copy-major rows) == CopyWeights (N weights, a loop), with
+    and without per-copy keys, and both == the core evaluated on each copy's own aux; the
+    constant group weight. Dims-first: x (n, B), per-copy aux (*s, N, B), w (N, B),
+    grad w (n, N, B)."""
+    B, N = 6, 3
+    gen = torch.Generator().manual_seed(2)
+    x = torch.randn(2, B, generator=gen, dtype=torch.float64) * 3
+    c = torch.randn(2, N, B, generator=gen, dtype=torch.float64) * 0.1
+    r = 0.2 + torch.rand(N, B, generator=gen, dtype=torch.float64)
+    goal = torch.randn(2, B, generator=gen, dtype=torch.float64)
+    aux = {"c": c, "r": r, "goal": goal}
+    feats = Features(2, aux_keys=["goal"], aux_sizes={"goal": 2}, distances=[("c", "r", None)])
+    if not per_copy:  # the distance reads parent keys, the same for every copy
+        aux = {"c": c[:, 0], "r": r[0], "goal": goal}
     core = MLPWeight(feats, hidden=(4,), generator=gen).double()
-    ws, gs = SharedWeight(core, N).value_and_grad(x, aux)
-    wc, gc = CopyWeights([core] * N).value_and_grad(x, aux)
+    shared, loop = SharedWeight(core, N), CopyWeights([core] * N)
+    if per_copy:
+        shared.per_copy_keys = loop.per_copy_keys = frozenset({"c", "r"})
+    ws, gs = shared.value_and_grad(x, aux)
+    wc, gc = loop.value_and_grad(x, aux)
+    assert ws.shape == (N, B) and gs.shape == (2, N, B)
     _close(ws, wc, "SharedWeight vs CopyWeights", 1e-14)
     _close(gs, gc, "SharedWeight grad vs CopyWeights", 1e-14)
+    for i in range(N):
+        sub = {"c": c[:, i], "r": r[i], "goal": goal} if per_copy else aux
+        wi, gi = core.value_and_grad(x, sub)
+        _close(ws[i], wi, f"SharedWeight w[{i}]", 1e-14)
+        _close(gs[:, i], gi, f"SharedWeight grad w[{i}]", 1e-14)
+    if per_copy:  # the copies differ (so a wrong copy order would show)
+        assert (ws[0] - ws[1]).abs().max() > 1e-6
     wk, gk = ConstantGroupWeight([1.0, 2.0, 0.5], N).value_and_grad(x, aux)
-    assert gk is None and torch.equal(wk, torch.tensor([[1.0, 2.0, 0.5]] * B, dtype=torch.float64))
+    assert gk is None and torch.equal(wk, torch.tensor([[1.0] * B, [2.0] * B, [0.5] * B]).double())
 
 
 def _group_root():

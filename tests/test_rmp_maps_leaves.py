@@ -20,6 +20,7 @@ from policies.rmp import (
     SphereDistanceMap,
     TranslationMap,
 )
+from tests.layout import batch_first, call
 
 torch.set_num_threads(1)
 DT = torch.float64
@@ -130,9 +131,9 @@ def test_closed_form_map_equals_autodiff(case):
     _, mp, ref, n, keys = case
     x, xd = _states(n, 1)
     aux = _aux(n, 2)
-    y, J, curv = mp(x, xd, aux)
+    y, J, curv = call(mp, x, xd, aux)
     ad = AutodiffMap(ref, n, y.shape[-1], aux_keys=keys)
-    y_ad, J_ad, curv_ad = ad(x, xd, aux)
+    y_ad, J_ad, curv_ad = call(ad, x, xd, aux)
     assert y.shape == (B, ad.out_dim) and J.shape == (B, ad.out_dim, n) and curv.shape == y.shape
     assert y.dtype == DT and J.dtype == DT
     torch.testing.assert_close(y, y_ad, rtol=1e-12, atol=1e-12)
@@ -140,8 +141,8 @@ def test_closed_form_map_equals_autodiff(case):
     torch.testing.assert_close(curv, curv_ad, rtol=1e-10, atol=1e-12)
     # Jdot xd by a central difference of J(x + h xd) xd
     h = 1e-5
-    Jp = mp(x + h * xd, xd, aux)[1]
-    Jm = mp(x - h * xd, xd, aux)[1]
+    Jp = call(mp, x + h * xd, xd, aux)[1]
+    Jm = call(mp, x - h * xd, xd, aux)[1]
     fd = torch.einsum("bij,bj->bi", (Jp - Jm) / (2 * h), xd)
     torch.testing.assert_close(curv, fd, rtol=1e-6, atol=1e-8)
 
@@ -151,12 +152,12 @@ def test_sphere_map_nonzero_curvature_and_cylinder_ignores_axis():
     does not see the third coordinate."""
     x, xd = _states(3, 4)
     mp = SphereDistanceMap(3, center=C3, radius=0.4, axes=(0, 1))
-    y, J, curv = mp(x, xd, {})
+    y, J, curv = call(mp, x, xd, {})
     assert curv.abs().min() > 1e-6
     assert torch.all(J[:, 0, 2] == 0)
     x2 = x.clone()
     x2[:, 2] += 5.0
-    torch.testing.assert_close(mp(x2, xd, {})[0], y)
+    torch.testing.assert_close(call(mp, x2, xd, {})[0], y)
 
 
 # ---------------------------------------------------------------- leaves
@@ -215,25 +216,27 @@ def test_closed_form_leaf_equals_generic(case):
     _, leaf, dim, barrier = case
     x, xd = _leaf_states(dim, 3, barrier)
     aux = {}
-    closed = leaf.evaluate(x, xd, aux)
+    closed = call(leaf.evaluate, x, xd, aux)
     # 1. pieces: closed-form overrides vs the base-class autodiff
     torch.testing.assert_close(
-        leaf.potential_gradient(x, aux),
-        GDSLeaf.potential_gradient(leaf, x, aux),
+        call(leaf.potential_gradient, x, aux),
+        call(GDSLeaf.potential_gradient, leaf, x, aux),
         rtol=1e-10,
         atol=1e-10,
     )
-    Xi, xi = leaf.curvature(x, xd, aux)
-    Xi_ad, xi_ad = GDSLeaf.curvature(leaf, x, xd, aux)
+    Xi, xi = call(leaf.curvature, x, xd, aux)
+    Xi_ad, xi_ad = call(GDSLeaf.curvature, leaf, x, xd, aux)
     torch.testing.assert_close(Xi, Xi_ad, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(xi, xi_ad, rtol=1e-10, atol=1e-10)
     # 2. the base-class assembly (with the closed-form pieces) vs the leaf's fused evaluate
-    assembled = GDSLeaf.evaluate(leaf, x, xd, aux)
-    # 3. the fully generic paths: autodiff pieces + base assembly, and FunctionalGDSLeaf
-    generic = _generic_evaluate(leaf, x, xd, aux)
-    functional = FunctionalGDSLeaf(dim, leaf.metric, leaf.damping, leaf.potential).evaluate(
-        x, xd, aux
+    assembled = call(GDSLeaf.evaluate, leaf, x, xd, aux)
+    # 3. the fully generic paths: autodiff pieces + base assembly, and FunctionalGDSLeaf (whose
+    # callables are batch-first)
+    generic = call(_generic_evaluate, leaf, x, xd, aux)
+    functional = FunctionalGDSLeaf(
+        dim, batch_first(leaf.metric), batch_first(leaf.damping), batch_first(leaf.potential)
     )
+    functional = call(functional.evaluate, x, xd, aux)
     for other in (assembled, generic, functional):
         for k in FIELDS:
             a, b = getattr(closed, k), getattr(other, k)
@@ -251,7 +254,7 @@ def test_barrier_metric_depends_on_velocity_sign():
     leaf = CollisionAvoidance()
     x = torch.full((2, 1), 0.5, dtype=DT)
     xd = torch.tensor([[-1.0], [1.0]], dtype=DT)
-    out = leaf.evaluate(x, xd, {})
+    out = call(leaf.evaluate, x, xd, {})
     assert out.G[0, 0, 0] > 5 * out.G[1, 0, 0]
     assert out.M[0, 0, 0] != out.G[0, 0, 0]  # Xi != 0 when approaching
     torch.testing.assert_close(out.M[1], out.G[1])  # Xi = 0 when leaving
@@ -261,7 +264,7 @@ def test_barrier_metric_depends_on_velocity_sign():
 def test_goal_attractor_points_to_goal_and_saturates():
     leaf = GoalAttractor(2)
     x = torch.tensor([[1e-3, 0.0], [100.0, 0.0]], dtype=DT)
-    g = leaf.potential_gradient(x, {})
+    g = call(leaf.potential_gradient, x, {})
     torch.testing.assert_close(
         g[0, 0], torch.tensor(10.0 * 1e-3, dtype=DT), rtol=1e-5, atol=0
     )  # spring
@@ -278,20 +281,20 @@ def test_saturated_barrier_is_exact_above_d_min_and_finite_beyond_contact(cls):
     sat = getattr(R, cls)(epsilon=0.1, alpha=1e-4, eta=0.5, d_min=0.01)
     x = torch.tensor([[0.5], [0.02], [0.01]], dtype=torch.float64)
     xd = torch.tensor([[-0.3], [0.2], [-1.0]], dtype=torch.float64)
-    a, b = exact.evaluate(x, xd, {}), sat.evaluate(x, xd, {})
+    a, b = call(exact.evaluate, x, xd, {}), call(sat.evaluate, x, xd, {})
     for f in ("f", "M", "G", "B", "V", "Phi"):
         torch.testing.assert_close(getattr(a, f), getattr(b, f), rtol=0, atol=0)
     # at and beyond contact (x <= 0) and just before it, float32: finite, the value at d_min,
     # and a force that pushes back towards x > 0 (the exact barrier: inf/NaN or a push outwards)
     xc = torch.tensor([[1e-4], [0.0], [-0.05]], dtype=torch.float32)
     vc = torch.full((3, 1), -0.5, dtype=torch.float32)
-    out = sat.evaluate(xc, vc, {})
-    ref = sat.evaluate(torch.full((3, 1), 0.01), vc, {})
+    out = call(sat.evaluate, xc, vc, {})
+    ref = call(sat.evaluate, torch.full((3, 1), 0.01), vc, {})
     for f in ("f", "M", "V"):
         assert torch.isfinite(getattr(out, f)).all()
         torch.testing.assert_close(getattr(out, f), getattr(ref, f), rtol=0, atol=0)
     assert (out.f > 0).all()
-    bad = exact.evaluate(xc, vc, {})
+    bad = call(exact.evaluate, xc, vc, {})
     assert not (torch.isfinite(bad.f).all() and (bad.f > 0).all())
     with pytest.raises(ValueError, match="d_min"):
         getattr(R, cls)(d_min=-1.0)

@@ -21,6 +21,7 @@ from policies.rmp import (
     SphereDistanceMap,
     TranslationMap,
 )
+from tests.layout import call
 from tests.rmp_trees import random_state, random_tree
 
 torch.set_num_threads(1)
@@ -115,9 +116,9 @@ def test_two_leaf_tree_equals_hand_written_rmpflow():
     out = RMPTree(root, AUX2)(q, qd, aux)
     f, M = 0.0, 0.0
     for mp, lf in ((mp_a, att), (mp_o, obs)):
-        y, J, Jdxd = mp(q, qd, aux)
+        y, J, Jdxd = call(mp, q, qd, aux)
         yd = torch.einsum("bij,bj->bi", J, qd)
-        r = lf.evaluate(y, yd, aux)
+        r = call(lf.evaluate, y, yd, aux)
         JT = J.transpose(-1, -2)
         f = f + torch.einsum("bij,bj->bi", JT, r.f - torch.einsum("bij,bj->bi", r.M, Jdxd))
         M = M + JT @ r.M @ J

@@ -563,8 +563,8 @@ def test_franka_protocol_trains_the_attractor_gain_of_the_shipped_learner():
     assert len(trainable) == 1 and trainable[0].numel() == 1
     w = policy.tree.weights["ee->attractor"]
     g = torch.Generator().manual_seed(0)
-    x = torch.rand(64, 3, generator=g) * 0.8 - 0.4
-    aux = {"goal": torch.rand(64, 3, generator=g) * 0.8 - 0.4}
+    x = torch.rand(3, 64, generator=g) * 0.8 - 0.4  # dims-first: (n, B)
+    aux = {"goal": torch.rand(3, 64, generator=g) * 0.8 - 0.4}
     with torch.no_grad():
         before = w.value_and_grad(x, aux)[0]
         trainable[0].add_(0.5)

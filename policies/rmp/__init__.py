@@ -1,7 +1,9 @@
 """The RMP core: RMP-algebra*, RMP-tree*, stacked node groups, task maps, GDS leaves, weights.
 
-Batch-first torch throughout; see :mod:`policies.rmp.algebra` for the equations and
-:mod:`policies.rmp.groups` for stacked groups of N identical children (``Node.add_group``).
+A tree takes and returns batch-first tensors; inside, every value keeps the batch axis last
+(``(n, B)`` states, ``(n, n, B)`` matrices: ``docs/design/core-layout.md``). See
+:mod:`policies.rmp.algebra` for the equations and :mod:`policies.rmp.groups` for stacked groups
+of N identical children (``Node.add_group``).
 """
 
 from policies.rmp.algebra import NaturalRMP, PullbackTerm, pullback, pushforward

@@ -1,7 +1,9 @@
 """RMP-algebra*: ``pushforward``, ``pullback`` (pullback* of RMPfusion) and ``resolve``.
 
-All functions are pure and batch-first: a state is ``(B, n)``, a matrix ``(B, n, n)``, a scalar
-``(B,)``. They follow the dtype and device of their inputs and are differentiable end to end.
+All functions are pure and dims-first, with the batch axis last: a state is ``(n, B)``, a
+Jacobian ``(m, n, B)``, a matrix ``(n, n, B)``, a scalar ``(B,)`` (``docs/design/core-layout.md``:
+on the CPU every contraction over the small leading axes is then one vectorised loop over the
+batch). They follow the dtype and device of their inputs and are differentiable end to end.
 
 The notation follows the RMPfusion paper (Mukadam et al., CoRL 2019, Eq. 5, with the errata in
 ``shared/paper/ERRATA.md``): a child ``i`` with coordinate ``y_i = psi_i(x)``, Jacobian ``J_i``,
@@ -25,9 +27,7 @@ from typing import TypeVar
 import torch
 from torch import Tensor
 
-from policies.rmp.small import dot, mv
-
-__all__ = ["NaturalRMP", "PullbackTerm", "add_rmps", "pullback", "pushforward"]
+__all__ = ["NaturalRMP", "PullbackTerm", "add_rmps", "dot", "mm", "mv", "pullback", "pushforward"]
 
 
 @dataclass(frozen=True)
@@ -35,10 +35,10 @@ class NaturalRMP:
     """An RMP in natural form with the extra node values that RMP-tree* stores.
 
     Attributes:
-        f: Force map, ``(B, n)``.
-        M: Inertia matrix, ``(B, n, n)``.
-        G: Metric of the (pulled-back) GDS, ``(B, n, n)``; ``None`` if not formed (``metrics``).
-        B: Damping matrix of the (pulled-back) GDS, ``(B, n, n)``; ``None`` as ``G``.
+        f: Force map, ``(n, B)``.
+        M: Inertia matrix, ``(n, n, B)``.
+        G: Metric of the (pulled-back) GDS, ``(n, n, B)``; ``None`` if not formed (``metrics``).
+        B: Damping matrix of the (pulled-back) GDS, ``(n, n, B)``; ``None`` as ``G``.
         L: Lagrangian-like value ``1/2 xdot^T G xdot - Phi`` (weighted sums above leaves), ``(B,)``.
         V: Lyapunov value ``1/2 xdot^T G xdot + Phi`` (weighted sums above leaves), ``(B,)``.
         Phi: Potential (weighted sums above leaves), ``(B,)``.
@@ -63,10 +63,10 @@ class PullbackTerm:
 
     Attributes:
         rmp: The child's natural-form RMP and node values.
-        J: Jacobian of the task map at the parent state, ``(B, m, n)``.
-        Jdot_xdot: Curvature term ``Jdot xdot``, ``(B, m)``.
+        J: Jacobian of the task map at the parent state, ``(m, n, B)``.
+        Jdot_xdot: Curvature term ``Jdot xdot``, ``(m, B)``.
         w: Edge weight ``w(x, aux)``, ``(B,)``; ``None`` means the constant 1 (RMPflow).
-        grad_w: Gradient of the weight with respect to the parent configuration, ``(B, n)``;
+        grad_w: Gradient of the weight with respect to the parent configuration, ``(n, B)``;
             ``None`` means zero (a constant weight).
     """
 
@@ -77,26 +77,29 @@ class PullbackTerm:
     grad_w: Tensor | None = None
 
 
-def _fusing() -> bool:
-    """True while ``torch.compile`` traces: tiny contractions are then written as broadcast
-    products and sums, which inductor fuses into the surrounding loops (a trace-time constant,
-    not a runtime branch). Eager keeps batched matmuls, which are faster there."""
-    return torch.compiler.is_compiling()
+def dot(a: Tensor, b: Tensor) -> Tensor:
+    """``sum_i a_i b_i`` over the leading axis: ``(n, ...), (n, ...) -> (...)`` (broadcasting)."""
+    return (a * b).sum(0)
 
 
-def _matmul(a: Tensor, b: Tensor) -> Tensor:
-    """``a @ b``, as ``torch.bmm`` when both are 3-D with one batch size: the same kernel without
-    ``matmul``'s broadcasting wrapper (``expand``, ``reshape``, ``_unsafe_view``: four aten calls
-    and ~1.6 us more per product for one state on this project's CPUs)."""
-    if a.dim() == 3 and b.dim() == 3 and a.shape[0] == b.shape[0]:
-        return torch.bmm(a, b)
-    return a @ b
+def norm(a: Tensor) -> Tensor:
+    """``|a|`` over the leading axis: ``(n, ...) -> (...)``."""
+    return dot(a, a).sqrt()
 
 
-def bdot(A: Tensor, v: Tensor) -> Tensor:
-    """``A_i . v`` for stacked rows: ``(B, N, n), (B, n) -> (B, N)`` (a batched matmul in eager,
-    a fusable broadcast product under ``torch.compile``)."""
-    return dot(A, v.unsqueeze(1))
+def mv(A: Tensor, v: Tensor) -> Tensor:
+    """``A v``: ``(m, n, ...), (n, ...) -> (m, ...)`` (broadcasting)."""
+    return (A * v.unsqueeze(0)).sum(1)
+
+
+def mm(A: Tensor, C: Tensor) -> Tensor:
+    """``A C``: ``(m, k, ...), (k, n, ...) -> (m, n, ...)`` (broadcasting)."""
+    return (A.unsqueeze(2) * C.unsqueeze(0)).sum(1)
+
+
+def transpose(A: Tensor) -> Tensor:
+    """``A^T`` of ``(m, n, ...)`` matrices: ``(n, m, ...)`` (a view)."""
+    return A.transpose(0, 1)
 
 
 # Fast-path markers. The closed-form maps tag the tensors they create (a Python attribute on the
@@ -216,9 +219,9 @@ def _eye(n: int, x: Tensor) -> Tensor:
 
 
 def _identity_jacobian(x: Tensor) -> Tensor:
-    """``I`` expanded to ``(B, n, n)``, tagged as an identity Jacobian."""
-    B, n = x.shape
-    J = _eye(n, x).expand(B, n, n)
+    """``I`` expanded to ``(n, n, B)`` for ``x (n, B)``, tagged as an identity Jacobian."""
+    n = x.shape[0]
+    J = _eye(n, x).unsqueeze(-1).expand(n, n, *x.shape[1:])
     setattr(J, _IDENTITY, True)
     return J
 
@@ -232,22 +235,6 @@ def _zero_curvature(y: Tensor) -> Tensor:
     return z
 
 
-_OUTER_INDEX: dict[tuple[int, torch.device], tuple[Tensor, Tensor]] = {}
-
-
-def _outer(j: Tensor) -> Tensor:
-    """``j j^T`` batched, ``(B, n) -> (B, n, n)``, as two ``index_select`` (much faster on CPU
-    than a broadcast product or a bmm over tiny trailing dimensions)."""
-    B, n = j.shape
-
-    def make() -> tuple[Tensor, Tensor]:
-        r = torch.arange(n, device=j.device)
-        return r.repeat_interleave(n), r.repeat(n)
-
-    idx = cached(_OUTER_INDEX, (n, j.device), make)
-    return (j.index_select(1, idx[0]) * j.index_select(1, idx[1])).view(B, n, n)
-
-
 def pushforward(
     task_map, x: Tensor, xd: Tensor, aux: dict[str, Tensor]
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -255,25 +242,18 @@ def pushforward(
 
     Args:
         task_map: A :class:`policies.rmp.maps.TaskMap`.
-        x: Parent configuration, ``(B, n)``.
-        xd: Parent velocity, ``(B, n)``.
-        aux: Auxiliary task state, each value ``(B, ...)``.
+        x: Parent configuration, ``(n, B)``.
+        xd: Parent velocity, ``(n, B)``.
+        aux: Auxiliary task state, each value ``(..., B)``.
 
     Returns:
-        ``(y, yd, J, Jdot_xdot)``: child configuration ``(B, m)``, child velocity ``J xdot``
-        ``(B, m)``, Jacobian ``(B, m, n)`` and curvature term ``(B, m)``.
+        ``(y, yd, J, Jdot_xdot)``: child configuration ``(m, B)``, child velocity ``J xdot``
+        ``(m, B)``, Jacobian ``(m, n, B)`` and curvature term ``(m, B)``.
     """
     y, J, Jdot_xdot = task_map(x, xd, aux)
     if getattr(J, _IDENTITY, False):
         return y, xd, J, Jdot_xdot
-    if J.shape[-2] == 1:
-        return y, dot(J[:, 0], xd, keepdim=True), J, Jdot_xdot
     return y, mv(J, xd), J, Jdot_xdot
-
-
-def _scale(s: Tensor, A: Tensor) -> Tensor:
-    """``s[:, None, None] * A``."""
-    return s.reshape(-1, 1, 1) * A
 
 
 def pullback(terms: Sequence[PullbackTerm], xd: Tensor, *, metrics: bool = True) -> NaturalRMP:
@@ -281,7 +261,7 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor, *, metrics: bool = True)
 
     Args:
         terms: One :class:`PullbackTerm` per child (at least one).
-        xd: The parent velocity, ``(B, n)``; needed by the correction ``h_i``.
+        xd: The parent velocity, ``(n, B)``; needed by the correction ``h_i``.
         metrics: Form ``G`` and ``B``. They feed neither the node's ``f``, ``M`` nor ``V``, only
             its parent's pullback*: ``False`` (the root of an action) leaves them ``None``.
 
@@ -293,74 +273,48 @@ def pullback(terms: Sequence[PullbackTerm], xd: Tensor, *, metrics: bool = True)
     f = M = G = Bm = L = V = Phi = None
     g_is_m = True  # every G_i is M_i: the sum G is the sum M (kept as one tensor)
     for t in terms:
-        r = t.rmp
-        J, c, w = t.J, t.Jdot_xdot, t.w
+        r, J, c, w = t.rmp, t.J, t.Jdot_xdot, t.w
         gw = None if w is None else t.grad_w
-        L_i, V_i, Phi_i = r.L, r.V, r.Phi
-        # without metrics, B_i is never formed, and G_i (aliased to M_i) only where h reads
-        # J^T G_i J: a general edge with a weight gradient
-        general_h = gw is not None and not getattr(J, _IDENTITY, False) and J.shape[-2] > 1
-        same_g = r.G is r.M or not (metrics or general_h)
+        identity = getattr(J, _IDENTITY, False)
+        # without metrics, B_i is never formed, and G_i only where h reads J^T G_i J xd
+        same_g = r.G is r.M or not (metrics or gw is not None)
         same_b = r.B is r.G or not metrics
         zero_b = getattr(r.B, _ZERO, False)
         c_b = None if same_b or zero_b else metric_scale(r)  # B = c G: J^T B J = c J^T G J
-        if getattr(J, _IDENTITY, False):
-            # J = I: J^T A J = A, J^T v = v
-            a = r.f if getattr(c, _ZERO, False) else r.f - mv(r.M, c)
-            Gxd = None if gw is None else mv(r.G, xd)
+        a = r.f if getattr(c, _ZERO, False) else r.f - mv(r.M, c)
+        if identity:  # J = I: J^T A J = A, J^T v = v
+            f_i, M_i = a, r.M
+            G_i = M_i if same_g else r.G
+            B_i = G_i if same_b else r.B
             if w is None:
-                f_i, M_i, G_i, B_i = a, r.M, r.G, r.B
                 c_b = None  # r.B is c G_i already
-            else:
-                f_i, w3 = w.unsqueeze(-1) * a, w.reshape(-1, 1, 1)
-                M_i = w3 * r.M
-                G_i = M_i if same_g else w3 * r.G
-                B_i = G_i if same_b or c_b is not None else (r.B if zero_b else w3 * r.B)
-        elif J.shape[-2] == 1:
-            # one-dimensional child: J^T a J = a j j^T with j = J[:, 0]
-            j = J[:, 0]
-            m, g, b = r.M.reshape(-1), r.G.reshape(-1), r.B.reshape(-1)
-            a = r.f[:, 0] if getattr(c, _ZERO, False) else r.f[:, 0] - m * c[:, 0]
-            if gw is not None:
-                Gxd_s = g * dot(j, xd)  # J^T G J xd = g (j . xd) j
-            if w is not None:
-                a = w * a
-                m = w * m
-                g = m if same_g else w * g
-                b = g if same_b or c_b is not None else w * b
-            jj = _outer(j)
-            f_i = a.unsqueeze(-1) * j
-            M_i = _scale(m, jj)
-            G_i = M_i if same_g else _scale(g, jj)
+        else:
+            JT = transpose(J)
+            f_i, M_i = mv(JT, a), mm(JT, mm(r.M, J))
+            G_i = M_i if same_g else mm(JT, mm(r.G, J))
             if same_b or c_b is not None:
                 B_i = G_i  # c G: tagged below
             else:
-                B_i = _zero_curvature(M_i) if zero_b else _scale(b, jj)
-            Gxd = None if gw is None else Gxd_s.unsqueeze(-1) * j
-        else:
-            JT = J.transpose(-1, -2)
-            a = r.f if getattr(c, _ZERO, False) else r.f - mv(r.M, c)
-            f_i = mv(JT, a)
-            M_i = _matmul(_matmul(JT, r.M), J)
-            G_i = M_i if same_g else _matmul(_matmul(JT, r.G), J)
-            if same_b or c_b is not None:
-                B_i = G_i
-            else:
-                B_i = _zero_curvature(M_i) if zero_b else _matmul(_matmul(JT, r.B), J)
-            Gxd = None if gw is None else mv(G_i, xd)
-            if w is not None:
-                f_i = w.unsqueeze(-1) * f_i
-                M_i = _scale(w, M_i)
-                G_i = M_i if same_g else _scale(w, G_i)
-                B_i = G_i if same_b or c_b is not None else (B_i if zero_b else _scale(w, B_i))
-        if c_b is not None:
-            B_i = scaled_metric(c_b, G_i)
+                B_i = _zero_curvature(M_i) if zero_b else mm(JT, mm(r.B, J))
+        Gxd = None if gw is None else mv(G_i, xd)  # J^T G_i J xd, unweighted
+        if not metrics:
+            G_i = B_i = M_i  # read by nothing above this node
+            c_b = None
+        L_i, V_i, Phi_i = r.L, r.V, r.Phi
         if w is not None:
+            g_was_m, b_was_g = G_i is M_i, B_i is G_i
+            f_i, M_i = w * f_i, w * M_i
+            G_i = M_i if g_was_m else w * G_i
+            if b_was_g:
+                B_i = G_i
+            elif not (zero_b or c_b is not None):
+                B_i = w * B_i
             if gw is not None:
                 # h = L grad w - (xd . grad w) J^T G J xd   (G unweighted)
-                h = torch.addcmul(L_i.unsqueeze(-1) * gw, dot(xd, gw, keepdim=True), Gxd, value=-1)
-                f_i = f_i + h
+                f_i = f_i + torch.addcmul(L_i * gw, dot(xd, gw), Gxd, value=-1)
             L_i, V_i, Phi_i = w * L_i, w * V_i, w * Phi_i
+        if c_b is not None:
+            B_i = scaled_metric(c_b, G_i)
         g_is_m = g_is_m and G_i is M_i
         if f is None:
             f, M, G, Bm, L, V, Phi = f_i, M_i, G_i, B_i, L_i, V_i, Phi_i

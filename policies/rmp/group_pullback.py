@@ -1,11 +1,6 @@
 """pullback* of a stacked group of N children (:mod:`policies.rmp.groups`) in one contraction
 over N: the sums of :func:`policies.rmp.algebra.pullback` over the copies, with the copies' RMPs
-evaluated on ``B*N`` rows (``row = b * N + i``).
-
-The contraction is chosen by shape: a Jacobian shared by every sample (an expanded constant) as
-products with constants; under ``torch.compile`` and a tiny parent, broadcast products that
-inductor fuses; in eager with a small parent, few copies and a large batch, the sums written out
-on the ``(B,)`` columns; otherwise batched matmuls.
+evaluated on ``N*B`` rows (``row = i * B + b``, so the rows are the ``(N, B)`` axes flattened).
 """
 
 from __future__ import annotations
@@ -16,19 +11,18 @@ from torch import Tensor
 from policies.rmp.algebra import (
     _ZERO,
     NaturalRMP,
-    _fusing,
-    _matmul,
     _zero_curvature,
-    bdot,
+    dot,
     metric_scale,
+    mv,
     scalar,
 )
-from policies.rmp.small import ROWS, SMALL
 
 __all__ = ["pullback_group"]
 
-_ROWS = 64  # from this batch size, small group contractions are written out on columns
-_SMALL = 3  # group contractions over parent dims up to this are broadcast under torch.compile
+_BROADCAST = 3
+"""Largest parent dimension whose 1-D group contractions are broadcast products over an
+``(n, n, N, B)`` temporary; above it, batched matrix products."""
 
 
 def pullback_group(
@@ -45,17 +39,17 @@ def pullback_group(
     """pullback* of a stacked group of N children in one contraction over N.
 
     The same sums as :func:`pullback` over the N copies (``h`` included), with the copies'
-    RMPs evaluated on ``B*N`` rows (``row = b * N + i``).
+    RMPs evaluated on ``N*B`` rows (``row = i * B + b``).
 
     Args:
-        rmp: The copies' RMP on the rows: ``f (B*N, m)``, ``M, G, B (B*N, m, m)``,
-            ``L, V, Phi (B*N,)``.
-        J: Jacobians ``(B, N, m, n)``.
-        Jdot_xdot: Curvature terms ``(B, N, m)``.
-        yd: The copies' velocities ``J xdot``, ``(B, N, m)``.
-        xd: The parent velocity ``(B, n)``.
-        w: Weights ``(B, N)``; ``None`` is the constant 1.
-        grad_w: Weight gradients with respect to the parent configuration ``(B, N, n)``;
+        rmp: The copies' RMP on the rows: ``f (m, N*B)``, ``M, G, B (m, m, N*B)``,
+            ``L, V, Phi (N*B,)``.
+        J: Jacobians ``(m, n, N, B)``.
+        Jdot_xdot: Curvature terms ``(m, N, B)``.
+        yd: The copies' velocities ``J xdot``, ``(m, N, B)``.
+        xd: The parent velocity ``(n, B)``.
+        w: Weights ``(N, B)``; ``None`` is the constant 1.
+        grad_w: Weight gradients with respect to the parent configuration ``(n, N, B)``;
             ``None`` is zero.
         metrics: Form ``G`` and ``B`` (``False``: ``None``, as in :func:`pullback`).
 
@@ -63,139 +57,86 @@ def pullback_group(
         The group's contribution to the parent's :class:`NaturalRMP` (to be added to the other
         children's).
     """
-    Bsz, N, m, n = J.shape
-    same_g = rmp.G is rmp.M
-    same_b = rmp.B is rmp.G
-    zero_b = getattr(rmp.B, _ZERO, False)  # a leaf without damping (tagged zeros)
-    c_b = None if same_b or zero_b or not metrics else metric_scale(rmp)  # B = c G on every row
-    gw_added = False  # h's L grad w already in fp
-    f = rmp.f.view(Bsz, N, m)
-    L, V, Phi = rmp.L.view(Bsz, N), rmp.V.view(Bsz, N), rmp.Phi.view(Bsz, N)
+    m, n, N, B = J.shape
+    same_g = rmp.G is rmp.M or not (metrics or grad_w is not None)
+    same_b = rmp.B is rmp.G or not metrics
+    zero_b = getattr(rmp.B, _ZERO, False)
+    c_b = None if same_b or zero_b else metric_scale(rmp)  # B = c G on every row
+    f = rmp.f.view(m, N, B)
+    L, V, Phi = rmp.L.view(N, B), rmp.V.view(N, B), rmp.Phi.view(N, B)
+    M = rmp.M.view(m, m, N, B)
+    G = M if same_g else rmp.G.view(m, m, N, B)
     if m == 1:
         # 1-D copies: scalars per copy, J_i = j_i^T
-        Ms = rmp.M.view(Bsz, N)
-        Gs = Ms if same_g else rmp.G.view(Bsz, N)
-        Bs = Gs if same_b else rmp.B.view(Bsz, N)
-        a = f[..., 0] if getattr(Jdot_xdot, _ZERO, False) else f[..., 0] - Ms * Jdot_xdot[..., 0]
+        Ms, Gs = M[0, 0], G[0, 0]
+        a = f[0] if getattr(Jdot_xdot, _ZERO, False) else f[0] - Ms * Jdot_xdot[0]
         if w is not None:
             a = w * a
-            wM = w * Ms
-            wG = wM if same_g or not metrics else w * Gs
-            wB = wG if same_b or not metrics else (Bs if zero_b or c_b is not None else w * Bs)
-        else:
-            wM, wG, wB = (Ms, Gs, Bs) if metrics else (Ms, Ms, Ms)
         if grad_w is not None:
-            s = bdot(grad_w, xd)  # xd . grad w_i, (B, N)
-            a = a - s * Gs * yd[..., 0]
-        j = J.view(Bsz, N, n)
-        if j.stride(0) == 0 and not _fusing():
+            a = a - dot(grad_w, xd.unsqueeze(1)) * Gs * yd[0]  # (xd . grad w_i) G_i y_i
+        j = J[0]  # (n, N, B)
+        if j.stride(-1) == 0:
             # one Jacobian for every sample (an expanded constant, e.g. joint-limit selectors):
-            # the sums over N are plain matrix products with the (N, n) and (N, n*n) constants
-            j0 = j[0]
-            jj0 = (j0.unsqueeze(-1) * j0.unsqueeze(-2)).reshape(N, n * n)
-            fp = a @ j0
+            # the sums over N are matrix products with the (n, N) and (n*n, N) constants
+            j0 = j[..., 0]
+            jj0 = (j0.unsqueeze(1) * j0.unsqueeze(0)).reshape(n * n, N)
+            fp = j0 @ a
 
             def contract(s: Tensor) -> Tensor:
-                return (s @ jj0).view(Bsz, n, n)
+                return (jj0 @ s).view(n, n, B)
 
-        elif n <= _SMALL and _fusing():
-            # tiny parent under torch.compile: broadcast products summed over N, which inductor
-            # fuses (eager runs them slower than the batched matmuls below)
-            fp = (j * a.unsqueeze(-1)).sum(1)
-            jj = j.unsqueeze(-1) * j.unsqueeze(-2)  # (B, N, n, n)
+        elif n <= _BROADCAST:
+            fp = (j * a).sum(1)
+            jj = j.unsqueeze(1) * j.unsqueeze(0)  # (n, n, N, B)
 
             def contract(s: Tensor) -> Tensor:
-                return (s.view(Bsz, N, 1, 1) * jj).sum(1)
-
-        elif n <= SMALL and N <= SMALL and Bsz >= _ROWS:
-            # small parent, few copies, a large batch in eager: the sums over N written out on
-            # the (B,) columns (a batched matmul or a broadcast over trailing dims of 2-4 runs
-            # several times slower on CPU; for a few rows the matmuls' fewer calls win);
-            # matrices assembled batch-last, (B, n, n) views
-            cols = [[j[:, i, p] for p in range(n)] for i in range(N)]
-
-            def total(terms: list[Tensor]) -> Tensor:
-                return sum(terms[1:], terms[0])
-
-            fp = [total([cols[i][p] * a[:, i] for i in range(N)]) for p in range(n)]
-            if grad_w is not None:  # h's L grad w, with the unweighted L
-                fp = [
-                    fp[p] + total([grad_w[:, i, p] * L[:, i] for i in range(N)]) for p in range(n)
-                ]
-                gw_added = True
-            fp = torch.stack(fp, 0).t()
-
-            def contract(s: Tensor) -> Tensor:
-                sc = [[c * s[:, i] for c in cols[i]] for i in range(N)]
-                ent = {
-                    (p, q): total([sc[i][p] * cols[i][q] for i in range(N)])
-                    for p in range(n)
-                    for q in range(p, n)
-                }
-                rows = [ent[min(p, q), max(p, q)] for p in range(n) for q in range(n)]
-                return torch.stack(rows, 0).view(n, n, -1).permute(2, 0, 1)
+                return (jj * s).sum(2)
 
         else:
-            jT = j.transpose(1, 2)  # (B, n, N)
-            fp = _matmul(jT, a.unsqueeze(-1)).squeeze(-1)
+            # a large parent: batched matrix products over the copies, batch-first (the layout
+            # of bmm), instead of (n, n, N, B) temporaries
+            jb = j.permute(2, 1, 0).contiguous()  # (B, N, n)
+            fp = torch.bmm(a.t().unsqueeze(1), jb).squeeze(1).t()
 
-            def contract(s: Tensor) -> Tensor:
-                return _matmul(jT, s.unsqueeze(-1) * j)
+            def contract(s: Tensor) -> Tensor:  # sum_i s_i j_i j_i^T
+                return torch.bmm(jb.transpose(1, 2), jb * s.t().unsqueeze(-1)).permute(1, 2, 0)
 
-        Mp = contract(wM)
-        Gp = Mp if wG is wM else contract(wG)
-        if zero_b and metrics:
-            Bp = _zero_curvature(Mp)
-        elif wB is wG or wB is wM:
-            Bp = Gp if wB is wG else Mp
-        elif c_b is not None:
-            Bp = scalar(c_b, Gp) * Gp
-        else:
-            Bp = contract(wB)
+        wM = Ms if w is None else w * Ms
+        wG = wM if Gs is Ms or not metrics else (Gs if w is None else w * Gs)
+        wB = None
+        if metrics and not (same_b or zero_b or c_b is not None):
+            Bs = rmp.B.view(N, B)
+            wB = Bs if w is None else w * Bs
     else:
-        M = rmp.M.view(Bsz, N, m, m)
-        G = M if same_g else rmp.G.view(Bsz, N, m, m)
-        Bd = G if same_b else rmp.B.view(Bsz, N, m, m)
-        a = f if getattr(Jdot_xdot, _ZERO, False) else f - (M @ Jdot_xdot.unsqueeze(-1))[..., 0]
+        a = f if getattr(Jdot_xdot, _ZERO, False) else f - mv(M, Jdot_xdot)
         if w is not None:
-            a = w.unsqueeze(-1) * a
-            w4 = w.view(Bsz, N, 1, 1)
-            wM = w4 * M
-            wG = wM if same_g or not metrics else w4 * G
-            wB = wG if same_b or not metrics else (Bd if zero_b else w4 * Bd)
-        else:
-            wM, wG, wB = (M, G, Bd) if metrics else (M, M, M)
+            a = w * a
         if grad_w is not None:
-            s = bdot(grad_w, xd)
-            a = a - s.unsqueeze(-1) * (G @ yd.unsqueeze(-1))[..., 0]
-        J2 = J.reshape(Bsz, N * m, n)
-        J2T = J2.transpose(1, 2)  # (B, n, N*m)
-        fp = _matmul(J2T, a.reshape(Bsz, N * m, 1)).squeeze(-1)
-        Mp = _matmul(J2T, (wM @ J).reshape(Bsz, N * m, n))
-        Gp = Mp if wG is wM else _matmul(J2T, (wG @ J).reshape(Bsz, N * m, n))
-        if zero_b and metrics:
-            Bp = _zero_curvature(Mp)
-        else:
-            Bp = Gp if wB is wG else _matmul(J2T, (wB @ J).reshape(Bsz, N * m, n))
-    if grad_w is not None and not gw_added:
-        if _fusing():
-            fp = fp + (grad_w * L.unsqueeze(-1)).sum(1)
-        else:
-            fp = fp + _matmul(grad_w.transpose(1, 2), L.unsqueeze(-1)).squeeze(-1)
+            a = a - dot(grad_w, xd.unsqueeze(1)) * mv(G, yd)
+        fp = (J * a.unsqueeze(1)).sum((0, 2))
+
+        def contract(s: Tensor) -> Tensor:  # sum_i J_i^T s_i J_i, s (m, m, N, B)
+            SJ = (s.unsqueeze(2) * J.unsqueeze(0)).sum(1)  # (m, n, N, B)
+            return (J.unsqueeze(2) * SJ.unsqueeze(1)).sum((0, 3))
+
+        wM = M if w is None else w * M
+        wG = wM if G is M or not metrics else (G if w is None else w * G)
+        wB = None
+        if metrics and not (same_b or zero_b or c_b is not None):
+            Bd = rmp.B.view(m, m, N, B)
+            wB = Bd if w is None else w * Bd
+    Mp = contract(wM)
+    Gp = Mp if wG is wM else contract(wG)
+    if zero_b and metrics:
+        Bp = _zero_curvature(Mp)
+    elif c_b is not None:
+        Bp = scalar(c_b, Gp) * Gp
+    else:
+        Bp = Gp if wB is None else contract(wB)
+    if grad_w is not None:
+        fp = fp + (grad_w * L).sum(1)  # h's L grad w, with the unweighted L
     if w is not None:
         L, V, Phi = w * L, w * V, w * Phi
     if not metrics:
         Gp = Bp = None
-    return NaturalRMP(f=fp, M=Mp, G=Gp, B=Bp, L=_sum1(L), V=_sum1(V), Phi=_sum1(Phi))
-
-
-def _sum1(t: Tensor) -> Tensor:
-    """``t.sum(1)`` for ``(B, N)``; a few contiguous-column adds for small N and many rows in
-    eager (a reduction over a tiny axis is slow on CPU for many rows; the same sums in order)."""
-    N = t.shape[1]
-    if N > 4 or t.shape[0] < ROWS or _fusing():
-        return t.sum(1)
-    out = t[:, 0]
-    for i in range(1, N):
-        out = out + t[:, i]
-    return out
+    return NaturalRMP(f=fp, M=Mp, G=Gp, B=Bp, L=L.sum(0), V=V.sum(0), Phi=Phi.sum(0))

@@ -1,7 +1,8 @@
-"""Group weights: the weights ``w (B, N)`` of a group edge's N copies and their gradients.
+"""Group weights: the weights ``w (N, B)`` of a group edge's N copies and their gradients.
 
-A :class:`GroupWeight` maps the PARENT configuration ``x (B, n)`` and the group's stacked aux
-(see :mod:`policies.rmp.groups`) to ``(w (B, N), grad_x w (B, N, n) | None)``.
+A :class:`GroupWeight` maps the PARENT configuration ``x (n, B)`` and the group's stacked aux
+(see :mod:`policies.rmp.groups`) to ``(w (N, B), grad_x w (n, N, B) | None)``, dims-first with
+the batch last as the rest of the core.
 :class:`SharedWeight` evaluates one core :class:`~policies.rmp.Weight` once on the flattened
 rows; :class:`CopyWeights` holds N distinct weights (a loop, the reference);
 :class:`ConstantGroupWeight` is a constant per copy; :class:`StackedMLPWeight` holds per-copy MLP
@@ -36,10 +37,11 @@ Aux = dict[str, Tensor]
 
 
 class GroupWeight(nn.Module, ABC):
-    """Base class of a group edge's weights: ``(w (B, N), grad_x w (B, N, n))`` for all copies.
+    """Base class of a group edge's weights: ``(w (N, B), grad_x w (n, N, B))`` for all copies.
 
-    ``x`` is the PARENT configuration ``(B, n)``; ``aux`` the parent's auxiliary state plus the
-    group's per-copy keys stacked ``(B, N, ...)``. Subclasses set ``n``, ``aux_keys``, ``in_dim``.
+    ``x`` is the PARENT configuration ``(n, B)``; ``aux`` the parent's auxiliary state ``(*s, B)``
+    plus the group's per-copy keys stacked ``(*s, N, B)``. Subclasses set ``n``, ``aux_keys``,
+    ``in_dim``.
     """
 
     n: int
@@ -49,10 +51,10 @@ class GroupWeight(nn.Module, ABC):
 
     @abstractmethod
     def value_and_grad(self, x: Tensor, aux: Aux) -> tuple[Tensor, Tensor | None]:
-        """Return ``(w (B, N), grad_x w (B, N, n))``; the gradient may be ``None`` (constants)."""
+        """Return ``(w (N, B), grad_x w (n, N, B))``; the gradient may be ``None`` (constants)."""
 
     def forward(self, x: Tensor, aux: Aux) -> Tensor:
-        """The weights ``(B, N)``."""
+        """The weights ``(N, B)``."""
         return self.value_and_grad(x, aux)[0]
 
 
@@ -74,16 +76,18 @@ class ConstantGroupWeight(GroupWeight):
         self.register_buffer("values", v, persistent=False)
 
     def value_and_grad(self, x, aux):
-        return constant_like(self, "values", self.values, x).expand(x.shape[0], self.n), None
+        c = constant_like(self, "values", self.values, x)  # (N,)
+        return c.unsqueeze(-1).expand(self.n, x.shape[-1]), None
 
 
 class SharedWeight(GroupWeight):
     """One core :class:`~policies.rmp.Weight` (one set of parameters) for every copy.
 
-    The core runs once on the flattened rows: ``x`` repeated to ``(B*N, n)``, local per-copy keys
-    split to rows, other keys repeated (``row = b * N + i``); copy ``i`` thus sees its own
-    per-copy entries under their local names. Its gradient is with respect to the repeated parent
-    configuration, i.e. exactly ``grad_x w_i``.
+    The core runs once on the flattened rows: ``x`` repeated to ``(n, N*B)``, local per-copy keys
+    split to rows, other keys repeated (copy-major, ``row = i * B + b``); copy ``i`` thus sees its
+    own per-copy entries under their local names, and the rows' values view back as ``(N, B)``.
+    Its gradient is with respect to the repeated parent configuration, i.e. exactly
+    ``grad_x w_i``.
 
     Args:
         core: The per-copy weight (any :class:`Weight`, number or callable).
@@ -100,19 +104,19 @@ class SharedWeight(GroupWeight):
         self.in_dim = self.core.in_dim
 
     def value_and_grad(self, x, aux):
-        B, N = x.shape[0], self.n
+        B, N = x.shape[-1], self.n
         local = self.per_copy_keys or frozenset()
         sub = {
             k: split_rows(aux[k]) if k in local else expand_rows(aux[k], N) for k in self.aux_keys
         }
-        w, g = self.core.value_and_grad(expand_rows(x, N), sub)
-        return w.view(B, N), None if g is None else g.view(B, N, x.shape[1])
+        w, g = self.core.value_and_grad(expand_rows(x, N), sub)  # (N*B,), (n, N*B)
+        return w.reshape(N, B), None if g is None else g.reshape(x.shape[0], N, B)
 
 
 class CopyWeights(GroupWeight):
     """N distinct weights, one per copy, evaluated one by one (the reference; a loop).
 
-    Copy ``i``'s weight sees the local per-copy keys sliced to copy ``i``, ``(B, ...)``.
+    Copy ``i``'s weight sees the local per-copy keys sliced to copy ``i``, ``(*s, B)``.
     """
 
     def __init__(self, weights: Sequence[Weight | float | None]):
@@ -135,11 +139,11 @@ class CopyWeights(GroupWeight):
         local = self.per_copy_keys or frozenset()
         vals, grads = [], []
         for i, w in enumerate(self.copies):
-            sub = {k: aux[k][:, i] if k in local else aux[k] for k in w.aux_keys}
+            sub = {k: aux[k][..., i, :] if k in local else aux[k] for k in w.aux_keys}
             v, g = w.value_and_grad(x, sub)
             vals.append(v)
             grads.append(torch.zeros_like(x) if g is None else g)
-        return torch.stack(vals, 1), torch.stack(grads, 1)
+        return torch.stack(vals, 0), torch.stack(grads, -2)
 
 
 def stacked_mlp(
@@ -253,7 +257,7 @@ class StackedMLPWeight(GroupWeight):
         return Ws, bs
 
     def value_and_grad(self, x, aux):
-        B, n, N = x.shape[0], x.shape[1], self.n
+        n, B, N = x.shape[0], x.shape[-1], self.n
         local = self.per_copy_keys or frozenset()
         per_copy = any(k in local for k in self.features.aux_keys)
         if per_copy:
@@ -261,18 +265,18 @@ class StackedMLPWeight(GroupWeight):
                 k: split_rows(aux[k]) if k in local else expand_rows(aux[k], N)
                 for k in self.features.aux_keys
             }
-            zT, dists = self.features._rows(expand_rows(x, N), sub)  # (k, B*N)
-            zT = zT.view(zT.shape[0], B, N).permute(2, 0, 1)  # (N, k, B)
+            z, dists = self.features._rows(expand_rows(x, N), sub)  # (k, N*B)
+            z = z.view(z.shape[0], N, B).transpose(0, 1)  # (N, k, B), a view of the rows
         else:
-            zT, dists = self.features._rows(x, aux)  # (k, B), shared by the copies
+            z, dists = self.features._rows(x, aux)  # (k, B), shared by the copies
         Ws, bs = self.layer_params()
-        w, delta = stacked_mlp(Ws, bs, zT, self.floor)  # (N, B), (N, k, B)
+        w, delta = stacked_mlp(Ws, bs, z, self.floor)  # (N, B), (N, k, B)
         rows = delta.unbind(1)  # one backward node for every row read (as in MLPWeight)
         g = list(rows[:n]) if self.features.include_x else [None] * n
         for row, axes, es, nrm in dists:
-            if per_copy:
-                es = [e.view(B, N).t() for e in es]
-                nrm = nrm.view(B, N).t()
+            if per_copy:  # rows (N*B,) -> (N, B), views
+                es = [e.view(N, B) for e in es]
+                nrm = nrm.view(N, B)
             coef = rows[row] / nrm
             for a, e in zip(axes, es, strict=True):
                 g[a] = coef * e if g[a] is None else torch.addcmul(g[a], coef, e)
@@ -282,7 +286,7 @@ class StackedMLPWeight(GroupWeight):
                 if zero is None:
                     zero = x.new_zeros(N, B)
                 g[j] = zero
-        return w.t(), torch.stack(g, -1).transpose(0, 1)  # (B, N), (B, N, n)
+        return w, torch.stack(g, 0)  # (N, B), (n, N, B)
 
 
 def as_group_weight(weight, n: int) -> GroupWeight | None:

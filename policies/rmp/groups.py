@@ -13,28 +13,29 @@ A group is declared on a parent node with :meth:`policies.rmp.Node.add_group`::
 
 Semantics (exactly the unrolled tree with K children ``obstacle[k]``, each a copy of the template):
 
-* **Group map** (:class:`GroupMap`): maps the parent state ``x, xd (B, n)`` to all N child states
-  at once: ``y (B, N, m)``, ``J (B, N, m, n)``, ``Jdot_xdot (B, N, m)``. :class:`PerCopyMap` makes
+* **Group map** (:class:`GroupMap`): maps the parent state ``x, xd (n, B)`` to all N child states
+  at once: ``y (m, N, B)``, ``J (m, n, N, B)``, ``Jdot_xdot (m, N, B)``. :class:`PerCopyMap` makes
   one from any per-copy :class:`~policies.rmp.TaskMap` (closed form or :class:`AutodiffMap`), by
   evaluating it once on the flattened rows; :class:`CopyMaps` from N distinct task maps (a loop,
   the reference). Closed-form group maps (e.g. all Panda points from one FK) subclass
   :class:`GroupMap`.
 * **Per-copy auxiliary entries** (``per_copy_aux``): ``local key -> source`` where the source is
 
-  - a key of the parent's auxiliary state whose value is already stacked ``(B, N, ...)``,
-  - a sequence of N keys of the parent's auxiliary state, each ``(B, ...)`` (stacked on axis 1),
-  - a constant tensor ``(N, ...)`` (e.g. a per-copy margin; expanded to ``(B, N, ...)``).
+  - a key of the parent's auxiliary state whose per-sample value is stacked ``(N, ...)``,
+  - a sequence of N keys of the parent's auxiliary state, each of one copy,
+  - a constant tensor ``(N, ...)`` (e.g. a per-copy margin).
 
   The group map and the group weight see the parent's auxiliary state plus these local keys
-  STACKED, ``(B, N, ...)``. The copy subtree sees them SPLIT to its rows, ``(B*N, ...)``, plus every
-  other key it reads from the parent's scope expanded to its rows (computed at construction; a
-  local key shadows a parent key of the same name).
-* **Row layout**: the copy subtree is evaluated once on ``B*N`` rows with the copy index
-  innermost, ``row = b * N + i``, so ``t.view(B, N, ...)`` recovers the copy axis. User maps,
-  leaves and weights therefore work unchanged inside a group, and groups nest: a group inside
-  the template of a group of N, with K copies, runs on ``B*N*K`` rows, ``row = (b*N + i)*K + k``.
-* **Group weight** (:class:`~policies.rmp.group_weights.GroupWeight`, :mod:`policies.rmp.group_weights`): ``value_and_grad(x (B, n), aux) -> (w (B, N),
-  grad_w (B, N, n) | None)`` on the PARENT configuration (aux as the group map sees it).
+  STACKED, ``(..., N, B)``. The copy subtree sees them SPLIT to its rows, ``(..., N*B)``, plus
+  every other key it reads from the parent's scope repeated for its rows (computed at
+  construction; a local key shadows a parent key of the same name).
+* **Row layout**: the copy subtree is evaluated once on ``N*B`` rows, the ``(N, B)`` axes
+  flattened with the batch innermost, ``row = i * B + b``, so ``t.view(..., N, B)`` recovers the
+  copy axis (a view). User maps, leaves and weights therefore work unchanged inside a group, and
+  groups nest: a group inside the template of a group of N, with K copies, runs on ``K*N*B``
+  rows, ``row = (k*N + i)*B + b``.
+* **Group weight** (:class:`~policies.rmp.group_weights.GroupWeight`, :mod:`policies.rmp.group_weights`): ``value_and_grad(x (n, B), aux) -> (w (N, B),
+  grad_w (n, N, B) | None)`` on the PARENT configuration (aux as the group map sees it).
   :class:`SharedWeight` (one core :class:`~policies.rmp.Weight` for all copies, evaluated once on
   the flattened rows), :class:`CopyWeights` (N distinct weights, a loop; the reference),
   :class:`ConstantGroupWeight` and :class:`StackedMLPWeight` (per-copy MLP parameters ``(N, ...)``
@@ -78,23 +79,17 @@ def _positive_n(owner: str, n) -> int:
 
 
 def expand_rows(v: Tensor, n: int) -> Tensor:
-    """A parent-level value ``(B, ...)`` repeated for the ``n`` copies: ``(B*n, ...)``,
-    ``row = b * n + i``."""
+    """A parent-level value ``(..., B)`` repeated for the ``n`` copies: ``(..., n*B)``,
+    ``row = i * B + b``."""
     if n == 1:
         return v
-    B, rest = v.shape[0], v.shape[1:]
-    if v.dim() > 1:
-        # rows of vectors: one stack kernel (the strided expand + reshape copy is ~10 % slower
-        # on CPU for a large batch, and one call more for a few rows)
-        return torch.stack([v] * n, 1).reshape(B * n, *rest)
-    # scalars per row: the expand + reshape copy (stacking n 1-D tensors is ~12x slower at
-    # batch 10,000)
-    return v.unsqueeze(1).expand(B, n, *rest).reshape(B * n, *rest)
+    B = v.shape[-1]
+    return v.unsqueeze(-2).expand(*v.shape[:-1], n, B).reshape(*v.shape[:-1], n * B)
 
 
 def split_rows(v: Tensor) -> Tensor:
-    """A stacked per-copy value ``(B, N, ...)`` as rows ``(B*N, ...)``, ``row = b * N + i``."""
-    return v.reshape(v.shape[0] * v.shape[1], *v.shape[2:])
+    """A stacked per-copy value ``(..., N, B)`` as rows ``(..., N*B)``, ``row = i * B + b``."""
+    return v.reshape(*v.shape[:-2], v.shape[-2] * v.shape[-1])
 
 
 # --------------------------------------------------------------------------------------------------
@@ -106,7 +101,7 @@ class GroupMap(ABC):
     """Base class of group maps: the parent state to all N copies' states at once.
 
     Subclasses set ``n`` (copies), ``in_dim``, ``out_dim`` (``None`` for any) and ``aux_keys`` (the
-    keys read; local per-copy keys arrive stacked ``(B, N, ...)``) and implement :meth:`forward`.
+    keys read; local per-copy keys arrive stacked ``(..., N, B)``) and implement :meth:`forward`.
     """
 
     n: int
@@ -119,12 +114,12 @@ class GroupMap(ABC):
         """Evaluate the map.
 
         Args:
-            x: Parent configuration ``(B, n_in)``.
-            xd: Parent velocity ``(B, n_in)``.
-            aux: The parent's auxiliary state plus the group's per-copy keys ``(B, N, ...)``.
+            x: Parent configuration ``(n_in, B)``.
+            xd: Parent velocity ``(n_in, B)``.
+            aux: The parent's auxiliary state plus the group's per-copy keys ``(..., N, B)``.
 
         Returns:
-            ``(y (B, N, m), J (B, N, m, n_in), Jdot_xdot (B, N, m))``.
+            ``(y (m, N, B), J (m, n_in, N, B), Jdot_xdot (m, N, B))``.
         """
 
     def __call__(self, x: Tensor, xd: Tensor, aux: Aux) -> tuple[Tensor, Tensor, Tensor]:
@@ -137,10 +132,10 @@ class GroupMap(ABC):
 class PerCopyMap(GroupMap):
     """One per-copy :class:`~policies.rmp.TaskMap` for all N copies, evaluated once on the rows.
 
-    The parent state is repeated to ``(B*N, n_in)`` rows (``row = b * N + i``), the stacked
+    The parent state is repeated to ``(n_in, N*B)`` rows (``row = i * B + b``), the stacked
     per-copy keys the map reads are split to rows and its other keys repeated; the result is
-    viewed back as ``(B, N, ...)``. Works for every task map, the autodiff fallback included
-    (batched over ``B*N``).
+    viewed back as ``(..., N, B)``. Works for every task map, the autodiff fallback included
+    (batched over ``N*B``).
 
     Args:
         task_map: The per-copy map (reads local per-copy keys by their local names).
@@ -159,14 +154,14 @@ class PerCopyMap(GroupMap):
         self.per_copy_keys = None if per_copy_keys is None else frozenset(per_copy_keys)
 
     def forward(self, x, xd, aux):
-        B, N = x.shape[0], self.n
+        B, N = x.shape[-1], self.n
         local = self.per_copy_keys or frozenset()
         sub = {
             k: split_rows(aux[k]) if k in local else expand_rows(aux[k], N) for k in self.aux_keys
         }
         y, J, c = self.task_map(expand_rows(x, N), expand_rows(xd, N), sub)
-        m = y.shape[-1]
-        return y.view(B, N, m), J.reshape(B, N, m, x.shape[1]), c.reshape(B, N, m)
+        m = y.shape[0]
+        return y.view(m, N, B), J.reshape(m, x.shape[0], N, B), c.reshape(m, N, B)
 
     def __repr__(self) -> str:
         return f"PerCopyMap({self.task_map!r}, n={self.n})"
@@ -176,7 +171,7 @@ class CopyMaps(GroupMap):
     """N distinct per-copy task maps, evaluated one by one and stacked (the reference).
 
     Copy ``i``'s map sees the parent's auxiliary state with each local per-copy key sliced to copy
-    ``i``, ``(B, ...)``.
+    ``i``, ``(..., B)``.
 
     Args:
         maps: One task map per copy (same ``out_dim``).
@@ -203,12 +198,12 @@ class CopyMaps(GroupMap):
         local = self.per_copy_keys or frozenset()
         ys, Js, cs = [], [], []
         for i, m in enumerate(self.maps):
-            sub = {k: aux[k][:, i] if k in local else aux[k] for k in m.aux_keys}
+            sub = {k: aux[k][..., i, :] if k in local else aux[k] for k in m.aux_keys}
             y, J, c = m(x, xd, sub)
             ys.append(y)
             Js.append(J)
             cs.append(c)
-        return torch.stack(ys, 1), torch.stack(Js, 1), torch.stack(cs, 1)
+        return torch.stack(ys, -2), torch.stack(Js, -2), torch.stack(cs, -2)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -252,19 +247,19 @@ class Group:
         return tuple(dict.fromkeys(keys))
 
     def stacked_aux(self, x: Tensor, aux: Mapping[str, Tensor]) -> dict[str, Tensor]:
-        """The parent's aux plus the local per-copy keys stacked ``(B, N, ...)``."""
+        """The parent's aux plus the local per-copy keys stacked ``(..., N, B)``."""
         if not self.per_copy_aux:
             return dict(aux)
         out = dict(aux)
-        B = x.shape[0]
+        B = x.shape[-1]
         for k, src in self.per_copy_aux.items():
             if isinstance(src, str):
-                out[k] = aux[src]
+                out[k] = aux[src].movedim(0, -2)  # (N, ..., B) -> (..., N, B)
             elif isinstance(src, Tensor):
-                c = constant_like(self, k, src, x)
-                out[k] = c.expand(B, *c.shape)
+                c = constant_like(self, k, src, x).movedim(0, -1)  # (..., N)
+                out[k] = c.unsqueeze(-1).expand(*c.shape, B)
             else:
-                out[k] = torch.stack([aux[s] for s in src], 1)
+                out[k] = torch.stack([aux[s] for s in src], -2)
         return out
 
     def row_aux(self, stacked: Mapping[str, Tensor]) -> dict[str, Tensor]:

@@ -21,10 +21,9 @@ import torch
 from torch import Tensor
 from torch.nn.functional import softplus
 
-from policies.rmp.algebra import NaturalRMP, _zero_curvature, scalar, scaled_metric
+from policies.rmp.algebra import NaturalRMP, _zero_curvature, dot, mv, scalar, scaled_metric
 from policies.rmp.algebra import _eye as _eye_n
 from policies.rmp.errors import GainError, ShapeError
-from policies.rmp.small import dot, mv
 
 __all__ = [
     "CollisionAvoidance",
@@ -50,12 +49,12 @@ def _check_gain(owner: str, name: str, value: float, *, strict: bool = False) ->
 
 
 def _quad(A: Tensor, v: Tensor) -> Tensor:
-    """``v^T A v`` batched: ``(B, n, n), (B, n) -> (B,)``."""
+    """``v^T A v`` batched: ``(n, n, B), (n, B) -> (B,)``."""
     return dot(v, mv(A, v))
 
 
 class Leaf(ABC):
-    """Base of leaf RMPs: ``evaluate(x, xd, aux) -> NaturalRMP``.
+    """Base of leaf RMPs: ``evaluate(x, xd, aux) -> NaturalRMP``, dims-first (``x (m, B)``).
 
     ``dim`` is the leaf's task-space dimension (``None`` for any), ``aux_keys`` the auxiliary
     keys it reads.
@@ -66,7 +65,7 @@ class Leaf(ABC):
 
     @abstractmethod
     def evaluate(self, x: Tensor, xd: Tensor, aux: Aux) -> NaturalRMP:
-        """Evaluate the leaf at ``x, xd`` ``(B, m)``."""
+        """Evaluate the leaf at ``x, xd`` ``(m, B)``."""
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(dim={self.dim})"
@@ -81,31 +80,30 @@ class GDSLeaf(Leaf):
 
     @abstractmethod
     def metric(self, x: Tensor, xd: Tensor, aux: Aux) -> Tensor:
-        """``G(x, xdot)``, symmetric positive semi-definite, ``(B, m, m)``."""
+        """``G(x, xdot)``, symmetric positive semi-definite, ``(m, m, B)``."""
 
     @abstractmethod
     def damping(self, x: Tensor, xd: Tensor, aux: Aux) -> Tensor:
-        """``B(x, xdot)``, positive semi-definite, ``(B, m, m)``."""
+        """``B(x, xdot)``, positive semi-definite, ``(m, m, B)``."""
 
     @abstractmethod
     def potential(self, x: Tensor, aux: Aux) -> Tensor:
         """``Phi(x)``, ``(B,)``."""
 
     def potential_gradient(self, x: Tensor, aux: Aux) -> Tensor:
-        """``grad Phi(x)``, ``(B, m)``; autodiff by default."""
+        """``grad Phi(x)``, ``(m, B)``; autodiff by default."""
         return torch.func.grad(lambda z: self.potential(z, aux).sum())(x)
 
     def curvature(self, x: Tensor, xd: Tensor, aux: Aux) -> tuple[Tensor, Tensor]:
-        """``(Xi_G (B, m, m), xi_G (B, m))``; autodiff by default."""
+        """``(Xi_G (m, m, B), xi_G (m, B))``; autodiff by default."""
 
         def Gv(v: Tensor) -> Tensor:
-            return (self.metric(x, v, aux) @ xd.unsqueeze(-1)).squeeze(-1).sum(0)
+            return mv(self.metric(x, v, aux), xd).sum(-1)
 
-        dGv = torch.func.jacrev(Gv)(xd)  # (m, B, m): d(G(x, v) xd)_j / dv_k
-        Xi = 0.5 * dGv.permute(1, 0, 2)
+        Xi = 0.5 * torch.func.jacrev(Gv)(xd)  # (m, m, B): d(sum_b G(x, v) xd)_j / dv_kb
         Gbar = torch.func.jvp(lambda z: self.metric(z, xd, aux), (x,), (xd,))[1]
         grad_e = torch.func.grad(lambda z: _quad(self.metric(z, xd, aux), xd).sum())(x)
-        xi = (Gbar @ xd.unsqueeze(-1)).squeeze(-1) - 0.5 * grad_e
+        xi = mv(Gbar, xd) - 0.5 * grad_e
         return Xi, xi
 
     def evaluate(self, x: Tensor, xd: Tensor, aux: Aux) -> NaturalRMP:
@@ -114,13 +112,16 @@ class GDSLeaf(Leaf):
         Phi = self.potential(x, aux)
         Xi, xi = self.curvature(x, xd, aux)
         gPhi = self.potential_gradient(x, aux)
-        f = -gPhi - (Bd @ xd.unsqueeze(-1)).squeeze(-1) - xi
+        f = -gPhi - mv(Bd, xd) - xi
         ke = 0.5 * _quad(G, xd)
         return NaturalRMP(f=f, M=G + Xi, G=G, B=Bd, L=ke - Phi, V=ke + Phi, Phi=Phi)
 
 
 class FunctionalGDSLeaf(GDSLeaf):
     """The generic leaf: a GDS from three batched callables; Xi, xi and grad Phi by autodiff.
+
+    The callables are batch-first, torch's usual convention (the leaf transposes to and from the
+    core's dims-first layout): ``x, xd (B, m)``, aux values ``(B, ...)``.
 
     Args:
         dim: Task-space dimension ``m``.
@@ -145,18 +146,24 @@ class FunctionalGDSLeaf(GDSLeaf):
         self.aux_keys = tuple(aux_keys)
 
     def metric(self, x, xd, aux):
-        return self._metric(x, xd, aux)
+        return self._metric(x.t(), xd.t(), _batch_first(aux)).permute(1, 2, 0)
 
     def damping(self, x, xd, aux):
-        return self._damping(x, xd, aux)
+        return self._damping(x.t(), xd.t(), _batch_first(aux)).permute(1, 2, 0)
 
     def potential(self, x, aux):
-        return self._potential(x, aux)
+        return self._potential(x.t(), _batch_first(aux))
+
+
+def _batch_first(aux: Aux) -> Aux:
+    """Aux values ``(..., B)`` as ``(B, ...)`` views, for batch-first user callables."""
+    return {k: v.movedim(-1, 0) for k, v in aux.items()}
 
 
 def _eye(x: Tensor) -> Tensor:
-    B, n = x.shape
-    return _eye_n(n, x).expand(B, n, n)
+    """``I`` expanded to ``(m, m, B)`` for ``x (m, B)``."""
+    n, B = x.shape
+    return _eye_n(n, x).unsqueeze(-1).expand(n, n, B)
 
 
 class GoalAttractor(GDSLeaf):
@@ -210,29 +217,29 @@ class GoalAttractor(GDSLeaf):
         self.eps = _check_gain(name, "eps", eps, strict=True)
 
     def _w(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        beta = torch.exp(-(x * x).sum(-1) / (2 * self.sigma**2))
+        beta = torch.exp(-(x * x).sum(0) / (2 * self.sigma**2))
         w = (self.w_u - self.w_l) * beta + self.w_l
-        gw = (-(self.w_u - self.w_l) / self.sigma**2) * beta[:, None] * x
+        gw = (-(self.w_u - self.w_l) / self.sigma**2) * beta * x
         return w, gw
 
     def metric(self, x, xd, aux):
-        return self._w(x)[0][:, None, None] * _eye(x)
+        return self._w(x)[0] * _eye(x)
 
     def damping(self, x, xd, aux):
-        return (self.eta * self._w(x)[0])[:, None, None] * _eye(x)
+        return (self.eta * self._w(x)[0]) * _eye(x)
 
     def potential(self, x, aux):
-        z = self.alpha * torch.sqrt((x * x).sum(-1) + self.eps**2)
+        z = self.alpha * torch.sqrt((x * x).sum(0) + self.eps**2)
         logcosh = z + softplus(-2 * z) - torch.log(torch.tensor(2.0, dtype=x.dtype))
         return self.gain / self.alpha * logcosh
 
     def potential_gradient(self, x, aux):
-        r = torch.sqrt((x * x).sum(-1) + self.eps**2)
-        return (self.gain * torch.tanh(self.alpha * r) / r)[:, None] * x
+        r = torch.sqrt((x * x).sum(0) + self.eps**2)
+        return (self.gain * torch.tanh(self.alpha * r) / r) * x
 
     def curvature(self, x, xd, aux):
         _, gw = self._w(x)
-        xi = (xd * gw).sum(-1, keepdim=True) * xd - 0.5 * (xd * xd).sum(-1, keepdim=True) * gw
+        xi = (xd * gw).sum(0) * xd - 0.5 * (xd * xd).sum(0) * gw
         return torch.zeros_like(_eye(x)), xi
 
     def evaluate(self, x, xd, aux):
@@ -253,10 +260,8 @@ class GoalAttractor(GDSLeaf):
         # f = -grad Phi - eta w xd - xi = cx x + cv xd, grouped per vector (x, xd)
         cx = (k(0.5, x) * cb) * v2 - k(self.gain, x) * torch.tanh(z) / r
         cv = k(-self.eta, x) * w - cb * xdx
-        f = torch.addcmul(cx.unsqueeze(-1) * x, cv.unsqueeze(-1), xd)
-        # w I as a (B, m, m) view of batch-last storage (one contiguous product; the pullback's
-        # small group contractions assemble their matrices the same way)
-        G = (_eye_n(x.shape[-1], x).unsqueeze(-1) * w).permute(2, 0, 1)
+        f = torch.addcmul(cx * x, cv, xd)
+        G = _eye_n(x.shape[0], x).unsqueeze(-1) * w  # w I, (m, m, B)
         ke = k(0.5, x) * w * v2
         Bd = scaled_metric(self.eta, G)
         return NaturalRMP(f=f, M=G, G=G, B=Bd, L=ke - Phi, V=ke + Phi, Phi=Phi)
@@ -293,7 +298,7 @@ class _Barrier1D(GDSLeaf):
 
     def _d(self, x: Tensor) -> Tensor:
         """The distance the barrier is evaluated at, ``(B,)``: ``max(x, d_min)``."""
-        d = x.reshape(-1)
+        d = x[0]
         return d if self.d_min == 0.0 else torch.clamp(d, min=self.d_min)
 
     def _damping(self, G: Tensor) -> Tensor:
@@ -301,7 +306,7 @@ class _Barrier1D(GDSLeaf):
         return scaled_metric(self.eta, G) if self.eta != 0.0 else _zero_curvature(G)
 
     def _wu(self, x: Tensor, xd: Tensor):
-        d, v = self._d(x), xd[:, 0]
+        d, v = self._d(x), xd[0]
         w = d ** (-self.power)
         dw = -self.power * w / d
         vm = torch.clamp(v, max=0.0)  # min(0, v): part of the metric's definition, not a clip
@@ -310,11 +315,11 @@ class _Barrier1D(GDSLeaf):
 
     def metric(self, x, xd, aux):
         _, _, w, _, _, u = self._wu(x, xd)
-        return (w * u)[:, None, None]
+        return (w * u).view(1, 1, -1)
 
     def damping(self, x, xd, aux):
         _, _, w, _, _, u = self._wu(x, xd)
-        return (self.eta * w * u)[:, None, None]
+        return (self.eta * w * u).view(1, 1, -1)
 
     def potential(self, x, aux):
         w = self._d(x) ** (-self.power)
@@ -323,15 +328,15 @@ class _Barrier1D(GDSLeaf):
     def potential_gradient(self, x, aux):
         d = self._d(x)
         w = d ** (-self.power)
-        return (self.alpha * w * (-self.power * w / d))[:, None]
+        return (self.alpha * w * (-self.power * w / d)).unsqueeze(0)
 
     def curvature(self, x, xd, aux):
         _, v, w, dw, vm, u = self._wu(x, xd)
-        return (v * w * vm)[:, None, None], (0.5 * v * v * u * dw)[:, None]
+        return (v * w * vm).view(1, 1, -1), (0.5 * v * v * u * dw).unsqueeze(0)
 
     def evaluate(self, x, xd, aux):
-        d, v = self._d(x), xd.reshape(-1)
-        w = d ** (-self.power)
+        d, v = self._d(x), xd[0]
+        w = (d ** (-0.5 * self.power)).square()  # d^-p: pow is slow for p = 4, fast for p = 2
         vm = torch.clamp(v, max=0.0)  # min(0, v): part of the metric's definition, not a clip
         k = scalar  # the numbers as cached 0-d tensors (bitwise the same arithmetic)
         vmv = vm * v
@@ -344,11 +349,11 @@ class _Barrier1D(GDSLeaf):
         if self.eta != 0.0:
             f = f - k(self.eta, d) * g * v
         ke = k(0.5, d) * g * vv
-        G = g.view(-1, 1, 1)
+        G = g.view(1, 1, -1)
         # M = G + Xi = w (u + v min(0, v))
-        M = (w * (u + vmv)).view(-1, 1, 1)
+        M = (w * (u + vmv)).view(1, 1, -1)
         return NaturalRMP(
-            f=f.unsqueeze(-1), M=M, G=G, B=self._damping(G), L=ke - Phi, V=ke + Phi, Phi=Phi
+            f=f.unsqueeze(0), M=M, G=G, B=self._damping(G), L=ke - Phi, V=ke + Phi, Phi=Phi
         )
 
 
@@ -416,7 +421,7 @@ class Damper(GDSLeaf):
         return self.gain * _eye(x)
 
     def potential(self, x, aux):
-        return x.new_zeros(x.shape[0])
+        return x.new_zeros(x.shape[-1])
 
     def potential_gradient(self, x, aux):
         return torch.zeros_like(x)
@@ -427,7 +432,7 @@ class Damper(GDSLeaf):
     def evaluate(self, x, xd, aux):
         eye = _eye(x)
         ke = scalar(0.5 * self.scale, x) * dot(xd, xd)
-        Phi = x.new_zeros(x.shape[0])
+        Phi = x.new_zeros(x.shape[-1])
         G = scalar(self.scale, x) * eye  # M is G (the same tensor): pullback* reuses its products
         f = scalar(-self.gain, x) * xd
         return NaturalRMP(f=f, M=G, G=G, B=scalar(self.gain, x) * eye, L=ke, V=ke, Phi=Phi)

@@ -1,7 +1,8 @@
 """Task maps: the edges' transformations ``y = psi(x)`` of an RMP-tree*.
 
-A task map returns, for a batch of parent states, the child coordinate ``y`` ``(B, m)``, the
-Jacobian ``J = dpsi/dx`` ``(B, m, n)`` and the curvature term ``Jdot xdot`` ``(B, m)``. The
+A task map returns, for a batch of parent states ``x (n, B)`` (dims-first, the batch axis last),
+the child coordinate ``y`` ``(m, B)``, the Jacobian ``J = dpsi/dx`` ``(m, n, B)`` and the
+curvature term ``Jdot xdot`` ``(m, B)``. The
 common maps have closed forms; :class:`AutodiffMap` derives both derivatives of any
 differentiable callable with :mod:`torch.func`. Maps hold no learnable parameters; their
 constants follow the dtype and device of the input.
@@ -15,9 +16,15 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor
 
-from policies.rmp.algebra import _identity_jacobian, _zero_curvature, constant_like, scalar
+from policies.rmp.algebra import (
+    _identity_jacobian,
+    _zero_curvature,
+    constant_like,
+    dot,
+    norm,
+    scalar,
+)
 from policies.rmp.errors import GainError, ShapeError
-from policies.rmp.small import dot, norm
 
 __all__ = [
     "AffineMap",
@@ -48,12 +55,12 @@ class TaskMap(ABC):
         """Evaluate the map.
 
         Args:
-            x: Parent configuration ``(B, n)``.
-            xd: Parent velocity ``(B, n)``.
-            aux: Auxiliary task state (values ``(B, ...)``).
+            x: Parent configuration ``(n, B)``.
+            xd: Parent velocity ``(n, B)``.
+            aux: Auxiliary task state (values ``(..., B)``).
 
         Returns:
-            ``(y (B, m), J (B, m, n), Jdot_xdot (B, m))``.
+            ``(y (m, B), J (m, n, B), Jdot_xdot (m, B))``.
         """
 
     def __call__(self, x: Tensor, xd: Tensor, aux: Aux) -> tuple[Tensor, Tensor, Tensor]:
@@ -85,7 +92,7 @@ class AffineMap(TaskMap):
     Args:
         A: The linear part, ``(m, n)``.
         b: Constant offset ``(m,)``; default zero.
-        offset_key: Optional auxiliary key whose value ``(B, m)`` is subtracted (e.g. ``"goal"``
+        offset_key: Optional auxiliary key whose value ``(m, B)`` is subtracted (e.g. ``"goal"``
             to put the goal at the origin of the attractor space).
     """
 
@@ -107,12 +114,12 @@ class AffineMap(TaskMap):
 
     def forward(self, x, xd, aux):
         A = constant_like(self, "A", self.A, x)
-        y = x @ A.T
+        y = A @ x
         if self.b is not None:
-            y = y + constant_like(self, "b", self.b, x)
+            y = y + constant_like(self, "b", self.b, x).unsqueeze(-1)
         if self.offset_key is not None:
             y = y - aux[self.offset_key]
-        J = A.expand(x.shape[0], *A.shape)
+        J = A.unsqueeze(-1).expand(*A.shape, x.shape[-1])
         return y, J, _zero_curvature(y)
 
 
@@ -143,8 +150,8 @@ class SphereDistanceMap(TaskMap):
         dim: Dimension of the parent space.
         center: Constant centre ``(dim,)``; exclusive with ``center_key``.
         radius: Constant radius (> 0); exclusive with ``radius_key``.
-        center_key: Auxiliary key of the centre, value ``(B, dim)`` (or ``(B, len(axes))``).
-        radius_key: Auxiliary key of the radius, value ``(B,)`` or ``(B, 1)``.
+        center_key: Auxiliary key of the centre, value ``(dim, B)`` (or ``(len(axes), B)``).
+        radius_key: Auxiliary key of the radius, value ``(B,)`` or ``(1, B)``.
         margin: Added to the radius, e.g. the radius of a control-point sphere (m, >= 0).
         axes: Coordinates that count; ``None`` for all.
         normalize: Whether to divide by ``r + margin``.
@@ -190,57 +197,48 @@ class SphereDistanceMap(TaskMap):
         self._full = self.axes == tuple(range(dim))
 
     def _center(self, x: Tensor, aux: Aux) -> Tensor:
-        c = (
-            constant_like(self, "center", self.center, x)
-            if self.center is not None
-            else aux[self.center_key]
-        )
-        if c.shape[-1] != len(self.axes) and not self._full:
-            c = c[..., list(self.axes)]
+        if self.center is not None:
+            c = constant_like(self, "center", self.center, x).unsqueeze(-1)
+        else:
+            c = aux[self.center_key]
+        if c.shape[0] != len(self.axes) and not self._full:
+            c = c[list(self.axes)]
         return c
 
     def forward(self, x, xd, aux):
-        B = x.shape[0]
         s = None
         if self.radius is None:
             r = aux[self.radius_key]
-            s = r if r.ndim == 1 else r.reshape(B)
+            s = r if r.ndim == 1 else r.reshape(-1)
             s = s + scalar(self.margin, x) if self.margin else s
         if self._full:
             xa, va = x, xd
         else:
             idx = list(self.axes)
-            xa, va = x[:, idx], xd[:, idx]
-        if self.center is not None:
-            e = xa - self._center(x, aux)
-        else:
-            c = aux[self.center_key]
-            e = xa - (c if c.shape[-1] == len(self.axes) or self._full else c[..., list(self.axes)])
+            xa, va = x[idx], xd[idx]
+        e = xa - self._center(x, aux)
         n = norm(e)
-        u = e / n.unsqueeze(-1)
-        uv = dot(u, va)
-        curv = dot(va, va) - uv * uv
+        inv_n = scalar(1.0, x) / n
+        uv = dot(e, va) * inv_n  # u . va with u = e / |e|
+        curv = (dot(va, va) - uv * uv) * inv_n
         if not self.normalize:
             y = n - (self.radius + self.margin if s is None else s)
-            ua = u
-            curv = curv / n
+            inv = inv_n
+        elif s is None:
+            c = scalar(1.0 / (self.radius + self.margin), x)
+            y = n * c - scalar(1.0, x)
+            inv, curv = inv_n * c, curv * c
         else:
-            one = scalar(1.0, x)
-            if s is None:
-                inv = scalar(1.0 / (self.radius + self.margin), x)
-                y = n * inv - one
-                ua = u * inv
-                curv = curv / n * inv
-            else:
-                y = n / s - one
-                ua = u / s.unsqueeze(-1)
-                curv = curv / (n * s)
+            y = n / s - scalar(1.0, x)
+            inv = inv_n / s
+            curv = curv / s
+        ua = e * inv  # the gradient of y: e / (|e| s), or e / |e| without normalising
         if self._full:
-            J = ua.unsqueeze(1)
+            J = ua.unsqueeze(0)
         else:
-            J = x.new_zeros(B, 1, x.shape[1])
-            J[:, 0, list(self.axes)] = ua
-        return y.unsqueeze(-1), J, curv.unsqueeze(-1)
+            J = x.new_zeros(1, *x.shape)
+            J[0, list(self.axes)] = ua
+        return y.unsqueeze(0), J, curv.unsqueeze(0)
 
 
 class JointLimitMap(TaskMap):
@@ -268,17 +266,17 @@ class JointLimitMap(TaskMap):
         self._sign = -1.0 if side == "upper" else 1.0
 
     def forward(self, x, xd, aux):
-        y = self._sign * (x[:, self.index : self.index + 1] - self.limit)
-        J = x.new_zeros(x.shape[0], 1, x.shape[1])
-        J[:, 0, self.index] = self._sign
-        return y, J, _zero_curvature(y)
+        y = self._sign * (x[self.index : self.index + 1] - self.limit)
+        J = x.new_zeros(1, x.shape[0], 1)
+        J[0, self.index] = self._sign
+        return y, J.expand(1, x.shape[0], x.shape[1]), _zero_curvature(y)
 
 
 class AutodiffMap(TaskMap):
     """A task map from any differentiable callable, derivatives by :mod:`torch.func`.
 
     ``J`` comes from ``jacfwd`` and ``Jdot xdot`` is the second directional derivative
-    ``d^2 psi(x)[xdot, xdot]`` (a jvp of a jvp), both vmapped over the batch.
+    ``d^2 psi(x)[xdot, xdot]`` (a jvp of a jvp), both vmapped over the batch (the last axis).
 
     Args:
         fn: ``fn(x, aux) -> y`` for ONE state: ``x (n,)``, aux values without the batch axis,
@@ -314,7 +312,7 @@ class AutodiffMap(TaskMap):
 
     def forward(self, x, xd, aux):
         sub = {k: aux[k] for k in self.aux_keys}
-        y, J, curv = torch.func.vmap(self._single)(x, xd, sub)
+        y, J, curv = torch.func.vmap(self._single, in_dims=-1, out_dims=-1)(x, xd, sub)
         # torch.func can return float64 derivatives for float32 input (e.g. a 0-d ``z.sum() + 0.3``
         # under jacfwd, torch 2.13); the dtype must follow the input.
         return y, J.to(x.dtype), curv.to(x.dtype)

@@ -13,30 +13,28 @@ import math
 import torch
 from torch import Tensor
 
-from policies.rmp.algebra import _eye, _fusing, _matmul, scalar
-from policies.rmp.small import dot, mv
+from policies.rmp.algebra import _eye, scalar
 
 __all__ = ["resolve"]
 
 
 def _solve_2x2(M: Tensor, f: Tensor) -> Tensor:
-    """``M^+ f`` for ``(B, 2, 2)``: ``adj(M) f / det M``, or ``M^T f / |M|_F^2`` where ``M`` is
+    """``M^+ f`` for ``(2, 2, B)``: ``adj(M) f / det M``, or ``M^T f / |M|_F^2`` where ``M`` is
     numerically singular (the exact pseudo-inverse of a rank <= 1 matrix; 0 for ``M = 0``).
-    Elementwise on the four entries (no batched matmul: fusable by ``torch.compile``)."""
-    entries = M.reshape(-1, 4)  # a view for batch-first and batch-last layouts
-    a, b, c, d = entries.unbind(-1)
-    f0, f1 = f.unbind(-1)
+    Elementwise on the four ``(B,)`` entries."""
+    a, b, c, d = M[0, 0], M[0, 1], M[1, 0], M[1, 1]
+    f0, f1 = f[0], f[1]
     ad, bc = a * d, b * c
     det = ad - bc
     tiny = torch.finfo(M.dtype).tiny
     scale = torch.maximum(ad.abs(), bc.abs()).clamp_min(tiny)
     ok = det.abs() > scalar(_rcond(M), M) * scale
-    nrm2 = dot(entries, entries)  # a * a + b * b + c * c + d * d
+    nrm2 = (M * M).sum((0, 1))  # a * a + b * b + c * c + d * d
     # one denominator per entry: det where regular, |M|_F^2 (or 1 for M = 0) where singular
     den = torch.where(ok, det, torch.where(nrm2 > scalar(tiny, M), nrm2, scalar(1.0, M)))
     x0 = torch.where(ok, d * f0 - b * f1, a * f0 + c * f1) / den
     x1 = torch.where(ok, a * f1 - c * f0, b * f0 + d * f1) / den
-    return torch.stack((x0, x1), -1)
+    return torch.stack((x0, x1), 0)
 
 
 _RCOND = 1e-12
@@ -47,13 +45,13 @@ def _rcond(M: Tensor) -> float:
     """Relative pivot size below which ``M`` counts as singular: ``1e-12``, or ``10 n eps`` if larger
     (float32). Matrices flagged this way go to ``pinv``, which equals the exact solve wherever the
     singular values lie above pinv's own cut-off (``n eps``), so the flag is safe when too eager."""
-    return max(_RCOND, 10 * M.shape[-1] * torch.finfo(M.dtype).eps)
+    return max(_RCOND, 10 * M.shape[0] * torch.finfo(M.dtype).eps)
 
 
-def _pivots_ok(diag: Tensor, M: Tensor) -> Tensor:
+def _pivots_ok(diag: Tensor, rc: float) -> Tensor:
     """Reject factorizations with a pivot ``|d_i| <= rcond max_j |d_j|`` (numerically singular)."""
     d = diag.abs()
-    return d.amin(-1) > scalar(_rcond(M), M) * d.amax(-1)
+    return d.amin(-1) > scalar(rc, d) * d.amax(-1)
 
 
 _FUSED_LU_SOLVE = 8  # under torch.compile, LU solves up to this size are written out
@@ -119,39 +117,50 @@ def resolve(f: Tensor, M: Tensor) -> Tensor:
     gradients too: the unselected branches use safe denominators).
 
     Args:
-        f: Force, ``(B, n)``.
-        M: Inertia, ``(B, n, n)``.
+        f: Force, ``(n, B)``.
+        M: Inertia, ``(n, n, B)``.
 
     Returns:
-        The acceleration ``(B, n)``.
+        The acceleration ``(n, B)``.
     """
-    n = M.shape[-1]
-    rc = _rcond(M)
+    n = M.shape[0]
     if n == 1:
-        m = M[:, 0, 0]
+        m = M[0, 0]
         ok = m.abs() > torch.finfo(M.dtype).tiny
-        return torch.where(ok.unsqueeze(-1), f / torch.where(ok, m, 1.0).unsqueeze(-1), 0.0)
+        return torch.where(ok, f / torch.where(ok, m, 1.0), 0.0)
     if n == 2:
         return _solve_2x2(M, f)
+    return _solve_lu(f.t().contiguous(), M.permute(2, 0, 1).contiguous(), _rcond(M)).t()
+
+
+def _mv(A: Tensor, v: Tensor) -> Tensor:
+    """``A v`` for ``(B, n, n), (B, n)``."""
+    return torch.bmm(A, v.unsqueeze(-1)).squeeze(-1)
+
+
+def _solve_lu(f: Tensor, M: Tensor, rc: float) -> Tensor:
+    """The ``n >= 3`` branch of :func:`resolve`, batch-first (the layout of batched LU):
+    ``f (B, n)``, ``M (B, n, n)``."""
+    n = M.shape[-1]
     LU, _, info = torch.linalg.lu_factor_ex(M)
-    ok = (info == scalar(0, info)) & _pivots_ok(LU.diagonal(dim1=-2, dim2=-1), M)
+    ok = (info == scalar(0, info)) & _pivots_ok(LU.diagonal(dim1=-2, dim2=-1), rc)
     MT = M.transpose(-1, -2)
     scale = M.abs().amax((-1, -2))
     mu = (scalar(math.sqrt(rc), M) * scale * scale).clamp_min(torch.finfo(M.dtype).tiny)
     eye = _eye(n, M)
     okm, okv = ok.view(-1, 1, 1), ok.unsqueeze(-1)
     LU2, piv2, _ = torch.linalg.lu_factor_ex(
-        torch.where(okm, M, _matmul(MT, M) + mu.view(-1, 1, 1) * eye)
+        torch.where(okm, M, torch.bmm(MT, M) + mu.view(-1, 1, 1) * eye)
     )
 
     def step(r: Tensor) -> Tensor:
-        rhs = torch.where(okv, r, mv(MT, r))
-        if n <= _FUSED_LU_SOLVE and _fusing():
+        rhs = torch.where(okv, r, _mv(MT, r))
+        if n <= _FUSED_LU_SOLVE and torch.compiler.is_compiling():
             return _lu_solve_fused(LU2, piv2, rhs)
         return torch.linalg.lu_solve(LU2, piv2, rhs.unsqueeze(-1)).squeeze(-1)
 
     # iterated Tikhonov (iterative refinement on the regular entries)
     a = step(f)
     for _ in range(_TIKHONOV_STEPS - 1):
-        a = a + step(f - mv(M, a))
+        a = a + step(f - _mv(M, a))
     return a

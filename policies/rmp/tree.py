@@ -24,9 +24,10 @@ import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 
+import torch
 from torch import Tensor, nn
 
-from policies.rmp.algebra import NaturalRMP, PullbackTerm, add_rmps, bdot, pullback, pushforward
+from policies.rmp.algebra import NaturalRMP, PullbackTerm, add_rmps, pullback, pushforward
 from policies.rmp.errors import MissingAuxError, ShapeError, TreeStructureError, UnknownAuxError
 from policies.rmp.group_pullback import pullback_group
 from policies.rmp.group_weights import as_group_weight
@@ -125,7 +126,7 @@ class Node:
         """Attach ``group_map.n`` copies of the subtree ``child`` as ONE stacked group; returns
         ``child`` (the template: add its own edges and groups to it).
 
-        See :mod:`policies.rmp.groups` for the semantics (row layout ``b * N + i``, per-copy
+        See :mod:`policies.rmp.groups` for the semantics (row layout ``i * B + b``, per-copy
         auxiliary entries, recorded nodes).
 
         Args:
@@ -236,14 +237,41 @@ class RMPOutput:
         return NodeOutput(**{fl.name: getattr(rec, fl.name)[sel] for fl in fields(rec)})
 
 
-def _stack_record(rec: NodeOutput, B: int, N: int) -> NodeOutput:
-    """Rows ``(B*N, ...)`` -> ``(B, N, ...)`` for every field."""
+_RMP_FIELDS = ("f", "M", "G", "B", "L", "V", "Phi")
+_LEAD = {"x": 1, "xd": 1, "f": 1, "M": 2, "G": 2, "B": 2, "L": 0, "V": 0, "Phi": 0}
+"""Leading (per-node) axes of each recorded field in the core's dims-first layout."""
+
+
+def _split_record(rec: NodeOutput, N: int, B: int) -> NodeOutput:
+    """Rows ``(..., N*B)`` -> ``(..., N, B)`` for every field (a group's copy subtree)."""
     return NodeOutput(
-        **{
-            fl.name: getattr(rec, fl.name).reshape(B, N, *getattr(rec, fl.name).shape[1:])
-            for fl in fields(rec)
-        }
+        **{fl.name: getattr(rec, fl.name).unflatten(-1, (N, B)) for fl in fields(rec)}
     )
+
+
+def _batch_first(t: Tensor, lead: int) -> Tensor:
+    """A recorded field ``(*lead axes, N_k, ..., N_1, B)`` as ``(B, N_1, ..., N_k, *lead axes)``
+    (a view)."""
+    groups = t.dim() - lead - 1
+    order = [t.dim() - 1, *range(t.dim() - 2, lead - 1, -1), *range(lead)]
+    return t.permute(order) if groups or lead else t
+
+
+def _to_batch_first(rec: NodeOutput) -> NodeOutput:
+    return NodeOutput(
+        **{fl.name: _batch_first(getattr(rec, fl.name), _LEAD[fl.name]) for fl in fields(rec)}
+    )
+
+
+def _to_batch_last(v: Tensor) -> Tensor:
+    """A batch-first input ``(B, *s)`` in the core's layout ``(*s, B)`` (one copy; a view for
+    ``B = 1``)."""
+    B, s = v.shape[0], v.shape[1:]
+    if B == 1 or not s:
+        return v.reshape(*s, B)
+    if v.dim() == 2 and s[0] <= 8:  # a stack of the columns: ~3x faster than a strided copy
+        return torch.stack(v.unbind(1))
+    return v.reshape(B, -1).t().contiguous().view(*s, B)
 
 
 def _component_keys(node: Node) -> list[str]:
@@ -411,22 +439,19 @@ class RMPTree(nn.Module):
         return out
 
     def _eval_group(self, g: Group, x: Tensor, xd: Tensor, aux, record, metrics=True) -> NaturalRMP:
-        """One stacked group: map, evaluate the copy subtree once on ``B*N`` rows, pull back."""
-        Bsz, N = x.shape[0], g.n
+        """One stacked group: map, evaluate the copy subtree once on ``N*B`` rows, pull back."""
+        Bsz, N = x.shape[-1], g.n
         stacked = g.stacked_aux(x, aux)
         y, J, Jdxd = g.group_map(x, xd, stacked)
-        m = y.shape[-1]
-        if m == 1:
-            yd = bdot(J.view(Bsz, N, -1), xd).unsqueeze(-1)
-        else:
-            yd = (J @ xd.view(Bsz, 1, -1, 1)).squeeze(-1)
+        m = y.shape[0]
+        yd = (J * xd.view(1, -1, 1, Bsz)).sum(1)  # (m, N, B)
         sub = {} if record is not None else None
         child = self._eval(
-            g.child, y.reshape(Bsz * N, m), yd.reshape(Bsz * N, m), g.row_aux(stacked), sub
+            g.child, y.reshape(m, N * Bsz), yd.reshape(m, N * Bsz), g.row_aux(stacked), sub
         )
         if sub:
             for name, rec in sub.items():
-                record[name] = _stack_record(rec, Bsz, N)
+                record[name] = _split_record(rec, N, Bsz)
         w, gw = (None, None) if g.weight is None else g.weight.value_and_grad(x, stacked)
         return pullback_group(child, J, Jdxd, yd, xd, w, gw, metrics=metrics)
 
@@ -456,8 +481,12 @@ class RMPTree(nn.Module):
         aux = dict(aux or {})
         self.check_inputs(q, qd, aux)
         record: dict[str, NodeOutput] | None = {} if nodes else None
-        r = self._eval(self.root, q, qd, aux, record, metrics or nodes)
+        aux = {k: _to_batch_last(v) for k, v in aux.items()}
+        r = self._eval(
+            self.root, _to_batch_last(q), _to_batch_last(qd), aux, record, metrics or nodes
+        )
         if record is not None:
+            record = {name: _to_batch_first(rec) for name, rec in record.items()}
             for tmpl, lst in self._copy_names.items():
                 rec = record[tmpl]
                 for name, idx in lst:
@@ -465,7 +494,11 @@ class RMPTree(nn.Module):
                     record[name] = NodeOutput(
                         **{fl.name: getattr(rec, fl.name)[sel] for fl in fields(rec)}
                     )
-        qdd = resolve(r.f, r.M)
-        return RMPOutput(qdd=qdd, nodes=record, **r.as_dict())
+        qdd = resolve(r.f, r.M).t()
+        if record is not None:  # the root's record holds the same tensors, batch-first
+            root = record[self.root.name]
+            return RMPOutput(qdd=qdd, nodes=record, **{k: getattr(root, k) for k in _RMP_FIELDS})
+        M, G, B = (None if A is None else A.permute(2, 0, 1) for A in (r.M, r.G, r.B))
+        return RMPOutput(qdd=qdd, f=r.f.t(), M=M, G=G, B=B, L=r.L, V=r.V, Phi=r.Phi)
 
     evaluate = forward

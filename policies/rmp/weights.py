@@ -1,21 +1,22 @@
 """Edge weight functions ``w(x, aux) >= 0`` of an RMP-tree* and their gradients.
 
-A weight returns ``(w (B,), grad_x w (B, n))``, where ``x`` is the *parent* configuration and
-``aux`` the auxiliary (static task) state. The gradient enters pullback*'s correction ``h``, so it
-must be exact; it is also differentiable, because the learner trains through it (a second-order
+A weight returns ``(w (B,), grad_x w (n, B))``, where ``x (n, B)`` is the *parent* configuration
+and ``aux`` the auxiliary (static task) state, each value ``(*s, B)`` (the core's dims-first layout,
+batch last: ``docs/design/core-layout.md``). The gradient enters pullback*'s correction ``h``, so
+it must be exact; it is also differentiable, because the learner trains through it (a second-order
 path). Weights that are torch modules are registered in the tree, so ``.double()``, ``.to()`` and
 ``parameters()`` work as usual.
 
 - :class:`ConstantWeight`: ``w = c``.
-- :class:`FunctionWeight`: a plain batched callable, gradient by :mod:`torch.func`.
+- :class:`FunctionWeight`: a plain batch-first callable, gradient by :mod:`torch.func`.
 - :class:`MLPWeight`: ``w = floor + softplus(MLP(features(x, aux)))``, positive by construction,
   gradient in closed form (forward-mode through the layers).
 - :class:`ModuleWeight`: any torch module on the features, made positive the same way, gradient
   by :mod:`torch.func`.
 
 Features (:class:`Features`) are what a weight sees: the parent configuration, auxiliary entries
-and distances computed from ``x`` (so their gradient flows into ``grad w``), with closed-form
-Jacobians ``(B, k, n)``.
+and distances computed from ``x`` (so their gradient flows into ``grad w``), feature-major
+``(k, B)`` with closed-form Jacobians ``(k, n, B)``.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn.functional import softplus
 
+from policies.rmp.algebra import norm
 from policies.rmp.errors import GainError, ShapeError, WeightTypeError
 
 __all__ = [
@@ -62,7 +64,8 @@ class Weight(nn.Module, ABC):
 
     @abstractmethod
     def value_and_grad(self, x: Tensor, aux: Aux) -> tuple[Tensor, Tensor | None]:
-        """Return ``(w (B,), grad_x w (B, n))``; the gradient may be ``None`` for a constant."""
+        """Return ``(w (B,), grad_x w (n, B))`` for ``x (n, B)`` and aux values ``(*s, B)``; the
+        gradient may be ``None`` for a constant."""
 
     def forward(self, x: Tensor, aux: Aux) -> Tensor:
         """The weight value ``(B,)``."""
@@ -80,7 +83,7 @@ class ConstantWeight(Weight):
         self.value = value
 
     def value_and_grad(self, x, aux):
-        return torch.full((x.shape[0],), self.value, dtype=x.dtype, device=x.device), None
+        return torch.full((x.shape[-1],), self.value, dtype=x.dtype, device=x.device), None
 
     def extra_repr(self) -> str:
         return f"value={self.value}"
@@ -89,9 +92,12 @@ class ConstantWeight(Weight):
 class FunctionWeight(Weight):
     """A weight from a plain batched callable ``fn(x (B, n), aux) -> (B,)``.
 
-    The gradient comes from :func:`torch.func.grad` of the batch sum (each output depends on its
-    own row only). The callable must return values >= 0; a negative value raises ``GainError``
-    at evaluation rather than being clipped.
+    The callable is batch-first, as torch code usually is: it gets ``x`` as ``(B, n)`` and each
+    aux value as ``(B, *s)`` (transposed views of the core's dims-first tensors). The gradient
+    comes from :func:`torch.func.grad` of the batch sum (each output depends on its own sample
+    only), taken with respect to the dims-first ``x``, so it is ``(n, B)``. The callable must
+    return values >= 0; a negative value raises ``GainError`` at evaluation rather than being
+    clipped.
 
     Args:
         fn: The weight function.
@@ -108,8 +114,9 @@ class FunctionWeight(Weight):
         self.label = name or getattr(fn, "__name__", "weight")
 
     def value_and_grad(self, x, aux):
+        aux_bf = {k: v.movedim(-1, 0) for k, v in aux.items()}  # (B, *s) views
         grad, (_, w) = torch.func.grad_and_value(
-            _sum_with_value(lambda z: self.fn(z, aux)), has_aux=True
+            _sum_with_value(lambda z: self.fn(z.t(), aux_bf)), has_aux=True
         )(x)
         if bool((w < 0).any()):
             raise GainError(
@@ -167,52 +174,49 @@ class Features:
         self.aux_keys = tuple(dict.fromkeys(keys))
 
     def __call__(self, x: Tensor, aux: Aux) -> tuple[Tensor, Tensor]:
-        """Return ``(z (B, k), dz/dx (B, k, n))``."""
-        B, n = x.shape
+        """Return ``(z (k, B), dz/dx (k, n, B))`` for ``x (n, B)`` and aux values ``(*s, B)``."""
+        n, B = x.shape
         zs, Js = [], []
         if self.include_x:
             zs.append(x)
-            Js.append(torch.eye(n, dtype=x.dtype, device=x.device).expand(B, n, n))
+            Js.append(torch.eye(n, dtype=x.dtype, device=x.device).unsqueeze(-1).expand(n, n, B))
         for k in self.aux_entries:
-            v = aux[k].reshape(B, -1)
+            v = aux[k].reshape(-1, B)
             zs.append(v)
-            Js.append(x.new_zeros(B, v.shape[1], n))
+            Js.append(x.new_zeros(v.shape[0], n, B))
         for c_key, r_key, axes in self.distances:
-            c = aux[c_key].reshape(B, -1)[:, : len(axes)]
-            xa = x if axes == tuple(range(n)) else x[:, list(axes)]
+            c = aux[c_key].reshape(-1, B)[: len(axes)]
+            xa = x if axes == tuple(range(n)) else x[list(axes)]
             e = xa - c
-            nrm = e.norm(dim=-1)
+            nrm = norm(e)
             d = nrm - (aux[r_key].reshape(B) if r_key is not None else 0.0)
-            Jd = x.new_zeros(B, 1, n)
-            Jd[:, 0, list(axes)] = e / nrm[:, None]
-            zs.append(d[:, None])
+            Jd = x.new_zeros(1, n, B)
+            Jd[0, list(axes)] = e / nrm
+            zs.append(d.unsqueeze(0))
             Js.append(Jd)
-        return torch.cat(zs, -1), torch.cat(Js, 1)
+        return torch.cat(zs, 0), torch.cat(Js, 0)
 
     def _rows(self, x: Tensor, aux: Aux) -> tuple[Tensor, list]:
-        """Feature-major features for :class:`MLPWeight`: ``z^T (k, B)`` and, per distance, what
-        its gradient needs: ``(row, axes, [e_a (B,)], |e| (B,))``.
+        """Features for :class:`MLPWeight` without their Jacobian: ``z (k, B)`` and, per distance,
+        what its gradient needs: ``(row, axes, [e_a (B,)], |e| (B,))``.
 
-        Same values as :meth:`__call__` (up to rounding), without building the Jacobian; the
-        per-coordinate rows keep every elementwise op on contiguous ``(B,)`` vectors.
+        Same values as :meth:`__call__` (up to rounding). The distances are written per
+        coordinate on the ``(B,)`` rows of ``x`` and of the centre, which the gradient reuses.
         """
-        B = x.shape[0]
+        B = x.shape[-1]
         rows: list[Tensor] = []
         if self.include_x:
-            rows.append(x.t())
+            rows.append(x)
         for k in self.aux_entries:
             v = aux[k]
-            rows.append((v if v.ndim == 2 else v.reshape(B, -1)).t())
+            rows.append(v if v.ndim == 2 else v.reshape(-1, B))
         row = int(sum(int(r.shape[0]) for r in rows))  # a Python int (also while tracing)
         dists = []
-        # columns by unbind: one op per tensor instead of a slice and a select per column (the
-        # same strided views, so the same kernels and values)
-        xs = x.unbind(1) if self.distances else ()
+        # rows by unbind: one op per tensor instead of a select per row (the same views)
+        xs = x.unbind(0) if self.distances else ()
         for c_key, r_key, axes in self.distances:
             c = aux[c_key]
-            if c.ndim != 2:
-                c = c.reshape(B, -1)
-            cs = c.unbind(1)
+            cs = (c if c.ndim == 2 else c.reshape(-1, B)).unbind(0)
             es = [xs[a] - cs[i] for i, a in enumerate(axes)]
             sq = es[0] * es[0]
             for e in es[1:]:
@@ -292,9 +296,9 @@ class MLPWeight(Weight):
         # elementwise op runs on contiguous rows. The gradient of the scalar output is one
         # closed-form backward pass through the layers (cheaper than forward-mode tangents),
         # built from differentiable ops, so the learner can train through it.
-        zT, dists = self.features._rows(x, aux)
+        z, dists = self.features._rows(x, aux)
         layers = list(self.layers)
-        h = zT
+        h = z
         acts = []
         for lin in layers[:-1]:
             h = torch.tanh(torch.addmm(lin.bias.unsqueeze(1), lin.weight, h))
@@ -307,7 +311,7 @@ class MLPWeight(Weight):
             delta = torch.mm(lin.weight.t(), _tanh_backward(delta, a))  # delta * (1 - a^2)
         # delta: d w / d z, (k, B); chain with dz/dx. Its rows by ONE unbind: one backward node
         # (a stack) instead of a select or slice backward (zeros + copy) per row read
-        n = x.shape[1]
+        n = x.shape[0]
         rows = delta.unbind(0)
         g = list(rows[:n]) if self.features.include_x else [None] * n
         for row, axes, es, nrm in dists:
@@ -318,32 +322,34 @@ class MLPWeight(Weight):
         for j in range(n):
             if g[j] is None:
                 if zero is None:
-                    zero = x.new_zeros(x.shape[0])
+                    zero = x.new_zeros(x.shape[-1])
                 g[j] = zero
-        return w, torch.stack(g, -1)
+        return w, torch.stack(g, 0)
 
     def _value_and_grad_generic(self, x, aux):
-        h, J = self.features(x, aux)  # (B, k), (B, k, n)
-        # tangents as rows: T[b, j] = dz/dx_j, (B, n, k); each layer is then one GEMM (linear
-        # without bias) instead of a broadcast batched matmul
-        T = J.transpose(1, 2)
+        h, J = self.features(x, aux)  # (k, B), (k, n, B)
+        # forward-mode tangents T = dh/dx, feature-major (k, n, B): each layer is then one GEMM
+        # on the (k, n*B) matrix (the weight without the bias)
+        n, B = J.shape[1], J.shape[2]
+        T = J.reshape(J.shape[0], n * B)
         last = len(self.layers) - 1
         for i, lin in enumerate(self.layers):
-            h = lin(h)
-            T = torch.nn.functional.linear(T, lin.weight)  # (B, n, out)
+            h = torch.addmm(lin.bias.unsqueeze(1), lin.weight, h)
+            T = torch.mm(lin.weight, T)  # (out, n*B)
             if i < last:
                 h = torch.tanh(h)
-                T = (1.0 - h * h).unsqueeze(1) * T
-        raw = h[:, 0]
+                T = ((1.0 - h * h).unsqueeze(1) * T.view(-1, n, B)).view(-1, n * B)
+        raw = h[0]
         w, dw = _positive(raw, self.floor)
-        return w, dw[:, None] * T[:, :, 0]
+        return w, dw * T.view(n, B)
 
 
 class ModuleWeight(Weight):
     """``w = floor + softplus(module(z))`` for any torch module; gradient by :mod:`torch.func`.
 
     Args:
-        module: Maps features ``(B, k)`` to ``(B, 1)`` or ``(B,)``.
+        module: Maps features ``(B, k)`` (batch-first, as torch modules take them) to
+            ``(B, 1)`` or ``(B,)``.
         features: The :class:`Features` the weight sees.
         floor: Lower bound of the weight (> 0).
     """
@@ -359,8 +365,8 @@ class ModuleWeight(Weight):
         self.in_dim = features.dim
 
     def _w(self, x: Tensor, aux: Aux) -> Tensor:
-        z, _ = self.features(x, aux)
-        return self.floor + softplus(self.module(z).reshape(x.shape[0]))
+        z, _ = self.features(x, aux)  # (k, B)
+        return self.floor + softplus(self.module(z.t()).reshape(x.shape[-1]))
 
     def value_and_grad(self, x, aux):
         grad, (_, w) = torch.func.grad_and_value(

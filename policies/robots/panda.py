@@ -25,8 +25,6 @@ from typing import NamedTuple
 
 import torch
 
-from policies.rmp.algebra import _matmul
-
 __all__ = [
     "ACCELERATION_LIMITS",
     "BODY_POS",
@@ -257,7 +255,9 @@ def _mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     inductor fuses into one reduction loop instead of calling a batched GEMM on tiny matrices."""
     if torch.compiler.is_compiling():
         return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
-    return _matmul(a, b)  # torch.bmm for batched 3-D operands
+    if a.dim() == 3 and b.dim() == 3 and a.shape[0] == b.shape[0]:
+        return torch.bmm(a, b)  # matmul's kernel without its broadcasting wrapper
+    return a @ b
 
 
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -46,10 +46,8 @@ from policies.rmp import (
     StackedMLPWeight,
     TranslationMap,
     Weight,
-    expand_rows,
 )
-from policies.rmp.algebra import constant_like, scalar
-from policies.rmp.small import ROWS, dot, norm
+from policies.rmp.algebra import constant_like, dot, norm, scalar
 from policies.rmp_policy import RMPPolicy
 
 __all__ = [
@@ -93,7 +91,7 @@ class GoalProximityWeight(Weight):
         e = x - aux[self.goal_key]
         g = torch.exp(dot(e, e) * scalar(-0.5 / self.length**2, x))
         w = scalar(self.base, x) + scalar(self.amp, x) * g
-        return w, scalar(-self.amp / self.length**2, x) * g[:, None] * e
+        return w, scalar(-self.amp / self.length**2, x) * g * e
 
 
 class ObstacleProximityWeight(Weight):
@@ -112,13 +110,13 @@ class ObstacleProximityWeight(Weight):
         d = n - aux[self.radius_key]
         g = torch.exp(-d / scalar(self.length, x))
         w = scalar(self.base, x) + scalar(self.amp, x) * g
-        return w, scalar(-self.amp / self.length, x) * (g / n)[:, None] * e
+        return w, scalar(-self.amp / self.length, x) * (g / n) * e
 
 
 class ObstacleProximityGroupWeight(GroupWeight):
     """:class:`ObstacleProximityWeight` for N obstacles at once (a stacked group's weight):
     ``w_k = base_k + amp * exp(-d_k / length)`` with ``d_k = |x - c_k| - r_k`` from the per-copy
-    entries ``center (B, N, 2)`` and ``radius (B, N)``; ``(B, N)`` and ``(B, N, 2)``."""
+    entries ``center (2, N, B)`` and ``radius (N, B)``; ``(N, B)`` and ``(2, N, B)``."""
 
     def __init__(
         self,
@@ -129,24 +127,20 @@ class ObstacleProximityGroupWeight(GroupWeight):
         radius_key: str = "radius",
     ):
         super().__init__()
-        b = torch.as_tensor(base, dtype=torch.float64).reshape(-1)
-        self.n = b.numel()
+        b = torch.as_tensor(base, dtype=torch.float64).reshape(-1, 1)
+        self.n = b.shape[0]
         self.register_buffer("base", b, persistent=False)
         self.amp, self.length = amp, length
         self.center_key, self.radius_key = center_key, radius_key
         self.aux_keys = (center_key, radius_key)
 
     def value_and_grad(self, x, aux):
-        base = constant_like(self, "base", self.base, x)  # converted once per dtype/device
-        B, N = x.shape[0], self.n
-        # (B, N, 2) from contiguous rows for many rows (a broadcast over the copy axis is slow
-        # on CPU), by a broadcast for a few (fewer calls)
-        xr = x.unsqueeze(1) if B < ROWS else expand_rows(x, N).view(B, N, 2)
-        e = xr - aux[self.center_key]
+        base = constant_like(self, "base", self.base, x)  # (N, 1), converted once per dtype/device
+        e = x.unsqueeze(1) - aux[self.center_key]  # (2, N, B)
         n = norm(e)
         g = torch.exp((aux[self.radius_key] - n) * scalar(1.0 / self.length, x))
         w = base + scalar(self.amp, x) * g
-        return w, (scalar(-self.amp / self.length, x) * g / n).unsqueeze(-1) * e
+        return w, (scalar(-self.amp / self.length, x) * g / n) * e
 
 
 def _obstacle_keys(k: int) -> tuple[str, str]:

@@ -1,15 +1,12 @@
-"""Cost of the RMP core's small contractions in its batch-first layout against a dims-first one:
-``python -m tools.perf.bench_layout``.
+"""Why the RMP core keeps the batch axis last: ``python -m tools.perf.bench_layout``.
 
-The core stores a state as ``(B, n)``, a matrix as ``(B, n, n)`` and a stacked group's per-copy
-values as ``(B, N, ...)`` (:mod:`policies.rmp.algebra`, :mod:`policies.rmp.groups`). With trailing
-sizes of 2-4, a torch reduction or broadcast over them runs an inner loop a few numbers long;
-:mod:`policies.rmp.small` writes them out on the ``(B,)`` slices instead. A dims-first layout
-(``(n, B)``, ``(n, n, B)``, ``(n, N, B)``) puts the batch innermost, where the plain torch
-operation is one vectorised loop. Each line times, in turns in one process (one torch thread,
-float32, batch 10,000), the torch operation on batch-first operands, the core's closed form on
-them, and the torch operation on dims-first operands, and prints the dims-first speed as a
-multiple of each.
+The core stores a state as ``(n, B)``, a matrix as ``(n, n, B)`` and a stacked group's per-copy
+values as ``(..., N, B)`` (:mod:`policies.rmp.algebra`, :mod:`policies.rmp.groups`): a torch
+reduction or broadcast over a node's few dimensions is then one vectorised loop over the batch.
+In torch's usual batch-first layout (``(B, n)``, ``(B, n, n)``, ``(B, N, ...)``) the same
+operation runs an inner loop of 2-4 numbers. Each line times, in turns in one process (one torch
+thread, float32, batch 10,000), one contraction of the core on batch-first and on dims-first
+operands, and prints the dims-first speed as a multiple of the batch-first one.
 
 Usage::
 
@@ -22,15 +19,12 @@ import argparse
 
 import torch
 
-from policies.rmp.algebra import _outer
-from policies.rmp.small import dot, mv
 from tools.perf.timing import interleaved_medians
 
 
 def cases(B: int) -> dict[str, dict[str, object]]:
-    """Per contraction: ``torch`` (batch-first operands), ``closed`` (the core's closed form on
-    them, where it has one) and ``dims`` (the torch operation on dims-first operands), as calls
-    to time."""
+    """Per contraction: ``torch`` (batch-first operands) and ``dims`` (dims-first operands), as
+    calls to time."""
     g = torch.Generator().manual_seed(0)
 
     def r(*shape: int) -> torch.Tensor:
@@ -43,26 +37,22 @@ def cases(B: int) -> dict[str, dict[str, object]]:
     return {
         "dot (B, 2) . (B, 2)": {
             "torch": lambda: torch.linalg.vecdot(a, b),
-            "closed": lambda: dot(a, b),
             "dims": lambda: (ad * bd).sum(0),
         },
         "scale s (B,) * x (B, 2)": {
-            "torch": lambda: s.unsqueeze(-1) * a,  # the core's form (no closed form)
+            "torch": lambda: s.unsqueeze(-1) * a,
             "dims": lambda: s * ad,
         },
         "outer j j^T (B, 2) -> (B, 2, 2)": {
             "torch": lambda: a.unsqueeze(-1) * a.unsqueeze(-2),
-            "closed": lambda: _outer(a),
             "dims": lambda: ad.unsqueeze(1) * ad.unsqueeze(0),
         },
         "matvec (B, 2, 2) (B, 2)": {
             "torch": lambda: torch.bmm(A, a.unsqueeze(-1)).squeeze(-1),
-            "closed": lambda: mv(A, a),
             "dims": lambda: (Ad * ad.unsqueeze(0)).sum(1),
         },
         "sum over N = 2 copies (B, N, 2)": {
             "torch": lambda: rows.sum(1),
-            "closed": lambda: rows[:, 0] + rows[:, 1],
             "dims": lambda: rows_d.sum(1),
         },
     }
@@ -74,13 +64,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--batch", type=int, default=10_000)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    print(f"{'contraction':<36} {'dims-first speed over':>22}")
-    print(f"{'':<36} {'torch':>10} {'closed form':>12}")
+    print(f"{'contraction':<36} dims-first speed over batch-first")
     with torch.inference_mode():
         for name, fns in cases(args.batch).items():
             t = interleaved_medians(fns, args.repeats, min_time=0.02)
-            closed = f"{t['closed'] / t['dims']:11.1f}x" if "closed" in t else f"{'-':>12}"
-            print(f"{name:<36} {t['torch'] / t['dims']:9.1f}x {closed}")
+            print(f"{name:<36} {t['torch'] / t['dims']:9.1f}x")
 
 
 if __name__ == "__main__":

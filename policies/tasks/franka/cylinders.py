@@ -13,8 +13,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
-from policies.rmp.algebra import scalar
-from policies.rmp.small import dot, norm
+from policies.rmp.algebra import dot, norm, scalar
 
 __all__ = [
     "CYLINDER_FILLET",
@@ -93,36 +92,38 @@ def cylinder_distance(
     (``z = 0``) is not part of this distance. Deep inside (``a, b <= -f``) ``D = -f`` with a zero
     gradient (the envs terminate on contact long before).
 
-    Any leading shape ``(...)``: the grouped tree calls it on ``(B, 24, K)`` rows.
+    Coordinates first, any trailing shape ``(...)`` (the core's dims-first layout; the arguments
+    broadcast): the nested obstacle group calls it on ``(3, 1, R)`` points against ``(2, K, R)``
+    centres.
 
     Args:
-        x: Points ``(..., 3)``, m.
-        center: Axes ``(..., 2)`` (x, y), m.
+        x: Points ``(3, ...)``, m.
+        center: Axes ``(2, ...)`` (x, y), m.
         radius: ``(...)``, m.
         height: ``(...)``, m.
-        xd: Point velocities ``(..., 3)`` for the curvature term, or ``None``.
+        xd: Point velocities ``(3, ...)`` for the curvature term, or ``None``.
         fillet: Fillet radius ``f`` of the rim, m (> 0).
 
     Returns:
-        ``D (...)``, ``grad D (..., 3)`` and ``d^2 D [xd, xd] (...)`` (``None`` without ``xd``).
+        ``D (...)``, ``grad D (3, ...)`` and ``d^2 D [xd, xd] (...)`` (``None`` without ``xd``).
     """
     tiny = torch.finfo(x.dtype).tiny
-    e = x[..., :2] - center
+    e = x[:2] - center
     rho = norm(e).clamp_min(tiny)
-    u = e / rho.unsqueeze(-1)
+    u = e / rho
     f = scalar(fillet, x)
     a = rho - radius + f
-    b = x[..., 2] - height + f
+    b = x[2] - height + f
     Qa, dQa, ddQa = _fillet_square(a, fillet)
     Qb, dQb, ddQb = _fillet_square(b, fillet)
     Ds = torch.sqrt(Qa + Qb).clamp_min(tiny)
     D = Ds - f
     half = scalar(0.5, x)
     ga, gb = half * dQa / Ds, half * dQb / Ds
-    grad = torch.cat((ga.unsqueeze(-1) * u, gb.unsqueeze(-1)), -1)
+    grad = torch.cat((ga * u, gb.unsqueeze(0)), 0)
     if xd is None:
         return D, grad, None
-    vxy, vz = xd[..., :2], xd[..., 2]
+    vxy, vz = xd[:2], xd[2]
     adot = dot(u, vxy)
     add = (dot(vxy, vxy) - adot * adot) / rho  # d^2 a [v, v]; d^2 b [v, v] = 0
     Sdot = dQa * adot + dQb * vz
@@ -133,17 +134,13 @@ def cylinder_distance(
 
 
 def cylinder_rows(x: Tensor, xd: Tensor | None, aux: Mapping[str, Tensor], K: int):
-    """:func:`cylinder_distance` of the control-point rows ``x (R, 3)`` to the K cylinders
-    (stacked aux ``(R, K, ...)``), evaluated on ``R*K`` flat rows: ``D (R, K)``,
-    ``grad D (R, K, 3)``, curvature ``(R, K)`` or ``None``."""
-    R = x.shape[0]
-    xr = x.unsqueeze(1).expand(R, K, 3).reshape(R * K, 3)
-    xdr = None if xd is None else xd.unsqueeze(1).expand(R, K, 3).reshape(R * K, 3)
-    D, gD, curv = cylinder_distance(
-        xr,
-        aux[OBSTACLE_CENTER].reshape(R * K, 2),
-        aux[OBSTACLE_RADIUS].reshape(R * K),
-        aux[OBSTACLE_HEIGHT].reshape(R * K),
-        xdr,
+    """:func:`cylinder_distance` of the control-point rows ``x (3, R)`` to the K cylinders
+    (stacked aux ``(..., K, R)``), broadcast over the cylinder axis: ``D (K, R)``,
+    ``grad D (3, K, R)``, curvature ``(K, R)`` or ``None``."""
+    return cylinder_distance(
+        x.unsqueeze(1),
+        aux[OBSTACLE_CENTER],
+        aux[OBSTACLE_RADIUS],
+        aux[OBSTACLE_HEIGHT],
+        None if xd is None else xd.unsqueeze(1),
     )
-    return D.view(R, K), gD.view(R, K, 3), None if curv is None else curv.view(R, K)

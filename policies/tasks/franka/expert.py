@@ -43,8 +43,8 @@ __all__ = [
 class CylinderProximityWeight(Weight):
     """Expert weight ``w = base + amp * exp(-d / length)``, ``d = D(x) - margin``.
 
-    ``d`` is the clearance (m) of a sphere of radius ``margin`` at ``x`` (3-D, any leading shape)
-    to the upright cylinder (centre, radius, height from the auxiliary state;
+    ``d`` is the clearance (m) of a sphere of radius ``margin`` at ``x`` (``(3, B)``, any trailing
+    shape) to the upright cylinder (centre, radius, height from the auxiliary state;
     :func:`cylinder_distance`), computed from ``x``; closed-form gradient.
     """
 
@@ -56,15 +56,15 @@ class CylinderProximityWeight(Weight):
         self.aux_keys = (OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT)
 
     def value_and_grad(self, x, aux):
-        lead = x.shape[:-1]
+        trail = x.shape[1:]
         D, gD, _ = cylinder_distance(
             x,
             aux[OBSTACLE_CENTER],
-            aux[OBSTACLE_RADIUS].reshape(lead),
-            aux[OBSTACLE_HEIGHT].reshape(lead),
+            aux[OBSTACLE_RADIUS].reshape(trail),
+            aux[OBSTACLE_HEIGHT].reshape(trail),
         )
         g = torch.exp(-(D - self.margin) / self.length)
-        return self.base + self.amp * g, (-self.amp / self.length) * g.unsqueeze(-1) * gD
+        return self.base + self.amp * g, (-self.amp / self.length) * g * gD
 
     def extra_repr(self) -> str:
         return f"base={self.base}, amp={self.amp}, length={self.length}, margin={self.margin}"
@@ -124,11 +124,11 @@ class ControlPointProximityWeights(ControlPointWeights):
         )
 
     def value_and_grad(self, x, aux, distance=None):
-        R = x.shape[0]
-        K = aux[OBSTACLE_RADIUS].shape[1]
-        B, P = R // N_CONTROL_POINTS, N_CONTROL_POINTS
+        R = x.shape[-1]
+        K = aux[OBSTACLE_RADIUS].shape[0]
+        P = N_CONTROL_POINTS
         D, gD = distance if distance is not None else cylinder_rows(x, None, aux, K)[:2]
-        base, margin = self._per_point(x)  # (P, 1)
-        g = torch.exp((D.view(B, P, K) - margin) * scalar(-1.0 / self.length, x))
-        w = (base + scalar(self.amp, x) * g).view(R, K)
-        return w, (g.view(R, K, 1) * scalar(-self.amp / self.length, x)) * gD
+        base, margin = self._per_point(x)  # (P, 1), against the rows i * B + b as (K, P, B)
+        g = torch.exp((D.view(K, P, R // P) - margin) * scalar(-1.0 / self.length, x))
+        w = (base + scalar(self.amp, x) * g).view(K, R)
+        return w, (g.view(K, R) * scalar(-self.amp / self.length, x)) * gD

@@ -16,9 +16,7 @@ import torch
 from torch import Tensor
 
 from policies.rmp import NaturalRMP
-from policies.rmp.algebra import metric_scale, scalar
-from policies.rmp.small import dot, mv
-from policies.robots.panda import _mm
+from policies.rmp.algebra import dot, metric_scale, scalar
 from policies.tasks.franka.maps import CylinderGroupMap, PandaPointsGroupMap
 
 __all__ = ["fusable_cp_group", "fused_cp_group"]
@@ -50,40 +48,47 @@ def fused_cp_group(
     ``metrics``, ``G`` and ``B`` are not formed (``None``, as in :func:`~policies.rmp.pullback`).
 
     Exactly the two pullback* levels of the generic evaluation: level 1, the K barriers
-    ``y_ik`` (``(B*24*K,)`` rows, Jacobian ``g_ik^T (1, 3)``, curvature ``c1_ik``) to control
-    point ``i`` (velocity ``v_i``) with weights ``w_ik``, ``grad w_ik (3,)``::
+    ``y_ik`` (``(K*24*B,)`` rows, row ``(k*24 + i)*B + b``, Jacobian ``g_ik^T (1, 3)``, curvature
+    ``c1_ik``) to control point ``i`` (velocity ``v_i``) with weights ``w_ik``,
+    ``grad w_ik (3,)``::
 
         a_ik = w_ik (f_ik - M_ik c1_ik) - (v_i . grad w_ik) G_ik (g_ik . v_i)
         f_i = sum_k a_ik g_ik + L_ik grad w_ik,   M_i = sum_k w_ik M_ik g_ik g_ik^T  (G, B alike)
 
     and level 2, control point ``i`` (Jacobian ``J_i (3, 7)``, curvature ``c_i``, weight 1) to the
     root: ``f += J_i^T (f_i - M_i c_i)``, ``M += J_i^T M_i J_i``. With ``j_ik = J_i^T g_ik`` the
-    root sums are ``M = sum_ik w_ik M_ik j_ik j_ik^T`` (one batched product for M, G and B) and
-    ``f = sum_i J_i^T (sum_k (a_ik - w_ik M_ik (g_ik . c_i)) g_ik + L_ik grad w_ik)``.
+    root sums are ``M = sum_ik w_ik M_ik j_ik j_ik^T`` (one product over the ``(k, i)`` axis for
+    each of M, G and B) and ``f = sum_i J_i^T (sum_k (a_ik - w_ik M_ik (g_ik . c_i)) g_ik +
+    L_ik grad w_ik)``.
     """
-    B, P = x.shape[0], g.n
+    n, B = x.shape
+    P = g.n
     stacked = g.stacked_aux(x, aux)
-    y, J, c = g.group_map(x, xd, stacked)  # (B, P, 3), (B, P, 3, 7), (B, P, 3)
-    n = x.shape[1]
-    J2 = J.reshape(B, P * 3, n)  # a view when J is a slice of the FK's (B, 25, 3, n)
-    v = _mm(xd.unsqueeze(1), J2.transpose(1, 2)).view(B, P, 3)  # as a row: bmm is faster
-    R = B * P
-    xr, vr = y.reshape(R, 3), v.reshape(R, 3)
+    # the kinematics batch-first, as computed (B, 25, ...), point 0 the end effector: the level-2
+    # products are batched matrix products in that layout (no dims-first copy of J)
+    xb, Jb, cb = g.group_map.fk.batch_first(x, xd)
+    Jb = Jb.view(B * 25, 3, n)
+    y = xb[:, 1:].permute(2, 1, 0).contiguous()  # (3, P, B)
+    c = cb[:, 1:].permute(2, 1, 0).contiguous()
+    v = torch.bmm(Jb.view(B, 75, n), xd.t().contiguous().unsqueeze(-1)).view(B, 25, 3)[:, 1:]
+    v = v.permute(2, 1, 0).contiguous()  # J xd, (3, P, B)
+    R = P * B
+    xr, vr = y.reshape(3, R), v.reshape(3, R)  # rows i * B + b
     inner = g.child.groups[0]
     K = inner.n
     istacked = inner.stacked_aux(xr, g.row_aux(stacked))
-    yo, Jo, co = inner.group_map(xr, vr, istacked)  # (R, K, 1), (R, K, 1, 3), (R, K, 1)
-    gk = Jo.view(R, K, 3)
-    yd = dot(gk, vr.unsqueeze(1))  # (R, K)
-    leaf = inner.child.leaf.evaluate(yo.reshape(R * K, 1), yd.reshape(R * K, 1), {})
-    f = leaf.f.view(R, K)
-    Ms = leaf.M.view(R, K)
-    Gs = Ms if leaf.G is leaf.M else leaf.G.view(R, K)
-    Bs = Gs if leaf.B is leaf.G else leaf.B.view(R, K)
-    L, V, Phi = leaf.L.view(R, K), leaf.V.view(R, K), leaf.Phi.view(R, K)
-    a = f - Ms * co.view(R, K)
+    yo, Jo, co = inner.group_map(xr, vr, istacked)  # (1, K, R), (1, 3, K, R), (1, K, R)
+    gk = Jo[0]  # (3, K, R)
+    yd = dot(gk, vr.unsqueeze(1))  # (K, R)
+    leaf = inner.child.leaf.evaluate(yo.reshape(1, K * R), yd.reshape(1, K * R), {})
+    f = leaf.f.view(K, R)
+    Ms = leaf.M.view(K, R)
+    Gs = Ms if leaf.G is leaf.M else leaf.G.view(K, R)
+    Bs = Gs if leaf.B is leaf.G else leaf.B.view(K, R)
+    L, V, Phi = leaf.L.view(K, R), leaf.V.view(K, R), leaf.Phi.view(K, R)
+    a = f - Ms * co.view(K, R)
     if inner.weight is not None:
-        w, gw = inner.weight.value_and_grad(xr, istacked)
+        w, gw = inner.weight.value_and_grad(xr, istacked)  # (K, R), (3, K, R)
         a = w * a
         wM, wG, wB = w * Ms, w * Gs, w * Bs
         if gw is not None:
@@ -92,29 +97,22 @@ def fused_cp_group(
     else:
         gw = None
         wM, wG, wB = Ms, Gs, Bs
-    # level 2: j_ik = J_i^T g_ik, (B, P*K, n), on the FK's contiguous (B, 25, 3, n) Jacobians (J is
-    # their slice [:, 1:]; reshaping it to rows would copy it), the sum over the 3 task coordinates
-    # written out (a batched matmul with an inner size of 3 runs about twice slower on CPU)
-    if torch.compiler.is_compiling():
-        j = _mm(gk, J.reshape(R, 3, n)).view(B, P * K, n)
-        jT = j.transpose(1, 2).contiguous()
-    else:  # summed straight into j^T's (B, n, P, K) layout, which the contraction reads
-        gq, Jt = gk.view(B, 1, P, K, 3), J.permute(0, 3, 1, 2).unsqueeze(-2)  # (B, n, P, 1, 3)
-        jT = x.new_zeros(B, n, P, K)
-        for ax in range(3):
-            jT.addcmul_(gq[..., ax], Jt[..., ax])
-        jT = jT.view(B, n, P * K)
-        j = jT.transpose(1, 2)  # (B, P*K, n)
-    alpha = a - wM * dot(gk.view(B, P, K, 3), c.unsqueeze(2)).view(R, K)  # (R, K)
-    fi = mv(gk.transpose(1, 2), alpha)  # (R, 3)
+    alpha = a - wM * dot(gk, c.reshape(3, 1, R))  # (K, R)
+    fi = (gk * alpha).sum(1)  # (3, R)
     if gw is not None:  # h's L grad w, with the unweighted L
-        fi = fi + mv(gw.transpose(1, 2), leaf.L.view(R, K))
-    fp = _mm(fi.view(B, 1, P * 3), J2).view(B, n)
+        fi = fi + (gw * leaf.L.view(K, R)).sum(1)
+    # level 2: sum_i J_i^T f_i (n, B) and j_ik = J_i^T g_ik, (B, K*P, n) in copy order k*P + i,
+    # as batched products over the 25 points (point 0's rows zero)
+    f25 = torch.cat((fi.new_zeros(B, 1, 3), fi.view(3, P, B).permute(2, 1, 0)), 1)
+    fp = torch.bmm(f25.reshape(B, 1, 75), Jb.view(B, 75, n)).view(B, n).t()
+    g25 = torch.cat((gk.new_zeros(B, 1, K, 3), gk.view(3, K, P, B).permute(3, 2, 1, 0)), 1)
+    j = torch.bmm(g25.reshape(B * 25, K, 3), Jb).view(B, 25, K, n)[:, 1:]  # (B, P, K, n)
+    jb = j.transpose(1, 2).reshape(B, K * P, n)
     c_b = None if leaf.B is leaf.G else metric_scale(leaf)  # B = c G: G's product, scaled
     wB = wG if c_b is not None else wB
     cols = [wM] + ([] if wG is wM else [wG]) + ([] if (wB is wG or wB is wM) else [wB])
     cols = cols if metrics else cols[:1]
-    prods = [_mm(jT * cc.view(B, 1, P * K), j) for cc in cols]  # one weighted copy at a time
+    prods = [_outer_sum(jb, cc.reshape(K * P, B)) for cc in cols]
     Mp = prods[0]
     Gp = Bp = None
     if metrics:
@@ -126,7 +124,14 @@ def fused_cp_group(
         M=Mp,
         G=Gp,
         B=Bp,
-        L=L.view(B, -1).sum(1),
-        V=V.view(B, -1).sum(1),
-        Phi=Phi.view(B, -1).sum(1),
+        L=L.reshape(-1, B).sum(0),
+        V=V.reshape(-1, B).sum(0),
+        Phi=Phi.reshape(-1, B).sum(0),
     )
+
+
+def _outer_sum(jb: Tensor, s: Tensor) -> Tensor:
+    """``sum_r s_r j_r j_r^T`` over the copy axis: ``jb (B, C, n)`` (batch-first, the layout
+    of bmm), ``s (C, B)`` -> ``(n, n, B)``, one batched product (no ``(n, n, C, B)``
+    temporary, whose allocation costs more than its arithmetic at large batches)."""
+    return torch.bmm(jb.transpose(1, 2), jb * s.t().unsqueeze(-1)).permute(1, 2, 0)

@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from policies.rmp import Features, MLPWeight, ShapeError, Weight, stacked_mlp
+from policies.rmp.algebra import norm
 from policies.tasks.franka.cylinders import (
     OBSTACLE_CENTER,
     OBSTACLE_HEIGHT,
@@ -49,15 +50,15 @@ class CylinderFeatures(Features):
         )
 
     def __call__(self, x, aux):
-        z, J = super().__call__(x, aux)
-        B = x.shape[0]
+        z, J = super().__call__(x, aux)  # (k, B), (k, 3, B)
+        B = x.shape[-1]
         D, gD, _ = cylinder_distance(
             x,
             aux[OBSTACLE_CENTER],
             aux[OBSTACLE_RADIUS].reshape(B),
             aux[OBSTACLE_HEIGHT].reshape(B),
         )
-        return torch.cat((z, D[:, None]), -1), torch.cat((J, gD[:, None]), 1)
+        return torch.cat((z, D.unsqueeze(0)), 0), torch.cat((J, gD.unsqueeze(0)), 0)
 
 
 def learner_attractor_weight(g: torch.Generator) -> Weight:
@@ -112,27 +113,29 @@ class ControlPointMLPWeights(ControlPointWeights):
             self.register_parameter(f"bias{layer}", nn.Parameter(b))
 
     def value_and_grad(self, x, aux, distance=None):
-        R = x.shape[0]
-        K = aux[OBSTACLE_RADIUS].shape[1]
-        B, P = R // N_CONTROL_POINTS, N_CONTROL_POINTS
+        R = x.shape[-1]
+        K = aux[OBSTACLE_RADIUS].shape[0]
+        P = N_CONTROL_POINTS
+        B = R // P
         c, r, h = aux[OBSTACLE_CENTER], aux[OBSTACLE_RADIUS], aux[OBSTACLE_HEIGHT]
         D, gD = distance if distance is not None else cylinder_rows(x, None, aux, K)[:2]
-        e = x[:, None, :2] - c  # (R, K, 2)
-        nrm = e.norm(dim=-1)
-        xk = x.unsqueeze(1).expand(R, K, 3)
-        gk = aux["goal"].unsqueeze(1).expand(R, K, 3)
+        e = x[:2].unsqueeze(1) - c  # (2, K, R)
+        nrm = norm(e)  # (K, R); torch's vector_norm over this leading axis is ~60x slower on CPU
+        xk = x.unsqueeze(1).expand(3, K, R)
+        gk = aux["goal"].unsqueeze(1).expand(3, K, R)
         z = torch.cat(
-            (xk, gk, c, r.unsqueeze(-1), h.unsqueeze(-1), (nrm - r).unsqueeze(-1), D.unsqueeze(-1)),
-            -1,
-        )  # (R, K, 12), R = B*24
-        nf = z.shape[-1]
-        zT = z.view(B, P, K, nf).permute(1, 3, 0, 2).reshape(P, nf, B * K)
+            (xk, gk, c, r.unsqueeze(0), h.unsqueeze(0), (nrm - r).unsqueeze(0), D.unsqueeze(0)),
+            0,
+        )  # (12, K, R), R = 24*B with row i * B + b
+        nf = z.shape[0]
+        # per point i, its K*B columns (k, b): (P, 12, K*B)
+        zT = z.view(nf, K, P, B).permute(2, 0, 1, 3).reshape(P, nf, K * B)
         Ws = [getattr(self, f"weight{i}") for i in range(self.n_layers)]
         bs = [getattr(self, f"bias{i}") for i in range(self.n_layers)]
-        w, dz = stacked_mlp(Ws, bs, zT, self.floor)  # (P, B*K), (P, 12, B*K)
-        dz = dz.view(P, nf, B, K).permute(2, 0, 3, 1).reshape(R, K, nf)
+        w, dz = stacked_mlp(Ws, bs, zT, self.floor)  # (P, K*B), (P, 12, K*B)
+        dz = dz.view(P, nf, K, B).permute(1, 2, 0, 3).reshape(nf, K, R)
         # chain with dz/dx: x (identity), radial distance (e / |e|, 0), clearance (grad D)
-        g = dz[..., :3] + dz[..., -1:] * gD
-        gxy = g[..., :2] + (dz[..., -2] / nrm).unsqueeze(-1) * e
-        g = torch.cat((gxy, g[..., 2:]), -1)
-        return w.view(P, B, K).permute(1, 0, 2).reshape(R, K), g
+        g = dz[:3] + dz[-1:] * gD
+        gxy = g[:2] + (dz[-2] / nrm) * e
+        g = torch.cat((gxy, g[2:]), 0)
+        return w.view(P, K, B).permute(1, 0, 2).reshape(K, R), g

@@ -45,7 +45,7 @@ __all__ = [
 N_CONTROL_POINTS = len(panda.CONTROL_POINT_LINKS)
 
 #: Per-copy constant of the control-point group: the sphere radius of control point ``i`` (m),
-#: seen by the nested obstacle group as one value per row ``(B*24,)``.
+#: seen by the nested obstacle group as one value per row ``(24*B,)``.
 CP_MARGIN = "cp_margin"
 
 
@@ -61,8 +61,6 @@ class SharedPandaFK:
 
     def __init__(self) -> None:
         self._depth = 0
-        self._key: tuple | None = None
-        self._value: tuple[Tensor, Tensor, Tensor] | None = None
         self._memo: dict[str, tuple] = {}
 
     @contextlib.contextmanager
@@ -74,7 +72,6 @@ class SharedPandaFK:
         finally:
             self._depth -= 1
             if self._depth == 0:
-                self._key = self._value = None
                 self._memo.clear()
 
     @staticmethod
@@ -105,17 +102,26 @@ class SharedPandaFK:
         self._memo[name] = (tensors, versions, value)
         return value
 
+    def batch_first(self, q: Tensor, qd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """:func:`policies.robots.panda.panda_points` of the dims-first ``q, qd (7, B)``, as it
+        computes them: ``(x (B, 25, 3), J (B, 25, 3, 7), Jdot_qd (B, 25, 3))``."""
+        return self.memo("points", (q, qd), lambda: panda.panda_points(q.t(), qd.t()))
+
     def __call__(self, q: Tensor, qd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``(x (B, 25, 3), J (B, 25, 3, 7), Jdot_qd (B, 25, 3))`` of all points."""
-        if self._depth:
-            key = (q, qd, self._version(q), self._version(qd))
-            k = self._key
-            if k is not None and k[0] is q and k[1] is qd and k[2:] == key[2:]:
-                return self._value
-            value = panda.panda_points(q, qd)
-            self._key, self._value = key, value
-            return value
-        return panda.panda_points(q, qd)
+        """``(x (3, 25, B), J (3, 7, 25, B), Jdot_qd (3, 25, B))`` of all points for the
+        dims-first ``q, qd (7, B)`` (one copy of :meth:`batch_first`'s, stored in the scope)."""
+        return self.memo(
+            "points_dims_first", (q, qd), lambda: _dims_first(*self.batch_first(q, qd))
+        )
+
+
+def _dims_first(x: Tensor, J: Tensor, Jd: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The kinematics copied once into the dims-first layout (every map reads slices of them)."""
+    return (
+        x.permute(2, 1, 0).contiguous(),
+        J.permute(2, 3, 1, 0).contiguous(),
+        Jd.permute(2, 1, 0).contiguous(),
+    )
 
 
 class PandaPointMap(TaskMap):
@@ -141,9 +147,13 @@ class PandaPointMap(TaskMap):
         self.fk = fk if fk is not None else SharedPandaFK()
 
     def forward(self, x, xd, aux):
-        p, J, Jd = self.fk(x, xd)
+        p, J, Jd = self.fk.batch_first(x, xd)
         i = self.index
-        return p[:, i], J[:, i], Jd[:, i]
+        return (
+            p[:, i].t().contiguous(),
+            J[:, i].permute(1, 2, 0).contiguous(),
+            Jd[:, i].t().contiguous(),
+        )
 
     def __repr__(self) -> str:
         return f"PandaPointMap({panda.POINT_NAMES[self.index]!r})"
@@ -152,8 +162,8 @@ class PandaPointMap(TaskMap):
 class FloorGroupMap(GroupMap):
     """The normalised heights of the 24 control-point spheres above the floor as ONE group map
     of 1-D copies: ``y_i = (z_i - rho_i) / scale`` (0 at contact with the floor ``z = 0``), from
-    the shared kinematics; ``y (B, 24, 1)``, ``J (B, 24, 1, 7)`` (``J_i[z] / scale``),
-    ``Jdot_qd (B, 24, 1)``.
+    the shared kinematics; ``y (1, 24, B)``, ``J (1, 7, 24, B)`` (``J_i[z] / scale``),
+    ``Jdot_qd (1, 24, B)``.
 
     Args:
         fk: The shared kinematics (a private one if ``None``).
@@ -172,23 +182,25 @@ class FloorGroupMap(GroupMap):
         self._radii: dict = {}
 
     def forward(self, x, xd, aux):
-        p, J, Jd = self.fk(x, xd)
+        p, J, Jd = self.fk.batch_first(x, xd)
         radii = cached(
             self._radii,
             (x.dtype, x.device),
-            lambda: torch.tensor(panda.CONTROL_POINT_RADII, dtype=x.dtype, device=x.device),
-        )
+            lambda: torch.tensor(
+                panda.CONTROL_POINT_RADII, dtype=x.dtype, device=x.device
+            ).unsqueeze(-1),
+        )  # (24, 1)
         s = scalar(self.scale, x)
-        y, Jz, Jdz = (p[..., 1:, 2] - radii) / s, J[..., 1:, 2, :] / s, Jd[..., 1:, 2] / s
-        return y.unsqueeze(-1), Jz.unsqueeze(-2), Jdz.unsqueeze(-1)
+        z, Jz, Jdz = p[:, 1:, 2].t(), J[:, 1:, 2].permute(2, 1, 0), Jd[:, 1:, 2].t()  # heights
+        return ((z - radii) / s).unsqueeze(0), (Jz / s).unsqueeze(0), (Jdz / s).unsqueeze(0)
 
     def __repr__(self) -> str:
         return f"FloorGroupMap(scale={self.scale})"
 
 
 class PandaPointsGroupMap(GroupMap):
-    """The 24 control points as ONE group map: ``y (B, 24, 3)``, ``J (B, 24, 3, 7)``,
-    ``Jdot_qd (B, 24, 3)`` from one :func:`policies.robots.panda.panda_points` call (shared with the
+    """The 24 control points as ONE group map: ``y (3, 24, B)``, ``J (3, 7, 24, B)``,
+    ``Jdot_qd (3, 24, B)`` from one :func:`policies.robots.panda.panda_points` call (shared with the
     ``ee`` map through :class:`SharedPandaFK`).
 
     Args:
@@ -204,7 +216,7 @@ class PandaPointsGroupMap(GroupMap):
 
     def forward(self, x, xd, aux):
         p, J, Jd = self.fk(x, xd)
-        return p[:, 1:], J[:, 1:], Jd[:, 1:]
+        return p[:, 1:], J[:, :, 1:], Jd[:, 1:]
 
 
 class JointLimitGroupMap(GroupMap):
@@ -219,13 +231,13 @@ class JointLimitGroupMap(GroupMap):
     def __init__(self):
         n = panda.N_JOINTS
         self.n = 2 * n
-        sign = torch.tensor([-1.0, 1.0] * n, dtype=torch.float64)
+        sign = torch.tensor([-1.0, 1.0] * n, dtype=torch.float64).unsqueeze(-1)  # (14, 1)
         limit = torch.tensor(
             [v for j in range(n) for v in (panda.JOINT_UPPER[j], panda.JOINT_LOWER[j])],
             dtype=torch.float64,
-        )
-        J = torch.zeros(self.n, 1, n, dtype=torch.float64)
-        J[torch.arange(self.n), 0, torch.arange(self.n) // 2] = sign
+        ).unsqueeze(-1)
+        J = torch.zeros(1, n, self.n, 1, dtype=torch.float64)  # (1, 7, 14, 1)
+        J[0, torch.arange(self.n) // 2, torch.arange(self.n), 0] = sign[:, 0]
         self._consts = {"sign": sign, "limit": limit, "J": J}
         self._cache: dict = {}
         self.index = torch.arange(self.n) // 2
@@ -240,9 +252,10 @@ class JointLimitGroupMap(GroupMap):
 
     def forward(self, x, xd, aux):
         c = self._const(x)
-        B = x.shape[0]
-        y = c["sign"] * (x.index_select(1, c["index"]) - c["limit"])  # (B, 14)
-        return y.unsqueeze(-1), c["J"].expand(B, self.n, 1, x.shape[1]), x.new_zeros(B, self.n, 1)
+        B = x.shape[-1]
+        y = c["sign"] * (x.index_select(0, c["index"]) - c["limit"])  # (14, B)
+        J = c["J"].expand(1, x.shape[0], self.n, B)  # one constant for every sample
+        return y.unsqueeze(0), J, x.new_zeros(1, self.n, B)
 
 
 def cylinder_cached(
@@ -263,11 +276,12 @@ def cylinder_cached(
 class CylinderGroupMap(GroupMap):
     """The K cylinders of one control point as ONE (nested) group map.
 
-    Parent: the control-point rows ``(R, 3)`` of the control-point group (``R = B*24``), each
-    with its sphere radius ``cp_margin (R,)``; per-copy keys ``obstacle_center (R, K, 2)``,
-    ``obstacle_radius (R, K)``, ``obstacle_height (R, K)``. Child ``k`` is the normalised distance
-    ``(D - margin) / (r_k + margin)`` with ``D`` the clearance of
-    :func:`~policies.tasks.franka.cylinders.cylinder_distance`.
+    Parent: the control-point rows ``(3, R)`` of the control-point group (``R = 24*B``, row
+    ``i*B + b``), each with its sphere radius ``cp_margin (R,)``; per-copy keys
+    ``obstacle_center (2, K, R)``, ``obstacle_radius (K, R)``, ``obstacle_height (K, R)``.
+    Child ``k`` is the normalised distance ``(D - margin) / (r_k + margin)`` with ``D`` the
+    clearance of :func:`~policies.tasks.franka.cylinders.cylinder_distance`: ``y (1, K, R)``,
+    ``J (1, 3, K, R)``, ``Jdot_xdot (1, K, R)``.
 
     Args:
         n: Number of cylinders K.
@@ -285,7 +299,7 @@ class CylinderGroupMap(GroupMap):
 
     def forward(self, x, xd, aux):
         D, gD, curv = cylinder_cached(self.fk, x, xd, aux, self.n)
-        m = aux[CP_MARGIN].unsqueeze(-1)  # (R, 1)
-        s = aux[OBSTACLE_RADIUS] + m  # (R, K)
+        m = aux[CP_MARGIN]  # (R,)
+        s = aux[OBSTACLE_RADIUS] + m  # (K, R)
         y = (D - m) / s
-        return y.unsqueeze(-1), (gD / s.unsqueeze(-1)).unsqueeze(2), (curv / s).unsqueeze(-1)
+        return y.unsqueeze(0), (gD / s).unsqueeze(0), (curv / s).unsqueeze(0)

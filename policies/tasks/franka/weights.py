@@ -25,10 +25,11 @@ class ControlPointWeights(nn.Module):
     """Base of the stacked control-point weights of the grouped tree (:class:`~policies.tasks.franka.tree.FrankaTree`).
 
     One weight function per control point ``i`` (24), shared by the K cylinders, evaluated for
-    all rows of the nested obstacle group at once: ``value_and_grad(x (B*24, 3), aux) ->
-    (w (B*24, K), grad_x w (B*24, K, 3))``, with row ``b * 24 + i`` the control point ``i`` of
-    sample ``b`` (the row layout of :mod:`policies.rmp.groups`) and aux as a nested group weight
-    sees it (per-copy obstacle keys ``(B*24, K, ...)``, shared keys such as ``goal`` ``(B*24, ...)``).
+    all rows of the nested obstacle group at once: ``value_and_grad(x (3, 24*B), aux) ->
+    (w (K, 24*B), grad_x w (3, K, 24*B))``, with row ``i * B + b`` the control point ``i`` of
+    sample ``b`` (the copy-major row layout of :mod:`policies.rmp.groups`) and aux as a nested
+    group weight sees it (per-copy obstacle keys ``(..., K, 24*B)``, shared keys such as ``goal``
+    ``(3, 24*B)``).
     """
 
     n_points = N_CONTROL_POINTS
@@ -43,8 +44,9 @@ class ControlPointWeights(nn.Module):
         aux: Mapping[str, Tensor],
         distance: tuple[Tensor, Tensor] | None = None,
     ) -> tuple[Tensor, Tensor]:
-        """``(w (B*24, K), grad_x w (B*24, K, 3))``; ``distance``: the clearances ``D (B*24, K)``
-        and ``grad D (B*24, K, 3)`` of :func:`~policies.tasks.franka.cylinders.cylinder_distance` when already computed."""
+        """``(w (K, 24*B), grad_x w (3, K, 24*B))``; ``distance``: the clearances
+        ``D (K, 24*B)`` and ``grad D (3, K, 24*B)`` of
+        :func:`~policies.tasks.franka.cylinders.cylinder_distance` when already computed."""
         raise NotImplementedError
 
 
@@ -61,26 +63,27 @@ class ControlPointCoreWeights(ControlPointWeights):
         self.aux_keys = tuple(dict.fromkeys(k for w in weights for k in w.aux_keys))
 
     def value_and_grad(self, x, aux, distance=None):
-        R = x.shape[0]
-        K = aux[OBSTACLE_RADIUS].shape[1]
-        B, P = R // N_CONTROL_POINTS, N_CONTROL_POINTS
+        R = x.shape[-1]
+        K = aux[OBSTACLE_RADIUS].shape[0]
+        P = N_CONTROL_POINTS
+        B = R // P
         local = (OBSTACLE_CENTER, OBSTACLE_RADIUS, OBSTACLE_HEIGHT)
-        xv = x.view(B, P, 3)
-        ws = x.new_zeros(B, P, K)
-        gs = x.new_zeros(B, P, K, 3)
+        xv = x.view(3, P, B)
+        ws = x.new_zeros(K, P, B)
+        gs = x.new_zeros(3, K, P, B)
         for i, core in enumerate(self.cores):
             for k in range(K):
                 sub = {
-                    key: aux[key].view(B, P, *aux[key].shape[1:])[:, i, k]
+                    key: aux[key].view(*aux[key].shape[:-2], K, P, B)[..., k, i, :]
                     if key in local
-                    else aux[key].view(B, P, *aux[key].shape[1:])[:, i]
+                    else aux[key].view(*aux[key].shape[:-1], P, B)[..., i, :]
                     for key in core.aux_keys
                 }
                 w, g = core.value_and_grad(xv[:, i], sub)
-                ws[:, i, k] = w
+                ws[k, i] = w
                 if g is not None:
-                    gs[:, i, k] = g
-        return ws.view(R, K), gs.view(R, K, 3)
+                    gs[:, k, i] = g
+        return ws.view(K, R), gs.view(3, K, R)
 
 
 class BoundCPWeights(GroupWeight):
