@@ -27,7 +27,7 @@ __all__ = ["CPU_INDUCTOR_OPTIONS", "RMPPolicy", "has_cpp_compiler"]
 CPU_INDUCTOR_OPTIONS: dict[str, Any] = {"cpp_wrapper": True, "cpp.enable_loop_tail_vec": False}
 """Inductor settings of every :meth:`RMPPolicy.compile` on the CPU: the generated code calls its
 kernels from C++ instead of a Python wrapper (less per-call overhead for the small graphs of one
-control step), and loops shorter than a vector (the trees' trailing axes of 2-7) run as scalar
+control step), and loops shorter than a vector (a one-state graph's batch of 1) run as scalar
 code instead of masked vectors with a few lanes busy. A policy builder adds its own
 (``inductor_options``)."""
 

@@ -72,8 +72,8 @@ OBS_KEYS = ("q", "qd", "goal", "obstacles")
 LEARNER_HIDDEN = (16, 16)
 INDUCTOR_OPTIONS = {"cpp.enable_tiling_heuristics": False}
 """Inductor settings of the 2-D policies' :meth:`~policies.rmp_policy.RMPPolicy.compile`: the
-CPU backend's tiling heuristics vectorise the loops of these trees along their trailing axes of
-size 2 (masked vectors, a few lanes busy); without them the generated code runs faster."""
+CPU backend's tiling heuristics off (the compiled rmpfusion BC step at batch 200: 1.77 ms
+without them, 1.85 ms with them)."""
 ATTRACTOR: dict[str, float] = {"gain": 5.0, "alpha": 2.0, "eta": 2.0}
 """Attractor leaf parameters of the 2-D tasks (the core defaults: spring 1 s^-2 near the goal, critically damped)."""
 
