@@ -97,6 +97,11 @@ def mm(A: Tensor, C: Tensor) -> Tensor:
     return (A.unsqueeze(2) * C.unsqueeze(0)).sum(1)
 
 
+def batch_first_aux(aux: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Aux values ``(..., B)`` as ``(B, ...)`` views, for batch-first user callables."""
+    return {k: v.movedim(-1, 0) for k, v in aux.items()}
+
+
 def transpose(A: Tensor) -> Tensor:
     """``A^T`` of ``(m, n, ...)`` matrices: ``(n, m, ...)`` (a view)."""
     return A.transpose(0, 1)

@@ -66,14 +66,15 @@ def pullback_group(
     L, V, Phi = rmp.L.view(N, B), rmp.V.view(N, B), rmp.Phi.view(N, B)
     M = rmp.M.view(m, m, N, B)
     G = M if same_g else rmp.G.view(m, m, N, B)
-    if m == 1:
-        # 1-D copies: scalars per copy, J_i = j_i^T
-        Ms, Gs = M[0, 0], G[0, 0]
-        a = f[0] if getattr(Jdot_xdot, _ZERO, False) else f[0] - Ms * Jdot_xdot[0]
+    Bd = rmp.B.view(m, m, N, B)
+    if m == 1:  # 1-D copies: scalars per copy (N, B), J_i = j_i^T
+        M, G, Bd = M[0, 0], G[0, 0], Bd[0, 0]
+        G = M if same_g else G
+        a = f[0] if getattr(Jdot_xdot, _ZERO, False) else f[0] - M * Jdot_xdot[0]
         if w is not None:
             a = w * a
         if grad_w is not None:
-            a = a - dot(grad_w, xd.unsqueeze(1)) * Gs * yd[0]  # (xd . grad w_i) G_i y_i
+            a = a - dot(grad_w, xd.unsqueeze(1)) * G * yd[0]  # (xd . grad w_i) G_i y_i
         j = J[0]  # (n, N, B)
         if j.stride(-1) == 0:
             # one Jacobian for every sample (an expanded constant, e.g. joint-limit selectors):
@@ -101,12 +102,6 @@ def pullback_group(
             def contract(s: Tensor) -> Tensor:  # sum_i s_i j_i j_i^T
                 return torch.bmm(jb.transpose(1, 2), jb * s.t().unsqueeze(-1)).permute(1, 2, 0)
 
-        wM = Ms if w is None else w * Ms
-        wG = wM if Gs is Ms or not metrics else (Gs if w is None else w * Gs)
-        wB = None
-        if metrics and not (same_b or zero_b or c_b is not None):
-            Bs = rmp.B.view(N, B)
-            wB = Bs if w is None else w * Bs
     else:
         a = f if getattr(Jdot_xdot, _ZERO, False) else f - mv(M, Jdot_xdot)
         if w is not None:
@@ -119,12 +114,11 @@ def pullback_group(
             SJ = (s.unsqueeze(2) * J.unsqueeze(0)).sum(1)  # (m, n, N, B)
             return (J.unsqueeze(2) * SJ.unsqueeze(1)).sum((0, 3))
 
-        wM = M if w is None else w * M
-        wG = wM if G is M or not metrics else (G if w is None else w * G)
-        wB = None
-        if metrics and not (same_b or zero_b or c_b is not None):
-            Bd = rmp.B.view(m, m, N, B)
-            wB = Bd if w is None else w * Bd
+    wM = M if w is None else w * M
+    wG = wM if G is M or not metrics else (G if w is None else w * G)
+    wB = None
+    if metrics and not (same_b or zero_b or c_b is not None):
+        wB = Bd if w is None else w * Bd
     Mp = contract(wM)
     Gp = Mp if wG is wM else contract(wG)
     if zero_b and metrics:

@@ -21,7 +21,15 @@ import torch
 from torch import Tensor
 from torch.nn.functional import softplus
 
-from policies.rmp.algebra import NaturalRMP, _zero_curvature, dot, mv, scalar, scaled_metric
+from policies.rmp.algebra import (
+    NaturalRMP,
+    _zero_curvature,
+    batch_first_aux,
+    dot,
+    mv,
+    scalar,
+    scaled_metric,
+)
 from policies.rmp.algebra import _eye as _eye_n
 from policies.rmp.errors import GainError, ShapeError
 
@@ -146,18 +154,13 @@ class FunctionalGDSLeaf(GDSLeaf):
         self.aux_keys = tuple(aux_keys)
 
     def metric(self, x, xd, aux):
-        return self._metric(x.t(), xd.t(), _batch_first(aux)).permute(1, 2, 0)
+        return self._metric(x.t(), xd.t(), batch_first_aux(aux)).permute(1, 2, 0)
 
     def damping(self, x, xd, aux):
-        return self._damping(x.t(), xd.t(), _batch_first(aux)).permute(1, 2, 0)
+        return self._damping(x.t(), xd.t(), batch_first_aux(aux)).permute(1, 2, 0)
 
     def potential(self, x, aux):
-        return self._potential(x.t(), _batch_first(aux))
-
-
-def _batch_first(aux: Aux) -> Aux:
-    """Aux values ``(..., B)`` as ``(B, ...)`` views, for batch-first user callables."""
-    return {k: v.movedim(-1, 0) for k, v in aux.items()}
+        return self._potential(x.t(), batch_first_aux(aux))
 
 
 def _eye(x: Tensor) -> Tensor:

@@ -233,34 +233,22 @@ class RMPOutput:
         rec = self.nodes[name]
         if not index:
             return rec
-        sel = (slice(None), *index)
-        return NodeOutput(**{fl.name: getattr(rec, fl.name)[sel] for fl in fields(rec)})
+        return _map_record(rec, lambda _, v: v[(slice(None), *index)])
 
 
-_RMP_FIELDS = ("f", "M", "G", "B", "L", "V", "Phi")
 _LEAD = {"x": 1, "xd": 1, "f": 1, "M": 2, "G": 2, "B": 2, "L": 0, "V": 0, "Phi": 0}
 """Leading (per-node) axes of each recorded field in the core's dims-first layout."""
 
 
-def _split_record(rec: NodeOutput, N: int, B: int) -> NodeOutput:
-    """Rows ``(..., N*B)`` -> ``(..., N, B)`` for every field (a group's copy subtree)."""
-    return NodeOutput(
-        **{fl.name: getattr(rec, fl.name).unflatten(-1, (N, B)) for fl in fields(rec)}
-    )
+def _map_record(rec: NodeOutput, fn) -> NodeOutput:
+    """``fn(name, value)`` applied to every field of a record."""
+    return NodeOutput(**{fl.name: fn(fl.name, getattr(rec, fl.name)) for fl in fields(rec)})
 
 
 def _batch_first(t: Tensor, lead: int) -> Tensor:
-    """A recorded field ``(*lead axes, N_k, ..., N_1, B)`` as ``(B, N_1, ..., N_k, *lead axes)``
-    (a view)."""
-    groups = t.dim() - lead - 1
-    order = [t.dim() - 1, *range(t.dim() - 2, lead - 1, -1), *range(lead)]
-    return t.permute(order) if groups or lead else t
-
-
-def _to_batch_first(rec: NodeOutput) -> NodeOutput:
-    return NodeOutput(
-        **{fl.name: _batch_first(getattr(rec, fl.name), _LEAD[fl.name]) for fl in fields(rec)}
-    )
+    """A core value ``(*lead axes, N_k, ..., N_1, B)`` as ``(B, N_1, ..., N_k, *lead axes)`` (a
+    view; the group axes of nested groups, innermost first in the rows, come out outermost first)."""
+    return t.permute(t.dim() - 1, *range(t.dim() - 2, lead - 1, -1), *range(lead))
 
 
 def _to_batch_last(v: Tensor) -> Tensor:
@@ -449,9 +437,8 @@ class RMPTree(nn.Module):
         child = self._eval(
             g.child, y.reshape(m, N * Bsz), yd.reshape(m, N * Bsz), g.row_aux(stacked), sub
         )
-        if sub:
-            for name, rec in sub.items():
-                record[name] = _split_record(rec, N, Bsz)
+        for name, rec in (sub or {}).items():  # rows (..., N*B) -> (..., N, B)
+            record[name] = _map_record(rec, lambda _, v: v.unflatten(-1, (N, Bsz)))
         w, gw = (None, None) if g.weight is None else g.weight.value_and_grad(x, stacked)
         return pullback_group(child, J, Jdxd, yd, xd, w, gw, metrics=metrics)
 
@@ -485,20 +472,20 @@ class RMPTree(nn.Module):
         r = self._eval(
             self.root, _to_batch_last(q), _to_batch_last(qd), aux, record, metrics or nodes
         )
-        if record is not None:
-            record = {name: _to_batch_first(rec) for name, rec in record.items()}
-            for tmpl, lst in self._copy_names.items():
-                rec = record[tmpl]
-                for name, idx in lst:
-                    sel = (slice(None), *idx)
-                    record[name] = NodeOutput(
-                        **{fl.name: getattr(rec, fl.name)[sel] for fl in fields(rec)}
-                    )
         qdd = resolve(r.f, r.M).t()
-        if record is not None:  # the root's record holds the same tensors, batch-first
-            root = record[self.root.name]
-            return RMPOutput(qdd=qdd, nodes=record, **{k: getattr(root, k) for k in _RMP_FIELDS})
-        M, G, B = (None if A is None else A.permute(2, 0, 1) for A in (r.M, r.G, r.B))
-        return RMPOutput(qdd=qdd, f=r.f.t(), M=M, G=G, B=B, L=r.L, V=r.V, Phi=r.Phi)
+        if record is None:
+            rmp = {
+                k: None if v is None else _batch_first(v, _LEAD[k]) for k, v in r.as_dict().items()
+            }
+            return RMPOutput(qdd=qdd, **rmp)
+        record = {
+            name: _map_record(rec, lambda k, v: _batch_first(v, _LEAD[k]))
+            for name, rec in record.items()
+        }
+        for tmpl, lst in self._copy_names.items():
+            for name, idx in lst:
+                record[name] = _map_record(record[tmpl], lambda _, v, i=idx: v[(slice(None), *i)])
+        root = record[self.root.name]  # the root's tensors, batch-first
+        return RMPOutput(qdd=qdd, nodes=record, **{k: getattr(root, k) for k in r.as_dict()})
 
     evaluate = forward

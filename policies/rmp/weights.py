@@ -30,7 +30,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn.functional import softplus
 
-from policies.rmp.algebra import norm
+from policies.rmp.algebra import batch_first_aux, norm
 from policies.rmp.errors import GainError, ShapeError, WeightTypeError
 
 __all__ = [
@@ -114,7 +114,7 @@ class FunctionWeight(Weight):
         self.label = name or getattr(fn, "__name__", "weight")
 
     def value_and_grad(self, x, aux):
-        aux_bf = {k: v.movedim(-1, 0) for k, v in aux.items()}  # (B, *s) views
+        aux_bf = batch_first_aux(aux)  # (B, *s) views
         grad, (_, w) = torch.func.grad_and_value(
             _sum_with_value(lambda z: self.fn(z.t(), aux_bf)), has_aux=True
         )(x)
