@@ -16,7 +16,11 @@ one torch thread, float32:
 Beside 1 and 3 it prints, without a target, the hand-fused expert
 (:func:`tests.point2d_reference.fused_expert`: the expert's own math written inline on ``(B,)``
 columns) against the same reference: how fast this math runs in eager torch when nothing but the
-arithmetic is left.
+arithmetic is left. For 3 it is timed inside ``predict``'s own conversions and clip (the policy's
+``predict`` with the hand-fused math as its ``act``): the floor of figure 3 for this math. Beside
+1 it prints the minor page faults per timed call of each variant: the fresh pages that the
+allocator took from the system, which an eager call at this batch pays for on top of its
+arithmetic (``docs/design/core-layout.md``).
 
 Usage::
 
@@ -26,6 +30,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import copy
 import time
 
 import torch
@@ -68,6 +73,14 @@ def bc_step(learner, data: dict[str, torch.Tensor], target: torch.Tensor, optimi
     return step
 
 
+def predict_with(policy, act):
+    """``policy.predict`` with ``act`` in place of the policy's own: the same conversions in and
+    out, the same finiteness check and clip, around other math."""
+    p = copy.copy(policy)  # shares the modules; only the copy's act is replaced
+    p.act = act
+    return p.predict
+
+
 def main(argv: list[str] | None = None) -> None:
     from policies import make_policy
 
@@ -82,14 +95,16 @@ def main(argv: list[str] | None = None) -> None:
     big, one_t = make_obs(10_000), make_obs(1, seed=1)
     one = {k: v[0].numpy() for k, v in one_t.items()}
     with torch.inference_mode():
+        faults: dict[str, float] = {}
         t = interleaved_medians(
             {
                 "act": lambda: expert.act(big),
                 "evaluate": lambda: expert.evaluate(big),
-                "fused": lambda: fused(big),
+                "hand-fused": lambda: fused(big),
                 "plain": lambda: plain(big),
             },
             args.repeats,
+            faults=faults,
         )
         print(
             ratio_line("2d2level expert batch 10,000, eager act", t["plain"] / t["act"], ">= 1.0")
@@ -99,10 +114,20 @@ def main(argv: list[str] | None = None) -> None:
                 "2d2level expert batch 10,000, eager evaluate", t["plain"] / t["evaluate"], ">= 1.0"
             )
         )
-        print(ratio_line("2d2level hand-fused expert batch 10,000", t["plain"] / t["fused"], None))
+        print(
+            ratio_line(
+                "2d2level hand-fused expert batch 10,000", t["plain"] / t["hand-fused"], None
+            )
+        )
+        print(
+            "page faults per timed call at batch 10,000: "
+            + ", ".join(f"{k} {v:.0f}" for k, v in faults.items())
+        )
+        fused_predict = predict_with(expert, fused)
         t = interleaved_medians(
             {
                 "predict": lambda: expert.predict(one),
+                "fused_predict": lambda: fused_predict(one),
                 "fused": lambda: fused(one_t),
                 "plain": lambda: plain(one_t),
             },
@@ -114,6 +139,13 @@ def main(argv: list[str] | None = None) -> None:
                 "2d2level one predict, eager (time / plain tree)",
                 t["predict"] / t["plain"],
                 "<= 1.5",
+            )
+        )
+        print(
+            ratio_line(
+                "2d2level hand-fused expert one predict (time / plain tree)",
+                t["fused_predict"] / t["plain"],
+                None,
             )
         )
         print(
