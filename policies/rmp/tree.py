@@ -231,9 +231,7 @@ class RMPOutput:
         if name not in self.nodes:
             raise KeyError(f"no node {name!r}; recorded nodes: {sorted(self.nodes)}")
         rec = self.nodes[name]
-        if not index:
-            return rec
-        return _map_record(rec, lambda _, v: v[(slice(None), *index)])
+        return _copy(rec, index) if index else rec
 
 
 _LEAD = {"x": 1, "xd": 1, "f": 1, "M": 2, "G": 2, "B": 2, "L": 0, "V": 0, "Phi": 0}
@@ -243,6 +241,11 @@ _LEAD = {"x": 1, "xd": 1, "f": 1, "M": 2, "G": 2, "B": 2, "L": 0, "V": 0, "Phi":
 def _map_record(rec: NodeOutput, fn) -> NodeOutput:
     """``fn(name, value)`` applied to every field of a record."""
     return NodeOutput(**{fl.name: fn(fl.name, getattr(rec, fl.name)) for fl in fields(rec)})
+
+
+def _copy(rec: NodeOutput, index: tuple[int, ...]) -> NodeOutput:
+    """One copy of a record of a node inside groups (batch-first fields ``(B, N_1, ..., ...)``)."""
+    return _map_record(rec, lambda _, v: v[(slice(None), *index)])
 
 
 def _batch_first(t: Tensor, lead: int) -> Tensor:
@@ -484,7 +487,7 @@ class RMPTree(nn.Module):
         }
         for tmpl, lst in self._copy_names.items():
             for name, idx in lst:
-                record[name] = _map_record(record[tmpl], lambda _, v, i=idx: v[(slice(None), *i)])
+                record[name] = _copy(record[tmpl], idx)
         root = record[self.root.name]  # the root's tensors, batch-first
         return RMPOutput(qdd=qdd, nodes=record, **{k: getattr(root, k) for k in r.as_dict()})
 

@@ -17,14 +17,14 @@ Beside 1 and 3 it prints, without a target, the hand-fused expert
 (:func:`tests.point2d_reference.fused_expert`: the expert's own math written inline on ``(B,)``
 columns) against the same reference: how fast this math runs in eager torch when nothing but the
 arithmetic is left. For 3 it is timed inside ``predict``'s own conversions and clip (the policy's
-``predict`` with the hand-fused math as its ``act``): the floor of figure 3 for this math. Beside
+``predict`` with the hand-fused math as its ``act``): figure 3 for the hand-written math. Beside
 1 it prints the minor page faults per timed call of each variant: the fresh pages that the
 allocator took from the system, which an eager call at this batch pays for on top of its
 arithmetic (``docs/design/core-layout.md``).
 
 Usage::
 
-    python -m tools.perf.bench_rmp [--repeats 9] [--no-compile]
+    python -m tools.perf.bench_rmp [--repeats 9] [--no-compile] [--batch-variants ...]
 """
 
 from __future__ import annotations
@@ -57,6 +57,14 @@ def make_obs(B: int, dtype: torch.dtype = torch.float32, seed: int = 0) -> dict[
     return {k: v.to(dtype) for k, v in obs.items()}
 
 
+BATCH_FIGURES = {
+    "act": ("2d2level expert batch 10,000, eager act", ">= 1.0"),
+    "evaluate": ("2d2level expert batch 10,000, eager evaluate", ">= 1.0"),
+    "hand-fused": ("2d2level hand-fused expert batch 10,000", None),
+}
+"""Batch-10,000 variant -> (figure, target) of its printed line."""
+
+
 def bc_step(learner, data: dict[str, torch.Tensor], target: torch.Tensor, optimizer, batch: int):
     """One BC step as :class:`benchmarks.algorithms.bc.Fitter` takes it, as a closure."""
     g = torch.Generator().manual_seed(0)
@@ -87,6 +95,14 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--no-compile", action="store_true")
+    ap.add_argument(
+        "--batch-variants",
+        nargs="+",
+        choices=tuple(BATCH_FIGURES),
+        default=tuple(BATCH_FIGURES),
+        help="the batch-10,000 variants timed against the plain tree (all by default; the "
+        "hand-fused expert alone shows the allocator's state in a process the policy never ran in)",
+    )
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     compile_ = not args.no_compile
@@ -94,31 +110,21 @@ def main(argv: list[str] | None = None) -> None:
     plain, fused = plain_tree(), fused_expert()
     big, one_t = make_obs(10_000), make_obs(1, seed=1)
     one = {k: v[0].numpy() for k, v in one_t.items()}
+    batch_fns = {
+        "act": lambda: expert.act(big),
+        "evaluate": lambda: expert.evaluate(big),
+        "hand-fused": lambda: fused(big),
+    }
     with torch.inference_mode():
         faults: dict[str, float] = {}
         t = interleaved_medians(
-            {
-                "act": lambda: expert.act(big),
-                "evaluate": lambda: expert.evaluate(big),
-                "hand-fused": lambda: fused(big),
-                "plain": lambda: plain(big),
-            },
+            {**{k: batch_fns[k] for k in args.batch_variants}, "plain": lambda: plain(big)},
             args.repeats,
             faults=faults,
         )
-        print(
-            ratio_line("2d2level expert batch 10,000, eager act", t["plain"] / t["act"], ">= 1.0")
-        )
-        print(
-            ratio_line(
-                "2d2level expert batch 10,000, eager evaluate", t["plain"] / t["evaluate"], ">= 1.0"
-            )
-        )
-        print(
-            ratio_line(
-                "2d2level hand-fused expert batch 10,000", t["plain"] / t["hand-fused"], None
-            )
-        )
+        for k in args.batch_variants:
+            figure, target = BATCH_FIGURES[k]
+            print(ratio_line(figure, t["plain"] / t[k], target))
         print(
             "page faults per timed call at batch 10,000: "
             + ", ".join(f"{k} {v:.0f}" for k, v in faults.items())
